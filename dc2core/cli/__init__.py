@@ -1,0 +1,68 @@
+"""The ``dc2`` command line.
+
+Each command is a module in this package that defines ``NAME`` (the subcommand),
+``HELP`` (one line), ``configure(parser)`` and ``run(args) -> int``. Command modules
+import only argparse-level things at top level; heavy imports (torch, SimpleITK,
+VTK) happen inside ``run`` so ``dc2 --help`` is instant.
+
+A :class:`dc2core.errors.DC2Error` (bad input, existing output, corrupt model)
+prints one line ``dc2: error: ...`` on stderr and exits 2, with no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import pkgutil
+import sys
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def _commands():
+    mods = []
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda i: i.name):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"{__name__}.{info.name}")
+        if hasattr(mod, "NAME") and hasattr(mod, "run"):
+            mods.append(mod)
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dc2", description="DC2: sensorless freehand 3D ultrasound reconstruction.")
+    from .. import __version__
+
+    parser.add_argument("--version", action="version", version=f"dc2 {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for mod in _commands():
+        p = sub.add_parser(mod.NAME, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
+        mod.configure(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    from ..errors import DC2Error
+
+    try:
+        return int(args._run(args) or 0)
+    except DC2Error as e:
+        print(f"dc2: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dc2: interrupted", file=sys.stderr)
+        return 130
+    except (OSError, MemoryError) as e:
+        print(f"dc2: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""Writing outputs without losing or half-writing anything.
+
+- :class:`OutputDir` stages a whole output folder under a temporary sibling name and
+  renames it into place only when everything was written; on any error the staging
+  folder is removed and an existing folder is untouched.
+- :func:`atomic_file` does the same for a single file (write a temp file in the same
+  folder, then ``os.replace``).
+- Neither replaces what exists unless ``overwrite=True``.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from ..errors import OutputExistsError
+
+
+def check_new_path(path: str | Path, *, overwrite: bool) -> Path:
+    """Refuse an existing, non-empty output unless ``overwrite``."""
+    p = Path(path)
+    if p.exists() and not overwrite:
+        if p.is_dir() and not any(p.iterdir()):
+            return p
+        raise OutputExistsError("exists already; pass --overwrite to replace it", path=p)
+    return p
+
+
+class OutputDir:
+    """Context manager: ``with OutputDir(out, overwrite=False) as stage: write into stage``."""
+
+    def __init__(self, path: str | Path, *, overwrite: bool = False):
+        self.path = check_new_path(path, overwrite=overwrite)
+        self.overwrite = overwrite
+        self.stage: Path | None = None
+
+    def __enter__(self) -> Path:
+        parent = self.path.absolute().parent
+        parent.mkdir(parents=True, exist_ok=True)
+        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-", dir=parent))
+        return self.stage
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            shutil.rmtree(self.stage, ignore_errors=True)
+            return False
+        old = None
+        if self.path.exists():
+            old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
+            os.replace(self.path, old)
+        os.replace(self.stage, self.path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink()
+        return False
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path, *, overwrite: bool = False, suffix: str | None = None):
+    """Yield a temporary path in the target's folder; rename it to ``path`` on success.
+
+    ``suffix`` keeps an extension a writer needs to pick its format (e.g. ``.igs.mha``).
+    """
+    p = check_new_path(path, overwrite=overwrite)
+    p.absolute().parent.mkdir(parents=True, exist_ok=True)
+    sfx = suffix if suffix is not None else "".join(p.suffixes)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.partial-", suffix=sfx, dir=p.absolute().parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, p)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -1,0 +1,39 @@
+"""Process-wide settings that make torch fast on small CPUs (see MACHINE-NOTES).
+
+``OMP_WAIT_POLICY=PASSIVE`` must be in the environment before torch loads: the
+package sets it (without overriding a user's value) on import. ``setup_torch``
+must run before the first torch op: denormal flushing avoids a 5x slowdown in
+training a freshly initialised 3D network.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+_done = False
+
+
+def setup_torch(threads: int | None = None):
+    """Import torch with the project's CPU settings; return the module."""
+    global _done
+    import torch
+
+    if not _done:
+        torch.set_flush_denormal(True)
+        n = threads or int(os.environ.get("DC2_THREADS", "0")) or (os.cpu_count() or 1)
+        torch.set_num_threads(max(1, n))
+        _done = True
+    return torch
+
+
+def resolve_device(name: str | None):
+    """'cpu', 'cuda', 'cuda:1' or None (cuda if available) -> torch.device, with a clear error."""
+    torch = setup_torch()
+    from .errors import DC2Error
+
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise DC2Error(f"--device {name} was asked for, but torch sees no CUDA device on this machine")
+    return dev

@@ -1,0 +1,153 @@
+"""The :class:`Sweep`: one freehand ultrasound acquisition.
+
+Conventions (see docs/conventions.md):
+
+- ``frames``: (T, H, W) intensities, row ``i`` is depth, column ``j`` lateral.
+- ``spacing``: (sx, sy) mm per pixel along columns (x, lateral) and rows (y, depth).
+- Image frame (mm): origin at the centre of pixel (0, 0); pixel (i, j) is at
+  (j * sx, i * sy, 0).
+- ``poses``: optional (T, 4, 4) ``frame_to_world`` rigid transforms, mm.
+- ``masks``: optional (T, H, W) uint8 labelmaps (1 = prostate).
+- ``field``: optional (H, W) bool imaging field (the fan); ``None`` = unknown.
+- ``timestamps``: optional (T,) seconds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field as dc_field, replace
+from typing import Any
+
+import numpy as np
+
+from .errors import SweepError
+
+#: Tolerance on ``R^T R - I`` for a pose to count as rigid.
+RIGID_TOLERANCE = 1e-3
+
+
+def check_rigid(poses: np.ndarray, *, what: str = "pose", path=None, tol: float = RIGID_TOLERANCE) -> np.ndarray:
+    """Validate (..., 4, 4) rigid transforms; return them as float64.
+
+    Raises:
+        SweepError: naming the first bad index when a transform is not finite,
+            not 4x4, has a wrong last row, is sheared/scaled, or is a reflection.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.shape[-2:] != (4, 4):
+        raise SweepError(f"{what}s must have shape (..., 4, 4), got {poses.shape}", path=path)
+    flat = poses.reshape(-1, 4, 4)
+    bad = ~np.isfinite(flat).all(axis=(1, 2))
+    if bad.any():
+        raise SweepError(f"{what} {int(np.argmax(bad))} contains NaN or infinity", path=path)
+    last = np.abs(flat[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    if (last > 1e-6).any():
+        raise SweepError(f"{what} {int(np.argmax(last > 1e-6))} has last row {flat[int(np.argmax(last > 1e-6)), 3]} (expected 0 0 0 1)", path=path)
+    rot = flat[:, :3, :3]
+    err = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    if (err > tol).any():
+        k = int(np.argmax(err > tol))
+        raise SweepError(
+            f"{what} {k} is not rigid: its rotation part deviates from orthonormal by {err[k]:.3g} "
+            f"(tolerance {tol:g}); scale or shear must be taken out first",
+            path=path,
+        )
+    det = np.linalg.det(rot)
+    if (det < 0).any():
+        raise SweepError(f"{what} {int(np.argmax(det < 0))} is a reflection (det < 0)", path=path)
+    return poses
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated freehand sweep. Construct it; it checks itself.
+
+    Attributes:
+        frames: (T, H, W) uint8 or float32 intensities.
+        spacing: (sx, sy) mm per pixel, columns then rows.
+        poses: optional (T, 4, 4) float64 ``frame_to_world``, mm.
+        masks: optional (T, H, W) uint8 labelmaps.
+        field: optional (H, W) bool imaging field (fan).
+        timestamps: optional (T,) float64 seconds.
+        name: short case name (used for output folders).
+        meta: provenance (source file, format, simulator parameters, ...).
+    """
+
+    frames: np.ndarray
+    spacing: tuple[float, float]
+    poses: np.ndarray | None = None
+    masks: np.ndarray | None = None
+    field: np.ndarray | None = None
+    timestamps: np.ndarray | None = None
+    name: str = "sweep"
+    meta: dict[str, Any] = dc_field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        path = self.meta.get("source")
+        frames = np.asarray(self.frames)
+        if frames.ndim != 3:
+            raise SweepError(f"frames must be (T, H, W), got shape {frames.shape}", path=path)
+        if frames.shape[0] < 1 or frames.shape[1] < 2 or frames.shape[2] < 2:
+            raise SweepError(f"frames must hold at least 1 frame of 2x2 pixels, got shape {frames.shape}", path=path)
+        if frames.dtype not in (np.uint8, np.float32):
+            frames = frames.astype(np.float32)
+        if frames.dtype == np.float32 and not np.isfinite(frames).all():
+            raise SweepError("frames contain NaN or infinity", path=path)
+        object.__setattr__(self, "frames", frames)
+        sp = tuple(float(s) for s in np.ravel(self.spacing))
+        if len(sp) != 2 or not all(np.isfinite(s) and s > 0 for s in sp):
+            raise SweepError(f"spacing must be two positive finite mm values (sx, sy), got {self.spacing!r}", path=path)
+        object.__setattr__(self, "spacing", sp)
+        t, h, w = frames.shape
+        if self.poses is not None:
+            poses = check_rigid(self.poses, what="frame pose", path=path)
+            if poses.shape != (t, 4, 4):
+                raise SweepError(f"poses must be ({t}, 4, 4) for {t} frames, got {poses.shape}", path=path)
+            object.__setattr__(self, "poses", poses)
+        if self.masks is not None:
+            masks = np.asarray(self.masks)
+            if masks.shape != (t, h, w):
+                raise SweepError(f"masks must have the frames' shape {(t, h, w)}, got {masks.shape}", path=path)
+            object.__setattr__(self, "masks", (masks > 0).astype(np.uint8))
+        if self.field is not None:
+            fld = np.asarray(self.field, dtype=bool)
+            if fld.shape != (h, w):
+                raise SweepError(f"field must be ({h}, {w}), got {fld.shape}", path=path)
+            object.__setattr__(self, "field", fld)
+        if self.timestamps is not None:
+            ts = np.asarray(self.timestamps, dtype=np.float64)
+            if ts.shape != (t,) or not np.isfinite(ts).all():
+                raise SweepError(f"timestamps must be {t} finite values, got shape {ts.shape}", path=path)
+            object.__setattr__(self, "timestamps", ts)
+
+    # -- convenience -------------------------------------------------------
+    @property
+    def n_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of one frame."""
+        return int(self.frames.shape[1]), int(self.frames.shape[2])
+
+    @property
+    def tracked(self) -> bool:
+        return self.poses is not None
+
+    def require_frames(self, n: int, *, why: str) -> None:
+        """Raise SweepError unless the sweep has at least ``n`` frames."""
+        if self.n_frames < n:
+            raise SweepError(f"{why} needs at least {n} frames, the sweep has {self.n_frames}", path=self.meta.get("source"))
+
+    def require_poses(self, *, why: str) -> np.ndarray:
+        if self.poses is None:
+            raise SweepError(f"{why} needs tracked poses, and this sweep has no tracking", path=self.meta.get("source"))
+        return self.poses
+
+    def with_(self, **changes: Any) -> "Sweep":
+        """A copy with some fields replaced (validated again)."""
+        return replace(self, **changes)
+
+    def subset(self, index) -> "Sweep":
+        """Frames selected by a slice or index array (poses/masks/timestamps follow)."""
+        sel = lambda a: None if a is None else a[index]  # noqa: E731
+        return replace(self, frames=self.frames[index], poses=sel(self.poses), masks=sel(self.masks),
+                       timestamps=sel(self.timestamps))

@@ -1,0 +1,120 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from dc2core import geometry as g
+from dc2core.errors import GeometryError
+
+
+def rot_x(deg):
+    return g.params_to_matrix([0, 0, 0, deg, 0, 0])
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-8, 1e-3, 45.0, 89.999, 90.0, -90.0, 179.999, 180.0, -180.0])
+@pytest.mark.parametrize("axis", [3, 4, 5])
+def test_matrix_round_trip_at_edge_angles(angle, axis):
+    p = np.zeros(6)
+    p[:3] = [1.5, -2.0, 0.25]
+    p[axis] = angle
+    m = g.params_to_matrix(p)
+    back = g.params_to_matrix(g.matrix_to_params(m))
+    np.testing.assert_allclose(back, m, atol=1e-9)
+
+
+def test_convention_known_answers():
+    # az = 90: x axis goes to y axis.
+    m = g.params_to_matrix([0, 0, 0, 0, 0, 90])
+    np.testing.assert_allclose(m[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    # ax = 90: y axis goes to z axis.
+    np.testing.assert_allclose(rot_x(90)[:3, :3] @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+    # order: R = Rz @ Ry @ Rx
+    p = [0, 0, 0, 10, 20, 30]
+    rz = g.params_to_matrix([0, 0, 0, 0, 0, 30])
+    ry = g.params_to_matrix([0, 0, 0, 0, 20, 0])
+    rx = g.params_to_matrix([0, 0, 0, 10, 0, 0])
+    np.testing.assert_allclose(g.params_to_matrix(p), rz @ ry @ rx, atol=1e-12)
+    np.testing.assert_allclose(g.matrix_to_params(rz @ ry @ rx), p, atol=1e-9)
+
+
+def test_gimbal_lock_decomposition():
+    m = g.params_to_matrix([0, 0, 0, 30, 90, 10])
+    p = g.matrix_to_params(m)
+    assert p[4] == pytest.approx(90)
+    assert p[5] == 0.0
+    np.testing.assert_allclose(g.params_to_matrix(p), m, atol=1e-9)
+
+
+angles = st.floats(-179.0, 179.0)
+small = st.floats(-50.0, 50.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(small, small, small, angles, st.floats(-89.0, 89.0), angles))
+def test_params_round_trip_property(p):
+    back = g.matrix_to_params(g.params_to_matrix(p))
+    np.testing.assert_allclose(back, p, atol=1e-7)
+
+
+def test_relative_motion_and_integrate_are_inverse():
+    rng = np.random.default_rng(0)
+    params = rng.normal(scale=[0.3, 0.3, 0.5, 0.5, 0.3, 0.5], size=(50, 6))
+    anchor = g.params_to_matrix([10, -5, 3, 20, -30, 60])
+    poses = g.integrate(params, anchor=anchor)
+    assert poses.shape == (51, 4, 4)
+    np.testing.assert_allclose(poses[0], anchor)
+    np.testing.assert_allclose(g.poses_to_params(poses), params, atol=1e-8)
+
+
+def test_motion_is_independent_of_the_world_frame():
+    rng = np.random.default_rng(1)
+    poses = g.integrate(rng.normal(scale=0.4, size=(20, 6)))
+    world_change = g.params_to_matrix([100, 20, -40, 33, -12, 170])
+    np.testing.assert_allclose(g.relative_motion(world_change @ poses), g.relative_motion(poses), atol=1e-9)
+
+
+def test_segment_mean_known_answer():
+    p = np.arange(5 * 6, dtype=float).reshape(5, 6)
+    out = g.segment_mean(p, 3)  # windows over gaps (0,1), (1,2), (2,3), (3,4)
+    assert out.shape == (4, 6)
+    np.testing.assert_allclose(out[0], (p[0] + p[1]) / 2)
+    np.testing.assert_allclose(out[3], (p[3] + p[4]) / 2)
+    with pytest.raises(GeometryError):
+        g.segment_mean(p, 1)
+    with pytest.raises(GeometryError):
+        g.segment_mean(p[:1], 4)
+
+
+def test_average_rigid_identical_and_symmetric():
+    m = g.params_to_matrix([1, 2, 3, 10, 20, 30])
+    np.testing.assert_allclose(g.average_rigid(np.stack([m, m, m])), m, atol=1e-12)
+    a = g.params_to_matrix([0, 0, 0, 0, 0, 10])
+    b = g.params_to_matrix([2, 0, 0, 0, 0, 30])
+    avg = g.average_rigid(np.stack([a, b]))
+    np.testing.assert_allclose(g.matrix_to_params(avg), [1, 0, 0, 0, 0, 20], atol=1e-9)
+    # Weighted, and near 180 deg where raw matrix averaging collapses.
+    c = g.params_to_matrix([0, 0, 0, 0, 0, 179])
+    d = g.params_to_matrix([0, 0, 0, 0, 0, -179])
+    avg = g.average_rigid(np.stack([c, d]))
+    assert abs(abs(g.matrix_to_params(avg)[5]) - 180) < 1e-6
+    w = g.average_rigid(np.stack([a, b]), weights=[3, 1])
+    # Weighted: the chordal (quaternion) L2 mean, within 0.05 deg of the geodesic 15 deg here.
+    assert abs(g.matrix_to_params(w)[5] - 15) < 0.05
+    np.testing.assert_allclose(g.matrix_to_params(w)[0], 1.5, atol=1e-9)
+
+
+def test_orthonormalize_and_inverse():
+    rng = np.random.default_rng(2)
+    m = g.params_to_matrix(rng.normal(scale=40, size=(10, 6)))
+    noisy = m[:, :3, :3] + rng.normal(scale=1e-4, size=(10, 3, 3))
+    r = g.orthonormalize(noisy)
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", r, r), np.broadcast_to(np.eye(3), (10, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(g.invert_rigid(m) @ m, np.broadcast_to(np.eye(4), (10, 4, 4)), atol=1e-12)
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(GeometryError):
+        g.params_to_matrix(np.zeros(5))
+    with pytest.raises(GeometryError):
+        g.matrix_to_params(np.zeros((3, 3)))
+    with pytest.raises(GeometryError):
+        g.relative_motion(np.eye(4)[None])
