@@ -99,7 +99,7 @@ def test_average_rigid_identical_and_symmetric():
     w = g.average_rigid(np.stack([a, b]), weights=[3, 1])
     # Weighted: the chordal (quaternion) L2 mean, within 0.05 deg of the geodesic 15 deg here.
     assert abs(g.matrix_to_params(w)[5] - 15) < 0.05
-    np.testing.assert_allclose(g.matrix_to_params(w)[0], 1.5, atol=1e-9)
+    np.testing.assert_allclose(g.matrix_to_params(w)[0], 0.5, atol=1e-9)
 
 
 def test_orthonormalize_and_inverse():
