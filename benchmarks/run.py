@@ -1,0 +1,85 @@
+"""`make bench`: run every benchmarks/bench_*.py and write docs/benchmarks.md.
+
+Each module defines ``TITLE`` and ``run(quick: bool) -> list[dict]``, each row a dict with
+``name``, ``value``, ``unit`` and optionally ``target`` and ``note``. Rows are measured
+on the machine that runs this; the page records which machine that was.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import os
+import pkgutil
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(open("/proc/meminfo").readline().split()[1])
+        mem = f", {kb / 2**20:.0f} GiB RAM"
+    except (OSError, ValueError, IndexError):
+        pass
+    gpu = ""
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            gpu = ", GPU " + torch.cuda.get_device_name(0)
+    except Exception:  # noqa: BLE001 - torch missing is fine for the machine line
+        pass
+    return f"{os.cpu_count()} CPUs ({cpu}){mem}{gpu}, Python {platform.python_version()}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="docs/benchmarks.md")
+    ap.add_argument("--only", nargs="*", help="module names (e.g. bench_compounding)")
+    ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run, not for the docs)")
+    args = ap.parse_args(argv)
+    here = Path(__file__).parent
+    names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if m.name.startswith("bench_"))
+    if args.only:
+        names = [n for n in names if n in args.only]
+    sections = []
+    for name in names:
+        mod = importlib.import_module(f"benchmarks.{name}")
+        t0 = time.perf_counter()
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        rows = mod.run(quick=args.quick)
+        dt = time.perf_counter() - t0
+        lines = [f"## {mod.TITLE}", "", f"`python -m benchmarks.run --only {name}` ({dt:.0f} s)", "",
+                 "| measurement | value | unit | target | note |", "|---|---|---|---|---|"]
+        for r in rows:
+            v = r["value"]
+            vs = f"{v:.4g}" if isinstance(v, float) else str(v)
+            lines.append(f"| {r['name']} | {vs} | {r.get('unit', '')} | {r.get('target', '')} | {r.get('note', '')} |")
+            print(f"  {r['name']}: {vs} {r.get('unit', '')}", file=sys.stderr)
+        sections.append("\n".join(lines))
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    head = ["# Benchmarks", "", f"Written by `make bench` on {stamp}.", "", f"Machine: {machine()}.", "",
+            "Every figure below comes from the command shown with it; rerun it to check.", ""]
+    if args.quick:
+        head.insert(2, "**Quick (smoke) run: smaller sizes, not the published figures.**\n")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(head) + "\n" + "\n\n".join(sections) + "\n")
+    print(f"[bench] wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
