@@ -1,0 +1,186 @@
+"""The per-frame prostate segmentation network and its checkpoint file.
+
+Network: MONAI ``UNet`` (2D, residual units, batch norm), ``in_channels = 2*context+1``
+frames (t-context .. t+context, edges replicated) resized to ``size x size``, one output
+channel: the prostate logit. A few hundred thousand to a million parameters: a few MB.
+
+Checkpoint: one safetensors file. The tensors are the network's ``state_dict``; the header
+metadata key ``"dc2"`` holds JSON ``{"format": "dc2-segmentation", "version": 1,
+"config": SegConfig, "provenance": {...}}``. Loading never unpickles anything.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import ModelError
+
+FORMAT = "dc2-segmentation"
+VERSION = 1
+#: Where the bundled model lives (may be absent in a fresh clone).
+BUNDLED = Path(__file__).resolve().parent.parent / "weights" / "prostate_seg.safetensors"
+TRAIN_HINT = ("train one with `dc2 train-segmentation --data DIR --out RUN` "
+              "(DIR from `dc2 simulate-dataset`), see docs/segmentation.md")
+
+
+@dataclass(frozen=True)
+class SegConfig:
+    """Everything needed to rebuild the network and feed it.
+
+    Attributes:
+        size: frames are resized to (size, size) pixels (anisotropic resize of the whole frame).
+        context: neighbouring frames each side used as extra input channels (0 = single frame).
+        channels: UNet feature widths per level.
+        strides: UNet down-sampling strides (len(channels) - 1 of them).
+        num_res_units: residual units per UNet block.
+        normalisation: ``"sweep_percentile"``: frames / (the sweep's ``percentile``-th
+            intensity percentile inside the field), clipped to [0, clip].
+        percentile: see ``normalisation``.
+        clip: upper clip of normalised intensities.
+    """
+
+    size: int = 128
+    context: int = 1
+    channels: tuple[int, ...] = (16, 32, 64, 128, 256)
+    strides: tuple[int, ...] = (2, 2, 2, 2)
+    num_res_units: int = 1
+    normalisation: str = "sweep_percentile"
+    percentile: float = 99.0
+    clip: float = 2.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        object.__setattr__(self, "strides", tuple(int(s) for s in self.strides))
+        if int(self.size) < 8:
+            raise ValueError(f"size must be >= 8 pixels, got {self.size}")
+        if int(self.context) < 0:
+            raise ValueError(f"context must be >= 0 frames, got {self.context}")
+        if len(self.channels) < 2 or len(self.strides) != len(self.channels) - 1:
+            raise ValueError(f"need >= 2 channels and len(strides) == len(channels) - 1, "
+                             f"got channels={self.channels}, strides={self.strides}")
+        down = 1
+        for s in self.strides:
+            down *= s
+        if int(self.size) % down:
+            raise ValueError(f"size {self.size} must be divisible by the total stride {down}")
+        if self.normalisation != "sweep_percentile":
+            raise ValueError(f"normalisation must be 'sweep_percentile', got {self.normalisation!r}")
+        if not 0 < float(self.percentile) <= 100 or float(self.clip) <= 0:
+            raise ValueError(f"need 0 < percentile <= 100 and clip > 0, got {self.percentile}, {self.clip}")
+
+    @property
+    def in_channels(self) -> int:
+        return 2 * int(self.context) + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["channels"], d["strides"] = list(self.channels), list(self.strides)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SegConfig":
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        return cls(**known)
+
+
+def build_network(cfg: SegConfig):
+    """A fresh MONAI UNet for ``cfg``: (B, in_channels, S, S) -> (B, 1, S, S) logits."""
+    from monai.networks.nets import UNet
+
+    return UNet(spatial_dims=2, in_channels=cfg.in_channels, out_channels=1, channels=cfg.channels,
+                strides=cfg.strides, num_res_units=cfg.num_res_units, norm="batch")
+
+
+@dataclass
+class SegmentationModel:
+    """A network with its config and provenance (what ``load_segmentation_model`` returns)."""
+
+    net: Any
+    config: SegConfig
+    provenance: dict[str, Any] = field(default_factory=dict)
+    source: str | None = None
+
+    @property
+    def device(self):
+        return next(self.net.parameters()).device
+
+    @property
+    def n_parameters(self) -> int:
+        return int(sum(p.numel() for p in self.net.parameters()))
+
+
+def new_segmentation_model(cfg: SegConfig | None = None, *, seed: int = 0) -> SegmentationModel:
+    """An untrained model, initialised reproducibly from ``seed``."""
+    from ..runtime import setup_torch
+
+    torch = setup_torch()
+    cfg = cfg or SegConfig()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        net = build_network(cfg)
+    return SegmentationModel(net=net, config=cfg, provenance={"init_seed": int(seed)})
+
+
+def save_segmentation_model(model: SegmentationModel, path: str | Path, *, overwrite: bool = False,
+                            provenance: dict[str, Any] | None = None) -> Path:
+    """Write ``model`` as one safetensors file (atomic; refuses to replace unless ``overwrite``)."""
+    from safetensors.torch import save_file
+
+    from ..io.outputs import atomic_file
+
+    prov = dict(model.provenance)
+    prov.update(provenance or {})
+    header = {"format": FORMAT, "version": VERSION, "config": model.config.to_dict(), "provenance": prov}
+    state = {k: v.detach().cpu().contiguous() for k, v in model.net.state_dict().items()}
+    with atomic_file(path, overwrite=overwrite) as tmp:
+        save_file(state, str(tmp), metadata={"dc2": json.dumps(header)})
+    return Path(path)
+
+
+def load_segmentation_model(path: str | Path | None = None, device="cpu") -> SegmentationModel:
+    """Load a segmentation checkpoint (``None`` = the bundled model), in eval mode.
+
+    Raises:
+        ModelError: the file is missing, not safetensors, not a DC2 segmentation model,
+            or its tensors do not fit the config it declares.
+    """
+    from ..runtime import setup_torch
+
+    torch = setup_torch()
+    if path is None:
+        path = BUNDLED
+        if not path.is_file():
+            raise ModelError(f"no bundled segmentation model is installed; {TRAIN_HINT} and pass its "
+                             f"best.safetensors, or copy it to {BUNDLED}", path=path)
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"segmentation model file not found; {TRAIN_HINT}", path=path)
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+            state = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types for damaged files
+        raise ModelError(f"not a readable safetensors checkpoint ({type(e).__name__}: {e}); "
+                         f"the file is corrupt or truncated", path=path) from e
+    try:
+        header = json.loads(meta["dc2"])
+        if header.get("format") != FORMAT:
+            raise ValueError(f"format is {header.get('format')!r}, expected {FORMAT!r}")
+        if int(header.get("version", -1)) > VERSION:
+            raise ValueError(f"version {header.get('version')} is newer than this dc2 ({VERSION})")
+        cfg = SegConfig.from_dict(header["config"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise ModelError(f"safetensors file without valid DC2 segmentation metadata ({e})", path=path) from e
+    net = build_network(cfg)
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0:3]
+        raise ModelError(f"weights do not fit the declared config {cfg.to_dict()}: {' '.join(first)}",
+                         path=path) from e
+    net.to(torch.device("cpu" if device is None else device)).eval()
+    return SegmentationModel(net=net, config=cfg, provenance=dict(header.get("provenance", {})), source=str(path))

@@ -1,0 +1,111 @@
+"""Per-frame prostate probabilities for a sweep, and how steady they are along it.
+
+``predict_probabilities`` runs the network on every frame (with its neighbours as channels),
+optionally smooths the probabilities along the sweep with a Gaussian over time, resizes them
+back to the frame geometry and zeroes them outside the imaging field. The 3D labelmap is made
+from these by ``dc2core.compounding.compound_masks``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .frames import neighbour_windows, normalise_frames, resize_back, resize_frames
+from .model import SegmentationModel
+
+#: Default Gaussian sigma (frames) of the smoothing of probabilities along the sweep.
+DEFAULT_TEMPORAL_SIGMA = 1.0
+
+
+def smooth_along_sweep(probs: np.ndarray, sigma: float) -> np.ndarray:
+    """(T, H, W) -> (T, H, W): Gaussian filter over time (axis 0) of ``sigma`` frames, ends replicated.
+
+    ``sigma <= 0`` returns the input unchanged.
+    """
+    if sigma is None or sigma <= 0 or probs.shape[0] < 2:
+        return probs
+    from scipy.ndimage import gaussian_filter1d
+
+    return gaussian_filter1d(probs.astype(np.float32), float(sigma), axis=0, mode="nearest", truncate=3.0)
+
+
+def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 32,
+                          temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None) -> np.ndarray:
+    """Prostate probability of every pixel of every frame.
+
+    Args:
+        model: from ``load_segmentation_model``.
+        sweep: a :class:`dc2core.sweep.Sweep` (frames (T, H, W); ``field`` used when known).
+        batch_size: frames per forward pass.
+        temporal_sigma: Gaussian sigma in frames along the sweep (0 = none).
+        progress: optional :class:`dc2core.progress.Progress` (stage ``"segment"``).
+
+    Returns:
+        (T, H, W) float32 in [0, 1], the frames' own geometry; 0 outside ``sweep.field``.
+    """
+    from ..runtime import setup_torch
+
+    torch = setup_torch()
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if temporal_sigma is not None and (not np.isfinite(temporal_sigma) or temporal_sigma < 0):
+        raise ValueError(f"temporal_sigma must be a finite number >= 0 (frames), got {temporal_sigma}")
+    cfg = model.config
+    t = sweep.n_frames
+    x = resize_frames(normalise_frames(sweep.frames, cfg, sweep.field), cfg.size)
+    small = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
+    net, dev = model.net, model.device
+    was_training = net.training
+    net.eval()
+    if progress is not None:
+        progress.stage("segment", total=t)
+    try:
+        with torch.inference_mode():
+            for start in range(0, t, batch_size):
+                idx = np.arange(start, min(t, start + batch_size))
+                batch = torch.from_numpy(neighbour_windows(x, idx, cfg.context)).to(dev)
+                small[idx] = torch.sigmoid(net(batch))[:, 0].float().cpu().numpy()
+                if progress is not None:
+                    progress.update(int(idx[-1]) + 1, t)
+    finally:
+        net.train(was_training)
+    small = smooth_along_sweep(small, temporal_sigma or 0.0)
+    probs = resize_back(small, sweep.shape)
+    if sweep.field is not None:
+        probs[:, ~sweep.field] = 0.0
+    return probs
+
+
+def segment_sweep(model: SegmentationModel, sweep, **kwargs) -> np.ndarray:
+    """The pipeline's call: ``predict_probabilities`` with the project defaults -> (T, H, W) float32.
+
+    Threshold (0.5) and 3D cleanup belong to ``dc2core.compounding.compound_masks``.
+    """
+    return predict_probabilities(model, sweep, **kwargs)
+
+
+def area_jitter(masks: np.ndarray, *, reference: np.ndarray | None = None) -> float:
+    """Slice-to-slice jitter of a (T, H, W) binary (or probability, >= 0.5) stack.
+
+    Without ``reference``: ``mean_t |A_t - A_(t-1)| / mean_t A_t`` over consecutive frames
+    (areas in pixels). A real prostate's area changes along a sweep too, so with a
+    ``reference`` stack (the true masks) the jitter of the area *error* is returned instead:
+    ``mean_t |E_t - E_(t-1)| / mean_t R_t`` with ``E_t = A_t - R_t``, which is 0 for a
+    prediction whose error is steady and grows with frame-to-frame flicker.
+    0 for fewer than 2 frames or no foreground.
+    """
+    def areas(m):
+        m = np.asarray(m)
+        m = m >= 0.5 if m.dtype != bool else m
+        return m.reshape(m.shape[0], -1).sum(axis=1).astype(np.float64)
+
+    a = areas(masks)
+    if reference is None:
+        ref, err = a, a
+    else:
+        ref = areas(reference)
+        if ref.shape != a.shape:
+            raise ValueError(f"reference must have {a.shape[0]} frames like masks, got {ref.shape[0]}")
+        err = a - ref
+    if a.size < 2 or ref.mean() <= 0:
+        return 0.0
+    return float(np.abs(np.diff(err)).mean() / ref.mean())

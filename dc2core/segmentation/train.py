@@ -1,0 +1,273 @@
+"""Training the segmentation network on a simulated (or any masked) dataset.
+
+Dataset folder: ``DIR/manifest.csv`` with columns ``case, patient, split, path, mask_path``
+(``split`` in train/val/test; paths relative to DIR or absolute), each sweep read with
+``dc2core.io.read_sweep(path, masks=mask_path)``.
+
+Loss: ``monai.losses.DiceCELoss`` (soft Dice + binary cross-entropy on the one logit);
+Adam with a cosine learning-rate decay; augmentation from :mod:`.augment`. After every
+epoch the model segments each validation sweep through the full inference path
+(``predict_probabilities``, threshold 0.5) and the Dice is pooled per patient; the epoch
+with the best mean patient Dice is kept as ``best.safetensors``. Seeded: the same data,
+seed and thread count give the same weights.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import DC2Error, SweepError
+from .augment import AugmentConfig, apply_augment, sample_augment
+from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks
+from .metrics import dice_counts, frame_dice, summarise
+from .model import SegConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
+from .predict import DEFAULT_TEMPORAL_SIGMA, predict_probabilities
+
+MANIFEST_COLUMNS = ("case", "patient", "split", "path", "mask_path")
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 10
+    batch_size: int = 16
+    lr: float = 1e-3
+    min_lr: float = 1e-5
+    seed: int = 0
+    samples_per_epoch: int | None = None  # None = every training frame once
+    temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA  # used for validation, as in inference
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0; got {self.epochs}, {self.batch_size}, {self.lr}")
+        if self.samples_per_epoch is not None and self.samples_per_epoch < 1:
+            raise ValueError(f"samples_per_epoch must be >= 1 or None, got {self.samples_per_epoch}")
+
+
+@dataclass
+class TrainResult:
+    best_path: Path
+    last_path: Path
+    best_epoch: int
+    history: list[dict[str, Any]]
+    val: dict[str, float] | None
+    test: dict[str, float] | None
+    seconds: float
+
+
+def read_manifest(data_dir: str | Path) -> list[dict[str, str]]:
+    """Rows of ``DIR/manifest.csv`` with paths made absolute; validated."""
+    data_dir = Path(data_dir)
+    man = data_dir / "manifest.csv"
+    if not man.is_file():
+        raise SweepError("no manifest.csv in the dataset folder (make one with `dc2 simulate-dataset`)", path=data_dir)
+    with open(man, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in MANIFEST_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise SweepError(f"manifest lacks columns {missing}; found {reader.fieldnames}", path=man)
+        rows = list(reader)
+    if not rows:
+        raise SweepError("manifest lists no sweeps", path=man)
+    for k, r in enumerate(rows, start=2):
+        if r["split"] not in SPLITS:
+            raise SweepError(f"line {k}: split must be one of {SPLITS}, got {r['split']!r}", path=man)
+        for key in ("path", "mask_path"):
+            p = Path(r[key])
+            r[key] = str(p if p.is_absolute() else data_dir / p)
+    return rows
+
+
+def _read(row):
+    from ..io import read_sweep
+
+    sweep = read_sweep(row["path"], masks=row["mask_path"])
+    if sweep.masks is None:
+        raise SweepError("the sweep has no masks to train on", path=row["path"])
+    return sweep
+
+
+def _cache(sweeps: list, cfg: SegConfig):
+    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8)."""
+    return [(resize_frames(normalise_frames(s.frames, cfg, s.field), cfg.size), resize_masks(s.masks, cfg.size))
+            for s in sweeps]
+
+
+def evaluate(model: SegmentationModel, sweeps: list, patients: list[str], *,
+             temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, threshold: float = 0.5) -> dict[str, float]:
+    """Dice of ``model`` on masked sweeps, in the frames' own geometry, grouped by patient.
+
+    Returns ``patient_dice`` (Dice pooled over each patient's frames, mean over patients),
+    ``patient_frame_dice`` (mean per-frame Dice per patient, mean over patients) and
+    ``frame_dice`` (mean over all frames whose truth is non-empty), plus the area jitter of
+    the predictions and of the truth, and the excess jitter (``area_jitter(pred, reference=true)``).
+    """
+    from .predict import area_jitter
+
+    per: dict[str, dict[str, list]] = {}
+    jit_p, jit_t, jit_e = [], [], []
+    for sweep, pat in zip(sweeps, patients):
+        pred = predict_probabilities(model, sweep, temporal_sigma=temporal_sigma) >= threshold
+        true = sweep.masks.astype(bool)
+        rec = per.setdefault(pat, {"frame": [], "inter": [], "total": []})
+        fd = frame_dice(pred, true)
+        rec["frame"].extend(fd[true.reshape(true.shape[0], -1).any(axis=1)].tolist())
+        i, t = dice_counts(pred, true)
+        rec["inter"].append(i)
+        rec["total"].append(t)
+        jit_p.append(area_jitter(pred))
+        jit_t.append(area_jitter(true))
+        jit_e.append(area_jitter(pred, reference=true))
+    out = summarise(per)
+    out["jitter_pred"] = float(np.mean(jit_p)) if jit_p else float("nan")
+    out["jitter_true"] = float(np.mean(jit_t)) if jit_t else float("nan")
+    out["jitter_excess"] = float(np.mean(jit_e)) if jit_e else float("nan")
+    return out
+
+
+def train_segmentation(data_dir: str | Path, out_dir: str | Path, *, config: SegConfig | None = None,
+                       train: TrainConfig | None = None, overwrite: bool = False, device="cpu",
+                       progress=None) -> TrainResult:
+    """Train on ``data_dir``'s train split, select on val, report on test; write ``out_dir``.
+
+    ``out_dir`` receives ``best.safetensors``, ``last.safetensors`` and ``metrics.json``
+    (config, per-epoch history, val/test Dice, time, machine).
+    """
+    from ..io.outputs import check_new_path
+
+    check_new_path(out_dir, overwrite=overwrite)
+    rows = read_manifest(data_dir)
+    if progress is not None:
+        progress.stage("load", total=len(rows))
+    splits: dict[str, list] = {s: [] for s in SPLITS}
+    for k, r in enumerate(rows):
+        splits[r["split"]].append((r["patient"], _read(r)))
+        if progress is not None:
+            progress.update(k + 1, len(rows))
+    if not splits["train"]:
+        raise SweepError("the manifest has no split=train sweeps", path=Path(data_dir) / "manifest.csv")
+    return train_on_sweeps(splits["train"], splits["val"], splits["test"], out_dir, config=config, train=train,
+                           overwrite=overwrite, device=device, progress=progress,
+                           data=str(Path(data_dir).resolve()))
+
+
+def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str | Path, *,
+                    config: SegConfig | None = None, train: TrainConfig | None = None, overwrite: bool = False,
+                    device="cpu", progress=None, data: str = "in-memory sweeps") -> TrainResult:
+    """The training loop on ``[(patient, Sweep with masks), ...]`` lists (val/test may be empty)."""
+    from monai.losses import DiceCELoss
+
+    from ..io.outputs import atomic_file, check_new_path
+    from ..runtime import setup_torch
+
+    torch = setup_torch()
+    cfg = config or SegConfig()
+    tc = train or TrainConfig()
+    out = check_new_path(out_dir, overwrite=overwrite)
+    if not train_set:
+        raise SweepError("no training sweeps")
+    for _, sw in (*train_set, *val_set, *test_set):
+        if sw.masks is None:
+            raise SweepError("the sweep has no masks to train or evaluate on", path=sw.meta.get("source"))
+    t_start = time.perf_counter()
+    train_cache = _cache([s for _, s in train_set], cfg)
+    val_sweeps = [s for _, s in val_set]
+    val_patients = [p for p, _ in val_set]
+    index = np.array([(k, t) for k, (x, _) in enumerate(train_cache) for t in range(x.shape[0])], dtype=np.int64)
+
+    torch.manual_seed(tc.seed)
+    rng = np.random.default_rng(tc.seed)
+    gen = torch.Generator().manual_seed(tc.seed)
+    dev = torch.device(device)
+    model = new_segmentation_model(cfg, seed=tc.seed)
+    net = model.net.to(dev)
+    loss_fn = DiceCELoss(sigmoid=True)
+    opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
+    per_epoch = tc.samples_per_epoch or len(index)
+    steps_per_epoch = max(1, -(-per_epoch // tc.batch_size))
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tc.epochs * steps_per_epoch, eta_min=tc.min_lr)
+
+    out.mkdir(parents=True, exist_ok=True)
+    best_path, last_path = out / "best.safetensors", out / "last.safetensors"
+    provenance = {
+        "data": data, "n_train_sweeps": len(train_set), "n_train_patients": len({p for p, _ in train_set}),
+        "n_train_frames": int(len(index)), "n_val_sweeps": len(val_sweeps), "seed": tc.seed,
+        "epochs": tc.epochs, "batch_size": tc.batch_size, "lr": tc.lr, "augment": asdict(tc.augment),
+        "loss": "monai DiceCELoss(sigmoid=True)", "optimizer": "Adam + cosine",
+        "torch_threads": torch.get_num_threads(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+    }
+    history: list[dict[str, Any]] = []
+    best_score, best_epoch, best_val = -1.0, 0, None
+    for epoch in range(1, tc.epochs + 1):
+        net.train()
+        t0 = time.perf_counter()
+        order = rng.permutation(len(index))
+        if per_epoch > len(order):
+            order = np.concatenate([order, rng.integers(0, len(index), per_epoch - len(order))])
+        order = order[:per_epoch]
+        losses = []
+        if progress is not None:
+            progress.stage(f"epoch {epoch}/{tc.epochs}", total=steps_per_epoch)
+        for step in range(steps_per_epoch):
+            sel = index[order[step * tc.batch_size:(step + 1) * tc.batch_size]]
+            xb = np.concatenate([neighbour_windows(train_cache[k][0], t[None], cfg.context)
+                                 for k, t in sel]).astype(np.float32)
+            yb = np.stack([train_cache[k][1][t] for k, t in sel])[:, None].astype(np.float32)
+            x, y = torch.from_numpy(xb), torch.from_numpy(yb)
+            x, y = apply_augment(x, y, sample_augment(tc.augment, len(sel), gen), clip=cfg.clip)
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(net(x.to(dev)), y.to(dev))
+            if not torch.isfinite(loss):
+                raise DC2Error(f"training diverged at epoch {epoch} step {step + 1} (loss {loss.item()}); try a lower --lr")
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+            if progress is not None:
+                progress.update(step + 1, steps_per_epoch, loss=round(float(np.mean(losses[-20:])), 4))
+        rec: dict[str, Any] = {"epoch": epoch, "train_loss": float(np.mean(losses)),
+                               "lr": float(opt.param_groups[0]["lr"]), "train_s": time.perf_counter() - t0}
+        prov = {**provenance, "epoch": epoch}
+        if val_sweeps:
+            val = evaluate(model, val_sweeps, val_patients, temporal_sigma=tc.temporal_sigma)
+            rec.update({f"val_{k}": v for k, v in val.items()})
+            if val["patient_dice"] > best_score:
+                best_score, best_epoch, best_val = val["patient_dice"], epoch, val
+                save_segmentation_model(model, best_path, overwrite=True, provenance={**prov, "val": val})
+        else:
+            best_epoch = epoch
+            save_segmentation_model(model, best_path, overwrite=True, provenance=prov)
+        save_segmentation_model(model, last_path, overwrite=True, provenance=prov)
+        history.append(rec)
+        if progress is not None:
+            msg = f"epoch {epoch}: loss {rec['train_loss']:.4f}"
+            if val_sweeps:
+                msg += f", val patient Dice {rec['val_patient_dice']:.3f}, frame Dice {rec['val_frame_dice']:.3f}"
+            progress.message(msg)
+
+    test = None
+    if test_set:
+        from .model import load_segmentation_model
+
+        best = load_segmentation_model(best_path, device=dev)
+        test_sweeps = [s for _, s in test_set]
+        test_patients = [p for p, _ in test_set]
+        test = evaluate(best, test_sweeps, test_patients, temporal_sigma=tc.temporal_sigma)
+        test_raw = evaluate(best, test_sweeps, test_patients, temporal_sigma=0.0)
+        test = {**test, **{f"no_smoothing_{k}": v for k, v in test_raw.items()}}
+    seconds = time.perf_counter() - t_start
+    summary = {"config": cfg.to_dict(), "train": {**asdict(tc)}, "provenance": provenance,
+               "best_epoch": best_epoch, "val": best_val, "test": test, "seconds": seconds, "history": history}
+    with atomic_file(out / "metrics.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
+    return TrainResult(best_path=best_path, last_path=last_path, best_epoch=best_epoch, history=history,
+                       val=best_val, test=test, seconds=seconds)
