@@ -1,0 +1,174 @@
+"""Non-learned baselines on small synthetic speckle sweeps with known motion."""
+import json
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from dc2core.baselines import (LinearMotion, SpeckleDecorrelation, fit_plane, inplane_shift, load_baseline,
+                               plane_to_params)
+from dc2core.errors import DC2Error, FileFormatError, SweepError
+from dc2core.geometry import integrate, params_to_matrix
+from dc2core.sweep import Sweep
+
+SPACING = (0.2, 0.2)
+VOXEL = 0.1
+ORIGIN = np.array([-1.0, -1.0, -0.5])  # world (x, y, z) mm of voxel (0, 0, 0)
+
+
+@pytest.fixture(scope="module")
+def volume():
+    """Fully developed speckle: envelope of filtered complex noise, (z, y, x), 0.1 mm voxels,
+    speckle ~0.4 mm along z and ~0.25 mm in-plane (larger than a 0.2 mm pixel)."""
+    rng = np.random.default_rng(0)
+    shape, sigma = (90, 130, 130), (4.0, 2.5, 2.5)
+    re = ndimage.gaussian_filter(rng.normal(size=shape), sigma)
+    im = ndimage.gaussian_filter(rng.normal(size=shape), sigma)
+    return np.hypot(re, im).astype(np.float32)
+
+
+def render(vol, poses, shape=(48, 48)):
+    """Resample the volume on each posed frame (pixel (i, j) at (j sx, i sy, 0))."""
+    h, w = shape
+    ii, jj = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    pts = np.stack([jj * SPACING[0], ii * SPACING[1], 0 * ii, 1 + 0 * ii], -1).reshape(-1, 4).astype(float)
+    frames = []
+    for f in poses:
+        wp = (pts @ f.T)[:, :3]
+        idx = ((wp - ORIGIN) / VOXEL)[:, ::-1].T  # (z, y, x) voxel indices
+        frames.append(ndimage.map_coordinates(vol, idx, order=1, mode="reflect").reshape(h, w))
+    return np.array(frames, np.float32)
+
+
+def make_sweep(vol, params):
+    poses = integrate(np.asarray(params, float))
+    return Sweep(render(vol, poses), SPACING, poses=poses, name="synthetic")
+
+
+def constant(t, tx=0.0, ty=0.0, tz=0.15):
+    p = np.zeros((t, 6))
+    p[:, :3] = tx, ty, tz
+    return p
+
+
+@pytest.fixture(scope="module")
+def train(volume):
+    rng = np.random.default_rng(1)
+    out = []
+    for _ in range(3):
+        p = np.zeros((20, 6))
+        p[:, 2] = rng.uniform(0.05, 0.3, 20)
+        p[:, 0] = rng.uniform(-0.2, 0.2, 20)
+        out.append(make_sweep(volume, p))
+    return out
+
+
+@pytest.fixture(scope="module")
+def decor(train):
+    return SpeckleDecorrelation().fit(train)
+
+
+# -- linear motion ------------------------------------------------------------------
+
+def test_linear_motion_is_the_training_mean(train, tmp_path):
+    lm = LinearMotion()
+    mean = lm.fit(train)
+    from dc2core.geometry import poses_to_params
+
+    expect = np.concatenate([poses_to_params(s.poses) for s in train]).mean(axis=0)
+    np.testing.assert_allclose(mean, expect)
+    sweep = train[0].subset(slice(0, 7))
+    pred = lm.predict(sweep)
+    assert pred.shape == (6, 6) and np.allclose(pred, expect)
+    back = load_baseline(lm.save(tmp_path / "lin.json"))
+    assert isinstance(back, LinearMotion)
+    np.testing.assert_allclose(back.predict(sweep), pred)
+
+
+def test_linear_motion_errors(train):
+    with pytest.raises(DC2Error, match="before fit"):
+        LinearMotion().predict(train[0])
+    untracked = Sweep(train[0].frames, SPACING)
+    with pytest.raises(SweepError, match="tracked"):
+        LinearMotion().fit([untracked])
+    with pytest.raises(DC2Error, match="at least one"):
+        LinearMotion().fit([])
+
+
+# -- speckle decorrelation -----------------------------------------------------------
+
+def test_inplane_shift_sign_and_size(volume):
+    sweep = make_sweep(volume, constant(3, tx=0.1, ty=-0.05, tz=0.0))
+    dx, dy = inplane_shift(sweep.frames[0], sweep.frames[1])
+    assert dx == pytest.approx(-0.1 / SPACING[0], abs=0.05)  # content moves opposite to the probe
+    assert dy == pytest.approx(0.05 / SPACING[1], abs=0.05)
+
+
+def test_calibrated_curve_is_plausible(decor):
+    assert len(decor.sigma_mm) == decor.n_bands and decor.sign == 1.0
+    assert all(0.2 < s < 0.6 for s in decor.sigma_mm)  # speckle is ~0.4 mm long along z
+    assert all(0.8 < a <= 1.0 for a in decor.amplitude)
+
+
+@pytest.mark.parametrize("tx, ty", [(0.0, 0.0), (0.1, -0.05)])
+def test_decorrelation_recovers_elevational_steps(volume, decor, tx, ty):
+    sweep = make_sweep(volume, constant(15, tx=tx, ty=ty, tz=0.15))
+    est = decor.predict(sweep)
+    assert est.shape == (15, 6)
+    assert est[:, 2].mean() == pytest.approx(0.15, rel=0.2)
+    assert np.median(np.abs(est[:, 2] - 0.15)) < 0.05
+    np.testing.assert_allclose(est[:, 0].mean(), tx, atol=0.02)
+    np.testing.assert_allclose(est[:, 1].mean(), ty, atol=0.02)
+
+
+def test_decorrelation_distinguishes_step_sizes(volume, decor):
+    slow = decor.predict(make_sweep(volume, constant(8, tz=0.08)))[:, 2].mean()
+    fast = decor.predict(make_sweep(volume, constant(8, tz=0.25)))[:, 2].mean()
+    assert slow < fast
+    assert fast == pytest.approx(0.25, rel=0.25)
+
+
+def test_sign_comes_from_the_training_mean(volume, train):
+    back = [Sweep(s.frames[::-1].copy(), SPACING, poses=s.poses[::-1].copy()) for s in train]
+    model = SpeckleDecorrelation().fit(back)
+    assert model.sign == -1.0
+    est = model.predict(make_sweep(volume, constant(6, tz=0.15)))
+    assert (est[:, 2] < 0).all()  # the known limit: correlation cannot see the direction
+
+
+def test_plane_fit_recovers_tilt():
+    m = params_to_matrix([0, 0, 0.3, 1.5, -2.0, 0])
+    x, y = np.meshgrid(np.linspace(0, 10, 6), np.linspace(0, 20, 6))
+    pts = np.stack([x.ravel(), y.ravel(), 0 * x.ravel(), 1 + 0 * x.ravel()], 1)
+    z = (pts @ m.T)[:, 2]
+    tz, ax, ay = plane_to_params(fit_plane(z, pts[:, 0], pts[:, 1]))
+    assert tz == pytest.approx(0.3) and ax == pytest.approx(1.5) and ay == pytest.approx(-2.0)
+
+
+def test_decorrelation_json_round_trip(decor, volume, tmp_path):
+    path = decor.save(tmp_path / "dec.json")
+    back = load_baseline(path)
+    assert isinstance(back, SpeckleDecorrelation)
+    sweep = make_sweep(volume, constant(4))
+    np.testing.assert_allclose(back.predict(sweep), decor.predict(sweep))
+
+
+def test_decorrelation_errors(train, tmp_path):
+    with pytest.raises(DC2Error, match="before fit"):
+        SpeckleDecorrelation().predict(train[0])
+    flat = Sweep(np.zeros((5, 48, 48), np.float32), SPACING, poses=train[0].poses[:5])
+    with pytest.raises(DC2Error, match="calibrate"):
+        SpeckleDecorrelation().fit([flat])
+    tiny = Sweep(np.ones((3, 10, 10), np.float32), SPACING, poses=train[0].poses[:3])
+    with pytest.raises(SweepError, match="too small"):
+        SpeckleDecorrelation().fit([tiny])
+
+
+@pytest.mark.parametrize("content, match", [("not json", "cannot read"), (json.dumps({"kind": "nope"}), "kind"),
+                                            (json.dumps({"kind": "linear", "params": [1, 2]}), "6 params"),
+                                            (json.dumps({"kind": "decorrelation"}), "missing")])
+def test_load_baseline_rejects_bad_files(tmp_path, content, match):
+    p = tmp_path / "m.json"
+    p.write_text(content)
+    with pytest.raises(FileFormatError, match=match):
+        load_baseline(p)
