@@ -1,0 +1,250 @@
+"""Tracked volume reconstruction: frames + poses -> volume; masks -> segmentation.
+
+What PLUS's volume reconstructor and SlicerIGT do, in vectorised Python:
+
+- :func:`grid_for_sweep` fits an oriented :class:`Grid` around every imaging-field pixel;
+- :func:`compound` pastes each field pixel into the grid (nearest voxel, or a trilinear splat to
+  the 8 neighbours), compounds by weighted mean or maximum, optionally fills small gaps, and
+  returns a :class:`Volume` (image + coverage on the grid);
+- :func:`compound_masks` turns per-frame masks or probabilities into a uint8 labelmap on the
+  same grid.
+
+One set of defaults, in :class:`CompoundConfig`. See docs/compounding.md.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import GeometryError, ResourceError, SweepError
+from ..sweep import check_rigid
+from .grid import Grid, detect_field, field_outline, grid_for_sweep, resolve_spacing
+from .splat import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, packable, splat
+
+__all__ = ["Grid", "Volume", "CompoundConfig", "grid_for_sweep", "compound", "compound_masks",
+           "estimate_memory", "detect_field"]
+
+INTERPOLATIONS = ("nearest", "linear")
+COMPOUNDINGS = ("mean", "max")
+
+
+@dataclass(frozen=True)
+class CompoundConfig:
+    """How :func:`compound` builds a volume (the one place its defaults live).
+
+    Attributes:
+        interpolation: "nearest" (a pixel adds to the voxel containing its centre) or "linear"
+            (trilinear splat into the 8 neighbouring voxels, weights the product of (1 - f, f)).
+        compounding: "mean" (weighted mean of the pixels hitting a voxel) or "max".
+        fill_holes_mm: fill voxels no pixel hit with the mean of hit voxels within this distance
+            along each axis (a box of half-width round(fill / spacing) voxels); 0 = off. Voxels
+            farther than that from every hit stay empty (0), so nothing is invented away from the
+            frames. Coverage keeps the real hits only.
+        max_memory_gb: refuse (ResourceError, naming a spacing that fits) when the estimated peak
+            memory is larger.
+        spacing_mm: voxel size used when the grid is fitted here (None: mean pixel spacing).
+        oriented: fit the grid to the mean frame orientation (True) or to the world axes.
+        margin_mm: margin of a fitted grid around the field pixels.
+    """
+
+    interpolation: str = "nearest"
+    compounding: str = "mean"
+    fill_holes_mm: float = 1.0
+    max_memory_gb: float = 8.0
+    spacing_mm: float | tuple[float, float, float] | None = None
+    oriented: bool = True
+    margin_mm: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {self.interpolation!r}")
+        if self.compounding not in COMPOUNDINGS:
+            raise ValueError(f"compounding must be one of {COMPOUNDINGS}, got {self.compounding!r}")
+        if not (math.isfinite(self.fill_holes_mm) and 0 <= self.fill_holes_mm <= 10):
+            raise ValueError(f"fill_holes_mm must be in [0, 10] mm (small gaps only), got {self.fill_holes_mm!r}")
+        if not (math.isfinite(self.max_memory_gb) and self.max_memory_gb > 0):
+            raise ValueError(f"max_memory_gb must be > 0, got {self.max_memory_gb!r}")
+
+
+@dataclass(frozen=True)
+class Volume:
+    """A compounded volume.
+
+    Attributes:
+        image: (nz, ny, nx) float32 intensities (0 where nothing was pasted).
+        coverage: (nz, ny, nx) float32 hit counts (nearest) or splat weight sums (linear).
+        grid: the :class:`Grid` both live on.
+    """
+
+    image: np.ndarray
+    coverage: np.ndarray
+    grid: Grid
+
+    @property
+    def hit_fraction(self) -> float:
+        """Fraction of voxels that received at least one pixel."""
+        return float(np.count_nonzero(self.coverage)) / max(1, self.coverage.size)
+
+
+def estimate_memory(grid: Grid, n_field_pixels: int, *, interpolation: str = "nearest",
+                    compounding: str = "mean", packed: bool = True, fill_holes: bool = False) -> int:
+    """Peak bytes :func:`compound` needs beyond its inputs: padded float64 accumulators, the two
+    float32 outputs, the per-chunk working set, and two float32 volumes for hole filling."""
+    acc = accumulator_bytes(grid, interpolation=interpolation, compounding=compounding, packed=packed)
+    out = grid.n_voxels * 4 * (2 + (3 if fill_holes else 0))
+    chunk = max(CHUNK_PIXELS, n_field_pixels) * WORK_BYTES_PER_PIXEL * (4 if interpolation == "linear" else 1)
+    return int(acc + out + chunk)
+
+
+def _check_memory(grid: Grid, npix: int, cfg: CompoundConfig, packed: bool, path) -> None:
+    kw = dict(interpolation=cfg.interpolation, compounding=cfg.compounding, packed=packed,
+              fill_holes=cfg.fill_holes_mm > 0)
+    need = estimate_memory(grid, npix, **kw)
+    limit = cfg.max_memory_gb * 2 ** 30
+    if need <= limit:
+        return
+    extent = grid.spacing * (np.array(grid.size) - 1)
+    what = (f"a {grid.size[0]}x{grid.size[1]}x{grid.size[2]} grid at spacing "
+            f"{', '.join(f'{s:.3g}' for s in grid.spacing)} mm would need about {need / 2 ** 30:.2f} GiB, "
+            f"over the {cfg.max_memory_gb:g} GiB limit")
+    sp = grid.spacing
+    for _ in range(200):  # smallest isotropic scale-up of the spacing that fits (5 % steps)
+        sp = sp * 1.05
+        g = Grid(grid.origin, sp, grid.direction, tuple(int(n) for n in np.ceil(extent / sp - 1e-9) + 1))
+        if estimate_memory(g, npix, **kw) <= limit:
+            suggest = ", ".join(f"{s:.2f}" for s in np.ceil(sp * 100) / 100)
+            raise ResourceError(f"{what}; a spacing of {suggest} mm would fit (or raise max_memory_gb)", path=path)
+        if g.n_voxels == 1:
+            break
+    raise ResourceError(f"{what}, and no coarser spacing fits either; raise max_memory_gb", path=path)
+
+
+def _fill_holes(image: np.ndarray, coverage: np.ndarray, grid: Grid, fill_mm: float) -> np.ndarray:
+    from scipy import ndimage
+
+    half = np.rint(fill_mm / grid.spacing).astype(int)[::-1]  # (z, y, x) half-widths in voxels
+    if fill_mm <= 0 or not half.any():
+        return image
+    hit = (coverage > 0).astype(np.float32)
+    size = tuple(2 * int(h) + 1 for h in half)
+    den = ndimage.uniform_filter(hit, size=size, mode="constant")
+    num = ndimage.uniform_filter(image * hit, size=size, mode="constant")
+    hole = (hit == 0) & (den > 1e-6)
+    out = image.copy()
+    out[hole] = num[hole] / den[hole]
+    return out
+
+
+def _field(field, frames, path) -> np.ndarray:
+    if field is None:
+        return detect_field(frames)
+    f = np.asarray(field, dtype=bool)
+    if f.shape != frames.shape[1:]:
+        raise SweepError(f"field must be {frames.shape[1:]}, got {f.shape}", path=path)
+    field_outline(f)  # raises on an empty field
+    return f
+
+
+def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: Grid | None = None,
+             progress=None) -> Volume:
+    """Reconstruct a volume from a tracked sweep.
+
+    Args:
+        sweep: :class:`dc2core.sweep.Sweep`; its ``frames`` (T, H, W), pixel ``spacing`` (sx, sy) mm
+            and ``field`` (H, W) bool are used. Only field pixels are pasted; without a field, the
+            pixels nonzero in at least one frame (:func:`detect_field`).
+        poses: (T, 4, 4) ``frame_to_world`` mm; default ``sweep.poses``.
+        config: :class:`CompoundConfig` (default: its defaults).
+        grid: target grid; default :func:`grid_for_sweep` with the config's spacing/orientation.
+        progress: optional :class:`dc2core.progress.Progress`.
+
+    Returns:
+        :class:`Volume` with ``image`` and ``coverage`` (nz, ny, nx) float32 on ``grid``.
+
+    Raises:
+        SweepError: no tracking, or poses that do not fit the frames.
+        ResourceError: the grid would not fit in ``config.max_memory_gb``.
+    """
+    cfg = config or CompoundConfig()
+    path = sweep.meta.get("source")
+    if poses is None:
+        if sweep.poses is None:
+            raise SweepError("compounding needs tracked poses, and this sweep has no tracking", path=path)
+        poses = sweep.poses
+    poses = check_rigid(poses, what="frame pose", path=path)
+    if poses.shape != (sweep.n_frames, 4, 4):
+        raise SweepError(f"poses must be ({sweep.n_frames}, 4, 4) for {sweep.n_frames} frames, got {poses.shape}", path=path)
+    field = _field(sweep.field, sweep.frames, path)
+    if grid is None:
+        grid = grid_for_sweep(sweep, poses, spacing=cfg.spacing_mm, oriented=cfg.oriented, field=field,
+                              margin_mm=cfg.margin_mm)
+    elif not isinstance(grid, Grid):
+        raise GeometryError(f"grid must be a dc2core.compounding.Grid, got {type(grid).__name__}")
+    packed = cfg.interpolation == "nearest" and packable(sweep.frames, sweep.spacing, grid)
+    _check_memory(grid, int(field.sum()), cfg, packed, path)
+    image, coverage = splat(sweep.frames, sweep.spacing, poses, grid, field, interpolation=cfg.interpolation,
+                            compounding=cfg.compounding, progress=progress)
+    if cfg.fill_holes_mm > 0:
+        image = _fill_holes(image, coverage, grid, cfg.fill_holes_mm)
+    return Volume(image=image, coverage=coverage, grid=grid)
+
+
+def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, threshold: float = 0.5,
+                   largest_component: bool = False, close_holes: bool = True,
+                   max_memory_gb: float = 8.0) -> np.ndarray:
+    """Per-frame masks or probabilities -> a uint8 labelmap (1 = prostate) on ``grid``.
+
+    The masks are compounded as floats (trilinear splat, weighted mean), giving a probability per
+    voxel; voxels with a mean >= ``threshold`` are 1. ``close_holes`` then closes one-voxel gaps
+    (3D binary closing with a 3x3x3 cross) and fills enclosed holes (3D ``binary_fill_holes``);
+    ``largest_component`` keeps the largest 26-connected component.
+
+    Args:
+        masks_or_probs: (T, H, W) uint8 labelmaps (nonzero = inside) or float probabilities in [0, 1].
+        poses: (T, 4, 4) ``frame_to_world`` mm.
+        grid: the volume's :class:`Grid` (the labelmap lands on the identical grid).
+        spacing: (sx, sy) mm pixel spacing of the frames.
+        field: optional (H, W) bool; pixels outside are not pasted (default: every pixel).
+
+    Returns:
+        (nz, ny, nx) uint8.
+    """
+    m = np.asarray(masks_or_probs)
+    if m.ndim != 3:
+        raise SweepError(f"masks must be (T, H, W), got shape {m.shape}")
+    if m.dtype == np.uint8 or m.dtype == bool:
+        vals = (m > 0).astype(np.float32)
+    else:
+        vals = m.astype(np.float32)
+        if not np.isfinite(vals).all() or vals.min() < 0 or vals.max() > 1:
+            raise SweepError("mask probabilities must be finite values in [0, 1]")
+    poses = check_rigid(poses, what="frame pose")
+    if poses.shape != (m.shape[0], 4, 4):
+        raise SweepError(f"poses must be ({m.shape[0]}, 4, 4) for {m.shape[0]} masks, got {poses.shape}")
+    sp = tuple(float(s) for s in np.ravel(spacing))
+    if len(sp) != 2 or not all(np.isfinite(s) and s > 0 for s in sp):
+        raise SweepError(f"spacing must be two positive mm values (sx, sy), got {spacing!r}")
+    if not 0 < threshold <= 1:
+        raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
+    fld = np.ones(m.shape[1:], dtype=bool) if field is None else _field(field, m, None)
+    cfg = CompoundConfig(interpolation="linear", fill_holes_mm=0.0, max_memory_gb=max_memory_gb)
+    _check_memory(grid, int(fld.sum()), cfg, False, None)
+    prob, weight = splat(vals, sp, poses, grid, fld, interpolation="linear", compounding="mean")
+    label = (prob >= threshold) & (weight > 0)
+    if close_holes and label.any():
+        from scipy import ndimage
+
+        padded = np.pad(label, 1)
+        padded = ndimage.binary_closing(padded, structure=ndimage.generate_binary_structure(3, 1))
+        label = ndimage.binary_fill_holes(padded)[1:-1, 1:-1, 1:-1]
+    if largest_component and label.any():
+        from scipy import ndimage
+
+        lab, n = ndimage.label(label, structure=np.ones((3, 3, 3), dtype=bool))
+        if n > 1:
+            sizes = np.bincount(lab.ravel())
+            sizes[0] = 0
+            label = lab == int(np.argmax(sizes))
+    return label.astype(np.uint8)
