@@ -1,0 +1,63 @@
+"""`dc2 train-segmentation` end to end on a tiny dataset written by the tests."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import disc_sweep
+from dc2core.cli import main
+
+
+def _dataset(root):
+    io = pytest.importorskip("dc2core.io")
+    if not hasattr(io, "read_sweep") or not hasattr(io, "write_plus_metafile"):
+        pytest.skip("dc2core.io.read_sweep / write_plus_metafile not available in this checkout")
+    root.mkdir()
+    lines = ["case,patient,split,path,mask_path"]
+    for k, split in enumerate(["train", "train", "val", "test"]):
+        sweep = disc_sweep(k, t=6, name=f"c{k}")
+        io.write_plus_metafile(sweep.with_(field=None), root / f"c{k}.igs.mha", write_masks=True)
+        lines.append(f"c{k},p{k},{split},c{k}.igs.mha,c{k}_mask.igs.mha")
+    (root / "manifest.csv").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_cli_trains_one_epoch_and_writes_a_checkpoint(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    out = tmp_path / "run"
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
+               "--channels", "4,8,16", "--batch-size", "4", "--threads", "1", "--progress-format", "none"])
+    assert rc == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["best_epoch"] == 1 and 0 <= printed["test"]["patient_dice"] <= 1
+    from dc2core.segmentation import load_segmentation_model
+
+    m = load_segmentation_model(out / "best.safetensors")
+    assert m.config.size == 32 and m.config.channels == (4, 8, 16) and m.config.context == 1
+    assert m.provenance["n_train_sweeps"] == 2
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["val"]["n_patients"] == 1
+    # the same RUN again is refused, with one line and exit code 2
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
+               "--channels", "4,8,16", "--progress-format", "none"])
+    assert rc == 2 and "exists already" in capsys.readouterr().err
+
+
+def test_cli_reports_bad_input(tmp_path, capsys):
+    rc = main(["train-segmentation", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--progress-format", "none"])
+    assert rc == 2 and "manifest.csv" in capsys.readouterr().err
+    (tmp_path / "manifest.csv").write_text("case,patient,split,path,mask_path\nc,p,train,x.mha,m.mha\n")
+    rc = main(["train-segmentation", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--size", "30",
+               "--progress-format", "none"])
+    assert rc == 2 and "divisible" in capsys.readouterr().err
+
+
+def test_cli_help_is_light():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c",
+                        "import sys; from dc2core.cli import train_segmentation as t; "
+                        "print('torch' in sys.modules)"], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "False"

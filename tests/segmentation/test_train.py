@@ -1,0 +1,145 @@
+"""Training: the loss falls on a trivial task, runs replay exactly, metrics and augmentation."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import disc_sweep
+from dc2core.errors import OutputExistsError, SweepError
+from dc2core.runtime import setup_torch
+from dc2core.segmentation import SegConfig, TrainConfig, load_segmentation_model
+from dc2core.segmentation.augment import AugmentConfig, apply_augment, sample_augment
+from dc2core.segmentation.metrics import dice_counts, frame_dice, summarise
+from dc2core.segmentation.train import evaluate, read_manifest, train_on_sweeps
+
+torch = setup_torch()
+
+
+def _sets(t=12):
+    train = [(f"p{i}", disc_sweep(i, t=t)) for i in range(3)]
+    val = [("v0", disc_sweep(10, t=t))]
+    test = [("t0", disc_sweep(11, t=t))]
+    return train, val, test
+
+
+def test_a_few_steps_reduce_the_loss(tmp_path, tiny_config):
+    train, val, test = _sets()
+    res = train_on_sweeps(train, val, test, tmp_path / "run", config=tiny_config,
+                          train=TrainConfig(epochs=4, batch_size=6, lr=3e-2, seed=0))
+    losses = [h["train_loss"] for h in res.history]
+    assert losses[-1] < losses[0] * 0.9
+    assert max(h["val_patient_dice"] for h in res.history) > 0.6  # the bright disc is learnt
+    assert res.best_path.is_file() and res.last_path.is_file()
+    summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert summary["best_epoch"] == res.best_epoch and len(summary["history"]) == 4
+    assert 0 <= res.test["patient_dice"] <= 1 and "no_smoothing_frame_dice" in res.test
+    best = load_segmentation_model(res.best_path)
+    assert best.provenance["epoch"] == res.best_epoch
+    assert best.provenance["val"]["patient_dice"] == pytest.approx(max(h["val_patient_dice"] for h in res.history))
+
+
+def test_training_is_reproducible(tmp_path, tiny_config):
+    train, val, _ = _sets(t=8)
+    tc = TrainConfig(epochs=1, batch_size=4, seed=5)
+    a = train_on_sweeps(train, val, [], tmp_path / "a", config=tiny_config, train=tc)
+    b = train_on_sweeps(train, val, [], tmp_path / "b", config=tiny_config, train=tc)
+    sa = load_segmentation_model(a.last_path).net.state_dict()
+    sb = load_segmentation_model(b.last_path).net.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert a.history[0]["train_loss"] == b.history[0]["train_loss"]
+
+
+def test_without_val_the_last_epoch_is_kept(tmp_path, tiny_config):
+    train, _, _ = _sets(t=6)
+    res = train_on_sweeps(train, [], [], tmp_path / "r", config=tiny_config,
+                          train=TrainConfig(epochs=2, batch_size=4, samples_per_epoch=8))
+    assert res.best_epoch == 2 and res.val is None and res.test is None
+
+
+def test_refuses_existing_output_and_unmasked_sweeps(tmp_path, tiny_config):
+    train, _, _ = _sets(t=4)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "x").write_text("keep")
+    with pytest.raises(OutputExistsError):
+        train_on_sweeps(train, [], [], tmp_path / "run", config=tiny_config)
+    with pytest.raises(SweepError, match="no masks"):
+        train_on_sweeps([("p", disc_sweep(0, t=4).with_(masks=None))], [], [], tmp_path / "new", config=tiny_config)
+
+
+@pytest.mark.parametrize("kwargs", [dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(samples_per_epoch=0)])
+def test_bad_train_config(kwargs):
+    with pytest.raises(ValueError):
+        TrainConfig(**kwargs)
+
+
+def test_manifest_validation(tmp_path):
+    with pytest.raises(SweepError, match="manifest.csv"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.csv").write_text("case,patient,path\nc,p,x\n")
+    with pytest.raises(SweepError, match="lacks columns"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.csv").write_text("case,patient,split,path,mask_path\nc,p,holdout,x.mha,m.mha\n")
+    with pytest.raises(SweepError, match="split"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.csv").write_text("case,patient,split,path,mask_path\nc,p,train,x.mha,/abs/m.mha\n")
+    rows = read_manifest(tmp_path)
+    assert rows[0]["path"] == str(tmp_path / "x.mha") and rows[0]["mask_path"] == "/abs/m.mha"
+
+
+def test_dice_known_answers():
+    a = np.zeros((3, 4, 4), bool)
+    b = np.zeros((3, 4, 4), bool)
+    a[0, :2] = True
+    b[0, :2] = True          # frame 0: identical -> 1
+    a[1, :2] = True
+    b[1, :1] = True          # frame 1: 8 vs 4, overlap 4 -> 2*4/12
+    d = frame_dice(a, b)     # frame 2: both empty -> NaN
+    assert d[0] == 1.0 and d[1] == pytest.approx(8 / 12) and np.isnan(d[2])
+    assert dice_counts(a, b) == (12, 28)
+    s = summarise({"p": {"frame": [1.0, 0.5], "inter": [3], "total": [8]},
+                   "q": {"frame": [0.0], "inter": [0], "total": [0]}})
+    assert s["patient_dice"] == pytest.approx((0.75 + 1.0) / 2)
+    assert s["patient_frame_dice"] == pytest.approx(0.375) and s["frame_dice"] == pytest.approx(0.5)
+
+
+def test_evaluate_a_perfect_model(tiny_config, monkeypatch):
+    """evaluate() pools Dice per patient; with predictions equal to the truth all scores are 1."""
+    import dc2core.segmentation.train as train_mod
+
+    sweeps = [disc_sweep(0, t=6), disc_sweep(1, t=6), disc_sweep(2, t=6)]
+    lookup = {id(s): s.masks.astype(np.float32) for s in sweeps}
+    monkeypatch.setattr(train_mod, "predict_probabilities", lambda m, s, **k: lookup[id(s)])
+    out = evaluate(None, sweeps, ["a", "a", "b"])
+    assert out["patient_dice"] == 1.0 and out["frame_dice"] == 1.0 and out["n_patients"] == 2
+    assert out["jitter_excess"] == 0.0 and out["jitter_pred"] == out["jitter_true"]
+
+
+def test_augmentation_flips_only_laterally_and_replays():
+    cfg = AugmentConfig(flip_lr=1.0, p_affine=0.0, gain_sd=0.0, ramp=0.0, gamma=0.0, noise=0.0)
+    x = torch.zeros(2, 3, 8, 8)
+    x[:, :, 1, 0] = 1.0           # near the probe face, left column
+    y = (x[:, :1] > 0).float()
+    p = sample_augment(cfg, 2, torch.Generator().manual_seed(0))
+    xa, ya = apply_augment(x, y, p, clip=2.0)
+    assert (xa[:, :, 1, 7] == 1).all() and xa.sum() == x.sum()   # lateral mirror, same depth row
+    assert torch.equal(ya[:, 0] > 0, xa[:, 0] > 0)
+    full = AugmentConfig()
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    xr = torch.rand(4, 3, 16, 16)
+    yr = (torch.rand(4, 1, 16, 16) > 0.5).float()
+    a1 = apply_augment(xr, yr, sample_augment(full, 4, g1), clip=2.0)
+    a2 = apply_augment(xr, yr, sample_augment(full, 4, g2), clip=2.0)
+    assert torch.equal(a1[0], a2[0]) and torch.equal(a1[1], a2[1])
+    assert a1[0].min() >= 0 and a1[0].max() <= 2.0 and set(a1[1].unique().tolist()) <= {0.0, 1.0}
+
+
+def test_augmentation_moves_mask_with_image():
+    cfg = AugmentConfig(flip_lr=0.0, p_affine=1.0, zoom=0.0, shift=0.25, gain_sd=0.0, ramp=0.0, gamma=0.0, noise=0.0)
+    x = torch.zeros(1, 1, 32, 32)
+    x[:, :, 12:20, 12:20] = 1.0
+    y = x.clone()
+    xa, ya = apply_augment(x, y, sample_augment(cfg, 1, torch.Generator().manual_seed(1)), clip=2.0)
+    com = lambda a: (a[0, 0].nonzero().float().mean(0))  # noqa: E731
+    assert torch.allclose(com(xa > 0.5), com(ya > 0.5), atol=0.5)
