@@ -1,0 +1,68 @@
+"""Prostate segmentation: inference time per frame on this machine's CPU.
+
+Uses the bundled model when it is installed (else an untrained network of the default
+config: the time does not depend on the weights) on a synthetic sweep of 480x640 frames.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+TITLE = "Prostate segmentation"
+
+
+def _sweep(t: int, h: int, w: int):
+    from dc2core.sweep import Sweep
+
+    rng = np.random.default_rng(0)
+    frames = np.clip(rng.rayleigh(40, size=(t, h, w)), 0, 255).astype(np.uint8)
+    field = np.zeros((h, w), bool)
+    field[:, w // 8: w - w // 8] = True
+    return Sweep(frames=frames, spacing=(0.2, 0.2), field=field, name="bench")
+
+
+def _time(fn, repeat: int) -> float:
+    fn()  # warm-up
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run(quick: bool) -> list[dict]:
+    from dc2core.errors import ModelError
+    from dc2core.runtime import setup_torch
+
+    torch = setup_torch()
+    from dc2core.segmentation import load_segmentation_model, new_segmentation_model, predict_probabilities
+
+    try:
+        model, which = load_segmentation_model(None), "bundled model"
+    except ModelError:
+        model, which = new_segmentation_model(), "untrained default config (no bundled model)"
+    cfg = model.config
+    t = 16 if quick else 64
+    sweep = _sweep(t, 480, 640)
+    threads = torch.get_num_threads()
+    rows = []
+    for th in sorted({1, threads}):
+        torch.set_num_threads(th)
+        s = _time(lambda: predict_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
+        rows.append({"name": f"predict_probabilities, {th} thread(s)", "value": 1000 * s / t, "unit": "ms/frame",
+                     "target": "< 50", "note": f"{which}; {cfg.in_channels}x{cfg.size}x{cfg.size} input, "
+                                                f"{t} frames of 480x640, incl. resize, smoothing, field"})
+    torch.set_num_threads(threads)
+    x = torch.zeros(32, cfg.in_channels, cfg.size, cfg.size)
+    with torch.inference_mode():
+        s = _time(lambda: model.net(x), 1 if quick else 3)
+    rows.append({"name": "network forward only", "value": 1000 * s / 32, "unit": "ms/frame", "target": "",
+                 "note": f"batch 32, {threads} thread(s), {model.n_parameters / 1e6:.2f} M parameters"})
+    return rows
+
+
+if __name__ == "__main__":
+    for r in run(quick=True):
+        print(r)
