@@ -1,0 +1,187 @@
+"""Helpers shared by the readers: names, image folders, transform checks.
+
+Nothing here is public API; the readers use it so that every format reports a
+broken input the same way (a :class:`~dc2core.errors.FileFormatError` or
+:class:`~dc2core.errors.SweepError` naming the file).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import FileFormatError, SweepError
+
+#: Multi-part extensions stripped from a file name to make a case name (longest first).
+KNOWN_SUFFIXES = (".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd", ".mha", ".mhd", ".nrrd", ".nhdr",
+                  ".h5", ".hdf5", ".mp4", ".avi", ".mov", ".mkv", ".m4v", ".png")
+
+#: Image files accepted in a frame folder.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+#: Largest pose scale mismatch between frames (relative) before we refuse the file.
+SCALE_TOLERANCE = 1e-3
+
+
+def case_name(path: str | Path) -> str:
+    """File name without its (possibly double) extension: ``a/case01.igs.mha`` -> ``case01``."""
+    p = Path(path)
+    name = p.name
+    low = name.lower()
+    for sfx in KNOWN_SUFFIXES:
+        if low.endswith(sfx) and len(name) > len(sfx):
+            return name[: -len(sfx)]
+    return p.stem or name
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders ``frame2.png`` before ``frame10.png``."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def image_files(folder: Path) -> list[Path]:
+    """Image files of ``folder``, sorted naturally (hidden files ignored)."""
+    files = [f for f in folder.iterdir()
+             if f.is_file() and not f.name.startswith(".") and f.suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(files, key=lambda f: natural_key(f.name))
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """(H, W) or (H, W, C) image -> (H, W) uint8 (8-bit input) or float32 (anything else).
+
+    Colour uses the ITU-R BT.601 luma weights; channel order does not matter much for
+    the grey ultrasound frames this is meant for, it is taken as R, G, B(, A).
+    """
+    a = np.asarray(img)
+    if a.ndim == 3:
+        if a.shape[2] == 1:
+            a = a[..., 0]
+        else:
+            w = np.array([0.299, 0.587, 0.114])
+            g = a[..., :3].astype(np.float64) @ w
+            a = np.clip(np.rint(g), 0, 255).astype(np.uint8) if a.dtype == np.uint8 else g.astype(np.float32)
+    if a.dtype != np.uint8:
+        a = a.astype(np.float32)
+    return a
+
+
+def read_image_folder(folder: Path, *, what: str = "frame") -> np.ndarray:
+    """Read every image of a folder as one (T, H, W) stack (uint8, or float32 for 16-bit images)."""
+    import cv2
+
+    files = image_files(folder)
+    if not files:
+        raise FileFormatError(f"folder holds no {what} images ({', '.join(IMAGE_SUFFIXES)})", path=folder)
+    out = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise FileFormatError(f"cannot decode {what} image", path=f)
+        if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV gives BGR(A)
+            img = img[..., [2, 1, 0]]
+        img = to_gray(img)
+        if out and img.shape != out[0].shape:
+            raise FileFormatError(f"{what} image is {img.shape[1]}x{img.shape[0]} pixels, the first one "
+                                  f"({files[0].name}) is {out[0].shape[1]}x{out[0].shape[0]}", path=f)
+        out.append(img)
+    stack = np.stack(out)
+    return stack if stack.dtype == np.uint8 else stack.astype(np.float32)
+
+
+def parse_numbers(text: str, n: int, *, what: str, path) -> np.ndarray:
+    """Parse exactly ``n`` whitespace-separated numbers (float64)."""
+    parts = text.split()
+    if len(parts) != n:
+        raise FileFormatError(f"{what} has {len(parts)} numbers, expected {n}", path=path)
+    try:
+        return np.array([float(p) for p in parts])
+    except ValueError as e:
+        raise FileFormatError(f"{what} is not numeric: {text[:80]!r}", path=path) from e
+
+
+def check_matrices(mats: np.ndarray, labels: Sequence[str], *, path, rigid: bool) -> None:
+    """Check (N, 4, 4) transforms: finite, last row 0 0 0 1 and, if ``rigid``, orthonormal, det +1.
+
+    ``labels[k]`` names matrix k in the message (e.g. ``Seq_Frame0003_ImageToReferenceTransform``).
+    """
+    finite = np.isfinite(mats).all(axis=(1, 2))
+    if not finite.all():
+        k = int(np.argmin(finite))
+        raise SweepError(f"{labels[k]} contains NaN or infinity", path=path)
+    last = np.abs(mats[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    if (last > 1e-6).any():
+        k = int(np.argmax(last > 1e-6))
+        raise SweepError(f"{labels[k]} has last row {mats[k, 3].tolist()}, expected 0 0 0 1", path=path)
+    if rigid:
+        rot = mats[:, :3, :3]
+        err = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+        if (err > 1e-3).any():
+            k = int(np.argmax(err > 1e-3))
+            raise SweepError(f"{labels[k]} is not rigid (sheared or scaled: rotation part deviates from "
+                             f"orthonormal by {err[k]:.3g})", path=path)
+        det = np.linalg.det(rot)
+        if (det < 0).any():
+            k = int(np.argmax(det < 0))
+            raise SweepError(f"{labels[k]} is a reflection (det < 0)", path=path)
+
+
+def split_pixel_scale(pixel_to_world: np.ndarray, labels: Sequence[str], *, path) -> tuple[np.ndarray, tuple[float, float]]:
+    """Take the pixel scale out of (N, 4, 4) pixel-to-world transforms (the PLUS convention).
+
+    Column norms of the 3x3 part give (sx, sy) (and an elevation scale, dropped). Returns
+    the rigid (N, 4, 4) ``frame_to_world`` with the image frame in mm, and the spacing,
+    which must agree between frames within :data:`SCALE_TOLERANCE`.
+
+    Raises:
+        SweepError: non-finite, zero scale, scale varying between frames, shear.
+    """
+    m = np.asarray(pixel_to_world, dtype=np.float64)
+    check_matrices(m, labels, path=path, rigid=False)
+    norms = np.linalg.norm(m[:, :3, :3], axis=1)  # (N, 3): norm of each column
+    if (norms[:, :2] <= 1e-12).any():
+        k = int(np.argmax((norms[:, :2] <= 1e-12).any(axis=1)))
+        raise SweepError(f"{labels[k]} has a zero column: no pixel scale", path=path)
+    sx, sy = float(np.median(norms[:, 0])), float(np.median(norms[:, 1]))
+    dev = np.maximum(np.abs(norms[:, 0] / sx - 1), np.abs(norms[:, 1] / sy - 1))
+    if (dev > SCALE_TOLERANCE).any():
+        k = int(np.argmax(dev > SCALE_TOLERANCE))
+        raise SweepError(f"{labels[k]} has pixel scale ({norms[k, 0]:.6g}, {norms[k, 1]:.6g}) mm, the sweep's "
+                         f"median is ({sx:.6g}, {sy:.6g}): the spacing must not change within a sweep", path=path)
+    out = m.copy()
+    out[:, :3, 0] /= norms[:, :1]
+    out[:, :3, 1] /= norms[:, 1:2]
+    z = np.cross(out[:, :3, 0], out[:, :3, 1])
+    zn = norms[:, 2:3]
+    out[:, :3, 2] = np.where(zn > 1e-12, m[:, :3, 2] / np.maximum(zn, 1e-12), z)
+    check_matrices(out, labels, path=path, rigid=True)
+    return out, (sx, sy)
+
+
+def pixel_to_mm(spacing: tuple[float, float]) -> np.ndarray:
+    """diag(sx, sy, 1, 1): image frame in pixels -> image frame in mm."""
+    return np.diag([float(spacing[0]), float(spacing[1]), 1.0, 1.0])
+
+
+def as_matrix(value, *, what: str, path=None) -> np.ndarray:
+    """A caller's 4x4 (nested list / array) as float64, checked rigid."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise SweepError(f"{what} must be a 4x4 matrix of numbers, got {value!r:.80}", path=path) from e
+    if m.shape != (4, 4):
+        raise SweepError(f"{what} must be a 4x4 matrix, got shape {m.shape}", path=path)
+    check_matrices(m[None], [what], path=path, rigid=True)
+    return m
+
+
+def check_spacing(spacing, *, path=None) -> tuple[float, float]:
+    """A caller's spacing (sx, sy) mm, validated."""
+    try:
+        sp = tuple(float(s) for s in np.ravel(spacing))
+    except (TypeError, ValueError) as e:
+        raise SweepError(f"spacing must be two numbers (sx, sy) mm, got {spacing!r}", path=path) from e
+    if len(sp) != 2 or not all(np.isfinite(s) and s > 0 for s in sp):
+        raise SweepError(f"spacing must be two positive finite mm values (sx, sy), got {spacing!r}", path=path)
+    return sp  # type: ignore[return-value]

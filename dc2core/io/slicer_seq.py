@@ -1,0 +1,192 @@
+"""3D Slicer image sequences (``.seq.nrrd``) with an optional companion transform sequence.
+
+Image data: a NRRD whose ``kinds`` mark one axis ``list`` (the frame axis), either
+last (current Slicer: ``domain domain domain list``, sizes ``W H 1 T``) or first (older
+files: ``list domain domain [domain]``). The two non-singleton spatial axes are, in NRRD
+order, image x (columns) then y (rows). Without ``kinds`` the last axis is the frame axis.
+
+Geometry: ``space directions`` and ``space origin`` give the pixel -> space transform;
+RAS spaces are turned into LPS (``diag(-1, -1, 1)``), so the world frame is LPS, as in
+Slicer's transform sequence metafiles. Poses come from a transform sequence metafile
+(``transforms=`` or the sibling ``NAME_transforms.seq.mha``) whose per-frame
+``Seq_FrameNNNN_<Name>Transform`` maps the image volume's space to the world::
+
+    frame_to_world_i = T_i @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1)
+
+where (sx, sy) are the column norms of ``T_i @ pixel_to_lps``. Without transforms, poses are None.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FileFormatError, SweepError
+from ..sweep import Sweep
+from . import metafile
+from ._common import case_name, check_spacing, parse_numbers, split_pixel_scale
+from .plus import frame_fields, status_ok
+
+LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
+_RAS = {"right-anterior-superior", "ras", "right_anterior_superior"}
+_LPS = {"left-posterior-superior", "lps", "left_posterior_superior"}
+_ITEMSIZE = {"int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "int64": 8,
+             "uint64": 8, "float32": 4, "float64": 8}
+
+
+def _read_nrrd(p: Path):
+    import nrrd
+
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+            if head != b"NRRD":
+                raise FileFormatError("not a NRRD file (no NRRD magic)", path=p)
+            fh.seek(0)
+            header = nrrd.read_header(fh)
+            sizes = [int(s) for s in header["sizes"]]
+            dtype = nrrd.reader._determine_datatype(header)
+            need = int(np.prod(sizes, dtype=object)) * dtype.itemsize
+            enc = str(header.get("encoding", "raw")).lower()
+            if "data file" in header or "datafile" in header:
+                df = header.get("data file", header.get("datafile"))
+                src = p.parent / str(df)
+                if not src.is_file():
+                    raise FileFormatError(f"detached data file {df!r} not found", path=p)
+                avail = src.stat().st_size
+            else:
+                avail = p.stat().st_size - fh.tell()
+            if 0 in sizes:
+                raise FileFormatError(f"sizes {sizes} hold zero frames/pixels", path=p)
+            if enc == "raw" and avail < need:
+                raise FileFormatError(f"sizes {sizes} of {header['type']} need {need} bytes, the file holds {avail}"
+                                      " (truncated?)", path=p)
+            if enc in ("gzip", "gz", "bzip2", "bz2") and need > metafile.ZLIB_MAX_RATIO * avail + 1024:
+                raise FileFormatError(f"sizes {sizes} need {need} bytes, more than {avail} compressed bytes can hold",
+                                      path=p)
+            data = nrrd.read_data(header, fh, str(p), index_order="F")
+    except FileFormatError:
+        raise
+    except (nrrd.NRRDError, ValueError, KeyError, OSError, EOFError, TypeError) as e:
+        raise FileFormatError(f"cannot read NRRD: {e}", path=p) from e
+    return header, np.asarray(data)
+
+
+def _frame_axis(header, p: Path) -> int:
+    dim = int(header["dimension"])
+    kinds = [str(k).lower() for k in header.get("kinds", [])]
+    if kinds:
+        lists = [i for i, k in enumerate(kinds) if k == "list"]
+        if len(lists) != 1:
+            raise FileFormatError(f"kinds {kinds} must mark exactly one axis 'list' (the frame axis)", path=p)
+        return lists[0]
+    return dim - 1
+
+
+def read_nrrd_frames(path: str | Path):
+    """(frames (T, H, W), pixel_to_lps (4, 4) or None, timestamps (T,) or None) of a sequence NRRD."""
+    p = Path(path)
+    header, data = _read_nrrd(p)
+    dim = data.ndim
+    if dim not in (3, 4):
+        raise FileFormatError(f"expected a 3- or 4-dimensional image sequence, got dimension {dim}", path=p)
+    la = _frame_axis(header, p)
+    spatial = [i for i in range(dim) if i != la]
+    big = [i for i in spatial if data.shape[i] > 1]
+    if len(big) != 2:
+        raise FileFormatError(f"frames must be 2D: spatial sizes {[data.shape[i] for i in spatial]} (axis {la} is "
+                              "the frame list)", path=p)
+    ax_x, ax_y = big
+    others = [i for i in spatial if i not in big]
+    arr = np.transpose(data, [la, ax_y, ax_x] + others).reshape(data.shape[la], data.shape[ax_y], data.shape[ax_x])
+    frames = np.ascontiguousarray(arr if arr.dtype == np.uint8 else arr.astype(np.float32))
+    p2s = None
+    sd = header.get("space directions")
+    if sd is not None:
+        sd = np.asarray(sd, dtype=np.float64)
+        dx, dy = sd[ax_x], sd[ax_y]
+        if not (np.isfinite(dx).all() and np.isfinite(dy).all()) or min(np.linalg.norm(dx), np.linalg.norm(dy)) <= 0:
+            raise FileFormatError(f"space directions of the image axes are not finite vectors: {dx}, {dy}", path=p)
+        origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)
+        space = str(header.get("space", "left-posterior-superior")).lower()
+        flip = LPS_FROM_RAS if space in _RAS else np.eye(3)
+        if space not in _RAS | _LPS:
+            raise FileFormatError(f"space {space!r} is not RAS or LPS", path=p)
+        n = np.cross(dx, dy)
+        p2s = np.eye(4)
+        p2s[:3, 0], p2s[:3, 1], p2s[:3, 2] = flip @ dx, flip @ dy, flip @ (n / np.linalg.norm(n))
+        p2s[:3, 3] = flip @ origin
+    ts = None
+    iv = header.get(f"axis {la} index values")
+    if iv is not None:
+        try:
+            vals = np.array([float(v) for v in str(iv).split()])
+            ts = vals if vals.shape == (frames.shape[0],) and np.isfinite(vals).all() else None
+        except ValueError:
+            ts = None
+    return frames, p2s, ts
+
+
+def companion_transforms(path: str | Path) -> Path:
+    """The sibling transform sequence ``NAME_transforms.seq.mha`` of ``NAME.seq.nrrd``."""
+    p = Path(path)
+    return p.with_name(case_name(p) + "_transforms.seq.mha")
+
+
+def read_transform_sequence(path: str | Path, n_frames: int) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
+    """Per-frame transforms of a (Slicer or PLUS) sequence metafile, header only.
+
+    Returns (matrices (n_frames, 4, 4) with NaN where missing, ok (n_frames,) bool, name, labels).
+    """
+    p = Path(path)
+    h = metafile.read_header(p)
+    ff = frame_fields(h, None)
+    counted = len(ff.fields)
+    if counted != n_frames:
+        raise SweepError(f"transform sequence has {counted} frames, the image sequence has {n_frames}", path=p)
+    names = sorted(ff.transform_names())
+    if not names:
+        raise FileFormatError("no Seq_FrameNNNN_<Name>Transform fields", path=p)
+    name = names[0] if len(names) == 1 else ("ImageToReference" if "ImageToReference" in names else None)
+    if name is None:
+        raise FileFormatError(f"several transforms {names}; expected one, or ImageToReference", path=p)
+    ok = np.array([status_ok(f, name) for f in ff.fields])
+    labels = [f"Seq_Frame{k:04d}_{name}Transform" for k in range(n_frames)]
+    mats = np.full((n_frames, 4, 4), np.nan)
+    for k in np.flatnonzero(ok):
+        mats[k] = parse_numbers(ff.fields[k][name + "Transform"], 16, what=labels[k], path=p).reshape(4, 4)
+    return mats, ok, name, labels
+
+
+def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None) -> Sweep:
+    """Read a Slicer ``.seq.nrrd`` image sequence (+ transform sequence) into a :class:`Sweep`.
+
+    Args:
+        path: the image sequence.
+        transforms: transform sequence metafile; default the sibling ``NAME_transforms.seq.mha`` if present.
+        spacing: (sx, sy) mm, only used when the NRRD has no space directions.
+    """
+    p = Path(path)
+    frames, p2s, ts = read_nrrd_frames(p)
+    t = frames.shape[0]
+    tp = Path(transforms) if transforms is not None else companion_transforms(p)
+    if transforms is not None and not tp.is_file():
+        raise FileFormatError("transform sequence not found", path=tp)
+    meta = {"source": str(p), "format": "slicer-seq-nrrd", "n_frames_in_file": t, "dropped_frames": []}
+    if p2s is None:
+        if spacing is None:
+            raise SweepError("the NRRD has no space directions: pass spacing=(sx, sy) mm", path=p)
+        sp = check_spacing(spacing, path=p)
+        p2s = np.diag([sp[0], sp[1], 1.0, 1.0])
+    if not tp.is_file():
+        sp = (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
+        return Sweep(frames=frames, spacing=sp, timestamps=ts, name=case_name(p), meta=meta)
+    mats, ok, name, labels = read_transform_sequence(tp, t)
+    keep = np.flatnonzero(ok)
+    if keep.size == 0:
+        raise SweepError(f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
+    poses, sp = split_pixel_scale(mats[keep] @ p2s, [labels[k] for k in keep], path=tp)
+    meta.update({"transforms": str(tp), "pose_source": name, "world": "LPS",
+                 "dropped_frames": [int(k) for k in np.flatnonzero(~ok)]})
+    return Sweep(frames=frames[keep], spacing=sp, poses=poses, timestamps=None if ts is None else ts[keep],
+                 name=case_name(p), meta=meta)

@@ -1,0 +1,108 @@
+"""Untracked frames from a video (``.mp4`` / ``.avi`` / ...) or a folder of images, plus poses CSV.
+
+Neither source carries the pixel spacing, so the caller must give ``spacing=(sx, sy)`` mm.
+Poses, when known, come from a CSV with one row per frame: the frame index, then the 16
+numbers of its ``frame_to_world`` (mm) row-major; a header row is allowed. This is the
+layout of the pipeline's ``trajectory.csv``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FileFormatError, ResourceError, SweepError
+from ..sweep import Sweep
+from ._common import case_name, check_matrices, check_spacing, read_image_folder
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
+#: Refuse to decode a video whose grey frames would exceed this many bytes.
+MAX_VIDEO_BYTES = 8 << 30
+
+
+def _need_spacing(spacing, path) -> tuple[float, float]:
+    if spacing is None:
+        raise SweepError("videos and image folders carry no pixel spacing: pass spacing=(sx, sy) mm", path=path)
+    return check_spacing(spacing, path=path)
+
+
+def read_video_frames(path: str | Path) -> np.ndarray:
+    """Decode every frame of a video as (T, H, W) uint8 grey (OpenCV ``VideoCapture``)."""
+    import cv2
+
+    p = Path(path)
+    cap = cv2.VideoCapture(str(p))
+    try:
+        if not cap.isOpened():
+            raise FileFormatError("cannot open the video (corrupt, or a codec OpenCV lacks)", path=p)
+        out: list[np.ndarray] = []
+        total = 0
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+            if out and g.shape != out[0].shape:
+                raise FileFormatError(f"video frame {len(out)} is {g.shape}, frame 0 is {out[0].shape}", path=p)
+            total += g.nbytes
+            if total > MAX_VIDEO_BYTES:
+                raise ResourceError(f"the video decodes to more than {MAX_VIDEO_BYTES >> 30} GiB of frames", path=p)
+            out.append(g.astype(np.uint8, copy=False))
+    finally:
+        cap.release()
+    if not out:
+        raise FileFormatError("the video holds no decodable frame (corrupt or empty)", path=p)
+    return np.stack(out)
+
+
+def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
+    """Read (n_frames, 4, 4) frame_to_world poses (mm) from a CSV: ``index, m00, m01, ..., m33``.
+
+    Rows may come in any order but the indices must be exactly 0 .. n_frames-1. Lines
+    starting with ``#`` and one leading header row are skipped.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError("poses CSV not found" if not p.exists() else "expected a CSV file, got a folder", path=p)
+    rows: list[list[float]] = []
+    with open(p, encoding="utf-8", errors="replace") as fh:
+        for n, line in enumerate(fh, 1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = [x.strip() for x in s.replace(";", ",").split(",")] if "," in s or ";" in s else s.split()
+            try:
+                vals = [float(x) for x in parts]
+            except ValueError as e:
+                if not rows and n <= 2:  # header row
+                    continue
+                raise FileFormatError(f"line {n} is not numeric: {s[:60]!r}", path=p) from e
+            if len(vals) != 17:
+                raise FileFormatError(f"line {n} has {len(vals)} values, expected 17 (index + 16 of a 4x4)", path=p)
+            rows.append(vals)
+    if not rows:
+        raise FileFormatError("poses CSV holds no pose rows", path=p)
+    a = np.array(rows)
+    idx = a[:, 0]
+    if not np.all(idx == np.round(idx)) or sorted(idx.astype(int).tolist()) != list(range(n_frames)):
+        raise SweepError(f"poses CSV has {len(rows)} rows with indices {int(idx.min())}..{int(idx.max())}; "
+                         f"expected each of 0..{n_frames - 1} exactly once for {n_frames} frames", path=p)
+    mats = a[np.argsort(idx), 1:].reshape(-1, 4, 4)
+    check_matrices(mats, [f"pose of frame {k}" for k in range(n_frames)], path=p, rigid=True)
+    return mats
+
+
+def read_video_sweep(path: str | Path, *, spacing=None) -> Sweep:
+    """Read a video file as an untracked (T, H, W) uint8 sweep; ``spacing`` (sx, sy) mm is required."""
+    p = Path(path)
+    sp = _need_spacing(spacing, p)
+    frames = read_video_frames(p)
+    return Sweep(frames=frames, spacing=sp, name=case_name(p), meta={"source": str(p), "format": "video"})
+
+
+def read_image_folder_sweep(path: str | Path, *, spacing=None) -> Sweep:
+    """Read a folder of images (sorted naturally: 2 before 10) as an untracked sweep."""
+    p = Path(path)
+    sp = _need_spacing(spacing, p)
+    frames = read_image_folder(p)
+    return Sweep(frames=frames, spacing=sp, name=p.name, meta={"source": str(p), "format": "image-folder"})
