@@ -1,0 +1,32 @@
+"""Motion networks. ``build_model(model_cfg)`` returns an ``nn.Module`` whose
+``forward(x: (B, 1, N, S, S))`` returns :class:`dc2core.models.base.MotionOutput`.
+
+Methods: "dc2net", "dclnet", "resnext", "cnn3d_n2" (all :class:`DC2Net` with the switches of
+``dc2core.config.METHODS``) and any name in ``dc2core.models.baselines.BASELINES``.
+"""
+from __future__ import annotations
+
+from ..config import METHODS
+from ..errors import ModelError
+
+
+def build_model(model_cfg):
+    """``ModelConfig`` -> freshly initialised network (on CPU, float32)."""
+    if model_cfg.method in METHODS:
+        from .dc2net import DC2Net
+
+        return DC2Net(model_cfg)
+    import importlib.util
+
+    BASELINES = {}
+    if importlib.util.find_spec(f"{__name__}.baselines") is not None:  # written separately; optional
+        from .baselines import BASELINES
+    if model_cfg.method in BASELINES:
+        return BASELINES[model_cfg.method](model_cfg)
+    known = sorted(METHODS) + sorted(BASELINES)
+    raise ModelError(f"unknown method {model_cfg.method!r}; known methods: {', '.join(known)}")
+
+
+def count_parameters(net) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in net.parameters() if p.requires_grad)

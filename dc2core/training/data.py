@@ -1,0 +1,215 @@
+"""Training data: manifest, preprocessed cases, segment labels, case-wise batches.
+
+A dataset folder holds ``manifest.csv`` with at least the columns ``case, patient, split,
+path`` (path relative to the folder; split in train / val / test). Each sweep is read once
+with :func:`dc2core.io.read_sweep`, preprocessed once (``apply_preprocess``) and kept in
+memory (or memory-mapped from an ``.npy`` cache).
+
+Segments: every start k of every training sweep gives frames k .. k+N-1 and the label
+``segment_mean(poses_to_params(poses), N)[k]`` (paper eq. 1, mm / deg). Reversed play
+(augmentation) of the same frames has gaps ``inv(M_j)`` in reverse order; its label is the
+mean of ``matrix_to_params(inv(M_j))`` over the same gaps, computed exactly from the poses.
+Network targets are ``label / label_scale`` with ``label_scale`` the per-DOF RMS of the
+training labels (stored in the checkpoint).
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DC2Error, SweepError
+from ..geometry import invert_rigid, matrix_to_params, relative_motion, segment_mean
+from ..preprocess import apply_preprocess, fit_preprocess
+
+REQUIRED_COLUMNS = ("case", "patient", "split", "path")
+SPLITS = ("train", "val", "test")
+
+
+@dataclass
+class CaseData:
+    """One preprocessed tracked sweep.
+
+    Attributes:
+        case, patient, split: from the manifest.
+        frames: (T, S, S) float32 preprocessed frames.
+        poses: (T, 4, 4) frame_to_world, mm.
+        labels: (T-N+1, 6) forward segment labels, mm / deg.
+        rev_labels: (T-N+1, 6) labels of the same segments played backwards.
+        geometry: the :class:`PreprocessGeometry` of this sweep.
+    """
+
+    case: str
+    patient: str
+    split: str
+    frames: np.ndarray
+    poses: np.ndarray
+    labels: np.ndarray
+    rev_labels: np.ndarray
+    geometry: object
+
+    @property
+    def n_segments(self) -> int:
+        return int(self.labels.shape[0])
+
+
+def segment_labels(poses: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 4, 4) poses -> (forward, reversed) (T-N+1, 6) segment labels [mm, deg]."""
+    motions = relative_motion(poses)
+    fwd = segment_mean(matrix_to_params(motions), n)
+    rev = segment_mean(matrix_to_params(invert_rigid(motions)), n)
+    return fwd, rev
+
+
+def prepare_case(sweep, cfg, *, case: str, patient: str = "", split: str = "train", cache_dir=None) -> CaseData:
+    """Preprocess one tracked :class:`Sweep` for training with ``cfg`` (a :class:`Config`)."""
+    poses = sweep.require_poses(why="training")
+    n = cfg.model.n_frames
+    sweep.require_frames(n + 1, why=f"training with N={n}")
+    geom = fit_preprocess(sweep, cfg.preprocess)
+    frames = None
+    if cache_dir is not None:
+        p = Path(cache_dir) / f"{case}_S{cfg.preprocess.size}_{cfg.preprocess.mode}.npy"
+        if p.is_file():
+            frames = np.load(p, mmap_mode="r")
+            if frames.shape != (sweep.n_frames, cfg.preprocess.size, cfg.preprocess.size):
+                frames = None
+    if frames is None:
+        frames = apply_preprocess(sweep.frames, geom, cfg.preprocess)
+        if cache_dir is not None:
+            Path(cache_dir).mkdir(parents=True, exist_ok=True)
+            np.save(p, frames)
+    fwd, rev = segment_labels(poses, n)
+    return CaseData(case=str(case), patient=str(patient), split=str(split), frames=frames, poses=poses,
+                    labels=fwd, rev_labels=rev, geometry=geom)
+
+
+def read_manifest(data_dir) -> list[dict]:
+    """Rows of ``DATA_DIR/manifest.csv`` with ``path`` made absolute; DC2Error when malformed."""
+    data_dir = Path(data_dir)
+    man = data_dir / "manifest.csv"
+    if not man.is_file():
+        raise DC2Error("no manifest.csv in the dataset folder (columns: case, patient, split, path)", path=data_dir)
+    with open(man, newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise DC2Error(f"manifest lacks columns {missing}; found {reader.fieldnames}", path=man)
+        rows = []
+        for k, row in enumerate(reader, start=2):
+            split = (row["split"] or "").strip().lower()
+            if split not in SPLITS:
+                raise DC2Error(f"line {k}: split must be one of {SPLITS}, got {row['split']!r}", path=man)
+            row = {key: (v or "").strip() for key, v in row.items()}
+            row["split"] = split
+            row["path"] = str((data_dir / row["path"]).resolve())
+            rows.append(row)
+    if not rows:
+        raise DC2Error("manifest lists no sweeps", path=man)
+    leak = {r["patient"] for r in rows if r["split"] == "train"} & {r["patient"] for r in rows if r["split"] != "train"}
+    if leak:
+        raise DC2Error(f"patients {sorted(leak)[:5]} appear in train and in val/test: split by patient", path=man)
+    return rows
+
+
+def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir=None, progress=None) -> list[CaseData]:
+    """Read and preprocess the sweeps of ``splits`` listed in the manifest.
+
+    Args:
+        reader: ``path -> Sweep`` (default :func:`dc2core.io.read_sweep`).
+    """
+    if reader is None:
+        from ..io import read_sweep as reader
+    rows = [r for r in read_manifest(data_dir) if r["split"] in splits]
+    out = []
+    if progress is not None:
+        progress.stage("preprocess", total=len(rows))
+    for k, row in enumerate(rows):
+        try:
+            sweep = reader(row["path"])
+            out.append(prepare_case(sweep, cfg, case=row["case"], patient=row["patient"], split=row["split"],
+                                    cache_dir=cache_dir))
+        except SweepError as e:
+            raise DC2Error(f"case {row['case']}: {e}", path=row["path"]) from e
+        if progress is not None:
+            progress.update(k + 1, len(rows))
+    return out
+
+
+def compute_label_scale(cases) -> np.ndarray:
+    """(6,) per-DOF RMS of the training labels (1 where a DOF never moves)."""
+    lab = np.concatenate([c.labels for c in cases])
+    rms = np.sqrt((lab ** 2).mean(0))
+    return np.where(rms > 1e-6, rms, 1.0)
+
+
+def training_data_summary(cases) -> dict:
+    """[min, max] of the geometry the model was trained on (see ``PreprocessGeometry.describe``)."""
+    ds = [c.geometry.describe() for c in cases]
+    out = {}
+    for key in ds[0]:
+        vals = np.array([np.ravel(d[key]) for d in ds])
+        out[key] = [float(vals.min()), float(vals.max())]
+    out["n_cases"] = len(cases)
+    out["n_segments"] = int(sum(c.n_segments for c in cases))
+    return out
+
+
+class CaseBatcher:
+    """Case-wise batches: each batch holds ``batch_size // cases_per_batch`` segments of each of
+    ``cases_per_batch`` cases, and every segment is visited once per epoch.
+
+    The order depends only on (seed, epoch). Under DDP each of ``world`` ranks takes every
+    ``world``-th batch (after trimming so all ranks take the same number of steps).
+    """
+
+    def __init__(self, n_segments: list[int], *, batch_size: int, cases_per_batch: int, seed: int,
+                 rank: int = 0, world: int = 1):
+        if not n_segments or min(n_segments) < 1:
+            raise ValueError(f"every case needs at least one segment, got {n_segments}")
+        self.n_segments = list(n_segments)
+        self.per_case = max(1, batch_size // cases_per_batch)
+        self.cases_per_batch = cases_per_batch
+        self.seed, self.rank, self.world = seed, rank, world
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        """List of (B, 2) int arrays of (case index, segment start)."""
+        rng = np.random.default_rng([self.seed, epoch, 7])
+        groups = []
+        for c, n in enumerate(self.n_segments):
+            order = rng.permutation(n)
+            for g in range(0, n, self.per_case):
+                groups.append(np.stack([np.full(len(order[g:g + self.per_case]), c), order[g:g + self.per_case]], 1))
+        groups = [groups[i] for i in rng.permutation(len(groups))]
+        out = [np.concatenate(groups[i:i + self.cases_per_batch]) for i in range(0, len(groups), self.cases_per_batch)]
+        keep = len(out) // self.world * self.world if len(out) >= self.world else len(out)
+        return out[self.rank:keep:self.world] if self.world > 1 else out
+
+    def __len__(self) -> int:
+        return len(self.batches(0))
+
+
+def make_batch(cases, items: np.ndarray, label_scale: np.ndarray, n: int, rng, *, reverse_p: float = 0.0,
+               intensity_aug: bool = False):
+    """Gather one batch.
+
+    Returns:
+        x: (B, 1, N, S, S) float32; y: (B, 6) float32 normalised labels; case: (B,) int64.
+    """
+    b = len(items)
+    s = cases[int(items[0, 0])].frames.shape[-1]
+    x = np.empty((b, 1, n, s, s), np.float32)
+    y = np.empty((b, 6), np.float64)
+    rev = rng.random(b) < reverse_p
+    for k, (c, st) in enumerate(items):
+        cd = cases[int(c)]
+        seg = cd.frames[st:st + n]
+        x[k, 0] = seg[::-1] if rev[k] else seg
+        y[k] = cd.rev_labels[st] if rev[k] else cd.labels[st]
+    if intensity_aug:
+        gain = rng.uniform(0.8, 1.25, (b, 1, 1, 1, 1)).astype(np.float32)
+        offset = rng.uniform(-0.2, 0.2, (b, 1, 1, 1, 1)).astype(np.float32)
+        x = x * gain + offset
+    return x, (y / label_scale).astype(np.float32), items[:, 0].astype(np.int64)

@@ -1,0 +1,310 @@
+"""The training loop: Adam, step decay, case-wise batches, validation by trajectory drift,
+best / last checkpoints, exact resume, DDP.
+
+Run folder::
+
+    config.json        the full Config and data description (written once)
+    metrics.csv        one row per epoch (losses, lr, validation drift, speed)
+    best.safetensors   the model with the lowest mean validation drift rate
+    last.safetensors   the model at the end of the latest epoch
+    last.pt            resume state (weights, optimizer, scheduler, epoch, step), every
+                       ``checkpoint_every`` steps and at each epoch end
+    tb/                TensorBoard scalars (when tensorboard is installed)
+
+Reproducibility: initial weights come from ``torch.manual_seed(seed)``; the batch order of
+an epoch from (seed, epoch); augmentation draws from (seed, epoch, step, rank). Resuming
+at (epoch, step) therefore replays exactly what an uninterrupted run would have done.
+
+DDP: under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised (gloo on CPU,
+nccl on CUDA), the network wrapped in DistributedDataParallel and each rank takes every
+``world``-th case-wise batch; rank 0 validates and writes files.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..checkpoint import (MotionModel, load_resume_state, machine_description, read_model_file, save_model,
+                          save_resume_state)
+from ..errors import DC2Error, ModelError
+from ..geometry import integrate
+from .data import CaseBatcher, compute_label_scale, make_batch, training_data_summary
+
+CSV_COLUMNS = ("epoch", "lr", "loss", "mse", "corr", "margin", "val_final_drift_mm", "val_drift_rate_percent",
+               "epoch_seconds", "samples_per_second")
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    best_metric: float
+    epochs_done: int
+    history: list
+
+
+def drift_metrics(true_poses, pred_poses, spacing, frame_shape) -> dict:
+    """Final drift (mm) and drift rate (%) of the frame centre; uses ``dc2core.metrics`` when present."""
+    try:
+        from ..metrics import trajectory_metrics
+    except ImportError:
+        trajectory_metrics = None
+    if trajectory_metrics is not None:
+        m = trajectory_metrics(true_poses, pred_poses, spacing=spacing, frame_shape=frame_shape)
+        return {"final_drift_mm": float(m["final_drift_mm"]), "drift_rate_percent": float(m["drift_rate_percent"])}
+    h, w = frame_shape
+    c = np.array([(w - 1) / 2 * spacing[0], (h - 1) / 2 * spacing[1], 0.0, 1.0])
+    pt, pp = true_poses @ c, pred_poses @ c
+    drift = float(np.linalg.norm(pt[-1, :3] - pp[-1, :3]))
+    length = float(np.linalg.norm(np.diff(pt[:, :3], axis=0), axis=1).sum())
+    return {"final_drift_mm": drift, "drift_rate_percent": 100.0 * drift / max(length, 1e-9)}
+
+
+def _dist_env():
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+class Trainer:
+    """Train ``config`` on preprocessed cases (see :mod:`dc2core.training.data`).
+
+    Args:
+        config: a :class:`dc2core.config.Config`.
+        train_cases, val_cases: lists of :class:`CaseData` (val may be empty).
+        run_dir: output folder.
+        device: "cpu", "cuda", ...
+        resume: continue from ``run_dir/last.pt``.
+        init: a model file to start from (fine-tuning); its label_scale is kept.
+        progress: a :class:`dc2core.progress.Progress`.
+        data_description: free text recorded in the provenance (dataset folder).
+    """
+
+    def __init__(self, config, train_cases, val_cases, run_dir, *, device="cpu", resume=False, init=None,
+                 progress=None, data_description=""):
+        from ..runtime import resolve_device, setup_torch
+
+        self.torch = torch = setup_torch()
+        if not train_cases:
+            raise DC2Error("no training sweeps (split=train) in the data")
+        self.cfg, self.train_cases, self.val_cases = config, train_cases, val_cases
+        self.run_dir = Path(run_dir)
+        self.rank, self.world, local = _dist_env()
+        self.device = resolve_device(device)
+        if self.world > 1:
+            import torch.distributed as dist
+
+            if self.device.type == "cuda":
+                self.device = torch.device("cuda", local)
+                torch.cuda.set_device(self.device)
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        self.progress, self.data_description = progress, data_description
+        n = config.model.n_frames
+        for c in train_cases + val_cases:
+            if c.frames.shape[-1] != config.model.size or c.frames.shape[0] < n + 1:
+                raise DC2Error(f"case {c.case}: frames {c.frames.shape} do not fit N={n}, S={config.model.size}")
+
+        from ..losses import DC2Loss
+        from ..models import build_model
+
+        torch.manual_seed(config.train.seed)
+        self.net = build_model(config.model)
+        self.label_scale = compute_label_scale(train_cases)
+        if init is not None:
+            meta, state = read_model_file(init)
+            try:
+                self.net.load_state_dict(state, strict=True)
+            except RuntimeError as e:
+                raise ModelError(f"--init model does not fit this network configuration: {e}", path=init) from e
+            self.label_scale = np.asarray(meta["label_scale"], dtype=np.float64)
+        self.net.to(self.device)
+        self.channels_last = config.model.channels_last and self.device.type == "cpu"
+        if self.channels_last:
+            self.net = self.net.to(memory_format=torch.channels_last_3d)
+        self.model = self.net
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            self.model = DDP(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        t = config.train
+        self.loss_fn = DC2Loss(*t.loss_weights(config.model.method), margin=t.margin)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=t.lr)
+        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=t.lr_decay_every, gamma=t.lr_decay)
+        self.batcher = CaseBatcher([c.n_segments for c in train_cases], batch_size=t.batch_size,
+                                   cases_per_batch=t.cases_per_batch, seed=t.seed, rank=self.rank, world=self.world)
+        self.epoch, self.step, self.best, self.history = 0, 0, math.inf, []
+        self.summary = training_data_summary(train_cases)
+        if resume:
+            self._resume()
+
+    # -- state -----------------------------------------------------------------------------
+    def _resume(self):
+        st = load_resume_state(self.run_dir / "last.pt")
+        self.net.load_state_dict(st["model"])
+        self.opt.load_state_dict(st["optimizer"])
+        self.sched.load_state_dict(st["scheduler"])
+        self.epoch, self.step, self.best = int(st["epoch"]), int(st["step"]), float(st["best"])
+        self.torch.set_rng_state(st["torch_rng"])
+        extra = st["extra"]
+        self.label_scale = np.asarray(extra.get("label_scale", self.label_scale), dtype=np.float64)
+        self.history = [r for r in extra.get("history", []) if r["epoch"] < self.epoch]
+        if self.rank == 0:
+            self._write_history_csv()
+
+    def _save_resume(self):
+        if self.rank != 0:
+            return
+        save_resume_state(self.run_dir / "last.pt", net=self.net, optimizer=self.opt, scheduler=self.sched,
+                          epoch=self.epoch, step=self.step, best=self.best,
+                          extra={"label_scale": self.label_scale.tolist(), "history": self.history})
+
+    def _save_model(self, name, metrics):
+        prov = {"data": self.data_description, "epochs": self.epoch + 1, "metrics": metrics,
+                "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_description(),
+                "train_cases": [c.case for c in self.train_cases], "val_cases": [c.case for c in self.val_cases],
+                "world_size": self.world, "device": str(self.device)}
+        save_model(self.run_dir / name, self.net, self.cfg, label_scale=self.label_scale,
+                   training_data=self.summary, provenance=prov)
+
+    def motion_model(self) -> MotionModel:
+        """The network being trained, as a :class:`MotionModel` (eval mode while used)."""
+        return MotionModel(net=self.net, config=self.cfg, label_scale=self.label_scale, device=self.device)
+
+    # -- loop ------------------------------------------------------------------------------
+    def validate(self) -> dict:
+        """Mean final drift (mm) and drift rate (%) over the validation sweeps."""
+        from ..inference import estimate_from_preprocessed
+
+        if not self.val_cases:
+            return {}
+        self.net.eval()
+        mm = self.motion_model()
+        rows = []
+        for c in self.val_cases:
+            motions = estimate_from_preprocessed(mm, c.frames, stride=self.cfg.train.val_stride, batch_size=32)
+            pred = integrate(motions, anchor=c.poses[0])
+            rows.append(drift_metrics(c.poses, pred, c.geometry.spacing, c.geometry.frame_shape))
+        self.net.train()
+        return {"val_final_drift_mm": float(np.mean([r["final_drift_mm"] for r in rows])),
+                "val_drift_rate_percent": float(np.mean([r["drift_rate_percent"] for r in rows]))}
+
+    def train_step(self, x, y, case) -> tuple:
+        torch = self.torch
+        x = torch.from_numpy(x).to(self.device)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last_3d)
+        y = torch.from_numpy(y).to(self.device)
+        case = torch.from_numpy(case).to(self.device)
+        self.opt.zero_grad(set_to_none=True)
+        if self.device.type == "cuda":
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                out = self.model(x)
+            terms = self.loss_fn(out.motion.float(), out.features.float(), y, case)
+        else:
+            out = self.model(x)
+            terms = self.loss_fn(out.motion, out.features, y, case)
+        if not torch.isfinite(terms.total):
+            raise DC2Error(f"training diverged: loss is {terms.total.item()} at epoch {self.epoch + 1}, "
+                           f"step {self.step}; lower the learning rate")
+        terms.total.backward()
+        self.opt.step()
+        return tuple(float(v) for v in (terms.total.detach(), terms.mse, terms.corr, terms.margin))
+
+    def fit(self, *, max_steps: int | None = None) -> TrainResult:
+        """Train until ``config.train.epochs`` (or ``max_steps`` optimisation steps in this call)."""
+        t, n = self.cfg.train, self.cfg.model.n_frames
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.rank == 0 and not (self.run_dir / "config.json").exists():
+            (self.run_dir / "config.json").write_text(json.dumps(
+                {"config": self.cfg.to_dict(), "data": self.data_description, "label_scale": self.label_scale.tolist(),
+                 "training_data": self.summary}, indent=2))
+        writer = None
+        if self.rank == 0:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                writer = SummaryWriter(str(self.run_dir / "tb"))
+            except ImportError:
+                writer = None
+        steps_here = 0
+        self.net.train()
+        try:
+            while self.epoch < t.epochs:
+                batches = self.batcher.batches(self.epoch)
+                if self.step >= len(batches):  # epoch complete in the resumed state
+                    self.epoch, self.step = self.epoch + 1, 0
+                    continue
+                if self.progress is not None:
+                    self.progress.stage(f"epoch {self.epoch + 1}/{t.epochs}", total=len(batches))
+                t0, sums, count, samples = time.monotonic(), np.zeros(4), 0, 0
+                while self.step < len(batches):
+                    if max_steps is not None and steps_here >= max_steps:
+                        return self._result()
+                    items = batches[self.step]
+                    rng = np.random.default_rng([t.seed, self.epoch, self.step, self.rank])
+                    x, y, case = make_batch(self.train_cases, items, self.label_scale, n, rng,
+                                            reverse_p=t.reverse_aug, intensity_aug=t.intensity_aug)
+                    sums += self.train_step(x, y, case)
+                    count, samples, steps_here = count + 1, samples + len(items), steps_here + 1
+                    self.step += 1
+                    if self.progress is not None:
+                        el = time.monotonic() - t0
+                        left = el / count * ((len(batches) - self.step) + len(batches) * (t.epochs - self.epoch - 1))
+                        self.progress.update(self.step, len(batches), loss=f"{sums[0] / count:.4f}",
+                                             eta=time.strftime("%H:%M:%S", time.gmtime(left)))
+                    if self.step % t.checkpoint_every == 0 and self.step < len(batches):
+                        self._save_resume()
+                self._end_epoch(sums / max(count, 1), time.monotonic() - t0, samples, writer)
+        finally:
+            if writer is not None:
+                writer.close()
+        return self._result()
+
+    def _end_epoch(self, means, seconds, samples, writer):
+        lr = self.opt.param_groups[0]["lr"]
+        metrics = self.validate() if self.rank == 0 else {}
+        row = {"epoch": self.epoch + 1, "lr": lr, "loss": means[0], "mse": means[1], "corr": means[2],
+               "margin": means[3], "epoch_seconds": round(seconds, 2),
+               "samples_per_second": round(samples * self.world / max(seconds, 1e-9), 2), **metrics}
+        self.sched.step()
+        if self.rank == 0:
+            score = metrics.get("val_drift_rate_percent", means[0])
+            if score < self.best or not (self.run_dir / "best.safetensors").exists():
+                self.best = min(self.best, score)
+                self._save_model("best.safetensors", row)
+            self._save_model("last.safetensors", row)
+            self.history.append({**row, "epoch": self.epoch})  # 0-based here, 1-based in the CSV
+            self._write_history_csv()
+            if writer is not None:
+                for k, v in row.items():
+                    if k != "epoch":
+                        writer.add_scalar(k, v, self.epoch + 1)
+            if self.progress is not None:
+                val = f", val drift {metrics['val_final_drift_mm']:.2f} mm ({metrics['val_drift_rate_percent']:.1f} %)" \
+                    if metrics else ""
+                self.progress.message(f"epoch {self.epoch + 1}: loss {means[0]:.4f}{val}")
+        self.epoch, self.step = self.epoch + 1, 0
+        self._save_resume()
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    def _write_history_csv(self):
+        path = self.run_dir / "metrics.csv"
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, CSV_COLUMNS)
+            w.writeheader()
+            for r in self.history:
+                w.writerow({**{k: r.get(k, "") for k in CSV_COLUMNS}, "epoch": r["epoch"] + 1})
+        os.replace(tmp, path)
+
+    def _result(self) -> TrainResult:
+        return TrainResult(self.run_dir, self.best, self.epoch, list(self.history))
