@@ -1,0 +1,386 @@
+"""SlicerDC2: sensorless freehand 3D ultrasound reconstruction in 3D Slicer.
+
+The widget only gathers inputs (a typed parameter node) and calls the logic.
+The logic exports the frames to a temporary file and runs
+``python -m dc2core reconstruct`` in a separate process, so torch never loads
+into Slicer's GUI process; it then loads the volume, the prostate segmentation
+and the trajectory into the scene. Everything that is not a Slicer call lives
+in ``SlicerDC2Lib`` (tested outside Slicer, see ``tests/slicer/``).
+
+From the Python console, without the GUI::
+
+    logic = slicer.util.getModuleLogic("SlicerDC2")
+    p = logic.getParameterNode()
+    p.inputNode = slicer.util.getNode("Image_Reference")   # a sequence browser
+    result = logic.run(p)                                  # blocks; prints progress
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Callable, Optional, Union
+
+import numpy as np
+import qt
+import vtk
+
+import slicer
+from slicer.i18n import tr as _
+from slicer.i18n import translate
+from slicer.parameterNodeWrapper import Choice, WithinRange, parameterNodeWrapper
+from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,
+                                           ScriptedLoadableModuleTest, ScriptedLoadableModuleWidget)
+from slicer.util import VTKObservationMixin
+from slicer import (vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode, vtkMRMLSequenceBrowserNode,
+                    vtkMRMLSequenceNode)
+
+from SlicerDC2Lib import export, nodes, results, runner
+
+
+class SlicerDC2(ScriptedLoadableModule):
+    def __init__(self, parent):
+        ScriptedLoadableModule.__init__(self, parent)
+        self.parent.title = _("DC2 Freehand 3D Ultrasound")
+        self.parent.categories = [translate("qSlicerAbstractCoreModule", "Ultrasound")]
+        self.parent.dependencies = ["Sequences", "Segmentations"]
+        self.parent.contributors = ["DC2 developers"]
+        self.parent.helpText = _(
+            "Reconstructs a 3D volume, a prostate segmentation and the probe trajectory from a freehand "
+            "2D ultrasound sweep without a tracker (DC2-Net). The computation runs in a separate Python "
+            "process (python -m dc2core reconstruct). See docs/slicer.md in the DC2 repository.")
+        self.parent.acknowledgementText = _("Built on the DC2 project (dc2core).")
+
+
+@parameterNodeWrapper
+class SlicerDC2ParameterNode:
+    """What the user chose. An ``inputFile`` (video, .igs.mha, .seq.nrrd, TUS-REC .h5) wins over ``inputNode``."""
+
+    inputNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
+    inputFile: Path
+    maskNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
+    modelFile: Path  # empty = the model bundled with dc2core
+    spacing: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
+    stride: Annotated[int, WithinRange(1, 64)] = 1
+    device: Annotated[str, Choice(list(runner.DEVICES))] = "auto"
+    useTracking: bool = False  # pass the sequence's tracking transforms to dc2 (evaluation / anchoring)
+    command: str = "reconstruct"
+    outputVolume: vtkMRMLScalarVolumeNode
+    outputSegmentation: vtkMRMLSegmentationNode
+    outputTrajectory: vtkMRMLSequenceNode
+    report: str = ""
+
+
+def _given(path: Optional[Path]) -> bool:
+    return path is not None and str(path) not in ("", ".")
+
+
+@dataclass
+class SlicerDC2Job:
+    """A started run: the child process and what is needed to load its outputs."""
+
+    process: runner.DC2Process
+    workdir: Path
+    out_dir: Path
+    name: str
+    frames_sequence: vtkMRMLSequenceNode
+    frame_ijk_to_ras: Optional[np.ndarray]
+    spacing: Optional[tuple]
+
+
+class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
+    def __init__(self, parent=None) -> None:
+        ScriptedLoadableModuleWidget.__init__(self, parent)
+        VTKObservationMixin.__init__(self)
+        self.logic = None
+        self._parameterNode = None
+        self._parameterNodeGuiTag = None
+        self._job = None
+        self._timer = qt.QTimer()
+        self._timer.setInterval(200)
+        self._timer.timeout.connect(self.onPoll)
+
+    def setup(self) -> None:
+        ScriptedLoadableModuleWidget.setup(self)
+        uiWidget = slicer.util.loadUI(self.resourcePath("UI/SlicerDC2.ui"))
+        self.layout.addWidget(uiWidget)
+        self.ui = slicer.util.childWidgetVariables(uiWidget)
+        uiWidget.setMRMLScene(slicer.mrmlScene)
+        self.logic = SlicerDC2Logic()
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
+        self.ui.applyButton.connect("clicked(bool)", self.onApply)
+        self.ui.cancelButton.connect("clicked(bool)", self.onCancel)
+        self.ui.progressBar.hide()
+        self.initializeParameterNode()
+
+    def cleanup(self) -> None:
+        self.onCancel()
+        self.removeObservers()
+
+    def enter(self) -> None:
+        self.initializeParameterNode()
+
+    def exit(self) -> None:
+        if self._parameterNode:
+            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+            self._parameterNodeGuiTag = None
+
+    def onSceneStartClose(self, caller, event) -> None:
+        self.setParameterNode(None)
+
+    def onSceneEndClose(self, caller, event) -> None:
+        if self.parent.isEntered:
+            self.initializeParameterNode()
+
+    def initializeParameterNode(self) -> None:
+        self.setParameterNode(self.logic.getParameterNode())
+
+    def setParameterNode(self, parameterNode) -> None:
+        if self._parameterNode:
+            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+        self._parameterNode = parameterNode
+        if self._parameterNode:
+            self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
+            self.ui.reportText.setPlainText(self._parameterNode.report)
+        self._updateButtons()
+
+    def _updateButtons(self) -> None:
+        running = self._job is not None
+        p = self._parameterNode
+        ready = p is not None and (p.inputNode is not None or _given(p.inputFile))
+        self.ui.applyButton.enabled = ready and not running
+        self.ui.cancelButton.enabled = running
+
+    def onApply(self) -> None:
+        p = self._parameterNode
+        with slicer.util.tryWithErrorDisplay(_("Could not start DC2."), waitCursor=True):
+            if not self.logic.ensureDependencies(ask=True):
+                return
+            self._job = self.logic.start(p)
+            self.ui.progressBar.show()
+            self.ui.progressBar.setValue(0)
+            self.ui.statusLabel.text = _("Starting dc2 ...")
+            self._timer.start()
+        self._updateButtons()
+
+    def onCancel(self) -> None:
+        if self._job is not None:
+            self._timer.stop()
+            self._job.process.cancel()
+            self.logic.discard(self._job)
+            self._job = None
+            self.ui.statusLabel.text = _("Cancelled.")
+            self.ui.progressBar.hide()
+        self._updateButtons()
+
+    def onPoll(self) -> None:
+        job = self._job
+        for event in job.process.events():
+            if event.kind == "progress" and event.fraction is not None:
+                self.ui.progressBar.setValue(int(round(100 * event.fraction)))
+                self.ui.statusLabel.text = f"{event.stage}: {event.done}/{event.total}"
+            elif event.kind == "stage":
+                self.ui.progressBar.setValue(0)
+                self.ui.statusLabel.text = event.stage
+            elif event.kind == "message":
+                logging.info("dc2: %s", event.text)
+                self.ui.reportText.appendPlainText(event.text)
+        if job.process.running():
+            return
+        self._timer.stop()
+        self._job = None
+        self.ui.progressBar.hide()
+        with slicer.util.tryWithErrorDisplay(_("DC2 failed."), waitCursor=True):
+            try:
+                self.logic.finish(job, self._parameterNode)
+                self.ui.statusLabel.text = _("Done.")
+                self.ui.reportText.setPlainText(self._parameterNode.report)
+                slicer.util.setSliceViewerLayers(background=self._parameterNode.outputVolume, fit=True)
+            finally:
+                self.logic.discard(job)
+        self._updateButtons()
+
+
+class SlicerDC2Logic(ScriptedLoadableModuleLogic):
+    """Works without the widget: ``start`` + ``finish`` (GUI), or ``run`` (blocking)."""
+
+    def getParameterNode(self):
+        return SlicerDC2ParameterNode(super().getParameterNode())
+
+    # -- dependencies ------------------------------------------------------
+    def pythonExecutable(self) -> str:
+        """The Python that runs dc2: ``DC2_PYTHON`` if set, else Slicer's own ``PythonSlicer``."""
+        exe = os.environ.get("DC2_PYTHON") or shutil.which("PythonSlicer")
+        if not exe:
+            raise RuntimeError("PythonSlicer was not found next to Slicer; set DC2_PYTHON to a Python with dc2core")
+        return exe
+
+    def ensureDependencies(self, ask: bool = True) -> bool:
+        """Install dc2core (which brings torch) into Slicer's Python on first use, after asking."""
+        if os.environ.get("DC2_PYTHON"):
+            return True  # the user's own Python: theirs to equip
+        if importlib.util.find_spec("dc2core") is not None and importlib.util.find_spec("torch") is not None:
+            return True
+        source = Path(__file__).resolve().parent.parent  # a source checkout holds pyproject.toml here
+        target = str(source) if (source / "pyproject.toml").is_file() and (source / "dc2core").is_dir() else "dc2core"
+        if ask and not slicer.util.confirmOkCancelDisplay(
+                _("DC2 needs the Python packages dc2core and torch (about 1 GB), not installed yet in "
+                  "Slicer's Python. Install them now from {target}?").format(target=target),
+                windowTitle=_("DC2: install dependencies")):
+            return False
+        if importlib.util.find_spec("torch") is None and importlib.util.find_spec("PyTorchUtils") is not None:
+            slicer.modules.pytorchutils.logic().installTorch(askConfirmation=False)  # the right CUDA build
+        with slicer.util.WaitCursor():
+            slicer.util.pip_install(f'"{target}"' if os.name == "nt" else target)
+        importlib.invalidate_caches()
+        return importlib.util.find_spec("dc2core") is not None
+
+    # -- running -----------------------------------------------------------
+    def start(self, p) -> SlicerDC2Job:
+        """Export the input, start ``dc2`` (non-blocking) and return the job."""
+        workdir = Path(tempfile.mkdtemp(prefix="SlicerDC2-", dir=slicer.app.temporaryPath))
+        frames_sequence = frame_ijk_to_ras = spacing = None
+        masks = None
+        if _given(p.inputFile):
+            input_path, name = Path(p.inputFile), Path(p.inputFile).name.split(".")[0]
+        elif p.inputNode is not None:
+            name = p.inputNode.GetName()
+            frames, spacing, frame_ijk, poses, frames_sequence = self.framesFromNode(p.inputNode, p.useTracking)
+            frame_ijk_to_ras = frame_ijk[0]
+            if p.maskNode is not None:
+                masks = self.framesFromNode(p.maskNode, False)[0]
+            exported = export.write_sweep_file(workdir, frames, spacing, poses_lps=poses, masks=masks,
+                                               name=re.sub(r"[^A-Za-z0-9_-]+", "_", name) or "sweep")
+            input_path = exported.path
+        else:
+            raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
+        options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
+                                    spacing=p.spacing or None, stride=p.stride, device=p.device)
+        out_dir = workdir / "result"
+        cmd = runner.build_command(input_path, out_dir, options, python=self.pythonExecutable())
+        logging.info("SlicerDC2: running %s", subprocess.list2cmdline(cmd))
+        return SlicerDC2Job(process=runner.DC2Process(cmd, out_dir=out_dir), workdir=workdir, out_dir=out_dir,
+                            name=name, frames_sequence=frames_sequence, frame_ijk_to_ras=frame_ijk_to_ras,
+                            spacing=spacing)
+
+    def framesFromNode(self, node, useTracking: bool):
+        """A browser or a volume -> (frames, spacing, (T,4,4) frame IJKToRAS, LPS poses or None, sequence)."""
+        if node.IsA("vtkMRMLSequenceBrowserNode"):
+            seq = self._volumeSequence(node)
+            arrays, spacing, ijk = nodes.frames_from_sequence(seq)
+            poses = None
+            proxy = node.GetProxyNode(seq)
+            parent = proxy.GetParentTransformNode() if proxy is not None else None
+            if useTracking and parent is not None and node.GetSequenceNode(parent) is not None:
+                world = nodes.transforms_from_sequence(node.GetSequenceNode(parent))
+                poses = export.frame_to_world_lps(world @ ijk, spacing)
+            return export.frames_from_arrays(arrays), spacing, ijk, poses, seq
+        stack = slicer.util.arrayFromVolume(node)  # (K, J, I): slices are the frames
+        ijk = np.tile(nodes.volume_ijk_to_ras(node), (stack.shape[0], 1, 1))
+        return export.frames_from_arrays(np.array(stack)), tuple(node.GetSpacing()[:2]), ijk, None, None
+
+    @staticmethod
+    def _volumeSequence(browser):
+        seqs = vtk.vtkCollection()
+        browser.GetSynchronizedSequenceNodes(seqs, True)
+        for i in range(seqs.GetNumberOfItems()):
+            seq = seqs.GetItemAsObject(i)
+            item = seq.GetNthDataNode(0) if seq.GetNumberOfDataNodes() else None
+            if item is not None and item.IsA("vtkMRMLVolumeNode"):
+                return seq
+        raise ValueError(f"sequence browser {browser.GetName()!r} plays no image sequence")
+
+    def finish(self, job: SlicerDC2Job, p) -> results.DC2Outputs:
+        """Load a finished job's outputs into the scene and record them in ``p``."""
+        result = job.process.result()
+        if not result.ok:
+            raise RuntimeError(result.error_text())
+        out = results.collect_outputs(job.out_dir)
+        scene = slicer.mrmlScene
+        p.outputVolume = nodes.add_volume(scene, out.volume, name=f"{job.name} DC2 volume")
+        if out.segmentation is not None:
+            p.outputSegmentation = nodes.add_segmentation(scene, out.segmentation, p.outputVolume,
+                                                          name=f"{job.name} DC2 segmentation")
+        if out.trajectory is not None:
+            poses_ras = results.poses_lps_to_ras(results.read_trajectory_csv(out.trajectory))
+            p.outputTrajectory = nodes.add_transform_sequence(scene, poses_ras, name=f"{job.name} DC2 trajectory")
+            replay = p.outputTrajectory
+            if job.frames_sequence is not None:
+                moves = results.replay_transforms(poses_ras, job.spacing, job.frame_ijk_to_ras)
+                replay = nodes.add_transform_sequence(scene, moves, name=f"{job.name} DC2 frame placement")
+            nodes.add_replay_browser(scene, slicer.modules.sequences.logic(), replay, job.frames_sequence,
+                                     name=f"{job.name} DC2 replay")
+        text = results.report_text(out.report)
+        p.report = "\n".join(result.messages + [text]) if result.messages else text
+        return out
+
+    def discard(self, job: SlicerDC2Job) -> None:
+        shutil.rmtree(job.workdir, ignore_errors=True)
+
+    def run(self, p, on_event: Optional[Callable] = print, timeout: Optional[float] = None,
+            keep_files: bool = False) -> results.DC2Outputs:
+        """Blocking run for the Python console and tests; ``keep_files`` keeps dc2's output folder."""
+        job = self.start(p)
+        try:
+            job.process.wait(on_event=on_event, timeout=timeout)
+            return self.finish(job, p)
+        finally:
+            if not keep_files:
+                self.discard(job)
+
+
+class SlicerDC2Test(ScriptedLoadableModuleTest):
+    """End to end inside Slicer: simulate a sweep with dc2, load it as a sequence, reconstruct."""
+
+    def setUp(self):
+        slicer.mrmlScene.Clear()
+
+    def runTest(self):
+        self.setUp()
+        self.test_reconstruct_simulated_sweep()
+
+    def test_reconstruct_simulated_sweep(self):
+        import SimpleITK as sitk
+
+        logic = SlicerDC2Logic()
+        self.assertTrue(logic.ensureDependencies(ask=False))
+        tmp = Path(tempfile.mkdtemp(prefix="SlicerDC2Test-", dir=slicer.app.temporaryPath))
+        sim = tmp / "sim"
+        subprocess.run([logic.pythonExecutable(), "-m", "dc2core", "simulate", "--out", str(sim)], check=True)
+        sweep_file = next(f for f in sorted(sim.glob("*.igs.mha")) if not f.name.endswith("_mask.igs.mha"))
+        frames = sitk.GetArrayFromImage(sitk.ReadImage(str(sweep_file)))  # (T, H, W)
+        spacing = sitk.ReadImage(str(sweep_file)).GetSpacing()[:2]
+        seq = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSequenceNode", "sim frames")
+        for t, frame in enumerate(frames):
+            v = slicer.vtkMRMLScalarVolumeNode()
+            slicer.util.updateVolumeFromArray(v, frame[None])
+            v.SetSpacing(spacing[0], spacing[1], 1.0)
+            seq.SetDataNodeAtValue(v, str(t))
+        browser = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", "sim")
+        nodes._set_primary(browser, seq)
+        slicer.modules.sequences.logic().UpdateProxyNodesFromSequences(browser)
+
+        p = logic.getParameterNode()
+        p.inputNode = browser
+        p.device = "cpu"
+        out = logic.run(p, on_event=None, timeout=1800, keep_files=True)
+
+        self.assertIsNotNone(p.outputVolume)
+        expected = results.ijk_to_ras(results.read_geometry(out.volume))
+        np.testing.assert_allclose(nodes.volume_ijk_to_ras(p.outputVolume), expected, atol=1e-4)
+        self.assertIsNotNone(p.outputTrajectory)
+        self.assertEqual(p.outputTrajectory.GetNumberOfDataNodes(), len(frames))
+        if p.outputSegmentation is not None:
+            segmentation = p.outputSegmentation.GetSegmentation()
+            self.assertIsNotNone(segmentation.GetSegmentIdBySegmentName(nodes.SEGMENT_NAME))
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(out.out_dir.parent, ignore_errors=True)
+        self.delayDisplay("SlicerDC2 end-to-end test passed")

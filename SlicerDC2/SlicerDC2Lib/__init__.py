@@ -1,0 +1,13 @@
+"""Everything SlicerDC2's logic does that is not a Slicer GUI call.
+
+- :mod:`.runner`: build the ``dc2`` command line, run it as a child process,
+  parse its JSON-lines progress, cancel it (pure Python).
+- :mod:`.results`: read ``report.json``, image geometry and ``trajectory.csv``;
+  LPS -> RAS placement (numpy; SimpleITK for headers).
+- :mod:`.export`: frames from Slicer arrays -> a temporary ``.igs.mha`` for dc2.
+- :mod:`.nodes`: MRML helpers (sequence -> frames, trajectory -> transform
+  sequence, prostate terminology); need ``slicer`` MRML but no Qt.
+
+Plain modules, importable without Slicer, so they are tested outside it
+(``tests/slicer/``).
+"""
