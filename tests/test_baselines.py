@@ -172,3 +172,73 @@ def test_load_baseline_rejects_bad_files(tmp_path, content, match):
     p.write_text(content)
     with pytest.raises(FileFormatError, match=match):
         load_baseline(p)
+
+
+# -- dc2 evaluate with the baselines (end to end on a tiny dataset) ------------------------
+
+def _masked_sweep(vol, params, name):
+    s = make_sweep(vol, params)
+    h, w = s.shape
+    ii, jj = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    pts = np.stack([jj * SPACING[0], ii * SPACING[1], 0 * ii, 1 + 0 * ii], -1).reshape(-1, 4).astype(float)
+    centre = np.array([4.8, 4.8, 1.2])  # a 2 mm ball the sweep passes through
+    masks = np.array([(np.linalg.norm((pts @ f.T)[:, :3] - centre, axis=1) < 2.0).reshape(h, w) for f in s.poses])
+    frames = np.clip(s.frames / s.frames.max() * 255, 0, 255).astype(np.uint8)
+    return Sweep(frames, SPACING, poses=s.poses, masks=masks.astype(np.uint8), name=name)
+
+
+@pytest.fixture(scope="module")
+def dataset(volume, tmp_path_factory):
+    from dc2core.io import write_plus_metafile
+
+    root = tmp_path_factory.mktemp("dataset")
+    rng = np.random.default_rng(5)
+    lines = ["case,patient,split,path,mask_path"]
+    for k, split in enumerate(["train", "train", "test", "test"]):
+        p = np.zeros((16, 6))
+        p[:, 2] = rng.uniform(0.1, 0.2, 16)
+        p[:, 0] = rng.uniform(-0.05, 0.05, 16)
+        s = _masked_sweep(volume, p, f"case{k}")
+        write_plus_metafile(s, root / f"case{k}.igs.mha", write_masks=True)
+        lines.append(f"case{k},p{k},{split},case{k}.igs.mha,")
+    (root / "manifest.csv").write_text("\n".join(lines) + "\n")
+    return root
+
+
+@pytest.mark.parametrize("method", ["linear", "decorrelation"])
+def test_evaluate_command(dataset, tmp_path, method):
+    from dc2core.cli import main
+
+    out = tmp_path / method
+    rc = main(["evaluate", "--method", method, "--data", str(dataset), "--out", str(out), "--progress-format", "none"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_cases"] == 2 and summary["label"] == method
+    for k in ("distance_error_mm", "frame_error_mm", "final_drift_mm", "drift_rate_percent", "gpe_mm", "dice",
+              "volume_error_cc", "corr_tz"):
+        assert k in summary["summary"], k
+    assert 0 <= summary["summary"]["dice"]["mean"] <= 1
+    assert summary["summary"]["final_drift_mm"]["mean"] < 5.0  # 16 gaps of ~0.15 mm: a sane bound
+    assert (out / "cases.csv").read_text().count("\n") == 3
+    assert sorted(p.name for p in (out / "motion").iterdir()) == ["case2.csv", "case3.csv"]
+    assert (out / "plots" / "summary.png").stat().st_size > 0
+    assert load_baseline(out / "baseline.json").predict is not None
+
+
+def test_evaluate_perfect_estimate_scores_zero(dataset):
+    from dc2core.cli.evaluate import evaluate_case, load_case, read_manifest
+    from dc2core.geometry import poses_to_params
+
+    row = [r for r in read_manifest(dataset) if r["split"] == "test"][0]
+    sweep = load_case(row)
+    m = evaluate_case(sweep, poses_to_params(sweep.poses))
+    assert m["final_drift_mm"] == pytest.approx(0, abs=1e-6) and m["dice"] == pytest.approx(1.0)
+    assert m["volume_error_cc"] == pytest.approx(0, abs=1e-9) and m["corr_tz"] == pytest.approx(1.0)
+
+
+def test_evaluate_rejects_missing_split_and_manifest(dataset, tmp_path):
+    from dc2core.cli import main
+
+    assert main(["evaluate", "--method", "linear", "--data", str(dataset), "--split", "val",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert main(["evaluate", "--method", "linear", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
