@@ -2,7 +2,7 @@
 
 The same functions serve training and inference, so normalisation cannot drift apart:
 
-1. ``normalise_frames``: frames / (the sweep's p-th percentile inside the field), clipped.
+1. ``normalise_frames``: frames / ``sweep_scale`` (the sweep's p-th percentile inside the field), clipped.
 2. ``resize_frames``: (T, H, W) -> (T, S, S) (area interpolation when shrinking).
 3. ``neighbour_windows``: (T, S, S) -> (B, 2k+1, S, S) stacks t-k .. t+k, edges replicated.
 4. ``resize_back``: (T, S, S) probabilities -> (T, H, W) bilinear, the original geometry.
@@ -14,16 +14,23 @@ import numpy as np
 from .model import SegConfig
 
 
-def normalise_frames(frames: np.ndarray, cfg: SegConfig, field: np.ndarray | None = None) -> np.ndarray:
-    """(T, H, W) intensities -> (T, H, W) float32 in [0, cfg.clip].
+def sweep_scale(frames: np.ndarray, cfg: SegConfig, field: np.ndarray | None = None) -> float:
+    """The sweep's ``cfg.percentile``-th intensity percentile inside ``field`` (all pixels if None)."""
+    f = np.asarray(frames)
+    inside = f[:, field] if field is not None and field.any() else f.reshape(f.shape[0], -1)
+    step = max(1, inside.size // 2_000_000)  # a percentile of a subsample is enough
+    return float(np.percentile(inside.reshape(-1)[::step], cfg.percentile))
 
-    The scale is the ``cfg.percentile``-th percentile of the pixels inside ``field``
-    ((H, W) bool, all pixels if ``None``) over the whole sweep; a blank sweep gives zeros.
+
+def normalise_frames(frames: np.ndarray, cfg: SegConfig, field: np.ndarray | None = None, *,
+                     scale: float | None = None) -> np.ndarray:
+    """(T, H, W) intensities -> (T, H, W) float32 in [0, cfg.clip]: frames / scale, clipped.
+
+    ``scale`` defaults to :func:`sweep_scale` (whole sweep, inside ``field``); a blank sweep
+    gives zeros.
     """
     f = np.asarray(frames, dtype=np.float32)
-    inside = f[:, field] if field is not None and field.any() else f
-    step = max(1, inside.size // 2_000_000)  # a percentile of a subsample is enough
-    scale = float(np.percentile(inside.reshape(-1)[::step], cfg.percentile))
+    scale = sweep_scale(frames, cfg, field) if scale is None else scale
     if not np.isfinite(scale) or scale <= 0:
         return np.zeros_like(f)
     return np.clip(f / scale, 0.0, cfg.clip).astype(np.float32)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .frames import neighbour_windows, normalise_frames, resize_back, resize_frames
+from .frames import neighbour_windows, normalise_frames, resize_back, resize_frames, sweep_scale
 from .model import SegmentationModel
 
 #: Default Gaussian sigma (frames) of the smoothing of probabilities along the sweep.
@@ -51,7 +51,12 @@ def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 
         raise ValueError(f"temporal_sigma must be a finite number >= 0 (frames), got {temporal_sigma}")
     cfg = model.config
     t = sweep.n_frames
-    x = resize_frames(normalise_frames(sweep.frames, cfg, sweep.field), cfg.size)
+    # normalise + resize in chunks: a long sweep of large frames is never copied whole as float32
+    scale = sweep_scale(sweep.frames, cfg, sweep.field)
+    x = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
+    for start in range(0, t, 256):
+        chunk = sweep.frames[start:start + 256]
+        x[start:start + len(chunk)] = resize_frames(normalise_frames(chunk, cfg, scale=scale), cfg.size)
     small = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
     net, dev = model.net, model.device
     was_training = net.training

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import DC2Error, SweepError
 from .augment import AugmentConfig, apply_augment, sample_augment
-from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks
+from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks, sweep_scale
 from .metrics import dice_counts, frame_dice, summarise
 from .model import SegConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
 from .predict import DEFAULT_TEMPORAL_SIGMA, predict_probabilities
@@ -97,9 +97,14 @@ def _read(row):
 
 
 def _cache(sweeps: list, cfg: SegConfig):
-    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8)."""
-    return [(resize_frames(normalise_frames(s.frames, cfg, s.field), cfg.size), resize_masks(s.masks, cfg.size))
-            for s in sweeps]
+    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8), normalised in chunks."""
+    out = []
+    for s in sweeps:
+        scale = sweep_scale(s.frames, cfg, s.field)
+        x = np.concatenate([resize_frames(normalise_frames(s.frames[i:i + 256], cfg, scale=scale), cfg.size)
+                            for i in range(0, s.n_frames, 256)])
+        out.append((x, resize_masks(s.masks, cfg.size)))
+    return out
 
 
 def evaluate(model: SegmentationModel, sweeps: list, patients: list[str], *,
