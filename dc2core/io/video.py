@@ -65,16 +65,18 @@ def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
     if not p.is_file():
         raise FileFormatError("poses CSV not found" if not p.exists() else "expected a CSV file, got a folder", path=p)
     rows: list[list[float]] = []
+    first = True
     with open(p, encoding="utf-8", errors="replace") as fh:
         for n, line in enumerate(fh, 1):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
             parts = [x.strip() for x in s.replace(";", ",").split(",")] if "," in s or ";" in s else s.split()
+            header, first = first, False
             try:
                 vals = [float(x) for x in parts]
             except ValueError as e:
-                if not rows and n <= 2:  # header row
+                if header:  # one header row
                     continue
                 raise FileFormatError(f"line {n} is not numeric: {s[:60]!r}", path=p) from e
             if len(vals) != 17:

@@ -1,0 +1,83 @@
+"""Slicer .seq.nrrd image sequences (list-last and list-first layouts) + transform sequences."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dc2core.errors import SweepError
+from dc2core.io import read_sweep
+from mhafactory import frames_uint8, make_mha, make_nrrd, mat_str, rigid
+
+T, H, W = 4, 6, 5
+FR = frames_uint8(T, H, W)  # (T, H, W)
+
+
+def _list_last(path, **kw):
+    data_f = np.transpose(FR, (2, 1, 0))[:, :, None, :]  # (W, H, 1, T), NRRD axis order
+    return make_nrrd(path, data_f, kinds="domain domain domain list",
+                     directions="(0.3,0,0) (0,0.2,0) (0,0,1) none", **kw)
+
+
+def _transforms(path, mats, status=None):
+    ff = [{"ImageToReferenceTransform": mat_str(m), "ImageToReferenceTransformStatus": (status or {}).get(k, "OK")}
+          for k, m in enumerate(mats)]
+    lines = ["ObjectType = Image", "NDims = 3", "DimSize = 0 0 0", "ElementType = MET_UCHAR"]
+    lines += [f"Seq_Frame{k:04d}_{key} = {v}" for k, f in enumerate(ff) for key, v in f.items()]
+    lines.append("ElementDataFile = LOCAL")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_list_last_layout_frames_spacing_timestamps(tmp_path):
+    p = _list_last(tmp_path / "cine.seq.nrrd", extra="axis 3 index values:=0 0.5 1 1.5\n")
+    s = read_sweep(p)
+    assert np.array_equal(s.frames, FR)
+    assert s.spacing == pytest.approx((0.3, 0.2))
+    np.testing.assert_allclose(s.timestamps, [0, 0.5, 1, 1.5])
+    assert s.poses is None and s.name == "cine" and s.meta["format"] == "slicer-seq-nrrd"
+
+
+@pytest.mark.parametrize("dims4", [True, False])
+def test_list_first_layout(tmp_path, dims4):
+    data_f = np.transpose(FR, (0, 2, 1))  # (T, W, H)
+    if dims4:
+        data_f = data_f[..., None]
+        kinds, dirs = "list domain domain domain", "none (0.3,0,0) (0,0.2,0) (0,0,1)"
+    else:
+        kinds, dirs = "list domain domain", "none (0.3,0,0) (0,0.2,0)"
+    s = read_sweep(make_nrrd(tmp_path / "old.seq.nrrd", data_f, kinds=kinds, directions=dirs))
+    assert np.array_equal(s.frames, FR)
+    assert s.spacing == pytest.approx((0.3, 0.2))
+
+
+def test_companion_transforms_sibling_and_keyword(tmp_path):
+    poses = np.stack([rigid(k) for k in range(T)])
+    p = _list_last(tmp_path / "cine.seq.nrrd", space="left-posterior-superior")
+    _transforms(tmp_path / "cine_transforms.seq.mha", poses)
+    s = read_sweep(p)
+    # pixel_to_lps = diag(0.3, 0.2, 1): frame_to_world = T_i
+    np.testing.assert_allclose(s.poses, poses, atol=1e-9)
+    assert s.spacing == pytest.approx((0.3, 0.2)) and s.meta["world"] == "LPS"
+    other = _transforms(tmp_path / "other.seq.mha", poses[::-1])
+    np.testing.assert_allclose(read_sweep(p, transforms=other).poses, poses[::-1], atol=1e-9)
+
+
+def test_ras_space_goes_to_lps_with_origin(tmp_path):
+    p = _list_last(tmp_path / "r.seq.nrrd", space="right-anterior-superior", origin="(10,20,30)")
+    _transforms(tmp_path / "r_transforms.seq.mha", [np.eye(4)] * T)
+    s = read_sweep(p)
+    expect = np.diag([-1.0, -1.0, 1.0, 1.0])
+    expect[:3, 3] = [-10, -20, 30]
+    np.testing.assert_allclose(s.poses[0], expect, atol=1e-12)
+
+
+def test_invalid_transforms_dropped_and_count_mismatch(tmp_path):
+    poses = np.stack([rigid(k) for k in range(T)])
+    p = _list_last(tmp_path / "c.seq.nrrd")
+    _transforms(tmp_path / "c_transforms.seq.mha", poses, status={2: "INVALID"})
+    s = read_sweep(p)
+    assert s.n_frames == 3 and s.meta["dropped_frames"] == [2]
+    assert np.array_equal(s.frames, FR[[0, 1, 3]])
+    _transforms(tmp_path / "c_transforms.seq.mha", poses[:3])
+    with pytest.raises(SweepError, match="3 frames, the image sequence has 4"):
+        read_sweep(p)

@@ -1,0 +1,141 @@
+"""TUS-REC h5 scans, videos, image folders and poses CSVs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dc2core.errors import FileFormatError, SweepError
+from dc2core.io import read_calibration, read_poses_csv, read_sweep
+from mhafactory import frames_uint8, rigid
+
+T = 4
+
+
+def _h5(path, frames, tforms):
+    h5py = pytest.importorskip("h5py")
+    with h5py.File(path, "w") as f:
+        f["frames"] = frames
+        f["tforms"] = tforms
+    return path
+
+
+def _calib_csv(path, scale, image_to_tool, header=True):
+    rows = []
+    if header:
+        rows.append("tform_image_pixel_to_image_mm")
+    rows += [",".join(repr(float(v)) for v in r) for r in scale]
+    if header:
+        rows.append("tform_image_mm_to_tool")
+    rows += [",".join(repr(float(v)) for v in r) for r in image_to_tool]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("header", [True, False])
+def test_tusrec_with_calibration_csv(tmp_path, header):
+    fr = frames_uint8(T, 12, 16)
+    tf = np.stack([rigid(k) for k in range(T)])
+    i2t = rigid(3)
+    cal = _calib_csv(tmp_path / "calib_matrix.csv", np.diag([0.229, 0.220, 1, 1]), i2t, header=header)
+    s = read_sweep(_h5(tmp_path / "scan01.h5", fr, tf), calibration=cal)
+    assert np.array_equal(s.frames, fr) and s.name == "scan01" and s.meta["format"] == "tusrec-h5"
+    assert s.spacing == pytest.approx((0.229, 0.220))
+    np.testing.assert_allclose(s.poses, tf @ i2t, atol=1e-9)
+
+
+def test_tusrec_with_dict_and_errors(tmp_path):
+    p = _h5(tmp_path / "s.h5", frames_uint8(T), np.stack([rigid(k) for k in range(T)]))
+    s = read_sweep(p, calibration={"spacing": (0.2, 0.3), "image_to_tool": np.eye(4)})
+    assert s.spacing == (0.2, 0.3)
+    with pytest.raises(SweepError, match="calibration="):
+        read_sweep(p)
+    with pytest.raises(SweepError, match="lacks"):
+        read_sweep(p, calibration={"spacing": (0.2, 0.3)})
+    (tmp_path / "bad.csv").write_text("1,2,3\n")
+    with pytest.raises(FileFormatError, match="8 numeric rows"):
+        read_calibration(tmp_path / "bad.csv")
+    bad = _h5(tmp_path / "b.h5", frames_uint8(T), np.zeros((T - 1, 4, 4)))
+    with pytest.raises(FileFormatError, match="'tforms' must be"):
+        read_sweep(bad, calibration={"spacing": (1, 1), "image_to_tool": np.eye(4)})
+
+
+def _write_avi(path, frames):
+    cv2 = pytest.importorskip("cv2")
+    t, h, w = frames.shape
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (w, h), True)
+    assert vw.isOpened()
+    for f in frames:
+        vw.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    vw.release()
+    return path
+
+
+def _smooth_frames(t=5, h=48, w=64):
+    y, x = np.mgrid[0:h, 0:w]
+    return np.stack([(128 + 100 * np.sin(x / 7.0 + k) * np.cos(y / 9.0)).astype(np.uint8) for k in range(t)])
+
+
+def test_mjpg_avi_video(tmp_path):
+    fr = _smooth_frames()
+    p = _write_avi(tmp_path / "clip.avi", fr)
+    s = read_sweep(p, spacing=(0.25, 0.25))
+    assert s.frames.shape == fr.shape and s.frames.dtype == np.uint8
+    assert np.abs(s.frames.astype(float) - fr).mean() < 6  # lossy codec
+    assert s.poses is None and s.name == "clip" and s.meta["format"] == "video"
+    with pytest.raises(SweepError, match="spacing"):
+        read_sweep(p)
+
+
+def _png_folder(folder, frames):
+    cv2 = pytest.importorskip("cv2")
+    folder.mkdir()
+    for k, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"frame{k}.png"), f)
+    return folder
+
+
+def _poses_csv(path, poses, header=True, order=None):
+    rows = ["frame," + ",".join(f"m{i}{j}" for i in range(4) for j in range(4))] if header else []
+    for k in (order if order is not None else range(len(poses))):
+        rows.append(",".join([str(k)] + [repr(float(v)) for v in poses[k].ravel()]))
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_png_folder_natural_order_and_poses_csv(tmp_path):
+    fr = frames_uint8(12, 6, 5)
+    folder = _png_folder(tmp_path / "frames", fr)  # frame10 must come after frame9
+    poses = np.stack([rigid(k) for k in range(12)])
+    csv = _poses_csv(tmp_path / "trajectory.csv", poses, order=list(range(12))[::-1])
+    s = read_sweep(folder, spacing=(0.1, 0.1), poses_csv=csv)
+    assert np.array_equal(s.frames, fr) and s.name == "frames" and s.meta["format"] == "image-folder"
+    np.testing.assert_allclose(s.poses, poses, atol=1e-12)
+
+
+def test_png_mask_folder_auto_and_explicit(tmp_path):
+    fr = frames_uint8(3, 6, 5)
+    folder = _png_folder(tmp_path / "frames", fr)
+    m = (fr > 100).astype(np.uint8) * 255
+    _png_folder(tmp_path / "frames_mask", m)
+    s = read_sweep(folder, spacing=(0.1, 0.1))
+    assert np.array_equal(s.masks, (m > 0).astype(np.uint8))
+    assert read_sweep(folder, spacing=(0.1, 0.1), masks=tmp_path / "frames_mask").masks is not None
+    assert read_sweep(folder, spacing=(0.1, 0.1), masks=None).masks is None
+
+
+@pytest.mark.parametrize("text, exc, words", [
+    ("0," + ",".join(["1"] * 15) + "\n", FileFormatError, "16 values, expected 17"),
+    ("0,1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1\n", SweepError, "indices"),
+    ("a,b\n0,x,0\n", FileFormatError, "not numeric"),
+])
+def test_bad_poses_csv(tmp_path, text, exc, words):
+    (tmp_path / "p.csv").write_text(text)
+    with pytest.raises(exc, match=words):
+        read_poses_csv(tmp_path / "p.csv", 2)
+
+
+def test_poses_csv_sheared_row(tmp_path):
+    poses = np.stack([rigid(k) for k in range(2)])
+    poses[1, 0, 1] += 0.2
+    with pytest.raises(SweepError, match="pose of frame 1 is not rigid"):
+        read_poses_csv(_poses_csv(tmp_path / "p.csv", poses), 2)
