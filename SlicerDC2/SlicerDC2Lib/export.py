@@ -111,14 +111,14 @@ def write_sweep_file(folder: str | Path, frames, spacing, *, poses_lps=None, mas
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     frames = frames_from_arrays(frames)
-    sweep = Sweep(frames=frames, spacing=tuple(spacing), poses=poses_lps, name=name,
+    mask_stack = None if masks is None else masks_from_arrays(masks, frames.shape)
+    sweep = Sweep(frames=frames, spacing=tuple(spacing), poses=poses_lps, masks=mask_stack, name=name,
                   meta={"source": "3D Slicer"})
     path = folder / f"{name}.igs.mha"
-    write_plus_metafile(sweep, path, overwrite=True)
+    write_plus_metafile(sweep, path, overwrite=True, write_masks=mask_stack is not None)
     mask_path = None
-    if masks is not None:
-        mask_sweep = Sweep(frames=masks_from_arrays(masks, frames.shape), spacing=tuple(spacing),
-                           poses=poses_lps, name=f"{name}_mask", meta={"source": "3D Slicer (masks)"})
-        mask_path = folder / f"{name}_mask.igs.mha"
-        write_plus_metafile(mask_sweep, mask_path, overwrite=True)
+    if mask_stack is not None:
+        from dc2core.io.plus_writer import mask_path as mask_path_for
+
+        mask_path = mask_path_for(path)
     return ExportedSweep(path=path, mask_path=mask_path)

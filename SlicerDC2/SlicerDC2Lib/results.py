@@ -155,20 +155,25 @@ class DC2Outputs:
 
 
 def collect_outputs(out_dir: str | Path) -> DC2Outputs:
-    """Find the outputs of a finished run; the volume is required, the rest optional."""
+    """Find the outputs of a finished run; the volume is required, the rest optional.
+
+    File names come from ``report.json``'s ``files`` table when it has one (dc2
+    may write ``.nrrd`` or ``.mha``), else the defaults ``volume.nii.gz`` etc.
+    """
     out = Path(out_dir)
-    volume = out / VOLUME_FILE
-    if not volume.is_file():
-        found = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
-        raise ValueError(f"{out}: no {VOLUME_FILE} in the dc2 output folder (found: {found or 'nothing'})")
     report = {}
     if (out / REPORT_FILE).is_file():
         try:
             report = json.loads((out / REPORT_FILE).read_text(encoding="utf-8"))
         except ValueError as e:
             raise ValueError(f"{out / REPORT_FILE}: not valid JSON: {e}") from e
-    seg = out / SEGMENTATION_FILE
-    traj = out / TRAJECTORY_FILE
+    files = report.get("files") if isinstance(report.get("files"), dict) else {}
+    volume = out / files.get("volume", VOLUME_FILE)
+    if not volume.is_file():
+        found = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+        raise ValueError(f"{out}: no {volume.name} in the dc2 output folder (found: {found or 'nothing'})")
+    seg = out / files.get("segmentation", SEGMENTATION_FILE)
+    traj = out / files.get("trajectory_csv", TRAJECTORY_FILE)
     return DC2Outputs(out_dir=out, volume=volume, segmentation=seg if seg.is_file() else None,
                       trajectory=traj if traj.is_file() else None, report=report)
 

@@ -13,6 +13,7 @@ Protocol (one JSON object per stderr line; any other line is kept as text)::
     {"event": "stage", "stage": "infer", "total": 40}
     {"event": "progress", "stage": "infer", "done": 12, "total": 40}
     {"event": "message", "text": "..."}
+    {"event": "done", "out": "...", "frames": 120, ...}   (the run's summary, last)
 """
 from __future__ import annotations
 
@@ -47,9 +48,11 @@ class DC2Options:
         command: the ``dc2`` subcommand (``reconstruct``; tests use ``compound``).
         model: model checkpoint; ``None`` = the model bundled with dc2core.
         masks: a mask file for the input; ``None`` = dc2's own ``NAME_mask`` lookup.
+        pixel_spacing: (sx, sy) mm for inputs that do not carry it (video, PNG folder).
         spacing: output voxel size, mm; ``None`` = dc2's default.
         stride: sliding-window stride, frames; ``None`` = dc2's default.
         device: one of :data:`DEVICES`.
+        segmentation: False passes ``--no-segmentation``.
         overwrite: pass ``--overwrite`` (replace an existing output folder).
         extra_args: further flags, appended as given.
     """
@@ -57,9 +60,11 @@ class DC2Options:
     command: str = "reconstruct"
     model: Path | None = None
     masks: Path | None = None
+    pixel_spacing: tuple[float, float] | None = None
     spacing: float | None = None
     stride: int | None = None
     device: str = "auto"
+    segmentation: bool = True
     overwrite: bool = False
     extra_args: tuple[str, ...] = ()
 
@@ -72,6 +77,9 @@ class DC2Options:
             raise ValueError(f"output spacing must be a positive number of mm, got {self.spacing!r}")
         if self.stride is not None and (int(self.stride) != self.stride or int(self.stride) < 1):
             raise ValueError(f"window stride must be a positive whole number of frames, got {self.stride!r}")
+        if self.pixel_spacing is not None and (len(self.pixel_spacing) != 2
+                                               or not all(float(s) > 0 for s in self.pixel_spacing)):
+            raise ValueError(f"pixel spacing must be two positive mm values (sx, sy), got {self.pixel_spacing!r}")
 
 
 def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Options = DC2Options(),
@@ -85,6 +93,8 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
            "--out", str(out_dir), "--progress-format", "jsonl"]
     if options.masks is not None:
         cmd += ["--masks", str(options.masks)]
+    if options.pixel_spacing is not None:
+        cmd += ["--pixel-spacing", *(repr(float(v)) for v in options.pixel_spacing)]
     if options.model is not None:
         cmd += ["--model", str(options.model)]
     if options.spacing is not None:
@@ -93,6 +103,8 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
         cmd += ["--stride", str(int(options.stride))]
     if options.device != "auto":
         cmd += ["--device", options.device]
+    if not options.segmentation:
+        cmd.append("--no-segmentation")
     if options.overwrite:
         cmd.append("--overwrite")
     cmd += list(options.extra_args)
@@ -103,8 +115,9 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
 class ProgressEvent:
     """One line of the child's stderr.
 
-    ``kind`` is ``stage``, ``progress``, ``message`` or ``text`` (a line that is not
-    a JSON event, e.g. ``dc2: error: ...`` or a Python traceback).
+    ``kind`` is ``stage``, ``progress``, ``message``, ``done`` (the summary, in
+    ``data``) or ``text`` (a line that is not a JSON event, e.g. ``dc2: error: ...``
+    or a Python traceback).
     """
 
     kind: str
@@ -112,6 +125,7 @@ class ProgressEvent:
     done: int | None = None
     total: int | None = None
     text: str = ""
+    data: dict = field(default_factory=dict)
 
     @property
     def fraction(self) -> float | None:
@@ -130,9 +144,11 @@ def parse_progress_line(line: str) -> ProgressEvent | None:
         obj = json.loads(line)
     except ValueError:
         obj = None
-    if not isinstance(obj, dict) or obj.get("event") not in ("stage", "progress", "message"):
+    if not isinstance(obj, dict) or obj.get("event") not in ("stage", "progress", "message", "done"):
         return ProgressEvent("text", text=line)
     kind = obj["event"]
+    if kind == "done":
+        return ProgressEvent("done", data={k: v for k, v in obj.items() if k != "event"})
     if kind == "message":
         return ProgressEvent("message", stage=str(obj.get("stage", "")), text=str(obj.get("text", "")))
 
@@ -154,6 +170,7 @@ class RunResult:
     command: list[str]
     out_dir: Path
     messages: list[str] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
     stderr_tail: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
@@ -205,6 +222,7 @@ class DC2Process:
         self._events: queue.Queue[ProgressEvent] = queue.Queue()
         self._tail: collections.deque[str] = collections.deque(maxlen=STDERR_TAIL_LINES)
         self._messages: list[str] = []
+        self._summary: dict = {}
         self._stdout: list[str] = []
         self._cancelled = False
         self._readers = [threading.Thread(target=self._read_stderr, daemon=True),
@@ -221,6 +239,8 @@ class DC2Process:
                 self._tail.append(event.text)
             elif event.kind == "message":
                 self._messages.append(event.text)
+            elif event.kind == "done":
+                self._summary = dict(event.data)
             self._events.put(event)
         self._proc.stderr.close()
 
@@ -273,7 +293,8 @@ class DC2Process:
         for t in self._readers:
             t.join(timeout=5)
         return RunResult(returncode=self._proc.poll(), cancelled=self._cancelled, command=self.command,
-                         out_dir=self.out_dir, messages=list(self._messages), stderr_tail=list(self._tail),
+                         out_dir=self.out_dir, messages=list(self._messages), summary=dict(self._summary),
+                         stderr_tail=list(self._tail),
                          seconds=time.monotonic() - self._t0)
 
     def wait(self, *, on_event: Callable[[ProgressEvent], None] | None = None,

@@ -1,0 +1,202 @@
+"""SlicerDC2Lib.runner: the dc2 command line, the JSON-lines protocol, cancel, and real dc2 runs."""
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REPO, dc2_has_command
+
+from SlicerDC2Lib import results, runner
+from SlicerDC2Lib.runner import DC2Options, DC2Process, ProgressEvent, build_command, parse_progress_line
+
+PY = sys.executable
+
+
+# -- command line -------------------------------------------------------------------
+@pytest.mark.parametrize("options, expected_tail", [
+    (DC2Options(), []),
+    (DC2Options(command="compound"), []),
+    (DC2Options(model=Path("m.safetensors")), ["--model", "m.safetensors"]),
+    (DC2Options(masks=Path("a_mask.igs.mha")), ["--masks", "a_mask.igs.mha"]),
+    (DC2Options(pixel_spacing=(0.2, 0.3)), ["--pixel-spacing", "0.2", "0.3"]),
+    (DC2Options(spacing=0.5, stride=4), ["--spacing", "0.5", "--stride", "4"]),
+    (DC2Options(device="cuda"), ["--device", "cuda"]),
+    (DC2Options(device="auto"), []),
+    (DC2Options(segmentation=False, overwrite=True), ["--no-segmentation", "--overwrite"]),
+    (DC2Options(extra_args=("--anchor", "first-pose")), ["--anchor", "first-pose"]),
+])
+def test_build_command(options, expected_tail):
+    cmd = build_command("in.igs.mha", "out", options, python="/opt/py")
+    assert cmd[:8] == ["/opt/py", "-m", "dc2core", options.command, "in.igs.mha", "--out", "out",
+                       "--progress-format"]
+    assert cmd[8] == "jsonl"
+    assert cmd[9:] == expected_tail
+
+
+def test_build_command_defaults_to_this_python():
+    assert build_command("a", "b")[0] == sys.executable
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"device": "tpu"}, "device"),
+    ({"spacing": 0.0}, "spacing"),
+    ({"spacing": -1.0}, "spacing"),
+    ({"stride": 0}, "stride"),
+    ({"stride": 1.5}, "stride"),
+    ({"pixel_spacing": (0.1,)}, "pixel spacing"),
+    ({"pixel_spacing": (0.1, -0.2)}, "pixel spacing"),
+    ({"command": ""}, "subcommand"),
+    ({"command": "reconstruct; rm -rf /"}, "subcommand"),
+])
+def test_bad_options_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DC2Options(**kwargs)
+
+
+# -- protocol -----------------------------------------------------------------------
+@pytest.mark.parametrize("line, expected", [
+    ('{"event": "stage", "stage": "infer", "total": 40}\n', ProgressEvent("stage", stage="infer", total=40)),
+    ('{"event": "progress", "stage": "infer", "done": 12, "total": 40}', ProgressEvent("progress", "infer", 12, 40)),
+    ('{"event": "message", "text": "fan not found"}', ProgressEvent("message", text="fan not found")),
+    ('{"event": "done", "frames": 12}', ProgressEvent("done", data={"frames": 12})),
+    ("dc2: error: x.mha: bad header", ProgressEvent("text", text="dc2: error: x.mha: bad header")),
+    ('{"event": "unknown"}', ProgressEvent("text", text='{"event": "unknown"}')),
+    ("[1, 2]", ProgressEvent("text", text="[1, 2]")),
+    ('{"event": "progress", "done": "x", "total": null}', ProgressEvent("progress", done=None, total=None)),
+    ("   \n", None),
+])
+def test_parse_progress_line(line, expected):
+    assert parse_progress_line(line) == expected
+
+
+@pytest.mark.parametrize("done, total, fraction", [(0, 40, 0.0), (10, 40, 0.25), (40, 40, 1.0), (50, 40, 1.0),
+                                                   (3, 0, None), (3, None, None)])
+def test_fraction(done, total, fraction):
+    assert ProgressEvent("progress", done=done, total=total).fraction == fraction
+
+
+def _child(code: str) -> list[str]:
+    return [PY, "-c", textwrap.dedent(code)]
+
+
+def test_events_from_dc2core_progress_in_a_child():
+    """The parser against the real emitter (dc2core.progress.Progress) in a child process."""
+    cmd = _child("""
+        import time
+        from dc2core.progress import Progress
+        p = Progress("jsonl")
+        p.stage("infer", 3)
+        for i in range(1, 4):
+            p.update(i, 3)
+            time.sleep(0.12)
+        p.message("a note")
+        print("stdout is not the protocol")
+    """)
+    events = []
+    result = DC2Process(cmd, out_dir=REPO, cwd=REPO).wait(on_event=events.append, timeout=60)
+    assert result.ok, result.error_text()
+    assert events[0] == ProgressEvent("stage", stage="infer", total=3)
+    progress = [e for e in events if e.kind == "progress"]
+    assert progress[-1] == ProgressEvent("progress", stage="infer", done=3, total=3)
+    assert [e.text for e in events if e.kind == "message"] == ["a note"]
+    assert result.messages == ["a note"]
+
+
+def test_failure_reports_the_last_error_line():
+    cmd = _child("""
+        import sys
+        print("Traceback (most recent call last):", file=sys.stderr)
+        print("dc2: error: in.mha: something specific", file=sys.stderr)
+        sys.exit(2)
+    """)
+    result = DC2Process(cmd, out_dir=".").wait(timeout=60)
+    assert result.returncode == 2 and not result.ok and not result.cancelled
+    assert result.error_text() == "in.mha: something specific"
+
+
+def test_cannot_start_a_missing_program():
+    with pytest.raises(RuntimeError, match="cannot start"):
+        DC2Process(["/nonexistent/python", "-m", "dc2core"], out_dir=".")
+
+
+@pytest.mark.skipif(os.name != "posix", reason="checks the process group with os.kill(pid, 0)")
+def test_cancel_stops_the_child_and_its_own_children(tmp_path):
+    pid_file = tmp_path / "grandchild.pid"
+    cmd = _child(f"""
+        import json, subprocess, sys, time
+        g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        open({str(pid_file)!r}, "w").write(str(g.pid))
+        print(json.dumps({{"event": "stage", "stage": "infer", "total": 100}}), file=sys.stderr, flush=True)
+        time.sleep(120)
+    """)
+    proc = DC2Process(cmd, out_dir=tmp_path)
+    t0 = time.monotonic()
+    seen = []
+    result = proc.wait(on_event=seen.append, should_cancel=lambda: bool(seen) and pid_file.exists(), timeout=60)
+    assert result.cancelled and not result.ok
+    assert result.error_text() == "cancelled by the user"
+    assert time.monotonic() - t0 < 30
+    grandchild = int(pid_file.read_text())
+    for _ in range(50):  # the grandchild got SIGTERM with its group; give it a moment to go
+        try:
+            os.kill(grandchild, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail("the grandchild process survived the cancel")
+
+
+def test_timeout_cancels():
+    proc = DC2Process(_child("import time; time.sleep(60)"), out_dir=".")
+    result = proc.wait(timeout=0.5)
+    assert result.cancelled
+
+
+# -- the real dc2 -------------------------------------------------------------------
+def test_real_dc2_reconstruct_error_reaches_the_user(tracked_sweep_file, tmp_path):
+    """dc2 reads the real input, fails on the model file, and the runner shows dc2's own message."""
+    missing = tmp_path / "no_such_model.safetensors"
+    cmd = build_command(tracked_sweep_file, tmp_path / "out", DC2Options(model=missing))
+    result = DC2Process(cmd, cwd=REPO).wait(timeout=300)
+    assert result.returncode == 2, result.stderr_tail
+    assert "no_such_model.safetensors" in result.error_text()
+    assert not (tmp_path / "out").exists()
+
+
+def test_real_dc2_unknown_command_fails_cleanly(tmp_path):
+    cmd = build_command("x.igs.mha", tmp_path / "out", DC2Options(command="no-such-command"))
+    result = DC2Process(cmd, cwd=REPO).wait(timeout=120)
+    assert result.returncode == 2
+    assert "no-such-command" in result.error_text()
+
+
+@pytest.mark.skipif(not dc2_has_command("compound"),
+                    reason="waiting for `dc2 compound` (being written); switch to `reconstruct` once a bundled model exists")
+def test_real_dc2_compound_end_to_end(tracked_sweep_file, tmp_path):
+    """Tracked sweep -> dc2 compound in a child -> outputs read back and placed in RAS."""
+    import nibabel
+
+    out_dir = tmp_path / "out"
+    events = []
+    cmd = build_command(tracked_sweep_file, out_dir, DC2Options(command="compound"))
+    result = DC2Process(cmd, cwd=REPO).wait(on_event=events.append, timeout=300)
+    assert result.ok, result.error_text()
+    assert any(e.kind == "stage" for e in events)
+    out = results.collect_outputs(out_dir)
+    assert out.segmentation is not None, "masks were given beside the input"
+    vol, seg = results.read_geometry(out.volume), results.read_geometry(out.segmentation)
+    assert vol.same_grid(seg)
+    np.testing.assert_allclose(results.ijk_to_ras(vol), nibabel.load(str(out.volume)).affine, atol=1e-4)
+    # the disc sits in the middle of every frame: the labelled voxels' RAS centre is the
+    # frame centre (x = 11.75 mm, y = 9.75 mm in LPS image coordinates) flipped to RAS
+    lab = np.asarray(nibabel.load(str(out.segmentation)).dataobj) > 0
+    assert lab.any()
+    ijk = np.argwhere(lab).mean(axis=0)
+    centre_ras = results.ijk_to_ras(vol) @ np.r_[ijk, 1.0]
+    np.testing.assert_allclose(centre_ras[:2], [-(47 * 0.5) / 2, -(39 * 0.5) / 2], atol=1.0)
+    assert isinstance(out.report, dict) and out.report
