@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import torch
 
-EPS = 1e-6
+EPS = 1e-3  # added to the per-case sums of squares (normalised units): bounds the gradient at zero variance
 
 
 def _check(pred, target, name):
