@@ -81,13 +81,16 @@ def read_frames(path: str | Path) -> tuple[metafile.MetaHeader, np.ndarray]:
     p = Path(path)
     h = metafile.read_header(p)
     dims = h.dims
-    if len(dims) not in (2, 3):
-        raise FileFormatError(f"expected a 2D image or a (W, H, T) sequence, DimSize has {len(dims)} axes", path=p)
+    if len(dims) == 4 and dims[2] != 1 or len(dims) not in (2, 3, 4):
+        raise FileFormatError(f"expected a 2D image or a (W, H, T) / (W, H, 1, T) sequence, got DimSize "
+                              f"{' '.join(map(str, dims))}", path=p)
     if 0 in dims:
         raise FileFormatError(f"DimSize {' '.join(map(str, dims))} holds zero frames/pixels", path=p)
     arr = metafile.read_array(h)
     if len(dims) == 2:
         arr = arr[None]
+    elif len(dims) == 4:  # (T, 1, H, W[, C])
+        arr = arr[:, 0]
     frames = np.stack([to_gray(f) for f in arr]) if arr.ndim == 4 else arr
     if frames.dtype != np.uint8:
         frames = frames.astype(np.float32)

@@ -5,15 +5,18 @@ last (current Slicer: ``domain domain domain list``, sizes ``W H 1 T``) or first
 files: ``list domain domain [domain]``). The two non-singleton spatial axes are, in NRRD
 order, image x (columns) then y (rows). Without ``kinds`` the last axis is the frame axis.
 
-Geometry: ``space directions`` and ``space origin`` give the pixel -> space transform;
-RAS spaces are turned into LPS (``diag(-1, -1, 1)``), so the world frame is LPS, as in
-Slicer's transform sequence metafiles. Poses come from a transform sequence metafile
-(``transforms=`` or the sibling ``NAME_transforms.seq.mha``) whose per-frame
-``Seq_FrameNNNN_<Name>Transform`` maps the image volume's space to the world::
+Geometry: ``space directions`` and ``space origin`` give the pixel -> space transform,
+turned into LPS (``F = diag(-1, -1, 1, 1)`` when the NRRD space is RAS). Poses come from a
+transform sequence metafile (``transforms=`` or the sibling ``NAME_transforms.seq.mha``), as
+Slicer's Sequences module writes it: header only (``DimSize = 0 0 N``), one
+``Seq_FrameNNNN_<Name>Transform`` per frame holding the transform node's matrix *to parent*
+in Slicer's RAS world, a ``...TransformStatus`` and a ``Timestamp``. The world frame of the
+sweep is LPS, so that an ITK volume compounded from it overlays the Slicer scene::
 
-    frame_to_world_i = T_i @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1)
+    frame_to_world_i = F @ T_i @ F @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1)
 
-where (sx, sy) are the column norms of ``T_i @ pixel_to_lps``. Without transforms, poses are None.
+where (sx, sy) are the column norms of the product (so a pixel-scaled T_i also works).
+Without transforms, poses are None.
 """
 from __future__ import annotations
 
@@ -28,10 +31,20 @@ from ._common import case_name, check_spacing, parse_numbers, split_pixel_scale
 from .plus import frame_fields, status_ok
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
+LPS_FROM_RAS_4 = np.diag([-1.0, -1.0, 1.0, 1.0])
 _RAS = {"right-anterior-superior", "ras", "right_anterior_superior"}
 _LPS = {"left-posterior-superior", "lps", "left_posterior_superior"}
-_ITEMSIZE = {"int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "int64": 8,
-             "uint64": 8, "float32": 4, "float64": 8}
+#: Bytes per element of the NRRD ``type`` names (NRRD0004 spec).
+_NRRD_ITEMSIZE = {
+    **dict.fromkeys(["signed char", "int8", "int8_t", "uchar", "unsigned char", "uint8", "uint8_t"], 1),
+    **dict.fromkeys(["short", "short int", "signed short", "signed short int", "int16", "int16_t", "ushort",
+                     "unsigned short", "unsigned short int", "uint16", "uint16_t"], 2),
+    **dict.fromkeys(["int", "signed int", "int32", "int32_t", "uint", "unsigned int", "uint32", "uint32_t",
+                     "float"], 4),
+    **dict.fromkeys(["longlong", "long long", "long long int", "signed long long", "signed long long int", "int64",
+                     "int64_t", "ulonglong", "unsigned long long", "unsigned long long int", "uint64", "uint64_t",
+                     "double"], 8),
+}
 
 
 def _read_nrrd(p: Path):
@@ -45,8 +58,10 @@ def _read_nrrd(p: Path):
             fh.seek(0)
             header = nrrd.read_header(fh)
             sizes = [int(s) for s in header["sizes"]]
-            dtype = nrrd.reader._determine_datatype(header)
-            need = int(np.prod(sizes, dtype=object)) * dtype.itemsize
+            itemsize = _NRRD_ITEMSIZE.get(str(header.get("type", "")).strip().lower())
+            if itemsize is None:
+                raise FileFormatError(f"unknown NRRD type {header.get('type')!r}", path=p)
+            need = int(np.prod(sizes, dtype=object)) * itemsize
             enc = str(header.get("encoding", "raw")).lower()
             if "data file" in header or "datafile" in header:
                 df = header.get("data file", header.get("datafile"))
@@ -133,10 +148,11 @@ def companion_transforms(path: str | Path) -> Path:
     return p.with_name(case_name(p) + "_transforms.seq.mha")
 
 
-def read_transform_sequence(path: str | Path, n_frames: int) -> tuple[np.ndarray, np.ndarray, str, list[str]]:
+def read_transform_sequence(path: str | Path, n_frames: int):
     """Per-frame transforms of a (Slicer or PLUS) sequence metafile, header only.
 
-    Returns (matrices (n_frames, 4, 4) with NaN where missing, ok (n_frames,) bool, name, labels).
+    Returns (matrices (n_frames, 4, 4) as stored, NaN where not OK; ok (n_frames,) bool;
+    transform name; labels; timestamps (n_frames,) s or None).
     """
     p = Path(path)
     h = metafile.read_header(p)
@@ -155,7 +171,13 @@ def read_transform_sequence(path: str | Path, n_frames: int) -> tuple[np.ndarray
     mats = np.full((n_frames, 4, 4), np.nan)
     for k in np.flatnonzero(ok):
         mats[k] = parse_numbers(ff.fields[k][name + "Transform"], 16, what=labels[k], path=p).reshape(4, 4)
-    return mats, ok, name, labels
+    ts = None
+    try:
+        vals = np.array([float(f.get("Timestamp", "nan")) for f in ff.fields])
+        ts = vals if np.isfinite(vals).all() else None
+    except ValueError:
+        ts = None
+    return mats, ok, name, labels, ts
 
 
 def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None) -> Sweep:
@@ -181,11 +203,13 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None) -> Swe
     if not tp.is_file():
         sp = (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
         return Sweep(frames=frames, spacing=sp, timestamps=ts, name=case_name(p), meta=meta)
-    mats, ok, name, labels = read_transform_sequence(tp, t)
+    mats, ok, name, labels, ts_t = read_transform_sequence(tp, t)
+    ts = ts if ts is not None else ts_t
     keep = np.flatnonzero(ok)
     if keep.size == 0:
         raise SweepError(f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
-    poses, sp = split_pixel_scale(mats[keep] @ p2s, [labels[k] for k in keep], path=tp)
+    f4 = LPS_FROM_RAS_4
+    poses, sp = split_pixel_scale(f4 @ mats[keep] @ f4 @ p2s, [labels[k] for k in keep], path=tp)
     meta.update({"transforms": str(tp), "pose_source": name, "world": "LPS",
                  "dropped_frames": [int(k) for k in np.flatnonzero(~ok)]})
     return Sweep(frames=frames[keep], spacing=sp, poses=poses, timestamps=None if ts is None else ts[keep],

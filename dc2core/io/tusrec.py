@@ -19,6 +19,10 @@ from ..sweep import Sweep
 from ._common import as_matrix, case_name, check_matrices, check_spacing, split_pixel_scale
 
 
+#: Largest expansion of stored HDF5 bytes we believe (gzip cannot exceed about 1032:1).
+MAX_RATIO = 1100
+
+
 def read_calibration(calibration, *, path=None) -> tuple[tuple[float, float], np.ndarray]:
     """Calibration -> (spacing (sx, sy) mm, image_to_tool (4, 4), image frame in mm).
 
@@ -84,6 +88,11 @@ def read_tusrec_sweep(path: str | Path, *, calibration=None) -> Sweep:
         if tf.shape != (fr.shape[0], 4, 4):
             raise FileFormatError(f"'tforms' must be ({fr.shape[0]}, 4, 4) for {fr.shape[0]} frames, got {tf.shape}",
                                   path=p)
+        need = int(np.prod(fr.shape, dtype=object)) * fr.dtype.itemsize
+        stored = fr.id.get_storage_size()
+        if need > MAX_RATIO * stored + (1 << 20):
+            raise FileFormatError(f"'frames' {fr.shape} {fr.dtype} needs {need} bytes but only {stored} are "
+                                  "stored (truncated or hostile)", path=p)
         try:
             frames = np.asarray(fr[()])
             tforms = np.asarray(tf[()], dtype=np.float64)

@@ -19,12 +19,16 @@ def _list_last(path, **kw):
 
 
 def _transforms(path, mats, status=None):
-    ff = [{"ImageToReferenceTransform": mat_str(m), "ImageToReferenceTransformStatus": (status or {}).get(k, "OK")}
-          for k, m in enumerate(mats)]
-    lines = ["ObjectType = Image", "NDims = 3", "DimSize = 0 0 0", "ElementType = MET_UCHAR"]
-    lines += [f"Seq_Frame{k:04d}_{key} = {v}" for k, f in enumerate(ff) for key, v in f.items()]
+    """Header-only metafile as Slicer's Sequences module writes it (no space after '=', no final newline)."""
+    lines = ["ObjectType = Image", "NDims = 3", "AnatomicalOrientation = RAI", "BinaryData = True",
+             "CompressedData = False", f"DimSize = 0 0 {len(mats)}", "ElementSpacing = 1 1 1",
+             "ElementType = MET_UCHAR", "Kinds = domain domain list"]
+    for k, m in enumerate(mats):
+        lines.append(f"Seq_Frame{k:04d}_ImageToReferenceTransform =" + mat_str(m))
+        lines.append(f"Seq_Frame{k:04d}_ImageToReferenceTransformStatus = {(status or {}).get(k, 'OK')}")
+        lines.append(f"Seq_Frame{k:04d}_Timestamp = {0.1 * k}")
     lines.append("ElementDataFile = LOCAL")
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines))
     return path
 
 
@@ -55,11 +59,13 @@ def test_companion_transforms_sibling_and_keyword(tmp_path):
     p = _list_last(tmp_path / "cine.seq.nrrd", space="left-posterior-superior")
     _transforms(tmp_path / "cine_transforms.seq.mha", poses)
     s = read_sweep(p)
-    # pixel_to_lps = diag(0.3, 0.2, 1): frame_to_world = T_i
-    np.testing.assert_allclose(s.poses, poses, atol=1e-9)
+    # pixel_to_lps = diag(0.3, 0.2, 1) and T_i is RAS-to-RAS: frame_to_world = F T_i F
+    f = np.diag([-1.0, -1.0, 1.0, 1.0])
+    np.testing.assert_allclose(s.poses, f @ poses @ f, atol=1e-9)
     assert s.spacing == pytest.approx((0.3, 0.2)) and s.meta["world"] == "LPS"
+    np.testing.assert_allclose(s.timestamps, 0.1 * np.arange(T))
     other = _transforms(tmp_path / "other.seq.mha", poses[::-1])
-    np.testing.assert_allclose(read_sweep(p, transforms=other).poses, poses[::-1], atol=1e-9)
+    np.testing.assert_allclose(read_sweep(p, transforms=other).poses, f @ poses[::-1] @ f, atol=1e-9)
 
 
 def test_ras_space_goes_to_lps_with_origin(tmp_path):
