@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import GeometryError, ResourceError, SweepError
 from ..sweep import check_rigid
 from .grid import Grid, detect_field, field_outline, grid_for_sweep, resolve_spacing
-from .splat import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, packable, splat
+from .engine import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, packable, splat
 
 __all__ = ["Grid", "Volume", "CompoundConfig", "grid_for_sweep", "compound", "compound_masks",
            "estimate_memory", "detect_field"]

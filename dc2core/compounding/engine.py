@@ -22,7 +22,7 @@ PAD_LO = 1
 PAD_HI = 2
 _PACK = float(2 ** 32)
 #: pixels per chunk (bounded working memory: about 60 bytes per pixel)
-CHUNK_PIXELS = 1 << 20
+CHUNK_PIXELS = 1 << 18
 WORK_BYTES_PER_PIXEL = 64
 
 
@@ -157,18 +157,33 @@ def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.
             progress.update(e, t)
     if progress is not None:
         progress.close()
-    crop = (slice(PAD_LO, pz - PAD_HI), slice(PAD_LO, py - PAD_HI), slice(PAD_LO, px - PAD_HI))
-    acc = acc.view(pz, py, px)[crop]
-    if packed:
-        hits = torch.floor(acc / _PACK)
-        total = acc - hits * _PACK
-        weight = hits
-    else:
-        weight = wacc.view(pz, py, px)[crop]
-        total = acc
-    weight_np = weight.to(torch.float32).numpy()
-    if compounding == "max":
-        value = torch.where(weight > 0, total, 0.0).to(torch.float32).numpy()
-    else:
-        value = torch.where(weight > 0, total / weight.clamp(min=1e-300), 0.0).to(torch.float32).numpy()
-    return np.ascontiguousarray(value), np.ascontiguousarray(weight_np)
+    return _finalize(acc.view(pz, py, px).numpy(), None if wacc is None else wacc.view(pz, py, px).numpy(),
+                     packed=packed, compounding=compounding)
+
+
+def _finalize(acc: np.ndarray, wacc, *, packed: bool, compounding: str, slab: int = 2):
+    """Crop the padding and turn sums into (value, weight) float32, a few z-slices at a time
+    (cache-sized temporaries instead of several grid-sized float64 ones)."""
+    pz, py, px = acc.shape
+    nz, ny, nx = pz - PAD_LO - PAD_HI, py - PAD_LO - PAD_HI, px - PAD_LO - PAD_HI
+    value = np.empty((nz, ny, nx), np.float32)
+    weight = np.empty((nz, ny, nx), np.float32)
+    inv = 1.0 / _PACK  # a power of two: exact
+    for z0 in range(0, nz, slab):
+        z1 = min(nz, z0 + slab)
+        a = acc[PAD_LO + z0:PAD_LO + z1, PAD_LO:PAD_LO + ny, PAD_LO:PAD_LO + nx]
+        if packed:
+            hits = np.floor(a * inv)
+            total = a - hits * _PACK
+        else:
+            hits = wacc[PAD_LO + z0:PAD_LO + z1, PAD_LO:PAD_LO + ny, PAD_LO:PAD_LO + nx]
+            total = a
+        w32 = weight[z0:z1]
+        w32[...] = hits
+        if compounding == "max":
+            value[z0:z1] = np.where(w32 > 0, total, 0.0)
+        else:  # the sum is 0 where nothing hit; the quotient needs float32 precision only
+            v32 = value[z0:z1]
+            v32[...] = total
+            np.divide(v32, np.maximum(w32, np.float32(1e-30)), out=v32)
+    return value, weight

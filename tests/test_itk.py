@@ -1,0 +1,91 @@
+"""ITK export: exact geometry through SimpleITK, and an independent reader (nibabel, RAS)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from dc2core.compounding import CompoundConfig, Grid, compound, compound_masks
+from dc2core.errors import FileFormatError, GeometryError, OutputExistsError
+from dc2core.geometry import params_to_matrix
+from dc2core.io.itk import read_image, write_image
+
+from test_compounding import CENTRE, sphere_sweep
+
+
+def oblique_grid():
+    rot = params_to_matrix([0, 0, 0, 20.0, -40.0, 75.0])[:3, :3]
+    return Grid(origin=np.array([-12.5, 33.25, 7.125]), spacing=np.array([0.3, 0.45, 0.7]), direction=rot, size=(7, 5, 4))
+
+
+@pytest.mark.parametrize("ext", [".nii.gz", ".nii", ".nrrd", ".mha"])
+def test_round_trip_exact_geometry(tmp_path, ext):
+    g = oblique_grid()
+    a = np.arange(np.prod(g.shape), dtype=np.float32).reshape(g.shape)
+    p = write_image(a, g, tmp_path / f"v{ext}")
+    b, g2 = read_image(p)
+    assert np.array_equal(a, b) and g2.size == g.size
+    tol = 1e-4 if ext.startswith(".nii") else 1e-12  # NIfTI stores a float32 affine
+    assert np.allclose(g2.origin, g.origin, atol=tol) and np.allclose(g2.spacing, g.spacing, atol=tol)
+    assert np.allclose(g2.direction, g.direction, atol=tol)
+    # a voxel's physical point is the grid's world point
+    img = sitk.ReadImage(str(p))
+    assert np.allclose(img.TransformIndexToPhysicalPoint((6, 4, 3)), g.to_world([6, 4, 3]), atol=tol * 100)
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_uint8_labelmap_and_refusals(tmp_path):
+    g = oblique_grid()
+    lab = np.zeros(g.shape, np.uint8)
+    lab[1, 2, 3] = 1
+    p = write_image(lab, g, tmp_path / "s.nii.gz")
+    b, _ = read_image(p)
+    assert b.dtype == np.uint8 and np.array_equal(b, lab)
+    with pytest.raises(OutputExistsError):
+        write_image(lab, g, p)
+    write_image(lab * 0, g, p, overwrite=True)
+    assert read_image(p)[0].sum() == 0
+    with pytest.raises(GeometryError):
+        write_image(lab[:-1], g, tmp_path / "bad.nii.gz")
+    with pytest.raises(FileFormatError):
+        write_image(lab, g, tmp_path / "bad.png")
+    with pytest.raises(FileFormatError):
+        read_image(tmp_path / "missing.nii.gz")
+    (tmp_path / "junk.nrrd").write_bytes(b"not an image")
+    with pytest.raises(FileFormatError):
+        read_image(tmp_path / "junk.nrrd")
+
+
+@pytest.mark.parametrize("ext", [".nii.gz", ".nrrd", ".mha"])
+def test_sphere_centre_in_physical_space(tmp_path, ext):
+    """Oblique sphere sweep, non-square pixels -> the written file puts the sphere at its world centre."""
+    sweep, poses = sphere_sweep()
+    vol = compound(sweep, config=CompoundConfig(spacing_mm=0.4, interpolation="linear"))
+    lab = compound_masks(sweep.masks, poses, vol.grid, sweep.spacing)
+    p = write_image(vol.image, vol.grid, tmp_path / f"volume{ext}")
+    q = write_image(lab, vol.grid, tmp_path / f"seg{ext}")
+    for path, thr in ((p, 125), (q, 0.5)):
+        img = sitk.ReadImage(str(path))
+        arr = sitk.GetArrayFromImage(img)
+        k, j, i = np.nonzero(arr > thr)
+        pts = np.array([img.TransformContinuousIndexToPhysicalPoint(c) for c in
+                        np.stack([i, j, k], 1).astype(float)[:: max(1, len(i) // 3000)]])
+        ci = np.stack([i, j, k], 1).mean(0)
+        centre = np.array(img.TransformContinuousIndexToPhysicalPoint(tuple(ci)))
+        assert np.linalg.norm(centre - CENTRE) < 0.4, (path, centre)
+        assert np.linalg.norm(pts.mean(0) - CENTRE) < 0.6
+
+
+def test_nibabel_finds_the_sphere_at_ras(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    sweep, poses = sphere_sweep()
+    vol = compound(sweep, config=CompoundConfig(spacing_mm=0.4))
+    p = write_image(vol.image, vol.grid, tmp_path / "volume.nii.gz")
+    img = nib.load(str(p))
+    data = np.asarray(img.dataobj)  # nibabel: (i, j, k) order
+    i, j, k = np.nonzero(data > 125)
+    ras = nib.affines.apply_affine(img.affine, np.stack([i, j, k], 1).mean(0))
+    assert np.linalg.norm(ras - CENTRE * np.array([-1, -1, 1])) < 0.4
+    expect = np.diag([-1.0, -1.0, 1.0, 1.0]) @ vol.grid.index_to_world
+    assert np.allclose(img.affine, expect, atol=1e-4)
+    assert int(img.header["qform_code"]) > 0 and int(img.header["sform_code"]) > 0
