@@ -1,0 +1,530 @@
+"""`make benchmark`: the paper's comparison (Tables I, III, IV; Figs. 4-6) on simulated sweeps.
+
+Steps, each skipped when its output is already there (the run is resumable; delete a step's
+folder to redo it):
+
+1. ``dc2 simulate-dataset``: a tracked dataset with train/val/test patients.
+2. ``dc2 train --method NAME --config RUN.toml`` for every learned method and every
+   (N, M) of the hyper-parameter study, all with the same budget (epochs, preset).
+   An interrupted training resumes from its ``last.pt``.
+3. ``dc2 evaluate`` of every method (and of the linear / decorrelation baselines) on the test
+   patients.
+4. The report: ``docs/results.md`` and its figures (``docs/results/*.png``).
+
+``--config small`` is sized for a 2-core CPU (a few hours); ``--config paper`` uses the paper's
+preset and budget (a GPU). ``--report-only`` rebuilds the report from finished evaluations.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+#: Metrics of Table I: key, column title, True when lower is better.
+TABLE1_METRICS = [
+    ("distance_error_mm", "Distance Error (mm)", True),
+    ("frame_error_mm", "Frame Error (mm)", True),
+    ("final_drift_mm", "Final Drift (mm)", True),
+    ("drift_rate_percent", "Drift Rate (%)", True),
+    ("dice", "Prostate Dice", False),
+    ("volume_error_cc", "Prostate Error (cc)", True),
+]
+DOF = ("tx", "ty", "tz", "ax", "ay", "az")
+DOF_TITLES = ("tX", "tY", "tZ", "αX", "αY", "αZ")
+REFERENCE = "DC2-Net"
+
+
+@dataclass(frozen=True)
+class Run:
+    """One learned model to train: a method with its N, margin and attention switch."""
+
+    method: str
+    n_frames: int
+    margin: float = 0.25
+    attention: bool | None = None
+
+    @property
+    def name(self) -> str:
+        att = "" if self.attention is None else ("_att" if self.attention else "_noatt")
+        return f"{self.method}_n{self.n_frames}_m{self.margin:g}{att}"
+
+    def toml(self, extra_model: dict, extra_train: dict) -> str:
+        model = {"method": self.method, "n_frames": self.n_frames, **extra_model}
+        if self.attention is not None:
+            model["attention"] = self.attention
+        train = {"margin": self.margin, **extra_train}
+        return f"[model]\n{_toml_table(model)}\n[train]\n{_toml_table(train)}"
+
+
+def _toml_table(d: dict) -> str:
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    return "".join(f"{k} = {val(v)}\n" for k, v in d.items())
+
+
+#: Configurations. ``simulate`` are the arguments of `dc2 simulate-dataset` (besides --out).
+CONFIGS = {
+    "small": {
+        "preset": "small",
+        "simulate": ["--cases", "24", "--seed", "0"],
+        "epochs": 8,
+        "model": {},
+        "train": {},
+        "n_main": 7, "n_dcl": 5, "n_convlstm": 7,
+        "margins": (0.1, 0.25, 1.0),
+        "fig4_n": (5, 7),
+        "ns": (3, 5, 7),
+    },
+    "paper": {
+        "preset": "paper",
+        "simulate": ["--cases", "600", "--seed", "0"],
+        "epochs": 100,
+        "model": {},
+        "train": {},
+        "n_main": 7, "n_dcl": 5, "n_convlstm": 7,
+        "margins": (0.05, 0.1, 0.25, 0.5, 1.0, 2.0),
+        "fig4_n": (5, 7),
+        "ns": (2, 3, 5, 7, 9, 11),
+    },
+}
+
+
+def plan(cfg: dict) -> dict:
+    """Label -> Run (learned) or method name (non-learned) of every table row, plus the study runs."""
+    n, nd = cfg["n_main"], cfg["n_dcl"]
+    table1 = {
+        "Linear Motion": "linear",
+        "Decorrelation": "decorrelation",
+        "2D CNN": Run("cnn2d", 2),
+        "Shared Siamese": Run("siamese", 2),
+        "Multi-branch": Run("multibranch", 2),
+        "3D CNN (N = 2)": Run("cnn3d_n2", 2),
+        "ConvLSTM": Run("convlstm", cfg["n_convlstm"]),
+        "DCL-Net": Run("dclnet", nd),
+        REFERENCE: Run("dc2net", n),
+    }
+    ablation = {  # (attention, L_corr, L_margin) -> run (paper Table III)
+        (False, False, False): Run("resnext", nd),
+        (True, False, False): Run("resnext", nd, attention=True),
+        (True, True, False): table1["DCL-Net"],
+        (True, True, True): table1[REFERENCE],
+    }
+    margin_study = {(nn, m): Run("dc2net", nn, m) for nn in cfg["fig4_n"] for m in cfg["margins"]}
+    n_study = {nn: Run("dc2net", nn, 0.25) for nn in cfg["ns"]}
+    runs = {}
+    for r in [*table1.values(), *ablation.values(), *margin_study.values(), *n_study.values()]:
+        if isinstance(r, Run):
+            runs[r.name] = r
+    return {"table1": table1, "ablation": ablation, "margin_study": margin_study, "n_study": n_study, "runs": runs}
+
+
+# -- running the steps ---------------------------------------------------------------------------
+
+class Steps:
+    """Runs `dc2` subcommands, logs them, skips finished ones, and records their times."""
+
+    def __init__(self, work: Path, dry_run: bool = False):
+        self.work = work
+        self.dry = dry_run
+        (work / "logs").mkdir(parents=True, exist_ok=True)
+        self.times_path = work / "steps.json"
+        self.times = json.loads(self.times_path.read_text()) if self.times_path.exists() else {}
+
+    def dc2(self, name: str, args: list[str]) -> None:
+        cmd = [sys.executable, "-m", "dc2core", *args]
+        print(f"[benchmark] {name}: {' '.join(args)}", file=sys.stderr, flush=True)
+        if self.dry:
+            return
+        t0 = time.perf_counter()
+        with open(self.work / "logs" / f"{name}.log", "a") as log:
+            rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+        if rc != 0:
+            raise SystemExit(f"[benchmark] step {name} failed (exit {rc}); see {self.work / 'logs' / (name + '.log')}")
+        self.times[name] = {"seconds": round(time.perf_counter() - t0, 1), "command": "dc2 " + " ".join(args)}
+        self.times_path.write_text(json.dumps(self.times, indent=1))
+
+
+def simulate(steps: Steps, cfg: dict) -> Path:
+    data = steps.work / "data"
+    if not (data / "manifest.csv").exists():
+        if data.exists():
+            shutil.rmtree(data)
+        steps.dc2("simulate", ["simulate-dataset", "--out", str(data), *cfg["simulate"]])
+    return data
+
+
+def train(steps: Steps, cfg: dict, data: Path, run: Run, device: str) -> Path:
+    out = steps.work / "runs" / run.name
+    done = out / "DONE"
+    if done.exists():
+        return out / "best.safetensors"
+    toml = steps.work / "configs" / f"{run.name}.toml"
+    toml.parent.mkdir(parents=True, exist_ok=True)
+    toml.write_text(run.toml(cfg["model"], cfg["train"]))
+    common = ["--progress-format", "none", "--device", device, "--epochs", str(cfg["epochs"])]
+    if (out / "last.pt").exists():
+        steps.dc2(f"train_{run.name}", ["train", "--data", str(data), "--out", str(out), "--resume", *common])
+    else:
+        if out.exists():
+            shutil.rmtree(out)
+        steps.dc2(f"train_{run.name}", ["train", "--data", str(data), "--out", str(out), "--preset", cfg["preset"],
+                                        "--config", str(toml), "--method", run.method, *common])
+    if not steps.dry:
+        done.write_text("ok\n")
+    return out / "best.safetensors"
+
+
+def evaluate(steps: Steps, data: Path, key: str, source: list[str], device: str) -> Path:
+    out = steps.work / "eval" / key
+    if not (out / "summary.json").exists():
+        steps.dc2(f"eval_{key}", ["evaluate", *source, "--data", str(data), "--out", str(out), "--overwrite",
+                                  "--label", key, "--device", device, "--progress-format", "none"])
+    return out
+
+
+# -- the report (pure formatting of evaluation results; unit-tested on fake inputs) ------------
+
+def _cases(result: dict) -> list[dict]:
+    return result.get("cases", [])
+
+
+def _values(result: dict, key: str) -> dict:
+    """case -> value of one metric."""
+    import math
+
+    out = {}
+    for r in _cases(result):
+        v = r.get(key)
+        if isinstance(v, (int, float)) and math.isfinite(v):
+            out[r["case"]] = float(v)
+    return out
+
+
+def mean_std(values) -> tuple[float, float, int]:
+    import numpy as np
+
+    v = np.asarray(list(values), dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
+
+
+def _fmt(m: float, s: float, digits: int) -> str:
+    import math
+
+    return "n/a" if math.isnan(m) else f"{m:.{digits}f}±{s:.{digits}f}"
+
+
+def pvalue_vs(result: dict, ref: dict, key: str) -> float:
+    """Paired t-test p-value of a method vs the reference, over the cases both have."""
+    from dc2core.metrics import paired_ttest
+
+    a, b = _values(result, key), _values(ref, key)
+    common = sorted(set(a) & set(b))
+    return paired_ttest([a[c] for c in common], [b[c] for c in common]).pvalue
+
+
+def metric_table(results: dict, metrics=TABLE1_METRICS, *, reference: str | None = REFERENCE,
+                 row_titles: dict | None = None, pvalues: bool = True) -> str:
+    """Markdown table: rows = methods (dict order), columns = metrics as mean±std, best mean in bold.
+
+    Args:
+        results: label -> evaluation summary (``summary.json`` of `dc2 evaluate`, with "cases").
+        metrics: (key, title, lower_is_better) columns; a column no method has is left out.
+        reference: label of the method the others are t-tested against (p-values in a last column).
+        row_titles: optional label -> text of the first column.
+    """
+    import math
+
+    cols = [m for m in metrics if any(_values(r, m[0]) for r in results.values())]
+    stats = {lab: {k: mean_std(_values(r, k).values()) for k, _, _ in cols} for lab, r in results.items()}
+    best = {}
+    for k, _, lower in cols:
+        means = [s[k][0] for s in stats.values() if not math.isnan(s[k][0])]
+        best[k] = (min(means) if lower else max(means)) if means else None
+    with_p = pvalues and reference in results
+    head = ["Method"] + [t for _, t, _ in cols] + ([f"p vs {reference} (paired t-test)"] if with_p else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for lab, r in results.items():
+        cells = [(row_titles or {}).get(lab, lab)]
+        for k, _, _ in cols:
+            m, s, _ = stats[lab][k]
+            digits = 2 if k != "dice" else 3
+            txt = _fmt(m, s, digits)
+            cells.append(f"**{txt}**" if best[k] is not None and m == best[k] else txt)
+        if with_p:
+            if lab == reference:
+                cells.append("—")
+            else:
+                ps = []
+                for k, t, _ in cols:
+                    p = pvalue_vs(r, results[reference], k)
+                    if not math.isnan(p):
+                        ps.append(f"{t.split(' (')[0]}: {p:.2g}")
+                cells.append("; ".join(ps) or "n/a")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def ablation_table(results_by_switches: dict) -> str:
+    """Paper Table III: rows keyed by (attention, L_corr, L_margin)."""
+    tick = lambda b: "✓" if b else ""  # noqa: E731
+    res = {" | ".join([tick(a), tick(c), tick(m)]): r for (a, c, m), r in results_by_switches.items()}
+    table = metric_table(res, TABLE1_METRICS[:5], reference=None, pvalues=False)
+    lines = table.split("\n")
+    lines[0] = lines[0].replace("| Method |", "| Attention | L_corr | L_margin |", 1)
+    lines[1] = "|---|---" + lines[1]
+    return "\n".join(lines)
+
+
+def correlation_table(results: dict) -> str:
+    """Paper Table IV: per-DOF Pearson correlation (mean±std over test cases) per method."""
+    import numpy as np
+
+    labs = list(results)
+    lines = ["| DOF | " + " | ".join(labs) + " |", "|" + "---|" * (len(labs) + 1)]
+    for d, title in zip(DOF, DOF_TITLES):
+        cells = [_fmt(*mean_std(_values(results[lab], f"corr_{d}").values())[:2], 2) for lab in labs]
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    mean_cells = []
+    for lab in labs:
+        per_case = [np.nanmean([r.get(f"corr_{d}", np.nan) for d in DOF]) for r in _cases(results[lab])]
+        mean_cells.append(_fmt(*mean_std(per_case)[:2], 2))
+    lines.append("| Mean | " + " | ".join(mean_cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_fig4(margin_results: dict, n_results: dict, path: Path, *, baseline: float | None = None) -> Path:
+    """Fig. 4: drift rate vs margin M (one line per N) and vs N (M = 0.25); error bars = std."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for n in sorted({k[0] for k in margin_results}):
+        ms = sorted(m for (nn, m) in margin_results if nn == n)
+        st = [mean_std(_values(margin_results[(n, m)], "drift_rate_percent").values()) for m in ms]
+        a.errorbar(ms, [s[0] for s in st], yerr=[s[1] for s in st], marker="o", capsize=3, label=f"DC2-Net, N = {n}")
+    if baseline is not None:
+        a.axhline(baseline, color="k", lw=1, label="DCL-Net")
+    a.set_xscale("log")
+    a.set_xlabel("margin M")
+    a.set_ylabel("drift rate (%)")
+    a.legend()
+    ns = sorted(n_results)
+    st = [mean_std(_values(n_results[n], "drift_rate_percent").values()) for n in ns]
+    b.errorbar(ns, [s[0] for s in st], yerr=[s[1] for s in st], marker="o", capsize=3, color="g")
+    b.set_xlabel("frames per segment N (M = 0.25)")
+    b.set_ylabel("drift rate (%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_fig5(results: dict, path: Path) -> Path:
+    """Fig. 5: per test case, mean true vs mean predicted motion of each DOF (one colour per method)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(11, 7))
+    for ax, d, title in zip(axes.ravel(), DOF, DOF_TITLES):
+        lo, hi = float("inf"), float("-inf")
+        for lab, r in results.items():
+            x = [c[f"true_mean_{d}"] for c in _cases(r) if f"true_mean_{d}" in c]
+            y = [c[f"pred_mean_{d}"] for c in _cases(r) if f"pred_mean_{d}" in c]
+            ax.scatter(x, y, s=12, label=lab)
+            if x:
+                lo, hi = min(lo, *x, *y), max(hi, *x, *y)
+        if lo < hi:
+            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+        ax.set_title(title + (" (mm)" if d.startswith("t") else " (deg)"))
+        ax.set_xlabel("ground truth")
+        ax.set_ylabel("prediction")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_fig6(motions: dict, path: Path, case: str) -> Path:
+    """Fig. 6: the 6 DOF along one case; ``motions`` = label -> (T-1, 12) [true 6 | pred 6]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(6, 1, figsize=(9, 11), sharex=True)
+    first = next(iter(motions.values()))
+    for k, (ax, title) in enumerate(zip(axes, DOF_TITLES)):
+        ax.plot(first[:, k], "k-", lw=1.2, label="ground truth")
+        for lab, m in motions.items():
+            ax.plot(m[:, 6 + k], lw=1, label=lab)
+        ax.set_ylabel(title + (" (mm)" if k < 3 else " (deg)"))
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("frame gap")
+    fig.suptitle(f"inter-frame motion along test case {case}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def read_motion_csv(path) -> "object":
+    import numpy as np
+
+    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
+def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, margin_study: dict,
+                 n_study: dict, motions: dict | None, fig6_case: str | None, machine: str, times: dict,
+                 command: str, dataset: dict | None = None) -> Path:
+    """docs/results.md and docs/results/*.png from evaluation summaries (label -> summary.json dict)."""
+    figdir = out.parent / out.stem
+    figdir.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    total = sum(t.get("seconds", 0) for t in times.values())
+    n_test = max((len(_cases(r)) for r in table1.values()), default=0)
+    parts = [
+        "# Results: the paper's comparison on simulated sweeps", "",
+        f"Written by `{command}` on {stamp} (config `{config_name}`).", "",
+        f"Machine: {machine}. Total step time: {total / 3600:.2f} h (per step in the table at the end).", "",
+        "These are **simulated** tracked sweeps (`dc2 simulate-dataset`), not the paper's clinical "
+        "data: compare methods with each other, not with the paper's numbers. Every learned method "
+        f"was trained with the same budget; {n_test} test cases; metrics defined in "
+        "[evaluation.md](evaluation.md).", "",
+    ]
+    if dataset:
+        parts += ["Dataset: " + ", ".join(f"{k} {v}" for k, v in dataset.items()) + ".", ""]
+    learned = {k: v for k, v in table1.items() if k not in ("Linear Motion", "Decorrelation")}
+    parts += ["## Table I: comparison of methods", "",
+              "Mean±std over the test cases; best mean in bold; last column: two-sided paired t-test "
+              f"p-values against {REFERENCE} per metric.", "", metric_table(table1), ""]
+    if ablation:
+        parts += ["## Table III: ablation", "", ablation_table(ablation), ""]
+    if learned:
+        parts += ["## Table IV: per-DOF correlation", "",
+                  "Pearson correlation over the frames of each test case between the true and predicted "
+                  "inter-frame motion, mean±std over cases.", "", correlation_table(learned), ""]
+    if margin_study or n_study:
+        base = None
+        if "DCL-Net" in table1:
+            base = mean_std(_values(table1["DCL-Net"], "drift_rate_percent").values())[0]
+        plot_fig4(margin_study, n_study, figdir / "fig4_margin_frames.png", baseline=base)
+        parts += ["## Fig. 4: drift rate vs margin M and frames N", "",
+                  f"![Fig. 4]({figdir.name}/fig4_margin_frames.png)", ""]
+    fig5 = {k: table1[k] for k in ("DCL-Net", REFERENCE) if k in table1}
+    if fig5:
+        plot_fig5(fig5, figdir / "fig5_correlation.png")
+        parts += ["## Fig. 5: mean motion per test case, truth vs prediction", "",
+                  f"![Fig. 5]({figdir.name}/fig5_correlation.png)", ""]
+    if motions:
+        plot_fig6(motions, figdir / "fig6_motion.png", fig6_case or "")
+        parts += ["## Fig. 6: motion along one test case", "", f"![Fig. 6]({figdir.name}/fig6_motion.png)", ""]
+    parts += ["## Steps", "", "| step | seconds | command |", "|---|---|---|"]
+    parts += [f"| {k} | {v.get('seconds', '')} | `{v.get('command', '')}` |" for k, v in times.items()]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(parts) + "\n")
+    return out
+
+
+# -- main ----------------------------------------------------------------------------------------
+
+def _load(eval_dir: Path) -> dict | None:
+    p = eval_dir / "summary.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", choices=sorted(CONFIGS), default="small")
+    ap.add_argument("--out", default="docs/results.md", help="the report (figures go beside it)")
+    ap.add_argument("--work", default=None, help="working folder (default benchmark-work/CONFIG)")
+    ap.add_argument("--device", default="auto", help="device for training and evaluation")
+    ap.add_argument("--only", nargs="*", default=None, help="train/evaluate only these table rows (labels)")
+    ap.add_argument("--no-study", action="store_true", help="skip the Fig. 4 hyper-parameter study")
+    ap.add_argument("--report-only", action="store_true", help="only rebuild the report from finished evaluations")
+    ap.add_argument("--dry-run", action="store_true", help="print the steps that would run")
+    args = ap.parse_args(argv)
+    cfg = CONFIGS[args.config]
+    work = Path(args.work or f"benchmark-work/{args.config}")
+    steps = Steps(work, dry_run=args.dry_run)
+    p = plan(cfg)
+    device = args.device
+    if device == "auto":
+        try:
+            import torch
+
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        except ImportError:
+            device = "cpu"
+    rows = {k: v for k, v in p["table1"].items() if args.only is None or k in args.only}
+    study = {} if args.no_study else {**{r.name: r for r in p["margin_study"].values()},
+                                      **{r.name: r for r in p["n_study"].values()}}
+    ablation_runs = {r.name: r for r in p["ablation"].values()}
+    if not args.report_only:
+        data = simulate(steps, cfg)
+        todo = list(rows.values()) + (list({**ablation_runs, **study}.values()) if args.only is None else [])
+        seen = set()
+        for r in todo:
+            k = r if isinstance(r, str) else r.name
+            if k in seen:
+                continue
+            seen.add(k)
+            src = ["--method", r] if isinstance(r, str) else ["--model", str(train(steps, cfg, data, r, device))]
+            evaluate(steps, data, k, src, device)
+    if args.dry_run:
+        return 0
+    key = lambda r: r if isinstance(r, str) else r.name  # noqa: E731
+    ev = lambda r: _load(work / "eval" / key(r))  # noqa: E731
+    table1 = {lab: ev(r) for lab, r in p["table1"].items() if ev(r) is not None}
+    ablation = {sw: ev(r) for sw, r in p["ablation"].items() if ev(r) is not None}
+    margin = {k: ev(r) for k, r in p["margin_study"].items() if ev(r) is not None}
+    nstudy = {k: ev(r) for k, r in p["n_study"].items() if ev(r) is not None}
+    motions, case = {}, None
+    if REFERENCE in table1 and _cases(table1[REFERENCE]):
+        case = _cases(table1[REFERENCE])[0]["case"]
+        for lab in ("DCL-Net", REFERENCE):
+            f = work / "eval" / key(p["table1"][lab]) / "motion" / f"{case}.csv"
+            if f.exists():
+                motions[lab] = read_motion_csv(f)
+    from benchmarks.run import machine
+
+    ds = None
+    man = work / "data" / "manifest.csv"
+    if man.exists():
+        import csv
+
+        with open(man, newline="") as fh:
+            splits = [r["split"] for r in csv.DictReader(fh)]
+        ds = {s: f"{splits.count(s)} cases" for s in sorted(set(splits))}
+    write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
+                 n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
+                 command=f"python -m benchmarks.paper_tables --config {args.config} --out {args.out}", dataset=ds)
+    print(f"[benchmark] wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
