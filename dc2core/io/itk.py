@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import FileFormatError, GeometryError
 from .outputs import atomic_file
 
-__all__ = ["write_image", "read_image", "image_suffix", "FORMATS"]
+__all__ = ["write_image", "read_image", "write_volume_outputs", "image_suffix", "FORMATS"]
 
 #: file extension of each format name the CLI accepts
 FORMATS = {"nii.gz": ".nii.gz", "nii": ".nii", "nrrd": ".nrrd", "mha": ".mha"}
@@ -76,3 +76,27 @@ def read_image(path: str | Path):
     grid = Grid(origin=np.array(img.GetOrigin()), spacing=np.array(img.GetSpacing()), direction=d,
                 size=img.GetSize())
     return sitk.GetArrayFromImage(img), grid
+
+
+def write_volume_outputs(volume, segmentation, out_dir: str | Path, fmt: str = "nii.gz") -> dict[str, str]:
+    """Write ``volume.<fmt>``, ``coverage.<fmt>`` and (when given) ``segmentation.<fmt>`` into a folder.
+
+    Args:
+        volume: :class:`~dc2core.compounding.Volume` (image + coverage on its grid).
+        segmentation: (nz, ny, nx) uint8 labelmap on the same grid, or None.
+        out_dir: an existing folder (typically the staging folder of an ``OutputDir``).
+        fmt: "nii.gz", "nii", "nrrd" or "mha".
+
+    Returns:
+        {"volume": file name, "coverage": ..., ["segmentation": ...]}.
+    """
+    if fmt not in FORMATS:
+        raise FileFormatError(f"unknown image format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    out = Path(out_dir)
+    names = {"volume": f"volume{FORMATS[fmt]}", "coverage": f"coverage{FORMATS[fmt]}"}
+    write_image(volume.image, volume.grid, out / names["volume"])
+    write_image(volume.coverage, volume.grid, out / names["coverage"])
+    if segmentation is not None:
+        names["segmentation"] = f"segmentation{FORMATS[fmt]}"
+        write_image(np.asarray(segmentation, dtype=np.uint8), volume.grid, out / names["segmentation"])
+    return names

@@ -1,0 +1,92 @@
+"""`dc2 compound`: in process and as a real subprocess, on PLUS metafiles written by dc2core.io."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dc2core.cli import main
+from dc2core.io import write_plus_metafile
+from dc2core.io.itk import read_image
+
+from test_compounding import CENTRE, RADIUS, sphere_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def plus_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("in")
+    sweep, _ = sphere_sweep(t=40, step=0.4)
+    path = d / "case.igs.mha"
+    write_plus_metafile(sweep, path, write_masks=True)
+    return path
+
+
+def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["compound", str(plus_file), "--out", str(out), "--spacing", "0.5", "--progress-format", "none"])
+    assert rc == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["coverage.nii.gz", "report.json", "segmentation.nii.gz", "volume.nii.gz"]
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == 40 and report["segmentation"] is True
+    assert report["grid"]["spacing_mm"] == [0.5, 0.5, 0.5] and 0 < report["hit_fraction"] <= 1
+    assert report["prostate_volume_cc"] > 0 and report["timings"]["total_s"] > 0
+    img, grid = read_image(out / "volume.nii.gz")
+    seg, sgrid = read_image(out / "segmentation.nii.gz")
+    assert seg.dtype == np.uint8 and seg.shape == img.shape and sgrid.size == grid.size
+    k, j, i = np.nonzero(seg)
+    assert np.linalg.norm(grid.to_world(np.stack([i, j, k], 1).mean(0)) - CENTRE) < 0.6
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["frames"] == 40
+
+
+def test_options_formats_and_refusals(plus_file, tmp_path, capsys):
+    out = tmp_path / "o"
+    args = ["compound", str(plus_file), "--out", str(out), "--spacing", "0.6", "--format", "nrrd", "--no-masks",
+            "--interpolation", "linear", "--compounding", "max", "--axis-aligned", "--progress-format", "jsonl"]
+    assert main(args) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["coverage.nrrd", "report.json", "volume.nrrd"]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["config"]["interpolation"] == "linear" and rep["grid"]["direction"] == np.eye(3).tolist()
+    err = capsys.readouterr().err
+    assert '"event": "done"' in err
+    assert main(args) == 2  # exists
+    assert "exists already" in capsys.readouterr().err
+    assert main(args + ["--overwrite", "--format", "mha"]) == 0
+    assert (out / "volume.mha").exists() and not (out / "volume.nrrd").exists()
+    assert main(["compound", str(plus_file), "--out", str(tmp_path / "m"), "--spacing", "0.01",
+                 "--max-memory-gb", "0.1", "--progress-format", "none"]) == 2
+    assert "would fit" in capsys.readouterr().err and not (tmp_path / "m").exists()
+
+
+def _dc2(*args, cwd):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "dc2core", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_subprocess_real_command(plus_file, tmp_path):
+    r = _dc2("compound", str(plus_file), "--out", "res", "--progress-format", "none", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for name in ("volume.nii.gz", "coverage.nii.gz", "segmentation.nii.gz", "report.json"):
+        assert (tmp_path / "res" / name).is_file()
+    rep = json.loads((tmp_path / "res" / "report.json").read_text())
+    expect = 4 / 3 * np.pi * RADIUS ** 3 / 1000
+    assert rep["prostate_volume_cc"] == pytest.approx(expect, rel=0.15)
+
+
+def test_subprocess_untracked_input_fails_cleanly(tmp_path):
+    sweep, _ = sphere_sweep(t=5)
+    path = tmp_path / "untracked.igs.mha"
+    write_plus_metafile(sweep.with_(poses=None), path)
+    r = _dc2("compound", str(path), "--out", "res", cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("dc2: error:") and "tracking" in lines[0]
+    assert not (tmp_path / "res").exists() and not list(tmp_path.glob(".res*"))
