@@ -1,6 +1,5 @@
 """SlicerDC2Lib.runner: the dc2 command line, the JSON-lines protocol, cancel, and real dc2 runs."""
 import os
-import subprocess
 import sys
 import textwrap
 import time
@@ -10,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import REPO, dc2_has_command
 
-from SlicerDC2Lib import results, runner
+from SlicerDC2Lib import results
 from SlicerDC2Lib.runner import DC2Options, DC2Process, ProgressEvent, build_command, parse_progress_line
 
 PY = sys.executable

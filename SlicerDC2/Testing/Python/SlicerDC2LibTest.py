@@ -5,7 +5,6 @@ Runs in Slicer (ctest: ``py_SlicerDC2LibTest``) and in any Python with Kitware's
 with the interpreter named by ``DC2_SLICER_PY``. Needs SimpleITK and numpy
 (both ship with Slicer). Each test makes its own scene and files.
 """
-import os
 import sys
 import tempfile
 import unittest
