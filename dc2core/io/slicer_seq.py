@@ -20,6 +20,7 @@ Without transforms, poses are None.
 """
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +83,7 @@ def _read_nrrd(p: Path):
             data = nrrd.read_data(header, fh, str(p), index_order="F")
     except FileFormatError:
         raise
-    except (nrrd.NRRDError, ValueError, KeyError, OSError, EOFError, TypeError) as e:
+    except (nrrd.NRRDError, ValueError, KeyError, IndexError, OSError, EOFError, TypeError, zlib.error) as e:
         raise FileFormatError(f"cannot read NRRD: {e}", path=p) from e
     return header, np.asarray(data)
 
@@ -91,6 +92,8 @@ def _frame_axis(header, p: Path) -> int:
     dim = int(header["dimension"])
     kinds = [str(k).lower() for k in header.get("kinds", [])]
     if kinds:
+        if len(kinds) != dim:
+            raise FileFormatError(f"kinds {kinds} must have one entry per axis ({dim})", path=p)
         lists = [i for i, k in enumerate(kinds) if k == "list"]
         if len(lists) != 1:
             raise FileFormatError(f"kinds {kinds} must mark exactly one axis 'list' (the frame axis)", path=p)
@@ -119,10 +122,15 @@ def read_nrrd_frames(path: str | Path):
     sd = header.get("space directions")
     if sd is not None:
         sd = np.asarray(sd, dtype=np.float64)
+        if sd.shape != (dim, 3):
+            raise FileFormatError(f"space directions must hold {dim} 3-vectors (or none), got shape {sd.shape}",
+                                  path=p)
         dx, dy = sd[ax_x], sd[ax_y]
         if not (np.isfinite(dx).all() and np.isfinite(dy).all()) or min(np.linalg.norm(dx), np.linalg.norm(dy)) <= 0:
             raise FileFormatError(f"space directions of the image axes are not finite vectors: {dx}, {dy}", path=p)
         origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)
+        if origin.shape != (3,) or not np.isfinite(origin).all():
+            raise FileFormatError(f"space origin must be 3 finite numbers, got {origin.tolist()}", path=p)
         space = str(header.get("space", "left-posterior-superior")).lower()
         flip = LPS_FROM_RAS if space in _RAS else np.eye(3)
         if space not in _RAS | _LPS:
