@@ -41,6 +41,7 @@ TABLE1_METRICS = [
 DOF = ("tx", "ty", "tz", "ax", "ay", "az")
 DOF_TITLES = ("tX", "tY", "tZ", "αX", "αY", "αZ")
 REFERENCE = "DC2-Net"
+LEARNED_2D = ("cnn2d", "siamese", "multibranch", "convlstm")  # dc2core.models.baselines.BASELINES
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,11 @@ class Run:
         model = {"method": self.method, "n_frames": self.n_frames, **extra_model}
         if self.attention is not None:
             model["attention"] = self.attention
+        if self.method in LEARNED_2D:
+            model["channels_last"] = False  # a 3D memory format; the 2D baselines have rank-4 weights
         train = {"margin": self.margin, **extra_train}
+        if self.n_frames - 1 < 2:
+            train["val_stride"] = 1  # a window stride above N - 1 would leave gaps without a window
         return f"[model]\n{_toml_table(model)}\n[train]\n{_toml_table(train)}"
 
 

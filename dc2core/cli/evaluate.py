@@ -266,6 +266,12 @@ def _plot_summary(plots, rows, label) -> None:
     plt.close(fig)
 
 
+def _model_label(path) -> str:
+    """``runs/dc2net/best.safetensors`` -> "dc2net"; ``model.safetensors`` -> "model"."""
+    stem = path.name.split(".")[0]
+    return path.parent.name if stem in ("best", "last") and path.parent.name else stem
+
+
 def run(args) -> int:
     import datetime
     import json
@@ -290,7 +296,7 @@ def run(args) -> int:
     if args.max_cases:
         test_rows = test_rows[: args.max_cases]
     train_rows = split_rows(rows, "train", args.data) if args.method else []
-    label = args.label or (args.method if args.method else Path(args.model).stem)
+    label = args.label or args.method or _model_label(Path(args.model))
     t0 = time.perf_counter()
     with OutputDir(args.out, overwrite=args.overwrite) as stage:
         estimate, desc = make_estimator(args, train_rows, progress, stage)
