@@ -471,8 +471,17 @@ def main(argv=None) -> int:
     ap.add_argument("--no-study", action="store_true", help="skip the Fig. 4 hyper-parameter study")
     ap.add_argument("--report-only", action="store_true", help="only rebuild the report from finished evaluations")
     ap.add_argument("--dry-run", action="store_true", help="print the steps that would run")
+    ap.add_argument("--simulate-args", default=None,
+                    help="arguments of `dc2 simulate-dataset` replacing the config's (one quoted string)")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs replacing the config's")
     args = ap.parse_args(argv)
-    cfg = CONFIGS[args.config]
+    cfg = dict(CONFIGS[args.config])
+    if args.simulate_args is not None:
+        import shlex
+
+        cfg["simulate"] = shlex.split(args.simulate_args)
+    if args.epochs is not None:
+        cfg["epochs"] = args.epochs
     work = Path(args.work or f"benchmark-work/{args.config}")
     steps = Steps(work, dry_run=args.dry_run)
     p = plan(cfg)

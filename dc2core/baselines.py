@@ -30,15 +30,15 @@ from .geometry import poses_to_params
 __all__ = ["LinearMotion", "SpeckleDecorrelation", "load_baseline", "BASELINE_KINDS"]
 
 
-def _training_params(sweeps) -> list[np.ndarray]:
-    out = []
-    for s in sweeps:
-        poses = s.require_poses(why="fitting a baseline")
-        s.require_frames(2, why="fitting a baseline")
-        out.append(poses_to_params(poses))
-    if not out:
-        raise DC2Error("fitting a baseline needs at least one tracked training sweep, got none")
-    return out
+def _training_params(sweep) -> np.ndarray:
+    """(T-1, 6) true motion of one tracked training sweep."""
+    poses = sweep.require_poses(why="fitting a baseline")
+    sweep.require_frames(2, why="fitting a baseline")
+    return poses_to_params(poses)
+
+
+def _no_sweeps() -> DC2Error:
+    return DC2Error("fitting a baseline needs at least one tracked training sweep, got none")
 
 
 def _save(obj: dict, path) -> Path:
@@ -57,8 +57,18 @@ class LinearMotion:
     params: np.ndarray | None = None
 
     def fit(self, train_sweeps) -> np.ndarray:
-        """Mean over every gap of every tracked training sweep; returns (6,) [mm, deg]."""
-        self.params = np.concatenate(_training_params(train_sweeps)).mean(axis=0)
+        """Mean over every gap of every tracked training sweep; returns (6,) [mm, deg].
+
+        ``train_sweeps`` may be any iterable (a generator reading one sweep at a time).
+        """
+        total, count = np.zeros(6), 0
+        for s in train_sweeps:
+            p = _training_params(s)
+            total += p.sum(axis=0)
+            count += p.shape[0]
+        if count == 0:
+            raise _no_sweeps()
+        self.params = total / count
         return self.params
 
     def predict(self, sweep) -> np.ndarray:
@@ -212,16 +222,19 @@ class SpeckleDecorrelation:
         return np.clip(np.searchsorted(edges, rows, side="right") - 1, 0, self.n_bands - 1)
 
     def fit(self, train_sweeps) -> "SpeckleDecorrelation":
-        """Calibrate the decorrelation curves on tracked sweeps (known elevational distances)."""
-        params = _training_params(train_sweeps)
-        allp = np.concatenate(params)
-        self.sign = 1.0 if allp[:, 2].mean() >= 0 else -1.0
-        self.az_deg = float(allp[:, 5].mean())
+        """Calibrate the decorrelation curves on tracked sweeps (known elevational distances).
+
+        ``train_sweeps`` may be any iterable (a generator reading one sweep at a time).
+        """
         from .geometry import relative_motion
 
         d2 = [[] for _ in range(self.n_bands)]
         lr = [[] for _ in range(self.n_bands)]
+        total, count = np.zeros(6), 0
         for s in train_sweeps:
+            p = _training_params(s)
+            total += p.sum(axis=0)
+            count += p.shape[0]
             mot = relative_motion(s.poses)
             sx, sy = s.spacing
             h = s.shape[0]
@@ -236,6 +249,11 @@ class SpeckleDecorrelation:
                     m = use & (band == k)
                     d2[k].append(z[m] ** 2)
                     lr[k].append(np.log(np.minimum(rho[m], 1.0)))
+        if count == 0:
+            raise _no_sweeps()
+        mean = total / count
+        self.sign = 1.0 if mean[2] >= 0 else -1.0
+        self.az_deg = float(mean[5])
         self.amplitude, self.sigma_mm = [], []
         glob_d2 = np.concatenate([np.concatenate(v) for v in d2])
         glob_lr = np.concatenate([np.concatenate(v) for v in lr])

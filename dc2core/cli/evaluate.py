@@ -173,13 +173,14 @@ def make_estimator(args, train_rows, progress, stage_dir):
     from ..baselines import BASELINE_KINDS
 
     progress.stage("fit baseline", len(train_rows))
-    sweeps = []
-    for k, r in enumerate(train_rows):
-        sweeps.append(load_case(r))
-        progress.update(k + 1, len(train_rows))
+
+    def sweeps():  # one sweep in memory at a time
+        for k, r in enumerate(train_rows):
+            yield load_case(r)
+            progress.update(k + 1, len(train_rows))
+
     baseline = BASELINE_KINDS[args.method]()
-    baseline.fit(sweeps)
-    del sweeps
+    baseline.fit(sweeps())
     baseline.save(stage_dir / "baseline.json")
     return baseline.predict, {"method": args.method, "n_train_cases": len(train_rows), "fitted": baseline.to_dict()}
 
