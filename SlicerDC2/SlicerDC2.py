@@ -145,13 +145,15 @@ class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     def setParameterNode(self, parameterNode) -> None:
         if self._parameterNode:
             self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
         self._parameterNode = parameterNode
         if self._parameterNode:
             self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
+            self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
             self.ui.reportText.setPlainText(self._parameterNode.report)
         self._updateButtons()
 
-    def _updateButtons(self) -> None:
+    def _updateButtons(self, caller=None, event=None) -> None:
         running = self._job is not None
         p = self._parameterNode
         ready = p is not None and (p.inputNode is not None or _given(p.inputFile))
