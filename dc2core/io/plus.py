@@ -222,4 +222,5 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None) -> S
             "orientation": orientation_flips(h)[2]}
     if dropped:
         meta["note"] = f"dropped {len(dropped)} frame(s) with INVALID status"
-    return Sweep(frames=frames[keep], spacing=sp, poses=poses, timestamps=ts, name=case_name(p), meta=meta)
+    kept = frames if not dropped else frames[keep]  # no 300 MB copy when nothing was dropped
+    return Sweep(frames=kept, spacing=sp, poses=poses, timestamps=ts, name=case_name(p), meta=meta)

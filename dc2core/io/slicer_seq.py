@@ -220,5 +220,5 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None) -> Swe
     poses, sp = split_pixel_scale(f4 @ mats[keep] @ f4 @ p2s, [labels[k] for k in keep], path=tp)
     meta.update({"transforms": str(tp), "pose_source": name, "world": "LPS",
                  "dropped_frames": [int(k) for k in np.flatnonzero(~ok)]})
-    return Sweep(frames=frames[keep], spacing=sp, poses=poses, timestamps=None if ts is None else ts[keep],
+    return Sweep(frames=frames if keep.size == t else frames[keep], spacing=sp, poses=poses, timestamps=None if ts is None else ts[keep],
                  name=case_name(p), meta=meta)
