@@ -1,0 +1,70 @@
+"""``dc2 simulate``: one simulated tracked transrectal sweep with prostate masks."""
+from __future__ import annotations
+
+NAME = "simulate"
+HELP = "simulate one tracked transrectal sweep (frames, poses, prostate masks) into NAME.igs.mha"
+DESCRIPTION = (HELP + ". Writes NAME.igs.mha (frames + ImageToReferenceTransform), NAME_mask.igs.mha and "
+               "NAME.json (patient, prostate volume, seed, probe). Deterministic for a seed.")
+
+
+def configure(parser):
+    from ..progress import add_progress_argument
+
+    parser.add_argument("--out", required=True, help="output NAME.igs.mha")
+    parser.add_argument("--frames", type=int, default=100, help="number of frames (default 100)")
+    parser.add_argument("--seed", type=int, default=0, help="case seed (default 0)")
+    parser.add_argument("--patient-seed", type=int, default=None, help="synthetic patient (default: the case seed)")
+    parser.add_argument("--height", type=int, default=480, help="frame rows (default 480)")
+    parser.add_argument("--width", type=int, default=640, help="frame columns (default 640)")
+    parser.add_argument("--probe", nargs="*", metavar="KEY=VALUE", default=[],
+                        help="fix probe settings (others are drawn from the documented ranges), "
+                             "e.g. center_frequency_mhz=6.5 fan_angle_deg=130")
+    parser.add_argument("--default-probe", action="store_true",
+                        help="start from the default (C9-5-like) settings instead of drawing them")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    add_progress_argument(parser)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..errors import DC2Error
+    from ..io.outputs import check_new_path
+    from ..io.plus_writer import mask_path
+    from ..progress import Progress
+
+    out = Path(args.out)
+    if not out.name.lower().endswith(".mha"):
+        raise DC2Error("--out must name a .igs.mha file", path=out)
+    if args.frames < 1:
+        raise DC2Error(f"--frames must be >= 1, got {args.frames}")
+    from ..simulate.probe import ProbeConfig, parse_overrides, sample_probe
+
+    overrides = parse_overrides(args.probe)
+    import numpy as np
+
+    if args.default_probe:
+        probe = ProbeConfig(height=args.height, width=args.width).with_overrides(overrides)
+    else:
+        rng = np.random.default_rng([int(args.seed), 0x5EE9])
+        probe = sample_probe(rng, height=args.height, width=args.width).with_overrides(overrides)
+    from ..simulate.dataset import write_case
+
+    name = out.name[: -len(".igs.mha")] if out.name.lower().endswith(".igs.mha") else out.name[:-4]
+    side = out.with_name(name + ".json")
+    for p in (out, mask_path(out), side):
+        check_new_path(p, overwrite=args.overwrite)
+    from ..runtime import setup_torch
+    from ..simulate import simulate_sweep
+
+    setup_torch()
+    prog = Progress(args.progress_format).stage("simulate", args.frames)
+    sweep = simulate_sweep(args.seed, n_frames=args.frames, probe=probe, height=args.height, width=args.width,
+                           patient_seed=args.patient_seed, name=name, progress=prog.update)
+    prog.close()
+    if not out.name.lower().endswith(".igs.mha"):
+        raise DC2Error("--out must end in .igs.mha", path=out)
+    write_case(sweep, out.parent if str(out.parent) else Path("."), name, overwrite=args.overwrite)
+    print(f"{out}: {sweep.n_frames} frames {sweep.shape[0]}x{sweep.shape[1]}, spacing {sweep.spacing[0]:.4f} mm, "
+          f"prostate {sweep.meta['prostate_cc']:.1f} cc ({sweep.meta['patient_id']})")
+    return 0

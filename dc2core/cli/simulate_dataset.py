@@ -1,0 +1,44 @@
+"""``dc2 simulate-dataset``: many simulated cases, a manifest, patient-wise splits."""
+from __future__ import annotations
+
+NAME = "simulate-dataset"
+HELP = "simulate P patients x K sweeps into a folder with manifest.csv (train/val/test by patient)"
+DESCRIPTION = (HELP + ". Resumable: cases already complete are kept. Parallel with --workers.")
+
+
+def configure(parser):
+    from ..progress import add_progress_argument
+
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--patients", type=int, required=True, help="number of synthetic patients")
+    parser.add_argument("--sweeps-per-patient", type=int, default=1, help="sweeps per patient (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--frames", type=int, nargs="+", default=[60, 300], metavar="N",
+                        help="frames per case: N, or MIN MAX (default 60 300)")
+    parser.add_argument("--height", type=int, default=480, help="frame rows (default 480)")
+    parser.add_argument("--width", type=int, default=640, help="frame columns (default 640)")
+    parser.add_argument("--probe", nargs="*", metavar="KEY=VALUE", default=[],
+                        help="probe settings fixed for every case (others drawn per case)")
+    parser.add_argument("--overwrite", action="store_true", help="discard the folder's content and start again")
+    add_progress_argument(parser)
+
+
+def run(args) -> int:
+    from ..errors import DC2Error
+    from ..progress import Progress
+    from ..simulate.probe import parse_overrides
+
+    if len(args.frames) not in (1, 2):
+        raise DC2Error(f"--frames takes N or MIN MAX, got {len(args.frames)} values")
+    frames = args.frames[0] if len(args.frames) == 1 else tuple(args.frames)
+    if min(args.frames) < 1:
+        raise DC2Error(f"--frames must be >= 1, got {args.frames}")
+    from ..simulate import simulate_dataset
+
+    prog = Progress(args.progress_format)
+    manifest = simulate_dataset(args.out, args.patients, args.sweeps_per_patient, args.seed, args.workers,
+                                frames=frames, height=args.height, width=args.width,
+                                probe_overrides=parse_overrides(args.probe), overwrite=args.overwrite, progress=prog)
+    print(f"{manifest}: {args.patients * args.sweeps_per_patient} cases")
+    return 0

@@ -1,0 +1,119 @@
+"""One simulated case: phantom + probe + sweep -> a tracked :class:`~dc2core.sweep.Sweep` with masks."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import DC2Error
+from ..sweep import Sweep
+from .motion import plan_sweep, sweep_poses
+from .phantom import Phantom, Rectum, sample_phantom
+from .probe import ProbeConfig, fan_geometry, sample_probe
+from .render import beam_grid, build_volumes, render_frames, sweep_bounds
+
+MAX_FRAMES = 2000
+
+
+def _check(n_frames, height, width):
+    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= MAX_FRAMES:
+        raise DC2Error(f"n_frames must be a whole number in [1, {MAX_FRAMES}], got {n_frames!r}")
+    for name, v in (("height", height), ("width", width)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 16 <= v <= 4096:
+            raise DC2Error(f"{name} must be a whole number of pixels in [16, 4096], got {v!r}")
+
+
+def frame_masks(phantom: Phantom, frame_to_world: np.ndarray, geom, field: np.ndarray) -> np.ndarray:
+    """(T, H, W) uint8: 1 where a pixel centre (inside the fan) lies inside the gland."""
+    pts = geom.pixel_points_probe() - geom.image_to_probe[:3, 3]     # image frame mm
+    sel = pts[field]
+    out = np.zeros((len(frame_to_world), geom.height, geom.width), np.uint8)
+    for i, f in enumerate(frame_to_world):
+        w = sel @ f[:3, :3].T + f[:3, 3]
+        m = np.zeros(field.shape, np.uint8)
+        m[field] = phantom.prostate_inside(w)
+        out[i] = m
+    return out
+
+
+def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None = None, height: int = 480,
+                   width: int = 640, patient_seed: int | None = None, name: str | None = None,
+                   phantom: Phantom | None = None, homogeneous: bool = False, noise: bool = True,
+                   keep_envelope: bool = False, poses: np.ndarray | None = None, progress=None) -> Sweep:
+    """Simulate one tracked transrectal sweep with prostate masks; deterministic for ``seed``.
+
+    Args:
+        seed: drives the probe settings (when ``probe`` is None), the sweep and the speckle.
+        n_frames: frames T (1-2000).
+        probe: imaging settings; None draws them from :data:`~.probe.PROBE_RANGES`. Its
+            ``height``/``width`` are replaced by the arguments.
+        height, width: frame size in pixels.
+        patient_seed: the synthetic patient (phantom and scatterers); default ``seed``.
+        name: case name (default ``sim{seed}``).
+        phantom: use this patient instead of drawing one from ``patient_seed``.
+        homogeneous: replace the anatomy by one uniform fully-developed-speckle tissue
+            (for measurements of speckle statistics); masks are then empty.
+        noise: add electronic noise.
+        keep_envelope: keep the (T, Nr, Nt) envelope (after TGC, before log compression)
+            in ``meta["envelope"]`` with the beam grid in ``meta["beam"]`` (measurements).
+        poses: (T, 4, 4) probe_to_world to use instead of a drawn sweep (measurements).
+        progress: optional ``callback(done, total)``.
+
+    Returns:
+        Sweep: frames (T, H, W) uint8, spacing (s, s) mm, poses (T, 4, 4) frame_to_world mm,
+        masks (T, H, W) uint8 (1 = prostate), field (H, W) bool fan, meta with
+        ``patient_id``, ``prostate_cc``, ``seed``, ``patient_seed``, ``probe`` (settings),
+        ``sweep`` (motion parameters), ``image_to_probe`` (4x4) and ``simulator``.
+    """
+    _check(n_frames, height, width)
+    seed = int(seed)
+    rng = np.random.default_rng([seed, 0x5EE9])
+    if probe is None:
+        probe = sample_probe(rng, height=height, width=width)
+    elif not isinstance(probe, ProbeConfig):
+        raise DC2Error(f"probe must be a ProbeConfig or None, got {type(probe).__name__}")
+    probe = probe.with_overrides({"height": height, "width": width})
+    pseed = seed if patient_seed is None else int(patient_seed)
+    ph = phantom if phantom is not None else sample_phantom(pseed)
+    geom = fan_geometry(probe)
+    half_length = float(ph.axes[2] * 1.1)
+    plan = plan_sweep(rng, n_frames, center_y=float(ph.center[1]), half_length=half_length,
+                      probe_radius=probe.radius_mm)
+    rectum = Rectum(probe_radius=probe.radius_mm, pivot_mm=plan.pivot_mm, wall_mm=ph.wall_mm)
+    if poses is None:
+        probe_poses = sweep_poses(rng, plan, n_frames, probe.radius_mm)
+        # centre the sweep on the gland's elevation
+        probe_poses = _shift_z(probe_poses, float(ph.center[2]), plan.pivot_mm + probe.radius_mm)
+    else:
+        probe_poses = np.asarray(poses, dtype=np.float64)
+        if probe_poses.shape != (n_frames, 4, 4):
+            raise DC2Error(f"poses must be ({n_frames}, 4, 4), got {probe_poses.shape}")
+    beam = beam_grid(probe, geom)
+    lo, hi = sweep_bounds(beam, probe_poses)
+    vols = build_volumes(ph, rectum, lo, hi, seed=pseed * 1_000_003 + 11, homogeneous=homogeneous)
+    rendered = render_frames(vols, beam, probe, geom, probe_poses, seed, noise=noise, keep_envelope=keep_envelope,
+                             progress=progress)
+    frame_to_world = probe_poses @ geom.image_to_probe
+    field = geom.field_mask()
+    masks = np.zeros_like(rendered.frames) if homogeneous else frame_masks(ph, frame_to_world, geom, field)
+    meta = {
+        "patient_id": ph.patient_id, "prostate_cc": round(float(ph.volume_cc), 3), "seed": seed,
+        "patient_seed": pseed, "probe": probe.to_dict(), "sweep": plan.to_dict(),
+        "image_to_probe": geom.image_to_probe.tolist(), "simulator": "dc2core.simulate (speckle-field engine)",
+        "frame_rate_hz": plan.frame_rate_hz,
+    }
+    if keep_envelope:
+        meta["envelope"] = rendered.envelope
+        meta["beam"] = beam
+    ts = np.arange(n_frames) / plan.frame_rate_hz
+    return Sweep(frames=rendered.frames, spacing=geom.spacing, poses=frame_to_world, masks=masks, field=field,
+                 timestamps=ts, name=name or f"sim{seed}", meta=meta)
+
+
+def _shift_z(probe_poses: np.ndarray, z: float, lever: float) -> np.ndarray:
+    """Tilt the whole sweep about the pivot so its middle looks at elevation ``z``."""
+    from ..geometry import params_to_matrix
+
+    ang = np.degrees(np.arctan2(z, lever + 20.0))
+    pivot = np.eye(4)
+    pivot[1, 3] = -lever
+    m = pivot @ params_to_matrix([0, 0, 0, ang, 0, 0]) @ np.linalg.inv(pivot)
+    return m @ probe_poses

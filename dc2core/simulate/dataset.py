@@ -1,0 +1,211 @@
+"""Many simulated cases on disk: files, ``manifest.csv``, patient-wise splits, resumable, parallel.
+
+Layout of ``out_dir``::
+
+    dataset.json                 the parameters (a rerun must match them, or pass overwrite)
+    manifest.csv                 case, patient, split, path, mask_path, frames, prostate_cc
+    NAME.igs.mha                 frames + per-frame ImageToReferenceTransform (PLUS)
+    NAME_mask.igs.mha            prostate masks, same geometry
+    NAME.json                    patient id, prostate volume, seeds, probe and sweep parameters
+
+A case counts as done when its ``NAME.json`` exists (written last, atomically, after both
+images): a rerun keeps done cases and redoes the rest.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DC2Error, OutputExistsError
+
+SPLITS = (("train", 0.70), ("val", 0.15), ("test", 0.15))
+MANIFEST_FIELDS = ("case", "patient", "split", "path", "mask_path", "frames", "prostate_cc")
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    name: str
+    patient: str
+    split: str
+    seed: int
+    patient_seed: int
+    n_frames: int
+    height: int
+    width: int
+    probe_overrides: tuple
+
+
+def _derive(*key: int) -> int:
+    return int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, dtype=np.uint32)[0])
+
+
+def patient_splits(n_patients: int, seed: int) -> list[str]:
+    """Deterministic split per patient index: 70/15/15 train/val/test (at least one each when P >= 3)."""
+    order = np.random.default_rng([int(seed), 0x5B11]).permutation(n_patients)
+    n_val = int(round(SPLITS[1][1] * n_patients))
+    n_test = int(round(SPLITS[2][1] * n_patients))
+    if n_patients >= 3:
+        n_val, n_test = max(n_val, 1), max(n_test, 1)
+    out = ["train"] * n_patients
+    for rank, p in enumerate(order):
+        if rank < n_test:
+            out[p] = "test"
+        elif rank < n_test + n_val:
+            out[p] = "val"
+    return out
+
+
+def plan_dataset(patients: int, sweeps_per_patient: int, seed: int, *, frames=(60, 300), height=480, width=640,
+                 probe_overrides: dict | None = None) -> list[CaseSpec]:
+    """The cases of a dataset, deterministic for ``seed``."""
+    lo, hi = (frames, frames) if isinstance(frames, (int, np.integer)) else tuple(frames)
+    splits = patient_splits(patients, seed)
+    rng = np.random.default_rng([int(seed), 0xF4A3])
+    over = tuple(sorted((probe_overrides or {}).items()))
+    out = []
+    for p in range(patients):
+        pseed = _derive(seed, p, 1)
+        for k in range(sweeps_per_patient):
+            out.append(CaseSpec(name=f"p{p:04d}_s{k:02d}", patient=f"P{p:04d}", split=splits[p], seed=_derive(seed, p, k, 2),
+                                patient_seed=pseed, n_frames=int(rng.integers(lo, hi + 1)), height=height, width=width,
+                                probe_overrides=over))
+    return out
+
+
+def _case_done(out: Path, name: str) -> dict | None:
+    side = out / f"{name}.json"
+    if not (side.exists() and (out / f"{name}.igs.mha").exists() and (out / f"{name}_mask.igs.mha").exists()):
+        return None
+    try:
+        return json.loads(side.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_case(sweep, out: Path, name: str, *, overwrite: bool = True) -> dict:
+    """Write ``NAME.igs.mha``, ``NAME_mask.igs.mha`` and (last) ``NAME.json``; return the sidecar."""
+    from ..io import write_plus_metafile
+    from ..io.outputs import atomic_file
+
+    path = out / f"{name}.igs.mha"
+    write_plus_metafile(sweep, path, overwrite=overwrite, write_masks=True)
+    side = {k: v for k, v in sweep.meta.items() if k not in ("envelope", "beam")}
+    side.update(case=name, frames=sweep.n_frames, spacing_mm=list(sweep.spacing), height=sweep.shape[0],
+                width=sweep.shape[1], path=path.name, mask_path=f"{name}_mask.igs.mha")
+    with atomic_file(out / f"{name}.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(side, indent=1))
+    return side
+
+
+def _run_case(args):
+    spec, out = args
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    from ..runtime import setup_torch
+    from .case import simulate_sweep
+    from .probe import ProbeConfig, sample_probe
+
+    setup_torch(int(os.environ.get("DC2_SIM_THREADS", "1")))
+    probe = None
+    if spec.probe_overrides:
+        rng = np.random.default_rng([spec.seed, 0x5EE9])
+        probe = sample_probe(rng, height=spec.height, width=spec.width).with_overrides(dict(spec.probe_overrides))
+    sweep = simulate_sweep(spec.seed, n_frames=spec.n_frames, probe=probe, height=spec.height, width=spec.width,
+                           patient_seed=spec.patient_seed, name=spec.name)
+    sweep.meta["patient_id"] = spec.patient
+    sweep.meta["split"] = spec.split
+    return write_case(sweep, Path(out), spec.name)
+
+
+def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int, workers: int = 1, *,
+                     frames=(60, 300), height: int = 480, width: int = 640, probe_overrides: dict | None = None,
+                     overwrite: bool = False, progress=None) -> Path:
+    """Simulate ``patients x sweeps_per_patient`` cases into ``out_dir``; return the manifest path.
+
+    Args:
+        out_dir: folder (created; a folder of another dataset is refused unless ``overwrite``).
+        patients, sweeps_per_patient: P >= 1 synthetic patients, K >= 1 sweeps each.
+        seed: dataset seed (same seed and parameters -> same files).
+        workers: processes (each case runs single-threaded in its worker).
+        frames: frames per case, an int or an inclusive (min, max) range.
+        height, width: frame size in pixels.
+        probe_overrides: ``{setting: value}`` fixed for every case (others drawn per case).
+        overwrite: discard what ``out_dir`` holds and start again.
+        progress: a :class:`dc2core.progress.Progress` (optional).
+    """
+    for name, v, lo in (("patients", patients, 1), ("sweeps_per_patient", sweeps_per_patient, 1), ("workers", workers, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise DC2Error(f"{name} must be a whole number >= {lo}, got {v!r}")
+    f_lo, f_hi = (frames, frames) if isinstance(frames, (int, np.integer)) else tuple(frames)
+    if not 1 <= f_lo <= f_hi <= 2000:
+        raise DC2Error(f"frames must be in [1, 2000] (min <= max), got {frames!r}")
+    if probe_overrides:
+        from .probe import ProbeConfig
+
+        ProbeConfig().with_overrides(probe_overrides)  # validate before writing anything
+    out = Path(out_dir)
+    params = {"patients": patients, "sweeps_per_patient": sweeps_per_patient, "seed": int(seed), "frames": [f_lo, f_hi],
+              "height": height, "width": width, "probe_overrides": dict(sorted((probe_overrides or {}).items()))}
+    desc = out / "dataset.json"
+    if out.exists() and any(out.iterdir()):
+        old = None
+        try:
+            old = json.loads(desc.read_text())
+        except (OSError, ValueError):
+            pass
+        if old != params and not overwrite:
+            raise OutputExistsError("exists and holds something else than this dataset (different parameters "
+                                    "or not a dataset); pass --overwrite to replace it", path=out)
+        if overwrite:
+            import shutil
+
+            shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    from ..io.outputs import atomic_file
+
+    with atomic_file(desc, overwrite=True) as tmp:
+        tmp.write_text(json.dumps(params, indent=1))
+    specs = plan_dataset(patients, sweeps_per_patient, seed, frames=(f_lo, f_hi), height=height, width=width,
+                         probe_overrides=probe_overrides)
+    done = {s.name: _case_done(out, s.name) for s in specs}
+    todo = [s for s in specs if done[s.name] is None]
+    if progress is not None:
+        progress.stage("simulate", len(specs))
+        progress.update(len(specs) - len(todo), len(specs))
+    n_done = len(specs) - len(todo)
+    if todo:
+        if workers == 1:
+            results = map(_run_case, [(s, str(out)) for s in todo])
+            pool = None
+        else:
+            import multiprocessing as mp
+
+            pool = mp.get_context("spawn").Pool(min(workers, len(todo)))
+            results = pool.imap_unordered(_run_case, [(s, str(out)) for s in todo])
+        try:
+            for side in results:
+                done[side["case"]] = side
+                n_done += 1
+                if progress is not None:
+                    progress.update(n_done, len(specs))
+        finally:
+            if pool is not None:
+                pool.close()
+                pool.join()
+    if progress is not None:
+        progress.close()
+    manifest = out / "manifest.csv"
+    with atomic_file(manifest, overwrite=True) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            wr = csv.DictWriter(fh, fieldnames=MANIFEST_FIELDS)
+            wr.writeheader()
+            for s in specs:
+                side = done[s.name]
+                wr.writerow({"case": s.name, "patient": s.patient, "split": s.split, "path": side["path"],
+                             "mask_path": side["mask_path"], "frames": side["frames"],
+                             "prostate_cc": side["prostate_cc"]})
+    return manifest
