@@ -68,9 +68,12 @@ def orientation_flips(h: metafile.MetaHeader) -> tuple[bool, bool, str]:
 
     First letter: where the image x axis (increasing column) points, M = marked side,
     U = unmarked side; second letter: where y (increasing row) points, F = far, N = near.
-    MF is PLUS's and our convention; U flips columns, N flips rows. A third letter (3D) is ignored.
+    MF is PLUS's and our convention; U flips columns, N flips rows. A third letter (3D) is ignored;
+    ``??`` (unknown) leaves the frames as stored.
     """
     o = (h.get("UltrasoundImageOrientation") or "MF").strip().upper()
+    if o.startswith("??"):  # "unknown" (Slicer and PLUS placeholder): frames are taken as stored
+        return False, False, "??"
     if len(o) < 2 or o[0] not in "MU" or o[1] not in "FN":
         raise FileFormatError(f"UltrasoundImageOrientation = {o!r}, expected MF, MN, UF or UN", path=h.path)
     return o[0] == "U", o[1] == "N", o[:2]

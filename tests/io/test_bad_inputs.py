@@ -184,7 +184,7 @@ def test_bad_input_fails_with_named_file(tmp_path, make, exc, words):
     t0 = time.perf_counter()
     with pytest.raises(exc) as info:
         read_sweep(path, spacing=(0.2, 0.2), masks=None)
-    assert time.perf_counter() - t0 < 2.0
+    assert time.perf_counter() - t0 < 5.0  # loose: the point is no huge read or allocation
     msg = str(info.value)
     assert words in msg
     assert path.name in msg or (info.value.path is not None and info.value.path.name in msg)

@@ -92,14 +92,14 @@ def test_spacing_argument_must_agree_with_transform_scale(tmp_path):
 
 @pytest.mark.parametrize("orient, expect", [
     ("MF", lambda f: f), ("UF", lambda f: f[:, :, ::-1]), ("MN", lambda f: f[:, ::-1, :]),
-    ("UN", lambda f: f[:, ::-1, ::-1]),
+    ("UN", lambda f: f[:, ::-1, ::-1]), ("MFA", lambda f: f), ("??", lambda f: f),
 ])
 def test_orientation_flipped_to_mf(tmp_path, orient, expect):
     fr = frames_uint8(2)
     p = make_mha(tmp_path / "o.mha", fr, extra={"UltrasoundImageOrientation": orient})
     r = read_sweep(p, spacing=(1, 1))
     assert np.array_equal(r.frames, expect(fr))
-    assert r.meta["orientation"] == orient
+    assert r.meta["orientation"] == orient[:2]
 
 
 def test_invalid_frames_dropped_and_noted(tmp_path):
