@@ -66,6 +66,7 @@ class SlicerDC2ParameterNode:
     inputFile: Path
     maskNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
     modelFile: Path  # empty = the model bundled with dc2core
+    pixelSpacing: Annotated[float, WithinRange(0.0, 5.0)] = 0.0  # mm, for a video / PNG input file; 0 = from the file
     spacing: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
     stride: Annotated[int, WithinRange(1, 64)] = 1
     device: Annotated[str, Choice(list(runner.DEVICES))] = "auto"
@@ -240,7 +241,7 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
         if importlib.util.find_spec("torch") is None and importlib.util.find_spec("PyTorchUtils") is not None:
             slicer.modules.pytorchutils.logic().installTorch(askConfirmation=False)  # the right CUDA build
         with slicer.util.WaitCursor():
-            slicer.util.pip_install(f'"{target}"' if os.name == "nt" else target)
+            slicer.util.pip_install([target])  # a list: a path with spaces stays one argument
         importlib.invalidate_caches()
         return importlib.util.find_spec("dc2core") is not None
 
@@ -263,8 +264,10 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
             input_path = exported.path
         else:
             raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
+        pixel_spacing = (p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing and _given(p.inputFile) else None
         options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
-                                    spacing=p.spacing or None, stride=p.stride, device=p.device)
+                                    pixel_spacing=pixel_spacing, spacing=p.spacing or None, stride=p.stride,
+                                    device=p.device)
         out_dir = workdir / "result"
         cmd = runner.build_command(input_path, out_dir, options, python=self.pythonExecutable())
         logging.info("SlicerDC2: running %s", subprocess.list2cmdline(cmd))

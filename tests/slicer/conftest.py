@@ -4,6 +4,7 @@
 with plain pytest, and the MRML side with Kitware's slicer-core wheel when
 DC2_SLICER_PY names a Python that has it (test_slicer_mrml.py).
 """
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ if str(MODULE_DIR) not in sys.path:
     sys.path.insert(0, str(MODULE_DIR))
 
 
+@functools.lru_cache(maxsize=None)
 def dc2_has_command(name: str) -> bool:
     """Whether ``python -m dc2core NAME`` exists in this checkout (asks the real CLI)."""
     r = subprocess.run([sys.executable, "-m", "dc2core", name, "--help"], capture_output=True, text=True,

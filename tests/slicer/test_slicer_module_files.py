@@ -1,0 +1,77 @@
+"""Static checks of the Slicer module files that need no Slicer: the .ui widgets the code uses
+exist, the GUI binds to real parameter-node fields, CMake installs every script and resource."""
+import ast
+import re
+import xml.etree.ElementTree as ET
+
+import cv2
+from conftest import MODULE_DIR, REPO
+
+MODULE = MODULE_DIR / "SlicerDC2.py"
+UI = MODULE_DIR / "Resources" / "UI" / "SlicerDC2.ui"
+
+
+def _parameter_fields():
+    tree = ast.parse(MODULE.read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "SlicerDC2ParameterNode")
+    return {n.target.id for n in cls.body if isinstance(n, ast.AnnAssign)}
+
+
+def _ui():
+    return ET.parse(UI).getroot()
+
+
+def test_module_keeps_slicers_four_classes_and_stays_thin():
+    tree = ast.parse(MODULE.read_text())
+    classes = {n.name: [ast.unparse(b) for b in n.bases] for n in tree.body if isinstance(n, ast.ClassDef)}
+    assert classes["SlicerDC2"] == ["ScriptedLoadableModule"]
+    assert classes["SlicerDC2Widget"][0] == "ScriptedLoadableModuleWidget"
+    assert classes["SlicerDC2Logic"] == ["ScriptedLoadableModuleLogic"]
+    assert classes["SlicerDC2Test"] == ["ScriptedLoadableModuleTest"]
+    assert len(MODULE.read_text().splitlines()) < 450
+    assert "import torch" not in MODULE.read_text()
+
+
+def test_ui_widgets_used_by_the_widget_exist():
+    names = {w.get("name") for w in _ui().iter("widget")}
+    used = set(re.findall(r"self\.ui\.(\w+)", MODULE.read_text()))
+    assert used <= names, used - names
+
+
+def test_gui_binds_only_to_parameter_node_fields():
+    fields = _parameter_fields()
+    bound = {}
+    for w in _ui().iter("widget"):
+        for prop in w.findall("property"):
+            if prop.get("name") == "SlicerParameterName":
+                bound[w.get("name")] = prop.find("string").text
+    assert set(bound.values()) <= fields, set(bound.values()) - fields
+    expected = {"inputNode", "inputFile", "pixelSpacing", "maskNode", "modelFile", "spacing", "stride", "device",
+                "useTracking"}
+    assert set(bound.values()) == expected
+
+
+def test_device_choices_match_the_runner():
+    from SlicerDC2Lib.runner import DEVICES
+
+    combo = next(w for w in _ui().iter("widget") if w.get("name") == "deviceComboBox")
+    items = [i.find("property/string").text for i in combo.findall("item")]
+    assert tuple(items) == DEVICES
+
+
+def test_cmake_lists_every_script_and_resource():
+    cmake = (MODULE_DIR / "CMakeLists.txt").read_text()
+    for py in sorted((MODULE_DIR / "SlicerDC2Lib").glob("*.py")):
+        assert f"${{MODULE_NAME}}Lib/{py.name}" in cmake, py.name
+    assert "Resources/Icons/${MODULE_NAME}.png" in cmake and "Resources/UI/${MODULE_NAME}.ui" in cmake
+    assert "slicerMacroBuildScriptedModule" in cmake and "WITH_GENERIC_TESTS" in cmake
+    top = (REPO / "CMakeLists.txt").read_text()
+    for key in ("project(SlicerDC2)", "find_package(Slicer REQUIRED)", "include(${Slicer_USE_FILE})",
+                "add_subdirectory(SlicerDC2)", "include(${Slicer_EXTENSION_GENERATE_CONFIG})",
+                "include(${Slicer_EXTENSION_CPACK})"):
+        assert key in top, key
+
+
+def test_icon_is_a_128_pixel_png():
+    img = cv2.imread(str(MODULE_DIR / "Resources" / "Icons" / "SlicerDC2.png"), cv2.IMREAD_UNCHANGED)
+    assert img is not None and img.shape[:2] == (128, 128)
