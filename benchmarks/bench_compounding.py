@@ -6,6 +6,7 @@ Target: 92 M pixels/s for nearest, 10x real time for a 30 fps 480x640 stream.
 """
 from __future__ import annotations
 
+import os
 import resource
 import time
 
@@ -31,13 +32,16 @@ def _sweep(t: int, h: int, w: int, fan: bool):
     return Sweep(frames=frames, spacing=(0.2, 0.2), poses=poses, field=field)
 
 
-def _time(fn, repeats: int) -> float:
-    best = np.inf
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """Best (wall s, CPU s) of ``repeats`` calls. The splat runs on one thread, so its CPU time is
+    what it costs even when other processes share the cores (the wall time then is longer)."""
+    best_wall = best_cpu = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        best_wall = min(best_wall, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return best_wall, best_cpu
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -45,7 +49,7 @@ def run(quick: bool = False) -> list[dict]:
     from dc2core.compounding.engine import splat
     from dc2core.runtime import setup_torch
 
-    torch = setup_torch()
+    setup_torch()
     t, h, w = (60, 240, 320) if quick else (300, 480, 640)
     rows = []
     for fan in (False, True):
@@ -59,13 +63,15 @@ def run(quick: bool = False) -> list[dict]:
             run_once = lambda: splat(sweep.frames, sweep.spacing, sweep.poses, grid, field,  # noqa: E731
                                      interpolation=interp, compounding="mean")
             run_once()  # warm up (allocator, torch threads)
-            dt = _time(run_once, 1 if quick else 3)
-            rate = npix / dt
+            dt, cpu = _time(run_once, 1 if quick else 3)
             what = "fan field, 62 % of pixels" if fan else "full frames"
-            rows.append({"name": f"{interp} splat, {what}", "value": rate / 1e6, "unit": "M pixels/s",
-                         "target": ">= 92" if interp == "nearest" else "",
-                         "note": f"{t} frames {h}x{w} into {grid.size[0]}x{grid.size[1]}x{grid.size[2]} at 0.3 mm, "
-                                 f"{dt:.2f} s, torch {torch.get_num_threads()} threads"})
+            note = (f"{t} frames {h}x{w} into {grid.size[0]}x{grid.size[1]}x{grid.size[2]} at 0.3 mm; "
+                    f"{dt:.2f} s wall, {cpu:.2f} s CPU; load average {os.getloadavg()[0]:.1f}")
+            rows.append({"name": f"{interp} splat, {what} (wall clock)", "value": npix / dt / 1e6, "unit": "M pixels/s",
+                         "target": ">= 92" if interp == "nearest" else "", "note": note})
+            rows.append({"name": f"{interp} splat, {what} (per CPU second)", "value": npix / cpu / 1e6,
+                         "unit": "M pixels/s", "target": ">= 92" if interp == "nearest" else "",
+                         "note": "one thread: the rate on an otherwise idle core"})
     sweep = _sweep(t, h, w, False)
     cfg = CompoundConfig(spacing_mm=0.3, fill_holes_mm=0.0)
     t0 = time.perf_counter()
@@ -75,6 +81,11 @@ def run(quick: bool = False) -> list[dict]:
     t0 = time.perf_counter()
     compound(sweep, config=CompoundConfig(spacing_mm=0.3, fill_holes_mm=1.0))
     rows.append({"name": "compound() with 1 mm hole filling", "value": time.perf_counter() - t0, "unit": "s"})
+    from dc2core.compounding import estimate_memory
+
+    est = estimate_memory(vol.grid, int(sweep.frames[0].size), fill_holes=True) / 2 ** 30
+    rows.append({"name": "estimate_memory() for that grid (with hole filling)", "value": est, "unit": "GiB",
+                 "note": "what the max_memory_gb check compares"})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
     rows.append({"name": "peak resident memory of the benchmark process", "value": peak, "unit": "GiB",
                  "note": f"includes the {sweep.frames.nbytes / 2 ** 20:.0f} MiB of frames and torch itself"})

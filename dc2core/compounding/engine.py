@@ -63,7 +63,7 @@ def accumulator_bytes(grid, *, interpolation: str, compounding: str, packed: boo
 
 def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.ndarray, *,
           interpolation: str = "nearest", compounding: str = "mean", progress=None,
-          chunk_pixels: int = CHUNK_PIXELS):
+          chunk_pixels: int = CHUNK_PIXELS, threads: int = 1):
     """Paste field pixels of every frame into ``grid``.
 
     Args:
@@ -76,12 +76,25 @@ def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.
             (trilinear splat: weights (1-f)/f per axis to the 8 neighbouring voxel centres).
         compounding: "mean" (weighted mean) or "max" (largest value with a nonzero weight).
         progress: optional :class:`dc2core.progress.Progress`.
+        chunk_pixels: pixels per chunk (about one 480x640 frame by default: cache-sized temporaries).
+        threads: torch threads for the splat (restored afterwards). One by default: the work is
+            memory-bound and on a small shared VM two threads measured 2x slower than one.
 
     Returns:
         (value, weight): (nz, ny, nx) float32 arrays; value is the compounded intensity (0 where
         weight is 0), weight the hit count (nearest) or the sum of splat weights (linear).
     """
     torch = setup_torch()
+    prev = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _splat(torch, frames, pixel_spacing, poses, grid, field, interpolation=interpolation,
+                      compounding=compounding, progress=progress, chunk_pixels=chunk_pixels)
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, compounding, progress, chunk_pixels):
     t, h, w = frames.shape
     rows, cols = np.nonzero(field)
     npix = rows.size
@@ -103,8 +116,9 @@ def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.
     idx_dtype = torch.int32 if nvox < 2 ** 31 else torch.int64
     coef = torch.tensor([1, px, px * py], dtype=idx_dtype).view(1, 3, 1)
     packed = interpolation == "nearest" and compounding == "mean" and packable(frames, pixel_spacing, grid)
-    acc = torch.zeros(nvox, dtype=torch.float64)
-    wacc = None if packed else torch.zeros(nvox, dtype=torch.float64)
+    # numpy zeros are calloc'ed: pages are zeroed lazily, only where pixels land
+    acc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
+    wacc = None if packed else torch.from_numpy(np.zeros(nvox, dtype=np.float64))
     if compounding == "max":
         acc = torch.full((nvox,), -np.inf, dtype=torch.float32)
     a32 = torch.from_numpy(affines.astype(np.float32))
