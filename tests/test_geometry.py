@@ -44,12 +44,14 @@ def test_gimbal_lock_decomposition():
     np.testing.assert_allclose(g.params_to_matrix(p), m, atol=1e-9)
 
 
-angles = st.floats(-179.0, 179.0)
-small = st.floats(-50.0, 50.0)
+# torch.set_flush_denormal(True) (dc2core.runtime) turns on flush-to-zero for the whole
+# process, and hypothesis cannot draw subnormal floats then: ask for none.
+angles = st.floats(-179.0, 179.0, allow_subnormal=False)
+small = st.floats(-50.0, 50.0, allow_subnormal=False)
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.tuples(small, small, small, angles, st.floats(-89.0, 89.0), angles))
+@given(st.tuples(small, small, small, angles, st.floats(-89.0, 89.0, allow_subnormal=False), angles))
 def test_params_round_trip_property(p):
     back = g.matrix_to_params(g.params_to_matrix(p))
     np.testing.assert_allclose(back, p, atol=1e-7)
