@@ -352,28 +352,31 @@ class SlicerDC2Test(ScriptedLoadableModuleTest):
         self.test_reconstruct_simulated_sweep()
 
     def test_reconstruct_simulated_sweep(self):
-        import SimpleITK as sitk
-
         logic = SlicerDC2Logic()
         self.assertTrue(logic.ensureDependencies(ask=False))
+        from dc2core.io import read_sweep  # numpy-level reader; no torch in Slicer's process
+
         tmp = Path(tempfile.mkdtemp(prefix="SlicerDC2Test-", dir=slicer.app.temporaryPath))
-        sim = tmp / "sim"
-        subprocess.run([logic.pythonExecutable(), "-m", "dc2core", "simulate", "--out", str(sim)], check=True)
-        sweep_file = next(f for f in sorted(sim.glob("*.igs.mha")) if not f.name.endswith("_mask.igs.mha"))
-        frames = sitk.GetArrayFromImage(sitk.ReadImage(str(sweep_file)))  # (T, H, W)
-        spacing = sitk.ReadImage(str(sweep_file)).GetSpacing()[:2]
-        seq = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSequenceNode", "sim frames")
-        for t, frame in enumerate(frames):
-            v = slicer.vtkMRMLScalarVolumeNode()
-            slicer.util.updateVolumeFromArray(v, frame[None])
-            v.SetSpacing(spacing[0], spacing[1], 1.0)
-            seq.SetDataNodeAtValue(v, str(t))
-        browser = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", "sim")
-        nodes._set_primary(browser, seq)
-        slicer.modules.sequences.logic().UpdateProxyNodesFromSequences(browser)
+        sweep_file = tmp / "sim.igs.mha"
+        subprocess.run([logic.pythonExecutable(), "-m", "dc2core", "simulate", "--out", str(sweep_file),
+                        "--frames", "40", "--height", "160", "--width", "200", "--seed", "3"], check=True)
+        sweep = read_sweep(sweep_file)  # frames, spacing, masks (sim_mask.igs.mha)
+        browsers = []
+        for name, stack in (("sim frames", sweep.frames), ("sim masks", sweep.masks)):
+            seq = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSequenceNode", name)
+            for t, frame in enumerate(stack):
+                v = slicer.vtkMRMLLabelMapVolumeNode() if name == "sim masks" else slicer.vtkMRMLScalarVolumeNode()
+                slicer.util.updateVolumeFromArray(v, frame[None])
+                v.SetSpacing(sweep.spacing[0], sweep.spacing[1], 1.0)
+                seq.SetDataNodeAtValue(v, str(t))
+            browser = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", name)
+            nodes._set_primary(browser, seq)
+            slicer.modules.sequences.logic().UpdateProxyNodesFromSequences(browser)
+            browsers.append(browser)
+        frames = sweep.frames
 
         p = logic.getParameterNode()
-        p.inputNode = browser
+        p.inputNode, p.maskNode = browsers
         p.device = "cpu"
         out = logic.run(p, on_event=None, timeout=1800, keep_files=True)
 
@@ -382,9 +385,10 @@ class SlicerDC2Test(ScriptedLoadableModuleTest):
         np.testing.assert_allclose(nodes.volume_ijk_to_ras(p.outputVolume), expected, atol=1e-4)
         self.assertIsNotNone(p.outputTrajectory)
         self.assertEqual(p.outputTrajectory.GetNumberOfDataNodes(), len(frames))
-        if p.outputSegmentation is not None:
-            segmentation = p.outputSegmentation.GetSegmentation()
-            self.assertIsNotNone(segmentation.GetSegmentIdBySegmentName(nodes.SEGMENT_NAME))
+        self.assertIsNotNone(p.outputSegmentation)  # the given masks, posed on the volume's grid
+        segmentation = p.outputSegmentation.GetSegmentation()
+        self.assertTrue(segmentation.GetSegmentIdBySegmentName(nodes.SEGMENT_NAME))
+        self.assertTrue(p.report)
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(out.out_dir.parent, ignore_errors=True)
         self.delayDisplay("SlicerDC2 end-to-end test passed")
