@@ -3,7 +3,7 @@
 slicer-core pins vtk==9.6.2, so it lives in its own venv, outside the repo::
 
     python3.11 -m venv /tmp/slicer-venv
-    /tmp/slicer-venv/bin/pip install slicer-core SimpleITK numpy      # ~20 s here
+    /tmp/slicer-venv/bin/pip install slicer-core SimpleITK numpy      # ~30 s, 1.3 GB here
     DC2_SLICER_PY=/tmp/slicer-venv/bin/python .venv/bin/python -m pytest tests/slicer
 
 The test runs ``SlicerDC2/Testing/Python/SlicerDC2LibTest.py`` -- the same file
