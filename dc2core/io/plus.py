@@ -155,6 +155,43 @@ def resolve_poses(ff: FrameFields, *, path, image_to_probe=None) -> tuple[str, l
     return "none", [], None
 
 
+def _pixel_poses(ff, keep, name, user_sp, p):
+    """Poses and spacing from a pixel-scaled image-to-world transform."""
+    mats, labels = _matrices(ff, keep, name, p)
+    poses, sp = split_pixel_scale(mats, labels, path=p)
+    if user_sp is not None and max(abs(user_sp[0] / sp[0] - 1), abs(user_sp[1] / sp[1] - 1)) > 0.01:
+        raise SweepError(f"spacing={user_sp} disagrees with the {name}Transform pixel scale "
+                         f"({sp[0]:.6g}, {sp[1]:.6g}) mm", path=p)
+    return poses, sp
+
+
+def _probe_poses(ff, keep, used, calib, sp, p):
+    """Poses (and spacing) from probe-to-world transforms and a calibration."""
+    probe, lab = _matrices(ff, keep, used[0], p)
+    check_matrices(probe, lab, path=p, rigid=True)
+    if "ReferenceToTracker" in used:
+        ref, lab_r = _matrices(ff, keep, "ReferenceToTracker", p)
+        check_matrices(ref, lab_r, path=p, rigid=True)
+        probe = invert_rigid(ref) @ probe
+    if calib is None:  # per-frame ImageToProbe, pixel-scaled as PLUS writes it
+        i2p, lab_c = _matrices(ff, keep, "ImageToProbe", p)
+        calib, sp = split_pixel_scale(i2p, lab_c, path=p)
+    poses = probe @ calib
+    check_matrices(poses, [f"pose of Seq_Frame{k:04d}" for k in keep], path=p, rigid=True)
+    return poses, sp
+
+
+def _timestamps(ff, keep) -> np.ndarray | None:
+    stamps = [ff.fields[k].get("Timestamp") for k in keep]
+    if any(s is None for s in stamps):
+        return None
+    try:
+        arr = np.array([float(s) for s in stamps])
+    except ValueError:
+        return None
+    return arr if np.isfinite(arr).all() else None
+
+
 def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None) -> Sweep:
     """Read a PLUS sequence metafile into a :class:`Sweep` (no masks; see :func:`dc2core.io.read_sweep`).
 
@@ -187,43 +224,24 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None) -> S
     user_sp = None if spacing is None else check_spacing(spacing, path=p)
     poses = None
     if mode == "pixel":
-        mats, labels = _matrices(ff, keep, used[0], p)
-        poses, sp = split_pixel_scale(mats, labels, path=p)
-        if user_sp is not None and max(abs(user_sp[0] / sp[0] - 1), abs(user_sp[1] / sp[1] - 1)) > 0.01:
-            raise SweepError(f"spacing={user_sp} disagrees with the {used[0]}Transform pixel scale "
-                             f"({sp[0]:.6g}, {sp[1]:.6g}) mm", path=p)
+        poses, sp = _pixel_poses(ff, keep, used[0], user_sp, p)
     else:
         sp = user_sp or _element_spacing(h)
         if sp is None and not (mode == "probe" and calib is None):
             raise SweepError("no pixel spacing in the file (no ElementSpacing, no ImageToReference scale): "
                              "pass spacing=(sx, sy) mm", path=p)
         if mode == "probe":
-            probe, lab = _matrices(ff, keep, used[0], p)
-            check_matrices(probe, lab, path=p, rigid=True)
-            if "ReferenceToTracker" in used:
-                ref, lab_r = _matrices(ff, keep, "ReferenceToTracker", p)
-                check_matrices(ref, lab_r, path=p, rigid=True)
-                probe = invert_rigid(ref) @ probe
-            if calib is None:  # per-frame ImageToProbe, pixel-scaled as PLUS writes it
-                i2p, lab_c = _matrices(ff, keep, "ImageToProbe", p)
-                i2p_mm, sp = split_pixel_scale(i2p, lab_c, path=p)
-                poses = probe @ i2p_mm
-            else:
-                poses = probe @ calib
-            check_matrices(poses, [f"pose of Seq_Frame{k:04d}" for k in keep], path=p, rigid=True)
-    ts = None
-    stamps = [ff.fields[k].get("Timestamp") for k in keep]
-    if all(s is not None for s in stamps):
-        try:
-            arr = np.array([float(s) for s in stamps])
-            ts = arr if np.isfinite(arr).all() else None
-        except ValueError:
-            ts = None
+            poses, sp = _probe_poses(ff, keep, used, calib, sp, p)
     dropped = [int(k) for k in np.flatnonzero(~ok)]
-    meta = {"source": str(p), "format": "plus-metafile", "n_frames_in_file": t, "dropped_frames": dropped,
-            "pose_source": "+".join(used) if used else None,
-            "orientation": orientation_flips(h)[2]}
+    notes = []
     if dropped:
-        meta["note"] = f"dropped {len(dropped)} frame(s) with INVALID status"
+        notes.append(f"dropped {len(dropped)} frame(s) with INVALID status")
+    if image_to_probe is not None and mode != "probe":
+        notes.append(f"image_to_probe unused: poses come from {'+'.join(used) or 'nowhere (untracked)'}")
+    meta = {"source": str(p), "format": "plus-metafile", "n_frames_in_file": t, "dropped_frames": dropped,
+            "pose_source": "+".join(used) if used else None, "orientation": orientation_flips(h)[2]}
+    if notes:
+        meta["note"] = "; ".join(notes)
     kept = frames if not dropped else frames[keep]  # no 300 MB copy when nothing was dropped
-    return Sweep(frames=kept, spacing=sp, poses=poses, timestamps=ts, name=case_name(p), meta=meta)
+    return Sweep(frames=kept, spacing=sp, poses=poses, timestamps=_timestamps(ff, keep), name=case_name(p),
+                 meta=meta)

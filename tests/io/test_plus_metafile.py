@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from dc2core.errors import OutputExistsError, SweepError
 from dc2core.io import read_sweep, write_plus_metafile
@@ -166,3 +167,23 @@ def test_single_2d_image_is_one_frame(tmp_path):
                   b"ElementDataFile = LOCAL\n" + fr.tobytes())
     r = read_sweep(p)
     assert r.frames.shape == (1, 6, 5) and r.spacing == (0.5, 0.5)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(t=st.integers(1, 4), h=st.integers(2, 9), w=st.integers(2, 9),
+       sx=st.floats(0.01, 5.0), sy=st.floats(0.01, 5.0),
+       params=st.lists(st.lists(st.floats(-180, 180), min_size=6, max_size=6), min_size=4, max_size=4),
+       compress=st.booleans(), as_float=st.booleans())
+def test_property_round_trip(tmp_path, t, h, w, sx, sy, params, compress, as_float):
+    from dc2core.geometry import params_to_matrix
+
+    fr = np.random.default_rng(t * h * w).integers(0, 256, (t, h, w), dtype=np.uint8)
+    if as_float:
+        fr = fr.astype(np.float32) * np.float32(0.37)
+    poses = params_to_matrix(np.array(params[:t]))
+    s = Sweep(frames=fr, spacing=(sx, sy), poses=poses, timestamps=np.linspace(0, 1, t))
+    p = write_plus_metafile(s, tmp_path / "rt.igs.mha", compress=compress, overwrite=True)
+    r = read_sweep(p, masks=None)
+    assert np.array_equal(r.frames, fr)
+    np.testing.assert_allclose(r.poses, poses, atol=1e-6)
+    np.testing.assert_allclose(r.spacing, (sx, sy), rtol=1e-9)
