@@ -129,7 +129,9 @@ class MotionModel:
             raise ModelError(f"this model takes (B, 1, {self.n_frames}, {self.size}, {self.size}) windows, "
                              f"got {tuple(x.shape)}", path=self.path)
         x = x.to(self.device)
-        if self.config.model.channels_last and self.device.type == "cpu":
+        from .models import use_channels_last
+
+        if use_channels_last(self.config.model, self.device):
             x = x.contiguous(memory_format=torch.channels_last_3d)
         with torch.inference_mode():
             if self.device.type == "cuda":
@@ -161,7 +163,9 @@ def model_from_state(meta: dict, state: dict, *, device="cpu", path=None) -> Mot
         raise ModelError(f"weights do not fit the network described by the file's config: {e}", path=path) from e
     dev = resolve_device(device) if not isinstance(device, torch.device) else device
     net = net.to(dev).eval()
-    if cfg.model.channels_last and dev.type == "cpu":
+    from .models import use_channels_last
+
+    if use_channels_last(cfg.model, dev):
         net = net.to(memory_format=torch.channels_last_3d)
     return MotionModel(net=net, config=cfg, label_scale=scale, device=dev, training_data=meta.get("training_data", {}),
                        provenance=meta.get("provenance", {}), path=None if path is None else Path(path))

@@ -42,16 +42,16 @@ def run(args) -> int:
     from ..progress import Progress
     from ..runtime import setup_torch
 
-    setup_torch(args.threads)
     out = Path(args.out)
+    if not args.resume and out.exists() and any(out.iterdir()):
+        raise OutputExistsError("run folder exists and is not empty; use --resume to continue it or choose "
+                                "another --out", path=out)
+    setup_torch(args.threads)
     if args.resume:
         if not (out / "last.pt").is_file():
             raise DC2Error("--resume: no last.pt in the run folder", path=out)
         cfg = Config.from_dict(json.loads((out / "config.json").read_text())["config"])
     else:
-        if out.exists() and any(out.iterdir()):
-            raise OutputExistsError("run folder exists and is not empty; use --resume to continue it or choose "
-                                    "another --out", path=out)
         cfg = Config.from_toml(args.config, preset=args.preset) if args.config else preset(args.preset)
         train = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
                                    ("seed", args.seed)) if v is not None}

@@ -30,3 +30,8 @@ def build_model(model_cfg):
 def count_parameters(net) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in net.parameters() if p.requires_grad)
+
+
+def use_channels_last(model_cfg, device) -> bool:
+    """Whether to run in ``torch.channels_last_3d``: asked for, a 3D (DC2-Net family) net, on CPU."""
+    return bool(model_cfg.channels_last) and model_cfg.method in METHODS and getattr(device, "type", device) == "cpu"

@@ -111,7 +111,7 @@ class Trainer:
                 raise DC2Error(f"case {c.case}: frames {c.frames.shape} do not fit N={n}, S={config.model.size}")
 
         from ..losses import DC2Loss
-        from ..models import build_model
+        from ..models import build_model, use_channels_last
 
         torch.manual_seed(config.train.seed)
         self.net = build_model(config.model)
@@ -124,7 +124,7 @@ class Trainer:
                 raise ModelError(f"--init model does not fit this network configuration: {e}", path=init) from e
             self.label_scale = np.asarray(meta["label_scale"], dtype=np.float64)
         self.net.to(self.device)
-        self.channels_last = config.model.channels_last and self.device.type == "cpu"
+        self.channels_last = use_channels_last(config.model, self.device)
         if self.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last_3d)
         self.model = self.net
