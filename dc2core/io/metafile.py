@@ -13,7 +13,7 @@ output is capped at that size, so a hostile header cannot trigger a huge allocat
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,16 +50,20 @@ class MetaHeader:
     fields: dict[str, str]
     data_offset: int
     path: Path
+    _lower: dict[str, str] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        lower = {}
+        for k, v in self.fields.items():
+            if not k.startswith("Seq_Frame"):  # per-frame fields are read by exact name
+                lower.setdefault(k.lower(), v)
+        object.__setattr__(self, "_lower", lower)
 
     def get(self, key: str, default: str | None = None) -> str | None:
-        """Value of ``key``; MetaIO keys are matched case-insensitively for the standard fields."""
+        """Value of ``key``; standard MetaIO keys are matched case-insensitively."""
         if key in self.fields:
             return self.fields[key]
-        low = key.lower()
-        for k, v in self.fields.items():
-            if k.lower() == low:
-                return v
-        return default
+        return self._lower.get(key.lower(), default)
 
     def flag(self, key: str, default: bool = False) -> bool:
         v = self.get(key)
