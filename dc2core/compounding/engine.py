@@ -14,6 +14,8 @@ needed. In nearest/mean mode with uint8 frames the hit count rides in the same f
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ..runtime import setup_torch
@@ -110,7 +112,7 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
                         [cols.min(), rows.max(), 1], [cols.max(), rows.max(), 1]], dtype=np.float64)
     cv = np.einsum("tij,cj->tci", affines, corners)
     limit = n + PAD_LO  # keep floor(v) in [0, n + PAD_LO] and floor(v) + 1 inside the padding
-    inside = ((cv >= 0.0) & (cv <= limit - 1e-3)).all(axis=(1, 2))
+    inside = ((cv >= 1e-3) & (cv <= limit - 1e-3)).all(axis=(1, 2))  # margin for float32 rounding
     pz, py, px = padded_shape(grid)
     nvox = pz * py * px
     idx_dtype = torch.int32 if nvox < 2 ** 31 else torch.int64
@@ -124,7 +126,9 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
     a32 = torch.from_numpy(affines.astype(np.float32))
     lim = torch.from_numpy(limit.astype(np.float32)).view(1, 3, 1)
     per = max(1, chunk_pixels // max(npix, 1))
-    frames_t = torch.from_numpy(np.ascontiguousarray(frames))
+    with warnings.catch_warnings():  # read-only frames (memory-mapped files) are only read here
+        warnings.simplefilter("ignore", UserWarning)
+        frames_t = torch.from_numpy(np.ascontiguousarray(frames))
     if progress is not None:
         progress.stage("compound", total=t)
     for s in range(0, t, per):
