@@ -1,48 +1,7 @@
-"""Tests of SlicerDC2's non-Slicer logic (SlicerDC2/SlicerDC2Lib) against the real dc2.
-
-3D Slicer cannot run here; what its module does outside Slicer calls is tested
-with plain pytest, and the MRML side with Kitware's slicer-core wheel when
-DC2_SLICER_PY names a Python that has it (test_slicer_mrml.py).
-"""
-import functools
-import subprocess
-import sys
-from pathlib import Path
-
-import numpy as np
+"""Fixtures of the SlicerDC2 tests; helpers live in slicer_testlib.py."""
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-MODULE_DIR = REPO / "SlicerDC2"
-if str(MODULE_DIR) not in sys.path:
-    sys.path.insert(0, str(MODULE_DIR))
-
-
-@functools.lru_cache(maxsize=None)
-def dc2_has_command(name: str) -> bool:
-    """Whether ``python -m dc2core NAME`` exists in this checkout (asks the real CLI)."""
-    r = subprocess.run([sys.executable, "-m", "dc2core", name, "--help"], capture_output=True, text=True,
-                       cwd=REPO, timeout=120)
-    return r.returncode == 0
-
-
-def tracked_sweep(n_frames: int = 12, h: int = 40, w: int = 48, step_mm: float = 0.8):
-    """A small tracked sweep with masks: a bright disc (the 'prostate') moving through
-    parallel frames 0.8 mm apart along the elevational axis."""
-    from dc2core.sweep import Sweep
-
-    yy, xx = np.mgrid[0:h, 0:w]
-    frames = np.zeros((n_frames, h, w), np.uint8)
-    masks = np.zeros((n_frames, h, w), np.uint8)
-    for t in range(n_frames):
-        r = 10.0 * np.sqrt(max(0.0, 1.0 - ((t - n_frames / 2) / (n_frames / 2 + 1)) ** 2))
-        disc = (yy - h / 2) ** 2 + (xx - w / 2) ** 2 <= r ** 2
-        frames[t] = 40 + 10 * ((xx + yy + t) % 3)
-        frames[t][disc] = 200
-        masks[t][disc] = 1
-    poses = np.tile(np.eye(4), (n_frames, 1, 1))
-    poses[:, 2, 3] = step_mm * np.arange(n_frames)
-    return Sweep(frames=frames, spacing=(0.5, 0.5), poses=poses, masks=masks, name="tracked")
+from slicer_testlib import tracked_sweep  # noqa: F401  (also makes SlicerDC2/ importable)
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
 """SlicerDC2Lib.export: Slicer arrays -> a dc2 input file, read back with dc2core's own reader."""
 import numpy as np
 import pytest
-from conftest import tracked_sweep
+from slicer_testlib import tracked_sweep
 
 from dc2core.io import read_sweep
 from SlicerDC2Lib import export

@@ -5,7 +5,7 @@ import re
 import xml.etree.ElementTree as ET
 
 import cv2
-from conftest import MODULE_DIR, REPO
+from slicer_testlib import MODULE_DIR, REPO
 
 MODULE = MODULE_DIR / "SlicerDC2.py"
 UI = MODULE_DIR / "Resources" / "UI" / "SlicerDC2.ui"

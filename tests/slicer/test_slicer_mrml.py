@@ -16,7 +16,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import MODULE_DIR
+from slicer_testlib import MODULE_DIR
 
 SLICER_PY = os.environ.get("DC2_SLICER_PY")
 TEST_FILE = MODULE_DIR / "Testing" / "Python" / "SlicerDC2LibTest.py"

@@ -7,7 +7,7 @@ reconstructed volume's RAS space, where Slicer showed it in the frames.
 import nibabel
 import numpy as np
 import pytest
-from conftest import REPO, dc2_has_command
+from slicer_testlib import REPO, dc2_has_command
 
 from dc2core.geometry import params_to_matrix
 from SlicerDC2Lib import export, results

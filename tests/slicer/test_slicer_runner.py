@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, dc2_has_command
+from slicer_testlib import REPO, dc2_has_command
 
 from SlicerDC2Lib import results
 from SlicerDC2Lib.runner import DC2Options, DC2Process, ProgressEvent, build_command, parse_progress_line
