@@ -245,13 +245,14 @@ def preset(name: str) -> Config:
             train=TrainConfig(),
             preprocess=PreprocessConfig(size=224))
     if name == "small":
-        # ~25 epochs of ~3 000 segments fit in ~25 min on 2 CPU cores (docs/training.md);
-        # the lr schedule is compressed accordingly (x0.9 every 2 epochs, 3x the paper's lr).
+        # 20 epochs of ~3 000-3 800 segments (40 sweeps of 100 frames) take ~12-23 min on this
+        # 2-core CPU (18 ms CPU per training sample, docs/training.md); the lr schedule is
+        # compressed accordingly (x0.9 every 2 epochs, 3x the paper's lr).
         return Config(
             preset="small",
             model=ModelConfig(method="dc2net", n_frames=7, size=64, blocks=(1, 1, 1, 1),
                               widths=(64, 128, 256, 512), stem_width=32, cardinality=16),
-            train=TrainConfig(lr=3e-4, lr_decay_every=2, epochs=24, batch_size=48, cases_per_batch=4,
+            train=TrainConfig(lr=3e-4, lr_decay_every=2, epochs=20, batch_size=48, cases_per_batch=4,
                               reverse_aug=0.5, intensity_aug=True, checkpoint_every=20, val_stride=2),
             preprocess=PreprocessConfig(size=64))
     raise ValueError(f"unknown preset {name!r}; known: {PRESETS}")

@@ -79,3 +79,13 @@ def test_bad_input_shape_raises(shape):
 def test_bad_model_config_raises(kw):
     with pytest.raises(ValueError):
         ModelConfig(**{**TINY, **kw})
+
+
+def test_build_model_reaches_the_baselines():
+    pytest.importorskip("dc2core.models.baselines")
+    from dc2core.models.baselines import BASELINES
+
+    name = sorted(BASELINES)[0]
+    net = build_model(ModelConfig(method=name, n_frames=2, size=32, **TINY))
+    out = net(torch.randn(2, 1, 2, 32, 32))
+    assert out.motion.shape == (2, 6)
