@@ -28,7 +28,7 @@ def configure(p) -> None:
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder holding manifest.csv")
     p.add_argument("--out", required=True, metavar="RUN", help="output folder (must not exist unless --overwrite)")
     p.add_argument("--epochs", type=int, default=10, help="training epochs (default 10)")
-    p.add_argument("--size", type=int, default=128, help="frames are resized to SIZE x SIZE (default 128)")
+    p.add_argument("--size", type=int, default=96, help="frames are resized to SIZE x SIZE (default 96)")
     p.add_argument("--context", type=int, default=1,
                    help="neighbouring frames each side as extra channels (default 1: frames t-1, t, t+1)")
     p.add_argument("--channels", type=_ints, default=(16, 32, 64, 128, 256),
@@ -38,6 +38,8 @@ def configure(p) -> None:
     p.add_argument("--samples-per-epoch", type=int, default=None, help="frames per epoch (default: all training frames)")
     p.add_argument("--temporal-sigma", type=float, default=None,
                    help="Gaussian sigma (frames) of the smoothing used when validating (default: the inference default)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop after the epoch that passes this wall time (the best epoch so far is kept)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
@@ -60,7 +62,7 @@ def run(args) -> int:
         strides = (2,) * (len(args.channels) - 1)
         cfg = SegConfig(size=args.size, context=args.context, channels=args.channels, strides=strides)
         tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                         samples_per_epoch=args.samples_per_epoch,
+                         samples_per_epoch=args.samples_per_epoch, max_minutes=args.max_minutes,
                          temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma)
     except ValueError as e:
         from ..errors import DC2Error

@@ -41,7 +41,7 @@ class SegConfig:
         clip: upper clip of normalised intensities.
     """
 
-    size: int = 128
+    size: int = 96
     context: int = 1
     channels: tuple[int, ...] = (16, 32, 64, 128, 256)
     strides: tuple[int, ...] = (2, 2, 2, 2)

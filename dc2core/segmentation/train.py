@@ -44,11 +44,14 @@ class TrainConfig:
     seed: int = 0
     samples_per_epoch: int | None = None  # None = every training frame once
     temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA  # used for validation, as in inference
+    max_minutes: float | None = None  # stop after the epoch that passes this wall time (best kept)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0; got {self.epochs}, {self.batch_size}, {self.lr}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes must be > 0 or None, got {self.max_minutes}")
         if self.samples_per_epoch is not None and self.samples_per_epoch < 1:
             raise ValueError(f"samples_per_epoch must be >= 1 or None, got {self.samples_per_epoch}")
 
@@ -258,6 +261,11 @@ def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str
             if val_sweeps:
                 msg += f", val patient Dice {rec['val_patient_dice']:.3f}, frame Dice {rec['val_frame_dice']:.3f}"
             progress.message(msg)
+        if tc.max_minutes is not None and epoch < tc.epochs and time.perf_counter() - t_start > 60 * tc.max_minutes:
+            provenance["stopped_early"] = f"after epoch {epoch} of {tc.epochs}: time limit {tc.max_minutes} min"
+            if progress is not None:
+                progress.message(f"time limit reached: stopping after epoch {epoch} of {tc.epochs}")
+            break
 
     test = None
     if test_set:

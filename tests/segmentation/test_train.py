@@ -68,7 +68,8 @@ def test_refuses_existing_output_and_unmasked_sweeps(tmp_path, tiny_config):
         train_on_sweeps([("p", disc_sweep(0, t=4).with_(masks=None))], [], [], tmp_path / "new", config=tiny_config)
 
 
-@pytest.mark.parametrize("kwargs", [dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(samples_per_epoch=0)])
+@pytest.mark.parametrize("kwargs", [dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(samples_per_epoch=0),
+                                    dict(max_minutes=0)])
 def test_bad_train_config(kwargs):
     with pytest.raises(ValueError):
         TrainConfig(**kwargs)
@@ -143,3 +144,12 @@ def test_augmentation_moves_mask_with_image():
     xa, ya = apply_augment(x, y, sample_augment(cfg, 1, torch.Generator().manual_seed(1)), clip=2.0)
     com = lambda a: (a[0, 0].nonzero().float().mean(0))  # noqa: E731
     assert torch.allclose(com(xa > 0.5), com(ya > 0.5), atol=0.5)
+
+
+def test_time_limit_stops_after_an_epoch(tmp_path, tiny_config):
+    train, val, _ = _sets(t=6)
+    res = train_on_sweeps(train, val, [], tmp_path / "r", config=tiny_config,
+                          train=TrainConfig(epochs=5, batch_size=4, max_minutes=1e-6))
+    assert len(res.history) == 1 and res.best_epoch == 1
+    summary = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert "time limit" in summary["provenance"]["stopped_early"]
