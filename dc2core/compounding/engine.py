@@ -119,10 +119,11 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
     coef = torch.tensor([1, px, px * py], dtype=idx_dtype).view(1, 3, 1)
     packed = interpolation == "nearest" and compounding == "mean" and packable(frames, pixel_spacing, grid)
     # numpy zeros are calloc'ed: pages are zeroed lazily, only where pixels land
-    acc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
-    wacc = None if packed else torch.from_numpy(np.zeros(nvox, dtype=np.float64))
     if compounding == "max":
         acc = torch.full((nvox,), -np.inf, dtype=torch.float32)
+    else:
+        acc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
+    wacc = None if packed else torch.from_numpy(np.zeros(nvox, dtype=np.float64))
     a32 = torch.from_numpy(affines.astype(np.float32))
     lim = torch.from_numpy(limit.astype(np.float32)).view(1, 3, 1)
     per = max(1, chunk_pixels // max(npix, 1))
@@ -158,12 +159,12 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
             frac = (v - base).double()
             bi = base.to(idx_dtype).mul_(coef).sum(1, dtype=idx_dtype).long()  # (F, Npix)
             val = vals.to(torch.float64)
+            wgt = [(1.0 - frac[:, a], frac[:, a]) for a in range(3)]  # per axis: (1 - f, f)
             for dz in (0, 1):
-                wz = frac[:, 2] if dz else 1.0 - frac[:, 2]
                 for dy in (0, 1):
-                    wzy = wz * (frac[:, 1] if dy else 1.0 - frac[:, 1])
+                    wzy = wgt[2][dz] * wgt[1][dy]
                     for dx in (0, 1):
-                        wt = wzy * (frac[:, 0] if dx else 1.0 - frac[:, 0])
+                        wt = wzy * wgt[0][dx]
                         idx = (bi + (dx + dy * px + dz * px * py)).ravel()
                         wacc.scatter_add_(0, idx, wt.ravel())
                         if compounding == "max":
