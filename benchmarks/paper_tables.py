@@ -87,8 +87,11 @@ def _toml_table(d: dict) -> str:
 CONFIGS = {
     "small": {
         "preset": "small",
-        "simulate": ["--cases", "24", "--seed", "0"],
-        "epochs": 8,
+        # ~2.5 h on a 2-core CPU: simulation ~10 min, ~7 min per 3D training run (measured
+        # 29 segments/s for the small DC2-Net), 15 runs.
+        "simulate": ["--patients", "30", "--frames", "80", "120", "--height", "240", "--width", "320",
+                     "--workers", "2", "--seed", "0"],
+        "epochs": 6,
         "model": {},
         "train": {},
         "n_main": 7, "n_dcl": 5, "n_convlstm": 7,
@@ -98,7 +101,7 @@ CONFIGS = {
     },
     "paper": {
         "preset": "paper",
-        "simulate": ["--cases", "600", "--seed", "0"],
+        "simulate": ["--patients", "618", "--frames", "60", "300", "--workers", "16", "--seed", "0"],
         "epochs": 100,
         "model": {},
         "train": {},
@@ -167,10 +170,11 @@ class Steps:
 
 def simulate(steps: Steps, cfg: dict) -> Path:
     data = steps.work / "data"
-    if not (data / "manifest.csv").exists():
-        if data.exists():
-            shutil.rmtree(data)
-        steps.dc2("simulate", ["simulate-dataset", "--out", str(data), *cfg["simulate"]])
+    done = steps.work / "data.DONE"
+    if not done.exists():  # the simulator itself keeps the cases already complete
+        steps.dc2("simulate", ["simulate-dataset", "--out", str(data), "--progress-format", "none", *cfg["simulate"]])
+        if not steps.dry:
+            done.write_text("ok\n")
     return data
 
 

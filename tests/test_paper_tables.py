@@ -112,6 +112,6 @@ def test_run_configs_load_as_training_configs(tmp_path):
 def test_dry_run_lists_every_step(tmp_path, capsys):
     assert pt.main(["--config", "small", "--work", str(tmp_path / "w"), "--dry-run", "--device", "cpu"]) == 0
     err = capsys.readouterr().err
-    assert "simulate-dataset" in err and "--method cnn2d" in err and "evaluate --method decorrelation" in err
+    assert "simulate-dataset --out" in err and "--patients" in err and "--method cnn2d" in err and "evaluate --method decorrelation" in err
     n_train = err.count("] train_")
     assert n_train == len(pt.plan(pt.CONFIGS["small"])["runs"])
