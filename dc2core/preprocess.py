@@ -114,6 +114,13 @@ class PreprocessGeometry:
         m = self.network_pixel_to_image_mm
         return float(m[0, 0]), float(m[1, 1])
 
+    @property
+    def roi_pixels(self) -> tuple[int, int, int, int]:
+        """(row0, col0, row1, col1) half-open source pixel box of the network input, clipped to the frame."""
+        x0, y0, bw, bh = self.box
+        h, w = self.frame_shape
+        return (max(y0, 0), max(x0, 0), min(y0 + bh, h), min(x0 + bw, w))
+
     def roi_corners_mm(self) -> np.ndarray:
         """(4, 2) image-frame mm of the ROI's corner pixel centres (TL, TR, BR, BL)."""
         s = self.size - 1

@@ -55,7 +55,7 @@ def test_given_field_is_used():
     sq = np.zeros_like(fan)
     sq[30:60, 40:70] = True
     geom = fit_preprocess(sw.with_(field=sq), PreprocessConfig(size=16))
-    assert geom.box == (40, 30, 30, 30)
+    assert geom.box == (40, 30, 30, 30) and geom.roi_pixels == (30, 40, 60, 70)
 
 
 def test_apply_shape_dtype_and_fixed_normalisation():

@@ -121,7 +121,10 @@ def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir
         reader: ``path -> Sweep`` (default :func:`dc2core.io.read_sweep`).
     """
     if reader is None:
-        from ..io import read_sweep as reader
+        from ..io import read_sweep
+
+        def reader(path):
+            return read_sweep(path, masks=None)  # masks are not used for motion training
     rows = [r for r in read_manifest(data_dir) if r["split"] in splits]
     out = []
     if progress is not None:

@@ -49,21 +49,12 @@ class TrainResult:
     history: list
 
 
-def drift_metrics(true_poses, pred_poses, spacing, frame_shape) -> dict:
-    """Final drift (mm) and drift rate (%) of the frame centre; uses ``dc2core.metrics`` when present."""
-    try:
-        from ..metrics import trajectory_metrics
-    except ImportError:
-        trajectory_metrics = None
-    if trajectory_metrics is not None:
-        m = trajectory_metrics(true_poses, pred_poses, spacing=spacing, frame_shape=frame_shape)
-        return {"final_drift_mm": float(m["final_drift_mm"]), "drift_rate_percent": float(m["drift_rate_percent"])}
-    h, w = frame_shape
-    c = np.array([(w - 1) / 2 * spacing[0], (h - 1) / 2 * spacing[1], 0.0, 1.0])
-    pt, pp = true_poses @ c, pred_poses @ c
-    drift = float(np.linalg.norm(pt[-1, :3] - pp[-1, :3]))
-    length = float(np.linalg.norm(np.diff(pt[:, :3], axis=0), axis=1).sum())
-    return {"final_drift_mm": drift, "drift_rate_percent": 100.0 * drift / max(length, 1e-9)}
+def drift_metrics(true_poses, pred_poses, spacing, frame_shape, roi=None) -> dict:
+    """Final drift (mm, mean over the ROI corners) and drift rate (%) by :func:`dc2core.metrics.trajectory_metrics`."""
+    from ..metrics import trajectory_metrics
+
+    m = trajectory_metrics(true_poses, pred_poses, spacing=spacing, frame_shape=frame_shape, roi=roi)
+    return {"final_drift_mm": float(m["final_drift_mm"]), "drift_rate_percent": float(m["drift_rate_percent"])}
 
 
 def _dist_env():
@@ -189,7 +180,8 @@ class Trainer:
         for c in self.val_cases:
             motions = estimate_from_preprocessed(mm, c.frames, stride=self.cfg.train.val_stride, batch_size=32)
             pred = integrate(motions, anchor=c.poses[0])
-            rows.append(drift_metrics(c.poses, pred, c.geometry.spacing, c.geometry.frame_shape))
+            rows.append(drift_metrics(c.poses, pred, c.geometry.spacing, c.geometry.frame_shape,
+                                     roi=c.geometry.roi_pixels))
         self.net.train()
         return {"val_final_drift_mm": float(np.mean([r["final_drift_mm"] for r in rows])),
                 "val_drift_rate_percent": float(np.mean([r["drift_rate_percent"] for r in rows]))}
