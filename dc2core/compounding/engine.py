@@ -7,7 +7,7 @@ Each frame's pixel (row r, col c) maps affinely to a continuous voxel index
 index is then integer arithmetic, and the accumulation is ``scatter_add_`` (about twice as fast
 as ``np.bincount`` here, and with no grid-sized temporary per chunk).
 
-Accumulators are float64 on a grid padded by one voxel before and two after each axis: pixels
+Accumulators are float64 (a complex128 pair (sum w x, sum w) where a weight is needed) on a grid padded by one voxel before and two after each axis: pixels
 that fall outside the grid are clamped onto the padding and cropped away, so no per-pixel mask is
 needed. In nearest/mean mode with uint8 frames the hit count rides in the same float64 sum as
 ``value + 2**32`` (exact integers, decoded at the end), which halves the scatter work.
@@ -60,7 +60,7 @@ def accumulator_bytes(grid, *, interpolation: str, compounding: str, packed: boo
     n = int(np.prod(padded_shape(grid), dtype=np.int64))
     if compounding == "max":
         return n * (4 + 8)
-    return n * (8 if (packed and interpolation == "nearest") else 16)
+    return n * (8 if (packed and interpolation == "nearest") else 16)  # float64, or complex128
 
 
 def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.ndarray, *,
@@ -118,12 +118,17 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
     idx_dtype = torch.int32 if nvox < 2 ** 31 else torch.int64
     coef = torch.tensor([1, px, px * py], dtype=idx_dtype).view(1, 3, 1)
     packed = interpolation == "nearest" and compounding == "mean" and packable(frames, pixel_spacing, grid)
-    # numpy zeros are calloc'ed: pages are zeroed lazily, only where pixels land
+    # numpy zeros are calloc'ed: pages are zeroed lazily, only where pixels land.
+    # mean, not packed: one complex128 accumulator, real = sum(w x), imag = sum(w): one scatter
+    # (one cache miss) per pixel and corner instead of two.
+    wacc = None
     if compounding == "max":
         acc = torch.full((nvox,), -np.inf, dtype=torch.float32)
-    else:
+        wacc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
+    elif packed:
         acc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
-    wacc = None if packed else torch.from_numpy(np.zeros(nvox, dtype=np.float64))
+    else:
+        acc = torch.from_numpy(np.zeros(nvox, dtype=np.complex128))
     a32 = torch.from_numpy(affines.astype(np.float32))
     lim = torch.from_numpy(limit.astype(np.float32)).view(1, 3, 1)
     per = max(1, chunk_pixels // max(npix, 1))
@@ -152,30 +157,39 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
             elif packed:
                 acc.scatter_add_(0, flat, vals.ravel().to(torch.float64).add_(_PACK))
             else:
-                acc.scatter_add_(0, flat, vals.ravel().to(torch.float64))
-                wacc.scatter_add_(0, flat, torch.ones(flat.numel(), dtype=torch.float64))
+                src = torch.complex(vals.ravel().to(torch.float64), torch.ones(flat.numel(), dtype=torch.float64))
+                acc.scatter_add_(0, flat, src)
         else:
             base = v.floor()
             frac = (v - base).double()
             bi = base.to(idx_dtype).mul_(coef).sum(1, dtype=idx_dtype).long()  # (F, Npix)
-            val = vals.to(torch.float64)
+            val = vals.to(torch.float64).ravel()
+            idx = bi.ravel()
             wgt = [(1.0 - frac[:, a], frac[:, a]) for a in range(3)]  # per axis: (1 - f, f)
+            if compounding != "max":
+                pair = torch.empty(idx.numel(), dtype=torch.complex128)
+                parts = torch.view_as_real(pair)  # (N, 2) view: real = w x, imag = w
             for dz in (0, 1):
                 for dy in (0, 1):
                     wzy = wgt[2][dz] * wgt[1][dy]
                     for dx in (0, 1):
-                        wt = wzy * wgt[0][dx]
-                        idx = (bi + (dx + dy * px + dz * px * py)).ravel()
-                        wacc.scatter_add_(0, idx, wt.ravel())
+                        off = dx + dy * px + dz * px * py  # a shifted view instead of idx + off
                         if compounding == "max":
-                            src = torch.where(wt > 0, val, -np.inf).float().ravel()
-                            acc.scatter_reduce_(0, idx, src, reduce="amax", include_self=True)
+                            wt = (wzy * wgt[0][dx]).ravel()
+                            wacc[off:].scatter_add_(0, idx, wt)
+                            src = torch.where(wt > 0, val, -np.inf).float()
+                            acc[off:].scatter_reduce_(0, idx, src, reduce="amax", include_self=True)
                         else:
-                            acc.scatter_add_(0, idx, (wt * val).ravel())
+                            torch.mul(wzy.ravel(), wgt[0][dx].ravel(), out=parts[:, 1])
+                            torch.mul(parts[:, 1], val, out=parts[:, 0])
+                            acc[off:].scatter_add_(0, idx, pair)
         if progress is not None:
             progress.update(e, t)
     if progress is not None:
         progress.close()
+    if acc.is_complex():
+        pair = torch.view_as_real(acc).view(pz, py, px, 2).numpy()
+        return _finalize(pair[..., 0], pair[..., 1], packed=False, compounding=compounding)
     return _finalize(acc.view(pz, py, px).numpy(), None if wacc is None else wacc.view(pz, py, px).numpy(),
                      packed=packed, compounding=compounding)
 
