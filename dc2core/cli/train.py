@@ -35,6 +35,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     import json
+    import os
     from pathlib import Path
 
     from ..config import Config, preset
@@ -43,7 +44,8 @@ def run(args) -> int:
     from ..runtime import setup_torch
 
     out = Path(args.out)
-    if not args.resume and out.exists() and any(out.iterdir()):
+    first_rank = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 owns the folder
+    if first_rank and not args.resume and out.exists() and any(out.iterdir()):
         raise OutputExistsError("run folder exists and is not empty; use --resume to continue it or choose "
                                 "another --out", path=out)
     setup_torch(args.threads)

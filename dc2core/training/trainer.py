@@ -122,7 +122,8 @@ class Trainer:
         if self.world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
-            self.model = DDP(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+            self.model = DDP(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                             gradient_as_bucket_view=True)
         t = config.train
         self.loss_fn = DC2Loss(*t.loss_weights(config.model.method), margin=t.margin)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=t.lr)
