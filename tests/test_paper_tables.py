@@ -115,3 +115,30 @@ def test_dry_run_lists_every_step(tmp_path, capsys):
     assert "simulate-dataset --out" in err and "--patients" in err and "--method cnn2d" in err and "evaluate --method decorrelation" in err
     n_train = err.count("] train_")
     assert n_train == len(pt.plan(pt.CONFIGS["small"])["runs"])
+
+
+def test_finished_steps_are_skipped(tmp_path, monkeypatch):
+    """A second run makes no `dc2` call: every step left its completion mark the first time."""
+    import json
+    from pathlib import Path
+
+    calls = []
+
+    def fake_dc2(self, name, args):
+        calls.append(name)
+        if args[0] in ("train", "evaluate"):
+            out = Path(args[args.index("--out") + 1])
+            out.mkdir(parents=True, exist_ok=True)
+            if args[0] == "train":
+                (out / "best.safetensors").write_text("")
+            else:
+                (out / "summary.json").write_text(json.dumps(fake_result(name, np.random.default_rng(0))))
+
+    monkeypatch.setattr(pt.Steps, "dc2", fake_dc2)
+    argv = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r.md"), "--device", "cpu"]
+    assert pt.main(argv) == 0
+    first = len(calls)
+    assert first == 1 + 2 + 2 * len(pt.plan(pt.CONFIGS["small"])["runs"])  # simulate, 2 baselines, train+eval
+    assert "## Table I" in (tmp_path / "r.md").read_text()
+    assert pt.main(argv) == 0
+    assert len(calls) == first
