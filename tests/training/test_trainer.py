@@ -11,7 +11,7 @@ import pytest
 import torch
 from helpers import cases, sweeps, tiny_config
 
-from dc2core.checkpoint import load_motion_model, save_model
+from dc2core.checkpoint import load_motion_model
 from dc2core.errors import DC2Error, ModelError
 from dc2core.training.trainer import Trainer, drift_metrics
 
@@ -72,7 +72,7 @@ def test_fine_tuning_starts_from_the_init_weights(data, tmp_path):
     from dc2core.checkpoint import read_model_file
 
     _, state = read_model_file(tmp_path / "a" / "best.safetensors")
-    assert_same({k: v for k, v in state.items()}, weights(tuned))
+    assert_same(dict(state), weights(tuned))
     np.testing.assert_allclose(tuned.label_scale, first.label_scale)
     other = tiny_config().override(model={"widths": (8, 16, 32, 64)})
     with pytest.raises(ModelError, match="--init"):
