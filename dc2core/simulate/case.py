@@ -8,7 +8,7 @@ from ..sweep import Sweep
 from .motion import plan_sweep, sweep_poses
 from .phantom import Phantom, Rectum, sample_phantom
 from .probe import ProbeConfig, fan_geometry, sample_probe
-from .render import beam_grid, build_volumes, render_frames, sweep_bounds
+from .render import beam_grid, build_volumes, field_spacing, render_frames, sweep_bounds
 
 MAX_FRAMES = 2000
 
@@ -22,15 +22,30 @@ def _check(n_frames, height, width):
 
 
 def frame_masks(phantom: Phantom, frame_to_world: np.ndarray, geom, field: np.ndarray) -> np.ndarray:
-    """(T, H, W) uint8: 1 where a pixel centre (inside the fan) lies inside the gland."""
-    pts = geom.pixel_points_probe() - geom.image_to_probe[:3, 3]     # image frame mm
-    sel = pts[field]
-    out = np.zeros((len(frame_to_world), geom.height, geom.width), np.uint8)
+    """(T, H, W) uint8: 1 where a pixel centre (inside the fan) lies inside the gland.
+
+    Exact at every pixel (the phantom's own inside test); only the pixels of the disc
+    where the frame's plane cuts the gland's bounding sphere are tested.
+    """
+    s = geom.spacing[0]
+    h, w = field.shape
+    rad = phantom.bounding_radius()
+    out = np.zeros((len(frame_to_world), h, w), np.uint8)
     for i, f in enumerate(frame_to_world):
-        w = sel @ f[:3, :3].T + f[:3, 3]
-        m = np.zeros(field.shape, np.uint8)
-        m[field] = phantom.prostate_inside(w)
-        out[i] = m
+        c = np.linalg.inv(f) @ np.append(phantom.center, 1.0)      # gland centre in the image frame
+        if abs(c[2]) >= rad:
+            continue
+        rr = np.sqrt(rad * rad - c[2] ** 2)
+        j0, j1 = max(int(np.floor((c[0] - rr) / s)), 0), min(int(np.ceil((c[0] + rr) / s)) + 1, w)
+        i0, i1 = max(int(np.floor((c[1] - rr) / s)), 0), min(int(np.ceil((c[1] + rr) / s)) + 1, h)
+        if j0 >= j1 or i0 >= i1:
+            continue
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        sub = field[i0:i1, j0:j1]
+        pts = np.stack([jj[sub] * s, ii[sub] * s, np.zeros(int(sub.sum()))], axis=1)
+        m = np.zeros(sub.shape, np.uint8)
+        m[sub] = phantom.prostate_inside(pts @ f[:3, :3].T + f[:3, 3])
+        out[i, i0:i1, j0:j1] = m
     return out
 
 
@@ -88,7 +103,8 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
             raise DC2Error(f"poses must be ({n_frames}, 4, 4), got {probe_poses.shape}")
     beam = beam_grid(probe, geom)
     lo, hi = sweep_bounds(beam, probe_poses)
-    vols = build_volumes(ph, rectum, lo, hi, seed=pseed * 1_000_003 + 11, homogeneous=homogeneous)
+    vols = build_volumes(ph, rectum, lo, hi, seed=pseed * 1_000_003 + 11, spacing=field_spacing(probe, geom),
+                         homogeneous=homogeneous)
     rendered = render_frames(vols, beam, probe, geom, probe_poses, seed, noise=noise, keep_envelope=keep_envelope,
                              progress=progress)
     frame_to_world = probe_poses @ geom.image_to_probe

@@ -16,7 +16,8 @@ the sweep: :class:`Rectum`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -48,6 +49,10 @@ def _basis(u: np.ndarray) -> np.ndarray:
         x * y, y * z, x * z, 3 * z * z - 1, x * x - y * y,
         x * (x * x - 3 * y * y), z * (5 * z * z - 3), y * (5 * z * z - 1), x * y * z,
     ], axis=1)
+
+
+_DIRECTIONS = np.random.default_rng(12345).normal(size=(20000, 3))
+_DIRECTIONS /= np.linalg.norm(_DIRECTIONS, axis=1, keepdims=True)
 
 
 @dataclass(frozen=True)
@@ -100,21 +105,65 @@ class Phantom:
     # -- shapes --------------------------------------------------------------
     def _gland_s(self, p: np.ndarray, scale: float = 1.0) -> np.ndarray:
         """Normalised radius: < 1 inside the (scaled) gland surface."""
-        q = (p - self.center) @ self.rotation / (self.axes * scale)
-        s = np.linalg.norm(q, axis=1)
+        q = ((p - self.center) @ self.rotation / (self.axes * scale)).astype(np.float32)
+        s = np.sqrt(np.einsum("ij,ij->i", q, q))
         u = q / np.maximum(s, 1e-9)[:, None]
-        f = _basis(u) @ self.coeffs - self.flatten * np.clip(-u[:, 1], 0, None) ** 2
+        x, y, z = u[:, 0], u[:, 1], u[:, 2]
+        c = self.coeffs.astype(np.float32)
+        zz = z * z
+        f = (c[0] * x + c[1] * y + c[2] * z + x * (c[3] * y + c[5] * z) + c[4] * y * z + c[6] * (3 * zz - 1)
+             + c[7] * (x * x - y * y) + c[8] * x * (x * x - 3 * y * y) + c[9] * z * (5 * zz - 3)
+             + c[10] * y * (5 * zz - 1) + c[11] * x * y * z)
+        f -= np.float32(self.flatten) * np.square(np.minimum(y, 0))
         return s / (1.0 + f)
+
+    @cached_property
+    def _radius(self) -> float:
+        u = _DIRECTIONS
+        f = _basis(u) @ self.coeffs - self.flatten * np.clip(-u[:, 1], 0, None) ** 2
+        return float(np.max(np.linalg.norm(u * self.axes, axis=1) * (1 + f))) * 1.03 + 0.5
+
+    def bounding_radius(self) -> float:
+        """Radius (mm) of a sphere about :attr:`center` that holds the whole gland.
+
+        The surface is ``|axes * u| (1 + f(u))`` along the unit direction ``u`` (normalised
+        coordinates); its maximum over 20k directions, plus 3 % and 0.5 mm.
+        """
+        return self._radius
 
     def prostate_inside(self, p: np.ndarray) -> np.ndarray:
         """(N, 3) world points -> (N,) bool inside the gland (the mask)."""
         p = np.asarray(p, dtype=np.float64).reshape(-1, 3)
         out = np.zeros(len(p), dtype=bool)
-        rad = float(self.axes.max()) * 1.8
+        rad = self.bounding_radius()
         near = np.sum((p - self.center) ** 2, axis=1) < rad * rad
         if near.any():
             out[near] = self._gland_s(p[near]) < 1.0
         return out
+
+    def _gland_labels(self, pn: np.ndarray, sub: np.ndarray) -> np.ndarray:
+        """Labels of points ``pn`` near the gland, given what lies there already (``sub``)."""
+        sub = sub.copy()
+        s = self._gland_s(pn)
+        fat_s = 1.0 + self.fat_mm / float(self.axes.mean())
+        sub[(s >= 1) & (s < fat_s) & (sub == 0)] = 1
+        inside = s < 1
+        sub[inside] = 2
+        # transition zone: anterior-central, a smaller copy shifted anteriorly
+        shift = self.rotation[:, 1] * 0.25 * self.axes[1]
+        tz = self._gland_s(pn - shift, scale=self.tz_scale) < 1
+        sub[inside & tz] = 3
+        # urethra: a bowed tube along the gland's z axis
+        q = (pn - self.center) @ self.rotation
+        zc = np.clip(q[:, 2] / self.axes[2], -1, 1)
+        yc = 0.15 * self.axes[1] + self.urethra_bend * (1 - zc * zc)
+        ur = np.hypot(q[:, 0], q[:, 1] - yc) < self.urethra_radius
+        sub[inside & ur] = 4
+        for c4, lbl in ((self.calcs, 10), (self.cysts, 11)):
+            for row in c4:
+                d2 = np.sum((pn - row[:3]) ** 2, axis=1)
+                sub[inside & (d2 < row[3] ** 2)] = lbl
+        return sub
 
     def labels(self, p: np.ndarray, rectum: Rectum) -> np.ndarray:
         """(N, 3) world points -> (N,) uint8 tissue labels (see :data:`TISSUES`)."""
@@ -129,36 +178,64 @@ class Phantom:
         lab[sb < 1 + self.bladder_wall / self.bladder_axes.min()] = 6
         lab[sb < 1] = 5
         # gland: fat shell, peripheral zone, transition zone, urethra, calcs, cysts
-        rad = float(self.axes.max()) * 1.8
+        rad = self.bounding_radius() + self.fat_mm + 1.0
         near = np.flatnonzero(np.sum((p - self.center) ** 2, axis=1) < rad * rad)
         if near.size:
-            pn = p[near]
-            s = self._gland_s(pn)
-            fat_s = 1.0 + self.fat_mm / float(self.axes.mean())
-            sub = lab[near]
-            sub[(s >= 1) & (s < fat_s) & (sub == 0)] = 1
-            inside = s < 1
-            sub[inside] = 2
-            # transition zone: anterior-central, a smaller copy shifted anteriorly
-            shift = self.rotation[:, 1] * 0.25 * self.axes[1]
-            tz = self._gland_s(pn - shift, scale=self.tz_scale) < 1
-            sub[inside & tz] = 3
-            # urethra: a bowed tube along the gland's z axis
-            q = (pn - self.center) @ self.rotation
-            zc = np.clip(q[:, 2] / self.axes[2], -1, 1)
-            yc = 0.15 * self.axes[1] + self.urethra_bend * (1 - zc * zc)
-            ur = np.hypot(q[:, 0], q[:, 1] - yc) < self.urethra_radius
-            sub[inside & ur] = 4
-            for c4, lbl in ((self.calcs, 10), (self.cysts, 11)):
-                for row in c4:
-                    d2 = np.sum((pn - row[:3]) ** 2, axis=1)
-                    sub[inside & (d2 < row[3] ** 2)] = lbl
-            lab[near] = sub
+            lab[near] = self._gland_labels(p[near], lab[near])
         # rectum last: the probe distends it and nothing lies inside the wall
         d = rectum.distance(p)
         lab[d < rectum.probe_radius + rectum.wall_mm] = 9
         lab[d < rectum.probe_radius + 0.35 * rectum.wall_mm] = 8
         lab[d < rectum.probe_radius] = 12
+        return lab
+
+    def labels_on_grid(self, xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, rectum: Rectum) -> np.ndarray:
+        """Labels on the grid ``xs x ys x zs`` (mm, each sorted): (nz, ny, nx) uint8.
+
+        The same as :meth:`labels` at the grid points, evaluated structure by structure
+        inside each structure's bounding box (most of the pelvis is background).
+        """
+        lab = np.zeros((len(zs), len(ys), len(xs)), np.uint8)
+
+        def box(lo, hi):
+            sl = [slice(int(np.searchsorted(a, l)), int(np.searchsorted(a, h, side="right"))) for a, l, h in
+                  zip((zs, ys, xs), lo[::-1], hi[::-1])]
+            if any(s_.start >= s_.stop for s_ in sl):
+                return None, None
+            zz, yy, xx = np.meshgrid(zs[sl[0]], ys[sl[1]], xs[sl[2]], indexing="ij")
+            return tuple(sl), np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
+
+        for c, a, r in zip(self.sv_centers, self.sv_axes, self.sv_rotations):
+            sl, p = box(c - a.max(), c + a.max())
+            if sl is not None:
+                q = (p - c) @ r / a
+                v = lab[sl].reshape(-1)
+                v[np.sum(q * q, axis=1) < 1] = 7
+                lab[sl] = v.reshape(lab[sl].shape)
+        ext = self.bladder_axes + self.bladder_wall * 2
+        sl, p = box(self.bladder_center - ext, self.bladder_center + ext)
+        if sl is not None:
+            v = lab[sl].reshape(-1)
+            qb = (p - self.bladder_center) / self.bladder_axes
+            sb = np.sqrt(np.sum(qb * qb, axis=1))
+            v[sb < 1 + self.bladder_wall / self.bladder_axes.min()] = 6
+            v[sb < 1] = 5
+            lab[sl] = v.reshape(lab[sl].shape)
+        rad = self.bounding_radius() + self.fat_mm + 1.0
+        sl, p = box(self.center - rad, self.center + rad)
+        if sl is not None:
+            v = lab[sl].reshape(-1)
+            v[:] = self._gland_labels(p, v)
+            lab[sl] = v.reshape(lab[sl].shape)
+        big = 1e6
+        sl, p = box(np.array([-big, -big, -big]), np.array([big, self.wall_mm + 0.01, big]))
+        if sl is not None:
+            v = lab[sl].reshape(-1)
+            d = rectum.distance(p)
+            v[d < rectum.probe_radius + rectum.wall_mm] = 9
+            v[d < rectum.probe_radius + 0.35 * rectum.wall_mm] = 8
+            v[d < rectum.probe_radius] = 12
+            lab[sl] = v.reshape(lab[sl].shape)
         return lab
 
     def texture_at(self, p: np.ndarray) -> np.ndarray:
@@ -178,7 +255,7 @@ def _rotation(rng: np.random.Generator, deg: float) -> np.ndarray:
 
 def gland_volume_cc(ph: Phantom, step: float = 0.5) -> float:
     """Volume of the gland by counting ``step``-mm voxels (cc)."""
-    ext = float(ph.axes.max()) * 1.6
+    ext = ph.bounding_radius()
     g = np.arange(-ext, ext + step / 2, step)
     total = 0
     for z in g:  # slab by slab: bounded memory
@@ -215,9 +292,9 @@ def sample_phantom(seed: int, *, patient_id: str | None = None) -> Phantom:
                     sv_centers=np.full((2, 3), 1e6), sv_axes=np.ones((2, 3)), sv_rotations=np.stack([np.eye(3)] * 2),
                     calcs=empty, cysts=empty, **common)
     axes = base_axes * (target / gland_volume_cc(probe, step=0.6)) ** (1 / 3)
-    probe = Phantom(**{**probe.__dict__, "axes": axes})
+    probe = replace(probe, axes=axes)
     # posterior extent: place the gland's back surface ``gap`` mm beyond the rectal wall
-    ys = np.linspace(-axes.max() * 1.6, 0, 400)
+    ys = np.linspace(-probe.bounding_radius(), 0, 800)
     line = np.stack([np.zeros_like(ys), ys, np.zeros_like(ys)], axis=1)
     back = float(-ys[np.argmax(probe.prostate_inside(line))])
     center = np.array([rng.normal(0, 1.5), wall + gap + back, rng.normal(0, 2.0)])
@@ -241,7 +318,6 @@ def sample_phantom(seed: int, *, patient_id: str | None = None) -> Phantom:
         return np.array(rows).reshape(-1, 4)
     calcs = spots(int(rng.poisson(1.2)) if rng.random() < 0.6 else 0, 0.4, 1.5)
     cysts = spots(int(rng.poisson(0.8)) if rng.random() < 0.35 else 0, 1.0, 4.0)
-    ph = Phantom(**{**probe.__dict__, "center": center, "bladder_center": bl_center, "bladder_axes": bl_axes,
-                    "sv_centers": np.array(sv_c), "sv_axes": np.array(sv_a), "sv_rotations": np.array(sv_r),
-                    "calcs": calcs, "cysts": cysts})
-    return Phantom(**{**ph.__dict__, "volume_cc": gland_volume_cc(ph)})
+    ph = replace(probe, center=center, bladder_center=bl_center, bladder_axes=bl_axes, sv_centers=np.array(sv_c),
+                 sv_axes=np.array(sv_a), sv_rotations=np.array(sv_r), calcs=calcs, cysts=cysts)
+    return replace(ph, volume_cc=gland_volume_cc(ph))

@@ -37,7 +37,7 @@ from .probe import FanGeometry, ProbeConfig
 FIELD_SPACING = (0.2, 0.2, 0.5)     # mm, x y z, fine scatterer grid
 COARSE_SPACING = 0.5                # mm, tissue label grid
 MAX_FIELD_VOXELS = 48_000_000
-MAX_NODES = 8                       # elevation samples per beam sample
+MAX_NODES = 10                      # elevation samples per beam sample
 _TRI = 0.41                         # std of the trilinear-interpolation kernel / grid step
 _DB = math.log(10) / 20
 
@@ -84,13 +84,37 @@ class BeamGrid:
         return float(self.theta[1] - self.theta[0])
 
 
-def beam_grid(probe: ProbeConfig, geom: FanGeometry, field_spacing=FIELD_SPACING) -> BeamGrid:
+def resolution_floor(geom: FanGeometry) -> float:
+    """In-plane PSF std floor (mm): half a pixel, so small frames show band-limited speckle."""
+    return 0.5 * geom.spacing[0]
+
+
+def field_spacing(probe: ProbeConfig, geom: FanGeometry) -> tuple[float, float, float]:
+    """Fine scatterer grid (mm, x y z).
+
+    In-plane 0.2 mm (or 0.4 pixel for coarse frames). Along z (elevation) 0.5 mm, or
+    coarser when the widest elevational beam would need more than ``MAX_NODES`` samples
+    spaced no wider than the grid (sparser samples make the decorrelation curve ripple).
+    """
+    g = max(FIELD_SPACING[0], 0.4 * geom.spacing[0])
+    s_max = float(elevation_sigma(probe, np.linspace(0, probe.depth_mm, 64)).max())
+    return (g, g, max(FIELD_SPACING[2], 4 * s_max / (MAX_NODES - 1)))
+
+
+def psf_sigmas(probe: ProbeConfig, geom: FanGeometry, depth) -> tuple[float, np.ndarray]:
+    """(axial std mm, lateral std mm at ``depth``) of the in-plane PSF, with the pixel floor."""
+    floor = resolution_floor(geom)
+    return max(axial_sigma(probe), floor), np.maximum(lateral_sigma(probe, depth), floor)
+
+
+def beam_grid(probe: ProbeConfig, geom: FanGeometry) -> BeamGrid:
     pix = geom.spacing[0]
-    gx, _, gz = field_spacing
-    s_ax = math.hypot(axial_sigma(probe), _TRI * gx)
-    dr = max(1.0 * s_ax, 0.8 * pix)
+    gx, _, gz = field_spacing(probe, geom)
     depths = np.linspace(0, probe.depth_mm, 64)
-    s_th = np.hypot(lateral_sigma(probe, depths), _TRI * gx) / (geom.r_min + depths)
+    sa, sl = psf_sigmas(probe, geom, depths)
+    s_ax = math.hypot(sa, _TRI * gx)
+    dr = max(1.0 * s_ax, 0.8 * pix)
+    s_th = np.hypot(sl, _TRI * gx) / (geom.r_min + depths)
     dth = max(1.0 * float(s_th.min()), 0.8 * pix / geom.r_max)
     pad_r = 3 * s_ax
     pad_t = 3 * float(s_th.max())
@@ -100,7 +124,7 @@ def beam_grid(probe: ProbeConfig, geom: FanGeometry, field_spacing=FIELD_SPACING
     theta = np.linspace(-geom.half_angle - pad_t, geom.half_angle + pad_t, nt)
     sig_t = elevation_sigma(probe, r - geom.r_min)
     sig = np.sqrt(np.maximum(sig_t ** 2 - (_TRI * gz) ** 2, (0.5 * sig_t) ** 2))
-    ne = int(np.clip(math.ceil(4 * sig.max() / (1.25 * gz)) + 1, 5, MAX_NODES))
+    ne = int(np.clip(math.ceil(4 * sig.max() / gz) + 1, 5, MAX_NODES))
     nodes = np.linspace(-2.0, 2.0, ne)
     w = np.exp(-0.5 * nodes ** 2)[:, None] * np.ones((1, len(r)))
     w /= np.sqrt(np.sum(w * w, axis=0, keepdims=True))
@@ -153,7 +177,7 @@ def _grid(lo: np.ndarray, hi: np.ndarray, step) -> tuple[np.ndarray, np.ndarray]
 
 
 def build_volumes(phantom: Phantom, rectum: Rectum, lo: np.ndarray, hi: np.ndarray, seed: int, *,
-                  homogeneous: bool = False) -> Volumes:
+                  spacing=FIELD_SPACING, homogeneous: bool = False) -> Volumes:
     """Tissue labels on the coarse grid, then the fine complex scatterer field."""
     import torch
 
@@ -168,9 +192,7 @@ def build_volumes(phantom: Phantom, rectum: Rectum, lo: np.ndarray, hi: np.ndarr
         dens = np.ones(shape, np.float32)
         att = np.full(shape, 0.5, np.float32)
     else:
-        zz, yy, xx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-        pts = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
-        lab = phantom.labels(pts, rectum).reshape(xx.shape)
+        lab = phantom.labels_on_grid(axes[0], axes[1], axes[2], rectum)
         echo, dens, att = echo_t[lab], dens_t[lab], att_t[lab]
         # smooth heterogeneity (evaluated on a 2 mm grid, upsampled): +-30 % outside the gland
         t_axes = [np.linspace(lo[k], lo[k] + step_c[k] * (n_c[k] - 1), max(int(n_c[k] * COARSE_SPACING / 2), 2)) for k in range(3)]
@@ -182,7 +204,7 @@ def build_volumes(phantom: Phantom, rectum: Rectum, lo: np.ndarray, hi: np.ndarr
         echo = echo * np.exp(np.where(inside, 0.12, 0.3) * tex).astype(np.float32)
     coarse = torch.from_numpy(np.stack([echo, att]).astype(np.float32))[None]
     # fine field on the same box
-    step_f = np.array(FIELD_SPACING, dtype=np.float64)
+    step_f = np.array(spacing, dtype=np.float64)
     n_f = np.ceil((hi - lo) / step_f).astype(int) + 1
     while np.prod(n_f) > MAX_FIELD_VOXELS:
         step_f *= 1.1
@@ -192,9 +214,11 @@ def build_volumes(phantom: Phantom, rectum: Rectum, lo: np.ndarray, hi: np.ndarr
     amp = torch.nn.functional.interpolate(torch.from_numpy(np.stack([echo, dens]).astype(np.float32))[None], size=size,
                                           mode="trilinear", align_corners=True)[0]
     field = torch.randn((2, *size), generator=gen)
-    keep = torch.rand(size, generator=gen) < amp[1]
-    field *= (amp[0] * keep / amp[1].clamp_min(1e-3).sqrt())[None]
-    del amp, keep
+    drop = torch.rand(size, generator=gen) >= amp[1]
+    scale = amp[0].div_(amp[1].clamp_(min=1e-3).sqrt_()).masked_fill_(drop, 0.0)
+    del amp, drop
+    field.mul_(scale)
+    del scale
     step_f = (hi - lo) / (n_f - 1)
     step_c = (hi - lo) / (n_c - 1)
     return Volumes(field=field[None], field_origin=lo.copy(), field_step=step_f, coarse=coarse,
@@ -228,18 +252,19 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     f_mhz = probe.center_frequency_mhz
     n_field = vols.field.shape[2:][::-1]
     n_coarse = vols.coarse.shape[2:][::-1]
-    pe = _beam_points(beam).astype(np.float32)                             # (Ne, Nr, Nt, 3)
-    shape_e = pe.shape[:3]
-    pts_e = torch.from_numpy(pe.reshape(-1, 3))
-    pts_c = torch.from_numpy(_beam_points(beam, elevation=False).astype(np.float32).reshape(-1, 3))
+    pc = _beam_points(beam, elevation=False).astype(np.float32)            # (1, Nr, Nt, 3), z = 0
+    pts_c = torch.from_numpy(pc.reshape(-1, 3))
+    pts_xy = pts_c[:, :2].contiguous()
+    elev = torch.from_numpy((beam.nodes[:, None] * beam.sigma_e[None, :]).astype(np.float32))[:, :, None, None]
     w = torch.from_numpy(beam.weights.astype(np.float32))                  # (Ne, Nr)
     nr, nt = len(beam.r), len(beam.theta)
     # in-plane PSF transfer functions (FFT along r, then along theta with a per-depth width)
     fr = torch.fft.fftfreq(nr)[:, None]
-    s_ax = axial_sigma(probe) / beam.dr
+    sa, sl = psf_sigmas(probe, geom, beam.r - geom.r_min)
+    s_ax = sa / beam.dr
     h_ax = torch.exp(-2 * math.pi ** 2 * s_ax ** 2 * fr ** 2)
     ft = torch.fft.fftfreq(nt)[None, :]
-    s_lat = torch.from_numpy((lateral_sigma(probe, beam.r - geom.r_min) / beam.r / beam.dtheta).astype(np.float32))[:, None]
+    s_lat = torch.from_numpy((sl / beam.r / beam.dtheta).astype(np.float32))[:, None]
     h_lat = torch.exp(-2 * math.pi ** 2 * s_lat ** 2 * ft ** 2)
     depth_cm = torch.from_numpy(((beam.r - geom.r_min).clip(0) / 10).astype(np.float32))[:, None]
     tgc = torch.exp(2 * _DB * f_mhz * probe.tgc_db_per_cm_mhz * depth_cm)
@@ -256,7 +281,7 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     env_all = np.zeros((T, nr, nt), np.float32) if keep_envelope else None
     for i in range(T):
         a, b = _to_grid(probe_poses[i], vols.field_origin, vols.field_step, n_field)
-        g = torch.addmm(b, pts_e, a).view(1, *shape_e, 3)
+        g = (torch.addmm(b, pts_xy, a[:2]).view(1, nr, nt, 3) + elev * a[2]).unsqueeze(0)  # (1, Ne, Nr, Nt, 3)
         smp = F.grid_sample(vols.field, g, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
         s = torch.complex(*torch.einsum("cenm,en->cnm", smp, w))             # (Nr, Nt)
         s = torch.fft.ifft(torch.fft.fft(s, dim=0) * h_ax, dim=0)

@@ -1,0 +1,41 @@
+"""Simulator speed: one case of T frames at 480x640 (and a small-frame case), wall clock.
+
+``python -m benchmarks.run --only bench_simulator``. Target: a 100-frame 480x640 case in
+under 10 s on the project's 2-vCPU machine (no GPU).
+"""
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+TITLE = "Simulator"
+
+
+def _time_case(seed, n_frames, height, width):
+    from dc2core.simulate import ProbeConfig, simulate_sweep
+
+    t0 = time.perf_counter()
+    sw = simulate_sweep(seed, n_frames=n_frames, probe=ProbeConfig(), height=height, width=width)
+    return time.perf_counter() - t0, sw
+
+
+def run(quick: bool) -> list[dict]:
+    from dc2core.runtime import setup_torch
+
+    setup_torch()
+    n = 20 if quick else 100
+    rows = []
+    _time_case(0, 3, 96, 128)  # warm-up (imports, first torch ops)
+    dt, sw = _time_case(1, n, 480, 640)
+    rows.append(dict(name=f"{n}-frame case, 480x640, default probe", value=dt, unit="s",
+                     target="< 10 s" if n == 100 else "", note=f"spacing {sw.spacing[0]:.3f} mm, {dt / n * 1000:.0f} ms/frame all in"))
+    dt2, _ = _time_case(2, n, 96, 128)
+    rows.append(dict(name=f"{n}-frame case, 96x128", value=dt2, unit="s", target="", note="small frames for tests/training"))
+    return rows
+
+
+if __name__ == "__main__":
+    for r in run(quick=False):
+        print(r)
