@@ -71,7 +71,7 @@ def run(quick: bool = False) -> list[dict]:
                          "target": ">= 92" if interp == "nearest" else "", "note": note})
             rows.append({"name": f"{interp} splat, {what} (per CPU second)", "value": npix / cpu / 1e6,
                          "unit": "M pixels/s", "target": ">= 92" if interp == "nearest" else "",
-                         "note": "one thread: the rate on an otherwise idle core"})
+                         "note": "CPU time of the one splat thread: less sensitive to other load than wall time, not immune (shared caches)"})
     sweep = _sweep(t, h, w, False)
     cfg = CompoundConfig(spacing_mm=0.3, fill_holes_mm=0.0)
     t0 = time.perf_counter()
