@@ -194,7 +194,7 @@ def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, c
                      packed=packed, compounding=compounding)
 
 
-def _finalize(acc: np.ndarray, wacc, *, packed: bool, compounding: str, slab: int = 2):
+def _finalize(acc: np.ndarray, wacc, *, packed: bool, compounding: str, slab: int = 1):
     """Crop the padding and turn sums into (value, weight) float32, a few z-slices at a time
     (cache-sized temporaries instead of several grid-sized float64 ones)."""
     pz, py, px = acc.shape
