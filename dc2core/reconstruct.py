@@ -55,6 +55,24 @@ def sweep_length_mm(poses: np.ndarray, point_image_mm: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
+def describe_model(net) -> dict:
+    """What the report says about the motion model (file, preset, N, S, training data)."""
+    from .checkpoint import BUNDLED
+
+    cfg = net.config
+    prov = net.provenance or {}
+    return {
+        "path": str(net.path) if net.path else None,
+        "bundled": net.path is not None and Path(net.path).resolve() == BUNDLED.resolve(),
+        "preset": getattr(cfg, "preset", None),
+        "method": cfg.model.method,
+        "n_frames": cfg.model.n_frames,
+        "size": cfg.model.size,
+        "trained_on": prov.get("data"),
+        "trained": prov.get("date"),
+    }
+
+
 def _frame_centre_mm(sweep: Sweep) -> np.ndarray:
     h, w = sweep.shape
     sx, sy = sweep.spacing
@@ -141,8 +159,8 @@ def reconstruct(
     segmentation: str = "auto",
     segmentation_model=None,
     fmt: str = "nii.gz",
-    interpolation: str = "linear",
-    compounding: str = "mean",
+    interpolation: str | None = None,
+    compounding: str | None = None,
     overwrite: bool = False,
     evaluate: bool = True,
     progress: Progress | None = None,
@@ -211,7 +229,8 @@ def reconstruct(
 
     progress.stage("compound")
     t0 = time.perf_counter()
-    cfg = CompoundConfig(interpolation=interpolation, compounding=compounding)
+    # One set of defaults: CompoundConfig's, the same as `dc2 compound`.
+    cfg = CompoundConfig(**{k: v for k, v in (("interpolation", interpolation), ("compounding", compounding)) if v})
     grid = grid_for_sweep(sweep, poses, spacing=spacing)
     volume = compound(sweep, poses, config=cfg, grid=grid)
     timings["compound"] = time.perf_counter() - t0
@@ -237,7 +256,7 @@ def reconstruct(
             "prostate_volume_cc": float(seg.sum() * voxel_cc),
         },
         "prostate_volume_cc": None if seg is None else float(seg.sum() * voxel_cc),
-        "model": getattr(net, "describe", lambda: {"path": str(model)})(),
+        "model": describe_model(net),
         "stride": stride,
         "warnings": list(getattr(est, "warnings", []) or []),
         "note": "Motion estimated by DC2-Net from the images alone; the bundled model was trained on "
@@ -251,11 +270,8 @@ def reconstruct(
     rec = Reconstruction(volume=volume, segmentation=seg, poses=poses, motion=est.params, report=report)
     if out_dir is not None:
         progress.stage("write")
-        t0 = time.perf_counter()
         rec.files = write_outputs(rec, sweep, out_dir, fmt=fmt, overwrite=overwrite)
         rec.out_dir = Path(out_dir)
-        report["timings_s"]["write"] = time.perf_counter() - t0
-        (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=2))
     progress.close()
     return rec
 
@@ -274,6 +290,7 @@ def write_outputs(rec: Reconstruction, sweep: Sweep, out_dir, *, fmt: str = "nii
     from .io.outputs import OutputDir
 
     files = {}
+    t0 = time.perf_counter()
     with OutputDir(out_dir, overwrite=overwrite) as stage:
         write_image(rec.volume.image, rec.volume.grid, stage / f"volume.{fmt}")
         files["volume"] = f"volume.{fmt}"
@@ -285,5 +302,6 @@ def write_outputs(rec: Reconstruction, sweep: Sweep, out_dir, *, fmt: str = "nii
         write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), stage / "trajectory.igs.mha")
         files["trajectory_metafile"] = "trajectory.igs.mha"
         rec.report["files"] = files
+        rec.report["timings_s"]["write"] = time.perf_counter() - t0  # everything but report.json itself
         (stage / "report.json").write_text(json.dumps(rec.report, indent=2))
     return files

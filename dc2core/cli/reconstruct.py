@@ -26,8 +26,10 @@ def add_reconstruction_options(p):
     p.add_argument("--no-segmentation", action="store_true", help="do not produce a segmentation")
     p.add_argument("--segmentation-model", default=None, help="segmentation checkpoint (default: bundled)")
     p.add_argument("--format", choices=["nii.gz", "nii", "nrrd", "mha"], default="nii.gz")
-    p.add_argument("--interpolation", choices=["nearest", "linear"], default="linear")
-    p.add_argument("--compounding", choices=["mean", "max"], default="mean")
+    p.add_argument("--interpolation", choices=["nearest", "linear"], default=None,
+                   help="splatting (default: CompoundConfig's, the same as dc2 compound)")
+    p.add_argument("--compounding", choices=["mean", "max"], default=None,
+                   help="how overlapping pixels combine (default: CompoundConfig's)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_progress_argument(p)
 

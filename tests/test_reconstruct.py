@@ -1,0 +1,131 @@
+"""End to end: dc2core.reconstruct and `dc2 reconstruct` / `dc2 batch` on small simulated
+sweeps, with a tiny *untrained* model saved by the real checkpoint code. These tests check
+the pipeline (files, geometry, report, refusals), not accuracy: accuracy is measured in
+docs/results.md with the bundled model."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from dc2core import geometry as g
+from dc2core.checkpoint import save_model
+from dc2core.config import preset
+from dc2core.io import read_sweep, write_plus_metafile
+from dc2core.models import build_model
+from dc2core.reconstruct import reconstruct
+from dc2core.simulate import simulate_sweep
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    cfg = preset("small").override(model={"n_frames": 4, "size": 32, "widths": (8, 16, 32, 64), "stem_width": 8,
+                                          "cardinality": 4}, preprocess={"size": 32})
+    import torch
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "tiny.safetensors"
+    save_model(path, build_model(cfg.model), cfg, label_scale=[0.1, 0.1, 0.2, 0.2, 0.1, 0.1])
+    return path
+
+
+@pytest.fixture(scope="module")
+def sweep_file(tmp_path_factory):
+    s = simulate_sweep(5, n_frames=16, height=96, width=128)
+    path = tmp_path_factory.mktemp("in") / "case.igs.mha"
+    write_plus_metafile(s, path, write_masks=True)
+    return path
+
+
+def test_reconstruct_writes_consistent_outputs(tiny_model, sweep_file, tmp_path):
+    out = tmp_path / "rec"
+    rec = reconstruct(sweep_file, model=tiny_model, out_dir=out, anchor="first-pose")
+    for f in ["volume.nii.gz", "segmentation.nii.gz", "trajectory.csv", "trajectory.igs.mha", "report.json"]:
+        assert (out / f).is_file(), f
+    assert not list(tmp_path.glob(".rec.partial-*"))
+    vol = sitk.ReadImage(str(out / "volume.nii.gz"))
+    seg = sitk.ReadImage(str(out / "segmentation.nii.gz"))
+    assert vol.GetSize() == seg.GetSize()
+    np.testing.assert_allclose(vol.GetOrigin(), seg.GetOrigin(), atol=1e-5)
+    np.testing.assert_allclose(vol.GetDirection(), seg.GetDirection(), atol=1e-6)
+    np.testing.assert_allclose(vol.GetOrigin(), rec.volume.grid.origin, atol=1e-4)
+    assert seg.GetPixelID() == sitk.sitkUInt8
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == 16 and report["segmentation"]["source"] == "given"
+    assert report["prostate_volume_cc"] > 0
+    m = report["metrics_vs_tracking"]
+    for key in ("distance_error_mm", "frame_error_mm", "final_drift_mm", "drift_rate_percent", "dice"):
+        assert np.isfinite(m[key])
+    # anchored at the first tracked pose: frame 0 is exact.
+    truth = read_sweep(sweep_file).poses
+    np.testing.assert_allclose(rec.poses[0], truth[0], atol=1e-9)
+    # the trajectory written twice agrees with the estimate
+    csv = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)[:, 1:].reshape(-1, 4, 4)
+    np.testing.assert_allclose(csv, rec.poses, atol=1e-6)
+    back = read_sweep(out / "trajectory.igs.mha", masks=None)
+    np.testing.assert_allclose(back.poses, rec.poses, atol=1e-5)
+    # motion is consistent with the poses
+    np.testing.assert_allclose(g.poses_to_params(rec.poses), rec.motion, atol=1e-6)
+
+
+def test_reconstruct_ignores_the_input_tracking(tiny_model, sweep_file):
+    s = read_sweep(sweep_file)
+    a = reconstruct(s, model=tiny_model, segmentation="none")
+    b = reconstruct(s.with_(poses=None), model=tiny_model, segmentation="none")
+    np.testing.assert_allclose(a.poses, b.poses, atol=1e-12)
+    assert "metrics_vs_tracking" in a.report and "metrics_vs_tracking" not in b.report
+
+
+def test_reconstruct_refuses_existing_output_and_bad_args(tiny_model, sweep_file, tmp_path):
+    from dc2core.errors import DC2Error, OutputExistsError
+
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "keep.txt").write_text("user data")
+    with pytest.raises(OutputExistsError):
+        reconstruct(sweep_file, model=tiny_model, out_dir=out)
+    assert (out / "keep.txt").read_text() == "user data"
+    with pytest.raises(DC2Error, match="anchor"):
+        reconstruct(sweep_file, model=tiny_model, anchor="nowhere")
+    s = read_sweep(sweep_file)
+    with pytest.raises(DC2Error, match="at least 4 frames|fewer"):
+        reconstruct(s.subset(slice(0, 3)), model=tiny_model)
+
+
+def run_dc2(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "dc2core", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+def test_cli_reconstruct_subprocess_and_bad_model(tiny_model, sweep_file, tmp_path):
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "o", "--model", tiny_model, "--format", "nrrd")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "o" / "volume.nrrd").is_file() and (tmp_path / "o" / "segmentation.nrrd").is_file()
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 16
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x00" * 100)
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "o2", "--model", bad)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and str(bad) in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o2").exists()
+
+
+def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    s = read_sweep(sweep_file)
+    write_plus_metafile(s, src / "good.igs.mha", write_masks=True)
+    (src / "broken.igs.mha").write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 9 9 9\n")
+    out = tmp_path / "out"
+    r = run_dc2("batch", src, "--out", out, "--model", tiny_model, "--no-segmentation")
+    assert r.returncode == 1, r.stderr
+    rows = {row.split(",")[0]: row for row in (out / "manifest.csv").read_text().splitlines()[1:]}
+    assert ",ok," in rows["good"] and ",failed," in rows["broken"]
+    assert (out / "good" / "volume.nii.gz").is_file() and not (out / "broken").exists()
+    stamp = (out / "good" / "report.json").stat().st_mtime_ns
+    r = run_dc2("batch", src, "--out", out, "--model", tiny_model, "--no-segmentation")
+    assert r.returncode == 1 and "1 already done" in r.stdout
+    assert (out / "good" / "report.json").stat().st_mtime_ns == stamp
