@@ -421,7 +421,7 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
         f"Machine: {machine}. Total step time: {total / 3600:.2f} h (per step in the table at the end).", "",
         "These are **simulated** tracked sweeps (`dc2 simulate-dataset`), not the paper's clinical "
         "data: compare methods with each other, not with the paper's numbers. Every learned method "
-        f"was trained with the same budget; {n_test} test cases; metrics defined in "
+        f"was trained with the same budget; test cases: {n_test}; metrics defined in "
         "[evaluation.md](evaluation.md).", "",
     ]
     if dataset:
@@ -536,7 +536,7 @@ def main(argv=None) -> int:
 
         with open(man, newline="") as fh:
             splits = [r["split"] for r in csv.DictReader(fh)]
-        ds = {s: f"{splits.count(s)} cases" for s in sorted(set(splits))}
+        ds = {s: f"{splits.count(s)} case{'s' if splits.count(s) != 1 else ''}" for s in sorted(set(splits))}
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
                  command=f"python -m benchmarks.paper_tables --config {args.config} --out {args.out}", dataset=ds)
