@@ -83,8 +83,6 @@ def test_write_report_with_figures(results, tmp_path):
 
 
 def test_plan_deduplicates_and_writes_valid_configs():
-    from dc2core.config import Config
-
     p = pt.plan(pt.CONFIGS["small"])
     names = set(p["runs"])
     assert p["table1"][pt.REFERENCE].name in names and "dc2net_n7_m0.25" in names
