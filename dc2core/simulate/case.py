@@ -1,14 +1,16 @@
 """One simulated case: phantom + probe + sweep -> a tracked :class:`~dc2core.sweep.Sweep` with masks."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..errors import DC2Error
 from ..sweep import Sweep
-from .motion import plan_sweep, sweep_poses
+from .motion import SweepPlan, plan_sweep, sweep_poses
 from .phantom import Phantom, Rectum, sample_phantom
-from .probe import ProbeConfig, fan_geometry, sample_probe
-from .render import beam_grid, build_volumes, field_spacing, render_frames, sweep_bounds
+from .probe import FanGeometry, ProbeConfig, fan_geometry, sample_probe
+from .render import beam_grid, build_volumes, field_spacing, render_frames
 
 MAX_FRAMES = 2000
 
@@ -49,6 +51,48 @@ def frame_masks(phantom: Phantom, frame_to_world: np.ndarray, geom, field: np.nd
     return out
 
 
+@dataclass(frozen=True)
+class CasePlan:
+    """Everything drawn for a case before rendering (cheap: no scatterers)."""
+
+    seed: int
+    patient_seed: int
+    probe: ProbeConfig
+    phantom: Phantom
+    geom: FanGeometry
+    sweep: SweepPlan
+    rectum: Rectum
+    probe_poses: np.ndarray      # (T, 4, 4) probe_to_world, mm
+
+    @property
+    def frame_to_world(self) -> np.ndarray:
+        return self.probe_poses @ self.geom.image_to_probe
+
+
+def plan_case(seed: int, n_frames: int, *, probe: ProbeConfig | None = None, height: int = 480, width: int = 640,
+              patient_seed: int | None = None, phantom: Phantom | None = None) -> CasePlan:
+    """Draw the probe settings, patient and sweep of a case (see :func:`simulate_sweep`)."""
+    _check(n_frames, height, width)
+    seed = int(seed)
+    rng = np.random.default_rng([seed, 0x5EE9])
+    if probe is None:
+        probe = sample_probe(rng, height=height, width=width)
+    elif not isinstance(probe, ProbeConfig):
+        raise DC2Error(f"probe must be a ProbeConfig or None, got {type(probe).__name__}")
+    probe = probe.with_overrides({"height": height, "width": width})
+    pseed = seed if patient_seed is None else int(patient_seed)
+    ph = phantom if phantom is not None else sample_phantom(pseed)
+    geom = fan_geometry(probe)
+    sweep = plan_sweep(rng, n_frames, center_y=float(ph.center[1]), half_length=float(ph.axes[2] * 1.1),
+                       probe_radius=probe.radius_mm)
+    rectum = Rectum(probe_radius=probe.radius_mm, pivot_mm=sweep.pivot_mm, wall_mm=ph.wall_mm)
+    poses = sweep_poses(rng, sweep, n_frames, probe.radius_mm)
+    # centre the sweep on the gland's elevation (a tilt about the pivot: the rectum is unchanged)
+    poses = _shift_z(poses, float(ph.center[2]), sweep.pivot_mm + probe.radius_mm)
+    return CasePlan(seed=seed, patient_seed=pseed, probe=probe, phantom=ph, geom=geom, sweep=sweep, rectum=rectum,
+                    probe_poses=poses)
+
+
 def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None = None, height: int = 480,
                    width: int = 640, patient_seed: int | None = None, name: str | None = None,
                    phantom: Phantom | None = None, homogeneous: bool = False, noise: bool = True,
@@ -78,33 +122,18 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
         ``patient_id``, ``prostate_cc``, ``seed``, ``patient_seed``, ``probe`` (settings),
         ``sweep`` (motion parameters), ``image_to_probe`` (4x4) and ``simulator``.
     """
-    _check(n_frames, height, width)
-    seed = int(seed)
-    rng = np.random.default_rng([seed, 0x5EE9])
-    if probe is None:
-        probe = sample_probe(rng, height=height, width=width)
-    elif not isinstance(probe, ProbeConfig):
-        raise DC2Error(f"probe must be a ProbeConfig or None, got {type(probe).__name__}")
-    probe = probe.with_overrides({"height": height, "width": width})
-    pseed = seed if patient_seed is None else int(patient_seed)
-    ph = phantom if phantom is not None else sample_phantom(pseed)
-    geom = fan_geometry(probe)
-    half_length = float(ph.axes[2] * 1.1)
-    plan = plan_sweep(rng, n_frames, center_y=float(ph.center[1]), half_length=half_length,
-                      probe_radius=probe.radius_mm)
-    rectum = Rectum(probe_radius=probe.radius_mm, pivot_mm=plan.pivot_mm, wall_mm=ph.wall_mm)
-    if poses is None:
-        probe_poses = sweep_poses(rng, plan, n_frames, probe.radius_mm)
-        # centre the sweep on the gland's elevation
-        probe_poses = _shift_z(probe_poses, float(ph.center[2]), plan.pivot_mm + probe.radius_mm)
-    else:
+    plan = plan_case(seed, n_frames, probe=probe, height=height, width=width, patient_seed=patient_seed,
+                     phantom=phantom)
+    seed, probe, ph, geom, pseed, rectum = plan.seed, plan.probe, plan.phantom, plan.geom, plan.patient_seed, plan.rectum
+    probe_poses = plan.probe_poses
+    if poses is not None:
         probe_poses = np.asarray(poses, dtype=np.float64)
         if probe_poses.shape != (n_frames, 4, 4):
             raise DC2Error(f"poses must be ({n_frames}, 4, 4), got {probe_poses.shape}")
+    plan = plan.sweep
     beam = beam_grid(probe, geom)
-    lo, hi = sweep_bounds(beam, probe_poses)
-    vols = build_volumes(ph, rectum, lo, hi, seed=pseed * 1_000_003 + 11, spacing=field_spacing(probe, geom),
-                         homogeneous=homogeneous)
+    vols = build_volumes(ph, rectum, probe, beam, probe_poses, seed=pseed * 1_000_003 + 11,
+                         spacing=field_spacing(geom), homogeneous=homogeneous)
     rendered = render_frames(vols, beam, probe, geom, probe_poses, seed, noise=noise, keep_envelope=keep_envelope,
                              progress=progress)
     frame_to_world = probe_poses @ geom.image_to_probe

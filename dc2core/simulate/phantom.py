@@ -147,22 +147,23 @@ class Phantom:
         s = self._gland_s(pn)
         fat_s = 1.0 + self.fat_mm / float(self.axes.mean())
         sub[(s >= 1) & (s < fat_s) & (sub == 0)] = 1
-        inside = s < 1
-        sub[inside] = 2
+        idx = np.flatnonzero(s < 1)
+        if idx.size == 0:
+            return sub
+        pi = pn[idx]
+        g = np.full(idx.size, 2, np.uint8)
         # transition zone: anterior-central, a smaller copy shifted anteriorly
         shift = self.rotation[:, 1] * 0.25 * self.axes[1]
-        tz = self._gland_s(pn - shift, scale=self.tz_scale) < 1
-        sub[inside & tz] = 3
+        g[self._gland_s(pi - shift, scale=self.tz_scale) < 1] = 3
         # urethra: a bowed tube along the gland's z axis
-        q = (pn - self.center) @ self.rotation
+        q = (pi - self.center) @ self.rotation
         zc = np.clip(q[:, 2] / self.axes[2], -1, 1)
         yc = 0.15 * self.axes[1] + self.urethra_bend * (1 - zc * zc)
-        ur = np.hypot(q[:, 0], q[:, 1] - yc) < self.urethra_radius
-        sub[inside & ur] = 4
+        g[np.hypot(q[:, 0], q[:, 1] - yc) < self.urethra_radius] = 4
         for c4, lbl in ((self.calcs, 10), (self.cysts, 11)):
             for row in c4:
-                d2 = np.sum((pn - row[:3]) ** 2, axis=1)
-                sub[inside & (d2 < row[3] ** 2)] = lbl
+                g[np.sum((pi - row[:3]) ** 2, axis=1) < row[3] ** 2] = lbl
+        sub[idx] = g
         return sub
 
     def labels(self, p: np.ndarray, rectum: Rectum) -> np.ndarray:

@@ -2,20 +2,23 @@
 
 Model (per case):
 
-1. **Scatterers.** A complex Gaussian field on a fine Cartesian grid in the world frame
-   (``0.2 x 0.2 x 0.5`` mm, x y z; z is the sweep's elevation), times each tissue's echo
-   amplitude, with sparse tissues keeping a fraction ``density`` of the voxels (scaled by
-   ``1/sqrt(density)``). Trilinear interpolation of this field is the scatterer
-   distribution; it is fixed in the world, so speckle moves with the tissue.
-2. **Elevational beam.** Each beam sample (range ``r``, angle ``theta``) sums the field at
-   ``Ne`` elevation offsets ``u_n sigma_e(d)`` (``u_n`` in [-2, 2]) with Gaussian weights:
-   a two-way amplitude profile of standard deviation ``sigma_e(d)``, a Gaussian beam whose
-   waist ``0.39 lambda F / H`` sits at the lens focus ``F`` and whose width near the
-   surface is ``0.29 H`` (``H`` the elevation aperture). The grid's own correlation
-   (``0.41 g_z``) is taken out of ``sigma_e`` so the total is the beam's.
+1. **Scatterers.** Complex Gaussian white noise on a fine grid fixed in the world, times
+   each tissue's echo amplitude; sparse tissues keep a fraction ``density`` of the voxels
+   (scaled by ``1/sqrt(density)``). The grid is pivot-cylindrical (``x``, distance ``rho``
+   from the sweep's tilt axis, tilt ``phi``; 0.2 mm in-plane), so the elevation direction
+   of every frame of the sweep is the ``phi`` axis (up to the small swing, roll and
+   tremor). Speckle moves with the tissue because the field does not move.
+2. **Elevational beam.** The field is convolved along ``phi`` (once per case) with the
+   two-way elevational amplitude profile: a Gaussian of std ``sigma_e(d)`` at depth ``d``,
+   a Gaussian beam whose waist ``0.39 lambda F / H`` sits at the lens focus ``F`` and whose
+   width at the surface is ``0.29 H`` (``H`` the elevation aperture); the interpolation's
+   own ``0.41 rho dphi`` is taken out, and the filter keeps the variance. A frame then
+   samples this field on its plane: the coherent elevational sum of the scatterers, so
+   moving out of plane by ``delta`` decorrelates the speckle as the profile dictates.
 3. **In-plane PSF**, on the polar beam grid so it follows the fan: Gaussian, axial
    ``sigma = n_cycles lambda / (2 * 2.355)``, lateral ``0.39 lambda max(F#, d / D)``
-   (dynamic receive focusing, then a full aperture ``D``), applied by FFT.
+   (dynamic receive focusing, then a full aperture ``D``), both at least half a pixel,
+   applied by FFT.
 4. **Attenuation** (tissue-specific dB/cm/MHz, integrated along each beam, round trip: so
    calcifications shadow and urine enhances), **electronic noise** (complex Gaussian),
    **envelope** ``|.|``, **TGC** (a nominal attenuation), **log compression** into the
@@ -34,10 +37,9 @@ import numpy as np
 from .phantom import N_TISSUES, TISSUES, Phantom, Rectum
 from .probe import FanGeometry, ProbeConfig
 
-FIELD_SPACING = (0.2, 0.2, 0.5)     # mm, x y z, fine scatterer grid
+FIELD_SPACING = (0.2, 0.2)          # mm, in-plane step of the scatterer grid
 COARSE_SPACING = 0.5                # mm, tissue label grid
 MAX_FIELD_VOXELS = 48_000_000
-MAX_NODES = 10                      # elevation samples per beam sample
 _TRI = 0.41                         # std of the trilinear-interpolation kernel / grid step
 _DB = math.log(10) / 20
 
@@ -71,9 +73,7 @@ class BeamGrid:
 
     r: np.ndarray          # (Nr,) mm from the apex
     theta: np.ndarray      # (Nt,) rad
-    nodes: np.ndarray      # (Ne,) elevation nodes in units of sigma_e
-    sigma_e: np.ndarray    # (Nr,) model elevational std (grid correlation taken out), mm
-    weights: np.ndarray    # (Ne, Nr) elevation weights, sum of squares 1 per row
+    sigma_e: np.ndarray    # (Nr,) elevational two-way amplitude std on the central beam, mm
 
     @property
     def dr(self) -> float:
@@ -89,16 +89,9 @@ def resolution_floor(geom: FanGeometry) -> float:
     return 0.5 * geom.spacing[0]
 
 
-def field_spacing(probe: ProbeConfig, geom: FanGeometry) -> tuple[float, float, float]:
-    """Fine scatterer grid (mm, x y z).
-
-    In-plane 0.2 mm (or 0.4 pixel for coarse frames). Along z (elevation) 0.5 mm, or
-    coarser when the widest elevational beam would need more than ``MAX_NODES`` samples
-    spaced no wider than the grid (sparser samples make the decorrelation curve ripple).
-    """
-    g = max(FIELD_SPACING[0], 0.4 * geom.spacing[0])
-    s_max = float(elevation_sigma(probe, np.linspace(0, probe.depth_mm, 64)).max())
-    return (g, g, max(FIELD_SPACING[2], 4 * s_max / (MAX_NODES - 1)))
+def field_spacing(geom: FanGeometry) -> float:
+    """In-plane step (mm) of the scatterer grid: 0.2 mm, or 0.4 pixel for coarse frames."""
+    return max(FIELD_SPACING[0], 0.4 * geom.spacing[0])
 
 
 def psf_sigmas(probe: ProbeConfig, geom: FanGeometry, depth) -> tuple[float, np.ndarray]:
@@ -109,7 +102,7 @@ def psf_sigmas(probe: ProbeConfig, geom: FanGeometry, depth) -> tuple[float, np.
 
 def beam_grid(probe: ProbeConfig, geom: FanGeometry) -> BeamGrid:
     pix = geom.spacing[0]
-    gx, _, gz = field_spacing(probe, geom)
+    gx = field_spacing(geom)
     depths = np.linspace(0, probe.depth_mm, 64)
     sa, sl = psf_sigmas(probe, geom, depths)
     s_ax = math.hypot(sa, _TRI * gx)
@@ -123,51 +116,62 @@ def beam_grid(probe: ProbeConfig, geom: FanGeometry) -> BeamGrid:
     nt = int(math.ceil((2 * geom.half_angle + 2 * pad_t) / dth)) + 1
     theta = np.linspace(-geom.half_angle - pad_t, geom.half_angle + pad_t, nt)
     sig_t = elevation_sigma(probe, r - geom.r_min)
-    sig = np.sqrt(np.maximum(sig_t ** 2 - (_TRI * gz) ** 2, (0.5 * sig_t) ** 2))
-    ne = int(np.clip(math.ceil(4 * sig.max() / gz) + 1, 5, MAX_NODES))
-    nodes = np.linspace(-2.0, 2.0, ne)
-    w = np.exp(-0.5 * nodes ** 2)[:, None] * np.ones((1, len(r)))
-    w /= np.sqrt(np.sum(w * w, axis=0, keepdims=True))
-    return BeamGrid(r=r, theta=theta, nodes=nodes, sigma_e=sig, weights=w)
+    return BeamGrid(r=r, theta=theta, sigma_e=sig_t)
 
 
 @dataclass
 class Volumes:
-    """The world-fixed volumes one case samples (torch tensors, (1, C, nz, ny, nx))."""
+    """The world-fixed volumes one case samples (torch tensors).
 
-    field: object          # (1, 2, ...) complex scatterer amplitude (real, imag)
-    field_origin: np.ndarray
-    field_step: np.ndarray
-    coarse: object         # (1, 2, ...) echo amplitude, attenuation dB/cm/MHz
+    ``field`` lives on a grid in pivot-cylindrical coordinates ``(x, rho, phi)`` about the
+    sweep's tilt axis (x through ``(0, pivot_y, 0)``): ``rho`` is the distance from that
+    axis and ``phi = atan2(z, y - pivot_y)`` the tilt, so the elevation direction of every
+    frame of the sweep is (up to the small swing/roll/tremor) the ``phi`` axis, along which
+    the field is pre-filtered with the elevational beam profile.
+    """
+
+    field: object          # (1, 2, nphi, nrho, nx) complex amplitude (real, imag), elevation-filtered
+    field_origin: np.ndarray   # (x0, rho0, phi0)
+    field_step: np.ndarray     # (dx, drho, dphi) mm, mm, rad
+    pivot_y: float
+    coarse: object         # (1, 3, nz, ny, nx) Cartesian: echo amplitude, attenuation dB/cm/MHz, density
     coarse_origin: np.ndarray
     coarse_step: np.ndarray
 
 
-def _beam_points(beam: BeamGrid, elevation: bool = True) -> np.ndarray:
-    """(Ne, Nr, Nt, 3) probe-frame points of the beam samples (Ne = 1 without elevation)."""
+def _beam_points(beam: BeamGrid) -> np.ndarray:
+    """(1, Nr, Nt, 3) probe-frame points of the beam samples."""
     rr, tt = np.meshgrid(beam.r, beam.theta, indexing="ij")
     x, y = rr * np.sin(tt), rr * np.cos(tt)
-    if not elevation:
-        return np.stack([x, y, np.zeros_like(x)], axis=-1)[None]
-    e = beam.nodes[:, None, None] * beam.sigma_e[None, :, None] * np.ones_like(tt)[None]
-    return np.stack([np.broadcast_to(x, e.shape), np.broadcast_to(y, e.shape), e], axis=-1)
+    return np.stack([x, y, np.zeros_like(x)], axis=-1)[None]
 
 
-def sweep_bounds(beam: BeamGrid, probe_poses: np.ndarray, pad: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """World bounding box (lo, hi) of every sample of every frame."""
-    th = beam.theta
-    r = beam.r
+def _outline(beam: BeamGrid) -> np.ndarray:
+    """(N, 3) probe-frame points on the border of the (padded) beam grid."""
+    th, r = beam.theta, beam.r
     outline = [np.stack([np.full_like(th, rv), th], 1) for rv in (r[0], r[-1])]
     outline += [np.stack([r, np.full_like(r, tv)], 1) for tv in (th[0], th[-1], 0.0)]
     if th[0] < -math.pi / 2 < th[-1]:
         outline.append(np.stack([r, np.full_like(r, -math.pi / 2)], 1))
         outline.append(np.stack([r, np.full_like(r, math.pi / 2)], 1))
     rt = np.concatenate(outline)
-    emax = 2.0 * float(beam.sigma_e.max())
-    pts = np.concatenate([np.stack([rt[:, 0] * np.sin(rt[:, 1]), rt[:, 0] * np.cos(rt[:, 1]), np.full(len(rt), e)], 1)
-                          for e in (-emax, emax)])
+    return np.stack([rt[:, 0] * np.sin(rt[:, 1]), rt[:, 0] * np.cos(rt[:, 1]), np.zeros(len(rt))], 1)
+
+
+def sweep_bounds(beam: BeamGrid, probe_poses: np.ndarray, pad: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box (lo, hi) of every sample of every frame, +- 3 elevational stds."""
+    emax = 3.0 * float(beam.sigma_e.max())
+    pts = _outline(beam)
+    pts = np.concatenate([pts + [0, 0, e] for e in (-emax, emax)])
     w = np.einsum("tij,nj->tni", probe_poses[:, :3, :3], pts) + probe_poses[:, None, :3, 3]
     return w.reshape(-1, 3).min(0) - pad, w.reshape(-1, 3).max(0) + pad
+
+
+def _to_cyl(w, pivot_y):
+    """(..., 3) world -> (..., 3) (x, rho, phi); numpy or torch."""
+    mod = np if isinstance(w, np.ndarray) else __import__("torch")
+    dy = w[..., 1] - pivot_y
+    return mod.stack([w[..., 0], mod.sqrt(dy * dy + w[..., 2] * w[..., 2]), mod.arctan2(w[..., 2], dy)], -1)
 
 
 def _grid(lo: np.ndarray, hi: np.ndarray, step) -> tuple[np.ndarray, np.ndarray]:
@@ -176,9 +180,7 @@ def _grid(lo: np.ndarray, hi: np.ndarray, step) -> tuple[np.ndarray, np.ndarray]
     return n, step
 
 
-def build_volumes(phantom: Phantom, rectum: Rectum, lo: np.ndarray, hi: np.ndarray, seed: int, *,
-                  spacing=FIELD_SPACING, homogeneous: bool = False) -> Volumes:
-    """Tissue labels on the coarse grid, then the fine complex scatterer field."""
+def _coarse_volume(phantom, rectum, lo, hi, homogeneous):
     import torch
 
     n_c, step_c = _grid(lo, hi, [COARSE_SPACING] * 3)
@@ -188,40 +190,94 @@ def build_volumes(phantom: Phantom, rectum: Rectum, lo: np.ndarray, hi: np.ndarr
     att_t = np.array([TISSUES[k][3] for k in range(N_TISSUES)], dtype=np.float32)
     if homogeneous:
         shape = (int(n_c[2]), int(n_c[1]), int(n_c[0]))
-        echo = np.ones(shape, np.float32)
-        dens = np.ones(shape, np.float32)
-        att = np.full(shape, 0.5, np.float32)
+        echo, dens, att = np.ones(shape, np.float32), np.ones(shape, np.float32), np.full(shape, 0.5, np.float32)
     else:
         lab = phantom.labels_on_grid(axes[0], axes[1], axes[2], rectum)
         echo, dens, att = echo_t[lab], dens_t[lab], att_t[lab]
-        # smooth heterogeneity (evaluated on a 2 mm grid, upsampled): +-30 % outside the gland
-        t_axes = [np.linspace(lo[k], lo[k] + step_c[k] * (n_c[k] - 1), max(int(n_c[k] * COARSE_SPACING / 2), 2)) for k in range(3)]
+        # smooth heterogeneity (evaluated on a 2 mm grid, upsampled): +-30 % outside the gland, +-12 % in it
+        t_axes = [np.linspace(lo[k], lo[k] + step_c[k] * (n_c[k] - 1), max(int(n_c[k] * COARSE_SPACING / 2), 2))
+                  for k in range(3)]
         tz, ty, tx = np.meshgrid(t_axes[2], t_axes[1], t_axes[0], indexing="ij")
         tex = phantom.texture_at(np.stack([tx.ravel(), ty.ravel(), tz.ravel()], 1)).reshape(tx.shape)
         tex = torch.nn.functional.interpolate(torch.from_numpy(tex.astype(np.float32))[None, None], size=echo.shape,
                                               mode="trilinear", align_corners=True)[0, 0].numpy()
         inside = np.isin(lab, (2, 3))
         echo = echo * np.exp(np.where(inside, 0.12, 0.3) * tex).astype(np.float32)
-    coarse = torch.from_numpy(np.stack([echo, att]).astype(np.float32))[None]
-    # fine field on the same box
-    step_f = np.array(spacing, dtype=np.float64)
-    n_f = np.ceil((hi - lo) / step_f).astype(int) + 1
-    while np.prod(n_f) > MAX_FIELD_VOXELS:
-        step_f *= 1.1
-        n_f = np.ceil((hi - lo) / step_f).astype(int) + 1
-    size = (int(n_f[2]), int(n_f[1]), int(n_f[0]))
+    return torch.from_numpy(np.stack([echo, att, dens]).astype(np.float32))[None], step_c * 0 + (hi - lo) / (n_c - 1)
+
+
+def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: BeamGrid, probe_poses: np.ndarray,
+                  seed: int, *, spacing: float = 0.2, homogeneous: bool = False) -> Volumes:
+    """Tissue labels on a coarse Cartesian grid, then the elevation-filtered complex field.
+
+    The field is complex white noise on the pivot-cylindrical grid times the tissue echo
+    amplitude (sparse tissues keep a fraction ``density`` of the voxels, scaled by
+    ``1/sqrt(density)``), convolved along ``phi`` with a Gaussian of std ``sigma_e(d)``
+    (arc length, ``d`` the voxel's depth below the swept transducer surface) less the
+    interpolation's own ``0.41 rho dphi``, normalised to keep the variance.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    lo, hi = sweep_bounds(beam, probe_poses)
+    coarse, step_c = _coarse_volume(phantom, rectum, lo, hi, homogeneous)
+    pivot_y = -probe.radius_mm - rectum.pivot_mm
+    # cylindrical bounds of the sampled region
+    pts = _outline(beam)
+    w = (np.einsum("tij,nj->tni", probe_poses[:, :3, :3], pts) + probe_poses[:, None, :3, 3]).reshape(-1, 3)
+    cyl = _to_cyl(w, pivot_y)
+    rho_lo = max(float(cyl[:, 1].min()) - 1.0, 1.0)
+    depth = np.linspace(0, probe.depth_mm + 5, 128)
+    sig = elevation_sigma(probe, depth)
+    rho_at = rectum.pivot_mm + probe.radius_mm + depth
+    dphi = float(np.min(sig / rho_at))            # arc step <= sigma_e everywhere on the central beam
+    pad_phi = 3.5 * float(sig.max()) / rho_lo + 2 * dphi
+    c_lo = np.array([cyl[:, 0].min() - 1.0, rho_lo, cyl[:, 2].min() - pad_phi])
+    c_hi = np.array([cyl[:, 0].max() + 1.0, cyl[:, 1].max() + 1.0, cyl[:, 2].max() + pad_phi])
+    step = np.array([spacing, spacing, dphi])
+    n = np.ceil((c_hi - c_lo) / step).astype(int) + 1
+    while np.prod(n) > MAX_FIELD_VOXELS:
+        step[:2] *= 1.1
+        n = np.ceil((c_hi - c_lo) / step).astype(int) + 1
+    step = (c_hi - c_lo) / (n - 1)
+    nx, nrho, nphi = (int(v) for v in n)
+    # tissue amplitude at the cylindrical voxels: sample the coarse volume on a half-resolution grid, upsample
+    hx, hr, hp = max(nx // 2, 2), max(nrho // 2, 2), max(nphi // 2, 2)
+    gx = torch.linspace(c_lo[0], c_hi[0], hx)
+    gr = torch.linspace(c_lo[1], c_hi[1], hr)
+    gp = torch.linspace(c_lo[2], c_hi[2], hp)
+    P, R_, X = torch.meshgrid(gp, gr, gx, indexing="ij")
+    world = torch.stack([X, pivot_y + R_ * torch.cos(P), R_ * torch.sin(P)], -1)
+    o = torch.as_tensor(lo, dtype=torch.float32)
+    span = torch.as_tensor(hi - lo, dtype=torch.float32)
+    g = ((world - o) / span * 2 - 1)[None]
+    amp = F.grid_sample(coarse[:, [0, 2]], g, mode="bilinear", padding_mode="border", align_corners=True)
+    amp = F.interpolate(amp, size=(nphi, nrho, nx), mode="trilinear", align_corners=True)[0]
+    del world, g, P, R_, X
     gen = torch.Generator().manual_seed(int(seed) & 0x7FFFFFFFFFFFFFFF)
-    amp = torch.nn.functional.interpolate(torch.from_numpy(np.stack([echo, dens]).astype(np.float32))[None], size=size,
-                                          mode="trilinear", align_corners=True)[0]
-    field = torch.randn((2, *size), generator=gen)
-    drop = torch.rand(size, generator=gen) >= amp[1]
+    spec = torch.complex(torch.randn((nphi, nrho, nx), generator=gen), torch.randn((nphi, nrho, nx), generator=gen))
+    drop = torch.rand((nphi, nrho, nx), generator=gen) >= amp[1]
     scale = amp[0].div_(amp[1].clamp_(min=1e-3).sqrt_()).masked_fill_(drop, 0.0)
     del amp, drop
-    field.mul_(scale)
+    spec.mul_(scale)
     del scale
-    step_f = (hi - lo) / (n_f - 1)
-    step_c = (hi - lo) / (n_c - 1)
-    return Volumes(field=field[None], field_origin=lo.copy(), field_step=step_f, coarse=coarse,
+    # elevational filter along phi, per (rho, x): Gaussian of std s samples, variance-preserving
+    xs = c_lo[0] + step[0] * np.arange(nx)
+    rs = c_lo[1] + step[1] * np.arange(nrho)
+    d = np.hypot(xs[None, :], rs[:, None] - rectum.pivot_mm) - probe.radius_mm
+    s_t = elevation_sigma(probe, d)
+    arc = rs[:, None] * step[2]
+    s_m = np.sqrt(np.maximum(s_t ** 2 - (_TRI * arc) ** 2, (0.5 * s_t) ** 2)) / arc   # in samples
+    s_m = torch.from_numpy(s_m.astype(np.float32))
+    spec = torch.fft.fft(spec, dim=0)
+    f2 = (torch.fft.fftfreq(nphi) ** 2)[:, None, None]
+    h = torch.exp((-2 * math.pi ** 2) * (s_m ** 2)[None] * f2)
+    h.mul_(torch.sqrt(nphi / (h * h).sum(0, keepdim=True)))
+    spec.mul_(h)
+    del h
+    spec = torch.fft.ifft(spec, dim=0)
+    field = torch.view_as_real(spec).permute(3, 0, 1, 2)[None]      # (1, 2, nphi, nrho, nx), a view
+    return Volumes(field=field, field_origin=c_lo, field_step=step, pivot_y=pivot_y, coarse=coarse,
                    coarse_origin=lo.copy(), coarse_step=step_c)
 
 
@@ -252,11 +308,11 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     f_mhz = probe.center_frequency_mhz
     n_field = vols.field.shape[2:][::-1]
     n_coarse = vols.coarse.shape[2:][::-1]
-    pc = _beam_points(beam, elevation=False).astype(np.float32)            # (1, Nr, Nt, 3), z = 0
+    pc = _beam_points(beam).astype(np.float32)                             # (1, Nr, Nt, 3), z = 0
     pts_c = torch.from_numpy(pc.reshape(-1, 3))
     pts_xy = pts_c[:, :2].contiguous()
-    elev = torch.from_numpy((beam.nodes[:, None] * beam.sigma_e[None, :]).astype(np.float32))[:, :, None, None]
-    w = torch.from_numpy(beam.weights.astype(np.float32))                  # (Ne, Nr)
+    c_o = torch.as_tensor(vols.field_origin, dtype=torch.float32)
+    c_s = torch.as_tensor(2.0 / (vols.field_step * (np.asarray(n_field) - 1)), dtype=torch.float32)
     nr, nt = len(beam.r), len(beam.theta)
     # in-plane PSF transfer functions (FFT along r, then along theta with a per-depth width)
     fr = torch.fft.fftfreq(nr)[:, None]
@@ -280,10 +336,12 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     frames = np.zeros((T, geom.height, geom.width), np.uint8)
     env_all = np.zeros((T, nr, nt), np.float32) if keep_envelope else None
     for i in range(T):
-        a, b = _to_grid(probe_poses[i], vols.field_origin, vols.field_step, n_field)
-        g = (torch.addmm(b, pts_xy, a[:2]).view(1, nr, nt, 3) + elev * a[2]).unsqueeze(0)  # (1, Ne, Nr, Nt, 3)
-        smp = F.grid_sample(vols.field, g, mode="bilinear", padding_mode="zeros", align_corners=True)[0]
-        s = torch.complex(*torch.einsum("cenm,en->cnm", smp, w))             # (Nr, Nt)
+        rot = torch.from_numpy(np.ascontiguousarray(probe_poses[i, :3, :2].T).astype(np.float32))
+        tr = torch.from_numpy(probe_poses[i, :3, 3].astype(np.float32))
+        world = torch.addmm(tr, pts_xy, rot)
+        g = ((_to_cyl(world, vols.pivot_y) - c_o) * c_s - 1).view(1, 1, nr, nt, 3)
+        smp = F.grid_sample(vols.field, g, mode="bilinear", padding_mode="zeros", align_corners=True)[0, :, 0]
+        s = torch.complex(smp[0], smp[1])                                      # (Nr, Nt)
         s = torch.fft.ifft(torch.fft.fft(s, dim=0) * h_ax, dim=0)
         s = torch.fft.ifft(torch.fft.fft(s, dim=1) * h_lat, dim=1)
         a, b = _to_grid(probe_poses[i], vols.coarse_origin, vols.coarse_step, n_coarse)
