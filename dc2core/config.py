@@ -42,6 +42,11 @@ METHODS = {
 }
 
 
+#: Baselines of dc2core.models.baselines that take exactly two frames (Prevost et al.'s 2D CNN and
+#: its Siamese / multi-branch variants): N is forced to 2 for them, as for "cnn3d_n2".
+TWO_FRAME_BASELINES = frozenset({"cnn2d", "siamese", "multibranch"})
+
+
 def _check_fields(cls, d: dict, what: str):
     known = {f.name for f in fields(cls)}
     unknown = set(d) - known
@@ -82,8 +87,9 @@ class ModelConfig:
         if not isinstance(self.method, str) or not self.method:
             raise ValueError(f"method must be a non-empty name, got {self.method!r}")
         spec = METHODS.get(self.method)
-        if spec is not None and spec.n_frames is not None and self.n_frames != spec.n_frames:
-            object.__setattr__(self, "n_frames", spec.n_frames)
+        fixed_n = spec.n_frames if spec is not None else (2 if self.method in TWO_FRAME_BASELINES else None)
+        if fixed_n is not None and self.n_frames != fixed_n:
+            object.__setattr__(self, "n_frames", fixed_n)
         if not (2 <= int(self.n_frames) <= 64):
             raise ValueError(f"n_frames (N) must be in 2..64, got {self.n_frames!r}")
         if int(self.size) < 16:

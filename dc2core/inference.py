@@ -37,9 +37,16 @@ class MotionEstimate(NamedTuple):
 
 
 def window_starts(n_frames_total: int, n: int, stride: int) -> np.ndarray:
-    """Start frames of the windows: 0, stride, ... and T - N (sorted, unique)."""
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
+    """Start frames of the windows: 0, stride, ... and T - N (sorted, unique).
+
+    A window of N frames covers N - 1 gaps, so a stride above N - 1 would leave gaps that
+    no window sees: refused.
+    """
+    from .errors import DC2Error
+
+    if not 1 <= stride <= max(1, n - 1):
+        raise DC2Error(f"window stride must be between 1 and N - 1 = {max(1, n - 1)} (a larger stride leaves "
+                       f"frame gaps that no window of {n} frames covers), got {stride}")
     last = n_frames_total - n
     s = np.arange(0, last + 1, stride)
     if s[-1] != last:

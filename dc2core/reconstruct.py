@@ -95,16 +95,19 @@ def _as_sweep(sweep_or_path, masks) -> Sweep:
 
 
 def _segment(sweep, poses, grid, mode, seg_model, device, progress, timings):
-    """Return (labelmap | None, source) where source is 'given', 'predicted' or None."""
+    """Return (labelmap | None, source, per-frame masks or probabilities | None).
+
+    ``source`` is 'given', 'predicted' or None.
+    """
     from .compounding import compound_masks
 
     if mode == "none":
-        return None, None
+        return None, None, None
     if sweep.masks is not None and mode in ("auto", "given"):
         t0 = time.perf_counter()
         lab = compound_masks(sweep.masks, poses, grid, sweep.spacing, field=sweep.field)
         timings["segmentation"] = time.perf_counter() - t0
-        return lab, "given"
+        return lab, "given", sweep.masks
     if mode == "given":
         raise SweepError("--segmentation given was asked for, but the sweep has no masks", path=sweep.meta.get("source"))
     from .segmentation import load_segmentation_model, predict_probabilities
@@ -115,34 +118,62 @@ def _segment(sweep, poses, grid, mode, seg_model, device, progress, timings):
     except DC2Error:
         if mode == "auto" and seg_model is None:
             progress.message("no bundled segmentation model found: the output has no segmentation")
-            return None, None
+            return None, None, None
         raise
     progress.stage("segment", sweep.n_frames)
     probs = predict_probabilities(model, sweep, progress=progress)
     lab = compound_masks(probs, poses, grid, sweep.spacing, field=sweep.field, largest_component=True)
     timings["segmentation"] = time.perf_counter() - t0
-    return lab, "predicted"
+    return lab, "predicted", probs
 
 
-def _evaluate(sweep, poses, seg, seg_source, grid, report):
-    """Metrics against the sweep's own tracking (the paper's six, when it has tracking)."""
+def _evaluate(sweep, poses, per_frame, seg_source, spacing, report):
+    """The paper's metrics against the sweep's own tracking.
+
+    Trajectory: the estimate re-anchored at the first tracked pose. Segmentation (when the
+    sweep has masks): the per-frame masks used (given or predicted) posed with the estimate,
+    against the given masks posed with the tracking, both on one grid that holds both.
+    """
     from . import metrics
+    from .compounding import compound_masks, grid_for_sweep
 
     truth = sweep.poses
     aligned = metrics.align_first(poses, truth)
     out = metrics.trajectory_metrics(truth, aligned, spacing=sweep.spacing, frame_shape=sweep.shape)
     out["motion_correlation"] = [float(c) for c in metrics.motion_correlation(
         geometry.poses_to_params(truth), geometry.poses_to_params(aligned))]
-    if seg is not None and sweep.masks is not None:
-        from .compounding import compound_masks
+    if per_frame is not None and sweep.masks is not None:
+        from .errors import ResourceError
 
-        # The masks posed with the true trajectory, on the grid of the estimate re-anchored at frame 0.
-        shift = aligned[0] @ geometry.invert_rigid(poses[0])
-        true_in_est = geometry.invert_rigid(shift) @ truth
-        ref = compound_masks(sweep.masks, true_in_est, grid, sweep.spacing, field=sweep.field)
-        out.update(metrics.segmentation_metrics(ref, seg, float(np.prod(grid.spacing))))
-        out["segmentation_reference"] = "given masks posed with the tracked trajectory"
+        grid = _union_grid(grid_for_sweep(sweep, truth, spacing=spacing), grid_for_sweep(sweep, aligned, spacing=spacing))
+        try:
+            ref = compound_masks(sweep.masks, truth, grid, sweep.spacing, field=sweep.field)
+            est = compound_masks(per_frame, aligned, grid, sweep.spacing, field=sweep.field,
+                                 largest_component=seg_source == "predicted")
+        except ResourceError as e:  # an estimate far off the truth: the common grid would not fit
+            out["segmentation_skipped"] = f"the grid holding both trajectories is too large: {e}"
+        else:
+            out.update(metrics.segmentation_metrics(ref, est, float(np.prod(grid.spacing))))
+            out["segmentation_reference"] = "given masks posed with the tracked trajectory"
+            out["segmentation_evaluated"] = f"{seg_source} masks posed with the estimated trajectory"
     report["metrics_vs_tracking"] = {k: (float(v) if isinstance(v, (np.floating, float, int)) else v) for k, v in out.items()}
+
+
+def _union_grid(a, b):
+    """A grid with ``a``'s axes and spacing that holds both grids' boxes."""
+    from .compounding import Grid
+
+    d = np.asarray(a.direction, float)
+
+    def corners(g):
+        n = np.asarray(g.size, float) - 1
+        ijk = np.array([[i, j, k] for i in (0, n[0]) for j in (0, n[1]) for k in (0, n[2])])
+        return (np.asarray(g.origin) + (np.asarray(g.direction) @ (ijk * np.asarray(g.spacing)).T).T) @ d
+
+    pts = np.vstack([corners(a), corners(b)])
+    lo, hi = pts.min(0), pts.max(0)
+    size = np.ceil((hi - lo) / np.asarray(a.spacing) - 1e-9).astype(int) + 1
+    return Grid(origin=d @ lo, spacing=a.spacing, direction=d, size=tuple(int(x) for x in size))
 
 
 def reconstruct(
@@ -235,7 +266,8 @@ def reconstruct(
     volume = compound(sweep, poses, config=cfg, grid=grid)
     timings["compound"] = time.perf_counter() - t0
 
-    seg, seg_source = _segment(sweep, poses, volume.grid, segmentation, segmentation_model, device, progress, timings)
+    seg, seg_source, per_frame = _segment(sweep, poses, volume.grid, segmentation, segmentation_model, device,
+                                          progress, timings)
     voxel_cc = float(np.prod(volume.grid.spacing)) / 1000.0
     report: dict[str, Any] = {
         "input": str(sweep.meta.get("source", sweep.name)),
@@ -263,7 +295,9 @@ def reconstruct(
                 "simulated transrectal sweeps only (see dc2core/weights/README.md).",
     }
     if evaluate and sweep.poses is not None:
-        _evaluate(sweep, poses, seg, seg_source, volume.grid, report)
+        t0 = time.perf_counter()
+        _evaluate(sweep, poses, per_frame, seg_source, spacing, report)
+        timings["evaluate"] = time.perf_counter() - t0
     timings["total_before_write"] = time.perf_counter() - t_all
     report["timings_s"] = timings
 

@@ -103,3 +103,11 @@ def test_progress_reports_windows():
     rec = Rec()
     estimate_motion(tiny_model(), make_tracked_sweep(10, 40, 40), batch_size=4, progress=rec)
     assert rec.calls[0] == ("stage", "motion", 7) and rec.calls[-1] == ("update", 7, 7)
+
+
+def test_stride_above_n_minus_1_is_refused():
+    from dc2core.errors import DC2Error
+
+    with pytest.raises(DC2Error, match="N - 1 = 3"):
+        window_starts(20, 4, 4)
+    assert list(window_starts(5, 2, 1)) == [0, 1, 2, 3]

@@ -129,3 +129,24 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     r = run_dc2("batch", src, "--out", out, "--model", tiny_model, "--no-segmentation")
     assert r.returncode == 1 and "1 already done" in r.stdout
     assert (out / "good" / "report.json").stat().st_mtime_ns == stamp
+
+
+def test_segmentation_metrics_on_a_grid_holding_both_trajectories(tiny_model, sweep_file):
+    from dc2core.reconstruct import _evaluate
+
+    s = read_sweep(sweep_file)
+    report = {}
+    # A perfect estimate: Dice 1, no volume error.
+    _evaluate(s, s.poses, s.masks, "given", None, report)
+    m = report["metrics_vs_tracking"]
+    assert m["dice"] == pytest.approx(1.0) and m["volume_error_cc"] == pytest.approx(0.0, abs=1e-9)
+    assert m["final_drift_mm"] == pytest.approx(0.0, abs=1e-6)
+    # An estimate shifted 200 mm away along x after the first frame: only frame 0 (kept at the
+    # truth by the re-anchoring) still overlaps, and the comparison still happens on one grid
+    # (a low Dice and the true volume, not an empty reference).
+    far = s.poses.copy()
+    far[1:, 0, 3] += 200.0
+    report = {}
+    _evaluate(s, far, s.masks, "given", 2.0, report)
+    m = report["metrics_vs_tracking"]
+    assert m["volume_true_cc"] > 0 and m["dice"] < 0.5

@@ -179,7 +179,8 @@ class Trainer:
         mm = self.motion_model()
         rows = []
         for c in self.val_cases:
-            motions = estimate_from_preprocessed(mm, c.frames, stride=self.cfg.train.val_stride, batch_size=32)
+            stride = min(self.cfg.train.val_stride, max(1, self.cfg.model.n_frames - 1))  # every gap covered
+            motions = estimate_from_preprocessed(mm, c.frames, stride=stride, batch_size=32)
             pred = integrate(motions, anchor=c.poses[0])
             rows.append(drift_metrics(c.poses, pred, c.geometry.spacing, c.geometry.frame_shape,
                                      roi=c.geometry.roi_pixels))

@@ -87,3 +87,15 @@ def test_convlstm_cell_keeps_state_shape():
     h = torch.zeros(2, 6, 5, 5)
     h2, c2 = cell(torch.randn(2, 4, 5, 5), (h, h))
     assert h2.shape == c2.shape == (2, 6, 5, 5)
+
+
+def test_two_frame_baselines_get_n_2_from_the_preset():
+    from dc2core.config import TWO_FRAME_BASELINES, preset
+    from dc2core.models import build_model
+    from dc2core.models.baselines import BASELINES
+
+    for name in TWO_FRAME_BASELINES:
+        assert getattr(BASELINES[name], "REQUIRED_N", None) == 2
+        cfg = preset("small").override(model={"method": name})
+        assert cfg.model.n_frames == 2
+        build_model(cfg.model)
