@@ -24,7 +24,7 @@ import numpy as np
 #: label -> (name, echo amplitude, scatterer density in (0, 1], attenuation dB/cm/MHz)
 TISSUES: dict[int, tuple[str, float, float, float]] = {
     0: ("soft tissue", 0.55, 0.7, 0.6),
-    1: ("periprostatic fat", 1.05, 0.2, 0.6),
+    1: ("periprostatic fat", 1.7, 0.25, 0.6),
     2: ("prostate peripheral zone", 0.95, 1.0, 0.7),
     3: ("prostate transition zone", 0.65, 1.0, 0.7),
     4: ("urethra", 0.22, 1.0, 0.5),

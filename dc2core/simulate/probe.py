@@ -37,7 +37,7 @@ PROBE_RANGES: dict[str, tuple[float, float]] = {
     "gain_db": (-6.0, 6.0),
     "dynamic_range_db": (45.0, 65.0),
     "noise_db": (-62.0, -45.0),
-    "tgc_db_per_cm_mhz": (0.35, 0.6),
+    "tgc_db_per_cm_mhz": (0.45, 0.7),
 }
 
 

@@ -90,8 +90,8 @@ def resolution_floor(geom: FanGeometry) -> float:
 
 
 def field_spacing(geom: FanGeometry) -> float:
-    """In-plane step (mm) of the scatterer grid: 0.2 mm, or 0.4 pixel for coarse frames."""
-    return max(FIELD_SPACING[0], 0.4 * geom.spacing[0])
+    """In-plane step (mm) of the scatterer grid: 0.2 mm, or half a pixel for coarse frames."""
+    return max(FIELD_SPACING[0], 0.5 * geom.spacing[0])
 
 
 def psf_sigmas(probe: ProbeConfig, geom: FanGeometry, depth) -> tuple[float, np.ndarray]:
@@ -106,9 +106,11 @@ def beam_grid(probe: ProbeConfig, geom: FanGeometry) -> BeamGrid:
     depths = np.linspace(0, probe.depth_mm, 64)
     sa, sl = psf_sigmas(probe, geom, depths)
     s_ax = math.hypot(sa, _TRI * gx)
-    dr = max(1.0 * s_ax, 0.8 * pix)
+    # beam samples no sparser than 0.75 of the scatterer grid: a sparser grid point-samples the
+    # field, and in-plane motion then decorrelates the speckle instead of shifting it
+    dr = min(max(s_ax, 0.8 * pix), 0.75 * gx)
     s_th = np.hypot(sl, _TRI * gx) / (geom.r_min + depths)
-    dth = max(1.0 * float(s_th.min()), 0.8 * pix / geom.r_max)
+    dth = min(max(float(s_th.min()), 0.8 * pix / geom.r_max), 0.75 * gx / (0.5 * (geom.r_min + geom.r_max)))
     pad_r = 3 * s_ax
     pad_t = 3 * float(s_th.max())
     r = np.arange(geom.r_min - pad_r, geom.r_max + pad_r + dr, dr)

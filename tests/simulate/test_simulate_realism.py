@@ -52,3 +52,29 @@ def test_probe_settings_drawn_within_documented_ranges():
     sw = simulate_sweep(11, n_frames=2, height=32, width=40)
     for k, (lo, hi) in PROBE_RANGES.items():
         assert lo <= sw.meta["probe"][k] <= hi, k
+
+
+def test_in_plane_motion_shifts_the_speckle():
+    """Known answer: moving the probe 4 pixels along x moves the speckle 4 pixels left."""
+    probe = ProbeConfig()
+    sw0 = simulate_sweep(0, n_frames=1, probe=probe, height=96, width=128)
+    s = sw0.spacing[0]
+    rest = np.eye(4)
+    rest[1, 3] = -probe.radius_mm
+    moved = rest.copy()
+    moved[0, 3] = 4 * s
+    sw = simulate_sweep(0, n_frames=2, probe=probe, height=96, width=128, homogeneous=True, noise=False,
+                        poses=np.stack([rest, moved]))
+    a = sw.frames[0].astype(float)
+    b = sw.frames[1].astype(float)
+    ys, xs = slice(38, 67), slice(45, 83)          # the middle of the fan, 20-40 mm deep
+    shifted = np.corrcoef(a[ys, xs].ravel(), np.roll(b, 4, axis=1)[ys, xs].ravel())[0, 1]
+    unshifted = np.corrcoef(a[ys, xs].ravel(), b[ys, xs].ravel())[0, 1]
+    assert shifted > 0.85 and unshifted < 0.3, (shifted, unshifted)
+
+
+def test_same_patient_same_gland_across_sweeps():
+    a = simulate_sweep(1, n_frames=3, height=32, width=40, patient_seed=77)
+    b = simulate_sweep(2, n_frames=3, height=32, width=40, patient_seed=77)
+    assert a.meta["prostate_cc"] == b.meta["prostate_cc"] and a.meta["patient_id"] == b.meta["patient_id"]
+    assert not np.allclose(a.poses, b.poses)
