@@ -38,16 +38,15 @@ def run(args) -> int:
         raise DC2Error("--out must name a .igs.mha file", path=out)
     if args.frames < 1:
         raise DC2Error(f"--frames must be >= 1, got {args.frames}")
-    from ..simulate.probe import ProbeConfig, parse_overrides, sample_probe
+    from ..simulate.probe import ProbeConfig, parse_overrides
 
     overrides = parse_overrides(args.probe)
-    import numpy as np
-
     if args.default_probe:
         probe = ProbeConfig(height=args.height, width=args.width).with_overrides(overrides)
     else:
-        rng = np.random.default_rng([int(args.seed), 0x5EE9])
-        probe = sample_probe(rng, height=args.height, width=args.width).with_overrides(overrides)
+        from ..simulate.case import probe_for_seed
+
+        probe = probe_for_seed(args.seed, height=args.height, width=args.width).with_overrides(overrides)
     from ..simulate.dataset import write_case
 
     name = out.name[: -len(".igs.mha")] if out.name.lower().endswith(".igs.mha") else out.name[:-4]

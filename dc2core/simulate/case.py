@@ -69,6 +69,11 @@ class CasePlan:
         return self.probe_poses @ self.geom.image_to_probe
 
 
+def probe_for_seed(seed: int, *, height: int = 480, width: int = 640) -> ProbeConfig:
+    """The probe settings ``simulate_sweep(seed)`` draws when given no probe (own random stream)."""
+    return sample_probe(np.random.default_rng([int(seed), 0x9B0E]), height=height, width=width)
+
+
 def plan_case(seed: int, n_frames: int, *, probe: ProbeConfig | None = None, height: int = 480, width: int = 640,
               patient_seed: int | None = None, phantom: Phantom | None = None) -> CasePlan:
     """Draw the probe settings, patient and sweep of a case (see :func:`simulate_sweep`)."""
@@ -76,7 +81,7 @@ def plan_case(seed: int, n_frames: int, *, probe: ProbeConfig | None = None, hei
     seed = int(seed)
     rng = np.random.default_rng([seed, 0x5EE9])
     if probe is None:
-        probe = sample_probe(rng, height=height, width=width)
+        probe = probe_for_seed(seed, height=height, width=width)
     elif not isinstance(probe, ProbeConfig):
         raise DC2Error(f"probe must be a ProbeConfig or None, got {type(probe).__name__}")
     probe = probe.with_overrides({"height": height, "width": width})

@@ -107,13 +107,12 @@ def _run_case(args):
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from ..runtime import setup_torch
     from .case import simulate_sweep
-    from .probe import ProbeConfig, sample_probe
+    from .case import probe_for_seed
 
     setup_torch(int(os.environ.get("DC2_SIM_THREADS", "1")))
     probe = None
     if spec.probe_overrides:
-        rng = np.random.default_rng([spec.seed, 0x5EE9])
-        probe = sample_probe(rng, height=spec.height, width=spec.width).with_overrides(dict(spec.probe_overrides))
+        probe = probe_for_seed(spec.seed, height=spec.height, width=spec.width).with_overrides(dict(spec.probe_overrides))
     sweep = simulate_sweep(spec.seed, n_frames=spec.n_frames, probe=probe, height=spec.height, width=spec.width,
                            patient_seed=spec.patient_seed, name=spec.name)
     sweep.meta["patient_id"] = spec.patient

@@ -20,6 +20,14 @@ def test_simulate_writes_files_that_read_back(tmp_path):
     sw = read_sweep(out)
     assert sw.frames.shape == (6, 48, 64) and sw.poses is not None and sw.masks is not None
     np.testing.assert_allclose(sw.spacing, side["spacing_mm"], rtol=1e-6)
+    # the files hold exactly what the library makes for that seed (frames, masks, frame_to_world)
+    from dc2core.simulate import ProbeConfig, simulate_sweep
+
+    ref = simulate_sweep(4, n_frames=6, height=48, width=64)
+    np.testing.assert_array_equal(sw.frames, ref.frames)
+    np.testing.assert_array_equal(sw.masks, ref.masks)
+    np.testing.assert_allclose(sw.poses, ref.poses, atol=1e-4)
+    assert isinstance(ProbeConfig(**side["probe"]), ProbeConfig)
 
 
 def test_simulate_refuses_existing_output(tmp_path, capsys):
