@@ -68,15 +68,16 @@ def plan_sweep(rng: np.random.Generator, n_frames: int, *, center_y: float, half
     """Draw the parameters of a sweep across a gland ``half_length`` mm long (z) at depth ``center_y``.
 
     The pivot lies 25-70 mm behind the array centre; the tilt covers the gland (and up
-    to 25 % more, or 10 % less) at 0.15-0.45 degrees per frame on average, less when the
-    gland needs less.
+    to 25 % more, or 10 % less) at 0.12-0.5 degrees per frame on average; a sweep too
+    short for that at 0.5 degrees per frame covers the middle of the gland.
     """
     pivot = float(rng.uniform(25.0, 70.0))
     reach = gland_reach_deg(center_y, half_length, probe_radius, pivot)
     margin = rng.uniform(-0.1, 0.25)
     span = 2 * reach * (1 + margin)
-    # about 0.15-0.45 degrees of tilt per frame, and no more than the gland needs
-    per_frame = rng.uniform(0.15, 0.45)
+    # the whole gland when that takes 0.12-0.5 degrees of tilt per frame; a short sweep at
+    # 0.5 deg/frame covers its middle, a long one is slower (drawn +-20 %)
+    per_frame = float(np.clip(span / max(n_frames - 1, 1) * rng.uniform(0.8, 1.2), 0.12, 0.5))
     span = min(span, per_frame * (n_frames - 1)) if n_frames > 1 else 0.0
     centre = rng.normal(0, 0.08) * reach
     return SweepPlan(
