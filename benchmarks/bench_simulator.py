@@ -16,9 +16,15 @@ TITLE = "Simulator"
 def _time_case(seed, n_frames, height, width):
     from dc2core.simulate import ProbeConfig, simulate_sweep
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sw = simulate_sweep(seed, n_frames=n_frames, probe=ProbeConfig(), height=height, width=width)
+    sw.meta["cpu_s"] = time.process_time() - c0
     return time.perf_counter() - t0, sw
+
+
+def _load() -> str:
+    """The 1-minute load average: wall times on a shared 2-vCPU machine depend on it."""
+    return f"load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
 
 
 def run(quick: bool) -> list[dict]:
@@ -30,9 +36,10 @@ def run(quick: bool) -> list[dict]:
     _time_case(0, 3, 96, 128)  # warm-up (imports, first torch ops)
     dt, sw = _time_case(1, n, 480, 640)
     rows.append(dict(name=f"{n}-frame case, 480x640, default probe", value=dt, unit="s",
-                     target="< 10 s" if n == 100 else "", note=f"spacing {sw.spacing[0]:.3f} mm, {dt / n * 1000:.0f} ms/frame all in"))
-    dt2, _ = _time_case(2, n, 96, 128)
-    rows.append(dict(name=f"{n}-frame case, 96x128", value=dt2, unit="s", target="", note="small frames for tests/training"))
+                     target="< 10 s" if n == 100 else "", note=f"spacing {sw.spacing[0]:.3f} mm; {sw.meta['cpu_s']:.1f} CPU-s; {_load()}"))
+    dt2, sw2 = _time_case(2, n, 96, 128)
+    rows.append(dict(name=f"{n}-frame case, 96x128", value=dt2, unit="s", target="",
+                     note=f"small frames for tests/training; {sw2.meta['cpu_s']:.1f} CPU-s; {_load()}"))
     return rows
 
 
