@@ -248,3 +248,168 @@ if given is not None:
         k, j, i = np.nonzero(lin.coverage)
         centre = (np.stack([i, j, k], 1) * lin.coverage[k, j, i][:, None]).sum(0)
         assert np.allclose(grid.to_world(centre), world[:3], atol=1e-3)
+
+
+# ---- the compiled engine against plain numpy references -----------------------------------------
+
+def _oblique_case(seed=1, t=6, h=9, w=11):
+    rng = np.random.default_rng(seed)
+    frames = rng.integers(0, 256, size=(t, h, w), dtype=np.uint8)
+    base = params_to_matrix(np.array([0.4, -0.3, 0.2, 20.0, -30.0, 50.0]))
+    poses = np.repeat(base[None], t, axis=0)
+    poses[:, :3, 3] += base[:3, 2][None] * (0.37 * np.arange(t))[:, None]
+    field = np.ones((h, w), bool)
+    field[0, :3] = False
+    field[4, 5:8] = False  # two runs in one row
+    direction = params_to_matrix(np.array([0, 0, 0, 10.0, 5.0, -15.0]))[:3, :3]
+    # a grid that cuts through the frames, so some runs are partly outside
+    grid = Grid(origin=np.array([-1.0, -1.0, -1.5]), spacing=np.array([0.45, 0.5, 0.55]), direction=direction,
+                size=(7, 6, 8))
+    return frames, poses, field, grid
+
+
+def _pixel_indices(poses, spacing, field, grid):
+    rows, cols = np.nonzero(field)
+    local = np.stack([cols * spacing[0], rows * spacing[1], np.zeros(rows.size), np.ones(rows.size)], 1)
+    world = np.einsum("tij,nj->tni", poses[:, :3], local)
+    return grid.to_index(world.reshape(-1, 3)).reshape(poses.shape[0], -1, 3), rows, cols
+
+
+def test_nearest_matches_a_numpy_reference_exactly():
+    from dc2core.compounding.engine import splat
+
+    sp = (0.3, 0.35)
+    frames, poses, field, grid = _oblique_case()
+    idx, rows, cols = _pixel_indices(poses, sp, field, grid)
+    vals = frames[:, rows, cols].astype(np.float64)
+    r = np.floor(idx + 0.5).astype(int)
+    keep = ((r >= 0) & (r < np.array(grid.size))).all(-1)
+    assert 0 < keep.mean() < 1  # some pixels inside, some outside
+    nx, ny, nz = grid.size
+    flat = (r[..., 2] * ny + r[..., 1]) * nx + r[..., 0]
+    total = np.bincount(flat[keep], vals[keep], minlength=grid.n_voxels).reshape(grid.shape)
+    count = np.bincount(flat[keep], minlength=grid.n_voxels).reshape(grid.shape)
+    for frm in (frames, frames.astype(np.float32)):  # in-output float32 and float64 accumulators
+        value, weight = splat(frm, sp, poses, grid, field)
+        assert np.array_equal(weight, count.astype(np.float32))
+        ref = np.where(count > 0, total / np.maximum(count, 1), 0)
+        assert np.allclose(value, ref, rtol=1e-6, atol=0)
+    mx, wmax = splat(frames, sp, poses, grid, field, compounding="max")
+    best = np.zeros(grid.n_voxels)
+    np.maximum.at(best, flat[keep], vals[keep])
+    assert np.array_equal(wmax, count.astype(np.float32)) and np.array_equal(mx.ravel(), best)
+
+
+def test_linear_matches_a_numpy_reference():
+    from dc2core.compounding.engine import splat
+
+    sp = (0.3, 0.35)
+    frames, poses, field, grid = _oblique_case(seed=2)
+    idx, rows, cols = _pixel_indices(poses, sp, field, grid)
+    vals = frames[:, rows, cols].astype(np.float64).ravel()
+    idx = idx.reshape(-1, 3)
+    base = np.floor(idx).astype(int)
+    frac = idx - base
+    size = np.array(grid.size)
+    num = np.zeros(grid.shape)
+    den = np.zeros(grid.shape)
+    best = np.full(grid.shape, -np.inf)
+    for d in np.ndindex(2, 2, 2):
+        c = base + np.array(d)
+        wt = np.prod(np.where(np.array(d) == 1, frac, 1 - frac), axis=1)
+        ok = ((c >= 0) & (c < size)).all(1) & ((base >= -1) & (base < size)).all(1)
+        np.add.at(num, (c[ok, 2], c[ok, 1], c[ok, 0]), wt[ok] * vals[ok])
+        np.add.at(den, (c[ok, 2], c[ok, 1], c[ok, 0]), wt[ok])
+        pos = ok & (wt > 0)
+        np.maximum.at(best, (c[pos, 2], c[pos, 1], c[pos, 0]), vals[pos])
+    value, weight = splat(frames, sp, poses, grid, field, interpolation="linear")
+    assert np.allclose(weight, den, rtol=1e-6, atol=1e-9)
+    covered = den > 1e-6
+    assert np.allclose(value[covered], (num / np.where(covered, den, 1))[covered], rtol=1e-5)
+    mx, wmax = splat(frames, sp, poses, grid, field, interpolation="linear", compounding="max")
+    assert np.allclose(wmax, den, rtol=1e-6, atol=1e-9)
+    assert np.array_equal(mx[wmax > 0], best[wmax > 0].astype(np.float32))
+
+
+@pytest.mark.parametrize("interpolation", ["nearest", "linear"])
+@pytest.mark.parametrize("compounding", ["mean", "max"])
+def test_every_mode_is_deterministic(interpolation, compounding):
+    sweep, _ = sphere_sweep(t=15)
+    cfg = CompoundConfig(interpolation=interpolation, compounding=compounding, spacing_mm=0.45)
+    a, b = compound(sweep, config=cfg), compound(sweep, config=cfg)
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.coverage, b.coverage)
+
+
+def test_hole_filling_equals_the_normalised_box_filter():
+    """The slab-wise filling at holes only gives what the whole-grid filter gives."""
+    from scipy import ndimage
+
+    sweep, poses = sphere_sweep(t=12, step=1.2)
+    grid = grid_for_sweep(sweep, poses, spacing=0.3)
+    raw = compound(sweep, grid=grid, config=CompoundConfig(fill_holes_mm=0))
+    for fill in (0.6, 1.0):
+        half = np.rint(fill / grid.spacing).astype(int)[::-1]
+        hit = (raw.coverage > 0).astype(np.float64)
+        size = tuple(2 * int(h) + 1 for h in half)
+        den = ndimage.uniform_filter(hit, size=size, mode="constant")
+        num = ndimage.uniform_filter(raw.image * hit, size=size, mode="constant")
+        ref = raw.image.astype(np.float64)
+        hole = (hit == 0) & (den > 1e-6)
+        ref[hole] = num[hole] / den[hole]
+        filled = compound(sweep, grid=grid, config=CompoundConfig(fill_holes_mm=fill))
+        assert np.array_equal(filled.image > 0, ref > 0)
+        assert np.allclose(filled.image, ref, rtol=1e-5, atol=1e-4)
+        assert np.array_equal(filled.image[hit > 0], raw.image[hit > 0])
+    # small slabs (several passes, skipped slabs) give the same result
+    from dc2core.compounding.kernels import fill_holes
+
+    half = np.rint(1.0 / grid.spacing).astype(int)[::-1]
+    one = fill_holes(raw.image.copy(), raw.coverage, half)
+    many = fill_holes(raw.image.copy(), raw.coverage, half, slab_bytes=1)
+    assert np.array_equal(one, many)
+
+
+def test_kernels_run_without_a_writable_cache(tmp_path):
+    """A read-only install with no writable cache directory: the kernels still compile and run
+    (numba's cache is then per process). Blocked with files where numba's cache directories
+    would go, which holds even for root (who may write to read-only folders)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "dc2core"
+    pkg = tmp_path / "site" / "dc2core"
+    shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__", "weights", "*.pyc"))
+    (pkg / "compounding" / "__pycache__").write_text("not a directory")
+    (tmp_path / "blocker").write_text("not a directory")
+    code = ("import numpy as np\n"
+            "from dc2core.compounding import Grid\n"
+            "from dc2core.compounding.engine import splat\n"
+            "g = Grid(np.zeros(3), np.ones(3), np.eye(3), (3, 3, 3))\n"
+            "v, w = splat(np.full((1, 1, 1), 7, np.uint8), (1.0, 1.0), np.eye(4)[None], g, np.ones((1, 1), bool))\n"
+            "assert w.sum() == 1 and v[0, 0, 0] == 7\n"
+            "import dc2core.compounding.kernels as k\n"
+            "print(k.__file__, type(k.nearest_mean._cache).__name__)\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    blocked = str(tmp_path / "blocker" / "cache")
+    env.update(HOME=blocked, XDG_CACHE_HOME=blocked, PYTHONPATH=str(pkg.parent), PYTHONDONTWRITEBYTECODE="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert str(pkg) in out.stdout and "NullCache" in out.stdout
+
+
+@pytest.mark.parametrize("oriented", [True, False])
+def test_slab_parallel_nearest_equals_one_thread(oriented):
+    """threads=N cuts the grid into slabs, each written in the same order: identical bits."""
+    from dc2core.compounding.engine import splat
+
+    sweep, poses = sphere_sweep(t=30)
+    grid = grid_for_sweep(sweep, poses, spacing=0.4, oriented=oriented)
+    field = np.ones(sweep.shape, bool)
+    one = splat(sweep.frames, sweep.spacing, poses, grid, field, threads=1)
+    for n in (2, 3):
+        many = splat(sweep.frames, sweep.spacing, poses, grid, field, threads=n, chunk_pixels=1)
+        assert np.array_equal(one[0], many[0]) and np.array_equal(one[1], many[1])

@@ -1,6 +1,6 @@
 """Tracked volume reconstruction: frames + poses -> volume; masks -> segmentation.
 
-What PLUS's volume reconstructor and SlicerIGT do, in vectorised Python:
+What PLUS's volume reconstructor and SlicerIGT do, in compiled (numba) loops:
 
 - :func:`grid_for_sweep` fits an oriented :class:`Grid` around every imaging-field pixel;
 - :func:`compound` pastes each field pixel into the grid (nearest voxel, or a trilinear splat to
@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import GeometryError, ResourceError, SweepError
 from ..sweep import check_rigid
 from .grid import Grid, detect_field, field_outline, grid_for_sweep, resolve_spacing
-from .engine import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, packable, splat
+from .engine import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, fill_holes, packable, splat
 
 __all__ = ["Grid", "Volume", "CompoundConfig", "grid_for_sweep", "compound", "compound_masks",
            "estimate_memory", "detect_field"]
@@ -90,8 +90,9 @@ class Volume:
 
 def estimate_memory(grid: Grid, n_field_pixels: int, *, interpolation: str = "nearest",
                     compounding: str = "mean", packed: bool = True, fill_holes: bool = False) -> int:
-    """Peak bytes :func:`compound` needs beyond its inputs: padded float64 accumulators, the two
-    float32 outputs, the per-chunk working set, and two float32 volumes for hole filling."""
+    """Peak bytes :func:`compound` needs beyond its inputs: the engine's accumulators
+    (:func:`.engine.accumulator_bytes`), the two float32 outputs, the per-chunk working set, and
+    (conservatively) three float32 volumes for hole filling."""
     acc = accumulator_bytes(grid, interpolation=interpolation, compounding=compounding, packed=packed)
     out = grid.n_voxels * 4 * (2 + (3 if fill_holes else 0))
     chunk = max(CHUNK_PIXELS, n_field_pixels) * WORK_BYTES_PER_PIXEL * (4 if interpolation == "linear" else 1)
@@ -122,19 +123,10 @@ def _check_memory(grid: Grid, npix: int, cfg: CompoundConfig, packed: bool, path
 
 
 def _fill_holes(image: np.ndarray, coverage: np.ndarray, grid: Grid, fill_mm: float) -> np.ndarray:
-    from scipy import ndimage
-
     half = np.rint(fill_mm / grid.spacing).astype(int)[::-1]  # (z, y, x) half-widths in voxels
     if fill_mm <= 0 or not half.any():
         return image
-    hit = (coverage > 0).astype(np.float32)
-    size = tuple(2 * int(h) + 1 for h in half)
-    den = ndimage.uniform_filter(hit, size=size, mode="constant")
-    num = ndimage.uniform_filter(image * hit, size=size, mode="constant")
-    hole = (hit == 0) & (den > 1e-6)
-    out = image.copy()
-    out[hole] = num[hole] / den[hole]
-    return out
+    return fill_holes(image, coverage, half)
 
 
 def _field(field, frames, path) -> np.ndarray:

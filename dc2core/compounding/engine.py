@@ -1,31 +1,37 @@
-"""The splatting engine: paste frame pixels into voxel accumulators (torch CPU scatter).
+"""The splatting engine: paste frame pixels into voxel accumulators (compiled numba loops).
 
 Each frame's pixel (row r, col c) maps affinely to a continuous voxel index
 ``v = A_f @ (c, r, 1)`` with ``A_f = inv(D S) [R_f[:, 0] sx, R_f[:, 1] sy, t_f - origin]``
-(``D S`` the grid's direction times spacing, ``R_f, t_f`` frame f's pose). For a chunk of frames
-``v`` is one batched matrix product over the precomputed field-pixel coordinates; the flat voxel
-index is then integer arithmetic, and the accumulation is ``scatter_add_`` (about twice as fast
-as ``np.bincount`` here, and with no grid-sized temporary per chunk).
+(``D S`` the grid's direction times spacing, ``R_f, t_f`` frame f's pose). The kernels in
+:mod:`.kernels` walk the field as row runs ``(row, c0, c1)``, compute ``v`` per pixel in float64,
+test it against the grid and accumulate, all in one fused loop (no per-chunk temporaries).
 
-Accumulators are float64 (a complex128 pair (sum w x, sum w) where a weight is needed) on a grid padded by one voxel before and two after each axis: pixels
-that fall outside the grid are clamped onto the padding and cropped away, so no per-pixel mask is
-needed. In nearest/mean mode with uint8 frames the hit count rides in the same float64 sum as
-``value + 2**32`` (exact integers, decoded at the end), which halves the scatter work.
+Accumulators:
+
+- nearest, mean, uint8 frames whose hit count per voxel is provably below 2**24 / 255
+  (:func:`packable`): the value sum and the hit count go straight into the float32 outputs
+  (exact integers), and the division is in place: no extra grid-sized memory;
+- nearest, mean, other frames: float64 sum and count, divided into float32 at the end;
+- nearest, max: the float32 outputs directly (maximum, hit count);
+- linear, mean: (sum w x, sum w) float64 pairs on a grid padded by one voxel each side, so a
+  pixel whose 8 corners straddle the border needs one test, not eight;
+- linear, max: padded float32 maximum and float64 weight sum.
+
+The splat runs on one thread in a fixed (frame, row, column) order: bit-for-bit reproducible.
 """
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 
-from ..runtime import setup_torch
+from . import kernels
 
-PAD_LO = 1
-PAD_HI = 2
-_PACK = float(2 ** 32)
-#: pixels per chunk (bounded working memory: about 60 bytes per pixel)
+PAD_LO = 1  # linear accumulators only
+PAD_HI = 1
+#: pixels per kernel call (progress is reported between calls; about one 480x640 frame)
 CHUNK_PIXELS = 1 << 18
-WORK_BYTES_PER_PIXEL = 64
+#: working memory per field pixel of a chunk (the run table and the frame maps are tiny)
+WORK_BYTES_PER_PIXEL = 8
+_EXACT32 = 2 ** 24
 
 
 def frame_to_index_affines(poses: np.ndarray, pixel_spacing, grid) -> np.ndarray:
@@ -37,35 +43,87 @@ def frame_to_index_affines(poses: np.ndarray, pixel_spacing, grid) -> np.ndarray
 
 
 def padded_shape(grid) -> tuple[int, int, int]:
-    """(Pz, Py, Px) of the accumulators."""
+    """(Pz, Py, Px) of the padded (linear) accumulators."""
     nx, ny, nz = grid.size
     return nz + PAD_LO + PAD_HI, ny + PAD_LO + PAD_HI, nx + PAD_LO + PAD_HI
 
 
+def _hit_bound(n_frames: int, pixel_spacing, grid) -> float:
+    """Upper bound on the pixels one voxel can receive: frames x pixels within a voxel diagonal."""
+    diag = float(np.linalg.norm(grid.spacing))
+    per_frame = (np.ceil(diag / pixel_spacing[0]) + 1) * (np.ceil(diag / pixel_spacing[1]) + 1)
+    return float(n_frames) * float(per_frame)
+
+
 def packable(frames: np.ndarray, pixel_spacing, grid) -> bool:
-    """True when nearest/mean may carry the hit count inside the value sum, exactly.
+    """True when nearest/mean may sum values and count hits in the float32 outputs themselves.
 
     Needs integer values in [0, 255] and a bound on hits per voxel (frames x pixels that fit in a
-    voxel's diagonal) below 2**21, so ``hits * 2**32 + sum`` stays an exact float64 integer.
+    voxel's diagonal) with ``hits * 255 < 2**24``, so every partial sum is an exact float32 integer.
     """
     if frames.dtype != np.uint8:
         return False
-    diag = float(np.linalg.norm(grid.spacing))
-    per_frame = (np.ceil(diag / pixel_spacing[0]) + 1) * (np.ceil(diag / pixel_spacing[1]) + 1)
-    return frames.shape[0] * per_frame < 2 ** 21
+    return _hit_bound(frames.shape[0], pixel_spacing, grid) * 255 < _EXACT32
 
 
 def accumulator_bytes(grid, *, interpolation: str, compounding: str, packed: bool) -> int:
-    """Bytes of the padded float64 accumulators the engine allocates for ``grid``."""
+    """Bytes the engine allocates for ``grid`` beyond the two float32 outputs."""
+    if interpolation == "nearest":
+        if compounding == "max":
+            return 0  # maximum and count live in the outputs (a float64 count only past 2**24 hits)
+        return 0 if packed else grid.n_voxels * 16
     n = int(np.prod(padded_shape(grid), dtype=np.int64))
-    if compounding == "max":
-        return n * (4 + 8)
-    return n * (8 if (packed and interpolation == "nearest") else 16)  # float64, or complex128
+    return n * (4 + 8) if compounding == "max" else n * 16
+
+
+def field_runs(field: np.ndarray) -> np.ndarray:
+    """(R, 3) int64 runs (row, first col, end col) of True pixels, in raster order."""
+    f = np.asarray(field, dtype=bool)
+    edges = np.diff(np.pad(f, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    r0, c0 = np.nonzero(edges == 1)
+    r1, c1 = np.nonzero(edges == -1)  # the same rows, in the same order
+    return np.ascontiguousarray(np.stack([r0, c0, c1], axis=1).astype(np.int64))
+
+
+def _slab_plan(affines: np.ndarray, runs: np.ndarray, grid):
+    """For the parallel nearest kernel: the grid axis to cut along (the one the frames extend
+    least along, relative to the grid) and each frame's (first, last) voxel index along it
+    (from the field's bounding-box corners, with a margin for rounding)."""
+    r0, r1 = float(runs[:, 0].min()), float(runs[:, 0].max())
+    c0, c1 = float(runs[:, 1].min()), float(runs[:, 2].max() - 1)
+    corners = np.array([[c0, r0, 1.0], [c1, r0, 1.0], [c0, r1, 1.0], [c1, r1, 1.0]])
+    idx = np.einsum("tij,cj->tci", affines, corners)  # (T, 4, 3)
+    lo, hi = idx.min(axis=1), idx.max(axis=1)
+    n = np.array(grid.size, dtype=np.float64)
+    axis = int(np.argmin(((hi - lo) / n).mean(axis=0)))
+    frange = np.stack([np.floor(lo[:, axis] - 1e-6), np.floor(hi[:, axis] + 1e-6)], axis=1)
+    frange = np.clip(frange, -1, n[axis]).astype(np.int64)
+    return axis, np.ascontiguousarray(frange)
+
+
+def _cuts(frange: np.ndarray, s: int, e: int, n: int, parts: int) -> np.ndarray:
+    """P + 1 slab boundaries along the cut axis that give each slab about as many of the frames
+    s .. e - 1 (by the centre of their index range)."""
+    if parts <= 1:
+        return np.array([0, n], np.int64)
+    centre = np.clip(frange[s:e].mean(axis=1), 0, n)
+    inner = np.quantile(centre, np.arange(1, parts) / parts)
+    return np.concatenate([[0], np.clip(np.rint(inner), 0, n), [n]]).astype(np.int64)
+
+
+def _nearest(frames, runs, affines, grid, total, count, s, e, frange, axis, parts):
+    nx, ny, nz = grid.size
+    if parts <= 1:  # the serial kernel: no parallel-region start per call
+        kernels.nearest_mean_part(frames, runs, affines, nx, ny, nz, total, count, s, e, 0, grid.size[axis],
+                                  frange, axis)
+    else:
+        kernels.nearest_mean(frames, runs, affines, nx, ny, nz, total, count, s, e,
+                             _cuts(frange, s, e, grid.size[axis], parts), frange, axis)
 
 
 def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.ndarray, *,
           interpolation: str = "nearest", compounding: str = "mean", progress=None,
-          chunk_pixels: int = CHUNK_PIXELS, threads: int = 1):
+          chunk_pixels: int = CHUNK_PIXELS, threads: int | None = None):
     """Paste field pixels of every frame into ``grid``.
 
     Args:
@@ -78,145 +136,110 @@ def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.
             (trilinear splat: weights (1-f)/f per axis to the 8 neighbouring voxel centres).
         compounding: "mean" (weighted mean) or "max" (largest value with a nonzero weight).
         progress: optional :class:`dc2core.progress.Progress`.
-        chunk_pixels: pixels per chunk (about one 480x640 frame by default: cache-sized temporaries).
-        threads: torch threads for the splat (restored afterwards). One by default: the work is
-            memory-bound and on a small shared VM two threads measured 2x slower than one.
+        chunk_pixels: pixels per kernel call (progress is reported between calls).
+        threads: None (default): the splat runs on one thread, the final division on numba's
+            threads. A number N > 1: the nearest/mean splat cuts the grid into N slabs, one
+            thread each, every slab written in the fixed (frame, row, column) order, so the
+            result is bit-for-bit the same as with one thread (the other splats stay on one
+            thread). On the project's loaded 2-vCPU VM two threads measured no faster (the
+            second core was busy), so one is the default.
 
     Returns:
         (value, weight): (nz, ny, nx) float32 arrays; value is the compounded intensity (0 where
         weight is 0), weight the hit count (nearest) or the sum of splat weights (linear).
     """
-    torch = setup_torch()
-    prev = torch.get_num_threads()
-    torch.set_num_threads(threads)
+    import numba
+
+    prev = numba.get_num_threads()
+    slabs = 1
+    if threads is not None:
+        slabs = max(1, int(threads))
+        numba.set_num_threads(min(slabs, numba.config.NUMBA_NUM_THREADS))
     try:
-        return _splat(torch, frames, pixel_spacing, poses, grid, field, interpolation=interpolation,
-                      compounding=compounding, progress=progress, chunk_pixels=chunk_pixels)
+        return _splat(frames, pixel_spacing, poses, grid, field, interpolation=interpolation,
+                      compounding=compounding, progress=progress, chunk_pixels=chunk_pixels, slabs=slabs)
     finally:
-        torch.set_num_threads(prev)
+        numba.set_num_threads(prev)
 
 
-def _splat(torch, frames, pixel_spacing, poses, grid, field, *, interpolation, compounding, progress, chunk_pixels):
-    t, h, w = frames.shape
-    rows, cols = np.nonzero(field)
-    npix = rows.size
-    full = npix == h * w
-    pix = torch.from_numpy(np.flatnonzero(field.ravel()))
-    coords = torch.from_numpy(np.stack([cols, rows]).astype(np.float32))  # (2, Npix): col, row
-    affines = frame_to_index_affines(poses, pixel_spacing, grid)
-    shift = PAD_LO + (0.5 if interpolation == "nearest" else 0.0)
-    affines[:, :, 2] += shift  # padded index; nearest: trunc(v + 0.5) = round
-    n = np.array(grid.size, dtype=np.float64)
-    # affine map: extremes over the field are at its bounding-box corners
-    corners = np.array([[cols.min(), rows.min(), 1], [cols.max(), rows.min(), 1],
-                        [cols.min(), rows.max(), 1], [cols.max(), rows.max(), 1]], dtype=np.float64)
-    cv = np.einsum("tij,cj->tci", affines, corners)
-    limit = n + PAD_LO  # keep floor(v) in [0, n + PAD_LO] and floor(v) + 1 inside the padding
-    inside = ((cv >= 1e-3) & (cv <= limit - 1e-3)).all(axis=(1, 2))  # margin for float32 rounding
-    pz, py, px = padded_shape(grid)
-    nvox = pz * py * px
-    idx_dtype = torch.int32 if nvox < 2 ** 31 else torch.int64
-    coef = torch.tensor([1, px, px * py], dtype=idx_dtype).view(1, 3, 1)
-    packed = interpolation == "nearest" and compounding == "mean" and packable(frames, pixel_spacing, grid)
-    # numpy zeros are calloc'ed: pages are zeroed lazily, only where pixels land.
-    # mean, not packed: one complex128 accumulator, real = sum(w x), imag = sum(w): one scatter
-    # (one cache miss) per pixel and corner instead of two.
-    wacc = None
-    if compounding == "max":
-        acc = torch.full((nvox,), -np.inf, dtype=torch.float32)
-        wacc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
-    elif packed:
-        acc = torch.from_numpy(np.zeros(nvox, dtype=np.float64))
-    else:
-        acc = torch.from_numpy(np.zeros(nvox, dtype=np.complex128))
-    a32 = torch.from_numpy(affines.astype(np.float32))
-    lim = torch.from_numpy(limit.astype(np.float32)).view(1, 3, 1)
+def _splat(frames, pixel_spacing, poses, grid, field, *, interpolation, compounding, progress, chunk_pixels,
+           slabs=1):
+    t = frames.shape[0]
+    frames = np.ascontiguousarray(frames)
+    if frames.dtype != np.uint8:
+        frames = frames.astype(np.float32, copy=False)
+    runs = field_runs(field)
+    npix = int(np.asarray(field, dtype=bool).sum())
+    affines = np.ascontiguousarray(frame_to_index_affines(np.asarray(poses, np.float64), pixel_spacing, grid))
+    nx, ny, nz = grid.size
+    shape = (nz, ny, nx)
     per = max(1, chunk_pixels // max(npix, 1))
-    with warnings.catch_warnings():  # read-only frames (memory-mapped files) are only read here
-        warnings.simplefilter("ignore", UserWarning)
-        frames_t = torch.from_numpy(np.ascontiguousarray(frames))
+    parts = slabs if interpolation == "nearest" and compounding == "mean" else 1
+    if parts > 1:  # a chunk's frames are spread over the slabs: make chunks long enough to split
+        per = max(per, 64)
     if progress is not None:
         progress.stage("compound", total=t)
-    for s in range(0, t, per):
-        e = min(t, s + per)
-        m = a32[s:e]
-        v = torch.baddbmm(m[:, :, 2:3].expand(-1, -1, npix), m[:, :, :2], coords.expand(e - s, -1, -1))
-        if not inside[s:e].all():
-            v.clamp_(min=0.0)
-            torch.minimum(v, lim, out=v)
-        vals = frames_t[s:e].reshape(e - s, -1)
-        if not full:
-            vals = vals.index_select(1, pix)
-        if interpolation == "nearest":
-            flat = (v.to(idx_dtype).mul_(coef)).sum(1, dtype=idx_dtype).ravel()
-            if idx_dtype == torch.int32:
-                flat = flat.long()
-            if compounding == "max":
-                acc.scatter_reduce_(0, flat, vals.float().ravel(), reduce="amax", include_self=True)
-                wacc.scatter_add_(0, flat, torch.ones(flat.numel(), dtype=torch.float64))
-            elif packed:
-                acc.scatter_add_(0, flat, vals.ravel().to(torch.float64).add_(_PACK))
-            else:
-                src = torch.complex(vals.ravel().to(torch.float64), torch.ones(flat.numel(), dtype=torch.float64))
-                acc.scatter_add_(0, flat, src)
-        else:
-            base = v.floor()
-            frac = (v - base).double()
-            bi = base.to(idx_dtype).mul_(coef).sum(1, dtype=idx_dtype).long()  # (F, Npix)
-            val = vals.to(torch.float64).ravel()
-            idx = bi.ravel()
-            wgt = [(1.0 - frac[:, a], frac[:, a]) for a in range(3)]  # per axis: (1 - f, f)
-            if compounding != "max":
-                pair = torch.empty(idx.numel(), dtype=torch.complex128)
-                parts = torch.view_as_real(pair)  # (N, 2) view: real = w x, imag = w
-            for dz in (0, 1):
-                for dy in (0, 1):
-                    wzy = wgt[2][dz] * wgt[1][dy]
-                    for dx in (0, 1):
-                        off = dx + dy * px + dz * px * py  # a shifted view instead of idx + off
-                        if compounding == "max":
-                            wt = (wzy * wgt[0][dx]).ravel()
-                            wacc[off:].scatter_add_(0, idx, wt)
-                            src = torch.where(wt > 0, val, -np.inf).float()
-                            acc[off:].scatter_reduce_(0, idx, src, reduce="amax", include_self=True)
-                        else:
-                            torch.mul(wzy.ravel(), wgt[0][dx].ravel(), out=parts[:, 1])
-                            torch.mul(parts[:, 1], val, out=parts[:, 0])
-                            acc[off:].scatter_add_(0, idx, pair)
+
+    def chunks():
+        for s in range(0, t, per):
+            e = min(t, s + per)
+            yield s, e
+            if progress is not None:
+                progress.update(e, t)
+
+    # numpy zeros are calloc'ed: pages are zeroed lazily, only where pixels land
+    if runs.shape[0] == 0:  # nothing to paste
         if progress is not None:
-            progress.update(e, t)
+            progress.close()
+        return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+    if interpolation == "nearest":
+        affines[:, :, 2] += 0.5  # floor(v + 0.5) = round
+        value = np.zeros(shape, np.float32)
+        exact32 = _hit_bound(t, pixel_spacing, grid) < _EXACT32
+        axis, frange = _slab_plan(affines, runs, grid)
+        n_axis = grid.size[axis]
+        if compounding == "max":
+            count = np.zeros(shape, np.float32 if exact32 else np.float64)
+            for s, e in chunks():
+                kernels.nearest_max(frames, runs, affines, nx, ny, nz, value.reshape(-1), count.reshape(-1), s, e)
+            weight = count if count.dtype == np.float32 else count.astype(np.float32)
+        elif packable(frames, pixel_spacing, grid):
+            weight = np.zeros(shape, np.float32)
+            for s, e in chunks():
+                _nearest(frames, runs, affines, grid, value.reshape(-1), weight.reshape(-1), s, e, frange, axis, parts)
+            kernels.divide_inplace(value, weight)
+        else:
+            total = np.zeros(shape, np.float64)
+            count = np.zeros(shape, np.float64)
+            for s, e in chunks():
+                _nearest(frames, runs, affines, grid, total.reshape(-1), count.reshape(-1), s, e, frange, axis, parts)
+            kernels.divide_into(total, count, value)
+            del total
+            weight = count.astype(np.float32)
+    else:
+        affines[:, :, 2] += PAD_LO
+        pz, py, px = padded_shape(grid)
+        value = np.empty(shape, np.float32)
+        weight = np.empty(shape, np.float32)
+        if compounding == "max":
+            best = np.full((pz, py, px), -np.inf, np.float32)
+            wsum = np.zeros((pz, py, px), np.float64)
+            for s, e in chunks():
+                kernels.linear_max(frames, runs, affines, px, py, pz, best.reshape(-1), wsum.reshape(-1), s, e)
+            kernels.finalize_linear_max(best, wsum, PAD_LO, value, weight)
+        else:
+            acc = np.zeros((pz, py, px, 2), np.float64)
+            for s, e in chunks():
+                kernels.linear_mean(frames, runs, affines, px, py, pz, acc.reshape(-1, 2), s, e)
+            kernels.finalize_linear_mean(acc, PAD_LO, value, weight)
     if progress is not None:
         progress.close()
-    if acc.is_complex():
-        pair = torch.view_as_real(acc).view(pz, py, px, 2).numpy()
-        return _finalize(pair[..., 0], pair[..., 1], packed=False, compounding=compounding)
-    return _finalize(acc.view(pz, py, px).numpy(), None if wacc is None else wacc.view(pz, py, px).numpy(),
-                     packed=packed, compounding=compounding)
-
-
-def _finalize(acc: np.ndarray, wacc, *, packed: bool, compounding: str, slab: int = 1):
-    """Crop the padding and turn sums into (value, weight) float32, a few z-slices at a time
-    (cache-sized temporaries instead of several grid-sized float64 ones)."""
-    pz, py, px = acc.shape
-    nz, ny, nx = pz - PAD_LO - PAD_HI, py - PAD_LO - PAD_HI, px - PAD_LO - PAD_HI
-    value = np.empty((nz, ny, nx), np.float32)
-    weight = np.empty((nz, ny, nx), np.float32)
-    inv = 1.0 / _PACK  # a power of two: exact
-    for z0 in range(0, nz, slab):
-        z1 = min(nz, z0 + slab)
-        a = acc[PAD_LO + z0:PAD_LO + z1, PAD_LO:PAD_LO + ny, PAD_LO:PAD_LO + nx]
-        if packed:
-            hits = np.floor(a * inv)
-            total = a - hits * _PACK
-        else:
-            hits = wacc[PAD_LO + z0:PAD_LO + z1, PAD_LO:PAD_LO + ny, PAD_LO:PAD_LO + nx]
-            total = a
-        w32 = weight[z0:z1]
-        w32[...] = hits
-        if compounding == "max":
-            value[z0:z1] = np.where(w32 > 0, total, 0.0)
-        else:  # the sum is 0 where nothing hit; the quotient needs float32 precision only
-            v32 = value[z0:z1]
-            v32[...] = total
-            np.divide(v32, np.maximum(w32, np.float32(1e-30)), out=v32)
     return value, weight
+
+
+def fill_holes(image: np.ndarray, coverage: np.ndarray, half) -> np.ndarray:
+    """Normalised box filter of half-widths ``half`` (z, y, x) voxels, evaluated at the holes
+    only (see :func:`.kernels.fill_holes`). In place on ``image`` when it is a C-contiguous
+    float32 array (as :func:`splat` returns it); returns the filled image."""
+    image = np.require(image, np.float32, "C")
+    return kernels.fill_holes(image, np.require(coverage, np.float32, "C"), half)
