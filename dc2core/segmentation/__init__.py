@@ -3,7 +3,7 @@
 Public API::
 
     load_segmentation_model(path_or_None, device="cpu") -> SegmentationModel   (None = bundled)
-    predict_probabilities(model, sweep, *, batch_size=32, temporal_sigma=1.0, progress=None)
+    predict_probabilities(model, sweep, *, batch_size=32, temporal_sigma=2.0, progress=None)
         -> (T, H, W) float32 in [0, 1], the frames' geometry, 0 outside sweep.field
     segment_sweep(model, sweep) -> (T, H, W) float32   (the pipeline's call)
     train_segmentation(data_dir, out_dir, *, config=SegConfig(), train=TrainConfig()) -> TrainResult

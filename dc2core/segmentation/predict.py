@@ -12,8 +12,10 @@ import numpy as np
 from .frames import neighbour_windows, normalise_frames, resize_back, resize_frames, sweep_scale
 from .model import SegmentationModel
 
-#: Default Gaussian sigma (frames) of the smoothing of probabilities along the sweep.
-DEFAULT_TEMPORAL_SIGMA = 1.0
+#: Default Gaussian sigma (frames) of the smoothing of probabilities along the sweep. Chosen on
+#: the validation split of the bundled model's data (60-frame simulated sweeps, ~0.8 mm per
+#: frame): Dice and jitter both improved from sigma 0 to 3; 2 is the conservative middle.
+DEFAULT_TEMPORAL_SIGMA = 2.0
 
 
 def smooth_along_sweep(probs: np.ndarray, sigma: float) -> np.ndarray:
