@@ -166,7 +166,7 @@ def grid_for_sweep(sweep, poses=None, *, spacing=None, oriented: bool = True, fi
     rc = field_outline(np.asarray(field, dtype=bool))
     sx, sy = sweep.spacing
     local = np.stack([rc[:, 1] * sx, rc[:, 0] * sy, np.zeros(len(rc)), np.ones(len(rc))], 1)  # (K, 4)
-    world = np.einsum("tij,kj->tki", poses[:, :3, :], local).reshape(-1, 3)
+    world = (poses[:, :3, :] @ local.T).transpose(0, 2, 1).reshape(-1, 3)  # (T*K, 3); matmul, not einsum
     direction = average_rigid(poses)[:3, :3] if oriented else np.eye(3)
     along = world @ direction  # coordinates along the grid axes
     lo = along.min(axis=0) - margin_mm
