@@ -9,7 +9,7 @@ SLICER_VENV := .venv-slicer
 SLICER_STAMP := $(SLICER_VENV)/.installed
 export OMP_WAIT_POLICY := PASSIVE
 
-.PHONY: install install-slicer-test demo test bench benchmark clean
+.PHONY: install install-slicer-test demo test bench benchmark weights clean
 
 install: $(STAMP)
 
@@ -39,6 +39,14 @@ bench: install
 
 benchmark: install
 	$(BIN)/python -m benchmarks.paper_tables --config small --out docs/results.md
+
+# The bundled motion model (dc2core/weights/README.md records the run that made the shipped file).
+WEIGHTS_DATA ?= data/bundled
+weights: install
+	$(BIN)/dc2 simulate-dataset --out $(WEIGHTS_DATA) --patients 48 --sweeps-per-patient 1 --seed 2023 \
+	    --frames 80 140 --height 240 --width 320 --workers 2
+	$(BIN)/dc2 train --data $(WEIGHTS_DATA) --preset small --epochs $(or $(EPOCHS),16) --seed 0 --out runs/bundled
+	cp runs/bundled/best.safetensors dc2core/weights/dc2net_small.safetensors
 
 clean:
 	rm -rf $(VENV) $(SLICER_VENV) demo-output .pytest_cache
