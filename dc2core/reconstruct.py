@@ -18,12 +18,11 @@ from typing import Any
 import numpy as np
 
 from . import geometry
-from .errors import DC2Error, SweepError
+from .errors import DC2Error
 from .progress import Progress
 from .sweep import Sweep
 
 ANCHORS = ("frame0", "first-pose")
-SEGMENTATION_MODES = ("auto", "given", "predict", "none")
 FORMATS = ("nii.gz", "nii", "nrrd", "mha")
 
 
@@ -92,39 +91,6 @@ def _as_sweep(sweep_or_path, masks) -> Sweep:
     from .io import read_sweep
 
     return read_sweep(sweep_or_path, masks="auto" if masks is None else masks)
-
-
-def _segment(sweep, poses, grid, mode, seg_model, device, progress, timings):
-    """Return (labelmap | None, source, per-frame masks or probabilities | None).
-
-    ``source`` is 'given', 'predicted' or None.
-    """
-    from .compounding import compound_masks
-
-    if mode == "none":
-        return None, None, None
-    if sweep.masks is not None and mode in ("auto", "given"):
-        t0 = time.perf_counter()
-        lab = compound_masks(sweep.masks, poses, grid, sweep.spacing, field=sweep.field)
-        timings["segmentation"] = time.perf_counter() - t0
-        return lab, "given", sweep.masks
-    if mode == "given":
-        raise SweepError("--segmentation given was asked for, but the sweep has no masks", path=sweep.meta.get("source"))
-    from .segmentation import load_segmentation_model, predict_probabilities
-
-    t0 = time.perf_counter()
-    try:
-        model = load_segmentation_model(seg_model, device=device)
-    except DC2Error:
-        if mode == "auto" and seg_model is None:
-            progress.message("no bundled segmentation model found: the output has no segmentation")
-            return None, None, None
-        raise
-    progress.stage("segment", sweep.n_frames)
-    probs = predict_probabilities(model, sweep, progress=progress)
-    lab = compound_masks(probs, poses, grid, sweep.spacing, field=sweep.field, largest_component=True)
-    timings["segmentation"] = time.perf_counter() - t0
-    return lab, "predicted", probs
 
 
 def _evaluate(sweep, poses, per_frame, seg_source, spacing, report):
@@ -217,8 +183,6 @@ def reconstruct(
     """
     if anchor not in ANCHORS:
         raise DC2Error(f"anchor must be one of {ANCHORS}, got {anchor!r}")
-    if segmentation not in SEGMENTATION_MODES:
-        raise DC2Error(f"segmentation must be one of {SEGMENTATION_MODES}, got {segmentation!r}")
     if fmt not in FORMATS:
         raise DC2Error(f"format must be one of {FORMATS}, got {fmt!r}")
     if stride < 1:
@@ -266,8 +230,15 @@ def reconstruct(
     volume = compound(sweep, poses, config=cfg, grid=grid)
     timings["compound"] = time.perf_counter() - t0
 
-    seg, seg_source, per_frame = _segment(sweep, poses, volume.grid, segmentation, segmentation_model, device,
-                                          progress, timings)
+    from .segmentation.volume import segment_on_grid
+
+    vs = segment_on_grid(sweep, poses, volume.grid, mode=segmentation, model=segmentation_model, device=device,
+                         progress=progress)
+    seg, seg_source, per_frame = vs.labelmap, vs.source, vs.per_frame
+    if seg is not None:
+        timings["segmentation"] = vs.seconds
+    if vs.note:
+        progress.message(vs.note)
     voxel_cc = float(np.prod(volume.grid.spacing)) / 1000.0
     report: dict[str, Any] = {
         "input": str(sweep.meta.get("source", sweep.name)),
@@ -290,7 +261,7 @@ def reconstruct(
         "prostate_volume_cc": None if seg is None else float(seg.sum() * voxel_cc),
         "model": describe_model(net),
         "stride": stride,
-        "warnings": list(getattr(est, "warnings", []) or []),
+        "warnings": list(est.warnings) + ([vs.note] if vs.note else []),
         "note": "Motion estimated by DC2-Net from the images alone; the bundled model was trained on "
                 "simulated transrectal sweeps only (see dc2core/weights/README.md).",
     }

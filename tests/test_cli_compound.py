@@ -35,7 +35,7 @@ def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path
     names = sorted(p.name for p in out.iterdir())
     assert names == ["coverage.nii.gz", "report.json", "segmentation.nii.gz", "volume.nii.gz"]
     report = json.loads((out / "report.json").read_text())
-    assert report["frames"] == 40 and report["segmentation"] is True
+    assert report["frames"] == 40 and report["segmentation"] == {"source": "given"}
     assert report["grid"]["spacing_mm"] == [0.5, 0.5, 0.5] and 0 < report["hit_fraction"] <= 1
     assert report["prostate_volume_cc"] > 0 and report["timings"]["total_s"] > 0
     img, grid = read_image(out / "volume.nii.gz")
@@ -48,7 +48,7 @@ def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path
 
 def test_options_formats_and_refusals(plus_file, tmp_path, capsys):
     out = tmp_path / "o"
-    args = ["compound", str(plus_file), "--out", str(out), "--spacing", "0.6", "--format", "nrrd", "--no-masks",
+    args = ["compound", str(plus_file), "--out", str(out), "--spacing", "0.6", "--format", "nrrd", "--no-segmentation",
             "--interpolation", "linear", "--compounding", "max", "--axis-aligned", "--progress-format", "jsonl"]
     assert main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == ["coverage.nrrd", "report.json", "volume.nrrd"]
@@ -63,6 +63,14 @@ def test_options_formats_and_refusals(plus_file, tmp_path, capsys):
     assert main(["compound", str(plus_file), "--out", str(tmp_path / "m"), "--spacing", "0.01",
                  "--max-memory-gb", "0.1", "--progress-format", "none"]) == 2
     assert "would fit" in capsys.readouterr().err and not (tmp_path / "m").exists()
+
+
+def test_without_masks_the_bundled_network_segments(plus_file, tmp_path):
+    out = tmp_path / "o"  # the bundled segmentation model ships in dc2core/weights/
+    assert main(["compound", str(plus_file), "--out", str(out), "--no-masks", "--progress-format", "none"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["segmentation"] == {"source": "predicted"}
+    assert (out / "segmentation.nii.gz").exists()
 
 
 def _dc2(*args, cwd):

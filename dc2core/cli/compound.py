@@ -20,7 +20,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (refused if it exists, unless --overwrite)")
     p.add_argument("--masks", default=None,
                    help="per-frame prostate masks (default: NAME_mask.* beside the input, if present)")
-    p.add_argument("--no-masks", action="store_true", help="ignore any masks, write no segmentation")
+    p.add_argument("--no-masks", action="store_true",
+                   help="ignore masks given or found beside the input (the network segments instead)")
+    p.add_argument("--no-segmentation", action="store_true", help="write no segmentation at all")
+    p.add_argument("--segmentation-model", default=None,
+                   help="prostate segmentation checkpoint used when no masks are given (default: bundled)")
+    p.add_argument("--device", default="cpu", help="device of the segmentation network: cpu, cuda")
     p.add_argument("--pixel-spacing", type=float, nargs=2, metavar=("SX", "SY"), default=None,
                    help="pixel spacing in mm, for inputs that do not carry it")
     p.add_argument("--poses-csv", default=None, help="per-frame frame_to_world CSV replacing the file's poses")
@@ -66,7 +71,7 @@ def run(args) -> int:
     from dataclasses import asdict
     from pathlib import Path
 
-    from ..compounding import compound, compound_masks
+    from ..compounding import compound
     from ..errors import SweepError
     from ..io import read_sweep
     from ..io.itk import write_volume_outputs
@@ -93,13 +98,16 @@ def run(args) -> int:
     t1 = time.perf_counter()
     volume = compound(sweep, config=cfg, progress=progress)
     timings["compound_s"] = time.perf_counter() - t1
-    seg = None
-    if sweep.masks is not None:
-        progress.stage("segmentation")
-        t2 = time.perf_counter()
-        seg = compound_masks(sweep.masks, sweep.poses, volume.grid, sweep.spacing, field=sweep.field,
-                             max_memory_gb=cfg.max_memory_gb)
-        timings["segmentation_s"] = time.perf_counter() - t2
+    from ..segmentation.volume import segment_on_grid
+
+    vs = segment_on_grid(sweep, sweep.poses, volume.grid, mode="none" if args.no_segmentation else "auto",
+                         model=args.segmentation_model, device=args.device, progress=progress,
+                         max_memory_gb=cfg.max_memory_gb)
+    seg = vs.labelmap
+    if seg is not None:
+        timings["segmentation_s"] = vs.seconds
+    if vs.note:
+        progress.message(vs.note)
     progress.stage("write")
     t3 = time.perf_counter()
     report = {
@@ -109,7 +117,7 @@ def run(args) -> int:
         "config": asdict(cfg), "hit_fraction": volume.hit_fraction,
         "pixels_pasted": int(volume.coverage.sum()) if cfg.interpolation == "nearest" else None,
         "prostate_volume_cc": None if seg is None else float(seg.sum() * volume.grid.voxel_volume_mm3 / 1000.0),
-        "segmentation": seg is not None,
+        "segmentation": None if seg is None else {"source": vs.source},
     }
     with OutputDir(args.out, overwrite=args.overwrite) as stage:
         report["files"] = write_volume_outputs(volume, seg, stage, args.format)

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from conftest import disc_sweep
+from seg_testlib import disc_sweep
 from dc2core.cli import main
 
 

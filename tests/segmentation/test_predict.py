@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import disc_sweep
+from seg_testlib import disc_sweep
 from dc2core.segmentation import (area_jitter, new_segmentation_model, predict_probabilities, segment_sweep,
                                   smooth_along_sweep)
 from dc2core.segmentation.frames import neighbour_windows, normalise_frames, resize_back, resize_frames

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import disc_sweep
+from seg_testlib import disc_sweep
 from dc2core.errors import OutputExistsError, SweepError
 from dc2core.runtime import setup_torch
 from dc2core.segmentation import SegConfig, TrainConfig, load_segmentation_model
