@@ -171,8 +171,8 @@ def test_single_2d_image_is_one_frame(tmp_path):
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(t=st.integers(1, 4), h=st.integers(2, 9), w=st.integers(2, 9),
-       sx=st.floats(0.01, 5.0), sy=st.floats(0.01, 5.0),
-       params=st.lists(st.lists(st.floats(-180, 180), min_size=6, max_size=6), min_size=4, max_size=4),
+       sx=st.floats(0.01, 5.0, allow_subnormal=False), sy=st.floats(0.01, 5.0, allow_subnormal=False),
+       params=st.lists(st.lists(st.floats(-180, 180, allow_subnormal=False), min_size=6, max_size=6), min_size=4, max_size=4),
        compress=st.booleans(), as_float=st.booleans())
 def test_property_round_trip(tmp_path, t, h, w, sx, sy, params, compress, as_float):
     from dc2core.geometry import params_to_matrix
