@@ -22,7 +22,6 @@ DESCRIPTION = (
     "summarised, with plots."
 )
 
-MANIFEST_COLUMNS = ("case", "patient", "split", "path", "mask_path")
 DOF = ("tx", "ty", "tz", "ax", "ay", "az")
 
 
@@ -50,28 +49,10 @@ def configure(p):
 # -- dataset ----------------------------------------------------------------------------
 
 def read_manifest(data_dir) -> list[dict]:
-    """Rows of ``DIR/manifest.csv`` with ``path``/``mask_path`` resolved against DIR."""
-    import csv
-    from pathlib import Path
+    """The dataset manifest (one reader for training and evaluation: dc2core.io.manifest)."""
+    from ..io.manifest import read_manifest as _read
 
-    from ..errors import FileFormatError
-
-    data_dir = Path(data_dir)
-    path = data_dir / "manifest.csv"
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            missing = [c for c in MANIFEST_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise FileFormatError(f"expected columns {', '.join(MANIFEST_COLUMNS)}, missing {', '.join(missing)}", path=path)
-            rows = [dict(r) for r in reader]
-    except OSError as e:
-        raise FileFormatError(f"cannot read the dataset manifest: {e.strerror or e}", path=path) from e
-    for r in rows:
-        for k in ("path", "mask_path"):
-            v = (r.get(k) or "").strip()
-            r[k] = str(data_dir / v) if v and not Path(v).is_absolute() else (v or None)
-    return rows
+    return _read(data_dir)
 
 
 def load_case(row: dict):

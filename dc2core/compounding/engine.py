@@ -197,7 +197,6 @@ def _splat(frames, pixel_spacing, poses, grid, field, *, interpolation, compound
         value = np.zeros(shape, np.float32)
         exact32 = _hit_bound(t, pixel_spacing, grid) < _EXACT32
         axis, frange = _slab_plan(affines, runs, grid)
-        n_axis = grid.size[axis]
         if compounding == "max":
             count = np.zeros(shape, np.float32 if exact32 else np.float64)
             for s, e in chunks():

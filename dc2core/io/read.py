@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
-from ._common import IMAGE_SUFFIXES, case_name, image_files, read_image_folder
+from ._common import case_name, image_files, read_image_folder
 
 _HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 _META_SUFFIXES = (".mha", ".mhd")

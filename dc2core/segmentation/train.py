@@ -13,7 +13,6 @@ seed and thread count give the same weights.
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 import platform
@@ -25,14 +24,16 @@ from typing import Any
 import numpy as np
 
 from ..errors import DC2Error, SweepError
+from ..io.manifest import REQUIRED_COLUMNS, SPLITS
+from ..io.manifest import read_manifest as _read_manifest
 from .augment import AugmentConfig, apply_augment, sample_augment
 from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks, sweep_scale
 from .metrics import dice_counts, frame_dice, summarise
 from .model import SegConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
 from .predict import DEFAULT_TEMPORAL_SIGMA, predict_probabilities
 
-MANIFEST_COLUMNS = ("case", "patient", "split", "path", "mask_path")
-SPLITS = ("train", "val", "test")
+
+MANIFEST_COLUMNS = REQUIRED_COLUMNS + ("mask_path",)
 
 
 @dataclass(frozen=True)
@@ -67,26 +68,13 @@ class TrainResult:
     seconds: float
 
 
-def read_manifest(data_dir: str | Path) -> list[dict[str, str]]:
-    """Rows of ``DIR/manifest.csv`` with paths made absolute; validated."""
-    data_dir = Path(data_dir)
-    man = data_dir / "manifest.csv"
-    if not man.is_file():
-        raise SweepError("no manifest.csv in the dataset folder (make one with `dc2 simulate-dataset`)", path=data_dir)
-    with open(man, newline="") as f:
-        reader = csv.DictReader(f)
-        missing = [c for c in MANIFEST_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise SweepError(f"manifest lacks columns {missing}; found {reader.fieldnames}", path=man)
-        rows = list(reader)
-    if not rows:
-        raise SweepError("manifest lists no sweeps", path=man)
-    for k, r in enumerate(rows, start=2):
-        if r["split"] not in SPLITS:
-            raise SweepError(f"line {k}: split must be one of {SPLITS}, got {r['split']!r}", path=man)
-        for key in ("path", "mask_path"):
-            p = Path(r[key])
-            r[key] = str(p if p.is_absolute() else data_dir / p)
+def read_manifest(data_dir: str | Path) -> list[dict]:
+    """The dataset manifest (dc2core.io.manifest), which must also give each sweep's ``mask_path``."""
+    rows = _read_manifest(data_dir, required=MANIFEST_COLUMNS)
+    for r in rows:
+        if not r["mask_path"]:
+            raise SweepError(f"case {r['case']!r} has no mask_path: segmentation training needs masks",
+                             path=Path(data_dir) / "manifest.csv")
     return rows
 
 

@@ -14,7 +14,6 @@ training labels (stored in the checkpoint).
 """
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,10 +21,9 @@ import numpy as np
 
 from ..errors import DC2Error, SweepError
 from ..geometry import invert_rigid, matrix_to_params, relative_motion, segment_mean
+from ..io.manifest import read_manifest  # noqa: F401  (re-exported: the one manifest reader)
 from ..preprocess import apply_preprocess, fit_preprocess
 
-REQUIRED_COLUMNS = ("case", "patient", "split", "path")
-SPLITS = ("train", "val", "test")
 
 
 @dataclass
@@ -84,34 +82,6 @@ def prepare_case(sweep, cfg, *, case: str, patient: str = "", split: str = "trai
     fwd, rev = segment_labels(poses, n)
     return CaseData(case=str(case), patient=str(patient), split=str(split), frames=frames, poses=poses,
                     labels=fwd, rev_labels=rev, geometry=geom)
-
-
-def read_manifest(data_dir) -> list[dict]:
-    """Rows of ``DATA_DIR/manifest.csv`` with ``path`` made absolute; DC2Error when malformed."""
-    data_dir = Path(data_dir)
-    man = data_dir / "manifest.csv"
-    if not man.is_file():
-        raise DC2Error("no manifest.csv in the dataset folder (columns: case, patient, split, path)", path=data_dir)
-    with open(man, newline="") as fh:
-        reader = csv.DictReader(fh)
-        missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise DC2Error(f"manifest lacks columns {missing}; found {reader.fieldnames}", path=man)
-        rows = []
-        for k, row in enumerate(reader, start=2):
-            split = (row["split"] or "").strip().lower()
-            if split not in SPLITS:
-                raise DC2Error(f"line {k}: split must be one of {SPLITS}, got {row['split']!r}", path=man)
-            row = {key: (v or "").strip() for key, v in row.items()}
-            row["split"] = split
-            row["path"] = str((data_dir / row["path"]).resolve())
-            rows.append(row)
-    if not rows:
-        raise DC2Error("manifest lists no sweeps", path=man)
-    leak = {r["patient"] for r in rows if r["split"] == "train"} & {r["patient"] for r in rows if r["split"] != "train"}
-    if leak:
-        raise DC2Error(f"patients {sorted(leak)[:5]} appear in train and in val/test: split by patient", path=man)
-    return rows
 
 
 def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir=None, progress=None) -> list[CaseData]:

@@ -12,6 +12,7 @@ from dc2core.runtime import setup_torch
 from dc2core.segmentation import SegConfig, TrainConfig, load_segmentation_model
 from dc2core.segmentation.augment import AugmentConfig, apply_augment, sample_augment
 from dc2core.segmentation.metrics import dice_counts, frame_dice, summarise
+from dc2core.errors import DC2Error
 from dc2core.segmentation.train import evaluate, read_manifest, train_on_sweeps
 
 torch = setup_torch()
@@ -76,17 +77,20 @@ def test_bad_train_config(kwargs):
 
 
 def test_manifest_validation(tmp_path):
-    with pytest.raises(SweepError, match="manifest.csv"):
+    with pytest.raises(DC2Error, match="manifest.csv"):
         read_manifest(tmp_path)
     (tmp_path / "manifest.csv").write_text("case,patient,path\nc,p,x\n")
-    with pytest.raises(SweepError, match="lacks columns"):
+    with pytest.raises(DC2Error, match="lacks columns"):
         read_manifest(tmp_path)
     (tmp_path / "manifest.csv").write_text("case,patient,split,path,mask_path\nc,p,holdout,x.mha,m.mha\n")
-    with pytest.raises(SweepError, match="split"):
+    with pytest.raises(DC2Error, match="split"):
         read_manifest(tmp_path)
     (tmp_path / "manifest.csv").write_text("case,patient,split,path,mask_path\nc,p,train,x.mha,/abs/m.mha\n")
     rows = read_manifest(tmp_path)
     assert rows[0]["path"] == str(tmp_path / "x.mha") and rows[0]["mask_path"] == "/abs/m.mha"
+    (tmp_path / "manifest.csv").write_text("case,patient,split,path,mask_path\nc,p,train,x.mha,\n")
+    with pytest.raises(SweepError, match="no mask_path"):
+        read_manifest(tmp_path)
 
 
 def test_dice_known_answers():

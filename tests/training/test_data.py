@@ -94,7 +94,7 @@ def test_manifest_and_load_cases(tmp_path):
 @pytest.mark.parametrize("text,match", [
     ("case,split,path\na,train,x\n", "lacks columns"),
     ("case,patient,split,path\na,p,training,x\n", "split"),
-    ("case,patient,split,path\na,p,train,x\nb,p,val,y\n", "appear in train"),
+    ("case,patient,split,path\na,p,train,x\nb,p,val,y\n", "appears in both"),
     ("case,patient,split,path\n", "no sweeps"),
 ])
 def test_bad_manifests(tmp_path, text, match):
