@@ -253,13 +253,16 @@ def preset(name: str) -> Config:
     if name == "small":
         # 20 epochs of ~3 000-3 800 segments (40 sweeps of 100 frames) take ~12-23 min on this
         # 2-core CPU (18 ms CPU per training sample, docs/training.md); the lr schedule is
-        # compressed accordingly (x0.9 every 2 epochs, 3x the paper's lr).
+        # compressed accordingly (x0.9 every 2 epochs, 3x the paper's lr). No reversal
+        # augmentation: the sign of out-of-plane motion cannot be read from speckle
+        # decorrelation (it is symmetric), and clinical sweeps follow a protocol direction
+        # that the model should be free to learn, as the paper's does (its Fig. 5 discussion).
         return Config(
             preset="small",
             model=ModelConfig(method="dc2net", n_frames=7, size=64, blocks=(1, 1, 1, 1),
                               widths=(64, 128, 256, 512), stem_width=32, cardinality=16),
             train=TrainConfig(lr=3e-4, lr_decay_every=2, epochs=20, batch_size=48, cases_per_batch=4,
-                              reverse_aug=0.5, intensity_aug=True, checkpoint_every=20, val_stride=2),
+                              reverse_aug=0.0, intensity_aug=True, checkpoint_every=20, val_stride=2),
             preprocess=PreprocessConfig(size=64))
     raise ValueError(f"unknown preset {name!r}; known: {PRESETS}")
 

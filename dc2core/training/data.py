@@ -111,6 +111,11 @@ def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir
     return out
 
 
+def mean_label(cases) -> np.ndarray:
+    """(6,) mean segment label of the training cases [mm, deg] (the linear-motion prior)."""
+    return np.concatenate([c.labels for c in cases]).mean(0)
+
+
 def compute_label_scale(cases) -> np.ndarray:
     """(6,) per-DOF RMS of the training labels (1 where a DOF never moves)."""
     lab = np.concatenate([c.labels for c in cases])

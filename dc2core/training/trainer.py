@@ -35,7 +35,7 @@ from ..checkpoint import (MotionModel, load_resume_state, machine_description, r
                           save_resume_state)
 from ..errors import DC2Error, ModelError
 from ..geometry import integrate
-from .data import CaseBatcher, compute_label_scale, make_batch, training_data_summary
+from .data import CaseBatcher, compute_label_scale, make_batch, mean_label, training_data_summary
 
 CSV_COLUMNS = ("epoch", "lr", "loss", "mse", "corr", "margin", "val_final_drift_mm", "val_drift_rate_percent",
                "epoch_seconds", "samples_per_second")
@@ -60,6 +60,21 @@ def drift_metrics(true_poses, pred_poses, spacing, frame_shape, roi=None) -> dic
 def _dist_env():
     world = int(os.environ.get("WORLD_SIZE", "1"))
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def init_head_bias(net, bias) -> bool:
+    """Set the bias of the net's last 6-output linear layer to ``bias`` (6,); False if none."""
+    import torch
+
+    last = None
+    for m in net.modules():
+        if isinstance(m, torch.nn.Linear) and m.out_features == 6 and m.bias is not None:
+            last = m
+    if last is None:
+        return False
+    with torch.no_grad():
+        last.bias.copy_(torch.as_tensor(np.asarray(bias, dtype=np.float32)))
+    return True
 
 
 class Trainer:
@@ -107,6 +122,9 @@ class Trainer:
         torch.manual_seed(config.train.seed)
         self.net = build_model(config.model)
         self.label_scale = compute_label_scale(train_cases)
+        # Start from the training set's mean motion (the "linear motion" baseline): the head's
+        # bias is the mean normalised label, so the network learns the deviations from it.
+        init_head_bias(self.net, mean_label(train_cases) / self.label_scale)
         if init is not None:
             meta, state = read_model_file(init)
             try:

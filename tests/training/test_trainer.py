@@ -175,3 +175,18 @@ def test_cli_train_survives_kill_9_and_resumes(tmp_path):
     assert load_motion_model(out / "best.safetensors").n_frames == 4
     exists = subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True, timeout=60)
     assert exists.returncode == 2 and "--resume" in exists.stderr
+
+
+def test_the_head_starts_at_the_training_mean_motion(tmp_path):
+    """An untrained network's bias is the linear-motion prior (mean label / label_scale)."""
+    import torch
+
+    from dc2core.training.data import mean_label
+    from dc2core.training.trainer import Trainer, init_head_bias
+
+    cfg = tiny_config()
+    train, val = cases(cfg)
+    tr = Trainer(cfg, train, val, tmp_path / "run")
+    head = [m for m in tr.net.modules() if isinstance(m, torch.nn.Linear) and m.out_features == 6][-1]
+    np.testing.assert_allclose(head.bias.detach().numpy(), mean_label(train) / tr.label_scale, rtol=1e-5, atol=1e-6)
+    assert not init_head_bias(torch.nn.Conv1d(1, 1, 1), np.zeros(6))
