@@ -7,8 +7,6 @@ Tests of SlicerDC2's non-Slicer logic (SlicerDC2/SlicerDC2Lib) against the real 
 with plain pytest, and the MRML side with Kitware's slicer-core wheel when
 DC2_SLICER_PY names a Python that has it (test_slicer_mrml.py).
 """
-import functools
-import subprocess
 import sys
 from pathlib import Path
 
@@ -18,14 +16,6 @@ REPO = Path(__file__).resolve().parents[2]
 MODULE_DIR = REPO / "SlicerDC2"
 if str(MODULE_DIR) not in sys.path:
     sys.path.insert(0, str(MODULE_DIR))
-
-
-@functools.lru_cache(maxsize=None)
-def dc2_has_command(name: str) -> bool:
-    """Whether ``python -m dc2core NAME`` exists in this checkout (asks the real CLI)."""
-    r = subprocess.run([sys.executable, "-m", "dc2core", name, "--help"], capture_output=True, text=True,
-                       cwd=REPO, timeout=120)
-    return r.returncode == 0
 
 
 def tracked_sweep(n_frames: int = 12, h: int = 40, w: int = 48, step_mm: float = 0.8):

@@ -6,14 +6,12 @@ reconstructed volume's RAS space, where Slicer showed it in the frames.
 """
 import nibabel
 import numpy as np
-import pytest
-from slicer_testlib import REPO, dc2_has_command
+from slicer_testlib import REPO
 
 from dc2core.geometry import params_to_matrix
 from SlicerDC2Lib import export, results
 from SlicerDC2Lib.runner import DC2Options, DC2Process, build_command
 
-pytestmark = pytest.mark.skipif(not dc2_has_command("compound"), reason="waiting for `dc2 compound` (being written)")
 
 
 def _slicer_frames(n=14, h=36, w=44, sx=0.5, sy=0.5, step=0.7):

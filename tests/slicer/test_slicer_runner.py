@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from slicer_testlib import REPO, dc2_has_command
+from slicer_testlib import REPO
 
 from SlicerDC2Lib import results
 from SlicerDC2Lib.runner import DC2Options, DC2Process, ProgressEvent, build_command, parse_progress_line
@@ -174,8 +174,6 @@ def test_real_dc2_unknown_command_fails_cleanly(tmp_path):
     assert "no-such-command" in result.error_text()
 
 
-@pytest.mark.skipif(not dc2_has_command("compound"),
-                    reason="waiting for `dc2 compound` (being written); switch to `reconstruct` once a bundled model exists")
 def test_real_dc2_compound_end_to_end(tracked_sweep_file, tmp_path):
     """Tracked sweep -> dc2 compound in a child -> outputs read back and placed in RAS."""
     import nibabel
