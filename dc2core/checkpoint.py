@@ -41,6 +41,9 @@ def _atomic_write(path: Path, write):
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         write(str(tmp))
+        from .io.outputs import umask_mode
+
+        umask_mode(tmp)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

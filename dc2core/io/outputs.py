@@ -18,6 +18,17 @@ from pathlib import Path
 from ..errors import OutputExistsError
 
 
+def umask_mode(path: str | Path) -> None:
+    """Give a file or folder the mode a plain ``open``/``mkdir`` would (0666/0777 less the umask).
+
+    ``tempfile.mkstemp``/``mkdtemp`` create 0600/0700 entries; outputs that are renamed into
+    place must not end up unreadable to the user's colleagues or pipelines.
+    """
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, (0o777 if Path(path).is_dir() else 0o666) & ~mask)
+
+
 def check_new_path(path: str | Path, *, overwrite: bool) -> Path:
     """Refuse an existing, non-empty output unless ``overwrite``."""
     p = Path(path)
@@ -40,6 +51,7 @@ class OutputDir:
         parent = self.path.absolute().parent
         parent.mkdir(parents=True, exist_ok=True)
         self.stage = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-", dir=parent))
+        umask_mode(self.stage)
         return self.stage
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -70,6 +82,7 @@ def atomic_file(path: str | Path, *, overwrite: bool = False, suffix: str | None
     tmp = Path(tmp)
     try:
         yield tmp
+        umask_mode(tmp)
         os.replace(tmp, p)
     except BaseException:
         tmp.unlink(missing_ok=True)
