@@ -54,12 +54,14 @@ def _run(args) -> int:
         shutil.rmtree(out)
     (out / "input").mkdir(parents=True)
     t0 = time.perf_counter()
-    sweep = simulate_sweep(args.seed, n_frames=args.frames)
+    # The frame size the bundled model was trained on (dc2core/weights/README.md): a sweep from
+    # another probe setting still works, with a warning that it is outside the training range.
+    sweep = simulate_sweep(args.seed, n_frames=args.frames, height=240, width=320)
     write_plus_metafile(sweep, out / "input" / "demo.igs.mha")
     write_plus_metafile(sweep.with_(frames=sweep.masks, masks=None), out / "input" / "demo_mask.igs.mha")
     print(f"[demo] simulated a {sweep.n_frames}-frame transrectal sweep {sweep.shape[1]}x{sweep.shape[0]} px "
           f"({sweep.spacing[0]:.3f} x {sweep.spacing[1]:.3f} mm/px, prostate "
-          f"{sweep.meta.get('prostate_volume_cc', float('nan')):.1f} cc) in {time.perf_counter() - t0:.1f} s")
+          f"{sweep.meta['prostate_cc']:.1f} cc) in {time.perf_counter() - t0:.1f} s")
 
     t0 = time.perf_counter()
     rec = reconstruct(out / "input" / "demo.igs.mha", out_dir=out / "dc2", anchor="first-pose",

@@ -24,6 +24,8 @@ from .sweep import Sweep
 
 ANCHORS = ("frame0", "first-pose")
 FORMATS = ("nii.gz", "nii", "nrrd", "mha")
+#: Smallest voxel (mm) of the grid on which segmentations are compared in the evaluation.
+EVAL_VOXEL_MM = 0.5
 
 
 @dataclass
@@ -111,7 +113,10 @@ def _evaluate(sweep, poses, per_frame, seg_source, spacing, report):
     if per_frame is not None and sweep.masks is not None:
         from .errors import ResourceError
 
-        grid = _union_grid(grid_for_sweep(sweep, truth, spacing=spacing), grid_for_sweep(sweep, aligned, spacing=spacing))
+        # A prostate Dice needs no sub-millimetre voxels: at least 0.5 mm keeps the grid that
+        # holds both trajectories small (0.5 mm is ~2 % of a 25 cc gland's diameter).
+        sp = max(EVAL_VOXEL_MM, float(spacing) if spacing else float(np.mean(sweep.spacing)))
+        grid = _union_grid(grid_for_sweep(sweep, truth, spacing=sp), grid_for_sweep(sweep, aligned, spacing=sp))
         try:
             ref = compound_masks(sweep.masks, truth, grid, sweep.spacing, field=sweep.field)
             est = compound_masks(per_frame, aligned, grid, sweep.spacing, field=sweep.field,
@@ -122,6 +127,7 @@ def _evaluate(sweep, poses, per_frame, seg_source, spacing, report):
             out.update(metrics.segmentation_metrics(ref, est, float(np.prod(grid.spacing))))
             out["segmentation_reference"] = "given masks posed with the tracked trajectory"
             out["segmentation_evaluated"] = f"{seg_source} masks posed with the estimated trajectory"
+            out["segmentation_grid_mm"] = sp
     report["metrics_vs_tracking"] = {k: (float(v) if isinstance(v, (np.floating, float, int)) else v) for k, v in out.items()}
 
 
