@@ -197,3 +197,24 @@ def test_real_dc2_compound_end_to_end(tracked_sweep_file, tmp_path):
     centre_ras = results.ijk_to_ras(vol) @ np.r_[ijk, 1.0]
     np.testing.assert_allclose(centre_ras[:2], [-(47 * 0.5) / 2, -(39 * 0.5) / 2], atol=1.0)
     assert isinstance(out.report, dict) and out.report
+
+
+def test_real_dc2_reconstruct_with_the_bundled_model(tracked_sweep_file, tmp_path):
+    """The module's main job: sweep -> `dc2 reconstruct` child (bundled DC2-Net, no tracking used)
+    -> volume, segmentation and trajectory read back, RAS placement as nibabel reads it."""
+    import nibabel
+
+    out_dir = tmp_path / "out"
+    events = []
+    cmd = build_command(tracked_sweep_file, out_dir, DC2Options(command="reconstruct"))
+    result = DC2Process(cmd, cwd=REPO).wait(on_event=events.append, timeout=300)
+    assert result.ok, result.error_text()
+    assert any(e.kind == "done" for e in events)
+    out = results.collect_outputs(out_dir)
+    assert out.segmentation is not None
+    vol = results.read_geometry(out.volume)
+    assert vol.same_grid(results.read_geometry(out.segmentation))
+    np.testing.assert_allclose(results.ijk_to_ras(vol), nibabel.load(str(out.volume)).affine, atol=1e-4)
+    traj = results.read_trajectory_csv(out_dir / "trajectory.csv")
+    assert traj.shape == (12, 4, 4)
+    np.testing.assert_allclose(traj[0], np.eye(4), atol=1e-9)  # world = frame 0's image frame
