@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import shlex
 import os
 import shutil
 import subprocess
@@ -408,7 +409,7 @@ def read_motion_csv(path) -> "object":
 
 def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, margin_study: dict,
                  n_study: dict, motions: dict | None, fig6_case: str | None, machine: str, times: dict,
-                 command: str, dataset: dict | None = None) -> Path:
+                 command: str, dataset: dict | None = None, notes: str | None = None) -> Path:
     """docs/results.md and docs/results/*.png from evaluation summaries (label -> summary.json dict)."""
     figdir = out.parent / out.stem
     figdir.mkdir(parents=True, exist_ok=True)
@@ -451,6 +452,8 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
     if motions:
         plot_fig6(motions, figdir / "fig6_motion.png", fig6_case or "")
         parts += ["## Fig. 6: motion along one test case", "", f"![Fig. 6]({figdir.name}/fig6_motion.png)", ""]
+    if notes:
+        parts += ["## Reading these results (written by hand, from the tables above)", "", notes.strip(), ""]
     parts += ["## Steps", "", "| step | seconds | command |", "|---|---|---|"]
     parts += [f"| {k} | {v.get('seconds', '')} | `{v.get('command', '')}` |" for k, v in times.items()]
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -473,6 +476,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="auto", help="device for training and evaluation")
     ap.add_argument("--only", nargs="*", default=None, help="train/evaluate only these table rows (labels)")
     ap.add_argument("--no-study", action="store_true", help="skip the Fig. 4 hyper-parameter study")
+    ap.add_argument("--notes", default=None, help="a Markdown file appended as the report's hand-written reading")
     ap.add_argument("--report-only", action="store_true", help="only rebuild the report from finished evaluations")
     ap.add_argument("--dry-run", action="store_true", help="print the steps that would run")
     ap.add_argument("--simulate-args", default=None,
@@ -481,8 +485,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     cfg = dict(CONFIGS[args.config])
     if args.simulate_args is not None:
-        import shlex
-
         cfg["simulate"] = shlex.split(args.simulate_args)
     if args.epochs is not None:
         cfg["epochs"] = args.epochs
@@ -518,8 +520,8 @@ def main(argv=None) -> int:
     ev = lambda r: _load(work / "eval" / key(r))  # noqa: E731
     table1 = {lab: ev(r) for lab, r in p["table1"].items() if ev(r) is not None}
     ablation = {sw: ev(r) for sw, r in p["ablation"].items() if ev(r) is not None}
-    margin = {k: ev(r) for k, r in p["margin_study"].items() if ev(r) is not None}
-    nstudy = {k: ev(r) for k, r in p["n_study"].items() if ev(r) is not None}
+    margin = {} if args.no_study else {k: ev(r) for k, r in p["margin_study"].items() if ev(r) is not None}
+    nstudy = {} if args.no_study else {k: ev(r) for k, r in p["n_study"].items() if ev(r) is not None}
     motions, case = {}, None
     if REFERENCE in table1 and _cases(table1[REFERENCE]):
         case = _cases(table1[REFERENCE])[0]["case"]
@@ -539,7 +541,8 @@ def main(argv=None) -> int:
         ds = {s: f"{splits.count(s)} case{'s' if splits.count(s) != 1 else ''}" for s in sorted(set(splits))}
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
-                 command=f"python -m benchmarks.paper_tables --config {args.config} --out {args.out}", dataset=ds)
+                 command="python -m benchmarks.paper_tables " + shlex.join(sys.argv[1:] if argv is None else argv),
+                 dataset=ds, notes=Path(args.notes).read_text() if args.notes else None)
     print(f"[benchmark] wrote {args.out}", file=sys.stderr)
     return 0
 
