@@ -119,7 +119,7 @@ def _finished_row(case: dict, out: Path) -> dict | None:
 def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress_format: str = "auto",
               reconstruct_kwargs: dict | None = None) -> dict:
     """Reconstruct every case; return counts and the manifest path."""
-    from .io.outputs import atomic_file
+    from .io.manifest import write_manifest
     from .progress import Progress
 
     cases = list_cases(source)
@@ -157,11 +157,6 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
                 prog.update(i + 1, len(todo))
     prog.close()
     manifest = out / "manifest.csv"
-    with atomic_file(manifest, overwrite=True) as tmp:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=MANIFEST_FIELDS)
-            w.writeheader()
-            for c in cases:
-                w.writerow({k: rows[c["case"]].get(k, "") for k in MANIFEST_FIELDS})
+    write_manifest(manifest, MANIFEST_FIELDS, ({k: rows[c["case"]].get(k, "") for k in MANIFEST_FIELDS} for c in cases))
     failed = sum(1 for c in cases if rows[c["case"]]["status"] != "ok")
     return {"ok": len(todo) - failed, "skipped": skipped, "failed": failed, "manifest": str(manifest)}

@@ -56,3 +56,16 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
             raise FileFormatError(f"patient {r['patient']!r} appears in both {split_of[r['patient']]} and "
                                   f"{r['split']}: split by patient", path=man)
     return rows
+
+
+def write_manifest(path, fieldnames, rows) -> Path:
+    """Write ``rows`` (dicts) as a CSV at ``path`` atomically (replacing an older manifest)."""
+    from .outputs import atomic_file
+
+    with atomic_file(path, overwrite=True) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(fieldnames), extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow(r)
+    return Path(path)

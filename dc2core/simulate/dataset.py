@@ -13,7 +13,6 @@ images): a rerun keeps done cases and redoes the rest.
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DC2Error, OutputExistsError
+from ..io.manifest import write_manifest
 
 SPLITS = (("train", 0.70), ("val", 0.15), ("test", 0.15))
 MANIFEST_FIELDS = ("case", "patient", "split", "path", "mask_path", "frames", "prostate_cc")
@@ -198,13 +198,8 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     if progress is not None:
         progress.close()
     manifest = out / "manifest.csv"
-    with atomic_file(manifest, overwrite=True) as tmp:
-        with open(tmp, "w", newline="") as fh:
-            wr = csv.DictWriter(fh, fieldnames=MANIFEST_FIELDS)
-            wr.writeheader()
-            for s in specs:
-                side = done[s.name]
-                wr.writerow({"case": s.name, "patient": s.patient, "split": s.split, "path": side["path"],
-                             "mask_path": side["mask_path"], "frames": side["frames"],
-                             "prostate_cc": side["prostate_cc"]})
+    write_manifest(manifest, MANIFEST_FIELDS, (
+        {"case": s.name, "patient": s.patient, "split": s.split, "path": done[s.name]["path"],
+         "mask_path": done[s.name]["mask_path"], "frames": done[s.name]["frames"],
+         "prostate_cc": done[s.name]["prostate_cc"]} for s in specs))
     return manifest
