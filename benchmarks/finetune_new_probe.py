@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     from dc2core.checkpoint import BUNDLED
 
     work = Path(args.work)
-    data = work / "data"
+    data = (work / "data").resolve()
     if not (data / "manifest.csv").exists():
         dc2("simulate-dataset", "--out", data, "--patients", 12, "--seed", 77, "--frames", 80, 120, "--height", 240,
             "--width", 320, "--workers", 2, "--probe", *PROBE)
