@@ -217,7 +217,7 @@ def reconstruct(
     # The tracking (if any) is withheld from the estimate: it is only used to evaluate.
     est = estimate_motion(net, sweep.with_(poses=None), stride=stride, batch_size=batch_size, progress=progress)
     timings["infer"] = time.perf_counter() - t0
-    for w in getattr(est, "warnings", []) or []:
+    for w in est.warnings:
         progress.message(f"warning: {w}")
 
     if anchor == "first-pose":
@@ -265,11 +265,12 @@ def reconstruct(
             "prostate_volume_cc": float(seg.sum() * voxel_cc),
         },
         "prostate_volume_cc": None if seg is None else float(seg.sum() * voxel_cc),
-        "model": describe_model(net),
+        "model": (model_info := describe_model(net)),
         "stride": stride,
         "warnings": list(est.warnings) + ([vs.note] if vs.note else []),
-        "note": "Motion estimated by DC2-Net from the images alone; the bundled model was trained on "
-                "simulated transrectal sweeps only (see dc2core/weights/README.md).",
+        "note": "Motion estimated from the images alone (the input's tracking, if any, is used only for "
+                "the metrics)." + (" The bundled model was trained on simulated transrectal sweeps only "
+                                   "(see dc2core/weights/README.md)." if model_info["bundled"] else ""),
     }
     if evaluate and sweep.poses is not None:
         t0 = time.perf_counter()
