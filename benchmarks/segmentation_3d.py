@@ -22,6 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True)
     ap.add_argument("--split", default="test")
     ap.add_argument("--voxel", type=float, default=0.5)
+    ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     args = ap.parse_args(argv)
 
     from dc2core.compounding import compound_masks, grid_for_sweep
@@ -32,7 +33,7 @@ def main(argv=None) -> int:
     from dc2core.segmentation import load_segmentation_model, predict_probabilities
 
     setup_torch()
-    model = load_segmentation_model(None)
+    model = load_segmentation_model(args.model)
     rows = [r for r in read_manifest(args.data) if r["split"] == args.split]
     out = []
     print("| case | phantom cc | given-mask cc | predicted cc | error vs phantom (cc) | 3D Dice vs given |")
@@ -44,11 +45,15 @@ def main(argv=None) -> int:
         pred = compound_masks(predict_probabilities(model, s), s.poses, grid, s.spacing, field=s.field,
                               largest_component=True)
         m = segmentation_metrics(ref, pred, float(np.prod(grid.spacing)))
-        phantom = float(r["prostate_cc"])
+        phantom = float(r["prostate_cc"]) if r.get("prostate_cc") else float("nan")  # simulator manifests have it
         out.append((phantom, m["volume_true_cc"], m["volume_pred_cc"], m["dice"]))
         print(f"| {r['case']} | {phantom:.1f} | {m['volume_true_cc']:.1f} | {m['volume_pred_cc']:.1f} | "
               f"{m['volume_pred_cc'] - phantom:+.1f} | {m['dice']:.3f} |")
     a = np.array(out)
+    if np.isnan(a[:, 0]).any():
+        print(f"\nmean over {len(a)} cases: 3D Dice {a[:, 3].mean():.3f} ± {a[:, 3].std():.3f}; "
+              f"|predicted - given-mask| {np.abs(a[:, 2] - a[:, 1]).mean():.2f} cc (no phantom volume in the manifest)")
+        return 0
     print(f"\nmean over {len(a)} cases: 3D Dice {a[:, 3].mean():.3f} ± {a[:, 3].std():.3f}; "
           f"|predicted - phantom| {np.abs(a[:, 2] - a[:, 0]).mean():.2f} ± {np.abs(a[:, 2] - a[:, 0]).std():.2f} cc; "
           f"|given-mask - phantom| {np.abs(a[:, 1] - a[:, 0]).mean():.2f} cc (sweep coverage); "
