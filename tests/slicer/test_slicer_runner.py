@@ -174,21 +174,31 @@ def test_real_dc2_unknown_command_fails_cleanly(tmp_path):
     assert "no-such-command" in result.error_text()
 
 
-def test_real_dc2_compound_end_to_end(tracked_sweep_file, tmp_path):
-    """Tracked sweep -> dc2 compound in a child -> outputs read back and placed in RAS."""
+def _run_real_dc2(command, sweep_file, tmp_path):
+    """Run the real `dc2 COMMAND` child through the runner; return (events, outputs, volume
+    geometry) after checking what every run must give: success, a segmentation on the
+    volume's grid, and the RAS placement that nibabel reads from the file."""
     import nibabel
 
     out_dir = tmp_path / "out"
     events = []
-    cmd = build_command(tracked_sweep_file, out_dir, DC2Options(command="compound"))
+    cmd = build_command(sweep_file, out_dir, DC2Options(command=command))
     result = DC2Process(cmd, cwd=REPO).wait(on_event=events.append, timeout=300)
     assert result.ok, result.error_text()
-    assert any(e.kind == "stage" for e in events)
     out = results.collect_outputs(out_dir)
     assert out.segmentation is not None, "masks were given beside the input"
-    vol, seg = results.read_geometry(out.volume), results.read_geometry(out.segmentation)
-    assert vol.same_grid(seg)
+    vol = results.read_geometry(out.volume)
+    assert vol.same_grid(results.read_geometry(out.segmentation))
     np.testing.assert_allclose(results.ijk_to_ras(vol), nibabel.load(str(out.volume)).affine, atol=1e-4)
+    return events, out, vol
+
+
+def test_real_dc2_compound_end_to_end(tracked_sweep_file, tmp_path):
+    """Tracked sweep -> dc2 compound in a child -> outputs read back and placed in RAS."""
+    import nibabel
+
+    events, out, vol = _run_real_dc2("compound", tracked_sweep_file, tmp_path)
+    assert any(e.kind == "stage" for e in events)
     # the disc sits in the middle of every frame: the labelled voxels' RAS centre is the
     # frame centre (x = 11.75 mm, y = 9.75 mm in LPS image coordinates) flipped to RAS
     lab = np.asarray(nibabel.load(str(out.segmentation)).dataobj) > 0
@@ -202,19 +212,8 @@ def test_real_dc2_compound_end_to_end(tracked_sweep_file, tmp_path):
 def test_real_dc2_reconstruct_with_the_bundled_model(tracked_sweep_file, tmp_path):
     """The module's main job: sweep -> `dc2 reconstruct` child (bundled DC2-Net, no tracking used)
     -> volume, segmentation and trajectory read back, RAS placement as nibabel reads it."""
-    import nibabel
-
-    out_dir = tmp_path / "out"
-    events = []
-    cmd = build_command(tracked_sweep_file, out_dir, DC2Options(command="reconstruct"))
-    result = DC2Process(cmd, cwd=REPO).wait(on_event=events.append, timeout=300)
-    assert result.ok, result.error_text()
+    events, out, vol = _run_real_dc2("reconstruct", tracked_sweep_file, tmp_path)
     assert any(e.kind == "done" for e in events)
-    out = results.collect_outputs(out_dir)
-    assert out.segmentation is not None
-    vol = results.read_geometry(out.volume)
-    assert vol.same_grid(results.read_geometry(out.segmentation))
-    np.testing.assert_allclose(results.ijk_to_ras(vol), nibabel.load(str(out.volume)).affine, atol=1e-4)
-    traj = results.read_trajectory_csv(out_dir / "trajectory.csv")
+    traj = results.read_trajectory_csv(tmp_path / "out" / "trajectory.csv")
     assert traj.shape == (12, 4, 4)
     np.testing.assert_allclose(traj[0], np.eye(4), atol=1e-9)  # world = frame 0's image frame
