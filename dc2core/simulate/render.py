@@ -278,7 +278,9 @@ def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: Be
     spec.mul_(h)
     del h
     spec = torch.fft.ifft(spec, dim=0)
-    field = torch.view_as_real(spec).permute(3, 0, 1, 2)[None]      # (1, 2, nphi, nrho, nx), a view
+    # (1, 2, nphi, nrho, nx); made contiguous: grid_sample reads a permuted view 2.5x slower
+    field = torch.view_as_real(spec).permute(3, 0, 1, 2)[None].contiguous()
+    del spec
     return Volumes(field=field, field_origin=c_lo, field_step=step, pivot_y=pivot_y, coarse=coarse,
                    coarse_origin=lo.copy(), coarse_step=step_c)
 
@@ -332,6 +334,8 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     gy = (pr - beam.r[0]) / (beam.r[-1] - beam.r[0]) * 2 - 1
     sc_grid = torch.from_numpy(np.stack([gx, gy], -1).astype(np.float32))[None]
     fan = torch.from_numpy(geom.field_mask())
+    coarse = vols.coarse[:, :2].contiguous()     # echo, attenuation (density only shapes the field)
+    inside = torch.from_numpy((beam.r >= geom.r_min).astype(np.float32))[:, None]
     ref = None
     dr_cm = beam.dr / 10
     T = len(probe_poses)
@@ -348,12 +352,11 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
         s = torch.fft.ifft(torch.fft.fft(s, dim=1) * h_lat, dim=1)
         a, b = _to_grid(probe_poses[i], vols.coarse_origin, vols.coarse_step, n_coarse)
         gc = torch.addmm(b, pts_c, a).view(1, 1, nr, nt, 3)
-        cs = F.grid_sample(vols.coarse, gc, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0]
+        cs = F.grid_sample(coarse, gc, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0]
         echo, att = cs[0], cs[1]
         if ref is None:
             ref = float(torch.sqrt((s.abs() ** 2).mean() / (echo ** 2).mean().clamp_min(1e-12)))
         # round-trip attenuation integrated from the surface
-        inside = torch.from_numpy((beam.r >= geom.r_min).astype(np.float32))[:, None]
         loss = torch.cumsum(att * inside, dim=0) * dr_cm
         s = s * torch.exp(-2 * _DB * f_mhz * loss)
         if noise:
