@@ -45,6 +45,21 @@ def machine() -> str:
     return f"{os.cpu_count()} CPUs ({cpu}){mem}{gpu}, Python {platform.python_version()}"
 
 
+def merge_sections(old_page: str, new_sections: list[str]) -> list[str]:
+    """The sections of ``old_page`` (split at ``## `` headings) with those re-measured replaced.
+
+    ``--only`` reruns a few modules; the others' published figures stay as they were, in
+    their order, and a section that is new is appended.
+    """
+    def title(sec: str) -> str:
+        return sec.split("\n", 1)[0]
+
+    old = ["## " + part.strip("\n") for part in old_page.split("\n## ")[1:]]
+    fresh = {title(s): s for s in new_sections}
+    merged = [fresh.pop(title(s), s) for s in old]
+    return merged + [s for s in new_sections if title(s) in fresh]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="docs/benchmarks.md")
@@ -62,7 +77,8 @@ def main(argv=None) -> int:
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
         rows = mod.run(quick=args.quick)
         dt = time.perf_counter() - t0
-        lines = [f"## {mod.TITLE}", "", f"`python -m benchmarks.run --only {name}` ({dt:.0f} s)", "",
+        when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+        lines = [f"## {mod.TITLE}", "", f"`python -m benchmarks.run --only {name}` ({dt:.0f} s, {when})", "",
                  "| measurement | value | unit | target | note |", "|---|---|---|---|---|"]
         for r in rows:
             v = r["value"]
@@ -75,8 +91,12 @@ def main(argv=None) -> int:
             "Every figure below comes from the command shown with it; rerun it to check.", ""]
     if args.quick:
         head.insert(2, "**Quick (smoke) run: smaller sizes, not the published figures.**\n")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text("\n".join(head) + "\n" + "\n\n".join(sections) + "\n")
+    out = Path(args.out)
+    if args.only and not args.quick and out.exists():
+        sections = merge_sections(out.read_text(), sections)
+        head[2] = f"Written by `make bench` (sections re-measured with `--only` on {stamp}, each dated in its line)."
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(head) + "\n" + "\n\n".join(sections) + "\n")
     print(f"[bench] wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -1,0 +1,34 @@
+"""benchmarks/run.py: ``--only`` re-measures some sections and keeps the others."""
+from __future__ import annotations
+
+from benchmarks.run import merge_sections
+
+PAGE = """# Benchmarks
+
+Written by `make bench` on 2026-01-01 00:00 UTC.
+
+## Tracked compounding
+
+| a | 1 |
+
+## Simulator
+
+| old | 13.3 |
+
+## Prostate segmentation
+
+| seg | 5 |
+"""
+
+
+def test_only_replaces_the_sections_it_ran_and_keeps_order():
+    merged = merge_sections(PAGE, ["## Simulator\n\n| new | 7.6 |"])
+    assert [m.split("\n", 1)[0] for m in merged] == ["## Tracked compounding", "## Simulator",
+                                                      "## Prostate segmentation"]
+    assert "7.6" in merged[1] and "13.3" not in "".join(merged)
+    assert "| a | 1 |" in merged[0] and "| seg | 5 |" in merged[2]
+
+
+def test_a_new_section_is_appended():
+    merged = merge_sections(PAGE, ["## GPU\n\n| x | 1 |"])
+    assert merged[-1].startswith("## GPU") and len(merged) == 4
