@@ -130,6 +130,8 @@ class TrainConfig:
         margin: M of eq. 4 (in feature-distance units).
         reverse_aug: probability of playing a segment backwards (label from inverted motions).
         intensity_aug: random gain/offset of the normalised frames.
+        mirror_aug: probability of mirroring a segment left-right (labels computed exactly
+            for the reflected sweep; not in the paper, see docs/training.md).
         seed: seeds batch order, augmentation and initialisation.
         checkpoint_every: steps between resume checkpoints (last.pt) inside an epoch.
         val_stride: window stride for validation inference.
@@ -147,6 +149,7 @@ class TrainConfig:
     margin: float = 0.25
     reverse_aug: float = 0.0
     intensity_aug: bool = False
+    mirror_aug: float = 0.0
     seed: int = 0
     checkpoint_every: int = 50
     val_stride: int = 1
@@ -162,6 +165,8 @@ class TrainConfig:
             raise ValueError("loss weights and margin must be non-negative")
         if not 0 <= self.reverse_aug <= 1:
             raise ValueError(f"reverse_aug is a probability in [0, 1], got {self.reverse_aug}")
+        if not 0 <= self.mirror_aug <= 1:
+            raise ValueError(f"mirror_aug is a probability in [0, 1], got {self.mirror_aug}")
         if self.checkpoint_every < 1 or self.val_stride < 1:
             raise ValueError("checkpoint_every and val_stride must be >= 1")
 

@@ -9,6 +9,10 @@ Segments: every start k of every training sweep gives frames k .. k+N-1 and the 
 ``segment_mean(poses_to_params(poses), N)[k]`` (paper eq. 1, mm / deg). Reversed play
 (augmentation) of the same frames has gaps ``inv(M_j)`` in reverse order; its label is the
 mean of ``matrix_to_params(inv(M_j))`` over the same gaps, computed exactly from the poses.
+Mirrored play (augmentation, not in the paper) flips the network input left-right; it is
+the same sweep seen through the reflection ``X`` of the image frame about the input's
+centre column, so its gaps are ``X M_j X`` (proper rigid motions again), and its labels
+are computed exactly from them too.
 Network targets are ``label / label_scale`` with ``label_scale`` the per-DOF RMS of the
 training labels (stored in the checkpoint).
 """
@@ -37,6 +41,8 @@ class CaseData:
         labels: (T-N+1, 6) forward segment labels, mm / deg.
         rev_labels: (T-N+1, 6) labels of the same segments played backwards.
         geometry: the :class:`PreprocessGeometry` of this sweep.
+        mir_labels, mir_rev_labels: the same for the input mirrored left-right
+            (:func:`mirror_matrix`), forwards and backwards.
     """
 
     case: str
@@ -47,6 +53,8 @@ class CaseData:
     labels: np.ndarray
     rev_labels: np.ndarray
     geometry: object
+    mir_labels: np.ndarray | None = None
+    mir_rev_labels: np.ndarray | None = None
 
     @property
     def n_segments(self) -> int:
@@ -56,6 +64,28 @@ class CaseData:
 def segment_labels(poses: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(T, 4, 4) poses -> (forward, reversed) (T-N+1, 6) segment labels [mm, deg]."""
     motions = relative_motion(poses)
+    fwd = segment_mean(matrix_to_params(motions), n)
+    rev = segment_mean(matrix_to_params(invert_rigid(motions)), n)
+    return fwd, rev
+
+
+def mirror_matrix(geometry) -> np.ndarray:
+    """(4, 4) reflection ``x -> 2 x_c - x`` of the image frame about the network input's centre column.
+
+    Flipping the preprocessed input left-right (network column ``c -> S-1-c``) shows the
+    frames as seen through this reflection: ``x_c = sx * (x0 + (bw - 1) / 2)`` for the
+    source box ``(x0, y0, bw, bh)``.
+    """
+    x0, _, bw, _ = geometry.box
+    m = np.eye(4)
+    m[0, 0] = -1.0
+    m[0, 3] = 2.0 * geometry.spacing[0] * (x0 + (bw - 1) / 2)
+    return m
+
+
+def mirrored_segment_labels(poses: np.ndarray, n: int, mirror: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(forward, reversed) segment labels of the sweep mirrored by ``mirror`` (its own inverse)."""
+    motions = mirror @ relative_motion(poses) @ mirror
     fwd = segment_mean(matrix_to_params(motions), n)
     rev = segment_mean(matrix_to_params(invert_rigid(motions)), n)
     return fwd, rev
@@ -80,8 +110,9 @@ def prepare_case(sweep, cfg, *, case: str, patient: str = "", split: str = "trai
             Path(cache_dir).mkdir(parents=True, exist_ok=True)
             np.save(p, frames)
     fwd, rev = segment_labels(poses, n)
+    mfwd, mrev = mirrored_segment_labels(poses, n, mirror_matrix(geom))
     return CaseData(case=str(case), patient=str(patient), split=str(split), frames=frames, poses=poses,
-                    labels=fwd, rev_labels=rev, geometry=geom)
+                    labels=fwd, rev_labels=rev, geometry=geom, mir_labels=mfwd, mir_rev_labels=mrev)
 
 
 def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir=None, progress=None) -> list[CaseData]:
@@ -170,8 +201,8 @@ class CaseBatcher:
 
 
 def make_batch(cases, items: np.ndarray, label_scale: np.ndarray, n: int, rng, *, reverse_p: float = 0.0,
-               intensity_aug: bool = False):
-    """Gather one batch.
+               intensity_aug: bool = False, mirror_p: float = 0.0):
+    """Gather one batch (``mirror_p``: probability of a left-right mirrored segment).
 
     Returns:
         x: (B, 1, N, S, S) float32; y: (B, 6) float32 normalised labels; case: (B,) int64.
@@ -181,11 +212,20 @@ def make_batch(cases, items: np.ndarray, label_scale: np.ndarray, n: int, rng, *
     x = np.empty((b, 1, n, s, s), np.float32)
     y = np.empty((b, 6), np.float64)
     rev = rng.random(b) < reverse_p
+    # drawn only when asked, so runs without mirroring keep their random stream
+    mir = rng.random(b) < mirror_p if mirror_p > 0 else np.zeros(b, bool)
     for k, (c, st) in enumerate(items):
         cd = cases[int(c)]
         seg = cd.frames[st:st + n]
-        x[k, 0] = seg[::-1] if rev[k] else seg
-        y[k] = cd.rev_labels[st] if rev[k] else cd.labels[st]
+        seg = seg[::-1] if rev[k] else seg
+        if mir[k]:
+            if cd.mir_labels is None:
+                raise ValueError(f"case {cd.case} has no mirrored labels (prepare it with prepare_case)")
+            x[k, 0] = seg[:, :, ::-1]
+            y[k] = cd.mir_rev_labels[st] if rev[k] else cd.mir_labels[st]
+        else:
+            x[k, 0] = seg
+            y[k] = cd.rev_labels[st] if rev[k] else cd.labels[st]
     if intensity_aug:
         gain = rng.uniform(0.8, 1.25, (b, 1, 1, 1, 1)).astype(np.float32)
         offset = rng.uniform(-0.2, 0.2, (b, 1, 1, 1, 1)).astype(np.float32)

@@ -261,7 +261,8 @@ class Trainer:
                     items = batches[self.step]
                     rng = np.random.default_rng([t.seed, self.epoch, self.step, self.rank])
                     x, y, case = make_batch(self.train_cases, items, self.label_scale, n, rng,
-                                            reverse_p=t.reverse_aug, intensity_aug=t.intensity_aug)
+                                            reverse_p=t.reverse_aug, intensity_aug=t.intensity_aug,
+                                            mirror_p=t.mirror_aug)
                     sums += self.train_step(x, y, case)
                     count, samples, steps_here = count + 1, samples + len(items), steps_here + 1
                     self.step += 1

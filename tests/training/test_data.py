@@ -112,3 +112,56 @@ def test_untracked_sweep_is_refused():
     cfg = tiny_config()
     with pytest.raises(DC2Error, match="tracked"):
         prepare_case(sweeps(1)[0].with_(poses=None), cfg, case="x")
+
+
+def _mirror_case(motion_params, t=10, n=4):
+    """A case whose every gap is ``params_to_matrix(motion_params)``; preprocessing of a real sweep."""
+    from dc2core.geometry import params_to_matrix
+
+    cfg = tiny_config()
+    sw = sweeps(1, t=t)[0]
+    m = params_to_matrix(motion_params)
+    poses = [np.eye(4)]
+    for _ in range(t - 1):
+        poses.append(poses[-1] @ m)
+    import dataclasses
+
+    return prepare_case(dataclasses.replace(sw, poses=np.array(poses)), cfg, case="c0")
+
+
+def test_mirrored_labels_flip_the_lateral_dofs_and_keep_the_others():
+    from dc2core.training.data import mirror_matrix
+
+    # a tilt about the image x axis and a push in depth and elevation: unchanged by the reflection
+    c = _mirror_case([0.0, 0.3, -0.2, 0.5, 0.0, 0.0])
+    np.testing.assert_allclose(c.mir_labels, c.labels, atol=1e-9)
+    # a lateral slide: its sign flips
+    c = _mirror_case([0.4, 0.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(c.mir_labels[:, 0], -c.labels[:, 0], atol=1e-9)
+    np.testing.assert_allclose(c.mir_labels[:, 1:], 0, atol=1e-9)
+    # rotations about y and z flip sign; the mirrored motion moves points as their mirror images
+    c = _mirror_case([0.1, 0.2, 0.3, 0.4, 0.6, -0.8])
+    np.testing.assert_allclose(c.mir_labels[:, 4:], -c.labels[:, 4:], atol=1e-9)
+    np.testing.assert_allclose(c.mir_labels[:, 3], c.labels[:, 3], atol=1e-9)
+    x = mirror_matrix(c.geometry)
+    assert np.allclose(x @ x, np.eye(4))
+    x0, _, bw, _ = c.geometry.box
+    centre = np.array([c.geometry.spacing[0] * (x0 + (bw - 1) / 2), 5.0, 0.0, 1.0])
+    np.testing.assert_allclose(x @ centre, centre)   # the input's centre column stays put
+
+
+def test_make_batch_mirrors_the_frames_with_their_labels():
+    cfg = tiny_config()
+    cs = [prepare_case(s, cfg, case=f"c{k}") for k, s in enumerate(sweeps(2))]
+    scale = compute_label_scale(cs)
+    items = np.array([[0, 1], [1, 2]])
+    x, y, _ = make_batch(cs, items, scale, 4, np.random.default_rng(0), mirror_p=1.0)
+    np.testing.assert_array_equal(x[0, 0], cs[0].frames[1:5][:, :, ::-1])
+    np.testing.assert_allclose(y[1], cs[1].mir_labels[2] / scale, rtol=1e-6)
+    x, y, _ = make_batch(cs, items, scale, 4, np.random.default_rng(0), mirror_p=1.0, reverse_p=1.0)
+    np.testing.assert_array_equal(x[1, 0], cs[1].frames[2:6][::-1][:, :, ::-1])
+    np.testing.assert_allclose(y[1], cs[1].mir_rev_labels[2] / scale, rtol=1e-6)
+    # without mirroring the random stream is the one of earlier runs
+    a = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True)[0]
+    b = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True, mirror_p=0.0)[0]
+    np.testing.assert_array_equal(a, b)
