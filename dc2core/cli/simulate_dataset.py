@@ -20,6 +20,10 @@ def configure(parser):
     parser.add_argument("--width", type=int, default=640, help="frame columns (default 640)")
     parser.add_argument("--probe", nargs="*", metavar="KEY=VALUE", default=[],
                         help="probe settings fixed for every case (others drawn per case)")
+    parser.add_argument("--one-probe", action="store_true",
+                        help="one probe model for every case, as in a clinical dataset: the hardware settings "
+                             "(radius, fan angle, apertures, elevation focus, pulse) fixed to the defaults or "
+                             "to --probe values; frequency, depth, gain, dynamic range, TGC still vary")
     parser.add_argument("--overwrite", action="store_true", help="discard the folder's content and start again")
     add_progress_argument(parser)
 
@@ -27,7 +31,7 @@ def configure(parser):
 def run(args) -> int:
     from ..errors import DC2Error
     from ..progress import Progress
-    from ..simulate.probe import parse_overrides
+    from ..simulate.probe import one_probe_overrides, parse_overrides
 
     if len(args.frames) not in (1, 2):
         raise DC2Error(f"--frames takes N or MIN MAX, got {len(args.frames)} values")
@@ -36,9 +40,12 @@ def run(args) -> int:
         raise DC2Error(f"--frames must be >= 1, got {args.frames}")
     from ..simulate import simulate_dataset
 
+    overrides = parse_overrides(args.probe)
+    if args.one_probe:
+        overrides = one_probe_overrides(overrides)
     prog = Progress(args.progress_format)
     manifest = simulate_dataset(args.out, args.patients, args.sweeps_per_patient, args.seed, args.workers,
                                 frames=frames, height=args.height, width=args.width,
-                                probe_overrides=parse_overrides(args.probe), overwrite=args.overwrite, progress=prog)
+                                probe_overrides=overrides, overwrite=args.overwrite, progress=prog)
     print(f"{manifest}: {args.patients * args.sweeps_per_patient} cases")
     return 0

@@ -120,6 +120,16 @@ def _run_case(args):
     return write_case(sweep, Path(out), spec.name)
 
 
+def _numeric_overrides(overrides) -> dict:
+    """``{setting: value}`` validated, as numbers and sorted ("10" and 10.0 are the same dataset)."""
+    if not overrides:
+        return {}
+    from .probe import ProbeConfig
+
+    probe = ProbeConfig().with_overrides(overrides)
+    return {k.strip().replace("-", "_"): getattr(probe, k.strip().replace("-", "_")) for k in sorted(overrides)}
+
+
 def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int, workers: int = 1, *,
                      frames=(60, 300), height: int = 480, width: int = 640, probe_overrides: dict | None = None,
                      overwrite: bool = False, progress=None) -> Path:
@@ -142,20 +152,18 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     f_lo, f_hi = (frames, frames) if isinstance(frames, (int, np.integer)) else tuple(frames)
     if not 1 <= f_lo <= f_hi <= 2000:
         raise DC2Error(f"frames must be in [1, 2000] (min <= max), got {frames!r}")
-    if probe_overrides:
-        from .probe import ProbeConfig
-
-        ProbeConfig().with_overrides(probe_overrides)  # validate before writing anything
+    probe_overrides = _numeric_overrides(probe_overrides)  # validated before anything is written
     out = Path(out_dir)
     params = {"patients": patients, "sweeps_per_patient": sweeps_per_patient, "seed": int(seed), "frames": [f_lo, f_hi],
-              "height": height, "width": width, "probe_overrides": dict(sorted((probe_overrides or {}).items()))}
+              "height": height, "width": width, "probe_overrides": probe_overrides}
     desc = out / "dataset.json"
     if out.exists() and any(out.iterdir()):
         old = None
         try:
             old = json.loads(desc.read_text())
-        except (OSError, ValueError):
-            pass
+            old["probe_overrides"] = _numeric_overrides(old.get("probe_overrides"))
+        except (OSError, ValueError, TypeError, AttributeError, DC2Error):
+            old = None
         if old != params and not overwrite:
             raise OutputExistsError("exists and holds something else than this dataset (different parameters "
                                     "or not a dataset); pass --overwrite to replace it", path=out)

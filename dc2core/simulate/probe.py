@@ -41,6 +41,15 @@ PROBE_RANGES: dict[str, tuple[float, float]] = {
 }
 
 
+#: The settings that are the probe's hardware (array, lens, pulse), not the user's: a clinical
+#: dataset made on one probe model has them fixed, while the ones the user or the system sets
+#: per exam (frequency within the band, depth, gain, dynamic range, TGC, F-number) vary.
+#: ``dc2 simulate-dataset --one-probe`` fixes these (to :class:`ProbeConfig`'s defaults, or
+#: to ``--probe`` values).
+HARDWARE_SETTINGS = ("radius_mm", "fan_angle_deg", "lateral_aperture_mm", "elevation_aperture_mm",
+                     "elevation_focus_mm", "n_cycles")
+
+
 @dataclass(frozen=True)
 class ProbeConfig:
     """Imaging settings of one simulated case (defaults: a C9-5-like endocavity probe).
@@ -127,6 +136,12 @@ class ProbeConfig:
     @property
     def wavelength_mm(self) -> float:
         return SOUND_SPEED_MM_PER_US / self.center_frequency_mhz
+
+
+def one_probe_overrides(overrides: dict | None = None) -> dict:
+    """The overrides of a one-probe-model dataset: :data:`HARDWARE_SETTINGS` at the defaults, then ``overrides``."""
+    default = ProbeConfig()
+    return {**{k: getattr(default, k) for k in HARDWARE_SETTINGS}, **dict(overrides or {})}
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, str]:

@@ -82,3 +82,22 @@ def test_patient_splits_deterministic_and_proportional():
     s = patient_splits(100, 7)
     assert s == patient_splits(100, 7)
     assert (s.count("train"), s.count("val"), s.count("test")) == (70, 15, 15)
+
+
+def test_one_probe_dataset_fixes_the_hardware_and_varies_the_settings(tmp_path):
+    from dc2core.simulate.probe import HARDWARE_SETTINGS, ProbeConfig
+
+    out = tmp_path / "ds"
+    args = ["simulate-dataset", "--out", str(out), "--patients", "3", "--seed", "5", "--workers", "1",
+            "--frames", "3", "--height", "32", "--width", "40", "--one-probe", "--probe", "elevation_focus_mm=30",
+            "--progress-format", "none"]
+    assert main(args) == 0
+    probes = [json.loads(p.read_text())["probe"] for p in sorted(out.glob("p*_s00.json"))]
+    assert len(probes) == 3
+    default = ProbeConfig()
+    for k in HARDWARE_SETTINGS:
+        want = 30.0 if k == "elevation_focus_mm" else getattr(default, k)
+        assert {p[k] for p in probes} == {want}, k
+    for k in ("center_frequency_mhz", "depth_mm", "gain_db"):
+        assert len({p[k] for p in probes}) == 3, k
+    assert json.loads((out / "dataset.json").read_text())["probe_overrides"]["radius_mm"] == default.radius_mm
