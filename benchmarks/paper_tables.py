@@ -88,13 +88,14 @@ def _toml_table(d: dict) -> str:
 CONFIGS = {
     "small": {
         "preset": "small",
-        # ~2.5 h on a 2-core CPU: simulation ~10 min, ~7 min per 3D training run (measured
-        # 29 segments/s for the small DC2-Net), 15 runs.
-        "simulate": ["--patients", "30", "--frames", "80", "120", "--height", "240", "--width", "320",
-                     "--workers", "2", "--seed", "0"],
+        # One probe model (as in the paper's clinical data; see docs/results.md for why), 96
+        # patients (67 train / 14 val / 14 test). On a 2-core CPU: simulation ~8 min, Table I
+        # and III about 1.5 h, the Fig. 4 study (8 more 3D runs) about 1.5 h more.
+        "simulate": ["--patients", "96", "--frames", "80", "140", "--height", "240", "--width", "320",
+                     "--workers", "2", "--seed", "2023", "--one-probe"],
         "epochs": 6,
         "model": {},
-        "train": {},
+        "train": {"mirror_aug": 0.5},
         "n_main": 7, "n_dcl": 5, "n_convlstm": 7,
         "margins": (0.1, 0.25, 1.0),
         "fig4_n": (5, 7),
@@ -409,7 +410,8 @@ def read_motion_csv(path) -> "object":
 
 def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, margin_study: dict,
                  n_study: dict, motions: dict | None, fig6_case: str | None, machine: str, times: dict,
-                 command: str, dataset: dict | None = None, notes: str | None = None) -> Path:
+                 command: str, dataset: dict | None = None, notes: str | None = None,
+                 fig7: list | None = None) -> Path:
     """docs/results.md and docs/results/*.png from evaluation summaries (label -> summary.json dict)."""
     figdir = out.parent / out.stem
     figdir.mkdir(parents=True, exist_ok=True)
@@ -452,6 +454,12 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
     if motions:
         plot_fig6(motions, figdir / "fig6_motion.png", fig6_case or "")
         parts += ["## Fig. 6: motion along one test case", "", f"![Fig. 6]({figdir.name}/fig6_motion.png)", ""]
+    if fig7:
+        parts += ["## Fig. 7: reconstructions of test sweeps", "",
+                  "Each row: the sweep compounded with the tracked trajectory, then with the trajectories "
+                  "DCL-Net and DC2-Net estimated (anchored at the first tracked pose), on one grid; grey: "
+                  "three orthogonal slices, red: the simulator's prostate masks posed with that trajectory.", ""]
+        parts += [f"![Fig. 7, {Path(f).stem}]({figdir.name}/{Path(f).name})" for f in fig7] + [""]
     if notes:
         parts += ["## Reading these results (written by hand, from the tables above)", "", notes.strip(), ""]
     parts += ["## Steps", "", "| step | seconds | command |", "|---|---|---|"]
@@ -482,6 +490,8 @@ def main(argv=None) -> int:
     ap.add_argument("--simulate-args", default=None,
                     help="arguments of `dc2 simulate-dataset` replacing the config's (one quoted string)")
     ap.add_argument("--epochs", type=int, default=None, help="training epochs replacing the config's")
+    ap.add_argument("--fig7-cases", type=int, default=2, help="test cases rendered for Fig. 7 (default 2)")
+    ap.add_argument("--no-fig7", action="store_true", help="skip the Fig. 7 renderings")
     args = ap.parse_args(argv)
     cfg = dict(CONFIGS[args.config])
     if args.simulate_args is not None:
@@ -529,6 +539,13 @@ def main(argv=None) -> int:
             f = work / "eval" / key(p["table1"][lab]) / "motion" / f"{case}.csv"
             if f.exists():
                 motions[lab] = read_motion_csv(f)
+    fig7 = []
+    fig7_evals = {lab: work / "eval" / key(p["table1"][lab]) for lab in ("DCL-Net", REFERENCE) if lab in table1}
+    if len(fig7_evals) == 2 and (work / "data" / "manifest.csv").exists() and not args.no_fig7:
+        from benchmarks.fig7 import plot_fig7
+
+        cases = [c["case"] for c in _cases(table1[REFERENCE])[:args.fig7_cases]]
+        fig7 = plot_fig7(work / "data", fig7_evals, cases, Path(args.out).parent / Path(args.out).stem)
     from benchmarks.run import machine
 
     ds = None
@@ -542,7 +559,7 @@ def main(argv=None) -> int:
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
                  command="python -m benchmarks.paper_tables " + shlex.join(sys.argv[1:] if argv is None else argv),
-                 dataset=ds, notes=Path(args.notes).read_text() if args.notes else None)
+                 dataset=ds, notes=Path(args.notes).read_text() if args.notes else None, fig7=fig7)
     print(f"[benchmark] wrote {args.out}", file=sys.stderr)
     return 0
 
