@@ -34,9 +34,14 @@ def run(quick: bool) -> list[dict]:
     n = 20 if quick else 100
     rows = []
     _time_case(0, 3, 96, 128)  # warm-up (imports, first torch ops)
-    dt, sw = _time_case(1, n, 480, 640)
-    rows.append(dict(name=f"{n}-frame case, 480x640, default probe", value=dt, unit="s",
-                     target="< 10 s" if n == 100 else "", note=f"spacing {sw.spacing[0]:.3f} mm; {sw.meta['cpu_s']:.1f} CPU-s; {_load()}"))
+    # the median of 3 runs of the same case: wall times on a shared 2-vCPU VM vary by +-20 %
+    runs = [_time_case(1, n, 480, 640) for _ in range(1 if quick else 3)]
+    times = sorted(r[0] for r in runs)
+    dt, sw = times[len(times) // 2], runs[0][1]
+    rows.append(dict(name=f"{n}-frame case, 480x640, default probe (median of {len(runs)})", value=dt, unit="s",
+                     target="< 10 s" if n == 100 else "",
+                     note=f"runs {', '.join(f'{t:.1f}' for t in times)} s; spacing {sw.spacing[0]:.3f} mm; "
+                          f"{sw.meta['cpu_s']:.1f} CPU-s; {_load()}"))
     dt2, sw2 = _time_case(2, n, 96, 128)
     rows.append(dict(name=f"{n}-frame case, 96x128", value=dt2, unit="s", target="",
                      note=f"small frames for tests/training; {sw2.meta['cpu_s']:.1f} CPU-s; {_load()}"))

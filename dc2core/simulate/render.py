@@ -222,7 +222,6 @@ def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: Be
     import torch.nn.functional as F
 
     lo, hi = sweep_bounds(beam, probe_poses)
-    coarse, step_c = _coarse_volume(phantom, rectum, lo, hi, homogeneous)
     pivot_y = -probe.radius_mm - rectum.pivot_mm
     # cylindrical bounds of the sampled region
     pts = _outline(beam)
@@ -243,6 +242,19 @@ def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: Be
         n = np.ceil((c_hi - c_lo) / step).astype(int) + 1
     step = (c_hi - c_lo) / (n - 1)
     nx, nrho, nphi = (int(v) for v in n)
+
+    def draw():  # the scatterers' random numbers, in their fixed order, while the tissue is labelled
+        gen = torch.Generator().manual_seed(int(seed) & 0x7FFFFFFFFFFFFFFF)
+        re = torch.randn((nphi, nrho, nx), generator=gen)
+        im = torch.randn((nphi, nrho, nx), generator=gen)
+        return re, im, torch.rand((nphi, nrho, nx), generator=gen)
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="dc2-sim-draw") as pool:
+        draws = pool.submit(draw)
+        coarse, step_c = _coarse_volume(phantom, rectum, lo, hi, homogeneous)
+        re, im, u = draws.result()
     # tissue amplitude at the cylindrical voxels: sample the coarse volume on a half-resolution grid, upsample
     hx, hr, hp = max(nx // 2, 2), max(nrho // 2, 2), max(nphi // 2, 2)
     gx = torch.linspace(c_lo[0], c_hi[0], hx)
@@ -256,9 +268,9 @@ def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: Be
     amp = F.grid_sample(coarse[:, [0, 2]], g, mode="bilinear", padding_mode="border", align_corners=True)
     amp = F.interpolate(amp, size=(nphi, nrho, nx), mode="trilinear", align_corners=True)[0]
     del world, g, P, R_, X
-    gen = torch.Generator().manual_seed(int(seed) & 0x7FFFFFFFFFFFFFFF)
-    spec = torch.complex(torch.randn((nphi, nrho, nx), generator=gen), torch.randn((nphi, nrho, nx), generator=gen))
-    drop = torch.rand((nphi, nrho, nx), generator=gen) >= amp[1]
+    spec = torch.complex(re, im)
+    drop = u >= amp[1]
+    del re, im, u
     scale = amp[0].div_(amp[1].clamp_(min=1e-3).sqrt_()).masked_fill_(drop, 0.0)
     del amp, drop
     spec.mul_(scale)
@@ -283,6 +295,27 @@ def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: Be
     del spec
     return Volumes(field=field, field_origin=c_lo, field_step=step, pivot_y=pivot_y, coarse=coarse,
                    coarse_origin=lo.copy(), coarse_step=step_c)
+
+
+def _sampler():
+    """``sample(volume (1, C, D, H, W) tensor, grid (1, 1, Nr, Nt, 3), padding) -> (C, Nr, Nt)`` tensor.
+
+    The numba kernel (parallel over the points, bit-identical to ``F.grid_sample``) unless
+    ``DC2_SIM_TORCH_SAMPLER=1``.
+    """
+    import os
+
+    import torch
+    import torch.nn.functional as F
+
+    if os.environ.get("DC2_SIM_TORCH_SAMPLER") == "1":
+        return lambda vol, g, pad: F.grid_sample(vol, g, mode="bilinear", padding_mode=pad, align_corners=True)[0, :, 0]
+    from .kernels import sample_trilinear
+
+    def sample(vol, g, pad):
+        out = sample_trilinear(vol[0].numpy(), g.reshape(-1, 3).numpy(), border=pad == "border")
+        return torch.from_numpy(out).view(vol.shape[1], g.shape[2], g.shape[3])
+    return sample
 
 
 def _to_grid(pose: np.ndarray, origin, step, n):
@@ -335,6 +368,7 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     sc_grid = torch.from_numpy(np.stack([gx, gy], -1).astype(np.float32))[None]
     fan = torch.from_numpy(geom.field_mask())
     coarse = vols.coarse[:, :2].contiguous()     # echo, attenuation (density only shapes the field)
+    sample = _sampler()
     inside = torch.from_numpy((beam.r >= geom.r_min).astype(np.float32))[:, None]
     ref = None
     dr_cm = beam.dr / 10
@@ -346,13 +380,13 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
         tr = torch.from_numpy(probe_poses[i, :3, 3].astype(np.float32))
         world = torch.addmm(tr, pts_xy, rot)
         g = ((_to_cyl(world, vols.pivot_y) - c_o) * c_s - 1).view(1, 1, nr, nt, 3)
-        smp = F.grid_sample(vols.field, g, mode="bilinear", padding_mode="zeros", align_corners=True)[0, :, 0]
+        smp = sample(vols.field, g, "zeros")
         s = torch.complex(smp[0], smp[1])                                      # (Nr, Nt)
         s = torch.fft.ifft(torch.fft.fft(s, dim=0) * h_ax, dim=0)
         s = torch.fft.ifft(torch.fft.fft(s, dim=1) * h_lat, dim=1)
         a, b = _to_grid(probe_poses[i], vols.coarse_origin, vols.coarse_step, n_coarse)
         gc = torch.addmm(b, pts_c, a).view(1, 1, nr, nt, 3)
-        cs = F.grid_sample(coarse, gc, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0]
+        cs = sample(coarse, gc, "border")
         echo, att = cs[0], cs[1]
         if ref is None:
             ref = float(torch.sqrt((s.abs() ** 2).mean() / (echo ** 2).mean().clamp_min(1e-12)))
