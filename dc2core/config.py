@@ -132,6 +132,9 @@ class TrainConfig:
         intensity_aug: random gain/offset of the normalised frames.
         mirror_aug: probability of mirroring a segment left-right (labels computed exactly
             for the reflected sweep; not in the paper, see docs/training.md).
+        precise_bn_batches: before every validation, the BatchNorm running statistics are
+            recomputed as plain averages over this many training batches (no augmentation),
+            in train mode without gradients ("precise BN"); 0 keeps PyTorch's running averages.
         seed: seeds batch order, augmentation and initialisation.
         checkpoint_every: steps between resume checkpoints (last.pt) inside an epoch.
         val_stride: window stride for validation inference.
@@ -150,6 +153,7 @@ class TrainConfig:
     reverse_aug: float = 0.0
     intensity_aug: bool = False
     mirror_aug: float = 0.0
+    precise_bn_batches: int = 32
     seed: int = 0
     checkpoint_every: int = 50
     val_stride: int = 1
@@ -167,6 +171,8 @@ class TrainConfig:
             raise ValueError(f"reverse_aug is a probability in [0, 1], got {self.reverse_aug}")
         if not 0 <= self.mirror_aug <= 1:
             raise ValueError(f"mirror_aug is a probability in [0, 1], got {self.mirror_aug}")
+        if self.precise_bn_batches < 0:
+            raise ValueError(f"precise_bn_batches must be >= 0, got {self.precise_bn_batches}")
         if self.checkpoint_every < 1 or self.val_stride < 1:
             raise ValueError("checkpoint_every and val_stride must be >= 1")
 

@@ -190,3 +190,36 @@ def test_the_head_starts_at_the_training_mean_motion(tmp_path):
     head = [m for m in tr.net.modules() if isinstance(m, torch.nn.Linear) and m.out_features == 6][-1]
     np.testing.assert_allclose(head.bias.detach().numpy(), mean_label(train) / tr.label_scale, rtol=1e-5, atol=1e-6)
     assert not init_head_bias(torch.nn.Conv1d(1, 1, 1), np.zeros(6))
+
+
+def test_precise_bn_recomputes_the_statistics_as_plain_means(data, tmp_path):
+    import torch
+
+    cfg = tiny_config(precise_bn_batches=3)
+    tr = Trainer(cfg, *data, tmp_path / "pbn")
+    bns = [m for m in tr.net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    first = bns[0]
+    seen = []
+    hook = first.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].detach().double()))
+    for m in bns:  # garbage statistics, as a long run of unlucky batches would leave
+        m.running_mean.fill_(7.0)
+        m.running_var.fill_(0.01)
+    assert tr.precise_bn() == 3
+    hook.remove()
+    dims = [0] + list(range(2, seen[0].ndim))
+    want_mean = torch.stack([x.mean(dims) for x in seen]).mean(0)
+    torch.testing.assert_close(first.running_mean.double(), want_mean, rtol=1e-5, atol=1e-6)
+    want_var = torch.stack([x.var(dims, unbiased=True) for x in seen]).mean(0)
+    torch.testing.assert_close(first.running_var.double(), want_var, rtol=1e-4, atol=1e-6)
+    assert all(m.momentum == 0.1 for m in bns) and tr.net.training
+    # the same statistics whatever came before, and nothing done with precise_bn_batches = 0
+    again = [m.running_mean.clone() for m in bns]
+    for m in bns:
+        m.running_mean.fill_(-3.0)
+    tr.precise_bn()
+    assert all(torch.equal(a, m.running_mean) for a, m in zip(again, bns))
+    off = Trainer(tiny_config(precise_bn_batches=0), *data, tmp_path / "off")
+    before = [m.running_mean.clone() for m in off.net.modules() if isinstance(m, torch.nn.BatchNorm3d)]
+    assert off.precise_bn() == 0
+    assert all(torch.equal(a, m.running_mean) for a, m in
+               zip(before, [m for m in off.net.modules() if isinstance(m, torch.nn.BatchNorm3d)]))
