@@ -89,7 +89,7 @@ CONFIGS = {
     "small": {
         "preset": "small",
         # One probe model (as in the paper's clinical data; see docs/results.md for why), 96
-        # patients (67 train / 14 val / 14 test). On a 2-core CPU: simulation ~8 min, Table I
+        # patients (68 train / 14 val / 14 test). On a 2-core CPU: simulation ~8 min, Table I
         # and III about 1.5 h, the Fig. 4 study (8 more 3D runs) about 1.5 h more.
         "simulate": ["--patients", "96", "--frames", "80", "140", "--height", "240", "--width", "320",
                      "--workers", "2", "--seed", "2023", "--one-probe"],
