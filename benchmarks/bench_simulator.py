@@ -36,8 +36,9 @@ def run(quick: bool) -> list[dict]:
     _time_case(0, 3, 96, 128)  # warm-up (imports, first torch ops)
     # the median of 3 runs of the same case: wall times on a shared 2-vCPU VM vary by +-20 %
     runs = [_time_case(1, n, 480, 640) for _ in range(1 if quick else 3)]
-    times = sorted(r[0] for r in runs)
-    dt, sw = times[len(times) // 2], runs[0][1]
+    runs.sort(key=lambda r: r[0])
+    times = [r[0] for r in runs]
+    dt, sw = runs[len(runs) // 2]          # the median run, its CPU time with it
     rows.append(dict(name=f"{n}-frame case, 480x640, default probe (median of {len(runs)})", value=dt, unit="s",
                      target="< 10 s" if n == 100 else "",
                      note=f"runs {', '.join(f'{t:.1f}' for t in times)} s; spacing {sw.spacing[0]:.3f} mm; "

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 VOXEL_MM = 0.5
+MAX_VOXELS = 60e6    # a panel holds its image and coverage (float32): about 0.5 GB each at the limit
 
 
 def estimated_poses(motion_csv, anchor: np.ndarray) -> np.ndarray:
@@ -35,6 +36,11 @@ def case_panels(sweep, trajectories: dict) -> list[dict]:
     grid = grids[0]
     for g in grids[1:]:
         grid = _union_grid(grid, g)
+    if np.prod(grid.size, dtype=np.float64) > MAX_VOXELS:
+        from dc2core.errors import ResourceError
+
+        raise ResourceError(f"the grid holding every trajectory would have {np.prod(grid.size, dtype=np.float64):.3g} "
+                            f"voxels at {VOXEL_MM} mm (limit {MAX_VOXELS:.0e}): an estimate is far off")
     panels = []
     for title, poses in trajectories.items():
         vol = compound(sweep, poses, config=CompoundConfig(spacing_mm=VOXEL_MM), grid=grid)

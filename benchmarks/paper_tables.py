@@ -88,7 +88,7 @@ def _toml_table(d: dict) -> str:
 CONFIGS = {
     "small": {
         "preset": "small",
-        # One probe model (as in the paper's clinical data; see docs/results.md for why), 96
+        # One probe model (as in the paper's clinical data; docs/simulator.md says why), 96
         # patients (68 train / 14 val / 14 test). On a 2-core CPU: simulation ~8 min, Table I
         # and III about 1.5 h, the Fig. 4 study (8 more 3D runs) about 1.5 h more.
         "simulate": ["--patients", "96", "--frames", "80", "140", "--height", "240", "--width", "320",
@@ -545,7 +545,11 @@ def main(argv=None) -> int:
         from benchmarks.fig7 import plot_fig7
 
         cases = [c["case"] for c in _cases(table1[REFERENCE])[:args.fig7_cases]]
-        fig7 = plot_fig7(work / "data", fig7_evals, cases, Path(args.out).parent / Path(args.out).stem)
+        try:
+            fig7 = plot_fig7(work / "data", fig7_evals, cases, Path(args.out).parent / Path(args.out).stem)
+        except Exception as e:  # noqa: BLE001 - a picture must not cost the tables (no EGL, a huge grid)
+            print(f"[benchmark] Fig. 7 left out: {type(e).__name__}: {e}", file=sys.stderr)
+            fig7 = []
     from benchmarks.run import machine
 
     ds = None

@@ -69,6 +69,9 @@ def main(argv=None) -> int:
     here = Path(__file__).parent
     names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if m.name.startswith("bench_"))
     if args.only:
+        unknown = sorted(set(args.only) - set(names))
+        if unknown:
+            ap.error(f"no benchmark module {', '.join(unknown)}; known: {', '.join(names)}")
         names = [n for n in names if n in args.only]
     sections = []
     for name in names:
@@ -93,8 +96,13 @@ def main(argv=None) -> int:
         head.insert(2, "**Quick (smoke) run: smaller sizes, not the published figures.**\n")
     out = Path(args.out)
     if args.only and not args.quick and out.exists():
-        sections = merge_sections(out.read_text(), sections)
-        head[2] = f"Written by `make bench` (sections re-measured with `--only` on {stamp}, each dated in its line)."
+        old_page = out.read_text()
+        if "Quick (smoke) run" not in old_page:  # a smoke page is replaced, never merged into
+            sections = merge_sections(old_page, sections)
+            old_head = old_page.split("\n## ", 1)[0].rstrip("\n").split("\n")
+            head = [line for line in old_head if not line.startswith("Re-measured with `--only`")]
+            head += [f"Re-measured with `--only {' '.join(names)}` on {stamp}, on {machine()} "
+                     "(each section's line gives its date).", ""]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(head) + "\n" + "\n\n".join(sections) + "\n")
     print(f"[bench] wrote {args.out}", file=sys.stderr)

@@ -32,3 +32,30 @@ def test_only_replaces_the_sections_it_ran_and_keeps_order():
 def test_a_new_section_is_appended():
     merged = merge_sections(PAGE, ["## GPU\n\n| x | 1 |"])
     assert merged[-1].startswith("## GPU") and len(merged) == 4
+
+
+def test_only_run_keeps_the_page_header_and_refuses_unknown_modules(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    from benchmarks import run
+
+    page = tmp_path / "b.md"
+    page.write_text(PAGE)
+
+    class Fake:
+        TITLE = "Simulator"
+
+        @staticmethod
+        def run(quick):
+            return [{"name": "case", "value": 7.5, "unit": "s"}]
+
+    monkeypatch.setattr(run.pkgutil, "iter_modules", lambda paths: [type("M", (), {"name": "bench_fake"})()])
+    monkeypatch.setattr(run.importlib, "import_module", lambda name: Fake)
+    assert run.main(["--out", str(page), "--only", "bench_fake"]) == 0
+    text = page.read_text()
+    assert "Written by `make bench` on 2026-01-01 00:00 UTC." in text
+    assert "Re-measured with `--only bench_fake`" in text and "| case | 7.5 | s |" in text
+    assert "| a | 1 |" in text and "13.3" not in text
+    with pytest.raises(SystemExit):
+        run.main(["--out", str(page), "--only", "bench_nope"])
+    assert "no benchmark module bench_nope" in capsys.readouterr().err

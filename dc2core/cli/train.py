@@ -52,7 +52,11 @@ def run(args) -> int:
     if args.resume:
         if not (out / "last.pt").is_file():
             raise DC2Error("--resume: no last.pt in the run folder", path=out)
-        cfg = Config.from_dict(json.loads((out / "config.json").read_text())["config"])
+        saved = json.loads((out / "config.json").read_text())["config"]
+        # a run started before these settings existed resumes as it began: without them
+        for key in ("precise_bn_batches", "mirror_aug"):
+            saved.setdefault("train", {}).setdefault(key, 0)
+        cfg = Config.from_dict(saved)
     else:
         cfg = Config.from_toml(args.config, preset=args.preset) if args.config else preset(args.preset)
         train = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),

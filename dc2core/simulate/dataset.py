@@ -109,7 +109,11 @@ def _run_case(args):
     from .case import simulate_sweep
     from .case import probe_for_seed
 
-    setup_torch(int(os.environ.get("DC2_SIM_THREADS", "1")))
+    threads = int(os.environ.get("DC2_SIM_THREADS", "1"))
+    setup_torch(threads)
+    import numba
+
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))  # the render kernels too
     probe = None
     if spec.probe_overrides:
         probe = probe_for_seed(spec.seed, height=spec.height, width=spec.width).with_overrides(dict(spec.probe_overrides))

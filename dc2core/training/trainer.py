@@ -214,7 +214,7 @@ class Trainer:
         last, and the evaluated network's output drifts from epoch to epoch with them (on the
         simulator: validation drift rate 24.9 % with the running statistics of one model,
         11.5 % with the same weights and precise statistics). Here each statistic is the plain
-        mean over a fixed set of un-augmented training batches (Wu & Johnson, "Rethinking
+        mean over a set of un-augmented training batches (fixed for a given seed and epoch) (Wu & Johnson, "Rethinking
         'Batch' in BatchNorm", 2021). Returns the number of batches used (0: nothing to do).
         """
         torch = self.torch
@@ -239,7 +239,11 @@ class Trainer:
                 x = torch.from_numpy(x).to(self.device)
                 if self.channels_last:
                     x = x.contiguous(memory_format=torch.channels_last_3d)
-                self.net(x)
+                if self.device.type == "cuda":  # the activations validation and inference will see
+                    with torch.autocast("cuda", dtype=torch.bfloat16):
+                        self.net(x)
+                else:
+                    self.net(x)
         for m, mom in zip(bns, momenta):
             m.momentum = mom
         self.net.train(was_training)

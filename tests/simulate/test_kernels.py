@@ -15,7 +15,8 @@ def test_sampler_is_bit_identical_to_grid_sample(padding):
     pts = rng.uniform(-1.3, 1.3, (20000, 3)).astype(np.float32)
     pts[:50] = np.float32(-1.0)
     pts[50:100] = np.float32(1.0)
-    pts[100:200] = (np.round((pts[100:200] + 1) / 2 * 16) / 16 * 2 - 1).astype(np.float32)
+    sizes = np.array([29, 23, 17], np.float32) - 1            # x, y, z steps of the grid nodes
+    pts[100:200] = (np.round((pts[100:200] + 1) / 2 * sizes) / sizes * 2 - 1).astype(np.float32)
     ref = F.grid_sample(torch.from_numpy(vol)[None], torch.from_numpy(pts).view(1, 1, 1, -1, 3), mode="bilinear",
                         padding_mode=padding, align_corners=True)[0, :, 0, 0].numpy()
     out = sample_trilinear(vol, pts, border=padding == "border")

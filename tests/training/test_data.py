@@ -145,9 +145,20 @@ def test_mirrored_labels_flip_the_lateral_dofs_and_keep_the_others():
     np.testing.assert_allclose(c.mir_labels[:, 3], c.labels[:, 3], atol=1e-9)
     x = mirror_matrix(c.geometry)
     assert np.allclose(x @ x, np.eye(4))
-    x0, _, bw, _ = c.geometry.box
-    centre = np.array([c.geometry.spacing[0] * (x0 + (bw - 1) / 2), 5.0, 0.0, 1.0])
-    np.testing.assert_allclose(x @ centre, centre)   # the input's centre column stays put
+    # the reflection sends the centre of network column k to that of column S-1-k, any row
+    to_mm = c.geometry.network_pixel_to_image_mm
+    s = c.geometry.size
+    for k, row in ((0, 0), (3, 7), (s - 1, s // 2)):
+        p = to_mm @ [k, row, 1]
+        q = to_mm @ [s - 1 - k, row, 1]
+        np.testing.assert_allclose(x @ [p[0], p[1], 0, 1], [q[0], q[1], 0, 1], atol=1e-9)
+    # with a rotation present tX is not just negated: the lever arm of the centre column
+    from dc2core.geometry import params_to_matrix
+
+    m = params_to_matrix([0.1, 0.2, 0.3, 0.4, 0.6, -0.8])
+    xc = x[0, 3] / 2
+    want = m[0, 3] * -1 + 2 * xc - 2 * xc * m[0, 0]    # (X M X)[0, 3] = -(m03 + 2 xc m00) + 2 xc
+    assert abs(want - c.mir_labels[0, 0]) < 1e-9 and abs(c.mir_labels[0, 0] + c.labels[0, 0]) > 1e-4
 
 
 def test_make_batch_mirrors_the_frames_with_their_labels():
@@ -161,7 +172,13 @@ def test_make_batch_mirrors_the_frames_with_their_labels():
     x, y, _ = make_batch(cs, items, scale, 4, np.random.default_rng(0), mirror_p=1.0, reverse_p=1.0)
     np.testing.assert_array_equal(x[1, 0], cs[1].frames[2:6][::-1][:, :, ::-1])
     np.testing.assert_allclose(y[1], cs[1].mir_rev_labels[2] / scale, rtol=1e-6)
-    # without mirroring the random stream is the one of earlier runs
-    a = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True)[0]
-    b = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True, mirror_p=0.0)[0]
-    np.testing.assert_array_equal(a, b)
+    # without mirroring the batch draws exactly what it drew before mirroring existed:
+    # the reversal coin flips, then the intensity gain and offset
+    rng = np.random.default_rng(5)
+    rng.random(2)
+    gain = rng.uniform(0.8, 1.25, (2, 1, 1, 1, 1)).astype(np.float32)
+    offset = rng.uniform(-0.2, 0.2, (2, 1, 1, 1, 1)).astype(np.float32)
+    x0 = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True, mirror_p=0.0)[0]
+    np.testing.assert_array_equal(x0[0, 0], cs[0].frames[1:5] * gain[0, 0] + offset[0, 0])
+    x1 = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True, mirror_p=1e-9)[0]
+    assert not np.array_equal(x0, x1)   # asking for mirroring draws its coins first
