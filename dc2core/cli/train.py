@@ -33,6 +33,15 @@ def configure(p: argparse.ArgumentParser) -> None:
     add_progress_argument(p)
 
 
+def resume_config(saved: dict):
+    """The :class:`Config` of a run folder's ``config.json``; a run started before
+    ``precise_bn_batches`` / ``mirror_aug`` existed resumes as it began, without them."""
+    from ..config import Config
+
+    saved = {**saved, "train": {"precise_bn_batches": 0, "mirror_aug": 0.0, **saved.get("train", {})}}
+    return Config.from_dict(saved)
+
+
 def run(args) -> int:
     import json
     import os
@@ -52,11 +61,7 @@ def run(args) -> int:
     if args.resume:
         if not (out / "last.pt").is_file():
             raise DC2Error("--resume: no last.pt in the run folder", path=out)
-        saved = json.loads((out / "config.json").read_text())["config"]
-        # a run started before these settings existed resumes as it began: without them
-        for key in ("precise_bn_batches", "mirror_aug"):
-            saved.setdefault("train", {}).setdefault(key, 0)
-        cfg = Config.from_dict(saved)
+        cfg = resume_config(json.loads((out / "config.json").read_text())["config"])
     else:
         cfg = Config.from_toml(args.config, preset=args.preset) if args.config else preset(args.preset)
         train = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),

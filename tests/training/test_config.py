@@ -59,3 +59,17 @@ def test_override_and_method_loss_terms():
 def test_bad_train_config(kw):
     with pytest.raises(ValueError):
         TrainConfig(**kw)
+
+
+def test_a_run_saved_before_precise_bn_resumes_without_it():
+    from dc2core.cli.train import resume_config
+    from dc2core.config import preset
+
+    d = preset("small").to_dict()
+    new = resume_config(d)
+    assert new.train.precise_bn_batches == 32
+    for key in ("precise_bn_batches", "mirror_aug"):
+        del d["train"][key]
+    old = resume_config(d)
+    assert old.train.precise_bn_batches == 0 and old.train.mirror_aug == 0.0
+    assert old.model == new.model and old.train.lr == new.train.lr
