@@ -45,7 +45,8 @@ WEIGHTS_DATA ?= data/bundled
 weights: install
 	$(BIN)/dc2 simulate-dataset --out $(WEIGHTS_DATA) --patients 48 --sweeps-per-patient 1 --seed 2023 \
 	    --frames 80 140 --height 240 --width 320 --workers 2
-	$(BIN)/dc2 train --data $(WEIGHTS_DATA) --preset small --epochs $(or $(EPOCHS),16) --seed 0 --out runs/bundled
+	$(BIN)/dc2 train --data $(WEIGHTS_DATA) --preset small --config dc2core/weights/dc2net_small.toml \
+	    --epochs $(or $(EPOCHS),16) --seed 0 --out runs/bundled
 	cp runs/bundled/best.safetensors dc2core/weights/dc2net_small.safetensors
 
 clean:
