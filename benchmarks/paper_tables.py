@@ -484,6 +484,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="auto", help="device for training and evaluation")
     ap.add_argument("--only", nargs="*", default=None, help="train/evaluate only these table rows (labels)")
     ap.add_argument("--no-study", action="store_true", help="skip the Fig. 4 hyper-parameter study")
+    ap.add_argument("--study", choices=("all", "frames", "margin"), default="all",
+                    help="which half of the Fig. 4 study to run: drift vs N, vs M, or both (default)")
     ap.add_argument("--notes", default=None, help="a Markdown file appended as the report's hand-written reading")
     ap.add_argument("--report-only", action="store_true", help="only rebuild the report from finished evaluations")
     ap.add_argument("--dry-run", action="store_true", help="print the steps that would run")
@@ -510,8 +512,12 @@ def main(argv=None) -> int:
         except ImportError:
             device = "cpu"
     rows = {k: v for k, v in p["table1"].items() if args.only is None or k in args.only}
-    study = {} if args.no_study else {**{r.name: r for r in p["margin_study"].values()},
-                                      **{r.name: r for r in p["n_study"].values()}}
+    study = {}
+    if not args.no_study:
+        if args.study in ("all", "margin"):
+            study.update({r.name: r for r in p["margin_study"].values()})
+        if args.study in ("all", "frames"):
+            study.update({r.name: r for r in p["n_study"].values()})
     ablation_runs = {r.name: r for r in p["ablation"].values()}
     if not args.report_only:
         data = simulate(steps, cfg)

@@ -112,7 +112,16 @@ def test_dry_run_lists_every_step(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "simulate-dataset --out" in err and "--patients" in err and "--method cnn2d" in err and "evaluate --method decorrelation" in err
     n_train = err.count("] train_")
-    assert n_train == len(pt.plan(pt.CONFIGS["small"])["runs"])
+    plan = pt.plan(pt.CONFIGS["small"])
+    assert n_train == len(plan["runs"])
+    # only the drift-vs-N half of the Fig. 4 study: the margin runs that are not also table rows drop out
+    assert pt.main(["--config", "small", "--work", str(tmp_path / "w2"), "--dry-run", "--device", "cpu",
+                    "--study", "frames"]) == 0
+    err = capsys.readouterr().err
+    margin_only = {r.name for r in plan["margin_study"].values()} - {r.name for r in plan["n_study"].values()} - {
+        r.name for r in [*plan["table1"].values(), *plan["ablation"].values()] if not isinstance(r, str)}
+    assert margin_only and err.count("] train_") == n_train - len(margin_only)
+    assert not any(f"train_{m}:" in err for m in margin_only)
 
 
 def test_finished_steps_are_skipped(tmp_path, monkeypatch):
