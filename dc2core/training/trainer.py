@@ -214,8 +214,9 @@ class Trainer:
         last, and the evaluated network's output drifts from epoch to epoch with them (on the
         simulator: validation drift rate 24.9 % with the running statistics of one model,
         11.5 % with the same weights and precise statistics). Here each statistic is the plain
-        mean over a set of un-augmented training batches (fixed for a given seed and epoch) (Wu & Johnson, "Rethinking
-        'Batch' in BatchNorm", 2021). Returns the number of batches used (0: nothing to do).
+        mean over a set of un-augmented training batches, fixed for a given seed and epoch
+        (Wu & Johnson, "Rethinking 'Batch' in BatchNorm", 2021). Returns the number of
+        batches used (0: nothing to do).
         """
         torch = self.torch
         k = self.cfg.train.precise_bn_batches
