@@ -46,42 +46,27 @@ def _sample(inp, grid, border, out):
             y0 = np.float32(np.floor(iy))
             z0 = np.float32(np.floor(iz))
             x1, y1, z1 = x0 + _F1, y0 + _F1, z0 + _F1
-            tnw = (x1 - ix) * (y1 - iy) * (z1 - iz)
-            tne = (ix - x0) * (y1 - iy) * (z1 - iz)
-            tsw = (x1 - ix) * (iy - y0) * (z1 - iz)
-            tse = (ix - x0) * (iy - y0) * (z1 - iz)
-            bnw = (x1 - ix) * (y1 - iy) * (iz - z0)
-            bne = (ix - x0) * (y1 - iy) * (iz - z0)
-            bsw = (x1 - ix) * (iy - y0) * (iz - z0)
-            bse = (ix - x0) * (iy - y0) * (iz - z0)
-            # out-of-range or NaN coordinates: corners outside contribute nothing, as in torch
-            vx0 = 0 <= x0 < w
-            vx1 = 0 <= x1 < w
-            vy0 = 0 <= y0 < h
-            vy1 = 0 <= y1 < h
-            vz0 = 0 <= z0 < d
-            vz1 = 0 <= z1 < d
-            jx0, jy0, jz0 = (int(x0) if vx0 else 0), (int(y0) if vy0 else 0), (int(z0) if vz0 else 0)
-            jx1, jy1, jz1 = (int(x1) if vx1 else 0), (int(y1) if vy1 else 0), (int(z1) if vz1 else 0)
+            # per axis: (weight, valid, index) of the lower and upper neighbour; corner k takes
+            # the upper one along x if bit 0 is set, y bit 1, z bit 2: torch's order tnw, tne,
+            # tsw, tse, bnw, bne, bsw, bse, each weight the product x * y * z as torch forms it.
+            # Corners outside (or NaN coordinates) contribute nothing, as in torch.
+            wx = (x1 - ix, ix - x0)
+            wy = (y1 - iy, iy - y0)
+            wz = (z1 - iz, iz - z0)
+            vx = (0 <= x0 < w, 0 <= x1 < w)
+            vy = (0 <= y0 < h, 0 <= y1 < h)
+            vz = (0 <= z0 < d, 0 <= z1 < d)
+            jx = (int(x0) if vx[0] else 0, int(x1) if vx[1] else 0)
+            jy = (int(y0) if vy[0] else 0, int(y1) if vy[1] else 0)
+            jz = (int(z0) if vz[0] else 0, int(z1) if vz[1] else 0)
             for c in range(c_n):
-                acc = _F0
-                if vz0 and vy0 and vx0:
-                    acc += inp[c, jz0, jy0, jx0] * tnw
-                if vz0 and vy0 and vx1:
-                    acc += inp[c, jz0, jy0, jx1] * tne
-                if vz0 and vy1 and vx0:
-                    acc += inp[c, jz0, jy1, jx0] * tsw
-                if vz0 and vy1 and vx1:
-                    acc += inp[c, jz0, jy1, jx1] * tse
-                if vz1 and vy0 and vx0:
-                    acc += inp[c, jz1, jy0, jx0] * bnw
-                if vz1 and vy0 and vx1:
-                    acc += inp[c, jz1, jy0, jx1] * bne
-                if vz1 and vy1 and vx0:
-                    acc += inp[c, jz1, jy1, jx0] * bsw
-                if vz1 and vy1 and vx1:
-                    acc += inp[c, jz1, jy1, jx1] * bse
-                out[c, p] = acc
+                out[c, p] = _F0
+            for k in range(8):
+                kx, ky, kz = k & 1, (k >> 1) & 1, k >> 2
+                if vz[kz] and vy[ky] and vx[kx]:
+                    wt = wx[kx] * wy[ky] * wz[kz]
+                    for c in range(c_n):
+                        out[c, p] += inp[c, jz[kz], jy[ky], jx[kx]] * wt
 
 
 def sample_trilinear(inp: np.ndarray, grid: np.ndarray, *, border: bool) -> np.ndarray:
