@@ -67,7 +67,7 @@ class SlicerDC2ParameterNode:
     maskNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
     modelFile: Path  # empty = the model bundled with dc2core
     pixelSpacing: Annotated[float, WithinRange(0.0, 5.0)] = 0.0  # mm, for a video / PNG input file; 0 = from the file
-    spacing: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
+    voxelSize: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
     stride: Annotated[int, WithinRange(1, 64)] = 1
     device: Annotated[str, Choice(list(runner.DEVICES))] = "auto"
     useTracking: bool = False  # pass the sequence's tracking transforms to dc2 (evaluation / anchoring)
@@ -266,7 +266,7 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
             raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
         pixel_spacing = (p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing and _given(p.inputFile) else None
         options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
-                                    pixel_spacing=pixel_spacing, spacing=p.spacing or None, stride=p.stride,
+                                    pixel_spacing=pixel_spacing, voxel_size=p.voxelSize or None, stride=p.stride,
                                     device=p.device)
         out_dir = workdir / "result"
         cmd = runner.build_command(input_path, out_dir, options, python=self.pythonExecutable())

@@ -19,7 +19,7 @@ def run(quick: bool) -> list[dict]:
     from dc2core.config import preset
     from dc2core.io import write_plus_metafile
     from dc2core.models import build_model
-    from dc2core.reconstruct import reconstruct
+    from dc2core.pipeline import reconstruct
     from dc2core.runtime import setup_torch
     from dc2core.simulate import simulate_sweep
 
@@ -42,7 +42,7 @@ def run(quick: bool) -> list[dict]:
                               evaluate=False)
             total = time.perf_counter() - t0
             t = rec.report["timings_s"]
-            for stage in ("read", "load_model", "infer", "compound", "segmentation", "write"):
+            for stage in ("read", "load_model", "motion", "compound", "segmentation", "write"):
                 if stage in t:
                     rows.append({"name": f"{name} preset: {stage}", "value": t[stage], "unit": "s"})
             fps = frames / total

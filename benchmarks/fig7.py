@@ -29,13 +29,10 @@ def estimated_poses(motion_csv, anchor: np.ndarray) -> np.ndarray:
 
 def case_panels(sweep, trajectories: dict) -> list[dict]:
     """``{title: (T, 4, 4) poses}`` -> render panels on one common grid (first title first)."""
-    from dc2core.compounding import CompoundConfig, compound, compound_masks, grid_for_sweep
-    from dc2core.reconstruct import _union_grid
+    from dc2core.compounding import CompoundConfig, compound, compound_masks
+    from dc2core.evaluation import common_grid
 
-    grids = [grid_for_sweep(sweep, p, spacing=VOXEL_MM) for p in trajectories.values()]
-    grid = grids[0]
-    for g in grids[1:]:
-        grid = _union_grid(grid, g)
+    grid = common_grid(sweep, list(trajectories.values()), spacing_mm=VOXEL_MM, field=sweep.field)
     if np.prod(grid.size, dtype=np.float64) > MAX_VOXELS:
         from dc2core.errors import ResourceError
 

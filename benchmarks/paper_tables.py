@@ -42,7 +42,7 @@ TABLE1_METRICS = [
 DOF = ("tx", "ty", "tz", "ax", "ay", "az")
 DOF_TITLES = ("tX", "tY", "tZ", "αX", "αY", "αZ")
 REFERENCE = "DC2-Net"
-LEARNED_2D = ("cnn2d", "siamese", "multibranch", "convlstm")  # dc2core.models.baselines.BASELINES
+LEARNED_2D = ("cnn2d", "siamese", "multibranch", "convlstm")  # dc2core.models.baseline_nets.BASELINES
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,11 @@
 Public API (imported lazily, so ``import dc2core`` stays fast)::
 
     dc2core.read_sweep(path, ...)      -> Sweep
-    dc2core.reconstruct(sweep_or_path, model=None, masks=None, out_dir=None, ...) -> Reconstruction
+    dc2core.reconstruct(sweep_or_path, options=None, *, masks="auto", out_dir=None, **overrides)
+                                       -> Reconstruction (sensorless)
+    dc2core.compound_sweep(sweep_or_path, options=None, ...) -> Reconstruction (tracked)
+    dc2core.Options(...)               every choice of a reconstruction, one set of defaults
+    dc2core.load_estimator(path=None)  a motion estimator (network or classical) behind one protocol
     dc2core.compound(sweep, poses=None, ...) -> Volume
     dc2core.Sweep, dc2core.geometry
 
@@ -24,8 +28,12 @@ _LAZY = {
     "write_plus_metafile": ("dc2core.io", "write_plus_metafile"),
     "compound": ("dc2core.compounding", "compound"),
     "Volume": ("dc2core.compounding", "Volume"),
-    "reconstruct": ("dc2core.reconstruct", "reconstruct"),
-    "Reconstruction": ("dc2core.reconstruct", "Reconstruction"),
+    "reconstruct": ("dc2core.pipeline", "reconstruct"),
+    "compound_sweep": ("dc2core.pipeline", "compound_sweep"),
+    "Reconstruction": ("dc2core.pipeline", "Reconstruction"),
+    "Options": ("dc2core.options", "Options"),
+    "load_estimator": ("dc2core.estimators", "load_estimator"),
+    "evaluate_sweep": ("dc2core.evaluation", "evaluate_sweep"),
     "DC2Error": ("dc2core.errors", "DC2Error"),
     "SweepError": ("dc2core.errors", "SweepError"),
 }

@@ -1,6 +1,6 @@
 """Batch export: many sweeps -> OUT/<case>/ + OUT/manifest.csv, resumable and isolated.
 
-Each case is written by :func:`dc2core.reconstruct.reconstruct` into a staged folder that is
+Each case is written by :func:`dc2core.pipeline.reconstruct` into a staged folder that is
 renamed into place only when complete, so a crash leaves either a finished case or nothing
 (stale staging folders are removed on the next run). A finished case is one whose folder
 holds ``report.json``. Workers are separate processes; each loads the model once.
@@ -16,31 +16,56 @@ from pathlib import Path
 
 from .errors import DC2Error
 
-SWEEP_PATTERNS = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".seq.nrrd", ".h5", ".mp4", ".avi")
 MANIFEST_FIELDS = ["case", "input", "status", "out_dir", "volume", "segmentation", "prostate_cc",
                    "sweep_length_mm", "frames", "seconds", "error"]
 
 
+def _suffixes() -> tuple[str, ...]:
+    """Compound suffixes first (``.igs.mha`` before ``.mha``), so a case name loses the whole suffix."""
+    from .io.read import sweep_suffixes
+
+    compound = (".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd")
+    return compound + tuple(s for s in sweep_suffixes() if s not in compound)
+
+
 def _case_name(path: Path) -> str:
     name = path.name
-    for ext in SWEEP_PATTERNS:
+    for ext in _suffixes():
         if name.lower().endswith(ext):
             name = name[: -len(ext)]
             break
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "case"
 
 
+def _pixel_spacing(text: str, src: Path) -> tuple[float, float] | None:
+    """A manifest's ``pixel_spacing`` cell: "" or "SX SY" (mm; commas also separate)."""
+    from .options import positive_float
+
+    if not text or not text.strip():
+        return None
+    parts = text.replace(",", " ").split()
+    try:
+        if len(parts) != 2:
+            raise ValueError(f"must be two numbers 'SX SY' in mm, got {text!r}")
+        return positive_float(parts[0]), positive_float(parts[1])
+    except ValueError as e:
+        raise DC2Error(f"pixel_spacing {e}", path=src) from None
+
+
 def list_cases(source) -> list[dict]:
-    """Cases of a folder (sweep files, masks `*_mask.*` excluded) or a manifest CSV."""
+    """Cases of a folder (every file :func:`dc2core.read_sweep` reads; masks ``*_mask.*`` and
+    Slicer transform sequences ``*_transforms.*`` excluded) or a manifest CSV."""
     src = Path(source)
     if not src.exists():
         raise DC2Error("no such folder or manifest", path=src)
     cases = []
     if src.is_dir():
+        suffixes = _suffixes()
         for f in sorted(src.iterdir()):
             low = f.name.lower()
-            if f.is_file() and low.endswith(SWEEP_PATTERNS) and "_mask." not in low and not low.endswith(".raw"):
-                cases.append({"case": _case_name(f), "input": str(f), "masks": None})
+            if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
+                    and not low.endswith(".raw")):
+                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "pixel_spacing": None})
     else:
         with open(src, newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -50,10 +75,11 @@ def list_cases(source) -> list[dict]:
             p = Path(r["path"])
             if not p.is_absolute():
                 p = src.parent / p
-            m = r.get("mask_path") or None
-            if m and not Path(m).is_absolute():
+            m = r.get("mask_path") or "auto"
+            if m != "auto" and not Path(m).is_absolute():
                 m = str(src.parent / m)
-            cases.append({"case": r.get("case") or _case_name(p), "input": str(p), "masks": m})
+            cases.append({"case": r.get("case") or _case_name(p), "input": str(p), "masks": m,
+                          "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src)})
     if not cases:
         raise DC2Error("holds no sweep files", path=src)
     names = [c["case"] for c in cases]
@@ -66,27 +92,30 @@ def list_cases(source) -> list[dict]:
 _WORKER: dict = {}
 
 
-def _init_worker(threads: int, reconstruct_kwargs: dict):
+def _init_worker(threads: int, options):
     from .runtime import setup_torch
 
     setup_torch(threads)
-    from .checkpoint import load_motion_model
+    from .estimators import load_estimator
 
-    kw = dict(reconstruct_kwargs)
-    kw["model"] = load_motion_model(kw.get("model"), device=kw.get("device", "cpu"))
-    _WORKER["kw"] = kw
+    o = options
+    _WORKER["options"] = o.with_(model=load_estimator(o.model, device=o.device, stride=o.stride,
+                                                      batch_size=o.batch_size), overwrite=True)
 
 
 def _run_case(case: dict, out_root: str) -> dict:
     import time
 
-    from .reconstruct import reconstruct
+    from .pipeline import reconstruct
 
     t0 = time.perf_counter()
     out = Path(out_root) / case["case"]
     row = {"case": case["case"], "input": case["input"], "out_dir": str(out)}
+    opts = _WORKER["options"]
+    if case.get("pixel_spacing"):
+        opts = opts.with_(pixel_spacing=case["pixel_spacing"])
     try:
-        rec = reconstruct(case["input"], masks=case["masks"], out_dir=out, overwrite=True, **_WORKER["kw"])
+        rec = reconstruct(case["input"], opts, masks=case["masks"], out_dir=out)
         r = rec.report
         row.update(status="ok", volume=rec.files.get("volume", ""), segmentation=rec.files.get("segmentation", ""),
                    prostate_cc=r["prostate_volume_cc"] if r["prostate_volume_cc"] is not None else "",
@@ -117,8 +146,13 @@ def _finished_row(case: dict, out: Path) -> dict | None:
 
 
 def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress_format: str = "auto",
-              reconstruct_kwargs: dict | None = None) -> dict:
-    """Reconstruct every case; return counts and the manifest path."""
+              options=None) -> dict:
+    """Reconstruct every case with one :class:`dc2core.options.Options`; return counts and the manifest path.
+
+    A manifest's ``pixel_spacing`` column ("SX SY" mm) overrides ``options.pixel_spacing`` for its case.
+    """
+    from .options import Options
+
     from .io.manifest import write_manifest
     from .progress import Progress
 
@@ -137,7 +171,7 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
     skipped = len(rows)
     prog = Progress(progress_format)
     prog.stage("batch", len(todo))
-    kw = reconstruct_kwargs or {}
+    kw = options if options is not None else Options()
     workers = max(1, min(workers, len(todo) or 1))
     threads = max(1, (os.cpu_count() or 1) // workers)
     if workers == 1:

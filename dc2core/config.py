@@ -33,7 +33,7 @@ class MethodSpec(NamedTuple):
 
 
 #: The DC2-Net family and its ablations (paper Table III). Other names are looked up
-#: in ``dc2core.models.baselines.BASELINES`` (trained with MSE + correlation).
+#: in ``dc2core.models.baseline_nets.BASELINES`` (trained with MSE + correlation).
 METHODS = {
     "dc2net": MethodSpec(attention=True, corr=True, margin=True, n_frames=None),
     "dclnet": MethodSpec(attention=True, corr=True, margin=False, n_frames=None),
@@ -42,7 +42,7 @@ METHODS = {
 }
 
 
-#: Baselines of dc2core.models.baselines that take exactly two frames (Prevost et al.'s 2D CNN and
+#: Baselines of dc2core.models.baseline_nets that take exactly two frames (Prevost et al.'s 2D CNN and
 #: its Siamese / multi-branch variants): N is forced to 2 for them, as for "cnn3d_n2".
 TWO_FRAME_BASELINES = frozenset({"cnn2d", "siamese", "multibranch"})
 

@@ -44,7 +44,7 @@ def _run(args) -> int:
     from .io import write_plus_metafile
     from .io.itk import write_image
     from .progress import Progress
-    from .reconstruct import reconstruct
+    from .pipeline import reconstruct
     from .runtime import setup_torch
     from .simulate import simulate_sweep
 

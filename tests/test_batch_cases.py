@@ -4,22 +4,64 @@ import pytest
 from dc2core import geometry as g
 from dc2core.batch import list_cases
 from dc2core.errors import DC2Error
-from dc2core.reconstruct import sweep_length_mm, write_trajectory_csv
+from dc2core.report import sweep_length_mm, write_trajectory_csv
 
 
 def test_list_cases_folder_skips_masks_and_raw(tmp_path):
-    for name in ["b.igs.mha", "a.igs.mha", "a_mask.igs.mha", "c.raw", "notes.txt", "d.seq.nrrd"]:
+    for name in ["b.igs.mha", "a.igs.mha", "a_mask.igs.mha", "c.raw", "notes.txt", "d.seq.nrrd",
+                 "d_transforms.seq.mha", "e.mov", "f.hdf5", "g.MP4"]:
         (tmp_path / name).write_bytes(b"x")
     cases = list_cases(tmp_path)
-    assert [c["case"] for c in cases] == ["a", "b", "d"]
+    assert [c["case"] for c in cases] == ["a", "b", "d", "e", "f", "g"]  # every format read_sweep reads
+    assert all(c["masks"] == "auto" and c["pixel_spacing"] is None for c in cases)
 
 
 def test_list_cases_manifest_relative_paths(tmp_path):
-    (tmp_path / "m.csv").write_text("case,path,mask_path\nx,sub/x.igs.mha,sub/x_mask.igs.mha\ny,/abs/y.h5,\n")
+    (tmp_path / "m.csv").write_text("case,path,mask_path,pixel_spacing\nx,sub/x.igs.mha,sub/x_mask.igs.mha,\n"
+                                    "y,/abs/y.h5,,\nz,z.mp4,,0.2 0.25\n")
     cases = list_cases(tmp_path / "m.csv")
     assert cases[0]["input"] == str(tmp_path / "sub/x.igs.mha")
     assert cases[0]["masks"] == str(tmp_path / "sub/x_mask.igs.mha")
-    assert cases[1]["masks"] is None
+    assert cases[1]["masks"] == "auto" and cases[1]["pixel_spacing"] is None
+    assert cases[2]["pixel_spacing"] == (0.2, 0.25)
+
+
+def test_batch_reconstructs_videos_with_their_pixel_spacing(tmp_path):
+    """Videos carry no pixel size: the manifest's pixel_spacing column (or --pixel-spacing) gives it."""
+    import cv2
+
+    from dc2core.batch import run_batch
+    from dc2core.estimators import LinearMotion
+    from dc2core.options import Options
+
+    rng = np.random.default_rng(0)
+    for name in ("v1", "v2"):
+        w = cv2.VideoWriter(str(tmp_path / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (48, 40), False)
+        for _ in range(6):
+            w.write(rng.integers(1, 255, (40, 48), dtype=np.uint8))
+        w.release()
+    (tmp_path / "m.csv").write_text("path,pixel_spacing\nv1.avi,0.2 0.3\nv2.avi,\n")
+    model = LinearMotion(np.array([0, 0, 0.5, 0, 0, 0.0])).save(tmp_path / "lin.json")
+    opts = Options(model=str(model), segmentation="none")
+    s = run_batch(tmp_path / "m.csv", tmp_path / "out", progress_format="none", options=opts)
+    assert (s["ok"], s["failed"]) == (1, 1)  # v2 has no spacing at all: it fails, and says so
+    man = (tmp_path / "out" / "manifest.csv").read_text()
+    assert ",failed," in man.splitlines()[2] and "spacing" in man.splitlines()[2]
+    import json
+
+    rep = json.loads((tmp_path / "out" / "v1" / "report.json").read_text())
+    assert rep["pixel_spacing_mm"] == [0.2, 0.3] and rep["frames"] == 6
+    s = run_batch(tmp_path / "m.csv", tmp_path / "out2", progress_format="none",
+                  options=opts.with_(pixel_spacing=(0.25, 0.25)))
+    assert (s["ok"], s["failed"]) == (2, 0)  # --pixel-spacing for the rest, the column wins where given
+    assert json.loads((tmp_path / "out2" / "v1" / "report.json").read_text())["pixel_spacing_mm"] == [0.2, 0.3]
+    assert json.loads((tmp_path / "out2" / "v2" / "report.json").read_text())["pixel_spacing_mm"] == [0.25, 0.25]
+
+
+def test_list_cases_bad_pixel_spacing(tmp_path):
+    (tmp_path / "m.csv").write_text("path,pixel_spacing\nz.mp4,0.2\n")
+    with pytest.raises(DC2Error, match="pixel_spacing must be two numbers"):
+        list_cases(tmp_path / "m.csv")
 
 
 @pytest.mark.parametrize("content, msg", [

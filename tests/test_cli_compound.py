@@ -30,14 +30,16 @@ def plus_file(tmp_path_factory):
 
 def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path, capsys):
     out = tmp_path / "out"
-    rc = main(["compound", str(plus_file), "--out", str(out), "--spacing", "0.5", "--progress-format", "none"])
+    rc = main(["compound", str(plus_file), "--out", str(out), "--voxel-size", "0.5", "--progress-format", "none"])
     assert rc == 0
     names = sorted(p.name for p in out.iterdir())
     assert names == ["coverage.nii.gz", "report.json", "segmentation.nii.gz", "volume.nii.gz"]
     report = json.loads((out / "report.json").read_text())
-    assert report["frames"] == 40 and report["segmentation"] == {"source": "given"}
-    assert report["grid"]["spacing_mm"] == [0.5, 0.5, 0.5] and 0 < report["hit_fraction"] <= 1
-    assert report["prostate_volume_cc"] > 0 and report["timings"]["total_s"] > 0
+    assert report["command"] == "compound" and report["trajectory"] == "tracked"
+    assert report["frames"] == 40 and report["segmentation"]["source"] == "given"
+    assert report["segmentation"]["prostate_volume_cc"] == report["prostate_volume_cc"] > 0
+    assert report["volume"]["spacing_mm"] == [0.5, 0.5, 0.5] and 0 < report["volume"]["hit_fraction"] <= 1
+    assert report["timings_s"]["total"] >= report["timings_s"]["compound"] > 0
     img, grid = read_image(out / "volume.nii.gz")
     seg, sgrid = read_image(out / "segmentation.nii.gz")
     assert seg.dtype == np.uint8 and seg.shape == img.shape and sgrid.size == grid.size
@@ -48,19 +50,20 @@ def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path
 
 def test_options_formats_and_refusals(plus_file, tmp_path, capsys):
     out = tmp_path / "o"
-    args = ["compound", str(plus_file), "--out", str(out), "--spacing", "0.6", "--format", "nrrd", "--no-segmentation",
+    args = ["compound", str(plus_file), "--out", str(out), "--voxel-size", "0.6", "--format", "nrrd", "--no-segmentation",
             "--interpolation", "linear", "--compounding", "max", "--axis-aligned", "--progress-format", "jsonl"]
     assert main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == ["coverage.nrrd", "report.json", "volume.nrrd"]
     rep = json.loads((out / "report.json").read_text())
-    assert rep["config"]["interpolation"] == "linear" and rep["grid"]["direction"] == np.eye(3).tolist()
+    assert rep["compounding"]["interpolation"] == "linear" and rep["compounding"]["compounding"] == "max"
+    assert rep["volume"]["direction"] == np.eye(3).tolist() and rep["volume"]["spacing_mm"] == [0.6] * 3
     err = capsys.readouterr().err
     assert '"event": "done"' in err
     assert main(args) == 2  # exists
     assert "exists already" in capsys.readouterr().err
     assert main(args + ["--overwrite", "--format", "mha"]) == 0
     assert (out / "volume.mha").exists() and not (out / "volume.nrrd").exists()
-    assert main(["compound", str(plus_file), "--out", str(tmp_path / "m"), "--spacing", "0.01",
+    assert main(["compound", str(plus_file), "--out", str(tmp_path / "m"), "--voxel-size", "0.01",
                  "--max-memory-gb", "0.1", "--progress-format", "none"]) == 2
     assert "would fit" in capsys.readouterr().err and not (tmp_path / "m").exists()
 
@@ -69,7 +72,7 @@ def test_without_masks_the_bundled_network_segments(plus_file, tmp_path):
     out = tmp_path / "o"  # the bundled segmentation model ships in dc2core/weights/
     assert main(["compound", str(plus_file), "--out", str(out), "--no-masks", "--progress-format", "none"]) == 0
     rep = json.loads((out / "report.json").read_text())
-    assert rep["segmentation"] == {"source": "predicted"}
+    assert rep["segmentation"]["source"] == "predicted"
     assert (out / "segmentation.nii.gz").exists()
 
 

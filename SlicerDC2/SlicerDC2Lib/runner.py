@@ -5,8 +5,11 @@ starts ``python -m dc2core reconstruct INPUT --out DIR --progress-format jsonl``
 in a child process, reads the JSON lines the child prints on stderr (see
 ``dc2core/progress.py``) and reads the output folder back when the child exits.
 
-Nothing here imports Slicer, Qt or dc2core, so it is tested with plain pytest
-against the real ``dc2`` command (``tests/slicer/``).
+Nothing here imports Slicer, Qt, torch or the heavy parts of dc2core: the option
+names, rules and flags come from :mod:`dc2core.options` (pure Python, the same module
+the ``dc2`` command line is built from), so the module and the command cannot
+disagree. It is tested with plain pytest against the real ``dc2`` command
+(``tests/slicer/``).
 
 Protocol (one JSON object per stderr line; any other line is kept as text)::
 
@@ -30,8 +33,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-#: Devices the module offers; ``auto`` passes no ``--device`` flag (dc2 decides).
-DEVICES = ("auto", "cpu", "cuda", "mps")
+from dc2core import options as dc2_options
+
+#: Devices the module offers: dc2's own (``auto``, dc2's default, uses CUDA where torch sees it).
+DEVICES = dc2_options.DEVICES
 
 #: How long a cancelled child may take to exit after SIGTERM before it is killed, s.
 TERMINATE_GRACE_S = 5.0
@@ -49,7 +54,7 @@ class DC2Options:
         model: model checkpoint; ``None`` = the model bundled with dc2core.
         masks: a mask file for the input; ``None`` = dc2's own ``NAME_mask`` lookup.
         pixel_spacing: (sx, sy) mm for inputs that do not carry it (video, PNG folder).
-        spacing: output voxel size, mm; ``None`` = dc2's default.
+        voxel_size: output voxel size, mm; ``None`` = dc2's default.
         stride: sliding-window stride, frames; ``None`` = dc2's default.
         device: one of :data:`DEVICES`.
         segmentation: False passes ``--no-segmentation``.
@@ -61,7 +66,7 @@ class DC2Options:
     model: Path | None = None
     masks: Path | None = None
     pixel_spacing: tuple[float, float] | None = None
-    spacing: float | None = None
+    voxel_size: float | None = None
     stride: int | None = None
     device: str = "auto"
     segmentation: bool = True
@@ -71,15 +76,20 @@ class DC2Options:
     def __post_init__(self):
         if not self.command or not self.command.replace("-", "").replace("_", "").isalnum():
             raise ValueError(f"dc2 command must be a subcommand name such as 'reconstruct', got {self.command!r}")
-        if self.device not in DEVICES:
-            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
-        if self.spacing is not None and not (float(self.spacing) > 0):
-            raise ValueError(f"output spacing must be a positive number of mm, got {self.spacing!r}")
-        if self.stride is not None and (int(self.stride) != self.stride or int(self.stride) < 1):
-            raise ValueError(f"window stride must be a positive whole number of frames, got {self.stride!r}")
-        if self.pixel_spacing is not None and (len(self.pixel_spacing) != 2
-                                               or not all(float(s) > 0 for s in self.pixel_spacing)):
-            raise ValueError(f"pixel spacing must be two positive mm values (sx, sy), got {self.pixel_spacing!r}")
+        # dc2's own rules (dc2core.options), so the module refuses exactly what `dc2` would.
+        kw = {"device": self.device, "voxel_mm": self.voxel_size, "stride": self.stride,
+              "pixel_spacing": self.pixel_spacing}
+        try:
+            dc2_options.Options(**{k: v for k, v in kw.items() if v is not None})
+        except ValueError as e:
+            raise ValueError(str(e)) from None
+
+
+def _flag(name: str) -> str:
+    """The ``dc2`` flag of a :class:`dc2core.options.Options` field."""
+    from dataclasses import fields
+
+    return next(f.metadata["flag"] for f in fields(dc2_options.Options) if f.name == name)
 
 
 def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Options = DC2Options(),
@@ -94,15 +104,14 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
     if options.masks is not None:
         cmd += ["--masks", str(options.masks)]
     if options.pixel_spacing is not None:
-        cmd += ["--pixel-spacing", *(repr(float(v)) for v in options.pixel_spacing)]
+        cmd += [_flag("pixel_spacing"), *(repr(float(v)) for v in options.pixel_spacing)]
     if options.model is not None:
-        cmd += ["--model", str(options.model)]
-    if options.spacing is not None:
-        cmd += ["--spacing", repr(float(options.spacing))]
+        cmd += [_flag("model"), str(options.model)]
+    if options.voxel_size is not None:
+        cmd += [_flag("voxel_mm"), repr(float(options.voxel_size))]
     if options.stride is not None:
-        cmd += ["--stride", str(int(options.stride))]
-    if options.device != "auto":
-        cmd += ["--device", options.device]
+        cmd += [_flag("stride"), str(int(options.stride))]
+    cmd += [_flag("device"), options.device]  # explicit, so a log shows where the network ran
     if not options.segmentation:
         cmd.append("--no-segmentation")
     if options.overwrite:

@@ -6,7 +6,9 @@ import only argparse-level things at top level; heavy imports (torch, SimpleITK,
 VTK) happen inside ``run`` so ``dc2 --help`` is instant.
 
 A :class:`dc2core.errors.DC2Error` (bad input, existing output, corrupt model)
-prints one line ``dc2: error: ...`` on stderr and exits 2, with no traceback.
+prints one line ``dc2: error: ...`` on stderr and exits 2, with no traceback. A bad option
+value (argparse) prints one line too, ``dc2 CMD: error: argument --flag: <rule>, got <value>``,
+and exits 2 before anything is read or written; the rules live in :mod:`dc2core.options`.
 """
 from __future__ import annotations
 
@@ -30,8 +32,15 @@ def _commands():
     return mods
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (no usage block): ``dc2 CMD: error: ...``."""
+
+    def error(self, message):  # noqa: D401 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dc2", description="DC2: sensorless freehand 3D ultrasound reconstruction.")
+    parser = _Parser(prog="dc2", description="DC2: sensorless freehand 3D ultrasound reconstruction.")
     from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"dc2 {__version__}")
@@ -45,7 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version, or a bad option (its one line is printed)
+        return e.code if isinstance(e.code, int) else 2
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

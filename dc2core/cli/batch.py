@@ -5,30 +5,30 @@ NAME = "batch"
 HELP = "reconstruct every sweep of a folder or manifest into OUT/<case>/ with a manifest.csv"
 DESCRIPTION = (
     "Reconstruct every sweep of INPUT (a folder of sweep files, or a CSV with a 'path' column and "
-    "optional 'case' and 'mask_path' columns) into OUT/<case>/, and write OUT/manifest.csv with one "
-    "row per case. Finished cases are kept, half-written ones redone; one bad case never stops the "
-    "others. Exit status 1 when any case failed."
+    "optional 'case', 'mask_path' and 'pixel_spacing' ('SX SY' mm, for videos) columns) into "
+    "OUT/<case>/, and write OUT/manifest.csv with one row per case. Finished cases are kept, "
+    "half-written ones redone; one bad case never stops the others. Exit status 1 when any case failed."
 )
 
 
 def configure(p):
+    from ..options import POS_INT
     from .reconstruct import add_reconstruction_options
 
     p.add_argument("input", help="folder of sweeps, or a manifest CSV")
     p.add_argument("--out", required=True, help="output folder (created; existing finished cases kept)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--workers", type=POS_INT, default=1, help="parallel worker processes")
     p.add_argument("--redo", action="store_true", help="reconstruct finished cases again")
-    add_reconstruction_options(p)
+    add_reconstruction_options(p, overwrite=False)
 
 
 def run(args) -> int:
     from ..batch import run_batch
-    from .reconstruct import kwargs_from_args
+    from ..options import from_args
 
-    kw = kwargs_from_args(args)
-    kw.pop("overwrite")
+    opts = from_args(args)
     summary = run_batch(args.input, args.out, workers=args.workers, redo=args.redo,
-                        progress_format=args.progress_format, reconstruct_kwargs=kw)
+                        progress_format=args.progress_format, options=opts)
     print(f"dc2 batch: {summary['ok']} done, {summary['skipped']} already done, {summary['failed']} failed; "
           f"manifest: {summary['manifest']}")
     return 1 if summary["failed"] else 0

@@ -6,41 +6,46 @@ Output folder::
     summary.csv, summary.json mean, std and n of every metric; summary.json also holds the
                               per-case rows, the per-DOF correlations and the run's settings
     motion/<case>.csv         true and predicted (T-1, 6) inter-frame motion, mm/deg
-    baseline.json             the fitted baseline (for --method)
+    estimator.json            the fitted classical estimator (for --method; a --model for
+                              dc2 reconstruct / evaluate)
     plots/<case>_trajectory.png, plots/<case>_motion.png, plots/summary.png
 """
 from __future__ import annotations
 
 NAME = "evaluate"
-HELP = "measure a motion model or a baseline (linear, decorrelation) on the test cases of a dataset"
+HELP = "measure a motion estimator (a model file, or linear / decorrelation fitted here) on a dataset's test cases"
 DESCRIPTION = (
     "Estimate the motion of every tracked test sweep of a dataset (manifest.csv with columns case, "
-    "patient, split, path, mask_path) with a DC2 checkpoint (--model) or a non-learned baseline fitted "
-    "on the dataset's training split (--method linear|decorrelation), anchor the estimate at the first "
+    "patient, split, path, mask_path) with a motion estimator file (--model: a .safetensors network or a "
+    "fitted .json estimator) or a classical estimator fitted on the dataset's training split "
+    "(--method linear|decorrelation), anchor the estimate at the first "
     "tracked pose, and write the paper's metrics (distance error, frame error, final drift, drift rate, "
     "prostate Dice and volume error), the TUS-REC pixel errors and per-DOF correlations, per case and "
     "summarised, with plots."
 )
 
-DOF = ("tx", "ty", "tz", "ax", "ay", "az")
 
 
 def configure(p):
+    from ..estimators import FITTED_KINDS
+    from ..options import POS_FLOAT, POS_INT, argparse_type, device_name
     from ..progress import add_progress_argument
 
+    pos_int, pos_float = POS_INT, POS_FLOAT
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--model", help="motion model checkpoint to evaluate")
-    src.add_argument("--method", choices=["linear", "decorrelation"], help="non-learned baseline, fitted on split=train")
+    src.add_argument("--model", help="motion estimator file to evaluate (.safetensors network or fitted .json)")
+    src.add_argument("--method", choices=sorted(FITTED_KINDS), help="classical estimator, fitted on split=train")
     p.add_argument("--data", required=True, help="dataset folder holding manifest.csv")
     p.add_argument("--split", default="test", help="split to evaluate (default test)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--label", default=None, help="method name written in the results (default from --model/--method)")
-    p.add_argument("--stride", type=int, default=1, help="sliding-window stride for --model (default 1)")
-    p.add_argument("--batch-size", type=int, default=16, help="windows per network batch")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--voxel", type=float, default=None, help="voxel size (mm) of the Dice grid (default: mean pixel spacing)")
-    p.add_argument("--pixel-step", type=int, default=4, help="pixel subsampling of the TUS-REC GPE/LPE (default 4)")
-    p.add_argument("--max-cases", type=int, default=None, help="evaluate at most this many cases (smoke runs)")
+    p.add_argument("--stride", type=pos_int, default=1, help="sliding-window stride of a network (default 1)")
+    p.add_argument("--batch-size", type=pos_int, default=16, help="windows per network batch")
+    p.add_argument("--device", type=argparse_type(device_name), default="auto",
+                   help="auto (CUDA if available), cpu, cuda, cuda:N or mps")
+    p.add_argument("--voxel", type=pos_float, default=None, help="voxel size (mm) of the Dice grid (default: mean pixel spacing)")
+    p.add_argument("--pixel-step", type=pos_int, default=4, help="pixel subsampling of the TUS-REC GPE/LPE (default 4)")
+    p.add_argument("--max-cases", type=pos_int, default=None, help="evaluate at most this many cases (smoke runs)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_progress_argument(p)
@@ -75,95 +80,25 @@ def split_rows(rows: list[dict], split: str, data_dir) -> list[dict]:
     return sel
 
 
-# -- one case ------------------------------------------------------------------------------
-
-def field_roi(sweep):
-    """(row0, col0, row1, col1) bounding box of the imaging field, or None (full frame)."""
-    import numpy as np
-
-    if sweep.field is None or not sweep.field.any():
-        return None
-    rows, cols = np.nonzero(sweep.field)
-    return int(rows.min()), int(cols.min()), int(rows.max()) + 1, int(cols.max()) + 1
-
-
-def evaluate_case(sweep, pred_params, *, voxel=None, pixel_step: int = 4) -> dict:
-    """Every metric of one tracked sweep given its predicted (T-1, 6) motion [mm, deg].
-
-    The prediction is anchored at the first true pose. The ROI of the corner-point metrics is the
-    bounding box of ``sweep.field`` (the imaging fan) when known, else the full frame. With masks,
-    both trajectories pose them on one grid holding both (``compound_masks``), giving Dice and
-    the volume error.
-    """
-    import numpy as np
-
-    from ..geometry import integrate, poses_to_params
-    from ..metrics import motion_correlation, pixel_errors, trajectory_metrics
-
-    true = sweep.poses
-    pred_params = np.asarray(pred_params, dtype=np.float64)
-    pred = integrate(pred_params, anchor=true[0])
-    true_params = poses_to_params(true)
-    row = {"case": sweep.name, "n_frames": sweep.n_frames}
-    row.update(trajectory_metrics(true, pred, spacing=sweep.spacing, frame_shape=sweep.shape, roi=field_roi(sweep)))
-    row.update(pixel_errors(true, pred, spacing=sweep.spacing, frame_shape=sweep.shape, step=pixel_step))
-    corr = motion_correlation(true_params, pred_params)
-    for k, d in enumerate(DOF):
-        row[f"corr_{d}"] = float(corr[k])
-    row["corr_mean"] = float(np.nanmean(corr)) if np.isfinite(corr).any() else float("nan")
-    for k, d in enumerate(DOF):
-        row[f"true_mean_{d}"] = float(true_params[:, k].mean())
-        row[f"pred_mean_{d}"] = float(pred_params[:, k].mean())
-    if sweep.masks is not None and sweep.masks.any():
-        row.update(_mask_metrics(sweep, true, pred, voxel))
-    return row
-
-
-def _mask_metrics(sweep, true, pred, voxel) -> dict:
-    import numpy as np
-
-    from ..compounding import compound_masks
-    from ..compounding.grid import grid_for_sweep
-    from ..metrics import segmentation_metrics
-    from ..sweep import Sweep
-
-    masks = sweep.masks
-    # One grid holding the masks posed by both trajectories (only the prostate's box matters).
-    both = Sweep(np.concatenate([masks, masks]), sweep.spacing, name=sweep.name)
-    grid = grid_for_sweep(both, np.concatenate([true, pred]), spacing=voxel, field=masks.any(axis=0))
-    lab_true = compound_masks(masks, true, grid, sweep.spacing, field=sweep.field)
-    lab_pred = compound_masks(masks, pred, grid, sweep.spacing, field=sweep.field)
-    return segmentation_metrics(lab_true, lab_pred, float(np.prod(grid.spacing)))
-
-
 # -- estimators ------------------------------------------------------------------------------
 
 def make_estimator(args, train_rows, progress, stage_dir):
-    """-> (callable sweep -> (T-1, 6) params, description dict)."""
+    """-> (a MotionEstimator, description dict for summary.json)."""
+    from ..estimators import fit_estimator, load_estimator
+
     if args.model:
-        from ..checkpoint import load_motion_model
-        from ..inference import estimate_motion
-        from ..runtime import resolve_device
-
-        model = load_motion_model(args.model, resolve_device(args.device))
-
-        def estimate(sweep):
-            return estimate_motion(model, sweep, stride=args.stride, batch_size=args.batch_size).params
-
-        return estimate, {"model": str(args.model), "n_frames": model.n_frames}
-    from ..baselines import BASELINE_KINDS
-
-    progress.stage("fit baseline", len(train_rows))
+        est = load_estimator(args.model, device=args.device, stride=args.stride, batch_size=args.batch_size)
+        return est, est.describe()
+    progress.stage("fit estimator", len(train_rows))
 
     def sweeps():  # one sweep in memory at a time
         for k, r in enumerate(train_rows):
             yield load_case(r)
             progress.update(k + 1, len(train_rows))
 
-    baseline = BASELINE_KINDS[args.method]()
-    baseline.fit(sweeps())
-    baseline.save(stage_dir / "baseline.json")
-    return baseline.predict, {"method": args.method, "n_train_cases": len(train_rows), "fitted": baseline.to_dict()}
+    est = fit_estimator(args.method, sweeps())
+    est.save(stage_dir / "estimator.json")
+    return est, {"method": args.method, "n_train_cases": len(train_rows), "fitted": est.describe()}
 
 
 # -- outputs ---------------------------------------------------------------------------------
@@ -184,6 +119,8 @@ def _write_csv(path, rows: list[dict]) -> None:
 def _write_motion(path, true_params, pred_params) -> None:
     import numpy as np
 
+    from ..evaluation import DOF
+
     head = ",".join([f"true_{d}" for d in DOF] + [f"pred_{d}" for d in DOF])
     np.savetxt(path, np.hstack([true_params, pred_params]), delimiter=",", header=head, comments="", fmt="%.6g")
 
@@ -195,6 +132,7 @@ def _plot_case(plots, sweep, pred_params) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from ..evaluation import DOF
     from ..geometry import integrate, poses_to_params
 
     true = sweep.poses
@@ -262,16 +200,12 @@ def run(args) -> int:
 
     import numpy as np
 
-    from ..errors import DC2Error
+    from ..evaluation import evaluate_sweep
     from ..geometry import poses_to_params
     from ..io.outputs import OutputDir
     from ..metrics import summarize
     from ..progress import Progress
 
-    if args.stride < 1 or args.batch_size < 1 or args.pixel_step < 1:
-        raise DC2Error("--stride, --batch-size and --pixel-step must be >= 1")
-    if args.voxel is not None and not args.voxel > 0:
-        raise DC2Error(f"--voxel must be a positive size in mm, got {args.voxel}")
     progress = Progress(args.progress_format)
     rows = read_manifest(args.data)
     test_rows = split_rows(rows, args.split, args.data)
@@ -281,7 +215,7 @@ def run(args) -> int:
     label = args.label or args.method or _model_label(Path(args.model))
     t0 = time.perf_counter()
     with OutputDir(args.out, overwrite=args.overwrite) as stage:
-        estimate, desc = make_estimator(args, train_rows, progress, stage)
+        estimator, desc = make_estimator(args, train_rows, progress, stage)
         (stage / "motion").mkdir()
         plots = stage / "plots"
         if not args.no_plots:
@@ -291,10 +225,9 @@ def run(args) -> int:
         for k, r in enumerate(test_rows):
             sweep = load_case(r)
             sweep = sweep.with_(name=r["case"])
-            pred = np.asarray(estimate(sweep), dtype=np.float64)
-            if pred.shape != (sweep.n_frames - 1, 6):
-                raise DC2Error(f"the estimator returned motion of shape {pred.shape} for {sweep.n_frames} frames")
-            row = {"patient": r["patient"], **evaluate_case(sweep, pred, voxel=args.voxel, pixel_step=args.pixel_step)}
+            pred = estimator.predict(sweep.with_(poses=None)).params
+            row = {"case": r["case"], "patient": r["patient"],
+                   **evaluate_sweep(sweep, pred, voxel_mm=args.voxel, pixel_step=args.pixel_step)}
             results.append(row)
             _write_motion(stage / "motion" / f"{r['case']}.csv", poses_to_params(sweep.poses), pred)
             if not args.no_plots:

@@ -1,6 +1,8 @@
 """``dc2 simulate``: one simulated tracked transrectal sweep with prostate masks."""
 from __future__ import annotations
 
+from ..options import NONNEG_INT, POS_INT
+
 NAME = "simulate"
 HELP = "simulate one tracked transrectal sweep (frames, poses, prostate masks) into NAME.igs.mha"
 DESCRIPTION = (HELP + ". Writes NAME.igs.mha (frames + ImageToReferenceTransform), NAME_mask.igs.mha and "
@@ -11,11 +13,11 @@ def configure(parser):
     from ..progress import add_progress_argument
 
     parser.add_argument("--out", required=True, help="output NAME.igs.mha")
-    parser.add_argument("--frames", type=int, default=100, help="number of frames (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="case seed (default 0)")
-    parser.add_argument("--patient-seed", type=int, default=None, help="synthetic patient (default: the case seed)")
-    parser.add_argument("--height", type=int, default=480, help="frame rows (default 480)")
-    parser.add_argument("--width", type=int, default=640, help="frame columns (default 640)")
+    parser.add_argument("--frames", type=POS_INT, default=100, help="number of frames (default 100)")
+    parser.add_argument("--seed", type=NONNEG_INT, default=0, help="case seed (default 0)")
+    parser.add_argument("--patient-seed", type=NONNEG_INT, default=None, help="synthetic patient (default: the case seed)")
+    parser.add_argument("--height", type=POS_INT, default=480, help="frame rows (default 480)")
+    parser.add_argument("--width", type=POS_INT, default=640, help="frame columns (default 640)")
     parser.add_argument("--probe", nargs="*", metavar="KEY=VALUE", default=[],
                         help="fix probe settings (others are drawn from the documented ranges), "
                              "e.g. center_frequency_mhz=6.5 fan_angle_deg=130")

@@ -1,6 +1,8 @@
 """``dc2 simulate-dataset``: many simulated cases, a manifest, patient-wise splits."""
 from __future__ import annotations
 
+from ..options import NONNEG_INT, POS_INT
+
 NAME = "simulate-dataset"
 HELP = "simulate P patients x K sweeps into a folder with manifest.csv (train/val/test by patient)"
 DESCRIPTION = (HELP + ". Resumable: cases already complete are kept. Parallel with --workers.")
@@ -10,14 +12,14 @@ def configure(parser):
     from ..progress import add_progress_argument
 
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--patients", type=int, required=True, help="number of synthetic patients")
-    parser.add_argument("--sweeps-per-patient", type=int, default=1, help="sweeps per patient (default 1)")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    parser.add_argument("--frames", type=int, nargs="+", default=[60, 300], metavar="N",
+    parser.add_argument("--patients", type=POS_INT, required=True, help="number of synthetic patients")
+    parser.add_argument("--sweeps-per-patient", type=POS_INT, default=1, help="sweeps per patient (default 1)")
+    parser.add_argument("--seed", type=NONNEG_INT, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--workers", type=POS_INT, default=1, help="worker processes (default 1)")
+    parser.add_argument("--frames", type=POS_INT, nargs="+", default=[60, 300], metavar="N",
                         help="frames per case: N, or MIN MAX (default 60 300)")
-    parser.add_argument("--height", type=int, default=480, help="frame rows (default 480)")
-    parser.add_argument("--width", type=int, default=640, help="frame columns (default 640)")
+    parser.add_argument("--height", type=POS_INT, default=480, help="frame rows (default 480)")
+    parser.add_argument("--width", type=POS_INT, default=640, help="frame columns (default 640)")
     parser.add_argument("--probe", nargs="*", metavar="KEY=VALUE", default=[],
                         help="probe settings fixed for every case (others drawn per case)")
     parser.add_argument("--one-probe", action="store_true",

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..options import NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
+
 NAME = "train"
 HELP = "train a DC2-Net motion model on tracked sweeps (a dataset folder with manifest.csv)"
 DESCRIPTION = """Train a DC2-Net (or ablation / baseline) motion model.
@@ -20,15 +22,15 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run folder (created; with --resume, continued)")
     p.add_argument("--preset", choices=("paper", "small"), default="small", help="configuration preset (default small)")
     p.add_argument("--config", help="TOML file with [model], [train], [preprocess] tables over the preset")
-    p.add_argument("--epochs", type=int, help="number of epochs (overrides the preset)")
+    p.add_argument("--epochs", type=POS_INT, help="number of epochs (overrides the preset)")
     p.add_argument("--method", help="dc2net, dclnet, resnext, cnn3d_n2 or a baseline name")
-    p.add_argument("--batch-size", type=int, help="segments per step")
-    p.add_argument("--lr", type=float, help="initial learning rate")
-    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--batch-size", type=POS_INT, help="segments per step")
+    p.add_argument("--lr", type=POS_FLOAT, help="initial learning rate")
+    p.add_argument("--seed", type=NONNEG_INT, help="random seed")
     p.add_argument("--init", help="start from this model file (fine-tuning); its N, S and preprocessing are kept")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
-    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:1, auto")
-    p.add_argument("--threads", type=int, help="CPU threads for torch")
+    p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:1, auto")
+    p.add_argument("--threads", type=POS_INT, help="CPU threads for torch")
     p.add_argument("--cache", action="store_true", help="cache preprocessed frames as .npy in the run folder")
     add_progress_argument(p)
 

@@ -1,6 +1,8 @@
 """dc2 train-segmentation: train the per-frame prostate segmentation network."""
 from __future__ import annotations
 
+from ..options import NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
+
 NAME = "train-segmentation"
 HELP = "train the 2D prostate segmentation network on a masked (e.g. simulated) dataset"
 DESCRIPTION = (
@@ -27,22 +29,22 @@ def configure(p) -> None:
 
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder holding manifest.csv")
     p.add_argument("--out", required=True, metavar="RUN", help="output folder (must not exist unless --overwrite)")
-    p.add_argument("--epochs", type=int, default=10, help="training epochs (default 10)")
-    p.add_argument("--size", type=int, default=96, help="frames are resized to SIZE x SIZE (default 96)")
-    p.add_argument("--context", type=int, default=1,
+    p.add_argument("--epochs", type=POS_INT, default=10, help="training epochs (default 10)")
+    p.add_argument("--size", type=POS_INT, default=96, help="frames are resized to SIZE x SIZE (default 96)")
+    p.add_argument("--context", type=NONNEG_INT, default=1,
                    help="neighbouring frames each side as extra channels (default 1: frames t-1, t, t+1)")
     p.add_argument("--channels", type=_ints, default=(16, 32, 64, 128, 256),
                    help="UNet widths per level, comma-separated (default 16,32,64,128,256)")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (cosine-decayed)")
-    p.add_argument("--samples-per-epoch", type=int, default=None, help="frames per epoch (default: all training frames)")
-    p.add_argument("--temporal-sigma", type=float, default=None,
+    p.add_argument("--batch-size", type=POS_INT, default=16)
+    p.add_argument("--lr", type=POS_FLOAT, default=1e-3, help="Adam learning rate (cosine-decayed)")
+    p.add_argument("--samples-per-epoch", type=POS_INT, default=None, help="frames per epoch (default: all training frames)")
+    p.add_argument("--temporal-sigma", type=POS_FLOAT, default=None,
                    help="Gaussian sigma (frames) of the smoothing used when validating (default: the inference default)")
-    p.add_argument("--max-minutes", type=float, default=None,
+    p.add_argument("--max-minutes", type=POS_FLOAT, default=None,
                    help="stop after the epoch that passes this wall time (the best epoch so far is kept)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    p.add_argument("--seed", type=NONNEG_INT, default=0)
+    p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
+    p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--overwrite", action="store_true", help="write into an existing RUN folder")
     add_progress_argument(p)
 

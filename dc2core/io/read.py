@@ -22,6 +22,13 @@ _H5_SUFFIXES = (".h5", ".hdf5")
 MASK_SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".seq.nrrd", ".nrrd")
 
 
+def sweep_suffixes() -> tuple[str, ...]:
+    """File suffixes :func:`read_sweep` reads (lower case; a folder of images is read too)."""
+    from .video import VIDEO_SUFFIXES
+
+    return _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + tuple(VIDEO_SUFFIXES)
+
+
 def detect_format(path: Path) -> str:
     """``"plus-metafile"``, ``"slicer-seq-nrrd"``, ``"tusrec-h5"``, ``"video"`` or ``"image-folder"``."""
     from .video import VIDEO_SUFFIXES

@@ -22,7 +22,8 @@ MAX_VIDEO_BYTES = 8 << 30
 
 def _need_spacing(spacing, path) -> tuple[float, float]:
     if spacing is None:
-        raise SweepError("videos and image folders carry no pixel spacing: pass spacing=(sx, sy) mm", path=path)
+        raise SweepError("videos and image folders carry no pixel spacing: pass --pixel-spacing SX SY (mm; "
+                         "spacing=(sx, sy) in Python, or a pixel_spacing column in a dc2 batch manifest)", path=path)
     return check_spacing(spacing, path=path)
 
 

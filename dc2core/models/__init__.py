@@ -2,7 +2,7 @@
 ``forward(x: (B, 1, N, S, S))`` returns :class:`dc2core.models.base.MotionOutput`.
 
 Methods: "dc2net", "dclnet", "resnext", "cnn3d_n2" (all :class:`DC2Net` with the switches of
-``dc2core.config.METHODS``) and any name in ``dc2core.models.baselines.BASELINES``.
+``dc2core.config.METHODS``) and any name in ``dc2core.models.baseline_nets.BASELINES``.
 """
 from __future__ import annotations
 
@@ -16,11 +16,8 @@ def build_model(model_cfg):
         from .dc2net import DC2Net
 
         return DC2Net(model_cfg)
-    import importlib.util
+    from .baseline_nets import BASELINES
 
-    BASELINES = {}
-    if importlib.util.find_spec(f"{__name__}.baselines") is not None:  # written separately; optional
-        from .baselines import BASELINES
     if model_cfg.method in BASELINES:
         return BASELINES[model_cfg.method](model_cfg)
     known = sorted(METHODS) + sorted(BASELINES)

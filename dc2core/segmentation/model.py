@@ -182,5 +182,7 @@ def load_segmentation_model(path: str | Path | None = None, device="cpu") -> Seg
         first = str(e).strip().splitlines()[0:3]
         raise ModelError(f"weights do not fit the declared config {cfg.to_dict()}: {' '.join(first)}",
                          path=path) from e
-    net.to(torch.device("cpu" if device is None else device)).eval()
+    from ..runtime import resolve_device
+
+    net.to(resolve_device(device)).eval()
     return SegmentationModel(net=net, config=cfg, provenance=dict(header.get("provenance", {})), source=str(path))

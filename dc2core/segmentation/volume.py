@@ -14,8 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import DC2Error, SweepError
-
-MODES = ("auto", "given", "predict", "none")
+from ..options import SEGMENTATION_MODES
 
 
 class VolumeSegmentation(NamedTuple):
@@ -39,8 +38,8 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
     """
     from ..compounding import compound_masks
 
-    if mode not in MODES:
-        raise DC2Error(f"segmentation mode must be one of {MODES}, got {mode!r}")
+    if mode not in SEGMENTATION_MODES:
+        raise DC2Error(f"segmentation mode must be one of {SEGMENTATION_MODES}, got {mode!r}")
     kw = {} if max_memory_gb is None else {"max_memory_gb": max_memory_gb}
     t0 = time.perf_counter()
     if mode == "none":

@@ -189,7 +189,7 @@ class Trainer:
     # -- loop ------------------------------------------------------------------------------
     def validate(self) -> dict:
         """Mean final drift (mm) and drift rate (%) over the validation sweeps."""
-        from ..inference import estimate_from_preprocessed
+        from ..estimators.learned import estimate_from_preprocessed
 
         if not self.val_cases:
             return {}

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dc2core.models.base import MotionOutput
-from dc2core.models.baselines import BASELINES, ConvLSTMCell
+from dc2core.models.baseline_nets import BASELINES, ConvLSTMCell
 
 
 def cfg(n=2, size=32, width=8, **kw):
@@ -92,7 +92,7 @@ def test_convlstm_cell_keeps_state_shape():
 def test_two_frame_baselines_get_n_2_from_the_preset():
     from dc2core.config import TWO_FRAME_BASELINES, preset
     from dc2core.models import build_model
-    from dc2core.models.baselines import BASELINES
+    from dc2core.models.baseline_nets import BASELINES
 
     for name in TWO_FRAME_BASELINES:
         assert getattr(BASELINES[name], "REQUIRED_N", None) == 2

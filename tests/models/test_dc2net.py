@@ -82,8 +82,8 @@ def test_bad_model_config_raises(kw):
 
 
 def test_build_model_reaches_the_baselines():
-    pytest.importorskip("dc2core.models.baselines")
-    from dc2core.models.baselines import BASELINES
+    pytest.importorskip("dc2core.models.baseline_nets")
+    from dc2core.models.baseline_nets import BASELINES
 
     name = sorted(BASELINES)[0]
     net = build_model(ModelConfig(method=name, n_frames=2, size=32, **TINY))

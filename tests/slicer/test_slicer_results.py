@@ -7,7 +7,7 @@ import pytest
 import SimpleITK as sitk
 
 from dc2core.geometry import params_to_matrix
-from dc2core.reconstruct import write_trajectory_csv
+from dc2core.report import write_trajectory_csv
 from SlicerDC2Lib import results
 
 F = np.diag([-1.0, -1.0, 1.0, 1.0])

@@ -16,17 +16,19 @@ PY = sys.executable
 
 
 # -- command line -------------------------------------------------------------------
+AUTO = ["--device", "auto"]
+
+
 @pytest.mark.parametrize("options, expected_tail", [
-    (DC2Options(), []),
-    (DC2Options(command="compound"), []),
-    (DC2Options(model=Path("m.safetensors")), ["--model", "m.safetensors"]),
-    (DC2Options(masks=Path("a_mask.igs.mha")), ["--masks", "a_mask.igs.mha"]),
-    (DC2Options(pixel_spacing=(0.2, 0.3)), ["--pixel-spacing", "0.2", "0.3"]),
-    (DC2Options(spacing=0.5, stride=4), ["--spacing", "0.5", "--stride", "4"]),
+    (DC2Options(), AUTO),
+    (DC2Options(command="compound"), AUTO),
+    (DC2Options(model=Path("m.safetensors")), ["--model", "m.safetensors"] + AUTO),
+    (DC2Options(masks=Path("a_mask.igs.mha")), ["--masks", "a_mask.igs.mha"] + AUTO),
+    (DC2Options(pixel_spacing=(0.2, 0.3)), ["--pixel-spacing", "0.2", "0.3"] + AUTO),
+    (DC2Options(voxel_size=0.5, stride=4), ["--voxel-size", "0.5", "--stride", "4"] + AUTO),
     (DC2Options(device="cuda"), ["--device", "cuda"]),
-    (DC2Options(device="auto"), []),
-    (DC2Options(segmentation=False, overwrite=True), ["--no-segmentation", "--overwrite"]),
-    (DC2Options(extra_args=("--anchor", "first-pose")), ["--anchor", "first-pose"]),
+    (DC2Options(segmentation=False, overwrite=True), AUTO + ["--no-segmentation", "--overwrite"]),
+    (DC2Options(extra_args=("--anchor", "first-pose")), AUTO + ["--anchor", "first-pose"]),
 ])
 def test_build_command(options, expected_tail):
     cmd = build_command("in.igs.mha", "out", options, python="/opt/py")
@@ -36,18 +38,40 @@ def test_build_command(options, expected_tail):
     assert cmd[9:] == expected_tail
 
 
+@pytest.mark.parametrize("command", ["reconstruct", "compound"])
+def test_built_commands_are_what_dc2_parses(command):
+    """Every flag the module sends is one the real `dc2` parser takes, with the value meant."""
+    from dc2core.cli import build_parser
+
+    opts = DC2Options(command=command, model=Path("m.safetensors") if command == "reconstruct" else None,
+                      pixel_spacing=(0.2, 0.3), voxel_size=0.5, stride=2 if command == "reconstruct" else None,
+                      device="cpu", segmentation=False, overwrite=True)
+    args = build_parser().parse_args(build_command("in.igs.mha", "out", opts)[3:])
+    assert args.pixel_spacing == [0.2, 0.3] and args.voxel_mm == 0.5 and args.device == "cpu"
+    assert args.no_segmentation and args.overwrite and args.progress_format == "jsonl"
+    if command == "reconstruct":
+        assert args.stride == 2 and args.model == "m.safetensors"
+
+
+def test_the_module_offers_dc2s_devices():
+    from dc2core.options import DEVICES
+    from SlicerDC2Lib import runner
+
+    assert runner.DEVICES == DEVICES and "auto" in DEVICES
+
+
 def test_build_command_defaults_to_this_python():
     assert build_command("a", "b")[0] == sys.executable
 
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"device": "tpu"}, "device"),
-    ({"spacing": 0.0}, "spacing"),
-    ({"spacing": -1.0}, "spacing"),
+    ({"voxel_size": 0.0}, "voxel_mm"),
+    ({"voxel_size": -1.0}, "voxel_mm"),
     ({"stride": 0}, "stride"),
     ({"stride": 1.5}, "stride"),
-    ({"pixel_spacing": (0.1,)}, "pixel spacing"),
-    ({"pixel_spacing": (0.1, -0.2)}, "pixel spacing"),
+    ({"pixel_spacing": (0.1,)}, "pixel_spacing"),
+    ({"pixel_spacing": (0.1, -0.2)}, "pixel_spacing"),
     ({"command": ""}, "subcommand"),
     ({"command": "reconstruct; rm -rf /"}, "subcommand"),
 ])

@@ -1,12 +1,13 @@
-"""Non-learned baselines on small synthetic speckle sweeps with known motion."""
+"""Classical motion estimators (linear motion, speckle decorrelation) on small synthetic speckle
+sweeps with known motion, through the estimator protocol and its registry."""
 import json
 
 import numpy as np
 import pytest
 from scipy import ndimage
 
-from dc2core.baselines import (LinearMotion, SpeckleDecorrelation, fit_plane, inplane_shift, load_baseline,
-                               plane_to_params)
+from dc2core.estimators import LinearMotion, MotionEstimate, SpeckleDecorrelation, load_estimator
+from dc2core.estimators.classical import fit_plane, inplane_shift, plane_to_params
 from dc2core.errors import DC2Error, FileFormatError, SweepError
 from dc2core.geometry import integrate, params_to_matrix
 from dc2core.sweep import Sweep
@@ -78,11 +79,14 @@ def test_linear_motion_is_the_training_mean(train, tmp_path):
     expect = np.concatenate([poses_to_params(s.poses) for s in train]).mean(axis=0)
     np.testing.assert_allclose(mean, expect)
     sweep = train[0].subset(slice(0, 7))
-    pred = lm.predict(sweep)
+    est = lm.predict(sweep)
+    assert isinstance(est, MotionEstimate) and est.std is None and est.warnings == ()
+    pred = est.params
     assert pred.shape == (6, 6) and np.allclose(pred, expect)
-    back = load_baseline(lm.save(tmp_path / "lin.json"))
+    np.testing.assert_allclose(est.motions, params_to_matrix(pred))
+    back = load_estimator(lm.save(tmp_path / "lin.json"))
     assert isinstance(back, LinearMotion)
-    np.testing.assert_allclose(back.predict(sweep), pred)
+    np.testing.assert_allclose(back.predict(sweep).params, pred)
 
 
 def test_linear_motion_errors(train):
@@ -113,7 +117,7 @@ def test_calibrated_curve_is_plausible(decor):
 @pytest.mark.parametrize("tx, ty", [(0.0, 0.0), (0.1, -0.05)])
 def test_decorrelation_recovers_elevational_steps(volume, decor, tx, ty):
     sweep = make_sweep(volume, constant(15, tx=tx, ty=ty, tz=0.15))
-    est = decor.predict(sweep)
+    est = decor.predict(sweep).params
     assert est.shape == (15, 6)
     assert est[:, 2].mean() == pytest.approx(0.15, rel=0.2)
     assert np.median(np.abs(est[:, 2] - 0.15)) < 0.05
@@ -122,8 +126,8 @@ def test_decorrelation_recovers_elevational_steps(volume, decor, tx, ty):
 
 
 def test_decorrelation_distinguishes_step_sizes(volume, decor):
-    slow = decor.predict(make_sweep(volume, constant(8, tz=0.08)))[:, 2].mean()
-    fast = decor.predict(make_sweep(volume, constant(8, tz=0.25)))[:, 2].mean()
+    slow = decor.predict(make_sweep(volume, constant(8, tz=0.08))).params[:, 2].mean()
+    fast = decor.predict(make_sweep(volume, constant(8, tz=0.25))).params[:, 2].mean()
     assert slow < fast
     assert fast == pytest.approx(0.25, rel=0.25)
 
@@ -132,7 +136,7 @@ def test_sign_comes_from_the_training_mean(volume, train):
     back = [Sweep(s.frames[::-1].copy(), SPACING, poses=s.poses[::-1].copy()) for s in train]
     model = SpeckleDecorrelation().fit(back)
     assert model.sign == -1.0
-    est = model.predict(make_sweep(volume, constant(6, tz=0.15)))
+    est = model.predict(make_sweep(volume, constant(6, tz=0.15))).params
     assert (est[:, 2] < 0).all()  # the known limit: correlation cannot see the direction
 
 
@@ -147,10 +151,22 @@ def test_plane_fit_recovers_tilt():
 
 def test_decorrelation_json_round_trip(decor, volume, tmp_path):
     path = decor.save(tmp_path / "dec.json")
-    back = load_baseline(path)
+    back = load_estimator(path)
     assert isinstance(back, SpeckleDecorrelation)
     sweep = make_sweep(volume, constant(4))
-    np.testing.assert_allclose(back.predict(sweep), decor.predict(sweep))
+    np.testing.assert_allclose(back.predict(sweep).params, decor.predict(sweep).params)
+
+
+def test_decorrelation_warns_about_gaps_without_patches(decor, volume):
+    """A gap with no usable patch has no out-of-plane information: set to 0, warned and counted."""
+    sweep = make_sweep(volume, constant(4, tz=0.15))
+    frames = sweep.frames.copy()
+    frames[2] = frames[2].mean()  # a flat frame: gaps 1 and 2 have no usable patch
+    est = decor.predict(sweep.with_(frames=frames))
+    assert est.details["gaps_without_elevation"] == [1, 2]
+    assert len(est.warnings) == 1 and "2 of 4 gaps" in est.warnings[0]
+    assert (est.params[[1, 2], 2:5] == 0).all() and (est.params[[0, 3], 2] > 0).all()
+    assert decor.predict(sweep).warnings == ()
 
 
 def test_decorrelation_errors(train, tmp_path):
@@ -167,11 +183,18 @@ def test_decorrelation_errors(train, tmp_path):
 @pytest.mark.parametrize("content, match", [("not json", "cannot read"), (json.dumps({"kind": "nope"}), "kind"),
                                             (json.dumps({"kind": "linear", "params": [1, 2]}), "6 params"),
                                             (json.dumps({"kind": "decorrelation"}), "missing")])
-def test_load_baseline_rejects_bad_files(tmp_path, content, match):
+def test_load_estimator_rejects_bad_files(tmp_path, content, match):
     p = tmp_path / "m.json"
     p.write_text(content)
     with pytest.raises(FileFormatError, match=match):
-        load_baseline(p)
+        load_estimator(p)
+
+
+def test_load_estimator_missing_file_and_foreign_object(tmp_path):
+    with pytest.raises(FileFormatError, match="not found"):
+        load_estimator(tmp_path / "nope.json")
+    with pytest.raises(DC2Error, match="protocol"):
+        load_estimator(42)
 
 
 # -- dc2 evaluate with the baselines (end to end on a tiny dataset) ------------------------
@@ -222,16 +245,24 @@ def test_evaluate_command(dataset, tmp_path, method):
     assert (out / "cases.csv").read_text().count("\n") == 3
     assert sorted(p.name for p in (out / "motion").iterdir()) == ["case2.csv", "case3.csv"]
     assert (out / "plots" / "summary.png").stat().st_size > 0
-    assert load_baseline(out / "baseline.json").predict is not None
+    fitted = load_estimator(out / "estimator.json")
+    assert fitted.kind == method and summary["fitted"] == fitted.describe()
+    # The fitted file is a --model for dc2 evaluate too, with the same figures.
+    out2 = tmp_path / f"{method}-as-model"
+    assert main(["evaluate", "--model", str(out / "estimator.json"), "--data", str(dataset), "--out", str(out2),
+                 "--progress-format", "none", "--no-plots"]) == 0
+    again = json.loads((out2 / "summary.json").read_text())["summary"]
+    assert again["final_drift_mm"]["mean"] == pytest.approx(summary["summary"]["final_drift_mm"]["mean"])
 
 
 def test_evaluate_perfect_estimate_scores_zero(dataset):
-    from dc2core.cli.evaluate import evaluate_case, load_case, read_manifest
+    from dc2core.cli.evaluate import load_case, read_manifest
+    from dc2core.evaluation import evaluate_sweep
     from dc2core.geometry import poses_to_params
 
     row = [r for r in read_manifest(dataset) if r["split"] == "test"][0]
     sweep = load_case(row)
-    m = evaluate_case(sweep, poses_to_params(sweep.poses))
+    m = evaluate_sweep(sweep, poses_to_params(sweep.poses))
     assert m["final_drift_mm"] == pytest.approx(0, abs=1e-6) and m["dice"] == pytest.approx(1.0)
     assert m["volume_error_cc"] == pytest.approx(0, abs=1e-9) and m["corr_tz"] == pytest.approx(1.0)
 

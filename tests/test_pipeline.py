@@ -1,4 +1,4 @@
-"""End to end: dc2core.reconstruct and `dc2 reconstruct` / `dc2 batch` on small simulated
+"""End to end: dc2core.reconstruct (dc2core/pipeline.py) and `dc2 reconstruct` / `dc2 batch` on small simulated
 sweeps, with a tiny *untrained* model saved by the real checkpoint code. These tests check
 the pipeline (files, geometry, report, refusals), not accuracy: accuracy is measured in
 docs/results.md with the bundled model."""
@@ -15,7 +15,7 @@ from dc2core.checkpoint import save_model
 from dc2core.config import preset
 from dc2core.io import read_sweep, write_plus_metafile
 from dc2core.models import build_model
-from dc2core.reconstruct import reconstruct
+from dc2core.pipeline import reconstruct
 from dc2core.simulate import simulate_sweep
 
 
@@ -131,14 +131,12 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     assert (out / "good" / "report.json").stat().st_mtime_ns == stamp
 
 
-def test_segmentation_metrics_on_a_grid_holding_both_trajectories(tiny_model, sweep_file):
-    from dc2core.reconstruct import _evaluate
+def test_segmentation_metrics_on_a_grid_holding_both_trajectories(sweep_file):
+    from dc2core.evaluation import evaluate_sweep
 
     s = read_sweep(sweep_file)
-    report = {}
     # A perfect estimate: Dice 1, no volume error.
-    _evaluate(s, s.poses, s.masks, "given", None, report)
-    m = report["metrics_vs_tracking"]
+    m = evaluate_sweep(s, g.poses_to_params(s.poses))
     assert m["dice"] == pytest.approx(1.0) and m["volume_error_cc"] == pytest.approx(0.0, abs=1e-9)
     assert m["final_drift_mm"] == pytest.approx(0.0, abs=1e-6)
     # An estimate shifted 200 mm away along x after the first frame: only frame 0 (kept at the
@@ -146,7 +144,58 @@ def test_segmentation_metrics_on_a_grid_holding_both_trajectories(tiny_model, sw
     # (a low Dice and the true volume, not an empty reference).
     far = s.poses.copy()
     far[1:, 0, 3] += 200.0
-    report = {}
-    _evaluate(s, far, s.masks, "given", 2.0, report)
-    m = report["metrics_vs_tracking"]
-    assert m["volume_true_cc"] > 0 and m["dice"] < 0.5
+    m = evaluate_sweep(s, g.poses_to_params(far), voxel_mm=2.0)
+    assert m["volume_true_cc"] > 0 and m["dice"] < 0.5 and m["segmentation_grid_mm"] == 2.0
+
+
+def test_the_report_and_dc2_evaluate_measure_alike(tiny_model, sweep_file, tmp_path):
+    """One evaluation: the report's metrics are dc2 evaluate's for the same sweep and motion."""
+    from dc2core.cli import main
+    from dc2core.evaluation import evaluate_sweep
+
+    rec = reconstruct(sweep_file, model=tiny_model, segmentation="given")
+    report = rec.report["metrics_vs_tracking"]
+    direct = evaluate_sweep(read_sweep(sweep_file), rec.motion)
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "manifest.csv").write_text(f"case,patient,split,path,mask_path\ncase,p0,test,{sweep_file},\n")
+    assert main(["evaluate", "--model", str(tiny_model), "--data", str(data), "--out", str(tmp_path / "ev"),
+                 "--no-plots", "--progress-format", "none"]) == 0
+    row = json.loads((tmp_path / "ev" / "cases.json").read_text())[0]
+    for key in ("distance_error_mm", "frame_error_mm", "final_drift_mm", "drift_rate_percent", "gpe_mm",
+                "corr_tz", "dice", "volume_error_cc"):
+        assert report[key] == pytest.approx(direct[key], rel=1e-9, abs=1e-12), key
+        assert row[key] == pytest.approx(direct[key], rel=1e-9, abs=1e-12), key
+
+
+def test_public_api_names_the_function_every_time(tiny_model, sweep_file):
+    """`dc2core.reconstruct` stays the function after use and whatever is imported first."""
+    import dc2core
+
+    for _ in range(2):
+        rec = dc2core.reconstruct(sweep_file, model=tiny_model, segmentation="none")
+        assert rec.poses.shape == (16, 4, 4)
+    from dc2core import reconstruct as fn
+
+    assert callable(fn) and fn is dc2core.pipeline.reconstruct
+    for first in ("import dc2core.pipeline, dc2core", "import dc2core, dc2core.pipeline",
+                  "import dc2core.cli.reconstruct, dc2core", "from dc2core import reconstruct; import dc2core"):
+        code = (f"{first}\nimport dc2core\nassert callable(dc2core.reconstruct), dc2core.reconstruct\n"
+                "assert dc2core.reconstruct is dc2core.pipeline.reconstruct\nprint('ok')")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and r.stdout.strip() == "ok", (first, r.stderr)
+
+
+def test_a_classical_estimator_file_is_a_model(sweep_file, tmp_path):
+    from dc2core.estimators import LinearMotion
+
+    s = read_sweep(sweep_file)
+    est = LinearMotion()
+    est.fit([s])
+    path = est.save(tmp_path / "linear.json")
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "o", "--model", path, "--no-segmentation")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert rep["motion_estimator"]["kind"] == "linear"
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "o" / "trajectory.csv", delimiter=",", skiprows=1)[:, 1:]
+                               .reshape(-1, 4, 4), g.integrate(np.tile(est.params, (15, 1))), atol=1e-6)

@@ -7,7 +7,7 @@ from dc2core.checkpoint import MotionModel
 from dc2core.config import preset
 from dc2core.errors import SweepError
 from dc2core.geometry import integrate, params_to_matrix, poses_to_params
-from dc2core.inference import estimate_motion, gap_motions, window_starts
+from dc2core.estimators.learned import estimate_motion, gap_motions, window_starts
 from dc2core.models import build_model
 from dc2core.training.synthetic import make_tracked_sweep as _make, speckle_volume
 
@@ -73,9 +73,9 @@ def test_streaming_in_chunks_equals_one_chunk():
     m = tiny_model(seed=3)
     a = estimate_motion(m, sweep, chunk_frames=6, batch_size=3)
     b = estimate_motion(m, sweep, chunk_frames=1000, batch_size=64)
-    np.testing.assert_allclose(a.window_params, b.window_params, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(a.details["window_params"], b.details["window_params"], rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(a.motions, b.motions, rtol=1e-4, atol=1e-6)
-    assert len(a.window_starts) == 25 - 4 + 1
+    assert len(a.details["window_starts"]) == 25 - 4 + 1
 
 
 def test_too_few_frames_raises():

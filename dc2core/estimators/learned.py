@@ -1,4 +1,5 @@
-"""Sliding-window motion estimation over a whole sweep.
+"""Learned motion estimation: a motion network (DC2-Net, its ablations, the learned baselines)
+run over a whole sweep in sliding windows.
 
 For a sweep of T frames and a model taking N frames, windows start at 0, stride, 2 stride, ...
 and always at T - N, so every gap is covered. Window k (frames k .. k+N-1) predicts the mean
@@ -9,31 +10,17 @@ bounded whatever T.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from pathlib import Path
 
 import numpy as np
 
-from .errors import SweepError
-from .geometry import average_rigid, matrix_to_params, params_to_matrix
-from .preprocess import apply_preprocess, fit_preprocess
+from ..errors import DC2Error, SweepError
+from ..geometry import average_rigid, matrix_to_params, params_to_matrix
+from ..preprocess import apply_preprocess, fit_preprocess
+from .base import MotionEstimate
 
-
-class MotionEstimate(NamedTuple):
-    """Result of :func:`estimate_motion`.
-
-    Attributes:
-        params: (T-1, 6) inter-frame motion ``inv(F_i) @ F_(i+1)``, mm and degrees.
-        motions: (T-1, 4, 4) the same as matrices.
-        window_starts: (K,) first frame of each window.
-        window_params: (K, 6) each window's predicted mean motion, mm and degrees.
-        warnings: how the input differs from the training data (empty when it does not).
-    """
-
-    params: np.ndarray
-    motions: np.ndarray
-    window_starts: np.ndarray
-    window_params: np.ndarray
-    warnings: tuple[str, ...]
+__all__ = ["LearnedEstimator", "estimate_motion", "estimate_from_preprocessed", "window_starts", "gap_motions",
+           "input_warnings"]
 
 
 def window_starts(n_frames_total: int, n: int, stride: int) -> np.ndarray:
@@ -42,8 +29,6 @@ def window_starts(n_frames_total: int, n: int, stride: int) -> np.ndarray:
     A window of N frames covers N - 1 gaps, so a stride above N - 1 would leave gaps that
     no window sees: refused.
     """
-    from .errors import DC2Error
-
     if not 1 <= stride <= max(1, n - 1):
         raise DC2Error(f"window stride must be between 1 and N - 1 = {max(1, n - 1)} (a larger stride leaves "
                        f"frame gaps that no window of {n} frames covers), got {stride}")
@@ -142,13 +127,18 @@ def estimate_motion(model, sweep, *, stride: int = 1, batch_size: int = 16, prog
         chunk_frames: frames preprocessed at a time (bounds memory).
         geometry: a precomputed :class:`PreprocessGeometry` (default: fitted on this sweep).
 
+    Returns:
+        :class:`MotionEstimate` whose ``details`` hold ``window_starts`` (K,) and ``window_params``
+        (K, 6) mm/deg, each window's predicted mean motion.
+
     Raises:
         SweepError: fewer frames than the model's N.
+        DC2Error: ``batch_size`` < 1.
     """
     n = model.n_frames
     sweep.require_frames(n, why=f"this motion model (N={n})")
     if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        raise DC2Error(f"batch_size must be >= 1, got {batch_size}")
     cfg = model.config.preprocess
     geom = geometry if geometry is not None else fit_preprocess(sweep, cfg)
     warnings = input_warnings(model, geom)
@@ -156,8 +146,8 @@ def estimate_motion(model, sweep, *, stride: int = 1, batch_size: int = 16, prog
                                  sweep.n_frames, stride=stride, batch_size=batch_size,
                                  chunk_frames=chunk_frames, progress=progress)
     motions = gap_motions(starts, wp, sweep.n_frames - 1, n)
-    return MotionEstimate(params=matrix_to_params(motions), motions=motions, window_starts=starts,
-                          window_params=wp, warnings=tuple(warnings))
+    return MotionEstimate(params=matrix_to_params(motions), motions=motions, warnings=tuple(warnings),
+                          details={"window_starts": starts, "window_params": wp})
 
 
 def estimate_from_preprocessed(model, frames_pre: np.ndarray, *, stride: int = 1, batch_size: int = 16) -> np.ndarray:
@@ -167,3 +157,48 @@ def estimate_from_preprocessed(model, frames_pre: np.ndarray, *, stride: int = 1
         raise SweepError(f"needs at least {model.n_frames} frames, got {t}")
     starts, wp = predict_windows(model, lambda a, b: frames_pre[a:b], t, stride=stride, batch_size=batch_size)
     return gap_motions(starts, wp, t - 1, model.n_frames)
+
+
+class LearnedEstimator:
+    """A motion network behind the estimator protocol (:mod:`dc2core.estimators.base`).
+
+    Args:
+        model: a :class:`dc2core.checkpoint.MotionModel` (see :func:`dc2core.checkpoint.load_motion_model`).
+        stride: window step in frames (1 = every window, as in training).
+        batch_size: windows per forward pass.
+    """
+
+    kind = "learned"
+
+    def __init__(self, model, *, stride: int = 1, batch_size: int = 16):
+        if stride < 1:
+            raise DC2Error(f"stride must be >= 1, got {stride}")
+        if batch_size < 1:
+            raise DC2Error(f"batch_size must be >= 1, got {batch_size}")
+        self.model, self.stride, self.batch_size = model, int(stride), int(batch_size)
+
+    @property
+    def n_frames(self) -> int:
+        return self.model.n_frames
+
+    def predict(self, sweep, *, progress=None) -> MotionEstimate:
+        return estimate_motion(self.model, sweep, stride=self.stride, batch_size=self.batch_size, progress=progress)
+
+    def describe(self) -> dict:
+        """The model file, preset, method, N, S and the data it was trained on."""
+        from ..checkpoint import BUNDLED
+
+        m = self.model
+        cfg, prov = m.config, m.provenance or {}
+        return {
+            "kind": self.kind,
+            "path": str(m.path) if m.path else None,
+            "bundled": m.path is not None and Path(m.path).resolve() == BUNDLED.resolve(),
+            "preset": getattr(cfg, "preset", None),
+            "method": cfg.model.method,
+            "n_frames": cfg.model.n_frames,
+            "size": cfg.model.size,
+            "stride": self.stride,
+            "trained_on": prov.get("data"),
+            "trained": prov.get("date"),
+        }

@@ -1,4 +1,5 @@
-"""Non-learned motion baselines of the paper's Table I: linear motion and speckle decorrelation.
+"""Classical (non-learned) motion estimators of the paper's Table I: linear motion and speckle
+decorrelation, behind the estimator protocol (:mod:`dc2core.estimators.base`).
 
 Both estimate the (T-1, 6) inter-frame motion ``inv(F_i) @ F_(i+1)`` of a sweep
 (tx, ty, tz mm; ax, ay, az deg; see :mod:`dc2core.geometry`), are fitted on tracked
@@ -18,36 +19,28 @@ training sweeps, and are saved/loaded as small JSON files (:func:`load_baseline`
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import DC2Error, FileFormatError, SweepError
-from .geometry import poses_to_params
+from ..errors import DC2Error, SweepError
+from ..geometry import poses_to_params
+from .base import MotionEstimate, motion_estimate, save_json
 
-__all__ = ["LinearMotion", "SpeckleDecorrelation", "load_baseline", "BASELINE_KINDS"]
+__all__ = ["LinearMotion", "SpeckleDecorrelation", "inplane_shift", "patch_correlation", "fit_plane",
+           "plane_to_params"]
 
 
 def _training_params(sweep) -> np.ndarray:
     """(T-1, 6) true motion of one tracked training sweep."""
-    poses = sweep.require_poses(why="fitting a baseline")
-    sweep.require_frames(2, why="fitting a baseline")
+    poses = sweep.require_poses(why="fitting a motion estimator")
+    sweep.require_frames(2, why="fitting a motion estimator")
     return poses_to_params(poses)
 
 
 def _no_sweeps() -> DC2Error:
-    return DC2Error("fitting a baseline needs at least one tracked training sweep, got none")
-
-
-def _save(obj: dict, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    tmp.replace(path)
-    return path
+    return DC2Error("fitting a motion estimator needs at least one tracked training sweep, got none")
 
 
 @dataclass
@@ -55,6 +48,7 @@ class LinearMotion:
     """Constant motion: the mean (6,) inter-frame motion of the training gaps [mm, deg]."""
 
     params: np.ndarray | None = None
+    kind = "linear"
 
     def fit(self, train_sweeps) -> np.ndarray:
         """Mean over every gap of every tracked training sweep; returns (6,) [mm, deg].
@@ -71,15 +65,18 @@ class LinearMotion:
         self.params = total / count
         return self.params
 
-    def predict(self, sweep) -> np.ndarray:
-        """(T-1, 6): the fitted mean motion for every gap of ``sweep``."""
+    def predict(self, sweep, *, progress=None) -> MotionEstimate:
+        """The fitted mean motion for every one of the T-1 gaps of ``sweep``."""
         if self.params is None:
             raise DC2Error("LinearMotion.predict called before fit (or load)")
         sweep.require_frames(2, why="motion estimation")
-        return np.tile(self.params, (sweep.n_frames - 1, 1))
+        return motion_estimate(np.tile(self.params, (sweep.n_frames - 1, 1)))
+
+    def describe(self) -> dict:
+        return self.to_dict()
 
     def to_dict(self) -> dict:
-        return {"kind": "linear", "params": None if self.params is None else [float(v) for v in self.params]}
+        return {"kind": self.kind, "params": None if self.params is None else [float(v) for v in self.params]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "LinearMotion":
@@ -89,7 +86,7 @@ class LinearMotion:
         return cls(np.asarray(p, dtype=np.float64))
 
     def save(self, path) -> Path:
-        return _save(self.to_dict(), path)
+        return save_json(self.to_dict(), path)
 
 
 # -- speckle decorrelation ----------------------------------------------------------
@@ -208,6 +205,7 @@ class SpeckleDecorrelation:
     sigma_mm: list = field(default_factory=list)
     sign: float = 1.0
     az_deg: float = 0.0
+    kind = "decorrelation"
 
     # -- per gap -------------------------------------------------------------
     def _gap(self, a, b, valid):
@@ -226,7 +224,7 @@ class SpeckleDecorrelation:
 
         ``train_sweeps`` may be any iterable (a generator reading one sweep at a time).
         """
-        from .geometry import relative_motion
+        from ..geometry import relative_motion
 
         d2 = [[] for _ in range(self.n_bands)]
         lr = [[] for _ in range(self.n_bands)]
@@ -285,14 +283,22 @@ class SpeckleDecorrelation:
         r = np.clip(rho, self.rho_min, None)
         return s * np.sqrt(2.0 * np.log(np.maximum(a / r, 1.0)))
 
-    def predict(self, sweep) -> np.ndarray:
-        """(T-1, 6) motion of every gap of ``sweep`` [mm, deg]."""
+    def predict(self, sweep, *, progress=None) -> MotionEstimate:
+        """Motion of every gap of ``sweep`` [mm, deg].
+
+        A gap with fewer than 3 usable patches carries no elevational information: its tz, ax
+        and ay are set to 0, and the count of such gaps is a warning and
+        ``details["gaps_without_elevation"]``.
+        """
         if not self.sigma_mm:
             raise DC2Error("SpeckleDecorrelation.predict called before fit (or load)")
         sweep.require_frames(2, why="motion estimation")
         sx, sy = sweep.spacing
         h = sweep.shape[0]
         out = np.zeros((sweep.n_frames - 1, 6))
+        blind = []
+        if progress is not None:
+            progress.stage("motion", total=len(out))
         for i in range(sweep.n_frames - 1):
             dx, dy, rho, rows, cols, ok = self._gap(sweep.frames[i], sweep.frames[i + 1], sweep.field)
             d = self.distances(rho, rows, h)
@@ -301,11 +307,21 @@ class SpeckleDecorrelation:
                 tz, ax, ay = plane_to_params(fit_plane(self.sign * d[ok], xx[ok], yy[ok]))
             else:  # nothing to correlate: no elevational information in this gap
                 tz, ax, ay = 0.0, 0.0, 0.0
+                blind.append(i)
             out[i] = (-dx * sx, -dy * sy, tz, ax, ay, self.az_deg)
-        return out
+            if progress is not None:
+                progress.update(i + 1, len(out))
+        warnings = []
+        if blind:
+            warnings.append(f"speckle decorrelation: {len(blind)} of {len(out)} gaps had fewer than 3 usable "
+                            f"{self.patch}-pixel patches; their out-of-plane motion (tz, ax, ay) was set to 0")
+        return motion_estimate(out, warnings=warnings, details={"gaps_without_elevation": blind})
+
+    def describe(self) -> dict:
+        return self.to_dict()
 
     def to_dict(self) -> dict:
-        return {"kind": "decorrelation", "patch": self.patch, "margin": self.margin, "n_bands": self.n_bands,
+        return {"kind": self.kind, "patch": self.patch, "margin": self.margin, "n_bands": self.n_bands,
                 "rho_min": self.rho_min, "amplitude": list(self.amplitude), "sigma_mm": list(self.sigma_mm),
                 "sign": self.sign, "az_deg": self.az_deg}
 
@@ -321,22 +337,5 @@ class SpeckleDecorrelation:
         return m
 
     def save(self, path) -> Path:
-        return _save(self.to_dict(), path)
+        return save_json(self.to_dict(), path)
 
-
-BASELINE_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation}
-
-
-def load_baseline(path):
-    """Read a baseline saved with ``.save(path)``; returns a LinearMotion or SpeckleDecorrelation."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise FileFormatError(f"cannot read a baseline model: {e}", path=path) from e
-    kind = d.get("kind") if isinstance(d, dict) else None
-    if kind not in BASELINE_KINDS:
-        raise FileFormatError(f"expected a baseline JSON with kind in {sorted(BASELINE_KINDS)}, found {kind!r}", path=path)
-    try:
-        return BASELINE_KINDS[kind].from_dict(d)
-    except DC2Error as e:
-        raise FileFormatError(str(e), path=path) from e

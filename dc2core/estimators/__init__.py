@@ -1,0 +1,91 @@
+"""Motion estimators behind one protocol, and the one registry that finds them.
+
+Every way DC2 estimates probe motion from images (DC2-Net and its ablations, the learned
+baselines, linear motion, speckle decorrelation, and any later method) is a
+:class:`MotionEstimator`: ``predict(sweep) -> MotionEstimate`` ((T-1, 6) motion, mm/deg, and
+per-gap std where the method has one) plus ``describe() -> dict``. ``dc2 reconstruct``,
+``dc2 batch``, ``dc2 evaluate``, the benchmarks and the Slicer module all get theirs from
+:func:`load_estimator` (a file or the bundled model) or :func:`fit_estimator` (a classical
+method fitted on tracked sweeps), so one ``--model FILE`` works everywhere:
+
+- ``*.safetensors``: a motion network written by ``dc2 train`` -> :class:`LearnedEstimator`;
+- ``*.json``: a fitted classical estimator (``{"kind": "linear" | "decorrelation", ...}``),
+  written by ``dc2 evaluate --method ...`` or :meth:`save`.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..errors import DC2Error, FileFormatError
+from .base import MotionEstimate, MotionEstimator, motion_estimate
+from .classical import LinearMotion, SpeckleDecorrelation
+from .learned import LearnedEstimator
+
+__all__ = ["MotionEstimate", "MotionEstimator", "motion_estimate", "LearnedEstimator", "LinearMotion",
+           "SpeckleDecorrelation", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
+
+#: Estimators fitted on tracked sweeps and stored as JSON, by their ``kind``.
+FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation}
+
+
+def estimator_suffixes() -> tuple[str, ...]:
+    """File suffixes :func:`load_estimator` takes."""
+    return (".safetensors", ".json")
+
+
+def _load_json(path: Path):
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FileFormatError(f"cannot read a motion estimator: {e}", path=path) from e
+    kind = d.get("kind") if isinstance(d, dict) else None
+    if kind not in FITTED_KINDS:
+        raise FileFormatError(f"expected a motion-estimator JSON with kind in {sorted(FITTED_KINDS)}, "
+                              f"found {kind!r}", path=path)
+    try:
+        return FITTED_KINDS[kind].from_dict(d)
+    except (DC2Error, TypeError, ValueError) as e:
+        raise FileFormatError(str(e), path=path) from e
+
+
+def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: int = 16) -> MotionEstimator:
+    """The estimator of a file, an object, or the bundled model.
+
+    Args:
+        source: None (the bundled DC2-Net), a path (``.safetensors`` network, ``.json`` fitted
+            classical estimator), a loaded :class:`dc2core.checkpoint.MotionModel`, or an object
+            that already follows the protocol (returned as it is).
+        device: where a network runs ("cpu", "cuda", "cuda:N", "auto").
+        stride, batch_size: sliding-window settings of a network (unused by classical methods).
+
+    Raises:
+        ModelError / FileFormatError: the file is missing, corrupt or of an unknown kind.
+    """
+    from ..checkpoint import MotionModel, load_motion_model
+
+    if isinstance(source, MotionModel):
+        return LearnedEstimator(source, stride=stride, batch_size=batch_size)
+    if source is not None and not isinstance(source, (str, Path)):
+        if isinstance(source, MotionEstimator):
+            return source
+        raise DC2Error(f"a motion estimator must be a file path, a MotionModel or follow the MotionEstimator "
+                       f"protocol, got {type(source).__name__}")
+    if source is not None and Path(source).suffix.lower() == ".json":
+        p = Path(source)
+        if not p.is_file():
+            raise FileFormatError("motion estimator file not found", path=p)
+        return _load_json(p)
+    from ..runtime import resolve_device
+
+    model = load_motion_model(source, device=resolve_device(device))
+    return LearnedEstimator(model, stride=stride, batch_size=batch_size)
+
+
+def fit_estimator(kind: str, train_sweeps) -> MotionEstimator:
+    """Fit a classical estimator (``kind`` in :data:`FITTED_KINDS`) on tracked sweeps (any iterable)."""
+    if kind not in FITTED_KINDS:
+        raise DC2Error(f"unknown estimator kind {kind!r}; fitted kinds: {', '.join(sorted(FITTED_KINDS))}")
+    est = FITTED_KINDS[kind]()
+    est.fit(train_sweeps)
+    return est

@@ -1,0 +1,106 @@
+"""What a reconstruction writes: one report schema and one writer for every command.
+
+``dc2 reconstruct`` (sensorless), ``dc2 compound`` (tracked), ``dc2 batch`` and the Slicer module
+all write an output folder through :func:`write_outputs`, staged and renamed into place when
+complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/file-formats.md):
+
+- ``command``, ``input``, ``frames``, ``frame_shape``, ``pixel_spacing_mm``;
+- ``volume``: grid ``size``, ``spacing_mm``, ``origin_mm``, ``direction`` (LPS), ``hit_fraction``;
+- ``compounding``: the :class:`~dc2core.compounding.CompoundConfig` used;
+- ``segmentation`` (``source``, ``prostate_volume_cc``) or null, and ``prostate_volume_cc``;
+- ``sweep_length_mm``: path length of the frame centre along the trajectory used;
+- ``trajectory``: ``"estimated"`` (with ``motion_estimator``: what estimated it) or ``"tracked"``;
+- ``warnings``, ``timings_s`` (read, motion, compound, segmentation, evaluate, write, total), ``files``;
+- ``metrics_vs_tracking`` for a sensorless run of a tracked input (:mod:`dc2core.evaluation`).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["base_report", "sweep_length_mm", "frame_centre_mm", "write_trajectory_csv", "write_outputs"]
+
+
+def frame_centre_mm(sweep) -> np.ndarray:
+    """(3,) image-frame position (mm) of the centre of the frame."""
+    h, w = sweep.shape
+    sx, sy = sweep.spacing
+    return np.array([(w - 1) / 2 * sx, (h - 1) / 2 * sy, 0.0])
+
+
+def sweep_length_mm(poses: np.ndarray, point_image_mm: np.ndarray) -> float:
+    """Path length (mm) of one image point (x, y, 0) carried by (T, 4, 4) poses."""
+    p = poses[:, :3, :3] @ np.asarray(point_image_mm, float) + poses[:, :3, 3]
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def base_report(command: str, sweep, poses, volume, seg, compound_config, warnings) -> dict:
+    """The part of ``report.json`` every command shares (see the module docstring)."""
+    voxel_cc = float(volume.grid.voxel_volume_mm3) / 1000.0
+    cc = None if seg.labelmap is None else float(seg.labelmap.sum() * voxel_cc)
+    return {
+        "command": command,
+        "input": str(sweep.meta.get("source", sweep.name)),
+        "frames": sweep.n_frames,
+        "frame_shape": list(sweep.shape),
+        "pixel_spacing_mm": list(sweep.spacing),
+        "sweep_length_mm": sweep_length_mm(poses, frame_centre_mm(sweep)),
+        "volume": {
+            "size": [int(s) for s in volume.grid.size],
+            "spacing_mm": [float(s) for s in volume.grid.spacing],
+            "origin_mm": [float(s) for s in volume.grid.origin],
+            "direction": np.asarray(volume.grid.direction).round(9).tolist(),
+            "hit_fraction": float(volume.hit_fraction),
+        },
+        "compounding": asdict(compound_config),
+        "segmentation": None if seg.labelmap is None else {"source": seg.source, "prostate_volume_cc": cc},
+        "prostate_volume_cc": cc,
+        "warnings": list(warnings),
+    }
+
+
+def write_trajectory_csv(poses: np.ndarray, path: Path) -> None:
+    """One row per frame: index, then the 16 numbers of frame_to_world row by row (mm)."""
+    header = "frame," + ",".join(f"m{r}{c}" for r in range(4) for c in range(4))
+    rows = np.column_stack([np.arange(len(poses)), poses.reshape(len(poses), 16)])
+    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.9g"] * 16)
+
+
+def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool = False,
+                  coverage: bool = False, trajectory: bool = True) -> dict:
+    """Write a :class:`~dc2core.pipeline.Reconstruction` into ``out_dir`` atomically.
+
+    Files: ``volume.<fmt>``, ``segmentation.<fmt>`` (when there is one), ``coverage.<fmt>``
+    (``coverage=True``), ``trajectory.csv`` and ``trajectory.igs.mha`` (``trajectory=True``), and
+    ``report.json`` last. Returns {role: file name}, also put in ``rec.report["files"]``.
+    """
+    from .io import write_plus_metafile
+    from .io.itk import write_image
+    from .io.outputs import OutputDir
+
+    files = {}
+    t0 = time.perf_counter()
+    with OutputDir(out_dir, overwrite=overwrite) as stage:
+        write_image(rec.volume.image, rec.volume.grid, stage / f"volume.{fmt}")
+        files["volume"] = f"volume.{fmt}"
+        if coverage:
+            write_image(rec.volume.coverage, rec.volume.grid, stage / f"coverage.{fmt}")
+            files["coverage"] = f"coverage.{fmt}"
+        if rec.segmentation is not None:
+            write_image(rec.segmentation.astype(np.uint8), rec.volume.grid, stage / f"segmentation.{fmt}")
+            files["segmentation"] = f"segmentation.{fmt}"
+        if trajectory:
+            write_trajectory_csv(rec.poses, stage / "trajectory.csv")
+            files["trajectory_csv"] = "trajectory.csv"
+            write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), stage / "trajectory.igs.mha")
+            files["trajectory_metafile"] = "trajectory.igs.mha"
+        rec.report["files"] = files
+        timings = rec.report.setdefault("timings_s", {})
+        timings["write"] = time.perf_counter() - t0  # everything but report.json itself
+        timings["total"] = timings.get("total", 0.0) + timings["write"]
+        (stage / "report.json").write_text(json.dumps(rec.report, indent=2, default=float) + "\n")
+    return files
