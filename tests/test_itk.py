@@ -1,6 +1,7 @@
 """ITK export: exact geometry through SimpleITK, and an independent reader (nibabel, RAS)."""
 from __future__ import annotations
 
+import nibabel as nib
 import numpy as np
 import pytest
 import SimpleITK as sitk
@@ -77,7 +78,6 @@ def test_sphere_centre_in_physical_space(tmp_path, ext):
 
 
 def test_nibabel_finds_the_sphere_at_ras(tmp_path):
-    nib = pytest.importorskip("nibabel")
     sweep, poses = sphere_sweep()
     vol = compound(sweep, config=CompoundConfig(spacing_mm=0.4))
     p = write_image(vol.image, vol.grid, tmp_path / "volume.nii.gz")

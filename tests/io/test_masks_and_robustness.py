@@ -1,6 +1,7 @@
 """Masks beside sweeps, colour / 4-D metafiles, hostile HDF5 and NRRD, and a byte-flip fuzz test."""
 from __future__ import annotations
 
+import h5py
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
@@ -64,7 +65,6 @@ def test_rgb_and_4d_metafiles(tmp_path):
 
 
 def test_hostile_hdf5_is_refused_without_allocation(tmp_path):
-    h5py = pytest.importorskip("h5py")
     p = tmp_path / "big.h5"
     with h5py.File(p, "w") as f:
         f.create_dataset("frames", shape=(200000, 480, 640), dtype="u1", chunks=(1, 480, 640))  # nothing written

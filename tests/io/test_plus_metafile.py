@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import SimpleITK as sitk
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from dc2core.errors import OutputExistsError, SweepError
@@ -45,7 +46,6 @@ def test_untracked_round_trip_and_no_transforms(tmp_path):
 
 
 def test_simpleitk_reads_written_file(tmp_path):
-    sitk = pytest.importorskip("SimpleITK")
     s = _sweep(t=5)
     out = write_plus_metafile(s, tmp_path / "case.igs.mha")
     img = sitk.ReadImage(str(out))

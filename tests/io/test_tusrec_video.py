@@ -1,6 +1,8 @@
 """TUS-REC h5 scans, videos, image folders and poses CSVs."""
 from __future__ import annotations
 
+import cv2
+import h5py
 import numpy as np
 import pytest
 
@@ -12,7 +14,6 @@ T = 4
 
 
 def _h5(path, frames, tforms):
-    h5py = pytest.importorskip("h5py")
     with h5py.File(path, "w") as f:
         f["frames"] = frames
         f["tforms"] = tforms
@@ -60,7 +61,6 @@ def test_tusrec_with_dict_and_errors(tmp_path):
 
 
 def _write_avi(path, frames):
-    cv2 = pytest.importorskip("cv2")
     t, h, w = frames.shape
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (w, h), True)
     assert vw.isOpened()
@@ -87,7 +87,6 @@ def test_mjpg_avi_video(tmp_path):
 
 
 def _png_folder(folder, frames):
-    cv2 = pytest.importorskip("cv2")
     folder.mkdir()
     for k, f in enumerate(frames):
         cv2.imwrite(str(folder / f"frame{k}.png"), f)

@@ -6,6 +6,7 @@ from dc2core.config import ModelConfig, preset
 from dc2core.errors import ModelError
 from dc2core.models import build_model, count_parameters
 from dc2core.models.base import MotionOutput
+from dc2core.models.baselines import BASELINES
 from dc2core.models.resnext3d import temporal_strides
 
 TINY = dict(blocks=(1, 1, 1, 1), widths=(16, 32, 64, 128), stem_width=8, cardinality=8)
@@ -82,9 +83,6 @@ def test_bad_model_config_raises(kw):
 
 
 def test_build_model_reaches_the_baselines():
-    pytest.importorskip("dc2core.models.baselines")
-    from dc2core.models.baselines import BASELINES
-
     name = sorted(BASELINES)[0]
     net = build_model(ModelConfig(method=name, n_frames=2, size=32, **TINY))
     out = net(torch.randn(2, 1, 2, 32, 32))

@@ -3,21 +3,17 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from seg_testlib import disc_sweep
 from dc2core.cli import main
+from dc2core.io import write_plus_metafile
 
 
 def _dataset(root):
-    io = pytest.importorskip("dc2core.io")
-    if not hasattr(io, "read_sweep") or not hasattr(io, "write_plus_metafile"):
-        pytest.skip("dc2core.io.read_sweep / write_plus_metafile not available in this checkout")
     root.mkdir()
     lines = ["case,patient,split,path,mask_path"]
     for k, split in enumerate(["train", "train", "val", "test"]):
         sweep = disc_sweep(k, t=6, name=f"c{k}")
-        io.write_plus_metafile(sweep.with_(field=None), root / f"c{k}.igs.mha", write_masks=True)
+        write_plus_metafile(sweep.with_(field=None), root / f"c{k}.igs.mha", write_masks=True)
         lines.append(f"c{k},p{k},{split},c{k}.igs.mha,c{k}_mask.igs.mha")
     (root / "manifest.csv").write_text("\n".join(lines) + "\n")
     return root

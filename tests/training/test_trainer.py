@@ -148,7 +148,6 @@ def write_plus_dataset(tmp_path):
 
 @pytest.mark.slow
 def test_cli_train_survives_kill_9_and_resumes(tmp_path):
-    pytest.importorskip("dc2core.io")
     data = tmp_path / "data"
     data.mkdir()
     write_plus_dataset(data)
