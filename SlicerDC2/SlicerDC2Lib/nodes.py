@@ -201,8 +201,3 @@ def _set_primary(browser, sequence) -> None:
     # Slicer >= 5.8 calls it "primary", older releases (and slicer-core 5.13's wheel) "master".
     setter = getattr(browser, "SetAndObservePrimarySequenceNodeID", None) or browser.SetAndObserveMasterSequenceNodeID
     setter(sequence.GetID())
-
-
-def primary_sequence(browser):
-    getter = getattr(browser, "GetPrimarySequenceNode", None) or browser.GetMasterSequenceNode
-    return getter()

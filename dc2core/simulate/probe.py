@@ -193,13 +193,6 @@ class FanGeometry:
         r, th = self.pixel_polar()
         return (r >= self.r_min) & (r <= self.r_max) & (np.abs(th) <= self.half_angle)
 
-    def pixel_points_probe(self) -> np.ndarray:
-        """(H, W, 3) probe-frame coordinates (mm) of the pixel centres."""
-        s = self.spacing[0]
-        ii, jj = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
-        return np.stack([jj * s + self.image_to_probe[0, 3], ii * s + self.image_to_probe[1, 3],
-                         np.zeros_like(ii)], axis=-1)
-
 
 def fan_geometry(probe: ProbeConfig) -> FanGeometry:
     """Pixel size and image placement that make the fan fill a ``height x width`` frame."""

@@ -183,6 +183,13 @@ def _grid(lo: np.ndarray, hi: np.ndarray, step) -> tuple[np.ndarray, np.ndarray]
 
 
 def _coarse_volume(phantom, rectum, lo, hi, homogeneous):
+    """Tissue (echo, attenuation, density) on the coarse Cartesian grid over the world box [lo, hi].
+
+    Returns the (1, 3, Z, Y, X) float32 tensor and the (3,) float64 step, mm, at which the renderer
+    reads it: grid_sample with align_corners=True puts the first and last voxels at ``lo`` and
+    ``hi``, so the step is ``(hi - lo) / (n - 1)``. The labels themselves are evaluated at
+    ``lo + COARSE_SPACING * k``, which reaches up to one coarse voxel past ``hi``.
+    """
     import torch
 
     n_c, step_c = _grid(lo, hi, [COARSE_SPACING] * 3)
@@ -205,7 +212,7 @@ def _coarse_volume(phantom, rectum, lo, hi, homogeneous):
                                               mode="trilinear", align_corners=True)[0, 0].numpy()
         inside = np.isin(lab, (2, 3))
         echo = echo * np.exp(np.where(inside, 0.12, 0.3) * tex).astype(np.float32)
-    return torch.from_numpy(np.stack([echo, att, dens]).astype(np.float32))[None], step_c * 0 + (hi - lo) / (n_c - 1)
+    return torch.from_numpy(np.stack([echo, att, dens]).astype(np.float32))[None], (hi - lo) / (n_c - 1)
 
 
 def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: BeamGrid, probe_poses: np.ndarray,
