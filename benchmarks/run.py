@@ -34,15 +34,26 @@ def machine() -> str:
         mem = f", {kb / 2**20:.0f} GiB RAM"
     except (OSError, ValueError, IndexError):
         pass
-    gpu = ""
-    try:
-        import torch
+    return f"{os.cpu_count()} CPUs ({cpu}){mem}{gpu_name()}, Python {platform.python_version()}"
 
-        if torch.cuda.is_available():
-            gpu = ", GPU " + torch.cuda.get_device_name(0)
-    except Exception:  # noqa: BLE001 - torch missing is fine for the machine line
-        pass
-    return f"{os.cpu_count()} CPUs ({cpu}){mem}{gpu}, Python {platform.python_version()}"
+
+def gpu_name() -> str:
+    """``", GPU <name>"`` for the first CUDA device, ``""`` when torch sees none.
+
+    A device that torch reports but cannot open (a driver / CUDA runtime mismatch raises
+    ``RuntimeError``, of which ``torch.AcceleratorError`` is one) is named as unreadable in the
+    machine line and on stderr, so a page measured without its GPU says so.
+    """
+    import torch  # a dependency of dc2core; imported here so that --help stays quick
+
+    try:
+        if not torch.cuda.is_available():
+            return ""
+        return ", GPU " + torch.cuda.get_device_name(0)
+    except RuntimeError as e:
+        why = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no message'}"
+        print(f"[bench] CUDA device present but unreadable ({why})", file=sys.stderr)
+        return f", GPU unreadable ({why})"
 
 
 def merge_sections(old_page: str, new_sections: list[str]) -> list[str]:

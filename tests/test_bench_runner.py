@@ -1,5 +1,7 @@
-"""benchmarks/run.py: ``--only`` re-measures some sections and keeps the others."""
+"""benchmarks/run.py: ``--only`` re-measures some sections and keeps the others; the machine line."""
 from __future__ import annotations
+
+import os
 
 from benchmarks.run import merge_sections
 
@@ -59,3 +61,30 @@ def test_only_run_keeps_the_page_header_and_refuses_unknown_modules(tmp_path, mo
     with pytest.raises(SystemExit):
         run.main(["--out", str(page), "--only", "bench_nope"])
     assert "no benchmark module bench_nope" in capsys.readouterr().err
+
+
+def test_machine_line_names_this_machine():
+    import platform
+
+    import torch
+
+    from benchmarks.run import machine
+
+    line = machine()
+    assert line.startswith(f"{os.cpu_count()} CPUs (") and line.endswith(f"Python {platform.python_version()}")
+    assert (", GPU " + torch.cuda.get_device_name(0) in line) if torch.cuda.is_available() else ("GPU" not in line)
+
+
+def test_an_unreadable_gpu_is_said_in_the_machine_line(monkeypatch, capsys):
+    import torch
+
+    from benchmarks.run import machine
+
+    def broken(index=0):  # what a driver / runtime mismatch gives once a device is reported
+        raise RuntimeError("CUDA driver initialization failed\nmore detail")
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_name", broken)
+    line = machine()
+    assert ", GPU unreadable (RuntimeError: CUDA driver initialization failed)," in line
+    assert "CUDA device present but unreadable" in capsys.readouterr().err
