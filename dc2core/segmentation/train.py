@@ -29,7 +29,8 @@ from ..io.manifest import read_manifest as _read_manifest
 from .augment import AugmentConfig, apply_augment, sample_augment
 from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks, sweep_scale
 from .metrics import dice_counts, frame_dice, summarise
-from .model import SegConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
+from .model import (SegConfig, SegmentationModel, load_segmentation_model, new_segmentation_model,
+                    save_segmentation_model)
 from .predict import DEFAULT_TEMPORAL_SIGMA, predict_probabilities
 
 
@@ -96,6 +97,15 @@ def _cache(sweeps: list, cfg: SegConfig):
                             for i in range(0, s.n_frames, 256)])
         out.append((x, resize_masks(s.masks, cfg.size)))
     return out
+
+
+def add_provenance(path: str | Path, **extra: Any) -> Path:
+    """Rewrite the checkpoint at ``path`` with ``extra`` added to its provenance; weights unchanged.
+
+    For what is known only after a file was saved (``stopped_early``). Atomic, like every save.
+    """
+    model = load_segmentation_model(path)
+    return save_segmentation_model(model, path, overwrite=True, provenance=extra)
 
 
 def evaluate(model: SegmentationModel, sweeps: list, patients: list[str], *,
@@ -255,10 +265,11 @@ def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str
                 progress.message(f"time limit reached: stopping after epoch {epoch} of {tc.epochs}")
             break
 
+    if "stopped_early" in provenance:  # known only now: the files saved this run must carry it too
+        for path in (best_path, last_path):
+            add_provenance(path, stopped_early=provenance["stopped_early"])
     test = None
     if test_set:
-        from .model import load_segmentation_model
-
         best = load_segmentation_model(best_path, device=dev)
         test_sweeps = [s for _, s in test_set]
         test_patients = [p for p, _ in test_set]

@@ -9,11 +9,12 @@ import pytest
 from seg_testlib import disc_sweep
 from dc2core.errors import OutputExistsError, SweepError
 from dc2core.runtime import setup_torch
-from dc2core.segmentation import SegConfig, TrainConfig, load_segmentation_model
+from dc2core.segmentation import (SegConfig, TrainConfig, load_segmentation_model, new_segmentation_model,
+                                  save_segmentation_model)
 from dc2core.segmentation.augment import AugmentConfig, apply_augment, sample_augment
 from dc2core.segmentation.metrics import dice_counts, frame_dice, summarise
 from dc2core.errors import DC2Error
-from dc2core.segmentation.train import evaluate, read_manifest, train_on_sweeps
+from dc2core.segmentation.train import add_provenance, evaluate, read_manifest, train_on_sweeps
 
 torch = setup_torch()
 
@@ -156,4 +157,27 @@ def test_time_limit_stops_after_an_epoch(tmp_path, tiny_config):
                           train=TrainConfig(epochs=5, batch_size=4, max_minutes=1e-6))
     assert len(res.history) == 1 and res.best_epoch == 1
     summary = json.loads((tmp_path / "r" / "metrics.json").read_text())
-    assert "time limit" in summary["provenance"]["stopped_early"]
+    note = summary["provenance"]["stopped_early"]
+    assert note.startswith("after epoch 1 of 5: time limit")
+    for path in (res.best_path, res.last_path):  # the saved models say it too, read with the project's reader
+        prov = load_segmentation_model(path).provenance
+        assert prov["stopped_early"] == note and prov["epoch"] == 1
+    assert "val" in load_segmentation_model(res.best_path).provenance
+
+
+def test_a_full_run_has_no_stopped_early(tmp_path, tiny_config):
+    train, _, _ = _sets(t=6)
+    res = train_on_sweeps(train, [], [], tmp_path / "r", config=tiny_config,
+                          train=TrainConfig(epochs=2, batch_size=4, samples_per_epoch=8, max_minutes=60))
+    assert len(res.history) == 2
+    assert "stopped_early" not in load_segmentation_model(res.last_path).provenance
+
+
+def test_add_provenance_keeps_the_weights(tmp_path, tiny_config):
+    model = new_segmentation_model(tiny_config, seed=3)
+    path = save_segmentation_model(model, tmp_path / "m.safetensors", provenance={"epoch": 4})
+    add_provenance(path, stopped_early="after epoch 4 of 9")
+    back = load_segmentation_model(path)
+    assert back.provenance == {"init_seed": 3, "epoch": 4, "stopped_early": "after epoch 4 of 9"}
+    ref = model.net.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in back.net.state_dict().items())
