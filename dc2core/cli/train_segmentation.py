@@ -56,12 +56,12 @@ def run(args) -> int:
     setup_torch(args.threads)
     from ..segmentation import SegConfig
     from ..segmentation.predict import DEFAULT_TEMPORAL_SIGMA
-    from ..segmentation.train import TrainConfig, train_segmentation
+    from ..segmentation.train import SegTrainConfig, train_segmentation
 
     try:
         strides = (2,) * (len(args.channels) - 1)
         cfg = SegConfig(size=args.size, context=args.context, channels=args.channels, strides=strides)
-        tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+        tc = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          samples_per_epoch=args.samples_per_epoch, max_minutes=args.max_minutes,
                          temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma)
     except ValueError as e:

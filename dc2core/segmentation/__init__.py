@@ -6,9 +6,9 @@ Public API::
     predict_probabilities(model, sweep, *, batch_size=32, temporal_sigma=2.0, progress=None)
         -> (T, H, W) float32 in [0, 1], the frames' geometry, 0 outside sweep.field
     segment_sweep(model, sweep) -> (T, H, W) float32   (the pipeline's call)
-    train_segmentation(data_dir, out_dir, *, config=SegConfig(), train=TrainConfig()) -> TrainResult
+    train_segmentation(data_dir, out_dir, *, config=SegConfig(), train=SegTrainConfig()) -> SegTrainResult
     area_jitter(masks) -> float      mean |A_t - A_(t-1)| / mean A
-    SegConfig, TrainConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
+    SegConfig, SegTrainConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
 
 The 3D labelmap is ``dc2core.compounding.compound_masks(probs, poses, grid, spacing, ...)``.
 """
@@ -19,7 +19,7 @@ from .model import (SegConfig, SegmentationModel, load_segmentation_model, new_s
 from .predict import DEFAULT_TEMPORAL_SIGMA, area_jitter, predict_probabilities, segment_sweep, smooth_along_sweep
 
 __all__ = [
-    "DEFAULT_TEMPORAL_SIGMA", "SegConfig", "SegmentationModel", "TrainConfig", "TrainResult", "area_jitter",
+    "DEFAULT_TEMPORAL_SIGMA", "SegConfig", "SegTrainConfig", "SegTrainResult", "SegmentationModel", "area_jitter",
     "load_segmentation_model", "new_segmentation_model", "predict_probabilities", "save_segmentation_model",
     "segment_sweep", "smooth_along_sweep", "train_segmentation",
 ]
@@ -27,7 +27,7 @@ __all__ = [
 
 def __getattr__(name):
     # training pulls in monai.losses and the readers: only when asked for
-    if name in ("TrainConfig", "TrainResult", "train_segmentation"):
+    if name in ("SegTrainConfig", "SegTrainResult", "train_segmentation"):
         from . import train
 
         return getattr(train, name)

@@ -38,7 +38,9 @@ MANIFEST_COLUMNS = REQUIRED_COLUMNS + ("mask_path",)
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class SegTrainConfig:
+    """How the segmentation network is trained (the motion network's is ``dc2core.config.TrainConfig``)."""
+
     epochs: int = 10
     batch_size: int = 16
     lr: float = 1e-3
@@ -59,7 +61,9 @@ class TrainConfig:
 
 
 @dataclass
-class TrainResult:
+class SegTrainResult:
+    """What a segmentation training run wrote and measured (``metrics.json`` holds the same)."""
+
     best_path: Path
     last_path: Path
     best_epoch: int
@@ -141,8 +145,8 @@ def evaluate(model: SegmentationModel, sweeps: list, patients: list[str], *,
 
 
 def train_segmentation(data_dir: str | Path, out_dir: str | Path, *, config: SegConfig | None = None,
-                       train: TrainConfig | None = None, overwrite: bool = False, device="cpu",
-                       progress=None) -> TrainResult:
+                       train: SegTrainConfig | None = None, overwrite: bool = False, device="cpu",
+                       progress=None) -> SegTrainResult:
     """Train on ``data_dir``'s train split, select on val, report on test; write ``out_dir``.
 
     ``out_dir`` receives ``best.safetensors``, ``last.safetensors`` and ``metrics.json``
@@ -167,8 +171,8 @@ def train_segmentation(data_dir: str | Path, out_dir: str | Path, *, config: Seg
 
 
 def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str | Path, *,
-                    config: SegConfig | None = None, train: TrainConfig | None = None, overwrite: bool = False,
-                    device="cpu", progress=None, data: str = "in-memory sweeps") -> TrainResult:
+                    config: SegConfig | None = None, train: SegTrainConfig | None = None, overwrite: bool = False,
+                    device="cpu", progress=None, data: str = "in-memory sweeps") -> SegTrainResult:
     """The training loop on ``[(patient, Sweep with masks), ...]`` lists (val/test may be empty)."""
     from monai.losses import DiceCELoss
 
@@ -177,7 +181,7 @@ def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str
 
     torch = setup_torch()
     cfg = config or SegConfig()
-    tc = train or TrainConfig()
+    tc = train or SegTrainConfig()
     out = check_new_path(out_dir, overwrite=overwrite)
     if not train_set:
         raise SweepError("no training sweeps")
@@ -281,5 +285,5 @@ def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str
                "best_epoch": best_epoch, "val": best_val, "test": test, "seconds": seconds, "history": history}
     with atomic_file(out / "metrics.json", overwrite=True) as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
-    return TrainResult(best_path=best_path, last_path=last_path, best_epoch=best_epoch, history=history,
-                       val=best_val, test=test, seconds=seconds)
+    return SegTrainResult(best_path=best_path, last_path=last_path, best_epoch=best_epoch, history=history,
+                          val=best_val, test=test, seconds=seconds)

@@ -9,7 +9,7 @@ import pytest
 from seg_testlib import disc_sweep
 from dc2core.errors import OutputExistsError, SweepError
 from dc2core.runtime import setup_torch
-from dc2core.segmentation import (SegConfig, TrainConfig, load_segmentation_model, new_segmentation_model,
+from dc2core.segmentation import (SegConfig, SegTrainConfig, load_segmentation_model, new_segmentation_model,
                                   save_segmentation_model)
 from dc2core.segmentation.augment import AugmentConfig, apply_augment, sample_augment
 from dc2core.segmentation.metrics import dice_counts, frame_dice, summarise
@@ -29,7 +29,7 @@ def _sets(t=12):
 def test_a_few_steps_reduce_the_loss(tmp_path, tiny_config):
     train, val, test = _sets()
     res = train_on_sweeps(train, val, test, tmp_path / "run", config=tiny_config,
-                          train=TrainConfig(epochs=4, batch_size=6, lr=3e-2, seed=0))
+                          train=SegTrainConfig(epochs=4, batch_size=6, lr=3e-2, seed=0))
     losses = [h["train_loss"] for h in res.history]
     assert losses[-1] < losses[0] * 0.9
     assert max(h["val_patient_dice"] for h in res.history) > 0.6  # the bright disc is learnt
@@ -44,7 +44,7 @@ def test_a_few_steps_reduce_the_loss(tmp_path, tiny_config):
 
 def test_training_is_reproducible(tmp_path, tiny_config):
     train, val, _ = _sets(t=8)
-    tc = TrainConfig(epochs=1, batch_size=4, seed=5)
+    tc = SegTrainConfig(epochs=1, batch_size=4, seed=5)
     a = train_on_sweeps(train, val, [], tmp_path / "a", config=tiny_config, train=tc)
     b = train_on_sweeps(train, val, [], tmp_path / "b", config=tiny_config, train=tc)
     sa = load_segmentation_model(a.last_path).net.state_dict()
@@ -56,7 +56,7 @@ def test_training_is_reproducible(tmp_path, tiny_config):
 def test_without_val_the_last_epoch_is_kept(tmp_path, tiny_config):
     train, _, _ = _sets(t=6)
     res = train_on_sweeps(train, [], [], tmp_path / "r", config=tiny_config,
-                          train=TrainConfig(epochs=2, batch_size=4, samples_per_epoch=8))
+                          train=SegTrainConfig(epochs=2, batch_size=4, samples_per_epoch=8))
     assert res.best_epoch == 2 and res.val is None and res.test is None
 
 
@@ -70,11 +70,19 @@ def test_refuses_existing_output_and_unmasked_sweeps(tmp_path, tiny_config):
         train_on_sweeps([("p", disc_sweep(0, t=4).with_(masks=None))], [], [], tmp_path / "new", config=tiny_config)
 
 
+def test_one_public_name_per_config():
+    import dc2core.segmentation as seg
+
+    assert seg.SegTrainConfig is SegTrainConfig and seg.SegTrainResult.__module__ == "dc2core.segmentation.train"
+    for old in ("TrainConfig", "TrainResult"):  # the motion network's names, in dc2core.config / dc2core.training
+        assert not hasattr(seg, old)
+
+
 @pytest.mark.parametrize("kwargs", [dict(epochs=0), dict(batch_size=0), dict(lr=0.0), dict(samples_per_epoch=0),
                                     dict(max_minutes=0)])
 def test_bad_train_config(kwargs):
     with pytest.raises(ValueError):
-        TrainConfig(**kwargs)
+        SegTrainConfig(**kwargs)
 
 
 def test_manifest_validation(tmp_path):
@@ -154,7 +162,7 @@ def test_augmentation_moves_mask_with_image():
 def test_time_limit_stops_after_an_epoch(tmp_path, tiny_config):
     train, val, _ = _sets(t=6)
     res = train_on_sweeps(train, val, [], tmp_path / "r", config=tiny_config,
-                          train=TrainConfig(epochs=5, batch_size=4, max_minutes=1e-6))
+                          train=SegTrainConfig(epochs=5, batch_size=4, max_minutes=1e-6))
     assert len(res.history) == 1 and res.best_epoch == 1
     summary = json.loads((tmp_path / "r" / "metrics.json").read_text())
     note = summary["provenance"]["stopped_early"]
@@ -168,7 +176,7 @@ def test_time_limit_stops_after_an_epoch(tmp_path, tiny_config):
 def test_a_full_run_has_no_stopped_early(tmp_path, tiny_config):
     train, _, _ = _sets(t=6)
     res = train_on_sweeps(train, [], [], tmp_path / "r", config=tiny_config,
-                          train=TrainConfig(epochs=2, batch_size=4, samples_per_epoch=8, max_minutes=60))
+                          train=SegTrainConfig(epochs=2, batch_size=4, samples_per_epoch=8, max_minutes=60))
     assert len(res.history) == 2
     assert "stopped_early" not in load_segmentation_model(res.last_path).provenance
 
