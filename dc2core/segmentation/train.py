@@ -92,17 +92,6 @@ def _read(row):
     return sweep
 
 
-def _cache(sweeps: list, cfg: SegConfig):
-    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8), normalised in chunks."""
-    out = []
-    for s in sweeps:
-        scale = sweep_scale(s.frames, cfg, s.field)
-        x = np.concatenate([resize_frames(normalise_frames(s.frames[i:i + 256], cfg, scale=scale), cfg.size)
-                            for i in range(0, s.n_frames, 256)])
-        out.append((x, resize_masks(s.masks, cfg.size)))
-    return out
-
-
 def add_provenance(path: str | Path, **extra: Any) -> Path:
     """Rewrite the checkpoint at ``path`` with ``extra`` added to its provenance; weights unchanged.
 
@@ -173,27 +162,83 @@ def train_segmentation(data_dir: str | Path, out_dir: str | Path, *, config: Seg
 def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str | Path, *,
                     config: SegConfig | None = None, train: SegTrainConfig | None = None, overwrite: bool = False,
                     device="cpu", progress=None, data: str = "in-memory sweeps") -> SegTrainResult:
-    """The training loop on ``[(patient, Sweep with masks), ...]`` lists (val/test may be empty)."""
-    from monai.losses import DiceCELoss
-
-    from ..io.outputs import atomic_file, check_new_path
+    """The training run on ``[(patient, Sweep with masks), ...]`` lists (val/test may be empty)."""
+    from ..io.outputs import check_new_path
     from ..runtime import setup_torch
 
-    torch = setup_torch()
+    setup_torch()  # the project's torch settings (threads, denormals) before any data is touched
     cfg = config or SegConfig()
     tc = train or SegTrainConfig()
     out = check_new_path(out_dir, overwrite=overwrite)
+    _check_sets(train_set, val_set, test_set)
+    t_start = time.perf_counter()
+    cache = _cache([s for _, s in train_set], cfg)
+    index = _frame_index(cache)
+    run = _start(cfg, tc, len(index), device)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = _Checkpoints(out / "best.safetensors", out / "last.safetensors",
+                        _provenance(data, train_set, val_set, len(index), tc, run.torch.get_num_threads()))
+    history = _fit(run, cache, index, val_set, ckpt, cfg, tc, t_start, progress)
+    test = _test(ckpt.best_path, test_set, tc, run.dev)
+    seconds = time.perf_counter() - t_start
+    _write_metrics(out / "metrics.json", {
+        "config": cfg.to_dict(), "train": {**asdict(tc)}, "provenance": ckpt.provenance,
+        "best_epoch": ckpt.best_epoch, "val": ckpt.best_val, "test": test, "seconds": seconds, "history": history})
+    return SegTrainResult(best_path=ckpt.best_path, last_path=ckpt.last_path, best_epoch=ckpt.best_epoch,
+                          history=history, val=ckpt.best_val, test=test, seconds=seconds)
+
+
+def _check_sets(train_set: list, val_set: list, test_set: list) -> None:
     if not train_set:
         raise SweepError("no training sweeps")
     for _, sw in (*train_set, *val_set, *test_set):
         if sw.masks is None:
             raise SweepError("the sweep has no masks to train or evaluate on", path=sw.meta.get("source"))
-    t_start = time.perf_counter()
-    train_cache = _cache([s for _, s in train_set], cfg)
-    val_sweeps = [s for _, s in val_set]
-    val_patients = [p for p, _ in val_set]
-    index = np.array([(k, t) for k, (x, _) in enumerate(train_cache) for t in range(x.shape[0])], dtype=np.int64)
 
+
+# ---- data caching ---------------------------------------------------------------------------------
+
+def _cache(sweeps: list, cfg: SegConfig):
+    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8), normalised in chunks."""
+    out = []
+    for s in sweeps:
+        scale = sweep_scale(s.frames, cfg, s.field)
+        x = np.concatenate([resize_frames(normalise_frames(s.frames[i:i + 256], cfg, scale=scale), cfg.size)
+                            for i in range(0, s.n_frames, 256)])
+        out.append((x, resize_masks(s.masks, cfg.size)))
+    return out
+
+
+def _frame_index(cache: list) -> np.ndarray:
+    """(N, 2) int64 (sweep k, frame t) of every cached training frame, in order."""
+    return np.array([(k, t) for k, (x, _) in enumerate(cache) for t in range(x.shape[0])], dtype=np.int64)
+
+
+# ---- the run's state and the epoch loop -----------------------------------------------------------
+
+@dataclass
+class _Run:
+    """Everything that changes from step to step: the network, its optimiser and the random streams."""
+
+    torch: Any
+    dev: Any
+    model: SegmentationModel
+    loss_fn: Any
+    opt: Any
+    sched: Any
+    rng: np.random.Generator  # the frames' order each epoch
+    gen: Any                  # torch.Generator of the augmentation
+    per_epoch: int            # frames drawn per epoch
+    steps_per_epoch: int
+
+
+def _start(cfg: SegConfig, tc: SegTrainConfig, n_frames: int, device) -> _Run:
+    """Seed everything from ``tc.seed`` (in this order: a run replays exactly) and build the optimiser."""
+    from monai.losses import DiceCELoss
+
+    from ..runtime import setup_torch
+
+    torch = setup_torch()
     torch.manual_seed(tc.seed)
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
@@ -202,88 +247,130 @@ def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str
     net = model.net.to(dev)
     loss_fn = DiceCELoss(sigmoid=True)
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)
-    per_epoch = tc.samples_per_epoch or len(index)
+    per_epoch = tc.samples_per_epoch or n_frames
     steps_per_epoch = max(1, -(-per_epoch // tc.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=tc.epochs * steps_per_epoch, eta_min=tc.min_lr)
+    return _Run(torch=torch, dev=dev, model=model, loss_fn=loss_fn, opt=opt, sched=sched, rng=rng, gen=gen,
+                per_epoch=per_epoch, steps_per_epoch=steps_per_epoch)
 
-    out.mkdir(parents=True, exist_ok=True)
-    best_path, last_path = out / "best.safetensors", out / "last.safetensors"
-    provenance = {
-        "data": data, "n_train_sweeps": len(train_set), "n_train_patients": len({p for p, _ in train_set}),
-        "n_train_frames": int(len(index)), "n_val_sweeps": len(val_sweeps), "seed": tc.seed,
-        "epochs": tc.epochs, "batch_size": tc.batch_size, "lr": tc.lr, "augment": asdict(tc.augment),
-        "loss": "monai DiceCELoss(sigmoid=True)", "optimizer": "Adam + cosine",
-        "torch_threads": torch.get_num_threads(), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
-    }
+
+def _fit(run: _Run, cache: list, index: np.ndarray, val_set: list, ckpt: "_Checkpoints", cfg: SegConfig,
+         tc: SegTrainConfig, t_start: float, progress) -> list[dict[str, Any]]:
+    """The epochs: train, validate, keep the checkpoints; stop early at the time limit. Returns the history."""
+    val_sweeps = [s for _, s in val_set]
+    val_patients = [p for p, _ in val_set]
     history: list[dict[str, Any]] = []
-    best_score, best_epoch, best_val = -1.0, 0, None
     for epoch in range(1, tc.epochs + 1):
-        net.train()
-        t0 = time.perf_counter()
-        order = rng.permutation(len(index))
-        if per_epoch > len(order):
-            order = np.concatenate([order, rng.integers(0, len(index), per_epoch - len(order))])
-        order = order[:per_epoch]
-        losses = []
-        if progress is not None:
-            progress.stage(f"epoch {epoch}/{tc.epochs}", total=steps_per_epoch)
-        for step in range(steps_per_epoch):
-            sel = index[order[step * tc.batch_size:(step + 1) * tc.batch_size]]
-            xb = np.concatenate([neighbour_windows(train_cache[k][0], t[None], cfg.context)
-                                 for k, t in sel]).astype(np.float32)
-            yb = np.stack([train_cache[k][1][t] for k, t in sel])[:, None].astype(np.float32)
-            x, y = torch.from_numpy(xb), torch.from_numpy(yb)
-            x, y = apply_augment(x, y, sample_augment(tc.augment, len(sel), gen), clip=cfg.clip)
-            opt.zero_grad(set_to_none=True)
-            loss = loss_fn(net(x.to(dev)), y.to(dev))
-            if not torch.isfinite(loss):
-                raise DC2Error(f"training diverged at epoch {epoch} step {step + 1} (loss {loss.item()}); try a lower --lr")
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(loss.item())
-            if progress is not None:
-                progress.update(step + 1, steps_per_epoch, loss=round(float(np.mean(losses[-20:])), 4))
-        rec: dict[str, Any] = {"epoch": epoch, "train_loss": float(np.mean(losses)),
-                               "lr": float(opt.param_groups[0]["lr"]), "train_s": time.perf_counter() - t0}
-        prov = {**provenance, "epoch": epoch}
-        if val_sweeps:
-            val = evaluate(model, val_sweeps, val_patients, temporal_sigma=tc.temporal_sigma)
+        rec = _train_epoch(run, cache, index, cfg, tc, epoch, progress)
+        val = evaluate(run.model, val_sweeps, val_patients, temporal_sigma=tc.temporal_sigma) if val_sweeps else None
+        if val is not None:
             rec.update({f"val_{k}": v for k, v in val.items()})
-            if val["patient_dice"] > best_score:
-                best_score, best_epoch, best_val = val["patient_dice"], epoch, val
-                save_segmentation_model(model, best_path, overwrite=True, provenance={**prov, "val": val})
-        else:
-            best_epoch = epoch
-            save_segmentation_model(model, best_path, overwrite=True, provenance=prov)
-        save_segmentation_model(model, last_path, overwrite=True, provenance=prov)
+        ckpt.keep(run.model, epoch, val)
         history.append(rec)
         if progress is not None:
             msg = f"epoch {epoch}: loss {rec['train_loss']:.4f}"
-            if val_sweeps:
+            if val is not None:
                 msg += f", val patient Dice {rec['val_patient_dice']:.3f}, frame Dice {rec['val_frame_dice']:.3f}"
             progress.message(msg)
         if tc.max_minutes is not None and epoch < tc.epochs and time.perf_counter() - t_start > 60 * tc.max_minutes:
-            provenance["stopped_early"] = f"after epoch {epoch} of {tc.epochs}: time limit {tc.max_minutes} min"
+            ckpt.stopped_early(f"after epoch {epoch} of {tc.epochs}: time limit {tc.max_minutes} min")
             if progress is not None:
                 progress.message(f"time limit reached: stopping after epoch {epoch} of {tc.epochs}")
             break
+    return history
 
-    if "stopped_early" in provenance:  # known only now: the files saved this run must carry it too
-        for path in (best_path, last_path):
-            add_provenance(path, stopped_early=provenance["stopped_early"])
-    test = None
-    if test_set:
-        best = load_segmentation_model(best_path, device=dev)
-        test_sweeps = [s for _, s in test_set]
-        test_patients = [p for p, _ in test_set]
-        test = evaluate(best, test_sweeps, test_patients, temporal_sigma=tc.temporal_sigma)
-        test_raw = evaluate(best, test_sweeps, test_patients, temporal_sigma=0.0)
-        test = {**test, **{f"no_smoothing_{k}": v for k, v in test_raw.items()}}
-    seconds = time.perf_counter() - t_start
-    summary = {"config": cfg.to_dict(), "train": {**asdict(tc)}, "provenance": provenance,
-               "best_epoch": best_epoch, "val": best_val, "test": test, "seconds": seconds, "history": history}
-    with atomic_file(out / "metrics.json", overwrite=True) as tmp:
+
+def _train_epoch(run: _Run, cache: list, index: np.ndarray, cfg: SegConfig, tc: SegTrainConfig, epoch: int,
+                 progress) -> dict[str, Any]:
+    """One epoch of optimiser steps on ``run.per_epoch`` frames; returns its history record."""
+    torch, net = run.torch, run.model.net
+    net.train()
+    t0 = time.perf_counter()
+    order = run.rng.permutation(len(index))
+    if run.per_epoch > len(order):
+        order = np.concatenate([order, run.rng.integers(0, len(index), run.per_epoch - len(order))])
+    order = order[:run.per_epoch]
+    losses = []
+    if progress is not None:
+        progress.stage(f"epoch {epoch}/{tc.epochs}", total=run.steps_per_epoch)
+    for step in range(run.steps_per_epoch):
+        sel = index[order[step * tc.batch_size:(step + 1) * tc.batch_size]]
+        xb = np.concatenate([neighbour_windows(cache[k][0], t[None], cfg.context) for k, t in sel]).astype(np.float32)
+        yb = np.stack([cache[k][1][t] for k, t in sel])[:, None].astype(np.float32)
+        x, y = torch.from_numpy(xb), torch.from_numpy(yb)
+        x, y = apply_augment(x, y, sample_augment(tc.augment, len(sel), run.gen), clip=cfg.clip)
+        run.opt.zero_grad(set_to_none=True)
+        loss = run.loss_fn(net(x.to(run.dev)), y.to(run.dev))
+        if not torch.isfinite(loss):
+            raise DC2Error(f"training diverged at epoch {epoch} step {step + 1} (loss {loss.item()}); try a lower --lr")
+        loss.backward()
+        run.opt.step()
+        run.sched.step()
+        losses.append(loss.item())
+        if progress is not None:
+            progress.update(step + 1, run.steps_per_epoch, loss=round(float(np.mean(losses[-20:])), 4))
+    return {"epoch": epoch, "train_loss": float(np.mean(losses)), "lr": float(run.opt.param_groups[0]["lr"]),
+            "train_s": time.perf_counter() - t0}
+
+
+# ---- selection and saving with provenance ---------------------------------------------------------
+
+def _provenance(data: str, train_set: list, val_set: list, n_frames: int, tc: SegTrainConfig,
+                threads: int) -> dict[str, Any]:
+    """What every checkpoint of the run records about how it was made."""
+    return {
+        "data": data, "n_train_sweeps": len(train_set), "n_train_patients": len({p for p, _ in train_set}),
+        "n_train_frames": int(n_frames), "n_val_sweeps": len(val_set), "seed": tc.seed,
+        "epochs": tc.epochs, "batch_size": tc.batch_size, "lr": tc.lr, "augment": asdict(tc.augment),
+        "loss": "monai DiceCELoss(sigmoid=True)", "optimizer": "Adam + cosine",
+        "torch_threads": threads, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+    }
+
+
+@dataclass
+class _Checkpoints:
+    """``best.safetensors`` (the epoch with the best mean patient Dice on val; the last epoch
+    without val) and ``last.safetensors``, with the provenance they carry."""
+
+    best_path: Path
+    last_path: Path
+    provenance: dict[str, Any]
+    best_score: float = -1.0
+    best_epoch: int = 0
+    best_val: dict[str, float] | None = None
+
+    def keep(self, model: SegmentationModel, epoch: int, val: dict[str, float] | None) -> None:
+        """Save ``last``, and ``best`` when ``val`` is a new best patient Dice or there is no val."""
+        prov = {**self.provenance, "epoch": epoch}
+        if val is None:
+            self.best_epoch = epoch
+            save_segmentation_model(model, self.best_path, overwrite=True, provenance=prov)
+        elif val["patient_dice"] > self.best_score:
+            self.best_score, self.best_epoch, self.best_val = val["patient_dice"], epoch, val
+            save_segmentation_model(model, self.best_path, overwrite=True, provenance={**prov, "val": val})
+        save_segmentation_model(model, self.last_path, overwrite=True, provenance=prov)
+
+    def stopped_early(self, note: str) -> None:
+        """Record ``note`` in the run's provenance and in both files already saved."""
+        self.provenance["stopped_early"] = note
+        for path in (self.best_path, self.last_path):
+            add_provenance(path, stopped_early=note)
+
+
+def _test(best_path: Path, test_set: list, tc: SegTrainConfig, dev) -> dict[str, float] | None:
+    """The best model on the test split, with and without the temporal smoothing (None without a test split)."""
+    if not test_set:
+        return None
+    best = load_segmentation_model(best_path, device=dev)
+    sweeps = [s for _, s in test_set]
+    patients = [p for p, _ in test_set]
+    test = evaluate(best, sweeps, patients, temporal_sigma=tc.temporal_sigma)
+    raw = evaluate(best, sweeps, patients, temporal_sigma=0.0)
+    return {**test, **{f"no_smoothing_{k}": v for k, v in raw.items()}}
+
+
+def _write_metrics(path: Path, summary: dict[str, Any]) -> None:
+    from ..io.outputs import atomic_file
+
+    with atomic_file(path, overwrite=True) as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
-    return SegTrainResult(best_path=best_path, last_path=last_path, best_epoch=best_epoch, history=history,
-                          val=best_val, test=test, seconds=seconds)

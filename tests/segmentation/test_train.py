@@ -189,3 +189,22 @@ def test_add_provenance_keeps_the_weights(tmp_path, tiny_config):
     assert back.provenance == {"init_seed": 3, "epoch": 4, "stopped_early": "after epoch 4 of 9"}
     ref = model.net.state_dict()
     assert all(torch.equal(v, ref[k]) for k, v in back.net.state_dict().items())
+
+
+def test_checkpoints_keep_the_best_epoch_and_mark_both_files(tmp_path, tiny_config):
+    from dc2core.segmentation.train import _Checkpoints
+
+    ckpt = _Checkpoints(tmp_path / "best.safetensors", tmp_path / "last.safetensors", {"seed": 2})
+    first, second = new_segmentation_model(tiny_config, seed=1), new_segmentation_model(tiny_config, seed=2)
+    ckpt.keep(first, 1, {"patient_dice": 0.8})
+    ckpt.keep(second, 2, {"patient_dice": 0.5})  # worse: best stays at epoch 1
+    ckpt.stopped_early("after epoch 2 of 9: time limit 1 min")
+    assert ckpt.best_epoch == 1 and ckpt.best_val == {"patient_dice": 0.8}
+    best, last = load_segmentation_model(ckpt.best_path), load_segmentation_model(ckpt.last_path)
+    assert best.provenance == {"init_seed": 1, "seed": 2, "epoch": 1, "val": {"patient_dice": 0.8},
+                               "stopped_early": "after epoch 2 of 9: time limit 1 min"}
+    assert last.provenance["epoch"] == 2 and last.provenance["stopped_early"] == best.provenance["stopped_early"]
+    for model, back in ((first, best), (second, last)):
+        ref = model.net.state_dict()
+        assert all(torch.equal(v, ref[k]) for k, v in back.net.state_dict().items())
+    assert ckpt.provenance["stopped_early"].startswith("after epoch 2")  # metrics.json's copy
