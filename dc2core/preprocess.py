@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from .errors import SweepError
+from .field import detect_field
 
 MODES = ("pixels", "mm")
 
@@ -38,8 +39,8 @@ class PreprocessConfig:
         mode: "pixels" (paper: largest square in the fan) or "mm" (fixed physical scale).
         mm_per_pixel: network pixel size in mm for mode "mm" (ignored for "pixels").
         intensity_mean, intensity_std: fixed constants of ``(x / 255 - mean) / std``.
-        field_threshold: a pixel belongs to the fan when its temporal max exceeds this
-            (0..255 scale) and it varies over time (static overlays are excluded).
+        field_threshold: ``threshold`` of :func:`dc2core.field.detect_field` (0..255 scale), the
+            fan detector the compounder uses too (with its default, 2, unless told otherwise).
     """
 
     size: int = 64
@@ -144,35 +145,7 @@ class PreprocessGeometry:
         return asdict(self)
 
 
-# -- fan detection --------------------------------------------------------------------------
-
-def detect_field(frames: np.ndarray, *, threshold: float = 2.0, max_frames: int = 64) -> np.ndarray:
-    """(T, H, W) frames -> (H, W) bool imaging field (the fan).
-
-    A pixel is in the field when its temporal maximum exceeds ``threshold`` and (with
-    more than one frame) it changes over time; then a morphological opening, hole filling
-    and the largest connected component remove overlays and noise.
-    """
-    from scipy import ndimage
-
-    f = np.asarray(frames)
-    if f.ndim != 3:
-        raise SweepError(f"frames must be (T, H, W), got shape {f.shape}")
-    idx = np.linspace(0, f.shape[0] - 1, min(max_frames, f.shape[0])).round().astype(int)
-    sub = f[idx].astype(np.float32)
-    mask = sub.max(axis=0) > threshold
-    if sub.shape[0] > 1:
-        varying = sub.std(axis=0) > 0
-        if (mask & varying).sum() > 0.25 * mask.sum():
-            mask &= varying
-    mask = ndimage.binary_opening(mask, structure=np.ones((3, 3), bool), iterations=2)
-    mask = ndimage.binary_fill_holes(mask)
-    lab, n = ndimage.label(mask)
-    if n == 0:
-        return np.zeros(f.shape[1:], bool)
-    sizes = np.bincount(lab.ravel())[1:]
-    return lab == (1 + int(np.argmax(sizes)))
-
+# -- the network ROI in the fan -----------------------------------------------------------
 
 def largest_square(mask: np.ndarray) -> tuple[int, int, int]:
     """Largest axis-aligned square of True pixels: (x0, y0, side) in pixels.
@@ -208,7 +181,8 @@ def fit_preprocess(sweep, cfg: PreprocessConfig) -> PreprocessGeometry:
     """Find the fan of ``sweep`` and the network ROI in it.
 
     Args:
-        sweep: a :class:`dc2core.sweep.Sweep` (``sweep.field`` is used when given).
+        sweep: a :class:`dc2core.sweep.Sweep` (``sweep.field`` is used when given, else
+            :func:`dc2core.field.detect_field`).
         cfg: the :class:`PreprocessConfig`.
 
     Returns:
@@ -217,9 +191,12 @@ def fit_preprocess(sweep, cfg: PreprocessConfig) -> PreprocessGeometry:
     if not isinstance(cfg, PreprocessConfig):
         raise ValueError(f"cfg must be a PreprocessConfig, got {type(cfg).__name__}")
     path = sweep.meta.get("source") if hasattr(sweep, "meta") else None
-    field = sweep.field if sweep.field is not None else detect_field(sweep.frames, threshold=cfg.field_threshold)
-    if not field.any():
-        raise SweepError("no imaging field (fan) found: the frames are blank or constant", path=path)
+    if sweep.field is not None:
+        field = sweep.field
+        if not field.any():
+            raise SweepError("the sweep's imaging field (fan) is empty", path=path)
+    else:
+        field = detect_field(sweep.frames, threshold=cfg.field_threshold, path=path)
     x0, y0, side = largest_square(field)
     if side < 8:
         raise SweepError(f"the largest square inside the imaging field is only {side} pixels", path=path)

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from dc2core.errors import SweepError
-from dc2core.preprocess import (PreprocessConfig, apply_preprocess, detect_field, fit_preprocess, largest_square,
-                                preprocess_sweep)
+from dc2core.field import detect_field
+from dc2core.preprocess import PreprocessConfig, apply_preprocess, fit_preprocess, largest_square, preprocess_sweep
 from dc2core.sweep import Sweep
 from dc2core.training.synthetic import fan_mask
 
@@ -21,8 +21,7 @@ def fan_sweep(t=8, h=80, w=100, spacing=(0.4, 0.5), seed=0, overlay=True, field=
 def test_detect_field_recovers_fan_and_drops_static_overlay():
     sw, fan = fan_sweep()
     got = detect_field(sw.frames)
-    iou = (got & fan).sum() / (got | fan).sum()
-    assert iou > 0.97
+    assert np.array_equal(got, fan)  # exactly: no opening erodes the fan's corners any more
     assert not got[2:8, 2:20].any()
 
 

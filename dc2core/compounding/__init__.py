@@ -20,11 +20,12 @@ import numpy as np
 
 from ..errors import GeometryError, ResourceError, SweepError
 from ..sweep import check_rigid
-from .grid import Grid, detect_field, field_outline, grid_for_sweep, resolve_spacing
+from ..field import detect_field
+from .grid import Grid, field_outline, grid_for_sweep, resolve_spacing
 from .engine import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, fill_holes, packable, splat
 
 __all__ = ["Grid", "Volume", "CompoundConfig", "grid_for_sweep", "compound", "compound_masks",
-           "estimate_memory", "detect_field"]
+           "estimate_memory"]
 
 INTERPOLATIONS = ("nearest", "linear")
 COMPOUNDINGS = ("mean", "max")
@@ -131,7 +132,7 @@ def _fill_holes(image: np.ndarray, coverage: np.ndarray, grid: Grid, fill_mm: fl
 
 def _field(field, frames, path) -> np.ndarray:
     if field is None:
-        return detect_field(frames)
+        return detect_field(frames, path=path)
     f = np.asarray(field, dtype=bool)
     if f.shape != frames.shape[1:]:
         raise SweepError(f"field must be {frames.shape[1:]}, got {f.shape}", path=path)
@@ -146,7 +147,8 @@ def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: G
     Args:
         sweep: :class:`dc2core.sweep.Sweep`; its ``frames`` (T, H, W), pixel ``spacing`` (sx, sy) mm
             and ``field`` (H, W) bool are used. Only field pixels are pasted; without a field, the
-            pixels nonzero in at least one frame (:func:`detect_field`).
+            fan found by :func:`dc2core.field.detect_field` (the network's preprocessing finds
+            the same one).
         poses: (T, 4, 4) ``frame_to_world`` mm; default ``sweep.poses``.
         config: :class:`CompoundConfig` (default: its defaults).
         grid: target grid; default :func:`grid_for_sweep` with the config's spacing/orientation.

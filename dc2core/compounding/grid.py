@@ -23,10 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import GeometryError, SweepError
+from ..field import detect_field
 from ..geometry import average_rigid
 from ..sweep import check_rigid
 
-__all__ = ["Grid", "grid_for_sweep", "field_outline", "detect_field", "resolve_spacing"]
+__all__ = ["Grid", "grid_for_sweep", "field_outline", "resolve_spacing"]
 
 
 @dataclass(frozen=True)
@@ -95,18 +96,6 @@ class Grid:
                 "direction": self.direction.tolist(), "size": list(self.size)}
 
 
-def detect_field(frames: np.ndarray) -> np.ndarray:
-    """(T, H, W) frames -> (H, W) bool imaging field: pixels nonzero in at least one frame.
-
-    Scanners write black outside the fan, so this recovers the fan of any sweep whose frames
-    are not all black; an all-black sweep gives the whole frame.
-    """
-    fld = np.zeros(frames.shape[1:], dtype=bool)
-    for start in range(0, frames.shape[0], 64):  # bounded temporary memory
-        fld |= (frames[start:start + 64] != 0).any(axis=0)
-    return fld if fld.any() else np.ones(frames.shape[1:], dtype=bool)
-
-
 def field_outline(field: np.ndarray) -> np.ndarray:
     """(H, W) bool field -> (K, 2) pixel (row, col) of each row's first and last field pixel.
 
@@ -146,7 +135,8 @@ def grid_for_sweep(sweep, poses=None, *, spacing=None, oriented: bool = True, fi
         oriented: True: the grid axes are the mean frame orientation (quaternion mean of the
             poses' rotations: x lateral, y depth, z elevation), a tight box around a sweep;
             False: the world axes.
-        field: (H, W) bool imaging field; default ``sweep.field``, else :func:`detect_field`.
+        field: (H, W) bool imaging field; default ``sweep.field``, else
+            :func:`dc2core.field.detect_field`.
         margin_mm: added on every side of the pixel centres' bounding box.
 
     Returns:
@@ -159,7 +149,7 @@ def grid_for_sweep(sweep, poses=None, *, spacing=None, oriented: bool = True, fi
     if poses.shape != (sweep.n_frames, 4, 4):
         raise SweepError(f"poses must be ({sweep.n_frames}, 4, 4), got {poses.shape}", path=path)
     if field is None:
-        field = sweep.field if sweep.field is not None else detect_field(sweep.frames)
+        field = sweep.field if sweep.field is not None else detect_field(sweep.frames, path=path)
     sp = resolve_spacing(spacing, sweep.spacing)
     if not (math.isfinite(margin_mm) and margin_mm >= 0):
         raise GeometryError(f"margin_mm must be >= 0, got {margin_mm!r}")
