@@ -74,8 +74,17 @@ def _options(options: Options | None, overrides: dict) -> Options:
 
 
 def _as_sweep(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
-    """A Sweep from a Sweep or a path; ``masks``: "auto" (found beside the input), a path, an
-    array, or None (no masks)."""
+    """A Sweep (with its imaging field) from a Sweep or a path; ``masks``: "auto" (found beside
+    the input), a path, an array, or None (no masks)."""
+    sweep = _read(sweep_or_path, masks, opts, poses_csv)
+    if sweep.field is None:  # found once, so the network, the compounder and the segmentation agree
+        from .field import detect_field
+
+        sweep = sweep.with_(field=detect_field(sweep.frames, path=sweep.meta.get("source")))
+    return sweep
+
+
+def _read(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
     from .io import read_sweep
 
     if isinstance(sweep_or_path, Sweep):
