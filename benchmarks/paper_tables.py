@@ -461,7 +461,8 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
                   "three orthogonal slices, red: the simulator's prostate masks posed with that trajectory.", ""]
         parts += [f"![Fig. 7, {Path(f).stem}]({figdir.name}/{Path(f).name})" for f in fig7] + [""]
     if notes:
-        parts += ["## Reading these results (written by hand, from the tables above)", "", notes.strip(), ""]
+        parts += ["## Reading these results (written by hand; its figures filled in from the results above)", "",
+                  notes.strip(), ""]
     parts += ["## Steps", "", "| step | seconds | command |", "|---|---|---|"]
     parts += [f"| {k} | {v.get('seconds', '')} | `{v.get('command', '')}` |" for k, v in times.items()]
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -486,7 +487,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-study", action="store_true", help="skip the Fig. 4 hyper-parameter study")
     ap.add_argument("--study", choices=("all", "frames", "margin"), default="all",
                     help="which half of the Fig. 4 study to run: drift vs N, vs M, or both (default)")
-    ap.add_argument("--notes", default=None, help="a Markdown file appended as the report's hand-written reading")
+    ap.add_argument("--notes", default=None,
+                    help="a Markdown file appended as the report's hand-written reading; its "
+                         "{table1[DC2-Net].drift_rate_percent:.1f}-like placeholders are filled in (benchmarks/notes.py)")
     ap.add_argument("--report-only", action="store_true", help="only rebuild the report from finished evaluations")
     ap.add_argument("--dry-run", action="store_true", help="print the steps that would run")
     ap.add_argument("--simulate-args", default=None,
@@ -545,6 +548,26 @@ def main(argv=None) -> int:
             f = work / "eval" / key(p["table1"][lab]) / "motion" / f"{case}.csv"
             if f.exists():
                 motions[lab] = read_motion_csv(f)
+    ds, counts = None, {}
+    man = work / "data" / "manifest.csv"
+    if man.exists():
+        import csv
+
+        with open(man, newline="") as fh:
+            splits = [r["split"] for r in csv.DictReader(fh)]
+        counts = {s: splits.count(s) for s in sorted(set(splits))}
+        ds = {s: f"{n} case{'s' if n != 1 else ''}" for s, n in counts.items()}
+    notes = None
+    if args.notes:  # rendered before anything is written: a placeholder the results cannot fill stops here
+        from benchmarks.notes import NotesError, render_notes
+
+        try:
+            notes = render_notes(Path(args.notes).read_text(), source=args.notes, table1=table1, ablation=ablation,
+                                 margin_study=margin, n_study=nstudy, dataset=counts, steps=steps.times, config=cfg)
+        except OSError as e:
+            raise SystemExit(f"[benchmark] cannot read --notes {args.notes}: {e.strerror or e}") from None
+        except NotesError as e:
+            raise SystemExit(f"[benchmark] {e}") from None
     fig7 = []
     fig7_evals = {lab: work / "eval" / key(p["table1"][lab]) for lab in ("DCL-Net", REFERENCE) if lab in table1}
     if len(fig7_evals) == 2 and (work / "data" / "manifest.csv").exists() and not args.no_fig7:
@@ -558,18 +581,10 @@ def main(argv=None) -> int:
             fig7 = []
     from benchmarks.run import machine
 
-    ds = None
-    man = work / "data" / "manifest.csv"
-    if man.exists():
-        import csv
-
-        with open(man, newline="") as fh:
-            splits = [r["split"] for r in csv.DictReader(fh)]
-        ds = {s: f"{splits.count(s)} case{'s' if splits.count(s) != 1 else ''}" for s in sorted(set(splits))}
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
                  command="python -m benchmarks.paper_tables " + shlex.join(sys.argv[1:] if argv is None else argv),
-                 dataset=ds, notes=Path(args.notes).read_text() if args.notes else None, fig7=fig7)
+                 dataset=ds, notes=notes, fig7=fig7)
     print(f"[benchmark] wrote {args.out}", file=sys.stderr)
     return 0
 

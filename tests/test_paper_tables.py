@@ -1,5 +1,6 @@
 """The report code of benchmarks/paper_tables.py on fake evaluation results (formatting only)."""
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -149,3 +150,131 @@ def test_finished_steps_are_skipped(tmp_path, monkeypatch):
     assert "## Table I" in (tmp_path / "r.md").read_text()
     assert pt.main(argv) == 0
     assert len(calls) == first
+
+
+# ---- the notes: a template filled in from the results (benchmarks/notes.py) -----------------------
+
+NOTES_CASES = ("p0000_s00", "p0011_s00", "p0014_s00", "p0018_s00", "p0020_s00")
+
+
+def notes_result(label, rng, drift=10.0, dice=0.8):
+    r = fake_result(label, rng, drift, dice, n=len(NOTES_CASES))
+    for c, name in zip(r["cases"], NOTES_CASES):
+        c["case"], c["sweep_length_mm"] = name, float(40 + rng.normal(0, 5))
+    return r
+
+
+def notes_results(rng):
+    """Every row of the small config's plan, one summary per run as in a real work folder (DC2-Net is
+    also Table III's last row and a Fig. 4 point); the render_notes arguments."""
+    plan = pt.plan(pt.CONFIGS["small"])
+    key = lambda r: r if isinstance(r, str) else r.name  # noqa: E731
+    drift = {"linear": 24, "decorrelation": 120}
+    by_run = {}
+    for r in [*plan["table1"].values(), *plan["ablation"].values(), *plan["margin_study"].values(),
+              *plan["n_study"].values()]:
+        if key(r) not in by_run:
+            by_run[key(r)] = notes_result(key(r), rng, drift.get(key(r), 15 + 5 * rng.random()), 0.85)
+    pick = lambda rows: {k: by_run[key(r)] for k, r in rows.items()}  # noqa: E731
+    return dict(table1=pick(plan["table1"]), ablation=pick(plan["ablation"]), margin_study=pick(plan["margin_study"]),
+                n_study=pick(plan["n_study"]), dataset={"test": 5, "train": 20, "val": 4},
+                steps={"train_dc2net_n7_m0.25": {"seconds": 514.6}}, config=pt.CONFIGS["small"])
+
+
+def test_the_project_notes_render_on_a_synthetic_results_set():
+    from pathlib import Path
+
+    from benchmarks.notes import render_notes
+
+    path = Path(pt.__file__).parent / "results_notes_small.md"
+    template = path.read_text()
+    assert template.count("{") > 60  # its figures are placeholders
+    text = render_notes(template, source=str(path), **notes_results(np.random.default_rng(5)))
+    assert "{" not in text and "}" not in text
+    assert "dc2 simulate-dataset --patients 96 --frames 80 140" in text and "29 cases" in text
+    assert "8.6 min on this CPU" in text and "mirror augmentation 0.5," in text
+
+
+def test_notes_figures_are_the_results_figures():
+    from scipy import stats
+
+    from benchmarks.notes import render_notes
+
+    def result(values):
+        return {"cases": [{"case": f"c{k}", "drift_rate_percent": v} for k, v in enumerate(values)]}
+
+    lin, dc2 = [20.0, 11.0, 30.0, 25.0], [10.0, 12.0, 14.0, float("nan")]
+    table1 = {"Linear Motion": result(lin), pt.REFERENCE: result(dc2)}
+    row = "table1[Linear Motion].drift_rate_percent"
+    got = render_notes(f"{{table1[DC2-Net].drift_rate_percent:.2f}} ± {{table1[DC2-Net].drift_rate_percent.std:.1f}}, "
+                       f"{{{row}.n}} {{{row}.common}} {{{row}.ref_lower}} {{{row}.case[c2]:.0f}} "
+                       f"{{{row}.p:.6f}} {{{row}.wilcoxon:.6f}} {{{{literal}}}}", table1=table1)
+    p = pt.pvalue_vs(table1["Linear Motion"], table1[pt.REFERENCE], "drift_rate_percent")
+    w = stats.wilcoxon(lin[:3], dc2[:3]).pvalue
+    assert got == f"12.00 ± 2.0, 4 3 2 30 {p:.6f} {w:.6f} {{literal}}"
+
+
+@pytest.mark.parametrize("placeholder, message", [
+    ("{table1[DC2 Net].drift_rate_percent}", "no table1 row 'DC2 Net'"),
+    ("{table1[DC2-Net].drift_rate}", "no case has a value of 'drift_rate'"),
+    ("{table1[DC2-Net].drift_rate_percent.median}", "unknown statistic 'median'"),
+    ("{table1[DC2-Net].drift_rate_percent.case[p9999_s00]}", "no test case 'p9999_s00'"),
+    ("{table1[DC2-Net].drift_rate_percent:.1q}", "format '.1q'"),
+    ("{table1[DC2-Net]}", "name a metric"),
+    ("{table2[DC2-Net].dice}", "unknown source 'table2'"),
+    ("{table1.DC2-Net.dice}", "expected SOURCE[ROW].FIELD"),
+    ("{ablation[attention+dropout].dice}", "ablation rows are 'none' or"),
+    ("{margin[N=5].dice}", "margin rows are written N=5 M=0.25"),
+    ("{margin[N=9 M=0.25].dice}", "no margin row 'N=9 M=0.25'"),
+    ("{nstudy[N=4].dice}", "no nstudy row 'N=4'"),
+    ("{dataset[holdout]}", "no split 'holdout'"),
+    ("{steps[train_x].minutes}", "no step 'train_x'"),
+    ("{steps[train_dc2net_n7_m0.25].days}", "takes one of .seconds, .minutes, .hours"),
+    ("{config[epoch]}", "no key 'epoch' in config"),
+    ("{config[train].mirror}", "no key 'mirror' in config.train"),
+    ("{}", "expected SOURCE[ROW].FIELD"),
+    ("a lone { brace", "a lone '{'"),
+    ("a lone } brace", "a lone '}'"),
+])
+def test_an_unknown_placeholder_is_an_error(placeholder, message):
+    from benchmarks.notes import NotesError, render_notes
+
+    data = notes_results(np.random.default_rng(1))
+    with pytest.raises(NotesError, match=re.escape(message)) as e:
+        render_notes(f"line one\nthe value {placeholder}.\n", source="notes.md", **data)
+    assert str(e.value).startswith("notes.md, line 2: ")
+
+
+def test_report_only_fills_the_notes_and_refuses_a_bad_one(tmp_path, capsys):
+    """`--report-only --notes` end to end on a synthetic work folder: figures filled, or nothing written."""
+    import json
+
+    data = notes_results(np.random.default_rng(3))
+    work = tmp_path / "w"
+    for group in ("table1", "ablation", "margin_study", "n_study"):
+        for summary in data[group].values():  # notes_result labels each summary with its run's key
+            out = work / "eval" / summary["label"]
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "summary.json").write_text(json.dumps(summary))
+    (work / "data").mkdir()
+    (work / "data" / "manifest.csv").write_text("case,patient,split,path\n" + "".join(
+        f"c{k},p{k},{s},c{k}.mha\n" for k, s in enumerate(["train"] * 20 + ["val"] * 4 + ["test"] * 5)))
+    (work / "steps.json").write_text(json.dumps({"train_dc2net_n7_m0.25": {"seconds": 514.6, "command": "dc2 train"}}))
+    notes = tmp_path / "notes.md"
+    notes.write_text("DC2-Net: {table1[DC2-Net].drift_rate_percent:.2f} % over {dataset[test]} test cases "
+                     "({dataset[all]} in all), {steps[train_dc2net_n7_m0.25].minutes:.1f} min.\n")
+    report = tmp_path / "results.md"
+    argv = ["--work", str(work), "--out", str(report), "--report-only", "--no-fig7", "--notes", str(notes)]
+    assert pt.main(argv) == 0
+    mean = np.mean([c["drift_rate_percent"] for c in data["table1"][pt.REFERENCE]["cases"]])
+    text = report.read_text()
+    assert f"DC2-Net: {mean:.2f} % over 5 test cases (29 in all), 8.6 min." in text
+    assert "## Reading these results (written by hand; its figures filled in" in text
+    report.unlink()
+    notes.write_text("fine line\nDC2-Net: {table1[DC2-Net].drift_rate_percnt:.2f} %\n")
+    with pytest.raises(SystemExit, match=r"notes.md, line 2: \{table1\[DC2-Net\].drift_rate_percnt:.2f\}: no case"):
+        pt.main(argv)
+    assert not report.exists()
+    with pytest.raises(SystemExit, match="cannot read --notes .*nope.md"):
+        pt.main([*argv[:-1], str(tmp_path / "nope.md")])
+    assert not report.exists()
