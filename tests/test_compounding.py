@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from dc2core.compounding import CompoundConfig, Grid, Volume, compound, compound_masks, grid_for_sweep
 from dc2core.errors import GeometryError, ResourceError, SweepError
@@ -211,43 +212,37 @@ def test_volume_hit_fraction():
     assert v.hit_fraction == 0.25
 
 
-try:
-    from hypothesis import given, settings, strategies as st
-except ImportError:  # pragma: no cover - hypothesis is a dev dependency
-    given = None
+# torch flushes denormals process-wide (dc2core.runtime), so no subnormal floats here
+angles = st.floats(-179, 179, allow_subnormal=False)
 
-if given is not None:
-    # torch flushes denormals process-wide (dc2core.runtime), so no subnormal floats here
-    angles = st.floats(-179, 179, allow_subnormal=False)
-
-    @settings(max_examples=40, deadline=None)
-    @given(st.tuples(st.floats(-50, 50, allow_subnormal=False), st.floats(-50, 50, allow_subnormal=False), st.floats(-50, 50, allow_subnormal=False), angles, st.floats(-89, 89, allow_subnormal=False), angles),
-           st.tuples(angles, st.floats(-89, 89, allow_subnormal=False), angles),
-           st.tuples(st.floats(0.2, 2.0, allow_subnormal=False), st.floats(0.2, 2.0, allow_subnormal=False), st.floats(0.2, 2.0, allow_subnormal=False)),
-           st.integers(0, 3), st.integers(0, 4))
-    def test_property_pixel_lands_at_rounded_index(pose, rot, spacing, row, col):
-        """Any pose, any oriented anisotropic grid: a pixel's hit is the voxel nearest its world point."""
-        frames = np.zeros((1, 4, 5), np.uint8)
-        frames[0, row, col] = 7
-        field = frames[0] > 0
-        sweep = Sweep(frames=frames, spacing=(0.3, 0.7), poses=params_to_matrix(np.array(pose))[None], field=field)
-        world = sweep.poses[0] @ np.array([col * 0.3, row * 0.7, 0.0, 1.0])
-        direction = params_to_matrix(np.array([0, 0, 0, *rot]))[:3, :3]
-        g0 = Grid(np.zeros(3), np.array(spacing), direction, (1, 1, 1))
-        idx = g0.to_index(world[:3])
-        frac = idx - np.floor(idx)
-        if np.any(np.abs(frac - 0.5) < 1e-3):  # exactly between two voxels: either is right
-            return
-        origin = g0.to_world(np.round(idx) - 2)  # the hit voxel is (2, 2, 2)
-        grid = Grid(origin, np.array(spacing), direction, (5, 5, 5))
-        assert np.allclose(grid.to_index(grid.to_world([[1.5, 2.0, 3.25]])), [[1.5, 2.0, 3.25]])
-        v = compound(sweep, grid=grid, config=CompoundConfig(fill_holes_mm=0))
-        assert v.coverage.sum() == 1 and v.coverage[2, 2, 2] == 1 and v.image[2, 2, 2] == 7
-        lin = compound(sweep, grid=grid, config=CompoundConfig(interpolation="linear", fill_holes_mm=0))
-        assert lin.coverage.sum() == pytest.approx(1.0, abs=1e-5)
-        k, j, i = np.nonzero(lin.coverage)
-        centre = (np.stack([i, j, k], 1) * lin.coverage[k, j, i][:, None]).sum(0)
-        assert np.allclose(grid.to_world(centre), world[:3], atol=1e-3)
+@settings(max_examples=40, deadline=None)
+@given(st.tuples(st.floats(-50, 50, allow_subnormal=False), st.floats(-50, 50, allow_subnormal=False), st.floats(-50, 50, allow_subnormal=False), angles, st.floats(-89, 89, allow_subnormal=False), angles),
+       st.tuples(angles, st.floats(-89, 89, allow_subnormal=False), angles),
+       st.tuples(st.floats(0.2, 2.0, allow_subnormal=False), st.floats(0.2, 2.0, allow_subnormal=False), st.floats(0.2, 2.0, allow_subnormal=False)),
+       st.integers(0, 3), st.integers(0, 4))
+def test_property_pixel_lands_at_rounded_index(pose, rot, spacing, row, col):
+    """Any pose, any oriented anisotropic grid: a pixel's hit is the voxel nearest its world point."""
+    frames = np.zeros((1, 4, 5), np.uint8)
+    frames[0, row, col] = 7
+    field = frames[0] > 0
+    sweep = Sweep(frames=frames, spacing=(0.3, 0.7), poses=params_to_matrix(np.array(pose))[None], field=field)
+    world = sweep.poses[0] @ np.array([col * 0.3, row * 0.7, 0.0, 1.0])
+    direction = params_to_matrix(np.array([0, 0, 0, *rot]))[:3, :3]
+    g0 = Grid(np.zeros(3), np.array(spacing), direction, (1, 1, 1))
+    idx = g0.to_index(world[:3])
+    frac = idx - np.floor(idx)
+    if np.any(np.abs(frac - 0.5) < 1e-3):  # exactly between two voxels: either is right
+        return
+    origin = g0.to_world(np.round(idx) - 2)  # the hit voxel is (2, 2, 2)
+    grid = Grid(origin, np.array(spacing), direction, (5, 5, 5))
+    assert np.allclose(grid.to_index(grid.to_world([[1.5, 2.0, 3.25]])), [[1.5, 2.0, 3.25]])
+    v = compound(sweep, grid=grid, config=CompoundConfig(fill_holes_mm=0))
+    assert v.coverage.sum() == 1 and v.coverage[2, 2, 2] == 1 and v.image[2, 2, 2] == 7
+    lin = compound(sweep, grid=grid, config=CompoundConfig(interpolation="linear", fill_holes_mm=0))
+    assert lin.coverage.sum() == pytest.approx(1.0, abs=1e-5)
+    k, j, i = np.nonzero(lin.coverage)
+    centre = (np.stack([i, j, k], 1) * lin.coverage[k, j, i][:, None]).sum(0)
+    assert np.allclose(grid.to_world(centre), world[:3], atol=1e-3)
 
 
 # ---- the compiled engine against plain numpy references -----------------------------------------

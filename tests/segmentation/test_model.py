@@ -134,10 +134,8 @@ def test_missing_bundled_model_says_how_to_train(tmp_path, monkeypatch):
         load_segmentation_model(None)
 
 
-def test_bundled_model_loads_if_present():
-    if not model_mod.BUNDLED.is_file():
-        pytest.skip("no bundled model in this checkout")
-    m = load_segmentation_model(None)
+def test_bundled_model_loads():
+    m = load_segmentation_model(None)  # tracked in the repository: its absence is a failure
     assert m.config.in_channels >= 1 and m.n_parameters > 0
     assert m.provenance.get("val") is not None
     assert isinstance(np.float64(m.provenance["val"]["patient_dice"]), np.floating)
