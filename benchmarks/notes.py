@@ -29,10 +29,10 @@ naming the file and the placeholder: the report is not written with a hole in it
 """
 from __future__ import annotations
 
-import math
 import re
 
-REFERENCE = "DC2-Net"  # the row the paired statistics compare against (paper_tables.REFERENCE)
+from benchmarks.paper_report import REFERENCE, case_values
+
 SWITCHES = ("attention", "corr", "margin")  # Table III's (attention, L_corr, L_margin)
 _TOKEN = re.compile(r"\{\{|\}\}|\{([^{}]*)\}|[{}]")
 _HEAD = re.compile(r"(\w+)\[([^\]]+)\]")
@@ -163,20 +163,10 @@ def _row(name: str, row: str, results: dict) -> dict:
     return results[key]
 
 
-def _values(result: dict, key: str) -> dict:
-    """case -> finite value of one metric (paper_tables._values)."""
-    out = {}
-    for r in result.get("cases", []):
-        v = r.get(key)
-        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
-            out[r["case"]] = float(v)
-    return out
-
-
 def _statistic(result: dict, key: str, stat: tuple, table1: dict):
     import numpy as np
 
-    vals = _values(result, key)
+    vals = case_values(result, key)
     if not vals:
         raise NotesError(f"no case has a value of {key!r}")
     what, arg = stat
@@ -197,7 +187,7 @@ def _statistic(result: dict, key: str, stat: tuple, table1: dict):
         raise NotesError(f"unknown statistic {what!r}; known: mean, std, n, p, wilcoxon, ref_lower, common, case[ID]")
     if REFERENCE not in table1:
         raise NotesError(f"the paired statistics compare with {REFERENCE}, which was not evaluated")
-    ref = _values(table1[REFERENCE], key)
+    ref = case_values(table1[REFERENCE], key)
     common = sorted(set(vals) & set(ref))
     a, b = np.array([vals[c] for c in common]), np.array([ref[c] for c in common])
     if what == "common":

@@ -1,4 +1,4 @@
-"""The report code of benchmarks/paper_tables.py on fake evaluation results (formatting only)."""
+"""benchmarks/paper_report.py and paper_tables.py on fake evaluation results (formatting, plan, steps)."""
 import math
 import re
 import tomllib
@@ -6,6 +6,7 @@ import tomllib
 import numpy as np
 import pytest
 
+from benchmarks import paper_report as pr
 from benchmarks import paper_tables as pt
 
 
@@ -16,7 +17,7 @@ def fake_result(label, rng, drift=10.0, dice=0.8, n=6):
                "frame_error_mm": 1 + rng.normal(0, 0.1), "final_drift_mm": drift + rng.normal(0, 1),
                "drift_rate_percent": drift + rng.normal(0, 1), "dice": dice + rng.normal(0, 0.01),
                "volume_error_cc": 3 + rng.normal(0, 0.2)}
-        for d in pt.DOF:
+        for d in pr.DOF:
             row[f"corr_{d}"] = float(np.clip(dice - 0.2 + rng.normal(0, 0.05), -1, 1))
             row[f"true_mean_{d}"] = float(rng.normal())
             row[f"pred_mean_{d}"] = row[f"true_mean_{d}"] + float(rng.normal(0, 0.1))
@@ -32,7 +33,7 @@ def results():
 
 
 def test_metric_table_bold_best_and_pvalues(results):
-    md = pt.metric_table(results)
+    md = pr.metric_table(results)
     lines = md.split("\n")
     assert lines[0].startswith("| Method | Distance Error (mm)") and "p vs DC2-Net" in lines[0]
     assert len(lines) == 2 + 3
@@ -40,7 +41,7 @@ def test_metric_table_bold_best_and_pvalues(results):
     assert dc2.count("**") == 2 * 6  # best in every column
     assert "**" not in lines[2]
     assert "Drift Rate: " in lines[2] and dc2.endswith("— |")
-    p = pt.pvalue_vs(results["Linear Motion"], results[pt.REFERENCE], "drift_rate_percent")
+    p = pr.pvalue_vs(results["Linear Motion"], results[pt.REFERENCE], "drift_rate_percent")
     assert p < 1e-3
 
 
@@ -50,18 +51,18 @@ def test_metric_table_leaves_out_missing_columns_and_nan():
     for c in r["cases"]:
         del c["dice"], c["volume_error_cc"]
     r["cases"][0]["final_drift_mm"] = float("nan")
-    md = pt.metric_table({"A": r}, reference=None)
+    md = pr.metric_table({"A": r}, reference=None)
     assert "Dice" not in md and "p vs" not in md
-    assert pt.mean_std(pt._values(r, "final_drift_mm").values())[2] == 5
+    assert pr.mean_std(pr.case_values(r, "final_drift_mm").values())[2] == 5
 
 
 def test_ablation_and_correlation_tables(results):
-    abl = pt.ablation_table({(False, False, False): results["Linear Motion"], (True, True, True): results[pt.REFERENCE]})
+    abl = pr.ablation_table({(False, False, False): results["Linear Motion"], (True, True, True): results[pt.REFERENCE]})
     lines = abl.split("\n")
     assert lines[0].startswith("| Attention | L_corr | L_margin | Distance Error")
     assert lines[2].startswith("|  |  |  |") and lines[3].startswith("| ✓ | ✓ | ✓ |")
     assert len(lines[1].split("|")) == len(lines[0].split("|"))
-    cor = pt.correlation_table({k: results[k] for k in ("DCL-Net", pt.REFERENCE)})
+    cor = pr.correlation_table({k: results[k] for k in ("DCL-Net", pt.REFERENCE)})
     assert cor.split("\n")[2].startswith("| tX | 0.6") and cor.split("\n")[-1].startswith("| Mean |")
 
 
@@ -209,7 +210,7 @@ def test_notes_figures_are_the_results_figures():
     got = render_notes(f"{{table1[DC2-Net].drift_rate_percent:.2f}} ± {{table1[DC2-Net].drift_rate_percent.std:.1f}}, "
                        f"{{{row}.n}} {{{row}.common}} {{{row}.ref_lower}} {{{row}.case[c2]:.0f}} "
                        f"{{{row}.p:.6f}} {{{row}.wilcoxon:.6f}} {{{{literal}}}}", table1=table1)
-    p = pt.pvalue_vs(table1["Linear Motion"], table1[pt.REFERENCE], "drift_rate_percent")
+    p = pr.pvalue_vs(table1["Linear Motion"], table1[pt.REFERENCE], "drift_rate_percent")
     w = stats.wilcoxon(lin[:3], dc2[:3]).pvalue
     assert got == f"12.00 ± 2.0, 4 3 2 30 {p:.6f} {w:.6f} {{literal}}"
 
