@@ -12,21 +12,20 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileFormatError, GeometryError
+from ..options import FORMATS
 from .outputs import atomic_file
 
-__all__ = ["write_image", "read_image", "write_volume_outputs", "image_suffix", "FORMATS"]
-
-#: file extension of each format name the CLI accepts
-FORMATS = {"nii.gz": ".nii.gz", "nii": ".nii", "nrrd": ".nrrd", "mha": ".mha"}
+__all__ = ["write_image", "read_image", "image_suffix"]
 
 
 def image_suffix(path: str | Path) -> str:
-    """The format extension of ``path`` ('.nii.gz', '.nii', '.nrrd' or '.mha')."""
+    """The format extension of ``path`` ('.nii.gz', '.nii', '.nrrd' or '.mha': :data:`dc2core.options.FORMATS`)."""
     name = Path(path).name.lower()
-    for ext in (".nii.gz", ".nii", ".nrrd", ".mha"):
-        if name.endswith(ext):
-            return ext
-    raise FileFormatError(f"unknown image format; expected a name ending in {', '.join(FORMATS.values())}", path=path)
+    for fmt in FORMATS:  # "nii.gz" is tried before "nii"
+        if name.endswith("." + fmt):
+            return "." + fmt
+    raise FileFormatError(f"unknown image format; expected a name ending in "
+                          f"{', '.join('.' + f for f in FORMATS)}", path=path)
 
 
 def write_image(array: np.ndarray, grid, path: str | Path, *, overwrite: bool = False) -> Path:
@@ -76,27 +75,3 @@ def read_image(path: str | Path):
     grid = Grid(origin=np.array(img.GetOrigin()), spacing=np.array(img.GetSpacing()), direction=d,
                 size=img.GetSize())
     return sitk.GetArrayFromImage(img), grid
-
-
-def write_volume_outputs(volume, segmentation, out_dir: str | Path, fmt: str = "nii.gz") -> dict[str, str]:
-    """Write ``volume.<fmt>``, ``coverage.<fmt>`` and (when given) ``segmentation.<fmt>`` into a folder.
-
-    Args:
-        volume: :class:`~dc2core.compounding.Volume` (image + coverage on its grid).
-        segmentation: (nz, ny, nx) uint8 labelmap on the same grid, or None.
-        out_dir: an existing folder (typically the staging folder of an ``OutputDir``).
-        fmt: "nii.gz", "nii", "nrrd" or "mha".
-
-    Returns:
-        {"volume": file name, "coverage": ..., ["segmentation": ...]}.
-    """
-    if fmt not in FORMATS:
-        raise FileFormatError(f"unknown image format {fmt!r}; expected one of {', '.join(FORMATS)}")
-    out = Path(out_dir)
-    names = {"volume": f"volume{FORMATS[fmt]}", "coverage": f"coverage{FORMATS[fmt]}"}
-    write_image(volume.image, volume.grid, out / names["volume"])
-    write_image(volume.coverage, volume.grid, out / names["coverage"])
-    if segmentation is not None:
-        names["segmentation"] = f"segmentation{FORMATS[fmt]}"
-        write_image(np.asarray(segmentation, dtype=np.uint8), volume.grid, out / names["segmentation"])
-    return names
