@@ -16,8 +16,8 @@ from pathlib import Path
 
 from .errors import DC2Error
 
-MANIFEST_FIELDS = ["case", "input", "status", "out_dir", "volume", "segmentation", "prostate_cc",
-                   "sweep_length_mm", "frames", "seconds", "error"]
+MANIFEST_FIELDS = ["case", "input", "status", "trust", "trust_reasons", "out_dir", "volume", "segmentation",
+                   "prostate_cc", "final_drift_mm_p90", "sweep_length_mm", "frames", "seconds", "error"]
 
 
 def _suffixes() -> tuple[str, ...]:
@@ -117,15 +117,24 @@ def _run_case(case: dict, out_root: str) -> dict:
     try:
         rec = reconstruct(case["input"], opts, masks=case["masks"], out_dir=out)
         r = rec.report
-        row.update(status="ok", volume=rec.files.get("volume", ""), segmentation=rec.files.get("segmentation", ""),
-                   prostate_cc=r["prostate_volume_cc"] if r["prostate_volume_cc"] is not None else "",
-                   sweep_length_mm=f"{r['sweep_length_mm']:.2f}", frames=r["frames"], error="")
+        row.update(status="ok", error="", **_report_columns(r))
     except DC2Error as e:
         row.update(status="failed", error=str(e))
     except Exception as e:  # noqa: BLE001 - one broken case must never stop the others
         row.update(status="failed", error=f"{type(e).__name__}: {e} | {traceback.format_exc(limit=2).strip().splitlines()[-1]}")
     row["seconds"] = f"{time.perf_counter() - t0:.2f}"
     return row
+
+
+def _report_columns(r: dict) -> dict:
+    """The manifest columns read from a case's report.json."""
+    files, trust, unc = r.get("files", {}), r.get("trust") or {}, r.get("uncertainty") or {}
+    cc, p90 = r.get("prostate_volume_cc"), unc.get("final_drift_mm_p90")
+    return {"volume": files.get("volume", ""), "segmentation": files.get("segmentation", ""),
+            "prostate_cc": "" if cc is None else cc, "sweep_length_mm": f"{r.get('sweep_length_mm', 0):.2f}",
+            "frames": r.get("frames", ""), "trust": trust.get("verdict", ""),
+            "trust_reasons": " | ".join(trust.get("reasons", [])),
+            "final_drift_mm_p90": "" if p90 is None else f"{p90:.2f}"}
 
 
 def _finished_row(case: dict, out: Path) -> dict | None:
@@ -138,11 +147,8 @@ def _finished_row(case: dict, out: Path) -> dict | None:
         r = json.loads(rep.read_text())
     except (OSError, ValueError):
         return None
-    files = r.get("files", {})
-    return {"case": case["case"], "input": case["input"], "status": "ok", "out_dir": str(out),
-            "volume": files.get("volume", ""), "segmentation": files.get("segmentation", ""),
-            "prostate_cc": r.get("prostate_volume_cc") or "", "sweep_length_mm": f"{r.get('sweep_length_mm', 0):.2f}",
-            "frames": r.get("frames", ""), "seconds": "", "error": ""}
+    return {"case": case["case"], "input": case["input"], "status": "ok", "out_dir": str(out), "seconds": "",
+            "error": "", **_report_columns(r)}
 
 
 def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress_format: str = "auto",

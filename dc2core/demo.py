@@ -88,13 +88,24 @@ def _run(args) -> int:
     if rec.report["prostate_volume_cc"] is not None:
         print(f"         prostate volume     {rec.report['prostate_volume_cc']:8.2f} cc (estimated), "
               f"{gt_seg.sum() * np.prod(gt.grid.spacing) / 1000:.2f} cc (ground-truth reconstruction)")
+    u, trust = rec.report.get("uncertainty"), rec.report["trust"]
+    if u:
+        print(f"         drift band (p90)    {u['final_drift_mm_p90']:8.2f} mm at the last frame "
+              f"(true: {m.get('final_drift_centre_mm', float('nan')):.2f} mm)")
+    print(f"[demo] trust: {trust['verdict']}" + (f" ({'; '.join(trust['reasons'])})" if trust["reasons"] else ""))
     if not args.no_render:
         from .render import render_panels
+        from .report import frame_centre_mm
 
+        c = np.append(frame_centre_mm(sweep), 1.0)
+        estimated = {"trajectory": (rec.poses @ c)[:, :3]}
+        if rec.uncertainty is not None:
+            estimated["tube_mm"] = rec.uncertainty.centre_p90_mm
         png = render_panels([
-            {"title": "DC2-Net (no tracking)", "volume": rec.volume.image, "grid": rec.volume.grid,
-             "segmentation": rec.segmentation},
-            {"title": "Ground truth (tracked)", "volume": gt.image, "grid": gt.grid, "segmentation": gt_seg},
+            {"title": "DC2-Net (no tracking), 90 % drift tube", "volume": rec.volume.image, "grid": rec.volume.grid,
+             "segmentation": rec.segmentation, **estimated},
+            {"title": "Ground truth (tracked)", "volume": gt.image, "grid": gt.grid, "segmentation": gt_seg,
+             "trajectory": (sweep.poses @ c)[:, :3]},
         ], out / "reconstruction.png")
         print(f"[demo] picture: {png}")
     (out / "demo.json").write_text(json.dumps({"seed": args.seed, "frames": sweep.n_frames, "metrics": m}, indent=2))

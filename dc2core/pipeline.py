@@ -39,6 +39,8 @@ class Reconstruction:
         out_dir: where the outputs were written, or None.
         files: {role: file name} of the written outputs.
         estimate: the estimator's full :class:`~dc2core.estimators.MotionEstimate` (sensorless only).
+        uncertainty: the trajectory's :class:`~dc2core.uncertainty.TrajectoryUncertainty`, when the
+            estimator has a calibrated drift model (sensorless only).
     """
 
     volume: Any
@@ -49,6 +51,7 @@ class Reconstruction:
     out_dir: Path | None = None
     files: dict = field(default_factory=dict)
     estimate: Any = None
+    uncertainty: Any = None
 
 
 class _Clock:
@@ -123,6 +126,9 @@ def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progres
 
 
 def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, progress, **write) -> Reconstruction:
+    from .trust import verdict
+
+    rec.report["trust"] = verdict(rec.report)
     rec.report["timings_s"] = clock.total()
     if out_dir is not None:
         from .report import write_outputs
@@ -153,6 +159,29 @@ def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", prog
     first = sweep.require_poses(why="--anchor first-pose")[0] if anchor == "first-pose" else np.eye(4)
     est = estimator.predict(sweep.with_(poses=None), progress=progress)
     return integrate(est.motions, anchor=first), est
+
+
+def _uncertainty(estimator, est, sweep, report):
+    """The drift band of the estimate (report["uncertainty"]), or None without a drift model."""
+    from .uncertainty import find_drift_model, propagate
+
+    model = find_drift_model(estimator)
+    if model is None:
+        report["uncertainty"] = None
+        return None
+    unc = propagate(est.params, model, frame_shape=sweep.shape, spacing=sweep.spacing)
+    cc = report["prostate_volume_cc"]
+    report["uncertainty"] = {
+        "final_drift_mm_p90": unc.final_drift_mm_p90,
+        "final_drift_mm_p50": unc.final_drift_mm_p50,
+        "sweep_length_mm_interval": list(unc.sweep_length_mm_interval),
+        # The elevational extent scales the volume: the gland's volume scales with the path length.
+        "prostate_volume_cc_interval": None if cc is None else [cc * r for r in unc.length_ratio_interval],
+        "final_corner_std_mm": float(unc.corner_std_mm[-1]),
+        "method": "sweep-wide bias + per-gap noise, Monte Carlo, split-conformal scale (dc2core/uncertainty.py)",
+        "calibrated_on": model.calibrated_on, "calibration_sweeps": model.n_sweeps,
+    }
+    return unc
 
 
 def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", out_dir=None,
@@ -203,6 +232,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
                   note="Motion estimated from the images alone (the input's tracking, if any, is used only for "
                        "the metrics)." + (" The bundled model was trained on simulated transrectal sweeps only "
                                           "(see dc2core/weights/README.md)." if description.get("bundled") else ""))
+    unc = _uncertainty(estimator, est, sweep, report)
     if opts.evaluate and sweep.poses is not None:
         from .evaluation import evaluate_sweep
 
@@ -214,7 +244,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
         report["metrics_vs_tracking"] = m
         clock.stage("evaluate", t0)
     rec = Reconstruction(volume=volume, segmentation=seg.labelmap, poses=poses, motion=est.params, report=report,
-                         estimate=est)
+                         estimate=est, uncertainty=unc)
     return _finish(rec, sweep, opts, out_dir, clock, progress, trajectory=True)
 
 

@@ -27,7 +27,9 @@ def image_data(array: np.ndarray, grid):
 def render_panels(panels: list[dict], path, *, window=(1600, 700)) -> str:
     """Render side-by-side panels, each ``{"title", "volume", "grid", "segmentation" (optional)}``.
 
-    Each panel shows three orthogonal slices of the volume (grey) and the prostate surface (red).
+    Each panel shows three orthogonal slices of the volume (grey) and the prostate surface (red);
+    with ``"trajectory"`` ((T, 3) world mm of the frame centres) the path (yellow), and with
+    ``"tube_mm"`` ((T,) radii) its 90 % uncertainty tube (translucent blue).
     """
     pv = _pyvista()
     plotter = pv.Plotter(shape=(1, len(panels)), off_screen=True, window_size=list(window))
@@ -46,6 +48,15 @@ def render_panels(panels: list[dict], path, *, window=(1600, 700)) -> str:
             surf = image_data(seg.astype(np.float32), panel["grid"]).contour([0.5])
             if surf.n_points:
                 plotter.add_mesh(surf.smooth(n_iter=30), color="red", opacity=0.6)
+        path_mm = panel.get("trajectory")
+        if path_mm is not None and len(path_mm) > 1:
+            line = pv.lines_from_points(np.asarray(path_mm, float))
+            plotter.add_mesh(line, color="yellow", line_width=3)
+            radii = panel.get("tube_mm")
+            if radii is not None and np.max(radii) > 0:
+                line.point_data["radius"] = np.maximum(np.asarray(radii, float), 1e-3)
+                tube = line.tube(scalars="radius", absolute=True, n_sides=16)
+                plotter.add_mesh(tube, color="dodgerblue", opacity=0.25)
         plotter.add_text(panel["title"], font_size=11)
         plotter.camera_position = "iso"
         if k:

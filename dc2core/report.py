@@ -11,7 +11,10 @@ complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/fi
 - ``sweep_length_mm``: path length of the frame centre along the trajectory used;
 - ``trajectory``: ``"estimated"`` (with ``motion_estimator``: what estimated it) or ``"tracked"``;
 - ``warnings``, ``timings_s`` (read, motion, compound, segmentation, evaluate, write, total), ``files``;
-- ``metrics_vs_tracking`` for a sensorless run of a tracked input (:mod:`dc2core.evaluation`).
+- ``metrics_vs_tracking`` for a sensorless run of a tracked input (:mod:`dc2core.evaluation`);
+- ``uncertainty`` (sensorless: the calibrated drift band, :mod:`dc2core.uncertainty`, or null),
+  ``segmentation.confidence`` (predicted masks: :mod:`dc2core.segmentation.confidence`) and
+  ``trust`` (``verdict`` ok / doubtful and its ``reasons``: :mod:`dc2core.trust`).
 """
 from __future__ import annotations
 
@@ -42,6 +45,11 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
     """The part of ``report.json`` every command shares (see the module docstring)."""
     voxel_cc = float(volume.grid.voxel_volume_mm3) / 1000.0
     cc = None if seg.labelmap is None else float(seg.labelmap.sum() * voxel_cc)
+    seg_info = None if seg.labelmap is None else {"source": seg.source, "prostate_volume_cc": cc}
+    if seg_info is not None and seg.source == "predicted":
+        from .segmentation.confidence import segmentation_confidence
+
+        seg_info["confidence"] = segmentation_confidence(seg.per_frame)
     return {
         "command": command,
         "input": str(sweep.meta.get("source", sweep.name)),
@@ -57,17 +65,24 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
             "hit_fraction": float(volume.hit_fraction),
         },
         "compounding": asdict(compound_config),
-        "segmentation": None if seg.labelmap is None else {"source": seg.source, "prostate_volume_cc": cc},
+        "segmentation": seg_info,
         "prostate_volume_cc": cc,
         "warnings": list(warnings),
     }
 
 
-def write_trajectory_csv(poses: np.ndarray, path: Path) -> None:
-    """One row per frame: index, then the 16 numbers of frame_to_world row by row (mm)."""
+def write_trajectory_csv(poses: np.ndarray, path: Path, uncertainty=None) -> None:
+    """One row per frame: index, the 16 numbers of frame_to_world row by row (mm), and with an
+    ``uncertainty`` (:class:`~dc2core.uncertainty.TrajectoryUncertainty`) two more columns,
+    ``centre_std_mm`` and ``corner_std_mm``: the frame's position spread (readers of the first 17
+    columns are unaffected)."""
     header = "frame," + ",".join(f"m{r}{c}" for r in range(4) for c in range(4))
-    rows = np.column_stack([np.arange(len(poses)), poses.reshape(len(poses), 16)])
-    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.9g"] * 16)
+    cols = [np.arange(len(poses)), poses.reshape(len(poses), 16)]
+    if uncertainty is not None:
+        header += ",centre_std_mm,corner_std_mm"
+        cols += [uncertainty.centre_std_mm, uncertainty.corner_std_mm]
+    rows = np.column_stack(cols)
+    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.9g"] * (rows.shape[1] - 1))
 
 
 def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool = False,
@@ -94,7 +109,7 @@ def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool =
             write_image(rec.segmentation.astype(np.uint8), rec.volume.grid, stage / f"segmentation.{fmt}")
             files["segmentation"] = f"segmentation.{fmt}"
         if trajectory:
-            write_trajectory_csv(rec.poses, stage / "trajectory.csv")
+            write_trajectory_csv(rec.poses, stage / "trajectory.csv", rec.uncertainty)
             files["trajectory_csv"] = "trajectory.csv"
             write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), stage / "trajectory.igs.mha")
             files["trajectory_metafile"] = "trajectory.igs.mha"

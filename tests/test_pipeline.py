@@ -199,3 +199,42 @@ def test_a_classical_estimator_file_is_a_model(sweep_file, tmp_path):
     assert rep["motion_estimator"]["kind"] == "linear"
     np.testing.assert_allclose(np.loadtxt(tmp_path / "o" / "trajectory.csv", delimiter=",", skiprows=1)[:, 1:]
                                .reshape(-1, 4, 4), g.integrate(np.tile(est.params, (15, 1))), atol=1e-6)
+
+
+def test_a_calibrated_estimator_reports_its_drift_band_and_trust(sweep_file, tmp_path):
+    """An estimator file with a drift model: report.json's uncertainty, trajectory.csv's two std
+    columns, and the trust verdict on stderr and in the report."""
+    from dc2core.estimators import LinearMotion
+    from dc2core.uncertainty import DriftModel
+
+    s = read_sweep(sweep_file)
+    est = LinearMotion()
+    est.fit([s])
+    path = est.save(tmp_path / "linear.json")
+    d = json.loads(path.read_text())
+    d["uncertainty"] = DriftModel(bias_std=[0.05] * 6, noise_std=[0.02] * 6, n_sweeps=20,
+                                  calibrated_on="test").to_dict()
+    path.write_text(json.dumps(d))
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "o", "--model", path, "--no-segmentation")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    u = rep["uncertainty"]
+    assert u["final_drift_mm_p90"] > u["final_drift_mm_p50"] > 0 and u["calibration_sweeps"] == 20
+    lo, hi = u["sweep_length_mm_interval"]
+    assert lo < rep["sweep_length_mm"] < hi
+    csv = np.loadtxt(tmp_path / "o" / "trajectory.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "o" / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert csv.shape == (16, 19) and header[17:] == ["centre_std_mm", "corner_std_mm"]
+    assert csv[0, 17] == 0 and (np.diff(csv[:, 17]) >= 0).all()  # the spread grows along the sweep
+    assert rep["trust"]["verdict"] in ("ok", "doubtful")
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["trust"] == rep["trust"]["verdict"] and summary["final_drift_mm_p90"] > 0
+    if rep["trust"]["verdict"] == "doubtful":
+        assert "dc2: trust: doubtful: " in r.stderr
+
+
+def test_no_drift_band_is_a_trust_reason(tiny_model, sweep_file, tmp_path):
+    rec = reconstruct(sweep_file, model=tiny_model, segmentation="none")
+    assert rec.report["uncertainty"] is None and rec.uncertainty is None
+    assert rec.report["trust"]["verdict"] == "doubtful"
+    assert any("no calibrated drift band" in x for x in rec.report["trust"]["reasons"])

@@ -178,9 +178,23 @@ def collect_outputs(out_dir: str | Path) -> DC2Outputs:
                       trajectory=traj if traj.is_file() else None, report=report)
 
 
+def trust_text(report: dict) -> list[str]:
+    """The headline of the panel: dc2's trust verdict, its reasons and the drift band (if any)."""
+    trust = report.get("trust") if isinstance(report.get("trust"), dict) else None
+    if trust is None:
+        return []
+    lines = [f"TRUST: {str(trust.get('verdict', '?')).upper()}"]
+    lines += [f"  - {r}" for r in trust.get("reasons", [])]
+    unc = report.get("uncertainty") if isinstance(report.get("uncertainty"), dict) else None
+    if unc and "final_drift_mm_p90" in unc:
+        lines.append(f"  drift band: the last frame is within {unc['final_drift_mm_p90']:.1f} mm of its estimated "
+                     "place in 90 % of calibrated sweeps")
+    return lines + [""]
+
+
 def report_text(report: dict, *, indent: int = 0) -> str:
-    """A readable, stable rendering of ``report.json`` for the module panel."""
-    lines = []
+    """A readable, stable rendering of ``report.json`` for the module panel (trust verdict first)."""
+    lines = trust_text(report) if indent == 0 else []
     pad = "  " * indent
     for key, value in report.items():
         if isinstance(value, dict):

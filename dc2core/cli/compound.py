@@ -42,8 +42,11 @@ def run(args) -> int:
     masks = None if args.no_masks else (args.masks or "auto")
     rec = compound_sweep(args.input, opts, masks=masks, poses_csv=args.poses_csv, out_dir=args.out,
                          progress=Progress(args.progress_format))
+    from .reconstruct import print_trust
+
     r = rec.report
-    summary = {"out": str(args.out), "frames": r["frames"], "size": r["volume"]["size"],
+    print_trust(r, args.progress_format)
+    summary = {"out": str(args.out), "frames": r["frames"], "size": r["volume"]["size"], "trust": r["trust"]["verdict"],
                "hit_fraction": round(r["volume"]["hit_fraction"], 4), "prostate_volume_cc": r["prostate_volume_cc"],
                "seconds": round(r["timings_s"]["total"], 2)}
     if args.progress_format == "jsonl":

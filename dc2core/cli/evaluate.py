@@ -8,6 +8,10 @@ Output folder::
     motion/<case>.csv         true and predicted (T-1, 6) inter-frame motion, mm/deg
     estimator.json            the fitted classical estimator (for --method; a --model for
                               dc2 reconstruct / evaluate)
+    uncertainty.json          the estimator's drift band calibrated on these cases (>= 3 cases;
+                              dc2core/uncertainty.py): put it beside a model as
+                              <stem>.uncertainty.json (or under "uncertainty" in a .json
+                              estimator) and reconstructions report their band
     plots/<case>_trajectory.png, plots/<case>_motion.png, plots/summary.png
 """
 from __future__ import annotations
@@ -202,6 +206,7 @@ def run(args) -> int:
 
     from ..evaluation import evaluate_sweep
     from ..geometry import poses_to_params
+    from ..uncertainty import find_drift_model, fit_drift_model, propagate
     from ..io.outputs import OutputDir
     from ..metrics import summarize
     from ..progress import Progress
@@ -220,7 +225,8 @@ def run(args) -> int:
         plots = stage / "plots"
         if not args.no_plots:
             plots.mkdir()
-        results = []
+        results, drift_cases = [], []
+        band = find_drift_model(estimator)
         progress.stage("evaluate", len(test_rows))
         for k, r in enumerate(test_rows):
             sweep = load_case(r)
@@ -228,13 +234,21 @@ def run(args) -> int:
             pred = estimator.predict(sweep.with_(poses=None)).params
             row = {"case": r["case"], "patient": r["patient"],
                    **evaluate_sweep(sweep, pred, voxel_mm=args.voxel, pixel_step=args.pixel_step)}
+            if band is not None:  # the estimator's own drift band, and whether it held here
+                p90 = propagate(pred, band, frame_shape=sweep.shape, spacing=sweep.spacing).final_drift_mm_p90
+                row["final_drift_mm_p90"] = p90
+                row["drift_within_band"] = float(row["final_drift_centre_mm"] <= p90)
             results.append(row)
+            drift_cases.append((poses_to_params(sweep.poses), pred, sweep.shape, sweep.spacing))
             _write_motion(stage / "motion" / f"{r['case']}.csv", poses_to_params(sweep.poses), pred)
             if not args.no_plots:
                 _plot_case(plots, sweep, pred)
             progress.update(k + 1, len(test_rows), case=r["case"])
         progress.close()
         summary = summarize(results)
+        if len(drift_cases) >= 3:
+            fit_drift_model(drift_cases, calibrated_on=f"{args.data} split={args.split} ({len(drift_cases)} sweeps)"
+                            ).save(stage / "uncertainty.json")
         _write_csv(stage / "cases.csv", results)
         (stage / "cases.json").write_text(json.dumps(results, indent=1))
         _write_csv(stage / "summary.csv", [{"metric": k, **v} for k, v in summary.items()])

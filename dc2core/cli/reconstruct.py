@@ -29,14 +29,30 @@ def configure(p):
     add_reconstruction_options(p)
 
 
+def print_trust(report: dict, progress_format: str) -> None:
+    """The trust verdict on stderr: one line when doubtful (a "message" event in jsonl mode)."""
+    import json
+    import sys
+
+    t = report.get("trust") or {}
+    if t.get("verdict") != "doubtful":
+        return
+    text = "dc2: trust: doubtful: " + "; ".join(t["reasons"])
+    sys.stderr.write((json.dumps({"event": "message", "text": text}) if progress_format == "jsonl" else text) + "\n")
+
+
 def print_summary(args, rec) -> None:
-    """The one-line JSON summary on stdout (or a "done" event in jsonl mode)."""
+    """The trust verdict (stderr) and the one-line JSON summary on stdout (or a "done" event in jsonl mode)."""
     import json
     import sys
 
     r = rec.report
+    print_trust(r, args.progress_format)
     summary = {"out": str(rec.out_dir), "frames": r["frames"], "sweep_length_mm": round(r["sweep_length_mm"], 2),
-               "prostate_volume_cc": r["prostate_volume_cc"], "seconds": round(r["timings_s"]["total"], 2)}
+               "prostate_volume_cc": r["prostate_volume_cc"], "trust": r["trust"]["verdict"],
+               "seconds": round(r["timings_s"]["total"], 2)}
+    if r.get("uncertainty"):
+        summary["final_drift_mm_p90"] = round(r["uncertainty"]["final_drift_mm_p90"], 2)
     m = r.get("metrics_vs_tracking", {})
     summary.update({k: m[k] for k in ("final_drift_mm", "drift_rate_percent", "dice") if k in m})
     if args.progress_format == "jsonl":

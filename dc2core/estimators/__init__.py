@@ -44,9 +44,14 @@ def _load_json(path: Path):
         raise FileFormatError(f"expected a motion-estimator JSON with kind in {sorted(FITTED_KINDS)}, "
                               f"found {kind!r}", path=path)
     try:
-        return FITTED_KINDS[kind].from_dict(d)
+        est = FITTED_KINDS[kind].from_dict(d)
     except (DC2Error, TypeError, ValueError) as e:
         raise FileFormatError(str(e), path=path) from e
+    if d.get("uncertainty") is not None:  # a drift band calibrated for this estimator (dc2core.uncertainty)
+        from ..uncertainty import DriftModel
+
+        est.uncertainty = DriftModel.from_dict(d["uncertainty"], path=path)
+    return est
 
 
 def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: int = 16) -> MotionEstimator:

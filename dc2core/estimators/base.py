@@ -58,6 +58,10 @@ class MotionEstimator(Protocol):
 
     Attributes:
         kind: the registry name of the method ("learned", "linear", "decorrelation", ...).
+
+    Optionally ``uncertainty``: a :class:`dc2core.uncertainty.DriftModel` calibrated for it (a
+    fitted JSON estimator carries it under "uncertainty"; a network's sits beside its file as
+    ``<stem>.uncertainty.json``).
     """
 
     kind: str

@@ -137,3 +137,12 @@ def test_report_text():
                                 "poses": list(range(20))})
     assert text.splitlines() == ["frames: 120", "sweep_length_mm: 41.23", "timings_s:", "  infer: 3.5",
                                  "poses: [20 values]"]
+
+
+def test_report_text_leads_with_the_trust_verdict():
+    text = results.report_text({"frames": 3, "trust": {"verdict": "doubtful", "reasons": ["wide drift band"]},
+                                "uncertainty": {"final_drift_mm_p90": 7.25}})
+    lines = text.splitlines()
+    assert lines[0] == "TRUST: DOUBTFUL" and lines[1] == "  - wide drift band"
+    assert "7.2 mm" in lines[2] and "frames: 3" in text
+    assert results.report_text({"frames": 3}).splitlines()[0] == "frames: 3"

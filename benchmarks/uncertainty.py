@@ -1,0 +1,139 @@
+"""Calibrate and check the drift band of a motion model (issue #16): `python -m benchmarks.uncertainty`.
+
+1. ``dc2 simulate-dataset`` three sets of sweeps the model never saw: a *calibration* set and a
+   *test* set with the bundled model's training geometry and unseen seeds, and a *one-probe* set
+   (one probe model's hardware, like ``make benchmark``'s data: another distribution).
+2. ``dc2 evaluate`` the model on the calibration set: its ``uncertainty.json`` is the drift band
+   fitted there (dc2core/uncertainty.py).
+3. With that band beside a copy of the model (``<stem>.uncertainty.json``), ``dc2 evaluate`` on the
+   test and one-probe sets: per sweep the band's p90 and whether the true final drift (frame
+   centre, first frames aligned) lies below it.
+4. The report (markdown, ``--out``): coverage (target 85-95 %) and mean p90 / mean true drift
+   (target <= 2); ``--install`` copies the band next to the bundled model.
+
+Every step is a real ``dc2`` command (a subprocess); finished steps are kept (``--work``).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED = REPO / "dc2core" / "weights" / "dc2net_small.safetensors"
+#: The bundled model's training geometry (dc2core/weights/README.md), other seeds.
+GEOMETRY = ["--frames", "80", "140", "--height", "240", "--width", "320"]
+SETS = {  # name -> (seed, extra simulate-dataset arguments)
+    "calibration": (7001, []),
+    "test": (7002, []),
+    "one-probe": (7003, ["--one-probe"]),
+}
+
+
+def dc2(*args) -> None:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "dc2core", *map(str, args)], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"dc2 {args[0]} failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
+    print(f"[uncertainty] dc2 {args[0]} {args[1] if len(args) > 1 else ''}: {time.perf_counter() - t0:.0f} s",
+          flush=True)
+
+
+def simulate(work: Path, name: str, patients: int) -> Path:
+    """The set's sweeps, and a manifest in which every case is in split "eval"."""
+    seed, extra = SETS[name]
+    data = work / name
+    if not (data / "manifest.csv").exists():
+        dc2("simulate-dataset", "--out", data, "--patients", patients, "--sweeps-per-patient", 1, "--seed", seed,
+            *GEOMETRY, "--workers", 2, *extra, "--progress-format", "none")
+    every = work / f"{name}-eval"
+    every.mkdir(exist_ok=True)
+    with open(data / "manifest.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        r["split"] = "eval"
+        r["path"] = str((data / r["path"]).resolve())
+        r["mask_path"] = str((data / r["mask_path"]).resolve()) if r.get("mask_path") else ""
+    with open(every / "manifest.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return every
+
+
+def evaluate(work: Path, model: Path, data: Path, name: str) -> dict:
+    out = work / f"eval-{name}"
+    if not (out / "summary.json").exists():
+        dc2("evaluate", "--model", model, "--data", data, "--split", "eval", "--out", out, "--overwrite",
+            "--no-plots", "--progress-format", "none")
+    return json.loads((out / "summary.json").read_text())
+
+
+def coverage_row(name: str, summary: dict) -> dict:
+    cases = summary["cases"]
+    drift = np.array([c["final_drift_centre_mm"] for c in cases])
+    p90 = np.array([c["final_drift_mm_p90"] for c in cases])
+    return {"set": name, "sweeps": len(cases), "coverage": float((drift <= p90).mean()),
+            "mean_p90_mm": float(p90.mean()), "mean_drift_mm": float(drift.mean()),
+            "ratio": float(p90.mean() / drift.mean()), "drift_rate": float(np.mean([c["drift_rate_percent"] for c in cases]))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="benchmark-work/uncertainty", help="work folder (kept; steps resume)")
+    ap.add_argument("--model", default=str(BUNDLED), help="motion model (default: the bundled one)")
+    ap.add_argument("--patients", type=int, default=30, help="sweeps per set (one per patient)")
+    ap.add_argument("--out", default=None, help="write the markdown report here")
+    ap.add_argument("--install", action="store_true", help="copy the band beside the bundled model")
+    args = ap.parse_args(argv)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    model = Path(args.model)
+    t0 = time.perf_counter()
+    data = {name: simulate(work, name, args.patients) for name in SETS}
+    evaluate(work, model, data["calibration"], "calibration")
+    band = work / "eval-calibration" / "uncertainty.json"
+    stem = model.name.split(".")[0]
+    banded = work / "model"
+    banded.mkdir(exist_ok=True)
+    shutil.copy2(model, banded / model.name)
+    shutil.copy2(band, banded / f"{stem}.uncertainty.json")
+    rows = [coverage_row(name, evaluate(work, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
+    fitted = json.loads(band.read_text())
+    if args.install:
+        target = model.with_name(f"{stem}.uncertainty.json")
+        fitted["calibrated_on"] = (f"{args.patients} sweeps simulated by `python -m benchmarks.uncertainty` "
+                                   f"(simulate-dataset --seed {SETS['calibration'][0]} {' '.join(GEOMETRY)})")
+        target.write_text(json.dumps(fitted, indent=2) + "\n")
+        print(f"[uncertainty] installed {target}")
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    lines = [f"Written by `python -m benchmarks.uncertainty --patients {args.patients}"
+             f"{' --install' if args.install else ''}` on {stamp}, {time.perf_counter() - t0:.0f} s of steps "
+             "(2-vCPU CPU VM).", "",
+             f"Model: `{model.name}`; band calibrated on {fitted['n_sweeps']} sweeps "
+             f"(coverage there {100 * fitted['coverage_on_calibration']:.0f} %, conformal factor "
+             f"{fitted['conformal_factor']:.2f}); bias std (tx ty tz mm, ax ay az deg) "
+             f"{' '.join(f'{v:.3f}' for v in fitted['bias_std'])}, per-gap noise std "
+             f"{' '.join(f'{v:.3f}' for v in fitted['noise_std'])}.", "",
+             "| test set | sweeps | true drift below p90 | mean p90 (mm) | mean true final drift (mm) | p90 / drift | mean drift rate (%) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['set']} | {r['sweeps']} | {100 * r['coverage']:.0f} % | {r['mean_p90_mm']:.2f} | "
+                     f"{r['mean_drift_mm']:.2f} | {r['ratio']:.2f} | {r['drift_rate']:.1f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

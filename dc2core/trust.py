@@ -1,0 +1,51 @@
+"""A reconstruction's trust verdict: ``ok`` or ``doubtful``, with the reasons.
+
+One place decides (so the CLI, ``dc2 batch``'s manifest and the Slicer module agree); the
+thresholds are constants here, documented in docs/outputs.md. ``doubtful`` means "check before
+fusing with MRI", not "wrong": each reason names what to check.
+"""
+from __future__ import annotations
+
+__all__ = ["verdict", "VOLUME_RANGE_CC", "MAX_DRIFT_P90_MM", "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN",
+           "MIN_GLAND_FRAMES"]
+
+#: A prostate volume outside this range (cc) is implausible (adult glands: about 10-150 cc).
+VOLUME_RANGE_CC = (5.0, 250.0)
+#: The drift band is wide when its p90 passes this many mm ...
+MAX_DRIFT_P90_MM = 10.0
+#: ... or this fraction of the sweep length.
+MAX_DRIFT_P90_FRACTION = 0.35
+#: The segmentation is hesitant when its mean margin |2p - 1| inside the gland is below this ...
+MIN_SEG_MARGIN = 0.6
+#: ... or when fewer than this fraction of frames show a gland.
+MIN_GLAND_FRAMES = 0.1
+
+
+def verdict(report: dict) -> dict:
+    """``{"verdict": "ok" | "doubtful", "reasons": [...]}`` from a ``report.json`` dict."""
+    reasons = []
+    for w in report.get("warnings", []):
+        if "outside the training range" in w:
+            reasons.append(f"input outside the motion model's training ranges ({w})")
+    if report.get("trajectory") == "estimated":
+        unc = report.get("uncertainty")
+        if not unc:
+            reasons.append("no calibrated drift band for this motion estimator (see docs/outputs.md)")
+        else:
+            p90, length = unc["final_drift_mm_p90"], report.get("sweep_length_mm") or 0.0
+            if p90 > MAX_DRIFT_P90_MM or (length > 0 and p90 > MAX_DRIFT_P90_FRACTION * length):
+                reasons.append(f"wide drift band: the last frame may be {p90:.1f} mm off (p90) over a "
+                               f"{length:.1f} mm sweep")
+    seg = report.get("segmentation") or {}
+    conf = seg.get("confidence")
+    if conf:
+        if conf["margin"] is None or conf["frames_with_gland_fraction"] < MIN_GLAND_FRAMES:
+            reasons.append(f"the segmentation found a gland in only {100 * conf['frames_with_gland_fraction']:.0f} % "
+                           "of the frames")
+        elif conf["margin"] < MIN_SEG_MARGIN:
+            reasons.append(f"low segmentation confidence (margin {conf['margin']:.2f} < {MIN_SEG_MARGIN})")
+    cc = report.get("prostate_volume_cc")
+    if cc is not None and not VOLUME_RANGE_CC[0] <= cc <= VOLUME_RANGE_CC[1]:
+        reasons.append(f"implausible prostate volume {cc:.1f} cc (expected {VOLUME_RANGE_CC[0]:g}-"
+                       f"{VOLUME_RANGE_CC[1]:g} cc)")
+    return {"verdict": "doubtful" if reasons else "ok", "reasons": reasons}

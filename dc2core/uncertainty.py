@@ -1,0 +1,242 @@
+"""How far to trust an estimated trajectory: a calibrated drift band for any motion estimator.
+
+Model
+-----
+An estimator's error on gap ``t`` of a sweep is modelled per DOF as a *sweep-wide bias* ``b``
+(drawn once per sweep, std ``bias_std``) plus *per-gap noise* ``e_t`` (std ``noise_std``):
+``params_true = params_est - b - e_t``. A sensorless estimate drifts mostly through the bias
+(an under-estimated elevational speed, a tilt the network does not see), which grows linearly
+along the sweep, while independent noise grows only as its square root; a band that knew only
+per-gap noise would be too narrow on long sweeps and too wide on short ones.
+
+Propagation (:func:`propagate`) draws ``n_samples`` error realisations, integrates each perturbed
+motion along the sweep (the first frames aligned) and measures, per frame, the spread (mm) of
+the frame's centre and of its four corners, and, for the last frame, the distribution of the
+distance between the estimated and the perturbed centre: ``final_drift_mm_p90`` is its 90th
+percentile, scaled by a *conformal factor* ``q``.
+
+Calibration (:func:`fit_drift_model`) on tracked sweeps the estimator never saw: ``bias_std`` is
+the spread over sweeps of each sweep's mean error, ``noise_std`` the spread of the per-gap error
+around it, and ``q`` is the 90 % quantile of the ratios true final drift / model p90 over the
+calibration sweeps (a split-conformal scale, interpolated rather than taken at the conservative
+``ceil((n+1) 0.9)`` rank, so that the band aims at 90 % rather than above it), so that on new
+sweeps exchangeable with the calibration ones the true final drift lies below the band in about
+90 % of sweeps. The band is only as good as that exchangeability: a probe, depth or motion unlike the
+calibration sweeps is not covered, and the report says so through its other trust reasons.
+
+Files: a model's drift model lives beside it as ``<model stem>.uncertainty.json`` (the bundled
+model's ships in ``dc2core/weights/``) or inside a fitted ``.json`` estimator under
+``"uncertainty"``; ``dc2 evaluate`` writes ``uncertainty.json`` fitted on the split it evaluated.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DC2Error, FileFormatError
+
+__all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
+           "COVERAGE", "N_SAMPLES"]
+
+#: The band's nominal coverage (the p90 of the final drift).
+COVERAGE = 0.9
+#: Monte-Carlo draws per propagation (the p90 is then within about 2 % of its limit).
+N_SAMPLES = 400
+
+
+@dataclass(frozen=True)
+class DriftModel:
+    """A motion estimator's calibrated error model (see the module docstring).
+
+    Attributes:
+        bias_std: (6,) per-DOF std of the sweep-wide bias, mm and degrees.
+        noise_std: (6,) per-DOF std of the per-gap noise, mm and degrees.
+        conformal_factor: q, the scale that makes the model's p90 cover 90 % of calibration sweeps.
+        n_sweeps: calibration sweeps.
+        calibrated_on: where they came from (dataset, split), for the report.
+        coverage_on_calibration: fraction of calibration sweeps whose true final drift lies below
+            the band (about 0.9 by construction).
+    """
+
+    bias_std: tuple
+    noise_std: tuple
+    conformal_factor: float = 1.0
+    n_sweeps: int = 0
+    calibrated_on: str = ""
+    coverage_on_calibration: float | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("bias_std", "noise_std"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (6,) or not (np.isfinite(v).all() and (v >= 0).all()):
+                raise DC2Error(f"{name} must be 6 finite values >= 0 (mm, mm, mm, deg, deg, deg), got {v.tolist()}")
+            object.__setattr__(self, name, tuple(float(x) for x in v))
+        if not (math.isfinite(self.conformal_factor) and self.conformal_factor > 0):
+            raise DC2Error(f"conformal_factor must be > 0, got {self.conformal_factor!r}")
+
+    def to_dict(self) -> dict:
+        return {"kind": "drift-model", **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict, *, path=None) -> "DriftModel":
+        if not isinstance(d, dict) or d.get("kind") != "drift-model":
+            raise FileFormatError("expected a drift model ({\"kind\": \"drift-model\", ...})", path=path)
+        keys = {"bias_std", "noise_std", "conformal_factor", "n_sweeps", "calibrated_on",
+                "coverage_on_calibration", "extra"}
+        try:
+            return cls(**{k: v for k, v in d.items() if k in keys})
+        except (TypeError, DC2Error) as e:
+            raise FileFormatError(f"invalid drift model: {e}", path=path) from e
+
+    def save(self, path) -> Path:
+        from .estimators.base import save_json
+
+        return save_json(self.to_dict(), path)
+
+    @classmethod
+    def load(cls, path) -> "DriftModel":
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise FileFormatError(f"cannot read a drift model: {e}", path=p) from e
+        return cls.from_dict(d, path=p)
+
+
+@dataclass(frozen=True)
+class TrajectoryUncertainty:
+    """What :func:`propagate` returns.
+
+    Attributes:
+        centre_std_mm: (T,) RMS distance of the frame centre from its estimated position, mm.
+        corner_std_mm: (T,) the same, mean over the frame's four corners.
+        centre_p90_mm: (T,) calibrated 90th percentile of that distance: the radius of the
+            trajectory's 90 % tube (its last value is ``final_drift_mm_p90``).
+        final_drift_mm_p90: calibrated 90th percentile of the last frame centre's drift, mm.
+        final_drift_mm_p50: its median (same scaling), mm.
+        sweep_length_mm_interval: (p5, p95) of the frame centre's path length, mm.
+        length_ratio_interval: (p5, p95) of sampled / estimated path length (scales volumes).
+    """
+
+    centre_std_mm: np.ndarray
+    corner_std_mm: np.ndarray
+    centre_p90_mm: np.ndarray
+    final_drift_mm_p90: float
+    final_drift_mm_p50: float
+    sweep_length_mm_interval: tuple
+    length_ratio_interval: tuple
+
+
+def _frame_points(frame_shape, spacing) -> np.ndarray:
+    """(5, 4) homogeneous image-frame points: the centre, then the four corners (mm)."""
+    h, w = frame_shape
+    sx, sy = spacing
+    xs, ys = np.array([(w - 1) / 2, 0, w - 1, 0, w - 1]) * sx, np.array([(h - 1) / 2, 0, 0, h - 1, h - 1]) * sy
+    return np.stack([xs, ys, np.zeros(5), np.ones(5)], axis=1)
+
+
+def _sample_paths(params, model: DriftModel, pts, n_samples: int, seed: int) -> np.ndarray:
+    """(S, T, P, 3): the points ``pts`` of every frame under S perturbed trajectories."""
+    from .geometry import params_to_matrix
+
+    p = np.asarray(params, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    g = p.shape[0]
+    bias = rng.normal(size=(n_samples, 1, 6)) * np.asarray(model.bias_std)
+    noise = rng.normal(size=(n_samples, g, 6)) * np.asarray(model.noise_std)
+    mats = params_to_matrix(p[None] + bias + noise)  # (S, G, 4, 4)
+    poses = np.empty((n_samples, g + 1, 4, 4))
+    poses[:, 0] = np.eye(4)
+    for t in range(g):  # F_(t+1) = F_t @ M_t
+        poses[:, t + 1] = poses[:, t] @ mats[:, t]
+    return np.einsum("stij,pj->stpi", poses[..., :3, :], pts)
+
+
+def propagate(params, model: DriftModel, *, frame_shape, spacing, n_samples: int = N_SAMPLES,
+              seed: int = 0) -> TrajectoryUncertainty:
+    """Per-frame position spread and the calibrated final-drift band of an estimated motion.
+
+    Args:
+        params: (T-1, 6) estimated inter-frame motion, mm and degrees.
+        model: the estimator's :class:`DriftModel`.
+        frame_shape: (H, W) pixels; spacing: (sx, sy) mm.
+        n_samples: Monte-Carlo draws; seed: their seed (the band is reproducible).
+    """
+    from .geometry import integrate
+
+    p = np.asarray(params, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 6 or p.shape[0] < 1:
+        raise DC2Error(f"motion must be (T-1, 6) with T >= 2, got shape {p.shape}")
+    pts = _frame_points(frame_shape, spacing)
+    est = integrate(p)
+    nominal = np.einsum("tij,pj->tpi", est[:, :3, :], pts)  # (T, P, 3)
+    sampled = _sample_paths(p, model, pts, n_samples, seed)  # (S, T, P, 3)
+    dist = np.linalg.norm(sampled - nominal[None], axis=-1)  # (S, T, P)
+    centre_rms = np.sqrt((dist[..., 0] ** 2).mean(axis=0))
+    corner_rms = np.sqrt((dist[..., 1:] ** 2).mean(axis=0)).mean(axis=-1)
+    final = dist[:, -1, 0]
+    q = model.conformal_factor
+    tube = q * np.percentile(dist[..., 0], 100 * COVERAGE, axis=0)
+    lengths = np.linalg.norm(np.diff(sampled[:, :, 0], axis=1), axis=-1).sum(axis=1)  # (S,)
+    nominal_length = float(np.linalg.norm(np.diff(nominal[:, 0], axis=0), axis=-1).sum())
+    lo, hi = np.percentile(lengths, [5, 95])
+    ratio = (lo / nominal_length, hi / nominal_length) if nominal_length > 0 else (float("nan"), float("nan"))
+    return TrajectoryUncertainty(
+        centre_std_mm=q * centre_rms, corner_std_mm=q * corner_rms, centre_p90_mm=tube,
+        final_drift_mm_p90=float(tube[-1]),
+        final_drift_mm_p50=float(q * np.percentile(final, 50)),
+        sweep_length_mm_interval=(float(lo), float(hi)), length_ratio_interval=tuple(float(r) for r in ratio))
+
+
+def _final_centre_drift(true_params, est_params, frame_shape, spacing) -> float:
+    from .geometry import integrate
+
+    c = _frame_points(frame_shape, spacing)[0]
+    return float(np.linalg.norm((integrate(true_params)[-1] - integrate(est_params)[-1])[:3] @ c))
+
+
+def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLES) -> DriftModel:
+    """Calibrate a :class:`DriftModel` on tracked sweeps the estimator did not train on.
+
+    Args:
+        cases: iterable of (true_params (T-1, 6), est_params (T-1, 6), frame_shape (H, W),
+            spacing (sx, sy)) per sweep.
+        calibrated_on: a description for reports (dataset and split).
+
+    Raises:
+        DC2Error: fewer than 3 sweeps (no spread to measure).
+    """
+    cases = [(np.asarray(t, float), np.asarray(e, float), tuple(s), tuple(sp)) for t, e, s, sp in cases]
+    if len(cases) < 3:
+        raise DC2Error(f"calibrating a drift band needs at least 3 tracked sweeps, got {len(cases)}")
+    means = np.array([(e - t).mean(axis=0) for t, e, _, _ in cases])  # (n, 6) per-sweep bias
+    resid = np.concatenate([(e - t) - m for (t, e, _, _), m in zip(cases, means)])
+    base = DriftModel(bias_std=np.sqrt((means ** 2).mean(axis=0)), noise_std=resid.std(axis=0))
+    ratios = []
+    for t, e, shape, sp in cases:
+        band = propagate(e, base, frame_shape=shape, spacing=sp, n_samples=n_samples).final_drift_mm_p90
+        ratios.append(_final_centre_drift(t, e, shape, sp) / max(band, 1e-9))
+    n = len(ratios)
+    q = float(np.quantile(ratios, COVERAGE))  # the band covers 90 % of the calibration sweeps
+    covered = float(np.mean(np.asarray(ratios) <= q + 1e-12))
+    return DriftModel(bias_std=base.bias_std, noise_std=base.noise_std, conformal_factor=max(q, 1e-6), n_sweeps=n,
+                      calibrated_on=calibrated_on, coverage_on_calibration=covered)
+
+
+def find_drift_model(estimator) -> DriftModel | None:
+    """The drift model that goes with an estimator: embedded in a fitted JSON estimator
+    (``uncertainty``), or beside its file as ``<stem>.uncertainty.json``; None if there is none."""
+    embedded = getattr(estimator, "uncertainty", None)  # optional in the estimator protocol
+    if embedded is not None:
+        return embedded
+    path = (estimator.describe() or {}).get("path")
+    if not path:
+        return None
+    p = Path(path)
+    side = p.with_name(p.name.split(".")[0] + ".uncertainty.json")
+    return DriftModel.load(side) if side.is_file() else None
