@@ -10,6 +10,23 @@ Conventions (see docs/conventions.md):
 - ``masks``: optional (T, H, W) uint8 labelmaps (1 = prostate).
 - ``field``: optional (H, W) bool imaging field (the fan); ``None`` = unknown.
 - ``timestamps``: optional (T,) seconds.
+- ``image_affine``: optional (4, 4) non-rigid residual of the image frame (see below).
+
+Non-rigid calibrations (``image_affine``)
+-----------------------------------------
+A PLUS / fCal calibration maps image *pixels* to probe mm with an affine that, once the pixel
+scale is taken out, is not exactly a rotation (a shear or stretch of a few per cent). ``poses``
+stay rigid: they place the rigid, mm image frame. The residual is kept apart, in the image
+frame: pixel (i, j) sits at ``image_affine @ (j * sx, i * sy, 0, 1)`` in the image frame, so
+
+    pixel_to_world[t] = poses[t] @ image_affine @ diag(sx, sy, 1, 1)
+
+is exactly PLUS's ImageToReference of frame t. ``image_affine`` is the same for every frame,
+has no translation and maps (0, 0, 0) to itself; its 3x3 is symmetric positive definite, the
+``P`` of the polar decomposition ``R P`` of the scale-free calibration
+(:func:`dc2core.io.calibration.read_calibration`). ``None`` means the identity (a rigid
+calibration). Compounding applies it (:func:`dc2core.compounding.compound`); the motion
+network works in the rigid image frame and ignores it.
 """
 from __future__ import annotations
 
@@ -56,6 +73,34 @@ def check_rigid(poses: np.ndarray, *, what: str = "pose", path=None, tol: float 
     return poses
 
 
+#: Largest stretch of an ``image_affine``: singular values of its 3x3 within 1 +- this.
+IMAGE_AFFINE_LIMIT = 0.1
+
+
+def check_image_affine(affine, *, path=None) -> np.ndarray:
+    """Validate a (4, 4) ``image_affine`` (see the module docstring); return it as float64.
+
+    Raises:
+        SweepError: wrong shape, not finite, last row not 0 0 0 1, a translation, or a 3x3 whose
+            singular values leave 1 +- :data:`IMAGE_AFFINE_LIMIT` or whose determinant is <= 0.
+    """
+    try:
+        a = np.asarray(affine, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise SweepError(f"image_affine must be a 4x4 matrix of numbers, got {affine!r:.80}", path=path) from e
+    if a.shape != (4, 4) or not np.isfinite(a).all():
+        raise SweepError(f"image_affine must be a finite (4, 4) matrix, got shape {a.shape}", path=path)
+    if np.abs(a[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9 or np.abs(a[:3, 3]).max() > 1e-9:
+        raise SweepError("image_affine must keep the image origin: last row 0 0 0 1 and no translation, got "
+                         f"{a[:3, 3].tolist()} / {a[3].tolist()}", path=path)
+    sv = np.linalg.svd(a[:3, :3], compute_uv=False)
+    if np.abs(sv - 1.0).max() > IMAGE_AFFINE_LIMIT or np.linalg.det(a[:3, :3]) <= 0:
+        raise SweepError(f"image_affine is too far from rigid (singular values {', '.join(f'{v:.4g}' for v in sv)}, "
+                         f"det {np.linalg.det(a[:3, :3]):.4g}); expected a residual within {IMAGE_AFFINE_LIMIT:.0%}",
+                         path=path)
+    return a
+
+
 @dataclass(frozen=True)
 class Sweep:
     """A validated freehand sweep. Construct it; it checks itself.
@@ -69,6 +114,9 @@ class Sweep:
         timestamps: optional (T,) float64 seconds.
         name: short case name (used for output folders).
         meta: provenance (source file, format, simulator parameters, ...).
+        image_affine: optional (4, 4) float64 non-rigid residual of the image frame, mm
+            (module docstring): ``poses[t] @ image_affine @ diag(sx, sy, 1, 1)`` is the pixel ->
+            world map. None = identity.
     """
 
     frames: np.ndarray
@@ -79,6 +127,7 @@ class Sweep:
     timestamps: np.ndarray | None = None
     name: str = "sweep"
     meta: dict[str, Any] = dc_field(default_factory=dict)
+    image_affine: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         path = self.meta.get("source")
@@ -117,6 +166,8 @@ class Sweep:
             if ts.shape != (t,) or not np.isfinite(ts).all():
                 raise SweepError(f"timestamps must be {t} finite values, got shape {ts.shape}", path=path)
             object.__setattr__(self, "timestamps", ts)
+        if self.image_affine is not None:
+            object.__setattr__(self, "image_affine", check_image_affine(self.image_affine, path=path))
 
     # -- convenience -------------------------------------------------------
     @property
@@ -131,6 +182,14 @@ class Sweep:
     @property
     def tracked(self) -> bool:
         return self.poses is not None
+
+    def pixel_to_world(self, poses=None) -> np.ndarray:
+        """(T, 4, 4) pixel (col, row, 0, 1) -> world mm: ``poses @ image_affine @ diag(sx, sy, 1, 1)``.
+
+        ``poses`` default ``self.poses`` (rigid ``frame_to_world``)."""
+        p = self.require_poses(why="pixel_to_world") if poses is None else np.asarray(poses, dtype=np.float64)
+        m = p if self.image_affine is None else p @ self.image_affine
+        return m @ np.diag([self.spacing[0], self.spacing[1], 1.0, 1.0])
 
     def require_frames(self, n: int, *, why: str) -> None:
         """Raise SweepError unless the sweep has at least ``n`` frames."""

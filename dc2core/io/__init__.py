@@ -6,7 +6,7 @@ Public API::
                poses_csv=None, transforms=None) -> Sweep
     write_plus_metafile(sweep, path, *, overwrite=False, compress=True, write_masks=False) -> Path
     read_poses_csv(path, n_frames) -> (T, 4, 4)
-    read_calibration(calibration) -> (spacing, image_to_tool)
+    read_calibration(path, *, from_frame="Image", to_frame="Probe") -> Calibration
 
 Formats and conventions: docs/file-formats.md. Heavy libraries (cv2, h5py, pynrrd) are
 imported only by the reader that needs them.
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from .plus_writer import write_plus_metafile
 from .read import read_sweep
-from .tusrec import read_calibration
+from .calibration import Calibration, read_calibration
 from .video import read_poses_csv
 
-__all__ = ["read_sweep", "write_plus_metafile", "read_poses_csv", "read_calibration"]
+__all__ = ["read_sweep", "write_plus_metafile", "read_poses_csv", "read_calibration", "Calibration"]

@@ -7,6 +7,7 @@ broken input the same way (a :class:`~dc2core.errors.FileFormatError` or
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -127,17 +128,53 @@ def check_matrices(mats: np.ndarray, labels: Sequence[str], *, path, rigid: bool
             raise SweepError(f"{labels[k]} is a reflection (det < 0)", path=path)
 
 
-def split_pixel_scale(pixel_to_world: np.ndarray, labels: Sequence[str], *, path) -> tuple[np.ndarray, tuple[float, float]]:
-    """Take the pixel scale out of (N, 4, 4) pixel-to-world transforms (the PLUS convention).
+#: Largest stretch the scale-free part of a pixel-to-mm affine may have: its singular values must
+#: lie within 1 +- this (fCal calibrations are within a few per cent; more is not a calibration).
+NON_RIGID_LIMIT = 0.1
+#: Largest deviation of the scale-free part from a rotation that is taken as number rounding
+#: (PLUS writes 6 significant digits): below it no ``image_affine`` is kept.
+RIGID_ROUNDING = 1e-5
+#: Largest difference of the non-rigid residual between frames (a calibration's is constant).
+RESIDUAL_TOLERANCE = 2e-4
 
-    Column norms of the 3x3 part give (sx, sy) (and an elevation scale, dropped). Returns
-    the rigid (N, 4, 4) ``frame_to_world`` with the image frame in mm, and the spacing,
-    which must agree between frames within :data:`SCALE_TOLERANCE`.
+
+@dataclass(frozen=True)
+class PixelAffineSplit:
+    """A pixel -> mm affine split as ``A = pose @ image_affine @ diag(sx, sy, 1, 1)`` (see
+    :func:`split_pixel_affine`).
+
+    Attributes:
+        poses: (N, 4, 4) rigid ``frame_to_x``, the image frame in mm.
+        spacing: (sx, sy) mm per pixel (median column norms).
+        image_affine: (4, 4) non-rigid residual (symmetric 3x3, no translation), or None when
+            the scale-free part is a rotation within :data:`RIGID_ROUNDING`.
+        singular_values: (3,) of the scale-free 3x3 (frame 0), descending.
+        elevation_flipped: the third column was negated to make the frame right-handed.
+    """
+
+    poses: np.ndarray
+    spacing: tuple[float, float]
+    image_affine: np.ndarray | None
+    singular_values: np.ndarray
+    elevation_flipped: bool
+
+
+def split_pixel_affine(pixel_to_x: np.ndarray, labels: Sequence[str], *, path) -> PixelAffineSplit:
+    """Take the pixel scale and the non-rigid residual out of (N, 4, 4) pixel -> mm transforms.
+
+    Convention (PLUS): ``A`` maps image pixels (col, row, 0, 1) to mm. Column norms of its 3x3
+    ``L`` give (sx, sy) (and an elevation scale, dropped); ``L_u = L diag(1/|l_i|)`` is the
+    scale-free part. An all-zero third column (a 2-D image) becomes ``l_0 x l_1``; when
+    ``det L_u < 0`` the third column is negated (pixels have z = 0, so no pixel moves). The polar
+    decomposition ``L_u = R P`` (SVD ``L_u = U S V^T``: ``R = U V^T``, ``P = V S V^T``) gives the
+    rigid pose ``[R | t]`` and the residual ``image_affine = [P | 0]``, so that
+    ``pose @ image_affine @ diag(sx, sy, 1, 1)`` maps pixels exactly as ``A`` does.
 
     Raises:
-        SweepError: non-finite, zero scale, scale varying between frames, shear.
+        SweepError: non-finite, zero scale, scale varying between frames (0.1 %), singular
+            values outside 1 +- :data:`NON_RIGID_LIMIT`, or a residual that changes between frames.
     """
-    m = np.asarray(pixel_to_world, dtype=np.float64)
+    m = np.asarray(pixel_to_x, dtype=np.float64)
     check_matrices(m, labels, path=path, rigid=False)
     norms = np.linalg.norm(m[:, :3, :3], axis=1)  # (N, 3): norm of each column
     if (norms[:, :2] <= 1e-12).any():
@@ -149,14 +186,52 @@ def split_pixel_scale(pixel_to_world: np.ndarray, labels: Sequence[str], *, path
         k = int(np.argmax(dev > SCALE_TOLERANCE))
         raise SweepError(f"{labels[k]} has pixel scale ({norms[k, 0]:.6g}, {norms[k, 1]:.6g}) mm, the sweep's "
                          f"median is ({sx:.6g}, {sy:.6g}): the spacing must not change within a sweep", path=path)
-    out = m.copy()
-    out[:, :3, 0] /= norms[:, :1]
-    out[:, :3, 1] /= norms[:, 1:2]
-    z = np.cross(out[:, :3, 0], out[:, :3, 1])
+    unit = m.copy()
+    unit[:, :3, 0] /= norms[:, :1]
+    unit[:, :3, 1] /= norms[:, 1:2]
+    z = np.cross(unit[:, :3, 0], unit[:, :3, 1])
+    z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
     zn = norms[:, 2:3]
-    out[:, :3, 2] = np.where(zn > 1e-12, m[:, :3, 2] / np.maximum(zn, 1e-12), z)
-    check_matrices(out, labels, path=path, rigid=True)
-    return out, (sx, sy)
+    unit[:, :3, 2] = np.where(zn > 1e-12, m[:, :3, 2] / np.maximum(zn, 1e-12), z)
+    flip = np.linalg.det(unit[:, :3, :3]) < 0
+    unit[flip, :3, 2] *= -1.0
+    u, s, vt = np.linalg.svd(unit[:, :3, :3])
+    bad = np.abs(s - 1.0).max(axis=1) > NON_RIGID_LIMIT
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise SweepError(f"{labels[k]} is not rigid: with the pixel scale taken out its singular values are "
+                         f"{', '.join(f'{v:.4g}' for v in s[k])} (sheared or stretched by more than "
+                         f"{NON_RIGID_LIMIT:.0%}; a calibration's residual is a few per cent at most)", path=path)
+    resid = np.einsum("nji,nj,njk->nik", vt, s, vt)  # P = V S V^T
+    spread = np.abs(resid - np.median(resid, axis=0)).max(axis=(1, 2))
+    if (spread > RESIDUAL_TOLERANCE).any():
+        k = int(np.argmax(spread > RESIDUAL_TOLERANCE))
+        raise SweepError(f"{labels[k]} is not rigid like the other frames: its shear/stretch differs from theirs by "
+                         f"{spread[k]:.3g} (tolerance {RESIDUAL_TOLERANCE:g}); a calibration's is the same in "
+                         "every frame", path=path)
+    residual = None
+    if np.abs(resid - np.eye(3)).max() > RIGID_ROUNDING:
+        residual = np.eye(4)
+        residual[:3, :3] = resid.mean(axis=0)
+    poses = unit.copy()
+    if residual is None:
+        poses[:, :3, :3] = u @ vt  # the nearest rotation; equal to the columns within rounding
+    else:
+        poses = unit @ np.linalg.inv(residual)
+    check_matrices(poses, labels, path=path, rigid=True)
+    return PixelAffineSplit(poses=poses, spacing=(sx, sy), image_affine=residual, singular_values=s[0],
+                            elevation_flipped=bool(flip.any()))
+
+
+def split_pixel_scale(pixel_to_world: np.ndarray, labels: Sequence[str], *, path) -> tuple[np.ndarray, tuple[float, float]]:
+    """Like :func:`split_pixel_affine`, for formats whose transforms must be rigid once the pixel
+    scale is out: returns (poses (N, 4, 4), (sx, sy)) and refuses a non-rigid residual."""
+    split = split_pixel_affine(pixel_to_world, labels, path=path)
+    if split.image_affine is not None:
+        err = np.abs(split.image_affine[:3, :3] - np.eye(3)).max()
+        raise SweepError(f"{labels[0]} is not rigid (sheared or scaled: rotation part deviates from orthonormal by "
+                         f"{err:.3g})", path=path)
+    return split.poses, split.spacing
 
 
 def pixel_to_mm(spacing: tuple[float, float]) -> np.ndarray:

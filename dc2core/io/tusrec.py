@@ -1,7 +1,8 @@
 """TUS-REC challenge scans (``.h5``): ``frames`` (N, H, W) uint8, ``tforms`` (N, 4, 4) tool-to-camera mm.
 
 The scan carries no calibration; TUS-REC ships it as ``calib_matrix.csv``: two 4x4 matrices,
-first the image pixel -> image mm scale, then image mm -> tool. Poses here::
+first the image pixel -> image mm scale, then image mm -> tool (read by
+:func:`dc2core.io.calibration.read_calibration`). Poses here::
 
     pixel_to_tool = image_mm_to_tool @ pixel_to_mm
     frame_to_world_i = tforms[i] @ pixel_to_tool @ diag(1/sx, 1/sy, 1, 1)
@@ -16,55 +17,22 @@ import numpy as np
 
 from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
-from ._common import as_matrix, case_name, check_matrices, check_spacing, split_pixel_scale
+from ._common import case_name, check_matrices
+from .calibration import as_calibration
 
 
 #: Largest expansion of stored HDF5 bytes we believe (gzip cannot exceed about 1032:1).
 MAX_RATIO = 1100
 
 
-def read_calibration(calibration, *, path=None) -> tuple[tuple[float, float], np.ndarray]:
-    """Calibration -> (spacing (sx, sy) mm, image_to_tool (4, 4), image frame in mm).
-
-    Accepts a TUS-REC ``calib_matrix.csv`` / ``.txt`` (8 numeric rows of 4 values, comma or
-    whitespace separated; text lines are skipped: rows 1-4 = pixel -> mm, rows 5-8 = image mm ->
-    tool) or a dict ``{"spacing": (sx, sy), "image_to_tool": 4x4}``.
-    """
-    if isinstance(calibration, dict):
-        missing = {"spacing", "image_to_tool"} - set(calibration)
-        if missing:
-            raise SweepError(f"calibration dict lacks {sorted(missing)}; expected keys 'spacing', 'image_to_tool'",
-                             path=path)
-        sp = check_spacing(calibration["spacing"], path=path)
-        return sp, as_matrix(calibration["image_to_tool"], what="calibration image_to_tool", path=path)
-    cp = Path(calibration)
-    if not cp.is_file():
-        raise FileFormatError("calibration file not found" if not cp.exists() else "calibration is a folder, "
-                              "expected a CSV file", path=cp)
-    rows = []
-    with open(cp, encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            parts = line.replace(",", " ").split()
-            try:
-                vals = [float(x) for x in parts]
-            except ValueError:
-                continue  # a caption line
-            if vals:
-                rows.append(vals)
-    if len(rows) != 8 or any(len(r) != 4 for r in rows):
-        raise FileFormatError(f"expected 8 numeric rows of 4 values (pixel->mm 4x4, then image->tool 4x4), "
-                              f"found {len(rows)} rows of {sorted({len(r) for r in rows})} values", path=cp)
-    m = np.array(rows)
-    scale, mm_to_tool = m[:4], m[4:]
-    pix_to_tool, sp = split_pixel_scale((mm_to_tool @ scale)[None], ["calibration pixel->tool"], path=cp)
-    return sp, pix_to_tool[0]
-
-
 def read_tusrec_sweep(path: str | Path, *, calibration=None) -> Sweep:
-    """Read a TUS-REC ``.h5`` scan; ``calibration`` is required (see :func:`read_calibration`).
+    """Read a TUS-REC ``.h5`` scan; ``calibration`` is required: the ``calib_matrix.csv`` path (or
+    any file :func:`dc2core.io.calibration.read_calibration` reads), a
+    :class:`~dc2core.io.calibration.Calibration`, or a dict ``{"spacing": (sx, sy), "image_to_tool": 4x4}``.
 
     Returns:
-        Sweep: frames (N, H, W) uint8, poses (N, 4, 4) frame_to_world in the camera frame, mm.
+        Sweep: frames (N, H, W) uint8, poses (N, 4, 4) frame_to_world in the camera frame, mm
+        (``image_affine`` when the calibration is not rigid).
     """
     import h5py
 
@@ -72,7 +40,8 @@ def read_tusrec_sweep(path: str | Path, *, calibration=None) -> Sweep:
     if calibration is None:
         raise SweepError("TUS-REC scans need calibration= (the calib_matrix.csv path, or a dict with "
                          "'spacing' and 'image_to_tool')", path=p)
-    sp, image_to_tool = read_calibration(calibration, path=p)
+    cal = as_calibration(calibration, path=p, to_frame="Tool")
+    sp, image_to_tool = cal.spacing, cal.rigid
     try:
         f = h5py.File(p, "r")
     except OSError as e:
@@ -103,5 +72,6 @@ def read_tusrec_sweep(path: str | Path, *, calibration=None) -> Sweep:
     poses = tforms @ image_to_tool
     if frames.dtype != np.uint8:
         frames = frames.astype(np.float32)
-    return Sweep(frames=frames, spacing=sp, poses=poses, name=case_name(p),
-                 meta={"source": str(p), "format": "tusrec-h5", "world": "camera"})
+    return Sweep(frames=frames, spacing=sp, poses=poses, name=case_name(p), image_affine=cal.sweep_image_affine,
+                 meta={"source": str(p), "format": "tusrec-h5", "world": "camera",
+                       "calibration": cal.summary(frames.shape[1:])})

@@ -84,3 +84,60 @@ def make_nrrd(path: Path, data_f: np.ndarray, *, kinds: str, directions: str, sp
            f"space origin: {origin}\n{extra}\n")
     Path(path).write_bytes(hdr.encode() + gzip.compress(np.asfortranarray(data_f).tobytes(order="F")))
     return Path(path)
+
+
+def make_plus_nrrd(path: Path, frames: np.ndarray, frame_fields=None, *, space3d=False, compress=True,
+                   orientation="MF", spacing=(1.0, 1.0), extra: str = "") -> Path:
+    """Write a NRRD in PLUS's sequence layout by hand: (T, H, W) frames, per-frame ``Seq_Frame`` key/values.
+
+    2-D space (``kinds: domain domain list``, ``space dimension: 2``) or, with ``space3d``, the 3-D
+    one (``domain domain domain list``, sizes W H 1 T); one frame: ``dimension: 2`` without a list axis."""
+    frames = np.asarray(frames)
+    t, h, w = frames.shape
+    type_ = {"uint8": "uint8", "float32": "float", "uint16": "ushort"}[frames.dtype.name]
+    sx, sy = spacing
+    if t == 1 and not space3d:
+        geo = [f"dimension: 2", "kinds: domain domain", f"sizes: {w} {h}", "space dimension: 2",
+               f"space directions: ({sx},0) (0,{sy})", "space origin: (0,0)"]
+    elif space3d:
+        geo = ["dimension: 4", "kinds: domain domain domain list", f"sizes: {w} {h} 1 {t}", "space dimension: 3",
+               f"space directions: ({sx},0,0) (0,{sy},0) (0,0,1) none", "space origin: (0,0,0)"]
+    else:
+        geo = ["dimension: 3", "kinds: domain domain                list", f"sizes: {w} {h}   {t}",
+               "space dimension: 2", f"space directions: ({sx},0) (0,{sy}) none", "space origin: (0,0)"]
+    lines = ["NRRD0004", "# Complete NRRD file format specification at:", "# http://teem.sourceforge.net/nrrd/format.html",
+             *geo[:1], f"encoding: {'gz' if compress else 'raw'}", "endian: little", *geo[1:], f"type: {type_}",
+             f"ultrasound image orientation:={orientation}", "ultrasound image type:=BRIGHTNESS"]
+    for k, ff in enumerate(frame_fields or []):
+        for key, v in ff.items():
+            lines.append(f"Seq_Frame{k:04d}_{key}:={v}")
+    if extra:
+        lines.append(extra)
+    data = frames.astype(frames.dtype.newbyteorder("<")).tobytes()
+    if compress:
+        data = gzip.compress(data)
+    Path(path).write_bytes(("\n".join(lines) + "\n\n").encode() + data)
+    return Path(path)
+
+
+def device_set_xml(path: Path, image_to_probe, *, others=(), volume_reconstruction: str = "") -> Path:
+    """A minimal PLUS device set: CoordinateDefinitions with Image->Probe (+ others (from, to, 4x4))."""
+    def tr(f, t, m):
+        rows = "\n        ".join(" ".join(repr(float(v)) for v in r) for r in np.asarray(m))
+        return f'    <Transform From="{f}" To="{t}"\n      Matrix="\n        {rows}"\n      Error="0.5" />'
+    body = "\n".join([tr("Image", "Probe", image_to_probe)] + [tr(f, t, m) for f, t, m in others])
+    Path(path).write_text(f'<PlusConfiguration version="2.0">\n  <CoordinateDefinitions>\n{body}\n'
+                          f'  </CoordinateDefinitions>\n  {volume_reconstruction}\n</PlusConfiguration>\n')
+    return Path(path)
+
+
+def sheared_calibration(spacing=(0.08, 0.075), shear=0.02, stretch=0.01) -> np.ndarray:
+    """A non-rigid pixel -> probe calibration like fCal's: rotation @ (shear, stretch) @ pixel scale."""
+    a = 0.4
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    rx = np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]])
+    nonrigid = np.array([[1 + stretch, shear, 0], [0, 1 - stretch, 0], [0, 0, 1.0]])
+    m = np.eye(4)
+    m[:3, :3] = rot @ rx @ nonrigid @ np.diag([spacing[0], spacing[1], spacing[0]])
+    m[:3, 3] = [12.0, -40.0, 7.5]
+    return m
