@@ -1,14 +1,15 @@
-"""PLUS sequence metafiles (``.igs.mha``, ``.seq.mha``, ``.mha``, ``.mhd``): tracked frames.
+"""PLUS sequence files: metafiles (``.igs.mha``, ``.seq.mha``, ``.mha``, ``.mhd``) and, through
+:mod:`.plus_nrrd`, ``.igs.nrrd``. Both go through :func:`plus_sweep`.
 
 Reads the per-frame fields PLUS writes::
 
-    Seq_Frame0000_ImageToReferenceTransform = 16 numbers, row-major (pixels -> mm)
-    Seq_Frame0000_ImageToReferenceTransformStatus = OK | INVALID
-    Seq_Frame0000_ProbeToTrackerTransform / ReferenceToTrackerTransform / ImageToProbeTransform
+    Seq_Frame0000_<From>To<To>Transform = 16 numbers, row-major (ImageTo*: pixels -> mm)
+    Seq_Frame0000_<From>To<To>TransformStatus = OK | INVALID | ...
     Seq_Frame0000_Timestamp = seconds
-    Seq_Frame0000_ImageStatus = OK | INVALID
+    Seq_Frame0000_ImageStatus = OK | INVALID     (Seq_Frame0000_Status in .igs.nrrd)
 
-and ``UltrasoundImageOrientation`` (frames are flipped to MF). See docs/file-formats.md.
+and ``UltrasoundImageOrientation`` (frames are flipped to MF). The transform chain is chosen
+as PLUS's VolumeReconstructor does (:mod:`.plus_chain`). See docs/file-formats.md and docs/plus.md.
 """
 from __future__ import annotations
 
@@ -19,15 +20,21 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileFormatError, SweepError
-from ..geometry import invert_rigid
 from ..sweep import Sweep
 from . import metafile
-from ._common import (as_matrix, case_name, check_matrices, check_spacing, parse_numbers,
-                      split_pixel_scale, to_gray)
+from ._common import case_name, check_spacing, to_gray
+from .calibration import Calibration, as_calibration
+from .plus_chain import chain_ok, chain_poses, choose_chain, status_ok  # noqa: F401 (status_ok: slicer_seq)
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
-#: Pixel-scaled image-to-world transforms, in order of preference.
-_IMAGE_TO_WORLD = ("ImageToReference", "ImageToTracker")
+#: Plausible imaging depth of a B-mode frame (rows x sy), mm; outside it the spacing is a placeholder.
+PLAUSIBLE_DEPTH_MM = (10.0, 300.0)
+#: ``tracking=`` values: use the file's tracking and refuse a file whose tracking cannot be used
+#: ("require"), read such a file untracked and say why in ``meta["tracking_unusable"]``
+#: ("optional", for sensorless reconstruction), or never read poses ("ignore").
+TRACKING = ("require", "optional", "ignore")
+#: Relative disagreement allowed between spacing= and the spacing a calibration or transform implies.
+SPACING_AGREEMENT = 0.01
 
 
 @dataclass(frozen=True)
@@ -105,19 +112,6 @@ def read_frames(path: str | Path) -> tuple[metafile.MetaHeader, np.ndarray]:
     return h, np.ascontiguousarray(frames)
 
 
-def status_ok(ff: dict[str, str], name: str) -> bool:
-    if name + "Transform" not in ff:
-        return False
-    return ff.get(name + "TransformStatus", "OK").strip().upper() == "OK"
-
-
-def _matrices(ff: FrameFields, keep: np.ndarray, name: str, path) -> tuple[np.ndarray, list[str]]:
-    labels = [f"Seq_Frame{k:04d}_{name}Transform" for k in keep]
-    mats = np.stack([parse_numbers(ff.fields[k][name + "Transform"], 16, what=lab, path=path).reshape(4, 4)
-                     for k, lab in zip(keep, labels)])
-    return mats, labels
-
-
 def _element_spacing(h: metafile.MetaHeader) -> tuple[float, float] | None:
     s = h.get("ElementSpacing")
     if s is None:
@@ -131,54 +125,12 @@ def _element_spacing(h: metafile.MetaHeader) -> tuple[float, float] | None:
         raise FileFormatError(f"ElementSpacing {s!r} is not two positive numbers", path=h.path) from e
 
 
-def resolve_poses(ff: FrameFields, *, path, image_to_probe=None) -> tuple[str, list[str], object]:
-    """Choose how poses are made: returns (mode, transform names used, calibration or None).
-
-    Modes: ``"pixel"`` (a pixel-scaled image-to-world transform, first name), ``"probe"``
-    (probe-to-world chain and a calibration), ``"none"`` (untracked).
-    """
-    tn = ff.transform_names()
-    for name in _IMAGE_TO_WORLD:
-        if name in tn:
-            return "pixel", [name], None
-    for probe in ("ProbeToReference", "ProbeToTracker"):
-        if probe in tn:
-            used = [probe]
-            if probe == "ProbeToTracker" and "ReferenceToTracker" in tn:
-                used.append("ReferenceToTracker")
-            if image_to_probe is not None:
-                return "probe", used, as_matrix(image_to_probe, what="image_to_probe", path=path)
-            if "ImageToProbe" in tn:
-                return "probe", used + ["ImageToProbe"], None
-            raise SweepError(f"the file has {probe} transforms but no image_to_probe calibration: pass "
-                             "image_to_probe= (4x4, image frame in mm -> probe mm)", path=path)
-    return "none", [], None
-
-
-def _pixel_poses(ff, keep, name, user_sp, p):
-    """Poses and spacing from a pixel-scaled image-to-world transform."""
-    mats, labels = _matrices(ff, keep, name, p)
-    poses, sp = split_pixel_scale(mats, labels, path=p)
-    if user_sp is not None and max(abs(user_sp[0] / sp[0] - 1), abs(user_sp[1] / sp[1] - 1)) > 0.01:
-        raise SweepError(f"spacing={user_sp} disagrees with the {name}Transform pixel scale "
-                         f"({sp[0]:.6g}, {sp[1]:.6g}) mm", path=p)
-    return poses, sp
-
-
-def _probe_poses(ff, keep, used, calib, sp, p):
-    """Poses (and spacing) from probe-to-world transforms and a calibration."""
-    probe, lab = _matrices(ff, keep, used[0], p)
-    check_matrices(probe, lab, path=p, rigid=True)
-    if "ReferenceToTracker" in used:
-        ref, lab_r = _matrices(ff, keep, "ReferenceToTracker", p)
-        check_matrices(ref, lab_r, path=p, rigid=True)
-        probe = invert_rigid(ref) @ probe
-    if calib is None:  # per-frame ImageToProbe, pixel-scaled as PLUS writes it
-        i2p, lab_c = _matrices(ff, keep, "ImageToProbe", p)
-        calib, sp = split_pixel_scale(i2p, lab_c, path=p)
-    poses = probe @ calib
-    check_matrices(poses, [f"pose of Seq_Frame{k:04d}" for k in keep], path=p, rigid=True)
-    return poses, sp
+def is_placeholder_spacing(spacing, height: int) -> bool:
+    """True for PLUS's ``1 1`` placeholder, or a spacing that makes the imaging depth
+    (``height * sy``) implausible (outside :data:`PLAUSIBLE_DEPTH_MM`)."""
+    sx, sy = (float(v) for v in spacing)
+    lo, hi = PLAUSIBLE_DEPTH_MM
+    return (sx, sy) == (1.0, 1.0) or not lo <= height * sy <= hi
 
 
 def _timestamps(ff, keep) -> np.ndarray | None:
@@ -192,56 +144,156 @@ def _timestamps(ff, keep) -> np.ndarray | None:
     return arr if np.isfinite(arr).all() else None
 
 
-def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None) -> Sweep:
-    """Read a PLUS sequence metafile into a :class:`Sweep` (no masks; see :func:`dc2core.io.read_sweep`).
+def _image_ok(fields: dict[str, str]) -> bool:
+    status = fields.get("ImageStatus", fields.get("Status", "OK"))
+    return status.strip().upper() == "OK"
+
+
+def _check_agrees(user_sp, sp, what: str, path) -> None:
+    if user_sp is not None and max(abs(user_sp[0] / sp[0] - 1), abs(user_sp[1] / sp[1] - 1)) > SPACING_AGREEMENT:
+        raise SweepError(f"spacing={user_sp} disagrees with the {what} pixel scale ({sp[0]:.6g}, {sp[1]:.6g}) mm",
+                         path=path)
+
+
+def _calibration(calibration, image_to_probe, user_sp, file_sp, path) -> Calibration | None:
+    if calibration is not None and image_to_probe is not None:
+        raise SweepError("pass calibration= or image_to_probe=, not both", path=path)
+    if image_to_probe is not None:
+        sp = user_sp or (file_sp[0] if file_sp else None)
+        if sp is None:
+            raise SweepError("image_to_probe= is in mm, and the file gives no pixel spacing: pass spacing=(sx, sy) mm",
+                             path=path)
+        return Calibration.from_rigid(image_to_probe, sp, source="image_to_probe=")
+    return None if calibration is None else as_calibration(calibration, path=path)
+
+
+def _tracking(ff, cal, image_ok, reference, p):
+    """(chain, split of the kept frames) or (None, None) for an untracked file; SweepError when the
+    file's tracking cannot be used."""
+    chain = choose_chain(ff.transform_names(), cal, reference=reference, path=p)
+    if chain is None:
+        return None, None
+    keep = np.flatnonzero(image_ok & chain_ok(chain, ff.fields))
+    if keep.size == 0:
+        raise SweepError(f"all transforms INVALID ({', '.join(n + 'Transform' for n in chain.frame_names)}): no "
+                         "usable frame", path=p)
+    split, _ = chain_poses(chain, ff.fields, keep, path=p)
+    return chain, split
+
+
+def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spacing=None, spacing=None,
+               image_to_probe=None, calibration=None, reference=None, tracking: str = "require") -> Sweep:
+    """A :class:`Sweep` from a PLUS header (per-frame fields) and its (T, H, W) MF frames.
 
     Args:
-        path: ``.igs.mha`` / ``.seq.mha`` / ``.mha`` / ``.mhd``.
-        spacing: (sx, sy) mm, used when the poses do not carry the pixel scale; it overrides
-            ElementSpacing. With an ImageToReference scale it must agree (1 %).
-        image_to_probe: (4, 4) calibration, image frame in mm -> probe mm; needed (and used) for
-            ProbeToTracker / ProbeToReference files without a per-frame ImageToProbe.
-
-    Returns:
-        Sweep with frames (T, H, W) in MF orientation, poses (T, 4, 4) frame_to_world (mm, world =
-        the file's Reference, or Tracker when there is no ReferenceToTracker), timestamps (s).
-        Frames with an INVALID transform or image status are dropped; their file indices are in
-        ``meta["dropped_frames"]``, ``meta["n_frames_in_file"]`` is the original count.
+        h: the parsed header (:class:`~dc2core.io.metafile.MetaHeader`; ``h.path`` is the file).
+        frames: (T, H, W) uint8 or float32, already in MF orientation.
+        fmt: ``meta["format"]``.
+        file_spacing: ((sx, sy), field name) the file's own spacing (ElementSpacing, space
+            directions), or None. PLUS ignores it: it is used only when nothing better exists.
+        spacing, image_to_probe, calibration, reference, tracking: as :func:`read_plus_sweep`.
     """
-    p = Path(path)
-    h, frames = read_frames(p)
-    t = frames.shape[0]
+    p = h.path
+    t, height = frames.shape[0], frames.shape[1]
     ff = frame_fields(h, t)
-    mode, used, calib = resolve_poses(ff, path=p, image_to_probe=image_to_probe)
-    ok = np.array([ff.fields[k].get("ImageStatus", "OK").strip().upper() == "OK" for k in range(t)])
-    for name in used:
-        ok &= np.array([status_ok(ff.fields[k], name) for k in range(t)])
-    keep = np.flatnonzero(ok)
-    if keep.size == 0:
-        what = "all transforms INVALID" if used else "all frames have ImageStatus INVALID"
-        raise SweepError(f"{what} ({', '.join(n + 'Transform' for n in used) or 'ImageStatus'}): no usable frame",
-                         path=p)
     user_sp = None if spacing is None else check_spacing(spacing, path=p)
-    poses = None
-    if mode == "pixel":
-        poses, sp = _pixel_poses(ff, keep, used[0], user_sp, p)
+    if tracking not in TRACKING:
+        raise ValueError(f"tracking must be one of {TRACKING}, got {tracking!r}")
+    cal = _calibration(calibration, image_to_probe, user_sp, file_spacing, p)
+    image_ok = np.array([_image_ok(f) for f in ff.fields], dtype=bool)
+    if not image_ok.any():
+        raise SweepError("all frames have ImageStatus INVALID: no usable frame", path=p)
+    chain = split = unusable = None
+    try:
+        if tracking != "ignore":
+            chain, split = _tracking(ff, cal, image_ok, reference, p)
+    except SweepError as e:
+        if tracking == "require":
+            raise
+        unusable = str(e)
+    ok = image_ok if chain is None else image_ok & chain_ok(chain, ff.fields)
+    keep = np.flatnonzero(ok)
+    notes = [] if chain is None else list(chain.notes)
+    if unusable is not None:
+        notes.append("tracking unusable, read untracked: " + unusable.removeprefix(f"{p}: "))
+    poses = affine = None
+    source = None
+    if chain is not None:
+        from_cal = any(e.matrix is not None for e, _ in chain.steps[:1])
+        poses, sp, affine = split.poses, split.spacing, split.image_affine
+        source = "calibration" if from_cal else f"{chain.steps[0][0].name}Transform scale"
+        if from_cal and image_to_probe is not None:
+            source = "spacing=" if user_sp is not None else file_spacing[1]
+        _check_agrees(user_sp, sp, "calibration" if from_cal else f"{chain.steps[0][0].name}Transform", p)
+        if cal is not None and not any(e.matrix is not None for e, _ in chain.steps):
+            notes.append(f"calibration unused: poses come from {chain.describe()}")
+    elif cal is not None:
+        sp, affine, source = cal.spacing, cal.sweep_image_affine, "calibration"
+        _check_agrees(user_sp, sp, "calibration", p)
+        notes.append("untracked file: the calibration gives the pixel spacing only")
+    elif user_sp is not None:
+        sp, source = user_sp, "spacing="
+    elif file_spacing is not None:
+        sp, source = file_spacing
     else:
-        sp = user_sp or _element_spacing(h)
-        if sp is None and not (mode == "probe" and calib is None):
-            raise SweepError("no pixel spacing in the file (no ElementSpacing, no ImageToReference scale): "
-                             "pass spacing=(sx, sy) mm", path=p)
-        if mode == "probe":
-            poses, sp = _probe_poses(ff, keep, used, calib, sp, p)
+        raise SweepError("no pixel spacing in the file (no ElementSpacing, no ImageToReference scale): pass "
+                         "spacing=(sx, sy) mm or calibration=", path=p)
+    placeholder = source == (file_spacing[1] if file_spacing else None) and is_placeholder_spacing(sp, height)
     dropped = [int(k) for k in np.flatnonzero(~ok)]
-    notes = []
     if dropped:
-        notes.append(f"dropped {len(dropped)} frame(s) with INVALID status")
-    if image_to_probe is not None and mode != "probe":
-        notes.append(f"image_to_probe unused: poses come from {'+'.join(used) or 'nowhere (untracked)'}")
-    meta = {"source": str(p), "format": "plus-metafile", "n_frames_in_file": t, "dropped_frames": dropped,
-            "pose_source": "+".join(used) if used else None, "orientation": orientation_flips(h)[2]}
+        why = [n for n in ("image status",) if (~image_ok).any()]
+        if chain is not None and (~chain_ok(chain, ff.fields)).any():
+            why.append("transform status (" + ", ".join(chain.frame_names) + ")")
+        notes.append(f"dropped {len(dropped)} frame(s) whose {' or '.join(why)} is not OK, as PLUS's "
+                     "VolumeReconstructor skips them")
+    if placeholder:
+        notes.append(f"pixel spacing {sp[0]:g} x {sp[1]:g} mm from {source} looks like a placeholder "
+                     f"(imaging depth {height * sp[1]:.4g} mm)")
+    meta = {"source": str(p), "format": fmt, "n_frames_in_file": t, "dropped_frames": dropped,
+            "pose_source": None if chain is None else chain.describe(),
+            "world": None if chain is None else chain.world, "orientation": orientation_flips(h)[2],
+            "spacing_source": source, "spacing_placeholder": bool(placeholder)}
+    if unusable is not None:
+        meta["tracking_unusable"] = unusable
+    if cal is not None:
+        meta["calibration"] = cal.summary(frames.shape[1:])
     if notes:
         meta["note"] = "; ".join(notes)
     kept = frames if not dropped else frames[keep]  # no 300 MB copy when nothing was dropped
     return Sweep(frames=kept, spacing=sp, poses=poses, timestamps=_timestamps(ff, keep), name=case_name(p),
-                 meta=meta)
+                 meta=meta, image_affine=affine)
+
+
+def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, calibration=None,
+                    reference=None, tracking: str = "require") -> Sweep:
+    """Read a PLUS sequence metafile into a :class:`Sweep` (no masks; see :func:`dc2core.io.read_sweep`).
+
+    Args:
+        path: ``.igs.mha`` / ``.seq.mha`` / ``.mha`` / ``.mhd``.
+        spacing: (sx, sy) mm, used when nothing in the chain carries the pixel scale; it overrides
+            ElementSpacing. With a calibration or an ImageToReference scale it must agree (1 %).
+        image_to_probe: (4, 4) rigid calibration, image frame in **mm** -> probe mm (spacing from
+            ``spacing=`` or ElementSpacing).
+        calibration: a :class:`~dc2core.io.calibration.Calibration` or a file
+            :func:`~dc2core.io.calibration.read_calibration` reads (PLUS device set, .tfm/.h5, 4x4
+            text): the full pixel -> probe affine, applied as PLUS applies it.
+        reference: the world frame (default ``Reference``, else ``Tracker``); any frame the
+            transforms reach, e.g. ``"Tracker"`` or a device set's ``"Phantom"``.
+        tracking: "require" (default: a file whose tracking cannot be used, e.g. ProbeToTracker
+            without a calibration, is refused), "optional" (read it untracked;
+            ``meta["tracking_unusable"]`` says why) or "ignore" (never read poses).
+
+    Returns:
+        Sweep with frames (T, H, W) in MF orientation, rigid poses (T, 4, 4) frame_to_world (mm,
+        world = ``meta["world"]``), ``image_affine`` when the chain is not rigid, timestamps (s).
+        Frames whose image status or whose chain's transform statuses are not OK are dropped, as
+        PLUS skips them; their file indices are in ``meta["dropped_frames"]``.
+        ``meta["spacing_placeholder"]`` is True when the spacing is the file's own and looks like
+        a placeholder (see :func:`dc2core.io.require_metric_spacing`).
+    """
+    p = Path(path)
+    h, frames = read_frames(p)
+    es = _element_spacing(h)
+    return plus_sweep(h, frames, fmt="plus-metafile", file_spacing=None if es is None else (es, "ElementSpacing"),
+                      spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
+                      tracking=tracking)

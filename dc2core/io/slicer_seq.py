@@ -15,7 +15,9 @@ sweep is LPS, so that an ITK volume compounded from it overlays the Slicer scene
 
     frame_to_world_i = F @ T_i @ F @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1)
 
-where (sx, sy) are the column norms of the product (so a pixel-scaled T_i also works).
+where (sx, sy) are the column norms of the product (so a pixel-scaled T_i also works); a
+non-rigid residual of the product (a PLUS calibration recorded in Slicer) becomes the sweep's
+``image_affine`` (:func:`~dc2core.io._common.split_pixel_affine`).
 Without transforms, poses are None.
 """
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
 from . import metafile
-from ._common import case_name, check_spacing, parse_numbers, split_pixel_scale
+from ._common import case_name, check_spacing, parse_numbers, split_pixel_affine
 from .plus import frame_fields, status_ok
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
@@ -48,7 +50,9 @@ _NRRD_ITEMSIZE = {
 }
 
 
-def _read_nrrd(p: Path):
+def read_nrrd_array(p: Path):
+    """(pynrrd header, data in NRRD axis order) of a NRRD, with the size checks of
+    docs/file-formats.md done before any byte is read."""
     import nrrd
 
     try:
@@ -104,11 +108,16 @@ def _frame_axis(header, p: Path) -> int:
 def read_nrrd_frames(path: str | Path):
     """(frames (T, H, W), pixel_to_lps (4, 4) or None, timestamps (T,) or None) of a sequence NRRD."""
     p = Path(path)
-    header, data = _read_nrrd(p)
+    header, data = read_nrrd_array(p)
     dim = data.ndim
-    if dim not in (3, 4):
-        raise FileFormatError(f"expected a 3- or 4-dimensional image sequence, got dimension {dim}", path=p)
-    la = _frame_axis(header, p)
+    single = dim == 2  # one frame, no frame axis (a sweep still needs two: Sweep.require_frames)
+    if single:
+        data, dim, la = data[:, :, None], 3, 2
+    elif dim in (3, 4):
+        la = _frame_axis(header, p)
+    else:
+        raise FileFormatError(f"expected one 2-D frame or a 3- or 4-dimensional image sequence, got dimension {dim}",
+                              path=p)
     spatial = [i for i in range(dim) if i != la]
     big = [i for i in spatial if data.shape[i] > 1]
     if len(big) != 2:
@@ -122,6 +131,8 @@ def read_nrrd_frames(path: str | Path):
     sd = header.get("space directions")
     if sd is not None:
         sd = np.asarray(sd, dtype=np.float64)
+        if single and sd.shape == (2, 3):
+            sd = np.vstack([sd, np.full(3, np.nan)])
         if sd.shape != (dim, 3):
             raise FileFormatError(f"space directions must hold {dim} 3-vectors (or none), got shape {sd.shape}",
                                   path=p)
@@ -217,8 +228,10 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None) -> Swe
     if keep.size == 0:
         raise SweepError(f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
     f4 = LPS_FROM_RAS_4
-    poses, sp = split_pixel_scale(f4 @ mats[keep] @ f4 @ p2s, [labels[k] for k in keep], path=tp)
+    split = split_pixel_affine(f4 @ mats[keep] @ f4 @ p2s, [labels[k] for k in keep], path=tp)
+    poses, sp = split.poses, split.spacing
     meta.update({"transforms": str(tp), "pose_source": name, "world": "LPS",
                  "dropped_frames": [int(k) for k in np.flatnonzero(~ok)]})
-    return Sweep(frames=frames if keep.size == t else frames[keep], spacing=sp, poses=poses, timestamps=None if ts is None else ts[keep],
-                 name=case_name(p), meta=meta)
+    return Sweep(frames=frames if keep.size == t else frames[keep], spacing=sp, poses=poses,
+                 timestamps=None if ts is None else ts[keep], name=case_name(p), meta=meta,
+                 image_affine=split.image_affine)
