@@ -1,8 +1,9 @@
 """``read_sweep``: one entry point for every input format, plus masks and a poses CSV.
 
-The reader is chosen by content first (HDF5 and NRRD magic bytes), then by extension
-(``.mha`` / ``.mhd`` metafile, video suffixes), then by a MetaImage-looking text header.
-A folder is read as image frames. See docs/file-formats.md.
+The reader is chosen by content first (HDF5 and NRRD magic bytes; a NRRD whose header is
+PLUS's goes to the PLUS reader, any other to the Slicer one), then by extension (``.mha`` /
+``.mhd`` metafile, video suffixes), then by a MetaImage-looking text header. A folder is read
+as image frames. See docs/file-formats.md.
 """
 from __future__ import annotations
 
@@ -12,18 +13,19 @@ import numpy as np
 
 from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
-from ._common import case_name, image_files, read_image_folder
+from ._common import case_name, check_spacing, image_files, read_image_folder
 
 _HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 _META_SUFFIXES = (".mha", ".mhd")
 _NRRD_SUFFIXES = (".nrrd", ".nhdr")
 _H5_SUFFIXES = (".h5", ".hdf5")
 #: Where ``masks="auto"`` looks, in this order, after the input's own extension.
-MASK_SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".seq.nrrd", ".nrrd")
+MASK_SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".igs.nrrd", ".seq.nrrd", ".nrrd")
 
 
 def detect_format(path: Path) -> str:
-    """``"plus-metafile"``, ``"slicer-seq-nrrd"``, ``"tusrec-h5"``, ``"video"`` or ``"image-folder"``."""
+    """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"tusrec-h5"``, ``"video"`` or
+    ``"image-folder"``."""
     from .video import VIDEO_SUFFIXES
 
     low = path.name.lower()
@@ -43,7 +45,9 @@ def detect_format(path: Path) -> str:
     if head.startswith(_HDF5_MAGIC):
         return "tusrec-h5"
     if head.startswith(b"NRRD"):
-        return "slicer-seq-nrrd"
+        from .plus_nrrd import is_plus_nrrd
+
+        return "plus-nrrd" if is_plus_nrrd(path) else "slicer-seq-nrrd"
     if low.endswith(_META_SUFFIXES):
         return "plus-metafile"
     if low.endswith(VIDEO_SUFFIXES):
@@ -54,7 +58,7 @@ def detect_format(path: Path) -> str:
     if first.split(b"=")[0].strip() in (b"ObjectType", b"NDims"):
         return "plus-metafile"
     raise FileFormatError(f"unknown extension {''.join(path.suffixes) or '(none)'!r}; expected .igs.mha/.seq.mha/"
-                          ".mha/.mhd, .seq.nrrd, .h5, a video (.mp4, .avi, ...) or a folder of images", path=path)
+                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, .h5, a video (.mp4, .avi, ...) or a folder of images", path=path)
 
 
 def _read_mask_frames(path: Path) -> np.ndarray:
@@ -66,11 +70,16 @@ def _read_mask_frames(path: Path) -> np.ndarray:
         from .plus import read_frames
 
         return read_frames(path)[1]
+    if fmt == "plus-nrrd":
+        from .plus_nrrd import read_plus_nrrd_frames
+
+        return read_plus_nrrd_frames(path)[1]
     if fmt == "slicer-seq-nrrd":
         from .slicer_seq import read_nrrd_frames
 
         return read_nrrd_frames(path)[0]
-    raise FileFormatError(f"masks must be a metafile, a .seq.nrrd or a folder of images, got {fmt}", path=path)
+    raise FileFormatError(f"masks must be a metafile, a .igs.nrrd / .seq.nrrd or a folder of images, got {fmt}",
+                          path=path)
 
 
 def find_mask(path: Path) -> Path | None:
@@ -102,20 +111,66 @@ def attach_masks(sweep: Sweep, mask_path: Path) -> Sweep:
     return sweep.with_(masks=(m > 0).astype(np.uint8), meta={**sweep.meta, "masks": str(mask_path)})
 
 
+def require_metric_spacing(sweep: Sweep) -> Sweep:
+    """Refuse a sweep whose pixel spacing is a placeholder (``meta["spacing_placeholder"]``).
+
+    PLUS files carry ``ElementSpacing = 1 1 1`` (the real pixel size lives in the calibration); a
+    reader that finds nothing better marks the sweep instead of refusing it, and anything metric
+    (compounding, volumes, millimetre motion) calls this first.
+
+    Returns:
+        ``sweep`` unchanged when its spacing is metric.
+
+    Raises:
+        SweepError: one line naming ``--pixel-spacing`` and ``--calibration``.
+    """
+    if not sweep.meta.get("spacing_placeholder"):
+        return sweep
+    sx, sy = sweep.spacing
+    src = sweep.meta.get("spacing_source") or "the file"
+    raise SweepError(f"pixel spacing {sx:g} x {sy:g} mm from {src} is a placeholder (imaging depth "
+                     f"{sweep.shape[0] * sy:.4g} mm): pass --pixel-spacing SX SY (mm) or --calibration FILE (a PLUS "
+                     "device-set XML, a .tfm/.h5 or a 4x4 matrix)", path=sweep.meta.get("source"))
+
+
+def _with_calibration(sweep: Sweep, calibration, spacing, p: Path) -> Sweep:
+    """Spacing and image_affine of a video / image folder from a calibration."""
+    from .calibration import as_calibration
+
+    cal = as_calibration(calibration, path=p)
+    if spacing is not None:
+        sp = check_spacing(spacing, path=p)
+        if max(abs(sp[0] / cal.spacing[0] - 1), abs(sp[1] / cal.spacing[1] - 1)) > 0.01:
+            raise SweepError(f"spacing={sp} disagrees with the calibration pixel scale ({cal.spacing[0]:.6g}, "
+                             f"{cal.spacing[1]:.6g}) mm", path=p)
+    return sweep.with_(spacing=cal.spacing, image_affine=cal.sweep_image_affine,
+                       meta={**sweep.meta, "spacing_source": "calibration", "calibration": cal.summary(sweep.shape)})
+
+
 def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibration=None,
-               poses_csv=None, transforms=None) -> Sweep:
+               poses_csv=None, transforms=None, reference=None, tracking: str = "require") -> Sweep:
     """Read a sweep from any supported format.
 
     Args:
-        path: PLUS metafile (``.igs.mha``, ``.seq.mha``, ``.mha``, ``.mhd``), Slicer ``.seq.nrrd``,
-            TUS-REC ``.h5``, a video (``.mp4``, ``.avi``, ...) or a folder of images.
+        path: PLUS sequence (``.igs.mha``, ``.seq.mha``, ``.mha``, ``.mhd``, ``.igs.nrrd``), Slicer
+            ``.seq.nrrd``, TUS-REC ``.h5``, a video (``.mp4``, ``.avi``, ...) or a folder of images.
         masks: ``"auto"`` (load ``NAME_mask.<ext>`` / ``NAME_mask/`` beside the input if present),
             a path (metafile, ``.seq.nrrd`` or folder of images), or None. Frame counts must match.
         spacing: (sx, sy) mm per pixel; required for videos, image folders and files without spacing.
-        image_to_probe: (4, 4) calibration, image frame in mm -> probe mm (PLUS ProbeToTracker files).
-        calibration: TUS-REC calibration CSV path or ``{"spacing": (sx, sy), "image_to_tool": 4x4}``.
+        image_to_probe: (4, 4) rigid calibration, image frame in mm -> probe mm (PLUS files).
+        calibration: a :class:`~dc2core.io.calibration.Calibration`, or a file
+            :func:`~dc2core.io.calibration.read_calibration` reads (PLUS device-set XML, Slicer/ITK
+            ``.tfm`` / ``.h5``, 4x4 text matrix, TUS-REC ``calib_matrix.csv``), or a TUS-REC dict
+            ``{"spacing": (sx, sy), "image_to_tool": 4x4}``. PLUS: the Image -> Probe transform of
+            the chain, applied as PLUS does (full affine). TUS-REC: required. Video / image
+            folder: gives the pixel spacing. A Slicer ``.seq.nrrd`` refuses it.
         poses_csv: CSV of per-frame frame_to_world (index + 16 numbers); replaces any poses in the file.
         transforms: transform sequence metafile for a ``.seq.nrrd`` (default ``NAME_transforms.seq.mha``).
+        reference: PLUS files: the world coordinate frame (default ``Reference``, else ``Tracker``).
+        tracking: PLUS files: "require" (default; a file whose tracking cannot be used, e.g.
+            ProbeToTracker without a calibration, is refused), "optional" (read it untracked,
+            ``meta["tracking_unusable"]`` says why: what sensorless reconstruction wants) or
+            "ignore" (never read poses).
 
     Returns:
         Sweep with ``meta["source"]`` and ``meta["format"]``.
@@ -126,10 +181,22 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
     """
     p = Path(path)
     fmt = detect_format(p)
-    if fmt == "plus-metafile":
-        from .plus import read_plus_sweep
+    if reference is not None and fmt not in ("plus-metafile", "plus-nrrd"):
+        raise SweepError(f"reference= names a PLUS coordinate frame; a {fmt} file has none", path=p)
+    if calibration is not None and fmt == "slicer-seq-nrrd":
+        raise SweepError("calibration= does not apply to a Slicer .seq.nrrd: its transform sequence already maps "
+                         "the image (pass transforms= instead)", path=p)
+    if fmt in ("plus-metafile", "plus-nrrd"):
+        kw = dict(spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
+                  tracking=tracking)
+        if fmt == "plus-metafile":
+            from .plus import read_plus_sweep
 
-        sweep = read_plus_sweep(p, spacing=spacing, image_to_probe=image_to_probe)
+            sweep = read_plus_sweep(p, **kw)
+        else:
+            from .plus_nrrd import read_plus_nrrd_sweep
+
+            sweep = read_plus_nrrd_sweep(p, **kw)
     elif fmt == "slicer-seq-nrrd":
         from .slicer_seq import read_slicer_sweep
 
@@ -138,14 +205,14 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
         from .tusrec import read_tusrec_sweep
 
         sweep = read_tusrec_sweep(p, calibration=calibration)
-    elif fmt == "video":
-        from .video import read_video_sweep
-
-        sweep = read_video_sweep(p, spacing=spacing)
     else:
-        from .video import read_image_folder_sweep
+        from .video import read_image_folder_sweep, read_video_sweep
 
-        sweep = read_image_folder_sweep(p, spacing=spacing)
+        reader = read_video_sweep if fmt == "video" else read_image_folder_sweep
+        if calibration is None:
+            sweep = reader(p, spacing=spacing)
+        else:
+            sweep = _with_calibration(reader(p, spacing=(1.0, 1.0)), calibration, spacing, p)
     if poses_csv is not None:
         from .video import read_poses_csv
 
