@@ -3,19 +3,25 @@
 Public API::
 
     read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibration=None,
-               poses_csv=None, transforms=None) -> Sweep
-    write_plus_metafile(sweep, path, *, overwrite=False, compress=True, write_masks=False) -> Path
-    read_poses_csv(path, n_frames) -> (T, 4, 4)
+               poses_csv=None, transforms=None, reference=None) -> Sweep
     read_calibration(path, *, from_frame="Image", to_frame="Probe") -> Calibration
+    read_plus_settings(path) -> dict                  (a device set's VolumeReconstruction)
+    plus_imaging_field(settings, shape) -> (H, W) bool (PLUS's clip rectangle and fan)
+    require_metric_spacing(sweep) -> Sweep            (refuses a placeholder pixel spacing)
+    write_plus_metafile(sweep, path, *, overwrite=False, compress=True, write_masks=False) -> Path
+    write_plus_nrrd(sweep, path, *, overwrite=False, compress=True, write_masks=False) -> Path
+    read_poses_csv(path, n_frames) -> (T, 4, 4)
 
-Formats and conventions: docs/file-formats.md. Heavy libraries (cv2, h5py, pynrrd) are
-imported only by the reader that needs them.
+Formats and conventions: docs/file-formats.md and docs/plus.md. Heavy libraries (cv2, h5py,
+pynrrd, SimpleITK) are imported only by the reader that needs them.
 """
 from __future__ import annotations
 
-from .plus_writer import write_plus_metafile
-from .read import read_sweep
 from .calibration import Calibration, read_calibration
+from .plus_settings import plus_imaging_field, read_plus_settings
+from .plus_writer import write_plus_metafile, write_plus_nrrd
+from .read import read_sweep, require_metric_spacing
 from .video import read_poses_csv
 
-__all__ = ["read_sweep", "write_plus_metafile", "read_poses_csv", "read_calibration", "Calibration"]
+__all__ = ["read_sweep", "write_plus_metafile", "write_plus_nrrd", "read_poses_csv", "read_calibration",
+           "Calibration", "require_metric_spacing", "read_plus_settings", "plus_imaging_field"]
