@@ -21,7 +21,9 @@ frame: pixel (i, j) sits at ``image_affine @ (j * sx, i * sy, 0, 1)`` in the ima
 
     pixel_to_world[t] = poses[t] @ image_affine @ diag(sx, sy, 1, 1)
 
-is exactly PLUS's ImageToReference of frame t. ``image_affine`` is the same for every frame,
+maps every pixel (col, row, 0, 1) exactly as PLUS's ImageToReference of frame t does (the third,
+elevation column is of unit length here; PLUS's carries the calibration's elevation scale,
+which no pixel uses). ``image_affine`` is the same for every frame,
 has no translation and maps (0, 0, 0) to itself; its 3x3 is symmetric positive definite, the
 ``P`` of the polar decomposition ``R P`` of the scale-free calibration
 (:func:`dc2core.io.calibration.read_calibration`). ``None`` means the identity (a rigid

@@ -9,6 +9,10 @@ What PLUS's volume reconstructor and SlicerIGT do, in compiled (numba) loops:
 - :func:`compound_masks` turns per-frame masks or probabilities into a uint8 labelmap on the
   same grid.
 
+A sweep with an ``image_affine`` (a non-rigid PLUS calibration, see :mod:`dc2core.sweep`) is
+pasted as PLUS pastes it: pixel (row i, col j) goes to ``poses[t] @ image_affine @ (j sx, i sy,
+0, 1)``, i.e. through the calibration's full affine, and the fitted grid holds those positions.
+
 One set of defaults, in :class:`CompoundConfig`. See docs/compounding.md.
 """
 from __future__ import annotations
@@ -19,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import GeometryError, ResourceError, SweepError
-from ..sweep import check_rigid
+from ..geometry import average_rigid
+from ..sweep import check_image_affine, check_rigid
 from .grid import Grid, detect_field, field_outline, grid_for_sweep, resolve_spacing
 from .engine import WORK_BYTES_PER_PIXEL, CHUNK_PIXELS, accumulator_bytes, fill_holes, packable, splat
 
@@ -139,15 +144,49 @@ def _field(field, frames, path) -> np.ndarray:
     return f
 
 
+def pixel_maps(poses: np.ndarray, spacing, image_affine) -> tuple[np.ndarray, tuple[float, float]]:
+    """(T, 4, 4) maps and (sx', sy') such that ``maps[t] @ diag(sx', sy', 1, 1)`` is the pixel ->
+    world map ``poses[t] @ image_affine @ diag(sx, sy, 1, 1)``, in the form the engine takes.
+
+    Without an ``image_affine`` these are ``poses`` and the spacing. With one, the maps are not
+    rigid, and the spacing is scaled by the affine's smallest singular value k <= 1 (the maps by
+    1 / k): pixels under the affine are then no closer than (sx', sy') apart, which keeps the
+    engine's bound on pixels per voxel (:func:`.engine.packable`) a true bound."""
+    sx, sy = (float(v) for v in spacing)
+    if image_affine is None:
+        return poses, (sx, sy)
+    a = check_image_affine(image_affine)
+    k = min(1.0, float(np.linalg.svd(a[:3, :2], compute_uv=False).min()))
+    return poses @ a @ np.diag([1.0 / k, 1.0 / k, 1.0, 1.0]), (sx * k, sy * k)
+
+
+def _fit_grid(sweep, poses, maps, spacing, field, cfg: CompoundConfig) -> Grid:
+    """:func:`grid_for_sweep` for pixel maps that are not rigid: the box around every field pixel
+    as ``maps`` place it, axes from the rigid ``poses`` (``grid_for_sweep`` takes rigid poses only)."""
+    if not (math.isfinite(cfg.margin_mm) and cfg.margin_mm >= 0):
+        raise GeometryError(f"margin_mm must be >= 0, got {cfg.margin_mm!r}")
+    sp = resolve_spacing(cfg.spacing_mm, sweep.spacing)
+    rc = field_outline(field)
+    local = np.stack([rc[:, 1] * spacing[0], rc[:, 0] * spacing[1], np.zeros(len(rc)), np.ones(len(rc))], 1)
+    world = (maps[:, :3, :] @ local.T).transpose(0, 2, 1).reshape(-1, 3)
+    direction = average_rigid(poses)[:3, :3] if cfg.oriented else np.eye(3)
+    along = world @ direction
+    lo = along.min(axis=0) - cfg.margin_mm
+    hi = along.max(axis=0) + cfg.margin_mm
+    size = np.ceil((hi - lo) / sp - 1e-9).astype(np.int64) + 1
+    return Grid(origin=direction @ lo, spacing=sp, direction=direction, size=tuple(int(n) for n in size))
+
+
 def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: Grid | None = None,
              progress=None) -> Volume:
     """Reconstruct a volume from a tracked sweep.
 
     Args:
-        sweep: :class:`dc2core.sweep.Sweep`; its ``frames`` (T, H, W), pixel ``spacing`` (sx, sy) mm
-            and ``field`` (H, W) bool are used. Only field pixels are pasted; without a field, the
-            pixels nonzero in at least one frame (:func:`detect_field`).
-        poses: (T, 4, 4) ``frame_to_world`` mm; default ``sweep.poses``.
+        sweep: :class:`dc2core.sweep.Sweep`; its ``frames`` (T, H, W), pixel ``spacing`` (sx, sy) mm,
+            ``field`` (H, W) bool and ``image_affine`` are used. Only field pixels are pasted;
+            without a field, the pixels nonzero in at least one frame (:func:`detect_field`).
+        poses: (T, 4, 4) rigid ``frame_to_world`` mm; default ``sweep.poses``. The sweep's
+            ``image_affine`` applies to these poses too (it is a property of the image frame).
         config: :class:`CompoundConfig` (default: its defaults).
         grid: target grid; default :func:`grid_for_sweep` with the config's spacing/orientation.
         progress: optional :class:`dc2core.progress.Progress`.
@@ -169,14 +208,18 @@ def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: G
     if poses.shape != (sweep.n_frames, 4, 4):
         raise SweepError(f"poses must be ({sweep.n_frames}, 4, 4) for {sweep.n_frames} frames, got {poses.shape}", path=path)
     field = _field(sweep.field, sweep.frames, path)
-    if grid is None:
+    affine = getattr(sweep, "image_affine", None)
+    maps, pix = pixel_maps(poses, sweep.spacing, affine)
+    if grid is None and affine is None:
         grid = grid_for_sweep(sweep, poses, spacing=cfg.spacing_mm, oriented=cfg.oriented, field=field,
                               margin_mm=cfg.margin_mm)
+    elif grid is None:
+        grid = _fit_grid(sweep, poses, maps, pix, field, cfg)
     elif not isinstance(grid, Grid):
         raise GeometryError(f"grid must be a dc2core.compounding.Grid, got {type(grid).__name__}")
-    packed = cfg.interpolation == "nearest" and packable(sweep.frames, sweep.spacing, grid)
+    packed = cfg.interpolation == "nearest" and packable(sweep.frames, pix, grid)
     _check_memory(grid, int(field.sum()), cfg, packed, path)
-    image, coverage = splat(sweep.frames, sweep.spacing, poses, grid, field, interpolation=cfg.interpolation,
+    image, coverage = splat(sweep.frames, pix, maps, grid, field, interpolation=cfg.interpolation,
                             compounding=cfg.compounding, progress=progress)
     if cfg.fill_holes_mm > 0:
         image = _fill_holes(image, coverage, grid, cfg.fill_holes_mm)
@@ -185,7 +228,7 @@ def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: G
 
 def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, threshold: float = 0.5,
                    largest_component: bool = False, close_holes: bool = True,
-                   max_memory_gb: float = 8.0) -> np.ndarray:
+                   max_memory_gb: float = 8.0, image_affine=None) -> np.ndarray:
     """Per-frame masks or probabilities -> a uint8 labelmap (1 = prostate) on ``grid``.
 
     The masks are compounded as floats (trilinear splat, weighted mean), giving a probability per
@@ -199,6 +242,8 @@ def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, th
         grid: the volume's :class:`Grid` (the labelmap lands on the identical grid).
         spacing: (sx, sy) mm pixel spacing of the frames.
         field: optional (H, W) bool; pixels outside are not pasted (default: every pixel).
+        image_affine: the sweep's ``image_affine`` (4, 4) or None; pass it so that the labelmap
+            lands where :func:`compound` put the image.
 
     Returns:
         (nz, ny, nx) uint8.
@@ -223,7 +268,8 @@ def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, th
     fld = np.ones(m.shape[1:], dtype=bool) if field is None else _field(field, m, None)
     cfg = CompoundConfig(interpolation="linear", fill_holes_mm=0.0, max_memory_gb=max_memory_gb)
     _check_memory(grid, int(fld.sum()), cfg, False, None)
-    prob, weight = splat(vals, sp, poses, grid, fld, interpolation="linear", compounding="mean")
+    maps, pix = pixel_maps(poses, sp, image_affine)
+    prob, weight = splat(vals, pix, maps, grid, fld, interpolation="linear", compounding="mean")
     label = (prob >= threshold) & (weight > 0)
     if close_holes and label.any():
         from scipy import ndimage
