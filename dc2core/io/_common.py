@@ -223,34 +223,6 @@ def split_pixel_affine(pixel_to_x: np.ndarray, labels: Sequence[str], *, path) -
                             elevation_flipped=bool(flip.any()))
 
 
-def split_pixel_scale(pixel_to_world: np.ndarray, labels: Sequence[str], *, path) -> tuple[np.ndarray, tuple[float, float]]:
-    """Like :func:`split_pixel_affine`, for formats whose transforms must be rigid once the pixel
-    scale is out: returns (poses (N, 4, 4), (sx, sy)) and refuses a non-rigid residual."""
-    split = split_pixel_affine(pixel_to_world, labels, path=path)
-    if split.image_affine is not None:
-        err = np.abs(split.image_affine[:3, :3] - np.eye(3)).max()
-        raise SweepError(f"{labels[0]} is not rigid (sheared or scaled: rotation part deviates from orthonormal by "
-                         f"{err:.3g})", path=path)
-    return split.poses, split.spacing
-
-
-def pixel_to_mm(spacing: tuple[float, float]) -> np.ndarray:
-    """diag(sx, sy, 1, 1): image frame in pixels -> image frame in mm."""
-    return np.diag([float(spacing[0]), float(spacing[1]), 1.0, 1.0])
-
-
-def as_matrix(value, *, what: str, path=None) -> np.ndarray:
-    """A caller's 4x4 (nested list / array) as float64, checked rigid."""
-    try:
-        m = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise SweepError(f"{what} must be a 4x4 matrix of numbers, got {value!r:.80}", path=path) from e
-    if m.shape != (4, 4):
-        raise SweepError(f"{what} must be a 4x4 matrix, got shape {m.shape}", path=path)
-    check_matrices(m[None], [what], path=path, rigid=True)
-    return m
-
-
 def check_spacing(spacing, *, path=None) -> tuple[float, float]:
     """A caller's spacing (sx, sy) mm, validated."""
     try:

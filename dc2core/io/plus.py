@@ -24,7 +24,7 @@ from ..sweep import Sweep
 from . import metafile
 from ._common import case_name, check_spacing, to_gray
 from .calibration import Calibration, as_calibration
-from .plus_chain import chain_ok, chain_poses, choose_chain, status_ok  # noqa: F401 (status_ok: slicer_seq)
+from .plus_chain import chain_ok, chain_poses, choose_chain
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 #: Plausible imaging depth of a B-mode frame (rows x sy), mm; outside it the spacing is a placeholder.

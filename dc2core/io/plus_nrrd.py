@@ -28,7 +28,7 @@ import numpy as np
 from ..errors import FileFormatError
 from . import metafile
 from ._common import to_gray
-from .plus import orientation_flips
+from .plus import orientation_flips, plus_sweep
 from .slicer_seq import read_nrrd_array
 
 #: NRRD key/value names of PLUS -> the metafile field names the shared code reads.
@@ -106,8 +106,6 @@ def read_plus_nrrd_sweep(path: str | Path, *, spacing=None, image_to_probe=None,
                          reference=None, tracking: str = "require"):
     """Read a PLUS ``.igs.nrrd`` into a :class:`~dc2core.sweep.Sweep`; arguments and result as
     :func:`dc2core.io.plus.read_plus_sweep` (``meta["format"] = "plus-nrrd"``)."""
-    from .plus import plus_sweep
-
     h, frames, sp = read_plus_nrrd_frames(path)
     return plus_sweep(h, frames, fmt="plus-nrrd", file_spacing=None if sp is None else (sp, "space directions"),
                       spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,

@@ -31,7 +31,8 @@ from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
 from . import metafile
 from ._common import case_name, check_spacing, parse_numbers, split_pixel_affine
-from .plus import frame_fields, status_ok
+from .plus import frame_fields
+from .plus_chain import status_ok
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
 LPS_FROM_RAS_4 = np.diag([-1.0, -1.0, 1.0, 1.0])

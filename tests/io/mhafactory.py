@@ -97,7 +97,7 @@ def make_plus_nrrd(path: Path, frames: np.ndarray, frame_fields=None, *, space3d
     type_ = {"uint8": "uint8", "float32": "float", "uint16": "ushort"}[frames.dtype.name]
     sx, sy = spacing
     if t == 1 and not space3d:
-        geo = [f"dimension: 2", "kinds: domain domain", f"sizes: {w} {h}", "space dimension: 2",
+        geo = ["dimension: 2", "kinds: domain domain", f"sizes: {w} {h}", "space dimension: 2",
                f"space directions: ({sx},0) (0,{sy})", "space origin: (0,0)"]
     elif space3d:
         geo = ["dimension: 4", "kinds: domain domain domain list", f"sizes: {w} {h} 1 {t}", "space dimension: 3",
