@@ -138,7 +138,7 @@ RIGID_ROUNDING = 1e-5
 RESIDUAL_TOLERANCE = 2e-4
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class PixelAffineSplit:
     """A pixel -> mm affine split as ``A = pose @ image_affine @ diag(sx, sy, 1, 1)`` (see
     :func:`split_pixel_affine`).

@@ -63,7 +63,7 @@ class NonRigidity(NamedTuple):
     max_corner_displacement_mm: float | None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class Calibration:
     """An image -> probe calibration (see the module docstring).
 

@@ -44,7 +44,7 @@ def split_transform_name(name: str) -> tuple[str, str] | None:
     return frame_name(name[:i]), frame_name(name[i + 2:])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class Edge:
     """One transform of the graph: ``src`` -> ``dst``; ``matrix`` for a constant (calibration) one,
     None for a per-frame field ``Seq_FrameNNNN_<name>Transform``."""
@@ -55,7 +55,7 @@ class Edge:
     matrix: np.ndarray | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class Chain:
     """The path from the image frame to the world frame: ``steps`` in order of application, each
     (edge, inverted); ``notes`` say what was left out and why."""
