@@ -2,10 +2,15 @@
 from __future__ import annotations
 
 import gzip
+import os
 import zlib
 from pathlib import Path
 
 import numpy as np
+
+#: The real PLUS recordings shared beside the repository (../shared/data/plus, see its README);
+#: DC2_PLUS_DATA overrides. Tests that need them skip when they are absent.
+PLUS_DATA = Path(os.environ.get("DC2_PLUS_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data" / "plus"))
 
 MET = {"uint8": "MET_UCHAR", "int8": "MET_CHAR", "uint16": "MET_USHORT", "int16": "MET_SHORT",
        "float32": "MET_FLOAT", "float64": "MET_DOUBLE", "int32": "MET_INT"}

@@ -1,16 +1,15 @@
 """Image -> Probe calibrations: PLUS device sets, Slicer / ITK transform files, plain matrices."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dc2core.errors import FileFormatError, SweepError
 from dc2core.io import Calibration, read_calibration
-from mhafactory import device_set_xml, rigid, sheared_calibration
+from mhafactory import PLUS_DATA, device_set_xml, rigid, sheared_calibration
 
-REAL = Path("/work/shared/data/plus/PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml")
+REAL = PLUS_DATA / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
 F = np.diag([-1.0, -1.0, 1.0, 1.0])
 REAL_MATRIX = np.array([[-0.0094, -0.0739, -0.0028, -103.5322], [0.0774, -0.0076, -0.0049, -43.1227],
                         [0.0046, -0.0032, 0.0760, -93.3], [0, 0, 0, 1]])

@@ -17,13 +17,12 @@ from scipy import ndimage
 
 from dc2core.compounding import CompoundConfig, compound
 from dc2core.errors import SweepError
-from dc2core.io import read_calibration, read_plus_settings, read_sweep, require_metric_spacing
-from dc2core.io import plus_imaging_field
+from dc2core.io import plus_imaging_field, read_calibration, read_plus_settings, read_sweep, require_metric_spacing
+from mhafactory import PLUS_DATA
 
-DATA = Path("/work/shared/data/plus")
-MHA = DATA / "NwirePhantomFreehand.igs.mha"
-NRRD = DATA / "NwirePhantomFreehand.igs.nrrd"
-XML = DATA / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
+MHA = PLUS_DATA / "NwirePhantomFreehand.igs.mha"
+NRRD = PLUS_DATA / "NwirePhantomFreehand.igs.nrrd"
+XML = PLUS_DATA / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
 pytestmark = pytest.mark.skipif(not (MHA.is_file() and NRRD.is_file() and XML.is_file()),
                                 reason="shared PLUS recordings not present")
 

@@ -9,8 +9,9 @@ import pytest
 
 from dc2core.errors import FileFormatError
 from dc2core.io import plus_imaging_field, read_plus_settings
+from mhafactory import PLUS_DATA
 
-REAL = Path("/work/shared/data/plus/PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml")
+REAL = PLUS_DATA / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
 
 
 def _xml(tmp_path, attrs: str, name="d.xml") -> Path:
