@@ -61,8 +61,8 @@ def mask_metrics(sweep, true, pred, *, masks_pred=None, voxel_mm=None, largest_c
     masks_pred = masks_true if masks_pred is None else masks_pred
     binary_pred = (np.asarray(masks_pred) > 0.5) if masks_pred.dtype != np.uint8 else masks_pred > 0
     grid = _comparison_grid(sweep, true, pred, (masks_true > 0).any(axis=0) | binary_pred.any(axis=0), voxel_mm)
-    lab_true = compound_masks(masks_true, true, grid, sweep.spacing, field=sweep.field)
-    lab_pred = compound_masks(masks_pred, pred, grid, sweep.spacing, field=sweep.field,
+    lab_true = compound_masks(masks_true, true, grid, sweep.spacing, field=sweep.field, image_affine=sweep.image_affine)
+    lab_pred = compound_masks(masks_pred, pred, grid, sweep.spacing, field=sweep.field, image_affine=sweep.image_affine,
                               largest_component=largest_component)
     out = segmentation_metrics(lab_true, lab_pred, float(np.prod(grid.spacing)))
     out["segmentation_grid_mm"] = float(grid.spacing[0])

@@ -134,6 +134,10 @@ class Options:
 
     Attributes (CLI flag in brackets):
         pixel_spacing: (sx, sy) mm per pixel for inputs that do not carry it [--pixel-spacing].
+        calibration: an Image->Probe calibration file (PLUS device set, .tfm/.h5/.txt, 4x4 text)
+            [--calibration]; reference: the PLUS coordinate frame of the world [--reference].
+        plus_settings: a PLUS device set whose VolumeReconstruction element sets the volume's
+            spacing, clip rectangle / fan, interpolation and compounding [--plus-settings].
         model: motion estimator: None (the bundled DC2-Net), a ``.safetensors`` network, a fitted
             ``.json`` classical estimator, or a loaded estimator object [--model].
         anchor: world frame, one of :data:`ANCHORS` [--anchor].
@@ -154,6 +158,17 @@ class Options:
     pixel_spacing: tuple[float, float] | None = _opt(
         None, "--pixel-spacing", "pixel spacing in mm (SX SY), for inputs that do not carry it (video, PNG)",
         positive_float, nargs=2, metavar=("SX", "SY"))
+    calibration: str | None = _opt(
+        None, "--calibration", "Image->Probe calibration: a PLUS device-set XML, a Slicer/ITK transform "
+                               "(.tfm, .h5, .txt) or a 4x4 text matrix (applied as PLUS does, full affine)",
+        metavar="FILE")
+    reference: str | None = _opt(
+        None, "--reference", "PLUS recordings: the coordinate frame the volume is in (default Reference, "
+                             "else Tracker)", metavar="NAME")
+    plus_settings: str | None = _opt(
+        None, "--plus-settings", "a PLUS device-set XML whose VolumeReconstruction element gives the output "
+                                 "spacing, clip rectangle, fan, interpolation and compounding (flags given "
+                                 "here win)", metavar="FILE")
     model: Any = _opt(None, "--model", "motion estimator: a .safetensors network or a fitted .json estimator "
                                        "(default: the bundled DC2-Net)")
     anchor: str = _opt("frame0", "--anchor", "world frame: frame 0's image frame, or the input's first tracked pose",
@@ -197,14 +212,15 @@ class Options:
         except ValueError as e:
             raise DC2Error(str(e)) from None
 
-    def compound_config(self):
-        """The volume's :class:`~dc2core.compounding.CompoundConfig`: unset options keep its defaults."""
+    def compound_config(self, base: dict | None = None):
+        """The volume's :class:`~dc2core.compounding.CompoundConfig`: options given here win over
+        ``base`` (e.g. a PLUS device set's settings), which wins over CompoundConfig's defaults."""
         from .compounding import CompoundConfig
 
         given = {"interpolation": self.interpolation, "compounding": self.compounding,
                  "fill_holes_mm": self.fill_holes_mm, "max_memory_gb": self.max_memory_gb,
-                 "spacing_mm": self.voxel_mm, "oriented": self.oriented}
-        return CompoundConfig(**{k: v for k, v in given.items() if v is not None})
+                 "spacing_mm": self.voxel_mm, "oriented": None if self.oriented else False}
+        return CompoundConfig(**{**(base or {}), **{k: v for k, v in given.items() if v is not None}})
 
     def with_(self, **changes) -> "Options":
         """A copy with some options changed (validated again)."""
@@ -216,7 +232,8 @@ class Options:
 
 
 #: Option groups of each command (the flags :func:`add_arguments` adds).
-INPUT = ("pixel_spacing",)
+INPUT = ("pixel_spacing", "calibration", "reference")
+PLUS = ("plus_settings",)
 MOTION = ("model", "anchor", "stride", "batch_size", "device")
 VOLUME = ("voxel_mm", "interpolation", "compounding", "fill_holes_mm", "max_memory_gb")
 SEGMENTATION = ("segmentation_model",)

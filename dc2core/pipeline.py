@@ -76,21 +76,60 @@ def _options(options: Options | None, overrides: dict) -> Options:
     return opts.with_(**overrides) if overrides else opts
 
 
-def _as_sweep(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
-    """A Sweep (with its imaging field) from a Sweep or a path; ``masks``: "auto" (found beside
-    the input), a path, an array, or None (no masks)."""
-    sweep = _read(sweep_or_path, masks, opts, poses_csv)
-    if sweep.field is None:  # found once, so the network, the compounder and the segmentation agree
+def _as_sweep(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None):
+    """The sweep (metric spacing checked, its imaging field attached) and the volume's
+    CompoundConfig; ``masks``: "auto" (found beside the input), a path, an array, or None."""
+    from .io import require_metric_spacing
+
+    sweep = require_metric_spacing(_read(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv))
+    base, field, notes = _plus_settings(opts, sweep.shape)
+    if field is not None:  # the PLUS user's clip rectangle / fan: exactly the pixels PLUS pastes
+        sweep = sweep.with_(field=field)
+    elif sweep.field is None:  # found once, so the network, the compounder and the segmentation agree
         from .field import detect_field
 
         sweep = sweep.with_(field=detect_field(sweep.frames, path=sweep.meta.get("source")))
-    return sweep
+    try:
+        cfg = opts.compound_config(base)
+    except ValueError as e:
+        raise DC2Error(str(e)) from None
+    if notes:
+        sweep = sweep.with_(meta={**sweep.meta, "plus_settings_notes": notes})
+    return sweep, cfg
 
 
-def _read(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
+def _plus_settings(opts: Options, shape):
+    """A PLUS device set's VolumeReconstruction settings -> (CompoundConfig values, (H, W) field or
+    None, notes on what is not applied)."""
+    if not opts.plus_settings:
+        return {}, None, []
+    from .io.plus_settings import plus_imaging_field, read_plus_settings
+
+    s = read_plus_settings(opts.plus_settings)
+    if s["compounding"] not in ("mean", "max"):
+        raise DC2Error(f"CompoundingMode {s['compounding'].upper()} is not supported (DC2 compounds by MEAN or "
+                       "MAXIMUM); pass --compounding mean|max to override it", path=opts.plus_settings)
+    # PLUS's grid: along the reference axes, tight around the pasted pixels; its hole filling is off
+    # unless FillHoles is ON (DC2's small-gap filling stands in for PLUS's kernels then).
+    base = {"interpolation": s["interpolation"], "compounding": s["compounding"], "oriented": False,
+            "margin_mm": 0.0, "fill_holes_mm": 1.0 if s["fill_holes"] else 0.0}
+    if s["output_spacing_mm"]:
+        base["spacing_mm"] = tuple(s["output_spacing_mm"])
+    clip = s["clip_rectangle_size_px"]
+    field = plus_imaging_field(s, shape) if (clip[0] > 0 and clip[1] > 0) or s["fan_angles_deg"] else None
+    notes = [f"PLUS setting {name} is read but not applied by DC2" for name, on in (
+        ("PixelRejectionThreshold", s["pixel_rejection_threshold"] is not None),
+        ("SkipInterval", s["skip_interval"] > 1), ("EnableFanAnglesAutoDetect", s["fan_angles_auto_detect"]),
+        ("OutputOrigin/OutputExtent", bool(s["output_origin_mm"] or s["output_extent_voxels"]))) if on]
+    return base, field, notes
+
+
+def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None) -> Sweep:
     from .io import read_sweep
 
     if isinstance(sweep_or_path, Sweep):
+        if opts.calibration or opts.reference:
+            raise DC2Error("calibration and reference apply to sweep files; a Sweep already carries its geometry")
         sweep = sweep_or_path
         if masks is None:
             return sweep.with_(masks=None)
@@ -104,14 +143,14 @@ def _read(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
     kw = {"spacing": opts.pixel_spacing} if opts.pixel_spacing else {}
     if poses_csv is not None:
         kw["poses_csv"] = poses_csv
-    return read_sweep(sweep_or_path, masks=masks, **kw)
+    return read_sweep(sweep_or_path, masks=masks, calibration=opts.calibration, reference=opts.reference,
+                      tracking=tracking, **kw)
 
 
-def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progress):
+def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, progress):
     from .compounding import compound
     from .segmentation.volume import segment_on_grid
 
-    cfg = opts.compound_config()
     progress.stage("compound")
     t0 = time.perf_counter()
     volume = compound(sweep, poses, config=cfg, progress=progress)
@@ -122,7 +161,7 @@ def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progres
         clock.timings["segmentation"] = seg.seconds
     if seg.note:
         progress.message(seg.note)
-    return volume, seg, cfg
+    return volume, seg
 
 
 def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, progress, **write) -> Reconstruction:
@@ -209,7 +248,8 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     clock = _Clock()
     progress.stage("read")
     t0 = time.perf_counter()
-    sweep = _as_sweep(sweep_or_path, masks, opts)
+    # The tracking is never used for the estimate: a file whose tracking cannot be used is read untracked.
+    sweep, cfg = _as_sweep(sweep_or_path, masks, opts, tracking="optional")
     sweep.require_frames(2, why="sensorless reconstruction")
     clock.stage("read", t0)
 
@@ -222,13 +262,14 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     for w in est.warnings:
         progress.message(f"warning: {w}")
 
-    volume, seg, cfg = _volume_and_segmentation(sweep, poses, opts, clock, progress)
+    volume, seg = _volume_and_segmentation(sweep, poses, opts, cfg, clock, progress)
     from .report import base_report
 
     description = estimator.describe()
     report = base_report("reconstruct", sweep, poses, volume, seg, cfg,
                          list(est.warnings) + ([seg.note] if seg.note else []))
     report.update(trajectory="estimated", anchor=opts.anchor, motion_estimator=description,
+                  tracking_ignored=sweep.meta.get("tracking_unusable"),
                   note="Motion estimated from the images alone (the input's tracking, if any, is used only for "
                        "the metrics)." + (" The bundled model was trained on simulated transrectal sweeps only "
                                           "(see dc2core/weights/README.md)." if description.get("bundled") else ""))
@@ -268,13 +309,14 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
     clock = _Clock()
     progress.stage("read")
     t0 = time.perf_counter()
-    sweep = _as_sweep(sweep_or_path, masks, opts, poses_csv=poses_csv)
+    sweep, cfg = _as_sweep(sweep_or_path, masks, opts, tracking="require", poses_csv=poses_csv)
+    sweep.require_frames(2, why="a sweep")
     clock.stage("read", t0)
     if sweep.poses is None:
         raise SweepError("compound needs tracked poses, and this sweep has no tracking "
                          "(use `dc2 reconstruct` for untracked sweeps, or pass --poses-csv)",
                          path=sweep.meta.get("source"))
-    volume, seg, cfg = _volume_and_segmentation(sweep, sweep.poses, opts, clock, progress)
+    volume, seg = _volume_and_segmentation(sweep, sweep.poses, opts, cfg, clock, progress)
     report = base_report("compound", sweep, sweep.poses, volume, seg, cfg, [seg.note] if seg.note else [])
     report.update(trajectory="tracked", pose_source=sweep.meta.get("pose_source", "the input's tracking"))
     rec = Reconstruction(volume=volume, segmentation=seg.labelmap, poses=sweep.poses, motion=None, report=report)

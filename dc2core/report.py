@@ -4,7 +4,8 @@
 all write an output folder through :func:`write_outputs`, staged and renamed into place when
 complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/file-formats.md):
 
-- ``command``, ``input``, ``frames``, ``frame_shape``, ``pixel_spacing_mm``;
+- ``command``, ``input``, ``frames``, ``frame_shape``, ``pixel_spacing_mm``, ``calibration``
+  (the Image->Probe calibration used and how far it is from rigid, or null);
 - ``volume``: grid ``size``, ``spacing_mm``, ``origin_mm``, ``direction`` (LPS), ``hit_fraction``;
 - ``compounding``: the :class:`~dc2core.compounding.CompoundConfig` used;
 - ``segmentation`` (``source``, ``prostate_volume_cc``) or null, and ``prostate_volume_cc``;
@@ -67,7 +68,9 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
         "compounding": asdict(compound_config),
         "segmentation": seg_info,
         "prostate_volume_cc": cc,
-        "warnings": list(warnings),
+        # How far the calibration is from rigid (the motion network works in its rigid image frame).
+        "calibration": sweep.meta.get("calibration"),
+        "warnings": list(warnings) + list(sweep.meta.get("plus_settings_notes", [])),
     }
 
 

@@ -17,7 +17,7 @@ def add_reconstruction_options(p, *, overwrite: bool = True):
     from .. import options as o
     from ..progress import add_progress_argument
 
-    o.add_arguments(p, o.INPUT + o.MOTION + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
+    o.add_arguments(p, o.INPUT + o.PLUS + o.MOTION + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
     o.add_common_flags(p, overwrite=overwrite)
     add_progress_argument(p)
 

@@ -155,11 +155,11 @@ def choose_chain(file_names, calibration: Calibration | None, *, reference: str 
         return None
     probe = next((e.name for e in edges if e.matrix is None and "Probe" in (e.src, e.dst)), None)
     if probe is not None and not any(image in (e.src, e.dst) for e in edges):
-        raise SweepError(f"the file has {probe} transforms but no {image}ToProbe calibration: pass calibration= (a PLUS "
-                         "device-set XML, a Slicer/ITK .tfm/.h5 or a 4x4 text matrix) or image_to_probe= (4x4, image "
-                         "frame in mm -> probe mm)", path=path)
+        raise SweepError(f"the file has {probe} transforms but no {image}ToProbe calibration: pass --calibration FILE "
+                         "(a PLUS device-set XML, a Slicer/ITK .tfm/.h5 or a 4x4 text matrix; calibration= in Python)",
+                         path=path)
     raise SweepError(f"no transform chain from {image} to {' or '.join(worlds)}; transforms available: {names}"
-                     + (" (pass calibration= for the ImageToProbe)" if not any(image in (e.src, e.dst) for e in edges)
+                     + (" (pass --calibration FILE for the ImageToProbe)" if not any(image in (e.src, e.dst) for e in edges)
                         else ""), path=path)
 
 

@@ -40,7 +40,9 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
 
     if mode not in SEGMENTATION_MODES:
         raise DC2Error(f"segmentation mode must be one of {SEGMENTATION_MODES}, got {mode!r}")
-    kw = {} if max_memory_gb is None else {"max_memory_gb": max_memory_gb}
+    kw = {"image_affine": sweep.image_affine}  # a non-rigid calibration places the masks as it places the pixels
+    if max_memory_gb is not None:
+        kw["max_memory_gb"] = max_memory_gb
     t0 = time.perf_counter()
     if mode == "none":
         return VolumeSegmentation(None, None, None, 0.0)

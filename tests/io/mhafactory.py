@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-#: The real PLUS recordings shared beside the repository (../shared/data/plus, see its README);
-#: DC2_PLUS_DATA overrides. Tests that need them skip when they are absent.
-PLUS_DATA = Path(os.environ.get("DC2_PLUS_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data" / "plus"))
+#: Real PLUS recordings (PLUS's own test data, BSD licence, unedited copies of the project's
+#: shared/data/plus: see tests/data/plus/README.md); DC2_PLUS_DATA points elsewhere.
+PLUS_DATA = Path(os.environ.get("DC2_PLUS_DATA", Path(__file__).resolve().parents[1] / "data" / "plus"))
 
 MET = {"uint8": "MET_UCHAR", "int8": "MET_CHAR", "uint16": "MET_USHORT", "int16": "MET_SHORT",
        "float32": "MET_FLOAT", "float64": "MET_DOUBLE", "int32": "MET_INT"}

@@ -32,7 +32,6 @@ def _check_decomposition(cal: Calibration, m: np.ndarray):
     np.testing.assert_allclose(p, p.T, atol=1e-12)  # the symmetric factor of the polar decomposition
 
 
-@pytest.mark.skipif(not REAL.is_file(), reason="shared PLUS data not present")
 def test_real_device_set_is_read_as_plus_applies_it():
     cal = read_calibration(REAL)
     assert (cal.from_frame, cal.to_frame) == ("Image", "Probe")

@@ -23,8 +23,6 @@ from mhafactory import PLUS_DATA
 MHA = PLUS_DATA / "NwirePhantomFreehand.igs.mha"
 NRRD = PLUS_DATA / "NwirePhantomFreehand.igs.nrrd"
 XML = PLUS_DATA / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
-pytestmark = pytest.mark.skipif(not (MHA.is_file() and NRRD.is_file() and XML.is_file()),
-                                reason="shared PLUS recordings not present")
 
 
 def _plus_chain(path: Path) -> np.ndarray:
@@ -68,7 +66,7 @@ def test_nrrd_recording_reads_like_the_metafile(sweep):
 
 
 def test_without_calibration_placeholder_spacing_is_marked_and_refused_for_metric_work():
-    with pytest.raises(SweepError, match="ProbeToTracker transforms but no ImageToProbe calibration: pass calibration="):
+    with pytest.raises(SweepError, match="ProbeToTracker transforms but no ImageToProbe calibration: pass --calibration"):
         read_sweep(MHA)
     for path in (MHA, NRRD):
         s = read_sweep(path, tracking="optional")  # what sensorless reconstruction asks for

@@ -20,7 +20,6 @@ def _xml(tmp_path, attrs: str, name="d.xml") -> Path:
     return p
 
 
-@pytest.mark.skipif(not REAL.is_file(), reason="shared PLUS data not present")
 def test_real_settings():
     st = read_plus_settings(REAL)
     assert st["output_spacing_mm"] == [0.5, 0.5, 0.5] and st["interpolation"] == "linear"
