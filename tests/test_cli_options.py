@@ -26,6 +26,7 @@ REQUIRED = {
     "simulate-dataset": ["--out", "{out}", "--patients", "1"],
     "train": ["--data", "D", "--out", "{out}"],
     "train-segmentation": ["--data", "D", "--out", "{out}"],
+    "live": ["--out", "{out}"],
 }
 
 

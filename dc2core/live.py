@@ -1,0 +1,626 @@
+"""Live sensorless reconstruction from an OpenIGTLink stream (``dc2 live``, docs/live.md).
+
+``dc2 live`` connects as a client to an OpenIGTLink server (PLUS Server, or 3D Slicer's
+OpenIGTLinkIF in server mode), and answers every IMAGE message of the image device with one
+TRANSFORM message on the transform device: that frame's pose, estimated causally from the frames
+received so far. When the stream stops it reconstructs the received sweep offline with
+:func:`dc2core.pipeline.reconstruct` (the same outputs as ``dc2 reconstruct``).
+
+Convention (every matrix 4x4, mm; ``a_to_b`` maps frame a to frame b)
+--------------------------------------------------------------------
+- OpenIGTLink matrices are RAS. An IMAGE message carries ``A_t = ijk_to_ras`` (pixel scale and
+  orientation included); its pixel (row i, col j) is ``ijk = (j, i, 0)`` and Slicer shows it at
+  ``A_t @ (j, i, 0, 1)``. The coordinate-system field of the IMAGE header is not used: Slicer's
+  image converter (OpenIGTLinkIO) reads the matrix as RAS whatever the field says, and so does
+  dc2 (pyigtl marks its images "lps" by default, with the matrix unchanged).
+- ``placement_t`` (image frame -> RAS, rigid) is ``A_t`` without its scale: columns ``u``, ``v``
+  (the unit column and row directions), ``u x v`` and the origin ``A_t[:, 3]``; the spacing
+  ``(sx, sy)`` is the norms of ``A_t``'s first two columns. The image frame is DC2's: pixel
+  (i, j) at ``(j sx, i sy, 0)`` (docs/conventions.md).
+- ``F_t`` (image frame t -> image frame 0) is the causal trajectory: ``F_0 = I``,
+  ``F_t = F_(t-1) @ M_(t-1)`` with ``M_(t-1)`` the estimated motion of gap t-1.
+- World: frame 0 stays where its IMAGE placed it. Frame t's pixel is meant at RAS
+  ``placement_0 @ F_t @ (j sx, i sy, 0, 1)``. The TRANSFORM sent for frame t is therefore
+  ``T_t = placement_0 @ F_t @ inv(placement_t)`` (``T_0 = I``): set as the *parent transform of the
+  image node* in Slicer, it moves the displayed pixel ``A_t @ ijk`` to ``T_t @ A_t @ ijk``, which
+  is that point.
+- Files (ITK, LPS physical mm): ``trajectory_live.csv`` holds ``LPS_TO_RAS @ placement_0 @ F_t``
+  (``LPS_TO_RAS = diag(-1, -1, 1, 1)``, its own inverse), so a pixel's RAS point is
+  ``LPS_TO_RAS @ trajectory_live[t] @ (j sx, i sy, 0, 1)``; the offline outputs are anchored at the
+  same first pose, so the volume overlays the live slices in Slicer.
+
+Causal estimate, O(1) per frame: a network of N frames sees the window of the last N frames; each
+frame is preprocessed once (crop and resize with the geometry fitted on the first full window)
+into a ring buffer, and each new frame costs one forward pass of one window and one matrix
+product. Gap t-1 is covered, causally, by one window only (the newest, frames t-N+1..t): its mean
+motion (paper eq. 1) is the estimate of gap t-1. The later windows that also cover that gap, and
+their SE(3) average, are what the offline pass uses. The first estimate needs N frames: frames
+1..N-2 are sent at frame 0's pose, and frame N-1 at ``F_0 @ W^(N-1)`` (W: the first window's mean
+motion), so the chain is back on track from there. A classical estimator (``.json``) works on the
+last 2 frames. A gap the estimator cannot estimate (blank frames: no fan yet) keeps the last pose.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import signal
+import socket
+import struct
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DC2Error, SweepError
+
+__all__ = ["LiveError", "IGTLConnection", "image_geometry", "CausalTracker", "LiveResult", "run_live",
+           "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE", "TRANSFORM_DEVICE"]
+
+LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+DEFAULT_PORT = 18944
+IMAGE_DEVICE = "Image_Reference"
+TRANSFORM_DEVICE = "DC2ImageToReference"
+HEADER_BYTES = 58  # OpenIGTLink header (versions 1 and 2)
+MAX_BODY_BYTES = 1 << 30
+MAX_BATCH = 8  # queued IMAGEs answered in one forward pass
+
+
+class LiveError(DC2Error):
+    """The stream cannot be used: no server, no IMAGE, a malformed or changing IMAGE."""
+
+
+# -- the connection: pyigtl's message codec over one TCP socket --------------------------------
+
+@dataclass
+class Received:
+    """One item from the connection: a decoded message, or what happened instead.
+
+    kind: "message" (``message`` is a pyigtl message), "unknown" (a type pyigtl does not decode),
+    "bad" (undecodable body), "closed" (the server closed), "error" (the connection failed).
+    arrival: ``time.perf_counter()`` when the message's last byte was read.
+    """
+
+    kind: str
+    arrival: float
+    message: object = None
+    type_name: str = ""
+    device: str = ""
+    text: str = ""
+
+
+class IGTLConnection:
+    """A client connection to an OpenIGTLink server; every message is kept, in order.
+
+    pyigtl's ``OpenIGTLinkClient`` keeps only the latest message of each device (frames are lost
+    while the caller computes) and does not notice a server closing the connection, so the socket
+    is read here, and pyigtl (``MessageBase.parse_header`` / ``create_message`` / ``unpack`` /
+    ``pack``) encodes and decodes the messages. A reader thread puts :class:`Received` items on
+    a queue; :meth:`send` writes from the caller's thread.
+
+    Raises:
+        LiveError: no server accepted the connection within ``timeout`` s (refused connections
+            are retried until then: the server may still be starting).
+    """
+
+    def __init__(self, host: str, port: int, *, timeout: float):
+        self.host, self.port = host, int(port)
+        deadline = time.monotonic() + timeout
+        last = None
+        while True:
+            try:
+                self.sock = socket.create_connection((host, self.port), timeout=max(0.05, deadline - time.monotonic()))
+                break
+            except OSError as e:
+                last = e
+                if time.monotonic() + 0.1 >= deadline:
+                    raise LiveError(f"no OpenIGTLink server answered at {host}:{port} within {timeout:g} s ({last}); "
+                                    "start PLUS Server or Slicer's OpenIGTLinkIF in server mode, or check "
+                                    "--host/--port") from None
+                time.sleep(0.1)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock.settimeout(0.2)
+        self.items: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._send_lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read_loop, name="dc2-igtl-reader", daemon=True)
+        self._reader.start()
+
+    def _recv_exact(self, n: int, *, at_boundary: bool):
+        buf = bytearray(n)
+        view, got = memoryview(buf), 0
+        while got < n:
+            if self._stop.is_set():
+                return None
+            try:
+                k = self.sock.recv_into(view[got:], n - got)
+            except socket.timeout:
+                continue
+            if k == 0:
+                raise EOFError("closed" if at_boundary and got == 0 else "closed in the middle of a message")
+            got += k
+        return bytes(buf)
+
+    def _read_loop(self) -> None:
+        from pyigtl import MessageBase
+
+        put = self.items.put
+        try:
+            while not self._stop.is_set():
+                header = self._recv_exact(HEADER_BYTES, at_boundary=True)
+                if header is None:
+                    return
+                fields = MessageBase.parse_header(header)
+                if fields["body_size"] > MAX_BODY_BYTES:
+                    raise OSError(f"a {fields['message_type']} message announces {fields['body_size']} bytes "
+                                  f"(more than {MAX_BODY_BYTES}): not an OpenIGTLink stream?")
+                body = self._recv_exact(fields["body_size"], at_boundary=False)
+                if body is None:
+                    return
+                arrival = time.perf_counter()
+                typ, dev = fields["message_type"], fields["device_name"]
+                msg = MessageBase.create_message(typ)
+                if msg is None:
+                    put(Received("unknown", arrival, type_name=typ, device=dev))
+                    continue
+                try:
+                    msg.unpack(fields, body)
+                except Exception as e:  # noqa: BLE001 - pyigtl raises anything on a malformed body
+                    put(Received("bad", arrival, type_name=typ, device=dev, text=f"{type(e).__name__}: {e}"))
+                    continue
+                put(Received("message", arrival, message=msg, type_name=typ, device=dev))
+        except EOFError as e:
+            put(Received("closed", time.perf_counter(), text=str(e)))
+        except (OSError, UnicodeDecodeError, struct.error) as e:
+            put(Received("error", time.perf_counter(), text=str(e)))
+
+    def get(self, timeout: float):
+        """The next :class:`Received`, or None after ``timeout`` s (0: do not wait)."""
+        try:
+            return self.items.get(timeout=timeout) if timeout > 0 else self.items.get_nowait()
+        except queue.Empty:
+            return None
+
+    def send(self, message) -> None:
+        """Write one pyigtl message (OSError when the connection is gone)."""
+        data = message.pack()
+        with self._send_lock:
+            self.sock.sendall(data)
+
+    def close(self) -> None:
+        self._stop.set()
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+        self._reader.join(timeout=2.0)
+        self.sock.close()
+
+
+# -- geometry of one IMAGE message --------------------------------------------------------------
+
+def image_geometry(message, *, device: str = IMAGE_DEVICE):
+    """(frame (H, W), spacing (sx, sy) mm, placement (4, 4) image frame -> RAS) of an IMAGE.
+
+    pyigtl's ``message.image`` is (k, j, i[, components]): one slice (k = 1) of H rows (j) and W
+    columns (i); colour frames become grey (the mean of the first 3 components).
+
+    Raises:
+        LiveError: not one 2D slice, or a matrix that is not a scaled rotation of the plane.
+    """
+    img = np.asarray(message.image)
+    if img.ndim == 4 and img.shape[-1] >= 3:
+        img = img[..., :3].mean(axis=-1).round().astype(img.dtype) if img.dtype == np.uint8 else img[..., :3].mean(-1)
+    elif img.ndim == 4:
+        img = img[..., 0]
+    if img.ndim != 3 or img.shape[0] != 1 or min(img.shape[1:]) < 2:
+        raise LiveError(f"the IMAGE of device '{device}' has shape {tuple(message.image.shape)} (k, j, i): "
+                        "dc2 live takes 2D frames (k = 1, at least 2 x 2 pixels)")
+    frame = img[0] if img.dtype == np.uint8 else img[0].astype(np.float32)
+    a = np.asarray(message.ijk_to_world_matrix, dtype=np.float64)
+    cols = a[:3, :2]
+    spacing = np.linalg.norm(cols, axis=0)
+    if a.shape != (4, 4) or not np.isfinite(a).all() or not (spacing > 0).all():
+        raise LiveError(f"the IMAGE of device '{device}' has an unusable matrix (its pixel columns/rows have "
+                        f"lengths {spacing.round(6).tolist()} mm)")
+    u, v = cols[:, 0] / spacing[0], cols[:, 1] / spacing[1]
+    if abs(float(u @ v)) > 1e-3:
+        raise LiveError(f"the IMAGE of device '{device}' has a sheared matrix (pixel rows and columns at "
+                        f"{np.degrees(np.arccos(np.clip(u @ v, -1, 1))):.2f} deg, expected 90)")
+    from .geometry import orthonormalize
+
+    placement = np.eye(4)
+    placement[:3, :3] = orthonormalize(np.column_stack([u, v, np.cross(u, v)]))
+    placement[:3, 3] = a[:3, 3]
+    return frame, (float(spacing[0]), float(spacing[1])), placement
+
+
+# -- the causal trajectory ----------------------------------------------------------------------
+
+class CausalTracker:
+    """Frame-by-frame causal poses ``F_t`` (image frame t -> image frame 0), O(1) per frame.
+
+    Args:
+        estimator: from :func:`dc2core.estimators.load_estimator`. A :class:`LearnedEstimator`
+            runs its network on the last N frames (preprocessed once each); any other estimator is
+            asked for the motion of the last 2 frames.
+
+    Attributes:
+        window: frames each estimate sees (N, or 2).
+        first_estimate: index of the first frame whose pose came from an estimate (None: none yet).
+        gaps_without_estimate: gaps given the identity because no estimate was possible.
+    """
+
+    def __init__(self, estimator):
+        from .estimators import LearnedEstimator
+
+        self.estimator = estimator
+        self.model = estimator.model if isinstance(estimator, LearnedEstimator) else None
+        self.window = self.model.n_frames if self.model is not None else 2
+        self.frames: deque = deque(maxlen=self.window)
+        self.pre: deque = deque(maxlen=self.window)
+        self.geom = None
+        self.pose = np.eye(4)
+        self.count = 0
+        self.first_estimate = None
+        self.gaps_without_estimate = 0
+        if self.model is not None:  # pay the imports and the slow first forward pass before the stream
+            import cv2  # noqa: F401 - used by apply_preprocess
+            import scipy.ndimage  # noqa: F401 - used by fit_preprocess
+
+            s = self.model.size
+            self.model.predict(np.zeros((1, 1, self.window, s, s), np.float32))
+
+    def add(self, frames, spacing) -> list[np.ndarray]:
+        """Take the next frames (in order; several when they queued up); return their ``F_t`` (4, 4).
+
+        A network estimates the windows of all of them in one forward pass (cheaper per window
+        than one pass each, so a backlog drains faster than it built up).
+        """
+        from .geometry import orthonormalize, params_to_matrix
+
+        steps = [self._step(f, spacing) for f in frames]  # per frame: None, a motion, or (window, power)
+        windows = [st[0] for st in steps if isinstance(st, tuple)]
+        if windows:
+            params = iter(self.model.predict(np.stack(windows)[:, None]))
+        out = []
+        for st in steps:
+            t = self.count - len(steps) + len(out)
+            if isinstance(st, tuple):
+                st = np.linalg.matrix_power(params_to_matrix(next(params)), st[1])
+            if st is None:
+                self.gaps_without_estimate += t > 0
+            else:
+                self.first_estimate = t if self.first_estimate is None else self.first_estimate
+                self.pose = self.pose @ st
+                self.pose[:3, :3] = orthonormalize(self.pose[:3, :3])
+            out.append(self.pose.copy())
+        return out
+
+    def _step(self, frame, spacing):
+        """Frame t's gap t-1: None (no estimate), a (4, 4) motion, or (window (N, S, S), power)."""
+        from .sweep import Sweep
+
+        t = self.count
+        self.count += 1
+        self.frames.append(frame)
+        if t == 0:
+            return None
+        if self.model is None:
+            try:
+                return self.estimator.predict(Sweep(np.stack(self.frames), spacing)).motions[-1]
+            except DC2Error:
+                return None
+        from .preprocess import apply_preprocess, fit_preprocess
+
+        cfg = self.model.config.preprocess
+        if self.geom is None:
+            if len(self.frames) < self.window:
+                return None
+            try:
+                self.geom = fit_preprocess(Sweep(np.stack(self.frames), spacing), cfg)
+            except SweepError:  # no fan yet (blank frames): try again with the next window
+                return None
+            self.pre.extend(apply_preprocess(np.stack(self.frames), self.geom, cfg))
+            return np.stack(self.pre), self.window - 1  # the warm-up frames were sent at the last pose
+        self.pre.append(apply_preprocess(frame[None], self.geom, cfg)[0])
+        return np.stack(self.pre), 1
+
+
+# -- the session ----------------------------------------------------------------------------------
+
+@dataclass
+class LiveResult:
+    """What :func:`run_live` did.
+
+    Attributes:
+        frames: IMAGE messages used (each answered by a TRANSFORM unless the connection broke).
+        transforms_sent: TRANSFORM messages written.
+        stopped: "frames", "closed", "signal", "idle" or "error".
+        message: one line saying why it stopped.
+        error: True when it stopped on a stream error or the offline pass failed (exit 2).
+        out_dir: the written folder; report: its report.json.
+    """
+
+    frames: int
+    transforms_sent: int
+    stopped: str
+    message: str
+    error: bool
+    out_dir: Path | None = None
+    report: dict = field(default_factory=dict)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(event: threading.Event):
+    """SIGINT / SIGTERM set ``event`` (and ``event.signum``) instead of killing the process."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in sigs}
+
+    def handler(signum, frame):  # noqa: ARG001 - signal's signature
+        event.signum = signum
+        event.set()
+
+    for s in sigs:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+class _Stream:
+    """The receive -> estimate -> answer loop over one connection."""
+
+    def __init__(self, conn, tracker, *, image_device, transform_device, progress, max_frames, timeout):
+        self.conn, self.tracker, self.progress = conn, tracker, progress
+        self.image_device, self.transform_device = image_device, transform_device
+        self.max_frames, self.timeout = max_frames, timeout
+        self.where = f"{conn.host}:{conn.port}"
+        self.frames, self.timestamps, self.poses, self.arrivals = [], [], [], []
+        self.latency_ms, self.compute_ms, self.batch_sizes = [], [], []
+        self.shape = self.spacing = self.placement0 = None
+        self.ignored: dict[tuple[str, str], int] = {}
+        self.coordinate_field = None
+        self.sent = 0
+        self.send_error = None
+
+    def _ignore(self, item) -> None:
+        key = (item.type_name, item.device)
+        if key not in self.ignored:
+            why = f" (undecodable: {item.text})" if item.kind == "bad" else ""
+            self.progress.message(f"ignoring {item.type_name} messages of device '{item.device}'{why}: dc2 live "
+                                  f"reads the IMAGE messages of '{self.image_device}'")
+        self.ignored[key] = self.ignored.get(key, 0) + 1
+
+    def _seen(self) -> str:
+        return "; it received only " + ", ".join(f"{n} {t} of '{d}'" for (t, d), n in self.ignored.items()) \
+            if self.ignored else ""
+
+    def run(self, stop: threading.Event) -> tuple[str, str, bool]:
+        """Stream until a stop; returns (reason, one-line message, is_error)."""
+        deadline = time.monotonic() + self.timeout
+        last_report = 0.0
+        while True:
+            n = len(self.frames)
+            if self.max_frames and n >= self.max_frames:
+                return "frames", f"received the {n} frames asked for (--frames)", False
+            if stop.is_set():
+                item = self.conn.get(0)  # finish what already arrived, then stop
+                if item is None or item.kind != "message":
+                    name = signal.Signals(getattr(stop, "signum", signal.SIGINT)).name
+                    return "signal", f"stopped by {name} after {n} frames", False
+            else:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    if n == 0:
+                        raise LiveError(f"connected to {self.where}, but no IMAGE message of device "
+                                        f"'{self.image_device}' arrived within {self.timeout:g} s (--timeout)"
+                                        f"{self._seen()}")
+                    return "idle", f"no IMAGE for {self.timeout:g} s (--timeout): stopped after {n} frames", False
+                item = self.conn.get(min(0.05, remaining))
+                if item is None:
+                    continue
+            batch, end = [], None  # the IMAGEs queued up behind this one are answered together
+            while item is not None:
+                end = self._take(item, batch, n)
+                if end is not None or len(batch) >= MAX_BATCH or (self.max_frames and n + len(batch) >= self.max_frames):
+                    break
+                item = self.conn.get(0)
+            if batch:
+                self._answer(batch)
+                deadline = time.monotonic() + self.timeout
+            if end is not None:
+                return end
+            if batch and time.monotonic() - last_report > 0.25:
+                last_report = time.monotonic()
+                self.progress.update(len(self.frames), self.max_frames or len(self.frames),
+                                     latency_ms=round(self.latency_ms[-1], 1) if self.latency_ms else None)
+
+    def _take(self, item, batch: list, n0: int):
+        """Add an IMAGE of the device to ``batch``; ignore other messages; a stop: (reason, message, error)."""
+        n = n0 + len(batch)
+        if item.kind in ("closed", "error"):
+            if n == 0:
+                raise LiveError(f"the server at {self.where} closed the connection ({item.text}) before any IMAGE "
+                                f"of device '{self.image_device}'{self._seen()}")
+            what = "closed the connection" if item.kind == "closed" else f"connection failed ({item.text})"
+            return "closed", f"the server {what} after {n} frames", item.kind == "error"
+        if item.type_name != "IMAGE" or item.device != self.image_device:
+            self._ignore(item)
+            return None
+        try:
+            if item.kind != "message":
+                raise LiveError(f"IMAGE {n} of device '{self.image_device}' cannot be decoded ({item.text})")
+            frame, spacing, placement = image_geometry(item.message, device=self.image_device)
+            if n == 0:
+                self.shape, self.spacing, self.placement0 = frame.shape, spacing, placement
+                self.coordinate_field = getattr(item.message, "world_coordinate_system", None)
+            elif frame.shape != self.shape or not np.allclose(spacing, self.spacing, rtol=1e-4, atol=0):
+                raise LiveError(f"IMAGE {n} of device '{self.image_device}' is {frame.shape[0]} x {frame.shape[1]} "
+                                f"pixels of {spacing[0]:.4g} x {spacing[1]:.4g} mm, the stream started with "
+                                f"{self.shape[0]} x {self.shape[1]} of {self.spacing[0]:.4g} x "
+                                f"{self.spacing[1]:.4g} mm (a new depth or probe setting starts a new sweep)")
+        except LiveError as e:
+            if n == 0:
+                raise
+            return "error", f"{e}: stopped after {n} frames", True
+        batch.append((item, frame, placement))
+        return None
+
+    def _answer(self, batch: list) -> None:
+        """Estimate the poses of the batch's frames and send their TRANSFORMs, in order."""
+        from pyigtl import TransformMessage
+
+        from .geometry import invert_rigid
+
+        started = time.perf_counter()
+        self.batch_sizes.append(len(batch))
+        poses = self.tracker.add([f for _, f, _ in batch], self.spacing)
+        for (item, frame, placement), pose in zip(batch, poses):
+            self.frames.append(frame)
+            self.timestamps.append(float(item.message.timestamp))
+            self.arrivals.append(item.arrival)
+            self.poses.append(pose)
+            if self.send_error is not None:
+                continue
+            matrix = self.placement0 @ pose @ invert_rigid(placement)
+            try:
+                self.conn.send(TransformMessage(matrix, timestamp=item.message.timestamp,
+                                                device_name=self.transform_device))
+            except OSError as e:  # keep the frame; the loop sees the closed connection next
+                self.send_error = str(e)
+                continue
+            self.sent += 1
+            done = time.perf_counter()
+            self.latency_ms.append((done - item.arrival) * 1e3)
+            self.compute_ms.append((done - started) * 1e3)
+
+
+def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
+             image_device: str = IMAGE_DEVICE, transform_device: str = TRANSFORM_DEVICE,
+             max_frames: int | None = None, timeout: float = 10.0, progress=None) -> LiveResult:
+    """Stream, answer every IMAGE with its causal pose, then reconstruct what arrived into ``out_dir``.
+
+    Args:
+        options: a :class:`dc2core.options.Options` (model, device, volume, segmentation, format,
+            overwrite); the trajectory's anchor is the first IMAGE's placement (module docstring).
+        out_dir: output folder (refused before connecting if it exists, unless ``overwrite``).
+        host, port: the OpenIGTLink server.
+        image_device, transform_device: device names of the IMAGE read and the TRANSFORM sent.
+        max_frames: stop after this many frames (None: until the server closes, a signal, or
+            ``timeout`` s without an IMAGE).
+        timeout: s to wait for the server, for the first IMAGE, and between IMAGEs.
+        progress: a :class:`dc2core.progress.Progress`.
+
+    Raises:
+        LiveError: no server, or no usable IMAGE arrived (then nothing is written).
+    """
+    from .estimators import load_estimator
+    from .io.outputs import check_new_path
+    from .options import Options
+    from .progress import Progress
+
+    opts = options if options is not None else Options()
+    progress = progress or Progress("none")
+    check_new_path(out_dir, overwrite=opts.overwrite)
+    estimator = load_estimator(opts.model, device=opts.device, batch_size=opts.batch_size)
+    tracker = CausalTracker(estimator)
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        conn = IGTLConnection(host, port, timeout=timeout)
+        progress.message(f"connected to {host}:{port}; answering IMAGE '{image_device}' with TRANSFORM "
+                         f"'{transform_device}'")
+        stream = _Stream(conn, tracker, image_device=image_device, transform_device=transform_device,
+                         progress=progress, max_frames=max_frames, timeout=timeout)
+        progress.stage("live", total=max_frames)
+        try:
+            reason, message, error = stream.run(stop)
+        finally:
+            conn.close()
+    progress.message(message)
+    return _write(stream, tracker, opts, out_dir=Path(out_dir), where=f"{host}:{port}", reason=reason,
+                  message=message, error=error, progress=progress)
+
+
+def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: str, message: str) -> dict:
+    lat = np.asarray(stream.latency_ms)
+    arr = np.asarray(stream.arrivals)
+    return {
+        "server": where, "image_device": stream.image_device, "transform_device": stream.transform_device,
+        "frames_received": len(stream.frames), "transforms_sent": stream.sent, "stopped": reason,
+        "stop_message": message,
+        "latency_ms": None if lat.size == 0 else {
+            "median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)), "max": float(lat.max()),
+            "compute_median": float(np.median(stream.compute_ms)), "largest_batch": max(stream.batch_sizes),
+            "measured": "from an IMAGE's last byte read off the socket to its TRANSFORM written to it; compute: "
+                        "from taking the IMAGE off the queue to writing its TRANSFORM"},
+        "arrival_rate_hz": float((arr.size - 1) / (arr[-1] - arr[0])) if arr.size > 1 and arr[-1] > arr[0] else None,
+        "causal_estimator": {"window_frames": tracker.window, "first_estimated_frame": tracker.first_estimate,
+                             "gaps_without_estimate": tracker.gaps_without_estimate},
+        "image_coordinate_field": stream.coordinate_field,
+        "ignored_messages": [{"type": t, "device": d, "count": c} for (t, d), c in stream.ignored.items()],
+        "world": "LPS physical mm; frame 0 where its IMAGE matrix placed it (RAS converted to LPS). TRANSFORM t = "
+                 "LPS_TO_RAS @ trajectory_live[t] @ inv(placement_t), placement_t = IMAGE t's matrix without its "
+                 "pixel scale (docs/live.md)",
+        "trajectories": {
+            "trajectory_live.csv": "causal: the poses sent live as TRANSFORM messages, each from the frames "
+                                   "received up to it",
+            "trajectory.csv": "offline: re-estimated over the whole sweep after the stream (every window, "
+                              "overlapping estimates averaged), anchored at the same first pose",
+            "trajectory.igs.mha": "the received frames with the offline trajectory"},
+    }
+
+
+def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, where, reason, message, error,
+           progress) -> LiveResult:
+    """Reconstruct the received frames offline into ``out_dir`` (the outputs of ``dc2 reconstruct``, plus
+    ``trajectory_live.csv`` and ``report["live"]``); when that is impossible, keep the frames in
+    ``received.igs.mha`` with the live trajectory, and say why."""
+    from .io import write_plus_metafile
+    from .io.outputs import OutputDir
+    from .pipeline import reconstruct
+    from .report import write_trajectory_csv
+    from .sweep import Sweep
+
+    world0 = LPS_TO_RAS @ stream.placement0
+    live_poses = world0 @ np.stack(stream.poses)
+    sweep = Sweep(frames=np.stack(stream.frames), spacing=stream.spacing, poses=live_poses,
+                  timestamps=np.asarray(stream.timestamps), name="live",
+                  meta={"source": f"openigtlink://{where}/{stream.image_device}"})
+    live = _live_section(stream, tracker, where, reason, message)
+    result = LiveResult(frames=len(stream.frames), transforms_sent=stream.sent, stopped=reason, message=message,
+                        error=error)
+    with OutputDir(out_dir, overwrite=opts.overwrite) as stage:
+        try:
+            rec = reconstruct(sweep, opts.with_(anchor="first-pose", evaluate=False, overwrite=False), masks=None,
+                              out_dir=stage / "offline", progress=progress)
+        except DC2Error as e:  # too few frames, no fan, ...: keep what arrived
+            rec = None
+            note = f"the offline reconstruction of the {sweep.n_frames} received frames failed ({e})"
+            progress.message(f"{note}; the frames are kept in {out_dir / 'received.igs.mha'}")
+            result.error, result.message = True, f"{message}; {note}"
+            write_plus_metafile(sweep.with_(masks=None), stage / "received.igs.mha")
+            report = {"command": "live", "input": sweep.meta["source"], "frames": sweep.n_frames,
+                      "frame_shape": list(sweep.shape), "pixel_spacing_mm": list(sweep.spacing),
+                      "reconstruction": None, "error": note,
+                      "files": {"received_metafile": "received.igs.mha"}}
+            live["trajectories"] = {"trajectory_live.csv": live["trajectories"]["trajectory_live.csv"],
+                                    "received.igs.mha": "the received frames with the live trajectory"}
+        if rec is not None:
+            for f in sorted((stage / "offline").iterdir()):
+                f.rename(stage / f.name)
+            (stage / "offline").rmdir()
+            report = json.loads((stage / "report.json").read_text())
+            report["command"] = "live"
+        write_trajectory_csv(live_poses, stage / "trajectory_live.csv")
+        report["files"]["trajectory_live_csv"] = "trajectory_live.csv"
+        report["live"] = live
+        (stage / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    result.out_dir, result.report = out_dir, report
+    return result

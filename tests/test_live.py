@@ -1,0 +1,414 @@
+"""`dc2 live` as a real subprocess against a real pyigtl OpenIGTLinkServer in the test process
+(127.0.0.1 only; every loop bounded in count and time). The server streams small simulated
+frames at 30 frames/s; the tests check one TRANSFORM per IMAGE, the pose convention (a pixel of
+frame t lands, in Slicer's RAS, where the trajectory puts it), latency, the written outputs, and
+each way a stream can go wrong."""
+import contextlib
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pyigtl = pytest.importorskip("pyigtl")
+
+from dc2core.geometry import params_to_matrix  # noqa: E402
+from dc2core.live import LPS_TO_RAS  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+FPS = 30.0
+LINEAR = [0.15, -0.05, 0.4, 0.6, -0.3, 0.2]  # mm, deg per gap
+
+
+# -- fixtures -------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sim():
+    from dc2core.simulate import simulate_sweep
+
+    return simulate_sweep(7, n_frames=24, height=64, width=80)
+
+
+@pytest.fixture(scope="module")
+def linear_model(tmp_path_factory):
+    from dc2core.estimators import LinearMotion
+
+    return LinearMotion(np.array(LINEAR)).save(tmp_path_factory.mktemp("lin") / "linear.json")
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    import torch
+
+    from dc2core.checkpoint import save_model
+    from dc2core.config import preset
+    from dc2core.models import build_model
+
+    cfg = preset("small").override(model={"n_frames": 4, "size": 32, "widths": (8, 16, 32, 64), "stem_width": 8,
+                                          "cardinality": 4}, preprocess={"size": 32})
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "tiny.safetensors"
+    save_model(path, build_model(cfg.model), cfg, label_scale=[0.3, 0.3, 0.5, 0.5, 0.3, 0.3])
+    return path
+
+
+def placement_matrix(sx, sy, *, t=0):
+    """A rotated, offset ijk_to_ras (pixel scale sx, sy); it moves a little with t (as a tracked PLUS would)."""
+    r = params_to_matrix([0, 0, 0, 20.0, -35.0, 110.0])[:3, :3]
+    a = np.eye(4)
+    a[:3, 0], a[:3, 1], a[:3, 2] = r[:, 0] * sx, r[:, 1] * sy, r[:, 2]
+    a[:3, 3] = [12.0 + 0.25 * t, -40.0, 7.5 - 0.1 * t]
+    return a.astype(np.float32)
+
+
+class _Recorder(dict):
+    """pyigtl keeps the latest message per device in this dict: record every one, in order."""
+
+    def __init__(self):
+        super().__init__()
+        self.log = []
+
+    def __setitem__(self, key, value):
+        self.log.append(value)
+        super().__setitem__(key, value)
+
+
+class Server:
+    def __init__(self):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.srv = pyigtl.OpenIGTLinkServer(port=self.port, local_server=True)
+        for s, h in previous.items():  # pyigtl installs its own handlers: keep pytest's
+            signal.signal(s, h)
+        self.received = _Recorder()
+        self.srv.incoming_messages = self.received
+
+    def wait_connected(self, proc, timeout=120.0):
+        end = time.monotonic() + timeout
+        while not self.srv.is_connected():
+            assert proc.poll() is None, proc.communicate(timeout=5)
+            assert time.monotonic() < end, "dc2 live did not connect"
+            time.sleep(0.02)
+
+    def send(self, msg):
+        self.srv.send_message(msg, wait=False)
+        end = time.monotonic() + 2.0
+        while self.srv.outgoing_messages and time.monotonic() < end:
+            time.sleep(0.001)
+
+    def transforms(self, device="DC2ImageToReference"):
+        return [m for m in list(self.received.log) if m.message_type == "TRANSFORM" and m.device_name == device]
+
+    def wait_transforms(self, n, timeout=10.0):
+        end = time.monotonic() + timeout
+        while len(self.transforms()) < n and time.monotonic() < end:
+            time.sleep(0.005)
+        return self.transforms()
+
+    def close(self):
+        self.srv.stop()
+
+
+@contextlib.contextmanager
+def server():
+    s = Server()
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def image(frame, a, k):
+    return pyigtl.ImageMessage(np.ascontiguousarray(frame[None]), ijk_to_world_matrix=a, device_name="Image_Reference",
+                               timestamp=1000.0 + k / FPS)
+
+
+def stream(srv, frames, matrices, *, extra=None, until=None):
+    """Send the frames at 30 frames/s (``extra(k)``: messages to send after frame k); stop early when ``until()``."""
+    t0 = time.perf_counter()
+    for k, (f, a) in enumerate(zip(frames, matrices)):
+        time.sleep(max(0.0, t0 + k / FPS - time.perf_counter()))
+        srv.send(image(f, a, k))
+        for m in (extra(k) if extra else ()):
+            srv.send(m)
+        if until is not None and until():
+            return k + 1
+    return len(frames)
+
+
+def dc2_live(port, out, *args):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_WAIT_POLICY="PASSIVE")
+    return subprocess.Popen([sys.executable, "-m", "dc2core", "live", "--port", str(port), "--out", str(out),
+                             "--progress-format", "none", *map(str, args)], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def finish(proc, timeout=180):
+    out, err = proc.communicate(timeout=timeout)
+    assert "Traceback" not in err, err
+    return proc.returncode, out, err
+
+
+def read_csv_poses(path):
+    return np.loadtxt(path, delimiter=",", skiprows=1)[:, 1:].reshape(-1, 4, 4)
+
+
+def assert_rigid(m):
+    np.testing.assert_allclose(m[:3, :3].T @ m[:3, :3], np.eye(3), atol=1e-5)
+    assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose(m[3], [0, 0, 0, 1])
+
+
+def placement_of(a):
+    """Independent of dc2core.live: the image frame -> RAS placement of an ijk_to_ras."""
+    a = np.asarray(a, np.float64)
+    u, v = a[:3, 0] / np.linalg.norm(a[:3, 0]), a[:3, 1] / np.linalg.norm(a[:3, 1])
+    p = np.eye(4)
+    p[:3, 0], p[:3, 1], p[:3, 2], p[:3, 3] = u, v, np.cross(u, v), a[:3, 3]
+    return p
+
+
+class _Status(pyigtl.MessageBase):
+    """A STATUS message (a type pyigtl does not decode), packed by pyigtl's own header code."""
+
+    def __init__(self):
+        super().__init__(device_name="Scanner")
+        self._message_type = "STATUS"
+        self._valid_message = True
+
+    def _pack_content(self):
+        return struct.pack(">H Q 20s", 1, 0, b"OK") + b"\0"
+
+
+# -- the tests ------------------------------------------------------------------------------------
+
+def test_poses_land_where_the_trajectory_says_and_other_messages_are_ignored(sim, linear_model, tmp_path):
+    """Known answer: a constant-motion estimator gives F_t = M^t. Each TRANSFORM, set as the image's
+    parent transform the way Slicer applies it, must put pixel (i, j) of frame t at the RAS point of
+    LPS_TO_RAS @ trajectory_live[t] @ (j sx, i sy, 0), with frame 0 where its IMAGE placed it."""
+    sx, sy, n = 0.9, 1.2, 20
+    mats = [placement_matrix(sx, sy, t=k) for k in range(n)]
+    other = pyigtl.ImageMessage(np.zeros((1, 16, 16), np.uint8), device_name="Image_Other")
+
+    def extra(k):
+        msgs = [pyigtl.TransformMessage(np.eye(4), device_name="ProbeToTracker")]
+        if k == 3:
+            msgs.append(pyigtl.StringMessage("hello", device_name="Note"))
+        if k in (5, 6):
+            msgs.append(other)
+        if k == 7:
+            msgs.append(_Status())
+        return msgs
+
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], mats, extra=extra)
+        tr = srv.wait_transforms(n)
+        rc, stdout, err = finish(proc)
+    assert rc == 0, err
+    assert len(tr) == n
+    np.testing.assert_allclose([m.timestamp for m in tr], [1000.0 + k / FPS for k in range(n)], atol=1e-6)
+    ignoring = [line for line in err.splitlines() if "ignoring" in line]
+    assert len(ignoring) == 4, err  # once per (type, device)
+    for what in ("TRANSFORM messages of device 'ProbeToTracker'", "STRING messages of device 'Note'",
+                 "IMAGE messages of device 'Image_Other'", "STATUS messages of device 'Scanner'"):
+        assert sum(what in line for line in ignoring) == 1, (what, err)
+
+    live = read_csv_poses(out / "trajectory_live.csv")
+    step = params_to_matrix(LINEAR)
+    p0 = placement_of(mats[0])
+    pix = np.array([[0, 0], [63, 0], [0, 79], [63, 79], [30, 41]], float)  # (i, j)
+    for t, m in enumerate(tr):
+        tm = np.asarray(m.matrix, np.float64)
+        assert_rigid(tm)
+        np.testing.assert_allclose(live[t], LPS_TO_RAS @ p0 @ np.linalg.matrix_power(step, t), atol=1e-6)
+        shown = np.array([tm @ mats[t].astype(np.float64) @ [j, i, 0, 1] for i, j in pix])  # Slicer's display
+        meant = np.array([LPS_TO_RAS @ live[t] @ [j * sx, i * sy, 0, 1] for i, j in pix])
+        np.testing.assert_allclose(shown, meant, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(tr[0].matrix), np.eye(4), atol=1e-6)  # frame 0 stays where it was
+
+    # the offline pass (same constant motion) agrees, in the same world
+    np.testing.assert_allclose(read_csv_poses(out / "trajectory.csv"), live, atol=1e-6)
+    for f in ("volume.nii.gz", "trajectory.csv", "trajectory.igs.mha", "trajectory_live.csv", "report.json"):
+        assert (out / f).is_file(), f
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["command"] == "live" and rep["frames"] == n and rep["trajectory"] == "estimated"
+    assert rep["pixel_spacing_mm"] == pytest.approx([sx, sy], rel=1e-6)
+    lv = rep["live"]
+    assert lv["frames_received"] == n and lv["transforms_sent"] == n and lv["stopped"] == "frames"
+    assert 0 < lv["latency_ms"]["median"] <= lv["latency_ms"]["p95"] <= lv["latency_ms"]["max"]
+    assert {"trajectory.csv", "trajectory_live.csv", "trajectory.igs.mha"} <= set(lv["trajectories"])
+    assert rep["files"]["trajectory_live_csv"] == "trajectory_live.csv"
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["frames"] == n and summary["stopped"] == "frames"
+
+
+def test_network_window_chain_and_server_closing_early(sim, tiny_model, tmp_path):
+    """A network of N frames: frames 1..N-2 wait at frame 0's pose, frame N-1 takes the first window's
+    motion N-1 times, then one window per frame; the server closes before --frames: outputs written."""
+    from dc2core.checkpoint import load_motion_model
+    from dc2core.preprocess import apply_preprocess, fit_preprocess
+    from dc2core.sweep import Sweep
+
+    n, s = 16, sim.spacing
+    a = placement_matrix(*s)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", tiny_model, "--frames", 100, "--device", "cpu", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], [a] * n)
+        tr = srv.wait_transforms(n)
+        srv.close()  # the server goes away before the 100 frames asked for
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    assert len(tr) == n and "closed the connection after 16 frames" in err
+    live = read_csv_poses(out / "trajectory_live.csv")
+    for m in tr:
+        assert_rigid(np.asarray(m.matrix, np.float64))
+
+    model = load_motion_model(tiny_model, device="cpu")
+    cfg, big_n = model.config.preprocess, model.n_frames
+    pre = apply_preprocess(sim.frames[:n], fit_preprocess(Sweep(sim.frames[:big_n], s), cfg), cfg)
+    f = [np.eye(4)] * (big_n - 1)
+    for t in range(big_n - 1, n):
+        w = params_to_matrix(model.predict(pre[None, None, t - big_n + 1:t + 1])[0])
+        f.append(f[-1] @ (np.linalg.matrix_power(w, big_n - 1) if t == big_n - 1 else w))
+    np.testing.assert_allclose(live, LPS_TO_RAS @ placement_of(a) @ np.stack(f), atol=1e-4)
+
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["live"]["stopped"] == "closed" and rep["live"]["causal_estimator"]["first_estimated_frame"] == 3
+    assert rep["segmentation"]["source"] == "predicted" and (out / "segmentation.nii.gz").is_file()
+    assert rep["motion_estimator"]["n_frames"] == 4
+
+
+def test_no_server_clear_error_nothing_written(linear_model, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nobody listens there
+    out = tmp_path / "live"
+    rc, _, err = finish(dc2_live(port, out, "--model", linear_model, "--timeout", 1))
+    assert rc == 2
+    assert err.strip().splitlines() == [err.strip()]
+    assert err.startswith(f"dc2: error: no OpenIGTLink server answered at 127.0.0.1:{port} within 1 s")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_server_without_images_times_out(linear_model, tmp_path):
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--timeout", 2)
+        srv.wait_connected(proc)
+        for _ in range(10):
+            srv.send(pyigtl.TransformMessage(np.eye(4), device_name="ProbeToTracker"))
+            time.sleep(0.05)
+        rc, _, err = finish(proc)
+    assert rc == 2
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"dc2: error: connected to 127.0.0.1:{srv.port}, but no IMAGE message of device "
+                           "'Image_Reference' arrived within 2 s") and "TRANSFORM of 'ProbeToTracker'" in last
+    assert not out.exists()
+
+
+def test_frame_size_change_stops_and_keeps_what_arrived(sim, linear_model, tmp_path):
+    a = placement_matrix(*sim.spacing)
+    frames = list(sim.frames[:8]) + [sim.frames[8, :48]] + list(sim.frames[9:12])
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, frames, [a] * len(frames), until=lambda: proc.poll() is not None)
+        rc, stdout, err = finish(proc)
+        tr = srv.transforms()
+    assert rc == 2, err
+    errors = [line for line in err.splitlines() if line.startswith("dc2: error:")]
+    assert len(errors) == 1 and "IMAGE 8" in errors[0] and "48 x 80" in errors[0] and "64 x 80" in errors[0], err
+    assert len(tr) == 8
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 8 and rep["live"]["stopped"] == "error" and rep["live"]["frames_received"] == 8
+    assert (out / "volume.nii.gz").is_file() and len(read_csv_poses(out / "trajectory_live.csv")) == 8
+
+
+def test_too_few_frames_for_the_network_keeps_the_frames(sim, tiny_model, tmp_path):
+    a = placement_matrix(*sim.spacing)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", tiny_model, "--device", "cpu", "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:2], [a] * 2)
+        srv.wait_transforms(2)
+        srv.close()
+        rc, _, err = finish(proc)
+    assert rc == 2
+    assert "needs at least 4 frames" in err and "received.igs.mha" in err
+    from dc2core.io import read_sweep
+
+    kept = read_sweep(out / "received.igs.mha", masks=None)
+    np.testing.assert_array_equal(kept.frames, sim.frames[:2])
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["reconstruction"] is None and rep["live"]["frames_received"] == 2
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_and_writes(sim, linear_model, tmp_path, sig):
+    a = placement_matrix(*sim.spacing)
+    frames = np.concatenate([sim.frames, sim.frames[::-1]] * 3)[:120]  # bounded: 4 s at 30 frames/s
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        signalled = []
+
+        def until():
+            if not signalled and len(srv.transforms()) >= 10:
+                proc.send_signal(sig)
+                signalled.append(True)
+            return bool(signalled)
+
+        stream(srv, frames, [a] * len(frames), until=until)
+        rc, stdout, err = finish(proc)
+        rep = json.loads((out / "report.json").read_text())
+        tr = srv.wait_transforms(rep["live"]["transforms_sent"], timeout=3)
+    assert rc == 0, err
+    assert signalled and f"stopped by {sig.name}" in err
+    assert rep["live"]["stopped"] == "signal" and rep["frames"] == rep["live"]["frames_received"] >= 10
+    assert len(tr) == rep["live"]["transforms_sent"] == rep["frames"]
+    assert (out / "volume.nii.gz").is_file()
+
+
+@pytest.mark.slow
+def test_latency_bundled_model_30_fps_480x640(sim, tmp_path):
+    """The target: median IMAGE -> TRANSFORM latency <= 100 ms at 30 frames/s with the bundled model, on
+    480 x 640 frames (the simulated sweep upsampled: the network sees the same fan, the transfer and
+    preprocessing are those of full-size frames). ``pytest -s`` prints the figures (docs/live.md)."""
+    import cv2
+
+    big = np.stack([cv2.resize(f, (640, 480), interpolation=cv2.INTER_LINEAR) for f in sim.frames])
+    frames = np.concatenate([big, big[::-1], big])[:60]
+    scale = sim.spacing[0] * 80 / 640
+    a = placement_matrix(scale, scale)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--frames", len(frames), "--no-segmentation", "--voxel-size", 1.0,
+                        "--device", "cpu", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, frames, [a] * len(frames))
+        tr = srv.wait_transforms(len(frames))
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    lv = json.loads((out / "report.json").read_text())["live"]
+    print(f"\nlive latency, bundled model, 480x640 at 30 frames/s: median {lv['latency_ms']['median']:.1f} ms, "
+          f"p95 {lv['latency_ms']['p95']:.1f} ms, max {lv['latency_ms']['max']:.1f} ms, "
+          f"arrivals {lv['arrival_rate_hz']:.1f} Hz, {len(tr)} TRANSFORMs")
+    assert len(tr) == len(frames)
+    assert lv["latency_ms"]["median"] <= 100.0
