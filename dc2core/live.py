@@ -106,11 +106,13 @@ class IGTLConnection:
             are retried until then: the server may still be starting).
     """
 
-    def __init__(self, host: str, port: int, *, timeout: float):
+    def __init__(self, host: str, port: int, *, timeout: float, cancel: threading.Event | None = None):
         self.host, self.port = host, int(port)
         deadline = time.monotonic() + timeout
         last = None
         while True:
+            if cancel is not None and cancel.is_set():
+                raise LiveError(f"stopped before a server answered at {host}:{port}: nothing written")
             try:
                 self.sock = socket.create_connection((host, self.port), timeout=max(0.05, deadline - time.monotonic()))
                 break
@@ -429,7 +431,8 @@ class _Stream:
             batch, end = [], None  # the IMAGEs queued up behind this one are answered together
             while item is not None:
                 end = self._take(item, batch, n)
-                if end is not None or len(batch) >= MAX_BATCH or (self.max_frames and n + len(batch) >= self.max_frames):
+                full = len(batch) >= MAX_BATCH or (self.max_frames and n + len(batch) >= self.max_frames)
+                if end is not None or full:
                     break
                 item = self.conn.get(0)
             if batch:
@@ -533,7 +536,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
     tracker = CausalTracker(estimator)
     stop = threading.Event()
     with _stop_on_signals(stop):
-        conn = IGTLConnection(host, port, timeout=timeout)
+        conn = IGTLConnection(host, port, timeout=timeout, cancel=stop)
         progress.message(f"connected to {host}:{port}; answering IMAGE '{image_device}' with TRANSFORM "
                          f"'{transform_device}'")
         stream = _Stream(conn, tracker, image_device=image_device, transform_device=transform_device,
@@ -543,7 +546,8 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
             reason, message, error = stream.run(stop)
         finally:
             conn.close()
-    progress.message(message)
+    if not error:
+        progress.message(message)  # an error is printed once, by the caller (see LiveResult)
     return _write(stream, tracker, opts, out_dir=Path(out_dir), where=f"{host}:{port}", reason=reason,
                   message=message, error=error, progress=progress)
 
@@ -602,8 +606,8 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
                               out_dir=stage / "offline", progress=progress)
         except DC2Error as e:  # too few frames, no fan, ...: keep what arrived
             rec = None
-            note = f"the offline reconstruction of the {sweep.n_frames} received frames failed ({e})"
-            progress.message(f"{note}; the frames are kept in {out_dir / 'received.igs.mha'}")
+            note = (f"the offline reconstruction of the {sweep.n_frames} received frames failed ({e}); they are "
+                    "kept in received.igs.mha")
             result.error, result.message = True, f"{message}; {note}"
             write_plus_metafile(sweep.with_(masks=None), stage / "received.igs.mha")
             report = {"command": "live", "input": sweep.meta["source"], "frames": sweep.n_frames,
