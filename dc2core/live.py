@@ -546,6 +546,8 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
             reason, message, error = stream.run(stop)
         finally:
             conn.close()
+    if not stream.frames:  # stopped by a signal before the first IMAGE
+        raise LiveError(f"{message}: no IMAGE of device '{image_device}' arrived, nothing written")
     if not error:
         progress.message(message)  # an error is printed once, by the caller (see LiveResult)
     return _write(stream, tracker, opts, out_dir=Path(out_dir), where=f"{host}:{port}", reason=reason,

@@ -320,6 +320,19 @@ def test_server_without_images_times_out(linear_model, tmp_path):
     assert not out.exists()
 
 
+def test_signal_before_any_image_writes_nothing(linear_model, tmp_path):
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--timeout", 20)
+        srv.wait_connected(proc)
+        proc.send_signal(signal.SIGTERM)
+        rc, _, err = finish(proc, timeout=30)
+    assert rc == 2
+    assert err.strip().splitlines()[-1] == ("dc2: error: stopped by SIGTERM after 0 frames: no IMAGE of device "
+                                            "'Image_Reference' arrived, nothing written")
+    assert not out.exists()
+
+
 def test_frame_size_change_stops_and_keeps_what_arrived(sim, linear_model, tmp_path):
     a = placement_matrix(*sim.spacing)
     frames = list(sim.frames[:8]) + [sim.frames[8, :48]] + list(sim.frames[9:12])
