@@ -40,3 +40,7 @@ class OutputExistsError(DC2Error):
 
 class ResourceError(DC2Error):
     """A request would need more memory or disk than allowed."""
+
+
+class StreamError(DC2Error):
+    """A live stream cannot be used: no server, no IMAGE, a malformed or changing IMAGE."""

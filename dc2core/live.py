@@ -43,10 +43,7 @@ from __future__ import annotations
 
 import contextlib
 import json
-import queue
 import signal
-import socket
-import struct
 import threading
 import time
 from collections import deque
@@ -55,187 +52,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DC2Error, SweepError
+from .errors import DC2Error, StreamError, SweepError
+from .io.igtl import IGTLConnection, image_geometry
 
-__all__ = ["LiveError", "IGTLConnection", "image_geometry", "CausalTracker", "LiveResult", "run_live",
-           "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE", "TRANSFORM_DEVICE"]
+__all__ = ["CausalTracker", "LiveResult", "run_live", "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE",
+           "TRANSFORM_DEVICE"]
 
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 DEFAULT_PORT = 18944
 IMAGE_DEVICE = "Image_Reference"
 TRANSFORM_DEVICE = "DC2ImageToReference"
-HEADER_BYTES = 58  # OpenIGTLink header (versions 1 and 2)
-MAX_BODY_BYTES = 1 << 30
 MAX_BATCH = 8  # queued IMAGEs answered in one forward pass
-
-
-class LiveError(DC2Error):
-    """The stream cannot be used: no server, no IMAGE, a malformed or changing IMAGE."""
-
-
-# -- the connection: pyigtl's message codec over one TCP socket --------------------------------
-
-@dataclass
-class Received:
-    """One item from the connection: a decoded message, or what happened instead.
-
-    kind: "message" (``message`` is a pyigtl message), "unknown" (a type pyigtl does not decode),
-    "bad" (undecodable body), "closed" (the server closed), "error" (the connection failed).
-    arrival: ``time.perf_counter()`` when the message's last byte was read.
-    """
-
-    kind: str
-    arrival: float
-    message: object = None
-    type_name: str = ""
-    device: str = ""
-    text: str = ""
-
-
-class IGTLConnection:
-    """A client connection to an OpenIGTLink server; every message is kept, in order.
-
-    pyigtl's ``OpenIGTLinkClient`` keeps only the latest message of each device (frames are lost
-    while the caller computes) and does not notice a server closing the connection, so the socket
-    is read here, and pyigtl (``MessageBase.parse_header`` / ``create_message`` / ``unpack`` /
-    ``pack``) encodes and decodes the messages. A reader thread puts :class:`Received` items on
-    a queue; :meth:`send` writes from the caller's thread.
-
-    Raises:
-        LiveError: no server accepted the connection within ``timeout`` s (refused connections
-            are retried until then: the server may still be starting).
-    """
-
-    def __init__(self, host: str, port: int, *, timeout: float, cancel: threading.Event | None = None):
-        self.host, self.port = host, int(port)
-        deadline = time.monotonic() + timeout
-        last = None
-        while True:
-            if cancel is not None and cancel.is_set():
-                raise LiveError(f"stopped before a server answered at {host}:{port}: nothing written")
-            try:
-                self.sock = socket.create_connection((host, self.port), timeout=max(0.05, deadline - time.monotonic()))
-                break
-            except OSError as e:
-                last = e
-                if time.monotonic() + 0.1 >= deadline:
-                    raise LiveError(f"no OpenIGTLink server answered at {host}:{port} within {timeout:g} s ({last}); "
-                                    "start PLUS Server or Slicer's OpenIGTLinkIF in server mode, or check "
-                                    "--host/--port") from None
-                time.sleep(0.1)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.sock.settimeout(0.2)
-        self.items: queue.Queue = queue.Queue()
-        self._stop = threading.Event()
-        self._send_lock = threading.Lock()
-        self._reader = threading.Thread(target=self._read_loop, name="dc2-igtl-reader", daemon=True)
-        self._reader.start()
-
-    def _recv_exact(self, n: int, *, at_boundary: bool):
-        buf = bytearray(n)
-        view, got = memoryview(buf), 0
-        while got < n:
-            if self._stop.is_set():
-                return None
-            try:
-                k = self.sock.recv_into(view[got:], n - got)
-            except socket.timeout:
-                continue
-            if k == 0:
-                raise EOFError("closed" if at_boundary and got == 0 else "closed in the middle of a message")
-            got += k
-        return bytes(buf)
-
-    def _read_loop(self) -> None:
-        from pyigtl import MessageBase
-
-        put = self.items.put
-        try:
-            while not self._stop.is_set():
-                header = self._recv_exact(HEADER_BYTES, at_boundary=True)
-                if header is None:
-                    return
-                fields = MessageBase.parse_header(header)
-                if fields["body_size"] > MAX_BODY_BYTES:
-                    raise OSError(f"a {fields['message_type']} message announces {fields['body_size']} bytes "
-                                  f"(more than {MAX_BODY_BYTES}): not an OpenIGTLink stream?")
-                body = self._recv_exact(fields["body_size"], at_boundary=False)
-                if body is None:
-                    return
-                arrival = time.perf_counter()
-                typ, dev = fields["message_type"], fields["device_name"]
-                msg = MessageBase.create_message(typ)
-                if msg is None:
-                    put(Received("unknown", arrival, type_name=typ, device=dev))
-                    continue
-                try:
-                    msg.unpack(fields, body)
-                except Exception as e:  # noqa: BLE001 - pyigtl raises anything on a malformed body
-                    put(Received("bad", arrival, type_name=typ, device=dev, text=f"{type(e).__name__}: {e}"))
-                    continue
-                put(Received("message", arrival, message=msg, type_name=typ, device=dev))
-        except EOFError as e:
-            put(Received("closed", time.perf_counter(), text=str(e)))
-        except (OSError, UnicodeDecodeError, struct.error) as e:
-            put(Received("error", time.perf_counter(), text=str(e)))
-
-    def get(self, timeout: float):
-        """The next :class:`Received`, or None after ``timeout`` s (0: do not wait)."""
-        try:
-            return self.items.get(timeout=timeout) if timeout > 0 else self.items.get_nowait()
-        except queue.Empty:
-            return None
-
-    def send(self, message) -> None:
-        """Write one pyigtl message (OSError when the connection is gone)."""
-        data = message.pack()
-        with self._send_lock:
-            self.sock.sendall(data)
-
-    def close(self) -> None:
-        self._stop.set()
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RDWR)
-        self._reader.join(timeout=2.0)
-        self.sock.close()
-
-
-# -- geometry of one IMAGE message --------------------------------------------------------------
-
-def image_geometry(message, *, device: str = IMAGE_DEVICE):
-    """(frame (H, W), spacing (sx, sy) mm, placement (4, 4) image frame -> RAS) of an IMAGE.
-
-    pyigtl's ``message.image`` is (k, j, i[, components]): one slice (k = 1) of H rows (j) and W
-    columns (i); colour frames become grey (the mean of the first 3 components).
-
-    Raises:
-        LiveError: not one 2D slice, or a matrix that is not a scaled rotation of the plane.
-    """
-    img = np.asarray(message.image)
-    if img.ndim == 4 and img.shape[-1] >= 3:
-        img = img[..., :3].mean(axis=-1).round().astype(img.dtype) if img.dtype == np.uint8 else img[..., :3].mean(-1)
-    elif img.ndim == 4:
-        img = img[..., 0]
-    if img.ndim != 3 or img.shape[0] != 1 or min(img.shape[1:]) < 2:
-        raise LiveError(f"the IMAGE of device '{device}' has shape {tuple(message.image.shape)} (k, j, i): "
-                        "dc2 live takes 2D frames (k = 1, at least 2 x 2 pixels)")
-    frame = img[0] if img.dtype == np.uint8 else img[0].astype(np.float32)
-    a = np.asarray(message.ijk_to_world_matrix, dtype=np.float64)
-    cols = a[:3, :2]
-    spacing = np.linalg.norm(cols, axis=0)
-    if a.shape != (4, 4) or not np.isfinite(a).all() or not (spacing > 0).all():
-        raise LiveError(f"the IMAGE of device '{device}' has an unusable matrix (its pixel columns/rows have "
-                        f"lengths {spacing.round(6).tolist()} mm)")
-    u, v = cols[:, 0] / spacing[0], cols[:, 1] / spacing[1]
-    if abs(float(u @ v)) > 1e-3:
-        raise LiveError(f"the IMAGE of device '{device}' has a sheared matrix (pixel rows and columns at "
-                        f"{np.degrees(np.arccos(np.clip(u @ v, -1, 1))):.2f} deg, expected 90)")
-    from .geometry import orthonormalize
-
-    placement = np.eye(4)
-    placement[:3, :3] = orthonormalize(np.column_stack([u, v, np.cross(u, v)]))
-    placement[:3, 3] = a[:3, 3]
-    return frame, (float(spacing[0]), float(spacing[1])), placement
 
 
 # -- the causal trajectory ----------------------------------------------------------------------
@@ -421,7 +248,7 @@ class _Stream:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     if n == 0:
-                        raise LiveError(f"connected to {self.where}, but no IMAGE message of device "
+                        raise StreamError(f"connected to {self.where}, but no IMAGE message of device "
                                         f"'{self.image_device}' arrived within {self.timeout:g} s (--timeout)"
                                         f"{self._seen()}")
                     return "idle", f"no IMAGE for {self.timeout:g} s (--timeout): stopped after {n} frames", False
@@ -450,7 +277,7 @@ class _Stream:
         n = n0 + len(batch)
         if item.kind in ("closed", "error"):
             if n == 0:
-                raise LiveError(f"the server at {self.where} closed the connection ({item.text}) before any IMAGE "
+                raise StreamError(f"the server at {self.where} closed the connection ({item.text}) before any IMAGE "
                                 f"of device '{self.image_device}'{self._seen()}")
             what = "closed the connection" if item.kind == "closed" else f"connection failed ({item.text})"
             return "closed", f"the server {what} after {n} frames", item.kind == "error"
@@ -459,17 +286,17 @@ class _Stream:
             return None
         try:
             if item.kind != "message":
-                raise LiveError(f"IMAGE {n} of device '{self.image_device}' cannot be decoded ({item.text})")
+                raise StreamError(f"IMAGE {n} of device '{self.image_device}' cannot be decoded ({item.text})")
             frame, spacing, placement = image_geometry(item.message, device=self.image_device)
             if n == 0:
                 self.shape, self.spacing, self.placement0 = frame.shape, spacing, placement
                 self.coordinate_field = getattr(item.message, "world_coordinate_system", None)
             elif frame.shape != self.shape or not np.allclose(spacing, self.spacing, rtol=1e-4, atol=0):
-                raise LiveError(f"IMAGE {n} of device '{self.image_device}' is {frame.shape[0]} x {frame.shape[1]} "
+                raise StreamError(f"IMAGE {n} of device '{self.image_device}' is {frame.shape[0]} x {frame.shape[1]} "
                                 f"pixels of {spacing[0]:.4g} x {spacing[1]:.4g} mm, the stream started with "
                                 f"{self.shape[0]} x {self.shape[1]} of {self.spacing[0]:.4g} x "
                                 f"{self.spacing[1]:.4g} mm (a new depth or probe setting starts a new sweep)")
-        except LiveError as e:
+        except StreamError as e:
             if n == 0:
                 raise
             return "error", f"{e}: stopped after {n} frames", True
@@ -522,7 +349,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         progress: a :class:`dc2core.progress.Progress`.
 
     Raises:
-        LiveError: no server, or no usable IMAGE arrived (then nothing is written).
+        StreamError: no server, or no usable IMAGE arrived (then nothing is written).
     """
     from .estimators import load_estimator
     from .io.outputs import check_new_path
@@ -547,7 +374,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         finally:
             conn.close()
     if not stream.frames:  # stopped by a signal before the first IMAGE
-        raise LiveError(f"{message}: no IMAGE of device '{image_device}' arrived, nothing written")
+        raise StreamError(f"{message}: no IMAGE of device '{image_device}' arrived, nothing written")
     if not error:
         progress.message(message)  # an error is printed once, by the caller (see LiveResult)
     return _write(stream, tracker, opts, out_dir=Path(out_dir), where=f"{host}:{port}", reason=reason,
