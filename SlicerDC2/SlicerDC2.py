@@ -66,6 +66,7 @@ class SlicerDC2ParameterNode:
     inputFile: Path
     maskNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
     modelFile: Path  # empty = the model bundled with dc2core
+    calibrationFile: Path  # empty = none; a PLUS device set, .tfm/.h5 or 4x4 text (dc2 --calibration)
     pixelSpacing: Annotated[float, WithinRange(0.0, 5.0)] = 0.0  # mm, for a video / PNG input file; 0 = from the file
     voxelSize: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
     stride: Annotated[int, WithinRange(1, 64)] = 1
@@ -266,6 +267,8 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
             raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
         pixel_spacing = (p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing and _given(p.inputFile) else None
         options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
+                                    calibration=Path(p.calibrationFile) if _given(p.calibrationFile) and _given(p.inputFile)
+                                    else None,
                                     pixel_spacing=pixel_spacing, voxel_size=p.voxelSize or None, stride=p.stride,
                                     device=p.device)
         out_dir = workdir / "result"

@@ -52,6 +52,7 @@ class DC2Options:
     Attributes:
         command: the ``dc2`` subcommand (``reconstruct``; tests use ``compound``).
         model: model checkpoint; ``None`` = the model bundled with dc2core.
+        calibration: Image->Probe calibration of an input file (``--calibration``); ``None`` = none.
         masks: a mask file for the input; ``None`` = dc2's own ``NAME_mask`` lookup.
         pixel_spacing: (sx, sy) mm for inputs that do not carry it (video, PNG folder).
         voxel_size: output voxel size, mm; ``None`` = dc2's default.
@@ -64,6 +65,7 @@ class DC2Options:
 
     command: str = "reconstruct"
     model: Path | None = None
+    calibration: Path | None = None
     masks: Path | None = None
     pixel_spacing: tuple[float, float] | None = None
     voxel_size: float | None = None
@@ -107,6 +109,8 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
         cmd += [_flag("pixel_spacing"), *(repr(float(v)) for v in options.pixel_spacing)]
     if options.model is not None:
         cmd += [_flag("model"), str(options.model)]
+    if options.calibration is not None:
+        cmd += [_flag("calibration"), str(options.calibration)]
     if options.voxel_size is not None:
         cmd += [_flag("voxel_mm"), repr(float(options.voxel_size))]
     if options.stride is not None:

@@ -46,8 +46,8 @@ def test_gui_binds_only_to_parameter_node_fields():
             if prop.get("name") == "SlicerParameterName":
                 bound[w.get("name")] = prop.find("string").text
     assert set(bound.values()) <= fields, set(bound.values()) - fields
-    expected = {"inputNode", "inputFile", "pixelSpacing", "maskNode", "modelFile", "voxelSize", "stride", "device",
-                "useTracking"}
+    expected = {"inputNode", "inputFile", "pixelSpacing", "maskNode", "modelFile", "calibrationFile", "voxelSize",
+                "stride", "device", "useTracking"}
     assert set(bound.values()) == expected
 
 

@@ -23,6 +23,7 @@ AUTO = ["--device", "auto"]
     (DC2Options(), AUTO),
     (DC2Options(command="compound"), AUTO),
     (DC2Options(model=Path("m.safetensors")), ["--model", "m.safetensors"] + AUTO),
+    (DC2Options(calibration=Path("devset.xml")), ["--calibration", "devset.xml"] + AUTO),
     (DC2Options(masks=Path("a_mask.igs.mha")), ["--masks", "a_mask.igs.mha"] + AUTO),
     (DC2Options(pixel_spacing=(0.2, 0.3)), ["--pixel-spacing", "0.2", "0.3"] + AUTO),
     (DC2Options(voxel_size=0.5, stride=4), ["--voxel-size", "0.5", "--stride", "4"] + AUTO),
@@ -44,11 +45,13 @@ def test_built_commands_are_what_dc2_parses(command):
     from dc2core.cli import build_parser
 
     opts = DC2Options(command=command, model=Path("m.safetensors") if command == "reconstruct" else None,
+                      calibration=Path("devset.xml"),
                       pixel_spacing=(0.2, 0.3), voxel_size=0.5, stride=2 if command == "reconstruct" else None,
                       device="cpu", segmentation=False, overwrite=True)
     args = build_parser().parse_args(build_command("in.igs.mha", "out", opts)[3:])
     assert args.pixel_spacing == [0.2, 0.3] and args.voxel_mm == 0.5 and args.device == "cpu"
     assert args.no_segmentation and args.overwrite and args.progress_format == "jsonl"
+    assert args.calibration == "devset.xml"
     if command == "reconstruct":
         assert args.stride == 2 and args.model == "m.safetensors"
 
