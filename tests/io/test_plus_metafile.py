@@ -125,7 +125,7 @@ def test_probe_to_tracker_with_reference_and_calibration(tmp_path):
            "ReferenceToTrackerTransform": mat_str(ref), "ReferenceToTrackerTransformStatus": "OK"}
           for k in range(t)]
     p = make_mha(tmp_path / "p.mha", frames_uint8(t), ff)
-    with pytest.raises(SweepError, match="image_to_probe"):
+    with pytest.raises(SweepError, match="--calibration FILE"):
         read_sweep(p)
     r = read_sweep(p, image_to_probe=i2p, spacing=(0.2, 0.2))
     np.testing.assert_allclose(r.poses, true, atol=1e-9)
