@@ -38,28 +38,33 @@ SETS = {  # name -> (seed, extra simulate-dataset arguments)
 }
 
 
-def dc2(*args) -> None:
+def dc2(work: Path, step: str, *args) -> None:
+    """Run one `dc2` command; its wall time goes into WORK/times.json under ``step``."""
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "dc2core", *map(str, args)], capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"dc2 {args[0]} failed ({r.returncode}): {r.stderr.strip()[-2000:]}")
-    print(f"[uncertainty] dc2 {args[0]} {args[1] if len(args) > 1 else ''}: {time.perf_counter() - t0:.0f} s",
-          flush=True)
+    seconds = time.perf_counter() - t0
+    times_file = work / "times.json"
+    times = json.loads(times_file.read_text()) if times_file.exists() else {}
+    times[step] = round(seconds, 1)
+    times_file.write_text(json.dumps(times, indent=1))
+    print(f"[uncertainty] {step}: {seconds:.0f} s", flush=True)
 
 
 def simulate(work: Path, name: str, patients: int) -> Path:
-    """The set's sweeps, and a manifest in which every case is in split "eval"."""
+    """The set's sweeps, and a manifest in which every case is in split "test"."""
     seed, extra = SETS[name]
     data = work / name
     if not (data / "manifest.csv").exists():
-        dc2("simulate-dataset", "--out", data, "--patients", patients, "--sweeps-per-patient", 1, "--seed", seed,
+        dc2(work, f"simulate {name}", "simulate-dataset", "--out", data, "--patients", patients, "--sweeps-per-patient", 1, "--seed", seed,
             *GEOMETRY, "--workers", 2, *extra, "--progress-format", "none")
     every = work / f"{name}-eval"
     every.mkdir(exist_ok=True)
     with open(data / "manifest.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
-        r["split"] = "eval"
+        r["split"] = "test"  # every case: the manifest reader knows train, val and test
         r["path"] = str((data / r["path"]).resolve())
         r["mask_path"] = str((data / r["mask_path"]).resolve()) if r.get("mask_path") else ""
     with open(every / "manifest.csv", "w", newline="") as fh:
@@ -72,7 +77,7 @@ def simulate(work: Path, name: str, patients: int) -> Path:
 def evaluate(work: Path, model: Path, data: Path, name: str) -> dict:
     out = work / f"eval-{name}"
     if not (out / "summary.json").exists():
-        dc2("evaluate", "--model", model, "--data", data, "--split", "eval", "--out", out, "--overwrite",
+        dc2(work, f"evaluate {name}", "evaluate", "--model", model, "--data", data, "--split", "test", "--out", out, "--overwrite",
             "--no-plots", "--progress-format", "none")
     return json.loads((out / "summary.json").read_text())
 
@@ -97,7 +102,6 @@ def main(argv=None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     model = Path(args.model)
-    t0 = time.perf_counter()
     data = {name: simulate(work, name, args.patients) for name in SETS}
     evaluate(work, model, data["calibration"], "calibration")
     band = work / "eval-calibration" / "uncertainty.json"
@@ -115,14 +119,21 @@ def main(argv=None) -> int:
         target.write_text(json.dumps(fitted, indent=2) + "\n")
         print(f"[uncertainty] installed {target}")
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    times_file = work / "times.json"
+    times = json.loads(times_file.read_text()) if times_file.exists() else {}
     lines = [f"Written by `python -m benchmarks.uncertainty --patients {args.patients}"
-             f"{' --install' if args.install else ''}` on {stamp}, {time.perf_counter() - t0:.0f} s of steps "
-             "(2-vCPU CPU VM).", "",
+             f"{' --install' if args.install else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
+             f"when each step ran; other jobs shared the machine): "
+             + (", ".join(f"{k} {v:.0f}" for k, v in times.items()) or "not recorded") + ".", "",
              f"Model: `{model.name}`; band calibrated on {fitted['n_sweeps']} sweeps "
              f"(coverage there {100 * fitted['coverage_on_calibration']:.0f} %, conformal factor "
              f"{fitted['conformal_factor']:.2f}); bias std (tx ty tz mm, ax ay az deg) "
              f"{' '.join(f'{v:.3f}' for v in fitted['bias_std'])}, per-gap noise std "
              f"{' '.join(f'{v:.3f}' for v in fitted['noise_std'])}.", "",
+             "Targets (issue #16): the true final drift below the p90 in 85-95 % of sweeps, and mean p90 at most "
+             "2x the mean true final drift. *test*: unseen seeds of the calibration sweeps' generator (the "
+             "bundled model's training geometry, many probe models); *one-probe*: one probe model's hardware, "
+             "as `make benchmark`'s data (another distribution than the calibration's).", "",
              "| test set | sweeps | true drift below p90 | mean p90 (mm) | mean true final drift (mm) | p90 / drift | mean drift rate (%) |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
