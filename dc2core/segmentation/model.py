@@ -1,8 +1,9 @@
 """The per-frame prostate segmentation network and its checkpoint file.
 
-Network: MONAI ``UNet`` (2D, residual units, batch norm), ``in_channels = 2*context+1``
-frames (t-context .. t+context, edges replicated) resized to ``size x size``, one output
-channel: the prostate logit. A few hundred thousand to a million parameters: a few MB.
+Network: MONAI's ``UNet`` (2D, residual units, batch norm), rebuilt in plain torch by :mod:`.unet`;
+``in_channels = 2*context+1`` frames (t-context .. t+context, edges replicated) resized to
+``size x size``, one output channel: the prostate logit. A few hundred thousand to a million
+parameters: a few MB.
 
 Checkpoint: one safetensors file. The tensors are the network's ``state_dict``; the header
 metadata key ``"dc2"`` holds JSON ``{"format": "dc2-segmentation", "version": 1,
@@ -86,11 +87,15 @@ class SegConfig:
 
 
 def build_network(cfg: SegConfig):
-    """A fresh MONAI UNet for ``cfg``: (B, in_channels, S, S) -> (B, 1, S, S) logits."""
-    from monai.networks.nets import UNet
+    """A fresh residual UNet for ``cfg``: (B, in_channels, S, S) -> (B, 1, S, S) logits.
 
-    return UNet(spatial_dims=2, in_channels=cfg.in_channels, out_channels=1, channels=cfg.channels,
-                strides=cfg.strides, num_res_units=cfg.num_res_units, norm="batch")
+    MONAI's ``UNet(spatial_dims=2, ..., norm="batch")`` rebuilt in plain torch
+    (:class:`.unet.ResUNet2D`: the same state_dict, forward pass and initialisation), so that
+    loading the model does not import MONAI (about 2 s).
+    """
+    from .unet import ResUNet2D
+
+    return ResUNet2D(cfg.in_channels, 1, cfg.channels, cfg.strides, cfg.num_res_units)
 
 
 @dataclass
