@@ -89,3 +89,41 @@ def test_nibabel_finds_the_sphere_at_ras(tmp_path):
     expect = np.diag([-1.0, -1.0, 1.0, 1.0]) @ vol.grid.index_to_world
     assert np.allclose(img.affine, expect, atol=1e-4)
     assert int(img.header["qform_code"]) > 0 and int(img.header["sform_code"]) > 0
+
+
+@pytest.mark.parametrize("isal", [True, False])
+def test_nii_gz_holds_exactly_simpleitks_nifti(tmp_path, monkeypatch, isal):
+    """Our level-1 gzip of SimpleITK's uncompressed NIfTI decompresses to the very bytes SimpleITK's
+    own .nii.gz holds (header and data), with ISA-L or with zlib."""
+    import gzip
+    import sys
+
+    if isal:
+        pytest.importorskip("isal")
+    else:
+        monkeypatch.setitem(sys.modules, "isal", None)  # as if it were not installed: zlib
+    g = oblique_grid()
+    rng = np.random.default_rng(3)
+    for a in (rng.random(g.shape).astype(np.float32) * (rng.random(g.shape) < 0.5),
+              (rng.random(g.shape) < 0.3).astype(np.uint8)):
+        p = write_image(a, g, tmp_path / f"ours-{a.dtype}.nii.gz")
+        img = sitk.GetImageFromArray(a)
+        img.SetOrigin(tuple(g.origin)), img.SetSpacing(tuple(g.spacing)), img.SetDirection(tuple(g.direction.ravel()))
+        ref = tmp_path / f"itk-{a.dtype}.nii.gz"
+        sitk.WriteImage(img, str(ref), useCompression=True)
+        assert gzip.decompress(p.read_bytes()) == gzip.decompress(ref.read_bytes())
+        assert np.array_equal(read_image(p)[0], a)
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(
+        f"{w}-{d}.nii.gz" for w in ("ours", "itk") for d in ("float32", "uint8"))  # no .nii left behind
+
+
+def test_gzip_file_round_trip(tmp_path):
+    import gzip
+
+    from dc2core.io.itk import gzip_file
+
+    data = np.random.default_rng(0).integers(0, 4, 5_000_000, dtype=np.uint8).tobytes()
+    src = tmp_path / "a.bin"
+    src.write_bytes(data * 4)  # 20 MB: two pieces
+    gzip_file(src, tmp_path / "a.bin.gz")
+    assert gzip.decompress((tmp_path / "a.bin.gz").read_bytes()) == data * 4

@@ -187,7 +187,7 @@ def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: G
 
 def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, threshold: float = 0.5,
                    largest_component: bool = False, close_holes: bool = True,
-                   max_memory_gb: float = 8.0) -> np.ndarray:
+                   max_memory_gb: float = 8.0, frame_shape=None) -> np.ndarray:
     """Per-frame masks or probabilities -> a uint8 labelmap (1 = prostate) on ``grid``.
 
     The masks are compounded as floats (trilinear splat, weighted mean), giving a probability per
@@ -195,25 +195,41 @@ def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, th
     (3D binary closing with a 3x3x3 cross) and fills enclosed holes (3D ``binary_fill_holes``);
     ``largest_component`` keeps the largest 26-connected component.
 
+    Only the box of voxels that pixels at or above ``threshold`` can reach is computed (a voxel's
+    mean is a weighted mean of the pixels reaching it, so it reaches the threshold only where one
+    of them does), with the morphology on that box plus a margin: the same labelmap as
+    compounding the whole grid, at the cost of the prostate's box instead of the sweep's.
+
     Args:
-        masks_or_probs: (T, H, W) uint8 labelmaps (nonzero = inside) or float probabilities in [0, 1].
+        masks_or_probs: (T, H, W) uint8 labelmaps (nonzero = inside) or float probabilities in [0, 1];
+            with ``frame_shape``, (T, h, w) float probabilities at a lower resolution (e.g. the
+            network's) that stand for the (H, W) frames: each frame pixel takes their bilinear
+            interpolation (as ``cv2.resize`` would give it), computed in the splat itself.
         poses: (T, 4, 4) ``frame_to_world`` mm.
         grid: the volume's :class:`Grid` (the labelmap lands on the identical grid).
-        spacing: (sx, sy) mm pixel spacing of the frames.
+        spacing: (sx, sy) mm pixel spacing of the (H, W) frames.
         field: optional (H, W) bool; pixels outside are not pasted (default: every pixel).
+        frame_shape: (H, W) of the frames when the values are at a lower resolution.
 
     Returns:
         (nz, ny, nx) uint8.
     """
+    from .engine import bilinear_tables, index_boxes, splat_linear_box
+
     m = np.asarray(masks_or_probs)
     if m.ndim != 3:
         raise SweepError(f"masks must be (T, H, W), got shape {m.shape}")
     if m.dtype == np.uint8 or m.dtype == bool:
-        vals = (m > 0).astype(np.float32)
+        if frame_shape is not None:
+            raise SweepError("low-resolution values (frame_shape given) must be float probabilities, not masks")
+        vals = m.view(np.uint8) if m.dtype == bool else (m if m.max(initial=0) <= 1 else (m > 0).view(np.uint8))
     else:
-        vals = m.astype(np.float32)
-        if not np.isfinite(vals).all() or vals.min() < 0 or vals.max() > 1:
+        vals = np.asarray(m, dtype=np.float32)
+        if not np.isfinite(vals).all() or vals.min(initial=0) < 0 or vals.max(initial=0) > 1:
             raise SweepError("mask probabilities must be finite values in [0, 1]")
+    full = tuple(int(n) for n in (frame_shape if frame_shape is not None else m.shape[1:]))
+    if len(full) != 2 or min(full) < 1:
+        raise SweepError(f"frame_shape must be (H, W), got {frame_shape!r}")
     poses = check_rigid(poses, what="frame pose")
     if poses.shape != (m.shape[0], 4, 4):
         raise SweepError(f"poses must be ({m.shape[0]}, 4, 4) for {m.shape[0]} masks, got {poses.shape}")
@@ -222,23 +238,94 @@ def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, th
         raise SweepError(f"spacing must be two positive mm values (sx, sy), got {spacing!r}")
     if not 0 < threshold <= 1:
         raise ValueError(f"threshold must be in (0, 1], got {threshold!r}")
-    fld = np.ones(m.shape[1:], dtype=bool) if field is None else _field(field, m, None)
+    if field is None:
+        fld = np.ones(full, dtype=bool)
+    else:
+        fld = np.asarray(field, dtype=bool)
+        if fld.shape != full:
+            raise SweepError(f"field must be {full}, got {fld.shape}")
+        field_outline(fld)  # raises on an empty field
+    label = np.zeros(grid.shape, np.uint8)
+    box = _reach_box(vals, threshold, fld, poses, sp, grid, frame_shape, bilinear_tables, index_boxes)
+    if box is None:
+        return label
+    lo, hi = box
+    n = np.array(grid.size, np.int64)
+    sub = Grid(grid.to_world(lo), grid.spacing, grid.direction, tuple(int(v) for v in hi - lo))
     cfg = CompoundConfig(interpolation="linear", fill_holes_mm=0.0, max_memory_gb=max_memory_gb)
-    _check_memory(grid, int(fld.sum()), cfg, False, None)
-    prob, weight = splat(vals, sp, poses, grid, fld, interpolation="linear", compounding="mean")
-    label = (prob >= threshold) & (weight > 0)
-    if close_holes and label.any():
+    _check_memory(sub, int(fld.sum()), cfg, False, None)
+    prob, weight = splat_linear_box(vals, sp, poses, grid, fld, lo, hi, frame_shape=frame_shape)
+    inside = (prob >= threshold) & (weight > 0)
+    del prob, weight
+    # the morphology's box: two voxels beyond the reach (closing moves nothing farther), inside
+    # the one-voxel zero border the whole-grid closing pads with
+    clo, chi = np.maximum(lo - 2, -1), np.minimum(hi + 2, n + 1)
+    crop = np.zeros(tuple(int(v) for v in (chi - clo)[::-1]), bool)
+    o = lo - clo
+    crop[o[2]:o[2] + inside.shape[0], o[1]:o[1] + inside.shape[1], o[0]:o[0] + inside.shape[2]] = inside
+    if close_holes and crop.any():
         from scipy import ndimage
 
-        padded = np.pad(label, 1)
-        padded = ndimage.binary_closing(padded, structure=ndimage.generate_binary_structure(3, 1))
-        label = ndimage.binary_fill_holes(padded)[1:-1, 1:-1, 1:-1]
-    if largest_component and label.any():
+        crop = ndimage.binary_closing(crop, structure=ndimage.generate_binary_structure(3, 1))
+        crop = ndimage.binary_fill_holes(crop)
+    if largest_component and crop.any():
         from scipy import ndimage
 
-        lab, n = ndimage.label(label, structure=np.ones((3, 3, 3), dtype=bool))
-        if n > 1:
+        lab, count = ndimage.label(crop, structure=np.ones((3, 3, 3), dtype=bool))
+        if count > 1:
             sizes = np.bincount(lab.ravel())
             sizes[0] = 0
-            label = lab == int(np.argmax(sizes))
-    return label.astype(np.uint8)
+            crop = lab == int(np.argmax(sizes))
+    a, b = np.maximum(clo, 0), np.minimum(chi, n)  # the crop's part on the grid
+    label[a[2]:b[2], a[1]:b[1], a[0]:b[0]] = crop[a[2] - clo[2]:b[2] - clo[2], a[1] - clo[1]:b[1] - clo[1],
+                                                  a[0] - clo[0]:b[0] - clo[0]]
+    return label
+
+
+def _reach_box(vals, threshold, field, poses, spacing, grid, frame_shape, bilinear_tables, index_boxes):
+    """(lo, hi) int (3,) voxel bounds (i, j, k) of the voxels whose mean can reach ``threshold``
+    (some pixel reaching them is >= it), or None when no pixel is. Per frame, the rectangle of
+    such pixels (at low resolution: of the frame pixels whose interpolation stencil touches one),
+    within the field's bounding rectangle, is mapped to the grid; a pixel at continuous index x
+    reaches voxels floor(x) and floor(x) + 1."""
+    from .engine import frame_to_index_affines
+
+    t = vals.shape[0]
+    rows_any = np.empty((t, vals.shape[1]), bool)
+    cols_any = np.empty((t, vals.shape[2]), bool)
+    for s in range(0, t, 64):  # in chunks: no (T, H, W) temporary
+        # masks are 0/1; probabilities: a hair below the threshold, against the rounding of the
+        # kernel's interpolation
+        hot = vals[s:s + 64] if vals.dtype == np.uint8 else vals[s:s + 64] >= threshold - 1e-6
+        rows_any[s:s + 64], cols_any[s:s + 64] = hot.any(axis=2), hot.any(axis=1)
+    frames = np.flatnonzero(rows_any.any(axis=1))
+    if frames.size == 0:
+        return None
+    fr = np.flatnonzero(field.any(axis=1))
+    fc = np.flatnonzero(field.any(axis=0))
+
+    def span(any_small, n_full, fmin, fmax):
+        first = np.argmax(any_small, axis=1)
+        last = any_small.shape[1] - 1 - np.argmax(any_small[:, ::-1], axis=1)
+        if frame_shape is None:
+            a, b = first, last
+        else:  # full pixels whose stencil (i0, i1) touches [first, last]
+            i0, i1, _ = bilinear_tables(any_small.shape[1], n_full)
+            a = np.searchsorted(i1, first, side="left")
+            b = np.searchsorted(i0, last, side="right") - 1
+        return np.stack([np.maximum(a, fmin), np.minimum(b, fmax)], 1)
+
+    h_full, w_full = field.shape
+    rows = span(rows_any[frames], h_full, fr[0], fr[-1])
+    cols = span(cols_any[frames], w_full, fc[0], fc[-1])
+    ok = (rows[:, 0] <= rows[:, 1]) & (cols[:, 0] <= cols[:, 1])
+    if not ok.any():
+        return None
+    aff = frame_to_index_affines(poses[frames[ok]], spacing, grid)
+    blo, bhi = index_boxes(aff, rows[ok], cols[ok])
+    n = np.array(grid.size, np.int64)
+    lo = np.clip(np.floor(blo.min(axis=0) - 1e-6), 0, n).astype(np.int64)  # margin: rounding
+    hi = np.clip(np.floor(bhi.max(axis=0) + 1e-6) + 2, 0, n).astype(np.int64)
+    if (hi <= lo).any():
+        return None
+    return lo, hi

@@ -236,6 +236,86 @@ def _splat(frames, pixel_spacing, poses, grid, field, *, interpolation, compound
     return value, weight
 
 
+def bilinear_tables(n_small: int, n_full: int):
+    """Sampling tables of a length-``n_small`` axis standing for ``n_full`` pixels, as
+    ``cv2.resize(..., INTER_LINEAR)`` samples it: full pixel p reads small pixels (i0[p], i1[p])
+    with weight w[p] on i1, at the half-pixel-centred position (p + 0.5) n_small / n_full - 0.5,
+    clamped at the ends. Returns (i0, i1) int64 and w float64, each (n_full,)."""
+    pos = (np.arange(n_full, dtype=np.float64) + 0.5) * (n_small / n_full) - 0.5
+    i0 = np.floor(pos).astype(np.int64)
+    w = pos - i0
+    low, high = i0 < 0, i0 >= n_small - 1
+    i0[low], w[low] = 0, 0.0
+    i0[high], w[high] = n_small - 1, 0.0
+    return np.ascontiguousarray(i0), np.minimum(i0 + 1, n_small - 1), np.ascontiguousarray(w)
+
+
+def index_boxes(affines: np.ndarray, rows, cols) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame bounding boxes (lo, hi), each (T, 3) continuous (i, j, k), of the pixel
+    rectangles ``rows[f, 0] .. rows[f, 1]`` x ``cols[f, 0] .. cols[f, 1]`` (inclusive) under
+    ``affines`` (T, 3, 3) (col, row, 1) -> index."""
+    rows, cols = np.asarray(rows, np.float64), np.asarray(cols, np.float64)
+    corners = np.stack([np.stack([cols[:, a], rows[:, b], np.ones(len(rows))], 1) for a in (0, 1) for b in (0, 1)], 1)
+    idx = np.einsum("tij,tcj->tci", affines, corners)  # (T, 4, 3)
+    return idx.min(axis=1), idx.max(axis=1)
+
+
+def splat_linear_box(values: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.ndarray, lo, hi, *,
+                     frame_shape=None):
+    """The trilinear mean splat (:func:`splat` with ``interpolation="linear"``) on the voxels
+    ``lo <= (i, j, k) < hi`` of ``grid`` only, with accumulators for that box alone.
+
+    Args:
+        values: (T, H, W) uint8 or float32 per-pixel values; or, with ``frame_shape=(H, W)``,
+            (T, h, w) float32 values at a lower resolution that stand for the (H, W) frames,
+            sampled bilinearly per pixel (:func:`bilinear_tables`, the ``cv2.resize`` convention)
+            inside the kernel, so no full-resolution copy is made.
+        pixel_spacing: (sx, sy) mm of the full frames.
+        poses: (T, 4, 4) ``frame_to_world`` mm.
+        grid, field: the target grid and the (H, W) bool field of the full frames.
+        lo, hi: (3,) int voxel index bounds (i, j, k), 0 <= lo < hi <= grid.size.
+
+    Returns:
+        (value, weight): float32 arrays of shape (hi - lo)[::-1], equal to the box ``[lo, hi)``
+        of ``splat(values, ..., interpolation="linear")`` (bit for bit for full-resolution values:
+        the same pixels reach each voxel in the same order with the same weights).
+    """
+    lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+    values = np.ascontiguousarray(values)
+    if values.dtype != np.uint8:
+        values = values.astype(np.float32, copy=False)
+    lowres = frame_shape is not None
+    if lowres:
+        (H, W), (h, w) = frame_shape, values.shape[1:]
+        ry0, ry1, rwy = bilinear_tables(h, H)
+        cx0, cx1, cwx = bilinear_tables(w, W)
+    else:
+        ry0 = ry1 = cx0 = cx1 = np.zeros(1, np.int64)
+        rwy = cwx = np.zeros(1, np.float64)
+    runs = field_runs(field)
+    shape = tuple(int(n) for n in (hi - lo)[::-1])
+    if runs.shape[0] == 0:
+        return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+    affines = np.ascontiguousarray(frame_to_index_affines(np.asarray(poses, np.float64), pixel_spacing, grid))
+    affines[:, :, 2] += PAD_LO
+    # padded coordinates: care voxel v sits at v + 1; the box adds one voxel each side so that every
+    # pixel reaching a care voxel has its 8 corners in the box
+    size = hi - lo + 2
+    t = values.shape[0]
+    rows = np.broadcast_to([runs[:, 0].min(), runs[:, 0].max()], (t, 2))
+    cols = np.broadcast_to([runs[:, 1].min(), runs[:, 2].max() - 1], (t, 2))
+    flo, fhi = index_boxes(affines, rows, cols)
+    use = ((fhi + 1e-6 >= lo) & (flo - 1e-6 < lo + size - 1)).all(axis=1)  # margin: einsum vs kernel rounding
+    acc = np.zeros((int(size[2]), int(size[1]), int(size[0]), 2), np.float64)
+    kernels.linear_mean_box(values, lowres, ry0, ry1, rwy, cx0, cx1, cwx, runs, affines, int(lo[0]), int(lo[1]),
+                            int(lo[2]), int(size[0]), int(size[1]), int(size[2]), acc.reshape(-1, 2),
+                            np.ascontiguousarray(use), 0, t)
+    value = np.empty(shape, np.float32)
+    weight = np.empty(shape, np.float32)
+    kernels.finalize_linear_mean(acc, PAD_LO, value, weight)
+    return value, weight
+
+
 def fill_holes(image: np.ndarray, coverage: np.ndarray, half) -> np.ndarray:
     """Normalised box filter of half-widths ``half`` (z, y, x) voxels, evaluated at the holes
     only (see :func:`.kernels.fill_holes`). In place on ``image`` when it is a C-contiguous

@@ -189,6 +189,71 @@ def linear_mean(frames, runs, aff, px, py, pz, acc, f0, f1):
 
 
 @_jit()
+def _axis_span(b, a, lo, hi, c0, c1):
+    """Columns c0 <= c < c1 where lo <= b + a * c < hi may hold, widened by one column each side
+    against rounding (the kernels still test each pixel): (first, end)."""
+    if a == 0.0:
+        if b >= lo and b < hi:
+            return c0, c1
+        return c0, c0
+    t0 = (lo - b) / a
+    t1 = (hi - b) / a
+    if t0 > t1:
+        t0, t1 = t1, t0
+    t0 = min(max(t0, c0 - 2.0), c1 + 2.0)  # clipped before int(): no overflow for a tiny slope
+    t1 = min(max(t1, c0 - 2.0), c1 + 2.0)
+    s = max(c0, int(np.floor(t0)) - 1)
+    e = min(c1, int(np.ceil(t1)) + 2)
+    return s, max(s, e)
+
+
+@_jit()
+def linear_mean_box(values, lowres, ry0, ry1, rwy, cx0, cx1, cwx, runs, aff, ox, oy, oz, px, py, pz, acc,
+                    use, f0, f1):
+    """linear_mean into the box of padded voxels [ox, ox + px) x [oy, oy + py) x [oz, oz + pz) only.
+
+    A pixel is used when floor(index) is in [o, o + n - 2] per axis (its 8 corners in the box);
+    the corner arithmetic is the full grid's (``index - o`` is exact), so every voxel of the box
+    whose 8-neighbourhood lies in the box gets exactly what :func:`linear_mean` gives it. Frames
+    with ``use[f]`` False are skipped.
+
+    Values: ``lowres`` False: ``values[f, r, c]``. ``lowres`` True: ``values`` (T, h, w) is sampled
+    bilinearly at pixel (r, c): rows ``ry0[r], ry1[r]`` with weight ``rwy[r]`` on ``ry1``, columns
+    ``cx0[c], cx1[c]`` with ``cwx[c]`` (a low-resolution map standing for the full frame).
+    """
+    xl, yl, zl = float(ox), float(oy), float(oz)
+    xh, yh, zh = float(ox + px - 1), float(oy + py - 1), float(oz + pz - 1)
+    sxy = px * py
+    for f in range(f0, f1):
+        if not use[f]:
+            continue
+        a00, a01, a02 = aff[f, 0, 0], aff[f, 0, 1], aff[f, 0, 2]
+        a10, a11, a12 = aff[f, 1, 0], aff[f, 1, 1], aff[f, 1, 2]
+        a20, a21, a22 = aff[f, 2, 0], aff[f, 2, 1], aff[f, 2, 2]
+        for q in range(runs.shape[0]):
+            r = runs[q, 0]
+            bx = a01 * r + a02
+            by = a11 * r + a12
+            bz = a21 * r + a22
+            s, e = _axis_span(bx, a00, xl, xh, runs[q, 1], runs[q, 2])
+            s, e = _axis_span(by, a10, yl, yh, s, e)
+            s, e = _axis_span(bz, a20, zl, zh, s, e)
+            for c in range(s, e):
+                x = bx + a00 * c
+                y = by + a10 * c
+                z = bz + a20 * c
+                if x >= xl and x < xh and y >= yl and y < yh and z >= zl and z < zh:
+                    if lowres:
+                        wy, wx = rwy[r], cwx[c]
+                        y0, y1, x0, x1 = ry0[r], ry1[r], cx0[c], cx1[c]
+                        v = ((1.0 - wy) * ((1.0 - wx) * values[f, y0, x0] + wx * values[f, y0, x1])
+                             + wy * ((1.0 - wx) * values[f, y1, x0] + wx * values[f, y1, x1]))
+                    else:
+                        v = float(values[f, r, c])
+                    _linear_corners(acc, 0, px, sxy, x - xl, y - yl, z - zl, v)
+
+
+@_jit()
 def _max_corner(best, wsum, k, w, v):
     wsum[k] += w
     if w > 0.0 and v > best[k]:
@@ -287,33 +352,39 @@ def finalize_linear_max(best, wsum, pad, value, weight):
 # ----------------------------------------------------------------------------------------------
 
 @_jit(parallel=True)
-def _slice_flags(coverage, has_hit, has_hole):
+def _row_flags(coverage, row_hit, row_hole):
+    """row_hit[z, y] / row_hole[z, y]: row (z, y) has a hit voxel (coverage > 0) / a hole."""
     nz, ny, nx = coverage.shape
     for z in prange(nz):
-        hit = False
-        hole = False
         for y in range(ny):
+            hit = False
+            hole = False
             for x in range(nx):
                 if coverage[z, y, x] > 0.0:
                     hit = True
                 else:
                     hole = True
-            if hit and hole:
-                break
-        has_hit[z] = hit
-        has_hole[z] = hole
+                if hit and hole:
+                    break
+            row_hit[z, y] = hit
+            row_hole[z, y] = hole
 
 
 @_jit(parallel=True)
-def _box_xy(image, coverage, z0, z1, hy, hx, num, den):
+def _box_xy(image, coverage, z0, z1, hy, hx, num, den, row_hit):
     """num/den[z - z0] = 2D box sums (half-widths hy, hx, clipped to the grid) of image * hit and
-    hit over slices z0 .. z1 - 1."""
+    hit over slices z0 .. z1 - 1 (rows without a hit contribute zeros without being scanned)."""
     ny, nx = image.shape[1], image.shape[2]
     for zi in prange(z1 - z0):
         z = z0 + zi
         rn = np.empty((ny, nx), np.float64)
         rd = np.empty((ny, nx), np.float64)
         for y in range(ny):  # running sums along x
+            if not row_hit[z, y]:
+                for x in range(nx):
+                    rn[y, x] = 0.0
+                    rd[y, x] = 0.0
+                continue
             sn = 0.0
             sd = 0.0
             for x in range(min(hx, nx)):
@@ -355,24 +426,43 @@ def _box_xy(image, coverage, z0, z1, hy, hx, num, den):
 
 
 @_jit(parallel=True)
-def _box_z_fill(image, coverage, z0, z1, s0, hz, num, den):
+def _box_z_fill(image, coverage, z0, z1, s0, hz, num, den, near, row_hole):
     """For holes in slices z0 .. z1 - 1: sum the xy box sums over the z window; where some hit
-    voxel is in the box, image = num / den."""
+    voxel is in the box, image = num / den. Row by row: the window's rows are added in z order
+    (the order of the sum at every voxel is fixed), rows with no hole or no hit in reach
+    (``near``) skipped."""
     nz, ny, nx = image.shape
     for z in prange(z0, z1):
         lo = max(0, z - hz)
         hi = min(nz, z + hz + 1)
+        sn = np.empty(nx, np.float64)
+        sd = np.empty(nx, np.float64)
         for y in range(ny):
+            if not (near[z, y] and row_hole[z, y]):
+                continue
             for x in range(nx):
-                if coverage[z, y, x] > 0.0:
-                    continue
-                sn = 0.0
-                sd = 0.0
-                for zz in range(lo, hi):
-                    sn += num[zz - s0, y, x]
-                    sd += den[zz - s0, y, x]
-                if sd > 0.5:
-                    image[z, y, x] = np.float32(sn / sd)
+                sn[x] = 0.0
+                sd[x] = 0.0
+            for zz in range(lo, hi):
+                for x in range(nx):
+                    sn[x] += num[zz - s0, y, x]
+                    sd[x] += den[zz - s0, y, x]
+            for x in range(nx):
+                if coverage[z, y, x] <= 0.0 and sd[x] > 0.5:
+                    image[z, y, x] = np.float32(sn[x] / sd[x])
+
+
+def _reach(row_hit: np.ndarray, hz: int, hy: int) -> np.ndarray:
+    """(nz, ny) bool: some row within hz slices and hy rows has a hit (a box dilation, by
+    cumulative sums)."""
+    c = np.pad(np.cumsum(np.cumsum(row_hit.astype(np.int32), axis=0), axis=1), ((1, 0), (1, 0)))
+    nz, ny = row_hit.shape
+    z = np.arange(nz)
+    y = np.arange(ny)
+    z0, z1 = np.clip(z - hz, 0, nz), np.clip(z + hz + 1, 0, nz)
+    y0, y1 = np.clip(y - hy, 0, ny), np.clip(y + hy + 1, 0, ny)
+    total = c[z1][:, y1] - c[z0][:, y1] - c[z1][:, y0] + c[z0][:, y0]
+    return total > 0
 
 
 def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 96 << 20) -> np.ndarray:
@@ -381,14 +471,18 @@ def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 
     any; other voxels keep their value. In place on ``image`` (float32 (nz, ny, nx)); returns it.
 
     Same result as the normalised box filter ``uniform_filter(image * hit) / uniform_filter(hit)``
-    at the holes, but evaluated slab by slab, skipping slabs without holes or without hits near
-    them, with working memory of about ``slab_bytes``.
+    at the holes, but evaluated slab by slab, skipping slabs and rows without holes or without
+    hits near them, with working memory of about ``slab_bytes``; every voxel's sums are taken in
+    one fixed order, so the result does not depend on the slab size.
     """
     hz, hy, hx = (int(h) for h in half)
     nz, ny, nx = image.shape
-    has_hit = np.zeros(nz, np.bool_)
-    has_hole = np.zeros(nz, np.bool_)
-    _slice_flags(coverage, has_hit, has_hole)
+    row_hit = np.zeros((nz, ny), np.bool_)
+    row_hole = np.zeros((nz, ny), np.bool_)
+    _row_flags(coverage, row_hit, row_hole)
+    near = _reach(row_hit, hz, hy)
+    has_hit = row_hit.any(axis=1)
+    has_hole = (row_hole & near).any(axis=1)
     per_slice = ny * nx * 16
     slab = min(nz, max(1, slab_bytes // per_slice - 2 * hz))
     num = den = None  # allocated once, reused by every slab (fresh pages cost page faults)
@@ -400,7 +494,6 @@ def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 
         if num is None:
             num = np.empty((min(nz, slab + 2 * hz), ny, nx), np.float64)
             den = np.empty(num.shape, np.float64)
-        _box_xy(image, coverage, s0, s1, hy, hx, num, den)
-        _box_z_fill(image, coverage, z0, z1, s0, hz, num, den)
+        _box_xy(image, coverage, s0, s1, hy, hx, num, den, row_hit)
+        _box_z_fill(image, coverage, z0, z1, s0, hz, num, den, near, row_hole)
     return image
-

@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import FileFormatError, GeometryError
 from .outputs import atomic_file
 
-__all__ = ["write_image", "read_image", "write_volume_outputs", "image_suffix", "FORMATS"]
+__all__ = ["write_image", "read_image", "write_volume_outputs", "image_suffix", "gzip_file", "FORMATS"]
 
 #: file extension of each format name the CLI accepts
 FORMATS = {"nii.gz": ".nii.gz", "nii": ".nii", "nrrd": ".nrrd", "mha": ".mha"}
@@ -36,7 +36,8 @@ def write_image(array: np.ndarray, grid, path: str | Path, *, overwrite: bool = 
         array: (nz, ny, nx) uint8, float32 (or anything SimpleITK takes); ``array[k, j, i]`` is
             voxel (i, j, k).
         grid: its :class:`~dc2core.compounding.Grid` (origin, spacing mm; direction columns = axes).
-        path: .nii.gz, .nii, .nrrd or .mha (compressed where the format allows).
+        path: .nii.gz, .nii, .nrrd or .mha (compressed where the format allows; .nii.gz at gzip
+            level :data:`GZIP_LEVEL`).
         overwrite: replace an existing file.
 
     Returns:
@@ -53,8 +54,46 @@ def write_image(array: np.ndarray, grid, path: str | Path, *, overwrite: bool = 
     img.SetSpacing(tuple(float(v) for v in grid.spacing))
     img.SetDirection(tuple(float(v) for v in grid.direction.ravel()))  # row-major, columns = axes
     with atomic_file(path, overwrite=overwrite, suffix=ext) as tmp:
-        sitk.WriteImage(img, str(tmp), useCompression=ext != ".nii")
+        if ext == ".nii.gz":  # SimpleITK's bytes, gzipped here at level 1 (ITK's own gzip: level 6)
+            raw = tmp.with_name(tmp.name[:-3])
+            try:
+                sitk.WriteImage(img, str(raw), useCompression=False)
+                gzip_file(raw, tmp)
+            finally:
+                raw.unlink(missing_ok=True)
+        else:
+            sitk.WriteImage(img, str(tmp), useCompression=ext != ".nii")
     return Path(path)
+
+
+#: gzip level of the written .nii.gz: level 1 is 2-3x faster than zlib's default 6 and, on
+#: reconstructed volumes (half empty, float32), within 10 % of its size.
+GZIP_LEVEL = 1
+_PIECE = 16 << 20
+
+
+def _compressor(level: int):
+    """A gzip-stream compressor object: ISA-L's (package ``isal``, ~8x faster) when installed, else zlib's."""
+    try:
+        from isal import isal_zlib
+
+        return isal_zlib.compressobj(min(level, isal_zlib.ISAL_BEST_COMPRESSION), isal_zlib.DEFLATED, 31)
+    except ImportError:
+        import zlib
+
+        return zlib.compressobj(level, zlib.DEFLATED, 31)
+
+
+def gzip_file(src: str | Path, dst: str | Path, *, level: int = GZIP_LEVEL) -> None:
+    """Write ``dst`` as the gzip of ``src`` (one member, in 16 MiB pieces; any gzip reader reads it)."""
+    comp = _compressor(level)
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        while True:
+            piece = fin.read(_PIECE)
+            if not piece:
+                break
+            fout.write(comp.compress(piece))
+        fout.write(comp.flush())
 
 
 def read_image(path: str | Path):

@@ -1,11 +1,15 @@
 """Per-frame prostate probabilities for a sweep, and how steady they are along it.
 
-``predict_probabilities`` runs the network on every frame (with its neighbours as channels),
-optionally smooths the probabilities along the sweep with a Gaussian over time, resizes them
-back to the frame geometry and zeroes them outside the imaging field. The 3D labelmap is made
-from these by ``dc2core.compounding.compound_masks``.
+``predict_frame_probabilities`` runs the network on every frame (with its neighbours as
+channels) and optionally smooths the probabilities along the sweep with a Gaussian over time:
+a :class:`FrameProbabilities`, kept at the network's resolution. ``predict_probabilities``
+resizes them back to the frame geometry and zeroes them outside the imaging field. The 3D
+labelmap is made by ``dc2core.compounding.compound_masks``, which takes the network-resolution
+probabilities directly (``frame_shape=``) and interpolates each frame pixel in its splat.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,6 +34,74 @@ def smooth_along_sweep(probs: np.ndarray, sigma: float) -> np.ndarray:
     return gaussian_filter1d(probs.astype(np.float32), float(sigma), axis=0, mode="nearest", truncate=3.0)
 
 
+@dataclass(frozen=True)
+class FrameProbabilities:
+    """Per-frame probabilities at the network's resolution, standing for full-frame ones.
+
+    Attributes:
+        small: (T, S, S) float32 in [0, 1], the network's output (smoothed along the sweep).
+        frame_shape: (H, W) of the frames they stand for.
+        field: (H, W) bool imaging field, or None.
+
+    ``np.asarray(p)`` gives the (T, H, W) float32 full-frame probabilities (bilinear resize,
+    0 outside the field), what :func:`predict_probabilities` returns; ``shape`` and ``dtype``
+    are theirs, so it stands in for that array (e.g. in :func:`dc2core.evaluation.mask_metrics`).
+    """
+
+    small: np.ndarray
+    frame_shape: tuple[int, int]
+    field: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (int(self.small.shape[0]), *(int(n) for n in self.frame_shape))
+
+    @property
+    def dtype(self):
+        return np.dtype(np.float32)
+
+    @property
+    def ndim(self) -> int:
+        return 3
+
+    def __len__(self) -> int:
+        return int(self.small.shape[0])
+
+    def __array__(self, dtype=None, copy=None):
+        probs = resize_back(self.small, self.frame_shape)
+        if self.field is not None:
+            probs[:, ~self.field] = 0.0
+        return probs if dtype is None else probs.astype(dtype, copy=False)
+
+
+def network_input(frames: np.ndarray, cfg, field=None, *, chunk: int = 32) -> np.ndarray:
+    """(T, H, W) frames -> (T, S, S) float32: ``resize_frames(normalise_frames(frames))``, the
+    network's input, in chunks (a long sweep is never copied whole as float32).
+
+    For uint8 frames the normalisation (a function of the pixel value alone) is a 256-entry
+    table built by ``normalise_frames`` itself and applied with ``cv2.LUT``: the same float32
+    values, about ten times faster than dividing and clipping every pixel.
+    """
+    import cv2
+
+    t = frames.shape[0]
+    scale = sweep_scale(frames, cfg, field)
+    lut = None
+    if frames.dtype == np.uint8:
+        lut = normalise_frames(np.arange(256, dtype=np.uint8).reshape(1, 1, 256), cfg, scale=scale).reshape(1, 256)
+    x = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
+    for start in range(0, t, chunk):
+        part = frames[start:start + chunk]
+        if lut is not None:
+            norm = np.empty(part.shape, np.float32)
+            for i in range(len(part)):
+                norm[i] = cv2.LUT(part[i], lut)
+        else:
+            norm = normalise_frames(part, cfg, scale=scale)
+        x[start:start + len(part)] = resize_frames(norm, cfg.size)
+    return x
+
+
 def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 32,
                           temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None) -> np.ndarray:
     """Prostate probability of every pixel of every frame.
@@ -44,6 +116,14 @@ def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 
     Returns:
         (T, H, W) float32 in [0, 1], the frames' own geometry; 0 outside ``sweep.field``.
     """
+    return np.asarray(predict_frame_probabilities(model, sweep, batch_size=batch_size,
+                                                  temporal_sigma=temporal_sigma, progress=progress))
+
+
+def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 32,
+                                temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None) -> FrameProbabilities:
+    """:func:`predict_probabilities` without the resize back: a :class:`FrameProbabilities`
+    ((T, S, S) at the network's resolution, 4 S^2 bytes a frame instead of 4 H W)."""
     from ..runtime import setup_torch
 
     torch = setup_torch()
@@ -53,12 +133,7 @@ def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 
         raise ValueError(f"temporal_sigma must be a finite number >= 0 (frames), got {temporal_sigma}")
     cfg = model.config
     t = sweep.n_frames
-    # normalise + resize in chunks: a long sweep of large frames is never copied whole as float32
-    scale = sweep_scale(sweep.frames, cfg, sweep.field)
-    x = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
-    for start in range(0, t, 256):
-        chunk = sweep.frames[start:start + 256]
-        x[start:start + len(chunk)] = resize_frames(normalise_frames(chunk, cfg, scale=scale), cfg.size)
+    x = network_input(sweep.frames, cfg, sweep.field)
     small = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
     net, dev = model.net, model.device
     was_training = net.training
@@ -76,10 +151,7 @@ def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 
     finally:
         net.train(was_training)
     small = smooth_along_sweep(small, temporal_sigma or 0.0)
-    probs = resize_back(small, sweep.shape)
-    if sweep.field is not None:
-        probs[:, ~sweep.field] = 0.0
-    return probs
+    return FrameProbabilities(np.clip(small, 0.0, 1.0, out=small), sweep.shape, sweep.field)
 
 
 def segment_sweep(model: SegmentationModel, sweep, **kwargs) -> np.ndarray:

@@ -19,7 +19,9 @@ from ..options import SEGMENTATION_MODES
 
 class VolumeSegmentation(NamedTuple):
     """labelmap: (nz, ny, nx) uint8 on the grid (1 = prostate) or None; source: 'given' |
-    'predicted' | None; per_frame: the (T, H, W) masks or probabilities that were posed."""
+    'predicted' | None; per_frame: the (T, H, W) masks that were posed, or the predicted
+    probabilities as a :class:`~.predict.FrameProbabilities` (network resolution; ``np.asarray``
+    gives the (T, H, W) array)."""
 
     labelmap: np.ndarray | None
     source: str | None
@@ -50,7 +52,7 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
     if mode == "given":
         raise SweepError("given masks were asked for, but the sweep has none", path=sweep.meta.get("source"))
     from .model import load_segmentation_model
-    from .predict import predict_probabilities
+    from .predict import predict_frame_probabilities
 
     try:
         net = load_segmentation_model(model, device=device)
@@ -60,6 +62,7 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
         raise
     if progress is not None:
         progress.stage("segment", sweep.n_frames)
-    probs = predict_probabilities(net, sweep, progress=progress)
-    lab = compound_masks(probs, poses, grid, sweep.spacing, field=sweep.field, largest_component=True, **kw)
+    probs = predict_frame_probabilities(net, sweep, progress=progress)  # at the network's resolution
+    lab = compound_masks(probs.small, poses, grid, sweep.spacing, field=sweep.field, largest_component=True,
+                         frame_shape=probs.frame_shape, **kw)
     return VolumeSegmentation(lab, "predicted", probs, time.perf_counter() - t0)
