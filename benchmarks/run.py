@@ -1,15 +1,20 @@
 """`make bench`: run every benchmarks/bench_*.py and write docs/benchmarks.md.
 
 Each module defines ``TITLE`` and ``run(quick: bool) -> list[dict]``, each row a dict with
-``name``, ``value``, ``unit`` and optionally ``target`` and ``note``. Rows are measured
-on the machine that runs this; the page records which machine that was.
+``name``, ``value``, ``unit`` and optionally ``target`` and ``note``; a module whose ``run``
+takes ``long`` gets ``long=True`` with ``--long`` (its slow rows), and a module's ``NOTE``
+(set by its ``run``) is printed under its section's command line. Rows are measured on the
+machine that runs this; the page records which machine that was. Sections come in the order
+of the module names (``bench_command``, the commands as a user runs them, first).
 """
 from __future__ import annotations
 
 import argparse
 import datetime
 import importlib
+import inspect
 import os
+import re
 import pkgutil
 import platform
 import sys
@@ -68,7 +73,17 @@ def merge_sections(old_page: str, new_sections: list[str]) -> list[str]:
     old = ["## " + part.strip("\n") for part in old_page.split("\n## ")[1:]]
     fresh = {title(s): s for s in new_sections}
     merged = [fresh.pop(title(s), s) for s in old]
-    return merged + [s for s in new_sections if title(s) in fresh]
+    for sec in [s for s in new_sections if title(s) in fresh]:  # a new section: in module order
+        name = module_of(sec)
+        at = next((i for i, m in enumerate(merged) if name and module_of(m) and module_of(m) > name), len(merged))
+        merged.insert(at, sec)
+    return merged
+
+
+def module_of(section: str) -> str | None:
+    """The module a section was measured by (from its ``--only NAME`` line), or None."""
+    m = re.search(r"--only (bench_\w+)", section)
+    return m.group(1) if m else None
 
 
 def main(argv=None) -> int:
@@ -76,6 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs/benchmarks.md")
     ap.add_argument("--only", nargs="*", help="module names (e.g. bench_compounding)")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run, not for the docs)")
+    ap.add_argument("--long", action="store_true", help="also the slow rows of modules that have them "
+                                                        "(bench_command: a 2,000-frame sweep)")
     args = ap.parse_args(argv)
     here = Path(__file__).parent
     names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if m.name.startswith("bench_"))
@@ -89,11 +106,15 @@ def main(argv=None) -> int:
         mod = importlib.import_module(f"benchmarks.{name}")
         t0 = time.perf_counter()
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
-        rows = mod.run(quick=args.quick)
+        kw = {"long": True} if args.long and "long" in inspect.signature(mod.run).parameters else {}
+        rows = mod.run(quick=args.quick, **kw)
         dt = time.perf_counter() - t0
         when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-        lines = [f"## {mod.TITLE}", "", f"`python -m benchmarks.run --only {name}` ({dt:.0f} s, {when})", "",
-                 "| measurement | value | unit | target | note |", "|---|---|---|---|---|"]
+        cmd = f"python -m benchmarks.run --only {name}" + (" --long" if kw else "")
+        lines = [f"## {mod.TITLE}", "", f"`{cmd}` ({dt:.0f} s, {when})", ""]
+        if getattr(mod, "NOTE", ""):
+            lines += [mod.NOTE, ""]
+        lines += ["| measurement | value | unit | target | note |", "|---|---|---|---|---|"]
         for r in rows:
             v = r["value"]
             vs = f"{v:.4g}" if isinstance(v, float) else str(v)

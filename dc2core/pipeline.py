@@ -105,18 +105,25 @@ def _read(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
 
 
 def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progress):
+    """The volume, and the segmentation on its grid. The segmentation network needs no
+    trajectory: it runs in a background thread while the volume is compounded (the two use
+    different cores), and its probabilities are posed on the grid afterwards."""
     from .compounding import compound
-    from .segmentation.volume import segment_on_grid
+    from .segmentation.volume import start_segmentation
 
     cfg = opts.compound_config()
+    t0 = time.perf_counter()
+    pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device)
+    started = time.perf_counter() - t0
     progress.stage("compound")
     t0 = time.perf_counter()
     volume = compound(sweep, poses, config=cfg, progress=progress)
     clock.stage("compound", t0)
-    seg = segment_on_grid(sweep, poses, volume.grid, mode=opts.segmentation, model=opts.segmentation_model,
-                          device=opts.device, progress=progress, max_memory_gb=cfg.max_memory_gb)
+    seg = pending.on_grid(poses, volume.grid, max_memory_gb=cfg.max_memory_gb, progress=progress)
     if seg.labelmap is not None:
-        clock.timings["segmentation"] = seg.seconds
+        clock.timings["segmentation"] = started + seg.seconds  # the wall time it adds to the volume's
+        if seg.source == "predicted":
+            clock.timings["segmentation_network_during_compound"] = pending.network_seconds
     if seg.note:
         progress.message(seg.note)
     return volume, seg, cfg

@@ -10,13 +10,16 @@ complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/fi
 - ``segmentation`` (``source``, ``prostate_volume_cc``) or null, and ``prostate_volume_cc``;
 - ``sweep_length_mm``: path length of the frame centre along the trajectory used;
 - ``trajectory``: ``"estimated"`` (with ``motion_estimator``: what estimated it) or ``"tracked"``;
-- ``warnings``, ``timings_s`` (read, motion, compound, segmentation, evaluate, write, total), ``files``;
+- ``warnings``, ``timings_s`` (read, load_model, motion, compound, segmentation, evaluate, write,
+  total; ``segmentation`` is the wall time it adds after the volume, and
+  ``segmentation_network_during_compound`` the network's own time, run while compounding), ``files``;
 - ``metrics_vs_tracking`` for a sensorless run of a tracked input (:mod:`dc2core.evaluation`).
 """
 from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -76,28 +79,33 @@ def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool =
 
     Files: ``volume.<fmt>``, ``segmentation.<fmt>`` (when there is one), ``coverage.<fmt>``
     (``coverage=True``), ``trajectory.csv`` and ``trajectory.igs.mha`` (``trajectory=True``), and
-    ``report.json`` last. Returns {role: file name}, also put in ``rec.report["files"]``.
+    ``report.json`` last. The files are written two at a time (their compression runs outside
+    the GIL). Returns {role: file name}, also put in ``rec.report["files"]``.
     """
     from .io import write_plus_metafile
     from .io.itk import write_image
     from .io.outputs import OutputDir
 
     files = {}
+    jobs = []  # (role, file name, writer); written two at a time (compression releases the GIL)
+    grid = rec.volume.grid
+    jobs.append(("volume", f"volume.{fmt}", lambda p: write_image(rec.volume.image, grid, p)))
+    if coverage:
+        jobs.append(("coverage", f"coverage.{fmt}", lambda p: write_image(rec.volume.coverage, grid, p)))
+    if rec.segmentation is not None:
+        jobs.append(("segmentation", f"segmentation.{fmt}",
+                     lambda p: write_image(np.asarray(rec.segmentation, dtype=np.uint8), grid, p)))
+    if trajectory:
+        jobs.append(("trajectory_csv", "trajectory.csv", lambda p: write_trajectory_csv(rec.poses, p)))
+        jobs.append(("trajectory_metafile", "trajectory.igs.mha",
+                     lambda p: write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), p)))
     t0 = time.perf_counter()
     with OutputDir(out_dir, overwrite=overwrite) as stage:
-        write_image(rec.volume.image, rec.volume.grid, stage / f"volume.{fmt}")
-        files["volume"] = f"volume.{fmt}"
-        if coverage:
-            write_image(rec.volume.coverage, rec.volume.grid, stage / f"coverage.{fmt}")
-            files["coverage"] = f"coverage.{fmt}"
-        if rec.segmentation is not None:
-            write_image(rec.segmentation.astype(np.uint8), rec.volume.grid, stage / f"segmentation.{fmt}")
-            files["segmentation"] = f"segmentation.{fmt}"
-        if trajectory:
-            write_trajectory_csv(rec.poses, stage / "trajectory.csv")
-            files["trajectory_csv"] = "trajectory.csv"
-            write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), stage / "trajectory.igs.mha")
-            files["trajectory_metafile"] = "trajectory.igs.mha"
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="dc2-write") as pool:
+            done = [pool.submit(write, stage / name) for _, name, write in jobs]
+            for f in done:
+                f.result()  # re-raises a writer's error: the staging folder is then removed
+        files.update({role: name for role, name, _ in jobs})
         rec.report["files"] = files
         timings = rec.report.setdefault("timings_s", {})
         timings["write"] = time.perf_counter() - t0  # everything but report.json itself

@@ -36,6 +36,39 @@ def test_a_new_section_is_appended():
     assert merged[-1].startswith("## GPU") and len(merged) == 4
 
 
+def test_a_new_section_goes_in_module_order():
+    page = ("# Benchmarks\n\n## Tracked compounding\n\n`python -m benchmarks.run --only bench_compounding`\n\n"
+            "| a | 1 |\n\n## Simulator\n\n`python -m benchmarks.run --only bench_simulator`\n\n| s | 2 |\n")
+    new = "## Commands\n\n`python -m benchmarks.run --only bench_command --long`\n\n| c | 3 |"
+    assert [m.split("\n", 1)[0] for m in merge_sections(page, [new])] == [
+        "## Commands", "## Tracked compounding", "## Simulator"]
+    mid = "## Pipeline\n\n`python -m benchmarks.run --only bench_pipeline`\n\n| p | 4 |"
+    assert [m.split("\n", 1)[0] for m in merge_sections(page, [mid])] == [
+        "## Tracked compounding", "## Pipeline", "## Simulator"]
+
+
+def test_long_and_note_reach_the_page(tmp_path, monkeypatch):
+    from benchmarks import run
+
+    class Slow:
+        TITLE = "Slow"
+        NOTE = ""
+
+        @staticmethod
+        def run(quick, long=False):
+            Slow.NOTE = f"long was {long}"
+            return [{"name": "n", "value": 1.0, "unit": "s"}]
+
+    monkeypatch.setattr(run.pkgutil, "iter_modules", lambda paths: [type("M", (), {"name": "bench_slow"})()])
+    monkeypatch.setattr(run.importlib, "import_module", lambda name: Slow)
+    page = tmp_path / "b.md"
+    assert run.main(["--out", str(page), "--long"]) == 0
+    text = page.read_text()
+    assert "`python -m benchmarks.run --only bench_slow --long`" in text and "long was True" in text
+    assert run.main(["--out", str(page)]) == 0
+    assert "long was False" in page.read_text()
+
+
 def test_only_run_keeps_the_page_header_and_refuses_unknown_modules(tmp_path, monkeypatch, capsys):
     import pytest
 

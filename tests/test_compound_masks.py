@@ -106,3 +106,45 @@ def test_low_resolution_errors():
                        field=np.ones((4, 5), bool))
     with pytest.raises(SweepError, match="frame_shape"):
         compound_masks(np.zeros((10, 4, 5), np.float32), poses, grid, sweep.spacing, frame_shape=(4,))
+
+
+def test_hole_filling_allocates_what_the_memory_estimate_says():
+    import tracemalloc
+
+    from dc2core.compounding import kernels
+
+    sweep, poses = sphere_sweep(t=40, step=0.6)
+    grid = grid_for_sweep(sweep, poses, spacing=0.15)
+    image, coverage = splat(sweep.frames, sweep.spacing, poses, grid, np.ones(sweep.shape, bool))
+    half = np.rint(0.5 / grid.spacing).astype(int)[::-1]
+    small = 4 * grid.shape[1] * grid.shape[2] * 16  # a ring a few slices deep: the sums are not whole-grid
+    assert kernels.fill_work_bytes(grid.shape, half, small) < image.nbytes
+    kernels.fill_holes(image.copy(), coverage, half, small)  # compiled before measuring
+    tracemalloc.start()
+    kernels.fill_holes(image, coverage, half, small)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak <= kernels.fill_work_bytes(grid.shape, half, small) + (1 << 20)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_morphology_equals_scipy(seed):
+    from dc2core.compounding.morphology import close6, fill_holes6, largest26
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(n) for n in rng.integers(1, 14, 3))
+    mask = ndimage.binary_opening(rng.random(shape) < rng.uniform(0.3, 0.7)) | (rng.random(shape) < 0.05)
+    cross = ndimage.generate_binary_structure(3, 1)
+    assert np.array_equal(close6(mask), ndimage.binary_closing(mask, structure=cross))
+    assert np.array_equal(fill_holes6(mask), ndimage.binary_fill_holes(mask))
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3, 3), bool))
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    assert np.array_equal(largest26(mask), lab == int(np.argmax(sizes)) if n else np.zeros_like(mask))
+    shell = np.ones((7, 8, 9), bool)
+    shell[2:5, 2:6, 3:6] = False  # an enclosed cavity is filled; one touching the border is not
+    shell[0, 4, 4] = False
+    assert fill_holes6(shell)[3, 3, 4] and not fill_holes6(shell)[0, 4, 4]
+    two = np.zeros((5, 5, 5), bool)
+    two[0, 0, 0], two[4, 4, 4] = True, True  # a tie: the first in raster order wins, as with scipy
+    assert largest26(two)[0, 0, 0] and not largest26(two)[4, 4, 4]

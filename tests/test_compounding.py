@@ -365,7 +365,7 @@ def test_hole_filling_equals_the_normalised_box_filter():
 
     half = np.rint(1.0 / grid.spacing).astype(int)[::-1]
     one = fill_holes(raw.image.copy(), raw.coverage, half)
-    many = fill_holes(raw.image.copy(), raw.coverage, half, slab_bytes=1)
+    many = fill_holes(raw.image.copy(), raw.coverage, half, slab_bytes=1)  # one slice a pass: the ring wraps many times
     assert np.array_equal(one, many)
 
 

@@ -91,30 +91,36 @@ def test_nibabel_finds_the_sphere_at_ras(tmp_path):
     assert int(img.header["qform_code"]) > 0 and int(img.header["sform_code"]) > 0
 
 
-@pytest.mark.parametrize("isal", [True, False])
-def test_nii_gz_holds_exactly_simpleitks_nifti(tmp_path, monkeypatch, isal):
-    """Our level-1 gzip of SimpleITK's uncompressed NIfTI decompresses to the very bytes SimpleITK's
-    own .nii.gz holds (header and data), with ISA-L or with zlib."""
+@pytest.mark.parametrize("isal,header", [(True, True), (False, True), (False, False)])
+def test_nii_gz_holds_exactly_simpleitks_nifti(tmp_path, monkeypatch, isal, header):
+    """Our level-1 gzip decompresses to the very bytes SimpleITK's own .nii.gz holds (header and
+    data), with ISA-L or with zlib, from SimpleITK's header of one slice plus the array's bytes or
+    (where that header is refused) from SimpleITK's whole .nii."""
     import gzip
     import sys
+
+    from dc2core.io import itk
 
     if isal:
         pytest.importorskip("isal")
     else:
         monkeypatch.setitem(sys.modules, "isal", None)  # as if it were not installed: zlib
+    if not header:
+        monkeypatch.setattr(itk, "_nifti_header", lambda a, image, scratch: None)
     g = oblique_grid()
     rng = np.random.default_rng(3)
-    for a in (rng.random(g.shape).astype(np.float32) * (rng.random(g.shape) < 0.5),
-              (rng.random(g.shape) < 0.3).astype(np.uint8)):
-        p = write_image(a, g, tmp_path / f"ours-{a.dtype}.nii.gz")
+    arrays = (rng.random(g.shape).astype(np.float32) * (rng.random(g.shape) < 0.5),
+              (rng.random(g.shape) < 0.3).astype(np.uint8))
+    for k, a in enumerate(arrays):
+        p = write_image(a, g, tmp_path / f"ours{k}.nii.gz")
         img = sitk.GetImageFromArray(a)
         img.SetOrigin(tuple(g.origin)), img.SetSpacing(tuple(g.spacing)), img.SetDirection(tuple(g.direction.ravel()))
-        ref = tmp_path / f"itk-{a.dtype}.nii.gz"
+        ref = tmp_path / f"itk{k}.nii.gz"
         sitk.WriteImage(img, str(ref), useCompression=True)
         assert gzip.decompress(p.read_bytes()) == gzip.decompress(ref.read_bytes())
         assert np.array_equal(read_image(p)[0], a)
-    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(
-        f"{w}-{d}.nii.gz" for w in ("ours", "itk") for d in ("float32", "uint8"))  # no .nii left behind
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(  # no scratch .nii left behind
+        f"{w}{k}.nii.gz" for w in ("ours", "itk") for k in range(len(arrays)))
 
 
 def test_gzip_file_round_trip(tmp_path):

@@ -90,19 +90,25 @@ class Volume:
 
 
 def estimate_memory(grid: Grid, n_field_pixels: int, *, interpolation: str = "nearest",
-                    compounding: str = "mean", packed: bool = True, fill_holes: bool = False) -> int:
+                    compounding: str = "mean", packed: bool = True, fill_holes: bool | float = False) -> int:
     """Peak bytes :func:`compound` needs beyond its inputs: the engine's accumulators
     (:func:`.engine.accumulator_bytes`), the two float32 outputs, the per-chunk working set, and
-    (conservatively) three float32 volumes for hole filling."""
+    hole filling's ring of box sums (:func:`.kernels.fill_work_bytes`; ``fill_holes``: the
+    filling distance in mm, True = the largest allowed, 10 mm)."""
+    from .kernels import fill_work_bytes
+
     acc = accumulator_bytes(grid, interpolation=interpolation, compounding=compounding, packed=packed)
-    out = grid.n_voxels * 4 * (2 + (3 if fill_holes else 0))
+    out = grid.n_voxels * 4 * 2
+    fill_mm = 10.0 if fill_holes is True else float(fill_holes or 0.0)
+    if fill_mm > 0:
+        out += fill_work_bytes(grid.shape, np.rint(fill_mm / grid.spacing).astype(int)[::-1])
     chunk = max(CHUNK_PIXELS, n_field_pixels) * WORK_BYTES_PER_PIXEL * (4 if interpolation == "linear" else 1)
     return int(acc + out + chunk)
 
 
 def _check_memory(grid: Grid, npix: int, cfg: CompoundConfig, packed: bool, path) -> None:
     kw = dict(interpolation=cfg.interpolation, compounding=cfg.compounding, packed=packed,
-              fill_holes=cfg.fill_holes_mm > 0)
+              fill_holes=cfg.fill_holes_mm)
     need = estimate_memory(grid, npix, **kw)
     limit = cfg.max_memory_gb * 2 ** 30
     if need <= limit:
@@ -263,19 +269,12 @@ def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, th
     crop = np.zeros(tuple(int(v) for v in (chi - clo)[::-1]), bool)
     o = lo - clo
     crop[o[2]:o[2] + inside.shape[0], o[1]:o[1] + inside.shape[1], o[0]:o[0] + inside.shape[2]] = inside
+    from .morphology import close6, fill_holes6, largest26  # scipy.ndimage's results, compiled
+
     if close_holes and crop.any():
-        from scipy import ndimage
-
-        crop = ndimage.binary_closing(crop, structure=ndimage.generate_binary_structure(3, 1))
-        crop = ndimage.binary_fill_holes(crop)
+        crop = fill_holes6(close6(crop))
     if largest_component and crop.any():
-        from scipy import ndimage
-
-        lab, count = ndimage.label(crop, structure=np.ones((3, 3, 3), dtype=bool))
-        if count > 1:
-            sizes = np.bincount(lab.ravel())
-            sizes[0] = 0
-            crop = lab == int(np.argmax(sizes))
+        crop = largest26(crop)
     a, b = np.maximum(clo, 0), np.minimum(chi, n)  # the crop's part on the grid
     label[a[2]:b[2], a[1]:b[1], a[0]:b[0]] = crop[a[2] - clo[2]:b[2] - clo[2], a[1] - clo[1]:b[1] - clo[1],
                                                   a[0] - clo[0]:b[0] - clo[0]]

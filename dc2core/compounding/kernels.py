@@ -372,11 +372,14 @@ def _row_flags(coverage, row_hit, row_hole):
 
 @_jit(parallel=True)
 def _box_xy(image, coverage, z0, z1, hy, hx, num, den, row_hit):
-    """num/den[z - z0] = 2D box sums (half-widths hy, hx, clipped to the grid) of image * hit and
-    hit over slices z0 .. z1 - 1 (rows without a hit contribute zeros without being scanned)."""
+    """num/den[z % R] (R = len(num), a ring of slices) = 2D box sums (half-widths hy, hx, clipped
+    to the grid) of image * hit and hit, for slices z0 .. z1 - 1 (rows without a hit contribute
+    zeros without being scanned)."""
     ny, nx = image.shape[1], image.shape[2]
-    for zi in prange(z1 - z0):
-        z = z0 + zi
+    ring = num.shape[0]
+    for zj in prange(z1 - z0):
+        z = z0 + zj
+        zi = z % ring
         rn = np.empty((ny, nx), np.float64)
         rd = np.empty((ny, nx), np.float64)
         for y in range(ny):  # running sums along x
@@ -426,12 +429,13 @@ def _box_xy(image, coverage, z0, z1, hy, hx, num, den, row_hit):
 
 
 @_jit(parallel=True)
-def _box_z_fill(image, coverage, z0, z1, s0, hz, num, den, near, row_hole):
-    """For holes in slices z0 .. z1 - 1: sum the xy box sums over the z window; where some hit
-    voxel is in the box, image = num / den. Row by row: the window's rows are added in z order
-    (the order of the sum at every voxel is fixed), rows with no hole or no hit in reach
-    (``near``) skipped."""
+def _box_z_fill(image, coverage, z0, z1, hz, num, den, near, row_hole):
+    """For holes in slices z0 .. z1 - 1: sum the xy box sums (the ring ``num``/``den``, slice z at
+    z % R) over the z window; where some hit voxel is in the box, image = num / den. Row by row:
+    the window's rows are added in z order (the order of the sum at every voxel is fixed), rows
+    with no hole or no hit in reach (``near``) skipped."""
     nz, ny, nx = image.shape
+    ring = num.shape[0]
     for z in prange(z0, z1):
         lo = max(0, z - hz)
         hi = min(nz, z + hz + 1)
@@ -444,9 +448,10 @@ def _box_z_fill(image, coverage, z0, z1, s0, hz, num, den, near, row_hole):
                 sn[x] = 0.0
                 sd[x] = 0.0
             for zz in range(lo, hi):
+                zi = zz % ring
                 for x in range(nx):
-                    sn[x] += num[zz - s0, y, x]
-                    sd[x] += den[zz - s0, y, x]
+                    sn[x] += num[zi, y, x]
+                    sd[x] += den[zi, y, x]
             for x in range(nx):
                 if coverage[z, y, x] <= 0.0 and sd[x] > 0.5:
                     image[z, y, x] = np.float32(sn[x] / sd[x])
@@ -465,15 +470,32 @@ def _reach(row_hit: np.ndarray, hz: int, hy: int) -> np.ndarray:
     return total > 0
 
 
-def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 96 << 20) -> np.ndarray:
+def fill_ring_slices(shape, half, slab_bytes: int = 128 << 20) -> tuple[int, int]:
+    """(slab, ring): slices filled per pass and slices of xy box sums kept (slab + 2 hz), for
+    about ``slab_bytes`` of float64 sums (at least one slice and its halo)."""
+    nz, ny, nx = shape
+    hz = int(half[0])
+    per_slice = ny * nx * 16
+    slab = min(nz, max(1, slab_bytes // per_slice - 2 * hz))
+    return slab, min(nz, slab + 2 * hz)
+
+
+def fill_work_bytes(shape, half, slab_bytes: int = 128 << 20) -> int:
+    """Bytes :func:`fill_holes` allocates for a grid of ``shape`` (the ring of sums, row flags)."""
+    nz, ny, nx = shape
+    return fill_ring_slices(shape, half, slab_bytes)[1] * ny * nx * 16 + nz * ny * 3
+
+
+def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 128 << 20) -> np.ndarray:
     """Give each voxel with coverage 0 the mean of the hit voxels (coverage > 0) in the box of
     half-widths ``half`` = (hz, hy, hx) voxels around it (clipped to the grid), when there are
     any; other voxels keep their value. In place on ``image`` (float32 (nz, ny, nx)); returns it.
 
     Same result as the normalised box filter ``uniform_filter(image * hit) / uniform_filter(hit)``
     at the holes, but evaluated slab by slab, skipping slabs and rows without holes or without
-    hits near them, with working memory of about ``slab_bytes``; every voxel's sums are taken in
-    one fixed order, so the result does not depend on the slab size.
+    hits near them. The xy box sums of each slice are computed once, into a ring of slices of
+    about ``slab_bytes`` (:func:`fill_work_bytes`), and every voxel's sums are taken in one fixed
+    order, so the result does not depend on the slab size.
     """
     hz, hy, hx = (int(h) for h in half)
     nz, ny, nx = image.shape
@@ -483,17 +505,19 @@ def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 
     near = _reach(row_hit, hz, hy)
     has_hit = row_hit.any(axis=1)
     has_hole = (row_hole & near).any(axis=1)
-    per_slice = ny * nx * 16
-    slab = min(nz, max(1, slab_bytes // per_slice - 2 * hz))
+    slab, ring = fill_ring_slices(image.shape, half, slab_bytes)
     num = den = None  # allocated once, reused by every slab (fresh pages cost page faults)
+    done = (0, 0)  # slices whose sums are in the ring
     for z0 in range(0, nz, slab):
         z1 = min(nz, z0 + slab)
         s0, s1 = max(0, z0 - hz), min(nz, z1 + hz)
         if not has_hole[z0:z1].any() or not has_hit[s0:s1].any():
             continue
         if num is None:
-            num = np.empty((min(nz, slab + 2 * hz), ny, nx), np.float64)
+            num = np.empty((ring, ny, nx), np.float64)
             den = np.empty(num.shape, np.float64)
-        _box_xy(image, coverage, s0, s1, hy, hx, num, den, row_hit)
-        _box_z_fill(image, coverage, z0, z1, s0, hz, num, den, near, row_hole)
+        first = max(s0, done[1]) if done[0] <= s0 <= done[1] else s0
+        _box_xy(image, coverage, first, s1, hy, hx, num, den, row_hit)
+        done = (s0, s1)
+        _box_z_fill(image, coverage, z0, z1, hz, num, den, near, row_hole)
     return image

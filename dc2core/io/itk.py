@@ -49,21 +49,55 @@ def write_image(array: np.ndarray, grid, path: str | Path, *, overwrite: bool = 
     if a.shape != grid.shape:
         raise GeometryError(f"array shape {a.shape} does not match the grid's (nz, ny, nx) = {grid.shape}", path=path)
     ext = image_suffix(path)
-    img = sitk.GetImageFromArray(np.ascontiguousarray(a))
-    img.SetOrigin(tuple(float(v) for v in grid.origin))
-    img.SetSpacing(tuple(float(v) for v in grid.spacing))
-    img.SetDirection(tuple(float(v) for v in grid.direction.ravel()))  # row-major, columns = axes
+    a = np.ascontiguousarray(a)
+
+    def image(arr):
+        img = sitk.GetImageFromArray(arr)
+        img.SetOrigin(tuple(float(v) for v in grid.origin))
+        img.SetSpacing(tuple(float(v) for v in grid.spacing))
+        img.SetDirection(tuple(float(v) for v in grid.direction.ravel()))  # row-major, columns = axes
+        return img
+
     with atomic_file(path, overwrite=overwrite, suffix=ext) as tmp:
-        if ext == ".nii.gz":  # SimpleITK's bytes, gzipped here at level 1 (ITK's own gzip: level 6)
+        if ext == ".nii.gz":  # SimpleITK's NIfTI bytes, gzipped here at level 1 (ITK's own gzip: level 6)
             raw = tmp.with_name(tmp.name[:-3])
             try:
-                sitk.WriteImage(img, str(raw), useCompression=False)
-                gzip_file(raw, tmp)
+                header = _nifti_header(a, image, raw)
+                if header is not None:  # the header of SimpleITK's .nii, then the array's bytes
+                    gzip_pieces([header, a], tmp)
+                else:
+                    sitk.WriteImage(image(a), str(raw), useCompression=False)
+                    gzip_pieces([raw], tmp)
             finally:
                 raw.unlink(missing_ok=True)
         else:
-            sitk.WriteImage(img, str(tmp), useCompression=ext != ".nii")
+            sitk.WriteImage(image(a), str(tmp), useCompression=ext != ".nii")
     return Path(path)
+
+
+def _nifti_header(a: np.ndarray, image, scratch: Path) -> bytes | None:
+    """The header SimpleITK writes for ``a``'s .nii, taken from its .nii of ``a``'s first slice
+    (the geometry is the same; only ``dim[3]`` differs, patched here), so the full volume's
+    .nii is never written only to be read back. None where the slice's file is not the NIfTI-1
+    layout expected (header, then exactly the slice's bytes): the caller writes it whole."""
+    import SimpleITK as sitk
+
+    nz, ny, nx = a.shape
+    if not 1 <= nz <= 32767 or a.dtype.byteorder == ">":
+        return None
+    sitk.WriteImage(image(a[:1]), str(scratch), useCompression=False)
+    data = scratch.read_bytes()
+    scratch.unlink()
+    head = data[:348]
+    if len(head) < 348 or np.frombuffer(head, "<i4", 1, 0)[0] != 348 or head[344:348] != b"n+1\x00":
+        return None
+    offset = int(np.frombuffer(head, "<f4", 1, 108)[0])
+    dims = np.frombuffer(head, "<i2", 4, 40)
+    if offset < 348 or len(data) != offset + a[:1].nbytes or tuple(dims) != (3, nx, ny, 1):
+        return None
+    header = bytearray(data[:offset])
+    header[46:48] = np.int16(nz).astype("<i2").tobytes()
+    return bytes(header)
 
 
 #: gzip level of the written .nii.gz: level 1 is 2-3x faster than zlib's default 6 and, on
@@ -84,16 +118,26 @@ def _compressor(level: int):
         return zlib.compressobj(level, zlib.DEFLATED, 31)
 
 
-def gzip_file(src: str | Path, dst: str | Path, *, level: int = GZIP_LEVEL) -> None:
-    """Write ``dst`` as the gzip of ``src`` (one member, in 16 MiB pieces; any gzip reader reads it)."""
+def gzip_pieces(parts, dst: str | Path, *, level: int = GZIP_LEVEL) -> None:
+    """Write ``dst`` as one gzip member holding ``parts`` in order: bytes, arrays (their C-order
+    bytes) or file paths, compressed 16 MiB at a time (ISA-L when installed, else zlib)."""
     comp = _compressor(level)
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        while True:
-            piece = fin.read(_PIECE)
-            if not piece:
-                break
-            fout.write(comp.compress(piece))
-        fout.write(comp.flush())
+    with open(dst, "wb") as out:
+        for part in parts:
+            if isinstance(part, (str, Path)):
+                with open(part, "rb") as f:
+                    while piece := f.read(_PIECE):
+                        out.write(comp.compress(piece))
+                continue
+            view = memoryview(np.ascontiguousarray(part)).cast("B") if isinstance(part, np.ndarray) else memoryview(part)
+            for start in range(0, len(view), _PIECE):
+                out.write(comp.compress(view[start:start + _PIECE]))
+        out.write(comp.flush())
+
+
+def gzip_file(src: str | Path, dst: str | Path, *, level: int = GZIP_LEVEL) -> None:
+    """Write ``dst`` as the gzip of ``src`` (one member; any gzip reader reads it)."""
+    gzip_pieces([src], dst, level=level)
 
 
 def read_image(path: str | Path):

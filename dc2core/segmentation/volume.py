@@ -5,9 +5,14 @@ One function for every front end (`dc2 reconstruct`, `dc2 compound`, batch, Slic
 - masks given with the sweep (or found beside it): posed with the trajectory and compounded;
 - otherwise the bundled (or given) 2D network predicts per-frame probabilities, which are
   posed, compounded, thresholded at 0.5, the largest connected component kept, holes filled.
+
+The network needs no trajectory, so :func:`start_segmentation` can run it in a background
+thread while the volume is compounded (torch and the numba kernels release the GIL), and
+:meth:`PendingSegmentation.on_grid` poses the result once the grid is known.
 """
 from __future__ import annotations
 
+import threading
 import time
 from typing import NamedTuple
 
@@ -38,31 +43,90 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
         mode: 'auto' (given masks, else predicted), 'given', 'predict' or 'none'.
         model: segmentation checkpoint path (None = the bundled model).
     """
-    from ..compounding import compound_masks
+    pending = start_segmentation(sweep, mode=mode, model=model, device=device, background=False, progress=progress)
+    return pending.on_grid(poses, grid, max_memory_gb=max_memory_gb, progress=progress)
 
+
+def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", background: bool = True,
+                       progress=None) -> "PendingSegmentation":
+    """Decide where the segmentation comes from and, for a predicted one, load the network and
+    start it on every frame (in a daemon thread when ``background``; its progress is not
+    reported, as the volume's is meanwhile). Errors of the choice (bad mode, masks asked for
+    but absent, an unreadable model) are raised here; errors of the network on
+    :meth:`PendingSegmentation.on_grid`."""
     if mode not in SEGMENTATION_MODES:
         raise DC2Error(f"segmentation mode must be one of {SEGMENTATION_MODES}, got {mode!r}")
-    kw = {} if max_memory_gb is None else {"max_memory_gb": max_memory_gb}
-    t0 = time.perf_counter()
     if mode == "none":
-        return VolumeSegmentation(None, None, None, 0.0)
+        return PendingSegmentation(sweep, None)
     if sweep.masks is not None and mode in ("auto", "given"):
-        lab = compound_masks(sweep.masks, poses, grid, sweep.spacing, field=sweep.field, **kw)
-        return VolumeSegmentation(lab, "given", sweep.masks, time.perf_counter() - t0)
+        return PendingSegmentation(sweep, "given")
     if mode == "given":
         raise SweepError("given masks were asked for, but the sweep has none", path=sweep.meta.get("source"))
     from .model import load_segmentation_model
-    from .predict import predict_frame_probabilities
 
+    t0 = time.perf_counter()
     try:
         net = load_segmentation_model(model, device=device)
     except DC2Error as e:
         if mode == "auto" and model is None:
-            return VolumeSegmentation(None, None, None, 0.0, note=f"no segmentation: {e}")
+            return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
         raise
-    if progress is not None:
-        progress.stage("segment", sweep.n_frames)
-    probs = predict_frame_probabilities(net, sweep, progress=progress)  # at the network's resolution
-    lab = compound_masks(probs.small, poses, grid, sweep.spacing, field=sweep.field, largest_component=True,
-                         frame_shape=probs.frame_shape, **kw)
-    return VolumeSegmentation(lab, "predicted", probs, time.perf_counter() - t0)
+    pending = PendingSegmentation(sweep, "predicted", seconds=time.perf_counter() - t0)
+    pending.start(net, background=background, progress=progress)
+    return pending
+
+
+class PendingSegmentation:
+    """A segmentation being prepared (see :func:`start_segmentation`)."""
+
+    def __init__(self, sweep, source: str | None, *, note: str | None = None, seconds: float = 0.0):
+        self.sweep, self.source, self.note = sweep, source, note
+        self.network_seconds = seconds  # model load + network (+ the wait for it, when in the foreground)
+        self._probs = self._error = None
+        self._thread: threading.Thread | None = None
+
+    def start(self, net, *, background: bool, progress=None) -> None:
+        from .predict import predict_frame_probabilities
+
+        def work():
+            t0 = time.perf_counter()
+            try:
+                self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress)
+            except BaseException as e:  # re-raised in on_grid, in the caller's thread
+                self._error = e
+            self.network_seconds += time.perf_counter() - t0
+
+        if background:
+            self._thread = threading.Thread(target=work, name="dc2-segmentation", daemon=True)
+            self._thread.start()
+        else:
+            if progress is not None:
+                progress.stage("segment", self.sweep.n_frames)
+            work()
+
+    def on_grid(self, poses, grid, *, max_memory_gb: float | None = None, progress=None) -> VolumeSegmentation:
+        """The labelmap on ``grid`` (waiting for the network if it still runs). ``seconds`` of the
+        result: the time spent here (waiting and compounding), plus the whole network time when
+        it ran in the foreground."""
+        from ..compounding import compound_masks
+
+        t0 = time.perf_counter()
+        sweep = self.sweep
+        kw = {} if max_memory_gb is None else {"max_memory_gb": max_memory_gb}
+        if self.source is None:
+            return VolumeSegmentation(None, None, None, 0.0, note=self.note)
+        if self.source == "given":
+            lab = compound_masks(sweep.masks, poses, grid, sweep.spacing, field=sweep.field, **kw)
+            return VolumeSegmentation(lab, "given", sweep.masks, time.perf_counter() - t0)
+        background = self._thread is not None
+        if background:
+            if progress is not None:
+                progress.stage("segment")
+            self._thread.join()
+        if self._error is not None:
+            raise self._error
+        probs = self._probs  # at the network's resolution
+        lab = compound_masks(probs.small, poses, grid, sweep.spacing, field=sweep.field, largest_component=True,
+                             frame_shape=probs.frame_shape, **kw)
+        spent = time.perf_counter() - t0 + (0.0 if background else self.network_seconds)
+        return VolumeSegmentation(lab, "predicted", probs, spent)
