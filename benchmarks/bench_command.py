@@ -44,19 +44,23 @@ def simulated_input(frames: int, seed: int) -> Path:
     for f in sorted((ROOT / "dc2core" / "simulate").glob("*.py")):
         src.update(f.read_bytes())
     path = CACHE / f"sim{seed}-{frames}x480x640-{src.hexdigest()[:10]}.igs.mha"
-    if not path.is_file():
-        from dc2core.io import write_plus_metafile
-        from dc2core.simulate import simulate_sweep
-
+    if not path.is_file():  # in a child: this process stays small (see run_command)
         print(f"[bench] simulating {frames} frames of 480x640 (seed {seed}) ...", file=sys.stderr, flush=True)
-        sweep = simulate_sweep(seed, n_frames=frames, height=480, width=640)
         CACHE.mkdir(parents=True, exist_ok=True)
-        write_plus_metafile(sweep.with_(masks=None), path, overwrite=True)
+        code = ("import sys; from dc2core.io import write_plus_metafile; from dc2core.simulate import simulate_sweep; "
+                f"s = simulate_sweep({seed}, n_frames={frames}, height=480, width=640); "
+                "write_plus_metafile(s.with_(masks=None), sys.argv[1], overwrite=True)")
+        subprocess.run([sys.executable, "-c", code, str(path)], cwd=ROOT, env=_child_env(CACHE / "numba"), check=True)
     return path
 
 
 def run_command(args: list[str], env: dict) -> dict:
-    """Run ``python -m dc2core ARGS`` as a child; wall time (s), peak RSS (bytes), its report."""
+    """Run ``python -m dc2core ARGS`` as a child; wall time (s), peak RSS (bytes), its report.
+
+    The child's ``ru_maxrss`` also counts the memory of this process at the fork (Linux carries
+    the parent's high-water mark across the exec), so this process never loads a sweep: the
+    inputs are simulated in children too, and the figure is the command's own peak (plus the
+    few tens of MB of this process)."""
     with tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "dc2core", *args], cwd=ROOT, env=env,

@@ -1,9 +1,11 @@
-"""End-to-end sensorless reconstruction of a 100-frame sweep, per stage (issue 5).
+"""Component figures: the stages of a sensorless reconstruction inside one warm process (issue 5).
 
-The sweep is simulated at 480x640; the models are freshly initialised ones of each preset
-saved and loaded by the real checkpoint code (timing does not depend on training). Stages are
-the ones `report.json` records: read, load_model, infer (preprocess + network + SE(3)
-averaging), compound, segmentation (given masks posed on the grid), write.
+Not what a user runs: ``bench_command`` times the command itself (a fresh process, the
+segmentation network, the bundled models). Here the sweep (simulated, 480x640, 100 frames) comes
+with its masks, so the segmentation stage only poses them, and the process has imported
+everything already; the motion models are freshly initialised ones of each preset saved and
+loaded by the real checkpoint code (timing does not depend on training), so the paper preset's
+cost on a CPU is measured too. Stages are the ones `report.json` records.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-TITLE = "End-to-end reconstruction (100 frames, 480x640)"
+TITLE = "Reconstruction stages in one warm process (component figures; 100 frames, 480x640, given masks)"
 
 
 def run(quick: bool) -> list[dict]:
@@ -46,7 +48,8 @@ def run(quick: bool) -> list[dict]:
                 if stage in t:
                     rows.append({"name": f"{name} preset: {stage}", "value": t[stage], "unit": "s"})
             fps = frames / total
-            target = ">= 30 frames/s (probe rate)" if name == "small" else "2.58 s / 100 frames on a GPU (paper)"
-            rows.append({"name": f"{name} preset: total ({frames} frames)", "value": total, "unit": "s",
-                         "target": target, "note": f"{fps:.1f} frames/s, CPU, batch {batch}"})
+            target = "" if name == "small" else "2.58 s / 100 frames on a GPU (paper)"
+            rows.append({"name": f"{name} preset: reconstruct() in a warm process ({frames} frames)", "value": total,
+                         "unit": "s", "target": target,
+                         "note": f"{fps:.1f} frames/s, CPU, batch {batch}; not the command (see the first section)"})
     return rows

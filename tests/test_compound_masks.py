@@ -148,3 +148,26 @@ def test_morphology_equals_scipy(seed):
     two = np.zeros((5, 5, 5), bool)
     two[0, 0, 0], two[4, 4, 4] = True, True  # a tie: the first in raster order wins, as with scipy
     assert largest26(two)[0, 0, 0] and not largest26(two)[4, 4, 4]
+
+
+@pytest.mark.parametrize("scale,offset", [(1.0, 0.0), (1e-3, 0.0), (1e4, -5e3)])
+def test_fixed_point_hole_filling_for_any_value_range(scale, offset):
+    """Hole filling sums in fixed point: small, large and negative intensities (float frames)
+    still give the normalised box filter."""
+    from dc2core.compounding import kernels
+
+    rng = np.random.default_rng(7)
+    shape = (9, 11, 13)
+    coverage = (rng.random(shape) < 0.3).astype(np.float32)
+    image = np.where(coverage > 0, rng.random(shape) * 255 * scale + offset, 0).astype(np.float32)
+    half = (2, 1, 3)
+    size = tuple(2 * h + 1 for h in half)
+    hit = coverage > 0
+    den = ndimage.uniform_filter(hit.astype(np.float64), size=size, mode="constant")
+    num = ndimage.uniform_filter(image.astype(np.float64) * hit, size=size, mode="constant")
+    ref = image.astype(np.float64)
+    hole = ~hit & (den > 1e-9)
+    ref[hole] = num[hole] / den[hole]
+    out = kernels.fill_holes(image.copy(), coverage, half)
+    assert np.allclose(out, ref, rtol=1e-6, atol=1e-6 * max(abs(offset), 255 * scale))
+    assert np.array_equal(out[hit], image[hit]) and (out[~hit & (den < 1e-9)] == 0).all()
