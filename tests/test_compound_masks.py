@@ -111,7 +111,7 @@ def test_low_resolution_errors():
 def test_hole_filling_allocates_what_the_memory_estimate_says():
     import tracemalloc
 
-    from dc2core.compounding import kernels
+    from dc2core.compounding import holes as kernels
 
     sweep, poses = sphere_sweep(t=40, step=0.6)
     grid = grid_for_sweep(sweep, poses, spacing=0.15)
@@ -154,7 +154,7 @@ def test_morphology_equals_scipy(seed):
 def test_fixed_point_hole_filling_for_any_value_range(scale, offset):
     """Hole filling sums in fixed point: small, large and negative intensities (float frames)
     still give the normalised box filter."""
-    from dc2core.compounding import kernels
+    from dc2core.compounding import holes as kernels
 
     rng = np.random.default_rng(7)
     shape = (9, 11, 13)

@@ -361,7 +361,7 @@ def test_hole_filling_equals_the_normalised_box_filter():
         assert np.allclose(filled.image, ref, rtol=1e-5, atol=1e-4)
         assert np.array_equal(filled.image[hit > 0], raw.image[hit > 0])
     # small slabs (several passes, skipped slabs) give the same result
-    from dc2core.compounding.kernels import fill_holes
+    from dc2core.compounding.holes import fill_holes
 
     half = np.rint(1.0 / grid.spacing).astype(int)[::-1]
     one = fill_holes(raw.image.copy(), raw.coverage, half)

@@ -93,9 +93,9 @@ def estimate_memory(grid: Grid, n_field_pixels: int, *, interpolation: str = "ne
                     compounding: str = "mean", packed: bool = True, fill_holes: bool | float = False) -> int:
     """Peak bytes :func:`compound` needs beyond its inputs: the engine's accumulators
     (:func:`.engine.accumulator_bytes`), the two float32 outputs, the per-chunk working set, and
-    hole filling's ring of box sums (:func:`.kernels.fill_work_bytes`; ``fill_holes``: the
+    hole filling's ring of box sums (:func:`.holes.fill_work_bytes`; ``fill_holes``: the
     filling distance in mm, True = the largest allowed, 10 mm)."""
-    from .kernels import fill_work_bytes
+    from .holes import fill_work_bytes
 
     acc = accumulator_bytes(grid, interpolation=interpolation, compounding=compounding, packed=packed)
     out = grid.n_voxels * 4 * 2

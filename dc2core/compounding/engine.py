@@ -318,7 +318,9 @@ def splat_linear_box(values: np.ndarray, pixel_spacing, poses: np.ndarray, grid,
 
 def fill_holes(image: np.ndarray, coverage: np.ndarray, half) -> np.ndarray:
     """Normalised box filter of half-widths ``half`` (z, y, x) voxels, evaluated at the holes
-    only (see :func:`.kernels.fill_holes`). In place on ``image`` when it is a C-contiguous
+    only (see :func:`.holes.fill_holes`). In place on ``image`` when it is a C-contiguous
     float32 array (as :func:`splat` returns it); returns the filled image."""
     image = np.require(image, np.float32, "C")
-    return kernels.fill_holes(image, np.require(coverage, np.float32, "C"), half)
+    from .holes import fill_holes as fill
+
+    return fill(image, np.require(coverage, np.float32, "C"), half)
