@@ -8,7 +8,8 @@ per-stage figures come from the run's own report.json (``timings_s``); "start-up
 time before the report's clock starts and after it stops (interpreter, imports, the CLI).
 
 - first run after install: an empty numba cache (``NUMBA_CACHE_DIR`` pointed at a new folder),
-  so the compiled kernels are built; Python's bytecode and the OS file cache are as they are;
+  so the compiled kernels are built; Python's bytecode caches are written as a user's Python
+  writes them (``PYTHONDONTWRITEBYTECODE`` is dropped for the child), the OS file cache is warm;
 - second run: the same cache, the state every later run is in (median of 3).
 
 Peak memory is the child's own ``ru_maxrss`` (``os.wait4``). ``--long`` (``python -m
@@ -80,6 +81,7 @@ def _child_env(numba_cache: Path) -> dict:
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env["NUMBA_CACHE_DIR"] = str(numba_cache)
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    env.pop("PYTHONDONTWRITEBYTECODE", None)  # a user's Python keeps its bytecode caches
     return env
 
 

@@ -38,6 +38,7 @@ def run(quick: bool) -> list[dict]:
 
     torch = setup_torch()
     from dc2core.segmentation import load_segmentation_model, new_segmentation_model, predict_probabilities
+    from dc2core.segmentation.predict import predict_frame_probabilities
 
     try:
         model, which = load_segmentation_model(None), "bundled model"
@@ -54,6 +55,11 @@ def run(quick: bool) -> list[dict]:
         rows.append({"name": f"predict_probabilities, {th} thread(s)", "value": 1000 * s / t, "unit": "ms/frame",
                      "target": "< 50", "note": f"{which}; {cfg.in_channels}x{cfg.size}x{cfg.size} input, "
                                                 f"{t} frames of 480x640, incl. resize, smoothing, field"})
+        s = _time(lambda: predict_frame_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
+        rows.append({"name": f"predict_frame_probabilities, {th} thread(s)", "value": 1000 * s / t,
+                     "unit": "ms/frame", "target": "< 50",
+                     "note": "the same at the network's resolution, no resize back (what reconstruct uses: "
+                             "compound_masks interpolates in its splat)"})
     torch.set_num_threads(threads)
     x = torch.zeros(32, cfg.in_channels, cfg.size, cfg.size)
     with torch.inference_mode():

@@ -27,8 +27,9 @@ from . import kernels
 
 PAD_LO = 1  # linear accumulators only
 PAD_HI = 1
-#: pixels per kernel call (progress is reported between calls; about one 480x640 frame)
-CHUNK_PIXELS = 1 << 18
+#: pixels per kernel call (progress is reported between calls; about ten 480x640 fans: few
+#: calls, each of which must take the GIL back, as another thread may hold it meanwhile)
+CHUNK_PIXELS = 1 << 21
 #: working memory per field pixel of a chunk (the run table and the frame maps are tiny)
 WORK_BYTES_PER_PIXEL = 8
 _EXACT32 = 2 ** 24

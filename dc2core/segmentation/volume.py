@@ -50,8 +50,9 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
 def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", background: bool = True,
                        progress=None) -> "PendingSegmentation":
     """Decide where the segmentation comes from and, for a predicted one, load the network and
-    start it on every frame (in a daemon thread when ``background``; its progress is not
-    reported, as the volume's is meanwhile). Errors of the choice (bad mode, masks asked for
+    start it on every frame (in a daemon thread when ``background``, on one torch thread so that
+    the compounding has the other core; its progress is not reported, as the volume's is
+    meanwhile). Errors of the choice (bad mode, masks asked for
     but absent, an unreadable model) are raised here; errors of the network on
     :meth:`PendingSegmentation.on_grid`."""
     if mode not in SEGMENTATION_MODES:
@@ -90,10 +91,20 @@ class PendingSegmentation:
 
         def work():
             t0 = time.perf_counter()
+            torch = threads = None
+            if background:  # one core for the network, the other for the compounding meanwhile
+                from ..runtime import setup_torch
+
+                torch = setup_torch()
+                threads = torch.get_num_threads()
+                torch.set_num_threads(1)
             try:
                 self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress)
             except BaseException as e:  # re-raised in on_grid, in the caller's thread
                 self._error = e
+            finally:
+                if torch is not None:
+                    torch.set_num_threads(threads)
             self.network_seconds += time.perf_counter() - t0
 
         if background:
