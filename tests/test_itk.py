@@ -130,6 +130,23 @@ def test_gzip_file_round_trip(tmp_path):
 
     data = np.random.default_rng(0).integers(0, 4, 5_000_000, dtype=np.uint8).tobytes()
     src = tmp_path / "a.bin"
-    src.write_bytes(data * 4)  # 20 MB: two pieces
-    gzip_file(src, tmp_path / "a.bin.gz")
-    assert gzip.decompress((tmp_path / "a.bin.gz").read_bytes()) == data * 4
+    src.write_bytes(data * 8)  # 40 MB: three pieces, three gzip members
+    for threads in (1, 2, 3):
+        gzip_file(src, tmp_path / f"a{threads}.bin.gz", threads=threads)
+        assert gzip.decompress((tmp_path / f"a{threads}.bin.gz").read_bytes()) == data * 8
+
+
+def test_a_volume_of_several_gzip_members_reads_back(tmp_path):
+    """Above 16 MiB the .nii.gz holds several gzip members (compressed in parallel): SimpleITK
+    (ITK's zlib reader, as Slicer uses) and nibabel read the whole volume."""
+    import gzip
+
+    rot = params_to_matrix([0, 0, 0, 10.0, 20.0, -30.0])[:3, :3]
+    g = Grid(origin=np.array([4.0, -2.0, 9.5]), spacing=np.array([0.2, 0.25, 0.3]), direction=rot, size=(256, 240, 80))
+    a = np.random.default_rng(5).random(g.shape, dtype=np.float32)  # 19.7 MB: two members
+    p = write_image(a, g, tmp_path / "big.nii.gz")
+    data = p.read_bytes()
+    assert data.count(b"\x1f\x8b\x08") >= 2 and len(gzip.decompress(data)) == 352 + a.nbytes
+    b, g2 = read_image(p)
+    assert np.array_equal(a, b) and g2.size == g.size and np.allclose(g2.direction, g.direction, atol=1e-5)
+    assert np.array_equal(np.asarray(nib.load(str(p)).dataobj).transpose(2, 1, 0), a)

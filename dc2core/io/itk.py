@@ -7,6 +7,7 @@ that physical space (world mm = LPS mm), so a reader in RAS (nibabel, Slicer) fi
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -106,38 +107,61 @@ GZIP_LEVEL = 1
 _PIECE = 16 << 20
 
 
-def _compressor(level: int):
-    """A gzip-stream compressor object: ISA-L's (package ``isal``, ~8x faster) when installed, else zlib's."""
+def _compress_function(level: int):
+    """bytes -> one complete gzip member: ISA-L's (package ``isal``, ~8x faster) when installed,
+    else zlib's; both run outside the GIL."""
     try:
         from isal import isal_zlib
 
-        return isal_zlib.compressobj(min(level, isal_zlib.ISAL_BEST_COMPRESSION), isal_zlib.DEFLATED, 31)
+        lvl = min(level, isal_zlib.ISAL_BEST_COMPRESSION)
+        return lambda data: isal_zlib.compress(data, lvl, 31)
     except ImportError:
         import zlib
 
-        return zlib.compressobj(level, zlib.DEFLATED, 31)
+        return lambda data: zlib.compress(data, level, 31)
 
 
-def gzip_pieces(parts, dst: str | Path, *, level: int = GZIP_LEVEL) -> None:
-    """Write ``dst`` as one gzip member holding ``parts`` in order: bytes, arrays (their C-order
-    bytes) or file paths, compressed 16 MiB at a time (ISA-L when installed, else zlib)."""
-    comp = _compressor(level)
+def _pieces(parts):
+    """memoryviews of at most 16 MiB over ``parts`` (bytes, arrays, file paths), in order."""
+    for part in parts:
+        if isinstance(part, (str, Path)):
+            with open(part, "rb") as f:
+                while piece := f.read(_PIECE):
+                    yield memoryview(piece)
+            continue
+        view = memoryview(np.ascontiguousarray(part)).cast("B") if isinstance(part, np.ndarray) else memoryview(part)
+        for start in range(0, len(view), _PIECE):
+            yield view[start:start + _PIECE]
+
+
+def gzip_pieces(parts, dst: str | Path, *, level: int = GZIP_LEVEL, threads: int | None = None) -> None:
+    """Write ``dst`` as the gzip of ``parts`` in order (bytes, arrays: their C-order bytes, or
+    file paths): 16 MiB pieces, each compressed as its own gzip member, ``threads`` at a time
+    (default: up to two, the cores of the machine this runs on). A gzip file of several members
+    decompresses to their concatenation (RFC 1952); zlib's gzread (ITK, Slicer), Python's gzip
+    and nibabel read it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    compress = _compress_function(level)
+    n = threads or min(2, os.cpu_count() or 1)
     with open(dst, "wb") as out:
-        for part in parts:
-            if isinstance(part, (str, Path)):
-                with open(part, "rb") as f:
-                    while piece := f.read(_PIECE):
-                        out.write(comp.compress(piece))
-                continue
-            view = memoryview(np.ascontiguousarray(part)).cast("B") if isinstance(part, np.ndarray) else memoryview(part)
-            for start in range(0, len(view), _PIECE):
-                out.write(comp.compress(view[start:start + _PIECE]))
-        out.write(comp.flush())
+        if n <= 1:
+            for piece in _pieces(parts):
+                out.write(compress(piece))
+            return
+        with ThreadPoolExecutor(max_workers=n, thread_name_prefix="dc2-gzip") as pool:
+            window = []  # at most 2 n pieces in flight: memory stays bounded
+            for piece in _pieces(parts):
+                window.append(pool.submit(compress, piece))
+                if len(window) >= 2 * n:
+                    out.write(window.pop(0).result())
+            for f in window:
+                out.write(f.result())
 
 
-def gzip_file(src: str | Path, dst: str | Path, *, level: int = GZIP_LEVEL) -> None:
-    """Write ``dst`` as the gzip of ``src`` (one member; any gzip reader reads it)."""
-    gzip_pieces([src], dst, level=level)
+def gzip_file(src: str | Path, dst: str | Path, *, level: int = GZIP_LEVEL, threads: int | None = None) -> None:
+    """Write ``dst`` as the gzip of ``src`` (see :func:`gzip_pieces`)."""
+    gzip_pieces([src], dst, level=level, threads=threads)
 
 
 def read_image(path: str | Path):
