@@ -106,14 +106,20 @@ def _read(sweep_or_path, masks, opts: Options, poses_csv=None) -> Sweep:
 
 def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progress):
     """The volume, and the segmentation on its grid. The segmentation network needs no
-    trajectory: it runs in a background thread while the volume is compounded (the two use
-    different cores), and its probabilities are posed on the grid afterwards."""
+    trajectory: where a core is free it runs in a background thread while the volume is
+    compounded, after the compiled kernels are loaded (so that loading does not compete with it
+    for the GIL); its probabilities are posed on the grid afterwards."""
     from .compounding import compound
-    from .segmentation.volume import start_segmentation
+    from .compounding.engine import warm_up
+    from .segmentation.volume import spare_core, start_segmentation
 
     cfg = opts.compound_config()
     t0 = time.perf_counter()
-    pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device)
+    warm_up()
+    clock.stage("compound", t0)
+    t0 = time.perf_counter()
+    pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device,
+                                 background=spare_core(), progress=progress)
     started = time.perf_counter() - t0
     progress.stage("compound")
     t0 = time.perf_counter()

@@ -325,3 +325,25 @@ def fill_holes(image: np.ndarray, coverage: np.ndarray, half) -> np.ndarray:
     from .holes import fill_holes as fill
 
     return fill(image, np.require(coverage, np.float32, "C"), half)
+
+
+def warm_up() -> None:
+    """Load the compiled kernels a reconstruction uses (the nearest mean splat of uint8 frames, the
+    hole filling, the box-limited linear splat of network-resolution probabilities and the
+    closing) by running them on a few voxels. Each kernel's first call in a process loads it
+    from numba's cache (or compiles it, once per install): done here, up front, that Python-heavy
+    work does not compete for the GIL with a thread started afterwards (the segmentation
+    network), which then runs beside the kernels themselves (they release the GIL)."""
+    from .grid import Grid
+    from .holes import fill_holes as fill
+    from .morphology import close6
+
+    grid = Grid(np.zeros(3), np.ones(3), np.eye(3), (3, 3, 3))
+    poses = np.repeat(np.eye(4)[None], 2, axis=0)
+    poses[1, 2, 3] = 1.0
+    field = np.ones((3, 3), bool)
+    value, weight = splat(np.full((2, 3, 3), 9, np.uint8), (1.0, 1.0), poses, grid, field)
+    fill(value, weight, (1, 1, 1))
+    splat_linear_box(np.full((2, 2, 2), 0.75, np.float32), (1.0, 1.0), poses, grid, field, np.zeros(3, np.int64),
+                     np.array(grid.size), frame_shape=(3, 3))
+    close6(weight > 0)

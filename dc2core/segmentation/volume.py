@@ -47,6 +47,22 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
     return pending.on_grid(poses, grid, max_memory_gb=max_memory_gb, progress=progress)
 
 
+def spare_core() -> bool:
+    """Whether a core is free for the network beside the compounding: more than one CPU and a
+    1-minute load average below (CPUs - 1). On a busy machine (or a VM that runs as about one
+    core, see MACHINE-NOTES) a second thread only adds switching and GIL waits, so the network
+    then runs first, alone. Either way the labelmap is the same (up to the float rounding of
+    one or two torch threads); only the timing differs."""
+    import os
+
+    cpus = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        return cpus > 1
+    return cpus > 1 and load < cpus - 1
+
+
 def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", background: bool = True,
                        progress=None) -> "PendingSegmentation":
     """Decide where the segmentation comes from and, for a predicted one, load the network and
