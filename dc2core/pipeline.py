@@ -128,7 +128,7 @@ def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progres
     seg = pending.on_grid(poses, volume.grid, max_memory_gb=cfg.max_memory_gb, progress=progress)
     if seg.labelmap is not None:
         clock.timings["segmentation"] = started + seg.seconds  # the wall time it adds to the volume's
-        if seg.source == "predicted":
+        if pending.background:
             clock.timings["segmentation_network_during_compound"] = pending.network_seconds
     if seg.note:
         progress.message(seg.note)

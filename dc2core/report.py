@@ -11,8 +11,8 @@ complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/fi
 - ``sweep_length_mm``: path length of the frame centre along the trajectory used;
 - ``trajectory``: ``"estimated"`` (with ``motion_estimator``: what estimated it) or ``"tracked"``;
 - ``warnings``, ``timings_s`` (read, load_model, motion, compound, segmentation, evaluate, write,
-  total; ``segmentation`` is the wall time it adds after the volume, and
-  ``segmentation_network_during_compound`` the network's own time, run while compounding), ``files``;
+  total; ``segmentation`` is the wall time the segmentation adds to the volume's; where its
+  network ran beside the compounding, ``segmentation_network_during_compound`` is its own time), ``files``;
 - ``metrics_vs_tracking`` for a sensorless run of a tracked input (:mod:`dc2core.evaluation`).
 """
 from __future__ import annotations

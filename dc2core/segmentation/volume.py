@@ -102,6 +102,11 @@ class PendingSegmentation:
         self._probs = self._error = None
         self._thread: threading.Thread | None = None
 
+    @property
+    def background(self) -> bool:
+        """Whether the network runs (ran) in a background thread."""
+        return self._thread is not None
+
     def start(self, net, *, background: bool, progress=None) -> None:
         from .predict import predict_frame_probabilities
 
@@ -145,7 +150,7 @@ class PendingSegmentation:
         if self.source == "given":
             lab = compound_masks(sweep.masks, poses, grid, sweep.spacing, field=sweep.field, **kw)
             return VolumeSegmentation(lab, "given", sweep.masks, time.perf_counter() - t0)
-        background = self._thread is not None
+        background = self.background
         if background:
             if progress is not None:
                 progress.stage("segment")
