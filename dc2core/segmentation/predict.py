@@ -155,7 +155,8 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
 
 
 def segment_sweep(model: SegmentationModel, sweep, **kwargs) -> np.ndarray:
-    """The pipeline's call: ``predict_probabilities`` with the project defaults -> (T, H, W) float32.
+    """``predict_probabilities`` with the project defaults -> (T, H, W) float32 (the pipeline itself
+    uses ``predict_frame_probabilities``: no resize back).
 
     Threshold (0.5) and 3D cleanup belong to ``dc2core.compounding.compound_masks``.
     """
