@@ -111,11 +111,13 @@ def _volume_and_segmentation(sweep, poses, opts: Options, clock: _Clock, progres
     for the GIL); its probabilities are posed on the grid afterwards."""
     from .compounding import compound
     from .compounding.engine import warm_up
+    from .runtime import freeze_imports
     from .segmentation.volume import spare_core, start_segmentation
 
     cfg = opts.compound_config()
     t0 = time.perf_counter()
     warm_up()
+    freeze_imports()  # numba's typing and lowering registries, now loaded
     clock.stage("compound", t0)
     t0 = time.perf_counter()
     pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device,

@@ -13,8 +13,22 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 _done = False
 
 
+def freeze_imports() -> None:
+    """Move every object that exists now out of the cyclic garbage collector's reach
+    (``gc.freeze()``), typically right after a heavy import (torch, numba: hundreds of thousands
+    of import-time objects that live as long as the process anyway). The collections during a
+    run then no longer traverse them, nor does the interpreter's shutdown, which otherwise took
+    about 1 s at the end of a ``dc2 reconstruct`` on the project's 2-vCPU machine. Objects freed
+    by their reference count are freed as before; only cyclic garbage existing at the call
+    would stay until exit."""
+    import gc
+
+    gc.freeze()
+
+
 def setup_torch(threads: int | None = None):
-    """Import torch with the project's CPU settings; return the module."""
+    """Import torch with the project's CPU settings; return the module (the first call also
+    :func:`freeze_imports`)."""
     global _done
     import torch
 
@@ -22,6 +36,7 @@ def setup_torch(threads: int | None = None):
         torch.set_flush_denormal(True)
         n = threads or int(os.environ.get("DC2_THREADS", "0")) or (os.cpu_count() or 1)
         torch.set_num_threads(max(1, n))
+        freeze_imports()
         _done = True
     return torch
 
