@@ -73,7 +73,7 @@ def run_command(args: list[str], env: dict) -> dict:
             err.seek(0)
             raise RuntimeError(f"dc2 {' '.join(args)} failed ({proc.returncode}): {err.read().decode()[-2000:]}")
     report = json.loads((Path(args[args.index("--out") + 1]) / "report.json").read_text())
-    return {"wall": wall, "rss": usage.ru_maxrss * 1024, "report": report}
+    return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime, "rss": usage.ru_maxrss * 1024, "report": report}
 
 
 def _child_env(numba_cache: Path) -> dict:
@@ -116,10 +116,11 @@ def _rows(label: str, m: dict, frames: int, target: str) -> list[dict]:
     t = med["report"]["timings_s"]
     runs = ", ".join(f"{r['wall']:.2f}" for r in m["warm"])
     rows = [{"name": f"{label}: second run (median of {len(m['warm'])})", "value": med["wall"], "unit": "s",
-             "target": target, "note": f"runs {runs} s; {frames / med['wall']:.1f} frames/s; "
-                                       f"load average {m['load']:.1f}"},
+             "target": target, "note": f"runs {runs} s; {frames / med['wall']:.1f} frames/s; {med['cpu']:.2f} "
+                                       f"CPU-s (user + system, all threads); load average {m['load']:.1f}"},
             {"name": f"{label}: first run after install", "value": first["wall"], "unit": "s", "target": "",
-             "note": "empty numba cache: the compounding kernels are compiled (once per install)"}]
+             "note": "empty numba cache: the compounding kernels are compiled (once per install); "
+                     f"{first['cpu']:.1f} CPU-s"}]
     startup = med["wall"] - t["total"]
     rows.append({"name": f"{label}: start-up (interpreter, imports, CLI)", "value": startup, "unit": "s",
                  "target": "", "note": "wall time outside the report's clock"})
@@ -127,6 +128,10 @@ def _rows(label: str, m: dict, frames: int, target: str) -> list[dict]:
         if stage in t:
             rows.append({"name": f"{label}: {stage}", "value": t[stage], "unit": "s", "target": "",
                          "note": "report.json timings_s of the median run"})
+    if "segmentation_network_during_compound" in t:
+        rows.append({"name": f"{label}: segmentation network (beside the compounding)",
+                     "value": t["segmentation_network_during_compound"], "unit": "s", "target": "",
+                     "note": "its own time, overlapped with the compound stage (not added to the total)"})
     rows.append({"name": f"{label}: peak memory", "value": med["rss"] / 2 ** 30, "unit": "GiB", "target": "",
                  "note": "ru_maxrss of the child"})
     return rows
