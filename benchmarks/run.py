@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         if "Quick (smoke) run" not in old_page:  # a smoke page is replaced, never merged into
             sections = merge_sections(old_page, sections)
             old_head = old_page.split("\n## ", 1)[0].rstrip("\n").split("\n")
-            head = [line for line in old_head if not line.startswith("Re-measured with `--only`")]
+            head = [line for line in old_head if not line.startswith("Re-measured with `--only ")]
             head += [f"Re-measured with `--only {' '.join(names)}` on {stamp}, on {machine()} "
                      "(each section's line gives its date).", ""]
     out.parent.mkdir(parents=True, exist_ok=True)

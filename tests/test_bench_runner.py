@@ -87,9 +87,10 @@ def test_only_run_keeps_the_page_header_and_refuses_unknown_modules(tmp_path, mo
     monkeypatch.setattr(run.pkgutil, "iter_modules", lambda paths: [type("M", (), {"name": "bench_fake"})()])
     monkeypatch.setattr(run.importlib, "import_module", lambda name: Fake)
     assert run.main(["--out", str(page), "--only", "bench_fake"]) == 0
+    assert run.main(["--out", str(page), "--only", "bench_fake"]) == 0  # twice: one re-measured line
     text = page.read_text()
     assert "Written by `make bench` on 2026-01-01 00:00 UTC." in text
-    assert "Re-measured with `--only bench_fake`" in text and "| case | 7.5 | s |" in text
+    assert text.count("Re-measured with `--only bench_fake`") == 1 and "| case | 7.5 | s |" in text
     assert "| a | 1 |" in text and "13.3" not in text
     with pytest.raises(SystemExit):
         run.main(["--out", str(page), "--only", "bench_nope"])
