@@ -148,17 +148,32 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None)
 
 
 def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, progress):
+    """The volume, and the segmentation on its grid. The segmentation network needs no
+    trajectory: where a core is free it runs in a background thread while the volume is
+    compounded, after the compiled kernels are loaded (so that loading does not compete with it
+    for the GIL); its probabilities are posed on the grid afterwards."""
     from .compounding import compound
-    from .segmentation.volume import segment_on_grid
+    from .compounding.engine import warm_up
+    from .runtime import freeze_imports
+    from .segmentation.volume import spare_core, start_segmentation
 
+    t0 = time.perf_counter()
+    warm_up()
+    freeze_imports()  # numba's typing and lowering registries, now loaded
+    clock.stage("compound", t0)
+    t0 = time.perf_counter()
+    pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device,
+                                 background=spare_core(), progress=progress)
+    started = time.perf_counter() - t0
     progress.stage("compound")
     t0 = time.perf_counter()
     volume = compound(sweep, poses, config=cfg, progress=progress)
     clock.stage("compound", t0)
-    seg = segment_on_grid(sweep, poses, volume.grid, mode=opts.segmentation, model=opts.segmentation_model,
-                          device=opts.device, progress=progress, max_memory_gb=cfg.max_memory_gb)
+    seg = pending.on_grid(poses, volume.grid, max_memory_gb=cfg.max_memory_gb, progress=progress)
     if seg.labelmap is not None:
-        clock.timings["segmentation"] = seg.seconds
+        clock.timings["segmentation"] = started + seg.seconds  # the wall time it adds to the volume's
+        if pending.background:
+            clock.timings["segmentation_network_during_compound"] = pending.network_seconds
     if seg.note:
         progress.message(seg.note)
     return volume, seg

@@ -89,3 +89,64 @@ def test_nibabel_finds_the_sphere_at_ras(tmp_path):
     expect = np.diag([-1.0, -1.0, 1.0, 1.0]) @ vol.grid.index_to_world
     assert np.allclose(img.affine, expect, atol=1e-4)
     assert int(img.header["qform_code"]) > 0 and int(img.header["sform_code"]) > 0
+
+
+@pytest.mark.parametrize("isal,header", [(True, True), (False, True), (False, False)])
+def test_nii_gz_holds_exactly_simpleitks_nifti(tmp_path, monkeypatch, isal, header):
+    """Our level-1 gzip decompresses to the very bytes SimpleITK's own .nii.gz holds (header and
+    data), with ISA-L or with zlib, from SimpleITK's header of one slice plus the array's bytes or
+    (where that header is refused) from SimpleITK's whole .nii."""
+    import gzip
+    import sys
+
+    from dc2core.io import itk
+
+    if isal:
+        pytest.importorskip("isal")
+    else:
+        monkeypatch.setitem(sys.modules, "isal", None)  # as if it were not installed: zlib
+    if not header:
+        monkeypatch.setattr(itk, "_nifti_header", lambda a, image, scratch: None)
+    g = oblique_grid()
+    rng = np.random.default_rng(3)
+    arrays = (rng.random(g.shape).astype(np.float32) * (rng.random(g.shape) < 0.5),
+              (rng.random(g.shape) < 0.3).astype(np.uint8))
+    for k, a in enumerate(arrays):
+        p = write_image(a, g, tmp_path / f"ours{k}.nii.gz")
+        img = sitk.GetImageFromArray(a)
+        img.SetOrigin(tuple(g.origin)), img.SetSpacing(tuple(g.spacing)), img.SetDirection(tuple(g.direction.ravel()))
+        ref = tmp_path / f"itk{k}.nii.gz"
+        sitk.WriteImage(img, str(ref), useCompression=True)
+        assert gzip.decompress(p.read_bytes()) == gzip.decompress(ref.read_bytes())
+        assert np.array_equal(read_image(p)[0], a)
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(  # no scratch .nii left behind
+        f"{w}{k}.nii.gz" for w in ("ours", "itk") for k in range(len(arrays)))
+
+
+def test_gzip_file_round_trip(tmp_path):
+    import gzip
+
+    from dc2core.io.itk import gzip_file
+
+    data = np.random.default_rng(0).integers(0, 4, 5_000_000, dtype=np.uint8).tobytes()
+    src = tmp_path / "a.bin"
+    src.write_bytes(data * 8)  # 40 MB: three pieces, three gzip members
+    for threads in (1, 2, 3):
+        gzip_file(src, tmp_path / f"a{threads}.bin.gz", threads=threads)
+        assert gzip.decompress((tmp_path / f"a{threads}.bin.gz").read_bytes()) == data * 8
+
+
+def test_a_volume_of_several_gzip_members_reads_back(tmp_path):
+    """Above 16 MiB the .nii.gz holds several gzip members (compressed in parallel): SimpleITK
+    (ITK's zlib reader, as Slicer uses) and nibabel read the whole volume."""
+    import gzip
+
+    rot = params_to_matrix([0, 0, 0, 10.0, 20.0, -30.0])[:3, :3]
+    g = Grid(origin=np.array([4.0, -2.0, 9.5]), spacing=np.array([0.2, 0.25, 0.3]), direction=rot, size=(256, 240, 80))
+    a = np.random.default_rng(5).random(g.shape, dtype=np.float32)  # 19.7 MB: two members
+    p = write_image(a, g, tmp_path / "big.nii.gz")
+    data = p.read_bytes()
+    assert data.count(b"\x1f\x8b\x08") >= 2 and len(gzip.decompress(data)) == 352 + a.nbytes
+    b, g2 = read_image(p)
+    assert np.array_equal(a, b) and g2.size == g.size and np.allclose(g2.direction, g.direction, atol=1e-5)
+    assert np.array_equal(np.asarray(nib.load(str(p)).dataobj).transpose(2, 1, 0), a)

@@ -1,12 +1,13 @@
-"""Compiled (numba) loops of the compounding engine: splat, finalize, hole filling.
+"""Compiled (numba) loops of the compounding engine: splat and finalize (hole filling: :mod:`.holes`;
+the labelmap's closing: :mod:`.morphology`, both with this module's :func:`_jit`).
 
 Every splat kernel walks frames ``f0 .. f1 - 1``, the field's row runs ``(row, c0, c1)`` and the
 pixels of each run in that order, computes the pixel's continuous voxel index from the frame's
 (3, 3) map ``(col, row, 1) -> index`` in float64, checks it against the grid and accumulates:
 one fused pass, no per-pixel temporaries. The splat itself runs on one thread, so the order in
 which a voxel receives its pixels is fixed (frame, row, column) and results are reproducible
-bit for bit. Finalize and hole filling are parallel over slices: every output voxel there is
-computed by one thread from a fixed sequence of inputs, so they are deterministic too.
+bit for bit. Finalize is parallel over slices, every output voxel computed by one thread from a fixed
+sequence of inputs; hole filling sums in exact fixed-point integers: both deterministic too.
 
 Compiled code is cached (``cache=True``): in ``__pycache__`` beside this file, or, where that
 is not writable (a read-only install), in numba's user-wide cache directory (``NUMBA_CACHE_DIR``
@@ -189,6 +190,71 @@ def linear_mean(frames, runs, aff, px, py, pz, acc, f0, f1):
 
 
 @_jit()
+def _axis_span(b, a, lo, hi, c0, c1):
+    """Columns c0 <= c < c1 where lo <= b + a * c < hi may hold, widened by one column each side
+    against rounding (the kernels still test each pixel): (first, end)."""
+    if a == 0.0:
+        if b >= lo and b < hi:
+            return c0, c1
+        return c0, c0
+    t0 = (lo - b) / a
+    t1 = (hi - b) / a
+    if t0 > t1:
+        t0, t1 = t1, t0
+    t0 = min(max(t0, c0 - 2.0), c1 + 2.0)  # clipped before int(): no overflow for a tiny slope
+    t1 = min(max(t1, c0 - 2.0), c1 + 2.0)
+    s = max(c0, int(np.floor(t0)) - 1)
+    e = min(c1, int(np.ceil(t1)) + 2)
+    return s, max(s, e)
+
+
+@_jit()
+def linear_mean_box(values, lowres, ry0, ry1, rwy, cx0, cx1, cwx, runs, aff, ox, oy, oz, px, py, pz, acc,
+                    use, f0, f1):
+    """linear_mean into the box of padded voxels [ox, ox + px) x [oy, oy + py) x [oz, oz + pz) only.
+
+    A pixel is used when floor(index) is in [o, o + n - 2] per axis (its 8 corners in the box);
+    the corner arithmetic is the full grid's (``index - o`` is exact), so every voxel of the box
+    whose 8-neighbourhood lies in the box gets exactly what :func:`linear_mean` gives it. Frames
+    with ``use[f]`` False are skipped.
+
+    Values: ``lowres`` False: ``values[f, r, c]``. ``lowres`` True: ``values`` (T, h, w) is sampled
+    bilinearly at pixel (r, c): rows ``ry0[r], ry1[r]`` with weight ``rwy[r]`` on ``ry1``, columns
+    ``cx0[c], cx1[c]`` with ``cwx[c]`` (a low-resolution map standing for the full frame).
+    """
+    xl, yl, zl = float(ox), float(oy), float(oz)
+    xh, yh, zh = float(ox + px - 1), float(oy + py - 1), float(oz + pz - 1)
+    sxy = px * py
+    for f in range(f0, f1):
+        if not use[f]:
+            continue
+        a00, a01, a02 = aff[f, 0, 0], aff[f, 0, 1], aff[f, 0, 2]
+        a10, a11, a12 = aff[f, 1, 0], aff[f, 1, 1], aff[f, 1, 2]
+        a20, a21, a22 = aff[f, 2, 0], aff[f, 2, 1], aff[f, 2, 2]
+        for q in range(runs.shape[0]):
+            r = runs[q, 0]
+            bx = a01 * r + a02
+            by = a11 * r + a12
+            bz = a21 * r + a22
+            s, e = _axis_span(bx, a00, xl, xh, runs[q, 1], runs[q, 2])
+            s, e = _axis_span(by, a10, yl, yh, s, e)
+            s, e = _axis_span(bz, a20, zl, zh, s, e)
+            for c in range(s, e):
+                x = bx + a00 * c
+                y = by + a10 * c
+                z = bz + a20 * c
+                if x >= xl and x < xh and y >= yl and y < yh and z >= zl and z < zh:
+                    if lowres:
+                        wy, wx = rwy[r], cwx[c]
+                        y0, y1, x0, x1 = ry0[r], ry1[r], cx0[c], cx1[c]
+                        v = ((1.0 - wy) * ((1.0 - wx) * values[f, y0, x0] + wx * values[f, y0, x1])
+                             + wy * ((1.0 - wx) * values[f, y1, x0] + wx * values[f, y1, x1]))
+                    else:
+                        v = float(values[f, r, c])
+                    _linear_corners(acc, 0, px, sxy, x - xl, y - yl, z - zl, v)
+
+
+@_jit()
 def _max_corner(best, wsum, k, w, v):
     wsum[k] += w
     if w > 0.0 and v > best[k]:
@@ -280,127 +346,3 @@ def finalize_linear_max(best, wsum, pad, value, weight):
                 w32 = np.float32(wsum[z + pad, y + pad, x + pad])
                 weight[z, y, x] = w32
                 value[z, y, x] = best[z + pad, y + pad, x + pad] if w32 > 0.0 else np.float32(0.0)
-
-
-# ----------------------------------------------------------------------------------------------
-# hole filling: normalised box filter, evaluated only at holes, slab by slab
-# ----------------------------------------------------------------------------------------------
-
-@_jit(parallel=True)
-def _slice_flags(coverage, has_hit, has_hole):
-    nz, ny, nx = coverage.shape
-    for z in prange(nz):
-        hit = False
-        hole = False
-        for y in range(ny):
-            for x in range(nx):
-                if coverage[z, y, x] > 0.0:
-                    hit = True
-                else:
-                    hole = True
-            if hit and hole:
-                break
-        has_hit[z] = hit
-        has_hole[z] = hole
-
-
-@_jit(parallel=True)
-def _box_xy(image, coverage, z0, z1, hy, hx, num, den):
-    """num/den[z - z0] = 2D box sums (half-widths hy, hx, clipped to the grid) of image * hit and
-    hit over slices z0 .. z1 - 1."""
-    ny, nx = image.shape[1], image.shape[2]
-    for zi in prange(z1 - z0):
-        z = z0 + zi
-        rn = np.empty((ny, nx), np.float64)
-        rd = np.empty((ny, nx), np.float64)
-        for y in range(ny):  # running sums along x
-            sn = 0.0
-            sd = 0.0
-            for x in range(min(hx, nx)):
-                if coverage[z, y, x] > 0.0:
-                    sn += image[z, y, x]
-                    sd += 1.0
-            for x in range(nx):
-                xa = x + hx
-                if xa < nx and coverage[z, y, xa] > 0.0:
-                    sn += image[z, y, xa]
-                    sd += 1.0
-                xr = x - hx - 1
-                if xr >= 0 and coverage[z, y, xr] > 0.0:
-                    sn -= image[z, y, xr]
-                    sd -= 1.0
-                rn[y, x] = sn
-                rd[y, x] = sd
-        for x in range(nx):  # running sums along y
-            num[zi, 0, x] = 0.0
-            den[zi, 0, x] = 0.0
-        for yy in range(min(hy + 1, ny)):
-            for x in range(nx):
-                num[zi, 0, x] += rn[yy, x]
-                den[zi, 0, x] += rd[yy, x]
-        for y in range(1, ny):
-            ya = y + hy
-            yr = y - hy - 1
-            for x in range(nx):
-                sn = num[zi, y - 1, x]
-                sd = den[zi, y - 1, x]
-                if ya < ny:
-                    sn += rn[ya, x]
-                    sd += rd[ya, x]
-                if yr >= 0:
-                    sn -= rn[yr, x]
-                    sd -= rd[yr, x]
-                num[zi, y, x] = sn
-                den[zi, y, x] = sd
-
-
-@_jit(parallel=True)
-def _box_z_fill(image, coverage, z0, z1, s0, hz, num, den):
-    """For holes in slices z0 .. z1 - 1: sum the xy box sums over the z window; where some hit
-    voxel is in the box, image = num / den."""
-    nz, ny, nx = image.shape
-    for z in prange(z0, z1):
-        lo = max(0, z - hz)
-        hi = min(nz, z + hz + 1)
-        for y in range(ny):
-            for x in range(nx):
-                if coverage[z, y, x] > 0.0:
-                    continue
-                sn = 0.0
-                sd = 0.0
-                for zz in range(lo, hi):
-                    sn += num[zz - s0, y, x]
-                    sd += den[zz - s0, y, x]
-                if sd > 0.5:
-                    image[z, y, x] = np.float32(sn / sd)
-
-
-def fill_holes(image: np.ndarray, coverage: np.ndarray, half, slab_bytes: int = 96 << 20) -> np.ndarray:
-    """Give each voxel with coverage 0 the mean of the hit voxels (coverage > 0) in the box of
-    half-widths ``half`` = (hz, hy, hx) voxels around it (clipped to the grid), when there are
-    any; other voxels keep their value. In place on ``image`` (float32 (nz, ny, nx)); returns it.
-
-    Same result as the normalised box filter ``uniform_filter(image * hit) / uniform_filter(hit)``
-    at the holes, but evaluated slab by slab, skipping slabs without holes or without hits near
-    them, with working memory of about ``slab_bytes``.
-    """
-    hz, hy, hx = (int(h) for h in half)
-    nz, ny, nx = image.shape
-    has_hit = np.zeros(nz, np.bool_)
-    has_hole = np.zeros(nz, np.bool_)
-    _slice_flags(coverage, has_hit, has_hole)
-    per_slice = ny * nx * 16
-    slab = min(nz, max(1, slab_bytes // per_slice - 2 * hz))
-    num = den = None  # allocated once, reused by every slab (fresh pages cost page faults)
-    for z0 in range(0, nz, slab):
-        z1 = min(nz, z0 + slab)
-        s0, s1 = max(0, z0 - hz), min(nz, z1 + hz)
-        if not has_hole[z0:z1].any() or not has_hit[s0:s1].any():
-            continue
-        if num is None:
-            num = np.empty((min(nz, slab + 2 * hz), ny, nx), np.float64)
-            den = np.empty(num.shape, np.float64)
-        _box_xy(image, coverage, s0, s1, hy, hx, num, den)
-        _box_z_fill(image, coverage, z0, z1, s0, hz, num, den)
-    return image
-
