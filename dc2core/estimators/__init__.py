@@ -9,8 +9,9 @@ per-gap std where the method has one) plus ``describe() -> dict``. ``dc2 reconst
 method fitted on tracked sweeps), so one ``--model FILE`` works everywhere:
 
 - ``*.safetensors``: a motion network written by ``dc2 train`` -> :class:`LearnedEstimator`;
-- ``*.json``: a fitted classical estimator (``{"kind": "linear" | "decorrelation", ...}``),
-  written by ``dc2 evaluate --method ...`` or :meth:`save`.
+- ``*.json``: a fitted classical estimator (``{"kind": "linear" | "decorrelation" |
+  "registration" | "hybrid", ...}``), written by ``dc2 evaluate --method ...``, ``dc2 calibrate``
+  or :meth:`save`.
 """
 from __future__ import annotations
 
@@ -21,12 +22,13 @@ from ..errors import DC2Error, FileFormatError
 from .base import MotionEstimate, MotionEstimator, motion_estimate
 from .classical import LinearMotion, SpeckleDecorrelation
 from .learned import LearnedEstimator
+from .registration import RegistrationEstimator
 
 __all__ = ["MotionEstimate", "MotionEstimator", "motion_estimate", "LearnedEstimator", "LinearMotion",
-           "SpeckleDecorrelation", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
+           "SpeckleDecorrelation", "RegistrationEstimator", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
 
 #: Estimators fitted on tracked sweeps and stored as JSON, by their ``kind``.
-FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation}
+FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation, "registration": RegistrationEstimator}
 
 
 def estimator_suffixes() -> tuple[str, ...]:
