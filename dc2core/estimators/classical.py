@@ -29,17 +29,17 @@ from ..geometry import poses_to_params
 from .base import MotionEstimate, motion_estimate, save_json
 
 __all__ = ["LinearMotion", "SpeckleDecorrelation", "inplane_shift", "patch_correlation", "fit_plane",
-           "plane_to_params"]
+           "plane_to_params", "fit_gaussian_curve", "training_params", "no_sweeps_error"]
 
 
-def _training_params(sweep) -> np.ndarray:
-    """(T-1, 6) true motion of one tracked training sweep."""
+def training_params(sweep) -> np.ndarray:
+    """(T-1, 6) true motion of one tracked training sweep (shared by every fitted estimator)."""
     poses = sweep.require_poses(why="fitting a motion estimator")
     sweep.require_frames(2, why="fitting a motion estimator")
     return poses_to_params(poses)
 
 
-def _no_sweeps() -> DC2Error:
+def no_sweeps_error() -> DC2Error:
     return DC2Error("fitting a motion estimator needs at least one tracked training sweep, got none")
 
 
@@ -57,11 +57,11 @@ class LinearMotion:
         """
         total, count = np.zeros(6), 0
         for s in train_sweeps:
-            p = _training_params(s)
+            p = training_params(s)
             total += p.sum(axis=0)
             count += p.shape[0]
         if count == 0:
-            raise _no_sweeps()
+            raise no_sweeps_error()
         self.params = total / count
         return self.params
 
@@ -172,6 +172,17 @@ def fit_plane(z, x, y, weights=None) -> np.ndarray:
     return coef
 
 
+def fit_gaussian_curve(d2, logrho):
+    """``ln rho = ln A - d^2 / (2 s^2)`` by least squares -> (A, s mm); None if under-determined or not decaying."""
+    d2, logrho = np.asarray(d2, dtype=np.float64), np.asarray(logrho, dtype=np.float64)
+    if d2.size < 10 or np.ptp(d2) <= 0:
+        return None
+    slope, intercept = np.polyfit(d2, logrho, 1)
+    if slope >= 0:
+        return None
+    return float(min(np.exp(intercept), 1.0)), float(np.sqrt(-1.0 / (2.0 * slope)))
+
+
 def plane_to_params(coef) -> tuple[float, float, float]:
     """(c0, c1, c2) of ``z(x, y)`` -> (tz mm, ax deg, ay deg).
 
@@ -230,7 +241,7 @@ class SpeckleDecorrelation:
         lr = [[] for _ in range(self.n_bands)]
         total, count = np.zeros(6), 0
         for s in train_sweeps:
-            p = _training_params(s)
+            p = training_params(s)
             total += p.sum(axis=0)
             count += p.shape[0]
             mot = relative_motion(s.poses)
@@ -248,32 +259,22 @@ class SpeckleDecorrelation:
                     d2[k].append(z[m] ** 2)
                     lr[k].append(np.log(np.minimum(rho[m], 1.0)))
         if count == 0:
-            raise _no_sweeps()
+            raise no_sweeps_error()
         mean = total / count
         self.sign = 1.0 if mean[2] >= 0 else -1.0
         self.az_deg = float(mean[5])
         self.amplitude, self.sigma_mm = [], []
         glob_d2 = np.concatenate([np.concatenate(v) for v in d2])
         glob_lr = np.concatenate([np.concatenate(v) for v in lr])
-        g = self._fit_curve(glob_d2, glob_lr)
+        g = fit_gaussian_curve(glob_d2, glob_lr)
         if g is None:
             raise DC2Error("cannot calibrate the decorrelation curve: the training sweeps give no usable "
                            "patch correlations (frames flat, or motion far beyond the speckle size)")
         for k in range(self.n_bands):
-            c = self._fit_curve(np.concatenate(d2[k]), np.concatenate(lr[k])) or g
+            c = fit_gaussian_curve(np.concatenate(d2[k]), np.concatenate(lr[k])) or g
             self.amplitude.append(c[0])
             self.sigma_mm.append(c[1])
         return self
-
-    @staticmethod
-    def _fit_curve(d2, logrho):
-        """ln rho = ln A - d^2 / (2 s^2), least squares; None if under-determined or not decaying."""
-        if d2.size < 10 or np.ptp(d2) <= 0:
-            return None
-        slope, intercept = np.polyfit(d2, logrho, 1)
-        if slope >= 0:
-            return None
-        return float(min(np.exp(intercept), 1.0)), float(np.sqrt(-1.0 / (2.0 * slope)))
 
     def distances(self, rho, rows, h) -> np.ndarray:
         """Unsigned elevational distance (mm) of patches with correlation ``rho`` at centre ``rows``."""

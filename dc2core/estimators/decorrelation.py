@@ -1,0 +1,244 @@
+"""Speckle decorrelation between in-plane-compensated frames: the patch grid, the per-depth
+decorrelation curves, and the plane through the patches' elevational distances (the
+out-of-plane half of :class:`~dc2core.estimators.hybrid.HybridEstimator`; see its module
+docstring for the method)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import DC2Error
+from .classical import fit_gaussian_curve
+
+__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps"]
+
+
+@dataclass(frozen=True)
+class PatchGrid:
+    """Patches of one frame geometry.
+
+    Attributes:
+        top_left: (P, 2) int (row, col) of each patch's first pixel.
+        size: (rows, cols) of every patch, pixels (``patch_mm`` along both axes).
+        band: (P,) depth row of each patch (0 = nearest the probe).
+        centre_mm: (P, 2) (x, y) mm of each patch centre in the image frame.
+    """
+
+    top_left: np.ndarray
+    size: tuple[int, int]
+    band: np.ndarray
+    centre_mm: np.ndarray
+
+
+def patch_grid(fld, spacing, *, n_depths: int, n_lateral: int, patch_mm: float) -> PatchGrid:
+    """Lay ``n_depths`` x ``n_lateral`` patches of ``patch_mm`` inside the (H, W) field ``fld``."""
+    fld = np.asarray(fld, dtype=bool)
+    sx, sy = (float(v) for v in spacing)
+    ph, pw = max(int(round(patch_mm / sy)), 4), max(int(round(patch_mm / sx)), 4)
+    rows = np.nonzero(fld.any(axis=1))[0]
+    if rows.size < ph:
+        raise DC2Error(f"the imaging field ({rows.size} rows) is shallower than one {patch_mm} mm patch ({ph} rows)")
+    r0, r1 = int(rows[0]), int(rows[-1]) + 1 - ph
+    tops = np.linspace(r0, r1, n_depths + 2)[1:-1] if n_depths > 1 else np.array([(r0 + r1) / 2])
+    tl, band = [], []
+    for k, top in enumerate(np.round(tops).astype(int)):
+        inside = fld[top:top + ph].all(axis=0)  # columns whose whole patch height is in the field
+        run = np.convolve(inside, np.ones(pw), mode="valid") >= pw  # patch starts fully inside
+        starts = np.nonzero(run)[0]
+        if starts.size == 0:
+            continue
+        lo, hi = int(starts[0]), int(starts[-1])
+        for c in np.round(np.linspace(lo, hi, n_lateral + 2)[1:-1] if n_lateral > 1 else [(lo + hi) / 2]).astype(int):
+            if run[c]:
+                tl.append((top, c))
+                band.append(k)
+    if len(tl) < 3:
+        raise DC2Error(f"only {len(tl)} patches of {patch_mm} mm fit in the imaging field; need at least 3 "
+                       "(frames too small for this patch size)")
+    tl = np.array(tl, dtype=int)
+    centre = np.stack([(tl[:, 1] + (pw - 1) / 2) * sx, (tl[:, 0] + (ph - 1) / 2) * sy], 1)
+    return PatchGrid(top_left=tl, size=(ph, pw), band=np.array(band, dtype=int), centre_mm=centre)
+
+
+def compensated_correlations(a, b, warp, grid: PatchGrid) -> np.ndarray:
+    """(P,) Pearson correlation of ``a``'s patches and ``b`` resampled into ``a``'s frame.
+
+    ``warp`` is the (2, 3) pixel warp ``A`` with ``b(q) = a(A q)`` (:func:`params_to_warp`);
+    ``b_c(q) = b(A^-1 q)``. A flat patch has correlation NaN.
+    """
+    import cv2
+
+    ph, pw = grid.size
+    inv = np.linalg.inv(np.vstack([warp, [0.0, 0.0, 1.0]]))
+    b32 = np.asarray(b, dtype=np.float32)
+    out = np.full(len(grid.top_left), np.nan)
+    for k, (r, c) in enumerate(grid.top_left):
+        m = inv @ np.array([[1.0, 0.0, c], [0.0, 1.0, r], [0.0, 0.0, 1.0]])
+        pb = cv2.warpAffine(b32, m[:2], (pw, ph), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_REPLICATE).astype(np.float64).ravel()
+        pa = np.asarray(a[r:r + ph, c:c + pw], dtype=np.float64).ravel()
+        pa, pb = pa - pa.mean(), pb - pb.mean()
+        den = math.sqrt(float(pa @ pa) * float(pb @ pb))
+        if den > 1e-9 * pa.size:
+            out[k] = float(pa @ pb) / den
+    return out
+
+
+def _pav_decreasing(y, w):
+    """Weighted least-squares non-increasing fit (pool adjacent violators)."""
+    blocks = []  # [value, weight, count]
+    for v, wt in zip(y, w):
+        blocks.append([v, wt, 1])
+        while len(blocks) > 1 and blocks[-2][0] < blocks[-1][0]:
+            v2, w2, n2 = blocks.pop()
+            v1, w1, n1 = blocks.pop()
+            blocks.append([(v1 * w1 + v2 * w2) / (w1 + w2), w1 + w2, n1 + n2])
+    return np.concatenate([[v] * n for v, _, n in blocks])
+
+
+@dataclass
+class DepthCurve:
+    """The decorrelation curve ``rho(d)`` of one depth row and its inverse ``d(rho)``, mm.
+
+    Attributes:
+        dist_mm, rho: knots (distance increasing, correlation non-increasing): the mean
+            correlation of the patches in equal-count bins of calibrated distance ``|z|``.
+        rho_var: the variance of the correlation around each knot.
+        err_dist_mm, err_mean_mm, err_var: at distances ``err_dist_mm`` of the inverted curve, the
+            mean true distance and the error variance around it, mm and mm^2 (:meth:`set_errors`).
+        amplitude, sigma_mm: the Gaussian model ``rho = A exp(-d^2 / (2 s^2))`` fitted to the
+            same data, used beyond the last knot (faster than anything calibrated).
+    """
+
+    dist_mm: list
+    rho: list
+    rho_var: list
+    amplitude: float
+    sigma_mm: float
+    err_dist_mm: list = field(default_factory=list)
+    err_mean_mm: list = field(default_factory=list)
+    err_var: list = field(default_factory=list)
+
+    @classmethod
+    def fit(cls, rho, dist, n_bins: int = 10) -> "DepthCurve | None":
+        rho, dist = np.asarray(rho, float), np.abs(np.asarray(dist, float))
+        ok = np.isfinite(rho) & np.isfinite(dist)
+        rho, dist = rho[ok], dist[ok]
+        if rho.size < 20:
+            return None
+        order = np.argsort(dist)
+        rho, dist = rho[order], dist[order]
+        bins = np.array_split(np.arange(rho.size), max(2, min(n_bins, rho.size // 10)))
+        kd = np.array([dist[b].mean() for b in bins])
+        kr = _pav_decreasing(np.array([rho[b].mean() for b in bins]), np.array([len(b) for b in bins], float))
+        kv = np.array([rho[b].var() for b in bins])
+        use = rho > 0.02
+        g = fit_gaussian_curve(dist[use] ** 2, np.log(np.clip(rho[use], 1e-3, 1.0)))
+        amp, sig = g if g is not None else (float(kr[0]), max(float(kd[-1]), 1e-3))
+        return cls(dist_mm=kd.tolist(), rho=kr.tolist(), rho_var=np.maximum(kv, 1e-6).tolist(),
+                   amplitude=float(max(amp, kr[0])), sigma_mm=float(sig))
+
+    def distance(self, rho) -> tuple[np.ndarray, np.ndarray]:
+        """(distance mm, its variance mm^2) of correlations ``rho`` (NaN stays NaN).
+
+        Between the knots the curve is inverted piecewise linearly; above the first knot it
+        runs linearly to distance 0 at ``amplitude``; below the last knot it follows the
+        Gaussian model's shape from there (at most 3 times the last knot's distance).
+        """
+        rho = np.asarray(rho, float)
+        kd = np.concatenate([[0.0], self.dist_mm])
+        kr = np.concatenate([[self.amplitude], self.rho])
+        kv = np.concatenate([[self.rho_var[0]], self.rho_var])
+        # strictly decreasing correlation knots (ties from pooling keep their first distance)
+        keep = np.concatenate([[True], np.diff(kr) < -1e-9])
+        kd, kr, kv = kd[keep], kr[keep], kv[keep]
+        d = np.interp(-rho, -kr, kd)
+        slope = np.abs(np.gradient(kr, kd)) if kd.size > 1 else np.ones(1)
+        var = np.interp(-rho, -kr, kv / np.maximum(slope, 1e-3) ** 2)
+        low = rho < kr[-1]
+        if low.any():
+            a, s = self.amplitude, self.sigma_mm
+            g = lambda r: s * np.sqrt(2.0 * np.log(np.maximum(a / np.clip(r, 1e-3, None), 1.0)))  # noqa: E731
+            base = max(float(g(kr[-1])), 1e-6)
+            scale = np.minimum(g(rho[low]) / base, 3.0)
+            d[low] = kd[-1] * scale
+            var[low] = var[low] * scale ** 2
+        return d, var
+
+    def set_errors(self, rho, dist, n_bins: int = 8, *, debias: bool = True) -> None:
+        """Calibrate :meth:`distance` against the true distances ``|dist|``: in equal-count bins of
+        the inverted curve's distance, the mean true distance (non-decreasing; the estimate
+        then averages to the truth, which a trajectory integrating it needs) and the error
+        variance around it."""
+        self.err_dist_mm, self.err_mean_mm, self.err_var = [], [], []
+        est, _ = self.distance(rho)
+        dist = np.abs(np.asarray(dist, float))
+        ok = np.isfinite(est) & np.isfinite(dist)
+        est, dist = est[ok], dist[ok]
+        if est.size < 20:
+            return
+        order = np.argsort(est)
+        bins = np.array_split(order, max(2, min(n_bins, est.size // 20)))
+        centres = np.array([est[b].mean() for b in bins])
+        means = -_pav_decreasing(-np.array([dist[b].mean() for b in bins]), np.array([len(b) for b in bins], float))
+        if not debias:
+            means = centres
+        self.err_dist_mm = centres.tolist()
+        self.err_mean_mm = means.tolist()
+        self.err_var = [float(max(np.mean((dist[b] - m) ** 2), 1e-6)) for b, m in zip(bins, means)]
+
+    def debiased(self, rho) -> tuple[np.ndarray, np.ndarray]:
+        """(distance mm, calibrated error variance mm^2) of correlations ``rho`` (after :meth:`set_errors`)."""
+        d, _ = self.distance(rho)
+        if not self.err_var:
+            return d, np.full(np.shape(d), np.nan)
+        c, m = np.asarray(self.err_dist_mm), np.asarray(self.err_mean_mm)
+        out = np.interp(d, c, m)
+        beyond = d > c[-1]  # beyond the calibrated range: the inverted curve's growth, from the last bin
+        out[beyond] = m[-1] + (d[beyond] - c[-1]) * (m[-1] / max(c[-1], 1e-6))
+        return out, np.interp(d, c, self.err_var)
+
+    def to_dict(self) -> dict:
+        return {"dist_mm": self.dist_mm, "rho": self.rho, "rho_var": self.rho_var, "amplitude": self.amplitude,
+                "sigma_mm": self.sigma_mm, "err_dist_mm": self.err_dist_mm, "err_mean_mm": self.err_mean_mm,
+                "err_var": self.err_var}
+
+
+def fit_plane_map(z, x, y, var, prior_mean, prior_cov, *, huber: float = 1.5, iterations: int = 3):
+    """Plane ``z = c0 + c1 x + c2 y`` through noisy distances, with a Gaussian prior on ``c``.
+
+    Minimises ``sum w_k (z_k - a_k c)^2 / var_k + (c - m)^T C^-1 (c - m)`` where ``w_k`` are Huber
+    weights of the standardised residuals (re-estimated ``iterations`` times): the MAP plane
+    under the calibrated prior ``N(m, C)`` of the motion's plane coefficients. The prior
+    matters where the patches cannot separate the intercept (extrapolated to the image
+    origin) from the depth slope; with informative patches the data dominate.
+
+    Returns:
+        (coef (3,), covariance (3, 3)) of ``(c0, c1, c2)``.
+    """
+    z, x, y, var = (np.asarray(v, float) for v in (z, x, y, var))
+    a = np.stack([np.ones_like(x), x, y], 1)
+    m = np.asarray(prior_mean, float)
+    prec = np.linalg.pinv(np.asarray(prior_cov, float))
+    w = 1.0 / var
+    for _ in range(max(iterations, 1)):
+        h = a.T @ (a * w[:, None]) + prec
+        cov = np.linalg.pinv(h)
+        coef = cov @ (a.T @ (w * z) + prec @ m)
+        r = np.abs(z - a @ coef) / np.sqrt(var)
+        w = np.minimum(1.0, huber / np.maximum(r, 1e-12)) / var
+    return coef, cov
+
+
+def smooth_gaps(values: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving mean of (T-1, P) per-gap values over ``window`` gaps (NaN ignored)."""
+    if window <= 1:
+        return values
+    v = np.asarray(values, float)
+    ok = np.isfinite(v)
+    k = np.ones(window)
+    num = np.apply_along_axis(lambda c: np.convolve(c, k, mode="same"), 0, np.where(ok, v, 0.0))
+    den = np.apply_along_axis(lambda c: np.convolve(c, k, mode="same"), 0, ok.astype(float))
+    return np.where(den > 0, num / np.maximum(den, 1e-12), np.nan)

@@ -1,0 +1,267 @@
+"""Registration in-plane + speckle decorrelation out-of-plane, calibrated on tracked sweeps of
+the user's probe (``kind = "hybrid"``; ``dc2 calibrate`` writes it).
+
+Per gap ``i`` (frames ``a = I_i``, ``b = I_(i+1)``):
+
+1. **In-plane** (tx, ty, az) by rigid registration on the imaging field
+   (:mod:`dc2core.estimators.registration`).
+2. **Compensation.** ``b`` is resampled into ``a``'s frame with that rigid motion, rotation
+   included: ``b_c(q) = b(A^-1 q)`` with ``A`` the pixel warp of :func:`params_to_warp`
+   (bicubic; only the patches are resampled).
+3. **Patch correlations.** A grid of ``n_depths`` x ``n_lateral`` square patches of
+   ``patch_mm`` inside the fan (depth rows evenly over the field's depth, lateral positions
+   evenly over the field's width at that depth) at native resolution; each gives the Pearson
+   correlation ``rho`` of ``a`` and ``b_c``.
+4. **Per-depth curves** (calibration). On tracked sweeps the elevational distance ``|z|`` of
+   every patch centre of ``b`` from ``a``'s plane is known; per depth row the curve
+   ``d(rho) = E[|z| | rho]`` is the mean distance in equal-count bins of ``rho``, made
+   non-increasing (pool-adjacent-violators), with the spread of ``|z|`` in each bin; below the
+   calibrated range of ``rho`` the Gaussian decorrelation model fitted to the same data
+   extends it. The mean, not an inverse of ``rho(d)``, is what a trajectory integrates
+   without bias when only ``rho`` is seen; separate depth rows carry the depth dependence of
+   the elevational beam, and with it the tilt: a rotation about the lateral axis moves the
+   rows by different amounts.
+5. **Plane.** The signed distances ``sign * d`` at the patch centres, weighted by the
+   inverse spread of their bins, give the plane ``z = tz + c1 x + c2 y``
+   (:func:`~dc2core.estimators.classical.fit_plane`) and so tz, ax, ay
+   (:func:`~dc2core.estimators.classical.plane_to_params`).
+
+**Sign.** Decorrelation measures ``|z|`` only. The speckle cannot tell forwards from
+backwards, so ``sign`` is the dominant direction of the calibration sweeps' elevational
+motion at the field's centre (``sign_agreement``: the fraction of calibration gaps moving
+that way). It is applied to the whole distance field, so tz, ax and ay keep the relations
+the plane gives them (a tilt about an axis behind the field moves every patch the same way);
+a probe that reverses, or a motion whose plane crosses the field (a rotation about an axis
+inside it), is reconstructed wrongly there. This is a known limit, not estimated.
+
+**Uncertainty.** ``std`` per gap: for tz, ax, ay the plane fit's covariance from the patch
+spreads, scaled per DOF so that on the calibration sweeps the normalised errors have unit
+RMS; for tx, ty, az the RMS registration error on the calibration sweeps (one value per DOF).
+Both are measured on the calibration sweeps themselves, so they are optimistic for other
+sweeps of the same probe and meaningless for another probe.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import DC2Error
+from .base import MotionEstimate, motion_estimate, save_json
+from .classical import no_sweeps_error, plane_to_params, training_params
+from .decorrelation import DepthCurve, PatchGrid, compensated_correlations, fit_plane_map, patch_grid, smooth_gaps
+from .registration import (RegistrationConfig, params_to_warp, register_sweep, registration_warnings,
+                           sweep_field)
+
+__all__ = ["HybridEstimator"]
+
+
+@dataclass
+class HybridEstimator:
+    """Registration in-plane + calibrated speckle decorrelation out-of-plane (module docstring).
+
+    Attributes:
+        registration: the in-plane registration's settings.
+        n_depths, n_lateral, patch_mm: the patch grid.
+        smooth_gaps: correlations are averaged over this many consecutive gaps (1 = none).
+        curves: one :class:`DepthCurve` per depth row (after ``fit``).
+        sign: +1 / -1, the calibration sweeps' dominant elevational direction.
+        sign_agreement: fraction of calibration gaps moving that way.
+        prior_mean, prior_cov: (3,) and (3, 3) mean and covariance of the calibration motion's
+            plane coefficients (tz, R[2,0], R[2,1]): the prior of the plane fit.
+        fallback, spread: (6,) mean and std of the calibration motion (the out-of-plane motion and
+            its std of a gap without usable patches).
+        inplane_rms: (3,) RMS registration error (tx, ty mm; az deg) on the calibration sweeps.
+        plane_scale: (3,) factors that make the plane fit's std match its errors there (tz, ax, ay).
+        provenance: what it was calibrated on (written by ``dc2 calibrate``).
+    """
+
+    registration: RegistrationConfig = RegistrationConfig()
+    n_depths: int = 4
+    n_lateral: int = 3
+    patch_mm: float = 5.0
+    smooth_gaps: int = 1
+    debias: bool = True
+    curves: list = field(default_factory=list)
+    sign: float = 1.0
+    sign_agreement: float = 1.0
+    prior_mean: list = field(default_factory=lambda: [0.0] * 3)
+    prior_cov: list = field(default_factory=lambda: np.eye(3).tolist())
+    fallback: list = field(default_factory=lambda: [0.0] * 6)
+    spread: list = field(default_factory=lambda: [0.0] * 6)
+    inplane_rms: list = field(default_factory=lambda: [0.0] * 3)
+    plane_scale: list = field(default_factory=lambda: [1.0] * 3)
+    provenance: dict = field(default_factory=dict)
+    kind = "hybrid"
+
+    def __post_init__(self):
+        if self.n_depths < 1 or self.n_lateral < 1 or not self.patch_mm > 0 or self.smooth_gaps < 1:
+            raise DC2Error(f"a hybrid estimator needs n_depths, n_lateral, smooth_gaps >= 1 and patch_mm > 0, got "
+                           f"{self.n_depths}, {self.n_lateral}, {self.smooth_gaps}, {self.patch_mm}")
+        self.curves = [c if isinstance(c, DepthCurve) else DepthCurve(**c) for c in self.curves]
+
+    # -- measurements ------------------------------------------------------------------------
+    def measure(self, sweep, *, progress=None) -> dict:
+        """Registration and patch correlations of every gap: ``inplane`` (T-1, 3), ``rho``
+        (T-1, P), the :class:`PatchGrid` and the registration's ``failed`` gaps."""
+        sweep.require_frames(2, why="motion estimation")
+        fld = sweep_field(sweep)
+        grid = patch_grid(fld, sweep.spacing, n_depths=self.n_depths, n_lateral=self.n_lateral,
+                          patch_mm=self.patch_mm)
+        reg = register_sweep(sweep.frames, sweep.spacing, fld, self.registration, progress=progress)
+        rho = np.stack([compensated_correlations(sweep.frames[i], sweep.frames[i + 1],
+                                                 params_to_warp(*reg["params"][i], sweep.spacing), grid)
+                        for i in range(sweep.n_frames - 1)])
+        return {"inplane": reg["params"], "rho": smooth_gaps(rho, self.smooth_gaps), "grid": grid,
+                "failed": reg["failed"]}
+
+    def _distances(self, rho, grid: PatchGrid):
+        """(distance mm, calibrated error variance mm^2) of every patch of one or more gaps."""
+        d = np.full(np.shape(rho), np.nan)
+        v = np.full(np.shape(rho), np.nan)
+        for k, curve in enumerate(self.curves):
+            sel = grid.band == k
+            d[..., sel], v[..., sel] = curve.debiased(rho[..., sel])
+        return d, v
+
+    def _out_of_plane(self, d, v, grid: PatchGrid):
+        """(tz, ax, ay) and their std (3,) for one gap, or None without 3 usable patches."""
+        ok = np.isfinite(d) & np.isfinite(v)
+        if ok.sum() < 3:
+            return None
+        coef, cov = fit_plane_map(self.sign * d[ok], grid.centre_mm[ok, 0], grid.centre_mm[ok, 1], v[ok],
+                                  self.prior_mean, self.prior_cov)
+        tz, ax, ay = plane_to_params(coef)
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.array([1.0, 180 / math.pi, 180 / math.pi])
+        return np.array([tz, ax, ay]), std[[0, 2, 1]]
+
+    def _estimate(self, meas):
+        n = meas["rho"].shape[0]
+        out = np.zeros((n, 6))
+        raw_std = np.zeros((n, 3))
+        blind = []
+        out[:, [0, 1, 5]] = meas["inplane"]
+        d, v = self._distances(meas["rho"], meas["grid"])
+        for i in range(n):
+            r = self._out_of_plane(d[i], v[i], meas["grid"])
+            if r is None:
+                out[i, 2:5] = self.fallback[2:5]
+                raw_std[i] = np.nan
+                blind.append(i)
+            else:
+                out[i, 2:5], raw_std[i] = r
+        return out, raw_std, blind
+
+    # -- protocol ----------------------------------------------------------------------------
+    def fit(self, train_sweeps) -> "HybridEstimator":
+        """Calibrate the per-depth curves, the sign, the prior and the uncertainty on tracked
+        sweeps (any iterable; each is read once)."""
+        kept = []  # (true params (T-1, 6), measurements, true elevation z (T-1, P), plane coefficients (T-1, 3))
+        for s in train_sweeps:
+            p = training_params(s)
+            meas = self.measure(s.with_(poses=None))
+            g = meas["grid"]
+            mot = np.asarray(s.poses, float)
+            rel = np.linalg.inv(mot[:-1]) @ mot[1:]
+            pts = np.concatenate([g.centre_mm, np.zeros((len(g.band), 1)), np.ones((len(g.band), 1))], 1)
+            z = np.einsum("tj,pj->tp", rel[:, 2, :], pts)  # elevation of b's patch centres in a's frame
+            kept.append((p, meas, z, rel[:, 2, [3, 0, 1]]))
+        if not kept:
+            raise no_sweeps_error()
+        allp = np.concatenate([k[0] for k in kept])
+        self.fallback, self.spread = allp.mean(0).tolist(), allp.std(0).tolist()
+        coefs = np.concatenate([k[3] for k in kept])
+        self.prior_mean = coefs.mean(0).tolist()
+        self.prior_cov = (np.cov(coefs.T) + np.diag([1e-4, 1e-8, 1e-8])).tolist() if len(coefs) > 3 else \
+            np.diag([1.0, 1e-2, 1e-2]).tolist()
+        centre_z = np.concatenate([(k[2] * 1.0).mean(1) for k in kept])
+        self.sign = 1.0 if centre_z.mean() >= 0 else -1.0
+        self.sign_agreement = float(np.mean(np.sign(centre_z) == self.sign))
+        band_data = []
+        for k in range(self.n_depths):
+            rho = np.concatenate([m["rho"][:, m["grid"].band == k].ravel() for _, m, _, _ in kept])
+            z = np.concatenate([zz[:, m["grid"].band == k].ravel() for _, m, zz, _ in kept])
+            band_data.append((rho, z))
+        everything = DepthCurve.fit(np.concatenate([r for r, _ in band_data]), np.concatenate([z for _, z in band_data]))
+        if everything is None:
+            raise DC2Error("cannot calibrate the decorrelation curves: the calibration sweeps give fewer than 20 "
+                           "usable patch correlations (frames flat, or too few gaps)")
+        self.curves = []
+        for rho, z in band_data:
+            c = DepthCurve.fit(rho, z) or DepthCurve(**everything.to_dict())
+            c.set_errors(rho, z, debias=self.debias)
+            if not c.err_var:
+                c.set_errors(np.concatenate([r for r, _ in band_data]), np.concatenate([z for _, z in band_data]),
+                             debias=self.debias)
+            self.curves.append(c)
+        # uncertainty, measured on the calibration sweeps themselves
+        err_in, norm_out = [], []
+        for p, meas, _, _ in kept:
+            est, raw_std, _ = self._estimate(meas)
+            err_in.append(est[:, [0, 1, 5]] - p[:, [0, 1, 5]])
+            ok = np.isfinite(raw_std).all(1)
+            norm_out.append((est[ok][:, 2:5] - p[ok][:, 2:5]) / np.maximum(raw_std[ok], 1e-9))
+        self.inplane_rms = np.sqrt(np.mean(np.concatenate(err_in) ** 2, 0)).tolist()
+        nz = np.concatenate(norm_out)
+        self.plane_scale = (np.sqrt(np.mean(nz ** 2, 0)) if len(nz) else np.ones(3)).tolist()
+        return self
+
+    def predict(self, sweep, *, progress=None) -> MotionEstimate:
+        """Motion of every gap [mm, deg] with its per-gap std (see the module docstring)."""
+        if not self.curves:
+            raise DC2Error("HybridEstimator.predict called before fit (or load)")
+        meas = self.measure(sweep, progress=progress)
+        out, raw_std, blind = self._estimate(meas)
+        std = np.zeros_like(out)
+        std[:, [0, 1, 5]] = self.inplane_rms
+        std[:, 2:5] = raw_std * np.asarray(self.plane_scale)
+        std[blind, 2:5] = self.spread[2:5]  # no information: the calibration motion's own spread
+        warnings = registration_warnings(meas["failed"], len(out))
+        if blind:
+            warnings.append(f"hybrid: {len(blind)} of {len(out)} gaps had fewer than 3 usable patches; their "
+                            "out-of-plane motion is the calibration sweeps' mean")
+        warnings += self._probe_warnings(sweep)
+        return motion_estimate(out, std=std, warnings=warnings,
+                               details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],
+                                        "patch_correlation": meas["rho"]})
+
+    def _probe_warnings(self, sweep) -> list[str]:
+        cal = self.provenance.get("pixel_spacing_mm")
+        if not cal:
+            return []
+        if not np.allclose(sweep.spacing, cal, rtol=0.05):
+            return [f"hybrid: this sweep's pixel spacing {tuple(round(float(v), 4) for v in sweep.spacing)} mm differs "
+                    f"from the calibration's {tuple(cal)} mm: the decorrelation curves belong to another probe or "
+                    "depth setting, and the out-of-plane motion may be biased"]
+        return []
+
+    def describe(self) -> dict:
+        d = self.to_dict()
+        return {k: d[k] for k in ("kind", "n_depths", "n_lateral", "patch_mm", "sign", "sign_agreement", "provenance")}
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "registration": self.registration.to_dict(), "n_depths": self.n_depths,
+                "n_lateral": self.n_lateral, "patch_mm": self.patch_mm, "smooth_gaps": self.smooth_gaps,
+                "curves": [c.to_dict() for c in self.curves], "sign": self.sign, "sign_agreement": self.sign_agreement,
+                "prior_mean": list(self.prior_mean), "prior_cov": [list(r) for r in self.prior_cov], "fallback": list(self.fallback),
+                "spread": list(self.spread),
+                "inplane_rms": list(self.inplane_rms), "plane_scale": list(self.plane_scale),
+                "provenance": self.provenance}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HybridEstimator":
+        keys = ("n_depths", "n_lateral", "patch_mm", "smooth_gaps", "curves", "sign", "sign_agreement", "prior_mean",
+                "prior_cov", "fallback", "spread", "inplane_rms", "plane_scale")
+        missing = [k for k in keys if k not in d]
+        if missing:
+            raise DC2Error(f"a hybrid model needs the keys {keys}, missing {missing}")
+        m = cls(registration=RegistrationConfig.from_dict(d.get("registration")), provenance=dict(d.get("provenance") or {}),
+                **{k: d[k] for k in keys})
+        if len(m.curves) != m.n_depths:
+            raise DC2Error(f"a hybrid model needs {m.n_depths} depth curves, got {len(m.curves)}")
+        return m
+
+    def save(self, path):
+        return save_json(self.to_dict(), path)
+
