@@ -3,6 +3,23 @@ from __future__ import annotations
 
 from ..options import NONNEG_INT, POS_INT
 
+
+def add_family_arguments(parser) -> None:
+    """--probe-family, --motion, --reversals (shared with simulate-dataset)."""
+    from ..simulate.motion import MOTION_KINDS
+    from ..simulate.probe import PROBE_FAMILIES
+
+    parser.add_argument("--probe-family", choices=sorted(PROBE_FAMILIES), default=None,
+                        help="a named probe model (fixed hardware, frequency, depth; per-exam grey levels drawn), "
+                             "--probe values on top: " + "; ".join(f"{k}: {f.description}" for k, f in
+                                                                   sorted(PROBE_FAMILIES.items())))
+    parser.add_argument("--motion", choices=MOTION_KINDS, default=None,
+                        help="sweep kind: freehand (tilt about the sphincter, the default) or fan (rocked about the "
+                             "probe's head: tilt about the lateral axis dominates); default: the family's")
+    parser.add_argument("--reversals", type=NONNEG_INT, default=None,
+                        help="long reversals per sweep (0-5: the probe goes back over 10-25%% of the sweep, then on); "
+                             "default: the family's, else none")
+
 NAME = "simulate"
 HELP = "simulate one tracked transrectal sweep (frames, poses, prostate masks) into NAME.igs.mha"
 DESCRIPTION = (HELP + ". Writes NAME.igs.mha (frames + ImageToReferenceTransform), NAME_mask.igs.mha and "
@@ -23,6 +40,7 @@ def configure(parser):
                              "e.g. center_frequency_mhz=6.5 fan_angle_deg=130")
     parser.add_argument("--default-probe", action="store_true",
                         help="start from the default (C9-5-like) settings instead of drawing them")
+    add_family_arguments(parser)
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     add_progress_argument(parser)
 
@@ -42,8 +60,18 @@ def run(args) -> int:
         raise DC2Error(f"--frames must be >= 1, got {args.frames}")
     from ..simulate.probe import ProbeConfig, parse_overrides
 
+    from ..simulate.probe import family_motion
+
     overrides = parse_overrides(args.probe)
-    if args.default_probe:
+    if args.probe_family and args.default_probe:
+        raise DC2Error("--probe-family and --default-probe both choose the probe: give one")
+    motion, reversals = family_motion(args.probe_family, args.motion, args.reversals)
+    if args.probe_family:
+        from ..simulate.case import probe_for_family
+
+        probe = probe_for_family(args.probe_family, args.seed, height=args.height, width=args.width)
+        probe = probe.with_overrides(overrides)
+    elif args.default_probe:
         probe = ProbeConfig(height=args.height, width=args.width).with_overrides(overrides)
     else:
         from ..simulate.case import probe_for_seed
@@ -61,7 +89,10 @@ def run(args) -> int:
     setup_torch()
     prog = Progress(args.progress_format).stage("simulate", args.frames)
     sweep = simulate_sweep(args.seed, n_frames=args.frames, probe=probe, height=args.height, width=args.width,
-                           patient_seed=args.patient_seed, name=name, progress=prog.update)
+                           patient_seed=args.patient_seed, name=name, motion=motion, reversals=reversals,
+                           progress=prog.update)
+    if args.probe_family:
+        sweep.meta["probe_family"] = args.probe_family
     prog.close()
     if not out.name.lower().endswith(".igs.mha"):
         raise DC2Error("--out must end in .igs.mha", path=out)

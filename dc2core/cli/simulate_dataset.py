@@ -26,6 +26,9 @@ def configure(parser):
                         help="one probe model for every case, as in a clinical dataset: the hardware settings "
                              "(radius, fan angle, apertures, elevation focus, pulse) fixed to the defaults or "
                              "to --probe values; frequency, depth, gain, dynamic range, TGC still vary")
+    from .simulate import add_family_arguments
+
+    add_family_arguments(parser)
     parser.add_argument("--overwrite", action="store_true", help="discard the folder's content and start again")
     add_progress_argument(parser)
 
@@ -42,12 +45,18 @@ def run(args) -> int:
         raise DC2Error(f"--frames must be >= 1, got {args.frames}")
     from ..simulate import simulate_dataset
 
+    from ..simulate.probe import family_motion
+
     overrides = parse_overrides(args.probe)
+    if args.one_probe and args.probe_family:
+        raise DC2Error("--one-probe fixes the hardware to the defaults and --probe-family to the family's: give one")
     if args.one_probe:
         overrides = one_probe_overrides(overrides)
+    motion, reversals = family_motion(args.probe_family, args.motion, args.reversals)
     prog = Progress(args.progress_format)
     manifest = simulate_dataset(args.out, args.patients, args.sweeps_per_patient, args.seed, args.workers,
                                 frames=frames, height=args.height, width=args.width,
-                                probe_overrides=overrides, overwrite=args.overwrite, progress=prog)
+                                probe_overrides=overrides, probe_family=args.probe_family, motion=motion,
+                                reversals=reversals, overwrite=args.overwrite, progress=prog)
     print(f"{manifest}: {args.patients * args.sweeps_per_patient} cases")
     return 0

@@ -7,7 +7,7 @@ import numpy as np
 
 from ..errors import DC2Error
 from ..sweep import Sweep
-from .motion import SweepPlan, plan_sweep, sweep_poses
+from .motion import SweepPlan, plan_styled_sweep, plan_sweep, styled_sweep_poses, sweep_poses
 from .phantom import Phantom, Rectum, sample_phantom
 from .probe import FanGeometry, ProbeConfig, fan_geometry, sample_probe
 from .render import beam_grid, build_volumes, field_spacing, render_frames
@@ -74,9 +74,21 @@ def probe_for_seed(seed: int, *, height: int = 480, width: int = 640) -> ProbeCo
     return sample_probe(np.random.default_rng([int(seed), 0x9B0E]), height=height, width=width)
 
 
+def probe_for_family(family: str, seed: int, *, height: int = 480, width: int = 640) -> ProbeConfig:
+    """The settings of probe family ``family`` for case ``seed`` (its per-exam settings drawn
+    from their own random stream, so a family never changes what other cases draw)."""
+    from .probe import probe_family
+
+    return probe_family(family).probe(np.random.default_rng([int(seed), 0x9B0E, 0xFA]), height=height, width=width)
+
+
 def plan_case(seed: int, n_frames: int, *, probe: ProbeConfig | None = None, height: int = 480, width: int = 640,
-              patient_seed: int | None = None, phantom: Phantom | None = None) -> CasePlan:
-    """Draw the probe settings, patient and sweep of a case (see :func:`simulate_sweep`)."""
+              patient_seed: int | None = None, phantom: Phantom | None = None, motion: str | None = None,
+              reversals: int | None = None) -> CasePlan:
+    """Draw the probe settings, patient and sweep of a case (see :func:`simulate_sweep`).
+
+    ``motion`` (a :data:`~.motion.MOTION_KINDS` name) and ``reversals`` (long reversals) are
+    opt-in: left None, the sweep is drawn exactly as before they existed."""
     _check(n_frames, height, width)
     seed = int(seed)
     rng = np.random.default_rng([seed, 0x5EE9])
@@ -88,10 +100,21 @@ def plan_case(seed: int, n_frames: int, *, probe: ProbeConfig | None = None, hei
     pseed = seed if patient_seed is None else int(patient_seed)
     ph = phantom if phantom is not None else sample_phantom(pseed)
     geom = fan_geometry(probe)
-    sweep = plan_sweep(rng, n_frames, center_y=float(ph.center[1]), half_length=float(ph.axes[2] * 1.1),
-                       probe_radius=probe.radius_mm)
+    if motion is None and reversals is None:
+        sweep = plan_sweep(rng, n_frames, center_y=float(ph.center[1]), half_length=float(ph.axes[2] * 1.1),
+                           probe_radius=probe.radius_mm)
+    else:
+        if reversals is not None and (isinstance(reversals, bool) or not isinstance(reversals, (int, np.integer))
+                                      or not 0 <= reversals <= 5):
+            raise DC2Error(f"reversals must be a whole number in [0, 5], got {reversals!r}")
+        sweep = plan_styled_sweep(rng, n_frames, kind=motion or "freehand", long_reversals=int(reversals or 0),
+                                  center_y=float(ph.center[1]), half_length=float(ph.axes[2] * 1.1),
+                                  probe_radius=probe.radius_mm, half_angle_deg=probe.fan_angle_deg / 2)
     rectum = Rectum(probe_radius=probe.radius_mm, pivot_mm=sweep.pivot_mm, wall_mm=ph.wall_mm)
-    poses = sweep_poses(rng, sweep, n_frames, probe.radius_mm)
+    if type(sweep) is SweepPlan:  # the default kind: its own draws, unchanged
+        poses = sweep_poses(rng, sweep, n_frames, probe.radius_mm)
+    else:
+        poses = styled_sweep_poses(rng, sweep, n_frames, probe.radius_mm)
     # centre the sweep on the gland's elevation (a tilt about the pivot: the rectum is unchanged)
     poses = _shift_z(poses, float(ph.center[2]), sweep.pivot_mm + probe.radius_mm)
     return CasePlan(seed=seed, patient_seed=pseed, probe=probe, phantom=ph, geom=geom, sweep=sweep, rectum=rectum,
@@ -101,7 +124,8 @@ def plan_case(seed: int, n_frames: int, *, probe: ProbeConfig | None = None, hei
 def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None = None, height: int = 480,
                    width: int = 640, patient_seed: int | None = None, name: str | None = None,
                    phantom: Phantom | None = None, homogeneous: bool = False, noise: bool = True,
-                   keep_envelope: bool = False, poses: np.ndarray | None = None, progress=None) -> Sweep:
+                   keep_envelope: bool = False, poses: np.ndarray | None = None, motion: str | None = None,
+                   reversals: int | None = None, progress=None) -> Sweep:
     """Simulate one tracked transrectal sweep with prostate masks; deterministic for ``seed``.
 
     Args:
@@ -119,6 +143,9 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
         keep_envelope: keep the (T, Nr, Nt) envelope (after TGC, before log compression)
             in ``meta["envelope"]`` with the beam grid in ``meta["beam"]`` (measurements).
         poses: (T, 4, 4) probe_to_world to use instead of a drawn sweep (measurements).
+        motion: sweep kind, one of :data:`~.motion.MOTION_KINDS` (opt-in; None = the freehand
+            sweep exactly as before kinds existed).
+        reversals: long reversals (0-5; opt-in, None = none and the default sweep).
         progress: optional ``callback(done, total)``.
 
     Returns:
@@ -128,7 +155,7 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
         ``sweep`` (motion parameters), ``image_to_probe`` (4x4) and ``simulator``.
     """
     plan = plan_case(seed, n_frames, probe=probe, height=height, width=width, patient_seed=patient_seed,
-                     phantom=phantom)
+                     phantom=phantom, motion=motion, reversals=reversals)
     seed, probe, ph, geom, pseed, rectum = plan.seed, plan.probe, plan.phantom, plan.geom, plan.patient_seed, plan.rectum
     probe_poses = plan.probe_poses
     if poses is not None:

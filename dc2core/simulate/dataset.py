@@ -38,6 +38,9 @@ class CaseSpec:
     height: int
     width: int
     probe_overrides: tuple
+    probe_family: str | None = None
+    motion: str | None = None
+    reversals: int | None = None
 
 
 def _derive(*key: int) -> int:
@@ -61,8 +64,10 @@ def patient_splits(n_patients: int, seed: int) -> list[str]:
 
 
 def plan_dataset(patients: int, sweeps_per_patient: int, seed: int, *, frames=(60, 300), height=480, width=640,
-                 probe_overrides: dict | None = None) -> list[CaseSpec]:
-    """The cases of a dataset, deterministic for ``seed``."""
+                 probe_overrides: dict | None = None, probe_family: str | None = None, motion: str | None = None,
+                 reversals: int | None = None) -> list[CaseSpec]:
+    """The cases of a dataset, deterministic for ``seed`` (the family and sweep kind change the
+    probe and the motion, never the seeds)."""
     lo, hi = (frames, frames) if isinstance(frames, (int, np.integer)) else tuple(frames)
     splits = patient_splits(patients, seed)
     rng = np.random.default_rng([int(seed), 0xF4A3])
@@ -73,7 +78,7 @@ def plan_dataset(patients: int, sweeps_per_patient: int, seed: int, *, frames=(6
         for k in range(sweeps_per_patient):
             out.append(CaseSpec(name=f"p{p:04d}_s{k:02d}", patient=f"P{p:04d}", split=splits[p], seed=_derive(seed, p, k, 2),
                                 patient_seed=pseed, n_frames=int(rng.integers(lo, hi + 1)), height=height, width=width,
-                                probe_overrides=over))
+                                probe_overrides=over, probe_family=probe_family, motion=motion, reversals=reversals))
     return out
 
 
@@ -106,8 +111,7 @@ def _run_case(args):
     spec, out = args
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from ..runtime import setup_torch
-    from .case import simulate_sweep
-    from .case import probe_for_seed
+    from .case import probe_for_family, probe_for_seed, simulate_sweep
 
     threads = int(os.environ.get("DC2_SIM_THREADS", "1"))
     setup_torch(threads)
@@ -115,10 +119,15 @@ def _run_case(args):
 
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))  # the render kernels too
     probe = None
-    if spec.probe_overrides:
+    if spec.probe_family:
+        probe = probe_for_family(spec.probe_family, spec.seed, height=spec.height, width=spec.width)
+        probe = probe.with_overrides(dict(spec.probe_overrides))
+    elif spec.probe_overrides:
         probe = probe_for_seed(spec.seed, height=spec.height, width=spec.width).with_overrides(dict(spec.probe_overrides))
     sweep = simulate_sweep(spec.seed, n_frames=spec.n_frames, probe=probe, height=spec.height, width=spec.width,
-                           patient_seed=spec.patient_seed, name=spec.name)
+                           patient_seed=spec.patient_seed, name=spec.name, motion=spec.motion, reversals=spec.reversals)
+    if spec.probe_family:
+        sweep.meta["probe_family"] = spec.probe_family
     sweep.meta["patient_id"] = spec.patient
     sweep.meta["split"] = spec.split
     return write_case(sweep, Path(out), spec.name)
@@ -134,8 +143,29 @@ def _numeric_overrides(overrides) -> dict:
     return {k.strip().replace("-", "_"): getattr(probe, k.strip().replace("-", "_")) for k in sorted(overrides)}
 
 
+def _opt_in(probe_family, motion, reversals) -> dict:
+    """The opt-in parameters that are set, validated (absent from dataset.json when unset, so
+    a dataset made before they existed still matches its own parameters)."""
+    from .motion import MOTION_KINDS
+    from .probe import probe_family as family_of
+
+    out = {}
+    if probe_family is not None:
+        out["probe_family"] = family_of(probe_family).name
+    if motion is not None:
+        if motion not in MOTION_KINDS:
+            raise DC2Error(f"unknown sweep kind {motion!r}; known: {', '.join(MOTION_KINDS)}")
+        out["motion"] = motion
+    if reversals is not None:
+        if isinstance(reversals, bool) or not isinstance(reversals, (int, np.integer)) or not 0 <= reversals <= 5:
+            raise DC2Error(f"reversals must be a whole number in [0, 5], got {reversals!r}")
+        out["reversals"] = int(reversals)
+    return out
+
+
 def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int, workers: int = 1, *,
                      frames=(60, 300), height: int = 480, width: int = 640, probe_overrides: dict | None = None,
+                     probe_family: str | None = None, motion: str | None = None, reversals: int | None = None,
                      overwrite: bool = False, progress=None) -> Path:
     """Simulate ``patients x sweeps_per_patient`` cases into ``out_dir``; return the manifest path.
 
@@ -147,6 +177,10 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
         frames: frames per case, an int or an inclusive (min, max) range.
         height, width: frame size in pixels.
         probe_overrides: ``{setting: value}`` fixed for every case (others drawn per case).
+        probe_family: a :data:`~.probe.PROBE_FAMILIES` name: every case uses that probe (its
+            per-exam settings drawn per case), ``probe_overrides`` on top (opt-in).
+        motion, reversals: sweep kind and long reversals of every case (opt-in; see
+            :func:`~.case.simulate_sweep`).
         overwrite: discard what ``out_dir`` holds and start again.
         progress: a :class:`dc2core.progress.Progress` (optional).
     """
@@ -157,9 +191,10 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     if not 1 <= f_lo <= f_hi <= 2000:
         raise DC2Error(f"frames must be in [1, 2000] (min <= max), got {frames!r}")
     probe_overrides = _numeric_overrides(probe_overrides)  # validated before anything is written
+    opt_in = _opt_in(probe_family, motion, reversals)
     out = Path(out_dir)
     params = {"patients": patients, "sweeps_per_patient": sweeps_per_patient, "seed": int(seed), "frames": [f_lo, f_hi],
-              "height": height, "width": width, "probe_overrides": probe_overrides}
+              "height": height, "width": width, "probe_overrides": probe_overrides, **opt_in}
     desc = out / "dataset.json"
     if out.exists() and any(out.iterdir()):
         old = None
@@ -181,7 +216,7 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     with atomic_file(desc, overwrite=True) as tmp:
         tmp.write_text(json.dumps(params, indent=1))
     specs = plan_dataset(patients, sweeps_per_patient, seed, frames=(f_lo, f_hi), height=height, width=width,
-                         probe_overrides=probe_overrides)
+                         probe_overrides=probe_overrides, probe_family=probe_family, motion=motion, reversals=reversals)
     done = {s.name: _case_done(out, s.name) for s in specs}
     todo = [s for s in specs if done[s.name] is None]
     if progress is not None:

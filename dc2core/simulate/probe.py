@@ -208,3 +208,82 @@ def fan_geometry(probe: ProbeConfig) -> FanGeometry:
     m = np.eye(4)
     m[0, 3], m[1, 3] = x0, y0
     return FanGeometry(spacing=(s, s), image_to_probe=m, r_min=r0, r_max=r1, half_angle=half, height=h, width=w)
+
+
+# -- probe families (opt-in presets for cross-probe tests) -----------------------------------
+
+#: Per-exam settings a family still draws per case (narrow: they change the image's grey
+#: levels, not the beam); everything else is fixed by the family.
+FAMILY_EXAM_RANGES: dict[str, tuple[float, float]] = {
+    "gain_db": (-3.0, 3.0),
+    "dynamic_range_db": (50.0, 60.0),
+    "noise_db": (-60.0, -50.0),
+    "tgc_db_per_cm_mhz": (0.45, 0.6),
+}
+
+
+@dataclass(frozen=True)
+class ProbeFamily:
+    """A named probe model: fixed hardware and imaging settings, a typical way of sweeping.
+
+    Attributes:
+        name: the ``--probe-family`` key.
+        description: one line for ``--help`` and docs/simulator.md.
+        settings: :class:`ProbeConfig` fields the family fixes (the others keep ProbeConfig's
+            defaults, except :data:`FAMILY_EXAM_RANGES`, drawn per case).
+        motion: the sweep kind it is used with by default (:data:`dc2core.simulate.motion.MOTION_KINDS`).
+        reversals: long reversals per sweep by default.
+    """
+
+    name: str
+    description: str
+    settings: dict
+    motion: str = "freehand"
+    reversals: int = 0
+
+    def probe(self, rng: np.random.Generator, *, height: int = 480, width: int = 640) -> ProbeConfig:
+        """The family's settings with the per-exam ones drawn from ``rng``."""
+        exam = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in FAMILY_EXAM_RANGES.items()}
+        return replace(ProbeConfig(height=int(height), width=int(width)), **{**exam, **self.settings})
+
+
+#: The probe families (docs/simulator.md lists what each one means).
+PROBE_FAMILIES: dict[str, ProbeFamily] = {f.name: f for f in (
+    ProbeFamily("endocavity", "C9-5-like end-fire endocavity convex array: 6.5 MHz, 10 mm radius, 130 degree fan, "
+                "60 mm deep, 4.5 mm elevation lens focused at 25 mm; freehand sweeps about the sphincter",
+                {"center_frequency_mhz": 6.5, "n_cycles": 2.2, "fan_angle_deg": 130.0, "radius_mm": 10.0,
+                 "depth_mm": 60.0, "lateral_fnumber": 2.0, "lateral_aperture_mm": 14.0,
+                 "elevation_aperture_mm": 4.5, "elevation_focus_mm": 25.0}),
+    ProbeFamily("microconvex", "high-frequency end-fire micro-convex: 9 MHz, 8 mm radius, 150 degree fan, 45 mm deep, "
+                "3.5 mm elevation lens focused at 15 mm; freehand sweeps about the sphincter",
+                {"center_frequency_mhz": 9.0, "n_cycles": 2.0, "fan_angle_deg": 150.0, "radius_mm": 8.0,
+                 "depth_mm": 45.0, "lateral_fnumber": 1.8, "lateral_aperture_mm": 12.0,
+                 "elevation_aperture_mm": 3.5, "elevation_focus_mm": 15.0}),
+    ProbeFamily("abdominal", "C5-2-like abdominal curvilinear array: 3.5 MHz, 40 mm radius, 70 degree fan, 100 mm "
+                "deep, 10 mm elevation lens focused at 60 mm; fan sweeps (rocked about its head) with a reversal",
+                {"center_frequency_mhz": 3.5, "n_cycles": 2.5, "fan_angle_deg": 70.0, "radius_mm": 40.0,
+                 "depth_mm": 100.0, "lateral_fnumber": 2.5, "lateral_aperture_mm": 30.0,
+                 "elevation_aperture_mm": 10.0, "elevation_focus_mm": 60.0}, motion="fan", reversals=1),
+    ProbeFamily("wide-lens", "low-frequency end-fire convex with a tall lens: 3 MHz, 10 mm radius, 90 degree fan, "
+                "90 mm deep, 8 mm elevation lens focused at 45 mm; freehand sweeps",
+                {"center_frequency_mhz": 3.0, "n_cycles": 2.5, "fan_angle_deg": 90.0, "radius_mm": 10.0,
+                 "depth_mm": 90.0, "elevation_aperture_mm": 8.0, "elevation_focus_mm": 45.0}),
+)}
+
+
+def family_motion(family: str | None, motion: str | None, reversals: int | None) -> tuple[str | None, int | None]:
+    """The (sweep kind, long reversals) of a case: the values given, else the family's (None
+    where that is the default freehand sweep without long reversals, which keeps it bit for bit)."""
+    fam = probe_family(family) if family else None
+    if motion is None and fam is not None and fam.motion != "freehand":
+        motion = fam.motion
+    if reversals is None and fam is not None and fam.reversals:
+        reversals = fam.reversals
+    return motion, reversals
+
+
+def probe_family(name: str) -> ProbeFamily:
+    """The family called ``name``, or a :class:`DC2Error` listing the known ones."""
+    if name not in PROBE_FAMILIES:
+        raise DC2Error(f"unknown probe family {name!r}; known: {', '.join(sorted(PROBE_FAMILIES))}")
+    return PROBE_FAMILIES[name]
