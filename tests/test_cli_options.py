@@ -25,6 +25,7 @@ REQUIRED = {
     "simulate": ["--out", "{out}"],
     "simulate-dataset": ["--out", "{out}", "--patients", "1"],
     "train": ["--data", "D", "--out", "{out}"],
+    "calibrate": ["IN.igs.mha", "--out", "{out}"],
     "train-segmentation": ["--data", "D", "--out", "{out}"],
 }
 

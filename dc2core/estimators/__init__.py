@@ -22,13 +22,15 @@ from ..errors import DC2Error, FileFormatError
 from .base import MotionEstimate, MotionEstimator, motion_estimate
 from .classical import LinearMotion, SpeckleDecorrelation
 from .learned import LearnedEstimator
+from .hybrid import HybridEstimator
 from .registration import RegistrationEstimator
 
 __all__ = ["MotionEstimate", "MotionEstimator", "motion_estimate", "LearnedEstimator", "LinearMotion",
-           "SpeckleDecorrelation", "RegistrationEstimator", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
+           "SpeckleDecorrelation", "RegistrationEstimator", "HybridEstimator", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
 
 #: Estimators fitted on tracked sweeps and stored as JSON, by their ``kind``.
-FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation, "registration": RegistrationEstimator}
+FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation, "registration": RegistrationEstimator,
+                "hybrid": HybridEstimator}
 
 
 def estimator_suffixes() -> tuple[str, ...]:

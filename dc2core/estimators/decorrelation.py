@@ -32,6 +32,14 @@ class PatchGrid:
     centre_mm: np.ndarray
 
 
+def _spread(lo: int, hi: int, n: int, size: int) -> np.ndarray:
+    """Up to ``n`` starts evenly inside [lo, hi] (the ends left out: the field's first and last
+    rows and columns are its worst speckle), at least ``size`` apart so that the patches do not
+    overlap and their correlations are separate measurements."""
+    n = max(1, min(n, int((hi - lo) / size) - 1))
+    return np.round(np.linspace(lo, hi, n + 2)[1:-1]).astype(int)
+
+
 def patch_grid(fld, spacing, *, n_depths: int, n_lateral: int, patch_mm: float) -> PatchGrid:
     """Lay ``n_depths`` x ``n_lateral`` patches of ``patch_mm`` inside the (H, W) field ``fld``."""
     fld = np.asarray(fld, dtype=bool)
@@ -41,16 +49,15 @@ def patch_grid(fld, spacing, *, n_depths: int, n_lateral: int, patch_mm: float) 
     if rows.size < ph:
         raise DC2Error(f"the imaging field ({rows.size} rows) is shallower than one {patch_mm} mm patch ({ph} rows)")
     r0, r1 = int(rows[0]), int(rows[-1]) + 1 - ph
-    tops = np.linspace(r0, r1, n_depths + 2)[1:-1] if n_depths > 1 else np.array([(r0 + r1) / 2])
+    tops = _spread(r0, r1, n_depths, ph)
     tl, band = [], []
-    for k, top in enumerate(np.round(tops).astype(int)):
+    for k, top in enumerate(tops):
         inside = fld[top:top + ph].all(axis=0)  # columns whose whole patch height is in the field
         run = np.convolve(inside, np.ones(pw), mode="valid") >= pw  # patch starts fully inside
         starts = np.nonzero(run)[0]
         if starts.size == 0:
             continue
-        lo, hi = int(starts[0]), int(starts[-1])
-        for c in np.round(np.linspace(lo, hi, n_lateral + 2)[1:-1] if n_lateral > 1 else [(lo + hi) / 2]).astype(int):
+        for c in _spread(int(starts[0]), int(starts[-1]), n_lateral, pw):
             if run[c]:
                 tl.append((top, c))
                 band.append(k)
@@ -80,9 +87,9 @@ def compensated_correlations(a, b, warp, grid: PatchGrid) -> np.ndarray:
                             borderMode=cv2.BORDER_REPLICATE).astype(np.float64).ravel()
         pa = np.asarray(a[r:r + ph, c:c + pw], dtype=np.float64).ravel()
         pa, pb = pa - pa.mean(), pb - pb.mean()
-        den = math.sqrt(float(pa @ pa) * float(pb @ pb))
-        if den > 1e-9 * pa.size:
-            out[k] = float(pa @ pb) / den
+        va, vb = float(pa @ pa), float(pb @ pb)
+        if va > 1e-6 * pa.size and vb > 1e-6 * pb.size:  # a flat patch carries no speckle
+            out[k] = float(pa @ pb) / math.sqrt(va * vb)
     return out
 
 

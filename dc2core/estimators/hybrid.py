@@ -65,6 +65,8 @@ class HybridEstimator:
         registration: the in-plane registration's settings.
         n_depths, n_lateral, patch_mm: the patch grid.
         smooth_gaps: correlations are averaged over this many consecutive gaps (1 = none).
+        debias: map each depth row's inverted curve to the mean true distance (see
+            :meth:`DepthCurve.set_errors`); False keeps the plain inverse.
         curves: one :class:`DepthCurve` per depth row (after ``fit``).
         sign: +1 / -1, the calibration sweeps' dominant elevational direction.
         sign_agreement: fraction of calibration gaps moving that way.
@@ -82,7 +84,7 @@ class HybridEstimator:
     n_lateral: int = 3
     patch_mm: float = 5.0
     smooth_gaps: int = 1
-    debias: bool = True
+    debias: bool = False
     curves: list = field(default_factory=list)
     sign: float = 1.0
     sign_agreement: float = 1.0
@@ -243,6 +245,7 @@ class HybridEstimator:
     def to_dict(self) -> dict:
         return {"kind": self.kind, "registration": self.registration.to_dict(), "n_depths": self.n_depths,
                 "n_lateral": self.n_lateral, "patch_mm": self.patch_mm, "smooth_gaps": self.smooth_gaps,
+                "debias": self.debias,
                 "curves": [c.to_dict() for c in self.curves], "sign": self.sign, "sign_agreement": self.sign_agreement,
                 "prior_mean": list(self.prior_mean), "prior_cov": [list(r) for r in self.prior_cov], "fallback": list(self.fallback),
                 "spread": list(self.spread),
@@ -257,7 +260,7 @@ class HybridEstimator:
         if missing:
             raise DC2Error(f"a hybrid model needs the keys {keys}, missing {missing}")
         m = cls(registration=RegistrationConfig.from_dict(d.get("registration")), provenance=dict(d.get("provenance") or {}),
-                **{k: d[k] for k in keys})
+                debias=bool(d.get("debias", False)), **{k: d[k] for k in keys})
         if len(m.curves) != m.n_depths:
             raise DC2Error(f"a hybrid model needs {m.n_depths} depth curves, got {len(m.curves)}")
         return m

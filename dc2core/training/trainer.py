@@ -89,10 +89,11 @@ class Trainer:
         init: a model file to start from (fine-tuning); its label_scale is kept.
         progress: a :class:`dc2core.progress.Progress`.
         data_description: free text recorded in the provenance (dataset folder).
+        extra_provenance: more keys for the saved models' provenance (e.g. ``dc2 calibrate``'s).
     """
 
     def __init__(self, config, train_cases, val_cases, run_dir, *, device="cpu", resume=False, init=None,
-                 progress=None, data_description=""):
+                 progress=None, data_description="", extra_provenance=None):
         from ..runtime import resolve_device, setup_torch
 
         self.torch = torch = setup_torch()
@@ -111,6 +112,7 @@ class Trainer:
             if not dist.is_initialized():
                 dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         self.progress, self.data_description = progress, data_description
+        self.extra_provenance = dict(extra_provenance or {})
         n = config.model.n_frames
         for c in train_cases + val_cases:
             if c.frames.shape[-1] != config.model.size or c.frames.shape[0] < n + 1:
@@ -178,7 +180,7 @@ class Trainer:
         prov = {"data": self.data_description, "epochs": self.epoch + 1, "metrics": metrics,
                 "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_description(),
                 "train_cases": [c.case for c in self.train_cases], "val_cases": [c.case for c in self.val_cases],
-                "world_size": self.world, "device": str(self.device)}
+                "world_size": self.world, "device": str(self.device), **self.extra_provenance}
         save_model(self.run_dir / name, self.net, self.cfg, label_scale=self.label_scale,
                    training_data=self.summary, provenance=prov)
 

@@ -1,0 +1,107 @@
+"""``dc2 calibrate``: adapt motion estimation to the user's probe from 1-10 tracked sweeps."""
+from __future__ import annotations
+
+from ..options import NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
+
+NAME = "calibrate"
+HELP = "adapt motion estimation to your probe from 1-10 tracked sweeps (writes a --model file)"
+DESCRIPTION = """Adapt motion estimation to your probe from 1 to 10 tracked sweeps in any format DC2
+reads (PLUS .igs.mha / .seq.mha, Slicer .seq.nrrd, TUS-REC .h5, or a video / image folder with
+--pixel-spacing and one --poses-csv per sweep). All sweeps must have one frame size and pixel
+spacing (one probe, one depth setting).
+
+Without --base, or with a .json --base: fits the hybrid estimator (in-plane motion by
+registration, out-of-plane by speckle decorrelation with per-depth curves calibrated on these
+sweeps) and writes MODEL.json. With a .safetensors --base: fine-tunes that motion network on the
+sweeps (as dc2 train --init) and writes MODEL.safetensors. Either file is an ordinary --model for
+dc2 reconstruct, dc2 batch and dc2 evaluate, and records in its provenance the sweeps, frame size,
+pixel spacing and probe settings it was calibrated on."""
+
+
+def configure(p) -> None:
+    from ..progress import add_progress_argument
+
+    p.add_argument("sweeps", nargs="+", metavar="TRACKED_SWEEP", help="tracked sweeps of the probe (1-10)")
+    p.add_argument("--out", required=True, help="the model to write: MODEL.json (hybrid) or MODEL.safetensors "
+                                                "(with a .safetensors --base)")
+    p.add_argument("--base", help="start from this model: a hybrid .json (its settings) or a .safetensors network "
+                                  "(fine-tuned)")
+    p.add_argument("--pixel-spacing", type=POS_FLOAT, nargs=2, metavar=("SX", "SY"),
+                   help="pixel spacing in mm for inputs that do not carry it")
+    p.add_argument("--poses-csv", nargs="+", metavar="CSV",
+                   help="one poses CSV per sweep, in order (per-frame frame_to_world: index + 16 numbers), for "
+                        "videos and image folders")
+    p.add_argument("--epochs", type=POS_INT, default=4, help="fine-tuning epochs of a network (default 4)")
+    p.add_argument("--lr", type=POS_FLOAT, default=None, help="fine-tuning learning rate (default: the preset's)")
+    p.add_argument("--seed", type=NONNEG_INT, default=0, help="fine-tuning seed (default 0)")
+    p.add_argument("--device", type=argparse_type(device_name), default="cpu",
+                   help="where a network is fine-tuned: cpu (default), cuda, cuda:N, auto")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing MODEL")
+    add_progress_argument(p)
+
+
+def _read(paths, spacing, poses_csv):
+    from ..errors import DC2Error
+    from ..io import read_sweep
+
+    if poses_csv and len(poses_csv) != len(paths):
+        raise DC2Error(f"--poses-csv needs one CSV per sweep: {len(paths)} sweeps, {len(poses_csv)} CSVs")
+    csvs = poses_csv or [None] * len(paths)
+    return [read_sweep(p, masks=None, spacing=spacing, poses_csv=c) for p, c in zip(paths, csvs)]
+
+
+def run(args) -> int:
+    import time
+    from pathlib import Path
+
+    from ..errors import DC2Error
+    from ..io.outputs import check_new_path
+    from ..progress import Progress
+    from ..training.calibrate import calibrate_hybrid, calibration_provenance, check_calibration_sweeps
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    base = Path(args.base) if args.base else None
+    network = base is not None and base.suffix.lower() == ".safetensors"
+    if base is not None and base.suffix.lower() not in (".json", ".safetensors"):
+        raise DC2Error("--base must be a hybrid .json or a .safetensors network", path=base)
+    if base is not None and not base.is_file():
+        raise DC2Error("--base model not found", path=base)
+    want = ".safetensors" if network else ".json"
+    if out.suffix.lower() != want:
+        raise DC2Error(f"--out must end in {want} ({'a fine-tuned network' if network else 'a hybrid estimator'})",
+                       path=out)
+    check_new_path(out, overwrite=args.overwrite)
+    base_est = None
+    if base is not None and not network:
+        from ..estimators import load_estimator
+
+        base_est = load_estimator(base)
+        if base_est.kind != "hybrid":
+            raise DC2Error(f"a .json --base must be a hybrid estimator, found kind {base_est.kind!r}", path=base)
+    sweeps = _read(args.sweeps, tuple(args.pixel_spacing) if args.pixel_spacing else None, args.poses_csv)
+    check_calibration_sweeps(sweeps, args.sweeps)
+    progress = Progress(args.progress_format)
+    if network:
+        from ..runtime import setup_torch
+        from ..training.calibrate import finetune_network
+
+        setup_torch()
+        prov = calibration_provenance(sweeps, args.sweeps, base=base)
+        finetune_network(base, sweeps, out, epochs=args.epochs, seed=args.seed, lr=args.lr, device=args.device,
+                         provenance=prov, progress=progress)
+        what = f"{base.name} fine-tuned for {args.epochs} epochs"
+    else:
+        est = calibrate_hybrid(sweeps, base=base_est, progress=progress)
+        est.provenance = calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0)
+        from ..io.outputs import atomic_file
+
+        with atomic_file(out, overwrite=args.overwrite) as tmp:
+            est.save(tmp)
+        what = (f"hybrid estimator (sign {est.sign:+.0f}, {100 * est.sign_agreement:.0f} % of the calibration gaps "
+                "move that way)")
+    progress.close()
+    print(f"dc2 calibrate: {out}: {what}, from {len(sweeps)} sweeps ({sum(s.n_frames for s in sweeps)} frames, "
+          f"{sweeps[0].shape[0]}x{sweeps[0].shape[1]} at {sweeps[0].spacing[0]:.4g} x {sweeps[0].spacing[1]:.4g} mm) "
+          f"in {time.perf_counter() - t0:.0f} s")
+    return 0
