@@ -170,9 +170,11 @@ def plan_styled_sweep(rng: np.random.Generator, n_frames: int, *, kind: str, lon
     pivot = float(rng.uniform(*fan_pivot_range(probe_radius, half_angle_deg))) if fan else float(rng.uniform(25.0, 70.0))
     reach = gland_reach_deg(center_y, half_length, probe_radius, pivot)
     span = 2 * reach * (1 + rng.uniform(-0.1, 0.25))
-    lo, hi = (0.15, 0.6) if fan else (0.12, 0.5)
     net = max(n_frames - 1, 1) * max(1.0 - 0.35 * long_reversals, 0.3)  # frames of net progress: a reversal goes back and on again
-    per_frame = float(np.clip(span / max(net, 1) * rng.uniform(0.8, 1.2), lo, hi))
+    if fan:  # the hand fans at its own pace (0.15-0.6 degrees per frame), across as much of the gland as that covers
+        per_frame = float(rng.uniform(0.15, 0.6))
+    else:
+        per_frame = float(np.clip(span / max(net, 1) * rng.uniform(0.8, 1.2), 0.12, 0.5))
     span = min(span, per_frame * net) if n_frames > 1 else 0.0
     centre = rng.normal(0, 0.08) * reach
     rate = 0.5 if fan else 1.0

@@ -73,13 +73,26 @@ def _probe_settings(sweep, path) -> dict | None:
     return None
 
 
+def _common_probe(probes: list) -> dict | None:
+    """The settings every sweep's files agree on, those that vary, and each sweep's (None: no file says)."""
+    known = [p for p in probes if p]
+    if not known:
+        return None
+    keys = set.intersection(*(set(p["settings"]) for p in known))
+    first = known[0]["settings"]
+    common = {k: first[k] for k in sorted(keys) if all(p["settings"][k] == first[k] for p in known)}
+    families = {p.get("family") for p in known}
+    return {"family": families.pop() if len(families) == 1 else None, "settings": common,
+            "varies": sorted(keys - set(common)), "known_for": f"{len(known)} of {len(probes)} sweeps",
+            "per_sweep": probes}
+
+
 def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = None) -> dict:
     """What a calibrated model records: sweeps, frame size, pixel spacing, probe settings."""
     from .. import __version__
     from ..checkpoint import machine_description
 
     probes = [_probe_settings(s, p) for s, p in zip(sweeps, paths)]
-    known = [p for p in probes if p]
     return {
         "calibrated_by": "dc2 calibrate",
         "dc2_version": __version__,
@@ -91,8 +104,7 @@ def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = 
         "n_gaps": int(sum(s.n_frames - 1 for s in sweeps)),
         "frame_size": [int(sweeps[0].shape[0]), int(sweeps[0].shape[1])],
         "pixel_spacing_mm": [float(v) for v in sweeps[0].spacing],
-        "probe": known[0] if known and all(k["settings"] == known[0]["settings"] for k in known) else
-        ({"per_sweep": probes} if known else None),
+        "probe": _common_probe(probes),
         **({"seconds": round(seconds, 1)} if seconds is not None else {}),
     }
 

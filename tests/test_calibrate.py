@@ -1,0 +1,120 @@
+"""dc2 calibrate: a hybrid estimator (or a fine-tuned network) from a few tracked sweeps of one
+probe, an ordinary --model file carrying its provenance; bad inputs refused with one line."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dc2core.cli import main
+from dc2core.estimators import HybridEstimator, load_estimator
+
+SIZE = ["--height", "112", "--width", "144", "--probe-family", "endocavity", "--progress-format", "none"]
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory):
+    """Three tracked sweeps of one probe family (PLUS metafiles + the simulator's sidecars)."""
+    d = tmp_path_factory.mktemp("cal")
+    paths = []
+    for seed in (1, 2, 3):
+        p = d / f"s{seed}.igs.mha"
+        assert main(["simulate", "--out", str(p), "--seed", str(seed), "--frames", "14", *SIZE]) == 0
+        paths.append(p)
+    short = d / "short.igs.mha"
+    assert main(["simulate", "--out", str(short), "--seed", "4", "--frames", "6", *SIZE]) == 0
+    other = d / "deeper.igs.mha"
+    assert main(["simulate", "--out", str(other), "--seed", "5", "--frames", "14", *SIZE, "--probe", "depth_mm=80"]) == 0
+    small = d / "small.igs.mha"
+    assert main(["simulate", "--out", str(small), "--seed", "6", "--frames", "14", "--height", "96", "--width", "144",
+                 "--probe-family", "endocavity", "--progress-format", "none"]) == 0
+    from dc2core.io import read_sweep, write_plus_metafile
+
+    untracked = d / "untracked.igs.mha"
+    write_plus_metafile(read_sweep(paths[0]).with_(poses=None, masks=None), untracked)
+    return {"ok": paths, "short": short, "deeper": other, "small": small, "untracked": untracked}
+
+
+def test_calibrate_writes_a_hybrid_model_with_provenance(sweeps, tmp_path, capsys):
+    out = tmp_path / "probe.json"
+    assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--out", str(out), "--progress-format", "none"]) == 0
+    assert "2 sweeps" in capsys.readouterr().out
+    est = load_estimator(out)
+    assert isinstance(est, HybridEstimator) and len(est.curves) == est.n_depths
+    prov = json.loads(out.read_text())["provenance"]
+    assert prov["n_sweeps"] == 2 and [s["name"] for s in prov["sweeps"]] == ["s1", "s2"]
+    assert prov["frame_size"] == [112, 144] and prov["calibrated_by"] == "dc2 calibrate"
+    from dc2core.io import read_sweep
+
+    s = read_sweep(sweeps["ok"][2])
+    np.testing.assert_allclose(prov["pixel_spacing_mm"], s.spacing)
+    assert prov["probe"]["family"] == "endocavity" and prov["probe"]["settings"]["center_frequency_mhz"] == 6.5
+    # an ordinary --model: it estimates a held-out sweep of the probe
+    pred = est.predict(s.with_(poses=None))
+    assert pred.params.shape == (13, 6) and pred.std is not None and pred.warnings == ()
+    # --overwrite is needed to replace it; a .json base reuses its settings
+    assert main(["calibrate", str(sweeps["ok"][0]), "--out", str(out), "--progress-format", "none"]) == 2
+    assert main(["calibrate", str(sweeps["ok"][0]), "--base", str(out), "--out", str(out), "--overwrite",
+                 "--progress-format", "none"]) == 0
+    assert json.loads(out.read_text())["provenance"]["base"] == str(out)
+
+
+def test_calibrated_model_runs_in_reconstruct(sweeps, tmp_path):
+    model = tmp_path / "probe.json"
+    assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--out", str(model), "--progress-format", "none"]) == 0
+    out = tmp_path / "rec"
+    r = subprocess.run([sys.executable, "-m", "dc2core", "reconstruct", str(sweeps["ok"][2]), "--model", str(model),
+                        "--out", str(out), "--no-segmentation", "--progress-format", "none"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(next(out.glob("*.json")).read_text()) if list(out.glob("*.json")) else {}
+    assert "hybrid" in json.dumps(report)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("untracked", "has no tracking"), ("short", "has 6 frames"), ("deeper", "pixel spacing"),
+    ("small", "frames are 96 x 144 pixels"),
+])
+def test_bad_inputs_one_line_nothing_written(sweeps, tmp_path, capsys, case, match):
+    out = tmp_path / "m.json"
+    assert main(["calibrate", str(sweeps["ok"][0]), str(sweeps[case]), "--out", str(out),
+                 "--progress-format", "none"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0] and str(sweeps[case]) in err[0], err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_bad_options(sweeps, tmp_path, capsys):
+    s = str(sweeps["ok"][0])
+    assert main(["calibrate", s, "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert "must end in .json" in capsys.readouterr().err
+    lin = tmp_path / "lin.json"
+    lin.write_text(json.dumps({"kind": "linear", "params": [0, 0, 0.1, 0, 0, 0]}))
+    assert main(["calibrate", s, "--base", str(lin), "--out", str(tmp_path / "m.json")]) == 2
+    assert "must be a hybrid" in capsys.readouterr().err
+    assert main(["calibrate", s, "--base", str(tmp_path / "none.json"), "--out", str(tmp_path / "m.json")]) == 2
+    assert main(["calibrate", *[s] * 11, "--out", str(tmp_path / "m.json")]) == 2
+    assert "1 to 10" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lin.json"]
+
+
+def test_finetune_a_network(sweeps, tmp_path):
+    from dc2core.checkpoint import BUNDLED, load_motion_model
+
+    out = tmp_path / "ft.safetensors"
+    assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--base", str(BUNDLED), "--out", str(out), "--epochs", "1",
+                 "--progress-format", "none"]) == 0
+    m = load_motion_model(out)
+    cal = m.provenance["calibration"]
+    assert cal["n_sweeps"] == 2 and cal["frame_size"] == [112, 144] and cal["base"] == str(BUNDLED)
+    assert m.provenance["epochs"] == 1 and len(m.provenance["train_cases"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ft.safetensors"]  # the run folder is gone
+    est = load_estimator(out)
+    assert est.kind == "learned" and est.predict(load_sweep(sweeps["ok"][2])).params.shape == (13, 6)
+
+
+def load_sweep(p):
+    from dc2core.io import read_sweep
+
+    return read_sweep(p).with_(poses=None)
