@@ -12,7 +12,8 @@ import numpy as np
 from ..errors import DC2Error
 from .classical import fit_gaussian_curve
 
-__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps"]
+__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps",
+           "turn_costs", "reversal_signs"]
 
 
 @dataclass(frozen=True)
@@ -249,3 +250,74 @@ def smooth_gaps(values: np.ndarray, window: int) -> np.ndarray:
     num = np.apply_along_axis(lambda c: np.convolve(c, k, mode="same"), 0, np.where(ok, v, 0.0))
     den = np.apply_along_axis(lambda c: np.convolve(c, k, mode="same"), 0, ok.astype(float))
     return np.where(den > 0, num / np.maximum(den, 1e-12), np.nan)
+
+
+def turn_costs(d, d_pairs, var_pairs, *, max_mm: float, cap: float = 9.0) -> tuple[np.ndarray, np.ndarray]:
+    """Costs of going on and of turning back at every inner frame of a sweep.
+
+    Frames ``c - k`` and ``c + k`` around frame ``c`` are ``before + after`` apart if the probe
+    went on (the sums of the ``k`` gaps' distances on either side) and ``|before - after|`` if it
+    turned back at ``c``. Each hypothesis costs half the squared standardised misfit of the
+    measured distance, per patch (capped at ``cap``: one odd patch is not evidence), summed over
+    ``k`` and the patches. A pair whose going-on distance exceeds ``max_mm`` (beyond the
+    calibrated curve, where the speckle has decorrelated and the distance saturates) says nothing.
+
+    Args:
+        d: (G, P) per-gap distances, mm.
+        d_pairs, var_pairs: (G-1, K, P) distance (mm) and variance (mm^2) between frames
+            ``c - k`` and ``c + k`` for ``c = 1 .. G-1``, ``k = 1 .. K`` (NaN where outside the sweep).
+
+    Returns:
+        (on, back), each (G-1,).
+    """
+    g, k_max = d.shape[0], d_pairs.shape[1]
+    csum = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(np.nan_to_num(d), axis=0)])
+    on, back = np.zeros(g - 1), np.zeros(g - 1)
+    for c in range(1, g):
+        for k in range(1, k_max + 1):
+            if c - k < 0 or c + k > g:
+                break
+            before, after = csum[c] - csum[c - k], csum[c + k] - csum[c]
+            dd, vv = d_pairs[c - 1, k - 1], var_pairs[c - 1, k - 1]
+            ok = np.isfinite(dd) & np.isfinite(vv) & (before + after <= max_mm)
+            if not ok.any():
+                continue
+            on[c - 1] += np.minimum((dd[ok] - (before + after)[ok]) ** 2 / vv[ok], cap).sum() / 2
+            back[c - 1] += np.minimum((dd[ok] - np.abs(before - after)[ok]) ** 2 / vv[ok], cap).sum() / 2
+    return on, back
+
+
+def reversal_signs(on, back, *, penalty: float, back_cost: float, spacing: int = 2) -> np.ndarray:
+    """Elevational direction of every gap, +1 forwards (the calibration's way) or -1 back.
+
+    ``on`` and ``back`` (G-1,) are the costs of going on and of turning at each inner frame
+    (:func:`turn_costs`). The direction sequence of least total cost is found by dynamic
+    programming over two states, forwards and back, with ``penalty`` per turn and ``back_cost``
+    per gap spent going back: the sweep starts forwards and mostly goes forwards, so a stretch
+    going back needs evidence at both of its ends (one turn seen and its return missed would
+    otherwise reverse the rest of the sweep). A smooth turn favours turning at several frames in
+    a row, so a turn is allowed only where its evidence (``on - back``) is the largest within
+    ``spacing`` frames either side; turns are then at least that far apart.
+
+    Returns:
+        (G,) +1 / -1.
+    """
+    on, back = np.asarray(on, float), np.asarray(back, float).copy()
+    ev = on - back
+    for c in range(len(ev)):
+        if ev[c] < ev[max(c - spacing, 0):c + spacing + 1].max():
+            back[c] = np.inf
+    g = len(on) + 1
+    best = np.zeros((g, 2))  # state 0: forwards, 1: back
+    came = np.zeros((g, 2), dtype=int)
+    best[0, 1] = np.inf
+    for t in range(1, g):
+        for s in (0, 1):
+            stay, switch = best[t - 1, s] + on[t - 1], best[t - 1, 1 - s] + back[t - 1] + penalty
+            best[t, s], came[t, s] = (stay, s) if stay <= switch else (switch, 1 - s)
+            best[t, s] += back_cost * s
+    states = np.zeros(g, dtype=int)
+    states[-1] = int(np.argmin(best[-1]))
+    for t in range(g - 1, 0, -1):
+        states[t - 1] = came[t, states[t]]
+    return np.where(states == 0, 1.0, -1.0)

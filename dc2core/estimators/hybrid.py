@@ -26,13 +26,23 @@ Per gap ``i`` (frames ``a = I_i``, ``b = I_(i+1)``):
    (:func:`~dc2core.estimators.classical.fit_plane`) and so tz, ax, ay
    (:func:`~dc2core.estimators.classical.plane_to_params`).
 
-**Sign.** Decorrelation measures ``|z|`` only. The speckle cannot tell forwards from
-backwards, so ``sign`` is the dominant direction of the calibration sweeps' elevational
-motion at the field's centre (``sign_agreement``: the fraction of calibration gaps moving
-that way). It is applied to the whole distance field, so tz, ax and ay keep the relations
-the plane gives them (a tilt about an axis behind the field moves every patch the same way);
-a probe that reverses, or a motion whose plane crosses the field (a rotation about an axis
-inside it), is reconstructed wrongly there. This is a known limit, not estimated.
+**Sign.** Decorrelation measures ``|z|`` only: the speckle of one pair of frames cannot tell
+forwards from backwards. ``sign`` is the dominant direction of the calibration sweeps'
+elevational motion at the field's centre (``sign_agreement``: the fraction of calibration
+gaps moving that way); it applies to the whole distance field, so tz, ax and ay keep the
+relations the plane gives them (a tilt about an axis behind the field moves every patch the
+same way). **Turning back** is seen from frames further apart (``detect_reversals``): frames
+``c - k`` and ``c + k`` around a frame ``c`` where the probe turned are close (distance
+``|before - after|``), while on a probe that went on they are ``before + after`` apart. The
+pairs ``k = 1 .. turn_frames`` are compared on the in-plane-compensated patches with a second
+set of per-depth curves calibrated on frames two apart, only where the going-on distance is
+inside that curve's calibrated range (beyond it the speckle has decorrelated and says
+nothing); a two-state dynamic programme (forwards / back, ``reversal_penalty`` per turn,
+``back_cost`` per gap going back, turns at least 3 frames apart) chooses the directions, so a
+stretch going back needs evidence at both of its ends. Known limits: a motion whose plane
+crosses the field (a rotation about an axis inside it) is reconstructed wrongly there; a turn
+made while the probe barely moves, or a reversal shorter than about 3 frames, is missed; a
+sweep that mostly goes against the calibration's direction is reversed as a whole.
 
 **Uncertainty.** ``std`` per gap: for tz, ax, ay the plane fit's covariance from the patch
 spreads, scaled per DOF so that on the calibration sweeps the normalised errors have unit
@@ -50,7 +60,8 @@ import numpy as np
 from ..errors import DC2Error
 from .base import MotionEstimate, motion_estimate, save_json
 from .classical import no_sweeps_error, plane_to_params, training_params
-from .decorrelation import DepthCurve, PatchGrid, compensated_correlations, fit_plane_map, patch_grid, smooth_gaps
+from .decorrelation import (DepthCurve, PatchGrid, compensated_correlations, fit_plane_map, patch_grid, reversal_signs,
+                            smooth_gaps, turn_costs)
 from .registration import (RegistrationConfig, params_to_warp, register_sweep, registration_warnings,
                            sweep_field)
 
@@ -67,6 +78,10 @@ class HybridEstimator:
         smooth_gaps: correlations are averaged over this many consecutive gaps (1 = none).
         debias: map each depth row's inverted curve to the mean true distance (see
             :meth:`DepthCurve.set_errors`); False keeps the plain inverse.
+        detect_reversals: find where the probe turns back from frames two apart
+            (:func:`~dc2core.estimators.decorrelation.reversal_signs`, with ``reversal_penalty``
+            per turn and ``back_cost`` per gap going back, comparing frames up to ``turn_frames``
+            either side of each frame); ``skip_curves`` are the depth rows' curves for frames two apart.
         curves: one :class:`DepthCurve` per depth row (after ``fit``).
         sign: +1 / -1, the calibration sweeps' dominant elevational direction.
         sign_agreement: fraction of calibration gaps moving that way.
@@ -85,7 +100,12 @@ class HybridEstimator:
     patch_mm: float = 5.0
     smooth_gaps: int = 1
     debias: bool = False
+    detect_reversals: bool = True
+    reversal_penalty: float = 10.0
+    back_cost: float = 0.3
+    turn_frames: int = 4
     curves: list = field(default_factory=list)
+    skip_curves: list = field(default_factory=list)
     sign: float = 1.0
     sign_agreement: float = 1.0
     prior_mean: list = field(default_factory=lambda: [0.0] * 3)
@@ -102,6 +122,7 @@ class HybridEstimator:
             raise DC2Error(f"a hybrid estimator needs n_depths, n_lateral, smooth_gaps >= 1 and patch_mm > 0, got "
                            f"{self.n_depths}, {self.n_lateral}, {self.smooth_gaps}, {self.patch_mm}")
         self.curves = [c if isinstance(c, DepthCurve) else DepthCurve(**c) for c in self.curves]
+        self.skip_curves = [c if isinstance(c, DepthCurve) else DepthCurve(**c) for c in self.skip_curves]
 
     # -- measurements ------------------------------------------------------------------------
     def measure(self, sweep, *, progress=None) -> dict:
@@ -112,27 +133,39 @@ class HybridEstimator:
         grid = patch_grid(fld, sweep.spacing, n_depths=self.n_depths, n_lateral=self.n_lateral,
                           patch_mm=self.patch_mm)
         reg = register_sweep(sweep.frames, sweep.spacing, fld, self.registration, progress=progress)
-        rho = np.stack([compensated_correlations(sweep.frames[i], sweep.frames[i + 1],
-                                                 params_to_warp(*reg["params"][i], sweep.spacing), grid)
-                        for i in range(sweep.n_frames - 1)])
-        return {"inplane": reg["params"], "rho": smooth_gaps(rho, self.smooth_gaps), "grid": grid,
-                "failed": reg["failed"]}
+        warps = [np.vstack([params_to_warp(*p, sweep.spacing), [0.0, 0.0, 1.0]]) for p in reg["params"]]
+        f = sweep.frames
+        rho = np.stack([compensated_correlations(f[i], f[i + 1], warps[i][:2], grid) for i in range(len(warps))])
+        # frames c - k and c + k (b(q) = a(A_(c-k) ... A_(c+k-1) q)): did the probe go on or turn back at c?
+        g, k_max = len(warps), self.turn_frames if self.detect_reversals else 0
+        pairs = np.full((max(g - 1, 0), k_max, len(grid.band)), np.nan)
+        for c in range(1, g if k_max else 1):
+            for k in range(1, k_max + 1):
+                if c - k < 0 or c + k > g:
+                    break
+                a = np.eye(3)
+                for j in range(c - k, c + k):
+                    a = a @ warps[j]
+                pairs[c - 1, k - 1] = compensated_correlations(f[c - k], f[c + k], a[:2], grid)
+        rho2 = pairs[:, 0] if k_max else np.zeros((0, len(grid.band)))
+        return {"inplane": reg["params"], "rho": smooth_gaps(rho, self.smooth_gaps), "rho2": rho2, "pairs": pairs,
+                "grid": grid, "failed": reg["failed"]}
 
-    def _distances(self, rho, grid: PatchGrid):
+    def _distances(self, rho, grid: PatchGrid, curves=None):
         """(distance mm, calibrated error variance mm^2) of every patch of one or more gaps."""
         d = np.full(np.shape(rho), np.nan)
         v = np.full(np.shape(rho), np.nan)
-        for k, curve in enumerate(self.curves):
+        for k, curve in enumerate(self.curves if curves is None else curves):
             sel = grid.band == k
             d[..., sel], v[..., sel] = curve.debiased(rho[..., sel])
         return d, v
 
-    def _out_of_plane(self, d, v, grid: PatchGrid):
+    def _out_of_plane(self, d, v, grid: PatchGrid, sign: float):
         """(tz, ax, ay) and their std (3,) for one gap, or None without 3 usable patches."""
         ok = np.isfinite(d) & np.isfinite(v)
         if ok.sum() < 3:
             return None
-        coef, cov = fit_plane_map(self.sign * d[ok], grid.centre_mm[ok, 0], grid.centre_mm[ok, 1], v[ok],
+        coef, cov = fit_plane_map(sign * d[ok], grid.centre_mm[ok, 0], grid.centre_mm[ok, 1], v[ok],
                                   self.prior_mean, self.prior_cov)
         tz, ax, ay = plane_to_params(coef)
         std = np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.array([1.0, 180 / math.pi, 180 / math.pi])
@@ -145,15 +178,27 @@ class HybridEstimator:
         blind = []
         out[:, [0, 1, 5]] = meas["inplane"]
         d, v = self._distances(meas["rho"], meas["grid"])
+        signs = self._signs(d, meas)
         for i in range(n):
-            r = self._out_of_plane(d[i], v[i], meas["grid"])
+            r = self._out_of_plane(d[i], v[i], meas["grid"], signs[i])
             if r is None:
                 out[i, 2:5] = self.fallback[2:5]
                 raw_std[i] = np.nan
                 blind.append(i)
             else:
                 out[i, 2:5], raw_std[i] = r
-        return out, raw_std, blind
+        return out, raw_std, blind, signs
+
+    def _signs(self, d, meas) -> np.ndarray:
+        """(T-1,) elevational direction of every gap: the calibration's, or with reversal
+        detection the calibration's except where frames two apart show the probe going back."""
+        n = d.shape[0]
+        if not (self.detect_reversals and self.skip_curves and n > 1 and len(meas["rho2"]) == n - 1):
+            return np.full(n, self.sign)
+        dd, vv = self._distances(meas["pairs"], meas["grid"], self.skip_curves)
+        reach = min(float(c.dist_mm[-1]) for c in self.skip_curves)  # the calibrated range of frames two apart
+        on, back = turn_costs(d, dd, vv, max_mm=reach)
+        return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost)
 
     # -- protocol ----------------------------------------------------------------------------
     def fit(self, train_sweeps) -> "HybridEstimator":
@@ -168,7 +213,9 @@ class HybridEstimator:
             rel = np.linalg.inv(mot[:-1]) @ mot[1:]
             pts = np.concatenate([g.centre_mm, np.zeros((len(g.band), 1)), np.ones((len(g.band), 1))], 1)
             z = np.einsum("tj,pj->tp", rel[:, 2, :], pts)  # elevation of b's patch centres in a's frame
-            kept.append((p, meas, z, rel[:, 2, [3, 0, 1]]))
+            rel2 = np.linalg.inv(mot[:-2]) @ mot[2:]
+            z2 = np.einsum("tj,pj->tp", rel2[:, 2, :], pts)  # frames two apart
+            kept.append((p, meas, z, rel[:, 2, [3, 0, 1]], z2))
         if not kept:
             raise no_sweeps_error()
         allp = np.concatenate([k[0] for k in kept])
@@ -177,30 +224,30 @@ class HybridEstimator:
         self.prior_mean = coefs.mean(0).tolist()
         self.prior_cov = (np.cov(coefs.T) + np.diag([1e-4, 1e-8, 1e-8])).tolist() if len(coefs) > 3 else \
             np.diag([1.0, 1e-2, 1e-2]).tolist()
-        centre_z = np.concatenate([(k[2] * 1.0).mean(1) for k in kept])
+        centre_z = np.concatenate([k[2].mean(1) for k in kept])
         self.sign = 1.0 if centre_z.mean() >= 0 else -1.0
         self.sign_agreement = float(np.mean(np.sign(centre_z) == self.sign))
         band_data = []
         for k in range(self.n_depths):
-            rho = np.concatenate([m["rho"][:, m["grid"].band == k].ravel() for _, m, _, _ in kept])
-            z = np.concatenate([zz[:, m["grid"].band == k].ravel() for _, m, zz, _ in kept])
-            band_data.append((rho, z))
-        everything = DepthCurve.fit(np.concatenate([r for r, _ in band_data]), np.concatenate([z for _, z in band_data]))
+            rho = np.concatenate([m["rho"][:, m["grid"].band == k].ravel() for _, m, _, _, _ in kept])
+            z = np.concatenate([zz[:, m["grid"].band == k].ravel() for _, m, zz, _, _ in kept])
+            rho2 = np.concatenate([m["rho2"][:, m["grid"].band == k].ravel() for _, m, _, _, _ in kept])
+            z2 = np.concatenate([zz[:, m["grid"].band == k].ravel() for _, m, _, _, zz in kept])
+            band_data.append((rho, z, rho2, z2))
+        everything = DepthCurve.fit(np.concatenate([b[0] for b in band_data]), np.concatenate([b[1] for b in band_data]))
         if everything is None:
             raise DC2Error("cannot calibrate the decorrelation curves: the calibration sweeps give fewer than 20 "
                            "usable patch correlations (frames flat, or too few gaps)")
-        self.curves = []
-        for rho, z in band_data:
-            c = DepthCurve.fit(rho, z) or DepthCurve(**everything.to_dict())
-            c.set_errors(rho, z, debias=self.debias)
-            if not c.err_var:
-                c.set_errors(np.concatenate([r for r, _ in band_data]), np.concatenate([z for _, z in band_data]),
-                             debias=self.debias)
-            self.curves.append(c)
+        self.curves = [self._curve(b[0], b[1], everything, band_data, 0) for b in band_data]
+        self.skip_curves = []
+        if self.detect_reversals:
+            skip_all = DepthCurve.fit(np.concatenate([b[2] for b in band_data]), np.concatenate([b[3] for b in band_data]))
+            if skip_all is not None:
+                self.skip_curves = [self._curve(b[2], b[3], skip_all, band_data, 2) for b in band_data]
         # uncertainty, measured on the calibration sweeps themselves
         err_in, norm_out = [], []
-        for p, meas, _, _ in kept:
-            est, raw_std, _ = self._estimate(meas)
+        for p, meas, *_ in kept:
+            est, raw_std, _, _ = self._estimate(meas)
             err_in.append(est[:, [0, 1, 5]] - p[:, [0, 1, 5]])
             ok = np.isfinite(raw_std).all(1)
             norm_out.append((est[ok][:, 2:5] - p[ok][:, 2:5]) / np.maximum(raw_std[ok], 1e-9))
@@ -209,12 +256,22 @@ class HybridEstimator:
         self.plane_scale = (np.sqrt(np.mean(nz ** 2, 0)) if len(nz) else np.ones(3)).tolist()
         return self
 
+    def _curve(self, rho, z, everything, band_data, col) -> DepthCurve:
+        """One depth row's curve and its error calibration (the all-rows curve where a row has too little data)."""
+        c = DepthCurve.fit(rho, z) or DepthCurve(**{**everything.to_dict(), "err_dist_mm": [], "err_mean_mm": [],
+                                                    "err_var": []})
+        c.set_errors(rho, z, debias=self.debias)
+        if not c.err_var:
+            c.set_errors(np.concatenate([b[col] for b in band_data]), np.concatenate([b[col + 1] for b in band_data]),
+                         debias=self.debias)
+        return c
+
     def predict(self, sweep, *, progress=None) -> MotionEstimate:
         """Motion of every gap [mm, deg] with its per-gap std (see the module docstring)."""
         if not self.curves:
             raise DC2Error("HybridEstimator.predict called before fit (or load)")
         meas = self.measure(sweep, progress=progress)
-        out, raw_std, blind = self._estimate(meas)
+        out, raw_std, blind, signs = self._estimate(meas)
         std = np.zeros_like(out)
         std[:, [0, 1, 5]] = self.inplane_rms
         std[:, 2:5] = raw_std * np.asarray(self.plane_scale)
@@ -223,10 +280,15 @@ class HybridEstimator:
         if blind:
             warnings.append(f"hybrid: {len(blind)} of {len(out)} gaps had fewer than 3 usable patches; their "
                             "out-of-plane motion is the calibration sweeps' mean")
+        turns = (np.nonzero(np.diff(signs) != 0)[0] + 1).tolist()
+        if turns:
+            warnings.append(f"hybrid: the probe turned back {len(turns)} time(s) (at gaps {turns[:10]}"
+                            f"{' ...' if len(turns) > 10 else ''}), found from frames two apart")
         warnings += self._probe_warnings(sweep)
         return motion_estimate(out, std=std, warnings=warnings,
                                details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],
-                                        "patch_correlation": meas["rho"]})
+                                        "patch_correlation": meas["rho"], "elevation_sign": signs,
+                                        "turns": turns})
 
     def _probe_warnings(self, sweep) -> list[str]:
         cal = self.provenance.get("pixel_spacing_mm")
@@ -245,7 +307,9 @@ class HybridEstimator:
     def to_dict(self) -> dict:
         return {"kind": self.kind, "registration": self.registration.to_dict(), "n_depths": self.n_depths,
                 "n_lateral": self.n_lateral, "patch_mm": self.patch_mm, "smooth_gaps": self.smooth_gaps,
-                "debias": self.debias,
+                "debias": self.debias, "detect_reversals": self.detect_reversals,
+                "reversal_penalty": self.reversal_penalty, "back_cost": self.back_cost, "turn_frames": self.turn_frames,
+                "skip_curves": [c.to_dict() for c in self.skip_curves],
                 "curves": [c.to_dict() for c in self.curves], "sign": self.sign, "sign_agreement": self.sign_agreement,
                 "prior_mean": list(self.prior_mean), "prior_cov": [list(r) for r in self.prior_cov], "fallback": list(self.fallback),
                 "spread": list(self.spread),
@@ -260,7 +324,11 @@ class HybridEstimator:
         if missing:
             raise DC2Error(f"a hybrid model needs the keys {keys}, missing {missing}")
         m = cls(registration=RegistrationConfig.from_dict(d.get("registration")), provenance=dict(d.get("provenance") or {}),
-                debias=bool(d.get("debias", False)), **{k: d[k] for k in keys})
+                debias=bool(d.get("debias", False)), detect_reversals=bool(d.get("detect_reversals", False)),
+                reversal_penalty=float(d.get("reversal_penalty", 10.0)), back_cost=float(d.get("back_cost", 0.3)),
+                turn_frames=int(d.get("turn_frames", 4)),
+                skip_curves=list(d.get("skip_curves", [])),
+                **{k: d[k] for k in keys})
         if len(m.curves) != m.n_depths:
             raise DC2Error(f"a hybrid model needs {m.n_depths} depth curves, got {len(m.curves)}")
         return m

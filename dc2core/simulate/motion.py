@@ -194,11 +194,15 @@ def styled_sweep_poses(rng: np.random.Generator, plan: StyledSweepPlan, n_frames
     for _ in range(plan.n_reversals):
         at, length = int(rng.integers(0, max(n - 1, 1))), int(rng.integers(3, 9))
         speed[at:at + length] = -rng.uniform(0.3, 0.8)
-    for k in range(plan.long_reversals):  # spread over the sweep's middle, back at full speed
+    t, direction = np.arange(n), np.ones(n)
+    for k in range(plan.long_reversals):  # spread over the sweep's middle; the hand slows, turns, speeds up
         length = max(int(rng.uniform(0.10, 0.25) * n), 2)
         centre = (k + 1) / (plan.long_reversals + 1) * n + rng.uniform(-0.1, 0.1) * n
         at = int(np.clip(centre - length / 2, 1, max(n - length - 1, 1)))
-        speed[at:at + length] = -np.abs(speed[at:at + length])
+        turn = rng.uniform(1.5, 3.0)  # a turn takes about 4 x this many frames
+        back = 0.5 * (np.tanh((t - at) / turn) - np.tanh((t - at - length) / turn))  # 0 -> 1 -> 0
+        direction *= 1 - 2 * back
+    speed = speed * direction
     speed = np.maximum(speed, -1.5)
     prog = np.concatenate([[0.0], np.cumsum(speed[:-1])])
     top = prog.max() - prog.min()

@@ -202,3 +202,22 @@ def test_plane_prior_only_matters_without_data():
     np.testing.assert_allclose(coef, [0.2, 0.0, 0.01], atol=1e-4)
     coef, _ = fit_plane_map(z, x, y, np.full(z.size, 1e6), [0.1, 0, 0], np.eye(3) * 1e-6)
     np.testing.assert_allclose(coef, [0.1, 0, 0], atol=1e-3)
+
+
+def test_turning_back_is_found_from_frames_around_the_turn(volume, hybrid):
+    """The probe goes on, slows, turns back over 12 gaps and goes on again: frames on either side
+    of a turn are close, which the speckle shows; without that cue every gap goes forwards."""
+    t = np.arange(36)
+    direction = 1 - 2 * 0.5 * (np.tanh((t - 12) / 1.5) - np.tanh((t - 24) / 1.5))
+    p = np.zeros((36, 6))
+    p[:, 2] = 0.2 * direction
+    s = sweep_of(volume, p, start_z=-1.0).with_(poses=None)
+    est = hybrid.predict(s)
+    turns = est.details["turns"]
+    assert len(turns) == 2 and abs(turns[0] - 12) <= 2 and abs(turns[1] - 24) <= 2, turns
+    assert any("turned back 2 time(s)" in w for w in est.warnings)
+    assert np.mean(np.sign(est.params[:, 2]) == np.sign(p[:, 2])) > 0.85
+    blind = HybridEstimator.from_dict({**hybrid.to_dict(), "detect_reversals": False}).predict(s)
+    assert (blind.params[:, 2] > 0).all() and blind.details["turns"] == []
+    true_end = p[:, 2].sum()
+    assert abs(est.params[:, 2].sum() - true_end) < 0.3 * abs(blind.params[:, 2].sum() - true_end)

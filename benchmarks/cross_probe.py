@@ -1,0 +1,201 @@
+"""Cross-probe benchmark (issue 13, first measurement): motion estimates on probe families.
+
+For each of two probe families (``dc2 simulate-dataset --probe-family``), a few calibration
+sweeps and a few test sweeps with seeds used nowhere else are simulated. Each family's test
+sweeps are then estimated by
+
+- **registration**: in-plane motion by registration, out-of-plane 0 (no calibration);
+- **hybrid, 1 / 4 sweeps**: ``dc2 calibrate`` on 1 and on 4 calibration sweeps of the *same* family;
+- **hybrid, other family**: ``dc2 calibrate`` on the 4 calibration sweeps of the *other* family
+  (what a user gets with a model calibrated on another probe: uncalibrated for this one);
+- **linear motion**: the mean motion of the 4 calibration sweeps (the same data as hybrid, 4),
+  and leave-one-out over the test sweeps (the issue's baseline);
+- **DC2-Net (bundled)**: ``load_estimator(None)``, as it ships; with ``--finetune`` also the
+  bundled model fine-tuned by ``dc2 calibrate --base`` on the 4 calibration sweeps;
+
+and scored by :func:`dc2core.evaluation.evaluate_sweep` (trajectory metrics and per-DOF
+correlations; the masks are not read, so no Dice). The markdown table goes to ``--out`` and
+every per-sweep figure to the ``.json`` beside it.
+
+    python -m benchmarks.cross_probe --work cross-probe-work --out cross_probe.md
+
+Small by default (2 families x (4 calibration + 8 test) sweeps of 100-160 frames at 480 x 640):
+about 20-30 minutes on a 2-vCPU machine shared with other work.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+FAMILIES = ("endocavity", "abdominal")
+SEED = 4242  # seeds of this benchmark (calibration: SEED + 10 k, test: SEED + 10 k + 1); nowhere else
+
+
+def dc2(*args) -> float:
+    """Run ``dc2 ARGS`` (this checkout's); return its wall time in seconds."""
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "dc2core", *map(str, args), "--progress-format", "none"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"dc2 {' '.join(map(str, args))} failed:\n{r.stderr[-3000:]}")
+    return time.perf_counter() - t0
+
+
+def simulate(work: Path, family: str, k: int, args) -> tuple[list[Path], list[Path]]:
+    """(calibration sweeps, test sweeps) of one family."""
+    out = {}
+    for role, n, seed in (("cal", args.calibration, SEED + 10 * k), ("test", args.test, SEED + 10 * k + 1)):
+        d = work / f"{family}-{role}"
+        dc2("simulate-dataset", "--out", d, "--patients", n, "--seed", seed, "--frames", *args.frames,
+            "--height", args.height, "--width", args.width, "--probe-family", family, "--workers", args.workers)
+        rows = [line.split(",") for line in (d / "manifest.csv").read_text().splitlines()[1:]]
+        out[role] = [d / r[3] for r in rows]
+    return out["cal"], out["test"]
+
+
+def read(path):
+    from dc2core.io import read_sweep
+
+    return read_sweep(path, masks=None)
+
+
+def score(estimate, sweep) -> dict:
+    from dc2core.evaluation import evaluate_sweep
+
+    return evaluate_sweep(sweep, estimate)
+
+
+def summarise(rows: list[dict], lin_cal: list[dict], lin_loo: list[dict]) -> dict:
+    dr = np.array([r["drift_rate_percent"] for r in rows])
+    out = {"drift_rate_mean": float(dr.mean()), "drift_rate_std": float(dr.std(ddof=1)) if len(dr) > 1 else 0.0,
+           "drift_rate_median": float(np.median(dr)),
+           "final_drift_mean": float(np.mean([r["final_drift_mm"] for r in rows])),
+           "beats_linear_cal": int(sum(a["drift_rate_percent"] < b["drift_rate_percent"] for a, b in zip(rows, lin_cal))),
+           "beats_linear_loo": int(sum(a["drift_rate_percent"] < b["drift_rate_percent"] for a, b in zip(rows, lin_loo))),
+           "n": len(rows)}
+    for d in ("tx", "ty", "tz", "ax", "ay", "az"):
+        v = np.array([r[f"corr_{d}"] for r in rows], float)
+        out[f"corr_{d}"] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+    return out
+
+
+def run_family(family, other, cal, test, models, args) -> tuple[dict, dict]:
+    """Every estimator on the test sweeps of ``family``: ({label: summary}, {label: per-sweep rows})."""
+    from dc2core.estimators import LinearMotion, RegistrationEstimator, load_estimator
+
+    sweeps = [read(p) for p in test]
+    cal_sweeps = [read(p) for p in cal]
+    lin = LinearMotion()
+    lin.fit(cal_sweeps)
+    estimators = {
+        "registration (in-plane only)": RegistrationEstimator(),
+        f"hybrid, 1 {family} sweep": load_estimator(models[(family, 1)]),
+        f"hybrid, {args.calibration} {family} sweeps": load_estimator(models[(family, args.calibration)]),
+        f"hybrid, {args.calibration} {other} sweeps (uncalibrated)": load_estimator(models[(other, args.calibration)]),
+        f"linear, {args.calibration} {family} sweeps": lin,
+        "DC2-Net (bundled)": load_estimator(None),
+    }
+    if (family, "ft") in models:
+        estimators[f"DC2-Net fine-tuned, {args.calibration} {family} sweeps"] = load_estimator(models[(family, "ft")])
+    rows, seconds = {k: [] for k in estimators}, {k: 0.0 for k in estimators}
+    rows["linear, leave-one-out over the test sweeps"] = []
+    gaps = 0
+    for i, s in enumerate(sweeps):
+        blind = s.with_(poses=None)
+        for label, est in estimators.items():
+            t0 = time.perf_counter()
+            p = est.predict(blind).params
+            seconds[label] += time.perf_counter() - t0
+            rows[label].append({"case": s.name, **score(p, s)})
+        loo = LinearMotion()
+        loo.fit([x for j, x in enumerate(sweeps) if j != i])
+        rows["linear, leave-one-out over the test sweeps"].append({"case": s.name, **score(loo.predict(blind).params, s)})
+        gaps += s.n_frames - 1
+        print(f"  {family} {s.name}: " + ", ".join(f"{k.split(',')[0]} {v[-1]['drift_rate_percent']:.1f}"
+                                                    for k, v in rows.items()), file=sys.stderr, flush=True)
+    lin_cal, lin_loo = rows[f"linear, {args.calibration} {family} sweeps"], rows["linear, leave-one-out over the test sweeps"]
+    summary = {k: {**summarise(v, lin_cal, lin_loo),
+                   "frames_per_s": gaps / seconds[k] if seconds.get(k) and not k.startswith("linear") else None}
+               for k, v in rows.items()}
+    return summary, rows
+
+
+def table(results: dict, calib_seconds: dict, args) -> list[str]:
+    head = ("| test family | estimator | drift rate (%) mean ± std | median | final drift (mm) | r tX | r tY | r αZ "
+            "| r tZ | r αX | r αY | beats linear (cal.) | beats linear (LOO) | frames/s |")
+    lines = [head, "|" + "---|" * 14]
+    for family, summ in results.items():
+        for label, s in summ.items():
+            fps = f"{s['frames_per_s']:.0f}" if s.get("frames_per_s") else "-"
+            lines.append(
+                f"| {family} | {label} | {s['drift_rate_mean']:.1f} ± {s['drift_rate_std']:.1f} | "
+                f"{s['drift_rate_median']:.1f} | {s['final_drift_mean']:.1f} | "
+                + " | ".join(f"{s['corr_' + d]:.2f}" if np.isfinite(s["corr_" + d]) else "-"
+                             for d in ("tx", "ty", "az", "tz", "ax", "ay"))
+                + f" | {s['beats_linear_cal']}/{s['n']} | {s['beats_linear_loo']}/{s['n']} | {fps} |")
+    lines += ["", "`dc2 calibrate` wall time: " + ", ".join(f"{k} {v:.0f} s" for k, v in calib_seconds.items()) + "."]
+    return lines
+
+
+def machine() -> str:
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    return (f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), Python {platform.python_version()}, "
+            f"load average {load} at the end")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", default="cross-probe-work", help="folder for the sweeps and models (kept; reruns reuse it)")
+    ap.add_argument("--out", required=True, help="markdown table to write (per-sweep figures in the .json beside it)")
+    ap.add_argument("--families", nargs=2, default=list(FAMILIES), help=f"two probe families (default {FAMILIES})")
+    ap.add_argument("--calibration", type=int, default=4, help="calibration sweeps per family (default 4)")
+    ap.add_argument("--test", type=int, default=8, help="test sweeps per family (default 8)")
+    ap.add_argument("--frames", type=int, nargs=2, default=[100, 160], help="frames per sweep, MIN MAX (default 100 160)")
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--workers", type=int, default=1, help="simulation processes (default 1)")
+    ap.add_argument("--finetune", action="store_true", help="also fine-tune the bundled DC2-Net with dc2 calibrate --base")
+    args = ap.parse_args(argv)
+    from dc2core.checkpoint import BUNDLED
+
+    t_start = time.perf_counter()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    sets = {f: simulate(work, f, k, args) for k, f in enumerate(args.families)}
+    models, calib_seconds = {}, {}
+    for f, (cal, _) in sets.items():
+        for n in sorted({1, args.calibration}):
+            m = work / f"hybrid-{f}-{n}.json"
+            calib_seconds[f"hybrid {f} {n} sweep(s)"] = dc2("calibrate", *cal[:n], "--out", m, "--overwrite")
+            models[(f, n)] = m
+        if args.finetune:
+            m = work / f"dc2net-{f}-{args.calibration}.safetensors"
+            calib_seconds[f"DC2-Net fine-tune {f} {args.calibration} sweeps"] = dc2(
+                "calibrate", *cal[:args.calibration], "--base", BUNDLED, "--out", m, "--overwrite")
+            models[(f, "ft")] = m
+    results, per_sweep = {}, {}
+    a, b = args.families
+    for f, other in ((a, b), (b, a)):
+        results[f], per_sweep[f] = run_family(f, other, sets[f][0], sets[f][1], models, args)
+    lines = table(results, calib_seconds, args)
+    cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
+    lines += ["", f"Command: `{cmd}`; {time.perf_counter() - t_start:.0f} s in all on {machine()}."]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    out.with_suffix(".json").write_text(json.dumps({"summary": results, "per_sweep": per_sweep,
+                                                    "calibration_seconds": calib_seconds, "args": vars(args)}, indent=1))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
