@@ -145,6 +145,103 @@ def table(results: dict, calib_seconds: dict, args) -> list[str]:
     return lines
 
 
+def _rigid_fit(src, dst, w):
+    """(R (2, 2), t (2,)) minimising sum w |R src + t - dst|^2 (2-D Kabsch)."""
+    ws = w / w.sum()
+    ms, md = ws @ src, ws @ dst
+    h = ((src - ms) * ws[:, None]).T @ (dst - md)
+    th = np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    r = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    return r, md - r @ ms
+
+
+def _ecc_sweep(s, smooth, field):
+    """In-plane motion by OpenCV's ECC (Euclidean, 3 levels, full resolution, masked)."""
+    import cv2
+
+    from dc2core.estimators.registration import warp_to_params
+
+    m = cv2.erode(field.astype(np.uint8), np.ones((21, 21), np.uint8))
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-4)
+    out = []
+    for i in range(s.n_frames - 1):
+        a, b = (np.asarray(s.frames[k], np.float32) for k in (i, i + 1))
+        pa, pb, pm = [a], [b], [m]
+        for _ in range(2):
+            pa.append(cv2.pyrDown(pa[-1]))
+            pb.append(cv2.pyrDown(pb[-1]))
+            pm.append(cv2.resize(pm[-1], (pa[-1].shape[1], pa[-1].shape[0]), interpolation=cv2.INTER_NEAREST))
+        w = np.eye(2, 3, dtype=np.float32)
+        for lv in (2, 1, 0):
+            try:
+                _, w = cv2.findTransformECC(pb[lv], pa[lv], w, cv2.MOTION_EUCLIDEAN, crit, pm[lv], smooth)
+            except cv2.error:
+                pass
+            if lv:
+                w = w.copy()
+                w[:, 2] *= 2
+        out.append(warp_to_params(w, s.spacing[0]))
+    return np.array(out)
+
+
+def _dis_sweep(s, preset, field):
+    """In-plane motion by DIS optical flow and a robust (IRLS) rigid fit over the field."""
+    import cv2
+
+    dis = cv2.DISOpticalFlow_create(preset)
+    m = cv2.erode(field.astype(np.uint8), np.ones((25, 25), np.uint8)).astype(bool)
+    ii, jj = np.nonzero(m)
+    ii, jj = ii[::7], jj[::7]
+    q = np.stack([jj, ii], 1).astype(float)
+    out = []
+    for i in range(s.n_frames - 1):
+        flow = dis.calc(s.frames[i], s.frames[i + 1], None)  # a(q) = b(q + flow)
+        qb = q + flow[ii, jj]
+        w = np.ones(len(q))
+        for _ in range(4):  # a(R qb + t) = b(qb)
+            r, t = _rigid_fit(qb, q, w)
+            w = 1.0 / np.maximum(np.linalg.norm(q - (qb @ r.T + t), axis=1), 0.3)
+        out.append([t[0] * s.spacing[0], t[1] * s.spacing[1], np.degrees(np.arctan2(r[1, 0], r[0, 0]))])
+    return np.array(out)
+
+
+def registration_study(paths) -> list[str]:
+    """Registration methods side by side on sweeps with square pixels: r of tX, tY, aZ and frames/s."""
+    import cv2
+
+    from dc2core.estimators.registration import RegistrationConfig, register_sweep, sweep_field
+    from dc2core.geometry import poses_to_params
+
+    cv2.setNumThreads(1)
+    sweeps = [read(p) for p in paths]
+    methods = {
+        "this implementation (full resolution, 3 levels)": lambda s, f: register_sweep(s.frames, s.spacing, f)["params"],
+        "the same on a 320-pixel grid": lambda s, f: register_sweep(s.frames, s.spacing, f,
+                                                                    RegistrationConfig(max_side=320))["params"],
+        "cv2.findTransformECC, full resolution, no smoothing": lambda s, f: _ecc_sweep(s, 1, f),
+        "cv2.findTransformECC, full resolution, 5-pixel smoothing": lambda s, f: _ecc_sweep(s, 5, f),
+        "DIS flow (fast) + robust rigid fit": lambda s, f: _dis_sweep(s, cv2.DISOPTICAL_FLOW_PRESET_FAST, f),
+        "DIS flow (medium) + robust rigid fit": lambda s, f: _dis_sweep(s, cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, f),
+    }
+    lines = ["| registration (one thread) | r tX | r tY | r αZ | RMS error tX / tY (mm), αZ (deg) | frames/s |",
+             "|---|---|---|---|---|---|"]
+    for label, fn in methods.items():
+        r, err, secs, gaps = [], [], 0.0, 0
+        for s in sweeps:
+            f = sweep_field(s)
+            t0 = time.perf_counter()
+            est = fn(s, f)
+            secs += time.perf_counter() - t0
+            gaps += s.n_frames - 1
+            true = poses_to_params(s.poses)[:, [0, 1, 5]]
+            r.append([np.corrcoef(true[:, k], est[:, k])[0, 1] for k in range(3)])
+            err.append(np.sqrt(np.mean((est - true) ** 2, 0)))
+        r, err = np.mean(r, 0), np.mean(err, 0)
+        lines.append(f"| {label} | {r[0]:.3f} | {r[1]:.3f} | {r[2]:.3f} | {err[0]:.3f} / {err[1]:.3f}, {err[2]:.3f} | "
+                     f"{gaps / secs:.0f} |")
+    return lines
+
+
 def machine() -> str:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     return (f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), Python {platform.python_version()}, "
@@ -163,6 +260,8 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--workers", type=int, default=1, help="simulation processes (default 1)")
     ap.add_argument("--finetune", action="store_true", help="also fine-tune the bundled DC2-Net with dc2 calibrate --base")
+    ap.add_argument("--registration-study", type=int, default=0, metavar="K",
+                    help="only compare registration methods on K test sweeps of the first family (after simulating)")
     args = ap.parse_args(argv)
     from dc2core.checkpoint import BUNDLED
 
@@ -170,6 +269,13 @@ def main(argv=None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     sets = {f: simulate(work, f, k, args) for k, f in enumerate(args.families)}
+    if args.registration_study:
+        lines = registration_study(sets[args.families[0]][1][:args.registration_study])
+        cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
+        lines += ["", f"{args.families[0]} test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
+        Path(args.out).write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return 0
     models, calib_seconds = {}, {}
     for f, (cal, _) in sets.items():
         for n in sorted({1, args.calibration}):

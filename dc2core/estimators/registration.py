@@ -16,17 +16,11 @@ Method (per gap ``i``, frames ``a = I_i`` and ``b = I_(i+1)``):
    Gauss-Newton (Baker & Matthews 2004) on up to ``max_points`` field pixels, coarse to
    fine over a ``levels``-level pyramid, initialised at the coarsest level by phase
    correlation. The template is ``b``, so its gradients and Hessian are computed once per
-   frame and each iteration costs one bilinear sampling of ``a``.
+   frame and each iteration costs one bicubic sampling of ``a`` at those points.
 
-   Why this and not OpenCV's ECC or DIS flow (measured on 4 simulated 480 x 640 sweeps,
-   default probe, 79 gaps each, this 2-vCPU machine, one thread; mean Pearson r of tx, ty,
-   az against the tracking): ``cv2.findTransformECC`` (Euclidean, 3 levels) reaches
-   r = 0.99 / 0.99 / 0.98 at full resolution without smoothing but at 22 frames/s (one
-   iteration costs 11 ms there); on a 256-pixel grid it runs at 190 frames/s but r falls to
-   0.86 / 0.82 / 0.73 (the speckle is the texture that registers; smoothing it away costs
-   accuracy). DIS optical flow + a robust rigid fit: r = 0.83-0.96 / 0.74-0.88 / 0.64-0.81 at
-   55-12 frames/s (presets ultrafast to medium). This implementation at full resolution:
-   r = 0.99 / 0.98 / 0.97 at 100-120 frames/s.
+   It was chosen over ``cv2.findTransformECC`` and DIS optical flow + a robust rigid fit by
+   measuring all three on simulated sweeps (docs/evaluation.md, "Registration"): at full
+   resolution OpenCV's ECC is as accurate but about 4 times slower, and DIS is less accurate.
 
 Convention (exact, tested by known answers in tests/estimators/test_registration.py): the
 in-plane part of the gap's motion ``M = inv(F_i) @ F_(i+1)`` maps a point ``p'`` of frame
