@@ -204,7 +204,8 @@ class HybridEstimator:
     def fit(self, train_sweeps) -> "HybridEstimator":
         """Calibrate the per-depth curves, the sign, the prior and the uncertainty on tracked
         sweeps (any iterable; each is read once)."""
-        kept = []  # (true params (T-1, 6), measurements, true elevation z (T-1, P), plane coefficients (T-1, 3))
+        kept = []  # (true params (T-1, 6), measurements, elevation z (T-1, P), plane coefficients (T-1, 3),
+        #           elevation z2 (T-2, P) of the frames two apart)
         for s in train_sweeps:
             p = training_params(s)
             meas = self.measure(s.with_(poses=None))
@@ -282,8 +283,8 @@ class HybridEstimator:
                             "out-of-plane motion is the calibration sweeps' mean")
         turns = (np.nonzero(np.diff(signs) != 0)[0] + 1).tolist()
         if turns:
-            warnings.append(f"hybrid: the probe turned back {len(turns)} time(s) (at gaps {turns[:10]}"
-                            f"{' ...' if len(turns) > 10 else ''}), found from frames two apart")
+            warnings.append(f"hybrid: the elevational direction changes {len(turns)} time(s) (at gaps {turns[:10]}"
+                            f"{' ...' if len(turns) > 10 else ''}), found from the frames on either side of each turn")
         warnings += self._probe_warnings(sweep)
         return motion_estimate(out, std=std, warnings=warnings,
                                details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],

@@ -215,7 +215,7 @@ def test_turning_back_is_found_from_frames_around_the_turn(volume, hybrid):
     est = hybrid.predict(s)
     turns = est.details["turns"]
     assert len(turns) == 2 and abs(turns[0] - 12) <= 2 and abs(turns[1] - 24) <= 2, turns
-    assert any("turned back 2 time(s)" in w for w in est.warnings)
+    assert any("direction changes 2 time(s)" in w for w in est.warnings)
     assert np.mean(np.sign(est.params[:, 2]) == np.sign(p[:, 2])) > 0.85
     blind = HybridEstimator.from_dict({**hybrid.to_dict(), "detect_reversals": False}).predict(s)
     assert (blind.params[:, 2] > 0).all() and blind.details["turns"] == []
