@@ -118,3 +118,26 @@ def load_sweep(p):
     from dc2core.io import read_sweep
 
     return read_sweep(p).with_(poses=None)
+
+
+def test_calibrate_takes_a_plus_recording_with_its_calibration(tmp_path):
+    """A PLUS user's recording and device set: `dc2 calibrate --calibration` reads the tracking as
+    every command does (without it, the ProbeToTracker tracking is refused)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data" / "plus"
+    mha, xml = data / "NwirePhantomFreehand.igs.mha", data / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
+    run = lambda *a: subprocess.run([sys.executable, "-m", "dc2core", "calibrate", *map(str, a)],  # noqa: E731
+                                    capture_output=True, text=True, timeout=600)
+    r = run(mha, "--out", tmp_path / "no.json")
+    assert r.returncode == 2 and "--calibration" in r.stderr and not (tmp_path / "no.json").exists()
+    r = run(mha, "--calibration", xml, "--out", tmp_path / "probe.json")
+    assert r.returncode == 0, r.stderr
+    prov = json.loads((tmp_path / "probe.json").read_text())["provenance"]
+    assert prov["frame_size"] == [616, 820] and prov["n_sweeps"] == 1
+    from dc2core.io import read_calibration
+
+    assert prov["pixel_spacing_mm"] == pytest.approx(list(read_calibration(xml).spacing))  # from the calibration

@@ -19,6 +19,7 @@ pixel spacing and probe settings it was calibrated on."""
 
 
 def configure(p) -> None:
+    from .. import options as o
     from ..progress import add_progress_argument
 
     p.add_argument("sweeps", nargs="+", metavar="TRACKED_SWEEP", help="tracked sweeps of the probe (1-10)")
@@ -26,8 +27,7 @@ def configure(p) -> None:
                                                 "(with a .safetensors --base)")
     p.add_argument("--base", help="start from this model: a hybrid .json (its settings) or a .safetensors network "
                                   "(fine-tuned)")
-    p.add_argument("--pixel-spacing", type=POS_FLOAT, nargs=2, metavar=("SX", "SY"),
-                   help="pixel spacing in mm for inputs that do not carry it")
+    o.add_arguments(p, o.INPUT)  # --pixel-spacing, --calibration, --reference: as every command reads sweeps
     p.add_argument("--poses-csv", nargs="+", metavar="CSV",
                    help="one poses CSV per sweep, in order (per-frame frame_to_world: index + 16 numbers), for "
                         "videos and image folders")
@@ -40,14 +40,18 @@ def configure(p) -> None:
     add_progress_argument(p)
 
 
-def _read(paths, spacing, poses_csv):
+def _read(paths, args):
     from ..errors import DC2Error
-    from ..io import read_sweep
+    from ..io import read_sweep, require_metric_spacing
 
+    poses_csv = args.poses_csv
     if poses_csv and len(poses_csv) != len(paths):
         raise DC2Error(f"--poses-csv needs one CSV per sweep: {len(paths)} sweeps, {len(poses_csv)} CSVs")
     csvs = poses_csv or [None] * len(paths)
-    return [read_sweep(p, masks=None, spacing=spacing, poses_csv=c) for p, c in zip(paths, csvs)]
+    spacing = tuple(args.pixel_spacing) if args.pixel_spacing else None
+    return [require_metric_spacing(read_sweep(p, masks=None, spacing=spacing, poses_csv=c, calibration=args.calibration,
+                                              reference=args.reference))
+            for p, c in zip(paths, csvs)]
 
 
 def run(args) -> int:
@@ -79,7 +83,7 @@ def run(args) -> int:
         base_est = load_estimator(base)
         if base_est.kind != "hybrid":
             raise DC2Error(f"a .json --base must be a hybrid estimator, found kind {base_est.kind!r}", path=base)
-    sweeps = _read(args.sweeps, tuple(args.pixel_spacing) if args.pixel_spacing else None, args.poses_csv)
+    sweeps = _read(args.sweeps, args)
     check_calibration_sweeps(sweeps, args.sweeps)
     progress = Progress(args.progress_format)
     if network:
