@@ -59,7 +59,8 @@ def _steps(rng: np.random.Generator, n: int, count: int, size: float) -> np.ndar
     t = np.arange(n)
     for _ in range(count):
         at, width = rng.uniform(0.1, 0.9) * n, rng.uniform(2.0, 5.0)
-        out += rng.normal(0, size) / (1 + np.exp(-(t - at) / (width / 4)))
+        with np.errstate(over="ignore"):  # far before the step exp overflows to inf: the step is exactly 0 there
+            out += rng.normal(0, size) / (1 + np.exp(-(t - at) / (width / 4)))
     return out
 
 
