@@ -25,7 +25,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-masks", action="store_true",
                    help="ignore masks given or found beside the input (the network segments instead)")
     p.add_argument("--poses-csv", default=None, help="per-frame frame_to_world CSV replacing the file's poses")
-    o.add_arguments(p, o.INPUT + ("device",) + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
+    o.add_arguments(p, o.INPUT + o.PLUS + ("device",) + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
     o.add_common_flags(p)
     add_progress_argument(p)
 
@@ -42,8 +42,11 @@ def run(args) -> int:
     masks = None if args.no_masks else (args.masks or "auto")
     rec = compound_sweep(args.input, opts, masks=masks, poses_csv=args.poses_csv, out_dir=args.out,
                          progress=Progress(args.progress_format))
+    from .reconstruct import print_trust
+
     r = rec.report
-    summary = {"out": str(args.out), "frames": r["frames"], "size": r["volume"]["size"],
+    print_trust(r, args.progress_format)
+    summary = {"out": str(args.out), "frames": r["frames"], "size": r["volume"]["size"], "trust": r["trust"]["verdict"],
                "hit_fraction": round(r["volume"]["hit_fraction"], 4), "prostate_volume_cc": r["prostate_volume_cc"],
                "seconds": round(r["timings_s"]["total"], 2)}
     if args.progress_format == "jsonl":
