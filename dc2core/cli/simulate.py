@@ -20,6 +20,29 @@ def add_family_arguments(parser) -> None:
                         help="long reversals per sweep (0-5: the probe goes back over 10-25%% of the sweep, then on); "
                              "default: the family's, else none")
 
+
+def add_appearance_arguments(parser) -> None:
+    """--appearance, --appearance-mix (shared with simulate-dataset)."""
+    from ..simulate.appearance import APPEARANCE_FAMILIES
+
+    parser.add_argument("--appearance", choices=list(APPEARANCE_FAMILIES), default=None,
+                        help="how the gland and its surroundings look (opt-in; default: classic, today's look): "
+                             + "; ".join(f"{k}: {f.description}" for k, f in APPEARANCE_FAMILIES.items()))
+    parser.add_argument("--appearance-mix", default=None, metavar="NAMES",
+                        help="draw a family per case from NAMES: 'all', 'all-but:NAME[,NAME]' (one family held "
+                             "out) or 'NAME,NAME,...'")
+
+
+def appearance_choice(args):
+    """(family or None, mix names or None) of the parsed --appearance / --appearance-mix."""
+    from ..errors import DC2Error
+    from ..simulate.appearance import parse_mix
+
+    if args.appearance and args.appearance_mix:
+        raise DC2Error("--appearance and --appearance-mix both choose the look: give one")
+    return args.appearance, (parse_mix(args.appearance_mix) if args.appearance_mix else None)
+
+
 NAME = "simulate"
 HELP = "simulate one tracked transrectal sweep (frames, poses, prostate masks) into NAME.igs.mha"
 DESCRIPTION = (HELP + ". Writes NAME.igs.mha (frames + ImageToReferenceTransform), NAME_mask.igs.mha and "
@@ -41,6 +64,7 @@ def configure(parser):
     parser.add_argument("--default-probe", action="store_true",
                         help="start from the default (C9-5-like) settings instead of drawing them")
     add_family_arguments(parser)
+    add_appearance_arguments(parser)
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     add_progress_argument(parser)
 
@@ -66,6 +90,11 @@ def run(args) -> int:
     if args.probe_family and args.default_probe:
         raise DC2Error("--probe-family and --default-probe both choose the probe: give one")
     motion, reversals = family_motion(args.probe_family, args.motion, args.reversals)
+    look, mix = appearance_choice(args)
+    if mix:
+        from ..simulate.appearance import family_for_case
+
+        look = family_for_case(mix, args.seed)
     if args.probe_family:
         from ..simulate.case import probe_for_family
 
@@ -90,13 +119,14 @@ def run(args) -> int:
     prog = Progress(args.progress_format).stage("simulate", args.frames)
     sweep = simulate_sweep(args.seed, n_frames=args.frames, probe=probe, height=args.height, width=args.width,
                            patient_seed=args.patient_seed, name=name, motion=motion, reversals=reversals,
-                           progress=prog.update)
+                           appearance=look, progress=prog.update)
     if args.probe_family:
         sweep.meta["probe_family"] = args.probe_family
     prog.close()
     if not out.name.lower().endswith(".igs.mha"):
         raise DC2Error("--out must end in .igs.mha", path=out)
     write_case(sweep, out.parent if str(out.parent) else Path("."), name, overwrite=args.overwrite)
+    look_note = f", appearance {look}" if look else ""
     print(f"{out}: {sweep.n_frames} frames {sweep.shape[0]}x{sweep.shape[1]}, spacing {sweep.spacing[0]:.4f} mm, "
-          f"prostate {sweep.meta['prostate_cc']:.1f} cc ({sweep.meta['patient_id']})")
+          f"prostate {sweep.meta['prostate_cc']:.1f} cc ({sweep.meta['patient_id']}){look_note}")
     return 0

@@ -26,9 +26,10 @@ def configure(parser):
                         help="one probe model for every case, as in a clinical dataset: the hardware settings "
                              "(radius, fan angle, apertures, elevation focus, pulse) fixed to the defaults or "
                              "to --probe values; frequency, depth, gain, dynamic range, TGC still vary")
-    from .simulate import add_family_arguments
+    from .simulate import add_appearance_arguments, add_family_arguments
 
     add_family_arguments(parser)
+    add_appearance_arguments(parser)
     parser.add_argument("--overwrite", action="store_true", help="discard the folder's content and start again")
     add_progress_argument(parser)
 
@@ -53,10 +54,14 @@ def run(args) -> int:
     if args.one_probe:
         overrides = one_probe_overrides(overrides)
     motion, reversals = family_motion(args.probe_family, args.motion, args.reversals)
+    from .simulate import appearance_choice
+
+    look, mix = appearance_choice(args)
     prog = Progress(args.progress_format)
     manifest = simulate_dataset(args.out, args.patients, args.sweeps_per_patient, args.seed, args.workers,
                                 frames=frames, height=args.height, width=args.width,
                                 probe_overrides=overrides, probe_family=args.probe_family, motion=motion,
-                                reversals=reversals, overwrite=args.overwrite, progress=prog)
+                                reversals=reversals, appearance=look, appearance_mix=mix,
+                                overwrite=args.overwrite, progress=prog)
     print(f"{manifest}: {args.patients * args.sweeps_per_patient} cases")
     return 0

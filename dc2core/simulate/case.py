@@ -125,7 +125,7 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
                    width: int = 640, patient_seed: int | None = None, name: str | None = None,
                    phantom: Phantom | None = None, homogeneous: bool = False, noise: bool = True,
                    keep_envelope: bool = False, poses: np.ndarray | None = None, motion: str | None = None,
-                   reversals: int | None = None, progress=None) -> Sweep:
+                   reversals: int | None = None, appearance=None, progress=None) -> Sweep:
     """Simulate one tracked transrectal sweep with prostate masks; deterministic for ``seed``.
 
     Args:
@@ -146,6 +146,9 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
         motion: sweep kind, one of :data:`~.motion.MOTION_KINDS` (opt-in; None = the freehand
             sweep exactly as before kinds existed).
         reversals: long reversals (0-5; opt-in, None = none and the default sweep).
+        appearance: a :data:`~.appearance.APPEARANCE_FAMILIES` name (the case draws its look
+            from it on its own stream) or an :class:`~.appearance.Appearance` (opt-in; None and
+            ``"classic"`` = the default look, bit for bit). Recorded in ``meta["appearance"]``.
         progress: optional ``callback(done, total)``.
 
     Returns:
@@ -163,11 +166,16 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
         if probe_poses.shape != (n_frames, 4, 4):
             raise DC2Error(f"poses must be ({n_frames}, 4, 4), got {probe_poses.shape}")
     plan = plan.sweep
-    beam = beam_grid(probe, geom)
+    from .appearance import add_calcifications, appearance_for_case
+
+    look = appearance_for_case(appearance, seed)
+    if look is not None:
+        ph = add_calcifications(ph, look, pseed)
+    beam = beam_grid(probe, geom, look)
     vols = build_volumes(ph, rectum, probe, beam, probe_poses, seed=pseed * 1_000_003 + 11,
-                         spacing=field_spacing(geom), homogeneous=homogeneous)
+                         spacing=field_spacing(geom), homogeneous=homogeneous, appearance=look)
     rendered = render_frames(vols, beam, probe, geom, probe_poses, seed, noise=noise, keep_envelope=keep_envelope,
-                             progress=progress)
+                             progress=progress, appearance=look)
     frame_to_world = probe_poses @ geom.image_to_probe
     field = geom.field_mask()
     masks = np.zeros_like(rendered.frames) if homogeneous else frame_masks(ph, frame_to_world, geom, field)
@@ -177,6 +185,8 @@ def simulate_sweep(seed: int, *, n_frames: int = 100, probe: ProbeConfig | None 
         "image_to_probe": geom.image_to_probe.tolist(), "simulator": "dc2core.simulate (speckle-field engine)",
         "frame_rate_hz": plan.frame_rate_hz,
     }
+    if appearance is not None:
+        meta["appearance"] = look.to_dict() if look is not None else {"family": "classic"}
     if keep_envelope:
         meta["envelope"] = rendered.envelope
         meta["beam"] = beam

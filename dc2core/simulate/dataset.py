@@ -41,6 +41,7 @@ class CaseSpec:
     probe_family: str | None = None
     motion: str | None = None
     reversals: int | None = None
+    appearance: str | None = None
 
 
 def _derive(*key: int) -> int:
@@ -65,9 +66,13 @@ def patient_splits(n_patients: int, seed: int) -> list[str]:
 
 def plan_dataset(patients: int, sweeps_per_patient: int, seed: int, *, frames=(60, 300), height=480, width=640,
                  probe_overrides: dict | None = None, probe_family: str | None = None, motion: str | None = None,
-                 reversals: int | None = None) -> list[CaseSpec]:
+                 reversals: int | None = None, appearance: str | None = None,
+                 appearance_mix: tuple | None = None) -> list[CaseSpec]:
     """The cases of a dataset, deterministic for ``seed`` (the family and sweep kind change the
-    probe and the motion, never the seeds)."""
+    probe and the motion, the appearance the look, never the seeds). ``appearance_mix``: family
+    names, one drawn per case (:func:`~.appearance.family_for_case`)."""
+    from .appearance import family_for_case
+
     lo, hi = (frames, frames) if isinstance(frames, (int, np.integer)) else tuple(frames)
     splits = patient_splits(patients, seed)
     rng = np.random.default_rng([int(seed), 0xF4A3])
@@ -76,9 +81,12 @@ def plan_dataset(patients: int, sweeps_per_patient: int, seed: int, *, frames=(6
     for p in range(patients):
         pseed = _derive(seed, p, 1)
         for k in range(sweeps_per_patient):
-            out.append(CaseSpec(name=f"p{p:04d}_s{k:02d}", patient=f"P{p:04d}", split=splits[p], seed=_derive(seed, p, k, 2),
+            cseed = _derive(seed, p, k, 2)
+            look = family_for_case(tuple(appearance_mix), cseed) if appearance_mix else appearance
+            out.append(CaseSpec(name=f"p{p:04d}_s{k:02d}", patient=f"P{p:04d}", split=splits[p], seed=cseed,
                                 patient_seed=pseed, n_frames=int(rng.integers(lo, hi + 1)), height=height, width=width,
-                                probe_overrides=over, probe_family=probe_family, motion=motion, reversals=reversals))
+                                probe_overrides=over, probe_family=probe_family, motion=motion, reversals=reversals,
+                                appearance=look))
     return out
 
 
@@ -125,7 +133,8 @@ def _run_case(args):
     elif spec.probe_overrides:
         probe = probe_for_seed(spec.seed, height=spec.height, width=spec.width).with_overrides(dict(spec.probe_overrides))
     sweep = simulate_sweep(spec.seed, n_frames=spec.n_frames, probe=probe, height=spec.height, width=spec.width,
-                           patient_seed=spec.patient_seed, name=spec.name, motion=spec.motion, reversals=spec.reversals)
+                           patient_seed=spec.patient_seed, name=spec.name, motion=spec.motion, reversals=spec.reversals,
+                           appearance=spec.appearance)
     if spec.probe_family:
         sweep.meta["probe_family"] = spec.probe_family
     sweep.meta["patient_id"] = spec.patient
@@ -143,9 +152,10 @@ def _numeric_overrides(overrides) -> dict:
     return {k.strip().replace("-", "_"): getattr(probe, k.strip().replace("-", "_")) for k in sorted(overrides)}
 
 
-def _opt_in(probe_family, motion, reversals) -> dict:
+def _opt_in(probe_family, motion, reversals, appearance=None, appearance_mix=None) -> dict:
     """The opt-in parameters that are set, validated (absent from dataset.json when unset, so
     a dataset made before they existed still matches its own parameters)."""
+    from .appearance import appearance_family
     from .motion import MOTION_KINDS
     from .probe import probe_family as family_of
 
@@ -160,13 +170,23 @@ def _opt_in(probe_family, motion, reversals) -> dict:
         if isinstance(reversals, bool) or not isinstance(reversals, (int, np.integer)) or not 0 <= reversals <= 5:
             raise DC2Error(f"reversals must be a whole number in [0, 5], got {reversals!r}")
         out["reversals"] = int(reversals)
+    if appearance is not None and appearance_mix is not None:
+        raise DC2Error("give an appearance family or an appearance mix, not both")
+    if appearance is not None:
+        out["appearance"] = appearance_family(appearance).name
+    if appearance_mix is not None:
+        mix = [appearance_family(n).name for n in appearance_mix]
+        if not mix:
+            raise DC2Error("an appearance mix needs at least one family")
+        out["appearance_mix"] = mix
     return out
 
 
 def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int, workers: int = 1, *,
                      frames=(60, 300), height: int = 480, width: int = 640, probe_overrides: dict | None = None,
                      probe_family: str | None = None, motion: str | None = None, reversals: int | None = None,
-                     overwrite: bool = False, progress=None) -> Path:
+                     appearance: str | None = None, appearance_mix=None, overwrite: bool = False,
+                     progress=None) -> Path:
     """Simulate ``patients x sweeps_per_patient`` cases into ``out_dir``; return the manifest path.
 
     Args:
@@ -181,6 +201,9 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
             per-exam settings drawn per case), ``probe_overrides`` on top (opt-in).
         motion, reversals: sweep kind and long reversals of every case (opt-in; see
             :func:`~.case.simulate_sweep`).
+        appearance: an :data:`~.appearance.APPEARANCE_FAMILIES` name for every case (opt-in).
+        appearance_mix: family names; each case draws one (opt-in). With either, the manifest
+            gains an ``appearance`` column (the case's family).
         overwrite: discard what ``out_dir`` holds and start again.
         progress: a :class:`dc2core.progress.Progress` (optional).
     """
@@ -191,7 +214,7 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     if not 1 <= f_lo <= f_hi <= 2000:
         raise DC2Error(f"frames must be in [1, 2000] (min <= max), got {frames!r}")
     probe_overrides = _numeric_overrides(probe_overrides)  # validated before anything is written
-    opt_in = _opt_in(probe_family, motion, reversals)
+    opt_in = _opt_in(probe_family, motion, reversals, appearance, appearance_mix)
     out = Path(out_dir)
     params = {"patients": patients, "sweeps_per_patient": sweeps_per_patient, "seed": int(seed), "frames": [f_lo, f_hi],
               "height": height, "width": width, "probe_overrides": probe_overrides, **opt_in}
@@ -216,7 +239,8 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     with atomic_file(desc, overwrite=True) as tmp:
         tmp.write_text(json.dumps(params, indent=1))
     specs = plan_dataset(patients, sweeps_per_patient, seed, frames=(f_lo, f_hi), height=height, width=width,
-                         probe_overrides=probe_overrides, probe_family=probe_family, motion=motion, reversals=reversals)
+                         probe_overrides=probe_overrides, probe_family=probe_family, motion=motion, reversals=reversals,
+                         appearance=appearance, appearance_mix=opt_in.get("appearance_mix"))
     done = {s.name: _case_done(out, s.name) for s in specs}
     todo = [s for s in specs if done[s.name] is None]
     if progress is not None:
@@ -245,8 +269,10 @@ def simulate_dataset(out_dir, patients: int, sweeps_per_patient: int, seed: int,
     if progress is not None:
         progress.close()
     manifest = out / "manifest.csv"
-    write_manifest(manifest, MANIFEST_FIELDS, (
+    looks = "appearance" in opt_in or "appearance_mix" in opt_in
+    write_manifest(manifest, MANIFEST_FIELDS + (("appearance",) if looks else ()), (
         {"case": s.name, "patient": s.patient, "split": s.split, "path": done[s.name]["path"],
          "mask_path": done[s.name]["mask_path"], "frames": done[s.name]["frames"],
-         "prostate_cc": done[s.name]["prostate_cc"]} for s in specs))
+         "prostate_cc": done[s.name]["prostate_cc"], **({"appearance": s.appearance} if looks else {})}
+        for s in specs))
     return manifest

@@ -94,17 +94,26 @@ def field_spacing(geom: FanGeometry) -> float:
     return max(FIELD_SPACING[0], 0.5 * geom.spacing[0])
 
 
-def psf_sigmas(probe: ProbeConfig, geom: FanGeometry, depth) -> tuple[float, np.ndarray]:
-    """(axial std mm, lateral std mm at ``depth``) of the in-plane PSF, with the pixel floor."""
+def psf_sigmas(probe: ProbeConfig, geom: FanGeometry, depth, scale=None) -> tuple[float, np.ndarray]:
+    """(axial std mm, lateral std mm at ``depth``) of the in-plane PSF, with the pixel floor.
+
+    ``scale``: (axial, lateral) factors on the probe's widths (an appearance's coarser speckle)."""
     floor = resolution_floor(geom)
-    return max(axial_sigma(probe), floor), np.maximum(lateral_sigma(probe, depth), floor)
+    ax, lat = axial_sigma(probe), lateral_sigma(probe, depth)
+    if scale is not None:
+        ax, lat = ax * float(scale[0]), lat * float(scale[1])
+    return max(ax, floor), np.maximum(lat, floor)
 
 
-def beam_grid(probe: ProbeConfig, geom: FanGeometry) -> BeamGrid:
+def _psf_scale(appearance):
+    return None if appearance is None else (appearance.psf_axial, appearance.psf_lateral)
+
+
+def beam_grid(probe: ProbeConfig, geom: FanGeometry, appearance=None) -> BeamGrid:
     pix = geom.spacing[0]
     gx = field_spacing(geom)
     depths = np.linspace(0, probe.depth_mm, 64)
-    sa, sl = psf_sigmas(probe, geom, depths)
+    sa, sl = psf_sigmas(probe, geom, depths, _psf_scale(appearance))
     s_ax = math.hypot(sa, _TRI * gx)
     # beam samples no sparser than 0.75 of the scatterer grid: a sparser grid point-samples the
     # field, and in-plane motion then decorrelates the speckle instead of shifting it
@@ -182,13 +191,15 @@ def _grid(lo: np.ndarray, hi: np.ndarray, step) -> tuple[np.ndarray, np.ndarray]
     return n, step
 
 
-def _coarse_volume(phantom, rectum, lo, hi, homogeneous):
+def _coarse_volume(phantom, rectum, lo, hi, homogeneous, appearance=None):
     """Tissue (echo, attenuation, density) on the coarse Cartesian grid over the world box [lo, hi].
 
     Returns the (1, 3, Z, Y, X) float32 tensor and the (3,) float64 step, mm, at which the renderer
     reads it: grid_sample with align_corners=True puts the first and last voxels at ``lo`` and
     ``hi``, so the step is ``(hi - lo) / (n - 1)``. The labels themselves are evaluated at
-    ``lo + COARSE_SPACING * k``, which reaches up to one coarse voxel past ``hi``.
+    ``lo + COARSE_SPACING * k``, which reaches up to one coarse voxel past ``hi``. An
+    ``appearance`` (:class:`~.appearance.Appearance`) replaces the tissue tables and the
+    heterogeneity amplitudes; None keeps :data:`~.phantom.TISSUES`.
     """
     import torch
 
@@ -197,6 +208,10 @@ def _coarse_volume(phantom, rectum, lo, hi, homogeneous):
     echo_t = np.array([TISSUES[k][1] for k in range(N_TISSUES)], dtype=np.float32)
     dens_t = np.array([TISSUES[k][2] for k in range(N_TISSUES)], dtype=np.float32)
     att_t = np.array([TISSUES[k][3] for k in range(N_TISSUES)], dtype=np.float32)
+    tex_in, tex_out = 0.12, 0.3
+    if appearance is not None:
+        echo_t, dens_t, att_t = appearance.tissue_tables()
+        tex_in, tex_out = appearance.gland_texture, appearance.tissue_texture
     if homogeneous:
         shape = (int(n_c[2]), int(n_c[1]), int(n_c[0]))
         echo, dens, att = np.ones(shape, np.float32), np.ones(shape, np.float32), np.full(shape, 0.5, np.float32)
@@ -211,19 +226,20 @@ def _coarse_volume(phantom, rectum, lo, hi, homogeneous):
         tex = torch.nn.functional.interpolate(torch.from_numpy(tex.astype(np.float32))[None, None], size=echo.shape,
                                               mode="trilinear", align_corners=True)[0, 0].numpy()
         inside = np.isin(lab, (2, 3))
-        echo = echo * np.exp(np.where(inside, 0.12, 0.3) * tex).astype(np.float32)
+        echo = echo * np.exp(np.where(inside, tex_in, tex_out) * tex).astype(np.float32)
     return torch.from_numpy(np.stack([echo, att, dens]).astype(np.float32))[None], (hi - lo) / (n_c - 1)
 
 
 def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: BeamGrid, probe_poses: np.ndarray,
-                  seed: int, *, spacing: float = 0.2, homogeneous: bool = False) -> Volumes:
+                  seed: int, *, spacing: float = 0.2, homogeneous: bool = False, appearance=None) -> Volumes:
     """Tissue labels on a coarse Cartesian grid, then the elevation-filtered complex field.
 
     The field is complex white noise on the pivot-cylindrical grid times the tissue echo
     amplitude (sparse tissues keep a fraction ``density`` of the voxels, scaled by
     ``1/sqrt(density)``), convolved along ``phi`` with a Gaussian of std ``sigma_e(d)``
     (arc length, ``d`` the voxel's depth below the swept transducer surface) less the
-    interpolation's own ``0.41 rho dphi``, normalised to keep the variance.
+    interpolation's own ``0.41 rho dphi``, normalised to keep the variance. ``appearance``: see
+    :func:`_coarse_volume`.
     """
     import torch
     import torch.nn.functional as F
@@ -260,7 +276,7 @@ def build_volumes(phantom: Phantom, rectum: Rectum, probe: ProbeConfig, beam: Be
 
     with ThreadPoolExecutor(1, thread_name_prefix="dc2-sim-draw") as pool:
         draws = pool.submit(draw)
-        coarse, step_c = _coarse_volume(phantom, rectum, lo, hi, homogeneous)
+        coarse, step_c = _coarse_volume(phantom, rectum, lo, hi, homogeneous, appearance)
         re, im, u = draws.result()
     # tissue amplitude at the cylindrical voxels: sample the coarse volume on a half-resolution grid, upsample
     hx, hr, hp = max(nx // 2, 2), max(nrho // 2, 2), max(nphi // 2, 2)
@@ -343,8 +359,12 @@ class Rendered:
 
 
 def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGeometry, probe_poses: np.ndarray,
-                  seed: int, *, noise: bool = True, keep_envelope: bool = False, progress=None) -> Rendered:
-    """Render every frame of a sweep; ``probe_poses`` (T, 4, 4) probe_to_world mm."""
+                  seed: int, *, noise: bool = True, keep_envelope: bool = False, progress=None,
+                  appearance=None) -> Rendered:
+    """Render every frame of a sweep; ``probe_poses`` (T, 4, 4) probe_to_world mm.
+
+    An ``appearance`` widens the PSF and shifts the gain and the TGC's assumed attenuation by its
+    ``psf_*``, ``gain_db`` and ``tgc_error`` (the TGC never below 0)."""
     import torch
     import torch.nn.functional as F
 
@@ -360,14 +380,17 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
     nr, nt = len(beam.r), len(beam.theta)
     # in-plane PSF transfer functions (FFT along r, then along theta with a per-depth width)
     fr = torch.fft.fftfreq(nr)[:, None]
-    sa, sl = psf_sigmas(probe, geom, beam.r - geom.r_min)
+    sa, sl = psf_sigmas(probe, geom, beam.r - geom.r_min, _psf_scale(appearance))
+    gain_db, tgc_att = probe.gain_db, probe.tgc_db_per_cm_mhz
+    if appearance is not None:
+        gain_db, tgc_att = gain_db + appearance.gain_db, max(0.0, tgc_att + appearance.tgc_error)
     s_ax = sa / beam.dr
     h_ax = torch.exp(-2 * math.pi ** 2 * s_ax ** 2 * fr ** 2)
     ft = torch.fft.fftfreq(nt)[None, :]
     s_lat = torch.from_numpy((sl / beam.r / beam.dtheta).astype(np.float32))[:, None]
     h_lat = torch.exp(-2 * math.pi ** 2 * s_lat ** 2 * ft ** 2)
     depth_cm = torch.from_numpy(((beam.r - geom.r_min).clip(0) / 10).astype(np.float32))[:, None]
-    tgc = torch.exp(2 * _DB * f_mhz * probe.tgc_db_per_cm_mhz * depth_cm)
+    tgc = torch.exp(2 * _DB * f_mhz * tgc_att * depth_cm)
     # scan conversion: pixel (r, theta) -> beam grid coordinates
     pr, pt = geom.pixel_polar()
     gx = (pt - beam.theta[0]) / (beam.theta[-1] - beam.theta[0]) * 2 - 1
@@ -406,7 +429,7 @@ def render_frames(vols: Volumes, beam: BeamGrid, probe: ProbeConfig, geom: FanGe
         env = s.abs() * tgc
         if env_all is not None:
             env_all[i] = env.numpy()
-        db = 20 * torch.log10(env / ref + 1e-6) + probe.gain_db - 0.57 * probe.dynamic_range_db
+        db = 20 * torch.log10(env / ref + 1e-6) + gain_db - 0.57 * probe.dynamic_range_db
         img = ((db + probe.dynamic_range_db) / probe.dynamic_range_db).clamp(0, 1)
         out = F.grid_sample(img[None, None], sc_grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0, 0]
         frames[i] = (out * fan * 255 + 0.5).to(torch.uint8).numpy()
