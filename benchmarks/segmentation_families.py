@@ -1,0 +1,186 @@
+"""The segmentation network per appearance family, and whether the trust verdict flags its failures.
+
+For every family of ``dc2core.simulate.appearance`` a few test sweeps are simulated (one dataset
+per family, the *same* dataset seed: the same patients, probes and sweeps under every look, so
+the families differ only in how they look). Each sweep is segmented as ``dc2 compound`` does it:
+``dc2core.segmentation.volume.segment_on_grid(mode="predict")`` on the tracked poses (a 0.5 mm
+grid), against its true masks posed on the same grid (3D Dice, volume error). Its confidence
+(``dc2core.segmentation.confidence``) goes through ``dc2core.trust.verdict`` as report.json's
+would; a case counts as *flagged* when the verdict gives a segmentation reason (the implausible-
+volume reason is counted apart).
+
+Then: how often a low-Dice case (< 0.7) is flagged, how often a good one is (false alarm), and
+which ``(MIN_SEG_MARGIN, MIN_GLAND_FRAMES)`` would separate them, chosen on one half of the
+patients (even index) and reported on both halves.
+
+    python -m benchmarks.segmentation_families --data /tmp/dc2-segfam --cases 10 --workers 2 \\
+        --json /tmp/segfam-bundled.json [--model RUN/best.safetensors] [--families NAME,...]
+    python -m benchmarks.segmentation_families --records /tmp/segfam-bundled.json   # tables again
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+LOW_DICE = 0.7
+
+
+def simulate(data: Path, families, cases: int, seed: int, frames, size, workers: int) -> dict:
+    """``{family: dataset folder}``, each simulated (or resumed) with ``simulate_dataset``."""
+    from dc2core.simulate import simulate_dataset
+
+    out = {}
+    for fam in families:
+        t0 = time.perf_counter()
+        simulate_dataset(data / fam, cases, 1, seed, workers, frames=tuple(frames), height=size[0], width=size[1],
+                         appearance=fam)
+        print(f"simulated {fam}: {cases} cases in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        out[fam] = data / fam
+    return out
+
+
+def evaluate_case(row: dict, family: str, model, voxel: float) -> dict:
+    """One sweep: 3D Dice and volume of the predicted segmentation, its confidence and trust reasons."""
+    from dataclasses import replace
+
+    from dc2core.compounding import compound_masks, grid_for_sweep
+    from dc2core.io import read_sweep
+    from dc2core.metrics import segmentation_metrics
+    from dc2core.segmentation.confidence import segmentation_confidence
+    from dc2core.segmentation.volume import segment_on_grid
+    from dc2core.trust import verdict
+
+    s = read_sweep(row["path"], masks=row["mask_path"])
+    grid = grid_for_sweep(s, s.poses, spacing=voxel)
+    truth = compound_masks(s.masks, s.poses, grid, s.spacing, field=s.field)
+    seg = segment_on_grid(replace(s, masks=None), s.poses, grid, mode="predict", model=model)
+    m = segmentation_metrics(truth, seg.labelmap, float(np.prod(grid.spacing)))
+    conf = segmentation_confidence(seg.per_frame)
+    reasons = verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
+    return {
+        "family": family, "case": row["case"], "patient": row["patient"], "frames": s.n_frames,
+        "dice": m["dice"], "volume_true_cc": m["volume_true_cc"], "volume_pred_cc": m["volume_pred_cc"],
+        "phantom_cc": float(row["prostate_cc"]), "margin": conf["margin"],
+        "frames_with_gland_fraction": conf["frames_with_gland_fraction"], "gland_runs": conf["gland_runs"],
+        "entropy_bits": conf["mean_entropy_bits"],
+        "true_gland_fraction": float(s.masks.reshape(s.n_frames, -1).any(1).mean()),
+        "seg_reason": any("segmentation" in r for r in reasons),
+        "volume_reason": any("implausible prostate volume" in r for r in reasons),
+    }
+
+
+def flag(rec: dict, min_margin: float, min_frames: float) -> bool:
+    """The segmentation reason of ``dc2core.trust.verdict`` with these thresholds."""
+    return rec["margin"] is None or rec["frames_with_gland_fraction"] < min_frames or rec["margin"] < min_margin
+
+
+def rates(recs, min_margin, min_frames) -> dict:
+    low = [r for r in recs if r["dice"] < LOW_DICE]
+    good = [r for r in recs if r["dice"] >= LOW_DICE]
+    caught = sum(flag(r, min_margin, min_frames) for r in low)
+    alarms = sum(flag(r, min_margin, min_frames) for r in good)
+    return {"low": len(low), "low_flagged": caught, "good": len(good), "good_flagged": alarms,
+            "sensitivity": caught / len(low) if low else float("nan"),
+            "false_alarm": alarms / len(good) if good else float("nan")}
+
+
+def tune(recs) -> tuple[float, float]:
+    """The thresholds with the best balanced accuracy on ``recs`` (ties: the fewest false alarms,
+    then the lowest thresholds)."""
+    best, key = (0.6, 0.1), None
+    for mm in np.round(np.arange(0.30, 0.96, 0.01), 2):
+        for mf in np.round(np.arange(0.0, 0.62, 0.02), 2):
+            r = rates(recs, mm, mf)
+            sens = r["sensitivity"] if r["low"] else 1.0
+            spec = 1 - r["false_alarm"] if r["good"] else 1.0
+            k = ((sens + spec) / 2, spec, -mm, -mf)
+            if key is None or k > key:
+                best, key = (float(mm), float(mf)), k
+    return best
+
+
+def _fmt(v, spec=".3f"):
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+def report(recs: list[dict], label: str) -> str:
+    from dc2core.trust import MIN_GLAND_FRAMES, MIN_SEG_MARGIN
+
+    lines = [f"### {label}", "",
+             "| family | cases | 3D Dice mean | min-max | volume error cc (mean abs) | margin mean | gland frames "
+             "(pred / true) | flagged (seg) | low Dice (< 0.7) | low flagged | good flagged |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    fams = list(dict.fromkeys(r["family"] for r in recs))
+    for fam in fams + ["all"]:
+        rs = recs if fam == "all" else [r for r in recs if r["family"] == fam]
+        d = np.array([r["dice"] for r in rs])
+        err = np.array([abs(r["volume_pred_cc"] - r["volume_true_cc"]) for r in rs])
+        mg = [r["margin"] for r in rs if r["margin"] is not None]
+        rt = rates(rs, MIN_SEG_MARGIN, MIN_GLAND_FRAMES)
+        gf = np.mean([r["frames_with_gland_fraction"] for r in rs])
+        tf = np.mean([r["true_gland_fraction"] for r in rs])
+        lines.append(f"| {'**all**' if fam == 'all' else fam} | {len(rs)} | {d.mean():.3f} | {d.min():.2f}-{d.max():.2f} | "
+                     f"{err.mean():.1f} | {_fmt(float(np.mean(mg)) if mg else None, '.2f')} | {gf:.2f} / {tf:.2f} | "
+                     f"{sum(r['seg_reason'] for r in rs)} | {rt['low']} | {rt['low_flagged']} | {rt['good_flagged']} |")
+    lines.append("")
+    even = [r for r in recs if int(r["patient"].lstrip("P")) % 2 == 0]
+    odd = [r for r in recs if int(r["patient"].lstrip("P")) % 2 == 1]
+    mm, mf = tune(even)
+    lines += ["| thresholds (MIN_SEG_MARGIN, MIN_GLAND_FRAMES) | half | low Dice flagged | good flagged |",
+              "|---|---|---|---|"]
+    for name, th in ((f"current ({MIN_SEG_MARGIN}, {MIN_GLAND_FRAMES})", (MIN_SEG_MARGIN, MIN_GLAND_FRAMES)),
+                     (f"tuned on the even half ({mm:.2f}, {mf:.2f})", (mm, mf))):
+        for half, rs in (("even (tuning)", even), ("odd (held out)", odd), ("all", recs)):
+            r = rates(rs, *th)
+            lines.append(f"| {name} | {half} | {r['low_flagged']} / {r['low']} | {r['good_flagged']} / {r['good']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="/tmp/dc2-segfam", help="where the per-family test sweeps are (re)simulated")
+    ap.add_argument("--families", default="all", help="'all', 'all-but:NAME' or NAME,NAME (default all)")
+    ap.add_argument("--cases", type=int, default=10, help="sweeps (patients) per family (default 10)")
+    ap.add_argument("--seed", type=int, default=9100, help="dataset seed, the same for every family (default 9100)")
+    ap.add_argument("--frames", type=int, nargs=2, default=[60, 100])
+    ap.add_argument("--size", type=int, nargs=2, default=[240, 320], metavar=("H", "W"))
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--voxel", type=float, default=0.5)
+    ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
+    ap.add_argument("--label", default=None, help="title of the tables (default: the model)")
+    ap.add_argument("--json", default=None, help="write the per-case records here")
+    ap.add_argument("--records", default=None, help="read per-case records from this JSON instead of computing")
+    args = ap.parse_args(argv)
+    label = args.label or (args.model or "bundled model (dc2core/weights/prostate_seg.safetensors)")
+    if args.records:
+        recs = json.loads(Path(args.records).read_text())["records"]
+    else:
+        from dc2core.io.manifest import read_manifest
+        from dc2core.runtime import setup_torch
+        from dc2core.simulate.appearance import parse_mix
+
+        setup_torch()
+        dirs = simulate(Path(args.data), parse_mix(args.families), args.cases, args.seed, args.frames, args.size,
+                        args.workers)
+        recs = []
+        for fam, d in dirs.items():
+            for row in read_manifest(d):
+                recs.append(evaluate_case(row, fam, args.model, args.voxel))
+                r = recs[-1]
+                print(f"{fam} {r['case']}: Dice {r['dice']:.3f}, margin {_fmt(r['margin'], '.2f')}, gland frames "
+                      f"{r['frames_with_gland_fraction']:.2f}, flagged {r['seg_reason']}", file=sys.stderr, flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"label": label, "model": args.model, "seed": args.seed,
+                                                   "frames": args.frames, "size": args.size, "voxel_mm": args.voxel,
+                                                   "records": recs}, indent=1))
+    print(report(recs, label))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
