@@ -1,0 +1,53 @@
+"""benchmarks/segmentation_families.py: its flag is the trust verdict's segmentation reason, the
+rates and the threshold search give known answers, and one simulated case runs end to end."""
+import numpy as np
+
+from benchmarks.segmentation_families import evaluate_case, flag, rates, tune
+from dc2core.trust import MIN_GLAND_FRAMES, MIN_SEG_MARGIN, verdict
+
+
+def _rec(dice, margin, frames):
+    return {"dice": dice, "margin": margin, "frames_with_gland_fraction": frames}
+
+
+def test_flag_is_the_verdicts_segmentation_reason():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        margin = None if rng.random() < 0.1 else float(rng.uniform(0.2, 1.0))
+        frames = float(rng.uniform(0, 0.4))
+        conf = {"margin": margin, "frames_with_gland_fraction": frames}
+        reasons = verdict({"segmentation": {"confidence": conf}})["reasons"]
+        assert flag(_rec(0.5, margin, frames), MIN_SEG_MARGIN, MIN_GLAND_FRAMES) == any(
+            "segmentation" in r for r in reasons)
+
+
+def test_rates_and_tune_known_answer():
+    # low-Dice cases have margins 0.50-0.58, good ones 0.70-0.90: a margin threshold in (0.58, 0.70] separates them
+    recs = [_rec(0.3, m, 0.8) for m in (0.50, 0.55, 0.58)] + [_rec(0.95, m, 0.8) for m in (0.70, 0.80, 0.90)]
+    r = rates(recs, 0.6, 0.1)
+    assert (r["low"], r["low_flagged"], r["good"], r["good_flagged"]) == (3, 3, 3, 0)
+    r = rates(recs, 0.85, 0.1)
+    assert (r["low_flagged"], r["good_flagged"]) == (3, 2)
+    mm, mf = tune(recs)
+    assert 0.58 < mm <= 0.70 and mf == 0.0
+    # a case without any gland is always flagged
+    assert flag(_rec(0.0, None, 0.0), 0.3, 0.0)
+    # gland frames separate when margins do not
+    recs = [_rec(0.3, 0.9, f) for f in (0.05, 0.1, 0.2)] + [_rec(0.95, 0.9, f) for f in (0.5, 0.7, 0.9)]
+    mm, mf = tune(recs)
+    assert rates(recs, mm, mf)["sensitivity"] == 1.0 and rates(recs, mm, mf)["false_alarm"] == 0.0
+    assert 0.2 < mf <= 0.5
+
+
+def test_one_case_end_to_end(tmp_path, tiny_config):
+    from dc2core.io.manifest import read_manifest
+    from dc2core.segmentation import new_segmentation_model, save_segmentation_model
+    from dc2core.simulate import simulate_dataset
+
+    simulate_dataset(tmp_path / "d", 1, 1, 3, frames=6, height=48, width=64, appearance="hypo")
+    row = read_manifest(tmp_path / "d")[0]
+    model = save_segmentation_model(new_segmentation_model(tiny_config, seed=0), tmp_path / "m.safetensors")
+    rec = evaluate_case(row, "hypo", str(model), 1.0)
+    assert 0.0 <= rec["dice"] <= 1.0 and rec["family"] == "hypo" and rec["frames"] == 6
+    assert rec["volume_true_cc"] > 0 and rec["phantom_cc"] > 0 and 0 < rec["true_gland_fraction"] <= 1
+    assert rec["seg_reason"] == flag(rec, MIN_SEG_MARGIN, MIN_GLAND_FRAMES)
