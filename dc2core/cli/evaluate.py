@@ -202,8 +202,6 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
-    import numpy as np
-
     from ..evaluation import evaluate_sweep
     from ..geometry import poses_to_params
     from ..uncertainty import find_drift_model, fit_drift_model, propagate

@@ -153,7 +153,7 @@ def load_segmentation_model(path: str | Path | None = None, device="cpu") -> Seg
     """
     from ..runtime import setup_torch
 
-    torch = setup_torch()
+    setup_torch()  # the project's CPU settings before the first torch op
     if path is None:
         path = BUNDLED
         if not path.is_file():
