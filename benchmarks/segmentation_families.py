@@ -89,12 +89,17 @@ def rates(recs, min_margin, min_frames) -> dict:
             "false_alarm": alarms / len(good) if good else float("nan")}
 
 
-def tune(recs) -> tuple[float, float]:
+def tune(recs, frames_values=None) -> tuple[float, float]:
     """The thresholds with the best balanced accuracy on ``recs`` (ties: the fewest false alarms,
-    then the lowest thresholds)."""
-    best, key = (0.6, 0.1), None
+    then the lowest thresholds). ``frames_values``: the MIN_GLAND_FRAMES to try; None keeps
+    dc2core.trust's (the fraction of frames that show a gland is mostly the sweep's coverage: a
+    sweep that starts well before the base shows a gland in fewer frames without any failure)."""
+    from dc2core.trust import MIN_GLAND_FRAMES
+
+    frames_values = [MIN_GLAND_FRAMES] if frames_values is None else frames_values
+    best, key = (0.6, float(frames_values[0])), None
     for mm in np.round(np.arange(0.30, 0.96, 0.01), 2):
-        for mf in np.round(np.arange(0.0, 0.62, 0.02), 2):
+        for mf in frames_values:
             r = rates(recs, mm, mf)
             sens = r["sensitivity"] if r["low"] else 1.0
             spec = 1 - r["false_alarm"] if r["good"] else 1.0
@@ -131,13 +136,23 @@ def report(recs: list[dict], label: str) -> str:
     even = [r for r in recs if int(r["patient"].lstrip("P")) % 2 == 0]
     odd = [r for r in recs if int(r["patient"].lstrip("P")) % 2 == 1]
     mm, mf = tune(even)
+    jm, jf = tune(even, list(np.round(np.arange(0.0, 0.62, 0.02), 2)))
+    cover = min(r["true_gland_fraction"] for r in recs)
     lines += ["| thresholds (MIN_SEG_MARGIN, MIN_GLAND_FRAMES) | half | low Dice flagged | good flagged |",
               "|---|---|---|---|"]
     for name, th in ((f"current ({MIN_SEG_MARGIN}, {MIN_GLAND_FRAMES})", (MIN_SEG_MARGIN, MIN_GLAND_FRAMES)),
-                     (f"tuned on the even half ({mm:.2f}, {mf:.2f})", (mm, mf))):
+                     (f"margin tuned on the even half ({mm:.2f}, {mf:.2f})", (mm, mf)),
+                     (f"both tuned on the even half ({jm:.2f}, {jf:.2f}); true coverage here >= {cover:.2f}",
+                      (jm, jf))):
         for half, rs in (("even (tuning)", even), ("odd (held out)", odd), ("all", recs)):
             r = rates(rs, *th)
             lines.append(f"| {name} | {half} | {r['low_flagged']} / {r['low']} | {r['good_flagged']} / {r['good']} |")
+    lines += ["", f"| MIN_SEG_MARGIN (MIN_GLAND_FRAMES {MIN_GLAND_FRAMES}) | low Dice flagged: even / odd | "
+              "good flagged: even / odd |", "|---|---|---|"]
+    for mm_ in (0.6, 0.65, 0.7, 0.75, 0.8, 0.85):
+        a, b = rates(even, mm_, MIN_GLAND_FRAMES), rates(odd, mm_, MIN_GLAND_FRAMES)
+        lines.append(f"| {mm_:.2f} | {a['low_flagged']}/{a['low']} / {b['low_flagged']}/{b['low']} | "
+                     f"{a['good_flagged']}/{a['good']} / {b['good_flagged']}/{b['good']} |")
     return "\n".join(lines)
 
 

@@ -29,12 +29,13 @@ def test_rates_and_tune_known_answer():
     r = rates(recs, 0.85, 0.1)
     assert (r["low_flagged"], r["good_flagged"]) == (3, 2)
     mm, mf = tune(recs)
-    assert 0.58 < mm <= 0.70 and mf == 0.0
+    assert 0.58 < mm <= 0.70 and mf == MIN_GLAND_FRAMES  # the frames threshold stays unless asked
+    assert tune(recs, [0.0, 0.2]) == (mm, 0.0)
     # a case without any gland is always flagged
     assert flag(_rec(0.0, None, 0.0), 0.3, 0.0)
     # gland frames separate when margins do not
     recs = [_rec(0.3, 0.9, f) for f in (0.05, 0.1, 0.2)] + [_rec(0.95, 0.9, f) for f in (0.5, 0.7, 0.9)]
-    mm, mf = tune(recs)
+    mm, mf = tune(recs, list(np.round(np.arange(0.0, 0.62, 0.02), 2)))
     assert rates(recs, mm, mf)["sensitivity"] == 1.0 and rates(recs, mm, mf)["false_alarm"] == 0.0
     assert 0.2 < mf <= 0.5
 
