@@ -194,11 +194,22 @@ def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, p
     return rec
 
 
-def _refuse_existing(out_dir, opts: Options) -> None:
+def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, tracking: str, why: str, poses_csv=None):
+    """What both commands do first: the options, an existing output refused before any work, and
+    the sweep read (timed as "read"). Returns (options, sweep, CompoundConfig, clock, progress)."""
+    opts = _options(options, overrides)
     if out_dir is not None:
         from .io.outputs import check_new_path
 
-        check_new_path(out_dir, overwrite=opts.overwrite)  # refuse before any work
+        check_new_path(out_dir, overwrite=opts.overwrite)
+    progress = progress or Progress("none")
+    clock = _Clock()
+    progress.stage("read")
+    t0 = time.perf_counter()
+    sweep, cfg = _as_sweep(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv)
+    sweep.require_frames(2, why=why)
+    clock.stage("read", t0)
+    return opts, sweep, cfg, clock, progress
 
 
 def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", progress=None):
@@ -257,16 +268,9 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     """
     from .estimators import load_estimator
 
-    opts = _options(options, overrides)
-    _refuse_existing(out_dir, opts)
-    progress = progress or Progress("none")
-    clock = _Clock()
-    progress.stage("read")
-    t0 = time.perf_counter()
     # The tracking is never used for the estimate: a file whose tracking cannot be used is read untracked.
-    sweep, cfg = _as_sweep(sweep_or_path, masks, opts, tracking="optional")
-    sweep.require_frames(2, why="sensorless reconstruction")
-    clock.stage("read", t0)
+    opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
+                                               tracking="optional", why="sensorless reconstruction")
 
     t0 = time.perf_counter()
     estimator = load_estimator(opts.model, device=opts.device, stride=opts.stride, batch_size=opts.batch_size)
@@ -318,15 +322,8 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
     from .errors import SweepError
     from .report import base_report
 
-    opts = _options(options, overrides)
-    _refuse_existing(out_dir, opts)
-    progress = progress or Progress("none")
-    clock = _Clock()
-    progress.stage("read")
-    t0 = time.perf_counter()
-    sweep, cfg = _as_sweep(sweep_or_path, masks, opts, tracking="require", poses_csv=poses_csv)
-    sweep.require_frames(2, why="a sweep")
-    clock.stage("read", t0)
+    opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
+                                               tracking="require", why="a sweep", poses_csv=poses_csv)
     if sweep.poses is None:
         raise SweepError("compound needs tracked poses, and this sweep has no tracking "
                          "(use `dc2 reconstruct` for untracked sweeps, or pass --poses-csv)",
