@@ -30,7 +30,8 @@ import numpy as np
 LOW_DICE = 0.7
 
 
-def simulate(data: Path, families, cases: int, seed: int, frames, size, workers: int) -> dict:
+def simulate(data: Path, families, cases: int, seed: int, frames, size, workers: int,
+             probe_family: str | None = None) -> dict:
     """``{family: dataset folder}``, each simulated (or resumed) with ``simulate_dataset``."""
     from dc2core.simulate import simulate_dataset
 
@@ -38,7 +39,7 @@ def simulate(data: Path, families, cases: int, seed: int, frames, size, workers:
     for fam in families:
         t0 = time.perf_counter()
         simulate_dataset(data / fam, cases, 1, seed, workers, frames=tuple(frames), height=size[0], width=size[1],
-                         appearance=fam)
+                         appearance=fam, probe_family=probe_family)
         print(f"simulated {fam}: {cases} cases in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         out[fam] = data / fam
     return out
@@ -165,6 +166,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, nargs=2, default=[60, 100])
     ap.add_argument("--size", type=int, nargs=2, default=[240, 320], metavar=("H", "W"))
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--probe-family", default=None, help="a dc2 simulate --probe-family for every case (default: "
+                    "probe settings drawn per case, as the bundled model's training data)")
     ap.add_argument("--voxel", type=float, default=0.5)
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     ap.add_argument("--label", default=None, help="title of the tables (default: the model)")
@@ -181,7 +184,7 @@ def main(argv=None) -> int:
 
         setup_torch()
         dirs = simulate(Path(args.data), parse_mix(args.families), args.cases, args.seed, args.frames, args.size,
-                        args.workers)
+                        args.workers, args.probe_family)
         recs = []
         for fam, d in dirs.items():
             for row in read_manifest(d):
@@ -191,6 +194,7 @@ def main(argv=None) -> int:
                       f"{r['frames_with_gland_fraction']:.2f}, flagged {r['seg_reason']}", file=sys.stderr, flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps({"label": label, "model": args.model, "seed": args.seed,
+                                                   "probe_family": args.probe_family,
                                                    "frames": args.frames, "size": args.size, "voxel_mm": args.voxel,
                                                    "records": recs}, indent=1))
     print(report(recs, label))
