@@ -38,44 +38,41 @@ COMPOUNDINGS = ("mean", "max")
 
 # -- rules: each returns the value or raises ValueError("<rule>, got <value>") -------------------
 
-def positive_int(v) -> int:
+def _int_at_least(v, lo: int) -> int:
     try:
         i = int(str(v), 10) if isinstance(v, str) else int(v)
     except (TypeError, ValueError):
-        raise ValueError(f"must be an integer >= 1, got {v!r}") from None
-    if isinstance(v, float) and v != i or i < 1:
-        raise ValueError(f"must be an integer >= 1, got {v!r}")
+        raise ValueError(f"must be an integer >= {lo}, got {v!r}") from None
+    if isinstance(v, float) and v != i or i < lo:
+        raise ValueError(f"must be an integer >= {lo}, got {v!r}")
     return i
+
+
+def _float_above(v, *, zero_ok: bool) -> float:
+    rule = ">= 0" if zero_ok else "> 0"
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"must be a number {rule}, got {v!r}") from None
+    if not (math.isfinite(f) and (f >= 0 if zero_ok else f > 0)):
+        raise ValueError(f"must be a finite number {rule}, got {v!r}")
+    return f
+
+
+def positive_int(v) -> int:
+    return _int_at_least(v, 1)
 
 
 def nonnegative_int(v) -> int:
-    try:
-        i = int(str(v), 10) if isinstance(v, str) else int(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"must be an integer >= 0, got {v!r}") from None
-    if isinstance(v, float) and v != i or i < 0:
-        raise ValueError(f"must be an integer >= 0, got {v!r}")
-    return i
+    return _int_at_least(v, 0)
 
 
 def positive_float(v) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"must be a number > 0, got {v!r}") from None
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"must be a finite number > 0, got {v!r}")
-    return f
+    return _float_above(v, zero_ok=False)
 
 
 def nonnegative_float(v) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"must be a number >= 0, got {v!r}") from None
-    if not (math.isfinite(f) and f >= 0):
-        raise ValueError(f"must be a finite number >= 0, got {v!r}")
-    return f
+    return _float_above(v, zero_ok=True)
 
 
 def device_name(v) -> str:

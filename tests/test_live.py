@@ -45,18 +45,9 @@ def linear_model(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):
-    import torch
+    from tinymodel import save_tiny_model
 
-    from dc2core.checkpoint import save_model
-    from dc2core.config import preset
-    from dc2core.models import build_model
-
-    cfg = preset("small").override(model={"n_frames": 4, "size": 32, "widths": (8, 16, 32, 64), "stem_width": 8,
-                                          "cardinality": 4}, preprocess={"size": 32})
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "tiny.safetensors"
-    save_model(path, build_model(cfg.model), cfg, label_scale=[0.3, 0.3, 0.5, 0.5, 0.3, 0.3])
-    return path
+    return save_tiny_model(tmp_path_factory.mktemp("model") / "tiny.safetensors", [0.3, 0.3, 0.5, 0.5, 0.3, 0.3])
 
 
 def placement_matrix(sx, sy, *, t=0):

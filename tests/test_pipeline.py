@@ -11,24 +11,16 @@ import pytest
 import SimpleITK as sitk
 
 from dc2core import geometry as g
-from dc2core.checkpoint import save_model
-from dc2core.config import preset
 from dc2core.io import read_sweep, write_plus_metafile
-from dc2core.models import build_model
 from dc2core.pipeline import reconstruct
 from dc2core.simulate import simulate_sweep
 
 
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):
-    cfg = preset("small").override(model={"n_frames": 4, "size": 32, "widths": (8, 16, 32, 64), "stem_width": 8,
-                                          "cardinality": 4}, preprocess={"size": 32})
-    import torch
+    from tinymodel import save_tiny_model
 
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "tiny.safetensors"
-    save_model(path, build_model(cfg.model), cfg, label_scale=[0.1, 0.1, 0.2, 0.2, 0.1, 0.1])
-    return path
+    return save_tiny_model(tmp_path_factory.mktemp("model") / "tiny.safetensors", [0.1, 0.1, 0.2, 0.2, 0.1, 0.1])
 
 
 @pytest.fixture(scope="module")
