@@ -10,7 +10,8 @@ sweeps are then estimated by
   (what a user gets with a model calibrated on another probe: uncalibrated for this one);
 - **linear motion**: the mean motion of the 4 calibration sweeps (the same data as hybrid, 4),
   and leave-one-out over the test sweeps (the issue's baseline);
-- **DC2-Net (bundled)**: ``load_estimator(None)``, as it ships; with ``--finetune`` also the
+- **DC2-Net (bundled)**: the bundled network alone, and the default as it ships
+  (``load_estimator(None)``: the network's out-of-plane motion, registration in-plane); with ``--finetune`` also the
   bundled model fine-tuned by ``dc2 calibrate --base`` on the 4 calibration sweeps;
 
 and scored by :func:`dc2core.evaluation.evaluate_sweep` (trajectory metrics and per-DOF
@@ -89,6 +90,7 @@ def summarise(rows: list[dict], lin_cal: list[dict], lin_loo: list[dict]) -> dic
 
 def run_family(family, other, cal, test, models, args) -> tuple[dict, dict]:
     """Every estimator on the test sweeps of ``family``: ({label: summary}, {label: per-sweep rows})."""
+    from dc2core.checkpoint import BUNDLED
     from dc2core.estimators import LinearMotion, RegistrationEstimator, load_estimator
 
     sweeps = [read(p) for p in test]
@@ -101,7 +103,8 @@ def run_family(family, other, cal, test, models, args) -> tuple[dict, dict]:
         f"hybrid, {args.calibration} {family} sweeps": load_estimator(models[(family, args.calibration)]),
         f"hybrid, {args.calibration} {other} sweeps (uncalibrated)": load_estimator(models[(other, args.calibration)]),
         f"linear, {args.calibration} {family} sweeps": lin,
-        "DC2-Net (bundled)": load_estimator(None),
+        "DC2-Net (bundled network alone)": load_estimator(BUNDLED),
+        "DC2-Net + registration in-plane (bundled default)": load_estimator(None),
     }
     if (family, "ft") in models:
         estimators[f"DC2-Net fine-tuned, {args.calibration} {family} sweeps"] = load_estimator(models[(family, "ft")])

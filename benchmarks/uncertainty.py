@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-BUNDLED = REPO / "dc2core" / "weights" / "dc2net_small.safetensors"
+BUNDLED = REPO / "dc2core" / "weights" / "dc2net_small_registered.json"  # the default estimator
 #: The bundled model's training geometry (dc2core/weights/README.md), other seeds.
 GEOMETRY = ["--frames", "80", "140", "--height", "240", "--width", "320"]
 SETS = {  # name -> (seed, extra simulate-dataset arguments)
@@ -108,7 +108,13 @@ def main(argv=None) -> int:
     stem = model.name.split(".")[0]
     banded = work / "model"
     banded.mkdir(exist_ok=True)
-    shutil.copy2(model, banded / model.name)
+    if model.suffix.lower() == ".json":  # a registered estimator: the copy points to the same base
+        spec = json.loads(model.read_text())
+        if spec.get("base"):
+            spec["base"] = str((model.parent / spec["base"]).resolve())
+        (banded / model.name).write_text(json.dumps(spec, indent=2))
+    else:
+        shutil.copy2(model, banded / model.name)
     shutil.copy2(band, banded / f"{stem}.uncertainty.json")
     rows = [coverage_row(name, evaluate(work, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
     fitted = json.loads(band.read_text())

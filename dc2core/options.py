@@ -166,8 +166,9 @@ class Options:
         None, "--plus-settings", "a PLUS device-set XML whose VolumeReconstruction element gives the output "
                                  "spacing, clip rectangle, fan, interpolation and compounding (flags given "
                                  "here win)", metavar="FILE")
-    model: Any = _opt(None, "--model", "motion estimator: a .safetensors network or a fitted .json estimator "
-                                       "(default: the bundled DC2-Net)")
+    model: Any = _opt(None, "--model", "motion estimator: a .safetensors network or a .json estimator (default: "
+                                       "the bundled DC2-Net out-of-plane with registration in-plane, "
+                                       "dc2core/weights/dc2net_small_registered.json)")
     anchor: str = _opt("frame0", "--anchor", "world frame: frame 0's image frame, or the input's first tracked pose",
                        one_of(ANCHORS), choices=ANCHORS)
     stride: int = _opt(1, "--stride", "sliding-window stride of a network, frames (default 1)", positive_int)

@@ -11,7 +11,10 @@ method fitted on tracked sweeps), so one ``--model FILE`` works everywhere:
 - ``*.safetensors``: a motion network written by ``dc2 train`` -> :class:`LearnedEstimator`;
 - ``*.json``: a fitted classical estimator (``{"kind": "linear" | "decorrelation" |
   "registration" | "hybrid", ...}``), written by ``dc2 evaluate --method ...``, ``dc2 calibrate``
-  or :meth:`save`.
+  or :meth:`save`; or ``{"kind": "registered", "base": FILE}``: ``FILE``'s out-of-plane motion
+  with in-plane motion by registration (:mod:`dc2core.estimators.registered`).
+
+The default (no file) is :data:`DEFAULT`: the bundled DC2-Net with registration in-plane.
 """
 from __future__ import annotations
 
@@ -23,14 +26,21 @@ from .base import MotionEstimate, MotionEstimator, motion_estimate
 from .classical import LinearMotion, SpeckleDecorrelation
 from .learned import LearnedEstimator
 from .hybrid import HybridEstimator
+from .registered import RegisteredEstimator
 from .registration import RegistrationEstimator
 
 __all__ = ["MotionEstimate", "MotionEstimator", "motion_estimate", "LearnedEstimator", "LinearMotion",
-           "SpeckleDecorrelation", "RegistrationEstimator", "HybridEstimator", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
+           "SpeckleDecorrelation", "RegistrationEstimator", "HybridEstimator",
+           "RegisteredEstimator", "DEFAULT", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
 
 #: Estimators fitted on tracked sweeps and stored as JSON, by their ``kind``.
 FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation, "registration": RegistrationEstimator,
                 "hybrid": HybridEstimator}
+
+
+#: The estimator of ``--model`` left out: the bundled DC2-Net (``dc2net_small.safetensors``) for
+#: the out-of-plane motion, registration for the in-plane motion.
+DEFAULT = Path(__file__).resolve().parent.parent / "weights" / "dc2net_small_registered.json"
 
 
 def estimator_suffixes() -> tuple[str, ...]:
@@ -38,18 +48,24 @@ def estimator_suffixes() -> tuple[str, ...]:
     return (".safetensors", ".json")
 
 
-def _load_json(path: Path):
+def _load_json(path: Path, **network):
     try:
         d = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise FileFormatError(f"cannot read a motion estimator: {e}", path=path) from e
     kind = d.get("kind") if isinstance(d, dict) else None
-    if kind not in FITTED_KINDS:
-        raise FileFormatError(f"expected a motion-estimator JSON with kind in {sorted(FITTED_KINDS)}, "
-                              f"found {kind!r}", path=path)
+    kinds = sorted([*FITTED_KINDS, RegisteredEstimator.kind])
+    if kind not in kinds:
+        raise FileFormatError(f"expected a motion-estimator JSON with kind in {kinds}, found {kind!r}", path=path)
     try:
-        est = FITTED_KINDS[kind].from_dict(d)
+        if kind == RegisteredEstimator.kind:
+            est = RegisteredEstimator.from_dict(d, folder=path.parent, **network)
+            est.path = str(path)
+        else:
+            est = FITTED_KINDS[kind].from_dict(d)
     except (DC2Error, TypeError, ValueError) as e:
+        if isinstance(e, FileFormatError):
+            raise
         raise FileFormatError(str(e), path=path) from e
     if d.get("uncertainty") is not None:  # a drift band calibrated for this estimator (dc2core.uncertainty)
         from ..uncertainty import DriftModel
@@ -62,7 +78,7 @@ def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: in
     """The estimator of a file, an object, or the bundled model.
 
     Args:
-        source: None (the bundled DC2-Net), a path (``.safetensors`` network, ``.json`` fitted
+        source: None (:data:`DEFAULT`: the bundled DC2-Net, registration in-plane), a path (``.safetensors`` network, ``.json`` fitted
             classical estimator), a loaded :class:`dc2core.checkpoint.MotionModel`, or an object
             that already follows the protocol (returned as it is).
         device: where a network runs ("cpu", "cuda", "cuda:N", "auto").
@@ -80,11 +96,11 @@ def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: in
             return source
         raise DC2Error(f"a motion estimator must be a file path, a MotionModel or follow the MotionEstimator "
                        f"protocol, got {type(source).__name__}")
-    if source is not None and Path(source).suffix.lower() == ".json":
-        p = Path(source)
+    if source is None or Path(source).suffix.lower() == ".json":
+        p = DEFAULT if source is None else Path(source)
         if not p.is_file():
             raise FileFormatError("motion estimator file not found", path=p)
-        return _load_json(p)
+        return _load_json(p, device=device, stride=stride, batch_size=batch_size)
     from ..runtime import resolve_device
 
     model = load_motion_model(source, device=resolve_device(device))
