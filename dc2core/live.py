@@ -15,18 +15,23 @@ Convention (every matrix 4x4, mm; ``a_to_b`` maps frame a to frame b)
   dc2 (pyigtl marks its images "lps" by default, with the matrix unchanged).
 - ``placement_t`` (image frame -> RAS, rigid) is ``A_t`` without its scale: columns ``u``, ``v``
   (the unit column and row directions), ``u x v`` and the origin ``A_t[:, 3]``; the spacing
-  ``(sx, sy)`` is the norms of ``A_t``'s first two columns. The image frame is DC2's: pixel
+  ``(sx, sy)`` is the norms of ``A_t``'s first two columns, unless ``--calibration`` or
+  ``--pixel-spacing`` gives it (:mod:`dc2core.live_input`: then ``pixel_fix``, below, rescales the
+  image to it, and carries a non-rigid calibration's residual). The image frame is DC2's: pixel
   (i, j) at ``(j sx, i sy, 0)`` (docs/conventions.md).
 - ``F_t`` (image frame t -> image frame 0) is the causal trajectory: ``F_0 = I``,
   ``F_t = F_(t-1) @ M_(t-1)`` with ``M_(t-1)`` the estimated motion of gap t-1.
 - World: frame 0 stays where its IMAGE placed it. Frame t's pixel is meant at RAS
-  ``placement_0 @ F_t @ (j sx, i sy, 0, 1)``. The TRANSFORM sent for frame t is therefore
-  ``T_t = placement_0 @ F_t @ inv(placement_t)`` (``T_0 = I``): set as the *parent transform of the
-  image node* in Slicer, it moves the displayed pixel ``A_t @ ijk`` to ``T_t @ A_t @ ijk``, which
-  is that point.
+  ``placement_0 @ F_t @ pixel_fix @ diag(mx, my, 1, 1) @ (j, i, 0, 1)`` (``mx, my``: the IMAGE
+  matrix's spacing; without a calibration or --pixel-spacing ``pixel_fix = I`` and that is
+  ``placement_0 @ F_t @ (j sx, i sy, 0, 1)``). The TRANSFORM sent for frame t is therefore
+  ``T_t = placement_0 @ F_t @ pixel_fix @ inv(placement_t)`` (``T_0 = I`` when ``pixel_fix = I``):
+  set as the *parent transform of the image node* in Slicer, it moves the displayed pixel
+  ``A_t @ ijk`` to ``T_t @ A_t @ ijk``, which is that point.
 - Files (ITK, LPS physical mm): ``trajectory_live.csv`` holds ``LPS_TO_RAS @ placement_0 @ F_t``
   (``LPS_TO_RAS = diag(-1, -1, 1, 1)``, its own inverse), so a pixel's RAS point is
-  ``LPS_TO_RAS @ trajectory_live[t] @ (j sx, i sy, 0, 1)``; the offline outputs are anchored at the
+  ``LPS_TO_RAS @ trajectory_live[t] @ image_affine @ (j sx, i sy, 0, 1)`` (``image_affine``: a
+  non-rigid calibration's residual, else I); the offline outputs are anchored at the
   same first pose, so the volume overlays the live slices in Slicer.
 
 Causal estimate, O(1) per frame: a network of N frames sees the window of the last N frames; each
@@ -54,6 +59,7 @@ import numpy as np
 
 from .errors import DC2Error, StreamError, SweepError
 from .io.igtl import IGTLConnection, image_geometry
+from .live_input import LiveInput
 
 __all__ = ["CausalTracker", "LiveResult", "run_live", "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE",
            "TRANSFORM_DEVICE"]
@@ -90,6 +96,7 @@ class CausalTracker:
         self.frames: deque = deque(maxlen=self.window)
         self.pre: deque = deque(maxlen=self.window)
         self.geom = None
+        self.field = None  # (H, W) bool imaging field (--plus-settings), else detected
         self.pose = np.eye(4)
         self.count = 0
         self.first_estimate = None
@@ -138,7 +145,7 @@ class CausalTracker:
             return None
         if self.model is None:
             try:
-                return self.estimator.predict(Sweep(np.stack(self.frames), spacing)).motions[-1]
+                return self.estimator.predict(Sweep(np.stack(self.frames), spacing, field=self.field)).motions[-1]
             except DC2Error:
                 return None
         from .preprocess import apply_preprocess, fit_preprocess
@@ -148,7 +155,7 @@ class CausalTracker:
             if len(self.frames) < self.window:
                 return None
             try:
-                self.geom = fit_preprocess(Sweep(np.stack(self.frames), spacing), cfg)
+                self.geom = fit_preprocess(Sweep(np.stack(self.frames), spacing, field=self.field), cfg)
             except SweepError:  # no fan yet (blank frames): try again with the next window
                 return None
             self.pre.extend(apply_preprocess(np.stack(self.frames), self.geom, cfg))
@@ -206,14 +213,16 @@ def _stop_on_signals(event: threading.Event):
 class _Stream:
     """The receive -> estimate -> answer loop over one connection."""
 
-    def __init__(self, conn, tracker, *, image_device, transform_device, progress, max_frames, timeout):
-        self.conn, self.tracker, self.progress = conn, tracker, progress
+    def __init__(self, conn, tracker, inp: LiveInput, *, image_device, transform_device, progress, max_frames,
+                 timeout):
+        self.conn, self.tracker, self.input, self.progress = conn, tracker, inp, progress
         self.image_device, self.transform_device = image_device, transform_device
         self.max_frames, self.timeout = max_frames, timeout
         self.where = f"{conn.host}:{conn.port}"
+        self.source = f"openigtlink://{self.where}/{image_device}"
         self.frames, self.timestamps, self.poses, self.arrivals = [], [], [], []
         self.latency_ms, self.compute_ms, self.batch_sizes = [], [], []
-        self.shape = self.spacing = self.placement0 = None
+        self.shape = self.matrix_spacing = self.placement0 = self.geometry = None
         self.ignored: dict[tuple[str, str], int] = {}
         self.coordinate_field = None
         self.sent = 0
@@ -288,14 +297,20 @@ class _Stream:
             if item.kind != "message":
                 raise StreamError(f"IMAGE {n} of device '{self.image_device}' cannot be decoded ({item.text})")
             frame, spacing, placement = image_geometry(item.message, device=self.image_device)
-            if n == 0:
-                self.shape, self.spacing, self.placement0 = frame.shape, spacing, placement
+            if n == 0:  # a placeholder spacing without --calibration is refused here (SweepError)
+                self.geometry = self.input.first_frame(frame, spacing, source=self.source,
+                                                       image_device=self.image_device)
+                for w in self.geometry.warnings:
+                    self.progress.message(f"warning: {w}")
+                self.tracker.field = self.geometry.field
+                self.shape, self.matrix_spacing, self.placement0 = frame.shape, spacing, placement
                 self.coordinate_field = getattr(item.message, "world_coordinate_system", None)
-            elif frame.shape != self.shape or not np.allclose(spacing, self.spacing, rtol=1e-4, atol=0):
+            elif frame.shape != self.shape or not np.allclose(spacing, self.matrix_spacing, rtol=1e-4, atol=0):
+                first = self.matrix_spacing
                 raise StreamError(f"IMAGE {n} of device '{self.image_device}' is {frame.shape[0]} x {frame.shape[1]} "
                                 f"pixels of {spacing[0]:.4g} x {spacing[1]:.4g} mm, the stream started with "
-                                f"{self.shape[0]} x {self.shape[1]} of {self.spacing[0]:.4g} x "
-                                f"{self.spacing[1]:.4g} mm (a new depth or probe setting starts a new sweep)")
+                                f"{self.shape[0]} x {self.shape[1]} of {first[0]:.4g} x {first[1]:.4g} mm "
+                                "(a new depth or probe setting starts a new sweep)")
         except StreamError as e:
             if n == 0:
                 raise
@@ -311,7 +326,7 @@ class _Stream:
 
         started = time.perf_counter()
         self.batch_sizes.append(len(batch))
-        poses = self.tracker.add([f for _, f, _ in batch], self.spacing)
+        poses = self.tracker.add([f for _, f, _ in batch], self.geometry.spacing)
         for (item, frame, placement), pose in zip(batch, poses):
             self.frames.append(frame)
             self.timestamps.append(float(item.message.timestamp))
@@ -319,7 +334,7 @@ class _Stream:
             self.poses.append(pose)
             if self.send_error is not None:
                 continue
-            matrix = self.placement0 @ pose @ invert_rigid(placement)
+            matrix = self.placement0 @ pose @ self.geometry.pixel_fix @ invert_rigid(placement)
             try:
                 self.conn.send(TransformMessage(matrix, timestamp=item.message.timestamp,
                                                 device_name=self.transform_device))
@@ -339,7 +354,8 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
 
     Args:
         options: a :class:`dc2core.options.Options` (model, device, volume, segmentation, format,
-            overwrite); the trajectory's anchor is the first IMAGE's placement (module docstring).
+            overwrite; calibration, pixel_spacing, plus_settings: :mod:`dc2core.live_input`); the
+            trajectory's anchor is the first IMAGE's placement (module docstring).
         out_dir: output folder (refused before connecting if it exists, unless ``overwrite``).
         host, port: the OpenIGTLink server.
         image_device, transform_device: device names of the IMAGE read and the TRANSFORM sent.
@@ -350,6 +366,8 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
 
     Raises:
         StreamError: no server, or no usable IMAGE arrived (then nothing is written).
+        FileFormatError, SweepError: a bad calibration or PLUS settings file (before connecting), a
+            placeholder IMAGE spacing without a calibration (at the first IMAGE); nothing written.
     """
     from .estimators import load_estimator
     from .io.outputs import check_new_path
@@ -359,6 +377,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
     opts = options if options is not None else Options()
     progress = progress or Progress("none")
     check_new_path(out_dir, overwrite=opts.overwrite)
+    inp = LiveInput.read(opts)
     estimator = load_estimator(opts.model, device=opts.device, batch_size=opts.batch_size)
     tracker = CausalTracker(estimator)
     stop = threading.Event()
@@ -366,7 +385,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         conn = IGTLConnection(host, port, timeout=timeout, cancel=stop)
         progress.message(f"connected to {host}:{port}; answering IMAGE '{image_device}' with TRANSFORM "
                          f"'{transform_device}'")
-        stream = _Stream(conn, tracker, image_device=image_device, transform_device=transform_device,
+        stream = _Stream(conn, tracker, inp, image_device=image_device, transform_device=transform_device,
                          progress=progress, max_frames=max_frames, timeout=timeout)
         progress.stage("live", total=max_frames)
         try:
@@ -384,6 +403,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
 def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: str, message: str) -> dict:
     lat = np.asarray(stream.latency_ms)
     arr = np.asarray(stream.arrivals)
+    geom = stream.geometry
     return {
         "server": where, "image_device": stream.image_device, "transform_device": stream.transform_device,
         "frames_received": len(stream.frames), "transforms_sent": stream.sent, "stopped": reason,
@@ -397,10 +417,13 @@ def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: s
         "causal_estimator": {"window_frames": tracker.window, "first_estimated_frame": tracker.first_estimate,
                              "gaps_without_estimate": tracker.gaps_without_estimate},
         "image_coordinate_field": stream.coordinate_field,
+        "pixel_spacing_source": geom.source, "image_matrix_spacing_mm": list(geom.matrix_spacing),
+        "pixel_fix": geom.pixel_fix.tolist(),
         "ignored_messages": [{"type": t, "device": d, "count": c} for (t, d), c in stream.ignored.items()],
         "world": "LPS physical mm; frame 0 where its IMAGE matrix placed it (RAS converted to LPS). TRANSFORM t = "
-                 "LPS_TO_RAS @ trajectory_live[t] @ inv(placement_t), placement_t = IMAGE t's matrix without its "
-                 "pixel scale (docs/live.md)",
+                 "LPS_TO_RAS @ trajectory_live[t] @ pixel_fix @ inv(placement_t), placement_t = IMAGE t's matrix "
+                 "without its pixel scale, pixel_fix = image_affine @ diag(sx / mx, sy / my, 1, 1) (the identity "
+                 "unless --calibration or --pixel-spacing sets the spacing; docs/live.md)",
         "trajectories": {
             "trajectory_live.csv": "causal: the poses sent live as TRANSFORM messages, each from the frames "
                                    "received up to it",
@@ -423,16 +446,19 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
 
     world0 = LPS_TO_RAS @ stream.placement0
     live_poses = world0 @ np.stack(stream.poses)
-    sweep = Sweep(frames=np.stack(stream.frames), spacing=stream.spacing, poses=live_poses,
-                  timestamps=np.asarray(stream.timestamps), name="live",
-                  meta={"source": f"openigtlink://{where}/{stream.image_device}"})
+    geom = stream.geometry
+    sweep = Sweep(frames=np.stack(stream.frames), spacing=geom.spacing, poses=live_poses,
+                  timestamps=np.asarray(stream.timestamps), name="live", meta=dict(geom.meta),
+                  image_affine=geom.image_affine)
     live = _live_section(stream, tracker, where, reason, message)
     result = LiveResult(frames=len(stream.frames), transforms_sent=stream.sent, stopped=reason, message=message,
                         error=error)
     with OutputDir(out_dir, overwrite=opts.overwrite) as stage:
         try:
-            rec = reconstruct(sweep, opts.with_(anchor="first-pose", evaluate=False, overwrite=False), masks=None,
-                              out_dir=stage / "offline", progress=progress)
+            # the sweep carries the calibration's spacing and residual already (a Sweep refuses calibration=)
+            rec = reconstruct(sweep, opts.with_(anchor="first-pose", evaluate=False, overwrite=False, calibration=None,
+                                                pixel_spacing=None), masks=None, out_dir=stage / "offline",
+                              progress=progress)
         except DC2Error as e:  # too few frames, no fan, ...: keep what arrived
             rec = None
             note = (f"the offline reconstruction of the {sweep.n_frames} received frames failed ({e}); they are "
@@ -441,6 +467,7 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
             write_plus_metafile(sweep.with_(masks=None), stage / "received.igs.mha")
             report = {"command": "live", "input": sweep.meta["source"], "frames": sweep.n_frames,
                       "frame_shape": list(sweep.shape), "pixel_spacing_mm": list(sweep.spacing),
+                      "calibration": sweep.meta.get("calibration"), "warnings": [],
                       "reconstruction": None, "error": note,
                       "files": {"received_metafile": "received.igs.mha"}}
             live["trajectories"] = {"trajectory_live.csv": live["trajectories"]["trajectory_live.csv"],
@@ -451,6 +478,7 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
             (stage / "offline").rmdir()
             report = json.loads((stage / "report.json").read_text())
             report["command"] = "live"
+        report["warnings"] = list(geom.warnings) + report["warnings"]
         write_trajectory_csv(live_poses, stage / "trajectory_live.csv")
         report["files"]["trajectory_live_csv"] = "trajectory_live.csv"
         report["live"] = live

@@ -2,8 +2,9 @@
 
 :class:`Options` holds every choice of a reconstruction (input pixel spacing and calibration,
 motion estimator, compounding, segmentation, output). ``dc2core.reconstruct``,
-``dc2core.compound_sweep``, the CLI flags of ``dc2 reconstruct`` / ``dc2 batch`` /
-``dc2 compound`` (:func:`add_arguments`, :func:`from_args`) and the Slicer module's choices are
+``dc2core.compound_sweep``, ``dc2core.live.run_live``, the CLI flags of ``dc2 reconstruct`` /
+``dc2 batch`` / ``dc2 compound`` / ``dc2 live`` (:func:`add_arguments`, :func:`from_args`) and the
+Slicer module's choices are
 derived from it, so there is one set of defaults and one rule per value. Compounding's own
 defaults stay in :class:`dc2core.compounding.CompoundConfig` (which this module imports, and
 which imports nothing heavy).
@@ -230,6 +231,8 @@ class Options:
 
 #: Option groups of each command (the flags :func:`add_arguments` adds).
 INPUT = ("pixel_spacing", "calibration", "reference")
+#: `dc2 live`'s: no reference (it names the world of a recording's transform chain; a stream has none).
+LIVE_INPUT = ("pixel_spacing", "calibration")
 PLUS = ("plus_settings",)
 MOTION = ("model", "anchor", "stride", "batch_size", "device")
 VOLUME = ("voxel_mm", "interpolation", "compounding", "fill_holes_mm", "max_memory_gb")

@@ -82,7 +82,7 @@ def _as_sweep(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=N
     from .io import require_metric_spacing
 
     sweep = require_metric_spacing(_read(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv))
-    base, field, notes = _plus_settings(opts, sweep.shape)
+    base, field, notes = plus_settings_config(opts, sweep.shape)
     if field is not None:  # the PLUS user's clip rectangle / fan: exactly the pixels PLUS pastes
         sweep = sweep.with_(field=field)
     elif sweep.field is None:  # found once, so the network, the compounder and the segmentation agree
@@ -98,9 +98,10 @@ def _as_sweep(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=N
     return sweep, cfg
 
 
-def _plus_settings(opts: Options, shape):
+def plus_settings_config(opts: Options, shape):
     """A PLUS device set's VolumeReconstruction settings -> (CompoundConfig values, (H, W) field or
-    None, notes on what is not applied)."""
+    None, notes on what is not applied). ``shape`` (H, W) of the frames, or None: check the file
+    only (no field), as ``dc2 live`` does before it connects."""
     if not opts.plus_settings:
         return {}, None, []
     from .io.plus_settings import plus_imaging_field, read_plus_settings
@@ -116,7 +117,8 @@ def _plus_settings(opts: Options, shape):
     if s["output_spacing_mm"]:
         base["spacing_mm"] = tuple(s["output_spacing_mm"])
     clip = s["clip_rectangle_size_px"]
-    field = plus_imaging_field(s, shape) if (clip[0] > 0 and clip[1] > 0) or s["fan_angles_deg"] else None
+    clipped = (clip[0] > 0 and clip[1] > 0) or s["fan_angles_deg"]
+    field = plus_imaging_field(s, shape) if clipped and shape is not None else None
     notes = [f"PLUS setting {name} is read but not applied by DC2" for name, on in (
         ("PixelRejectionThreshold", s["pixel_rejection_threshold"] is not None),
         ("SkipInterval", s["skip_interval"] > 1), ("EnableFanAnglesAutoDetect", s["fan_angles_auto_detect"]),

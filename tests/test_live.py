@@ -416,3 +416,161 @@ def test_latency_bundled_model_30_fps_480x640(sim, tmp_path):
           f"arrivals {lv['arrival_rate_hz']:.1f} Hz, {len(tr)} TRANSFORMs")
     assert len(tr) == len(frames)
     assert lv["latency_ms"]["median"] <= 100.0
+
+
+# -- --calibration, --pixel-spacing, --plus-settings ------------------------------------------------
+
+def _calibration_xml(path, m, volume_reconstruction=""):
+    """A PLUS device set holding Image->Probe ``m`` (pixels -> probe mm), as fCal writes it."""
+    numbers = " ".join(repr(float(v)) for v in np.asarray(m).ravel())
+    path.write_text(f'<PlusConfiguration version="2.1">\n  <CoordinateDefinitions>\n'
+                    f'    <Transform From="Image" To="Probe" Matrix="{numbers}" Error="0.4" />\n'
+                    f'  </CoordinateDefinitions>\n  {volume_reconstruction}\n</PlusConfiguration>\n')
+    return path
+
+
+def _sheared(sx, sy):
+    """A non-rigid pixel -> probe calibration: rows 89 deg from the columns (a 1-degree shear)."""
+    r = params_to_matrix([3.0, -2.0, 10.0, 15.0, 40.0, -25.0])
+    c = np.eye(4)
+    a = np.radians(1.0)
+    c[:3, 0] = r[:3, :3] @ [sx, 0, 0]
+    c[:3, 1] = r[:3, :3] @ [sy * np.sin(a), sy * np.cos(a), 0]
+    c[:3, 2] = r[:3, :3] @ [0, 0, 1]
+    c[:3, 3] = r[:3, 3]
+    return c
+
+
+def test_calibration_gives_the_spacing_of_a_placeholder_stream(sim, linear_model, tmp_path):
+    """PLUS Server's 1 1 1 placeholder in every IMAGE matrix, and the user's device set (a non-rigid
+    Image->Probe and a VolumeReconstruction): the spacing is the calibration's column norms, the
+    TRANSFORMs put each pixel where the calibration does (up to the stream's rigid placement), and
+    the report records the calibration as `dc2 reconstruct --calibration` does."""
+    from dc2core.io import read_calibration, read_sweep
+
+    sx, sy, n = 0.6, 0.5, 12
+    cal_m = _sheared(sx, sy)
+    xml = _calibration_xml(tmp_path / "devset.xml", cal_m, '<VolumeReconstruction OutputSpacing="0.8 0.8 0.8" '
+                                                          'Interpolation="LINEAR" CompoundingMode="MEAN" />')
+    mats = [placement_matrix(1.0, 1.0, t=k) for k in range(n)]  # the placeholder: 1 mm per pixel
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20,
+                        "--calibration", xml, "--plus-settings", xml)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], mats)
+        tr = srv.wait_transforms(n)
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    assert len(tr) == n
+    warning = [line for line in err.splitlines() if "warning:" in line]
+    assert len(warning) == 1 and "1 x 1 mm (a placeholder)" in warning[0] and f"calibration {xml}" in warning[0] \
+        and "0.6 x 0.5 mm" in warning[0], err
+
+    # Known answer, independent of dc2core: frame 0's pixels, as Slicer shows them under the TRANSFORM,
+    # are the calibration's pixels moved rigidly (same distances), pixel (0, 0) where the IMAGE put it;
+    # frame t is frame 0 moved by the estimated motion (F_t = step^t) in frame 0's placement.
+    pix = np.array([[0, 0], [63, 0], [0, 79], [63, 79], [30, 41]], float)  # (i, j)
+    ijk = np.array([[j, i, 0, 1] for i, j in pix])
+    shown = [np.array([np.asarray(m.matrix, np.float64) @ mats[t].astype(np.float64) @ q for q in ijk])[:, :3]
+             for t, m in enumerate(tr)]
+    probe = (ijk @ cal_m.T)[:, :3]
+    dist = lambda p: np.linalg.norm(p[:, None] - p[None], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(dist(shown[0]), dist(probe), atol=1e-3)
+    assert np.abs(dist(probe) - dist(ijk[:, :3] * [sx, sy, 1])).max() > 0.1  # the shear matters here
+    np.testing.assert_allclose(shown[0][0], mats[0][:3, 3], atol=1e-4)
+    p0, step = placement_of(mats[0]), params_to_matrix(LINEAR)
+    for t in range(n):
+        move = p0 @ np.linalg.matrix_power(step, t) @ np.linalg.inv(p0)
+        np.testing.assert_allclose(shown[t], shown[0] @ move[:3, :3].T + move[:3, 3], atol=2e-3)
+
+    # the written trajectory with the calibration's residual gives the same points (what the volume uses)
+    cal = read_calibration(xml)
+    live = read_csv_poses(out / "trajectory_live.csv")
+    for t in (0, n - 1):
+        meant = np.array([LPS_TO_RAS @ live[t] @ cal.image_affine @ [j * sx, i * sy, 0, 1] for i, j in pix])[:, :3]
+        np.testing.assert_allclose(shown[t], meant, atol=2e-3)
+
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["pixel_spacing_mm"] == pytest.approx([np.linalg.norm(cal_m[:3, 0]), np.linalg.norm(cal_m[:3, 1])])
+    assert rep["calibration"] == json.loads(json.dumps(cal.summary((64, 80))))  # as dc2 reconstruct writes it
+    assert rep["calibration"]["source"] == str(xml) and rep["calibration"]["rigid"] is False
+    assert rep["calibration"]["max_corner_displacement_mm"] > 0.1
+    assert warning[0].removeprefix("dc2: warning: ") in rep["warnings"]
+    assert rep["live"]["pixel_spacing_source"] == "calibration"
+    assert rep["live"]["image_matrix_spacing_mm"] == pytest.approx([1.0, 1.0])
+    assert rep["volume"]["spacing_mm"] == pytest.approx([0.8] * 3) and rep["compounding"]["interpolation"] == "linear"
+    kept = read_sweep(out / "trajectory.igs.mha", masks=None)
+    assert kept.spacing == pytest.approx((sx, sy), rel=1e-5)
+    np.testing.assert_allclose(kept.image_affine, cal.image_affine, atol=1e-5)
+
+
+def test_placeholder_stream_is_refused_without_a_spacing_then_runs_with_pixel_spacing(sim, linear_model, tmp_path):
+    """Without --calibration / --pixel-spacing a 1 1 1 stream is refused at its first IMAGE with the
+    line every command gives for a placeholder (nothing written); --pixel-spacing makes it run."""
+    from dc2core.errors import SweepError
+    from dc2core.io import require_metric_spacing
+    from dc2core.sweep import Sweep
+
+    mats = [placement_matrix(1.0, 1.0)] * 12
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:12], mats, until=lambda: proc.poll() is not None)
+        rc, _, err = finish(proc)
+        assert srv.transforms() == []
+    src = f"openigtlink://127.0.0.1:{srv.port}/Image_Reference"
+    with pytest.raises(SweepError) as offline:  # the offline refusal of the same sweep
+        require_metric_spacing(Sweep(sim.frames[:1], (1.0, 1.0), meta={
+            "source": src, "spacing_placeholder": True, "spacing_source": "the IMAGE matrix of 'Image_Reference'"}))
+    assert rc == 2
+    errors = [line for line in err.splitlines() if line.startswith("dc2: error:")]
+    assert errors == [f"dc2: error: {offline.value}"] == err.strip().splitlines()[-1:], err
+    assert "pass --pixel-spacing SX SY (mm) or --calibration FILE" in err and "imaging depth 64 mm" in err
+    assert not out.exists()
+
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20, "--frames", 8,
+                        "--pixel-spacing", 0.7, 0.45)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:8], mats[:8])
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["pixel_spacing_mm"] == pytest.approx([0.7, 0.45]) and rep["calibration"] is None
+    assert rep["live"]["pixel_spacing_source"] == "spacing=" and "--pixel-spacing gives 0.7 x 0.45 mm" in err
+
+
+@pytest.mark.parametrize("flag, text, words", [
+    ("--calibration", None, "calibration file not found"),
+    ("--calibration", "1 0 0\n0 1 0\n", "expected a 4x4 matrix"),
+    ("--calibration", '<PlusConfiguration><CoordinateDefinitions><Transform From="Image" To="Reference" '
+                      'Matrix="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1" /></CoordinateDefinitions></PlusConfiguration>',
+     "no ImageToProbe transform"),
+    ("--plus-settings", "<PlusConfiguration />", "no <VolumeReconstruction> element"),
+])
+def test_bad_calibration_refused_before_connecting(linear_model, tmp_path, flag, text, words):
+    """Nobody listens on the port: the error is the file's (read before connecting), not the server's."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    bad = tmp_path / "devset.xml"
+    if text is not None:
+        bad.write_text(text)
+    out = tmp_path / "live"
+    rc, _, err = finish(dc2_live(port, out, "--model", linear_model, "--timeout", 1, flag, bad))
+    assert rc == 2
+    assert err.strip().splitlines() == [err.strip()]
+    assert err.startswith(f"dc2: error: {bad}: ") and words in err and "OpenIGTLink" not in err, err
+    assert not out.exists() and sorted(tmp_path.iterdir()) == ([bad] if text is not None else [])
+
+
+def test_reference_is_refused_by_the_python_api(tmp_path):
+    from dc2core.errors import DC2Error
+    from dc2core.live import run_live
+    from dc2core.options import Options
+
+    with pytest.raises(DC2Error, match="live stream has none"):
+        run_live(Options(reference="Tracker"), out_dir=tmp_path / "live", port=1, timeout=0.1)
+    assert list(tmp_path.iterdir()) == []

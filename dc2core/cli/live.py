@@ -10,7 +10,10 @@ DESCRIPTION = (
     "image node in Slicer). Stop after --frames, when the server closes, after --timeout s without an "
     "IMAGE, or on Ctrl-C / SIGTERM; then re-estimate the trajectory offline over the whole sweep and "
     "write what `dc2 reconstruct` writes (volume, segmentation, trajectory.csv, trajectory.igs.mha, "
-    "report.json), plus trajectory_live.csv (the poses sent live). Conventions: docs/live.md."
+    "report.json), plus trajectory_live.csv (the poses sent live). The pixel spacing is the IMAGE "
+    "matrix's unless --calibration (a PLUS user's Image->Probe calibration) or --pixel-spacing gives it; "
+    "--plus-settings applies a device set's VolumeReconstruction to the offline pass. Conventions: "
+    "docs/live.md."
 )
 
 
@@ -29,7 +32,8 @@ def configure(p):
     p.add_argument("--frames", type=o.POS_INT, default=None, metavar="K", help="stop after K frames")
     p.add_argument("--timeout", type=o.POS_FLOAT, default=10.0, metavar="S",
                    help="seconds to wait for the server, for the first IMAGE and between IMAGEs (default 10)")
-    o.add_arguments(p, ("model", "device", "batch_size") + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
+    o.add_arguments(p, o.LIVE_INPUT + o.PLUS + ("model", "device", "batch_size") + o.VOLUME + o.SEGMENTATION
+                    + o.OUTPUT)
     o.add_common_flags(p)
     add_progress_argument(p)
 

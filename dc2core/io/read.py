@@ -140,8 +140,14 @@ def require_metric_spacing(sweep: Sweep) -> Sweep:
                      "device-set XML, a .tfm/.h5 or a 4x4 matrix)", path=sweep.meta.get("source"))
 
 
-def _with_calibration(sweep: Sweep, calibration, spacing, p: Path) -> Sweep:
-    """Spacing and image_affine of a video / image folder from a calibration."""
+def with_calibration(sweep: Sweep, calibration, spacing, p) -> Sweep:
+    """Spacing and image_affine of an untracked sweep (a video, an image folder, a live stream)
+    from a calibration: its pixel scale (the column norms) and non-rigid residual, and
+    ``meta["calibration"]`` (the file and how far it is from rigid, for report.json).
+
+    Raises:
+        SweepError: ``spacing`` given and more than 1 % from the calibration's pixel scale.
+    """
     from .calibration import as_calibration
 
     cal = as_calibration(calibration, path=p)
@@ -219,7 +225,7 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
         if calibration is None:
             sweep = reader(p, spacing=spacing)
         else:
-            sweep = _with_calibration(reader(p, spacing=(1.0, 1.0)), calibration, spacing, p)
+            sweep = with_calibration(reader(p, spacing=(1.0, 1.0)), calibration, spacing, p)
     if poses_csv is not None:
         from .video import read_poses_csv
 
