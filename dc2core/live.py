@@ -78,20 +78,29 @@ class CausalTracker:
 
     Args:
         estimator: from :func:`dc2core.estimators.load_estimator`. A :class:`LearnedEstimator`
-            runs its network on the last N frames (preprocessed once each); any other estimator is
-            asked for the motion of the last 2 frames.
+            runs its network on the last N frames (preprocessed once each); a
+            :class:`RegisteredEstimator` of a network (the default) does the same and takes each
+            gap's in-plane motion from registering the new frame to the previous one
+            (:class:`~dc2core.estimators.registration.FrameRegistration`, each frame's pyramid
+            built once); any other estimator is asked for the motion of the last 2 frames.
 
     Attributes:
         window: frames each estimate sees (N, or 2).
+        inplane: "registration" or "network" (where the in-plane motion of a network's gaps comes
+            from; "network" also when the field was too small to register).
         first_estimate: index of the first frame whose pose came from an estimate (None: none yet).
         gaps_without_estimate: gaps given the identity because no estimate was possible.
     """
 
     def __init__(self, estimator):
-        from .estimators import LearnedEstimator
+        from .estimators import LearnedEstimator, RegisteredEstimator
 
         self.estimator = estimator
-        self.model = estimator.model if isinstance(estimator, LearnedEstimator) else None
+        net = estimator.base if isinstance(estimator, RegisteredEstimator) else estimator
+        self.model = net.model if isinstance(net, LearnedEstimator) else None
+        self.registration = estimator.registration if self.model is not None and net is not estimator else None
+        self.inplane = "registration" if self.registration is not None else "network"
+        self.reg = None
         self.window = self.model.n_frames if self.model is not None else 2
         self.frames: deque = deque(maxlen=self.window)
         self.pre: deque = deque(maxlen=self.window)
@@ -114,6 +123,7 @@ class CausalTracker:
         A network estimates the windows of all of them in one forward pass (cheaper per window
         than one pass each, so a backlog drains faster than it built up).
         """
+        from .estimators.registered import INPLANE
         from .geometry import orthonormalize, params_to_matrix
 
         steps = [self._step(f, spacing) for f in frames]  # per frame: None, a motion, or (window, power)
@@ -124,7 +134,10 @@ class CausalTracker:
         for st in steps:
             t = self.count - len(steps) + len(out)
             if isinstance(st, tuple):
-                st = np.linalg.matrix_power(params_to_matrix(next(params)), st[1])
+                p = np.array(next(params), dtype=np.float64)
+                if st[2] is not None:
+                    p[INPLANE] = st[2]
+                st = np.linalg.matrix_power(params_to_matrix(p), st[1])
             if st is None:
                 self.gaps_without_estimate += t > 0
             else:
@@ -135,7 +148,8 @@ class CausalTracker:
         return out
 
     def _step(self, frame, spacing):
-        """Frame t's gap t-1: None (no estimate), a (4, 4) motion, or (window (N, S, S), power)."""
+        """Frame t's gap t-1: None (no estimate), a (4, 4) motion, or (window (N, S, S), power,
+        registered in-plane motion (3,) or None)."""
         from .sweep import Sweep
 
         t = self.count
@@ -159,9 +173,30 @@ class CausalTracker:
             except SweepError:  # no fan yet (blank frames): try again with the next window
                 return None
             self.pre.extend(apply_preprocess(np.stack(self.frames), self.geom, cfg))
-            return np.stack(self.pre), self.window - 1  # the warm-up frames were sent at the last pose
+            # the warm-up frames were sent at the last pose: their gaps take the window's motion
+            return np.stack(self.pre), self.window - 1, self._start_registration(spacing)
         self.pre.append(apply_preprocess(frame[None], self.geom, cfg)[0])
-        return np.stack(self.pre), 1
+        return np.stack(self.pre), 1, self._register(frame)
+
+    def _start_registration(self, spacing):
+        """Register the warm-up window's frames; their mean in-plane gap motion (or None)."""
+        if self.registration is None:
+            return None
+        from .estimators.registration import FrameRegistration, sweep_field
+        from .sweep import Sweep
+
+        window = np.stack(self.frames)
+        try:
+            self.reg = FrameRegistration(window.shape[1:], spacing, sweep_field(Sweep(window, spacing, field=self.field)),
+                                         self.registration)
+        except (DC2Error, SweepError):  # a field too small to register: the network's in-plane motion
+            self.registration, self.inplane = None, "network"
+            return None
+        gaps = [self.reg.add(f) for f in window]
+        return np.mean([g[0] for g in gaps[1:]], axis=0)
+
+    def _register(self, frame):
+        return None if self.reg is None else self.reg.add(frame)[0]
 
 
 # -- the session ----------------------------------------------------------------------------------
@@ -414,7 +449,8 @@ def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: s
             "measured": "from an IMAGE's last byte read off the socket to its TRANSFORM written to it; compute: "
                         "from taking the IMAGE off the queue to writing its TRANSFORM"},
         "arrival_rate_hz": float((arr.size - 1) / (arr[-1] - arr[0])) if arr.size > 1 and arr[-1] > arr[0] else None,
-        "causal_estimator": {"window_frames": tracker.window, "first_estimated_frame": tracker.first_estimate,
+        "causal_estimator": {"window_frames": tracker.window, "inplane": tracker.inplane,
+                             "first_estimated_frame": tracker.first_estimate,
                              "gaps_without_estimate": tracker.gaps_without_estimate},
         "image_coordinate_field": stream.coordinate_field,
         "pixel_spacing_source": geom.source, "image_matrix_spacing_mm": list(geom.matrix_spacing),

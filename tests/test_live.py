@@ -391,6 +391,52 @@ def test_signal_stops_and_writes(sim, linear_model, tmp_path, sig):
 
 
 @pytest.mark.slow
+def test_registered_network_takes_in_plane_motion_from_registration(sim, tiny_model, tmp_path):
+    """A registered estimator of a network (the default's kind): the network's window motion with
+    each gap's in-plane motion from registering the new frame to the previous one, in the stream."""
+    from dc2core.checkpoint import load_motion_model
+    from dc2core.estimators.registered import INPLANE
+    from dc2core.estimators.registration import register_sweep
+    from dc2core.field import detect_field
+    from dc2core.preprocess import apply_preprocess, fit_preprocess
+    from dc2core.sweep import Sweep
+
+    spec = tmp_path / "registered.json"
+    spec.write_text(json.dumps({"kind": "registered", "base": str(tiny_model)}))
+    n, s = 14, sim.spacing
+    a = placement_matrix(*s)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", spec, "--frames", n, "--device", "cpu", "--timeout", 20,
+                        "--no-segmentation")
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], [a] * n)
+        srv.wait_transforms(n)
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    live = read_csv_poses(out / "trajectory_live.csv")
+    model = load_motion_model(tiny_model, device="cpu")
+    cfg, big_n = model.config.preprocess, model.n_frames
+    pre = apply_preprocess(sim.frames[:n], fit_preprocess(Sweep(sim.frames[:big_n], s), cfg), cfg)
+    reg = register_sweep(sim.frames[:n], s, detect_field(sim.frames[:big_n]))["params"]
+    chains = {}
+    for inplane in ("registration", "network"):
+        f = [np.eye(4)] * (big_n - 1)
+        for t in range(big_n - 1, n):
+            p = model.predict(pre[None, None, t - big_n + 1:t + 1])[0].astype(np.float64)
+            if inplane == "registration":
+                p[INPLANE] = reg[:big_n - 1].mean(0) if t == big_n - 1 else reg[t - 1]
+            w = params_to_matrix(p)
+            f.append(f[-1] @ (np.linalg.matrix_power(w, big_n - 1) if t == big_n - 1 else w))
+        chains[inplane] = LPS_TO_RAS @ placement_of(a) @ np.stack(f)
+    # within the registration's run-to-run noise (threaded OpenCV sums), far from the network's own
+    np.testing.assert_allclose(live, chains["registration"], atol=5e-3)
+    assert np.abs(live - chains["network"]).max() > 0.05
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["live"]["causal_estimator"]["inplane"] == "registration"
+    assert rep["motion_estimator"]["kind"] == "registered"
+
+
 def test_latency_bundled_model_30_fps_480x640(sim, tmp_path):
     """The target: median IMAGE -> TRANSFORM latency <= 100 ms at 30 frames/s with the bundled model, on
     480 x 640 frames (the simulated sweep upsampled: the network sees the same fan, the transfer and

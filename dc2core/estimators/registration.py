@@ -40,7 +40,7 @@ import numpy as np
 from ..errors import DC2Error
 from .base import MotionEstimate, motion_estimate, save_json
 
-__all__ = ["RegistrationConfig", "WorkingGrid", "working_grid", "register_pair", "register_sweep", "sweep_field",
+__all__ = ["RegistrationConfig", "WorkingGrid", "working_grid", "register_pair", "register_sweep", "FrameRegistration", "sweep_field",
            "warp_to_params", "params_to_warp", "RegistrationEstimator"]
 
 
@@ -333,6 +333,38 @@ def register_pair(a_levels, b_levels, masks, cfg: "RegistrationConfig") -> tuple
     return w[:2].copy(), rho, bool(ok)
 
 
+class FrameRegistration:
+    """Register each frame of a sequence to the one before (frame by frame, as a stream arrives).
+
+    Each frame's pyramid is built once and kept for the next pair. :func:`register_sweep` runs it
+    over a whole sweep; ``dc2 live`` feeds it one frame at a time.
+    """
+
+    def __init__(self, shape, spacing, field, cfg: "RegistrationConfig | None" = None):
+        cfg = cfg or RegistrationConfig()
+        self.grid = working_grid(tuple(shape), spacing, cfg.max_side)
+        self.mask = self.grid.field(field, cfg.erode_mm)
+        if int(self.mask.sum()) < MIN_FIELD_PIXELS:
+            raise DC2Error(f"the imaging field is too small to register frames: {int(self.mask.sum())} working pixels "
+                           f"after shrinking it by {cfg.erode_mm} mm (need {MIN_FIELD_PIXELS}); frames "
+                           f"{tuple(shape)} at {tuple(round(float(v), 4) for v in spacing)} mm")
+        masks = _mask_pyramid(self.mask, cfg.levels)
+        self.masks = [m for k, m in enumerate(masks) if k == 0 or int(m.sum()) >= MIN_FIELD_PIXELS]  # small frames: fewer levels
+        self.cfg = replace(cfg, levels=len(self.masks))
+        self.points = [_points(m, self.cfg.max_points) for m in self.masks]
+        self.prev = None
+
+    def add(self, frame):
+        """Take the next frame; None for the first, else (params (3,) tx mm, ty mm, az deg of the
+        gap from the previous frame, working-grid warp (2, 3), final correlation, converged)."""
+        nxt = frame_levels(self.grid.resample(frame), self.points, self.cfg)
+        prev, self.prev = self.prev, nxt
+        if prev is None:
+            return None
+        warp, ecc, ok = register_pair(prev, nxt, self.masks, self.cfg)
+        return warp_to_params(warp, self.grid.pixel_mm), warp, ecc, ok
+
+
 def register_sweep(frames, spacing, field, cfg: "RegistrationConfig | None" = None, *, progress=None) -> dict:
     """In-plane motion of every gap of (T, H, W) ``frames``.
 
@@ -341,36 +373,23 @@ def register_sweep(frames, spacing, field, cfg: "RegistrationConfig | None" = No
         warps, ``ecc`` (T-1,) final normalised correlation, ``failed`` (gaps where a level did
         not settle), ``grid`` (:class:`WorkingGrid`) and ``mask`` (the working field).
     """
-    cfg = cfg or RegistrationConfig()
     frames = np.asarray(frames)
     t = frames.shape[0]
-    grid = working_grid(frames.shape[1:], spacing, cfg.max_side)
-    mask = grid.field(field, cfg.erode_mm)
-    if int(mask.sum()) < MIN_FIELD_PIXELS:
-        raise DC2Error(f"the imaging field is too small to register frames: {int(mask.sum())} working pixels "
-                       f"after shrinking it by {cfg.erode_mm} mm (need {MIN_FIELD_PIXELS}); frames "
-                       f"{frames.shape[1:]} at {tuple(round(float(v), 4) for v in spacing)} mm")
-    masks = _mask_pyramid(mask, cfg.levels)
-    masks = [m for k, m in enumerate(masks) if k == 0 or int(m.sum()) >= MIN_FIELD_PIXELS]  # small frames: fewer levels
-    cfg = replace(cfg, levels=len(masks))
-    points = [_points(m, cfg.max_points) for m in masks]
+    reg = FrameRegistration(frames.shape[1:], spacing, field, cfg)
     out = np.zeros((t - 1, 3))
     warps = np.zeros((t - 1, 2, 3))
     ecc = np.zeros(t - 1)
     failed = []
     if progress is not None:
         progress.stage("motion", total=t - 1)
-    prev = frame_levels(grid.resample(frames[0]), points, cfg)
+    reg.add(frames[0])
     for i in range(t - 1):
-        nxt = frame_levels(grid.resample(frames[i + 1]), points, cfg)
-        warps[i], ecc[i], ok = register_pair(prev, nxt, masks, cfg)
-        out[i] = warp_to_params(warps[i], grid.pixel_mm)
+        out[i], warps[i], ecc[i], ok = reg.add(frames[i + 1])
         if not ok:
             failed.append(i)
-        prev = nxt
         if progress is not None:
             progress.update(i + 1, t - 1)
-    return {"params": out, "warps": warps, "ecc": ecc, "failed": failed, "grid": grid, "mask": mask}
+    return {"params": out, "warps": warps, "ecc": ecc, "failed": failed, "grid": reg.grid, "mask": reg.mask}
 
 
 def sweep_field(sweep) -> np.ndarray:
