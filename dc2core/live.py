@@ -52,6 +52,7 @@ import signal
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -100,7 +101,8 @@ class CausalTracker:
         self.model = net.model if isinstance(net, LearnedEstimator) else None
         self.registration = estimator.registration if self.model is not None and net is not estimator else None
         self.inplane = "registration" if self.registration is not None else "network"
-        self.reg = None
+        self.reg = None  # FrameRegistration, from the first full window on
+        self._pool = ThreadPoolExecutor(max_workers=1) if self.registration is not None else None
         self.window = self.model.n_frames if self.model is not None else 2
         self.frames: deque = deque(maxlen=self.window)
         self.pre: deque = deque(maxlen=self.window)
@@ -126,17 +128,21 @@ class CausalTracker:
         from .estimators.registered import INPLANE
         from .geometry import orthonormalize, params_to_matrix
 
-        steps = [self._step(f, spacing) for f in frames]  # per frame: None, a motion, or (window, power)
+        steps = [self._step(f, spacing) for f in frames]  # per frame: None, a motion, or (window, power, task)
         windows = [st[0] for st in steps if isinstance(st, tuple)]
         if windows:
-            params = iter(self.model.predict(np.stack(windows)[:, None]))
+            tasks = [st[2] for st in steps if isinstance(st, tuple)]
+            job = self._pool.submit(self._registrations, tasks, spacing) if self.registration is not None else None
+            params = iter(self.model.predict(np.stack(windows)[:, None]))  # the registration runs beside it
+            inplane = iter(job.result() if job is not None else [None] * len(tasks))
         out = []
         for st in steps:
             t = self.count - len(steps) + len(out)
             if isinstance(st, tuple):
                 p = np.array(next(params), dtype=np.float64)
-                if st[2] is not None:
-                    p[INPLANE] = st[2]
+                ip = next(inplane)
+                if ip is not None:
+                    p[INPLANE] = ip
                 st = np.linalg.matrix_power(params_to_matrix(p), st[1])
             if st is None:
                 self.gaps_without_estimate += t > 0
@@ -149,7 +155,7 @@ class CausalTracker:
 
     def _step(self, frame, spacing):
         """Frame t's gap t-1: None (no estimate), a (4, 4) motion, or (window (N, S, S), power,
-        registered in-plane motion (3,) or None)."""
+        registration task: the warm-up window (N, H, W) or this frame (H, W))."""
         from .sweep import Sweep
 
         t = self.count
@@ -174,29 +180,32 @@ class CausalTracker:
                 return None
             self.pre.extend(apply_preprocess(np.stack(self.frames), self.geom, cfg))
             # the warm-up frames were sent at the last pose: their gaps take the window's motion
-            return np.stack(self.pre), self.window - 1, self._start_registration(spacing)
+            return np.stack(self.pre), self.window - 1, np.stack(self.frames)
         self.pre.append(apply_preprocess(frame[None], self.geom, cfg)[0])
-        return np.stack(self.pre), 1, self._register(frame)
+        return np.stack(self.pre), 1, frame
 
-    def _start_registration(self, spacing):
-        """Register the warm-up window's frames; their mean in-plane gap motion (or None)."""
-        if self.registration is None:
-            return None
+    def _registrations(self, tasks, spacing) -> list:
+        """The registered in-plane motion (3,) of each task's gap, in order (None: not registered).
+        A (N, H, W) task is the warm-up window: the mean of its N-1 gaps."""
         from .estimators.registration import FrameRegistration, sweep_field
         from .sweep import Sweep
 
-        window = np.stack(self.frames)
-        try:
-            self.reg = FrameRegistration(window.shape[1:], spacing, sweep_field(Sweep(window, spacing, field=self.field)),
-                                         self.registration)
-        except (DC2Error, SweepError):  # a field too small to register: the network's in-plane motion
-            self.registration, self.inplane = None, "network"
-            return None
-        gaps = [self.reg.add(f) for f in window]
-        return np.mean([g[0] for g in gaps[1:]], axis=0)
-
-    def _register(self, frame):
-        return None if self.reg is None else self.reg.add(frame)[0]
+        out = []
+        for task in tasks:
+            if task.ndim == 3 and self.registration is not None:
+                try:
+                    self.reg = FrameRegistration(task.shape[1:], spacing,
+                                                 sweep_field(Sweep(task, spacing, field=self.field)), self.registration)
+                except (DC2Error, SweepError):  # a field too small to register: the network's in-plane motion
+                    self.registration, self.inplane, self.reg = None, "network", None
+            if self.reg is None:
+                out.append(None)
+            elif task.ndim == 3:
+                gaps = [self.reg.add(f) for f in task]
+                out.append(np.mean([g[0] for g in gaps[1:]], axis=0))
+            else:
+                out.append(self.reg.add(task)[0])
+        return out
 
 
 # -- the session ----------------------------------------------------------------------------------
