@@ -10,8 +10,11 @@ DESCRIPTION = (
     "channels). DIR/manifest.csv lists the sweeps (case, patient, split, path, mask_path). The best "
     "epoch by validation Dice (pooled per patient) is written to RUN/best.safetensors; RUN/metrics.json "
     "holds the history and the val/test Dice. Copy best.safetensors to "
-    "dc2core/weights/prostate_seg.safetensors to make it the bundled model."
+    "dc2core/weights/prostate_seg.safetensors to make it the bundled model. With --init MODEL, "
+    "fine-tune that model (e.g. the bundled one) instead: its architecture and weights are kept."
 )
+#: The architecture options and the SegConfig field each one sets (taken from --init's file when given).
+ARCH_FLAGS = (("--size", "size"), ("--context", "context"), ("--channels", "channels"))
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -30,11 +33,16 @@ def configure(p) -> None:
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder holding manifest.csv")
     p.add_argument("--out", required=True, metavar="RUN", help="output folder (must not exist unless --overwrite)")
     p.add_argument("--epochs", type=POS_INT, default=10, help="training epochs (default 10)")
-    p.add_argument("--size", type=POS_INT, default=96, help="frames are resized to SIZE x SIZE (default 96)")
-    p.add_argument("--context", type=NONNEG_INT, default=1,
-                   help="neighbouring frames each side as extra channels (default 1: frames t-1, t, t+1)")
-    p.add_argument("--channels", type=_ints, default=(16, 32, 64, 128, 256),
-                   help="UNet widths per level, comma-separated (default 16,32,64,128,256)")
+    p.add_argument("--init", metavar="MODEL", default=None,
+                   help="start from this segmentation model file (fine-tuning); its architecture (size, "
+                        "context, channels, ...) and weights are kept")
+    p.add_argument("--size", type=POS_INT, default=None,
+                   help="frames are resized to SIZE x SIZE (default 96; with --init, the model's)")
+    p.add_argument("--context", type=NONNEG_INT, default=None,
+                   help="neighbouring frames each side as extra channels (default 1: frames t-1, t, t+1; "
+                        "with --init, the model's)")
+    p.add_argument("--channels", type=_ints, default=None,
+                   help="UNet widths per level, comma-separated (default 16,32,64,128,256; with --init, the model's)")
     p.add_argument("--batch-size", type=POS_INT, default=16)
     p.add_argument("--lr", type=POS_FLOAT, default=1e-3, help="Adam learning rate (cosine-decayed)")
     p.add_argument("--samples-per-epoch", type=POS_INT, default=None, help="frames per epoch (default: all training frames)")
@@ -61,8 +69,7 @@ def run(args) -> int:
     from ..segmentation.train import SegTrainConfig, train_segmentation
 
     try:
-        strides = (2,) * (len(args.channels) - 1)
-        cfg = SegConfig(size=args.size, context=args.context, channels=args.channels, strides=strides)
+        cfg = None if args.init else _config(SegConfig, args)
         tc = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          samples_per_epoch=args.samples_per_epoch, max_minutes=args.max_minutes,
                          temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma)
@@ -70,12 +77,39 @@ def run(args) -> int:
         from ..errors import DC2Error
 
         raise DC2Error(f"bad training option: {e}") from e
+    start = _init_config(args) if args.init else None  # a bad file or a disagreeing flag: exit 2, before any data
     progress = Progress(args.progress_format)
+    if start is not None:
+        progress.message(f"fine-tuning {args.init} (size {start.size}, context {start.context}, "
+                         f"channels {','.join(map(str, start.channels))})")
     try:
-        res = train_segmentation(args.data, args.out, config=cfg, train=tc, overwrite=args.overwrite,
-                                 device=resolve_device(args.device), progress=progress)
+        res = train_segmentation(args.data, args.out, config=cfg, train=tc, init=args.init,
+                                 overwrite=args.overwrite, device=resolve_device(args.device), progress=progress)
     finally:
         progress.close()
     print(json.dumps({"best": str(res.best_path), "best_epoch": res.best_epoch, "val": res.val, "test": res.test,
                       "seconds": round(res.seconds, 1)}, indent=2))
     return 0
+
+
+def _config(SegConfig, args):
+    """The SegConfig of a run from scratch: the flags given, SegConfig's defaults for the others."""
+    given = {field: getattr(args, field) for _, field in ARCH_FLAGS if getattr(args, field) is not None}
+    if "channels" in given:
+        given["strides"] = (2,) * (len(given["channels"]) - 1)
+    return SegConfig(**given)
+
+
+def _init_config(args):
+    """The --init file's SegConfig; DC2Error if the file is unusable or an architecture flag disagrees."""
+    from ..errors import DC2Error
+    from ..segmentation.model import fine_tuning_start
+
+    cfg = fine_tuning_start(args.init).config
+    for flag, field in ARCH_FLAGS:
+        given, have = getattr(args, field), getattr(cfg, field)
+        if given is not None and given != have:
+            show = (lambda v: ",".join(map(str, v))) if field == "channels" else str
+            raise DC2Error(f"{flag} {show(given)} disagrees with the --init model {args.init}, whose {field} is "
+                           f"{show(have)}; the architecture comes from --init (drop {flag})")
+    return cfg

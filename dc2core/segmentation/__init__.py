@@ -6,7 +6,7 @@ Public API::
     predict_probabilities(model, sweep, *, batch_size=32, temporal_sigma=2.0, progress=None)
         -> (T, H, W) float32 in [0, 1], the frames' geometry, 0 outside sweep.field
     segment_sweep(model, sweep) -> (T, H, W) float32   (the pipeline's call)
-    train_segmentation(data_dir, out_dir, *, config=SegConfig(), train=SegTrainConfig()) -> SegTrainResult
+    train_segmentation(data_dir, out_dir, *, config=SegConfig(), train=SegTrainConfig(), init=None) -> SegTrainResult
     area_jitter(masks) -> float      mean |A_t - A_(t-1)| / mean A
     SegConfig, SegTrainConfig, SegmentationModel, new_segmentation_model, save_segmentation_model
 

@@ -22,6 +22,11 @@ FORMAT = "dc2-segmentation"
 VERSION = 1
 #: Where the bundled model lives (may be absent in a fresh clone).
 BUNDLED = Path(__file__).resolve().parent.parent / "weights" / "prostate_seg.safetensors"
+#: ``dc2core.checkpoint.FORMAT``, spelt here so that loading a segmentation model stays light.
+_MOTION_FORMAT = "dc2-motion-model"
+#: The provenance keys of an init model that a fine-tuned model repeats (``init.provenance``).
+_INIT_SUMMARY_KEYS = ("data", "n_train_sweeps", "n_train_patients", "n_train_frames", "seed", "epochs", "epoch",
+                      "lr", "stopped_early")
 TRAIN_HINT = ("train one with `dc2 train-segmentation --data DIR --out RUN` "
               "(DIR from `dc2 simulate-dataset`), see docs/segmentation.md")
 
@@ -172,14 +177,18 @@ def load_segmentation_model(path: str | Path | None = None, device="cpu") -> Seg
         raise ModelError(f"not a readable safetensors checkpoint ({type(e).__name__}: {e}); "
                          f"the file is corrupt or truncated", path=path) from e
     try:
+        if "dc2" not in meta:
+            raise ValueError("the safetensors header has no 'dc2' metadata")
         header = json.loads(meta["dc2"])
+        if isinstance(header, dict) and header.get("format") == _MOTION_FORMAT:
+            raise ValueError(f"it is a DC2 motion model, format {_MOTION_FORMAT!r}, not {FORMAT!r}")
         if header.get("format") != FORMAT:
             raise ValueError(f"format is {header.get('format')!r}, expected {FORMAT!r}")
         if int(header.get("version", -1)) > VERSION:
             raise ValueError(f"version {header.get('version')} is newer than this dc2 ({VERSION})")
         cfg = SegConfig.from_dict(header["config"])
     except (KeyError, ValueError, TypeError) as e:
-        raise ModelError(f"safetensors file without valid DC2 segmentation metadata ({e})", path=path) from e
+        raise ModelError(f"not a DC2 segmentation model ({e})", path=path) from e
     net = build_network(cfg)
     try:
         net.load_state_dict(state, strict=True)
@@ -191,3 +200,45 @@ def load_segmentation_model(path: str | Path | None = None, device="cpu") -> Seg
 
     net.to(resolve_device(device)).eval()
     return SegmentationModel(net=net, config=cfg, provenance=dict(header.get("provenance", {})), source=str(path))
+
+
+def file_sha256(path: str | Path) -> str:
+    """The hex SHA-256 of a file's bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def fine_tuning_start(path: str | Path, *, config: SegConfig | None = None) -> SegmentationModel:
+    """The model a fine-tuning run (``dc2 train-segmentation --init``) starts from.
+
+    The network, its whole :class:`SegConfig` (size, context, channels, strides, residual units,
+    normalisation) and its weights (batch-norm statistics included) come from ``path``. The
+    returned provenance is only ``{"init": {"path", "sha256", "provenance"}}``: the file's
+    absolute path, its SHA-256 and a summary of its own provenance (its data, epochs, seed...;
+    the SHA-256 of its own init when it was itself fine-tuned), so the old run's other keys
+    (``val``, ``stopped_early``) do not leak into the new one's files.
+
+    Raises:
+        ModelError: ``path`` is missing, corrupt, not a segmentation model (e.g. a motion
+            model), or ``config`` is given and differs from the file's.
+    """
+    try:
+        model = load_segmentation_model(path)
+    except ModelError as e:
+        raise ModelError(f"--init: {e}") from e
+    if config is not None and config != model.config:
+        mine, theirs = config.to_dict(), model.config.to_dict()
+        diff = ", ".join(f"{k} {theirs[k]} in the file, {mine[k]} asked for" for k in mine if mine[k] != theirs[k])
+        raise ModelError(f"--init: the model's architecture comes from this file, and it differs from the "
+                         f"config given: {diff}", path=path)
+    prov = model.provenance
+    summary = {k: prov[k] for k in _INIT_SUMMARY_KEYS if k in prov}
+    if isinstance(prov.get("init"), dict) and "sha256" in prov["init"]:
+        summary["init_sha256"] = prov["init"]["sha256"]
+    record = {"path": str(Path(path).resolve()), "sha256": file_sha256(path), "provenance": summary}
+    return SegmentationModel(net=model.net, config=model.config, provenance={"init": record}, source=str(path))

@@ -9,7 +9,9 @@ Adam with a cosine learning-rate decay; augmentation from :mod:`.augment`. After
 epoch the model segments each validation sweep through the full inference path
 (``predict_probabilities``, threshold 0.5) and the Dice is pooled per patient; the epoch
 with the best mean patient Dice is kept as ``best.safetensors``. Seeded: the same data,
-seed and thread count give the same weights.
+seed and thread count give the same weights. Fine-tuning (``init=MODEL.safetensors``): the
+network, its config and its weights come from that file (:func:`.model.fine_tuning_start`),
+and every checkpoint written records it in ``provenance["init"]``.
 """
 from __future__ import annotations
 
@@ -29,8 +31,8 @@ from ..io.manifest import read_manifest as _read_manifest
 from .augment import AugmentConfig, apply_augment, sample_augment
 from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks, sweep_scale
 from .metrics import dice_counts, frame_dice, summarise
-from .model import (SegConfig, SegmentationModel, load_segmentation_model, new_segmentation_model,
-                    save_segmentation_model)
+from .model import (SegConfig, SegmentationModel, fine_tuning_start, load_segmentation_model,
+                    new_segmentation_model, save_segmentation_model)
 from .predict import DEFAULT_TEMPORAL_SIGMA, predict_probabilities
 
 
@@ -134,16 +136,20 @@ def evaluate(model: SegmentationModel, sweeps: list, patients: list[str], *,
 
 
 def train_segmentation(data_dir: str | Path, out_dir: str | Path, *, config: SegConfig | None = None,
-                       train: SegTrainConfig | None = None, overwrite: bool = False, device="cpu",
-                       progress=None) -> SegTrainResult:
+                       train: SegTrainConfig | None = None, init: str | Path | None = None,
+                       overwrite: bool = False, device="cpu", progress=None) -> SegTrainResult:
     """Train on ``data_dir``'s train split, select on val, report on test; write ``out_dir``.
 
     ``out_dir`` receives ``best.safetensors``, ``last.safetensors`` and ``metrics.json``
-    (config, per-epoch history, val/test Dice, time, machine).
+    (config, per-epoch history, val/test Dice, time, machine). ``init``: a segmentation model
+    file to fine-tune instead of starting from random weights; its config is used (``config``
+    must then be None or the same), and a bad file is refused before any sweep is read.
     """
     from ..io.outputs import check_new_path
 
     check_new_path(out_dir, overwrite=overwrite)
+    if init is not None:
+        fine_tuning_start(init, config=config)  # ModelError now, not after loading the data
     rows = read_manifest(data_dir)
     if progress is not None:
         progress.stage("load", total=len(rows))
@@ -155,29 +161,34 @@ def train_segmentation(data_dir: str | Path, out_dir: str | Path, *, config: Seg
     if not splits["train"]:
         raise SweepError("the manifest has no split=train sweeps", path=Path(data_dir) / "manifest.csv")
     return train_on_sweeps(splits["train"], splits["val"], splits["test"], out_dir, config=config, train=train,
-                           overwrite=overwrite, device=device, progress=progress,
+                           init=init, overwrite=overwrite, device=device, progress=progress,
                            data=str(Path(data_dir).resolve()))
 
 
 def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str | Path, *,
-                    config: SegConfig | None = None, train: SegTrainConfig | None = None, overwrite: bool = False,
-                    device="cpu", progress=None, data: str = "in-memory sweeps") -> SegTrainResult:
-    """The training run on ``[(patient, Sweep with masks), ...]`` lists (val/test may be empty)."""
+                    config: SegConfig | None = None, train: SegTrainConfig | None = None,
+                    init: str | Path | None = None, overwrite: bool = False, device="cpu", progress=None,
+                    data: str = "in-memory sweeps") -> SegTrainResult:
+    """The training run on ``[(patient, Sweep with masks), ...]`` lists (val/test may be empty);
+    ``init`` as in :func:`train_segmentation`."""
     from ..io.outputs import check_new_path
     from ..runtime import setup_torch
 
     setup_torch()  # the project's torch settings (threads, denormals) before any data is touched
-    cfg = config or SegConfig()
     tc = train or SegTrainConfig()
     out = check_new_path(out_dir, overwrite=overwrite)
+    start = None if init is None else fine_tuning_start(init, config=config)
+    cfg = start.config if start is not None else (config or SegConfig())
     _check_sets(train_set, val_set, test_set)
     t_start = time.perf_counter()
     cache = _cache([s for _, s in train_set], cfg)
     index = _frame_index(cache)
-    run = _start(cfg, tc, len(index), device)
+    run = _start(cfg, tc, len(index), device, start)
     out.mkdir(parents=True, exist_ok=True)
-    ckpt = _Checkpoints(out / "best.safetensors", out / "last.safetensors",
-                        _provenance(data, train_set, val_set, len(index), tc, run.torch.get_num_threads()))
+    prov = _provenance(data, train_set, val_set, len(index), tc, run.torch.get_num_threads())
+    if start is not None:  # also in metrics.json, not only in the model files
+        prov["init"] = start.provenance["init"]
+    ckpt = _Checkpoints(out / "best.safetensors", out / "last.safetensors", prov)
     history = _fit(run, cache, index, val_set, ckpt, cfg, tc, t_start, progress)
     test = _test(ckpt.best_path, test_set, tc, run.dev)
     seconds = time.perf_counter() - t_start
@@ -232,8 +243,9 @@ class _Run:
     steps_per_epoch: int
 
 
-def _start(cfg: SegConfig, tc: SegTrainConfig, n_frames: int, device) -> _Run:
-    """Seed everything from ``tc.seed`` (in this order: a run replays exactly) and build the optimiser."""
+def _start(cfg: SegConfig, tc: SegTrainConfig, n_frames: int, device, start: SegmentationModel | None) -> _Run:
+    """Seed everything from ``tc.seed`` (in this order: a run replays exactly) and build the optimiser;
+    the network is ``start`` (fine-tuning) or a fresh one seeded from ``tc.seed``."""
     from monai.losses import DiceCELoss
 
     from ..runtime import setup_torch
@@ -243,7 +255,7 @@ def _start(cfg: SegConfig, tc: SegTrainConfig, n_frames: int, device) -> _Run:
     rng = np.random.default_rng(tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
     dev = torch.device(device)
-    model = new_segmentation_model(cfg, seed=tc.seed)
+    model = start if start is not None else new_segmentation_model(cfg, seed=tc.seed)
     net = model.net.to(dev)
     loss_fn = DiceCELoss(sigmoid=True)
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr)

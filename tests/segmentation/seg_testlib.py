@@ -28,3 +28,18 @@ def disc_sweep(seed: int = 0, *, t: int = 12, h: int = 40, w: int = 48, field: b
     return Sweep(frames=frames, spacing=(0.3, 0.25), masks=masks, field=fld, name=name)
 
 
+
+
+def masked_dataset(root, splits=("train", "train", "val", "test"), *, t: int = 6):
+    """A dataset folder as ``dc2 simulate-dataset`` writes one: a ``.igs.mha`` sweep and its mask
+    file per case (no field: PLUS files carry none), listed in ``root/manifest.csv``."""
+    from dc2core.io import write_plus_metafile
+
+    root.mkdir()
+    lines = ["case,patient,split,path,mask_path"]
+    for k, split in enumerate(splits):
+        sweep = disc_sweep(k, t=t, name=f"c{k}")
+        write_plus_metafile(sweep.with_(field=None), root / f"c{k}.igs.mha", write_masks=True)
+        lines.append(f"c{k},p{k},{split},c{k}.igs.mha,c{k}_mask.igs.mha")
+    (root / "manifest.csv").write_text("\n".join(lines) + "\n")
+    return root

@@ -3,24 +3,12 @@ from __future__ import annotations
 
 import json
 
-from seg_testlib import disc_sweep
+from seg_testlib import masked_dataset
 from dc2core.cli import main
-from dc2core.io import write_plus_metafile
-
-
-def _dataset(root):
-    root.mkdir()
-    lines = ["case,patient,split,path,mask_path"]
-    for k, split in enumerate(["train", "train", "val", "test"]):
-        sweep = disc_sweep(k, t=6, name=f"c{k}")
-        write_plus_metafile(sweep.with_(field=None), root / f"c{k}.igs.mha", write_masks=True)
-        lines.append(f"c{k},p{k},{split},c{k}.igs.mha,c{k}_mask.igs.mha")
-    (root / "manifest.csv").write_text("\n".join(lines) + "\n")
-    return root
 
 
 def test_cli_trains_one_epoch_and_writes_a_checkpoint(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+    data = masked_dataset(tmp_path / "data")
     out = tmp_path / "run"
     rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
                "--channels", "4,8,16", "--batch-size", "4", "--threads", "1", "--progress-format", "none"])
