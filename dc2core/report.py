@@ -50,6 +50,8 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
     voxel_cc = float(volume.grid.voxel_volume_mm3) / 1000.0
     cc = None if seg.labelmap is None else float(seg.labelmap.sum() * voxel_cc)
     seg_info = None if seg.labelmap is None else {"source": seg.source, "prostate_volume_cc": cc}
+    if seg_info is not None and getattr(seg, "model", None) is not None:
+        seg_info["model"] = seg.model
     if seg_info is not None and seg.source == "predicted":
         from .segmentation.confidence import segmentation_confidence
 

@@ -73,6 +73,8 @@ def test_without_masks_the_bundled_network_segments(plus_file, tmp_path):
     assert main(["compound", str(plus_file), "--out", str(out), "--no-masks", "--progress-format", "none"]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["segmentation"]["source"] == "predicted"
+    assert rep["segmentation"]["model"]["bundled"] and rep["segmentation"]["model"]["fine_tuned_from"] is None
+    assert rep["segmentation"]["model"]["path"].endswith("prostate_seg.safetensors")
     assert (out / "segmentation.nii.gz").exists()
 
 

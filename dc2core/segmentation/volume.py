@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -33,6 +34,7 @@ class VolumeSegmentation(NamedTuple):
     per_frame: np.ndarray | None
     seconds: float
     note: str | None = None
+    model: dict | None = None  # the predicting network (model_summary), for report.json
 
 
 def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, device="cpu", progress=None,
@@ -45,6 +47,18 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
     """
     pending = start_segmentation(sweep, mode=mode, model=model, device=device, background=False, progress=progress)
     return pending.on_grid(poses, grid, max_memory_gb=max_memory_gb, progress=progress)
+
+
+def model_summary(model) -> dict:
+    """What report.json says of the segmentation network: its file, whether it is the bundled one,
+    and what it was fine-tuned from (``dc2 train-segmentation --init``), if anything."""
+    from .model import BUNDLED
+
+    src = getattr(model, "source", None)
+    prov = getattr(model, "provenance", None) or {}
+    init = prov.get("init")
+    return {"path": src, "bundled": bool(src) and Path(src).resolve() == BUNDLED.resolve(),
+            "fine_tuned_from": ({k: init.get(k) for k in ("path", "sha256")} if isinstance(init, dict) else None)}
 
 
 def spare_core() -> bool:
@@ -89,6 +103,7 @@ def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", b
             return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
         raise
     pending = PendingSegmentation(sweep, "predicted", seconds=time.perf_counter() - t0)
+    pending.model = model_summary(net)
     pending.start(net, background=background, progress=progress)
     return pending
 
@@ -98,6 +113,7 @@ class PendingSegmentation:
 
     def __init__(self, sweep, source: str | None, *, note: str | None = None, seconds: float = 0.0):
         self.sweep, self.source, self.note = sweep, source, note
+        self.model = None
         self.network_seconds = seconds  # model load + network (+ the wait for it, when in the foreground)
         self._probs = self._error = None
         self._thread: threading.Thread | None = None
@@ -163,4 +179,4 @@ class PendingSegmentation:
         lab = compound_masks(probs.small, poses, grid, sweep.spacing, field=sweep.field, largest_component=True,
                              frame_shape=probs.frame_shape, **kw)
         spent = time.perf_counter() - t0 + (0.0 if background else self.network_seconds)
-        return VolumeSegmentation(lab, "predicted", probs, spent)
+        return VolumeSegmentation(lab, "predicted", probs, spent, model=self.model)

@@ -160,3 +160,17 @@ def test_cli_refuses_an_architecture_flag_that_disagrees(flag, value, found, tmp
     assert err == [f"dc2: error: {flag} {value} disagrees with the --init model {init}, whose {field} is {found}; "
                    f"the architecture comes from --init (drop {flag})"]
     assert not out.exists()
+
+
+def test_the_report_names_the_model_and_what_it_was_fine_tuned_from(tmp_path):
+    from dc2core.segmentation.model import SegmentationModel, load_segmentation_model
+    from dc2core.segmentation.volume import model_summary
+
+    bundled = model_summary(load_segmentation_model(None))
+    assert bundled["bundled"] and bundled["fine_tuned_from"] is None
+    tuned = SegmentationModel(net=None, config=None, source=str(tmp_path / "best.safetensors"),
+                              provenance={"init": {"path": "/m/prostate_seg.safetensors", "sha256": "ab" * 32,
+                                                   "provenance": {"data": "x"}}})
+    s = model_summary(tuned)
+    assert not s["bundled"] and s["path"].endswith("best.safetensors")
+    assert s["fine_tuned_from"] == {"path": "/m/prostate_seg.safetensors", "sha256": "ab" * 32}
