@@ -245,6 +245,32 @@ def registration_study(paths) -> list[str]:
     return lines
 
 
+def registration_sides(sets, sides=(640, 480, 320)) -> list[str]:
+    """The default estimator's drift rate on every test sweep with the registration's working grid
+    at each ``max_side`` (the bundled network's out-of-plane motion is the same in every row)."""
+    from dc2core.checkpoint import BUNDLED
+    from dc2core.estimators import load_estimator
+    from dc2core.estimators.registration import RegistrationConfig, register_sweep, sweep_field
+
+    net = load_estimator(BUNDLED)
+    lines = ["| family | registration max_side (pixels) | drift rate (%) mean | ms per gap (one thread) |",
+             "|---|---|---|---|"]
+    for family, (_, test) in sets.items():
+        sweeps = [read(p) for p in test]
+        base = [net.predict(s.with_(poses=None)).params for s in sweeps]
+        for side in sides:
+            dr, sec, gaps = [], 0.0, 0
+            for s, p in zip(sweeps, base):
+                t0 = time.perf_counter()
+                reg = register_sweep(s.frames, s.spacing, sweep_field(s), RegistrationConfig(max_side=side))
+                sec, gaps = sec + time.perf_counter() - t0, gaps + s.n_frames - 1
+                q = p.copy()
+                q[:, [0, 1, 5]] = reg["params"]
+                dr.append(score(q, s)["drift_rate_percent"])
+            lines.append(f"| {family} | {side} | {np.mean(dr):.2f} | {1000 * sec / gaps:.1f} |")
+    return lines
+
+
 def machine() -> str:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     return (f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), Python {platform.python_version()}, "
@@ -265,6 +291,8 @@ def main(argv=None) -> int:
     ap.add_argument("--finetune", action="store_true", help="also fine-tune the bundled DC2-Net with dc2 calibrate --base")
     ap.add_argument("--registration-study", type=int, default=0, metavar="K",
                     help="only compare registration methods on K test sweeps of the first family (after simulating)")
+    ap.add_argument("--registration-sides", action="store_true",
+                    help="only the default estimator's drift with the registration at 640, 480 and 320 pixels")
     args = ap.parse_args(argv)
     from dc2core.checkpoint import BUNDLED
 
@@ -276,6 +304,13 @@ def main(argv=None) -> int:
         lines = registration_study(sets[args.families[0]][1][:args.registration_study])
         cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
         lines += ["", f"{args.families[0]} test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
+        Path(args.out).write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return 0
+    if args.registration_sides:
+        lines = registration_sides(sets)
+        cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
+        lines += ["", f"Test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
         Path(args.out).write_text("\n".join(lines) + "\n")
         print("\n".join(lines))
         return 0
