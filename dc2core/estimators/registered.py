@@ -66,7 +66,12 @@ class RegisteredEstimator:
         with ThreadPoolExecutor(max_workers=1) as pool:
             reg_job = pool.submit(register_sweep, sweep.frames, sweep.spacing, sweep_field(sweep), self.registration)
             est = self.base.predict(sweep, progress=progress)
-            reg = reg_job.result()
+            try:
+                reg = reg_job.result()
+            except DC2Error as e:  # e.g. a field too small to register: the base's own in-plane motion
+                return est._replace(warnings=tuple(est.warnings) + (
+                    f"registration: not used ({e}); the in-plane motion is the base estimator's",),
+                    details={**dict(est.details or {}), "inplane": "base"})
         params = np.array(est.params, dtype=np.float64)
         params[:, INPLANE] = reg["params"]
         std = None if est.std is None else np.array(est.std, dtype=np.float64)

@@ -78,3 +78,15 @@ def test_the_default_is_the_bundled_network_with_registration_in_plane():
     assert isinstance(est, RegisteredEstimator) and est.path == str(DEFAULT)
     d = est.describe()
     assert d["bundled"] and d["base"]["bundled"] and d["base"]["method"] == "dc2net"
+
+
+def test_a_field_too_small_to_register_keeps_the_base_in_plane_and_says_so(sweep):
+    base = LinearMotion()
+    base.fit([sweep])
+    tiny = np.zeros(sweep.shape, bool)
+    tiny[10:14, 10:14] = True  # 16 pixels: below what registration needs
+    s = sweep.with_(poses=None, field=tiny)
+    est = RegisteredEstimator(base).predict(s)
+    np.testing.assert_allclose(est.params, base.predict(s).params)
+    assert est.details["inplane"] == "base"
+    assert any("registration: not used" in w and "too small" in w for w in est.warnings)
