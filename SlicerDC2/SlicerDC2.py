@@ -65,7 +65,7 @@ class SlicerDC2ParameterNode:
     inputNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
     inputFile: Path
     maskNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
-    modelFile: Path  # empty = the model bundled with dc2core
+    modelFile: Path  # empty = the default estimator (bundled DC2-Net + registration in-plane)
     calibrationFile: Path  # empty = none; a PLUS device set, .tfm/.h5 or 4x4 text (dc2 --calibration)
     pixelSpacing: Annotated[float, WithinRange(0.0, 5.0)] = 0.0  # mm, for a video / PNG input file; 0 = from the file
     voxelSize: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default

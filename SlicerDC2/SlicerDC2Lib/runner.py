@@ -51,7 +51,8 @@ class DC2Options:
 
     Attributes:
         command: the ``dc2`` subcommand (``reconstruct``; tests use ``compound``).
-        model: model checkpoint; ``None`` = the model bundled with dc2core.
+        model: motion estimator file (.safetensors network or .json estimator); ``None`` = the default
+            (the bundled DC2-Net with registration in-plane).
         calibration: Image->Probe calibration of an input file (``--calibration``); ``None`` = none.
         masks: a mask file for the input; ``None`` = dc2's own ``NAME_mask`` lookup.
         pixel_spacing: (sx, sy) mm for inputs that do not carry it (video, PNG folder).
