@@ -66,7 +66,7 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     rec = reconstruct(out / "input" / "demo.igs.mha", out_dir=out / "dc2", anchor="first-pose",
                       progress=Progress("auto"))
-    print(f"[demo] sensorless reconstruction (DC2-Net, tracking not used) in {time.perf_counter() - t0:.1f} s "
+    print(f"[demo] sensorless reconstruction (DC2-Net + in-plane registration, tracking not used) in {time.perf_counter() - t0:.1f} s "
           f"-> {out / 'dc2'}")
 
     # Ground truth: the same frames compounded with the simulator's true poses, on the same grid.
@@ -102,7 +102,7 @@ def _run(args) -> int:
         if rec.uncertainty is not None:
             estimated["tube_mm"] = rec.uncertainty.centre_p90_mm
         png = render_panels([
-            {"title": "DC2-Net (no tracking), 90 % drift tube", "volume": rec.volume.image, "grid": rec.volume.grid,
+            {"title": "DC2-Net + registration (no tracking), 90 % drift tube", "volume": rec.volume.image, "grid": rec.volume.grid,
              "segmentation": rec.segmentation, **estimated},
             {"title": "Ground truth (tracked)", "volume": gt.image, "grid": gt.grid, "segmentation": gt_seg,
              "trajectory": (sweep.poses @ c)[:, :3]},

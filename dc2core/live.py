@@ -51,16 +51,15 @@ import json
 import signal
 import threading
 import time
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .errors import DC2Error, StreamError, SweepError
+from .errors import DC2Error, StreamError
 from .io.igtl import IGTLConnection, image_geometry
 from .live_input import LiveInput
+from .live_tracker import CausalTracker
 
 __all__ = ["CausalTracker", "LiveResult", "run_live", "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE",
            "TRANSFORM_DEVICE"]
@@ -70,142 +69,6 @@ DEFAULT_PORT = 18944
 IMAGE_DEVICE = "Image_Reference"
 TRANSFORM_DEVICE = "DC2ImageToReference"
 MAX_BATCH = 8  # queued IMAGEs answered in one forward pass
-
-
-# -- the causal trajectory ----------------------------------------------------------------------
-
-class CausalTracker:
-    """Frame-by-frame causal poses ``F_t`` (image frame t -> image frame 0), O(1) per frame.
-
-    Args:
-        estimator: from :func:`dc2core.estimators.load_estimator`. A :class:`LearnedEstimator`
-            runs its network on the last N frames (preprocessed once each); a
-            :class:`RegisteredEstimator` of a network (the default) does the same and takes each
-            gap's in-plane motion from registering the new frame to the previous one
-            (:class:`~dc2core.estimators.registration.FrameRegistration`, each frame's pyramid
-            built once); any other estimator is asked for the motion of the last 2 frames.
-
-    Attributes:
-        window: frames each estimate sees (N, or 2).
-        inplane: "registration" or "network" (where the in-plane motion of a network's gaps comes
-            from; "network" also when the field was too small to register).
-        first_estimate: index of the first frame whose pose came from an estimate (None: none yet).
-        gaps_without_estimate: gaps given the identity because no estimate was possible.
-    """
-
-    def __init__(self, estimator):
-        from .estimators import LearnedEstimator, RegisteredEstimator
-
-        self.estimator = estimator
-        net = estimator.base if isinstance(estimator, RegisteredEstimator) else estimator
-        self.model = net.model if isinstance(net, LearnedEstimator) else None
-        self.registration = estimator.registration if self.model is not None and net is not estimator else None
-        self.inplane = "registration" if self.registration is not None else "network"
-        self.reg = None  # FrameRegistration, from the first full window on
-        self._pool = ThreadPoolExecutor(max_workers=1) if self.registration is not None else None
-        self.window = self.model.n_frames if self.model is not None else 2
-        self.frames: deque = deque(maxlen=self.window)
-        self.pre: deque = deque(maxlen=self.window)
-        self.geom = None
-        self.field = None  # (H, W) bool imaging field (--plus-settings), else detected
-        self.pose = np.eye(4)
-        self.count = 0
-        self.first_estimate = None
-        self.gaps_without_estimate = 0
-        if self.model is not None:  # pay the imports and the slow first forward pass before the stream
-            import cv2  # noqa: F401 - used by apply_preprocess
-            import scipy.ndimage  # noqa: F401 - used by fit_preprocess
-
-            s = self.model.size
-            self.model.predict(np.zeros((1, 1, self.window, s, s), np.float32))
-
-    def add(self, frames, spacing) -> list[np.ndarray]:
-        """Take the next frames (in order; several when they queued up); return their ``F_t`` (4, 4).
-
-        A network estimates the windows of all of them in one forward pass (cheaper per window
-        than one pass each, so a backlog drains faster than it built up).
-        """
-        from .estimators.registered import INPLANE
-        from .geometry import orthonormalize, params_to_matrix
-
-        steps = [self._step(f, spacing) for f in frames]  # per frame: None, a motion, or (window, power, task)
-        windows = [st[0] for st in steps if isinstance(st, tuple)]
-        if windows:
-            tasks = [st[2] for st in steps if isinstance(st, tuple)]
-            job = self._pool.submit(self._registrations, tasks, spacing) if self.registration is not None else None
-            params = iter(self.model.predict(np.stack(windows)[:, None]))  # the registration runs beside it
-            inplane = iter(job.result() if job is not None else [None] * len(tasks))
-        out = []
-        for st in steps:
-            t = self.count - len(steps) + len(out)
-            if isinstance(st, tuple):
-                p = np.array(next(params), dtype=np.float64)
-                ip = next(inplane)
-                if ip is not None:
-                    p[INPLANE] = ip
-                st = np.linalg.matrix_power(params_to_matrix(p), st[1])
-            if st is None:
-                self.gaps_without_estimate += t > 0
-            else:
-                self.first_estimate = t if self.first_estimate is None else self.first_estimate
-                self.pose = self.pose @ st
-                self.pose[:3, :3] = orthonormalize(self.pose[:3, :3])
-            out.append(self.pose.copy())
-        return out
-
-    def _step(self, frame, spacing):
-        """Frame t's gap t-1: None (no estimate), a (4, 4) motion, or (window (N, S, S), power,
-        registration task: the warm-up window (N, H, W) or this frame (H, W))."""
-        from .sweep import Sweep
-
-        t = self.count
-        self.count += 1
-        self.frames.append(frame)
-        if t == 0:
-            return None
-        if self.model is None:
-            try:
-                return self.estimator.predict(Sweep(np.stack(self.frames), spacing, field=self.field)).motions[-1]
-            except DC2Error:
-                return None
-        from .preprocess import apply_preprocess, fit_preprocess
-
-        cfg = self.model.config.preprocess
-        if self.geom is None:
-            if len(self.frames) < self.window:
-                return None
-            try:
-                self.geom = fit_preprocess(Sweep(np.stack(self.frames), spacing, field=self.field), cfg)
-            except SweepError:  # no fan yet (blank frames): try again with the next window
-                return None
-            self.pre.extend(apply_preprocess(np.stack(self.frames), self.geom, cfg))
-            # the warm-up frames were sent at the last pose: their gaps take the window's motion
-            return np.stack(self.pre), self.window - 1, np.stack(self.frames)
-        self.pre.append(apply_preprocess(frame[None], self.geom, cfg)[0])
-        return np.stack(self.pre), 1, frame
-
-    def _registrations(self, tasks, spacing) -> list:
-        """The registered in-plane motion (3,) of each task's gap, in order (None: not registered).
-        A (N, H, W) task is the warm-up window: the mean of its N-1 gaps."""
-        from .estimators.registration import FrameRegistration, sweep_field
-        from .sweep import Sweep
-
-        out = []
-        for task in tasks:
-            if task.ndim == 3 and self.registration is not None:
-                try:
-                    self.reg = FrameRegistration(task.shape[1:], spacing,
-                                                 sweep_field(Sweep(task, spacing, field=self.field)), self.registration)
-                except (DC2Error, SweepError):  # a field too small to register: the network's in-plane motion
-                    self.registration, self.inplane, self.reg = None, "network", None
-            if self.reg is None:
-                out.append(None)
-            elif task.ndim == 3:
-                gaps = [self.reg.add(f) for f in task]
-                out.append(np.mean([g[0] for g in gaps[1:]], axis=0))
-            else:
-                out.append(self.reg.add(task)[0])
-        return out
 
 
 # -- the session ----------------------------------------------------------------------------------
