@@ -72,6 +72,31 @@ def test_calibrated_model_runs_in_reconstruct(sweeps, tmp_path):
     assert "hybrid" in json.dumps(report)
 
 
+def test_three_or_more_sweeps_give_a_drift_band_from_a_leave_one_out(sweeps, tmp_path, capsys):
+    from dc2core.estimators.classical import training_params
+    from dc2core.io import read_sweep
+    from dc2core.training.calibrate import hybrid_drift_band, measure_sweeps
+    from dc2core.uncertainty import find_drift_model
+
+    out = tmp_path / "probe.json"
+    assert main(["calibrate", *map(str, sweeps["ok"]), "--out", str(out), "--progress-format", "none"]) == 0
+    assert "drift band from a leave-one-out over the 3 sweeps" in capsys.readouterr().out
+    band = find_drift_model(load_estimator(out))
+    assert band is not None and band.n_sweeps == 3 and "leave-one-out" in band.calibrated_on
+    # the band is the leave-one-out's: each sweep estimated by a hybrid calibrated on the other two
+    ss = [read_sweep(p) for p in sweeps["ok"]]
+    again = hybrid_drift_band(ss, measured=measure_sweeps(ss))
+    np.testing.assert_allclose(band.bias_std, again.bias_std)
+    h01 = HybridEstimator().fit(ss[:2])
+    err = h01.predict(ss[2].with_(poses=None)).params - training_params(ss[2])
+    assert np.abs(err.mean(0)).max() <= np.sqrt(3) * max(band.bias_std) + 1e-9  # one of the three sweeps' biases
+    # fewer than 3 sweeps: no band, and the command says so
+    two = tmp_path / "two.json"
+    assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--out", str(two), "--progress-format", "none"]) == 0
+    assert "no drift band: it needs 3 or more sweeps" in capsys.readouterr().out
+    assert find_drift_model(load_estimator(two)) is None
+
+
 @pytest.mark.parametrize("case, match", [
     ("untracked", "has no tracking"), ("short", "has 6 frames"), ("deeper", "pixel spacing"),
     ("small", "frames are 96 x 144 pixels"),

@@ -96,14 +96,22 @@ def run(args) -> int:
                          provenance=prov, progress=progress)
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
     else:
-        est = calibrate_hybrid(sweeps, base=base_est, progress=progress)
-        est.provenance = calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0)
+        from ..estimators.base import save_json
         from ..io.outputs import atomic_file
+        from ..training.calibrate import hybrid_drift_band, measure_sweeps
 
+        measured = measure_sweeps(sweeps, base_est, progress=progress)
+        est = calibrate_hybrid(sweeps, base=base_est, progress=progress, measured=measured)
+        band = hybrid_drift_band(sweeps, base_est, measured=measured, progress=progress)
+        est.provenance = calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0)
+        spec = est.to_dict()
+        if band is not None:  # the drift band of report.json's uncertainty and trust (docs/uncertainty.md)
+            spec["uncertainty"] = band.to_dict()
         with atomic_file(out, overwrite=args.overwrite) as tmp:
-            est.save(tmp)
+            save_json(spec, tmp)
         what = (f"hybrid estimator (sign {est.sign:+.0f}, {100 * est.sign_agreement:.0f} % of the calibration gaps "
-                "move that way)")
+                "move that way; " + (f"drift band from a leave-one-out over the {len(sweeps)} sweeps)" if band is not None
+                                     else "no drift band: it needs 3 or more sweeps)"))
     progress.close()
     print(f"dc2 calibrate: {out}: {what}, from {len(sweeps)} sweeps ({sum(s.n_frames for s in sweeps)} frames, "
           f"{sweeps[0].shape[0]}x{sweeps[0].shape[1]} at {sweeps[0].spacing[0]:.4g} x {sweeps[0].spacing[1]:.4g} mm) "

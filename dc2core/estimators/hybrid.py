@@ -201,14 +201,16 @@ class HybridEstimator:
         return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost)
 
     # -- protocol ----------------------------------------------------------------------------
-    def fit(self, train_sweeps) -> "HybridEstimator":
+    def fit(self, train_sweeps, *, measured=None) -> "HybridEstimator":
         """Calibrate the per-depth curves, the sign, the prior and the uncertainty on tracked
-        sweeps (any iterable; each is read once)."""
+        sweeps (any iterable; each is read once). ``measured``: the sweeps' :meth:`measure`
+        results in the same order, when they are at hand (a leave-one-out reuses them)."""
         kept = []  # (true params (T-1, 6), measurements, elevation z (T-1, P), plane coefficients (T-1, 3),
         #           elevation z2 (T-2, P) of the frames two apart)
+        measured = iter(measured) if measured is not None else None
         for s in train_sweeps:
             p = training_params(s)
-            meas = self.measure(s.with_(poses=None))
+            meas = next(measured) if measured is not None else self.measure(s.with_(poses=None))
             g = meas["grid"]
             mot = np.asarray(s.poses, float)
             rel = np.linalg.inv(mot[:-1]) @ mot[1:]
@@ -267,11 +269,12 @@ class HybridEstimator:
                          debias=self.debias)
         return c
 
-    def predict(self, sweep, *, progress=None) -> MotionEstimate:
-        """Motion of every gap [mm, deg] with its per-gap std (see the module docstring)."""
+    def predict(self, sweep, *, progress=None, measured=None) -> MotionEstimate:
+        """Motion of every gap [mm, deg] with its per-gap std (see the module docstring);
+        ``measured``: this sweep's :meth:`measure`, when it is at hand."""
         if not self.curves:
             raise DC2Error("HybridEstimator.predict called before fit (or load)")
-        meas = self.measure(sweep, progress=progress)
+        meas = measured if measured is not None else self.measure(sweep, progress=progress)
         out, raw_std, blind, signs = self._estimate(meas)
         std = np.zeros_like(out)
         std[:, [0, 1, 5]] = self.inplane_rms

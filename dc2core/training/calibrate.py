@@ -109,14 +109,10 @@ def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = 
     }
 
 
-def calibrate_hybrid(sweeps, *, base=None, progress=None):
+def calibrate_hybrid(sweeps, *, base=None, progress=None, measured=None):
     """A :class:`~dc2core.estimators.hybrid.HybridEstimator` fitted on ``sweeps`` (settings from
-    the ``base`` hybrid estimator when given)."""
-    from ..estimators.hybrid import HybridEstimator
-
-    est = HybridEstimator() if base is None else HybridEstimator(
-        registration=base.registration, n_depths=base.n_depths, n_lateral=base.n_lateral, patch_mm=base.patch_mm,
-        smooth_gaps=base.smooth_gaps, debias=base.debias)
+    the ``base`` hybrid estimator when given; ``measured``: :func:`measure_sweeps` of them, reused)."""
+    est = _hybrid_like(base)
 
     def each():
         if progress is not None:
@@ -126,7 +122,52 @@ def calibrate_hybrid(sweeps, *, base=None, progress=None):
             if progress is not None:
                 progress.update(k + 1, len(sweeps))
 
-    return est.fit(each())
+    return est.fit(each(), measured=measured)
+
+
+def measure_sweeps(sweeps, base=None, *, progress=None) -> list:
+    """Each sweep's registration and patch correlations (:meth:`HybridEstimator.measure`), once."""
+    est = _hybrid_like(base)
+    if progress is not None:
+        progress.stage("measure", total=len(sweeps))
+    out = []
+    for k, s in enumerate(sweeps):
+        out.append(est.measure(s.with_(poses=None)))
+        if progress is not None:
+            progress.update(k + 1, len(sweeps))
+    return out
+
+
+def hybrid_drift_band(sweeps, base=None, *, measured, progress=None):
+    """The drift band of a hybrid calibrated on ``sweeps``, measured leave-one-out: each sweep is
+    estimated by a hybrid calibrated on the others (``measured``: :func:`measure_sweeps` of the
+    sweeps, reused), and :func:`dc2core.uncertainty.fit_drift_model` calibrates the band on those
+    estimates. None for fewer than 3 sweeps (no spread to measure)."""
+    from ..estimators.classical import training_params
+    from ..uncertainty import fit_drift_model
+
+    if len(sweeps) < 3:
+        return None
+    meas = list(measured)
+    if progress is not None:
+        progress.stage("drift band", total=len(sweeps))
+    cases = []
+    for i, s in enumerate(sweeps):
+        others = [j for j in range(len(sweeps)) if j != i]
+        h = _hybrid_like(base).fit([sweeps[j] for j in others], measured=[meas[j] for j in others])
+        pred = h.predict(s.with_(poses=None), measured=meas[i]).params
+        cases.append((training_params(s), pred, s.shape, s.spacing))
+        if progress is not None:
+            progress.update(i + 1, len(sweeps))
+    return fit_drift_model(cases, calibrated_on=f"leave-one-out over the {len(sweeps)} sweeps of dc2 calibrate")
+
+
+def _hybrid_like(base=None):
+    from ..estimators.hybrid import HybridEstimator
+
+    return HybridEstimator() if base is None else HybridEstimator(
+        registration=base.registration, n_depths=base.n_depths, n_lateral=base.n_lateral, patch_mm=base.patch_mm,
+        smooth_gaps=base.smooth_gaps, debias=base.debias)
 
 
 def finetune_network(base, sweeps, out, *, epochs: int = 4, seed: int = 0, lr: float | None = None, device="cpu",
