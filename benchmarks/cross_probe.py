@@ -271,6 +271,32 @@ def registration_sides(sets, sides=(640, 480, 320)) -> list[str]:
     return lines
 
 
+def band_study(work: Path, sets, n: int) -> list[str]:
+    """The drift band ``dc2 calibrate`` embeds (leave-one-out over its ``n`` sweeps) against each
+    family's test sweeps: how often the true final drift of the frame centre lies below the p90."""
+    from dc2core.estimators import load_estimator
+    from dc2core.estimators.classical import training_params
+    from dc2core.uncertainty import _final_centre_drift, find_drift_model, propagate
+
+    lines = ["| family | calibration sweeps | band's conformal factor | true drift below p90 | mean p90 (mm) | "
+             "mean true final drift (mm) | p90 / drift |", "|---|---|---|---|---|---|---|"]
+    for family, (cal, test) in sets.items():
+        m = work / f"hybrid-{family}-{n}-band.json"
+        dc2("calibrate", *cal[:n], "--out", m, "--overwrite")
+        est = load_estimator(m)
+        band = find_drift_model(est)
+        covered, p90s, drifts = [], [], []
+        for path in test:
+            sw = read(path)
+            e = est.predict(sw.with_(poses=None)).params
+            p90s.append(propagate(e, band, frame_shape=sw.shape, spacing=sw.spacing).final_drift_mm_p90)
+            drifts.append(_final_centre_drift(training_params(sw), e, sw.shape, sw.spacing))
+            covered.append(drifts[-1] <= p90s[-1])
+        lines.append(f"| {family} | {n} | {band.conformal_factor:.2f} | {sum(covered)}/{len(covered)} | "
+                     f"{np.mean(p90s):.2f} | {np.mean(drifts):.2f} | {np.mean(p90s) / np.mean(drifts):.2f} |")
+    return lines
+
+
 def machine() -> str:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     return (f"{os.cpu_count()} CPUs ({platform.processor() or platform.machine()}), Python {platform.python_version()}, "
@@ -293,6 +319,8 @@ def main(argv=None) -> int:
                     help="only compare registration methods on K test sweeps of the first family (after simulating)")
     ap.add_argument("--registration-sides", action="store_true",
                     help="only the default estimator's drift with the registration at 640, 480 and 320 pixels")
+    ap.add_argument("--band-study", action="store_true",
+                    help="only the drift band dc2 calibrate embeds, checked on the test sweeps")
     args = ap.parse_args(argv)
     from dc2core.checkpoint import BUNDLED
 
@@ -307,8 +335,8 @@ def main(argv=None) -> int:
         Path(args.out).write_text("\n".join(lines) + "\n")
         print("\n".join(lines))
         return 0
-    if args.registration_sides:
-        lines = registration_sides(sets)
+    if args.registration_sides or args.band_study:
+        lines = registration_sides(sets) if args.registration_sides else band_study(work, sets, args.calibration)
         cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
         lines += ["", f"Test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
         Path(args.out).write_text("\n".join(lines) + "\n")
