@@ -100,6 +100,8 @@ def _frame_axis(header, p: Path) -> int:
         if len(kinds) != dim:
             raise FileFormatError(f"kinds {kinds} must have one entry per axis ({dim})", path=p)
         lists = [i for i, k in enumerate(kinds) if k == "list"]
+        if not lists and dim == 3 and all(k in ("domain", "space") for k in kinds):
+            return dim - 1  # a plain 3-D image (SimpleITK, Slicer's volume save): its slices are the frames
         if len(lists) != 1:
             raise FileFormatError(f"kinds {kinds} must mark exactly one axis 'list' (the frame axis)", path=p)
         return lists[0]
@@ -151,6 +153,16 @@ def read_nrrd_frames(path: str | Path):
         p2s = np.eye(4)
         p2s[:3, 0], p2s[:3, 1], p2s[:3, 2] = flip @ dx, flip @ dy, flip @ (n / np.linalg.norm(n))
         p2s[:3, 3] = flip @ origin
+    plain = not single and "list" not in [str(k).lower() for k in header.get("kinds", [])]
+    if plain:  # a plain 3-D image: its spacing must be real, not a writer's default
+        from .plus import is_placeholder_spacing
+
+        sx, sy = (1.0, 1.0) if p2s is None else (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
+        if is_placeholder_spacing((sx, sy), frames.shape[1]):
+            raise FileFormatError(f"a 3-D image without a frame ('list') axis, read as a stack of frames, whose pixel "
+                                  f"spacing {sx:g} x {sy:g} mm looks like a placeholder (imaging depth "
+                                  f"{frames.shape[1] * sy:g} mm); write it with its real spacing, or as a .mha "
+                                  "and pass --pixel-spacing or --calibration", path=p)
     ts = None
     iv = header.get(f"axis {la} index values")
     if iv is not None:

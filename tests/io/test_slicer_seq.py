@@ -87,3 +87,34 @@ def test_invalid_transforms_dropped_and_count_mismatch(tmp_path):
     _transforms(tmp_path / "c_transforms.seq.mha", poses[:3])
     with pytest.raises(SweepError, match="3 frames, the image sequence has 4"):
         read_sweep(p)
+
+
+def test_a_plain_3d_nrrd_reads_its_slices_as_frames_like_a_metafile(tmp_path):
+    """A 3-D image written by SimpleITK (``kinds: domain domain domain``, no list axis) is read as
+    the metafile reader reads the same image as .mha: the slices are the frames, the first two
+    spacings the pixel size. Another 3-D layout without a list axis is still refused."""
+    import SimpleITK as sitk
+
+    from dc2core.errors import FileFormatError
+
+    frames = frames_uint8(5, 120, 160)  # 30 mm deep at 0.25 mm: a plausible B-mode frame
+    img = sitk.GetImageFromArray(frames)
+    img.SetSpacing((0.3, 0.25, 2.0))
+    sitk.WriteImage(img, str(tmp_path / "stack.nrrd"))
+    sitk.WriteImage(img, str(tmp_path / "stack.mha"))
+    assert "kinds: domain domain domain" in (tmp_path / "stack.nrrd").read_bytes()[:400].decode("latin-1")
+    a, b = read_sweep(tmp_path / "stack.nrrd", masks=None), read_sweep(tmp_path / "stack.mha", masks=None)
+    np.testing.assert_array_equal(a.frames, frames)
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_allclose(a.spacing, (0.3, 0.25))
+    np.testing.assert_allclose(a.spacing, b.spacing)
+    assert a.poses is None
+    img.SetSpacing((1.0, 1.0, 1.0))  # SimpleITK's default: no spacing was given
+    sitk.WriteImage(img, str(tmp_path / "nospacing.nrrd"))
+    with pytest.raises(FileFormatError, match="looks like a placeholder") as e:
+        read_sweep(tmp_path / "nospacing.nrrd", masks=None)
+    assert "nospacing.nrrd" in str(e.value) and "--pixel-spacing" in str(e.value)
+    bad = make_nrrd(tmp_path / "v.nrrd", np.zeros((5, 6, 3), np.uint8), kinds="domain vector domain",
+                    directions="(0.3,0,0) none (0,0.2,0)")
+    with pytest.raises(FileFormatError, match="exactly one axis 'list'"):
+        read_sweep(bad, masks=None)
