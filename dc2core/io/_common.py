@@ -17,7 +17,7 @@ from ..errors import FileFormatError, SweepError
 
 #: Multi-part extensions stripped from a file name to make a case name (longest first).
 KNOWN_SUFFIXES = (".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd", ".mha", ".mhd", ".nrrd", ".nhdr",
-                  ".h5", ".hdf5", ".mp4", ".avi", ".mov", ".mkv", ".m4v", ".png")
+                  ".nii.gz", ".nii", ".h5", ".hdf5", ".mp4", ".avi", ".mov", ".mkv", ".m4v", ".png")
 
 #: Image files accepted in a frame folder.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

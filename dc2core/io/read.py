@@ -25,18 +25,20 @@ MASK_SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".igs.nrrd", ".seq.nrrd
 
 def sweep_suffixes() -> tuple[str, ...]:
     """File suffixes :func:`read_sweep` reads (lower case; a folder of images is read too)."""
+    from .nifti import NIFTI_SUFFIXES
     from .video import VIDEO_SUFFIXES
 
-    return _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + tuple(VIDEO_SUFFIXES)
+    return _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + tuple(VIDEO_SUFFIXES)
 
 
 def detect_format(path: Path) -> str:
-    """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"tusrec-h5"``, ``"video"`` or
-    ``"image-folder"``."""
+    """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"tusrec-h5"``, ``"nifti"``,
+    ``"video"`` or ``"image-folder"``."""
+    from .nifti import NIFTI_SUFFIXES
     from .video import VIDEO_SUFFIXES
 
     low = path.name.lower()
-    known = _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + VIDEO_SUFFIXES
+    known = _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + VIDEO_SUFFIXES
     if not path.exists():
         raise FileFormatError("no such file or folder", path=path)
     if path.is_dir():
@@ -57,6 +59,8 @@ def detect_format(path: Path) -> str:
         return "plus-nrrd" if is_plus_nrrd(path) else "slicer-seq-nrrd"
     if low.endswith(_META_SUFFIXES):
         return "plus-metafile"
+    if low.endswith(NIFTI_SUFFIXES):
+        return "nifti"
     if low.endswith(VIDEO_SUFFIXES):
         return "video"
     if low.endswith(_NRRD_SUFFIXES + _H5_SUFFIXES):
@@ -65,7 +69,8 @@ def detect_format(path: Path) -> str:
     if first.split(b"=")[0].strip() in (b"ObjectType", b"NDims"):
         return "plus-metafile"
     raise FileFormatError(f"unknown extension {''.join(path.suffixes) or '(none)'!r}; expected .igs.mha/.seq.mha/"
-                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, .h5, a video (.mp4, .avi, ...) or a folder of images", path=path)
+                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, .h5, .nii/.nii.gz, a video (.mp4, .avi, ...) or a folder of "
+                          "images", path=path)
 
 
 def _read_mask_frames(path: Path) -> np.ndarray:
@@ -214,6 +219,13 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
         from .slicer_seq import read_slicer_sweep
 
         sweep = read_slicer_sweep(p, transforms=transforms, spacing=spacing)
+    elif fmt == "nifti":
+        from .nifti import read_nifti_sweep
+
+        if calibration is None:
+            sweep = read_nifti_sweep(p, spacing=spacing)
+        else:
+            sweep = with_calibration(read_nifti_sweep(p, spacing=(1.0, 1.0)), calibration, spacing, p)
     elif fmt == "tusrec-h5":
         from .tusrec import read_tusrec_sweep
 
