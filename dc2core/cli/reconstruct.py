@@ -23,7 +23,8 @@ def add_reconstruction_options(p, *, overwrite: bool = True):
 
 
 def configure(p):
-    p.add_argument("input", help="sweep file: PLUS .igs.mha/.seq.mha/.mhd/.igs.nrrd, Slicer .seq.nrrd, TUS-REC .h5, NIfTI frame stack, video, PNG folder")
+    p.add_argument("input", help="sweep file: PLUS .igs.mha/.seq.mha/.mhd/.igs.nrrd, Slicer .seq.nrrd, TUS-REC .h5, "
+                                 "NIfTI frame stack, video, PNG folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--masks", default=None, help="per-frame prostate masks (sequence file or PNG folder)")
     add_reconstruction_options(p)
