@@ -250,6 +250,7 @@ def registration_sides(sets, sides=(640, 480, 320)) -> list[str]:
     at each ``max_side`` (the bundled network's out-of-plane motion is the same in every row)."""
     from dc2core.checkpoint import BUNDLED
     from dc2core.estimators import load_estimator
+    from dc2core.estimators.registered import INPLANE
     from dc2core.estimators.registration import RegistrationConfig, register_sweep, sweep_field
 
     net = load_estimator(BUNDLED)
@@ -265,7 +266,7 @@ def registration_sides(sets, sides=(640, 480, 320)) -> list[str]:
                 reg = register_sweep(s.frames, s.spacing, sweep_field(s), RegistrationConfig(max_side=side))
                 sec, gaps = sec + time.perf_counter() - t0, gaps + s.n_frames - 1
                 q = p.copy()
-                q[:, [0, 1, 5]] = reg["params"]
+                q[:, INPLANE] = reg["params"]
                 dr.append(score(q, s)["drift_rate_percent"])
             lines.append(f"| {family} | {side} | {np.mean(dr):.2f} | {1000 * sec / gaps:.1f} |")
     return lines

@@ -35,9 +35,10 @@ __all__ = ["RegisteredEstimator", "INPLANE"]
 #: The columns of the (T-1, 6) motion that registration replaces: tx, ty, az.
 INPLANE = [0, 1, 5]
 
-#: RMS error of the registration's tx, ty (mm) and az (deg) on the cross-probe benchmark's sweeps
-#: (docs/results.md, "Cross-probe": r = 0.98-1.00): the in-plane std the estimate reports.
-INPLANE_STD = (0.01, 0.02, 0.015)
+#: RMS error of the registration's tx, ty (mm) and az (deg) on a 320-pixel working grid, as the
+#: default runs it (docs/results.md, "Cross-probe", the registration study's 320-pixel row):
+#: the in-plane std the estimate reports.
+INPLANE_STD = (0.010, 0.024, 0.014)
 
 
 @dataclass
@@ -63,7 +64,7 @@ class RegisteredEstimator:
 
     def predict(self, sweep, *, progress=None) -> MotionEstimate:
         sweep.require_frames(2, why="motion estimation")
-        with ThreadPoolExecutor(max_workers=1) as pool:
+        with ThreadPoolExecutor(max_workers=1) as pool:  # (the pipeline's sweeps carry their field, found once)
             reg_job = pool.submit(register_sweep, sweep.frames, sweep.spacing, sweep_field(sweep), self.registration)
             est = self.base.predict(sweep, progress=progress)
             try:
