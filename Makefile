@@ -48,6 +48,7 @@ weights: install
 	$(BIN)/dc2 train --data $(WEIGHTS_DATA) --preset small --config dc2core/weights/dc2net_small.toml \
 	    --epochs $(or $(EPOCHS),16) --seed 0 --out runs/bundled
 	cp runs/bundled/best.safetensors dc2core/weights/dc2net_small.safetensors
+	$(BIN)/dc2 export-onnx --overwrite dc2core/weights/dc2net_small.safetensors
 
 clean:
 	rm -rf $(VENV) $(SLICER_VENV) demo-output .pytest_cache

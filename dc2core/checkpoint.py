@@ -66,6 +66,23 @@ def save_model(path, net, config, *, label_scale, training_data=None, provenance
     return Path(path)
 
 
+def _check_meta(raw, path) -> dict:
+    """The DC2 metadata JSON of a motion-model file, validated; ModelError if foreign."""
+    if raw is None:
+        raise ModelError("safetensors file without DC2 metadata: not a DC2 motion model", path=path)
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise ModelError(f"DC2 metadata is not valid JSON: {e}", path=path) from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        got = meta if not isinstance(meta, dict) else (meta.get("format"), meta.get("format_version"))
+        raise ModelError(f"unsupported model format {got!r} (this DC2 reads {FORMAT} v{FORMAT_VERSION})", path=path)
+    if meta.get("motion_convention") != MOTION_CONVENTION:
+        raise ModelError(f"model uses motion convention {meta.get('motion_convention')!r}, "
+                         f"this DC2 uses {MOTION_CONVENTION!r}", path=path)
+    return meta
+
+
 def read_model_file(path) -> tuple[dict, dict]:
     """Path -> (metadata dict, state_dict of CPU tensors); ModelError if corrupt or foreign."""
     from safetensors import safe_open
@@ -79,19 +96,14 @@ def read_model_file(path) -> tuple[dict, dict]:
             state = {k: fh.get_tensor(k) for k in fh.keys()}
     except Exception as e:  # noqa: BLE001 - safetensors raises several types for corrupt files
         raise ModelError(f"not a readable safetensors model file ({type(e).__name__}: {e})", path=path) from e
-    if raw is None:
-        raise ModelError("safetensors file without DC2 metadata: not a DC2 motion model", path=path)
-    try:
-        meta = json.loads(raw)
-    except json.JSONDecodeError as e:
-        raise ModelError(f"DC2 metadata is not valid JSON: {e}", path=path) from e
-    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-        raise ModelError(f"unsupported model format {meta.get('format')!r} version {meta.get('format_version')!r} "
-                         f"(this DC2 reads {FORMAT} v{FORMAT_VERSION})", path=path)
-    if meta.get("motion_convention") != MOTION_CONVENTION:
-        raise ModelError(f"model uses motion convention {meta.get('motion_convention')!r}, "
-                         f"this DC2 uses {MOTION_CONVENTION!r}", path=path)
-    return meta, state
+    return _check_meta(raw, path), state
+
+
+def read_model_meta(path) -> dict:
+    """The metadata of a motion-model file, without its tensors and without torch."""
+    from .onnx_inference import safetensors_header
+
+    return _check_meta((safetensors_header(path).get("__metadata__") or {}).get("dc2"), Path(path))
 
 
 @dataclass
@@ -114,6 +126,8 @@ class MotionModel:
     training_data: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
     path: Path | None = None
+    backend: str = "torch"
+    backend_note: str | None = None  # why not ONNX Runtime (load_inference_model), None if torch was chosen
 
     @property
     def n_frames(self) -> int:
@@ -145,13 +159,41 @@ class MotionModel:
         return out.float().cpu().numpy().astype(np.float64) * self.label_scale
 
 
-def model_from_state(meta: dict, state: dict, *, device="cpu", path=None) -> MotionModel:
-    """Build the network of ``meta["config"]`` and load ``state``; ModelError on mismatch."""
-    from .config import Config
-    from .models import build_model
-    from .runtime import resolve_device, setup_torch
+@dataclass
+class OnnxMotionModel:
+    """A motion network run by ONNX Runtime (:mod:`dc2core.onnx_inference`), with the same
+    attributes and :meth:`predict` as :class:`MotionModel` but no torch module."""
 
-    torch = setup_torch()
+    session: object
+    config: object
+    label_scale: np.ndarray
+    training_data: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+    path: Path | None = None
+    device: str = "cpu"
+    backend: str = "onnxruntime"
+
+    @property
+    def n_frames(self) -> int:
+        return self.config.model.n_frames
+
+    @property
+    def size(self) -> int:
+        return self.config.model.size
+
+    def predict(self, windows) -> np.ndarray:
+        """(B, 1, N, S, S) float32 array -> (B, 6) mean motion [mm, deg]."""
+        x = np.ascontiguousarray(windows, dtype=np.float32)
+        if x.ndim != 5 or tuple(x.shape[1:]) != (1, self.n_frames, self.size, self.size):
+            raise ModelError(f"this model takes (B, 1, {self.n_frames}, {self.size}, {self.size}) windows, "
+                             f"got {tuple(x.shape)}", path=self.path)
+        out = self.session.run(None, {self.session.get_inputs()[0].name: x})[0]
+        return out.astype(np.float64) * self.label_scale
+
+
+def _model_parts(meta: dict, path):
+    from .config import Config
+
     try:
         cfg = Config.from_dict(meta["config"])
         scale = np.asarray(meta["label_scale"], dtype=np.float64)
@@ -159,6 +201,16 @@ def model_from_state(meta: dict, state: dict, *, device="cpu", path=None) -> Mot
         raise ModelError(f"model configuration is invalid: {e}", path=path) from e
     if scale.shape != (6,) or (scale <= 0).any():
         raise ModelError(f"label_scale must be 6 positive numbers, got {meta.get('label_scale')!r}", path=path)
+    return cfg, scale
+
+
+def model_from_state(meta: dict, state: dict, *, device="cpu", path=None) -> MotionModel:
+    """Build the network of ``meta["config"]`` and load ``state``; ModelError on mismatch."""
+    from .models import build_model
+    from .runtime import resolve_device, setup_torch
+
+    torch = setup_torch()
+    cfg, scale = _model_parts(meta, path)
     net = build_model(cfg.model)
     try:
         net.load_state_dict(state, strict=True)
@@ -197,6 +249,35 @@ def load_motion_model(path=None, device="cpu", *, n_frames: int | None = None, s
         raise ModelError(f"model takes N={model.n_frames} frames, N={n_frames} was asked for", path=path)
     if size is not None and model.size != size:
         raise ModelError(f"model takes S={model.size} pixels, S={size} was asked for", path=path)
+    return model
+
+
+def load_inference_model(path=None, device="auto", *, n_frames: int | None = None, size: int | None = None):
+    """The motion model to run: an :class:`OnnxMotionModel` when the CPU is the device and a
+    matching ONNX export lies beside the file (:mod:`dc2core.onnx_inference`; torch is then never
+    imported), else :func:`load_motion_model` on ``device``. Same arguments and errors; the
+    returned model's ``backend`` says which ("onnxruntime" or "torch") and, for torch,
+    ``backend_note`` why not ONNX (None when torch was chosen)."""
+    from .onnx_inference import session_or_reason
+
+    p = BUNDLED if path is None else Path(path)
+    if not p.is_file():
+        return load_motion_model(path, device=device)  # its error names what is missing
+    sess, why = session_or_reason(p, device)
+    if sess is None:
+        from .runtime import resolve_device
+
+        model = load_motion_model(p, device=resolve_device(device), n_frames=n_frames, size=size)
+        model.backend_note = why
+        return model
+    meta = read_model_meta(p)
+    cfg, scale = _model_parts(meta, p)
+    model = OnnxMotionModel(session=sess, config=cfg, label_scale=scale, training_data=meta.get("training_data", {}),
+                            provenance=meta.get("provenance", {}), path=p)
+    if n_frames is not None and model.n_frames != n_frames:
+        raise ModelError(f"model takes N={model.n_frames} frames, N={n_frames} was asked for", path=p)
+    if size is not None and model.size != size:
+        raise ModelError(f"model takes S={model.size} pixels, S={size} was asked for", path=p)
     return model
 
 

@@ -87,9 +87,9 @@ def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: in
     Raises:
         ModelError / FileFormatError: the file is missing, corrupt or of an unknown kind.
     """
-    from ..checkpoint import MotionModel, load_motion_model
+    from ..checkpoint import MotionModel, OnnxMotionModel
 
-    if isinstance(source, MotionModel):
+    if isinstance(source, (MotionModel, OnnxMotionModel)):
         return LearnedEstimator(source, stride=stride, batch_size=batch_size)
     if source is not None and not isinstance(source, (str, Path)):
         if isinstance(source, MotionEstimator):
@@ -101,9 +101,9 @@ def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: in
         if not p.is_file():
             raise FileFormatError("motion estimator file not found", path=p)
         return _load_json(p, device=device, stride=stride, batch_size=batch_size)
-    from ..runtime import resolve_device
+    from ..checkpoint import load_inference_model
 
-    model = load_motion_model(source, device=resolve_device(device))
+    model = load_inference_model(source, device=device)  # ONNX Runtime on a CPU, when exported
     return LearnedEstimator(model, stride=stride, batch_size=batch_size)
 
 

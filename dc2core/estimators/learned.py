@@ -201,4 +201,6 @@ class LearnedEstimator:
             "stride": self.stride,
             "trained_on": prov.get("data"),
             "trained": prov.get("date"),
+            "backend": getattr(m, "backend", "torch"),
+            **({"backend_note": m.backend_note} if getattr(m, "backend_note", None) else {}),
         }

@@ -111,14 +111,43 @@ class SegmentationModel:
     config: SegConfig
     provenance: dict[str, Any] = field(default_factory=dict)
     source: str | None = None
+    onnx: "OnnxNetwork | None" = None  # set (and net None) when ONNX Runtime runs it
 
     @property
     def device(self):
-        return next(self.net.parameters()).device
+        return "cpu" if self.net is None else next(self.net.parameters()).device
+
+    @property
+    def backend(self) -> str:
+        return "torch" if self.net is not None else "onnxruntime"
 
     @property
     def n_parameters(self) -> int:
+        if self.net is None:
+            return self.onnx.n_parameters
         return int(sum(p.numel() for p in self.net.parameters()))
+
+
+class OnnxNetwork:
+    """A segmentation network's ONNX export (:mod:`dc2core.onnx_inference`): ``run(x, threads)``
+    on (B, C, S, S) float32 frames -> (B, 1, S, S) logits, one session per thread count."""
+
+    def __init__(self, session, source, n_parameters: int):
+        self.source, self.n_parameters = Path(source), int(n_parameters)
+        self._sessions = {None: session}
+
+    def run(self, x, *, threads: int | None = None):
+        import numpy as np
+
+        from ..onnx_inference import open_session
+
+        sess = self._sessions.get(threads)
+        if sess is None:
+            sess, why = open_session(self.source, threads=threads)
+            if sess is None:
+                raise ModelError(f"the ONNX export can no longer be used: {why}", path=self.source)
+            self._sessions[threads] = sess
+        return sess.run(None, {sess.get_inputs()[0].name: np.ascontiguousarray(x, dtype=np.float32)})[0]
 
 
 def new_segmentation_model(cfg: SegConfig | None = None, *, seed: int = 0) -> SegmentationModel:
@@ -149,33 +178,8 @@ def save_segmentation_model(model: SegmentationModel, path: str | Path, *, overw
     return Path(path)
 
 
-def load_segmentation_model(path: str | Path | None = None, device="cpu") -> SegmentationModel:
-    """Load a segmentation checkpoint (``None`` = the bundled model), in eval mode.
-
-    Raises:
-        ModelError: the file is missing, not safetensors, not a DC2 segmentation model,
-            or its tensors do not fit the config it declares.
-    """
-    from ..runtime import setup_torch
-
-    setup_torch()  # the project's CPU settings before the first torch op
-    if path is None:
-        path = BUNDLED
-        if not path.is_file():
-            raise ModelError(f"no bundled segmentation model is installed; {TRAIN_HINT} and pass its "
-                             f"best.safetensors, or copy it to {BUNDLED}", path=path)
-    path = Path(path)
-    if not path.is_file():
-        raise ModelError(f"segmentation model file not found; {TRAIN_HINT}", path=path)
-    try:
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="pt", device="cpu") as f:
-            meta = f.metadata() or {}
-            state = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as e:  # safetensors raises several types for damaged files
-        raise ModelError(f"not a readable safetensors checkpoint ({type(e).__name__}: {e}); "
-                         f"the file is corrupt or truncated", path=path) from e
+def _config_of(meta: dict, path) -> tuple[SegConfig, dict]:
+    """(config, header) of a checkpoint's safetensors metadata; ModelError if it is not ours."""
     try:
         if "dc2" not in meta:
             raise ValueError("the safetensors header has no 'dc2' metadata")
@@ -186,9 +190,60 @@ def load_segmentation_model(path: str | Path | None = None, device="cpu") -> Seg
             raise ValueError(f"format is {header.get('format')!r}, expected {FORMAT!r}")
         if int(header.get("version", -1)) > VERSION:
             raise ValueError(f"version {header.get('version')} is newer than this dc2 ({VERSION})")
-        cfg = SegConfig.from_dict(header["config"])
-    except (KeyError, ValueError, TypeError) as e:
+        return SegConfig.from_dict(header["config"]), header
+    except (KeyError, ValueError, TypeError, AttributeError) as e:
         raise ModelError(f"not a DC2 segmentation model ({e})", path=path) from e
+
+
+def _resolve(path) -> Path:
+    if path is None:
+        path = BUNDLED
+        if not path.is_file():
+            raise ModelError(f"no bundled segmentation model is installed; {TRAIN_HINT} and pass its "
+                             f"best.safetensors, or copy it to {BUNDLED}", path=path)
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"segmentation model file not found; {TRAIN_HINT}", path=path)
+    return path
+
+
+def load_segmentation_model(path: str | Path | None = None, device="cpu", *, backend: str = "torch") -> SegmentationModel:
+    """Load a segmentation checkpoint (``None`` = the bundled model), in eval mode.
+
+    Args:
+        backend: "torch" (a torch network: training, fine-tuning) or "auto" (inference: ONNX
+            Runtime when ``device`` is the CPU and a matching export lies beside the file, see
+            :mod:`dc2core.onnx_inference`; torch otherwise).
+
+    Raises:
+        ModelError: the file is missing, not safetensors, not a DC2 segmentation model,
+            or its tensors do not fit the config it declares.
+    """
+    path = _resolve(path)
+    if backend == "auto":
+        from ..onnx_inference import n_parameters, safetensors_header, session_or_reason
+
+        sess, _ = session_or_reason(path, device)
+        if sess is not None:
+            head = safetensors_header(path)
+            cfg, header = _config_of(head.get("__metadata__") or {}, path)
+            return SegmentationModel(net=None, config=cfg, provenance=dict(header.get("provenance", {})),
+                                     source=str(path), onnx=OnnxNetwork(sess, path, n_parameters(head)))
+    elif backend != "torch":
+        raise ValueError(f"backend must be 'torch' or 'auto', got {backend!r}")
+    from ..runtime import setup_torch
+
+    setup_torch()  # the project's CPU settings before the first torch op
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+            state = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types for damaged files
+        raise ModelError(f"not a readable safetensors checkpoint ({type(e).__name__}: {e}); "
+                         f"the file is corrupt or truncated", path=path) from e
+    cfg, header = _config_of(meta, path)
     net = build_network(cfg)
     try:
         net.load_state_dict(state, strict=True)

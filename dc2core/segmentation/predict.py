@@ -121,12 +121,11 @@ def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 
 
 
 def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 32,
-                                temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None) -> FrameProbabilities:
+                                temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None,
+                                threads: int | None = None) -> FrameProbabilities:
     """:func:`predict_probabilities` without the resize back: a :class:`FrameProbabilities`
-    ((T, S, S) at the network's resolution, 4 S^2 bytes a frame instead of 4 H W)."""
-    from ..runtime import setup_torch
-
-    torch = setup_torch()
+    ((T, S, S) at the network's resolution, 4 S^2 bytes a frame instead of 4 H W). ``threads``:
+    the ONNX Runtime threads of a model it runs (torch's are set by the caller)."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if temporal_sigma is not None and (not np.isfinite(temporal_sigma) or temporal_sigma < 0):
@@ -135,11 +134,29 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
     t = sweep.n_frames
     x = network_input(sweep.frames, cfg, sweep.field)
     small = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
+    if progress is not None:
+        progress.stage("segment", total=t)
+    if model.net is None:  # ONNX Runtime (dc2core.onnx_inference)
+        for start in range(0, t, batch_size):
+            idx = np.arange(start, min(t, start + batch_size))
+            logits = model.onnx.run(neighbour_windows(x, idx, cfg.context), threads=threads)[:, 0]
+            small[idx] = 0.5 * (1.0 + np.tanh(0.5 * logits))  # the sigmoid, without overflow
+            if progress is not None:
+                progress.update(int(idx[-1]) + 1, t)
+    else:
+        _torch_probabilities(model, x, small, batch_size, progress)
+    small = smooth_along_sweep(small, temporal_sigma or 0.0)
+    return FrameProbabilities(np.clip(small, 0.0, 1.0, out=small), sweep.shape, sweep.field)
+
+
+def _torch_probabilities(model: SegmentationModel, x, small, batch_size: int, progress) -> None:
+    from ..runtime import setup_torch
+
+    torch = setup_torch()
+    t, cfg = small.shape[0], model.config
     net, dev = model.net, model.device
     was_training = net.training
     net.eval()
-    if progress is not None:
-        progress.stage("segment", total=t)
     try:
         with torch.inference_mode():
             for start in range(0, t, batch_size):
@@ -150,8 +167,6 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
                     progress.update(int(idx[-1]) + 1, t)
     finally:
         net.train(was_training)
-    small = smooth_along_sweep(small, temporal_sigma or 0.0)
-    return FrameProbabilities(np.clip(small, 0.0, 1.0, out=small), sweep.shape, sweep.field)
 
 
 def segment_sweep(model: SegmentationModel, sweep, **kwargs) -> np.ndarray:

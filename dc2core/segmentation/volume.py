@@ -58,7 +58,8 @@ def model_summary(model) -> dict:
     prov = getattr(model, "provenance", None) or {}
     init = prov.get("init")
     return {"path": src, "bundled": bool(src) and Path(src).resolve() == BUNDLED.resolve(),
-            "fine_tuned_from": ({k: init.get(k) for k in ("path", "sha256")} if isinstance(init, dict) else None)}
+            "fine_tuned_from": ({k: init.get(k) for k in ("path", "sha256")} if isinstance(init, dict) else None),
+            "backend": getattr(model, "backend", "torch")}
 
 
 def spare_core() -> bool:
@@ -97,7 +98,7 @@ def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", b
 
     t0 = time.perf_counter()
     try:
-        net = load_segmentation_model(model, device=device)
+        net = load_segmentation_model(model, device=device, backend="auto")
     except DC2Error as e:
         if mode == "auto" and model is None:
             return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
@@ -129,14 +130,15 @@ class PendingSegmentation:
         def work():
             t0 = time.perf_counter()
             torch = threads = None
-            if background:  # one core for the network, the other for the compounding meanwhile
+            if background and net.net is not None:  # one core for the network, the other for the compounding
                 from ..runtime import setup_torch
 
                 torch = setup_torch()
                 threads = torch.get_num_threads()
                 torch.set_num_threads(1)
             try:
-                self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress)
+                self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress,
+                                                          threads=1 if background else None)
             except BaseException as e:  # re-raised in on_grid, in the caller's thread
                 self._error = e
             finally:
