@@ -55,6 +55,51 @@ def _measure(cfg, *, batch: int, iters: int, train: bool, channels_last: bool = 
     return times[len(times) // 2] / batch, cpu[len(cpu) // 2] / batch
 
 
+def _import_seconds(module: str, reps: int = 3) -> float:
+    """Median wall time of ``import module`` in a fresh interpreter (what every command pays)."""
+    import subprocess
+    import sys
+
+    code = f"import time; t = time.perf_counter(); import {module}; print(time.perf_counter() - t)"
+    out = sorted(float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                      timeout=120).stdout) for _ in range(reps))
+    return out[len(out) // 2]
+
+
+def _onnx_rows(iters: int) -> list[dict]:
+    """The bundled network through ONNX Runtime (what `dc2 reconstruct` runs on a CPU) beside
+    torch on the same windows, and what importing each costs."""
+    import numpy as np
+
+    from dc2core.checkpoint import load_inference_model, load_motion_model
+    from dc2core.onnx_inference import onnx_companion
+
+    torch_model = load_motion_model()
+    if not onnx_companion(torch_model.path).is_file():
+        return []
+    ort_model = load_inference_model(device="cpu")
+    x = np.random.default_rng(0).random((32, 1, torch_model.n_frames, torch_model.size, torch_model.size),
+                                        dtype=np.float32)
+    rows = []
+    for name, m in (("torch", torch_model), ("ONNX Runtime", ort_model)):
+        m.predict(x)
+        times, cpu = [], []
+        for _ in range(iters):
+            t0, c0 = time.perf_counter(), time.process_time()
+            m.predict(x)
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        w, c = sorted(times)[len(times) // 2] / 32, sorted(cpu)[len(cpu) // 2] / 32
+        rows.append({"name": f"bundled small model, {name}: inference, batch 32", "value": round(1 / w, 1),
+                     "unit": "windows/s", "target": "",
+                     "note": f"{w * 1000:.2f} ms/window wall, {c * 1000:.2f} ms CPU; {m.backend}"})
+    for module in ("torch", "onnxruntime"):
+        rows.append({"name": f"import {module} in a fresh process (median of 3)",
+                     "value": round(_import_seconds(module), 3), "unit": "s", "target": "",
+                     "note": "paid by every command that runs a network through it"})
+    return rows
+
+
 def run(quick: bool) -> list[dict]:
     from dc2core.config import preset
 
@@ -73,6 +118,7 @@ def run(quick: bool) -> list[dict]:
     rows.append({"name": "small preset: inference, batch 32", "value": round(1 / s_inf, 1), "unit": "windows/s",
                  "target": ">= 100 (a 1 000-frame sweep in < 10 s)",
                  "note": f"{s_inf * 1000:.2f} ms/window wall, {s_inf_cpu * 1000:.2f} ms CPU"})
+    rows += _onnx_rows(it)
     p_it = 1 if quick else 2
     p_train, p_train_cpu = _measure(paper, batch=2, iters=p_it, train=True)
     rows.append({"name": "paper preset (ResNeXt-50 32x4d, S=224, N=7): training, batch 2",

@@ -66,6 +66,13 @@ def run(quick: bool) -> list[dict]:
         s = _time(lambda: model.net(x), 1 if quick else 3)
     rows.append({"name": "network forward only", "value": 1000 * s / 32, "unit": "ms/frame", "target": "",
                  "note": f"batch 32, {threads} thread(s), {model.n_parameters / 1e6:.2f} M parameters"})
+    if which == "bundled model":
+        onnx = load_segmentation_model(None, device="cpu", backend="auto")
+        if onnx.net is None:  # the export beside the bundled weights (what dc2 reconstruct runs on a CPU)
+            xn = x.numpy()
+            s = _time(lambda: onnx.onnx.run(xn), 1 if quick else 3)
+            rows.append({"name": "network forward only, ONNX Runtime", "value": 1000 * s / 32, "unit": "ms/frame",
+                         "target": "", "note": f"batch 32, {threads} thread(s), the bundled export"})
     return rows
 
 

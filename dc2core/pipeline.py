@@ -181,16 +181,39 @@ def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, pr
     return volume, seg
 
 
-def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, progress, **write) -> Reconstruction:
+def _start_writing(out_dir, opts: Options, volume, seg, *, coverage: bool):
+    """The output folder's writer with the images under way (None without ``out_dir``): they are
+    compressed in two threads while the report is completed (:class:`dc2core.report.OutputWriter`)."""
+    if out_dir is None:
+        return None
+    from .report import OutputWriter
+
+    writer = OutputWriter(out_dir, fmt=opts.fmt, overwrite=opts.overwrite)
+    try:
+        writer.images(volume, seg.labelmap, coverage=coverage)
+    except BaseException as e:
+        writer.abort(e)
+        raise
+    return writer
+
+
+def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, progress, writer=None,
+            **write) -> Reconstruction:
     from .trust import verdict
 
-    rec.report["trust"] = verdict(rec.report)
-    rec.report["timings_s"] = clock.total()
+    try:
+        rec.report["trust"] = verdict(rec.report)
+        rec.report["timings_s"] = clock.total()
+    except BaseException as e:
+        if writer is not None:
+            writer.abort(e)
+        raise
     if out_dir is not None:
         from .report import write_outputs
 
         progress.stage("write")
-        rec.files = write_outputs(rec, sweep, out_dir, fmt=opts.fmt, overwrite=opts.overwrite, **write)
+        rec.files = write_outputs(rec, sweep, out_dir, fmt=opts.fmt, overwrite=opts.overwrite, writer=writer,
+                                  **write)
         rec.out_dir = Path(out_dir)
     progress.close()
     return rec
@@ -284,6 +307,19 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
         progress.message(f"warning: {w}")
 
     volume, seg = _volume_and_segmentation(sweep, poses, opts, cfg, clock, progress)
+    writer = _start_writing(out_dir, opts, volume, seg, coverage=False)
+    try:
+        rec = _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts, clock)
+    except BaseException as e:
+        if writer is not None:
+            writer.abort(e)
+        raise
+    return _finish(rec, sweep, opts, out_dir, clock, progress, writer=writer, trajectory=True)
+
+
+def _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts: Options, clock: _Clock) -> Reconstruction:
+    """The report of a sensorless reconstruction: what estimated the motion, the drift band and,
+    for a tracked input, the paper's metrics against its tracking."""
     from .report import base_report
 
     description = estimator.describe()
@@ -305,9 +341,8 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
             m["segmentation_evaluated"] = f"{seg.source} masks posed with the estimated trajectory"
         report["metrics_vs_tracking"] = m
         clock.stage("evaluate", t0)
-    rec = Reconstruction(volume=volume, segmentation=seg.labelmap, poses=poses, motion=est.params, report=report,
-                         estimate=est, uncertainty=unc)
-    return _finish(rec, sweep, opts, out_dir, clock, progress, trajectory=True)
+    return Reconstruction(volume=volume, segmentation=seg.labelmap, poses=poses, motion=est.params, report=report,
+                          estimate=est, uncertainty=unc)
 
 
 def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto", poses_csv=None, out_dir=None,
@@ -331,7 +366,13 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
                          "(use `dc2 reconstruct` for untracked sweeps, or pass --poses-csv)",
                          path=sweep.meta.get("source"))
     volume, seg = _volume_and_segmentation(sweep, sweep.poses, opts, cfg, clock, progress)
-    report = base_report("compound", sweep, sweep.poses, volume, seg, cfg, [seg.note] if seg.note else [])
-    report.update(trajectory="tracked", pose_source=sweep.meta.get("pose_source", "the input's tracking"))
+    writer = _start_writing(out_dir, opts, volume, seg, coverage=True)
+    try:
+        report = base_report("compound", sweep, sweep.poses, volume, seg, cfg, [seg.note] if seg.note else [])
+        report.update(trajectory="tracked", pose_source=sweep.meta.get("pose_source", "the input's tracking"))
+    except BaseException as e:
+        if writer is not None:
+            writer.abort(e)
+        raise
     rec = Reconstruction(volume=volume, segmentation=seg.labelmap, poses=sweep.poses, motion=None, report=report)
-    return _finish(rec, sweep, opts, out_dir, clock, progress, coverage=True, trajectory=False)
+    return _finish(rec, sweep, opts, out_dir, clock, progress, writer=writer, trajectory=False)

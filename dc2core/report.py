@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["base_report", "sweep_length_mm", "frame_centre_mm", "write_trajectory_csv", "write_outputs"]
+__all__ = ["base_report", "sweep_length_mm", "frame_centre_mm", "write_trajectory_csv", "write_outputs", "OutputWriter"]
 
 
 def frame_centre_mm(sweep) -> np.ndarray:
@@ -94,42 +94,93 @@ def write_trajectory_csv(poses: np.ndarray, path: Path, uncertainty=None) -> Non
     np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.9g"] * (rows.shape[1] - 1))
 
 
+class OutputWriter:
+    """:func:`write_outputs` in two halves, so that the images are written (compressed, outside the
+    GIL, two at a time) while the rest of the report is computed: :meth:`images` as soon as the
+    volume and segmentation exist, :meth:`finish` once the report is complete (trajectory files,
+    then ``report.json``, then the staging folder renamed into place). :meth:`abort` (or any
+    error in :meth:`finish`) removes the staging folder: no half-written output appears."""
+
+    def __init__(self, out_dir, *, fmt: str = "nii.gz", overwrite: bool = False):
+        from .io.outputs import OutputDir
+
+        self.fmt = fmt
+        self._dir = OutputDir(out_dir, overwrite=overwrite)
+        self.stage = self._dir.__enter__()
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dc2-write")
+        self._jobs = []  # (role, file name, future)
+        self._open = True
+
+    def _submit(self, role: str, name: str, write) -> None:
+        self._jobs.append((role, name, self._pool.submit(write, self.stage / name)))
+
+    def images(self, volume, segmentation=None, *, coverage: bool = False) -> None:
+        """Start writing ``volume`` (a :class:`~dc2core.compounding.Volume`; its coverage too when
+        ``coverage``) and the ``segmentation`` labelmap on its grid (None: none)."""
+        from .io.itk import write_image
+
+        grid, fmt = volume.grid, self.fmt
+        self._submit("volume", f"volume.{fmt}", lambda p: write_image(volume.image, grid, p))
+        if coverage:
+            self._submit("coverage", f"coverage.{fmt}", lambda p: write_image(volume.coverage, grid, p))
+        if segmentation is not None:
+            self._submit("segmentation", f"segmentation.{fmt}",
+                         lambda p: write_image(np.asarray(segmentation, dtype=np.uint8), grid, p))
+
+    def finish(self, rec, sweep, *, trajectory: bool = True) -> dict:
+        """Write the trajectory files (``trajectory=True``), wait for every file, then ``report.json``
+        (with ``files`` and ``timings_s["write"]``: the time spent here) and move the folder into place."""
+        from .io import write_plus_metafile
+
+        t0 = time.perf_counter()
+        try:
+            if trajectory:
+                self._submit("trajectory_csv", "trajectory.csv",
+                             lambda p: write_trajectory_csv(rec.poses, p, rec.uncertainty))
+                self._submit("trajectory_metafile", "trajectory.igs.mha",
+                             lambda p: write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), p))
+            for _, _, f in self._jobs:
+                f.result()  # re-raises a writer's error: the staging folder is then removed
+            files = {role: name for role, name, _ in self._jobs}
+            rec.report["files"] = files
+            timings = rec.report.setdefault("timings_s", {})
+            timings["write"] = time.perf_counter() - t0  # what the writes added once the report was complete
+            timings["total"] = timings.get("total", 0.0) + timings["write"]
+            (self.stage / "report.json").write_text(json.dumps(rec.report, indent=2, default=float) + "\n")
+        except BaseException as e:
+            self.abort(e)
+            raise
+        self._pool.shutdown(wait=True)
+        self._open = False
+        self._dir.__exit__(None, None, None)
+        return files
+
+    def abort(self, exc: BaseException | None = None) -> None:
+        """Stop: wait for the writes under way, remove the staging folder."""
+        if not self._open:
+            return
+        self._open = False
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        err = exc if exc is not None else RuntimeError("aborted")
+        self._dir.__exit__(type(err), err, None)
+
+
 def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool = False,
-                  coverage: bool = False, trajectory: bool = True) -> dict:
+                  coverage: bool = False, trajectory: bool = True, writer: OutputWriter | None = None) -> dict:
     """Write a :class:`~dc2core.pipeline.Reconstruction` into ``out_dir`` atomically.
 
     Files: ``volume.<fmt>``, ``segmentation.<fmt>`` (when there is one), ``coverage.<fmt>``
     (``coverage=True``), ``trajectory.csv`` and ``trajectory.igs.mha`` (``trajectory=True``), and
     ``report.json`` last. The files are written two at a time (their compression runs outside
-    the GIL). Returns {role: file name}, also put in ``rec.report["files"]``.
+    the GIL). ``writer``: an :class:`OutputWriter` whose images were already started (``out_dir``,
+    ``fmt``, ``overwrite`` and ``coverage`` are then its own). Returns {role: file name}, also put
+    in ``rec.report["files"]``.
     """
-    from .io import write_plus_metafile
-    from .io.itk import write_image
-    from .io.outputs import OutputDir
-
-    files = {}
-    jobs = []  # (role, file name, writer); written two at a time (compression releases the GIL)
-    grid = rec.volume.grid
-    jobs.append(("volume", f"volume.{fmt}", lambda p: write_image(rec.volume.image, grid, p)))
-    if coverage:
-        jobs.append(("coverage", f"coverage.{fmt}", lambda p: write_image(rec.volume.coverage, grid, p)))
-    if rec.segmentation is not None:
-        jobs.append(("segmentation", f"segmentation.{fmt}",
-                     lambda p: write_image(np.asarray(rec.segmentation, dtype=np.uint8), grid, p)))
-    if trajectory:
-        jobs.append(("trajectory_csv", "trajectory.csv", lambda p: write_trajectory_csv(rec.poses, p, rec.uncertainty)))
-        jobs.append(("trajectory_metafile", "trajectory.igs.mha",
-                     lambda p: write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), p)))
-    t0 = time.perf_counter()
-    with OutputDir(out_dir, overwrite=overwrite) as stage:
-        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="dc2-write") as pool:
-            done = [pool.submit(write, stage / name) for _, name, write in jobs]
-            for f in done:
-                f.result()  # re-raises a writer's error: the staging folder is then removed
-        files.update({role: name for role, name, _ in jobs})
-        rec.report["files"] = files
-        timings = rec.report.setdefault("timings_s", {})
-        timings["write"] = time.perf_counter() - t0  # everything but report.json itself
-        timings["total"] = timings.get("total", 0.0) + timings["write"]
-        (stage / "report.json").write_text(json.dumps(rec.report, indent=2, default=float) + "\n")
-    return files
+    if writer is None:
+        writer = OutputWriter(out_dir, fmt=fmt, overwrite=overwrite)
+        try:
+            writer.images(rec.volume, rec.segmentation, coverage=coverage)
+        except BaseException as e:
+            writer.abort(e)
+            raise
+    return writer.finish(rec, sweep, trajectory=trajectory)

@@ -230,3 +230,20 @@ def test_no_drift_band_is_a_trust_reason(tiny_model, sweep_file, tmp_path):
     assert rec.report["uncertainty"] is None and rec.uncertainty is None
     assert rec.report["trust"]["verdict"] == "doubtful"
     assert any("no calibrated drift band" in x for x in rec.report["trust"]["reasons"])
+
+
+def test_error_after_the_images_started_leaves_no_output(tiny_model, sweep_file, tmp_path):
+    """The images are written while the report is completed (dc2core.report.OutputWriter): an error
+    then (here a corrupt drift band beside the model, read after the volume exists) removes the
+    staging folder, and nothing appears under the output name."""
+    import shutil
+
+    from dc2core.errors import FileFormatError
+
+    model = tmp_path / "m.safetensors"
+    shutil.copy(tiny_model, model)
+    (tmp_path / "m.uncertainty.json").write_text("{not json")
+    with pytest.raises(FileFormatError, match=r"m\.uncertainty\.json"):
+        reconstruct(sweep_file, model=model, out_dir=tmp_path / "rec")
+    assert not (tmp_path / "rec").exists()
+    assert not list(tmp_path.glob(".rec.partial-*"))
