@@ -102,8 +102,13 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
     ``python`` defaults to the running interpreter; in Slicer the module passes
     ``PythonSlicer`` (Slicer's own Python, where dc2core is pip-installed).
     """
-    cmd = [str(python or sys.executable), "-m", "dc2core", options.command, str(input_path),
-           "--out", str(out_dir), "--progress-format", "jsonl"]
+    return [str(python or sys.executable), "-m", "dc2core", options.command, str(input_path),
+            "--out", str(out_dir), "--progress-format", "jsonl"] + option_flags(options)
+
+
+def option_flags(options: DC2Options) -> list[str]:
+    """The ``dc2`` flags of ``options`` (everything after the input and output), in a fixed order."""
+    cmd = []
     if options.masks is not None:
         cmd += ["--masks", str(options.masks)]
     if options.pixel_spacing is not None:
@@ -121,8 +126,7 @@ def build_command(input_path: str | Path, out_dir: str | Path, options: DC2Optio
         cmd.append("--no-segmentation")
     if options.overwrite:
         cmd.append("--overwrite")
-    cmd += list(options.extra_args)
-    return cmd
+    return cmd + list(options.extra_args)
 
 
 @dataclass(frozen=True)
@@ -130,7 +134,7 @@ class ProgressEvent:
     """One line of the child's stderr.
 
     ``kind`` is ``stage``, ``progress``, ``message``, ``done`` (the summary, in
-    ``data``) or ``text`` (a line that is not a JSON event, e.g. ``dc2: error: ...``
+    ``data``; so are a stage or progress event's further fields, e.g. ``latency_ms``) or ``text`` (a line that is not a JSON event, e.g. ``dc2: error: ...``
     or a Python traceback).
     """
 
@@ -172,7 +176,9 @@ def parse_progress_line(line: str) -> ProgressEvent | None:
         except (TypeError, ValueError):
             return None
 
-    return ProgressEvent(kind, stage=str(obj.get("stage", "")), done=_int(obj.get("done")), total=_int(obj.get("total")))
+    extra = {k: v for k, v in obj.items() if k not in ("event", "stage", "done", "total")}
+    return ProgressEvent(kind, stage=str(obj.get("stage", "")), done=_int(obj.get("done")), total=_int(obj.get("total")),
+                         data=extra)
 
 
 @dataclass
@@ -268,7 +274,9 @@ class DC2Process:
         return self._proc.pid
 
     def running(self) -> bool:
-        return self._proc.poll() is None
+        """True while the child runs, or anything it started still holds its stderr open: Slicer's
+        ``PythonSlicer`` is a launcher whose own child is the real Python, which may outlive it."""
+        return self._proc.poll() is None or self._readers[0].is_alive()
 
     def events(self) -> list[ProgressEvent]:
         """The events read since the last call (non-blocking)."""
@@ -281,20 +289,27 @@ class DC2Process:
 
     def cancel(self) -> None:
         """Terminate the child (its whole process group): SIGTERM, then SIGKILL after a grace period."""
-        if self._proc.poll() is not None:
+        if not self.running():
             return
         self._cancelled = True
         self._signal(signal.SIGTERM if os.name == "posix" else None)
-        try:
-            self._proc.wait(TERMINATE_GRACE_S)
-        except subprocess.TimeoutExpired:
+        if not self._wait_exit(TERMINATE_GRACE_S):
             self._signal(signal.SIGKILL if os.name == "posix" else None, kill=True)
-            self._proc.wait()
+            self._wait_exit(TERMINATE_GRACE_S)
+
+    def _wait_exit(self, seconds: float) -> bool:
+        """Wait up to ``seconds`` for :meth:`running` to turn False; True if it did."""
+        deadline = time.monotonic() + seconds
+        while self.running():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
 
     def _signal(self, sig, kill: bool = False):
         try:
             if os.name == "posix":
-                os.killpg(os.getpgid(self._proc.pid), sig)
+                os.killpg(self._proc.pid, sig)  # its own session's group (start_new_session): pgid == pid
             elif kill:
                 self._proc.kill()
             else:
@@ -320,7 +335,7 @@ class DC2Process:
         """
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            done = self._proc.poll() is not None
+            done = not self.running()
             if done:
                 for t in self._readers:
                     t.join(timeout=5)
