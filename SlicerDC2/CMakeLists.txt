@@ -6,6 +6,7 @@ set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   ${MODULE_NAME}Lib/__init__.py
   ${MODULE_NAME}Lib/export.py
+  ${MODULE_NAME}Lib/live.py
   ${MODULE_NAME}Lib/nodes.py
   ${MODULE_NAME}Lib/results.py
   ${MODULE_NAME}Lib/runner.py

@@ -4,9 +4,12 @@
   parse its JSON-lines progress, cancel it (pure Python).
 - :mod:`.results`: read ``report.json``, image geometry and ``trajectory.csv``;
   LPS -> RAS placement (numpy; SimpleITK for headers).
+- :mod:`.live`: the Live mode: ``dc2 live``'s command line from an OpenIGTLinkIF
+  connector's settings, the child process and its stop (SIGINT) (pure Python).
 - :mod:`.export`: frames from Slicer arrays -> a temporary ``.igs.mha`` for dc2.
 - :mod:`.nodes`: MRML helpers (sequence -> frames, trajectory -> transform
-  sequence, prostate terminology); need ``slicer`` MRML but no Qt.
+  sequence, prostate terminology, the live poses' parent transform); need
+  ``slicer`` MRML but no Qt.
 
 Plain modules, importable without Slicer, so they are tested outside it
 (``tests/slicer/``).

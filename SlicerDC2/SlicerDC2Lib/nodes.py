@@ -201,3 +201,24 @@ def _set_primary(browser, sequence) -> None:
     # Slicer >= 5.8 calls it "primary", older releases (and slicer-core 5.13's wheel) "master".
     setter = getattr(browser, "SetAndObservePrimarySequenceNodeID", None) or browser.SetAndObserveMasterSequenceNodeID
     setter(sequence.GetID())
+
+
+def attach_pose_transform(scene, image_device: str, transform_device: str) -> str:
+    """Live mode: make the transform node of the live poses the parent of the image node, once both are in ``scene``.
+
+    The nodes are found by name (Slicer names an incoming TRANSFORM's node, and an outgoing IMAGE's
+    device, after the node). Returns ``"attached"`` (done now or before), ``"waiting"`` (one of them
+    is not in the scene yet), or ``"kept"`` (the image already has another parent transform: left
+    as it is, for the user to decide).
+    """
+    images = scene.GetNodesByClassByName("vtkMRMLVolumeNode", image_device)
+    transforms = scene.GetNodesByClassByName("vtkMRMLTransformNode", transform_device)
+    if images.GetNumberOfItems() == 0 or transforms.GetNumberOfItems() == 0:
+        return "waiting"
+    image, transform = images.GetItemAsObject(0), transforms.GetItemAsObject(0)
+    parent = image.GetParentTransformNode()
+    if parent is not None and parent.GetID() != transform.GetID():
+        return "kept"
+    if parent is None:
+        image.SetAndObserveTransformNodeID(transform.GetID())
+    return "attached"

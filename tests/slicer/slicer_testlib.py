@@ -14,8 +14,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
 MODULE_DIR = REPO / "SlicerDC2"
-if str(MODULE_DIR) not in sys.path:
-    sys.path.insert(0, str(MODULE_DIR))
+for _path in (MODULE_DIR, REPO / "tests"):  # SlicerDC2Lib; tests/igtl_testlib.py
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
 
 
 def tracked_sweep(n_frames: int = 12, h: int = 40, w: int = 48, step_mm: float = 0.8):

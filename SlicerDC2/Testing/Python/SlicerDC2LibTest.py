@@ -1,4 +1,5 @@
-"""SlicerDC2Lib against real MRML nodes: RAS placement of the volume, segmentation and trajectory.
+"""SlicerDC2Lib against real MRML nodes: RAS placement of the volume, segmentation and trajectory,
+and the Live mode's parent transform.
 
 Runs in Slicer (ctest: ``py_SlicerDC2LibTest``) and in any Python with Kitware's
 ``slicer-core`` wheel (no Qt): ``tests/slicer/test_slicer_mrml.py`` runs this file
@@ -174,6 +175,38 @@ class SlicerDC2LibTest(unittest.TestCase):
             i, j = 2, 5
             expected = F @ (poses_lps[t] @ np.array([j * sx, i * sy, 0.0, 1.0]))
             np.testing.assert_allclose(placed @ np.array([j, i, 0.0, 1.0]), expected, atol=1e-9)
+
+    def test_live_poses_become_the_image_nodes_parent_transform(self):
+        """What OpenIGTLinkIF makes of a dc2 live stream: the image node (named after its IMAGE device)
+        and, at the first TRANSFORM, a linear transform node named after the transform device."""
+        import vtk
+
+        attach = nodes.attach_pose_transform
+        self.scene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", "Image_Reference")  # same name, not an image
+        image = self.scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Image_Reference")
+        a = np.eye(4)
+        a[:3, :3], a[:3, 3] = _rotation(10, 20, 30) @ np.diag([0.3, 0.4, 1.0]), [5.0, -20.0, 3.0]
+        nodes.set_volume_ijk_to_ras(image, a)
+        self.assertEqual(attach(self.scene, "Image_Reference", "DC2ImageToReference"), "waiting")
+        pose = self.scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "DC2ImageToReference")
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = _rotation(0, 5, -3), [1.0, 2.0, 0.5]
+        pose.SetMatrixTransformToParent(nodes.numpy_to_matrix(t))
+        self.assertEqual(attach(self.scene, "Image_Reference", "DC2ImageToReference"), "attached")
+        self.assertEqual(image.GetParentTransformNode().GetID(), pose.GetID())
+        self.assertEqual(attach(self.scene, "Image_Reference", "DC2ImageToReference"), "attached")
+        # Slicer now shows voxel ijk at T @ A @ ijk, the point dc2 live meant (docs/live.md)
+        to_world = vtk.vtkMatrix4x4()
+        image.GetParentTransformNode().GetMatrixTransformToWorld(to_world)
+        ijk = np.array([7.0, 3.0, 0.0, 1.0])
+        np.testing.assert_allclose(nodes.matrix_to_numpy(to_world) @ nodes.volume_ijk_to_ras(image) @ ijk,
+                                   t @ a @ ijk, atol=1e-9)
+        # an image that already has another parent (e.g. a tracker's) is left as it is
+        other = self.scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "US")
+        tracker = self.scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "ProbeToTracker")
+        other.SetAndObserveTransformNodeID(tracker.GetID())
+        self.assertEqual(attach(self.scene, "US", "DC2ImageToReference"), "kept")
+        self.assertEqual(other.GetParentTransformNode().GetID(), tracker.GetID())
 
 
 if __name__ == "__main__":
