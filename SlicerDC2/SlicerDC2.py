@@ -4,8 +4,9 @@ The widget only gathers inputs (a typed parameter node) and calls the logic.
 The logic exports the frames to a temporary file and runs
 ``python -m dc2core reconstruct`` in a separate process, so torch never loads
 into Slicer's GUI process; it then loads the volume, the prostate segmentation
-and the trajectory into the scene. Everything that is not a Slicer call lives
-in ``SlicerDC2Lib`` (tested outside Slicer, see ``tests/slicer/``).
+and the trajectory into the scene (Live: ``dc2 live`` on an OpenIGTLinkIF connector,
+then the same). Everything that is not a Slicer call lives in ``SlicerDC2Lib``
+(tested outside Slicer, see ``tests/slicer/``).
 
 From the Python console, without the GUI::
 
@@ -41,7 +42,7 @@ from slicer.util import VTKObservationMixin
 from slicer import (vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode, vtkMRMLSequenceBrowserNode,
                     vtkMRMLSequenceNode)
 
-from SlicerDC2Lib import export, nodes, results, runner
+from SlicerDC2Lib import export, live, nodes, results, runner
 
 
 class SlicerDC2(ScriptedLoadableModule):
@@ -73,6 +74,10 @@ class SlicerDC2ParameterNode:
     device: Annotated[str, Choice(list(runner.DEVICES))] = "auto"
     useTracking: bool = False  # pass the sequence's tracking transforms to dc2 (evaluation / anchoring)
     command: str = "reconstruct"
+    liveImageDevice: str = live.IMAGE_DEVICE  # dc2 live --image-device: the image node the connector sends
+    liveTransformDevice: str = live.TRANSFORM_DEVICE  # the transform node the live poses arrive in
+    liveFrames: Annotated[int, WithinRange(0, 1000000)] = 0  # stop after this many frames; 0 = at Stop
+    liveOutputFolder: Path  # empty = a temporary folder, deleted once loaded; else a new live-* folder in it
     outputVolume: vtkMRMLScalarVolumeNode
     outputSegmentation: vtkMRMLSegmentationNode
     outputTrajectory: vtkMRMLSequenceNode
@@ -94,6 +99,7 @@ class SlicerDC2Job:
     frames_sequence: vtkMRMLSequenceNode
     frame_ijk_to_ras: Optional[np.ndarray]
     spacing: Optional[tuple]
+    liveRun: Optional[live.LiveRun] = None  # a Live run: where dc2 live connected, its options
 
 
 class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
@@ -119,6 +125,9 @@ class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
         self.ui.applyButton.connect("clicked(bool)", self.onApply)
         self.ui.cancelButton.connect("clicked(bool)", self.onCancel)
+        self.ui.liveStartButton.connect("clicked(bool)", self.onLiveStart)
+        self.ui.liveStopButton.connect("clicked(bool)", self.onLiveStop)
+        self.ui.liveConnectorSelector.connect("currentNodeChanged(vtkMRMLNode*)", self._updateButtons)
         self.ui.progressBar.hide()
         self.initializeParameterNode()
 
@@ -161,6 +170,9 @@ class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         ready = p is not None and (p.inputNode is not None or _given(p.inputFile))
         self.ui.applyButton.enabled = ready and not running
         self.ui.cancelButton.enabled = running
+        self.ui.liveStartButton.enabled = (p is not None and not running
+                                           and self.ui.liveConnectorSelector.currentNode() is not None)
+        self.ui.liveStopButton.enabled = running and bool(self._job.liveRun) and not self._job.process.stop_requested
 
     def onApply(self) -> None:
         p = self._parameterNode
@@ -172,6 +184,24 @@ class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.ui.progressBar.setValue(0)
             self.ui.statusLabel.text = _("Starting dc2 ...")
             self._timer.start()
+        self._updateButtons()
+
+    def onLiveStart(self) -> None:
+        with slicer.util.tryWithErrorDisplay(_("Could not start dc2 live."), waitCursor=True):
+            if not self.logic.ensureDependencies(ask=True):
+                return
+            self._job = self.logic.startLive(self._parameterNode, self.ui.liveConnectorSelector.currentNode())
+            self.ui.progressBar.hide()
+            self.ui.statusLabel.text = _("Starting dc2 live ...")
+            self.ui.reportText.setPlainText(self._job.liveRun.note())
+            self._timer.start()
+        self._updateButtons()
+
+    def onLiveStop(self) -> None:
+        """Ask dc2 live to stop (SIGINT): it answers what arrived, reconstructs, writes; onPoll then loads it."""
+        with slicer.util.tryWithErrorDisplay(_("Could not stop dc2 live.")):
+            if self._job is not None and self._job.process.request_stop():
+                self.ui.statusLabel.text = _("Stopping: dc2 live reconstructs what arrived ...")
         self._updateButtons()
 
     def onCancel(self) -> None:
@@ -187,15 +217,19 @@ class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     def onPoll(self) -> None:
         job = self._job
         for event in job.process.events():
-            if event.kind == "progress" and event.fraction is not None:
-                self.ui.progressBar.setValue(int(round(100 * event.fraction)))
-                self.ui.statusLabel.text = f"{event.stage}: {event.done}/{event.total}"
+            if event.kind == "progress":
+                self.ui.statusLabel.text, percent = live.status_text(event)
+                self.ui.progressBar.setVisible(percent is not None)
+                self.ui.progressBar.setValue(percent or 0)
             elif event.kind == "stage":
                 self.ui.progressBar.setValue(0)
                 self.ui.statusLabel.text = event.stage
             elif event.kind == "message":
                 logging.info("dc2: %s", event.text)
                 self.ui.reportText.appendPlainText(event.text)
+        note = job.liveRun.attach(slicer.mrmlScene) if job.liveRun is not None else None
+        if note:
+            self.ui.reportText.appendPlainText(note)
         if job.process.running():
             return
         self._timer.stop()
@@ -277,6 +311,24 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
         return SlicerDC2Job(process=runner.DC2Process(cmd, out_dir=out_dir), workdir=workdir, out_dir=out_dir,
                             name=name, frames_sequence=frames_sequence, frame_ijk_to_ras=frame_ijk_to_ras,
                             spacing=spacing)
+
+    def startLive(self, p, connector) -> SlicerDC2Job:
+        """Start ``dc2 live`` against ``connector`` (a vtkMRMLIGTLConnectorNode), non-blocking; stop it
+        with ``job.process.request_stop()``, then ``finish`` loads what it wrote (docs/slicer.md, Live)."""
+        options = live.LiveOptions(
+            image_device=p.liveImageDevice.strip(), transform_device=p.liveTransformDevice.strip(),
+            frames=p.liveFrames or None, model=Path(p.modelFile) if _given(p.modelFile) else None,
+            calibration=Path(p.calibrationFile) if _given(p.calibrationFile) else None, device=p.device,
+            pixel_spacing=(p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing else None, voxel_size=p.voxelSize or None)
+        workdir = Path(tempfile.mkdtemp(prefix="SlicerDC2-live-", dir=slicer.app.temporaryPath))
+        try:
+            out_dir = live.output_folder(p.liveOutputFolder) if _given(p.liveOutputFolder) else workdir / "result"
+            run = live.start_live(connector, out_dir, options, python=self.pythonExecutable())
+        except Exception:
+            shutil.rmtree(workdir, ignore_errors=True)
+            raise
+        return SlicerDC2Job(process=run.process, workdir=workdir, out_dir=out_dir, name=f"{options.image_device} live",
+                            frames_sequence=None, frame_ijk_to_ras=None, spacing=None, liveRun=run)
 
     def framesFromNode(self, node, useTracking: bool):
         """A browser or a volume -> (frames, spacing, (T,4,4) frame IJKToRAS, LPS poses or None, sequence)."""

@@ -47,8 +47,22 @@ def test_gui_binds_only_to_parameter_node_fields():
                 bound[w.get("name")] = prop.find("string").text
     assert set(bound.values()) <= fields, set(bound.values()) - fields
     expected = {"inputNode", "inputFile", "pixelSpacing", "maskNode", "modelFile", "calibrationFile", "voxelSize",
-                "stride", "device", "useTracking"}
+                "stride", "device", "useTracking", "liveImageDevice", "liveTransformDevice", "liveFrames",
+                "liveOutputFolder"}
     assert set(bound.values()) == expected
+
+
+def test_every_node_selector_gets_the_scene_and_the_connector_selector_is_unbound():
+    """A qMRMLNodeComboBox without a mrmlSceneChanged connection stays empty. The connector selector
+    is not bound to the parameter node: its class (vtkMRMLIGTLConnectorNode) exists only with the
+    SlicerOpenIGTLink extension, and the wrapper would need it imported to type the field."""
+    combos = {w.get("name"): w for w in _ui().iter("widget") if w.get("class") == "qMRMLNodeComboBox"}
+    fed = {c.find("receiver").text for c in _ui().iter("connection") if c.find("signal").text.startswith("mrmlSceneChanged")}
+    assert set(combos) <= fed, set(combos) - fed
+    connector = combos["liveConnectorSelector"]
+    assert [s.text for s in connector.find("property[@name='nodeTypes']/stringlist")] == ["vtkMRMLIGTLConnectorNode"]
+    assert not [p for p in connector.findall("property") if p.get("name") == "SlicerParameterName"]
+    assert "IGTLConnector" not in MODULE.read_text().split("class SlicerDC2Widget")[0]  # not imported at module level
 
 
 def test_device_choices_match_the_runner():
