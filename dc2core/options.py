@@ -214,7 +214,7 @@ class Options:
     def compound_config(self, base: dict | None = None):
         """The volume's :class:`~dc2core.compounding.CompoundConfig`: options given here win over
         ``base`` (e.g. a PLUS device set's settings), which wins over CompoundConfig's defaults."""
-        from .compounding import CompoundConfig
+        from .compound_config import CompoundConfig  # light: no numba
 
         given = {"interpolation": self.interpolation, "compounding": self.compounding,
                  "fill_holes_mm": self.fill_holes_mm, "max_memory_gb": self.max_memory_gb,

@@ -14,3 +14,15 @@
 Plain modules, importable without Slicer, so they are tested outside it
 (``tests/slicer/``).
 """
+
+import importlib.util as _util
+import sys as _sys
+from pathlib import Path as _Path
+
+# runner and live use two pure-Python modules of dc2core (options, errors). Before dc2core is
+# installed into Slicer's Python (the module's first use asks to), they come from the checkout the
+# module sits in, so that the module loads at all; the install then replaces them.
+_CHECKOUT = _Path(__file__).resolve().parents[2]
+if _util.find_spec("dc2core") is None and (_CHECKOUT / "dc2core" / "options.py").is_file():
+    _sys.path.append(str(_CHECKOUT))
+

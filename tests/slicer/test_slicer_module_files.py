@@ -89,3 +89,25 @@ def test_cmake_lists_every_script_and_resource():
 def test_icon_is_a_128_pixel_png():
     img = cv2.imread(str(MODULE_DIR / "Resources" / "Icons" / "SlicerDC2.png"), cv2.IMREAD_UNCHANGED)
     assert img is not None and img.shape[:2] == (128, 128)
+
+
+def test_module_lib_loads_before_dc2core_is_installed(tmp_path):
+    """In a Slicer whose Python has no dc2core yet (its first use asks to install it), the module
+    must still load: SlicerDC2Lib takes dc2core's pure-Python options and errors from the checkout
+    beside it, and importing them pulls in neither numba nor torch (which Slicer does not have).
+    Simulated with ``python -S`` (no .pth files, so the editable dc2core install is invisible) and
+    site-packages on the path for numpy only."""
+    import subprocess
+    import sys
+    import sysconfig
+
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); sys.path.append(sys.argv[2]); "
+            "import SlicerDC2Lib.runner, SlicerDC2Lib.live, SlicerDC2Lib.results, SlicerDC2Lib.export; "
+            "import dc2core.options as o; print(o.__file__); "
+            "print(sorted(m for m in ('numba', 'torch', 'onnxruntime', 'cv2') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-S", "-c", code, str(MODULE_DIR), sysconfig.get_paths()["purelib"]],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    origin, heavy = r.stdout.strip().splitlines()[-2:]
+    assert origin == str(REPO / "dc2core" / "options.py")
+    assert heavy == "[]"
