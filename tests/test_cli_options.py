@@ -28,6 +28,7 @@ REQUIRED = {
     "calibrate": ["IN.igs.mha", "--out", "{out}"],
     "train-segmentation": ["--data", "D", "--out", "{out}"],
     "live": ["--out", "{out}"],
+    "export-onnx": ["M.safetensors"],
 }
 
 
