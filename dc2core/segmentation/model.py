@@ -132,9 +132,9 @@ class OnnxNetwork:
     """A segmentation network's ONNX export (:mod:`dc2core.onnx_inference`): ``run(x, threads)``
     on (B, C, S, S) float32 frames -> (B, 1, S, S) logits, one session per thread count."""
 
-    def __init__(self, session, source, n_parameters: int):
+    def __init__(self, session, source, n_parameters: int, *, threads: int | None = None):
         self.source, self.n_parameters = Path(source), int(n_parameters)
-        self._sessions = {None: session}
+        self._sessions = {threads: session}
 
     def run(self, x, *, threads: int | None = None):
         import numpy as np
@@ -207,13 +207,16 @@ def _resolve(path) -> Path:
     return path
 
 
-def load_segmentation_model(path: str | Path | None = None, device="cpu", *, backend: str = "torch") -> SegmentationModel:
+def load_segmentation_model(path: str | Path | None = None, device="cpu", *, backend: str = "torch",
+                            threads: int | None = None) -> SegmentationModel:
     """Load a segmentation checkpoint (``None`` = the bundled model), in eval mode.
 
     Args:
         backend: "torch" (a torch network: training, fine-tuning) or "auto" (inference: ONNX
             Runtime when ``device`` is the CPU and a matching export lies beside the file, see
             :mod:`dc2core.onnx_inference`; torch otherwise).
+        threads: ONNX Runtime threads of the first session (what ``predict_frame_probabilities``
+            is then called with; default every CPU).
 
     Raises:
         ModelError: the file is missing, not safetensors, not a DC2 segmentation model,
@@ -223,12 +226,12 @@ def load_segmentation_model(path: str | Path | None = None, device="cpu", *, bac
     if backend == "auto":
         from ..onnx_inference import n_parameters, safetensors_header, session_or_reason
 
-        sess, _ = session_or_reason(path, device)
+        sess, _ = session_or_reason(path, device, threads=threads)
         if sess is not None:
             head = safetensors_header(path)
             cfg, header = _config_of(head.get("__metadata__") or {}, path)
             return SegmentationModel(net=None, config=cfg, provenance=dict(header.get("provenance", {})),
-                                     source=str(path), onnx=OnnxNetwork(sess, path, n_parameters(head)))
+                                     source=str(path), onnx=OnnxNetwork(sess, path, n_parameters(head), threads=threads))
     elif backend != "torch":
         raise ValueError(f"backend must be 'torch' or 'auto', got {backend!r}")
     from ..runtime import setup_torch

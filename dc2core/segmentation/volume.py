@@ -98,7 +98,7 @@ def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", b
 
     t0 = time.perf_counter()
     try:
-        net = load_segmentation_model(model, device=device, backend="auto")
+        net = load_segmentation_model(model, device=device, backend="auto", threads=1 if background else None)
     except DC2Error as e:
         if mode == "auto" and model is None:
             return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
