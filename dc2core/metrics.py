@@ -197,22 +197,33 @@ def motion_correlation(true_params, pred_params) -> np.ndarray:
     return np.where(den > 1e-12, r, np.nan)
 
 
-def _pixel_grid(frame_shape, spacing, step: int) -> np.ndarray:
+def _grid_axes(frame_shape, spacing, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel grid's x (columns) and y (rows) positions, mm, every ``step``-th pixel."""
     h, w = (int(v) for v in frame_shape)
     sx, sy = _spacing(spacing)
     if int(step) < 1:
         raise DC2Error(f"step must be a positive number of pixels, got {step!r}")
-    rows, cols = np.meshgrid(np.arange(0, h, step), np.arange(0, w, step), indexing="ij")
-    n = rows.size
-    return np.stack([cols.ravel() * sx, rows.ravel() * sy, np.zeros(n), np.ones(n)], axis=1)
+    return np.arange(0, w, step) * sx, np.arange(0, h, step) * sy
 
 
-def _mean_distance_chunked(a, b, pts) -> np.ndarray:
-    """(T,4,4), (T,4,4), (P,4) -> (T,) mean point distance, in chunks of frames."""
-    out = np.empty(a.shape[0])
-    chunk = max(1, 2_000_000 // max(1, pts.shape[0]))
-    for s in range(0, a.shape[0], chunk):
-        out[s:s + chunk] = _point_distances(a[s:s + chunk], b[s:s + chunk], pts).mean(axis=1)
+def _mean_grid_distance(a, b, xs, ys) -> np.ndarray:
+    """(T,4,4), (T,4,4), grid axes -> (T,) mean over the grid of ``|a_t p - b_t p|``, p = (x, y, 0, 1).
+
+    The difference is affine in p: ``u + x cx + y cy``; per frame and row ``v = u + y cy``, and
+    ``|v + x cx|^2 = |v|^2 + 2 x v.cx + x^2 |cx|^2``: the same distances as transforming every
+    pixel, with a few operations per pixel instead of a 3x4 product.
+    """
+    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64))[:, :3, :]  # (T, 3, 4)
+    cx, cy, u = d[:, :, 0], d[:, :, 1], d[:, :, 3]  # (T, 3)
+    out = np.empty(d.shape[0])
+    chunk = max(1, 4_000_000 // max(1, xs.size * ys.size))
+    for s in range(0, d.shape[0], chunk):
+        v = u[s:s + chunk, None, :] + ys[None, :, None] * cy[s:s + chunk, None, :]  # (t, H, 3)
+        c0 = np.einsum("thi,thi->th", v, v)[:, :, None]
+        c1 = 2 * np.einsum("thi,ti->th", v, cx[s:s + chunk])[:, :, None]
+        c2 = np.einsum("ti,ti->t", cx[s:s + chunk], cx[s:s + chunk])[:, None, None]
+        sq = c0 + xs[None, None, :] * (c1 + xs[None, None, :] * c2)  # (t, H, W)
+        out[s:s + chunk] = np.sqrt(np.maximum(sq, 0.0)).mean(axis=(1, 2))
     return out
 
 
@@ -235,11 +246,11 @@ def pixel_errors(true_poses, pred_poses, *, spacing, frame_shape, step: int = 1)
     t, p = _pair(true_poses, pred_poses)
     if t.shape[0] < 2:
         raise GeometryError(f"pixel errors need at least 2 frames, got {t.shape[0]}")
-    pts = _pixel_grid(frame_shape, spacing, step)
+    xs, ys = _grid_axes(frame_shape, spacing, step)
     gt, gp = invert_rigid(t[0]) @ t[1:], invert_rigid(p[0]) @ p[1:]
     lt, lp = invert_rigid(t[:-1]) @ t[1:], invert_rigid(p[:-1]) @ p[1:]
-    return {"gpe_mm": float(_mean_distance_chunked(gt, gp, pts).mean()),
-            "lpe_mm": float(_mean_distance_chunked(lt, lp, pts).mean())}
+    return {"gpe_mm": float(_mean_grid_distance(gt, gp, xs, ys).mean()),
+            "lpe_mm": float(_mean_grid_distance(lt, lp, xs, ys).mean())}
 
 
 def landmark_errors(true_poses, pred_poses, landmarks, *, spacing) -> dict:

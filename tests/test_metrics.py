@@ -189,3 +189,23 @@ def test_summarize():
     assert set(s) == {"x", "y"}
     assert s["x"] == {"mean": 2.0, "std": pytest.approx(np.sqrt(2)), "n": 2}
     assert s["y"]["n"] == 1 and s["y"]["std"] == 0.0
+
+
+def test_pixel_errors_equal_transforming_every_pixel():
+    """GPE / LPE by the per-row quadratic form equal the brute force: every pixel of a 30 x 40
+    frame carried by both random trajectories, the distances averaged."""
+    from dc2core.geometry import integrate, invert_rigid, params_to_matrix
+    from dc2core.metrics import pixel_errors
+
+    rng = np.random.default_rng(3)
+    a = integrate(params_to_matrix(rng.normal(size=(12, 6)) * [0.3, 0.3, 0.6, 1.0, 1.0, 1.0]))
+    b = integrate(params_to_matrix(rng.normal(size=(12, 6)) * [0.3, 0.3, 0.6, 1.0, 1.0, 1.0]))
+    rows, cols = np.meshgrid(np.arange(30), np.arange(40), indexing="ij")
+    pts = np.stack([cols.ravel() * 0.25, rows.ravel() * 0.4, 0 * rows.ravel(), 1 + 0 * rows.ravel()], axis=1)
+
+    def brute(x, y):
+        return np.mean([np.linalg.norm((xi - yi)[:3] @ pts.T, axis=0).mean() for xi, yi in zip(x, y)])
+
+    px = pixel_errors(a, b, spacing=(0.25, 0.4), frame_shape=(30, 40))
+    assert px["gpe_mm"] == pytest.approx(brute(invert_rigid(a[0]) @ a[1:], invert_rigid(b[0]) @ b[1:]), rel=1e-12)
+    assert px["lpe_mm"] == pytest.approx(brute(invert_rigid(a[:-1]) @ a[1:], invert_rigid(b[:-1]) @ b[1:]), rel=1e-12)
