@@ -10,6 +10,9 @@
    centre, first frames aligned) lies below it.
 4. The report (markdown, ``--out``): coverage (target 85-95 %) and mean p90 / mean true drift
    (target <= 2); ``--install`` copies the band next to the bundled model.
+5. ``--loo``: the band's forms compared by a leave-one-out over the calibration sweeps alone (each
+   sweep's band fitted on the others; from step 2's motion files, no network run): how the
+   default form (dc2core/uncertainty.py) was chosen without looking at the test sets.
 
 Every step is a real ``dc2`` command (a subprocess); finished steps are kept (``--work``).
 """
@@ -91,6 +94,44 @@ def coverage_row(name: str, summary: dict) -> dict:
             "ratio": float(p90.mean() / drift.mean()), "drift_rate": float(np.mean([c["drift_rate_percent"] for c in cases]))}
 
 
+#: The forms the leave-one-out compares: label -> fit_drift_model arguments.
+LOO_FORMS = {
+    "additive bias, plain conformal scale (the form before)": dict(relative=False, tempering=0.0),
+    "additive + relative (scale) bias, plain scale": dict(relative=True, tempering=0.0),
+    "additive bias, tempered score 0.5": dict(relative=False, tempering=0.5),
+    "additive + relative, tempered 0.25": dict(relative=True, tempering=0.25),
+    "additive + relative, tempered 0.5 (the default)": dict(relative=True, tempering=0.5),
+    "additive + relative, tempered 0.75": dict(relative=True, tempering=0.75),
+    "one band for every sweep (tempering 1)": dict(relative=True, tempering=1.0),
+}
+
+
+def loo_rows(work: Path, n_samples: int = 200) -> list[dict]:
+    """Leave-one-out coverage and mean p90 / mean true drift of each of LOO_FORMS on the
+    calibration sweeps (their true and estimated motion from ``eval-calibration/motion``)."""
+    from dc2core.io import read_sweep
+    from dc2core.uncertainty import _final_centre_drift, fit_drift_model, propagate
+
+    with open(work / "calibration-eval" / "manifest.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cases = []
+    for r in rows:
+        a = np.loadtxt(work / "eval-calibration" / "motion" / f"{r['case']}.csv", delimiter=",", skiprows=1)
+        sweep = read_sweep(r["path"])
+        cases.append((a[:, :6], a[:, 6:], sweep.shape, sweep.spacing))
+    drift = np.array([_final_centre_drift(*c) for c in cases])
+    out = []
+    for label, kw in LOO_FORMS.items():
+        bands = []
+        for i, (_, e, shape, sp) in enumerate(cases):
+            band = fit_drift_model(cases[:i] + cases[i + 1:], n_samples=n_samples, **kw)
+            bands.append(propagate(e, band, frame_shape=shape, spacing=sp, n_samples=n_samples).final_drift_mm_p90)
+        bands = np.array(bands)
+        out.append({"form": label, "coverage": float((drift <= bands).mean()), "ratio": float(bands.mean() / drift.mean())})
+        print(f"[uncertainty] leave-one-out {label}: {out[-1]}", flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="benchmark-work/uncertainty", help="work folder (kept; steps resume)")
@@ -98,6 +139,8 @@ def main(argv=None) -> int:
     ap.add_argument("--patients", type=int, default=30, help="sweeps per set (one per patient)")
     ap.add_argument("--out", default=None, help="write the markdown report here")
     ap.add_argument("--install", action="store_true", help="copy the band beside the bundled model")
+    ap.add_argument("--loo", action="store_true", help="add the leave-one-out comparison of the band's forms "
+                    "on the calibration sweeps (about 10 min here)")
     args = ap.parse_args(argv)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -128,13 +171,15 @@ def main(argv=None) -> int:
     times_file = work / "times.json"
     times = json.loads(times_file.read_text()) if times_file.exists() else {}
     lines = [f"Written by `python -m benchmarks.uncertainty --patients {args.patients}"
-             f"{' --install' if args.install else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
+             f"{' --install' if args.install else ''}{' --loo' if args.loo else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
              f"when each step ran; other jobs shared the machine): "
              + (", ".join(f"{k} {v:.0f}" for k, v in times.items()) or "not recorded") + ".", "",
              f"Model: `{model.name}`; band calibrated on {fitted['n_sweeps']} sweeps "
              f"(coverage there {100 * fitted['coverage_on_calibration']:.0f} %, conformal factor "
-             f"{fitted['conformal_factor']:.2f}); bias std (tx ty tz mm, ax ay az deg) "
-             f"{' '.join(f'{v:.3f}' for v in fitted['bias_std'])}, per-gap noise std "
+             f"{fitted['conformal_factor']:.2f}, tempering {fitted.get('tempering', 0):g}, reference p90 "
+             f"{fitted.get('reference_p90_mm', 0):.2f} mm); additive bias std (tx ty tz mm, ax ay az deg per gap) "
+             f"{' '.join(f'{v:.3f}' for v in fitted['bias_std'])}, relative (scale) bias std "
+             f"{' '.join(f'{v:.3f}' for v in fitted.get('scale_std', [0] * 6))}, per-gap noise std "
              f"{' '.join(f'{v:.3f}' for v in fitted['noise_std'])}.", "",
              "Targets (issue #16): the true final drift below the p90 in 85-95 % of sweeps, and mean p90 at most "
              "2x the mean true final drift. *test*: unseen seeds of the calibration sweeps' generator (the "
@@ -145,6 +190,11 @@ def main(argv=None) -> int:
     for r in rows:
         lines.append(f"| {r['set']} | {r['sweeps']} | {100 * r['coverage']:.0f} % | {r['mean_p90_mm']:.2f} | "
                      f"{r['mean_drift_mm']:.2f} | {r['ratio']:.2f} | {r['drift_rate']:.1f} |")
+    if args.loo:
+        lines += ["", f"Leave-one-out over the {fitted['n_sweeps']} calibration sweeps (each sweep's band fitted on the "
+                  "others, 200 draws; the test sets unused): how the default form was chosen.", "",
+                  "| band form | true drift below p90 | mean p90 / mean true drift |", "|---|---|---|"]
+        lines += [f"| {r['form']} | {100 * r['coverage']:.0f} % | {r['ratio']:.2f} |" for r in loo_rows(work)]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

@@ -245,7 +245,8 @@ def _uncertainty(estimator, est, sweep, report):
         # The elevational extent scales the volume: the gland's volume scales with the path length.
         "prostate_volume_cc_interval": None if cc is None else [cc * r for r in unc.length_ratio_interval],
         "final_corner_std_mm": float(unc.corner_std_mm[-1]),
-        "method": "sweep-wide bias + per-gap noise, Monte Carlo, split-conformal scale (dc2core/uncertainty.py)",
+        "method": "sweep-wide bias (additive + relative) + per-gap noise, Monte Carlo, split-conformal scale "
+                  "(dc2core/uncertainty.py)",
         "calibrated_on": model.calibrated_on, "calibration_sweeps": model.n_sweeps,
     }
     return unc

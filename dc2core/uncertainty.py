@@ -2,26 +2,40 @@
 
 Model
 -----
-An estimator's error on gap ``t`` of a sweep is modelled per DOF as a *sweep-wide bias* ``b``
-(drawn once per sweep, std ``bias_std``) plus *per-gap noise* ``e_t`` (std ``noise_std``):
-``params_true = params_est - b - e_t``. A sensorless estimate drifts mostly through the bias
-(an under-estimated elevational speed, a tilt the network does not see), which grows linearly
-along the sweep, while independent noise grows only as its square root; a band that knew only
-per-gap noise would be too narrow on long sweeps and too wide on short ones.
+An estimator's error on gap ``t`` of a sweep is modelled per DOF as a *sweep-wide bias* plus
+*per-gap noise* ``e_t`` (std ``noise_std``): ``params_true = params_est - b - s * params_est_t -
+e_t``. The bias has an *additive* part ``b`` (mm or degrees per gap, std ``bias_std``) and a
+*relative* part, a per-sweep *scale error* ``s`` (dimensionless, std ``scale_std``) on the
+estimated motion: a sensorless estimator under- or over-reads the elevational speed and the tilt
+by some fraction, so that part of the drift grows with how far the sweep moved, not with how many
+frames it has. Either part, drawn once per sweep, grows linearly along the sweep, while the
+independent noise grows only as its square root; a band that knew only per-gap noise would be too
+narrow on long sweeps and too wide on short ones.
 
 Propagation (:func:`propagate`) draws ``n_samples`` error realisations, integrates each perturbed
 motion along the sweep (the first frames aligned) and measures, per frame, the spread (mm) of
 the frame's centre and of its four corners, and, for the last frame, the distribution of the
-distance between the estimated and the perturbed centre: ``final_drift_mm_p90`` is its 90th
-percentile, scaled by a *conformal factor* ``q``.
+distance between the estimated and the perturbed centre: its 90th percentile ``r`` (the model's
+p90), scaled by the band factor ``k = q (r_ref / r) ** tempering``, is ``final_drift_mm_p90``;
+every per-frame figure is scaled by the same ``k``.
 
-Calibration (:func:`fit_drift_model`) on tracked sweeps the estimator never saw: ``bias_std`` is
-the spread over sweeps of each sweep's mean error, ``noise_std`` the spread of the per-gap error
-around it, and ``q`` is the 90 % quantile of the ratios true final drift / model p90 over the
-calibration sweeps (a split-conformal scale, interpolated rather than taken at the conservative
-``ceil((n+1) 0.9)`` rank, so that the band aims at 90 % rather than above it), so that on new
-sweeps exchangeable with the calibration ones the true final drift lies below the band in about
-90 % of sweeps. The band is only as good as that exchangeability: a probe, depth or motion unlike the
+Calibration (:func:`fit_drift_model`) on tracked sweeps the estimator never saw: per DOF, each
+sweep's mean error ``m_i`` is modelled as ``N(0, bias_std**2 + scale_std**2 * u_i**2)``, ``u_i`` its
+mean *estimated* motion per gap (what the propagation knows of a new sweep), and the two stds are
+the maximum-likelihood fit over the sweeps (the additive part keeps what the relative part does not
+explain). For a DOF the sweeps do not move in, the estimate is its own error and the fit calls it
+relative (``scale_std`` near 1: "as large as what was read"), which stays right for such sweeps and
+is conservative for one that does move. ``noise_std`` is the spread of the per-gap error around
+each sweep's mean. ``q`` is the 90 % quantile of the conformal scores
+``true final drift / (r ** (1 - tempering) * r_ref ** tempering)`` over the calibration sweeps
+(``r_ref``: their median model p90; a split-conformal scale, interpolated rather than taken at the
+conservative ``ceil((n+1) 0.9)`` rank, so that the band aims at 90 % rather than above it), so
+that on new sweeps exchangeable with the calibration ones the true final drift lies below the band
+in about 90 % of sweeps. ``tempering`` (0.5 when fitted here, 0 in files written before it
+existed: the plain ``q r``) keeps only the square root of the model's sweep-to-sweep variation of
+``r``: on the benchmark's calibration sweeps (docs/uncertainty.md) the true drift did not follow
+that variation, and the tempered score gave a narrower band at the same leave-one-out coverage.
+The band is only as good as that exchangeability: a probe, depth or motion unlike the
 calibration sweeps is not covered, and the report says so through its other trust reasons.
 
 Files: a model's drift model lives beside it as ``<model stem>.uncertainty.json`` (the bundled
@@ -40,12 +54,15 @@ import numpy as np
 from .errors import DC2Error, FileFormatError
 
 __all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
-           "COVERAGE", "N_SAMPLES"]
+           "COVERAGE", "N_SAMPLES", "TEMPERING"]
 
 #: The band's nominal coverage (the p90 of the final drift).
 COVERAGE = 0.9
 #: Monte-Carlo draws per propagation (the p90 is then within about 2 % of its limit).
 N_SAMPLES = 400
+#: The conformal score's tempering of the model's sweep-to-sweep variation (chosen by a
+#: leave-one-out over the benchmark's calibration sweeps, docs/uncertainty.md).
+TEMPERING = 0.5
 
 
 @dataclass(frozen=True)
@@ -53,13 +70,19 @@ class DriftModel:
     """A motion estimator's calibrated error model (see the module docstring).
 
     Attributes:
-        bias_std: (6,) per-DOF std of the sweep-wide bias, mm and degrees.
+        bias_std: (6,) per-DOF std of the sweep-wide additive bias, mm and degrees per gap.
         noise_std: (6,) per-DOF std of the per-gap noise, mm and degrees.
-        conformal_factor: q, the scale that makes the model's p90 cover 90 % of calibration sweeps.
+        conformal_factor: q, the scale that makes the band cover 90 % of calibration sweeps.
         n_sweeps: calibration sweeps.
         calibrated_on: where they came from (dataset, split), for the report.
         coverage_on_calibration: fraction of calibration sweeps whose true final drift lies below
             the band (about 0.9 by construction).
+        scale_std: (6,) per-DOF std of the per-sweep relative (scale) error of the estimated
+            motion, dimensionless (0: the additive model of files written before it).
+        tempering: the conformal score's exponent on ``r_ref / r``, in [0, 1] (0: the band is
+            ``q r``, as in files written before it).
+        reference_p90_mm: ``r_ref``, the calibration sweeps' median model p90, mm (> 0 when
+            ``tempering`` is).
     """
 
     bias_std: tuple
@@ -69,15 +92,36 @@ class DriftModel:
     calibrated_on: str = ""
     coverage_on_calibration: float | None = None
     extra: dict = field(default_factory=dict)
+    scale_std: tuple = (0.0,) * 6
+    tempering: float = 0.0
+    reference_p90_mm: float = 0.0
 
     def __post_init__(self):
-        for name in ("bias_std", "noise_std"):
+        for name in ("bias_std", "noise_std", "scale_std"):
             v = np.asarray(getattr(self, name), dtype=np.float64)
             if v.shape != (6,) or not (np.isfinite(v).all() and (v >= 0).all()):
                 raise DC2Error(f"{name} must be 6 finite values >= 0 (mm, mm, mm, deg, deg, deg), got {v.tolist()}")
             object.__setattr__(self, name, tuple(float(x) for x in v))
         if not (math.isfinite(self.conformal_factor) and self.conformal_factor > 0):
             raise DC2Error(f"conformal_factor must be > 0, got {self.conformal_factor!r}")
+        if not 0 <= self.tempering <= 1:
+            raise DC2Error(f"tempering must be in [0, 1], got {self.tempering!r}")
+        if not (math.isfinite(self.reference_p90_mm) and self.reference_p90_mm >= 0) or (
+                self.tempering > 0 and self.reference_p90_mm <= 0):
+            raise DC2Error(f"reference_p90_mm must be >= 0 (> 0 with tempering {self.tempering}), "
+                           f"got {self.reference_p90_mm!r}")
+
+    def band_factor(self, model_p90_mm: float) -> float:
+        """k, the scale from the model's p90 ``r`` (mm) to the band: ``q (r_ref / r) ** tempering``."""
+        if self.tempering == 0 or model_p90_mm <= 0:
+            return self.conformal_factor
+        return self.conformal_factor * (self.reference_p90_mm / model_p90_mm) ** self.tempering
+
+    def sweep_bias_std(self, params) -> np.ndarray:
+        """(6,) the std of a sweep's mean error per gap under the model, for the estimated motion
+        ``params`` (T-1, 6): ``sqrt(bias_std**2 + scale_std**2 * mean(params)**2)``."""
+        mu = np.asarray(params, dtype=np.float64).mean(axis=0)
+        return np.sqrt(np.square(self.bias_std) + np.square(self.scale_std) * mu ** 2)
 
     def to_dict(self) -> dict:
         return {"kind": "drift-model", **asdict(self)}
@@ -87,7 +131,7 @@ class DriftModel:
         if not isinstance(d, dict) or d.get("kind") != "drift-model":
             raise FileFormatError("expected a drift model ({\"kind\": \"drift-model\", ...})", path=path)
         keys = {"bias_std", "noise_std", "conformal_factor", "n_sweeps", "calibrated_on",
-                "coverage_on_calibration", "extra"}
+                "coverage_on_calibration", "extra", "scale_std", "tempering", "reference_p90_mm"}
         try:
             return cls(**{k: v for k, v in d.items() if k in keys})
         except (TypeError, DC2Error) as e:
@@ -116,7 +160,8 @@ class TrajectoryUncertainty:
         centre_std_mm: (T,) RMS distance of the frame centre from its estimated position, mm.
         corner_std_mm: (T,) the same, mean over the frame's four corners.
         centre_p90_mm: (T,) calibrated 90th percentile of that distance: the radius of the
-            trajectory's 90 % tube (its last value is ``final_drift_mm_p90``).
+            trajectory's 90 % tube (its last value is ``final_drift_mm_p90``; every frame is scaled
+            by the last frame's band factor).
         final_drift_mm_p90: calibrated 90th percentile of the last frame centre's drift, mm.
         final_drift_mm_p50: its median (same scaling), mm.
         sweep_length_mm_interval: (p5, p95) of the frame centre's path length, mm.
@@ -149,7 +194,8 @@ def _sample_paths(params, model: DriftModel, pts, n_samples: int, seed: int) -> 
     g = p.shape[0]
     bias = rng.normal(size=(n_samples, 1, 6)) * np.asarray(model.bias_std)
     noise = rng.normal(size=(n_samples, g, 6)) * np.asarray(model.noise_std)
-    mats = params_to_matrix(p[None] + bias + noise)  # (S, G, 4, 4)
+    scale = rng.normal(size=(n_samples, 1, 6)) * np.asarray(model.scale_std)  # drawn last: old bands replay
+    mats = params_to_matrix(p[None] * (1 + scale) + bias + noise)  # (S, G, 4, 4)
     poses = np.empty((n_samples, g + 1, 4, 4))
     poses[:, 0] = np.eye(4)
     for t in range(g):  # F_(t+1) = F_t @ M_t
@@ -180,8 +226,9 @@ def propagate(params, model: DriftModel, *, frame_shape, spacing, n_samples: int
     centre_rms = np.sqrt((dist[..., 0] ** 2).mean(axis=0))
     corner_rms = np.sqrt((dist[..., 1:] ** 2).mean(axis=0)).mean(axis=-1)
     final = dist[:, -1, 0]
-    q = model.conformal_factor
-    tube = q * np.percentile(dist[..., 0], 100 * COVERAGE, axis=0)
+    raw = np.percentile(dist[..., 0], 100 * COVERAGE, axis=0)
+    q = model.band_factor(float(raw[-1]))
+    tube = q * raw
     lengths = np.linalg.norm(np.diff(sampled[:, :, 0], axis=1), axis=-1).sum(axis=1)  # (S,)
     nominal_length = float(np.linalg.norm(np.diff(nominal[:, 0], axis=0), axis=-1).sum())
     lo, hi = np.percentile(lengths, [5, 95])
@@ -200,32 +247,66 @@ def _final_centre_drift(true_params, est_params, frame_shape, spacing) -> float:
     return float(np.linalg.norm((integrate(true_params)[-1] - integrate(est_params)[-1])[:3] @ c))
 
 
-def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLES) -> DriftModel:
+def _fit_bias(means, motion) -> tuple:
+    """Per DOF, the maximum-likelihood (bias_std, scale_std) of sweep mean errors ``means`` (n, 6)
+    modelled as N(0, bias_std**2 + scale_std**2 * motion**2), ``motion`` (n, 6) the sweeps' mean
+    estimated motion per gap: profiled over the relative share ``w`` of the variance (a grid of 101)."""
+    add, rel = np.zeros(6), np.zeros(6)
+    for d in range(6):
+        m2, u2 = means[:, d] ** 2, motion[:, d] ** 2
+        if not m2.any():
+            continue
+        u2_mean = u2.mean()
+        best = None
+        for w in np.linspace(0.0, 1.0, 101) if u2_mean > 0 else [0.0]:
+            c = np.maximum((1 - w) + w * u2 / (u2_mean or 1.0), 1e-6)  # v_i = sigma2 * c_i
+            sigma2 = float((m2 / c).mean())
+            nll = float(np.log(sigma2 * c).sum())
+            if best is None or nll < best[0] - 1e-12:
+                best = (nll, w, sigma2)
+        _, w, sigma2 = best
+        add[d] = math.sqrt(sigma2 * (1 - w))
+        rel[d] = math.sqrt(sigma2 * w / u2_mean) if w > 0 else 0.0
+    return add, rel
+
+
+def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLES, relative: bool = True,
+                    tempering: float = TEMPERING) -> DriftModel:
     """Calibrate a :class:`DriftModel` on tracked sweeps the estimator did not train on.
 
     Args:
         cases: iterable of (true_params (T-1, 6), est_params (T-1, 6), frame_shape (H, W),
             spacing (sx, sy)) per sweep.
         calibrated_on: a description for reports (dataset and split).
+        relative: fit the relative (scale) part of the bias; False: the additive bias alone.
+        tempering: the conformal score's exponent (0: the plain split-conformal ``q r``).
 
     Raises:
-        DC2Error: fewer than 3 sweeps (no spread to measure).
+        DC2Error: fewer than 3 sweeps (no spread to measure), or a tempering outside [0, 1].
     """
     cases = [(np.asarray(t, float), np.asarray(e, float), tuple(s), tuple(sp)) for t, e, s, sp in cases]
     if len(cases) < 3:
         raise DC2Error(f"calibrating a drift band needs at least 3 tracked sweeps, got {len(cases)}")
+    if not 0 <= tempering <= 1:
+        raise DC2Error(f"tempering must be in [0, 1], got {tempering!r}")
     means = np.array([(e - t).mean(axis=0) for t, e, _, _ in cases])  # (n, 6) per-sweep bias
+    motion = np.array([e.mean(axis=0) for _, e, _, _ in cases])  # (n, 6) mean estimated motion
     resid = np.concatenate([(e - t) - m for (t, e, _, _), m in zip(cases, means)])
-    base = DriftModel(bias_std=np.sqrt((means ** 2).mean(axis=0)), noise_std=resid.std(axis=0))
-    ratios = []
-    for t, e, shape, sp in cases:
-        band = propagate(e, base, frame_shape=shape, spacing=sp, n_samples=n_samples).final_drift_mm_p90
-        ratios.append(_final_centre_drift(t, e, shape, sp) / max(band, 1e-9))
-    n = len(ratios)
-    q = float(np.quantile(ratios, COVERAGE))  # the band covers 90 % of the calibration sweeps
-    covered = float(np.mean(np.asarray(ratios) <= q + 1e-12))
-    return DriftModel(bias_std=base.bias_std, noise_std=base.noise_std, conformal_factor=max(q, 1e-6), n_sweeps=n,
-                      calibrated_on=calibrated_on, coverage_on_calibration=covered)
+    add, rel = _fit_bias(means, motion) if relative else (np.sqrt((means ** 2).mean(axis=0)), np.zeros(6))
+    base = DriftModel(bias_std=add, noise_std=resid.std(axis=0), scale_std=rel)
+    raw = np.array([propagate(e, base, frame_shape=shape, spacing=sp, n_samples=n_samples).final_drift_mm_p90
+                    for _, e, shape, sp in cases])  # the model's p90 (q = 1, untempered)
+    drift = np.array([_final_centre_drift(t, e, shape, sp) for t, e, shape, sp in cases])
+    ref = float(np.median(raw)) if tempering > 0 else 0.0
+    if tempering > 0 and ref <= 0:  # a perfect estimator: nothing to temper
+        tempering, ref = 0.0, 0.0
+    norm = np.maximum(raw, 1e-9) ** (1 - tempering) * (ref ** tempering if tempering > 0 else 1.0)
+    scores = drift / np.maximum(norm, 1e-9)
+    q = float(np.quantile(scores, COVERAGE))  # the band covers 90 % of the calibration sweeps
+    covered = float(np.mean(scores <= q + 1e-12))
+    return DriftModel(bias_std=base.bias_std, noise_std=base.noise_std, scale_std=base.scale_std,
+                      conformal_factor=max(q, 1e-6), n_sweeps=len(cases), calibrated_on=calibrated_on,
+                      coverage_on_calibration=covered, tempering=float(tempering), reference_p90_mm=ref)
 
 
 def find_drift_model(estimator) -> DriftModel | None:

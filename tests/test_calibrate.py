@@ -88,8 +88,10 @@ def test_three_or_more_sweeps_give_a_drift_band_from_a_leave_one_out(sweeps, tmp
     again = hybrid_drift_band(ss, measured=measure_sweeps(ss))
     np.testing.assert_allclose(band.bias_std, again.bias_std)
     h01 = HybridEstimator().fit(ss[:2])
-    err = h01.predict(ss[2].with_(poses=None)).params - training_params(ss[2])
-    assert np.abs(err.mean(0)).max() <= np.sqrt(3) * max(band.bias_std) + 1e-9  # one of the three sweeps' biases
+    pred = h01.predict(ss[2].with_(poses=None)).params
+    err = pred - training_params(ss[2])
+    # one of the three sweeps' biases: under the maximum-likelihood fit none exceeds sqrt(3) model stds
+    assert (np.abs(err.mean(0)) <= np.sqrt(3) * band.sweep_bias_std(pred) + 1e-9).all()
     # fewer than 3 sweeps: no band, and the command says so
     two = tmp_path / "two.json"
     assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--out", str(two), "--progress-format", "none"]) == 0

@@ -8,7 +8,7 @@ import pytest
 from dc2core.errors import DC2Error, FileFormatError
 from dc2core.segmentation.confidence import segmentation_confidence
 from dc2core.trust import verdict
-from dc2core.uncertainty import DriftModel, _final_centre_drift, find_drift_model, fit_drift_model, propagate
+from dc2core.uncertainty import DriftModel, _final_centre_drift, _fit_bias, find_drift_model, fit_drift_model, propagate
 
 SHAPE, SPACING = (60, 80), (0.3, 0.3)
 TRUE_BIAS = np.array([0.02, 0.02, 0.05, 0.1, 0.05, 0.05])
@@ -35,7 +35,12 @@ def test_fit_recovers_the_error_model_and_covers_new_sweeps():
     """
     model = fit_drift_model(_cases(80, seed=1), calibrated_on="synthetic", n_samples=200)
     np.testing.assert_allclose(model.noise_std, TRUE_NOISE, rtol=0.1)
-    np.testing.assert_allclose(model.bias_std, TRUE_BIAS, rtol=0.35)
+    # every sweep moves alike here: only the sum of the additive and relative parts is identified
+    per_sweep = np.array([model.sweep_bias_std(e) for _, e, _, _ in _cases(80, seed=1)])
+    np.testing.assert_allclose(np.sqrt((per_sweep ** 2).mean(axis=0)), TRUE_BIAS, rtol=0.35)
+    additive = fit_drift_model(_cases(80, seed=1), n_samples=200, relative=False)
+    np.testing.assert_allclose(additive.bias_std, TRUE_BIAS, rtol=0.35)
+    assert additive.scale_std == (0.0,) * 6
     assert 0.88 <= model.coverage_on_calibration <= 0.92 and model.n_sweeps == 80
     test = _cases(150, seed=2)
     bands = [propagate(e, model, frame_shape=s, spacing=sp, n_samples=200).final_drift_mm_p90 for _, e, s, sp in test]
@@ -49,6 +54,84 @@ def test_fit_recovers_the_error_model_and_covers_new_sweeps():
     narrow = DriftModel(bias_std=np.zeros(6), noise_std=model.noise_std)
     nb = [propagate(e, narrow, frame_shape=s, spacing=sp, n_samples=200).final_drift_mm_p90 for _, e, s, sp in test]
     assert np.mean(np.array(drifts) <= np.array(nb)) < 0.6
+
+
+SCALE = np.array([0.0, 0.0, 0.15, 0.15, 0.0, 0.0])  # the true per-sweep scale error (tz, ax)
+ADD, NOISE = np.full(6, 0.003), np.array([0.01, 0.01, 0.03, 0.03, 0.01, 0.01])
+
+
+def _scaled_cases(n, seed):
+    """Sweeps of 40-100 gaps and of various speeds whose estimate errs mostly by a per-sweep
+    scale error of the elevational speed and the tilt: est = true (1 + s) + a + e_t."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        g, v, w = rng.integers(40, 101), rng.uniform(0.05, 0.5), rng.uniform(0.02, 0.3)
+        true = np.tile([0.0, 0.0, v, w, 0.0, 0.0], (g, 1)) + rng.normal(scale=0.01, size=(g, 6))
+        est = true * (1 + rng.normal(size=6) * SCALE) + rng.normal(size=6) * ADD + rng.normal(size=(g, 6)) * NOISE
+        out.append((true, est, SHAPE, SPACING))
+    return out
+
+
+def test_a_scale_error_is_fitted_as_one_and_narrows_the_band_of_slow_sweeps():
+    """On a population whose drift grows with how far each sweep moved, the relative model
+    recovers the scale error and, at the same coverage, gives slow sweeps a narrower band than
+    the additive model (which makes the drift grow with the frame count instead)."""
+    cal, test = _scaled_cases(60, seed=11), _scaled_cases(120, seed=12)
+    rel = fit_drift_model(cal, n_samples=200, tempering=0.0)
+    np.testing.assert_allclose(np.asarray(rel.scale_std)[[2, 3]], SCALE[[2, 3]], rtol=0.25)
+    additive = fit_drift_model(cal, n_samples=200, relative=False, tempering=0.0)
+    drift = np.array([_final_centre_drift(*c) for c in test])
+    moved = np.array([np.abs(e[:, 2]).sum() for _, e, _, _ in test])
+    slow = moved <= np.quantile(moved, 1 / 3)
+    bands = {}
+    for name, m in (("relative", rel), ("additive", additive)):
+        b = np.array([propagate(e, m, frame_shape=s, spacing=sp, n_samples=200).final_drift_mm_p90
+                      for _, e, s, sp in test])
+        assert 0.8 <= np.mean(drift <= b) <= 0.98, name
+        bands[name] = b
+    assert np.mean(drift[slow] <= bands["relative"][slow]) >= 0.75
+    assert bands["relative"][slow].mean() < 0.75 * bands["additive"][slow].mean()
+
+
+def test_fit_bias_recovers_additive_and_relative_parts():
+    rng = np.random.default_rng(13)
+    motion = rng.uniform(-1, 1, size=(2000, 6)) * [0, 1, 1, 1, 1, 1]  # tx: no motion at all
+    a, r = np.array([0.02, 0.0, 0.05, 0.01, 0.03, 0.0]), np.array([0.0, 0.2, 0.0, 0.1, 0.05, 0.0])
+    means = rng.normal(size=(2000, 6)) * np.sqrt(a ** 2 + r ** 2 * motion ** 2)
+    add, rel = _fit_bias(means, motion)
+    np.testing.assert_allclose(add, a, atol=0.004)
+    assert rel[0] == 0  # no motion: nothing to be relative to
+    for u in (0.5, 1.0):  # the modelled std of a sweep's mean error, at two speeds
+        np.testing.assert_allclose(np.hypot(add, rel * u)[1:], np.hypot(a, r * u)[1:], rtol=0.06)
+
+
+def test_tempering_scales_the_band_by_the_square_root_of_the_models_p90():
+    m = DriftModel(bias_std=TRUE_BIAS, noise_std=TRUE_NOISE, conformal_factor=0.8, tempering=0.5, reference_p90_mm=4.0)
+    assert m.band_factor(4.0) == 0.8 and m.band_factor(16.0) == pytest.approx(0.4)
+    params = _cases(1, seed=4)[0][1]
+    plain = propagate(params, DriftModel(bias_std=TRUE_BIAS, noise_std=TRUE_NOISE), frame_shape=SHAPE, spacing=SPACING)
+    tempered = propagate(params, m, frame_shape=SHAPE, spacing=SPACING)
+    r = plain.final_drift_mm_p90  # the model's p90 (q = 1, untempered)
+    assert tempered.final_drift_mm_p90 == pytest.approx(0.8 * np.sqrt(4.0 * r))
+    np.testing.assert_allclose(tempered.centre_p90_mm, plain.centre_p90_mm * 0.8 * np.sqrt(4.0 / r))
+    # tempering 1: one band for every sweep, q r_ref
+    flat = fit_drift_model(_cases(20, seed=14), n_samples=100, tempering=1.0)
+    bands = [propagate(e, flat, frame_shape=SHAPE, spacing=SPACING, n_samples=100).final_drift_mm_p90
+             for _, e, _, _ in _cases(3, seed=15)]
+    np.testing.assert_allclose(bands, flat.conformal_factor * flat.reference_p90_mm)
+
+
+def test_a_band_file_written_before_the_relative_part_loads_and_behaves_as_before(tmp_path):
+    """A file without scale_std / tempering / reference_p90_mm: the additive model and the plain
+    conformal scale, to the last digit (4.805964849473962 mm is what the code before gave)."""
+    old = {"kind": "drift-model", "bias_std": TRUE_BIAS.tolist(), "noise_std": TRUE_NOISE.tolist(),
+           "conformal_factor": 0.8, "n_sweeps": 20, "calibrated_on": "old", "coverage_on_calibration": 0.9, "extra": {}}
+    (tmp_path / "old.uncertainty.json").write_text(json.dumps(old))
+    m = DriftModel.load(tmp_path / "old.uncertainty.json")
+    assert m.scale_std == (0.0,) * 6 and m.tempering == 0 and m.reference_p90_mm == 0
+    u = propagate(_cases(1, seed=4)[0][1], m, frame_shape=SHAPE, spacing=SPACING)
+    assert u.final_drift_mm_p90 == pytest.approx(4.805964849473962, rel=1e-12)
 
 
 def test_a_perfect_estimator_gets_a_narrow_band():
@@ -77,6 +160,12 @@ def test_drift_model_file_round_trip_and_errors(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"kind": "drift-model", "bias_std": [1, 2], "noise_std": [0] * 6}))
     with pytest.raises(FileFormatError, match="bias_std"):
         DriftModel.load(tmp_path / "bad.json")
+    for key, value, match in (("scale_std", [-0.1] * 6, "scale_std"), ("tempering", 1.5, "tempering"),
+                              ("reference_p90_mm", 0.0, "reference_p90_mm")):
+        d = {**m.to_dict(), key: value}
+        (tmp_path / "bad.json").write_text(json.dumps(d))
+        with pytest.raises(FileFormatError, match=match):
+            DriftModel.load(tmp_path / "bad.json")
     with pytest.raises(DC2Error, match="at least 3"):
         fit_drift_model(_cases(2, seed=6))
 
