@@ -106,9 +106,10 @@ LOO_FORMS = {
 }
 
 
-def loo_rows(work: Path, n_samples: int = 200) -> list[dict]:
+def loo_rows(work: Path, n_samples: int = 200) -> tuple[list[dict], dict]:
     """Leave-one-out coverage and mean p90 / mean true drift of each of LOO_FORMS on the
-    calibration sweeps (their true and estimated motion from ``eval-calibration/motion``)."""
+    calibration sweeps (their true and estimated motion from ``eval-calibration/motion``), and the
+    correlation of their true final drift with what might predict it."""
     from dc2core.io import read_sweep
     from dc2core.uncertainty import _final_centre_drift, fit_drift_model, propagate
 
@@ -120,16 +121,25 @@ def loo_rows(work: Path, n_samples: int = 200) -> list[dict]:
         sweep = read_sweep(r["path"])
         cases.append((a[:, :6], a[:, 6:], sweep.shape, sweep.spacing))
     drift = np.array([_final_centre_drift(*c) for c in cases])
-    out = []
+    what = {"gaps": [len(t) for t, _, _, _ in cases], "estimated tilt |sum ax|": [abs(e[:, 3].sum()) for _, e, _, _ in cases],
+            "true tilt |sum ax|": [abs(t[:, 3].sum()) for t, _, _, _ in cases],
+            "estimated elevational travel |sum tz|": [abs(e[:, 2].sum()) for _, e, _, _ in cases]}
+    correlations = {k: float(np.corrcoef(drift, v)[0, 1]) for k, v in what.items()}
+    resample = np.random.default_rng(0).integers(0, len(cases), size=(2000, len(cases)))  # sweeps, bootstrapped
+    out, before = [], None
     for label, kw in LOO_FORMS.items():
         bands = []
         for i, (_, e, shape, sp) in enumerate(cases):
             band = fit_drift_model(cases[:i] + cases[i + 1:], n_samples=n_samples, **kw)
             bands.append(propagate(e, band, frame_shape=shape, spacing=sp, n_samples=n_samples).final_drift_mm_p90)
         bands = np.array(bands)
-        out.append({"form": label, "coverage": float((drift <= bands).mean()), "ratio": float(bands.mean() / drift.mean())})
+        before = bands if before is None else before
+        diff = (bands[resample].mean(axis=1) - before[resample].mean(axis=1)) / drift[resample].mean(axis=1)
+        out.append({"form": label, "coverage": float((drift <= bands).mean()), "ratio": float(bands.mean() / drift.mean()),
+                    "diff_interval": tuple(float(x) for x in np.percentile(diff, [5, 95])),
+                    "band_cv": float(bands.std() / bands.mean())})
         print(f"[uncertainty] leave-one-out {label}: {out[-1]}", flush=True)
-    return out
+    return out, correlations
 
 
 def main(argv=None) -> int:
@@ -170,7 +180,8 @@ def main(argv=None) -> int:
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     times_file = work / "times.json"
     times = json.loads(times_file.read_text()) if times_file.exists() else {}
-    lines = [f"Written by `python -m benchmarks.uncertainty --patients {args.patients}"
+    model_arg = "" if model.resolve() == BUNDLED else f" --model {args.model}"
+    lines = [f"Written by `python -m benchmarks.uncertainty{model_arg} --patients {args.patients}"
              f"{' --install' if args.install else ''}{' --loo' if args.loo else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
              f"when each step ran; other jobs shared the machine): "
              + (", ".join(f"{k} {v:.0f}" for k, v in times.items()) or "not recorded") + ".", "",
@@ -192,9 +203,17 @@ def main(argv=None) -> int:
                      f"{r['mean_drift_mm']:.2f} | {r['ratio']:.2f} | {r['drift_rate']:.1f} |")
     if args.loo:
         lines += ["", f"Leave-one-out over the {fitted['n_sweeps']} calibration sweeps (each sweep's band fitted on the "
-                  "others, 200 draws; the test sets unused): how the default form was chosen.", "",
-                  "| band form | true drift below p90 | mean p90 / mean true drift |", "|---|---|---|"]
-        lines += [f"| {r['form']} | {100 * r['coverage']:.0f} % | {r['ratio']:.2f} |" for r in loo_rows(work)]
+                  "others, 200 draws; the test sets unused): how the default form was chosen. The difference to the "
+                  "form before: 5-95 % of 2000 bootstrap resamples of the sweeps; the band's spread: std / mean of "
+                  "the held-out sweeps' p90.", "",
+                  "| band form | true drift below p90 | mean p90 / mean true drift | difference to the form before "
+                  "| band's spread over sweeps |", "|---|---|---|---|---|"]
+        loo, correlations = loo_rows(work)
+        lines += [f"| {r['form']} | {100 * r['coverage']:.0f} % | {r['ratio']:.2f} | "
+                  f"{r['diff_interval'][0]:+.2f} .. {r['diff_interval'][1]:+.2f} | {100 * r['band_cv']:.0f} % |"
+                  for r in loo]
+        lines += ["", "The calibration sweeps' true final drift, correlation with: " + ", ".join(
+            f"{k} {v:+.2f}" for k, v in correlations.items()) + "."]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
