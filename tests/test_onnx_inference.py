@@ -157,3 +157,25 @@ def test_reconstruct_on_cpu_never_imports_torch(tmp_path):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["motion_estimator"]["base"]["backend"] == "onnxruntime"
     assert report["segmentation"]["model"]["backend"] == "onnxruntime"
+
+
+def test_long_sweep_runs_through_torch(tiny_model, monkeypatch):
+    """Past TORCH_PAYS_WINDOWS windows the estimator loads the torch network once and runs it
+    (its kernels are faster for this 3-D network); the motion is the same, and describe() says
+    which ran and why. DC2_BACKEND=onnx keeps ONNX Runtime."""
+    from dc2core.estimators import learned, load_estimator
+    from dc2core.simulate import simulate_sweep
+
+    monkeypatch.delenv("DC2_BACKEND", raising=False)
+    sweep = simulate_sweep(2, n_frames=14, height=48, width=64).with_(poses=None)
+    est = load_estimator(tiny_model, device="cpu")
+    short = est.predict(sweep)
+    assert est.describe()["backend"] == "onnxruntime"
+    monkeypatch.setattr(learned, "TORCH_PAYS_WINDOWS", 5)  # 11 windows of 4 frames
+    long = est.predict(sweep)
+    d = est.describe()
+    assert d["backend"] == "torch" and "11 windows" in d["backend_note"]
+    np.testing.assert_allclose(long.params, short.params, atol=1e-5)
+    monkeypatch.setenv("DC2_BACKEND", "onnx")
+    est.predict(sweep)
+    assert est.describe()["backend"] == "onnxruntime"

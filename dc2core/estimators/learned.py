@@ -23,6 +23,13 @@ __all__ = ["LearnedEstimator", "estimate_motion", "estimate_from_preprocessed", 
            "input_warnings"]
 
 
+#: Windows past which a sweep runs faster through torch than ONNX Runtime, import included
+#: (about 1.0 s of import and load over about 3.5 ms a window, measured on the project's 2-vCPU
+#: machine: docs/benchmarks.md). Shorter sweeps and `dc2 live` (one window at a time) stay on
+#: ONNX Runtime.
+TORCH_PAYS_WINDOWS = 300
+
+
 def window_starts(n_frames_total: int, n: int, stride: int) -> np.ndarray:
     """Start frames of the windows: 0, stride, ... and T - N (sorted, unique).
 
@@ -176,13 +183,40 @@ class LearnedEstimator:
         if batch_size < 1:
             raise DC2Error(f"batch_size must be >= 1, got {batch_size}")
         self.model, self.stride, self.batch_size = model, int(stride), int(batch_size)
+        self._torch = None  # a torch copy of an ONNX Runtime model, for long sweeps (_model_for)
+        self.last_backend = None  # the model the last predict ran, when not self.model
 
     @property
     def n_frames(self) -> int:
         return self.model.n_frames
 
     def predict(self, sweep, *, progress=None) -> MotionEstimate:
-        return estimate_motion(self.model, sweep, stride=self.stride, batch_size=self.batch_size, progress=progress)
+        return estimate_motion(self._model_for(sweep), sweep, stride=self.stride, batch_size=self.batch_size,
+                               progress=progress)
+
+    def _model_for(self, sweep):
+        """The network to run on ``sweep``. An ONNX Runtime model saves torch's import (about 1 s
+        here) but runs this 3-D network's grouped convolutions about 3.5 ms a window slower than
+        torch's channels-last kernels (docs/benchmarks.md, "DC2-Net speed"): past
+        :data:`TORCH_PAYS_WINDOWS` windows torch is faster, and is loaded once (unless
+        ``DC2_BACKEND=onnx``)."""
+        from ..onnx_inference import backend_choice
+
+        m = self.model
+        self.last_backend = None
+        if getattr(m, "backend", "torch") != "onnxruntime" or backend_choice() == "onnx" or m.path is None:
+            return m
+        windows = max(0, (sweep.n_frames - m.n_frames) // self.stride + 1)
+        if windows <= TORCH_PAYS_WINDOWS:
+            return m
+        if self._torch is None:
+            from ..checkpoint import load_motion_model
+
+            self._torch = load_motion_model(m.path, device="cpu")
+            self._torch.backend_note = (f"{windows} windows: torch's kernels are faster than ONNX Runtime's for "
+                                        f"this network past {TORCH_PAYS_WINDOWS}")
+        self.last_backend = self._torch
+        return self._torch
 
     def describe(self) -> dict:
         """The model file, preset, method, N, S and the data it was trained on."""
@@ -201,6 +235,7 @@ class LearnedEstimator:
             "stride": self.stride,
             "trained_on": prov.get("data"),
             "trained": prov.get("date"),
-            "backend": getattr(m, "backend", "torch"),
-            **({"backend_note": m.backend_note} if getattr(m, "backend_note", None) else {}),
+            "backend": getattr(self.last_backend or m, "backend", "torch"),
+            **({"backend_note": (self.last_backend or m).backend_note}
+               if getattr(self.last_backend or m, "backend_note", None) else {}),
         }
