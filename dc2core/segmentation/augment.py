@@ -1,12 +1,26 @@
 """Training augmentation for ultrasound frames: parameters sampled apart from their application.
 
-Realistic variations only: a left-right (lateral) flip, a small zoom and shift of the anatomy,
-overall gain, a linear gain ramp with depth (TGC), a gamma change and a little additive noise.
-No depth (up-down) flip: the probe face is always at the top of the frame. The same
-parameters apply to every neighbour channel of a sample, so their temporal relation stays.
+Global variations: a left-right (lateral) flip, a small zoom and shift of the anatomy, overall
+gain, a linear gain ramp with depth (TGC), a gamma change and a little additive noise. No depth
+(up-down) flip: the probe face is always at the top of the frame.
+
+Label-conditioned variations (after SynthSeg, Billot et al. 2023: drawing each label's intensity
+at random teaches shape and boundaries rather than brightness), using the true mask, which
+training knows:
+
+- *gland contrast*: the intensity inside a soft-edged copy of the mask (Gaussian, ``edge_px``)
+  times a log-uniform factor in ``contrast`` (darker or brighter than the surroundings);
+- *capsule rim attenuation*: the band just outside the mask boundary (``rim_px`` wide) pulled
+  towards the local background beyond it, by a uniform strength in [0, 1]: each 1-pixel shell
+  of the band is scaled so that its local mean (Gaussian, ``background_px``) moves that fraction
+  of the way to the background's (1: they are equal; the speckle inside the shell is kept).
+
+The same parameters (and the same mask, the centre frame's) apply to every neighbour channel of
+a sample, so their temporal relation stays. A part switched off draws nothing from the generator.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -20,16 +34,39 @@ class AugmentConfig:
     ramp: float = 0.5             # gain ramp with depth in [1 - ramp/2, 1 + ramp/2] over the frame
     gamma: float = 0.3            # log-gamma in [-gamma, gamma]
     noise: float = 0.05           # additive noise sd up to this (normalised intensity)
+    gland_contrast: bool = True   # label-conditioned: scale the intensity inside the (soft) mask
+    p_contrast: float = 0.6       # probability of a gland contrast change
+    contrast: tuple[float, float] = (0.5, 1.6)  # its factor, log-uniform in this range
+    edge_px: float = 1.5          # Gaussian sigma of the soft mask edge, pixels (of the S x S input)
+    rim_attenuation: bool = True  # label-conditioned: pull the capsule rim towards the background
+    p_rim: float = 0.5            # probability of a rim attenuation
+    rim_px: int = 3               # the rim: this many pixels outside the mask boundary
+    background_px: float = 4.0    # Gaussian sigma of the local background (and rim) means, pixels
+
+    def __post_init__(self) -> None:
+        lo, hi = self.contrast
+        if not 0 < lo <= hi:
+            raise ValueError(f"contrast must be a range 0 < low <= high, got {self.contrast}")
+        for name in ("p_contrast", "p_rim"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if self.rim_px < 1 or not self.edge_px > 0 or not self.background_px > 0:
+            raise ValueError(f"need rim_px >= 1, edge_px > 0, background_px > 0; got {self.rim_px}, "
+                             f"{self.edge_px}, {self.background_px}")
 
 
 def sample_augment(cfg: AugmentConfig, batch: int, generator) -> dict:
-    """Random parameters for ``batch`` samples, drawn from a ``torch.Generator``."""
+    """Random parameters for ``batch`` samples, drawn from a ``torch.Generator``.
+
+    The global parameters are drawn first, in a fixed order; then, for each label-conditioned
+    part that is on, its own draws (a part that is off draws nothing and leaves a neutral value).
+    """
     import torch
 
     u = lambda *s: torch.rand(*s, generator=generator)  # noqa: E731
     n = lambda *s: torch.randn(*s, generator=generator)  # noqa: E731
     affine = u(batch) < cfg.p_affine
-    return {
+    out = {
         "flip": u(batch) < cfg.flip_lr,
         "zoom": torch.where(affine, 1 + cfg.zoom * (2 * u(batch) - 1), torch.ones(batch)),
         "shift": torch.where(affine[:, None], cfg.shift * (2 * u(batch, 2) - 1), torch.zeros(batch, 2)),
@@ -38,7 +75,18 @@ def sample_augment(cfg: AugmentConfig, batch: int, generator) -> dict:
         "gamma": torch.exp(cfg.gamma * (2 * u(batch) - 1)),
         "noise": cfg.noise * u(batch),
         "seed": int(torch.randint(0, 2**31 - 1, (1,), generator=generator)),
+        "contrast": torch.ones(batch),
+        "rim": torch.zeros(batch),
     }
+    if cfg.gland_contrast:
+        lo, hi = math.log(cfg.contrast[0]), math.log(cfg.contrast[1])
+        on = u(batch) < cfg.p_contrast
+        out["contrast"] = torch.where(on, torch.exp(lo + (hi - lo) * u(batch)), torch.ones(batch))
+    if cfg.rim_attenuation:
+        on = u(batch) < cfg.p_rim
+        out["rim"] = torch.where(on, u(batch), torch.zeros(batch))
+    out["edge_px"], out["rim_px"], out["background_px"] = float(cfg.edge_px), int(cfg.rim_px), float(cfg.background_px)
+    return out
 
 
 def apply_augment(x, y, params: dict, *, clip: float):
@@ -59,6 +107,7 @@ def apply_augment(x, y, params: dict, *, clip: float):
         grid = F.affine_grid(theta, (b, c, s, s), align_corners=False)
         x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         y = (F.grid_sample(y, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 0.5).float()
+    x = label_intensity(x, y, params)
     depth = (torch.arange(s, dtype=x.dtype) / max(s - 1, 1) - 0.5)[None, None, :, None]
     x = x * params["gain"][:, None, None, None] * (1 + params["ramp"][:, None, None, None] * depth)
     x = x.clamp(0, clip)
@@ -66,3 +115,85 @@ def apply_augment(x, y, params: dict, *, clip: float):
     g = torch.Generator().manual_seed(params["seed"])
     x = x + params["noise"][:, None, None, None] * torch.randn(x.shape, generator=g)
     return x.clamp(0, clip), y
+
+
+def label_intensity(x, y, params: dict):
+    """The label-conditioned part: rim attenuation, then gland contrast (both no-ops when neutral).
+
+    x (B, C, S, S), y (B, 1, S, S) in {0, 1}, already flipped / moved together. Samples whose
+    ``rim`` is 0 and ``contrast`` 1, or whose mask is empty, come back unchanged. The rim's gain
+    map is computed on the centre channel and applied to every channel.
+    """
+    import torch
+
+    rim = params.get("rim", torch.zeros(x.shape[0]))
+    contrast = params.get("contrast", torch.ones(x.shape[0]))
+    some = y.flatten(1).amax(1) > 0
+    idx = torch.nonzero(((rim > 0) | (contrast != 1)) & some).flatten()
+    if len(idx) == 0:
+        return x
+    sd = signed_distance(y[idx])
+    xs = x[idx]                                                    # a copy (advanced indexing)
+    on = torch.nonzero(rim[idx] > 0).flatten()
+    if len(on):
+        c = x.shape[1] // 2
+        gain = rim_gain(xs[on, c: c + 1], sd[on], int(params["rim_px"]), float(params["background_px"]))
+        xs[on] = xs[on] * (1 + rim[idx[on], None, None, None] * gain)
+    soft = 0.5 * torch.erfc(sd / (float(params["edge_px"]) * math.sqrt(2)))   # a blurred mask's profile
+    xs = xs * (1 + (contrast[idx, None, None, None] - 1) * soft)
+    x = x.clone()
+    x[idx] = xs
+    return x
+
+
+def signed_distance(y):
+    """(B, 1, S, S) non-empty {0, 1} masks -> distance (pixels) of every pixel centre from the mask
+    boundary, which lies half a pixel outside the mask's edge pixels: positive outside, negative inside."""
+    import numpy as np
+    import torch
+    from scipy.ndimage import distance_transform_edt
+
+    m = y[:, 0].numpy() > 0.5
+    out = np.empty(m.shape, dtype=np.float32)
+    for i, mi in enumerate(m):
+        d_out = distance_transform_edt(~mi) if not mi.all() else np.zeros(mi.shape)
+        d_in = distance_transform_edt(mi) if not mi.all() else np.full(mi.shape, float(max(mi.shape)))
+        out[i] = np.where(mi, 0.5 - d_in, d_out - 0.5)
+    return torch.from_numpy(out)[:, None]
+
+
+def rim_gain(x, sd, n: int, sigma: float):
+    """(B, 1, S, S) relative gain that brings each 1-pixel shell 1..n px outside the mask (``sd``:
+    :func:`signed_distance`) to the local mean (Gaussian, ``sigma`` px) of the background n..2n+2 px
+    out; x is one channel, 0 outside the imaging field."""
+    import torch
+
+    eps = 1e-6
+    valid = (x > 0).to(x.dtype)
+    d = sd + 0.5                                                   # the outside pixels' distance to the mask
+    far = ((d > n) & (d <= 2 * n + 2)).to(x.dtype) * valid
+    shells = (torch.ceil(d) == torch.arange(1, n + 1, dtype=x.dtype)[None, :, None, None]).to(x.dtype)
+    sm = gaussian_blur(torch.cat([far, x * far, shells * valid, x * shells], dim=1), sigma)   # local sums
+    w_far, bg = sm[:, :1], sm[:, 1:2] / (sm[:, :1] + eps)          # the background's local mean
+    w, local = sm[:, 2:2 + n], sm[:, 2 + n:] / (sm[:, 2:2 + n] + eps)
+    ok = (w_far > 1e-3) & (w > 1e-3) & (local > eps)
+    ratio = torch.where(ok, bg / (local + eps) - 1, torch.zeros_like(local))
+    return (shells * ratio).sum(1, keepdim=True)
+
+
+def gaussian_blur(x, sigma: float):
+    """(..., H, W) blurred by a Gaussian of ``sigma`` pixels truncated at 3 sigma, zero padding
+    (a separable convolution, done as two matrix products: much faster here on the CPU)."""
+    import torch
+
+    if sigma <= 0:
+        return x
+    r = max(1, int(math.ceil(3 * sigma)))
+
+    def band(n):
+        d = torch.arange(n, dtype=x.dtype)
+        d = d[:, None] - d[None, :]
+        k = torch.exp(-0.5 * (d / sigma) ** 2) * (d.abs() <= r)
+        return k / torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=x.dtype) / sigma) ** 2).sum()
+
+    return band(x.shape[-2]) @ x @ band(x.shape[-1]).T

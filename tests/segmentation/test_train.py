@@ -130,8 +130,13 @@ def test_evaluate_a_perfect_model(tiny_config, monkeypatch):
     assert out["jitter_excess"] == 0.0 and out["jitter_pred"] == out["jitter_true"]
 
 
+#: only the label-conditioned parts (everything global switched off)
+LABEL_ONLY = dict(flip_lr=0.0, p_affine=0.0, gain_sd=0.0, ramp=0.0, gamma=0.0, noise=0.0)
+
+
 def test_augmentation_flips_only_laterally_and_replays():
-    cfg = AugmentConfig(flip_lr=1.0, p_affine=0.0, gain_sd=0.0, ramp=0.0, gamma=0.0, noise=0.0)
+    cfg = AugmentConfig(flip_lr=1.0, p_affine=0.0, gain_sd=0.0, ramp=0.0, gamma=0.0, noise=0.0,
+                        gland_contrast=False, rim_attenuation=False)
     x = torch.zeros(2, 3, 8, 8)
     x[:, :, 1, 0] = 1.0           # near the probe face, left column
     y = (x[:, :1] > 0).float()
@@ -157,6 +162,97 @@ def test_augmentation_moves_mask_with_image():
     xa, ya = apply_augment(x, y, sample_augment(cfg, 1, torch.Generator().manual_seed(1)), clip=2.0)
     com = lambda a: (a[0, 0].nonzero().float().mean(0))  # noqa: E731
     assert torch.allclose(com(xa > 0.5), com(ya > 0.5), atol=0.5)
+
+
+def _gland_scene(b=4, c=3, s=64, radius=14.0, rim=0.0, seed=0):
+    """x (b, c, s, s): speckle-like background 0.3-0.5, a disc 'gland' at 0.7, and ``rim`` added
+    to the pixels 1-2 px outside it (a capsule line); y the disc; d the outside distance (px)."""
+    g = torch.Generator().manual_seed(seed)
+    ii, jj = torch.meshgrid(torch.arange(s, dtype=torch.float32), torch.arange(s, dtype=torch.float32), indexing="ij")
+    r = torch.hypot(ii - s / 2, jj - s / 2)
+    y = (r <= radius).float()[None, None].repeat(b, 1, 1, 1)
+    x = 0.3 + 0.2 * torch.rand(b, c, s, s, generator=g)
+    x = torch.where(y > 0, 0.7 + 0.1 * torch.rand(b, c, s, s, generator=g), x)
+    from scipy.ndimage import distance_transform_edt
+
+    d = torch.from_numpy(distance_transform_edt(y[0, 0].numpy() == 0)).float()
+    x = x + rim * ((d >= 1) & (d <= 2)).float()
+    return x, y, d
+
+
+def test_label_augmentation_replays_and_off_draws_nothing():
+    x, y, _ = _gland_scene()
+    full = AugmentConfig()
+    p1 = sample_augment(full, 4, torch.Generator().manual_seed(5))
+    p2 = sample_augment(full, 4, torch.Generator().manual_seed(5))
+    a1, a2 = apply_augment(x, y, p1, clip=2.0), apply_augment(x, y, p2, clip=2.0)
+    assert torch.equal(a1[0], a2[0]) and torch.equal(a1[1], a2[1])
+    off = AugmentConfig(gland_contrast=False, rim_attenuation=False)
+    g_on, g_off = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    p_on, p_off = sample_augment(full, 4, g_on), sample_augment(off, 4, g_off)
+    for k in ("flip", "zoom", "shift", "gain", "ramp", "gamma", "noise", "seed"):  # drawn first, unchanged
+        assert torch.equal(torch.as_tensor(p_on[k]), torch.as_tensor(p_off[k])), k
+    assert (p_off["contrast"] == 1).all() and (p_off["rim"] == 0).all()
+    # off draws nothing more: the next draw is the one after the global parameters
+    ref = torch.Generator().manual_seed(5)
+    sample_augment(AugmentConfig(gland_contrast=False, rim_attenuation=False, noise=0.3), 4, ref)
+    assert torch.equal(torch.rand(3, generator=g_off), torch.rand(3, generator=ref))
+    assert not torch.equal(torch.rand(3, generator=g_on), torch.rand(3, generator=torch.Generator().manual_seed(5)))
+    # all off (global too): the frames come back as they were
+    none = AugmentConfig(**LABEL_ONLY, gland_contrast=False, rim_attenuation=False)
+    xa, ya = apply_augment(x, y, sample_augment(none, 4, torch.Generator().manual_seed(0)), clip=2.0)
+    assert torch.equal(xa, x) and torch.equal(ya, y)
+    with pytest.raises(ValueError, match="contrast"):
+        AugmentConfig(contrast=(0.0, 1.5))
+
+
+def test_gland_contrast_scales_the_gland_by_the_drawn_factor():
+    cfg = AugmentConfig(**LABEL_ONLY, p_contrast=1.0, rim_attenuation=False)
+    many = sample_augment(cfg, 2000, torch.Generator().manual_seed(1))["contrast"]
+    assert 0.5 <= many.min() < 0.55 and 1.55 < many.max() <= 1.6      # darker and brighter
+    assert abs(float(torch.log(many).mean()) - (np.log(0.5) + np.log(1.6)) / 2) < 0.03   # log-uniform
+    half = sample_augment(AugmentConfig(p_contrast=0.5), 2000, torch.Generator().manual_seed(1))["contrast"]
+    assert 0.45 < float((half != 1).float().mean()) < 0.55
+    x, y, d = _gland_scene(b=3)
+    p = sample_augment(cfg, 3, torch.Generator().manual_seed(2))
+    p["contrast"] = torch.tensor([0.5, 1.0, 1.6])
+    xa, ya = apply_augment(x, y, p, clip=2.0)
+    assert torch.equal(ya, y)                                          # the mask is not touched
+    from scipy.ndimage import distance_transform_edt
+
+    inner = torch.from_numpy(distance_transform_edt(y[0, 0].numpy() > 0)).float() >= 6
+    outer = d >= 6
+    for i, f in enumerate((0.5, 1.0, 1.6)):
+        for ch in range(3):                                            # every neighbour channel alike
+            ratio = xa[i, ch][inner].mean() / x[i, ch][inner].mean()
+            assert abs(float(ratio) - f) < 1e-3
+            assert torch.allclose(xa[i, ch][outer], x[i, ch][outer], atol=1e-4)   # surroundings kept
+    edge = (d >= 1) & (d <= 2)                                         # a soft edge, not a step
+    assert 0.5 < float((xa[0, 0][edge] / x[0, 0][edge]).mean()) < 0.99
+
+
+def test_rim_attenuation_lowers_the_capsule_line_to_the_background():
+    cfg = AugmentConfig(**LABEL_ONLY, gland_contrast=False, p_rim=1.0)
+    x, y, d = _gland_scene(b=3, rim=0.8)
+    p = sample_augment(cfg, 3, torch.Generator().manual_seed(3))
+    p["rim"] = torch.tensor([0.0, 0.5, 1.0])
+    xa, ya = apply_augment(x, y, p, clip=2.0)
+    assert torch.equal(ya, y) and torch.equal(xa[0], x[0])             # strength 0: unchanged
+    ring, bg = (d >= 1) & (d <= 2), (d >= 5) & (d <= 9)
+    before = float(x[2, 1][ring].mean())                               # 0.4 + 0.8
+    back = float(x[2, 1][bg].mean())                                   # about 0.4
+    half, full = float(xa[1, 1][ring].mean()), float(xa[2, 1][ring].mean())
+    assert abs(full - back) < 0.05 * back                              # strength 1: the background's level
+    assert abs(half - (before + back) / 2) < 0.1 * before              # strength 0.5: half way
+    for ch in range(3):                                                # the same in every channel
+        assert float(xa[2, ch][ring].mean()) < 0.5 * float(x[2, ch][ring].mean())
+    keep = (d == 0) | (d > 3)                                          # gland and background untouched
+    assert torch.allclose(xa[1:, :, keep], x[1:, :, keep])
+    tex = xa[2, 1][ring] / x[2, 1][ring]                               # the rim's own speckle is kept
+    assert float(tex.std() / tex.mean()) < 0.1
+    # an empty mask (a frame beyond the gland): nothing changes
+    xe, ye = apply_augment(x, torch.zeros_like(y), p, clip=2.0)
+    assert torch.equal(xe, x) and not ye.any()
 
 
 def test_time_limit_stops_after_an_epoch(tmp_path, tiny_config):
