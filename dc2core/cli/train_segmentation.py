@@ -51,6 +51,17 @@ def configure(p) -> None:
     p.add_argument("--max-minutes", type=POS_FLOAT, default=None,
                    help="stop after the epoch that passes this wall time (the best epoch so far is kept)")
     p.add_argument("--seed", type=NONNEG_INT, default=0)
+    import argparse
+
+    from ..segmentation.augment import AugmentConfig
+
+    on = lambda v: "on" if v else "off"  # noqa: E731
+    p.add_argument("--gland-contrast", action=argparse.BooleanOptionalAction, default=AugmentConfig.gland_contrast,
+                   help="augmentation: scale the intensity inside the (soft-edged) true mask by a random factor, "
+                        f"darker or brighter than the surroundings (default {on(AugmentConfig.gland_contrast)})")
+    p.add_argument("--rim-attenuation", action=argparse.BooleanOptionalAction, default=AugmentConfig.rim_attenuation,
+                   help="augmentation: pull the bright rim just outside the true mask (the capsule line) towards "
+                        f"the local background (default {on(AugmentConfig.rim_attenuation)})")
     p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--overwrite", action="store_true", help="write into an existing RUN folder")
@@ -65,6 +76,7 @@ def run(args) -> int:
 
     setup_torch(args.threads)
     from ..segmentation import SegConfig
+    from ..segmentation.augment import AugmentConfig
     from ..segmentation.predict import DEFAULT_TEMPORAL_SIGMA
     from ..segmentation.train import SegTrainConfig, train_segmentation
 
@@ -72,7 +84,8 @@ def run(args) -> int:
         cfg = None if args.init else _config(SegConfig, args)
         tc = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          samples_per_epoch=args.samples_per_epoch, max_minutes=args.max_minutes,
-                         temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma)
+                         temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma,
+                         augment=AugmentConfig(gland_contrast=args.gland_contrast, rim_attenuation=args.rim_attenuation))
     except ValueError as e:
         from ..errors import DC2Error
 

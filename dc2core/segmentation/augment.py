@@ -38,7 +38,8 @@ class AugmentConfig:
     p_contrast: float = 0.6       # probability of a gland contrast change
     contrast: tuple[float, float] = (0.5, 1.6)  # its factor, log-uniform in this range
     edge_px: float = 1.5          # Gaussian sigma of the soft mask edge, pixels (of the S x S input)
-    rim_attenuation: bool = True  # label-conditioned: pull the capsule rim towards the background
+    rim_attenuation: bool = False  # label-conditioned: pull the capsule rim towards the background (off:
+    #                               measured to move the predicted boundary outwards, docs/segmentation.md)
     p_rim: float = 0.5            # probability of a rim attenuation
     rim_px: int = 3               # the rim: this many pixels outside the mask boundary
     background_px: float = 4.0    # Gaussian sigma of the local background (and rim) means, pixels

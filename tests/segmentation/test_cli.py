@@ -22,6 +22,21 @@ def test_cli_trains_one_epoch_and_writes_a_checkpoint(tmp_path, capsys):
     assert m.provenance["n_train_sweeps"] == 2
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["val"]["n_patients"] == 1
+    from dc2core.segmentation.augment import AugmentConfig
+
+    assert m.provenance["augment"]["gland_contrast"] == AugmentConfig.gland_contrast   # the defaults, recorded
+    assert m.provenance["augment"]["rim_attenuation"] == AugmentConfig.rim_attenuation
+
+
+def test_cli_switches_the_label_augmentation(tmp_path, capsys):
+    data = masked_dataset(tmp_path / "data")
+    out = tmp_path / "run"
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
+               "--channels", "4,8,16", "--batch-size", "4", "--threads", "1", "--progress-format", "none",
+               "--no-gland-contrast", "--rim-attenuation"])
+    assert rc == 0
+    aug = json.loads((out / "metrics.json").read_text())["train"]["augment"]
+    assert aug["gland_contrast"] is False and aug["rim_attenuation"] is True and aug["contrast"] == [0.5, 1.6]
     # the same RUN again is refused, with one line and exit code 2
     rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
                "--channels", "4,8,16", "--progress-format", "none"])

@@ -182,7 +182,7 @@ def _gland_scene(b=4, c=3, s=64, radius=14.0, rim=0.0, seed=0):
 
 def test_label_augmentation_replays_and_off_draws_nothing():
     x, y, _ = _gland_scene()
-    full = AugmentConfig()
+    full = AugmentConfig(gland_contrast=True, rim_attenuation=True)
     p1 = sample_augment(full, 4, torch.Generator().manual_seed(5))
     p2 = sample_augment(full, 4, torch.Generator().manual_seed(5))
     a1, a2 = apply_augment(x, y, p1, clip=2.0), apply_augment(x, y, p2, clip=2.0)
@@ -232,7 +232,7 @@ def test_gland_contrast_scales_the_gland_by_the_drawn_factor():
 
 
 def test_rim_attenuation_lowers_the_capsule_line_to_the_background():
-    cfg = AugmentConfig(**LABEL_ONLY, gland_contrast=False, p_rim=1.0)
+    cfg = AugmentConfig(**LABEL_ONLY, gland_contrast=False, rim_attenuation=True, p_rim=1.0)
     x, y, d = _gland_scene(b=3, rim=0.8)
     p = sample_augment(cfg, 3, torch.Generator().manual_seed(3))
     p["rim"] = torch.tensor([0.0, 0.5, 1.0])
