@@ -93,9 +93,11 @@ _WORKER: dict = {}
 
 
 def _init_worker(threads: int, options):
-    from .runtime import setup_torch
+    import os
 
-    setup_torch(threads)
+    # Each worker's share of the cores, for ONNX Runtime's sessions and (when a network runs
+    # through torch) setup_torch; torch itself is imported only if a network needs it.
+    os.environ["DC2_THREADS"] = str(threads)
     from .estimators import load_estimator
 
     o = options
