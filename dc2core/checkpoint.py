@@ -106,8 +106,25 @@ def read_model_meta(path) -> dict:
     return _check_meta((safetensors_header(path).get("__metadata__") or {}).get("dc2"), Path(path))
 
 
+class _Windows:
+    """What both motion-model classes share: N and S from the config, and the window check."""
+
+    @property
+    def n_frames(self) -> int:
+        return self.config.model.n_frames
+
+    @property
+    def size(self) -> int:
+        return self.config.model.size
+
+    def _check_windows(self, shape) -> None:
+        if len(shape) != 5 or tuple(shape[1:]) != (1, self.n_frames, self.size, self.size):
+            raise ModelError(f"this model takes (B, 1, {self.n_frames}, {self.size}, {self.size}) windows, "
+                             f"got {tuple(shape)}", path=self.path)
+
+
 @dataclass
-class MotionModel:
+class MotionModel(_Windows):
     """A loaded motion network with its configuration.
 
     Attributes:
@@ -129,22 +146,12 @@ class MotionModel:
     backend: str = "torch"
     backend_note: str | None = None  # why not ONNX Runtime (load_inference_model), None if torch was chosen
 
-    @property
-    def n_frames(self) -> int:
-        return self.config.model.n_frames
-
-    @property
-    def size(self) -> int:
-        return self.config.model.size
-
     def predict(self, windows) -> np.ndarray:
         """(B, 1, N, S, S) float32 array or tensor -> (B, 6) mean motion [mm, deg]."""
         import torch
 
         x = torch.as_tensor(windows, dtype=torch.float32)
-        if x.ndim != 5 or tuple(x.shape[1:]) != (1, self.n_frames, self.size, self.size):
-            raise ModelError(f"this model takes (B, 1, {self.n_frames}, {self.size}, {self.size}) windows, "
-                             f"got {tuple(x.shape)}", path=self.path)
+        self._check_windows(x.shape)
         x = x.to(self.device)
         from .models import use_channels_last
 
@@ -160,7 +167,7 @@ class MotionModel:
 
 
 @dataclass
-class OnnxMotionModel:
+class OnnxMotionModel(_Windows):
     """A motion network run by ONNX Runtime (:mod:`dc2core.onnx_inference`), with the same
     attributes and :meth:`predict` as :class:`MotionModel` but no torch module."""
 
@@ -173,20 +180,10 @@ class OnnxMotionModel:
     device: str = "cpu"
     backend: str = "onnxruntime"
 
-    @property
-    def n_frames(self) -> int:
-        return self.config.model.n_frames
-
-    @property
-    def size(self) -> int:
-        return self.config.model.size
-
     def predict(self, windows) -> np.ndarray:
         """(B, 1, N, S, S) float32 array -> (B, 6) mean motion [mm, deg]."""
         x = np.ascontiguousarray(windows, dtype=np.float32)
-        if x.ndim != 5 or tuple(x.shape[1:]) != (1, self.n_frames, self.size, self.size):
-            raise ModelError(f"this model takes (B, 1, {self.n_frames}, {self.size}, {self.size}) windows, "
-                             f"got {tuple(x.shape)}", path=self.path)
+        self._check_windows(x.shape)
         out = self.session.run(None, {self.session.get_inputs()[0].name: x})[0]
         return out.astype(np.float64) * self.label_scale
 
@@ -226,6 +223,15 @@ def model_from_state(meta: dict, state: dict, *, device="cpu", path=None) -> Mot
                        provenance=meta.get("provenance", {}), path=None if path is None else Path(path))
 
 
+def _as_asked(model, n_frames, size, path):
+    """``model``, or ModelError when it is for another N or S than asked for (None: any)."""
+    if n_frames is not None and model.n_frames != n_frames:
+        raise ModelError(f"model takes N={model.n_frames} frames, N={n_frames} was asked for", path=path)
+    if size is not None and model.size != size:
+        raise ModelError(f"model takes S={model.size} pixels, S={size} was asked for", path=path)
+    return model
+
+
 def load_motion_model(path=None, device="cpu", *, n_frames: int | None = None, size: int | None = None) -> MotionModel:
     """Load a motion model file (None = the bundled ``dc2core/weights/dc2net_small.safetensors``).
 
@@ -245,11 +251,7 @@ def load_motion_model(path=None, device="cpu", *, n_frames: int | None = None, s
                              "RUN_DIR/best.safetensors as the model", path=path)
     meta, state = read_model_file(path)
     model = model_from_state(meta, state, device=device, path=path)
-    if n_frames is not None and model.n_frames != n_frames:
-        raise ModelError(f"model takes N={model.n_frames} frames, N={n_frames} was asked for", path=path)
-    if size is not None and model.size != size:
-        raise ModelError(f"model takes S={model.size} pixels, S={size} was asked for", path=path)
-    return model
+    return _as_asked(model, n_frames, size, path)
 
 
 def load_inference_model(path=None, device="auto", *, n_frames: int | None = None, size: int | None = None):
@@ -274,11 +276,7 @@ def load_inference_model(path=None, device="auto", *, n_frames: int | None = Non
     cfg, scale = _model_parts(meta, p)
     model = OnnxMotionModel(session=sess, config=cfg, label_scale=scale, training_data=meta.get("training_data", {}),
                             provenance=meta.get("provenance", {}), path=p)
-    if n_frames is not None and model.n_frames != n_frames:
-        raise ModelError(f"model takes N={model.n_frames} frames, N={n_frames} was asked for", path=p)
-    if size is not None and model.size != size:
-        raise ModelError(f"model takes S={model.size} pixels, S={size} was asked for", path=p)
-    return model
+    return _as_asked(model, n_frames, size, p)
 
 
 def save_resume_state(path, *, net, optimizer, scheduler, epoch: int, step: int, best: float,

@@ -28,8 +28,7 @@ import numpy as np
 
 from .errors import DC2Error, ModelError
 
-__all__ = ["BACKENDS", "onnx_companion", "wants_onnx", "open_session", "safetensors_header", "export_model",
-           "sha256_file"]
+__all__ = ["BACKENDS", "onnx_companion", "wants_onnx", "open_session", "safetensors_header", "export_model"]
 
 BACKENDS = ("auto", "torch", "onnx")
 #: The ONNX opset of the exports (ONNX Runtime >= 1.12 runs it).
@@ -40,16 +39,6 @@ _SHA_KEY = "dc2_source_sha256"
 def onnx_companion(path) -> Path:
     """Where the export of a network file lives: ``X.safetensors`` -> ``X.onnx``."""
     return Path(path).with_suffix(".onnx")
-
-
-def sha256_file(path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def backend_choice() -> str:
@@ -135,8 +124,10 @@ def open_session(source, *, threads: int | None = None):
     except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for damaged files
         raise ModelError(f"not a readable ONNX export ({type(e).__name__}: {e}); delete it or run "
                          f"`dc2 export-onnx` again", path=export) from e
+    from .segmentation.model import file_sha256
+
     made_from = sess.get_modelmeta().custom_metadata_map.get(_SHA_KEY)
-    if made_from != sha256_file(source):
+    if made_from != file_sha256(source):
         return None, (f"{export.name} was exported from other weights than {Path(source).name} "
                       f"(run `dc2 export-onnx {Path(source).name}` again)")
     return sess, None
@@ -209,6 +200,7 @@ def export_model(path, out=None, *, overwrite: bool = True) -> Path:
     import torch
 
     from .io.outputs import atomic_file
+    from .segmentation.model import file_sha256
 
     buf = io.BytesIO()
     with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
@@ -217,7 +209,7 @@ def export_model(path, out=None, *, overwrite: bool = True) -> Path:
                           dynamic_axes={inp: {0: "batch"}, outp: {0: "batch"}}, dynamo=False,
                           do_constant_folding=True)
     proto = onnx.load_from_string(buf.getvalue())
-    for key, value in ((_SHA_KEY, sha256_file(path)), ("dc2_source", path.name), ("dc2_format", fmt)):
+    for key, value in ((_SHA_KEY, file_sha256(path)), ("dc2_source", path.name), ("dc2_format", fmt)):
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     with atomic_file(out, overwrite=overwrite) as tmp:

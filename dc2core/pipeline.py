@@ -188,17 +188,13 @@ def _start_writing(out_dir, opts: Options, volume, seg, *, coverage: bool):
         return None
     from .report import OutputWriter
 
-    writer = OutputWriter(out_dir, fmt=opts.fmt, overwrite=opts.overwrite)
-    try:
-        writer.images(volume, seg.labelmap, coverage=coverage)
-    except BaseException as e:
-        writer.abort(e)
-        raise
-    return writer
+    return OutputWriter.start(out_dir, volume, seg.labelmap, fmt=opts.fmt, overwrite=opts.overwrite,
+                              coverage=coverage)
 
 
-def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, progress, writer=None,
-            **write) -> Reconstruction:
+def _finish(rec: Reconstruction, sweep, out_dir, clock: _Clock, progress, writer, *, trajectory: bool) -> Reconstruction:
+    """The trust verdict and timings, then the outputs through ``writer`` (from
+    :func:`_start_writing`; None exactly when there is no ``out_dir``)."""
     from .trust import verdict
 
     try:
@@ -208,12 +204,9 @@ def _finish(rec: Reconstruction, sweep, opts: Options, out_dir, clock: _Clock, p
         if writer is not None:
             writer.abort(e)
         raise
-    if out_dir is not None:
-        from .report import write_outputs
-
+    if writer is not None:
         progress.stage("write")
-        rec.files = write_outputs(rec, sweep, out_dir, fmt=opts.fmt, overwrite=opts.overwrite, writer=writer,
-                                  **write)
+        rec.files = writer.finish(rec, sweep, trajectory=trajectory)
         rec.out_dir = Path(out_dir)
     progress.close()
     return rec
@@ -315,7 +308,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
         if writer is not None:
             writer.abort(e)
         raise
-    return _finish(rec, sweep, opts, out_dir, clock, progress, writer=writer, trajectory=True)
+    return _finish(rec, sweep, out_dir, clock, progress, writer, trajectory=True)
 
 
 def _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts: Options, clock: _Clock) -> Reconstruction:
@@ -376,4 +369,4 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
             writer.abort(e)
         raise
     rec = Reconstruction(volume=volume, segmentation=seg.labelmap, poses=sweep.poses, motion=None, report=report)
-    return _finish(rec, sweep, opts, out_dir, clock, progress, writer=writer, trajectory=False)
+    return _finish(rec, sweep, out_dir, clock, progress, writer, trajectory=False)

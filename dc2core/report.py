@@ -111,6 +111,18 @@ class OutputWriter:
         self._jobs = []  # (role, file name, future)
         self._open = True
 
+    @classmethod
+    def start(cls, out_dir, volume, segmentation=None, *, fmt: str = "nii.gz", overwrite: bool = False,
+              coverage: bool = False) -> "OutputWriter":
+        """A writer with :meth:`images` under way (the staging folder removed if that fails)."""
+        writer = cls(out_dir, fmt=fmt, overwrite=overwrite)
+        try:
+            writer.images(volume, segmentation, coverage=coverage)
+        except BaseException as e:
+            writer.abort(e)
+            raise
+        return writer
+
     def _submit(self, role: str, name: str, write) -> None:
         self._jobs.append((role, name, self._pool.submit(write, self.stage / name)))
 
@@ -166,21 +178,14 @@ class OutputWriter:
 
 
 def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool = False,
-                  coverage: bool = False, trajectory: bool = True, writer: OutputWriter | None = None) -> dict:
-    """Write a :class:`~dc2core.pipeline.Reconstruction` into ``out_dir`` atomically.
+                  coverage: bool = False, trajectory: bool = True) -> dict:
+    """Write a :class:`~dc2core.pipeline.Reconstruction` into ``out_dir`` atomically (an
+    :class:`OutputWriter` in one go).
 
     Files: ``volume.<fmt>``, ``segmentation.<fmt>`` (when there is one), ``coverage.<fmt>``
     (``coverage=True``), ``trajectory.csv`` and ``trajectory.igs.mha`` (``trajectory=True``), and
     ``report.json`` last. The files are written two at a time (their compression runs outside
-    the GIL). ``writer``: an :class:`OutputWriter` whose images were already started (``out_dir``,
-    ``fmt``, ``overwrite`` and ``coverage`` are then its own). Returns {role: file name}, also put
-    in ``rec.report["files"]``.
+    the GIL). Returns {role: file name}, also put in ``rec.report["files"]``.
     """
-    if writer is None:
-        writer = OutputWriter(out_dir, fmt=fmt, overwrite=overwrite)
-        try:
-            writer.images(rec.volume, rec.segmentation, coverage=coverage)
-        except BaseException as e:
-            writer.abort(e)
-            raise
+    writer = OutputWriter.start(out_dir, rec.volume, rec.segmentation, fmt=fmt, overwrite=overwrite, coverage=coverage)
     return writer.finish(rec, sweep, trajectory=trajectory)

@@ -112,13 +112,27 @@ def test_segmentation_export_predicts_as_torch(tiny_seg, monkeypatch):
         load_segmentation_model(tiny_seg, backend="tensorflow")
 
 
-def test_bundled_exports_match_their_weights():
-    """Retraining a bundled network without `dc2 export-onnx` again fails here, not silently slower."""
+def test_bundled_exports_match_their_weights(monkeypatch):
+    """Retraining a bundled network without `dc2 export-onnx` again fails here, not silently slower;
+    and the shipped exports give the torch networks' outputs (docs/model.md: 1e-6 mm/deg, 2e-5 logits)."""
+    import torch
+
+    from dc2core.segmentation import load_segmentation_model
     from dc2core.segmentation.model import BUNDLED as SEG
 
+    monkeypatch.delenv("DC2_BACKEND", raising=False)
     for weights in (BUNDLED, SEG):
         sess, why = open_session(weights, threads=1)
         assert sess is not None, why
+    x = _windows(load_motion_model(), b=8, seed=1)
+    np.testing.assert_allclose(load_inference_model(device="cpu").predict(x), load_motion_model().predict(x),
+                               atol=1e-6, rtol=0)
+    seg_t, seg_o = load_segmentation_model(), load_segmentation_model(backend="auto")
+    c = seg_t.config
+    xs = np.random.default_rng(2).random((8, c.in_channels, c.size, c.size), dtype=np.float32)
+    with torch.inference_mode():
+        ref = seg_t.net(torch.from_numpy(xs)).numpy()
+    np.testing.assert_allclose(seg_o.onnx.run(xs), ref, atol=2e-5, rtol=0)
 
 
 def test_export_cli_refuses_existing_and_foreign(tiny_model, tmp_path):
