@@ -9,7 +9,7 @@ SLICER_VENV := .venv-slicer
 SLICER_STAMP := $(SLICER_VENV)/.installed
 export OMP_WAIT_POLICY := PASSIVE
 
-.PHONY: install install-slicer-test demo test bench benchmark weights clean
+.PHONY: install install-slicer-test demo test bench benchmark weights weights-speckle clean
 
 install: $(STAMP)
 
@@ -49,6 +49,14 @@ weights: install
 	    --epochs $(or $(EPOCHS),16) --seed 0 --out runs/bundled
 	cp runs/bundled/best.safetensors dc2core/weights/dc2net_small.safetensors
 	$(BIN)/dc2 export-onnx --overwrite dc2core/weights/dc2net_small.safetensors
+
+# The bundled speckle-net (learned out-of-plane motion on native-resolution patches, issue #13;
+# dc2core/weights/README.md): its data (36 simulated sweeps of 480 x 640) and dc2 train-speckle.
+SPECKLE_WORK ?= benchmark-work/speckle
+weights-speckle: install
+	$(BIN)/python -m benchmarks.speckle_net --work $(SPECKLE_WORK) --out $(SPECKLE_WORK)/unused.md --train-only
+	$(BIN)/python -c "import shutil; [shutil.copyfile('$(SPECKLE_WORK)/speckle-net/speckle' + s, 'dc2core/weights/speckle_net' + s) for s in ('.safetensors', '.json')]"
+	$(BIN)/python -c "import json, pathlib; p = pathlib.Path('dc2core/weights/speckle_net.json'); d = json.loads(p.read_text()); d['weights'] = 'speckle_net.safetensors'; p.write_text(json.dumps(d, indent=2))"
 
 clean:
 	rm -rf $(VENV) $(SLICER_VENV) demo-output .pytest_cache

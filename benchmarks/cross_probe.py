@@ -97,17 +97,27 @@ def run_family(family, other, cal, test, models, args) -> tuple[dict, dict]:
     cal_sweeps = [read(p) for p in cal]
     lin = LinearMotion()
     lin.fit(cal_sweeps)
-    estimators = {
-        "registration (in-plane only)": RegistrationEstimator(),
-        f"hybrid, 1 {family} sweep": load_estimator(models[(family, 1)]),
-        f"hybrid, {args.calibration} {family} sweeps": load_estimator(models[(family, args.calibration)]),
-        f"hybrid, {args.calibration} {other} sweeps (uncalibrated)": load_estimator(models[(other, args.calibration)]),
-        f"linear, {args.calibration} {family} sweeps": lin,
-        "DC2-Net (bundled network alone)": load_estimator(BUNDLED),
-        "DC2-Net + registration in-plane (bundled default)": load_estimator(None),
-    }
+    estimators = {"registration (in-plane only)": RegistrationEstimator()}
+    if not args.only_speckle:
+        estimators.update({
+            f"hybrid, 1 {family} sweep": load_estimator(models[(family, 1)]),
+            f"hybrid, {args.calibration} {family} sweeps": load_estimator(models[(family, args.calibration)]),
+            f"hybrid, {args.calibration} {other} sweeps (uncalibrated)": load_estimator(models[(other, args.calibration)]),
+        })
+    estimators[f"linear, {args.calibration} {family} sweeps"] = lin
+    if not args.only_speckle:
+        estimators["DC2-Net (bundled network alone)"] = load_estimator(BUNDLED)
+    estimators["DC2-Net + registration in-plane (bundled default)"] = load_estimator(None)
     if (family, "ft") in models:
         estimators[f"DC2-Net fine-tuned, {args.calibration} {family} sweeps"] = load_estimator(models[(family, "ft")])
+    if args.speckle:
+        estimators["speckle-net (uncalibrated)"] = load_estimator(args.speckle)
+        for n in sorted({1, args.calibration}):
+            estimators[f"speckle-net, {n} {family} sweep{'s' if n > 1 else ''}"] = load_estimator(
+                models[(family, "speckle", n)])
+        if (family, "speckle-ft", args.calibration) in models:
+            estimators[f"speckle-net, {args.calibration} {family} sweeps, network fine-tuned 4 epochs"] = \
+                load_estimator(models[(family, "speckle-ft", args.calibration)])
     rows, seconds = {k: [] for k in estimators}, {k: 0.0 for k in estimators}
     rows["linear, leave-one-out over the test sweeps"] = []
     gaps = 0
@@ -316,6 +326,11 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--workers", type=int, default=1, help="simulation processes (default 1)")
     ap.add_argument("--finetune", action="store_true", help="also fine-tune the bundled DC2-Net with dc2 calibrate --base")
+    ap.add_argument("--speckle", metavar="MODEL.json",
+                    help="also the speckle-net estimator of dc2 train-speckle: as trained, and calibrated by "
+                         "dc2 calibrate --base MODEL.json on 1 and on --calibration sweeps (and fine-tuned on those)")
+    ap.add_argument("--only-speckle", action="store_true",
+                    help="with --speckle: skip the hybrid and DC2-Net rows (reuse an earlier run's figures)")
     ap.add_argument("--registration-study", type=int, default=0, metavar="K",
                     help="only compare registration methods on K test sweeps of the first family (after simulating)")
     ap.add_argument("--registration-sides", action="store_true",
@@ -345,10 +360,20 @@ def main(argv=None) -> int:
         return 0
     models, calib_seconds = {}, {}
     for f, (cal, _) in sets.items():
-        for n in sorted({1, args.calibration}):
+        for n in sorted({1, args.calibration}) if not args.only_speckle else ():
             m = work / f"hybrid-{f}-{n}.json"
             calib_seconds[f"hybrid {f} {n} sweep(s)"] = dc2("calibrate", *cal[:n], "--out", m, "--overwrite")
             models[(f, n)] = m
+        if args.speckle:
+            for n in sorted({1, args.calibration}):
+                m = work / f"speckle-{f}-{n}.json"
+                calib_seconds[f"speckle-net {f} {n} sweep(s)"] = dc2("calibrate", *cal[:n], "--base", args.speckle,
+                                                                      "--out", m, "--overwrite")
+                models[(f, "speckle", n)] = m
+            m = work / f"speckle-{f}-{args.calibration}-ft.json"
+            calib_seconds[f"speckle-net {f} {args.calibration} sweeps fine-tuned"] = dc2(
+                "calibrate", *cal[:args.calibration], "--base", args.speckle, "--out", m, "--overwrite", "--epochs", 4)
+            models[(f, "speckle-ft", args.calibration)] = m
         if args.finetune:
             m = work / f"dc2net-{f}-{args.calibration}.safetensors"
             calib_seconds[f"DC2-Net fine-tune {f} {args.calibration} sweeps"] = dc2(

@@ -29,6 +29,7 @@ REQUIRED = {
     "train-segmentation": ["--data", "D", "--out", "{out}"],
     "live": ["--out", "{out}"],
     "export-onnx": ["M.safetensors"],
+    "train-speckle": ["--data", "D", "--out", "{out}"],
 }
 
 

@@ -4,15 +4,19 @@ from __future__ import annotations
 from ..options import NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
 
 NAME = "calibrate"
+#: Fine-tuning epochs of a speckle-net base by default (docs/results.md, "Cross-probe": the ablation).
+SPECKLE_EPOCHS = 0
 HELP = "adapt motion estimation to your probe from 1-10 tracked sweeps (writes a --model file)"
 DESCRIPTION = """Adapt motion estimation to your probe from 1 to 10 tracked sweeps in any format DC2
 reads (PLUS .igs.mha / .seq.mha, Slicer .seq.nrrd, TUS-REC .h5, or a video / image folder with
 --pixel-spacing and one --poses-csv per sweep). All sweeps must have one frame size and pixel
 spacing (one probe, one depth setting).
 
-Without --base, or with a .json --base: fits the hybrid estimator (in-plane motion by
+Without --base, or with a hybrid .json --base: fits the hybrid estimator (in-plane motion by
 registration, out-of-plane by speckle decorrelation with per-depth curves calibrated on these
-sweeps) and writes MODEL.json. With a .safetensors --base: fine-tunes that motion network on the
+sweeps) and writes MODEL.json. With a speckle-net .json --base (dc2 train-speckle): fine-tunes its
+patch network on these sweeps for --epochs (0: none) and refits its sign, prior and uncertainty on
+them; writes MODEL.json and MODEL.safetensors beside it. With a .safetensors --base: fine-tunes that motion network on the
 sweeps (as dc2 train --init) and writes MODEL.safetensors. Either file is an ordinary --model for
 dc2 reconstruct, dc2 batch and dc2 evaluate, and records in its provenance the sweeps, frame size,
 pixel spacing and probe settings it was calibrated on."""
@@ -25,13 +29,15 @@ def configure(p) -> None:
     p.add_argument("sweeps", nargs="+", metavar="TRACKED_SWEEP", help="tracked sweeps of the probe (1-10)")
     p.add_argument("--out", required=True, help="the model to write: MODEL.json (hybrid) or MODEL.safetensors "
                                                 "(with a .safetensors --base)")
-    p.add_argument("--base", help="start from this model: a hybrid .json (its settings) or a .safetensors network "
-                                  "(fine-tuned)")
+    p.add_argument("--base", help="start from this model: a hybrid .json (its settings), a speckle-net .json "
+                                  "(fine-tuned) or a .safetensors network (fine-tuned)")
     o.add_arguments(p, o.INPUT)  # --pixel-spacing, --calibration, --reference: as every command reads sweeps
     p.add_argument("--poses-csv", nargs="+", metavar="CSV",
                    help="one poses CSV per sweep, in order (per-frame frame_to_world: index + 16 numbers), for "
                         "videos and image folders")
-    p.add_argument("--epochs", type=POS_INT, default=4, help="fine-tuning epochs of a network (default 4)")
+    p.add_argument("--epochs", type=NONNEG_INT, default=None,
+                   help="fine-tuning epochs: of a .safetensors network (default 4), of a speckle-net's patch network "
+                        f"(default {SPECKLE_EPOCHS}; 0: its depth scale and statistics only)")
     p.add_argument("--lr", type=POS_FLOAT, default=None, help="fine-tuning learning rate (default: the preset's)")
     p.add_argument("--seed", type=NONNEG_INT, default=0, help="fine-tuning seed (default 0)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu",
@@ -81,8 +87,15 @@ def run(args) -> int:
         from ..estimators import load_estimator
 
         base_est = load_estimator(base)
-        if base_est.kind != "hybrid":
-            raise DC2Error(f"a .json --base must be a hybrid estimator, found kind {base_est.kind!r}", path=base)
+        if base_est.kind not in ("hybrid", "speckle-net"):
+            raise DC2Error(f"a .json --base must be a hybrid or speckle-net estimator, found kind {base_est.kind!r}",
+                           path=base)
+        if base_est.kind == "speckle-net":
+            check_new_path(out.with_suffix(".safetensors"), overwrite=args.overwrite)
+    if args.epochs is None:
+        args.epochs = 4 if network else SPECKLE_EPOCHS
+    if network and args.epochs < 1:
+        raise DC2Error("--epochs must be >= 1 to fine-tune a network")
     sweeps = _read(args.sweeps, args)
     check_calibration_sweeps(sweeps, args.sweeps)
     progress = Progress(args.progress_format)
@@ -95,6 +108,21 @@ def run(args) -> int:
         finetune_network(base, sweeps, out, epochs=args.epochs, seed=args.seed, lr=args.lr, device=args.device,
                          provenance=prov, progress=progress)
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
+    elif base_est is not None and base_est.kind == "speckle-net":
+        from ..runtime import setup_torch
+        from ..training.speckle import calibrate_speckle
+
+        setup_torch()
+        est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
+                                         progress=progress)
+        trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
+        est.provenance = {**trained, "calibration": {
+            **calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0),
+            "fine_tuning": {k: v for k, v in summary.items() if k != "history"}}}
+        est.save(out)
+        what = (f"speckle-net, patch network fine-tuned for {args.epochs} epochs, depth scale "
+                f"{', '.join(f'{v:.2f}' for v in est.depth_scale)} (sign {est.sign:+.0f}, "
+                f"{100 * est.sign_agreement:.0f} % of the calibration gaps move that way)")
     else:
         from ..estimators.base import save_json
         from ..io.outputs import atomic_file

@@ -11,7 +11,9 @@ method fitted on tracked sweeps), so one ``--model FILE`` works everywhere:
 - ``*.safetensors``: a motion network written by ``dc2 train`` -> :class:`LearnedEstimator`;
 - ``*.json``: a fitted classical estimator (``{"kind": "linear" | "decorrelation" |
   "registration" | "hybrid", ...}``), written by ``dc2 evaluate --method ...``, ``dc2 calibrate``
-  or :meth:`save`; or ``{"kind": "registered", "base": FILE}``: ``FILE``'s out-of-plane motion
+  or :meth:`save`; ``{"kind": "speckle-net", "weights": "NET.safetensors", ...}``: the learned
+  out-of-plane model on native-resolution patches (:mod:`dc2core.estimators.speckle_net`,
+  written by ``dc2 train-speckle`` and ``dc2 calibrate --base``); or ``{"kind": "registered", "base": FILE}``: ``FILE``'s out-of-plane motion
   with in-plane motion by registration (:mod:`dc2core.estimators.registered`).
 
 The default (no file) is :data:`DEFAULT`: the bundled DC2-Net with registration in-plane.
@@ -28,10 +30,11 @@ from .learned import LearnedEstimator
 from .hybrid import HybridEstimator
 from .registered import RegisteredEstimator
 from .registration import RegistrationEstimator
+from .speckle_net import SpeckleNetEstimator
 
 __all__ = ["MotionEstimate", "MotionEstimator", "motion_estimate", "LearnedEstimator", "LinearMotion",
            "SpeckleDecorrelation", "RegistrationEstimator", "HybridEstimator",
-           "RegisteredEstimator", "DEFAULT", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
+           "RegisteredEstimator", "SpeckleNetEstimator", "DEFAULT", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
 
 #: Estimators fitted on tracked sweeps and stored as JSON, by their ``kind``.
 FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation, "registration": RegistrationEstimator,
@@ -54,12 +57,15 @@ def _load_json(path: Path, **network):
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise FileFormatError(f"cannot read a motion estimator: {e}", path=path) from e
     kind = d.get("kind") if isinstance(d, dict) else None
-    kinds = sorted([*FITTED_KINDS, RegisteredEstimator.kind])
+    kinds = sorted([*FITTED_KINDS, RegisteredEstimator.kind, SpeckleNetEstimator.kind])
     if kind not in kinds:
         raise FileFormatError(f"expected a motion-estimator JSON with kind in {kinds}, found {kind!r}", path=path)
     try:
         if kind == RegisteredEstimator.kind:
             est = RegisteredEstimator.from_dict(d, folder=path.parent, **network)
+            est.path = str(path)
+        elif kind == SpeckleNetEstimator.kind:
+            est = SpeckleNetEstimator.from_dict(d, folder=path.parent)
             est.path = str(path)
         else:
             est = FITTED_KINDS[kind].from_dict(d)

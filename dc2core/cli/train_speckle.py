@@ -1,0 +1,82 @@
+"""``dc2 train-speckle``: train the speckle-net estimator (learned out-of-plane motion from
+native-resolution patches, registration in-plane) on tracked sweeps of many probes."""
+from __future__ import annotations
+
+from ..options import NONNEG_INT, POS_FLOAT, POS_INT
+
+NAME = "train-speckle"
+HELP = "train the speckle-net motion estimator on tracked sweeps (writes MODEL.json + MODEL.safetensors)"
+DESCRIPTION = """Train the speckle-net estimator (docs/model.md, "speckle-net"): in-plane motion by
+registration, out-of-plane motion from a small network that reads in-plane-compensated patch pairs at
+about native resolution at known depths and lateral positions and gives each patch's elevational
+distance with its variance. Reads the dataset folders' manifest.csv (dc2 simulate-dataset writes them):
+rows of split val validate (the epoch with the lowest validation loss is kept), every other row trains.
+Writes MODEL.json (settings, sign, prior, uncertainty) and MODEL.safetensors (the network) beside it;
+--model MODEL.json then works in reconstruct, batch, evaluate and live, and dc2 calibrate --base
+MODEL.json adapts it to your probe."""
+
+
+def configure(p) -> None:
+    from ..progress import add_progress_argument
+
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folder(s) with manifest.csv")
+    p.add_argument("--out", required=True, help="the model to write (MODEL.json; the network goes to MODEL.safetensors)")
+    p.add_argument("--epochs", type=POS_INT, default=8, help="training epochs (default 8)")
+    p.add_argument("--lr", type=POS_FLOAT, default=2e-3, help="peak learning rate (default 2e-3, one-cycle)")
+    p.add_argument("--seed", type=NONNEG_INT, default=0, help="seed (default 0)")
+    p.add_argument("--width", type=POS_INT, default=32, help="the network's width (default 32)")
+    p.add_argument("--no-context", action="store_true",
+                   help="no context pooled over the patches of a frame pair (an ablation)")
+    p.add_argument("--max-starts", type=POS_INT, default=None,
+                   help="at most this many frame pairs per separation > 1 and sweep (default: all; neighbours always all)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing MODEL")
+    add_progress_argument(p)
+
+
+def run(args) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    from ..errors import DC2Error
+    from ..io import read_sweep
+    from ..io.manifest import read_manifest
+    from ..io.outputs import check_new_path
+    from ..progress import Progress
+    from ..runtime import setup_torch
+    from ..training.speckle import train_speckle
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise DC2Error("--out must end in .json (the network is written beside it as .safetensors)", path=out)
+    check_new_path(out, overwrite=args.overwrite)
+    check_new_path(out.with_suffix(".safetensors"), overwrite=args.overwrite)
+    rows = [r for d in args.data for r in read_manifest(d)]
+    setup_torch()
+    t0 = time.perf_counter()
+    train = [read_sweep(r["path"], masks=None) for r in rows if r["split"] != "val"]
+    val = [read_sweep(r["path"], masks=None) for r in rows if r["split"] == "val"]
+    prog = Progress(args.progress_format)
+
+    def log(row):
+        if args.progress_format != "none":
+            print(json.dumps(row), flush=True)
+
+    est, summary = train_speckle(train, val, epochs=args.epochs, seed=args.seed, lr=args.lr, width=args.width,
+                                 context=not args.no_context, max_starts=args.max_starts, progress=prog, log=log)
+    prog.close()
+    from .. import __version__
+    from ..checkpoint import machine_description
+
+    est.provenance = {"trained_by": "dc2 train-speckle", "dc2_version": __version__,
+                      "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_description(),
+                      "data": [str(Path(d).resolve()) for d in args.data], "train_sweeps": len(train),
+                      "val_sweeps": len(val), "training": summary,
+                      "pixel_spacing_mm_range": [float(min(s.spacing[0] for s in train)),
+                                                 float(max(s.spacing[0] for s in train))]}
+    if out.exists() and args.overwrite:
+        out.unlink()
+    est.save(out)
+    print(f"dc2 train-speckle: {out}: {len(train)} training, {len(val)} validation sweeps, {summary['train_samples']} "
+          f"frame pairs, {args.epochs} epochs in {time.perf_counter() - t0:.0f} s")
+    return 0

@@ -1,0 +1,465 @@
+"""A learned out-of-plane model on native-resolution speckle (``kind = "speckle-net"``; issue #13).
+
+The hybrid estimator (:mod:`dc2core.estimators.hybrid`) turns each patch's Pearson correlation
+into an elevational distance with curves calibrated on one probe. This estimator keeps its
+frame of work and replaces that one step with a small network that *sees* the speckle:
+
+1. **In-plane** (tx, ty, az) by rigid registration, exactly as the hybrid
+   (:mod:`dc2core.estimators.registration`).
+2. **Patch pairs at (close to) native resolution.** The hybrid's grid of ``n_depths`` x
+   ``n_lateral`` patches of ``patch_mm`` (:func:`~dc2core.estimators.decorrelation.patch_grid`),
+   each resampled to ``patch_px`` x ``patch_px`` pixels (5 mm on 24 pixels: 0.21 mm a pixel, the
+   simulator's native 0.20 mm and finer than the speckle), from frame ``a`` and from frame ``b``
+   warped into ``a``'s frame with the registration (:func:`compensated_patch_pairs`).
+3. **Per-patch distance with its variance.** :class:`SpeckleNet` reads each pair (channels
+   ``a``, ``b``, ``a * b``, ``(a - b)^2`` of the patches standardised one by one) with the
+   patch's position (depth and lateral mm) and the pixel spacing, and a context vector pooled
+   over all patches of the same pair of frames (what the other depths say: the beam's profile);
+   it outputs the mean elevational distance ``|z|`` of the patch centre and the variance of
+   that estimate (trained with a Gaussian negative log-likelihood against the tracked
+   distance). Because the network sees the in-plane speckle size (the pulse length and the
+   lateral beam width), it can relate decorrelation to the beam across probes, which a curve
+   of correlation alone cannot.
+4. **Plane, sign and reversals** as the hybrid: the MAP plane through the signed distances
+   with the training (or calibration) motion's prior, the dominant direction of the training
+   sweeps, and the turns found from frames further apart (the same network on pairs
+   ``c - k``, ``c + k``; it was trained on separations of 1 to 8 frames).
+
+The network is trained by ``dc2 train-speckle`` on tracked sweeps of many simulated probes
+(:mod:`dc2core.training.speckle`) and adapted to a user's probe by ``dc2 calibrate --base
+MODEL.json`` (a few epochs of fine-tuning on the user's tracked sweeps, then the sign, prior and
+uncertainty refitted on them). Stored as ``MODEL.json`` (the settings, the statistics and the
+file name of the weights) beside ``MODEL.safetensors`` (the network), whose SHA-256 the JSON
+records.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DC2Error, FileFormatError
+from .base import MotionEstimate, motion_estimate
+from .classical import plane_to_params
+from .decorrelation import PatchGrid, fit_plane_map, patch_grid, reversal_signs, turn_costs
+from .hybrid import HybridEstimator
+from .registration import params_to_warp, register_sweep, registration_warnings, sweep_field
+
+__all__ = ["SpeckleNetEstimator", "compensated_patch_pairs", "patch_features", "build_network", "SEPARATIONS",
+           "N_FEATURES"]
+
+#: Frame separations the network is trained on: neighbours (1) and the reversal test's pairs
+#: ``c - k``, ``c + k`` for ``k = 1 .. 4``.
+SEPARATIONS = (1, 2, 4, 6, 8)
+#: Per-patch scalar inputs: depth, lateral position (mm / 50), pixel spacing (mm / 0.2), correlation.
+N_FEATURES = 5
+
+
+def _sample_matrix(r: int, c: int, size: tuple[int, int], px: int) -> np.ndarray:
+    """(3, 3) map from output pixels of a ``px`` x ``px`` patch to source pixels (col, row) of the
+    ``size`` patch whose first pixel is (r, c)."""
+    ph, pw = size
+    fx, fy = pw / px, ph / px
+    return np.array([[fx, 0.0, c + 0.5 * fx - 0.5], [0.0, fy, r + 0.5 * fy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def compensated_patch_pairs(a, b, warp, grid: PatchGrid, px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2, px, px) float32 patches of ``a`` and of ``b`` resampled into ``a``'s frame, each
+    standardised (zero mean, unit std; a flat patch stays 0), and (P,) their Pearson correlation
+    (NaN for a flat patch). ``warp``: the (2, 3) pixel warp ``A`` with ``b(q) = a(A q)``."""
+    import cv2
+
+    inv = np.linalg.inv(np.vstack([warp, [0.0, 0.0, 1.0]]))
+    a32, b32 = np.asarray(a, dtype=np.float32), np.asarray(b, dtype=np.float32)
+    out = np.empty((len(grid.top_left), 2, px, px), np.float32)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for k, (r, c) in enumerate(grid.top_left):
+        m = _sample_matrix(int(r), int(c), grid.size, px)
+        out[k, 0] = cv2.warpAffine(a32, m[:2], (px, px), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        out[k, 1] = cv2.warpAffine(b32, (inv @ m)[:2], (px, px), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    out -= out.mean(axis=(2, 3), keepdims=True)
+    sd = out.std(axis=(2, 3), keepdims=True)
+    flat = (sd <= 1e-3).any(axis=1)[:, 0, 0]
+    out /= np.maximum(sd, 1e-3)
+    out[flat] = 0.0
+    rho = (out[:, 0] * out[:, 1]).mean(axis=(1, 2)).astype(np.float64)
+    rho[flat] = np.nan
+    return out, rho
+
+
+def patch_features(grid: PatchGrid, spacing, rho, *, positions: bool = True) -> np.ndarray:
+    """(..., P, N_FEATURES) float32 scalar inputs of every patch (``rho``: (..., P)); without
+    ``positions`` the depth and lateral inputs are 0 (an ablation)."""
+    rho = np.asarray(rho, float)
+    on = 1.0 if positions else 0.0
+    base = np.concatenate([on * grid.centre_mm[:, [1]] / 50.0, on * grid.centre_mm[:, [0]] / 50.0,
+                           np.broadcast_to(np.asarray(spacing, float)[None, :] / 0.2, (len(grid.band), 2))], 1)
+    base = np.broadcast_to(base, rho.shape + (4,))
+    return np.concatenate([base, np.nan_to_num(rho, nan=0.0)[..., None]], -1).astype(np.float32)
+
+
+def build_network(patch_px: int = 24, width: int = 32, context: bool = True):
+    """The :class:`SpeckleNet` torch module (torch imported here, not at module import)."""
+    import torch
+    from torch import nn
+
+    class SpeckleNet(nn.Module):
+        """Per-patch elevational distance and its log-variance from a compensated patch pair.
+
+        Input: ``pairs`` (B, P, 2, px, px), ``feats`` (B, P, N_FEATURES), ``mask`` (B, P) of the
+        patches present. Output: (B, P) distance mm (softplus) and (B, P) log-variance mm^2.
+        """
+
+        def __init__(self):
+            super().__init__()
+            w = width
+            self.conv = nn.Sequential(
+                nn.Conv2d(4, w // 2, 3, padding=1), nn.ReLU(),
+                nn.Conv2d(w // 2, w, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(w, 2 * w, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(2 * w, 2 * w, 3, stride=2, padding=1), nn.ReLU(),
+                nn.AdaptiveAvgPool2d(1), nn.Flatten())
+            self.embed = nn.Sequential(nn.Linear(2 * w + N_FEATURES, 2 * w), nn.ReLU())
+            self.context = context
+            self.head = nn.Sequential(nn.Linear(2 * w * (2 if context else 1) + N_FEATURES, 2 * w), nn.ReLU(),
+                                      nn.Linear(2 * w, 2))
+
+        def forward(self, pairs, feats, mask):
+            b, p = pairs.shape[:2]
+            x = pairs.reshape(b * p, 2, pairs.shape[-2], pairs.shape[-1])
+            a, c = x[:, :1], x[:, 1:]
+            x = torch.cat([a, c, a * c, (a - c) ** 2], 1)
+            f = feats.reshape(b * p, -1)
+            h = self.embed(torch.cat([self.conv(x), f], 1)).reshape(b, p, -1)
+            m = mask.to(h.dtype)[..., None]
+            parts = [h]
+            if self.context:
+                ctx = (h * m).sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp(min=1.0)
+                parts.append(ctx.expand_as(h))
+            out = self.head(torch.cat(parts + [feats], -1))
+            return nn.functional.softplus(out[..., 0]) + 1e-3, out[..., 1].clamp(-12.0, 6.0)
+
+    return SpeckleNet()
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class SpeckleNetEstimator(HybridEstimator):
+    """Registration in-plane + a learned per-patch distance out-of-plane (module docstring).
+
+    Attributes (beyond :class:`HybridEstimator`'s, whose curves it does not use):
+        patch_px: pixels a side of the network's patches.
+        width: the network's width; context: whether it pools a context over the patches;
+        positions: whether it is told each patch's depth and lateral position.
+        compensate: whether frame ``b`` is warped into ``a``'s frame with the registration before
+            the patches are cut (False: the same pixels of both frames; an ablation).
+        weights: the network's state dict (numpy arrays) once loaded or trained.
+        weights_file: the ``.safetensors`` the JSON names (relative to the JSON's folder).
+        weights_sha256: its SHA-256 as recorded when saved.
+        reach_mm: the largest distance of frames ``c - k``, ``c + k`` the reversal test trusts.
+        var_scale: factor on the network's variance (1 after training).
+        depth_scale: per depth row, the factor on the network's distance (its std too) that makes
+            the mean distance match the tracked one on calibration sweeps (empty: 1 everywhere).
+            The elevational beam width of an unseen probe is not in its images (at one wavelength
+            it still depends on the lens's aperture and focus), so an uncalibrated network is off
+            by a factor per depth; ``dc2 calibrate`` measures it.
+    """
+
+    patch_px: int = 24
+    width: int = 32
+    context: bool = True
+    weights: dict | None = field(default=None, repr=False)
+    weights_file: str | None = None
+    weights_sha256: str | None = None
+    reach_mm: float = 1.5
+    var_scale: float = 1.0
+    depth_scale: list = field(default_factory=list)
+    positions: bool = True
+    compensate: bool = True
+    threads: int | None = None
+    kind = "speckle-net"
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._net = None
+
+    # -- the network -------------------------------------------------------------------------
+    def network(self):
+        """The torch module with :attr:`weights` loaded (built once)."""
+        if self._net is None:
+            import torch
+
+            if self.weights is None:
+                raise DC2Error("SpeckleNetEstimator: no network weights (train it with dc2 train-speckle, or load a "
+                               "model file)")
+            net = build_network(self.patch_px, self.width, self.context)
+            net.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in self.weights.items()})
+            net.eval()
+            self._net = net
+        return self._net
+
+    def copy(self) -> "SpeckleNetEstimator":
+        """An independent copy (its own weights; calibration changes only the copy)."""
+        import copy
+
+        c = copy.copy(self)
+        c.weights = None if self.weights is None else {k: np.array(v, copy=True) for k, v in self.weights.items()}
+        c.provenance = copy.deepcopy(self.provenance)
+        c._net = None
+        return c
+
+    def set_weights(self, state_dict) -> None:
+        self.weights = {k: v.detach().cpu().numpy().copy() for k, v in state_dict.items()}
+        self._net = None
+
+    def distances(self, pairs, feats, mask=None, *, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+        """(distance mm, variance mm^2) of (..., P, 2, px, px) patch pairs; NaN where a patch is flat
+        (its correlation feature NaN is passed as ``mask`` False)."""
+        import torch
+
+        from ..runtime import setup_torch
+
+        setup_torch(self.threads)
+        lead = pairs.shape[:-4]
+        p = pairs.shape[-4]
+        x = np.asarray(pairs, np.float32).reshape(-1, p, 2, self.patch_px, self.patch_px)
+        f = np.asarray(feats, np.float32).reshape(-1, p, N_FEATURES)
+        m = np.ones(x.shape[:2], bool) if mask is None else np.asarray(mask, bool).reshape(-1, p)
+        d = np.full(m.shape, np.nan)
+        v = np.full(m.shape, np.nan)
+        net = self.network()
+        with torch.inference_mode():
+            for s in range(0, len(x), batch):
+                mu, lv = net(torch.from_numpy(x[s:s + batch]), torch.from_numpy(f[s:s + batch]),
+                             torch.from_numpy(m[s:s + batch]))
+                d[s:s + batch], v[s:s + batch] = mu.numpy(), np.exp(lv.numpy()) * self.var_scale
+        d[~m], v[~m] = np.nan, np.nan
+        return d.reshape(lead + (p,)), v.reshape(lead + (p,))
+
+    def _scaled(self, d, v, grid: PatchGrid):
+        """``d``, ``v`` (..., P) with :attr:`depth_scale` applied by each patch's depth row."""
+        if not self.depth_scale:
+            return d, v
+        s = np.asarray(self.depth_scale, float)[np.minimum(grid.band, len(self.depth_scale) - 1)]
+        return d * s, v * s ** 2
+
+    # -- measurements ------------------------------------------------------------------------
+    def measure(self, sweep, *, progress=None, keep_patches: bool = False) -> dict:
+        """Registration, patch pairs and the network's distances of every gap and of the reversal
+        test's pairs: ``inplane`` (T-1, 3), ``d``/``v`` (T-1, P), ``dd``/``vv`` (T-2, K, P), ``rho``
+        (T-1, P), the grid and the registration's ``failed`` gaps; with ``keep_patches`` also
+        ``warps`` (T-1, 3, 3) and the sweep's frames (for training)."""
+        sweep.require_frames(2, why="motion estimation")
+        fld = sweep_field(sweep)
+        grid = patch_grid(fld, sweep.spacing, n_depths=self.n_depths, n_lateral=self.n_lateral,
+                          patch_mm=self.patch_mm)
+        reg = register_sweep(sweep.frames, sweep.spacing, fld, self.registration, progress=progress)
+        warps = np.stack([np.vstack([params_to_warp(*p, sweep.spacing), [0.0, 0.0, 1.0]]) if self.compensate
+                          else np.eye(3) for p in reg["params"]])
+        f = sweep.frames
+        g = len(warps)
+        gaps = [compensated_patch_pairs(f[i], f[i + 1], warps[i][:2], grid, self.patch_px) for i in range(g)]
+        pairs = np.stack([x for x, _ in gaps])
+        rho = np.stack([r for _, r in gaps])
+        out = {"inplane": reg["params"], "rho": rho, "grid": grid, "failed": reg["failed"]}
+        feats = patch_features(grid, sweep.spacing, rho, positions=self.positions)
+        out["d"], out["v"] = self._scaled(*self.distances(pairs, feats, np.isfinite(rho)), grid)
+        k_max = self.turn_frames if self.detect_reversals else 0
+        n_c = max(g - 1, 0)
+        pp = np.zeros((n_c, k_max, len(grid.band), 2, self.patch_px, self.patch_px), np.float32)
+        pr = np.full((n_c, k_max, len(grid.band)), np.nan)
+        csum = np.concatenate([np.zeros((1, len(grid.band))), np.cumsum(np.nan_to_num(out["d"]), axis=0)])
+        todo = []
+        for c in range(1, g if k_max else 1):
+            for k in range(1, k_max + 1):
+                if c - k < 0 or c + k > g:
+                    break
+                if (csum[c + k] - csum[c - k]).min() > self.reach_mm:
+                    break  # beyond the reach at every patch: the reversal test ignores these pairs
+                todo.append((c, k))
+        for c, k in todo:
+            a = np.linalg.multi_dot([np.eye(3)] + list(warps[c - k:c + k]))
+            pp[c - 1, k - 1], pr[c - 1, k - 1] = compensated_patch_pairs(f[c - k], f[c + k], a[:2], grid, self.patch_px)
+        if n_c and k_max:
+            out["dd"], out["vv"] = np.full(pr.shape, np.nan), np.full(pr.shape, np.nan)
+            if todo:
+                ci, ki = np.array(todo).T - 1
+                feats = patch_features(grid, sweep.spacing, pr[ci, ki], positions=self.positions)
+                dd, vv = self._scaled(*self.distances(pp[ci, ki], feats, np.isfinite(pr[ci, ki])), grid)
+                out["dd"][ci, ki], out["vv"][ci, ki] = dd, vv
+        else:
+            out["dd"] = out["vv"] = np.zeros((n_c, k_max, len(grid.band)))
+        if keep_patches:
+            out["warps"] = warps
+        return out
+
+    def _estimate(self, meas):
+        n = meas["d"].shape[0]
+        est = np.zeros((n, 6))
+        raw_std = np.zeros((n, 3))
+        blind = []
+        est[:, [0, 1, 5]] = meas["inplane"]
+        signs = self._signs(meas["d"], meas)
+        g = meas["grid"]
+        for i in range(n):
+            d, v = meas["d"][i], meas["v"][i]
+            ok = np.isfinite(d) & np.isfinite(v)
+            if ok.sum() < 3:
+                est[i, 2:5] = self.fallback[2:5]
+                raw_std[i] = np.nan
+                blind.append(i)
+                continue
+            coef, cov = fit_plane_map(signs[i] * d[ok], g.centre_mm[ok, 0], g.centre_mm[ok, 1], v[ok],
+                                      self.prior_mean, self.prior_cov)
+            est[i, 2:5] = plane_to_params(coef)
+            std = np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.array([1.0, 180 / math.pi, 180 / math.pi])
+            raw_std[i] = std[[0, 2, 1]]
+        return est, raw_std, blind, signs
+
+    def _signs(self, d, meas) -> np.ndarray:
+        n = d.shape[0]
+        if not (self.detect_reversals and n > 1 and meas["dd"].shape[1] > 0):
+            return np.full(n, self.sign)
+        on, back = turn_costs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm)
+        return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost)
+
+    def predict(self, sweep, *, progress=None, measured=None) -> MotionEstimate:
+        """Motion of every gap [mm, deg] with its per-gap std (module docstring)."""
+        meas = measured if measured is not None else self.measure(sweep, progress=progress)
+        out, raw_std, blind, signs = self._estimate(meas)
+        std = np.zeros_like(out)
+        std[:, [0, 1, 5]] = self.inplane_rms
+        std[:, 2:5] = raw_std * np.asarray(self.plane_scale)
+        std[blind, 2:5] = self.spread[2:5]
+        warnings = registration_warnings(meas["failed"], len(out))
+        if blind:
+            warnings.append(f"speckle-net: {len(blind)} of {len(out)} gaps had fewer than 3 usable patches; their "
+                            "out-of-plane motion is the training sweeps' mean")
+        turns = (np.nonzero(np.diff(signs) != 0)[0] + 1).tolist()
+        if turns:
+            warnings.append(f"speckle-net: the elevational direction changes {len(turns)} time(s) (at gaps "
+                            f"{turns[:10]}{' ...' if len(turns) > 10 else ''}), found from the frames on either side "
+                            "of each turn")
+        warnings += self._probe_warnings(sweep)
+        return motion_estimate(out, std=std, warnings=warnings,
+                               details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],
+                                        "patch_distance_mm": meas["d"], "elevation_sign": signs, "turns": turns})
+
+    def _probe_warnings(self, sweep) -> list[str]:
+        cal = (self.provenance.get("calibration") or {}).get("pixel_spacing_mm")
+        if cal and not np.allclose(sweep.spacing, cal, rtol=0.05):
+            return [f"speckle-net: this sweep's pixel spacing {tuple(round(float(v), 4) for v in sweep.spacing)} mm "
+                    f"differs from the calibration's {tuple(cal)} mm: the model was adapted to another probe or "
+                    "depth setting"]
+        return []
+
+    # -- statistics of the training / calibration sweeps -------------------------------------
+    def fit_statistics(self, true_params, measured) -> "SpeckleNetEstimator":
+        """The sign, prior, fallback and uncertainty from tracked sweeps' true (T-1, 6) motion and
+        their :meth:`measure` results (the network is left as it is)."""
+        allp = np.concatenate(true_params)
+        self.fallback, self.spread = allp.mean(0).tolist(), allp.std(0).tolist()
+        from ..geometry import params_to_matrix
+
+        coefs, centre = [], []
+        for p, meas in zip(true_params, measured):
+            rel = params_to_matrix(p)
+            g = meas["grid"]
+            pts = np.concatenate([g.centre_mm, np.zeros((len(g.band), 1)), np.ones((len(g.band), 1))], 1)
+            coefs.append(rel[:, 2, [3, 0, 1]])
+            centre.append(np.einsum("tj,pj->tp", rel[:, 2, :], pts).mean(1))  # the patches' mean elevation
+        coefs = np.concatenate(coefs)
+        self.prior_mean = coefs.mean(0).tolist()
+        self.prior_cov = (np.cov(coefs.T) + np.diag([1e-4, 1e-8, 1e-8])).tolist() if len(coefs) > 3 else \
+            np.diag([1.0, 1e-2, 1e-2]).tolist()
+        cz = np.concatenate(centre)
+        self.sign = 1.0 if cz.mean() >= 0 else -1.0
+        self.sign_agreement = float(np.mean(np.sign(cz) == self.sign))
+        err_in, norm_out = [], []
+        for p, meas in zip(true_params, measured):
+            est, raw_std, _, _ = self._estimate(meas)
+            err_in.append(est[:, [0, 1, 5]] - p[:, [0, 1, 5]])
+            ok = np.isfinite(raw_std).all(1)
+            norm_out.append((est[ok][:, 2:5] - p[ok][:, 2:5]) / np.maximum(raw_std[ok], 1e-9))
+        self.inplane_rms = np.sqrt(np.mean(np.concatenate(err_in) ** 2, 0)).tolist()
+        nz = np.concatenate(norm_out)
+        self.plane_scale = (np.sqrt(np.mean(nz ** 2, 0)) if len(nz) else np.ones(3)).tolist()
+        return self
+
+    def fit(self, train_sweeps, *, measured=None):
+        raise DC2Error("a speckle-net estimator is trained by dc2 train-speckle and adapted by dc2 calibrate --base")
+
+    # -- files -------------------------------------------------------------------------------
+    def describe(self) -> dict:
+        return {"kind": self.kind, "n_depths": self.n_depths, "n_lateral": self.n_lateral, "patch_mm": self.patch_mm,
+                "patch_px": self.patch_px, "weights": self.weights_file, "sign": self.sign,
+                "sign_agreement": self.sign_agreement, "provenance": self.provenance}
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        for k in ("curves", "skip_curves", "debias", "smooth_gaps"):
+            d.pop(k, None)
+        d.update({"kind": self.kind, "patch_px": self.patch_px, "width": self.width, "context": self.context,
+                  "weights": self.weights_file, "weights_sha256": self.weights_sha256, "reach_mm": self.reach_mm,
+                  "var_scale": self.var_scale, "depth_scale": list(self.depth_scale),
+                  "positions": self.positions, "compensate": self.compensate})
+        return d
+
+    def save(self, path) -> Path:
+        """Write ``path`` (.json) and the network beside it (``<stem>.safetensors``), both atomically."""
+        from safetensors.numpy import save_file
+
+        from .base import save_json
+
+        path = Path(path)
+        if self.weights is None:
+            raise DC2Error("SpeckleNetEstimator.save: no network weights to save")
+        wpath = path.with_suffix(".safetensors")
+        wpath.parent.mkdir(parents=True, exist_ok=True)
+        tmp = wpath.with_name("." + wpath.name + ".partial")
+        save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp))
+        tmp.replace(wpath)
+        self.weights_file, self.weights_sha256 = wpath.name, _sha256(wpath)
+        return save_json(self.to_dict(), path)
+
+    @classmethod
+    def from_dict(cls, d: dict, *, folder=None) -> "SpeckleNetEstimator":
+        from safetensors.numpy import load_file
+
+        from .registration import RegistrationConfig
+
+        keys = ("n_depths", "n_lateral", "patch_mm", "patch_px", "width", "context", "weights", "sign",
+                "sign_agreement", "prior_mean", "prior_cov", "fallback", "spread", "inplane_rms", "plane_scale",
+                "reach_mm")
+        missing = [k for k in keys if k not in d]
+        if missing:
+            raise DC2Error(f"a speckle-net model needs the keys {keys}, missing {missing}")
+        wpath = Path(folder or ".") / str(d["weights"])
+        if not wpath.is_file():
+            raise FileFormatError("the speckle-net model's network file is missing", path=wpath)
+        if d.get("weights_sha256") and _sha256(wpath) != d["weights_sha256"]:
+            raise FileFormatError("the network file's SHA-256 differs from the one its model JSON records (replaced "
+                                  "or corrupt)", path=wpath)
+        try:
+            weights = load_file(str(wpath))
+        except Exception as e:  # safetensors raises its own error types
+            raise FileFormatError(f"cannot read the speckle-net network: {e}", path=wpath) from e
+        m = cls(registration=RegistrationConfig.from_dict(d.get("registration")),
+                provenance=dict(d.get("provenance") or {}), detect_reversals=bool(d.get("detect_reversals", True)),
+                reversal_penalty=float(d.get("reversal_penalty", 10.0)), back_cost=float(d.get("back_cost", 0.3)),
+                turn_frames=int(d.get("turn_frames", 4)), weights=weights, weights_file=str(d["weights"]),
+                weights_sha256=d.get("weights_sha256"), var_scale=float(d.get("var_scale", 1.0)),
+                depth_scale=[float(v) for v in d.get("depth_scale") or []], positions=bool(d.get("positions", True)),
+                compensate=bool(d.get("compensate", True)),
+                **{k: d[k] for k in keys if k != "weights"})
+        return m

@@ -1,0 +1,156 @@
+"""The speckle-net estimator (registration in-plane + a learned per-patch elevational distance):
+patch pairs, training on frames resampled from a fully developed speckle volume along known
+motions, files, and the commands that write it (dc2 train-speckle, dc2 calibrate --base)."""
+import json
+
+import numpy as np
+import pytest
+from test_hybrid import SHAPE, SMALL, SPACING, gaps, sweep_of, volume  # noqa: F401  (volume: a fixture)
+
+from dc2core.errors import DC2Error, FileFormatError
+from dc2core.estimators import SpeckleNetEstimator, load_estimator
+from dc2core.estimators.decorrelation import patch_grid
+from dc2core.estimators.speckle_net import compensated_patch_pairs, patch_features
+from dc2core.estimators.registration import params_to_warp
+from dc2core.training.speckle import PatchSamples, calibrate_speckle, patch_samples, train_network, train_speckle
+
+torch = pytest.importorskip("torch")
+PX = 16
+
+
+def test_patch_pairs_undo_the_in_plane_motion(volume):  # noqa: F811
+    p = np.zeros((1, 6))
+    p[0, 0], p[0, 5] = 0.6, 1.5  # 3 pixels across, 1.5 degrees in-plane, no elevation
+    s = sweep_of(volume, p)
+    grid = patch_grid(s.field, SPACING, **SMALL)
+    right = params_to_warp(0.6, 0.0, 1.5, SPACING)
+    x, rho = compensated_patch_pairs(s.frames[0], s.frames[1], right, grid, PX)
+    _, rho_wrong = compensated_patch_pairs(s.frames[0], s.frames[1], np.eye(2, 3), grid, PX)
+    assert x.shape == (len(grid.band), 2, PX, PX) and x.dtype == np.float32
+    np.testing.assert_allclose(x.mean((2, 3)), 0, atol=1e-4)
+    np.testing.assert_allclose(x.std((2, 3)), 1, atol=1e-3)
+    assert rho.min() > 0.9 and rho_wrong.mean() < rho.mean() - 0.2
+    flat = np.full(SHAPE, 7.0, np.float32)
+    assert np.isnan(compensated_patch_pairs(flat, flat, right, grid, PX)[1]).all()
+    f = patch_features(grid, SPACING, rho)
+    assert f.shape == (len(grid.band), 5) and np.allclose(f[:, 4], rho)
+
+
+def test_train_network_learns_distance_from_the_patches():
+    """Pairs whose second patch is the first decorrelated by a known amount: the network's
+    distance follows the target (r > 0.9 on held-out pairs) and its variance is finite."""
+    rng = np.random.default_rng(0)
+
+    def make(n):
+        a = rng.normal(size=(n, 4, PX, PX))
+        d = rng.uniform(0.0, 1.0, (n, 4))
+        rho = np.exp(-d ** 2 / 0.5)[..., None, None]
+        b = rho * a + np.sqrt(1 - rho ** 2) * rng.normal(size=a.shape)
+        pairs = np.stack([a, b], 2)
+        pairs = (pairs - pairs.mean((3, 4), keepdims=True)) / pairs.std((3, 4), keepdims=True)
+        feats = np.zeros((n, 4, 5), np.float32)
+        feats[..., 2:4] = 1.0
+        return PatchSamples(pairs.astype(np.float16), feats, np.ones((n, 4), bool), d.astype(np.float32),
+                            np.ones(n, int), np.zeros(n, int))
+
+    est = SpeckleNetEstimator(patch_px=PX, width=16)
+    hist = train_network(est, make(600), make(100), epochs=6, lr=3e-3, batch=32)["history"]
+    assert hist[-1]["val_mae_mm"] < hist[0]["val_mae_mm"]
+    test = make(200)
+    d, v = est.distances(test.pairs.astype(np.float32), test.feats)
+    assert np.corrcoef(d.ravel(), test.target.ravel())[0, 1] > 0.9
+    assert np.isfinite(v).all() and (v > 0).all()
+
+
+@pytest.fixture(scope="module")
+def trained(volume):  # noqa: F811
+    rng = np.random.default_rng(3)
+    train = [sweep_of(volume, gaps(22, rng, tz=(0.05, 0.35), az=0.3)) for _ in range(3)]
+    torch.manual_seed(0)
+    est = SpeckleNetEstimator(patch_px=PX, width=16, **SMALL)
+    est, summary = train_speckle(train, train[:1], epochs=20, lr=3e-3, max_starts=12, batch=8, est=est)
+    return est, summary, train
+
+
+def test_trained_estimator_follows_elevational_steps(volume, trained):  # noqa: F811
+    est, summary, _ = trained
+    assert summary["train_samples"] > 60 and est.sign == 1.0 and 0 < est.reach_mm < 5
+    means = []
+    for step in (0.1, 0.3):
+        p = np.zeros((14, 6))
+        p[:, 2] = step
+        e = est.predict(sweep_of(volume, p).with_(poses=None))
+        assert e.params.shape == (14, 6) and np.isfinite(e.std).all() and (e.std > 0).all()
+        means.append(e.params[:, 2].mean())
+    assert means[1] > 1.4 * means[0] > 0  # three times the motion gives clearly more
+    assert 0.05 < means[0] < 0.2 and 0.15 < means[1] < 0.45
+
+
+def test_files_round_trip_and_are_checked(volume, trained, tmp_path):  # noqa: F811
+    est = trained[0]
+    path = est.save(tmp_path / "m.json")
+    d = json.loads(path.read_text())
+    assert d["kind"] == "speckle-net" and d["weights"] == "m.safetensors" and len(d["weights_sha256"]) == 64
+    back = load_estimator(path)
+    assert isinstance(back, SpeckleNetEstimator) and back.describe()["patch_px"] == PX
+    p = np.zeros((5, 6))
+    p[:, 2] = 0.2
+    s = sweep_of(volume, p).with_(poses=None)
+    np.testing.assert_allclose(back.predict(s).params, est.predict(s).params, atol=1e-9)
+    w = tmp_path / "m.safetensors"
+    w.write_bytes(w.read_bytes()[:-8] + b"\0" * 8)
+    with pytest.raises(FileFormatError, match="SHA-256"):
+        load_estimator(path)
+    w.unlink()
+    with pytest.raises(FileFormatError, match="network file is missing"):
+        load_estimator(path)
+    with pytest.raises(DC2Error, match="train-speckle"):
+        SpeckleNetEstimator().fit([])
+
+
+def test_calibration_fine_tunes_and_refits_on_the_users_sweeps(volume, trained):  # noqa: F811
+    """Sweeps that all go backwards: calibration turns the sign and changes the network; the
+    samples it trains on carry the tracked distances; the base is left as it was."""
+    est = trained[0]
+    rng = np.random.default_rng(9)
+    back = []
+    for _ in range(2):
+        s = sweep_of(volume, gaps(16, rng, tz=(0.1, 0.25)), start_z=2.0)
+        back.append(s.with_(frames=s.frames[::-1].copy(), poses=s.poses[::-1].copy()))
+    x = patch_samples(back[0], est, max_starts=4)
+    one = x.sep == 1
+    assert x.target[one][x.mask[one]].mean() == pytest.approx(0.175, rel=0.3)
+    before = {k: v.copy() for k, v in est.weights.items()}
+    cal, summary = calibrate_speckle(est.copy(), back, epochs=2)
+    assert cal.sign == -1.0 and summary["samples"] > 2 * 15
+    assert any(not np.array_equal(before[k], cal.weights[k]) for k in before)
+    assert all(np.array_equal(before[k], est.weights[k]) for k in before)
+    p = np.zeros((6, 6))
+    p[:, 2] = 0.2
+    assert (cal.predict(sweep_of(volume, p).with_(poses=None)).params[:, 2] < 0).all()
+
+
+def test_depth_scale_is_the_ratio_of_tracked_to_measured_distance(volume, trained):  # noqa: F811
+    """A network that measures half of every depth row's tracked distance (and a third of the
+    deepest) gets the factors 2 and 3; patches beyond the reach do not count."""
+    from dc2core.training.speckle import _depth_scale
+
+    est = trained[0].copy()
+    est.depth_scale = []
+    s = trained[2][0]
+    m = est.measure(s.with_(poses=None))
+    g = m["grid"]
+    rel = np.linalg.inv(s.poses[:-1]) @ s.poses[1:]
+    pts = np.concatenate([g.centre_mm, np.zeros((len(g.band), 1)), np.ones((len(g.band), 1))], 1)
+    z = np.abs(np.einsum("tj,pj->tp", rel[:, 2, :], pts))
+    deepest = g.band == g.band.max()
+    m["d"] = np.where(deepest[None, :], z / 3, z / 2)
+    m["d"][0, :] = est.reach_mm + 1.0  # beyond the reach: ignored
+    scale = _depth_scale(est, [s], [m])
+    assert len(scale) == est.n_depths
+    np.testing.assert_allclose([scale[k] for k in sorted(set(g.band))], [2.0] * (len(set(g.band)) - 1) + [3.0],
+                               rtol=1e-9)
+    est.depth_scale = scale
+    d, v = est._scaled(np.ones((2, len(g.band))), np.ones((2, len(g.band))), g)
+    np.testing.assert_allclose(d[0], np.where(deepest, 3.0, 2.0))
+    np.testing.assert_allclose(v[0], np.where(deepest, 9.0, 4.0))

@@ -1,0 +1,73 @@
+"""dc2 train-speckle and dc2 calibrate --base SPECKLE.json from the command line: real simulated
+sweeps, real files, the model used by dc2 reconstruct in a subprocess; bad inputs refused."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dc2core.cli import main
+from dc2core.estimators import SpeckleNetEstimator, load_estimator
+
+pytest.importorskip("torch")
+SIZE = ["--height", "112", "--width", "144", "--probe-family", "endocavity", "--progress-format", "none"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("spk") / "data"
+    assert main(["simulate-dataset", "--out", str(d), "--patients", "3", "--seed", "11", "--frames", "14", *SIZE]) == 0
+    return d
+
+
+@pytest.fixture(scope="module")
+def model(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "speckle.json"
+    assert main(["train-speckle", "--data", str(dataset), "--out", str(out), "--epochs", "1", "--max-starts", "3",
+                 "--width", "8", "--progress-format", "none"]) == 0
+    return out
+
+
+def test_train_speckle_writes_the_model_and_its_network(model):
+    d = json.loads(model.read_text())
+    assert d["kind"] == "speckle-net" and (model.parent / d["weights"]).is_file()
+    assert d["provenance"]["trained_by"] == "dc2 train-speckle" and d["provenance"]["train_sweeps"] >= 1
+    est = load_estimator(model)
+    assert isinstance(est, SpeckleNetEstimator) and est.width == 8 and len(est.prior_mean) == 3
+    assert sorted(p.name for p in model.parent.iterdir()) == ["speckle.json", "speckle.safetensors"]
+
+
+def test_calibrate_from_the_model_and_reconstruct_with_it(dataset, model, tmp_path, capsys):
+    sweeps = sorted(str(p) for p in dataset.glob("p000[01]_s00.igs.mha"))
+    out = tmp_path / "mine.json"
+    assert main(["calibrate", *sweeps, "--base", str(model), "--out", str(out), "--epochs", "1",
+                 "--progress-format", "none"]) == 0
+    assert "fine-tuned for 1 epochs, depth scale" in capsys.readouterr().out
+    d = json.loads(out.read_text())
+    cal = d["provenance"]["calibration"]
+    assert cal["n_sweeps"] == 2 and cal["base"] == str(model) and cal["fine_tuning"]["epochs"] == 1
+    assert d["provenance"]["trained_by"] == "dc2 train-speckle"  # what it was trained on is kept
+    assert len(d["depth_scale"]) == d["n_depths"] and all(v > 0 for v in d["depth_scale"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "mine.safetensors"]
+    # without --overwrite an existing model (or its network) is refused, nothing changed
+    before = out.read_bytes()
+    assert main(["calibrate", *sweeps, "--base", str(model), "--out", str(out), "--progress-format", "none"]) == 2
+    assert out.read_bytes() == before
+    rec = tmp_path / "rec"
+    third = str(dataset / "p0002_s00.igs.mha")
+    r = subprocess.run([sys.executable, "-m", "dc2core", "reconstruct", third, "--model", str(out), "--out", str(rec),
+                        "--no-segmentation", "--progress-format", "none"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    report = json.loads((rec / "report.json").read_text())
+    assert "speckle-net" in json.dumps(report["estimator"] if "estimator" in report else report)
+
+
+def test_bad_options_are_refused_with_nothing_written(dataset, model, tmp_path, capsys):
+    assert main(["train-speckle", "--data", str(dataset), "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert "must end in .json" in capsys.readouterr().err
+    assert main(["train-speckle", "--data", str(tmp_path), "--out", str(tmp_path / "m.json")]) == 2
+    assert "manifest.csv" in capsys.readouterr().err
+    s = str(next(dataset.glob("*.igs.mha")))
+    assert main(["calibrate", s, "--base", str(model), "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert "must end in .json" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
