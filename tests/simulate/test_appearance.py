@@ -1,11 +1,11 @@
 """Appearance families: opt-in (no family and ``classic`` keep the default simulator bit for bit),
 deterministic per family (pinned digests), and each value does what it says on the rendered frames."""
-import hashlib
 import json
 
 import numpy as np
 import pytest
 from scipy import ndimage
+from sim_pins import DIGESTS, matches
 
 from dc2core.cli import main
 from dc2core.errors import DC2Error
@@ -16,34 +16,14 @@ from dc2core.simulate.dataset import plan_dataset
 from dc2core.simulate.phantom import sample_phantom
 
 
-def digest(s):
-    h = hashlib.sha256()
-    for a in (s.frames, s.masks, np.round(s.poses, 9)):
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:16]
-
-
-#: simulate_sweep(5, n_frames=6, height=48, width=64, appearance=NAME), first made at this commit's parent + 1.
-FAMILY_DIGESTS = {
-    "classic": "648bf992f1dabd09",  # the default simulator's own digest (tests/simulate/test_families.py)
-    "hypo": "dfaac11c6db2b4ae",
-    "iso-no-capsule": "7835ec5431d343d6",
-    "hyper": "6aa5844819694b61",
-    "shadowed": "cffe3a3972c44270",
-    "soft-tz": "cdda3018d29c8709",
-    "coarse": "50fa79d71341a292",
-    "gain-tgc": "6720062952a38c65",
-}
-
-
 def test_every_family_has_a_pinned_digest():
-    assert set(FAMILY_DIGESTS) == set(APPEARANCE_FAMILIES)
+    assert set(DIGESTS) - {"default"} == set(APPEARANCE_FAMILIES) and DIGESTS["classic"] == DIGESTS["default"]
 
 
-@pytest.mark.parametrize("name", sorted(FAMILY_DIGESTS))
+@pytest.mark.parametrize("name", sorted(set(DIGESTS) - {"default"}))
 def test_family_is_deterministic(name):
     s = simulate_sweep(5, n_frames=6, height=48, width=64, appearance=name)
-    assert digest(s) == FAMILY_DIGESTS[name]
+    assert matches(s, name)
     assert s.meta["appearance"]["family"] == name
 
 

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from sim_pins import digest, matches
 
 from dc2core.cli import main
 from dc2core.errors import DC2Error
@@ -17,18 +18,11 @@ from dc2core.simulate.probe import FAMILY_EXAM_RANGES, HARDWARE_SETTINGS, PROBE_
 from dc2core.sweep import check_rigid
 
 
-def digest(s):
-    h = hashlib.sha256()
-    for a in (s.frames, s.masks, np.round(s.poses, 9)):
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:16]
-
-
 def test_default_simulator_is_bit_identical():
     """Digests of the simulator before families and sweep kinds existed (commit d410f01)."""
     from dc2core.simulate import ProbeConfig
 
-    assert digest(simulate_sweep(5, n_frames=6, height=48, width=64)) == "648bf992f1dabd09"
+    assert matches(simulate_sweep(5, n_frames=6, height=48, width=64), "default")  # (sim_pins: per CPU)
     probe = ProbeConfig(center_frequency_mhz=5)
     assert digest(simulate_sweep(7, n_frames=5, height=40, width=48, probe=probe)) == "10782aaadab07479"
     specs = plan_dataset(3, 2, 11, frames=(5, 9), height=40, width=48)
