@@ -89,16 +89,16 @@ def _load() -> float:
     return os.getloadavg()[0]
 
 
-def measure(command: str, src: Path, tmp: Path, *, repeats: int = REPEATS) -> dict:
-    """First run (empty numba cache) and ``repeats`` second runs of ``dc2 COMMAND SRC``."""
-    cache = tmp / f"numba-{command}"
+def measure(command: str, src: Path, tmp: Path, *, repeats: int = REPEATS, extra=(), tag: str = "") -> dict:
+    """First run (empty numba cache) and ``repeats`` second runs of ``dc2 COMMAND SRC [EXTRA]``."""
+    cache = tmp / f"numba-{command}{tag}"
     env = _child_env(cache)
     loads = [_load()]
-    first = run_command([command, str(src), "--out", str(tmp / f"{command}-first")], env)
+    first = run_command([command, str(src), "--out", str(tmp / f"{command}{tag}-first"), *extra], env)
     warm = []
     for k in range(repeats):
         loads.append(_load())
-        warm.append(run_command([command, str(src), "--out", str(tmp / f"{command}-warm{k}")], env))
+        warm.append(run_command([command, str(src), "--out", str(tmp / f"{command}{tag}-warm{k}"), *extra], env))
     median = sorted(warm, key=lambda r: r["wall"])[len(warm) // 2]
     return {"first": first, "warm": warm, "median": median, "load": statistics.mean(loads)}
 
@@ -148,9 +148,13 @@ def run(quick: bool, long: bool = False) -> list[dict]:
         rec = measure("reconstruct", src_r, tmp)
         rows += _rows(f"dc2 reconstruct, {frames_r} frames", rec, frames_r,
                       f"<= {frames_r / 30:.1f} s (acquired at 30 frames/s)")
+        spk = measure("reconstruct", src_r, tmp, extra=["--model", str(ROOT / "dc2core" / "weights" / "speckle_net.json")],
+                      tag="-speckle")
+        rows += _rows(f"dc2 reconstruct --model dc2core/weights/speckle_net.json, {frames_r} frames", spk, frames_r,
+                      f"<= {frames_r / 30:.1f} s (acquired at 30 frames/s)")
         comp = measure("compound", src_c, tmp)
         rows += _rows(f"dc2 compound, {frames_c} frames", comp, frames_c, f"<= {frames_c / 30:.0f} s")
-        loads = [rec["load"], comp["load"]]
+        loads = [rec["load"], spk["load"], comp["load"]]
         if long:
             big = simulated_input(200 if quick else 2000, 12)
             loads.append(_load())

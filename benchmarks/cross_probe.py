@@ -115,9 +115,9 @@ def run_family(family, other, cal, test, models, args) -> tuple[dict, dict]:
         for n in sorted({1, args.calibration}):
             estimators[f"speckle-net, {n} {family} sweep{'s' if n > 1 else ''}"] = load_estimator(
                 models[(family, "speckle", n)])
-        if (family, "speckle-ft", args.calibration) in models:
-            estimators[f"speckle-net, {args.calibration} {family} sweeps, network fine-tuned 4 epochs"] = \
-                load_estimator(models[(family, "speckle-ft", args.calibration)])
+        if (family, "speckle-scale", args.calibration) in models:
+            estimators[f"speckle-net, {args.calibration} {family} sweeps, depth scale only (--epochs 0)"] = \
+                load_estimator(models[(family, "speckle-scale", args.calibration)])
     rows, seconds = {k: [] for k in estimators}, {k: 0.0 for k in estimators}
     rows["linear, leave-one-out over the test sweeps"] = []
     gaps = 0
@@ -282,9 +282,10 @@ def registration_sides(sets, sides=(640, 480, 320)) -> list[str]:
     return lines
 
 
-def band_study(work: Path, sets, n: int) -> list[str]:
+def band_study(work: Path, sets, n: int, speckle=None) -> list[str]:
     """The drift band ``dc2 calibrate`` embeds (leave-one-out over its ``n`` sweeps) against each
-    family's test sweeps: how often the true final drift of the frame centre lies below the p90."""
+    family's test sweeps: how often the true final drift of the frame centre lies below the p90
+    (of the hybrid; with ``speckle``, of that speckle-net calibrated by ``--base``)."""
     from dc2core.estimators import load_estimator
     from dc2core.estimators.classical import training_params
     from dc2core.uncertainty import _final_centre_drift, find_drift_model, propagate
@@ -292,8 +293,8 @@ def band_study(work: Path, sets, n: int) -> list[str]:
     lines = ["| family | calibration sweeps | band's conformal factor | true drift below p90 | mean p90 (mm) | "
              "mean true final drift (mm) | p90 / drift |", "|---|---|---|---|---|---|---|"]
     for family, (cal, test) in sets.items():
-        m = work / f"hybrid-{family}-{n}-band.json"
-        dc2("calibrate", *cal[:n], "--out", m, "--overwrite")
+        m = work / f"{'speckle' if speckle else 'hybrid'}-{family}-{n}-band.json"
+        dc2("calibrate", *cal[:n], "--out", m, "--overwrite", *(("--base", speckle) if speckle else ()))
         est = load_estimator(m)
         band = find_drift_model(est)
         covered, p90s, drifts = [], [], []
@@ -328,7 +329,8 @@ def main(argv=None) -> int:
     ap.add_argument("--finetune", action="store_true", help="also fine-tune the bundled DC2-Net with dc2 calibrate --base")
     ap.add_argument("--speckle", metavar="MODEL.json",
                     help="also the speckle-net estimator of dc2 train-speckle: as trained, and calibrated by "
-                         "dc2 calibrate --base MODEL.json on 1 and on --calibration sweeps (and fine-tuned on those)")
+                         "dc2 calibrate --base MODEL.json on 1 and on --calibration sweeps (fine-tuned, its default), "
+                         "and on --calibration sweeps with --epochs 0 (depth scale and statistics only)")
     ap.add_argument("--only-speckle", action="store_true",
                     help="with --speckle: skip the hybrid and DC2-Net rows (reuse an earlier run's figures)")
     ap.add_argument("--registration-study", type=int, default=0, metavar="K",
@@ -336,7 +338,8 @@ def main(argv=None) -> int:
     ap.add_argument("--registration-sides", action="store_true",
                     help="only the default estimator's drift with the registration at 640, 480 and 320 pixels")
     ap.add_argument("--band-study", action="store_true",
-                    help="only the drift band dc2 calibrate embeds, checked on the test sweeps")
+                    help="only the drift band dc2 calibrate embeds, checked on the test sweeps (of the speckle-net "
+                         "with --speckle)")
     args = ap.parse_args(argv)
     from dc2core.checkpoint import BUNDLED
 
@@ -352,7 +355,8 @@ def main(argv=None) -> int:
         print("\n".join(lines))
         return 0
     if args.registration_sides or args.band_study:
-        lines = registration_sides(sets) if args.registration_sides else band_study(work, sets, args.calibration)
+        lines = registration_sides(sets) if args.registration_sides else band_study(work, sets, args.calibration,
+                                                                                    args.speckle)
         cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
         lines += ["", f"Test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
         Path(args.out).write_text("\n".join(lines) + "\n")
@@ -370,10 +374,10 @@ def main(argv=None) -> int:
                 calib_seconds[f"speckle-net {f} {n} sweep(s)"] = dc2("calibrate", *cal[:n], "--base", args.speckle,
                                                                       "--out", m, "--overwrite")
                 models[(f, "speckle", n)] = m
-            m = work / f"speckle-{f}-{args.calibration}-ft.json"
-            calib_seconds[f"speckle-net {f} {args.calibration} sweeps fine-tuned"] = dc2(
-                "calibrate", *cal[:args.calibration], "--base", args.speckle, "--out", m, "--overwrite", "--epochs", 4)
-            models[(f, "speckle-ft", args.calibration)] = m
+            m = work / f"speckle-{f}-{args.calibration}-scale.json"
+            calib_seconds[f"speckle-net {f} {args.calibration} sweeps, depth scale only"] = dc2(
+                "calibrate", *cal[:args.calibration], "--base", args.speckle, "--out", m, "--overwrite", "--epochs", 0)
+            models[(f, "speckle-scale", args.calibration)] = m
         if args.finetune:
             m = work / f"dc2net-{f}-{args.calibration}.safetensors"
             calib_seconds[f"DC2-Net fine-tune {f} {args.calibration} sweeps"] = dc2(

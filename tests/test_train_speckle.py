@@ -16,7 +16,7 @@ SIZE = ["--height", "112", "--width", "144", "--probe-family", "endocavity", "--
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     d = tmp_path_factory.mktemp("spk") / "data"
-    assert main(["simulate-dataset", "--out", str(d), "--patients", "3", "--seed", "11", "--frames", "14", *SIZE]) == 0
+    assert main(["simulate-dataset", "--out", str(d), "--patients", "4", "--seed", "11", "--frames", "14", *SIZE]) == 0
     return d
 
 
@@ -49,17 +49,31 @@ def test_calibrate_from_the_model_and_reconstruct_with_it(dataset, model, tmp_pa
     assert d["provenance"]["trained_by"] == "dc2 train-speckle"  # what it was trained on is kept
     assert len(d["depth_scale"]) == d["n_depths"] and all(v > 0 for v in d["depth_scale"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "mine.safetensors"]
+    assert "uncertainty" not in d  # two sweeps: no band
     # without --overwrite an existing model (or its network) is refused, nothing changed
     before = out.read_bytes()
     assert main(["calibrate", *sweeps, "--base", str(model), "--out", str(out), "--progress-format", "none"]) == 2
     assert out.read_bytes() == before
+    from dc2core.uncertainty import find_drift_model
+
+    assert find_drift_model(load_estimator(out)) is None  # two sweeps: no band
+    # three sweeps or more: a drift band from a leave-one-out over them, used by reconstruct's report
+    three = sorted(str(p) for p in dataset.glob("p000[012]_s00.igs.mha"))
+    banded = tmp_path / "banded.json"
+    assert main(["calibrate", *three, "--base", str(model), "--out", str(banded), "--epochs", "0",
+                 "--progress-format", "none"]) == 0
+    assert "drift band from a leave-one-out over the 3 sweeps" in capsys.readouterr().out
+    band = find_drift_model(load_estimator(banded))
+    assert band is not None and band.n_sweeps == 3 and "speckle-net" in band.calibrated_on
+    out = banded
     rec = tmp_path / "rec"
-    third = str(dataset / "p0002_s00.igs.mha")
+    third = str(dataset / "p0003_s00.igs.mha")
     r = subprocess.run([sys.executable, "-m", "dc2core", "reconstruct", third, "--model", str(out), "--out", str(rec),
                         "--no-segmentation", "--progress-format", "none"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     report = json.loads((rec / "report.json").read_text())
-    assert "speckle-net" in json.dumps(report["estimator"] if "estimator" in report else report)
+    assert "speckle-net" in json.dumps(report)
+    assert report["uncertainty"]["final_drift_mm_p90"] > 0
 
 
 def test_bad_options_are_refused_with_nothing_written(dataset, model, tmp_path, capsys):

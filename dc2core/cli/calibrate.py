@@ -1,11 +1,11 @@
 """``dc2 calibrate``: adapt motion estimation to the user's probe from 1-10 tracked sweeps."""
 from __future__ import annotations
 
-from ..options import NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
+from ..options import NONNEG_INT, POS_FLOAT, argparse_type, device_name
 
 NAME = "calibrate"
 #: Fine-tuning epochs of a speckle-net base by default (docs/results.md, "Cross-probe": the ablation).
-SPECKLE_EPOCHS = 0
+SPECKLE_EPOCHS = 4
 HELP = "adapt motion estimation to your probe from 1-10 tracked sweeps (writes a --model file)"
 DESCRIPTION = """Adapt motion estimation to your probe from 1 to 10 tracked sweeps in any format DC2
 reads (PLUS .igs.mha / .seq.mha, Slicer .seq.nrrd, TUS-REC .h5, or a video / image folder with
@@ -110,18 +110,22 @@ def run(args) -> int:
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
     elif base_est is not None and base_est.kind == "speckle-net":
         from ..runtime import setup_torch
-        from ..training.speckle import calibrate_speckle
+        from ..training.speckle import calibrate_speckle, speckle_drift_band
 
         setup_torch()
+        band = speckle_drift_band(base_est, sweeps, progress=progress)  # from the base, before it is changed
         est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
                                          progress=progress)
         trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
         est.provenance = {**trained, "calibration": {
             **calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0),
             "fine_tuning": {k: v for k, v in summary.items() if k != "history"}}}
+        est.uncertainty = band
         est.save(out)
         what = (f"speckle-net, patch network fine-tuned for {args.epochs} epochs, depth scale "
-                f"{', '.join(f'{v:.2f}' for v in est.depth_scale)} (sign {est.sign:+.0f}, "
+                f"{', '.join(f'{v:.2f}' for v in est.depth_scale)} ("
+                + (f"drift band from a leave-one-out over the {len(sweeps)} sweeps; " if band is not None
+                   else "no drift band: it needs 3 or more sweeps; ") + f"sign {est.sign:+.0f}, "
                 f"{100 * est.sign_agreement:.0f} % of the calibration gaps move that way)")
     else:
         from ..estimators.base import save_json

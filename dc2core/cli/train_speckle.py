@@ -27,6 +27,13 @@ def configure(p) -> None:
     p.add_argument("--width", type=POS_INT, default=32, help="the network's width (default 32)")
     p.add_argument("--no-context", action="store_true",
                    help="no context pooled over the patches of a frame pair (an ablation)")
+    p.add_argument("--patch-px", type=POS_INT, default=24,
+                   help="pixels a side of the network's 5 mm patches (default 24: about the simulator's native 0.2 mm)")
+    p.add_argument("--no-positions", action="store_true",
+                   help="do not tell the network each patch's depth and lateral position (an ablation)")
+    p.add_argument("--no-compensation", action="store_true",
+                   help="cut the patches of both frames at the same pixels, without undoing the in-plane motion "
+                        "(an ablation; the in-plane motion is still registered)")
     p.add_argument("--max-starts", type=POS_INT, default=None,
                    help="at most this many frame pairs per separation > 1 and sweep (default: all; neighbours always all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing MODEL")
@@ -62,8 +69,12 @@ def run(args) -> int:
         if args.progress_format != "none":
             print(json.dumps(row), flush=True)
 
-    est, summary = train_speckle(train, val, epochs=args.epochs, seed=args.seed, lr=args.lr, width=args.width,
-                                 context=not args.no_context, max_starts=args.max_starts, progress=prog, log=log)
+    from ..estimators.speckle_net import SpeckleNetEstimator
+
+    est = SpeckleNetEstimator(width=args.width, context=not args.no_context, patch_px=args.patch_px,
+                              positions=not args.no_positions, compensate=not args.no_compensation)
+    est, summary = train_speckle(train, val, epochs=args.epochs, seed=args.seed, lr=args.lr,
+                                 max_starts=args.max_starts, progress=prog, log=log, est=est)
     prog.close()
     from .. import __version__
     from ..checkpoint import machine_description

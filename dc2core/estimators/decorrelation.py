@@ -287,7 +287,8 @@ def turn_costs(d, d_pairs, var_pairs, *, max_mm: float, cap: float = 9.0) -> tup
     return on, back
 
 
-def reversal_signs(on, back, *, penalty: float, back_cost: float, spacing: int = 2) -> np.ndarray:
+def reversal_signs(on, back, *, penalty: float, back_cost: float, spacing: int = 2,
+                   end_back_cost: float = 0.0) -> np.ndarray:
     """Elevational direction of every gap, +1 forwards (the calibration's way) or -1 back.
 
     ``on`` and ``back`` (G-1,) are the costs of going on and of turning at each inner frame
@@ -297,7 +298,10 @@ def reversal_signs(on, back, *, penalty: float, back_cost: float, spacing: int =
     going back needs evidence at both of its ends (one turn seen and its return missed would
     otherwise reverse the rest of the sweep). A smooth turn favours turning at several frames in
     a row, so a turn is allowed only where its evidence (``on - back``) is the largest within
-    ``spacing`` frames either side; turns are then at least that far apart.
+    ``spacing`` frames either side; turns are then at least that far apart. ``end_back_cost`` is
+    charged for ending the sweep going back: a turn seen without its return (a stop with a
+    wiggle, a reversal of a frame or two) then costs more than missing the turn, so one missed
+    turn no longer reverses the rest of the sweep.
 
     Returns:
         (G,) +1 / -1.
@@ -317,7 +321,7 @@ def reversal_signs(on, back, *, penalty: float, back_cost: float, spacing: int =
             best[t, s], came[t, s] = (stay, s) if stay <= switch else (switch, 1 - s)
             best[t, s] += back_cost * s
     states = np.zeros(g, dtype=int)
-    states[-1] = int(np.argmin(best[-1]))
+    states[-1] = int(np.argmin(best[-1] + np.array([0.0, end_back_cost])))
     for t in range(g - 1, 0, -1):
         states[t - 1] = came[t, states[t]]
     return np.where(states == 0, 1.0, -1.0)

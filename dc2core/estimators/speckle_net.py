@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -161,6 +162,10 @@ class SpeckleNetEstimator(HybridEstimator):
         patch_px: pixels a side of the network's patches.
         width: the network's width; context: whether it pools a context over the patches;
         positions: whether it is told each patch's depth and lateral position.
+        ends_forwards: the turn test's direction sequence must end going forwards (every
+            reversal is a stretch going back that returns): a turn seen without its return (a stop
+            with a wiggle, a reversal of one or two frames) then no longer reverses the rest of
+            the sweep. Set on dev sweeps (docs/results.md, "Cross-probe: the speckle-net").
         compensate: whether frame ``b`` is warped into ``a``'s frame with the registration before
             the patches are cut (False: the same pixels of both frames; an ablation).
         weights: the network's state dict (numpy arrays) once loaded or trained.
@@ -186,6 +191,7 @@ class SpeckleNetEstimator(HybridEstimator):
     depth_scale: list = field(default_factory=list)
     positions: bool = True
     compensate: bool = True
+    ends_forwards: bool = True
     threads: int | None = None
     kind = "speckle-net"
 
@@ -331,7 +337,8 @@ class SpeckleNetEstimator(HybridEstimator):
         if not (self.detect_reversals and n > 1 and meas["dd"].shape[1] > 0):
             return np.full(n, self.sign)
         on, back = turn_costs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm)
-        return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost)
+        return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost,
+                                          end_back_cost=math.inf if self.ends_forwards else 0.0)
 
     def predict(self, sweep, *, progress=None, measured=None) -> MotionEstimate:
         """Motion of every gap [mm, deg] with its per-gap std (module docstring)."""
@@ -412,7 +419,11 @@ class SpeckleNetEstimator(HybridEstimator):
         d.update({"kind": self.kind, "patch_px": self.patch_px, "width": self.width, "context": self.context,
                   "weights": self.weights_file, "weights_sha256": self.weights_sha256, "reach_mm": self.reach_mm,
                   "var_scale": self.var_scale, "depth_scale": list(self.depth_scale),
-                  "positions": self.positions, "compensate": self.compensate})
+                  "positions": self.positions, "compensate": self.compensate,
+                  "ends_forwards": self.ends_forwards})
+        band = getattr(self, "uncertainty", None)
+        if band is not None:  # the drift band dc2 calibrate fitted (dc2core.uncertainty; read by load_estimator)
+            d["uncertainty"] = band.to_dict()
         return d
 
     def save(self, path) -> Path:
@@ -428,6 +439,9 @@ class SpeckleNetEstimator(HybridEstimator):
         wpath.parent.mkdir(parents=True, exist_ok=True)
         tmp = wpath.with_name("." + wpath.name + ".partial")
         save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # as an ordinary file (the writer's temporary file is private)
         tmp.replace(wpath)
         self.weights_file, self.weights_sha256 = wpath.name, _sha256(wpath)
         return save_json(self.to_dict(), path)
@@ -460,6 +474,6 @@ class SpeckleNetEstimator(HybridEstimator):
                 turn_frames=int(d.get("turn_frames", 4)), weights=weights, weights_file=str(d["weights"]),
                 weights_sha256=d.get("weights_sha256"), var_scale=float(d.get("var_scale", 1.0)),
                 depth_scale=[float(v) for v in d.get("depth_scale") or []], positions=bool(d.get("positions", True)),
-                compensate=bool(d.get("compensate", True)),
+                compensate=bool(d.get("compensate", True)), ends_forwards=bool(d.get("ends_forwards", True)),
                 **{k: d[k] for k in keys if k != "weights"})
         return m

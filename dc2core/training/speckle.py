@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import DC2Error
 
-__all__ = ["PatchSamples", "patch_samples", "train_network", "train_speckle", "calibrate_speckle"]
+__all__ = ["PatchSamples", "patch_samples", "train_network", "train_speckle", "calibrate_speckle", "speckle_drift_band"]
 
 
 @dataclass
@@ -290,3 +290,45 @@ def calibrate_speckle(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed: 
             m["dd"], m["vv"] = base._scaled(m["dd"], m["vv"], m["grid"])
     _statistics(base, sweeps, measured=measured, progress=progress)
     return base, summary
+
+
+def _rescaled(est, meas: dict) -> dict:
+    """A copy of unscaled measurements with ``est``'s depth scale applied."""
+    m = dict(meas)
+    m["d"], m["v"] = est._scaled(meas["d"], meas["v"], meas["grid"])
+    m["dd"], m["vv"] = est._scaled(meas["dd"], meas["vv"], meas["grid"])
+    return m
+
+
+def speckle_drift_band(base, sweeps, *, progress=None):
+    """The drift band of ``base`` calibrated on ``sweeps``, measured leave-one-out: each sweep is
+    estimated by ``base`` with the depth scale, sign, prior and uncertainty of the other sweeps
+    (its patch network is not fine-tuned per fold: the network's distances are measured once per
+    sweep, so the band costs one pass over the sweeps), and
+    :func:`dc2core.uncertainty.fit_drift_model` calibrates the band on those estimates. A band
+    for a fine-tuned model made this way is, if anything, wide. None for fewer than 3 sweeps."""
+    from ..estimators.classical import training_params
+    from ..uncertainty import fit_drift_model
+
+    if len(sweeps) < 3:
+        return None
+    est = base.copy()
+    est.depth_scale = []
+    if progress is not None:
+        progress.stage("drift band", total=len(sweeps))
+    raw = []
+    for k, s in enumerate(sweeps):
+        raw.append(est.measure(s.with_(poses=None)))
+        if progress is not None:
+            progress.update(k + 1, len(sweeps))
+    cases = []
+    for i, s in enumerate(sweeps):
+        fold = base.copy()
+        others = [j for j in range(len(sweeps)) if j != i]
+        fold.depth_scale = []
+        fold.depth_scale = _depth_scale(fold, [sweeps[j] for j in others], [raw[j] for j in others])
+        fold.fit_statistics([training_params(sweeps[j]) for j in others], [_rescaled(fold, raw[j]) for j in others])
+        pred = fold.predict(s.with_(poses=None), measured=_rescaled(fold, raw[i])).params
+        cases.append((training_params(s), pred, s.shape, s.spacing))
+    return fit_drift_model(cases, calibrated_on=f"leave-one-out over the {len(sweeps)} sweeps of dc2 calibrate "
+                                                "(speckle-net, depth scale per fold, network not fine-tuned per fold)")

@@ -154,3 +154,17 @@ def test_depth_scale_is_the_ratio_of_tracked_to_measured_distance(volume, traine
     d, v = est._scaled(np.ones((2, len(g.band))), np.ones((2, len(g.band))), g)
     np.testing.assert_allclose(d[0], np.where(deepest, 3.0, 2.0))
     np.testing.assert_allclose(v[0], np.where(deepest, 9.0, 4.0))
+
+
+def test_a_turn_without_its_return_does_not_reverse_the_rest():
+    """One strong turn and no evidence of the return: unconstrained, the rest of the sweep goes
+    back; with the sweep ending forwards (the speckle-net's default) it returns after a short stretch."""
+    from dc2core.estimators.decorrelation import reversal_signs
+
+    on, back = np.zeros(20), np.zeros(20)
+    back[8] = -30.0
+    free = reversal_signs(on, back, penalty=10, back_cost=0.3)
+    ends = reversal_signs(on, back, penalty=10, back_cost=0.3, end_back_cost=np.inf)
+    assert free[-1] == -1 and (free[10:] == -1).all()
+    assert ends[-1] == 1 and (ends == -1).sum() <= 4
+    assert SpeckleNetEstimator().ends_forwards
