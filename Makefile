@@ -57,6 +57,7 @@ weights-speckle: install
 	$(BIN)/python -m benchmarks.speckle_net --work $(SPECKLE_WORK) --out $(SPECKLE_WORK)/unused.md --train-only
 	$(BIN)/python -c "import shutil; [shutil.copyfile('$(SPECKLE_WORK)/speckle-net/speckle' + s, 'dc2core/weights/speckle_net' + s) for s in ('.safetensors', '.json')]"
 	$(BIN)/python -c "import json, pathlib; p = pathlib.Path('dc2core/weights/speckle_net.json'); d = json.loads(p.read_text()); d['weights'] = 'speckle_net.safetensors'; p.write_text(json.dumps(d, indent=2))"
+	$(BIN)/python -c "from dc2core.estimators import load_estimator; load_estimator('dc2core/weights/speckle_net.json').export_onnx('dc2core/weights/speckle_net.safetensors')"
 
 clean:
 	rm -rf $(VENV) $(SLICER_VENV) demo-output .pytest_cache

@@ -193,6 +193,14 @@ def export_model(path, out=None, *, overwrite: bool = True) -> Path:
     else:
         raise ModelError(f"not a DC2 motion or segmentation network (format {fmt!r})", path=path)
     out = Path(out) if out is not None else onnx_companion(path)
+    return write_export(net, (example,), [inp], [outp], {inp: {0: "batch"}, outp: {0: "batch"}}, path, fmt, out,
+                        overwrite=overwrite)
+
+
+def write_export(net, example, input_names, output_names, dynamic_axes, source, fmt: str, out, *,
+                 overwrite: bool = True) -> Path:
+    """Export the torch module ``net`` (inputs ``example``) to ONNX at ``out``, atomically, with the
+    SHA-256 of the weights file ``source`` it was made from (what :func:`open_session` checks)."""
     import io
     import warnings
 
@@ -202,14 +210,14 @@ def export_model(path, out=None, *, overwrite: bool = True) -> Path:
     from .io.outputs import atomic_file
     from .segmentation.model import file_sha256
 
+    source, out = Path(source), Path(out)
     buf = io.BytesIO()
     with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-        torch.onnx.export(net, (example,), buf, input_names=[inp], output_names=[outp], opset_version=OPSET,
-                          dynamic_axes={inp: {0: "batch"}, outp: {0: "batch"}}, dynamo=False,
-                          do_constant_folding=True)
+        torch.onnx.export(net, tuple(example), buf, input_names=list(input_names), output_names=list(output_names),
+                          opset_version=OPSET, dynamic_axes=dynamic_axes, dynamo=False, do_constant_folding=True)
     proto = onnx.load_from_string(buf.getvalue())
-    for key, value in ((_SHA_KEY, file_sha256(path)), ("dc2_source", path.name), ("dc2_format", fmt)):
+    for key, value in ((_SHA_KEY, file_sha256(source)), ("dc2_source", source.name), ("dc2_format", fmt)):
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     with atomic_file(out, overwrite=overwrite) as tmp:

@@ -34,7 +34,8 @@ def test_train_speckle_writes_the_model_and_its_network(model):
     assert d["provenance"]["trained_by"] == "dc2 train-speckle" and d["provenance"]["train_sweeps"] >= 1
     est = load_estimator(model)
     assert isinstance(est, SpeckleNetEstimator) and est.width == 8 and len(est.prior_mean) == 3
-    assert sorted(p.name for p in model.parent.iterdir()) == ["speckle.json", "speckle.safetensors"]
+    assert sorted(p.name for p in model.parent.iterdir()) == ["speckle.json", "speckle.onnx", "speckle.safetensors"]
+    assert est.describe()["backend"] == "onnxruntime"  # the export beside it runs on a CPU
 
 
 def test_calibrate_from_the_model_and_reconstruct_with_it(dataset, model, tmp_path, capsys):
@@ -48,7 +49,7 @@ def test_calibrate_from_the_model_and_reconstruct_with_it(dataset, model, tmp_pa
     assert cal["n_sweeps"] == 2 and cal["base"] == str(model) and cal["fine_tuning"]["epochs"] == 1
     assert d["provenance"]["trained_by"] == "dc2 train-speckle"  # what it was trained on is kept
     assert len(d["depth_scale"]) == d["n_depths"] and all(v > 0 for v in d["depth_scale"])
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "mine.safetensors"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "mine.onnx", "mine.safetensors"]
     assert "uncertainty" not in d  # two sweeps: no band
     # without --overwrite an existing model (or its network) is refused, nothing changed
     before = out.read_bytes()

@@ -91,7 +91,8 @@ def run(args) -> int:
             raise DC2Error(f"a .json --base must be a hybrid or speckle-net estimator, found kind {base_est.kind!r}",
                            path=base)
         if base_est.kind == "speckle-net":
-            check_new_path(out.with_suffix(".safetensors"), overwrite=args.overwrite)
+            for suffix in (".safetensors", ".onnx"):
+                check_new_path(out.with_suffix(suffix), overwrite=args.overwrite)
     if args.epochs is None:
         args.epochs = 4 if network else SPECKLE_EPOCHS
     if network and args.epochs < 1:

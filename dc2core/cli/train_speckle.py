@@ -11,7 +11,8 @@ registration, out-of-plane motion from a small network that reads in-plane-compe
 about native resolution at known depths and lateral positions and gives each patch's elevational
 distance with its variance. Reads the dataset folders' manifest.csv (dc2 simulate-dataset writes them):
 rows of split val validate (the epoch with the lowest validation loss is kept), every other row trains.
-Writes MODEL.json (settings, sign, prior, uncertainty) and MODEL.safetensors (the network) beside it;
+Writes MODEL.json (settings, sign, prior, uncertainty), MODEL.safetensors (the network) and MODEL.onnx
+(its ONNX Runtime export, what inference on a CPU runs) beside it;
 --model MODEL.json then works in reconstruct, batch, evaluate and live, and dc2 calibrate --base
 MODEL.json adapts it to your probe."""
 
@@ -57,7 +58,8 @@ def run(args) -> int:
     if out.suffix.lower() != ".json":
         raise DC2Error("--out must end in .json (the network is written beside it as .safetensors)", path=out)
     check_new_path(out, overwrite=args.overwrite)
-    check_new_path(out.with_suffix(".safetensors"), overwrite=args.overwrite)
+    for suffix in (".safetensors", ".onnx"):  # the network and its ONNX Runtime export, beside the JSON
+        check_new_path(out.with_suffix(suffix), overwrite=args.overwrite)
     rows = [r for d in args.data for r in read_manifest(d)]
     setup_torch()
     t0 = time.perf_counter()

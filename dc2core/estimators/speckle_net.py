@@ -198,6 +198,9 @@ class SpeckleNetEstimator(HybridEstimator):
     def __post_init__(self):
         super().__post_init__()
         self._net = None
+        self._session = None  # the ONNX Runtime session of the export beside the weights, once opened
+        self._weights_path = None  # the .safetensors it was loaded from (None: trained in this process)
+        self.backend, self.backend_note = "torch", None
 
     # -- the network -------------------------------------------------------------------------
     def network(self):
@@ -221,21 +224,30 @@ class SpeckleNetEstimator(HybridEstimator):
         c = copy.copy(self)
         c.weights = None if self.weights is None else {k: np.array(v, copy=True) for k, v in self.weights.items()}
         c.provenance = copy.deepcopy(self.provenance)
-        c._net = None
+        c._net, c._session, c._weights_path = None, None, None  # a copy's weights will change: torch
+        c.backend, c.backend_note = "torch", None
         return c
 
     def set_weights(self, state_dict) -> None:
         self.weights = {k: v.detach().cpu().numpy().copy() for k, v in state_dict.items()}
-        self._net = None
+        self._net, self._session, self._weights_path = None, None, None
+
+    def _onnx(self):
+        """The ONNX Runtime session of the export beside the loaded weights (``MODEL.onnx``, made
+        by :meth:`save`), or None (no export, a stale one, no weights file, or torch chosen:
+        ``DC2_BACKEND``, docs/model.md); :attr:`backend` says which runs."""
+        if self._session is None and self._weights_path is not None:
+            from ..onnx_inference import session_or_reason
+
+            sess, why = session_or_reason(self._weights_path, "cpu", threads=self.threads)
+            self._session = sess if sess is not None else False
+            self.backend, self.backend_note = ("onnxruntime", None) if sess is not None else ("torch", why)
+        return self._session or None
 
     def distances(self, pairs, feats, mask=None, *, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
         """(distance mm, variance mm^2) of (..., P, 2, px, px) patch pairs; NaN where a patch is flat
-        (its correlation feature NaN is passed as ``mask`` False)."""
-        import torch
-
-        from ..runtime import setup_torch
-
-        setup_torch(self.threads)
+        (its correlation feature NaN is passed as ``mask`` False). ONNX Runtime runs the network
+        when its export is usable (:meth:`_onnx`), else torch."""
         lead = pairs.shape[:-4]
         p = pairs.shape[-4]
         x = np.asarray(pairs, np.float32).reshape(-1, p, 2, self.patch_px, self.patch_px)
@@ -243,12 +255,23 @@ class SpeckleNetEstimator(HybridEstimator):
         m = np.ones(x.shape[:2], bool) if mask is None else np.asarray(mask, bool).reshape(-1, p)
         d = np.full(m.shape, np.nan)
         v = np.full(m.shape, np.nan)
-        net = self.network()
-        with torch.inference_mode():
+        sess = self._onnx()
+        if sess is not None:
             for s in range(0, len(x), batch):
-                mu, lv = net(torch.from_numpy(x[s:s + batch]), torch.from_numpy(f[s:s + batch]),
-                             torch.from_numpy(m[s:s + batch]))
-                d[s:s + batch], v[s:s + batch] = mu.numpy(), np.exp(lv.numpy()) * self.var_scale
+                mu, lv = sess.run(None, {"pairs": x[s:s + batch], "feats": f[s:s + batch], "mask": m[s:s + batch]})
+                d[s:s + batch], v[s:s + batch] = mu, np.exp(lv) * self.var_scale
+        else:
+            import torch
+
+            from ..runtime import setup_torch
+
+            setup_torch(self.threads)
+            net = self.network()
+            with torch.inference_mode():
+                for s in range(0, len(x), batch):
+                    mu, lv = net(torch.from_numpy(x[s:s + batch]), torch.from_numpy(f[s:s + batch]),
+                                 torch.from_numpy(m[s:s + batch]))
+                    d[s:s + batch], v[s:s + batch] = mu.numpy(), np.exp(lv.numpy()) * self.var_scale
         d[~m], v[~m] = np.nan, np.nan
         return d.reshape(lead + (p,)), v.reshape(lead + (p,))
 
@@ -260,11 +283,11 @@ class SpeckleNetEstimator(HybridEstimator):
         return d * s, v * s ** 2
 
     # -- measurements ------------------------------------------------------------------------
-    def measure(self, sweep, *, progress=None, keep_patches: bool = False) -> dict:
+    def measure(self, sweep, *, progress=None) -> dict:
         """Registration, patch pairs and the network's distances of every gap and of the reversal
-        test's pairs: ``inplane`` (T-1, 3), ``d``/``v`` (T-1, P), ``dd``/``vv`` (T-2, K, P), ``rho``
-        (T-1, P), the grid and the registration's ``failed`` gaps; with ``keep_patches`` also
-        ``warps`` (T-1, 3, 3) and the sweep's frames (for training)."""
+        test's pairs: ``inplane`` (T-1, 3), ``d``/``v`` (T-1, P), ``dd``/``vv`` (T-2, K, P) (NaN for
+        pairs beyond :attr:`reach_mm`), ``rho`` (T-1, P), the grid and the registration's ``failed``
+        gaps."""
         sweep.require_frames(2, why="motion estimation")
         fld = sweep_field(sweep)
         grid = patch_grid(fld, sweep.spacing, n_depths=self.n_depths, n_lateral=self.n_lateral,
@@ -305,8 +328,6 @@ class SpeckleNetEstimator(HybridEstimator):
                 out["dd"][ci, ki], out["vv"][ci, ki] = dd, vv
         else:
             out["dd"] = out["vv"] = np.zeros((n_c, k_max, len(grid.band)))
-        if keep_patches:
-            out["warps"] = warps
         return out
 
     def _estimate(self, meas):
@@ -408,8 +429,10 @@ class SpeckleNetEstimator(HybridEstimator):
 
     # -- files -------------------------------------------------------------------------------
     def describe(self) -> dict:
+        self._onnx()
         return {"kind": self.kind, "n_depths": self.n_depths, "n_lateral": self.n_lateral, "patch_mm": self.patch_mm,
-                "patch_px": self.patch_px, "weights": self.weights_file, "sign": self.sign,
+                "patch_px": self.patch_px, "weights": self.weights_file, "backend": self.backend,
+                "backend_note": self.backend_note, "sign": self.sign,
                 "sign_agreement": self.sign_agreement, "provenance": self.provenance}
 
     def to_dict(self) -> dict:
@@ -444,7 +467,24 @@ class SpeckleNetEstimator(HybridEstimator):
         os.chmod(tmp, 0o666 & ~umask)  # as an ordinary file (the writer's temporary file is private)
         tmp.replace(wpath)
         self.weights_file, self.weights_sha256 = wpath.name, _sha256(wpath)
+        self.export_onnx(wpath)
         return save_json(self.to_dict(), path)
+
+    def export_onnx(self, wpath) -> Path:
+        """Write ``<weights>.onnx`` beside the weights file ``wpath`` (made from :attr:`weights`): what
+        inference on a CPU runs (ONNX Runtime, no torch import; to 2e-6 mm of torch's distances)."""
+        import torch
+
+        from ..onnx_inference import onnx_companion, write_export
+
+        net = build_network(self.patch_px, self.width, self.context)
+        net.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in self.weights.items()})
+        example = (torch.zeros(2, 12, 2, self.patch_px, self.patch_px), torch.zeros(2, 12, N_FEATURES),
+                   torch.ones(2, 12, dtype=torch.bool))
+        dyn = {"pairs": {0: "batch", 1: "patches"}, "feats": {0: "batch", 1: "patches"},
+               "mask": {0: "batch", 1: "patches"}, "d": {0: "batch", 1: "patches"}, "lv": {0: "batch", 1: "patches"}}
+        return write_export(net.eval(), example, ["pairs", "feats", "mask"], ["d", "lv"], dyn, wpath, "dc2-speckle-net",
+                            onnx_companion(wpath))
 
     @classmethod
     def from_dict(cls, d: dict, *, folder=None) -> "SpeckleNetEstimator":
@@ -476,4 +516,5 @@ class SpeckleNetEstimator(HybridEstimator):
                 depth_scale=[float(v) for v in d.get("depth_scale") or []], positions=bool(d.get("positions", True)),
                 compensate=bool(d.get("compensate", True)), ends_forwards=bool(d.get("ends_forwards", True)),
                 **{k: d[k] for k in keys if k != "weights"})
+        m._weights_path = wpath
         return m

@@ -96,7 +96,7 @@ def test_files_round_trip_and_are_checked(volume, trained, tmp_path):  # noqa: F
     p = np.zeros((5, 6))
     p[:, 2] = 0.2
     s = sweep_of(volume, p).with_(poses=None)
-    np.testing.assert_allclose(back.predict(s).params, est.predict(s).params, atol=1e-9)
+    np.testing.assert_allclose(back.predict(s).params, est.predict(s).params, atol=1e-6)  # ONNX Runtime vs torch
     w = tmp_path / "m.safetensors"
     w.write_bytes(w.read_bytes()[:-8] + b"\0" * 8)
     with pytest.raises(FileFormatError, match="SHA-256"):
@@ -168,3 +168,42 @@ def test_a_turn_without_its_return_does_not_reverse_the_rest():
     assert free[-1] == -1 and (free[10:] == -1).all()
     assert ends[-1] == 1 and (ends == -1).sum() <= 4
     assert SpeckleNetEstimator().ends_forwards
+
+
+def test_onnx_export_runs_the_same_network_without_torch(volume, trained, tmp_path, monkeypatch):  # noqa: F811
+    """save() writes MODEL.onnx beside the weights; a loaded model runs it (backend onnxruntime) and
+    gives torch's motion; without the export, or with DC2_BACKEND=torch, torch runs, the same."""
+    path = trained[0].save(tmp_path / "m.json")
+    assert (tmp_path / "m.onnx").is_file()
+    p = np.zeros((6, 6))
+    p[:, 2] = 0.2
+    s = sweep_of(volume, p).with_(poses=None)
+    ort = load_estimator(path)
+    a = ort.predict(s).params
+    assert ort.describe()["backend"] == "onnxruntime"
+    monkeypatch.setenv("DC2_BACKEND", "torch")
+    forced = load_estimator(path)
+    np.testing.assert_allclose(forced.predict(s).params, a, atol=1e-5)
+    assert forced.describe()["backend"] == "torch"
+    monkeypatch.delenv("DC2_BACKEND")
+    (tmp_path / "m.onnx").unlink()
+    plain = load_estimator(path)
+    np.testing.assert_allclose(plain.predict(s).params, a, atol=1e-5)
+    assert plain.describe()["backend"] == "torch" and "no ONNX export" in plain.describe()["backend_note"]
+
+
+def test_bundled_speckle_net_and_its_export_agree():
+    """The shipped model loads, its export is of its weights (a retrained file without a new
+    export fails here: `make weights-speckle` writes both), and both give the same distances."""
+    from dc2core.estimators.speckle_net import N_FEATURES
+
+    est = load_estimator("dc2core/weights/speckle_net.json")
+    assert est.describe()["backend"] == "onnxruntime", est.describe()["backend_note"]
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 12, 2, est.patch_px, est.patch_px)).astype(np.float32)
+    f = rng.uniform(0, 1, (5, 12, N_FEATURES)).astype(np.float32)
+    d_o, v_o = est.distances(x, f)
+    est._session = False  # torch from here on
+    d_t, v_t = est.distances(x, f)
+    np.testing.assert_allclose(d_o, d_t, atol=1e-5)
+    np.testing.assert_allclose(np.log(v_o), np.log(v_t), atol=1e-4)
