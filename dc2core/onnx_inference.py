@@ -198,9 +198,10 @@ def export_model(path, out=None, *, overwrite: bool = True) -> Path:
 
 
 def write_export(net, example, input_names, output_names, dynamic_axes, source, fmt: str, out, *,
-                 overwrite: bool = True) -> Path:
+                 overwrite: bool = True, source_name: str | None = None) -> Path:
     """Export the torch module ``net`` (inputs ``example``) to ONNX at ``out``, atomically, with the
-    SHA-256 of the weights file ``source`` it was made from (what :func:`open_session` checks)."""
+    SHA-256 of the weights file ``source`` it was made from (what :func:`open_session` checks) and
+    its name (``source_name``: the name it will have, when ``source`` is still a temporary file)."""
     import io
     import warnings
 
@@ -217,7 +218,8 @@ def write_export(net, example, input_names, output_names, dynamic_axes, source, 
         torch.onnx.export(net, tuple(example), buf, input_names=list(input_names), output_names=list(output_names),
                           opset_version=OPSET, dynamic_axes=dynamic_axes, dynamo=False, do_constant_folding=True)
     proto = onnx.load_from_string(buf.getvalue())
-    for key, value in ((_SHA_KEY, file_sha256(source)), ("dc2_source", source.name), ("dc2_format", fmt)):
+    for key, value in ((_SHA_KEY, file_sha256(source)), ("dc2_source", source_name or source.name),
+                       ("dc2_format", fmt)):
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     with atomic_file(out, overwrite=overwrite) as tmp:

@@ -450,29 +450,41 @@ class SpeckleNetEstimator(HybridEstimator):
         return d
 
     def save(self, path) -> Path:
-        """Write ``path`` (.json) and the network beside it (``<stem>.safetensors``), both atomically."""
+        """Write ``path`` (.json), the network beside it (``<stem>.safetensors``) and its ONNX export
+        (``<stem>.onnx``): all three to temporary files first, renamed into place only when every
+        one is written (an error leaves none of them half-made)."""
+        import json
+
         from safetensors.numpy import save_file
 
-        from .base import save_json
+        from ..onnx_inference import onnx_companion
 
         path = Path(path)
         if self.weights is None:
             raise DC2Error("SpeckleNetEstimator.save: no network weights to save")
         wpath = path.with_suffix(".safetensors")
-        wpath.parent.mkdir(parents=True, exist_ok=True)
-        tmp = wpath.with_name("." + wpath.name + ".partial")
-        save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmp))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # as an ordinary file (the writer's temporary file is private)
-        tmp.replace(wpath)
-        self.weights_file, self.weights_sha256 = wpath.name, _sha256(wpath)
-        self.export_onnx(wpath)
-        return save_json(self.to_dict(), path)
+        opath = onnx_companion(wpath)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmps = {final: final.with_name("." + final.name + ".partial") for final in (wpath, opath, path)}
+        try:
+            save_file({k: np.ascontiguousarray(v) for k, v in self.weights.items()}, str(tmps[wpath]))
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmps[wpath], 0o666 & ~umask)  # as an ordinary file (the writer's temporary file is private)
+            self.weights_file, self.weights_sha256 = wpath.name, _sha256(tmps[wpath])
+            self.export_onnx(tmps[wpath], out=tmps[opath], source_name=wpath.name)
+            tmps[path].write_text(json.dumps(self.to_dict(), indent=2))
+            for final, tmp in tmps.items():
+                tmp.replace(final)
+        finally:
+            for tmp in tmps.values():
+                tmp.unlink(missing_ok=True)
+        return path
 
-    def export_onnx(self, wpath) -> Path:
-        """Write ``<weights>.onnx`` beside the weights file ``wpath`` (made from :attr:`weights`): what
-        inference on a CPU runs (ONNX Runtime, no torch import; to 2e-6 mm of torch's distances)."""
+    def export_onnx(self, wpath, *, out=None, source_name: str | None = None) -> Path:
+        """Write the ONNX export of :attr:`weights` (``<weights>.onnx`` beside the weights file
+        ``wpath``, or ``out``), recording ``wpath``'s SHA-256: what inference on a CPU runs (ONNX
+        Runtime, no torch import; within 2e-6 mm of torch's distances)."""
         import torch
 
         from ..onnx_inference import onnx_companion, write_export
@@ -484,7 +496,7 @@ class SpeckleNetEstimator(HybridEstimator):
         dyn = {"pairs": {0: "batch", 1: "patches"}, "feats": {0: "batch", 1: "patches"},
                "mask": {0: "batch", 1: "patches"}, "d": {0: "batch", 1: "patches"}, "lv": {0: "batch", 1: "patches"}}
         return write_export(net.eval(), example, ["pairs", "feats", "mask"], ["d", "lv"], dyn, wpath, "dc2-speckle-net",
-                            onnx_companion(wpath))
+                            out if out is not None else onnx_companion(wpath), source_name=source_name)
 
     @classmethod
     def from_dict(cls, d: dict, *, folder=None) -> "SpeckleNetEstimator":

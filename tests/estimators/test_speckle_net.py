@@ -207,3 +207,15 @@ def test_bundled_speckle_net_and_its_export_agree():
     d_t, v_t = est.distances(x, f)
     np.testing.assert_allclose(d_o, d_t, atol=1e-5)
     np.testing.assert_allclose(np.log(v_o), np.log(v_t), atol=1e-4)
+
+
+def test_a_failed_save_leaves_nothing(trained, tmp_path, monkeypatch):
+    est = trained[0].copy()
+
+    def broken(*a, **k):
+        raise RuntimeError("export failed")
+
+    monkeypatch.setattr(SpeckleNetEstimator, "export_onnx", broken)
+    with pytest.raises(RuntimeError, match="export failed"):
+        est.save(tmp_path / "m.json")
+    assert list(tmp_path.iterdir()) == []
