@@ -14,9 +14,11 @@ spacing (one probe, one depth setting).
 
 Without --base, or with a hybrid .json --base: fits the hybrid estimator (in-plane motion by
 registration, out-of-plane by speckle decorrelation with per-depth curves calibrated on these
-sweeps) and writes MODEL.json. With a speckle-net .json --base (dc2 train-speckle): fine-tunes its
-patch network on these sweeps for --epochs (0: none) and refits its sign, prior and uncertainty on
-them; writes MODEL.json and MODEL.safetensors beside it. With a .safetensors --base: fine-tunes that motion network on the
+sweeps) and writes MODEL.json. With a speckle-net .json --base (dc2core/weights/speckle_net.json or
+one of dc2 train-speckle): fine-tunes its patch network on these sweeps for --epochs (default 4;
+0: none), measures the per-depth scale of its distances, refits its sign, prior and uncertainty,
+and with 3 or more sweeps fits a drift band leave-one-out; writes MODEL.json with MODEL.safetensors
+and MODEL.onnx beside it. With a .safetensors --base: fine-tunes that motion network on the
 sweeps (as dc2 train --init) and writes MODEL.safetensors. Either file is an ordinary --model for
 dc2 reconstruct, dc2 batch and dc2 evaluate, and records in its provenance the sweeps, frame size,
 pixel spacing and probe settings it was calibrated on."""
@@ -27,8 +29,8 @@ def configure(p) -> None:
     from ..progress import add_progress_argument
 
     p.add_argument("sweeps", nargs="+", metavar="TRACKED_SWEEP", help="tracked sweeps of the probe (1-10)")
-    p.add_argument("--out", required=True, help="the model to write: MODEL.json (hybrid) or MODEL.safetensors "
-                                                "(with a .safetensors --base)")
+    p.add_argument("--out", required=True, help="the model to write: MODEL.json (hybrid or speckle-net) or "
+                                                "MODEL.safetensors (with a .safetensors --base)")
     p.add_argument("--base", help="start from this model: a hybrid .json (its settings), a speckle-net .json "
                                   "(fine-tuned) or a .safetensors network (fine-tuned)")
     o.add_arguments(p, o.INPUT)  # --pixel-spacing, --calibration, --reference: as every command reads sweeps
