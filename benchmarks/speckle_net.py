@@ -131,6 +131,25 @@ def ablations(models: dict, test, families: dict, n_cal: int) -> tuple[list[str]
     return lines, out
 
 
+def end_study(model: Path, data: dict) -> list[str]:
+    """The turn test with and without the end-forwards rule, on the training sets whose sweeps have
+    a long reversal (``rand-fan``, ``wide``): where the rule was chosen, not the test sweeps."""
+    from dc2core.estimators import load_estimator
+
+    est = load_estimator(model)
+    lines = ["| set | sweeps | drift rate (%), free end | drift rate (%), ends forwards |", "|---|---|---|---|"]
+    for name in ("rand-fan", "wide"):
+        free, ends = [], []
+        for p in test_paths(data[name]):
+            s = read(p)
+            meas = est.measure(s.with_(poses=None))
+            for flag, out in ((False, free), (True, ends)):
+                est.ends_forwards = flag
+                out.append(score(est.predict(s.with_(poses=None), measured=meas).params, s)["drift_rate_percent"])
+        lines.append(f"| {name} | {len(free)} | {np.mean(free):.1f} | {np.mean(ends):.1f} |")
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="benchmark-work/speckle", help="data, models and intermediate files (kept)")
@@ -142,6 +161,8 @@ def main(argv=None) -> int:
                     help="benchmarks.cross_probe's --work (default WORK/cross-probe; its sweeps are reused)")
     ap.add_argument("--skip-cross-probe", action="store_true", help="leave out step 5")
     ap.add_argument("--train-only", action="store_true", help="only steps 1 and 2 (make weights-speckle)")
+    ap.add_argument("--end-study", action="store_true",
+                    help="only the turn test's end-forwards rule on the training sets with reversals")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -154,6 +175,11 @@ def main(argv=None) -> int:
             "--max-starts", 30, "--overwrite")
     if args.train_only:
         print(model)
+        return 0
+    if args.end_study:
+        lines = end_study(model, data) + ["", f"Model `{model}`; {machine()}."]
+        Path(args.out).write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
         return 0
     cmd = "python -m benchmarks.speckle_net " + " ".join(sys.argv[1:] if argv is None else argv)
     lines = [f"Written by `{cmd}`.", "", f"Model: `{model}`.", "", "### Unseen seeds of the training generator", ""]

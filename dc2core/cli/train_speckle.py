@@ -87,9 +87,7 @@ def run(args) -> int:
                       "val_sweeps": len(val), "training": summary,
                       "pixel_spacing_mm_range": [float(min(s.spacing[0] for s in train)),
                                                  float(max(s.spacing[0] for s in train))]}
-    if out.exists() and args.overwrite:
-        out.unlink()
-    est.save(out)
+    est.save(out)  # replaces an existing MODEL (checked above) only once the new one is written
     print(f"dc2 train-speckle: {out}: {len(train)} training, {len(val)} validation sweeps, {summary['train_samples']} "
           f"frame pairs, {args.epochs} epochs in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -171,13 +171,17 @@ class HybridEstimator:
         std = np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.array([1.0, 180 / math.pi, 180 / math.pi])
         return np.array([tz, ax, ay]), std[[0, 2, 1]]
 
+    def _gap_distances(self, meas):
+        """(distance mm, error variance mm^2), (T-1, P), of every gap's patches."""
+        return self._distances(meas["rho"], meas["grid"])
+
     def _estimate(self, meas):
         n = meas["rho"].shape[0]
         out = np.zeros((n, 6))
         raw_std = np.zeros((n, 3))
         blind = []
         out[:, [0, 1, 5]] = meas["inplane"]
-        d, v = self._distances(meas["rho"], meas["grid"])
+        d, v = self._gap_distances(meas)
         signs = self._signs(d, meas)
         for i in range(n):
             r = self._out_of_plane(d[i], v[i], meas["grid"], signs[i])
@@ -221,15 +225,7 @@ class HybridEstimator:
             kept.append((p, meas, z, rel[:, 2, [3, 0, 1]], z2))
         if not kept:
             raise no_sweeps_error()
-        allp = np.concatenate([k[0] for k in kept])
-        self.fallback, self.spread = allp.mean(0).tolist(), allp.std(0).tolist()
-        coefs = np.concatenate([k[3] for k in kept])
-        self.prior_mean = coefs.mean(0).tolist()
-        self.prior_cov = (np.cov(coefs.T) + np.diag([1e-4, 1e-8, 1e-8])).tolist() if len(coefs) > 3 else \
-            np.diag([1.0, 1e-2, 1e-2]).tolist()
-        centre_z = np.concatenate([k[2].mean(1) for k in kept])
-        self.sign = 1.0 if centre_z.mean() >= 0 else -1.0
-        self.sign_agreement = float(np.mean(np.sign(centre_z) == self.sign))
+        self._fit_motion([k[0] for k in kept], [k[3] for k in kept], [k[2].mean(1) for k in kept])
         band_data = []
         for k in range(self.n_depths):
             rho = np.concatenate([m["rho"][:, m["grid"].band == k].ravel() for _, m, _, _, _ in kept])
@@ -247,9 +243,28 @@ class HybridEstimator:
             skip_all = DepthCurve.fit(np.concatenate([b[2] for b in band_data]), np.concatenate([b[3] for b in band_data]))
             if skip_all is not None:
                 self.skip_curves = [self._curve(b[2], b[3], skip_all, band_data, 2) for b in band_data]
-        # uncertainty, measured on the calibration sweeps themselves
+        self._fit_uncertainty([k[0] for k in kept], [k[1] for k in kept])  # on the calibration sweeps themselves
+        return self
+
+    def _fit_motion(self, params, coefs, centre_z) -> None:
+        """The fallback, spread, plane prior and sign from the tracked motion of the fitting sweeps:
+        per sweep its (T-1, 6) ``params``, (T-1, 3) plane coefficients (tz, R[2,0], R[2,1]) and
+        (T-1,) mean elevation of the patch centres."""
+        allp = np.concatenate(params)
+        self.fallback, self.spread = allp.mean(0).tolist(), allp.std(0).tolist()
+        coefs = np.concatenate(coefs)
+        self.prior_mean = coefs.mean(0).tolist()
+        self.prior_cov = (np.cov(coefs.T) + np.diag([1e-4, 1e-8, 1e-8])).tolist() if len(coefs) > 3 else \
+            np.diag([1.0, 1e-2, 1e-2]).tolist()
+        centre_z = np.concatenate(centre_z)
+        self.sign = 1.0 if centre_z.mean() >= 0 else -1.0
+        self.sign_agreement = float(np.mean(np.sign(centre_z) == self.sign))
+
+    def _fit_uncertainty(self, params, measured) -> None:
+        """``inplane_rms`` and ``plane_scale`` from the estimates of sweeps with true ``params``
+        (their :meth:`measure` results ``measured``)."""
         err_in, norm_out = [], []
-        for p, meas, *_ in kept:
+        for p, meas in zip(params, measured):
             est, raw_std, _, _ = self._estimate(meas)
             err_in.append(est[:, [0, 1, 5]] - p[:, [0, 1, 5]])
             ok = np.isfinite(raw_std).all(1)
@@ -257,7 +272,6 @@ class HybridEstimator:
         self.inplane_rms = np.sqrt(np.mean(np.concatenate(err_in) ** 2, 0)).tolist()
         nz = np.concatenate(norm_out)
         self.plane_scale = (np.sqrt(np.mean(nz ** 2, 0)) if len(nz) else np.ones(3)).tolist()
-        return self
 
     def _curve(self, rho, z, everything, band_data, col) -> DepthCurve:
         """One depth row's curve and its error calibration (the all-rows curve where a row has too little data)."""
@@ -275,24 +289,32 @@ class HybridEstimator:
         if not self.curves:
             raise DC2Error("HybridEstimator.predict called before fit (or load)")
         meas = measured if measured is not None else self.measure(sweep, progress=progress)
+        return self._motion_estimate(meas, sweep)
+
+    #: whose motion a gap without usable patches gets (the warning's words)
+    _fallback_from = "calibration sweeps'"
+
+    def _motion_estimate(self, meas, sweep, **details) -> MotionEstimate:
+        """The :class:`MotionEstimate` of measurements ``meas`` of ``sweep`` (``details`` added)."""
         out, raw_std, blind, signs = self._estimate(meas)
         std = np.zeros_like(out)
         std[:, [0, 1, 5]] = self.inplane_rms
         std[:, 2:5] = raw_std * np.asarray(self.plane_scale)
-        std[blind, 2:5] = self.spread[2:5]  # no information: the calibration motion's own spread
+        std[blind, 2:5] = self.spread[2:5]  # no information: the fitting motion's own spread
         warnings = registration_warnings(meas["failed"], len(out))
         if blind:
-            warnings.append(f"hybrid: {len(blind)} of {len(out)} gaps had fewer than 3 usable patches; their "
-                            "out-of-plane motion is the calibration sweeps' mean")
+            warnings.append(f"{self.kind}: {len(blind)} of {len(out)} gaps had fewer than 3 usable patches; their "
+                            f"out-of-plane motion is the {self._fallback_from} mean")
         turns = (np.nonzero(np.diff(signs) != 0)[0] + 1).tolist()
         if turns:
-            warnings.append(f"hybrid: the elevational direction changes {len(turns)} time(s) (at gaps {turns[:10]}"
-                            f"{' ...' if len(turns) > 10 else ''}), found from the frames on either side of each turn")
+            warnings.append(f"{self.kind}: the elevational direction changes {len(turns)} time(s) (at gaps "
+                            f"{turns[:10]}{' ...' if len(turns) > 10 else ''}), found from the frames on either side "
+                            "of each turn")
         warnings += self._probe_warnings(sweep)
         return motion_estimate(out, std=std, warnings=warnings,
                                details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],
                                         "patch_correlation": meas["rho"], "elevation_sign": signs,
-                                        "turns": turns})
+                                        "turns": turns, **details})
 
     def _probe_warnings(self, sweep) -> list[str]:
         cal = self.provenance.get("pixel_spacing_mm")

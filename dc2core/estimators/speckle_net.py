@@ -43,11 +43,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DC2Error, FileFormatError
-from .base import MotionEstimate, motion_estimate
-from .classical import plane_to_params
-from .decorrelation import PatchGrid, fit_plane_map, patch_grid, reversal_signs, turn_costs
+from .base import MotionEstimate
+from .decorrelation import PatchGrid, patch_grid, reversal_signs, turn_costs
 from .hybrid import HybridEstimator
-from .registration import params_to_warp, register_sweep, registration_warnings, sweep_field
+from .registration import params_to_warp, register_sweep, sweep_field
 
 __all__ = ["SpeckleNetEstimator", "compensated_patch_pairs", "patch_features", "build_network", "SEPARATIONS",
            "N_FEATURES"]
@@ -172,7 +171,6 @@ class SpeckleNetEstimator(HybridEstimator):
         weights_file: the ``.safetensors`` the JSON names (relative to the JSON's folder).
         weights_sha256: its SHA-256 as recorded when saved.
         reach_mm: the largest distance of frames ``c - k``, ``c + k`` the reversal test trusts.
-        var_scale: factor on the network's variance (1 after training).
         depth_scale: per depth row, the factor on the network's distance (its std too) that makes
             the mean distance match the tracked one on calibration sweeps (empty: 1 everywhere).
             The elevational beam width of an unseen probe is not in its images (at one wavelength
@@ -187,12 +185,10 @@ class SpeckleNetEstimator(HybridEstimator):
     weights_file: str | None = None
     weights_sha256: str | None = None
     reach_mm: float = 1.5
-    var_scale: float = 1.0
     depth_scale: list = field(default_factory=list)
     positions: bool = True
     compensate: bool = True
     ends_forwards: bool = True
-    threads: int | None = None
     kind = "speckle-net"
 
     def __post_init__(self):
@@ -239,7 +235,7 @@ class SpeckleNetEstimator(HybridEstimator):
         if self._session is None and self._weights_path is not None:
             from ..onnx_inference import session_or_reason
 
-            sess, why = session_or_reason(self._weights_path, "cpu", threads=self.threads)
+            sess, why = session_or_reason(self._weights_path, "cpu")
             self._session = sess if sess is not None else False
             self.backend, self.backend_note = ("onnxruntime", None) if sess is not None else ("torch", why)
         return self._session or None
@@ -259,19 +255,19 @@ class SpeckleNetEstimator(HybridEstimator):
         if sess is not None:
             for s in range(0, len(x), batch):
                 mu, lv = sess.run(None, {"pairs": x[s:s + batch], "feats": f[s:s + batch], "mask": m[s:s + batch]})
-                d[s:s + batch], v[s:s + batch] = mu, np.exp(lv) * self.var_scale
+                d[s:s + batch], v[s:s + batch] = mu, np.exp(lv)
         else:
             import torch
 
             from ..runtime import setup_torch
 
-            setup_torch(self.threads)
+            setup_torch()
             net = self.network()
             with torch.inference_mode():
                 for s in range(0, len(x), batch):
                     mu, lv = net(torch.from_numpy(x[s:s + batch]), torch.from_numpy(f[s:s + batch]),
                                  torch.from_numpy(m[s:s + batch]))
-                    d[s:s + batch], v[s:s + batch] = mu.numpy(), np.exp(lv.numpy()) * self.var_scale
+                    d[s:s + batch], v[s:s + batch] = mu.numpy(), np.exp(lv.numpy())
         d[~m], v[~m] = np.nan, np.nan
         return d.reshape(lead + (p,)), v.reshape(lead + (p,))
 
@@ -330,28 +326,8 @@ class SpeckleNetEstimator(HybridEstimator):
             out["dd"] = out["vv"] = np.zeros((n_c, k_max, len(grid.band)))
         return out
 
-    def _estimate(self, meas):
-        n = meas["d"].shape[0]
-        est = np.zeros((n, 6))
-        raw_std = np.zeros((n, 3))
-        blind = []
-        est[:, [0, 1, 5]] = meas["inplane"]
-        signs = self._signs(meas["d"], meas)
-        g = meas["grid"]
-        for i in range(n):
-            d, v = meas["d"][i], meas["v"][i]
-            ok = np.isfinite(d) & np.isfinite(v)
-            if ok.sum() < 3:
-                est[i, 2:5] = self.fallback[2:5]
-                raw_std[i] = np.nan
-                blind.append(i)
-                continue
-            coef, cov = fit_plane_map(signs[i] * d[ok], g.centre_mm[ok, 0], g.centre_mm[ok, 1], v[ok],
-                                      self.prior_mean, self.prior_cov)
-            est[i, 2:5] = plane_to_params(coef)
-            std = np.sqrt(np.maximum(np.diag(cov), 0.0)) * np.array([1.0, 180 / math.pi, 180 / math.pi])
-            raw_std[i] = std[[0, 2, 1]]
-        return est, raw_std, blind, signs
+    def _gap_distances(self, meas):
+        return meas["d"], meas["v"]  # the network's, measured once in :meth:`measure`
 
     def _signs(self, d, meas) -> np.ndarray:
         n = d.shape[0]
@@ -361,27 +337,12 @@ class SpeckleNetEstimator(HybridEstimator):
         return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost,
                                           end_back_cost=math.inf if self.ends_forwards else 0.0)
 
+    _fallback_from = "training (or calibration) sweeps'"
+
     def predict(self, sweep, *, progress=None, measured=None) -> MotionEstimate:
         """Motion of every gap [mm, deg] with its per-gap std (module docstring)."""
         meas = measured if measured is not None else self.measure(sweep, progress=progress)
-        out, raw_std, blind, signs = self._estimate(meas)
-        std = np.zeros_like(out)
-        std[:, [0, 1, 5]] = self.inplane_rms
-        std[:, 2:5] = raw_std * np.asarray(self.plane_scale)
-        std[blind, 2:5] = self.spread[2:5]
-        warnings = registration_warnings(meas["failed"], len(out))
-        if blind:
-            warnings.append(f"speckle-net: {len(blind)} of {len(out)} gaps had fewer than 3 usable patches; their "
-                            "out-of-plane motion is the training sweeps' mean")
-        turns = (np.nonzero(np.diff(signs) != 0)[0] + 1).tolist()
-        if turns:
-            warnings.append(f"speckle-net: the elevational direction changes {len(turns)} time(s) (at gaps "
-                            f"{turns[:10]}{' ...' if len(turns) > 10 else ''}), found from the frames on either side "
-                            "of each turn")
-        warnings += self._probe_warnings(sweep)
-        return motion_estimate(out, std=std, warnings=warnings,
-                               details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],
-                                        "patch_distance_mm": meas["d"], "elevation_sign": signs, "turns": turns})
+        return self._motion_estimate(meas, sweep, patch_distance_mm=meas["d"])
 
     def _probe_warnings(self, sweep) -> list[str]:
         cal = (self.provenance.get("calibration") or {}).get("pixel_spacing_mm")
@@ -395,8 +356,6 @@ class SpeckleNetEstimator(HybridEstimator):
     def fit_statistics(self, true_params, measured) -> "SpeckleNetEstimator":
         """The sign, prior, fallback and uncertainty from tracked sweeps' true (T-1, 6) motion and
         their :meth:`measure` results (the network is left as it is)."""
-        allp = np.concatenate(true_params)
-        self.fallback, self.spread = allp.mean(0).tolist(), allp.std(0).tolist()
         from ..geometry import params_to_matrix
 
         coefs, centre = [], []
@@ -406,22 +365,8 @@ class SpeckleNetEstimator(HybridEstimator):
             pts = np.concatenate([g.centre_mm, np.zeros((len(g.band), 1)), np.ones((len(g.band), 1))], 1)
             coefs.append(rel[:, 2, [3, 0, 1]])
             centre.append(np.einsum("tj,pj->tp", rel[:, 2, :], pts).mean(1))  # the patches' mean elevation
-        coefs = np.concatenate(coefs)
-        self.prior_mean = coefs.mean(0).tolist()
-        self.prior_cov = (np.cov(coefs.T) + np.diag([1e-4, 1e-8, 1e-8])).tolist() if len(coefs) > 3 else \
-            np.diag([1.0, 1e-2, 1e-2]).tolist()
-        cz = np.concatenate(centre)
-        self.sign = 1.0 if cz.mean() >= 0 else -1.0
-        self.sign_agreement = float(np.mean(np.sign(cz) == self.sign))
-        err_in, norm_out = [], []
-        for p, meas in zip(true_params, measured):
-            est, raw_std, _, _ = self._estimate(meas)
-            err_in.append(est[:, [0, 1, 5]] - p[:, [0, 1, 5]])
-            ok = np.isfinite(raw_std).all(1)
-            norm_out.append((est[ok][:, 2:5] - p[ok][:, 2:5]) / np.maximum(raw_std[ok], 1e-9))
-        self.inplane_rms = np.sqrt(np.mean(np.concatenate(err_in) ** 2, 0)).tolist()
-        nz = np.concatenate(norm_out)
-        self.plane_scale = (np.sqrt(np.mean(nz ** 2, 0)) if len(nz) else np.ones(3)).tolist()
+        self._fit_motion(true_params, coefs, centre)
+        self._fit_uncertainty(true_params, measured)
         return self
 
     def fit(self, train_sweeps, *, measured=None):
@@ -441,7 +386,7 @@ class SpeckleNetEstimator(HybridEstimator):
             d.pop(k, None)
         d.update({"kind": self.kind, "patch_px": self.patch_px, "width": self.width, "context": self.context,
                   "weights": self.weights_file, "weights_sha256": self.weights_sha256, "reach_mm": self.reach_mm,
-                  "var_scale": self.var_scale, "depth_scale": list(self.depth_scale),
+                  "depth_scale": list(self.depth_scale),
                   "positions": self.positions, "compensate": self.compensate,
                   "ends_forwards": self.ends_forwards})
         band = getattr(self, "uncertainty", None)
@@ -484,7 +429,7 @@ class SpeckleNetEstimator(HybridEstimator):
     def export_onnx(self, wpath, *, out=None, source_name: str | None = None) -> Path:
         """Write the ONNX export of :attr:`weights` (``<weights>.onnx`` beside the weights file
         ``wpath``, or ``out``), recording ``wpath``'s SHA-256: what inference on a CPU runs (ONNX
-        Runtime, no torch import; within 2e-6 mm of torch's distances)."""
+        Runtime, no torch import; the same motion as torch to 1e-5, tests/estimators/test_speckle_net.py)."""
         import torch
 
         from ..onnx_inference import onnx_companion, write_export
@@ -524,7 +469,7 @@ class SpeckleNetEstimator(HybridEstimator):
                 provenance=dict(d.get("provenance") or {}), detect_reversals=bool(d.get("detect_reversals", True)),
                 reversal_penalty=float(d.get("reversal_penalty", 10.0)), back_cost=float(d.get("back_cost", 0.3)),
                 turn_frames=int(d.get("turn_frames", 4)), weights=weights, weights_file=str(d["weights"]),
-                weights_sha256=d.get("weights_sha256"), var_scale=float(d.get("var_scale", 1.0)),
+                weights_sha256=d.get("weights_sha256"),
                 depth_scale=[float(v) for v in d.get("depth_scale") or []], positions=bool(d.get("positions", True)),
                 compensate=bool(d.get("compensate", True)), ends_forwards=bool(d.get("ends_forwards", True)),
                 **{k: d[k] for k in keys if k != "weights"})

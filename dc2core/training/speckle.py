@@ -201,25 +201,25 @@ def _statistics(est, sweeps, *, measured=None, progress=None):
     if measured is None and len(sweeps) > STAT_SWEEPS:
         sweeps = [sweeps[int(k)] for k in np.linspace(0, len(sweeps) - 1, STAT_SWEEPS).round()]
     if measured is None:
-        measured = []
-        if progress is not None:
-            progress.stage("measure", total=len(sweeps))
-        for k, s in enumerate(sweeps):
-            measured.append(est.measure(s.with_(poses=None)))
-            if progress is not None:
-                progress.update(k + 1, len(sweeps))
+        measured = _each(sweeps, lambda k, s: est.measure(s.with_(poses=None)), progress, "measure")
     est.fit_statistics([training_params(s) for s in sweeps], measured)
 
 
-def _samples(sweeps, est, *, max_starts=None, progress=None, label="patches") -> PatchSamples:
-    parts = []
+def _each(sweeps, fn, progress, label: str) -> list:
+    """``[fn(k, sweep) for each sweep]``, reported to ``progress`` as stage ``label``."""
+    out = []
     if progress is not None:
         progress.stage(label, total=len(sweeps))
     for k, s in enumerate(sweeps):
-        parts.append(patch_samples(s, est, index=k, max_starts=max_starts))
+        out.append(fn(k, s))
         if progress is not None:
             progress.update(k + 1, len(sweeps))
-    return PatchSamples.concat(parts)
+    return out
+
+
+def _samples(sweeps, est, *, max_starts=None, progress=None, label="patches") -> PatchSamples:
+    return PatchSamples.concat(_each(sweeps, lambda k, s: patch_samples(s, est, index=k, max_starts=max_starts),
+                                     progress, label))
 
 
 def train_speckle(train_sweeps, val_sweeps, *, epochs: int = 8, seed: int = 0, lr: float = 2e-3, width: int = 32,
@@ -276,18 +276,10 @@ def calibrate_speckle(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed: 
     measured = None
     if scale:
         base.depth_scale = []
-        if progress is not None:
-            progress.stage("measure", total=len(sweeps))
-        measured = []
-        for k, s in enumerate(sweeps):
-            measured.append(base.measure(s.with_(poses=None)))
-            if progress is not None:
-                progress.update(k + 1, len(sweeps))
-        base.depth_scale = _depth_scale(base, sweeps, measured)
+        raw = _each(sweeps, lambda k, s: base.measure(s.with_(poses=None)), progress, "measure")
+        base.depth_scale = _depth_scale(base, sweeps, raw)
         summary["depth_scale"] = base.depth_scale
-        for m in measured:  # the same measurements with the scale applied
-            m["d"], m["v"] = base._scaled(m["d"], m["v"], m["grid"])
-            m["dd"], m["vv"] = base._scaled(m["dd"], m["vv"], m["grid"])
+        measured = [_rescaled(base, m) for m in raw]  # the same measurements with the scale applied
     _statistics(base, sweeps, measured=measured, progress=progress)
     return base, summary
 
@@ -314,18 +306,11 @@ def speckle_drift_band(base, sweeps, *, progress=None):
         return None
     est = base.copy()
     est.depth_scale = []
-    if progress is not None:
-        progress.stage("drift band", total=len(sweeps))
-    raw = []
-    for k, s in enumerate(sweeps):
-        raw.append(est.measure(s.with_(poses=None)))
-        if progress is not None:
-            progress.update(k + 1, len(sweeps))
+    raw = _each(sweeps, lambda k, s: est.measure(s.with_(poses=None)), progress, "drift band")
     cases = []
     for i, s in enumerate(sweeps):
         fold = base.copy()
         others = [j for j in range(len(sweeps)) if j != i]
-        fold.depth_scale = []
         fold.depth_scale = _depth_scale(fold, [sweeps[j] for j in others], [raw[j] for j in others])
         fold.fit_statistics([training_params(sweeps[j]) for j in others], [_rescaled(fold, raw[j]) for j in others])
         pred = fold.predict(s.with_(poses=None), measured=_rescaled(fold, raw[i])).params

@@ -1,0 +1,55 @@
+"""The speckle-net estimator's speed (issue #13: >= 60 frames/s of 480 x 640 for registration +
+network): ``predict`` on a simulated 100-frame sweep of 480 x 640 (bench_command's input), the
+bundled ``dc2core/weights/speckle_net.json`` as shipped (ONNX Runtime, registration at full
+resolution), with torch instead, and with the registration on a 320-pixel working grid; the
+registration alone beside it. Best of 3 after a warm-up.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+TITLE = "The speckle-net estimator (registration + patch network)"
+
+
+def _best(fn, repeat: int) -> float:
+    fn()  # warm-up: imports, the ONNX Runtime session, the first pass
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run(quick: bool) -> list[dict]:
+    from dc2core.estimators import load_estimator
+    from dc2core.estimators.registration import RegistrationConfig, register_sweep, sweep_field
+    from dc2core.io import read_sweep
+
+    from .bench_command import ROOT, simulated_input
+
+    frames = 30 if quick else 100
+    sweep = read_sweep(simulated_input(frames, 11), masks=None).with_(poses=None)
+    model = ROOT / "dc2core" / "weights" / "speckle_net.json"
+    rows = []
+
+    def row(label, est, note):
+        sec = _best(lambda: est.predict(sweep), 3)
+        rows.append({"name": label, "value": frames / sec, "unit": "frames/s", "target": ">= 60",
+                     "note": f"{1000 * sec / frames:.1f} ms a frame; {note}; backend {est.describe()['backend']}; "
+                             f"load average {os.getloadavg()[0]:.1f}"})
+
+    row("speckle-net predict, as shipped", load_estimator(model), "registration at full resolution (640 pixels)")
+    torch_est = load_estimator(model)
+    torch_est._session = False  # what runs where the export is missing or DC2_BACKEND=torch
+    torch_est.backend = "torch"
+    row("speckle-net predict, torch network", torch_est, "the same with the network in torch")
+    small = load_estimator(model)
+    small.registration = RegistrationConfig(max_side=320)
+    row("speckle-net predict, registration on a 320-pixel grid", small, 'the JSON\'s "registration": {"max_side": 320}')
+    fld = sweep_field(sweep)
+    sec = _best(lambda: register_sweep(sweep.frames, sweep.spacing, fld, RegistrationConfig()), 3)
+    rows.append({"name": "registration alone (full resolution)", "value": frames / sec, "unit": "frames/s",
+                 "target": "", "note": f"{1000 * sec / frames:.1f} ms a frame; the in-plane half of the estimator"})
+    return rows
