@@ -52,11 +52,13 @@ weights: install
 
 # The bundled speckle-net (learned out-of-plane motion on native-resolution patches, issue #13;
 # dc2core/weights/README.md): its data (36 simulated sweeps of 480 x 640) and dc2 train-speckle.
+# Trained with the registration at full resolution; shipped with it on a 320-pixel grid (87 against
+# 54 frames/s, the same drift: docs/evaluation.md).
 SPECKLE_WORK ?= benchmark-work/speckle
 weights-speckle: install
 	$(BIN)/python -m benchmarks.speckle_net --work $(SPECKLE_WORK) --out $(SPECKLE_WORK)/unused.md --train-only
 	$(BIN)/python -c "import shutil; [shutil.copyfile('$(SPECKLE_WORK)/speckle-net/speckle' + s, 'dc2core/weights/speckle_net' + s) for s in ('.safetensors', '.json')]"
-	$(BIN)/python -c "import json, pathlib; p = pathlib.Path('dc2core/weights/speckle_net.json'); d = json.loads(p.read_text()); d['weights'] = 'speckle_net.safetensors'; p.write_text(json.dumps(d, indent=2))"
+	$(BIN)/python -c "import json, pathlib; p = pathlib.Path('dc2core/weights/speckle_net.json'); d = json.loads(p.read_text()); d['weights'] = 'speckle_net.safetensors'; d['registration']['max_side'] = 320; p.write_text(json.dumps(d, indent=2))"
 	$(BIN)/python -c "from dc2core.estimators import load_estimator; load_estimator('dc2core/weights/speckle_net.json').export_onnx('dc2core/weights/speckle_net.safetensors')"
 
 clean:

@@ -1,11 +1,12 @@
 """The speckle-net estimator's speed (issue #13: >= 60 frames/s of 480 x 640 for registration +
 network): ``predict`` on a simulated 100-frame sweep of 480 x 640 (bench_command's input), the
-bundled ``dc2core/weights/speckle_net.json`` as shipped (ONNX Runtime, registration at full
-resolution), with torch instead, and with the registration on a 320-pixel working grid; the
+bundled ``dc2core/weights/speckle_net.json`` as shipped (ONNX Runtime, registration on its
+320-pixel working grid), with torch instead, and with the registration at full resolution; the
 registration alone beside it. Best of 3 after a warm-up.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -24,7 +25,7 @@ def _best(fn, repeat: int) -> float:
 
 def run(quick: bool) -> list[dict]:
     from dc2core.estimators import load_estimator
-    from dc2core.estimators.registration import RegistrationConfig, register_sweep, sweep_field
+    from dc2core.estimators.registration import register_sweep, sweep_field
     from dc2core.io import read_sweep
 
     from .bench_command import ROOT, simulated_input
@@ -40,16 +41,19 @@ def run(quick: bool) -> list[dict]:
                      "note": f"{1000 * sec / frames:.1f} ms a frame; {note}; backend {est.describe()['backend']}; "
                              f"load average {os.getloadavg()[0]:.1f}"})
 
-    row("speckle-net predict, as shipped", load_estimator(model), "registration at full resolution (640 pixels)")
+    shipped = load_estimator(model)
+    side = shipped.registration.max_side
+    row("speckle-net predict, as shipped", shipped, f'registration on a {side}-pixel grid (the JSON\'s "max_side": {side})')
     torch_est = load_estimator(model)
     torch_est._session = False  # what runs where the export is missing or DC2_BACKEND=torch
     torch_est.backend = "torch"
     row("speckle-net predict, torch network", torch_est, "the same with the network in torch")
-    small = load_estimator(model)
-    small.registration = RegistrationConfig(max_side=320)
-    row("speckle-net predict, registration on a 320-pixel grid", small, 'the JSON\'s "registration": {"max_side": 320}')
+    full = load_estimator(model)
+    full.registration = dataclasses.replace(shipped.registration, max_side=640)
+    row("speckle-net predict, registration at full resolution", full, 'the JSON\'s "registration": {"max_side": 640}')
     fld = sweep_field(sweep)
-    sec = _best(lambda: register_sweep(sweep.frames, sweep.spacing, fld, RegistrationConfig()), 3)
-    rows.append({"name": "registration alone (full resolution)", "value": frames / sec, "unit": "frames/s",
-                 "target": "", "note": f"{1000 * sec / frames:.1f} ms a frame; the in-plane half of the estimator"})
+    sec = _best(lambda: register_sweep(sweep.frames, sweep.spacing, fld, shipped.registration), 3)
+    rows.append({"name": f"registration alone ({side}-pixel grid, as shipped)", "value": frames / sec,
+                 "unit": "frames/s", "target": "",
+                 "note": f"{1000 * sec / frames:.1f} ms a frame; the in-plane half of the estimator"})
     return rows

@@ -62,6 +62,11 @@ def simulate(work: Path, family: str, k: int, args) -> tuple[list[Path], list[Pa
     return out["cal"], out["test"]
 
 
+def speckle_counts(args) -> list[int]:
+    """How many calibration sweeps the speckle-net is calibrated on: 1, --calibration, and --counts."""
+    return sorted({1, args.calibration, *(n for n in args.counts if 1 <= n <= args.calibration)})
+
+
 def read(path):
     from dc2core.io import read_sweep
 
@@ -112,7 +117,7 @@ def run_family(family, other, cal, test, models, args) -> tuple[dict, dict]:
         estimators[f"DC2-Net fine-tuned, {args.calibration} {family} sweeps"] = load_estimator(models[(family, "ft")])
     if args.speckle:
         estimators["speckle-net (uncalibrated)"] = load_estimator(args.speckle)
-        for n in sorted({1, args.calibration}):
+        for n in speckle_counts(args):
             estimators[f"speckle-net, {n} {family} sweep{'s' if n > 1 else ''}"] = load_estimator(
                 models[(family, "speckle", n)])
         if (family, "speckle-scale", args.calibration) in models:
@@ -331,6 +336,9 @@ def main(argv=None) -> int:
                     help="also the speckle-net estimator of dc2 train-speckle: as trained, and calibrated by "
                          "dc2 calibrate --base MODEL.json on 1 and on --calibration sweeps (fine-tuned, its default), "
                          "and on --calibration sweeps with --epochs 0 (depth scale and statistics only)")
+    ap.add_argument("--counts", type=int, nargs="*", default=[], metavar="N",
+                    help="with --speckle: also calibrate it on the first N calibration sweeps (N <= --calibration; "
+                         "1 and --calibration always)")
     ap.add_argument("--only-speckle", action="store_true",
                     help="with --speckle: skip the hybrid and DC2-Net rows (reuse an earlier run's figures)")
     ap.add_argument("--registration-study", type=int, default=0, metavar="K",
@@ -369,7 +377,7 @@ def main(argv=None) -> int:
             calib_seconds[f"hybrid {f} {n} sweep(s)"] = dc2("calibrate", *cal[:n], "--out", m, "--overwrite")
             models[(f, n)] = m
         if args.speckle:
-            for n in sorted({1, args.calibration}):
+            for n in speckle_counts(args):
                 m = work / f"speckle-{f}-{n}.json"
                 calib_seconds[f"speckle-net {f} {n} sweep(s)"] = dc2("calibrate", *cal[:n], "--base", args.speckle,
                                                                       "--out", m, "--overwrite")

@@ -108,6 +108,31 @@ def metric_table(results: dict, metrics=TABLE1_METRICS, *, reference: str | None
     return "\n".join(lines)
 
 
+def pvalue_table(results: dict, focus: list, metrics=(("drift_rate_percent", "Drift Rate (%)"),
+                                                   ("distance_error_mm", "Distance Error (mm)"))) -> str:
+    """Markdown table: each ``focus`` row of ``results`` against every other row, the paired
+    t-test p-value per metric and the mean difference (focus minus other; negative: focus lower)."""
+    import math
+
+    head = ["Method", "against"] + [f"{t}: difference, p" for _, t in metrics]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for f in focus:
+        if f not in results:
+            continue
+        for other, r in results.items():
+            if other == f:
+                continue
+            cells = [f, other]
+            for k, _ in metrics:
+                a, b = case_values(results[f], k), case_values(r, k)
+                common = sorted(set(a) & set(b))
+                diff = sum(a[c] - b[c] for c in common) / len(common) if common else math.nan
+                p = pvalue_vs(results[f], r, k)
+                cells.append("n/a" if math.isnan(diff) else f"{diff:+.2f}, {p:.2g}")
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def ablation_table(results_by_switches: dict) -> str:
     """Paper Table III: rows keyed by (attention, L_corr, L_margin)."""
     tick = lambda b: "✓" if b else ""  # noqa: E731
@@ -225,7 +250,7 @@ def read_motion_csv(path) -> "object":
 def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, margin_study: dict,
                  n_study: dict, motions: dict | None, fig6_case: str | None, machine: str, times: dict,
                  command: str, dataset: dict | None = None, notes: str | None = None,
-                 fig7: list | None = None) -> Path:
+                 fig7: list | None = None, new_rows=None) -> Path:
     """docs/results.md and docs/results/*.png from evaluation summaries (label -> summary.json dict)."""
     figdir = out.parent / out.stem
     figdir.mkdir(parents=True, exist_ok=True)
@@ -247,6 +272,11 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
     parts += ["## Table I: comparison of methods", "",
               "Mean±std over the test cases; best mean in bold; last column: two-sided paired t-test "
               f"p-values against {REFERENCE} per metric.", "", metric_table(table1), ""]
+    focus = [k for k in (new_rows or ()) if k in table1]
+    if focus:
+        parts += ["### The estimators of issue #13 against every row", "",
+                  "Mean per-case difference (this row minus the other; negative: lower) and two-sided paired "
+                  "t-test p-value over the test cases.", "", pvalue_table(table1, focus), ""]
     if ablation:
         parts += ["## Table III: ablation", "", ablation_table(ablation), ""]
     if learned:

@@ -32,6 +32,11 @@ from benchmarks.paper_report import REFERENCE, read_motion_csv, write_report
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 LEARNED_2D = ("cnn2d", "siamese", "multibranch", "convlstm")  # dc2core.models.baseline_nets.BASELINES
+ROOT = Path(__file__).resolve().parents[1]
+SPECKLE_BASE = ROOT / "dc2core" / "weights" / "speckle_net.json"
+#: Table I rows that are not the paper's: the estimators of issue #13, beside the paper's methods
+NEW_ROWS = ("Registration (in-plane only)", "DC2-Net + registration in-plane", "Hybrid (fitted on the training split)",
+            "Speckle-net (dc2 calibrate, 1 training sweep)")
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,33 @@ class Run:
         return f"[model]\n{_toml_table(model)}\n[train]\n{_toml_table(train)}"
 
 
+@dataclass(frozen=True)
+class Calibrated:
+    """The bundled speckle-net adapted by ``dc2 calibrate`` to the first ``n_sweeps`` sweeps of
+    the training split (the same tracked data the learned methods train on). The command takes
+    1-10 sweeps of one frame size and pixel spacing; the simulated datasets draw the imaging depth,
+    so the pixel spacing, per patient, and one sweep is what a user calibrating once would give."""
+
+    n_sweeps: int = 1
+    epochs: int | None = None  # None: dc2 calibrate's default
+
+    @property
+    def name(self) -> str:
+        return f"speckle_cal{self.n_sweeps}" + ("" if self.epochs is None else f"_e{self.epochs}")
+
+
+@dataclass(frozen=True)
+class Registered:
+    """A trained run's network for the out-of-plane motion, in-plane motion by registration (the
+    bundled default's structure, ``{"kind": "registered"}``, on its 320-pixel working grid)."""
+
+    run: Run
+
+    @property
+    def name(self) -> str:
+        return f"{self.run.name}_registered"
+
+
 def _toml_table(d: dict) -> str:
     def val(v):
         if isinstance(v, bool):
@@ -85,7 +117,7 @@ CONFIGS = {
         "epochs": 6,
         "model": {},
         "train": {"mirror_aug": 0.5},
-        "n_main": 7, "n_dcl": 5, "n_convlstm": 7,
+        "n_main": 7, "n_dcl": 5, "n_convlstm": 7, "calibration_sweeps": 1,
         "margins": (0.1, 0.25, 1.0),
         "fig4_n": (5, 7),
         "ns": (3, 5, 7),
@@ -96,7 +128,7 @@ CONFIGS = {
         "epochs": 100,
         "model": {},
         "train": {},
-        "n_main": 7, "n_dcl": 5, "n_convlstm": 7,
+        "n_main": 7, "n_dcl": 5, "n_convlstm": 7, "calibration_sweeps": 1,
         "margins": (0.05, 0.1, 0.25, 0.5, 1.0, 2.0),
         "fig4_n": (5, 7),
         "ns": (2, 3, 5, 7, 9, 11),
@@ -117,6 +149,10 @@ def plan(cfg: dict) -> dict:
         "ConvLSTM": Run("convlstm", cfg["n_convlstm"]),
         "DCL-Net": Run("dclnet", nd),
         REFERENCE: Run("dc2net", n),
+        NEW_ROWS[0]: "registration",
+        NEW_ROWS[1]: Registered(Run("dc2net", n)),
+        NEW_ROWS[2]: "hybrid",
+        NEW_ROWS[3]: Calibrated(cfg.get("calibration_sweeps", 1)),
     }
     ablation = {  # (attention, L_corr, L_margin) -> run (paper Table III)
         (False, False, False): Run("resnext", nd),
@@ -144,6 +180,7 @@ class Steps:
         (work / "logs").mkdir(parents=True, exist_ok=True)
         self.times_path = work / "steps.json"
         self.times = json.loads(self.times_path.read_text()) if self.times_path.exists() else {}
+        self.trained: set[str] = set()  # runs trained (or listed, in a dry run) by this invocation
 
     def dc2(self, name: str, args: list[str]) -> None:
         cmd = [sys.executable, "-m", "dc2core", *args]
@@ -172,8 +209,9 @@ def simulate(steps: Steps, cfg: dict) -> Path:
 def train(steps: Steps, cfg: dict, data: Path, run: Run, device: str) -> Path:
     out = steps.work / "runs" / run.name
     done = out / "DONE"
-    if done.exists():
+    if done.exists() or run.name in steps.trained:
         return out / "best.safetensors"
+    steps.trained.add(run.name)
     toml = steps.work / "configs" / f"{run.name}.toml"
     toml.parent.mkdir(parents=True, exist_ok=True)
     toml.write_text(run.toml(cfg["model"], cfg["train"]))
@@ -188,6 +226,42 @@ def train(steps: Steps, cfg: dict, data: Path, run: Run, device: str) -> Path:
     if not steps.dry:
         done.write_text("ok\n")
     return out / "best.safetensors"
+
+
+def calibrate(steps: Steps, data: Path, c: Calibrated) -> Path:
+    """``dc2 calibrate`` of the bundled speckle-net on the first ``c.n_sweeps`` training sweeps."""
+    out = steps.work / "calibrated" / f"{c.name}.json"
+    if (steps.work / "calibrated" / f"{c.name}.DONE").exists():
+        return out
+    paths = []
+    if not steps.dry:
+        from dc2core.io.manifest import read_manifest
+
+        paths = [r["path"] for r in read_manifest(data) if r["split"] == "train"][:c.n_sweeps]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    extra = [] if c.epochs is None else ["--epochs", str(c.epochs)]
+    steps.dc2(f"calibrate_{c.name}", ["calibrate", *paths, "--base", str(SPECKLE_BASE), "--out", str(out),
+                                      "--overwrite", "--progress-format", "none", *extra])
+    if not steps.dry:
+        (steps.work / "calibrated" / f"{c.name}.DONE").write_text("ok\n")
+    return out
+
+
+def source_of(steps: Steps, cfg: dict, data: Path, r, device: str) -> list[str]:
+    """`dc2 evaluate`'s estimator arguments of a table row (training or calibrating it first)."""
+    if isinstance(r, str):
+        return ["--method", r]
+    if isinstance(r, Calibrated):
+        return ["--model", str(calibrate(steps, data, r))]
+    if isinstance(r, Registered):
+        net = train(steps, cfg, data, r.run, device)
+        out = steps.work / "calibrated" / f"{r.name}.json"
+        if not steps.dry:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps({"kind": "registered", "base": str(net.resolve()),
+                                       "registration": {"max_side": 320}}, indent=2) + "\n")
+        return ["--model", str(out)]
+    return ["--model", str(train(steps, cfg, data, r, device))]
 
 
 def evaluate(steps: Steps, data: Path, key: str, source: list[str], device: str) -> Path:
@@ -257,8 +331,7 @@ def main(argv=None) -> int:
             if k in seen:
                 continue
             seen.add(k)
-            src = ["--method", r] if isinstance(r, str) else ["--model", str(train(steps, cfg, data, r, device))]
-            evaluate(steps, data, k, src, device)
+            evaluate(steps, data, k, source_of(steps, cfg, data, r, device), device)
     if args.dry_run:
         return 0
     key = lambda r: r if isinstance(r, str) else r.name  # noqa: E731
@@ -310,7 +383,7 @@ def main(argv=None) -> int:
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
                  command="python -m benchmarks.paper_tables " + shlex.join(sys.argv[1:] if argv is None else argv),
-                 dataset=ds, notes=notes, fig7=fig7)
+                 dataset=ds, notes=notes, fig7=fig7, new_rows=NEW_ROWS)
     print(f"[benchmark] wrote {args.out}", file=sys.stderr)
     return 0
 

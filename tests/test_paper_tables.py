@@ -45,6 +45,20 @@ def test_metric_table_bold_best_and_pvalues(results):
     assert p < 1e-3
 
 
+def test_pvalue_table_puts_each_new_row_against_every_other(results):
+    rng = np.random.default_rng(3)
+    results = {**results, "New": fake_result("new", rng, 5, 0.9)}
+    lines = pr.pvalue_table(results, ["New", "absent"]).split("\n")
+    assert lines[0].startswith("| Method | against | Drift Rate (%): difference, p")
+    assert len(lines) == 2 + 3  # New against each of the three others; an absent focus row is skipped
+    lin = next(ln for ln in lines if "| Linear Motion |" in ln)
+    diff, p = (float(x) for x in lin.split("|")[3].split(","))
+    d = [a["drift_rate_percent"] - b["drift_rate_percent"] for a, b in
+         zip(results["New"]["cases"], results["Linear Motion"]["cases"])]
+    assert diff == pytest.approx(np.mean(d), abs=0.006) and diff < 0
+    assert p == pytest.approx(pr.pvalue_vs(results["New"], results["Linear Motion"], "drift_rate_percent"), rel=0.05)
+
+
 def test_metric_table_leaves_out_missing_columns_and_nan():
     rng = np.random.default_rng(1)
     r = fake_result("x", rng)
@@ -135,6 +149,15 @@ def test_finished_steps_are_skipped(tmp_path, monkeypatch):
 
     def fake_dc2(self, name, args):
         calls.append(name)
+        if args[0] == "simulate-dataset":  # the manifest the calibration step reads its training sweeps from
+            out = Path(args[args.index("--out") + 1])
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "manifest.csv").write_text("case,patient,split,path\n" + "".join(
+                f"p{i:04d}_s00,p{i:04d},train,p{i:04d}_s00.igs.mha\n" for i in range(12)))
+        if args[0] == "calibrate":
+            sweeps = args[1:args.index("--base")]
+            assert sweeps == [str(tmp_path / "w" / "data" / "p0000_s00.igs.mha")]
+            Path(args[args.index("--out") + 1]).write_text("{}")
         if args[0] in ("train", "evaluate"):
             out = Path(args[args.index("--out") + 1])
             out.mkdir(parents=True, exist_ok=True)
@@ -147,7 +170,11 @@ def test_finished_steps_are_skipped(tmp_path, monkeypatch):
     argv = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r.md"), "--device", "cpu"]
     assert pt.main(argv) == 0
     first = len(calls)
-    assert first == 1 + 2 + 2 * len(pt.plan(pt.CONFIGS["small"])["runs"])  # simulate, 2 baselines, train+eval
+    # simulate, 4 classical rows (linear, decorrelation, registration, hybrid), train+eval of every
+    # learned run, the DC2-Net run's evaluation with registration in-plane, calibrate+eval of the speckle-net
+    assert first == 1 + 4 + 2 * len(pt.plan(pt.CONFIGS["small"])["runs"]) + 1 + 2
+    reg = json.loads((tmp_path / "w" / "calibrated" / "dc2net_n7_m0.25_registered.json").read_text())
+    assert reg["kind"] == "registered" and reg["base"].endswith("runs/dc2net_n7_m0.25/best.safetensors")
     assert "## Table I" in (tmp_path / "r.md").read_text()
     assert pt.main(argv) == 0
     assert len(calls) == first
