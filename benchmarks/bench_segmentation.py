@@ -5,9 +5,9 @@ config: the time does not depend on the weights) on a synthetic sweep of 480x640
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
+
+from .run import best_time
 
 TITLE = "Prostate segmentation"
 
@@ -20,16 +20,6 @@ def _sweep(t: int, h: int, w: int):
     field = np.zeros((h, w), bool)
     field[:, w // 8: w - w // 8] = True
     return Sweep(frames=frames, spacing=(0.2, 0.2), field=field, name="bench")
-
-
-def _time(fn, repeat: int) -> float:
-    fn()  # warm-up
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def run(quick: bool) -> list[dict]:
@@ -51,11 +41,11 @@ def run(quick: bool) -> list[dict]:
     rows = []
     for th in sorted({1, threads}):
         torch.set_num_threads(th)
-        s = _time(lambda: predict_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
+        s = best_time(lambda: predict_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
         rows.append({"name": f"predict_probabilities, {th} thread(s)", "value": 1000 * s / t, "unit": "ms/frame",
                      "target": "< 50", "note": f"{which}; {cfg.in_channels}x{cfg.size}x{cfg.size} input, "
                                                 f"{t} frames of 480x640, incl. resize, smoothing, field"})
-        s = _time(lambda: predict_frame_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
+        s = best_time(lambda: predict_frame_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
         rows.append({"name": f"predict_frame_probabilities, {th} thread(s)", "value": 1000 * s / t,
                      "unit": "ms/frame", "target": "< 50",
                      "note": "the same at the network's resolution, no resize back (what reconstruct uses: "
@@ -63,14 +53,14 @@ def run(quick: bool) -> list[dict]:
     torch.set_num_threads(threads)
     x = torch.zeros(32, cfg.in_channels, cfg.size, cfg.size)
     with torch.inference_mode():
-        s = _time(lambda: model.net(x), 1 if quick else 3)
+        s = best_time(lambda: model.net(x), 1 if quick else 3)
     rows.append({"name": "network forward only", "value": 1000 * s / 32, "unit": "ms/frame", "target": "",
                  "note": f"batch 32, {threads} thread(s), {model.n_parameters / 1e6:.2f} M parameters"})
     if which == "bundled model":
         onnx = load_segmentation_model(None, device="cpu", backend="auto")
         if onnx.net is None:  # the export beside the bundled weights (what dc2 reconstruct runs on a CPU)
             xn = x.numpy()
-            s = _time(lambda: onnx.onnx.run(xn), 1 if quick else 3)
+            s = best_time(lambda: onnx.onnx.run(xn), 1 if quick else 3)
             rows.append({"name": "network forward only, ONNX Runtime", "value": 1000 * s / 32, "unit": "ms/frame",
                          "target": "", "note": f"batch 32, {threads} thread(s), the bundled export"})
     return rows

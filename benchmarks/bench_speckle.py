@@ -8,19 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
+
+from .run import best_time
 
 TITLE = "The speckle-net estimator (registration + patch network)"
-
-
-def _best(fn, repeat: int) -> float:
-    fn()  # warm-up: imports, the ONNX Runtime session, the first pass
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def run(quick: bool) -> list[dict]:
@@ -36,7 +27,7 @@ def run(quick: bool) -> list[dict]:
     rows = []
 
     def row(label, est, note):
-        sec = _best(lambda: est.predict(sweep), 3)
+        sec = best_time(lambda: est.predict(sweep), 3)
         rows.append({"name": label, "value": frames / sec, "unit": "frames/s", "target": ">= 60",
                      "note": f"{1000 * sec / frames:.1f} ms a frame; {note}; backend {est.describe()['backend']}; "
                              f"load average {os.getloadavg()[0]:.1f}"})
@@ -52,7 +43,7 @@ def run(quick: bool) -> list[dict]:
     full.registration = dataclasses.replace(shipped.registration, max_side=640)
     row("speckle-net predict, registration at full resolution", full, 'the JSON\'s "registration": {"max_side": 640}')
     fld = sweep_field(sweep)
-    sec = _best(lambda: register_sweep(sweep.frames, sweep.spacing, fld, shipped.registration), 3)
+    sec = best_time(lambda: register_sweep(sweep.frames, sweep.spacing, fld, shipped.registration), 3)
     rows.append({"name": f"registration alone ({side}-pixel grid, as shipped)", "value": frames / sec,
                  "unit": "frames/s", "target": "",
                  "note": f"{1000 * sec / frames:.1f} ms a frame; the in-plane half of the estimator"})

@@ -24,6 +24,18 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+def best_time(fn, repeat: int) -> float:
+    """Wall seconds of the fastest of ``repeat`` calls of ``fn``, after one warm-up call (imports,
+    sessions, caches, the first pass)."""
+    fn()
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
