@@ -113,12 +113,14 @@ def run(args) -> int:
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
     elif base_est is not None and base_est.kind == "speckle-net":
         from ..runtime import setup_torch
-        from ..training.speckle import calibrate_speckle, speckle_drift_band
+        from ..training.speckle import calibrate_speckle, measure_unscaled, speckle_drift_band
 
         setup_torch()
-        band = speckle_drift_band(base_est, sweeps, progress=progress)  # from the base, before it is changed
+        # Without fine-tuning the band and the depth scale read the same measurements: taken once.
+        raw = measure_unscaled(base_est, sweeps, progress=progress) if args.epochs == 0 else None
+        band = speckle_drift_band(base_est, sweeps, progress=progress, raw=raw)  # from the base, before it changes
         est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
-                                         progress=progress)
+                                         progress=progress, raw=raw)
         trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
         est.provenance = {**trained, "calibration": {
             **calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0),

@@ -20,7 +20,8 @@ import numpy as np
 
 from ..errors import DC2Error
 
-__all__ = ["PatchSamples", "patch_samples", "train_network", "train_speckle", "calibrate_speckle", "speckle_drift_band"]
+__all__ = ["PatchSamples", "patch_samples", "train_network", "train_speckle", "calibrate_speckle", "speckle_drift_band",
+           "measure_unscaled"]
 
 
 @dataclass
@@ -263,11 +264,27 @@ def _depth_scale(est, sweeps, measured) -> list:
     return [float(n / d) if d > 0 else float(fill) for n, d in zip(num, den)]
 
 
+def measure_unscaled(est, sweeps, *, progress=None, label: str = "measure") -> list:
+    """:meth:`measure` of every sweep (poses withheld) by ``est`` without its depth scale: what
+    :func:`calibrate_speckle` and :func:`speckle_drift_band` start from (``raw=``)."""
+    kept, est.depth_scale = est.depth_scale, []
+    try:
+        return _each(sweeps, lambda k, s: est.measure(s.with_(poses=None)), progress, label)
+    finally:
+        est.depth_scale = kept
+
+
 def calibrate_speckle(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed: int = 0, scale: bool = True,
-                      progress=None):
+                      progress=None, raw: list | None = None):
     """``base`` (a loaded speckle-net estimator; changed in place and returned) adapted to the
     user's tracked ``sweeps``: fine-tuned for ``epochs`` (0: not at all), its per-depth distance
-    scale measured on them (``scale``), and its sign, prior, reach and uncertainty refitted."""
+    scale measured on them (``scale``), and its sign, prior, reach and uncertainty refitted.
+    ``raw``: :func:`measure_unscaled` of ``sweeps`` by ``base`` as given, to reuse (only with
+    ``epochs=0``: a fine-tuned network measures anew)."""
+    if raw is not None and epochs > 0:
+        raise ValueError("raw measurements are those of the base network: they cannot be reused with epochs > 0")
+    if raw is not None and len(raw) != len(sweeps):
+        raise ValueError(f"raw has {len(raw)} measurements for {len(sweeps)} sweeps")
     summary = {"epochs": epochs, "lr": lr, "seed": seed}
     if epochs > 0:
         data = _samples(sweeps, base, progress=progress)
@@ -275,8 +292,8 @@ def calibrate_speckle(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed: 
         summary["samples"] = len(data)
     measured = None
     if scale:
-        base.depth_scale = []
-        raw = _each(sweeps, lambda k, s: base.measure(s.with_(poses=None)), progress, "measure")
+        if raw is None:
+            raw = measure_unscaled(base, sweeps, progress=progress)
         base.depth_scale = _depth_scale(base, sweeps, raw)
         summary["depth_scale"] = base.depth_scale
         measured = [_rescaled(base, m) for m in raw]  # the same measurements with the scale applied
@@ -292,21 +309,23 @@ def _rescaled(est, meas: dict) -> dict:
     return m
 
 
-def speckle_drift_band(base, sweeps, *, progress=None):
+def speckle_drift_band(base, sweeps, *, progress=None, raw: list | None = None):
     """The drift band of ``base`` calibrated on ``sweeps``, measured leave-one-out: each sweep is
     estimated by ``base`` with the depth scale, sign, prior and uncertainty of the other sweeps
     (its patch network is not fine-tuned per fold: the network's distances are measured once per
     sweep, so the band costs one pass over the sweeps), and
     :func:`dc2core.uncertainty.fit_drift_model` calibrates the band on those estimates. A band
-    for a fine-tuned model made this way is, if anything, wide. None for fewer than 3 sweeps."""
+    for a fine-tuned model made this way is, if anything, wide. None for fewer than 3 sweeps.
+    ``raw``: :func:`measure_unscaled` of ``sweeps`` by ``base``, to reuse."""
     from ..estimators.classical import training_params
     from ..uncertainty import fit_drift_model
 
     if len(sweeps) < 3:
         return None
-    est = base.copy()
-    est.depth_scale = []
-    raw = _each(sweeps, lambda k, s: est.measure(s.with_(poses=None)), progress, "drift band")
+    if raw is None:
+        raw = measure_unscaled(base, sweeps, progress=progress, label="drift band")
+    elif len(raw) != len(sweeps):
+        raise ValueError(f"raw has {len(raw)} measurements for {len(sweeps)} sweeps")
     cases = []
     for i, s in enumerate(sweeps):
         fold = base.copy()

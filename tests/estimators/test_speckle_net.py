@@ -130,6 +130,34 @@ def test_calibration_fine_tunes_and_refits_on_the_users_sweeps(volume, trained):
     assert (cal.predict(sweep_of(volume, p).with_(poses=None)).params[:, 2] < 0).all()
 
 
+def test_calibration_without_fine_tuning_reads_each_sweep_once(volume, trained, monkeypatch):  # noqa: F811
+    """dc2 calibrate --epochs 0: the drift band and the depth scale share one measurement of every
+    sweep, and give what two separate measurements give; a fine-tuned network cannot reuse them."""
+    from dc2core.training.speckle import measure_unscaled, speckle_drift_band
+
+    sweeps = trained[2]
+    base = trained[0].copy()
+    base.depth_scale = [0.5]  # a scale of its own is not what the calibration measures from
+    band0 = speckle_drift_band(base, sweeps)
+    cal0, sum0 = calibrate_speckle(base.copy(), sweeps)
+    calls = []
+    real = SpeckleNetEstimator.measure
+    monkeypatch.setattr(SpeckleNetEstimator, "measure", lambda self, s, **kw: calls.append(1) or real(self, s, **kw))
+    raw = measure_unscaled(base, sweeps)
+    assert base.depth_scale == [0.5]  # restored
+    band1 = speckle_drift_band(base, sweeps, raw=raw)
+    cal1, sum1 = calibrate_speckle(base.copy(), sweeps, raw=raw)
+    assert len(calls) == len(sweeps)
+    np.testing.assert_allclose(sum1["depth_scale"], sum0["depth_scale"], rtol=1e-9)
+    assert sum0["depth_scale"] != [0.5] and cal1.sign == cal0.sign
+    np.testing.assert_allclose(cal1.prior_mean, cal0.prior_mean, rtol=1e-9)
+    assert band1.to_dict() == band0.to_dict()
+    with pytest.raises(ValueError, match="epochs > 0"):
+        calibrate_speckle(base.copy(), sweeps, epochs=1, raw=raw)
+    with pytest.raises(ValueError, match="2 measurements for 3 sweeps"):
+        speckle_drift_band(base, sweeps, raw=raw[:2])
+
+
 def test_depth_scale_is_the_ratio_of_tracked_to_measured_distance(volume, trained):  # noqa: F811
     """A network that measures half of every depth row's tracked distance (and a third of the
     deepest) gets the factors 2 and 3; patches beyond the reach do not count."""
