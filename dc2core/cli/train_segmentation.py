@@ -62,6 +62,14 @@ def configure(p) -> None:
     p.add_argument("--rim-attenuation", action=argparse.BooleanOptionalAction, default=AugmentConfig.rim_attenuation,
                    help="augmentation: pull the bright rim just outside the true mask (the capsule line) towards "
                         f"the local background (default {on(AugmentConfig.rim_attenuation)})")
+    p.add_argument("--zoom", type=float, default=AugmentConfig.zoom, metavar="Z",
+                   help=f"augmentation: random zoom in [1 - Z, 1 + Z] (default {AugmentConfig.zoom})")
+    p.add_argument("--shift", type=float, default=AugmentConfig.shift, metavar="F",
+                   help="augmentation: random shift of up to F of the half-width along each axis "
+                        f"(default {AugmentConfig.shift})")
+    p.add_argument("--depth-ramp", type=float, default=AugmentConfig.ramp, metavar="R",
+                   help="augmentation: a gain ramp with depth, from 1 - r/2 at the top to 1 + r/2 at the bottom, "
+                        f"r uniform in [-R, R] (a badly set TGC; default {AugmentConfig.ramp})")
     p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--overwrite", action="store_true", help="write into an existing RUN folder")
@@ -85,7 +93,8 @@ def run(args) -> int:
         tc = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          samples_per_epoch=args.samples_per_epoch, max_minutes=args.max_minutes,
                          temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma,
-                         augment=AugmentConfig(gland_contrast=args.gland_contrast, rim_attenuation=args.rim_attenuation))
+                         augment=AugmentConfig(gland_contrast=args.gland_contrast, rim_attenuation=args.rim_attenuation,
+                                               zoom=args.zoom, shift=args.shift, ramp=args.depth_ramp))
     except ValueError as e:
         from ..errors import DC2Error
 

@@ -45,6 +45,9 @@ class AugmentConfig:
     background_px: float = 4.0    # Gaussian sigma of the local background (and rim) means, pixels
 
     def __post_init__(self) -> None:
+        if not 0 <= self.zoom < 1 or not 0 <= self.shift <= 1 or not 0 <= self.ramp < 2:
+            raise ValueError(f"need 0 <= zoom < 1, 0 <= shift <= 1 and 0 <= ramp < 2 (a gain that stays positive); "
+                             f"got zoom {self.zoom}, shift {self.shift}, ramp {self.ramp}")
         lo, hi = self.contrast
         if not 0 < lo <= hi:
             raise ValueError(f"contrast must be a range 0 < low <= high, got {self.contrast}")

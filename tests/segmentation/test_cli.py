@@ -33,10 +33,15 @@ def test_cli_switches_the_label_augmentation(tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
                "--channels", "4,8,16", "--batch-size", "4", "--threads", "1", "--progress-format", "none",
-               "--no-gland-contrast", "--rim-attenuation"])
+               "--no-gland-contrast", "--rim-attenuation", "--zoom", "0.2", "--shift", "0.15", "--depth-ramp", "1.0"])
     assert rc == 0
     aug = json.loads((out / "metrics.json").read_text())["train"]["augment"]
     assert aug["gland_contrast"] is False and aug["rim_attenuation"] is True and aug["contrast"] == [0.5, 1.6]
+    assert (aug["zoom"], aug["shift"], aug["ramp"]) == (0.2, 0.15, 1.0)
+    # a ramp that would make the gain negative is refused before any data is read
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(tmp_path / "bad"), "--depth-ramp", "2.5",
+               "--progress-format", "none"])
+    assert rc == 2 and "ramp 2.5" in capsys.readouterr().err and not (tmp_path / "bad").exists()
     # the same RUN again is refused, with one line and exit code 2
     rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--epochs", "1", "--size", "32",
                "--channels", "4,8,16", "--progress-format", "none"])
