@@ -45,6 +45,8 @@ class SegConfig:
             intensity percentile inside the field), clipped to [0, clip].
         percentile: see ``normalisation``.
         clip: upper clip of normalised intensities.
+        members: networks of this architecture whose probabilities are averaged (an ensemble
+            made by :func:`ensemble_segmentation_models`); 1 = a single network.
     """
 
     size: int = 96
@@ -55,6 +57,7 @@ class SegConfig:
     normalisation: str = "sweep_percentile"
     percentile: float = 99.0
     clip: float = 2.0
+    members: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -75,6 +78,8 @@ class SegConfig:
             raise ValueError(f"normalisation must be 'sweep_percentile', got {self.normalisation!r}")
         if not 0 < float(self.percentile) <= 100 or float(self.clip) <= 0:
             raise ValueError(f"need 0 < percentile <= 100 and clip > 0, got {self.percentile}, {self.clip}")
+        if int(self.members) < 1:
+            raise ValueError(f"members must be >= 1 network, got {self.members}")
 
     @property
     def in_channels(self) -> int:
@@ -83,6 +88,8 @@ class SegConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["channels"], d["strides"] = list(self.channels), list(self.strides)
+        if d["members"] == 1:
+            del d["members"]  # a single network's header stays what older versions wrote and read
         return d
 
     @classmethod
@@ -98,9 +105,51 @@ def build_network(cfg: SegConfig):
     (:class:`.unet.ResUNet2D`: the same state_dict, forward pass and initialisation), so that
     loading the model does not import MONAI (about 2 s).
     """
-    from .unet import ResUNet2D
+    from .unet import ResUNet2D, SegEnsemble
 
+    if cfg.members > 1:
+        return SegEnsemble([ResUNet2D(cfg.in_channels, 1, cfg.channels, cfg.strides, cfg.num_res_units)
+                            for _ in range(cfg.members)])
     return ResUNet2D(cfg.in_channels, 1, cfg.channels, cfg.strides, cfg.num_res_units)
+
+
+def ensemble_segmentation_models(models: list["SegmentationModel"]) -> "SegmentationModel":
+    """One model that averages the probabilities of ``models`` (trained apart, e.g. with other
+    seeds or augmentations): each pixel's logit is that of the mean of the members' sigmoids.
+
+    The members must share their whole :class:`SegConfig` (input, architecture); each member's
+    provenance is kept under ``provenance["members"]`` (with its file and SHA-256 when it has one).
+
+    Raises:
+        ModelError: fewer than two models, an ensemble among them, or configs that differ.
+    """
+    from dataclasses import replace
+
+    from .unet import SegEnsemble
+
+    if len(models) < 2:
+        raise ModelError(f"an ensemble needs at least two models, got {len(models)}")
+    first = models[0].config
+    for m in models:
+        if m.net is None:
+            raise ModelError("an ensemble is made of torch networks (load the members with backend='torch')",
+                             path=m.source)
+        if m.config.members != 1:
+            raise ModelError("a member is itself an ensemble: give its members instead", path=m.source)
+        if m.config != first:
+            mine, theirs = m.config.to_dict(), first.to_dict()
+            diff = ", ".join(f"{k} {mine[k]} against {theirs[k]}" for k in theirs if mine.get(k) != theirs[k])
+            raise ModelError(f"the members must share one config (input and architecture): {diff}", path=m.source)
+    import copy
+
+    net = SegEnsemble([copy.deepcopy(m.net).cpu() for m in models]).eval()
+    members = []
+    for m in models:
+        rec = {"provenance": m.provenance}
+        if m.source:
+            rec.update(path=str(Path(m.source).resolve()), sha256=file_sha256(m.source))
+        members.append(rec)
+    return SegmentationModel(net=net, config=replace(first, members=len(models)), provenance={"members": members})
 
 
 @dataclass
@@ -289,6 +338,9 @@ def fine_tuning_start(path: str | Path, *, config: SegConfig | None = None) -> S
         model = load_segmentation_model(path)
     except ModelError as e:
         raise ModelError(f"--init: {e}") from e
+    if model.config.members > 1:
+        raise ModelError(f"--init: the model is an ensemble of {model.config.members} networks; fine-tune one of "
+                         f"its members (provenance['members'] names their files) and ensemble again", path=path)
     if config is not None and config != model.config:
         mine, theirs = config.to_dict(), model.config.to_dict()
         diff = ", ".join(f"{k} {theirs[k]} in the file, {mine[k]} asked for" for k in mine if mine[k] != theirs[k])

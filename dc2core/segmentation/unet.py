@@ -30,7 +30,7 @@ from torch import nn
 
 import torch
 
-__all__ = ["ResUNet2D"]
+__all__ = ["ResUNet2D", "SegEnsemble"]
 
 
 def _nda(channels: int) -> nn.Sequential:
@@ -107,3 +107,17 @@ class ResUNet2D(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.model(x)
+
+
+class SegEnsemble(nn.Module):
+    """Networks of one architecture whose probabilities are averaged: (B, C, S, S) -> (B, 1, S, S),
+    the logit of the mean of the members' sigmoids (clamped to 1e-6 .. 1 - 1e-6), so callers that
+    apply a sigmoid get the mean probability. ``state_dict`` keys: ``members.K.<ResUNet2D key>``."""
+
+    def __init__(self, members):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p = torch.stack([torch.sigmoid(m(x)) for m in self.members]).mean(0).clamp(1e-6, 1 - 1e-6)
+        return torch.log(p) - torch.log1p(-p)

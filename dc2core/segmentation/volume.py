@@ -51,7 +51,8 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
 
 def model_summary(model) -> dict:
     """What report.json says of the segmentation network: its file, whether it is the bundled one,
-    and what it was fine-tuned from (``dc2 train-segmentation --init``), if anything."""
+    what it was fine-tuned from (``dc2 train-segmentation --init``), if anything, and how many
+    networks it averages (``dc2 ensemble-segmentation``; 1: a single one)."""
     from .model import BUNDLED
 
     src = getattr(model, "source", None)
@@ -59,7 +60,8 @@ def model_summary(model) -> dict:
     init = prov.get("init")
     return {"path": src, "bundled": bool(src) and Path(src).resolve() == BUNDLED.resolve(),
             "fine_tuned_from": ({k: init.get(k) for k in ("path", "sha256")} if isinstance(init, dict) else None),
-            "backend": getattr(model, "backend", "torch")}
+            "backend": getattr(model, "backend", "torch"),
+            "members": int(getattr(getattr(model, "config", None), "members", 1))}
 
 
 def spare_core() -> bool:

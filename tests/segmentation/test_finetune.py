@@ -167,7 +167,7 @@ def test_the_report_names_the_model_and_what_it_was_fine_tuned_from(tmp_path):
     from dc2core.segmentation.volume import model_summary
 
     bundled = model_summary(load_segmentation_model(None))
-    assert bundled["bundled"] and bundled["fine_tuned_from"] is None
+    assert bundled["bundled"] and bundled["fine_tuned_from"] is None and bundled["members"] >= 1
     tuned = SegmentationModel(net=None, config=None, source=str(tmp_path / "best.safetensors"),
                               provenance={"init": {"path": "/m/prostate_seg.safetensors", "sha256": "ab" * 32,
                                                    "provenance": {"data": "x"}}})
