@@ -179,6 +179,9 @@ def train_on_sweeps(train_set: list, val_set: list, test_set: list, out_dir: str
     out = check_new_path(out_dir, overwrite=overwrite)
     start = None if init is None else fine_tuning_start(init, config=config)
     cfg = start.config if start is not None else (config or SegConfig())
+    if cfg.members != 1:
+        raise ValueError(f"a run trains one network (config members {cfg.members}); train the members apart and "
+                         "combine them with dc2 ensemble-segmentation")
     _check_sets(train_set, val_set, test_set)
     t_start = time.perf_counter()
     cache = _cache([s for _, s in train_set], cfg)

@@ -89,6 +89,11 @@ def test_unfit_members_and_fine_tuning_an_ensemble_are_refused(members, tmp_path
     path = save_segmentation_model(ens, tmp_path / "ens.safetensors")
     with pytest.raises(ModelError, match="ensemble of 2 networks"):
         fine_tuning_start(path)
+    from dc2core.segmentation.train import train_on_sweeps
+
+    with pytest.raises(ValueError, match="train the members apart"):
+        train_on_sweeps([("p", disc_sweep(0))], [], [], tmp_path / "run", config=SegConfig(members=2))
+    assert not (tmp_path / "run").exists()
 
 
 def test_cli_writes_the_ensemble_and_refuses_to_clobber(members, tmp_path, capsys):
