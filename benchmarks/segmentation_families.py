@@ -16,6 +16,7 @@ patients (even index) and reported on both halves.
     python -m benchmarks.segmentation_families --data /tmp/dc2-segfam --cases 10 --workers 2 \\
         --json /tmp/segfam-bundled.json [--model RUN/best.safetensors] [--families NAME,...]
     python -m benchmarks.segmentation_families --records /tmp/segfam-bundled.json   # tables again
+    python -m benchmarks.segmentation_families --records A.json B.json   # both runs pooled (threshold tuning)
 """
 from __future__ import annotations
 
@@ -172,11 +173,18 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     ap.add_argument("--label", default=None, help="title of the tables (default: the model)")
     ap.add_argument("--json", default=None, help="write the per-case records here")
-    ap.add_argument("--records", default=None, help="read per-case records from this JSON instead of computing")
+    ap.add_argument("--records", nargs="+", default=None, metavar="JSON",
+                    help="read per-case records from these JSON files (of --json) instead of computing; several "
+                         "files (e.g. both probes' runs) give one pooled table and one threshold tuning")
     args = ap.parse_args(argv)
     label = args.label or (args.model or "bundled model (dc2core/weights/prostate_seg.safetensors)")
     if args.records:
-        recs = json.loads(Path(args.records).read_text())["records"]
+        recs = []
+        for i, f in enumerate(args.records):
+            for r in json.loads(Path(f).read_text())["records"]:
+                # the same patients and families in another run (e.g. the other probe): told apart
+                recs.append({**r, "family": r["family"] if i == 0 else f"{r['family']} ({Path(f).stem})"}
+                            if len(args.records) > 1 else r)
     else:
         from dc2core.io.manifest import read_manifest
         from dc2core.runtime import setup_torch

@@ -30,6 +30,7 @@ REQUIRED = {
     "live": ["--out", "{out}"],
     "export-onnx": ["M.safetensors"],
     "train-speckle": ["--data", "D", "--out", "{out}"],
+    "ensemble-segmentation": ["M.safetensors", "--out", "{out}"],
 }
 
 

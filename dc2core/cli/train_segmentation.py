@@ -1,7 +1,7 @@
 """dc2 train-segmentation: train the per-frame prostate segmentation network."""
 from __future__ import annotations
 
-from ..options import NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
+from ..options import NONNEG_FLOAT, NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
 
 NAME = "train-segmentation"
 HELP = "train the 2D prostate segmentation network on a masked (e.g. simulated) dataset"
@@ -62,12 +62,12 @@ def configure(p) -> None:
     p.add_argument("--rim-attenuation", action=argparse.BooleanOptionalAction, default=AugmentConfig.rim_attenuation,
                    help="augmentation: pull the bright rim just outside the true mask (the capsule line) towards "
                         f"the local background (default {on(AugmentConfig.rim_attenuation)})")
-    p.add_argument("--zoom", type=float, default=AugmentConfig.zoom, metavar="Z",
+    p.add_argument("--zoom", type=NONNEG_FLOAT, default=AugmentConfig.zoom, metavar="Z",
                    help=f"augmentation: random zoom in [1 - Z, 1 + Z] (default {AugmentConfig.zoom})")
-    p.add_argument("--shift", type=float, default=AugmentConfig.shift, metavar="F",
+    p.add_argument("--shift", type=NONNEG_FLOAT, default=AugmentConfig.shift, metavar="F",
                    help="augmentation: random shift of up to F of the half-width along each axis "
                         f"(default {AugmentConfig.shift})")
-    p.add_argument("--depth-ramp", type=float, default=AugmentConfig.ramp, metavar="R",
+    p.add_argument("--depth-ramp", type=NONNEG_FLOAT, default=AugmentConfig.ramp, metavar="R",
                    help="augmentation: a gain ramp with depth, from 1 - r/2 at the top to 1 + r/2 at the bottom, "
                         f"r uniform in [-R, R] (a badly set TGC; default {AugmentConfig.ramp})")
     p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")

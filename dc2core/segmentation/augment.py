@@ -28,10 +28,10 @@ from dataclasses import dataclass
 class AugmentConfig:
     flip_lr: float = 0.5          # probability of a lateral flip
     p_affine: float = 0.7         # probability of a zoom + shift
-    zoom: float = 0.10            # zoom factor in [1 - zoom, 1 + zoom]
-    shift: float = 0.08           # shift as a fraction of the half-width, each axis
+    zoom: float = 0.20            # zoom factor in [1 - zoom, 1 + zoom] (0.10 before the fourth bundled model)
+    shift: float = 0.15           # shift as a fraction of the half-width, each axis (0.08 before)
     gain_sd: float = 0.25         # log-gain standard deviation
-    ramp: float = 0.5             # gain ramp with depth in [1 - ramp/2, 1 + ramp/2] over the frame
+    ramp: float = 1.0             # gain ramp with depth in [1 - ramp/2, 1 + ramp/2] over the frame (0.5 before)
     gamma: float = 0.3            # log-gamma in [-gamma, gamma]
     noise: float = 0.05           # additive noise sd up to this (normalised intensity)
     gland_contrast: bool = True   # label-conditioned: scale the intensity inside the (soft) mask

@@ -52,3 +52,22 @@ def test_one_case_end_to_end(tmp_path, tiny_config):
     assert 0.0 <= rec["dice"] <= 1.0 and rec["family"] == "hypo" and rec["frames"] == 6
     assert rec["volume_true_cc"] > 0 and rec["phantom_cc"] > 0 and 0 < rec["true_gland_fraction"] <= 1
     assert rec["seg_reason"] == flag(rec, MIN_SEG_MARGIN, MIN_GLAND_FRAMES)
+
+
+def test_records_of_two_runs_pool_into_one_table(tmp_path, capsys):
+    import json
+
+    from benchmarks.segmentation_families import main
+
+    def run(name, dices):
+        recs = [{**_rec(d, 0.95 if d > 0.7 else 0.2, 0.8), "family": "classic", "case": f"p{k}", "patient": f"P000{k}",
+                 "volume_pred_cc": 20.0, "volume_true_cc": 21.0, "true_gland_fraction": 0.8, "seg_reason": False}
+                for k, d in enumerate(dices)]
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps({"records": recs}))
+        return str(p)
+
+    assert main(["--records", run("a", [0.95, 0.9]), run("wide", [0.6, 0.92])]) == 0
+    out = capsys.readouterr().out
+    assert "| classic | 2 | 0.925 |" in out and "| classic (wide) | 2 | 0.760 |" in out and "| **all** | 4 |" in out
+    assert f"| current ({MIN_SEG_MARGIN}, {MIN_GLAND_FRAMES}) | all | 1 / 1 | 0 / 3 |" in out  # the low one, pooled
