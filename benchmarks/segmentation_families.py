@@ -181,10 +181,8 @@ def main(argv=None) -> int:
     if args.records:
         recs = []
         for i, f in enumerate(args.records):
-            for r in json.loads(Path(f).read_text())["records"]:
-                # the same patients and families in another run (e.g. the other probe): told apart
-                recs.append({**r, "family": r["family"] if i == 0 else f"{r['family']} ({Path(f).stem})"}
-                            if len(args.records) > 1 else r)
+            tag = "" if i == 0 else f" ({Path(f).stem})"  # the same families in another run (the other probe)
+            recs += [{**r, "family": r["family"] + tag} for r in json.loads(Path(f).read_text())["records"]]
     else:
         from dc2core.io.manifest import read_manifest
         from dc2core.runtime import setup_torch

@@ -23,13 +23,13 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..errors import DC2Error
+    from ..io.outputs import check_new_path
     from ..segmentation.model import ensemble_segmentation_models, load_segmentation_model, save_segmentation_model
 
     out = Path(args.out)
     if out.suffix != ".safetensors":
         raise DC2Error(f"--out must end in .safetensors, got {out.name}", path=out)
-    if out.exists() and not args.overwrite:
-        raise DC2Error("exists already; pass --overwrite to replace it", path=out)
+    check_new_path(out, overwrite=args.overwrite)  # before the members are read
     if any(Path(m).resolve() == out.resolve() for m in args.models):
         raise DC2Error("--out is one of the members; write the ensemble to a new file", path=out)
     model = ensemble_segmentation_models([load_segmentation_model(m) for m in args.models])
