@@ -20,6 +20,9 @@ Steps (each skipped when its output is already in ``--work``, so a rerun reuses 
    uncalibrated and calibrated on 4 sweeps.
 5. **Cross-probe**: ``benchmarks.cross_probe --speckle MODEL`` (its table: uncalibrated, calibrated
    on 1 and 4 sweeps, fine-tuned, beside the hybrid, DC2-Net and linear motion).
+
+Studies that replace steps 3-5 (``--end-study``, ``--turn-study``): the turn test's end-forwards
+rule, and the frame-by-frame turn test against the whole-sequence one (:func:`turn_study`).
 """
 from __future__ import annotations
 
@@ -150,6 +153,42 @@ def end_study(model: Path, data: dict) -> list[str]:
     return lines
 
 
+def turn_study(model: Path, data: dict, families: dict) -> list[str]:
+    """The turn test frame by frame (``turn_model = "local"``) against the whole direction
+    sequence (``"sequence"``), every sweep measured once. Where the choice was made (dev): the
+    training sets with reversals (``rand-fan``, ``wide``) and each cross-probe family's
+    calibration sweeps (the model calibrated on them, depth scale and statistics, no
+    fine-tuning). Then the test sweeps: the unseen seeds and each family's test sweeps (the same
+    calibrated model)."""
+    from dc2core.estimators import load_estimator
+    from dc2core.training.speckle import calibrate_speckle
+
+    base = load_estimator(model)
+    sets = [("dev", name, base, test_paths(data[name])) for name in ("rand-fan", "wide")]
+    tests = [("test", "rand-test (unseen seeds)", base, test_paths(data["rand-test"]))]
+    for f, (cal, tst) in families.items():
+        est = calibrate_speckle(base.copy(), [read(p) for p in cal])[0]
+        sets.append(("dev", f"{f} calibration sweeps ({len(cal)}, calibrated on them)", est, cal))
+        tests.append(("test", f"{f} test sweeps (calibrated on its {len(cal)} calibration sweeps)", est, tst))
+    lines = ["| role | set | sweeps | drift rate (%), local | drift rate (%), sequence | sequence better / worse "
+             "(by > 1 point) |", "|---|---|---|---|---|---|"]
+    for role, name, est, paths in sets + tests:
+        rows = {"local": [], "sequence": []}
+        for p in paths:
+            s = read(p)
+            blind = s.with_(poses=None)
+            meas = est.measure(blind)
+            for tm, out in rows.items():
+                e = est.copy()
+                e.turn_model = tm
+                out.append(score(e.predict(blind, measured=meas).params, s)["drift_rate_percent"])
+        a, b = np.array(rows["local"]), np.array(rows["sequence"])
+        lines.append(f"| {role} | {name} | {len(a)} | {a.mean():.1f} | {b.mean():.1f} | "
+                     f"{int((b < a - 1).sum())} / {int((b > a + 1).sum())} |")
+        print("  turn study " + lines[-1], file=sys.stderr, flush=True)
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="benchmark-work/speckle", help="data, models and intermediate files (kept)")
@@ -163,6 +202,10 @@ def main(argv=None) -> int:
     ap.add_argument("--train-only", action="store_true", help="only steps 1 and 2 (make weights-speckle)")
     ap.add_argument("--end-study", action="store_true",
                     help="only the turn test's end-forwards rule on the training sets with reversals")
+    ap.add_argument("--turn-study", action="store_true",
+                    help="only the turn test, frame by frame against the whole sequence, on dev and test sweeps")
+    ap.add_argument("--calibration", type=int, default=4,
+                    help="calibration sweeps per cross-probe family (as benchmarks.cross_probe's; default 4)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -181,17 +224,23 @@ def main(argv=None) -> int:
         Path(args.out).write_text("\n".join(lines) + "\n")
         print("\n".join(lines))
         return 0
+    xp = Path(args.cross_probe_work) if args.cross_probe_work else work / "cross-probe"
+    cp_args = argparse.Namespace(calibration=args.calibration, test=8, frames=[100, 160], height=480, width=640,
+                                 workers=args.workers)
+    families = {f: simulate(xp, f, k, cp_args) for k, f in enumerate(FAMILIES)}
+    if args.turn_study:
+        lines = turn_study(model, data, families) + ["", f"Model `{model}`; {machine()}."]
+        Path(args.out).write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return 0
     cmd = "python -m benchmarks.speckle_net " + " ".join(sys.argv[1:] if argv is None else argv)
     lines = [f"Written by `{cmd}`.", "", f"Model: `{model}`.", "", "### Unseen seeds of the training generator", ""]
     tbl, unseen = unseen_seeds(model, test_paths(data["rand-test"]))
     lines += tbl
     results = {"unseen": unseen}
-    xp = Path(args.cross_probe_work) if args.cross_probe_work else work / "cross-probe"
-    cp_args = argparse.Namespace(calibration=4, test=8, frames=[100, 160], height=480, width=640, workers=args.workers)
-    families = {f: simulate(xp, f, k, cp_args) for k, f in enumerate(FAMILIES)}
     if args.ablation:
         models = dict(a.split("=", 1) for a in args.ablation)
-        tbl, results["ablations"] = ablations(models, test_paths(data["rand-test"]), families, 4)
+        tbl, results["ablations"] = ablations(models, test_paths(data["rand-test"]), families, args.calibration)
         lines += ["", "### Ablations (mean drift rate %)", ""] + tbl
     if not args.skip_cross_probe:
         from . import cross_probe

@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import DC2Error
 from .classical import fit_gaussian_curve
 
-__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps",
+__all__ = ["PatchGrid", "patch_grid", "sequence_signs", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps",
            "turn_costs", "reversal_signs"]
 
 
@@ -325,3 +325,110 @@ def reversal_signs(on, back, *, penalty: float, back_cost: float, spacing: int =
     for t in range(g - 1, 0, -1):
         states[t - 1] = came[t, states[t]]
     return np.where(states == 0, 1.0, -1.0)
+
+
+def sequence_signs(d, d_pairs, var_pairs, *, max_mm: float, penalty: float, back_cost: float,
+                   end_back_cost: float = 0.0, cap: float = 9.0, additivity: bool = True,
+                   d_var=None) -> np.ndarray:
+    """Elevational direction of every gap from all pairs at once, +1 forwards or -1 back.
+
+    :func:`reversal_signs` scores each inner frame alone (went on, or turned exactly there) and
+    then allows a turn only at a local maximum of its evidence; two true turns a frame or two
+    apart (a short wiggle) cannot both be found, and a smooth turn looks like a turn at each of
+    its frames. Here the direction sequence is scored as a whole: the pair of frames ``c - k``,
+    ``c + k`` is ``|sum of the signed gap distances between them|`` apart at each patch (the
+    patch's elevations add along the sweep), whatever the turns between them, and each pair
+    costs half the squared standardised misfit of its measured distance per patch (capped at
+    ``cap``), as in :func:`turn_costs`; ``penalty`` per turn, ``back_cost`` per gap going back,
+    ``end_back_cost`` for ending going back, and the first gap goes forwards. A pair's window
+    spans ``2k`` gaps, so the exact minimum is a dynamic programme whose state is the direction
+    of the last ``2K - 1`` gaps (``K = d_pairs.shape[1]``; 128 states for ``K = 4``).
+
+    The distances are not quite additive: a gap's distance is biased up where the motion is
+    small (the estimate of ``|z|`` cannot be negative), so the measured distance of frames ``2k``
+    apart falls short of the sum of its gaps' (medians 0.72-0.96 on tracked sweeps of several
+    probes, docs/evaluation.md), and each gap turned back would then look like a better fit.
+    With ``additivity`` (the default) the sum is multiplied by ``r_k``, the sweep's own median
+    ratio of the measured pair distance to the sum of its gaps' distances (per ``k``, over every
+    pair and patch: turns are few), measured on the sweep itself, so no tracking is needed.
+
+    Args:
+        d: (G, P) per-gap distances, mm.
+        d_pairs, var_pairs: (G-1, K, P) distance (mm) and variance (mm^2) between frames
+            ``c - k`` and ``c + k`` for ``c = 1 .. G-1``, ``k = 1 .. K`` (NaN where not measured).
+        max_mm: a patch of a pair whose going-on distance (the sum of its gaps' distances) exceeds
+            this says nothing (the speckle has decorrelated there: the distance saturates).
+
+    Returns:
+        (G,) +1 / -1.
+    """
+    d = np.nan_to_num(np.asarray(d, float))
+    gv = None if d_var is None else np.nan_to_num(np.asarray(d_var, float))
+    g = d.shape[0]
+    k_max = int(np.asarray(d_pairs).shape[1]) if g > 1 else 0
+    if g < 2 or k_max == 0:
+        return np.ones(g)
+    w = 2 * k_max  # gaps in the widest window
+    n_pat = 1 << w
+    bits = (np.arange(n_pat)[:, None] >> np.arange(w)[None, :]) & 1  # bit i: the direction of gap j - i
+    sgn = 1.0 - 2.0 * bits  # (n_pat, w)
+    ratio = _additivity(d, d_pairs, max_mm) if additivity else np.ones(k_max)
+    add = np.zeros((g, n_pat))  # the cost of the pairs whose window ends at gap j, per pattern
+    for j in range(g):
+        hist = np.zeros((w, d.shape[1]))
+        n_h = min(w, j + 1)
+        hist[:n_h] = d[j - np.arange(n_h)]
+        cum = np.cumsum(sgn[:, :, None] * hist[None], axis=1)  # (n_pat, w, P): signed sums of the last i+1 gaps
+        plain = np.cumsum(hist, axis=0)  # (w, P): the going-on distances
+        hv = np.zeros_like(hist)
+        if gv is not None:
+            hv[:n_h] = gv[j - np.arange(n_h)]
+        pv = np.cumsum(hv, axis=0)  # the summed gaps' variances
+        for k in range(1, k_max + 1):
+            c = j - k + 1
+            if c < 1 or c - k < 0 or c > g - 1:
+                continue
+            dd, vv = np.asarray(d_pairs[c - 1, k - 1], float), np.asarray(var_pairs[c - 1, k - 1], float)
+            ok = np.isfinite(dd) & np.isfinite(vv) & (plain[2 * k - 1] <= max_mm)
+            if not ok.any():
+                continue
+            den = vv[ok] + ratio[k - 1] ** 2 * pv[2 * k - 1, ok]
+            mis = (dd[ok][None] - ratio[k - 1] * np.abs(cum[:, 2 * k - 1, ok])) ** 2 / den[None]
+            add[j] += np.minimum(mis, cap).sum(axis=1) / 2
+    n_st = 1 << (w - 1)  # the state: directions of the last w - 1 gaps (bit 0 the newest)
+    ns = np.arange(n_st)
+    newest = ns & 1
+    prev_newest = (ns >> 1) & 1
+    best = np.full(n_st, np.inf)
+    best[0] = add[0, 0]  # the first gap goes forwards; the gaps before it count as forwards, and weigh nothing
+    came = np.zeros((g, n_st), dtype=np.int64)
+    for j in range(1, g):
+        cand = np.stack([best[(ns >> 1) | (t << (w - 2))] + add[j, ns | (t << (w - 1))] for t in (0, 1)])
+        top = np.argmin(cand, axis=0)
+        came[j] = (ns >> 1) | (top << (w - 2))
+        best = cand[top, ns] + penalty * (newest != prev_newest) + back_cost * newest
+    state = int(np.argmin(best + np.where(newest == 1, end_back_cost, 0.0)))
+    states = np.zeros(g, dtype=int)
+    for j in range(g - 1, -1, -1):
+        states[j] = state & 1
+        state = int(came[j, state]) if j > 0 else state
+    return np.where(states == 0, 1.0, -1.0)
+
+
+def _additivity(d, d_pairs, max_mm: float) -> np.ndarray:
+    """(K,) per ``k``: the median over the sweep's pairs and patches of the distance of frames
+    ``c - k``, ``c + k`` over the sum of the ``2k`` gap distances between them (1 where none;
+    clipped to [0.5, 1.5])."""
+    g, k_max = d.shape[0], d_pairs.shape[1]
+    csum = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(d, axis=0)])
+    out = np.ones(k_max)
+    for k in range(1, k_max + 1):
+        c = np.arange(k, g - k + 1)
+        if not len(c):
+            continue
+        plain = csum[c + k] - csum[c - k]
+        dd = np.asarray(d_pairs[c - 1, k - 1], float)
+        ok = np.isfinite(dd) & (plain <= max_mm) & (plain > 1e-6)
+        if ok.sum() >= 10:
+            out[k - 1] = float(np.clip(np.median(dd[ok] / plain[ok]), 0.5, 1.5))
+    return out

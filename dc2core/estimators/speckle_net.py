@@ -23,7 +23,9 @@ frame of work and replaces that one step with a small network that *sees* the sp
 4. **Plane, sign and reversals** as the hybrid: the MAP plane through the signed distances
    with the training (or calibration) motion's prior, the dominant direction of the training
    sweeps, and the turns found from frames further apart (the same network on pairs
-   ``c - k``, ``c + k``; it was trained on separations of 1 to 8 frames).
+   ``c - k``, ``c + k``; it was trained on separations of 1 to 8 frames). The direction
+   sequence is scored as a whole against every such pair
+   (:func:`~.decorrelation.sequence_signs`, :attr:`SpeckleNetEstimator.turn_model`).
 
 The network is trained by ``dc2 train-speckle`` on tracked sweeps of many simulated probes
 (:mod:`dc2core.training.speckle`) and adapted to a user's probe by ``dc2 calibrate --base
@@ -44,7 +46,7 @@ import numpy as np
 
 from ..errors import DC2Error, FileFormatError
 from .base import MotionEstimate
-from .decorrelation import PatchGrid, patch_grid, reversal_signs, turn_costs
+from .decorrelation import PatchGrid, patch_grid, reversal_signs, sequence_signs, turn_costs
 from .hybrid import HybridEstimator
 from .registration import params_to_warp, register_sweep, sweep_field
 
@@ -54,6 +56,8 @@ __all__ = ["SpeckleNetEstimator", "compensated_patch_pairs", "patch_features", "
 #: Frame separations the network is trained on: neighbours (1) and the reversal test's pairs
 #: ``c - k``, ``c + k`` for ``k = 1 .. 4``.
 SEPARATIONS = (1, 2, 4, 6, 8)
+#: The turn tests a model may use (:attr:`SpeckleNetEstimator.turn_model`).
+TURN_MODELS = ("sequence", "local")
 #: Per-patch scalar inputs: depth, lateral position (mm / 50), pixel spacing (mm / 0.2), correlation.
 N_FEATURES = 5
 
@@ -165,6 +169,12 @@ class SpeckleNetEstimator(HybridEstimator):
             reversal is a stretch going back that returns): a turn seen without its return (a stop
             with a wiggle, a reversal of one or two frames) then no longer reverses the rest of
             the sweep. Set on dev sweeps (docs/results.md, "Cross-probe: the speckle-net").
+        turn_model: how the turn test finds the direction of every gap: ``"sequence"`` (the
+            default since 2026-12-24) scores the whole direction sequence against every pair of
+            frames ``c - k``, ``c + k`` (:func:`~.decorrelation.sequence_signs`: turns a frame or
+            two apart are found); ``"local"`` tests each frame alone, a turn only at a local
+            maximum of its evidence (:func:`~.decorrelation.reversal_signs`; what model files
+            written before it, without the key, get).
         compensate: whether frame ``b`` is warped into ``a``'s frame with the registration before
             the patches are cut (False: the same pixels of both frames; an ablation).
         weights: the network's state dict (numpy arrays) once loaded or trained.
@@ -189,10 +199,13 @@ class SpeckleNetEstimator(HybridEstimator):
     positions: bool = True
     compensate: bool = True
     ends_forwards: bool = True
+    turn_model: str = "sequence"
     kind = "speckle-net"
 
     def __post_init__(self):
         super().__post_init__()
+        if self.turn_model not in TURN_MODELS:
+            raise DC2Error(f"speckle-net: turn_model must be one of {TURN_MODELS}, got {self.turn_model!r}")
         self._net = None
         self._session = None  # the ONNX Runtime session of the export beside the weights, once opened
         self._weights_path = None  # the .safetensors it was loaded from (None: trained in this process)
@@ -333,9 +346,14 @@ class SpeckleNetEstimator(HybridEstimator):
         n = d.shape[0]
         if not (self.detect_reversals and n > 1 and meas["dd"].shape[1] > 0):
             return np.full(n, self.sign)
+        end = math.inf if self.ends_forwards else 0.0
+        if self.turn_model == "sequence":
+            return self.sign * sequence_signs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm,
+                                              penalty=self.reversal_penalty, back_cost=self.back_cost, end_back_cost=end,
+                                              d_var=meas["v"])
         on, back = turn_costs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm)
         return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost,
-                                          end_back_cost=math.inf if self.ends_forwards else 0.0)
+                                          end_back_cost=end)
 
     _fallback_from = "training (or calibration) sweeps'"
 
@@ -388,7 +406,7 @@ class SpeckleNetEstimator(HybridEstimator):
                   "weights": self.weights_file, "weights_sha256": self.weights_sha256, "reach_mm": self.reach_mm,
                   "depth_scale": list(self.depth_scale),
                   "positions": self.positions, "compensate": self.compensate,
-                  "ends_forwards": self.ends_forwards})
+                  "ends_forwards": self.ends_forwards, "turn_model": self.turn_model})
         band = getattr(self, "uncertainty", None)
         if band is not None:  # the drift band dc2 calibrate fitted (dc2core.uncertainty; read by load_estimator)
             d["uncertainty"] = band.to_dict()
@@ -472,6 +490,7 @@ class SpeckleNetEstimator(HybridEstimator):
                 weights_sha256=d.get("weights_sha256"),
                 depth_scale=[float(v) for v in d.get("depth_scale") or []], positions=bool(d.get("positions", True)),
                 compensate=bool(d.get("compensate", True)), ends_forwards=bool(d.get("ends_forwards", True)),
+                turn_model=str(d.get("turn_model", "local")),
                 **{k: d[k] for k in keys if k != "weights"})
         m._weights_path = wpath
         return m

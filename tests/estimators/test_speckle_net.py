@@ -198,6 +198,72 @@ def test_a_turn_without_its_return_does_not_reverse_the_rest():
     assert SpeckleNetEstimator().ends_forwards
 
 
+def _pairs_of(signed, k_max=4, noise=0.0, seed=0, shortfall=1.0):
+    """The (G-1, K, P) distances of frames c - k, c + k of per-gap signed elevations (G, P)."""
+    rng = np.random.default_rng(seed)
+    g, p = signed.shape
+    dd = np.full((g - 1, k_max, p), np.nan)
+    for c in range(1, g):
+        for k in range(1, k_max + 1):
+            if c - k < 0 or c + k > g:
+                break
+            dd[c - 1, k - 1] = shortfall * np.abs(signed[c - k:c + k].sum(0)) + noise * rng.standard_normal(p)
+    return dd, np.full_like(dd, 0.01)
+
+
+def test_the_sequence_turn_test_finds_turns_a_frame_or_two_apart():
+    """A stretch back of 2 gaps and one of 20: the whole-sequence test finds all four turns, where
+    the frame-by-frame test, allowing a turn only at a local maximum of its evidence, cannot find
+    turns 2 frames apart; both start forwards."""
+    from dc2core.estimators.decorrelation import reversal_signs, sequence_signs, turn_costs
+
+    rng = np.random.default_rng(1)
+    g = 100
+    truth = np.ones(g)
+    truth[30:50] = -1
+    truth[70:72] = -1
+    dist = 0.25 + 0.05 * rng.random((g, 12))
+    dd, vv = _pairs_of(truth[:, None] * dist, noise=0.03)
+    seq = sequence_signs(dist, dd, vv, max_mm=1.5, penalty=10, back_cost=0.3, end_back_cost=np.inf,
+                         d_var=np.full_like(dist, 1e-4))
+    np.testing.assert_array_equal(seq, truth)
+    on, back = turn_costs(dist, dd, vv, max_mm=1.5)
+    local = reversal_signs(on, back, penalty=10, back_cost=0.3, end_back_cost=np.inf)
+    assert (local != truth).sum() >= 2  # the 2-gap stretch is beyond it
+    assert seq[0] == local[0] == 1
+
+
+def test_the_sequence_turn_test_allows_for_distances_that_do_not_quite_add_up():
+    """Pair distances 20 % short of the sum of their gaps' (as the network's are where the motion
+    is small) and no turn: with the sweep's own additivity ratio no gap is turned back; scored on
+    the plain sum, gaps turned back one by one fit those short distances better."""
+    from dc2core.estimators.decorrelation import sequence_signs
+
+    rng = np.random.default_rng(2)
+    dist = 0.08 + 0.04 * rng.random((80, 12))  # slow: every k = 1 .. 4 within the reach
+    dd, vv = _pairs_of(dist, shortfall=0.8)
+    kw = dict(max_mm=1.5, penalty=10, back_cost=0.3, end_back_cost=np.inf)
+    assert (sequence_signs(dist, dd, vv, **kw) == 1).all()
+    assert (sequence_signs(dist, dd, vv, additivity=False, **kw) == -1).any()
+
+
+def test_speckle_net_turn_model_is_stored_and_older_files_keep_the_local_test(tmp_path):
+    """New models and the bundled one use the sequence test; a file without the key (written
+    before it) loads with the local one; an unknown name is refused."""
+    bundled = load_estimator("dc2core/weights/speckle_net.json")
+    assert bundled.turn_model == "sequence" and SpeckleNetEstimator().turn_model == "sequence"
+    d = json.loads(open("dc2core/weights/speckle_net.json").read())
+    assert d["turn_model"] == "sequence"
+    old = {k: v for k, v in d.items() if k != "turn_model"}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    import shutil
+
+    shutil.copy("dc2core/weights/speckle_net.safetensors", tmp_path / d["weights"])
+    assert load_estimator(tmp_path / "old.json").turn_model == "local"
+    with pytest.raises(DC2Error, match="turn_model"):
+        SpeckleNetEstimator(turn_model="global")
+
+
 def test_onnx_export_runs_the_same_network_without_torch(volume, trained, tmp_path, monkeypatch):  # noqa: F811
     """save() writes MODEL.onnx beside the weights; a loaded model runs it (backend onnxruntime) and
     gives torch's motion; without the export, or with DC2_BACKEND=torch, torch runs, the same."""
