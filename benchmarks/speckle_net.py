@@ -155,37 +155,51 @@ def end_study(model: Path, data: dict) -> list[str]:
 
 def turn_study(model: Path, data: dict, families: dict) -> list[str]:
     """The turn test frame by frame (``turn_model = "local"``) against the whole direction
-    sequence (``"sequence"``), every sweep measured once. Where the choice was made (dev): the
-    training sets with reversals (``rand-fan``, ``wide``) and each cross-probe family's
-    calibration sweeps (the model calibrated on them, depth scale and statistics, no
-    fine-tuning). Then the test sweeps: the unseen seeds and each family's test sweeps (the same
-    calibrated model)."""
+    sequence (``"sequence"``, ending going back costing ``END_TURNS`` turns), and the sequence
+    test with ending going back forbidden (an infinite cost, the frame-by-frame test's rule),
+    every sweep measured once per model. Where the choice was made (dev): the training sets with
+    reversals (``rand-fan``, ``wide``) and each cross-probe family's calibration sweeps (the
+    model calibrated on them: depth scale and statistics, no fine-tuning). Then the test
+    sweeps: the unseen seeds, and each family's test sweeps with that model and with the model
+    ``dc2 calibrate`` makes by default (fine-tuned 4 epochs on the calibration sweeps)."""
     from dc2core.estimators import load_estimator
+    from dc2core.estimators import speckle_net as sn
     from dc2core.training.speckle import calibrate_speckle
 
     base = load_estimator(model)
     sets = [("dev", name, base, test_paths(data[name])) for name in ("rand-fan", "wide")]
     tests = [("test", "rand-test (unseen seeds)", base, test_paths(data["rand-test"]))]
     for f, (cal, tst) in families.items():
-        est = calibrate_speckle(base.copy(), [read(p) for p in cal])[0]
+        cal_sweeps = [read(p) for p in cal]
+        est = calibrate_speckle(base.copy(), cal_sweeps)[0]
+        tuned = calibrate_speckle(base.copy(), cal_sweeps, epochs=4)[0]
         sets.append(("dev", f"{f} calibration sweeps ({len(cal)}, calibrated on them)", est, cal))
         tests.append(("test", f"{f} test sweeps (calibrated on its {len(cal)} calibration sweeps)", est, tst))
+        tests.append(("test", f"{f} test sweeps (the same, fine-tuned 4 epochs: dc2 calibrate's default)", tuned, tst))
+    variants = (("local", "local", sn.END_TURNS), ("sequence", "sequence", sn.END_TURNS),
+                ("sequence, ending back forbidden", "sequence", float("inf")))
     lines = ["| role | set | sweeps | drift rate (%), local | drift rate (%), sequence | sequence better / worse "
-             "(by > 1 point) |", "|---|---|---|---|---|---|"]
-    for role, name, est, paths in sets + tests:
-        rows = {"local": [], "sequence": []}
-        for p in paths:
-            s = read(p)
-            blind = s.with_(poses=None)
-            meas = est.measure(blind)
-            for tm, out in rows.items():
-                e = est.copy()
-                e.turn_model = tm
-                out.append(score(e.predict(blind, measured=meas).params, s)["drift_rate_percent"])
-        a, b = np.array(rows["local"]), np.array(rows["sequence"])
-        lines.append(f"| {role} | {name} | {len(a)} | {a.mean():.1f} | {b.mean():.1f} | "
-                     f"{int((b < a - 1).sum())} / {int((b > a + 1).sum())} |")
-        print("  turn study " + lines[-1], file=sys.stderr, flush=True)
+             "(by > 1 point) | sequence, ending back forbidden: mean / worst sweep |", "|---|---|---|---|---|---|---|"]
+    kept = sn.END_TURNS
+    try:
+        for role, name, est, paths in sets + tests:
+            rows = {label: [] for label, _, _ in variants}
+            for p in paths:
+                s = read(p)
+                blind = s.with_(poses=None)
+                meas = est.measure(blind)
+                for label, tm, end in variants:
+                    e = est.copy()
+                    e.turn_model = tm
+                    sn.END_TURNS = end
+                    rows[label].append(score(e.predict(blind, measured=meas).params, s)["drift_rate_percent"])
+                sn.END_TURNS = kept
+            a, b, c = (np.array(rows[label]) for label, _, _ in variants)
+            lines.append(f"| {role} | {name} | {len(a)} | {a.mean():.1f} | {b.mean():.1f} | "
+                         f"{int((b < a - 1).sum())} / {int((b > a + 1).sum())} | {c.mean():.1f} / {c.max():.1f} |")
+            print("  turn study " + lines[-1], file=sys.stderr, flush=True)
+    finally:
+        sn.END_TURNS = kept
     return lines
 
 

@@ -58,6 +58,10 @@ __all__ = ["SpeckleNetEstimator", "compensated_patch_pairs", "patch_features", "
 SEPARATIONS = (1, 2, 4, 6, 8)
 #: The turn tests a model may use (:attr:`SpeckleNetEstimator.turn_model`).
 TURN_MODELS = ("sequence", "local")
+#: With the sequence turn test and :attr:`SpeckleNetEstimator.ends_forwards`, ending the sweep going
+#: back costs as much as this many turns: unlikely, not impossible (a sweep that truly ends with
+#: a stretch back is then not turned round at its weakest turn; docs/evaluation.md).
+END_TURNS = 3.0
 #: Per-patch scalar inputs: depth, lateral position (mm / 50), pixel spacing (mm / 0.2), correlation.
 N_FEATURES = 5
 
@@ -168,7 +172,8 @@ class SpeckleNetEstimator(HybridEstimator):
         ends_forwards: the turn test's direction sequence must end going forwards (every
             reversal is a stretch going back that returns): a turn seen without its return (a stop
             with a wiggle, a reversal of one or two frames) then no longer reverses the rest of
-            the sweep. Set on dev sweeps (docs/results.md, "Cross-probe: the speckle-net").
+            the sweep. Set on dev sweeps (docs/results.md, "Cross-probe: the speckle-net"). With
+            the sequence test it is a cost of :data:`END_TURNS` turns rather than a rule.
         turn_model: how the turn test finds the direction of every gap: ``"sequence"`` (the
             default since 2026-12-24) scores the whole direction sequence against every pair of
             frames ``c - k``, ``c + k`` (:func:`~.decorrelation.sequence_signs`: turns a frame or
@@ -346,11 +351,12 @@ class SpeckleNetEstimator(HybridEstimator):
         n = d.shape[0]
         if not (self.detect_reversals and n > 1 and meas["dd"].shape[1] > 0):
             return np.full(n, self.sign)
-        end = math.inf if self.ends_forwards else 0.0
         if self.turn_model == "sequence":
+            end = END_TURNS * self.reversal_penalty if self.ends_forwards else 0.0
             return self.sign * sequence_signs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm,
                                               penalty=self.reversal_penalty, back_cost=self.back_cost, end_back_cost=end,
                                               d_var=meas["v"])
+        end = math.inf if self.ends_forwards else 0.0
         on, back = turn_costs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm)
         return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost,
                                           end_back_cost=end)

@@ -247,6 +247,23 @@ def test_the_sequence_turn_test_allows_for_distances_that_do_not_quite_add_up():
     assert (sequence_signs(dist, dd, vv, additivity=False, **kw) == -1).any()
 
 
+def test_a_sweep_that_truly_ends_going_back_keeps_its_last_stretch():
+    """40 gaps back at the end, clearly measured: with ending backwards costing 3 turns (the
+    speckle-net's END_TURNS) the sequence test keeps it; made a rule (an infinite cost), the
+    stretch must be turned round somewhere and gaps go the wrong way."""
+    from dc2core.estimators.decorrelation import sequence_signs
+    from dc2core.estimators.speckle_net import END_TURNS
+
+    rng = np.random.default_rng(3)
+    truth = np.ones(100)
+    truth[60:] = -1
+    dist = 0.25 + 0.05 * rng.random((100, 12))
+    dd, vv = _pairs_of(truth[:, None] * dist, noise=0.03)
+    kw = dict(max_mm=1.5, penalty=10, back_cost=0.3, d_var=np.full_like(dist, 1e-4))
+    np.testing.assert_array_equal(sequence_signs(dist, dd, vv, end_back_cost=END_TURNS * 10, **kw), truth)
+    assert (sequence_signs(dist, dd, vv, end_back_cost=np.inf, **kw) != truth).any()
+
+
 def test_speckle_net_turn_model_is_stored_and_older_files_keep_the_local_test(tmp_path):
     """New models and the bundled one use the sequence test; a file without the key (written
     before it) loads with the local one; an unknown name is refused."""
