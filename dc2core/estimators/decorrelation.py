@@ -12,8 +12,8 @@ import numpy as np
 from ..errors import DC2Error
 from .classical import fit_gaussian_curve
 
-__all__ = ["PatchGrid", "patch_grid", "sequence_signs", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps",
-           "turn_costs", "reversal_signs"]
+__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps",
+           "turn_costs", "reversal_signs", "sequence_signs"]
 
 
 @dataclass(frozen=True)

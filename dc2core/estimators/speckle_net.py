@@ -354,8 +354,8 @@ class SpeckleNetEstimator(HybridEstimator):
         if self.turn_model == "sequence":
             end = END_TURNS * self.reversal_penalty if self.ends_forwards else 0.0
             return self.sign * sequence_signs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm,
-                                              penalty=self.reversal_penalty, back_cost=self.back_cost, end_back_cost=end,
-                                              d_var=meas["v"])
+                                              penalty=self.reversal_penalty, back_cost=self.back_cost,
+                                              end_back_cost=end, d_var=meas["v"])
         end = math.inf if self.ends_forwards else 0.0
         on, back = turn_costs(d, meas["dd"], meas["vv"], max_mm=self.reach_mm)
         return self.sign * reversal_signs(on, back, penalty=self.reversal_penalty, back_cost=self.back_cost,
