@@ -402,7 +402,7 @@ class SpeckleNetEstimator(HybridEstimator):
         return {"kind": self.kind, "n_depths": self.n_depths, "n_lateral": self.n_lateral, "patch_mm": self.patch_mm,
                 "patch_px": self.patch_px, "weights": self.weights_file, "backend": self.backend,
                 "backend_note": self.backend_note, "sign": self.sign,
-                "sign_agreement": self.sign_agreement, "provenance": self.provenance}
+                "sign_agreement": self.sign_agreement, "turn_model": self.turn_model, "provenance": self.provenance}
 
     def to_dict(self) -> dict:
         d = super().to_dict()

@@ -269,6 +269,7 @@ def test_speckle_net_turn_model_is_stored_and_older_files_keep_the_local_test(tm
     before it) loads with the local one; an unknown name is refused."""
     bundled = load_estimator("dc2core/weights/speckle_net.json")
     assert bundled.turn_model == "sequence" and SpeckleNetEstimator().turn_model == "sequence"
+    assert bundled.describe()["turn_model"] == "sequence"  # report.json records which test ran
     d = json.loads(open("dc2core/weights/speckle_net.json").read())
     assert d["turn_model"] == "sequence"
     old = {k: v for k, v in d.items() if k != "turn_model"}
