@@ -69,6 +69,9 @@ DEFAULT_PORT = 18944
 IMAGE_DEVICE = "Image_Reference"
 TRANSFORM_DEVICE = "DC2ImageToReference"
 MAX_BATCH = 8  # queued IMAGEs answered in one forward pass
+#: The progress stage dc2 live starts once SIGINT / SIGTERM stop the stream instead of killing it
+#: (a caller that sent a stop before may have had it ignored: SlicerDC2Lib.live sends it again).
+STOP_READY_STAGE = "connect"
 
 
 # -- the session ----------------------------------------------------------------------------------
@@ -289,6 +292,7 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
     tracker = CausalTracker(estimator)
     stop = threading.Event()
     with _stop_on_signals(stop):
+        progress.stage(STOP_READY_STAGE)  # from here a SIGINT stops the stream (the Slicer module waits for it)
         conn = IGTLConnection(host, port, timeout=timeout, cancel=stop)
         progress.message(f"connected to {host}:{port}; answering IMAGE '{image_device}' with TRANSFORM "
                          f"'{transform_device}'")

@@ -26,6 +26,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,10 @@ from typing import Sequence
 from dc2core.errors import StreamError
 
 from . import nodes, runner
+
+#: The stage dc2 live announces once its SIGINT handler is in place (dc2core.live.STOP_READY_STAGE;
+#: not imported from there, which loads numpy; a test checks the two agree).
+STOP_READY_STAGE = "connect"
 
 #: dc2 live's default device names (``dc2core.live``; checked equal by the tests).
 IMAGE_DEVICE = "Image_Reference"
@@ -215,6 +220,28 @@ class LiveProcess(runner.DC2Process):
     """
 
     stop_requested = False
+    _stop_ready = False  # dc2 live said its stop handler is in place (the "connect" stage)
+    _resend_stop = False
+
+    def __init__(self, *args, **kwargs):
+        # A child inherits an ignored SIGINT (Slicer started as a background job of a script, say):
+        # a stop sent before dc2 live installs its own handler is then lost, so it is sent again
+        # once dc2 live says the handler is in place. Otherwise a second SIGINT is never sent.
+        self._sigint_ignored = os.name == "posix" and signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+        self._stop_lock = threading.Lock()
+        super().__init__(*args, **kwargs)
+
+    def _on_event(self, event: runner.ProgressEvent) -> None:
+        if event.kind != "stage" or event.stage != STOP_READY_STAGE:
+            return
+        with self._stop_lock:
+            self._stop_ready = True
+            resend, self._resend_stop = self._resend_stop, False
+        if resend:
+            try:
+                os.killpg(self.pid, signal.SIGINT)  # ignored before its handler and after: never a second stop
+            except ProcessLookupError:
+                pass
 
     def request_stop(self) -> bool:
         """Send SIGINT to ``dc2 live`` (once): it answers the IMAGEs already read, reconstructs, writes, exits.
@@ -232,12 +259,15 @@ class LiveProcess(runner.DC2Process):
                                "live then writes its outputs and the module loads them, or set Frames beforehand")
         if not self.running():
             return False
-        if not self.stop_requested:
+        with self._stop_lock:
+            if self.stop_requested:
+                return True
             self.stop_requested = True
-            try:
-                os.killpg(self.pid, signal.SIGINT)  # its own session's group: pgid == pid
-            except ProcessLookupError:
-                return False
+            self._resend_stop = self._sigint_ignored and not self._stop_ready
+        try:
+            os.killpg(self.pid, signal.SIGINT)  # its own session's group: pgid == pid
+        except ProcessLookupError:
+            return False
         return True
 
     def result(self) -> runner.RunResult:

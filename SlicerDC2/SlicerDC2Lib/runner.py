@@ -255,6 +255,7 @@ class DC2Process:
             event = parse_progress_line(line)
             if event is None:
                 continue
+            self._on_event(event)
             if event.kind == "text":
                 self._tail.append(event.text)
             elif event.kind == "message":
@@ -263,6 +264,9 @@ class DC2Process:
                 self._summary = dict(event.data)
             self._events.put(event)
         self._proc.stderr.close()
+
+    def _on_event(self, event: ProgressEvent) -> None:
+        """Called by the reader thread for every event as it arrives (before it is queued)."""
 
     def _read_stdout(self):
         for line in self._proc.stdout:

@@ -65,6 +65,7 @@ def test_defaults_are_dc2_lives_own():
     import dc2core.live
 
     assert (live.IMAGE_DEVICE, live.TRANSFORM_DEVICE) == (dc2core.live.IMAGE_DEVICE, dc2core.live.TRANSFORM_DEVICE)
+    assert live.STOP_READY_STAGE == dc2core.live.STOP_READY_STAGE
     cmd = live.build_live_command(live.live_target(1, 18944), "out", python="/opt/py")
     assert cmd == ["/opt/py", "-m", "dc2core", "live", "--host", "127.0.0.1", "--port", "18944", "--out", "out",
                    "--progress-format", "jsonl", "--image-device", "Image_Reference",
@@ -255,6 +256,28 @@ def test_no_server_at_the_port_reaches_the_user(linear_model, tmp_path):
     with pytest.raises(ValueError, match="no volume.nii.gz"):
         results.collect_outputs(out)
 
+
+
+@pytest.mark.skipif(os.name != "posix", reason="the module stops dc2 live with SIGINT (POSIX)")
+def test_a_stop_is_not_lost_when_the_module_runs_with_sigint_ignored(linear_model, tmp_path):
+    """Slicer started as a background job of a script ignores SIGINT, and so does every child it
+    starts until the child sets its own handler: a stop pressed at once would be lost and dc2
+    live would wait out its --timeout. The module sends it again once dc2 live says its handler
+    is in place (the "connect" stage), so the run ends at once, nothing written."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "live-run"
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        run = live.start_live(live.live_target(1, port), out, live.LiveOptions(model=linear_model, timeout=60))
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert run.process.request_stop()
+    result = run.process.wait(timeout=90)
+    assert not result.ok and not result.cancelled
+    assert "stopped before a server answered" in result.error_text(), result.error_text()
+    assert not out.exists()
 
 
 @pytest.mark.skipif(os.name != "posix", reason="the module stops dc2 live with SIGINT (POSIX)")
