@@ -260,7 +260,8 @@ def main(argv=None) -> int:
         from . import cross_probe
 
         md = work / "cross_probe.md"
-        cross_probe.main(["--work", str(xp), "--out", str(md), "--speckle", str(model), "--workers", str(args.workers)])
+        cross_probe.main(["--work", str(xp), "--out", str(md), "--speckle", str(model), "--workers", str(args.workers),
+                          "--calibration", str(args.calibration)])
         lines += ["", "### Cross-probe", ""] + md.read_text().splitlines()
     lines += ["", f"{time.perf_counter() - t0:.0f} s in all on {machine()}."]
     out = Path(args.out)
