@@ -193,7 +193,6 @@ def turn_study(model: Path, data: dict, families: dict) -> list[str]:
                     e.turn_model = tm
                     sn.END_TURNS = end
                     rows[label].append(score(e.predict(blind, measured=meas).params, s)["drift_rate_percent"])
-                sn.END_TURNS = kept
             a, b, c = (np.array(rows[label]) for label, _, _ in variants)
             lines.append(f"| {role} | {name} | {len(a)} | {a.mean():.1f} | {b.mean():.1f} | "
                          f"{int((b < a - 1).sum())} / {int((b > a + 1).sum())} | {c.mean():.1f} / {c.max():.1f} |")

@@ -248,7 +248,9 @@ class LiveProcess(runner.DC2Process):
 
         The signal goes to the child's process group (dc2 live, behind a launcher if there is one;
         dc2 live runs no worker processes while it streams). Returns False when it had already
-        exited. A second request does nothing (a second SIGINT would abort the writing).
+        exited. A second request does nothing (a second SIGINT would abort the writing). Only when
+        this process ignores SIGINT (its child then ignores it until dc2 live sets its handler) is
+        a stop sent before the ``connect`` stage sent once more when that stage arrives (:meth:`_on_event`).
 
         Raises:
             RuntimeError: on Windows, where no signal reaches a console-less child without killing it.

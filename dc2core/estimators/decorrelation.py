@@ -346,8 +346,8 @@ def sequence_signs(d, d_pairs, var_pairs, *, max_mm: float, penalty: float, back
 
     The distances are not quite additive: a gap's distance is biased up where the motion is
     small (the estimate of ``|z|`` cannot be negative), so the measured distance of frames ``2k``
-    apart falls short of the sum of its gaps' (medians 0.72-0.96 on tracked sweeps of several
-    probes, docs/evaluation.md), and each gap turned back would then look like a better fit.
+    apart falls short of the sum of its gaps' (medians 0.72-0.96 on tracked sweeps of three
+    probes in a session check, docs/evaluation.md), and each gap turned back would then look like a better fit.
     With ``additivity`` (the default) the sum is multiplied by ``r_k``, the sweep's own median
     ratio of the measured pair distance to the sum of its gaps' distances (per ``k``, over every
     pair and patch: turns are few), measured on the sweep itself, so no tracking is needed.
@@ -386,7 +386,7 @@ def sequence_signs(d, d_pairs, var_pairs, *, max_mm: float, penalty: float, back
         pv = np.cumsum(hv, axis=0)  # the summed gaps' variances
         for k in range(1, k_max + 1):
             c = j - k + 1
-            if c < 1 or c - k < 0 or c > g - 1:
+            if c < 1 or c - k < 0:  # c <= g - 1 always: the window ends at gap j
                 continue
             dd, vv = np.asarray(d_pairs[c - 1, k - 1], float), np.asarray(var_pairs[c - 1, k - 1], float)
             ok = np.isfinite(dd) & np.isfinite(vv) & (plain[2 * k - 1] <= max_mm)
