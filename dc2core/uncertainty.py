@@ -28,10 +28,12 @@ relative (``scale_std`` near 1: "as large as what was read"), which stays right 
 is conservative for one that does move. ``noise_std`` is the spread of the per-gap error around
 each sweep's mean. ``q`` is the 90 % quantile of the conformal scores
 ``true final drift / (r ** (1 - tempering) * r_ref ** tempering)`` over the calibration sweeps
-(``r_ref``: their median model p90; a split-conformal scale, interpolated rather than taken at the
-conservative ``ceil((n+1) 0.9)`` rank, so that the band aims at 90 % rather than above it), so
-that on new sweeps exchangeable with the calibration ones the true final drift lies below the band
-in about 90 % of sweeps. ``tempering`` (0.5 when fitted here, 0 in files written before it
+(``r_ref``: their median model p90), read by :func:`conformal_quantile` so that the *expected*
+coverage of a new sweep exchangeable with the calibration ones is 90 %: the order statistic at
+rank ``0.9 (n + 1)``, interpolated, and below 9 sweeps, where that rank lies beyond the largest
+score, a normal predictive bound on the log scores. (Bands fitted before 2026-12-24 read the
+plain 90 % quantile, rank ``0.9 n + 0.1``: an expected coverage of ``(0.9 n + 0.1) / (n + 1)``,
+87 % for 30 sweeps, about 75 % for 4.) ``tempering`` (0.5 when fitted here, 0 in files written before it
 existed: the plain ``q r``) keeps only the square root of the model's sweep-to-sweep variation of
 ``r``: on the benchmark's calibration sweeps (docs/uncertainty.md) the true drift did not follow
 that variation, and the tempered score gave a narrower band at the same leave-one-out coverage.
@@ -54,7 +56,7 @@ import numpy as np
 from .errors import DC2Error, FileFormatError
 
 __all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
-           "COVERAGE", "N_SAMPLES", "TEMPERING"]
+           "conformal_quantile", "COVERAGE", "N_SAMPLES", "TEMPERING"]
 
 #: The band's nominal coverage (the p90 of the final drift).
 COVERAGE = 0.9
@@ -247,6 +249,47 @@ def _final_centre_drift(true_params, est_params, frame_shape, spacing) -> float:
     return float(np.linalg.norm((integrate(true_params)[-1] - integrate(est_params)[-1])[:3] @ c))
 
 
+#: Below this fraction of the largest score a score counts as this fraction in the log-normal
+#: bound of :func:`conformal_quantile`: a near-perfect calibration sweep must not widen the band.
+SCORE_FLOOR = 0.01
+
+
+def conformal_quantile(scores, coverage: float = COVERAGE) -> float:
+    """The factor ``q`` under which a new score, exchangeable with ``scores``, falls with
+    probability ``coverage`` (in expectation over the calibration draw).
+
+    Of n exchangeable scores the k-th smallest lies above a new one with probability
+    ``k / (n + 1)``, so ``q`` is read at rank ``coverage (n + 1)``, interpolated between the order
+    statistics around it. Where that rank lies beyond the largest score (fewer than
+    ``coverage / (1 - coverage)`` scores: 9 for 90 %) no order statistic will do, and ``q`` is the
+    normal predictive bound of the log scores, ``exp(mean + t sd sqrt(1 + 1/n))`` with ``t``
+    Student's ``coverage`` quantile on ``n - 1`` degrees of freedom (scores below
+    :data:`SCORE_FLOOR` of the largest count as that fraction of it).
+
+    Raises:
+        DC2Error: fewer than 2 scores, a score that is not finite and >= 0, or a coverage outside (0, 1).
+    """
+    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    n = len(s)
+    if n < 2 or not (np.isfinite(s).all() and (s >= 0).all()):
+        raise DC2Error(f"a conformal quantile needs 2 or more finite scores >= 0, got {s.tolist()}")
+    if not 0 < coverage < 1:
+        raise DC2Error(f"coverage must be in (0, 1), got {coverage!r}")
+    k = coverage * (n + 1)  # the 1-based rank
+    if k <= n:
+        lo = max(int(math.floor(k)), 1)
+        hi = min(lo + 1, n)
+        return float(s[lo - 1] + (k - lo) * (s[hi - 1] - s[lo - 1]))
+    from scipy.stats import t as student_t
+
+    top = float(s[-1])
+    if top <= 0:
+        return 0.0
+    logs = np.log(np.maximum(s, SCORE_FLOOR * top))
+    bound = logs.mean() + float(student_t.ppf(coverage, n - 1)) * logs.std(ddof=1) * math.sqrt(1 + 1 / n)
+    return float(math.exp(bound))
+
+
 def _fit_bias(means, motion) -> tuple:
     """Per DOF, the maximum-likelihood (bias_std, scale_std) of sweep mean errors ``means`` (n, 6)
     modelled as N(0, bias_std**2 + scale_std**2 * motion**2), ``motion`` (n, 6) the sweeps' mean
@@ -302,7 +345,7 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
         tempering, ref = 0.0, 0.0
     norm = np.maximum(raw, 1e-9) ** (1 - tempering) * (ref ** tempering if tempering > 0 else 1.0)
     scores = drift / np.maximum(norm, 1e-9)
-    q = float(np.quantile(scores, COVERAGE))  # the band covers 90 % of the calibration sweeps
+    q = conformal_quantile(scores, COVERAGE)  # a new sweep lies below the band with probability 0.9
     covered = float(np.mean(scores <= q + 1e-12))
     return DriftModel(bias_std=base.bias_std, noise_std=base.noise_std, scale_std=base.scale_std,
                       conformal_factor=max(q, 1e-6), n_sweeps=len(cases), calibrated_on=calibrated_on,

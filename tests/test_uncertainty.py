@@ -8,7 +8,8 @@ import pytest
 from dc2core.errors import DC2Error, FileFormatError
 from dc2core.segmentation.confidence import segmentation_confidence
 from dc2core.trust import verdict
-from dc2core.uncertainty import DriftModel, _final_centre_drift, _fit_bias, find_drift_model, fit_drift_model, propagate
+from dc2core.uncertainty import (DriftModel, _final_centre_drift, _fit_bias, conformal_quantile, find_drift_model,
+                                 fit_drift_model, propagate)
 
 SHAPE, SPACING = (60, 80), (0.3, 0.3)
 TRUE_BIAS = np.array([0.02, 0.02, 0.05, 0.1, 0.05, 0.05])
@@ -222,3 +223,30 @@ def test_trust_verdict(report, reasons):
     v = verdict(report)
     assert v["verdict"] == ("doubtful" if reasons else "ok")
     assert len(v["reasons"]) == len(reasons) and all(r in got for r, got in zip(reasons, v["reasons"]))
+
+
+def test_the_conformal_factor_covers_90_percent_in_expectation_even_from_4_sweeps():
+    """Over many calibration draws, a new score falls below the factor in 90 % of cases, from 4
+    sweeps (normal bound of the log scores) and from 30 (order statistic at rank 0.9 (n + 1)).
+    The plain 90 % quantile of 4 scores, the rule it replaced, covers about 75 %."""
+    rng = np.random.default_rng(5)
+    for n in (4, 6, 30):
+        cal = np.exp(rng.normal(0.0, 0.6, size=(4000, n)))
+        new = np.exp(rng.normal(0.0, 0.6, size=4000))
+        got = np.mean([x <= conformal_quantile(c) for c, x in zip(cal, new)])
+        assert got == pytest.approx(0.9, abs=0.015), (n, got)
+        if n == 4:
+            plain = np.mean([x <= np.quantile(c, 0.9) for c, x in zip(cal, new)])
+            assert 0.72 < plain < 0.8
+    # From 9 scores on, the rank lies among them: an order statistic, nothing assumed of the shape.
+    assert conformal_quantile(np.arange(1.0, 20.0)) == pytest.approx(18.0)  # rank 0.9 * 20
+    assert conformal_quantile(np.arange(1.0, 31.0)) == pytest.approx(27.9)
+    assert conformal_quantile([5.0, 1.0, 3.0, 2.0, 4.0, 6.0, 7.0, 8.0, 9.0]) == pytest.approx(9.0)
+    # A near-perfect sweep (score 0) counts as 1 % of the largest, not as minus infinity.
+    assert np.isfinite(conformal_quantile([0.0, 1.0, 1.2, 0.9]))
+    assert conformal_quantile([0.0, 1.0, 1.2, 0.9]) == conformal_quantile([0.012, 1.0, 1.2, 0.9])
+    for bad in ([1.0], [1.0, np.nan], [1.0, -0.5]):
+        with pytest.raises(DC2Error, match="finite scores"):
+            conformal_quantile(bad)
+    with pytest.raises(DC2Error, match="coverage"):
+        conformal_quantile([1.0, 2.0], coverage=1.0)
