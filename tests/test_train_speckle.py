@@ -63,7 +63,7 @@ def test_calibrate_from_the_model_and_reconstruct_with_it(dataset, model, tmp_pa
     banded = tmp_path / "banded.json"
     assert main(["calibrate", *three, "--base", str(model), "--out", str(banded), "--epochs", "0",
                  "--progress-format", "none"]) == 0
-    assert "drift band from a leave-one-out over the 3 sweeps" in capsys.readouterr().out
+    assert "drift band: leave-one-out over the 3 sweeps of dc2 calibrate" in capsys.readouterr().out
     band = find_drift_model(load_estimator(banded))
     assert band is not None and band.n_sweeps == 3 and "speckle-net" in band.calibrated_on
     out = banded

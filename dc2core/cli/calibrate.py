@@ -17,8 +17,9 @@ registration, out-of-plane by speckle decorrelation with per-depth curves calibr
 sweeps) and writes MODEL.json. With a speckle-net .json --base (dc2core/weights/speckle_net.json or
 one of dc2 train-speckle): fine-tunes its patch network on these sweeps for --epochs (default 4;
 0: none), measures the per-depth scale of its distances, refits its sign, prior and uncertainty,
-and with 3 or more sweeps fits a drift band leave-one-out; writes MODEL.json with MODEL.safetensors
-and MODEL.onnx beside it. With a .safetensors --base: fine-tunes that motion network on the
+and with 3 or more sweeps fits a drift band on sweeps each fold of the same calibration did not see
+(leave-one-out, at most 4 folds: with fine-tuning, each fold costs about one calibration); writes
+MODEL.json with MODEL.safetensors and MODEL.onnx beside it. With a .safetensors --base: fine-tunes that motion network on the
 sweeps (as dc2 train --init) and writes MODEL.safetensors. Either file is an ordinary --model for
 dc2 reconstruct, dc2 batch and dc2 evaluate, and records in its provenance the sweeps, frame size,
 pixel spacing and probe settings it was calibrated on."""
@@ -118,7 +119,9 @@ def run(args) -> int:
         setup_torch()
         # Without fine-tuning the band and the depth scale read the same measurements: taken once.
         raw = measure_unscaled(base_est, sweeps, progress=progress) if args.epochs == 0 else None
-        band = speckle_drift_band(base_est, sweeps, progress=progress, raw=raw)  # from the base, before it changes
+        # Before the base changes: each fold calibrates a copy of it exactly as below, on the other sweeps.
+        band = speckle_drift_band(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
+                                  progress=progress, raw=raw)
         est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
                                          progress=progress, raw=raw)
         trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
@@ -129,7 +132,7 @@ def run(args) -> int:
         est.save(out)
         what = (f"speckle-net, patch network fine-tuned for {args.epochs} epochs, depth scale "
                 f"{', '.join(f'{v:.2f}' for v in est.depth_scale)} ("
-                + (f"drift band from a leave-one-out over the {len(sweeps)} sweeps; " if band is not None
+                + (f"drift band: {band.calibrated_on}; " if band is not None
                    else "no drift band: it needs 3 or more sweeps; ") + f"sign {est.sign:+.0f}, "
                 f"{100 * est.sign_agreement:.0f} % of the calibration gaps move that way)")
     else:

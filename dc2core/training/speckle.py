@@ -309,19 +309,59 @@ def _rescaled(est, meas: dict) -> dict:
     return m
 
 
-def speckle_drift_band(base, sweeps, *, progress=None, raw: list | None = None):
-    """The drift band of ``base`` calibrated on ``sweeps``, measured leave-one-out: each sweep is
-    estimated by ``base`` with the depth scale, sign, prior and uncertainty of the other sweeps
-    (its patch network is not fine-tuned per fold: the network's distances are measured once per
-    sweep, so the band costs one pass over the sweeps), and
-    :func:`dc2core.uncertainty.fit_drift_model` calibrates the band on those estimates. A band
-    for a fine-tuned model made this way is, if anything, wide. None for fewer than 3 sweeps.
-    ``raw``: :func:`measure_unscaled` of ``sweeps`` by ``base``, to reuse."""
+#: Folds of the drift band of a fine-tuned speckle-net: leave-one-out up to this many sweeps,
+#: then this many folds (each fine-tuning costs about as much as the calibration itself).
+BAND_FOLDS = 4
+
+
+def band_folds(n: int) -> list[list[int]]:
+    """The held-out sweeps of each fold of the drift band: leave-one-out for up to
+    :data:`BAND_FOLDS` sweeps, else :data:`BAND_FOLDS` interleaved folds (sweep i in fold i mod K)."""
+    k = min(n, BAND_FOLDS)
+    return [list(range(f, n, k)) for f in range(k)]
+
+
+def speckle_drift_band(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed: int = 0, progress=None,
+                       raw: list | None = None):
+    """The drift band of ``base`` calibrated on ``sweeps`` by :func:`calibrate_speckle` (with
+    ``epochs``, ``lr``, ``seed``), measured by estimating each sweep with a calibration that did
+    not see it, and calibrated on those estimates by :func:`dc2core.uncertainty.fit_drift_model`.
+    None for fewer than 3 sweeps.
+
+    - ``epochs == 0``: leave-one-out; each sweep estimated by ``base`` with the depth scale, sign,
+      prior and uncertainty of the others. The network is not fine-tuned, so its distances are
+      measured once per sweep (``raw``: :func:`measure_unscaled` of ``sweeps`` by ``base``, to
+      reuse) and the band costs one pass over the sweeps.
+    - ``epochs > 0``: each fold of :func:`band_folds` runs the whole calibration, fine-tuning
+      included, on the other sweeps and estimates its held-out ones. A band fitted on folds whose
+      network was not fine-tuned (as before 2026-12-24) described a worse estimator than the one
+      it was shipped with: on the abdominal family, 4.0x the mean true drift against 2.4x
+      (docs/results.md, "Cross-probe"). It costs about one calibration per fold.
+    """
     from ..estimators.classical import training_params
     from ..uncertainty import fit_drift_model
 
     if len(sweeps) < 3:
         return None
+    n = len(sweeps)
+    if epochs > 0:
+        if raw is not None:
+            raise ValueError("raw measurements are those of the base network: they cannot be reused with epochs > 0")
+        folds = band_folds(n)
+        cases = [None] * n
+        if progress is not None:
+            progress.stage("drift band (calibration per fold)", total=len(folds))
+        for f, held in enumerate(folds):
+            train = [sweeps[j] for j in range(n) if j not in held]
+            est, _ = calibrate_speckle(base.copy(), train, epochs=epochs, lr=lr, seed=seed)
+            for i in held:
+                pred = est.predict(sweeps[i].with_(poses=None)).params
+                cases[i] = (training_params(sweeps[i]), pred, sweeps[i].shape, sweeps[i].spacing)
+            if progress is not None:
+                progress.update(f + 1, len(folds))
+        how = ("leave-one-out" if len(folds) == n else f"{len(folds)} folds") + \
+            f" over the {n} sweeps of dc2 calibrate (speckle-net, each fold calibrated with {epochs} epochs of fine-tuning)"
+        return fit_drift_model(cases, calibrated_on=how)
     if raw is None:
         raw = measure_unscaled(base, sweeps, progress=progress, label="drift band")
     elif len(raw) != len(sweeps):
@@ -335,4 +375,4 @@ def speckle_drift_band(base, sweeps, *, progress=None, raw: list | None = None):
         pred = fold.predict(s.with_(poses=None), measured=_rescaled(fold, raw[i])).params
         cases.append((training_params(s), pred, s.shape, s.spacing))
     return fit_drift_model(cases, calibrated_on=f"leave-one-out over the {len(sweeps)} sweeps of dc2 calibrate "
-                                                "(speckle-net, depth scale per fold, network not fine-tuned per fold)")
+                                                "(speckle-net, depth scale per fold, network not fine-tuned)")

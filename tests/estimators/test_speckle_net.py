@@ -331,3 +331,29 @@ def test_a_failed_save_leaves_nothing(trained, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="export failed"):
         est.save(tmp_path / "m.json")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_drift_band_of_a_fine_tuned_calibration_comes_from_fine_tuned_folds(trained):  # noqa: F811
+    """dc2 calibrate --epochs N: each sweep of the band is estimated by the whole calibration,
+    fine-tuning included, run on the other sweeps; the base is left as it was."""
+    from dc2core.estimators.classical import training_params
+    from dc2core.training.speckle import band_folds, speckle_drift_band
+    from dc2core.uncertainty import fit_drift_model
+
+    assert band_folds(3) == [[0], [1], [2]]
+    assert band_folds(10) == [[0, 4, 8], [1, 5, 9], [2, 6], [3, 7]]
+    sweeps = trained[2]
+    base = trained[0]
+    before = {k: v.copy() for k, v in base.weights.items()}
+    band = speckle_drift_band(base, sweeps, epochs=1, seed=3)
+    assert all(np.array_equal(before[k], base.weights[k]) for k in before)
+    assert "1 epochs of fine-tuning" in band.calibrated_on and band.n_sweeps == 3
+    cases = []
+    for i, s in enumerate(sweeps):
+        cal, _ = calibrate_speckle(base.copy(), [sweeps[j] for j in range(3) if j != i], epochs=1, seed=3)
+        cases.append((training_params(s), cal.predict(s.with_(poses=None)).params, s.shape, s.spacing))
+    expected = fit_drift_model(cases, calibrated_on=band.calibrated_on)
+    assert band.to_dict() == expected.to_dict()
+    assert band.to_dict() != speckle_drift_band(base, sweeps).to_dict()  # the unrefined folds differ
+    with pytest.raises(ValueError, match="epochs > 0"):
+        speckle_drift_band(base, sweeps, epochs=1, raw=[None] * 3)
