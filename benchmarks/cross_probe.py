@@ -287,19 +287,22 @@ def registration_sides(sets, sides=(640, 480, 320)) -> list[str]:
     return lines
 
 
-def band_study(work: Path, sets, n: int, speckle=None) -> list[str]:
-    """The drift band ``dc2 calibrate`` embeds (leave-one-out over its ``n`` sweeps) against each
-    family's test sweeps: how often the true final drift of the frame centre lies below the p90
-    (of the hybrid; with ``speckle``, of that speckle-net calibrated by ``--base``)."""
+def band_study(work: Path, sets, n: int, speckle=None, records: list | None = None) -> list[str]:
+    """The drift band ``dc2 calibrate`` embeds (fitted on its ``n`` sweeps) against each family's
+    test sweeps: how often the true final drift of the frame centre lies below the p90 (of the
+    hybrid; with ``speckle``, of that speckle-net calibrated by ``--base``). "A constant band" is
+    the reference no band can beat without telling sweeps apart: the 90 % quantile of the test
+    sweeps' true final drift, over their mean. ``records`` gains one dict per test sweep."""
     from dc2core.estimators import load_estimator
     from dc2core.estimators.classical import training_params
     from dc2core.uncertainty import _final_centre_drift, find_drift_model, propagate
 
     lines = ["| family | calibration sweeps | band's conformal factor | true drift below p90 | mean p90 (mm) | "
-             "mean true final drift (mm) | p90 / drift |", "|---|---|---|---|---|---|---|"]
+             "mean true final drift (mm) | p90 / drift | a constant band: p90 / drift | dc2 calibrate (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for family, (cal, test) in sets.items():
         m = work / f"{'speckle' if speckle else 'hybrid'}-{family}-{n}-band.json"
-        dc2("calibrate", *cal[:n], "--out", m, "--overwrite", *(("--base", speckle) if speckle else ()))
+        sec = dc2("calibrate", *cal[:n], "--out", m, "--overwrite", *(("--base", speckle) if speckle else ()))
         est = load_estimator(m)
         band = find_drift_model(est)
         covered, p90s, drifts = [], [], []
@@ -309,8 +312,13 @@ def band_study(work: Path, sets, n: int, speckle=None) -> list[str]:
             p90s.append(propagate(e, band, frame_shape=sw.shape, spacing=sw.spacing).final_drift_mm_p90)
             drifts.append(_final_centre_drift(training_params(sw), e, sw.shape, sw.spacing))
             covered.append(drifts[-1] <= p90s[-1])
+            if records is not None:
+                records.append({"family": family, "calibration_sweeps": n, "sweep": Path(path).name,
+                                "final_drift_mm": drifts[-1], "final_drift_mm_p90": p90s[-1]})
+        constant = float(np.quantile(drifts, 0.9)) / np.mean(drifts)
         lines.append(f"| {family} | {n} | {band.conformal_factor:.2f} | {sum(covered)}/{len(covered)} | "
-                     f"{np.mean(p90s):.2f} | {np.mean(drifts):.2f} | {np.mean(p90s) / np.mean(drifts):.2f} |")
+                     f"{np.mean(p90s):.2f} | {np.mean(drifts):.2f} | {np.mean(p90s) / np.mean(drifts):.2f} | "
+                     f"{constant:.2f} | {sec:.0f} |")
     return lines
 
 
@@ -363,11 +371,14 @@ def main(argv=None) -> int:
         print("\n".join(lines))
         return 0
     if args.registration_sides or args.band_study:
+        records = []
         lines = registration_sides(sets) if args.registration_sides else band_study(work, sets, args.calibration,
-                                                                                    args.speckle)
+                                                                                    args.speckle, records)
         cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
         lines += ["", f"Test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
         Path(args.out).write_text("\n".join(lines) + "\n")
+        if records:
+            Path(args.out).with_suffix(".json").write_text(json.dumps(records, indent=1))
         print("\n".join(lines))
         return 0
     models, calib_seconds = {}, {}
