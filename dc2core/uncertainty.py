@@ -30,10 +30,10 @@ each sweep's mean. ``q`` is the 90 % quantile of the conformal scores
 ``true final drift / (r ** (1 - tempering) * r_ref ** tempering)`` over the calibration sweeps
 (``r_ref``: their median model p90), read by :func:`conformal_quantile` so that the *expected*
 coverage of a new sweep exchangeable with the calibration ones is 90 %: the order statistic at
-rank ``0.9 (n + 1)``, interpolated, and below 9 sweeps, where that rank lies beyond the largest
-score, a normal predictive bound on the log scores. (Bands fitted before 2026-12-24 read the
-plain 90 % quantile, rank ``0.9 n + 0.1``: an expected coverage of ``(0.9 n + 0.1) / (n + 1)``,
-87 % for 30 sweeps, about 75 % for 4.) ``tempering`` (0.5 when fitted here, 0 in files written before it
+rank ``0.9 (n + 1)``, interpolated. Below :data:`MIN_CONFORMAL_SWEEPS` (9) that rank lies beyond
+the largest score, and the band is the fitted error model's own p90 (``q = 1``, untempered).
+(Bands fitted before 2026-12-24 read the plain 90 % quantile, rank ``0.9 n + 0.1``: an expected
+coverage of ``(0.9 n + 0.1) / (n + 1)``, 87 % for 30 sweeps, about 75 % for 4.) ``tempering`` (0.5 when fitted here, 0 in files written before it
 existed: the plain ``q r``) keeps only the square root of the model's sweep-to-sweep variation of
 ``r``: on the benchmark's calibration sweeps (docs/uncertainty.md) the true drift did not follow
 that variation, and the tempered score gave a narrower band at the same leave-one-out coverage.
@@ -56,7 +56,7 @@ import numpy as np
 from .errors import DC2Error, FileFormatError
 
 __all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
-           "conformal_quantile", "COVERAGE", "N_SAMPLES", "TEMPERING"]
+           "conformal_quantile", "COVERAGE", "MIN_CONFORMAL_SWEEPS", "N_SAMPLES", "TEMPERING"]
 
 #: The band's nominal coverage (the p90 of the final drift).
 COVERAGE = 0.9
@@ -249,9 +249,9 @@ def _final_centre_drift(true_params, est_params, frame_shape, spacing) -> float:
     return float(np.linalg.norm((integrate(true_params)[-1] - integrate(est_params)[-1])[:3] @ c))
 
 
-#: Below this fraction of the largest score a score counts as this fraction in the log-normal
-#: bound of :func:`conformal_quantile`: a near-perfect calibration sweep must not widen the band.
-SCORE_FLOOR = 0.01
+#: Fewest calibration sweeps for the conformal factor: below, rank ``0.9 (n + 1)`` lies beyond
+#: the largest score, and the band is the fitted error model's own p90 (``q = 1``, untempered).
+MIN_CONFORMAL_SWEEPS = 9
 
 
 def conformal_quantile(scores, coverage: float = COVERAGE) -> float:
@@ -260,34 +260,25 @@ def conformal_quantile(scores, coverage: float = COVERAGE) -> float:
 
     Of n exchangeable scores the k-th smallest lies above a new one with probability
     ``k / (n + 1)``, so ``q`` is read at rank ``coverage (n + 1)``, interpolated between the order
-    statistics around it. Where that rank lies beyond the largest score (fewer than
-    ``coverage / (1 - coverage)`` scores: 9 for 90 %) no order statistic will do, and ``q`` is the
-    normal predictive bound of the log scores, ``exp(mean + t sd sqrt(1 + 1/n))`` with ``t``
-    Student's ``coverage`` quantile on ``n - 1`` degrees of freedom (scores below
-    :data:`SCORE_FLOOR` of the largest count as that fraction of it).
+    statistics around it.
 
     Raises:
-        DC2Error: fewer than 2 scores, a score that is not finite and >= 0, or a coverage outside (0, 1).
+        DC2Error: a score that is not finite and >= 0, a coverage outside (0, 1), or too few
+            scores for that rank (fewer than ``coverage / (1 - coverage)``: 9 for 90 %).
     """
     s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
     n = len(s)
-    if n < 2 or not (np.isfinite(s).all() and (s >= 0).all()):
-        raise DC2Error(f"a conformal quantile needs 2 or more finite scores >= 0, got {s.tolist()}")
+    if not (np.isfinite(s).all() and (s >= 0).all()):
+        raise DC2Error(f"conformal scores must be finite and >= 0, got {s.tolist()}")
     if not 0 < coverage < 1:
         raise DC2Error(f"coverage must be in (0, 1), got {coverage!r}")
     k = coverage * (n + 1)  # the 1-based rank
-    if k <= n:
-        lo = max(int(math.floor(k)), 1)
-        hi = min(lo + 1, n)
-        return float(s[lo - 1] + (k - lo) * (s[hi - 1] - s[lo - 1]))
-    from scipy.stats import t as student_t
-
-    top = float(s[-1])
-    if top <= 0:
-        return 0.0
-    logs = np.log(np.maximum(s, SCORE_FLOOR * top))
-    bound = logs.mean() + float(student_t.ppf(coverage, n - 1)) * logs.std(ddof=1) * math.sqrt(1 + 1 / n)
-    return float(math.exp(bound))
+    if k > n + 1e-9:
+        raise DC2Error(f"a {100 * coverage:g} % conformal factor needs at least "
+                       f"{math.ceil(coverage / (1 - coverage) - 1e-9)} scores, got {n}")
+    lo = max(int(math.floor(k + 1e-9)), 1)
+    hi = min(lo + 1, n)
+    return float(s[lo - 1] + (k - lo) * (s[hi - 1] - s[lo - 1]))
 
 
 def _fit_bias(means, motion) -> tuple:
@@ -340,12 +331,15 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
     raw = np.array([propagate(e, base, frame_shape=shape, spacing=sp, n_samples=n_samples).final_drift_mm_p90
                     for _, e, shape, sp in cases])  # the model's p90 (q = 1, untempered)
     drift = np.array([_final_centre_drift(t, e, shape, sp) for t, e, shape, sp in cases])
+    if len(cases) < MIN_CONFORMAL_SWEEPS:  # too few for the conformal rank: the model's own p90
+        tempering = 0.0
     ref = float(np.median(raw)) if tempering > 0 else 0.0
     if tempering > 0 and ref <= 0:  # a perfect estimator: nothing to temper
         tempering, ref = 0.0, 0.0
     norm = np.maximum(raw, 1e-9) ** (1 - tempering) * (ref ** tempering if tempering > 0 else 1.0)
     scores = drift / np.maximum(norm, 1e-9)
-    q = conformal_quantile(scores, COVERAGE)  # a new sweep lies below the band with probability 0.9
+    # a new sweep lies below the band with probability 0.9 (conformal), or by the model's word (few sweeps)
+    q = conformal_quantile(scores, COVERAGE) if len(cases) >= MIN_CONFORMAL_SWEEPS else 1.0
     covered = float(np.mean(scores <= q + 1e-12))
     return DriftModel(bias_std=base.bias_std, noise_std=base.noise_std, scale_std=base.scale_std,
                       conformal_factor=max(q, 1e-6), n_sweeps=len(cases), calibrated_on=calibrated_on,

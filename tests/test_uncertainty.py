@@ -225,28 +225,41 @@ def test_trust_verdict(report, reasons):
     assert len(v["reasons"]) == len(reasons) and all(r in got for r, got in zip(reasons, v["reasons"]))
 
 
-def test_the_conformal_factor_covers_90_percent_in_expectation_even_from_4_sweeps():
-    """Over many calibration draws, a new score falls below the factor in 90 % of cases, from 4
-    sweeps (normal bound of the log scores) and from 30 (order statistic at rank 0.9 (n + 1)).
-    The plain 90 % quantile of 4 scores, the rule it replaced, covers about 75 %."""
+def test_the_conformal_factor_covers_90_percent_in_expectation():
+    """Over many calibration draws, a new score falls below the factor read at rank 0.9 (n + 1) in
+    90 % of cases, from 9 scores as from 30; the plain 90 % quantile, the rule it replaced, covers
+    82 % from 9 (and about 75 % from 4). Fewer than 9 scores cannot give a 90 % rank."""
     rng = np.random.default_rng(5)
-    for n in (4, 6, 30):
+    for n, plain_expected in ((9, 0.82), (30, 0.874)):
         cal = np.exp(rng.normal(0.0, 0.6, size=(4000, n)))
         new = np.exp(rng.normal(0.0, 0.6, size=4000))
         got = np.mean([x <= conformal_quantile(c) for c, x in zip(cal, new)])
+        plain = np.mean([x <= np.quantile(c, 0.9) for c, x in zip(cal, new)])
         assert got == pytest.approx(0.9, abs=0.015), (n, got)
-        if n == 4:
-            plain = np.mean([x <= np.quantile(c, 0.9) for c, x in zip(cal, new)])
-            assert 0.72 < plain < 0.8
-    # From 9 scores on, the rank lies among them: an order statistic, nothing assumed of the shape.
+        assert plain == pytest.approx(plain_expected, abs=0.02), (n, plain)
+    cal = np.exp(rng.normal(0.0, 0.6, size=(4000, 4)))
+    new = np.exp(rng.normal(0.0, 0.6, size=4000))
+    assert 0.72 < np.mean([x <= np.quantile(c, 0.9) for c, x in zip(cal, new)]) < 0.8
     assert conformal_quantile(np.arange(1.0, 20.0)) == pytest.approx(18.0)  # rank 0.9 * 20
     assert conformal_quantile(np.arange(1.0, 31.0)) == pytest.approx(27.9)
     assert conformal_quantile([5.0, 1.0, 3.0, 2.0, 4.0, 6.0, 7.0, 8.0, 9.0]) == pytest.approx(9.0)
-    # A near-perfect sweep (score 0) counts as 1 % of the largest, not as minus infinity.
-    assert np.isfinite(conformal_quantile([0.0, 1.0, 1.2, 0.9]))
-    assert conformal_quantile([0.0, 1.0, 1.2, 0.9]) == conformal_quantile([0.012, 1.0, 1.2, 0.9])
-    for bad in ([1.0], [1.0, np.nan], [1.0, -0.5]):
-        with pytest.raises(DC2Error, match="finite scores"):
+    with pytest.raises(DC2Error, match="at least 9 scores, got 8"):
+        conformal_quantile(np.ones(8))
+    for bad in ([1.0] * 8 + [np.nan], [1.0] * 8 + [-0.5]):
+        with pytest.raises(DC2Error, match="finite and >= 0"):
             conformal_quantile(bad)
     with pytest.raises(DC2Error, match="coverage"):
-        conformal_quantile([1.0, 2.0], coverage=1.0)
+        conformal_quantile(np.ones(20), coverage=1.0)
+
+
+def test_below_9_sweeps_the_band_is_the_fitted_models_own_p90():
+    """With too few sweeps for a 90 % rank the band is the error model's p90 (q = 1, untempered);
+    from 9 on, the conformal factor and the tempering."""
+    few = fit_drift_model(_cases(5, seed=2), n_samples=200)
+    assert few.conformal_factor == 1.0 and few.tempering == 0.0 and few.reference_p90_mm == 0.0
+    true, est, s, sp = _cases(1, seed=3)[0]
+    base = DriftModel(bias_std=few.bias_std, noise_std=few.noise_std, scale_std=few.scale_std)
+    assert propagate(est, few, frame_shape=s, spacing=sp).final_drift_mm_p90 == pytest.approx(
+        propagate(est, base, frame_shape=s, spacing=sp).final_drift_mm_p90)
+    many = fit_drift_model(_cases(9, seed=2), n_samples=200)
+    assert many.tempering == 0.5 and many.conformal_factor != 1.0
