@@ -335,8 +335,8 @@ def speckle_drift_band(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed:
     - ``epochs > 0``: each fold of :func:`band_folds` runs the whole calibration, fine-tuning
       included, on the other sweeps and estimates its held-out ones. A band fitted on folds whose
       network was not fine-tuned (as before 2026-12-24) described a worse estimator than the one
-      it was shipped with: on the abdominal family, 4.0x the mean true drift against 2.4x
-      (docs/results.md, "Cross-probe"). It costs about one calibration per fold.
+      it was shipped with: on the abdominal family, 4.0x the mean true drift against 2.6x, at 4
+      sweeps (docs/results.md, "Cross-probe"). It costs about one calibration per fold.
     """
     from ..estimators.classical import training_params
     from ..uncertainty import fit_drift_model
