@@ -26,16 +26,16 @@ the maximum-likelihood fit over the sweeps (the additive part keeps what the rel
 explain). For a DOF the sweeps do not move in, the estimate is its own error and the fit calls it
 relative (``scale_std`` near 1: "as large as what was read"), which stays right for such sweeps and
 is conservative for one that does move. ``noise_std`` is the spread of the per-gap error around
-each sweep's mean. ``q`` is the 90 % quantile of the conformal scores
-``true final drift / (r ** (1 - tempering) * r_ref ** tempering)`` over the calibration sweeps
-(``r_ref``: their median model p90), read by :func:`conformal_quantile` so that the *expected*
-coverage of a new sweep exchangeable with the calibration ones is 90 %: the order statistic at
-rank ``0.9 (n + 1)``, interpolated. Below :data:`MIN_CONFORMAL_SWEEPS` (9) that rank lies beyond
-the largest score, and the band is the fitted error model's own p90 (``q = 1``, untempered).
-(Bands fitted before 2026-12-24 read the plain 90 % quantile, rank ``0.9 n + 0.1``: an expected
-coverage of ``(0.9 n + 0.1) / (n + 1)``, 87 % for 30 sweeps, about 75 % for 4.) ``tempering`` (0.5 when fitted here, 0 in files written before it
-existed: the plain ``q r``) keeps only the square root of the model's sweep-to-sweep variation of
-``r``: on the benchmark's calibration sweeps (docs/uncertainty.md) the true drift did not follow
+each sweep's mean. ``q`` is read from the conformal scores
+``true final drift / (r ** (1 - tempering) * r_ref ** tempering)`` of the calibration sweeps
+(``r_ref``: their median model p90) by :func:`conformal_quantile`, so that the *expected* coverage
+of a new sweep exchangeable with the calibration ones is 90 %: the order statistic at rank
+``0.9 (n + 1)``, interpolated. Below :data:`MIN_CONFORMAL_SWEEPS` (9) that rank lies beyond the
+largest score, and the band is the fitted error model's own p90 (``q = 1``, untempered). (Bands
+fitted before 2026-12-24 read the plain 90 % quantile, rank ``0.9 n + 0.1``: an expected coverage
+of ``(0.9 n + 0.1) / (n + 1)``, 87 % for 30 sweeps, about 75 % for 4.) ``tempering`` (0.5 when
+fitted here from 9 sweeps on, 0 in files written before it existed: the plain ``q r``) keeps
+only the square root of the model's sweep-to-sweep variation of ``r``: on the benchmark's calibration sweeps (docs/uncertainty.md) the true drift did not follow
 that variation, and the tempered score gave a narrower band at the same leave-one-out coverage.
 The band is only as good as that exchangeability: a probe, depth or motion unlike the
 calibration sweeps is not covered, and the report says so through its other trust reasons.
@@ -313,7 +313,9 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
             spacing (sx, sy)) per sweep.
         calibrated_on: a description for reports (dataset and split).
         relative: fit the relative (scale) part of the bias; False: the additive bias alone.
-        tempering: the conformal score's exponent (0: the plain split-conformal ``q r``).
+        tempering: the conformal score's exponent (0: the plain split-conformal ``q r``); with
+            fewer than :data:`MIN_CONFORMAL_SWEEPS` cases there is no conformal factor (``q = 1``)
+            and no tempering.
 
     Raises:
         DC2Error: fewer than 3 sweeps (no spread to measure), or a tempering outside [0, 1].

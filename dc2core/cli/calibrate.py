@@ -17,12 +17,12 @@ registration, out-of-plane by speckle decorrelation with per-depth curves calibr
 sweeps) and writes MODEL.json. With a speckle-net .json --base (dc2core/weights/speckle_net.json or
 one of dc2 train-speckle): fine-tunes its patch network on these sweeps for --epochs (default 4;
 0: none), measures the per-depth scale of its distances, refits its sign, prior and uncertainty,
-and with 3 or more sweeps fits a drift band on sweeps each fold of the same calibration did not see
-(leave-one-out, at most 4 folds: with fine-tuning, each fold costs about one calibration); writes
-MODEL.json with MODEL.safetensors and MODEL.onnx beside it. With a .safetensors --base: fine-tunes that motion network on the
-sweeps (as dc2 train --init) and writes MODEL.safetensors. Either file is an ordinary --model for
-dc2 reconstruct, dc2 batch and dc2 evaluate, and records in its provenance the sweeps, frame size,
-pixel spacing and probe settings it was calibrated on."""
+and with 3 or more sweeps fits a drift band on sweeps each fold of the same calibration did not
+see (leave-one-out, at most 4 folds: with fine-tuning, each fold costs about one calibration);
+writes MODEL.json with MODEL.safetensors and MODEL.onnx beside it. With a .safetensors --base:
+fine-tunes that motion network on the sweeps (as dc2 train --init) and writes MODEL.safetensors.
+Either file is an ordinary --model for dc2 reconstruct, dc2 batch and dc2 evaluate, and records in
+its provenance the sweeps, frame size, pixel spacing and probe settings it was calibrated on."""
 
 
 def configure(p) -> None:
