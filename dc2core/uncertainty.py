@@ -35,8 +35,9 @@ largest score, and the band is the fitted error model's own p90 (``q = 1``, unte
 fitted before 2026-12-24 read the plain 90 % quantile, rank ``0.9 n + 0.1``: an expected coverage
 of ``(0.9 n + 0.1) / (n + 1)``, 87 % for 30 sweeps, about 75 % for 4.) ``tempering`` (0.5 when
 fitted here from 9 sweeps on, 0 in files written before it existed: the plain ``q r``) keeps
-only the square root of the model's sweep-to-sweep variation of ``r``: on the benchmark's calibration sweeps (docs/uncertainty.md) the true drift did not follow
-that variation, and the tempered score gave a narrower band at the same leave-one-out coverage.
+only the square root of the model's sweep-to-sweep variation of ``r``: on the benchmark's
+calibration sweeps (docs/uncertainty.md) the true drift did not follow that variation, and the
+tempered score gave a narrower band at the same leave-one-out coverage.
 The band is only as good as that exchangeability: a probe, depth or motion unlike the
 calibration sweeps is not covered, and the report says so through its other trust reasons.
 
