@@ -120,9 +120,10 @@ def run(args) -> int:
         # Without fine-tuning the band and the depth scale read the same measurements: taken once.
         raw = measure_unscaled(base_est, sweeps, progress=progress) if args.epochs == 0 else None
         # Before the base changes: each fold calibrates a copy of it exactly as below, on the other sweeps.
-        band = speckle_drift_band(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
-                                  progress=progress, raw=raw)
-        est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=args.lr or 3e-4, seed=args.seed,
+        lr = args.lr or 3e-4
+        band = speckle_drift_band(base_est, sweeps, epochs=args.epochs, lr=lr, seed=args.seed, progress=progress,
+                                  raw=raw)
+        est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=lr, seed=args.seed,
                                          progress=progress, raw=raw)
         trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
         est.provenance = {**trained, "calibration": {
