@@ -77,7 +77,16 @@ def simulate(work: Path, name: str, patients: int) -> Path:
     return every
 
 
+def model_work(work: Path, model: Path) -> Path:
+    """The folder of one model's evaluations, band and banded copy: the simulated sets are shared by
+    every model, an evaluation is not (a second ``--model`` on the same ``--work`` once reused the
+    first model's evaluations, and installed its band)."""
+    return work / "by-model" / Path(model).name
+
+
 def evaluate(work: Path, model: Path, data: Path, name: str) -> dict:
+    """``dc2 evaluate`` of ``model`` on ``data`` into ``work/eval-NAME`` (``work``: the model's
+    :func:`model_work`), kept once done."""
     out = work / f"eval-{name}"
     if not (out / "summary.json").exists():
         dc2(work, f"evaluate {name}", "evaluate", "--model", model, "--data", data, "--split", "test", "--out", out, "--overwrite",
@@ -106,10 +115,11 @@ LOO_FORMS = {
 }
 
 
-def loo_rows(work: Path, n_samples: int = 200) -> tuple[list[dict], dict]:
+def loo_rows(work: Path, mwork: Path, n_samples: int = 200) -> tuple[list[dict], dict]:
     """Leave-one-out coverage and mean p90 / mean true drift of each of LOO_FORMS on the
-    calibration sweeps (their true and estimated motion from ``eval-calibration/motion``), and the
-    correlation of their true final drift with what might predict it."""
+    calibration sweeps (their true and estimated motion from the model's ``eval-calibration/motion``
+    in ``mwork``, its :func:`model_work`), and the correlation of their true final drift with what
+    might predict it."""
     from dc2core.io import read_sweep
     from dc2core.uncertainty import _final_centre_drift, fit_drift_model, propagate
 
@@ -117,7 +127,7 @@ def loo_rows(work: Path, n_samples: int = 200) -> tuple[list[dict], dict]:
         rows = list(csv.DictReader(fh))
     cases = []
     for r in rows:
-        a = np.loadtxt(work / "eval-calibration" / "motion" / f"{r['case']}.csv", delimiter=",", skiprows=1)
+        a = np.loadtxt(mwork / "eval-calibration" / "motion" / f"{r['case']}.csv", delimiter=",", skiprows=1)
         sweep = read_sweep(r["path"])
         cases.append((a[:, :6], a[:, 6:], sweep.shape, sweep.spacing))
     drift = np.array([_final_centre_drift(*c) for c in cases])
@@ -156,10 +166,12 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     model = Path(args.model)
     data = {name: simulate(work, name, args.patients) for name in SETS}
-    evaluate(work, model, data["calibration"], "calibration")
-    band = work / "eval-calibration" / "uncertainty.json"
+    mwork = model_work(work, model)
+    mwork.mkdir(parents=True, exist_ok=True)
+    evaluate(mwork, model, data["calibration"], "calibration")
+    band = mwork / "eval-calibration" / "uncertainty.json"
     stem = model.name.split(".")[0]
-    banded = work / "model"
+    banded = mwork / "model"
     banded.mkdir(exist_ok=True)
     if model.suffix.lower() == ".json":  # a registered estimator: the copy points to the same base
         spec = json.loads(model.read_text())
@@ -169,7 +181,7 @@ def main(argv=None) -> int:
     else:
         shutil.copy2(model, banded / model.name)
     shutil.copy2(band, banded / f"{stem}.uncertainty.json")
-    rows = [coverage_row(name, evaluate(work, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
+    rows = [coverage_row(name, evaluate(mwork, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
     fitted = json.loads(band.read_text())
     if args.install:
         target = model.with_name(f"{stem}.uncertainty.json")
@@ -178,8 +190,9 @@ def main(argv=None) -> int:
         target.write_text(json.dumps(fitted, indent=2) + "\n")
         print(f"[uncertainty] installed {target}")
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    times_file = work / "times.json"
-    times = json.loads(times_file.read_text()) if times_file.exists() else {}
+    times = {}
+    for f in (work / "times.json", mwork / "times.json"):  # the shared simulations, then this model's evaluations
+        times.update(json.loads(f.read_text()) if f.exists() else {})
     model_arg = "" if model.resolve() == BUNDLED else f" --model {args.model}"
     lines = [f"Written by `python -m benchmarks.uncertainty{model_arg} --patients {args.patients}"
              f"{' --install' if args.install else ''}{' --loo' if args.loo else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
@@ -208,7 +221,7 @@ def main(argv=None) -> int:
                   "the held-out sweeps' p90.", "",
                   "| band form | true drift below p90 | mean p90 / mean true drift | difference to the form before "
                   "| band's spread over sweeps |", "|---|---|---|---|---|"]
-        loo, correlations = loo_rows(work)
+        loo, correlations = loo_rows(work, mwork)
         lines += [f"| {r['form']} | {100 * r['coverage']:.0f} % | {r['ratio']:.2f} | "
                   f"{r['diff_interval'][0]:+.2f} .. {r['diff_interval'][1]:+.2f} | {100 * r['band_cv']:.0f} % |"
                   for r in loo]
