@@ -18,6 +18,11 @@ and scored by :func:`dc2core.evaluation.evaluate_sweep` (trajectory metrics and 
 correlations; the masks are not read, so no Dice). The markdown table goes to ``--out`` and
 every per-sweep figure to the ``.json`` beside it.
 
+``--band-study`` checks instead the drift band ``dc2 calibrate`` embeds against the test sweeps,
+and adds what their drift is made of (:func:`drift_anatomy`): its effective dimension, the band a
+Gaussian drift allows without a per-sweep signal, and how the tilt's error follows the sweep's
+pivot.
+
     python -m benchmarks.cross_probe --work cross-probe-work --out cross_probe.md
 
 Small by default (2 families x (4 calibration + 8 test) sweeps of 100-160 frames at 480 x 640):
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import subprocess
@@ -292,7 +298,8 @@ def band_study(work: Path, sets, n: int, speckle=None, records: list | None = No
     test sweeps: how often the true final drift of the frame centre lies below the p90 (of the
     hybrid; with ``speckle``, of that speckle-net calibrated by ``--base``). "A constant band" is
     the reference no band can beat without telling sweeps apart: the 90 % quantile of the test
-    sweeps' true final drift, over their mean. ``records`` gains one dict per test sweep."""
+    sweeps' true final drift, over their mean. ``records`` gains one dict per test sweep, with what
+    :func:`drift_anatomy` reads."""
     from dc2core.estimators import load_estimator
     from dc2core.estimators.classical import training_params
     from dc2core.uncertainty import _final_centre_drift, find_drift_model, propagate
@@ -314,11 +321,71 @@ def band_study(work: Path, sets, n: int, speckle=None, records: list | None = No
             covered.append(drifts[-1] <= p90s[-1])
             if records is not None:
                 records.append({"family": family, "calibration_sweeps": n, "sweep": Path(path).name,
-                                "final_drift_mm": drifts[-1], "final_drift_mm_p90": p90s[-1]})
+                                "final_drift_mm": drifts[-1], "final_drift_mm_p90": p90s[-1],
+                                **sweep_anatomy(path, training_params(sw), e, sw.shape, sw.spacing)})
         constant = float(np.quantile(drifts, 0.9)) / np.mean(drifts)
         lines.append(f"| {family} | {n} | {band.conformal_factor:.2f} | {sum(covered)}/{len(covered)} | "
                      f"{np.mean(p90s):.2f} | {np.mean(drifts):.2f} | {np.mean(p90s) / np.mean(drifts):.2f} | "
                      f"{constant:.2f} | {sec:.0f} |")
+    return lines
+
+
+def sweep_anatomy(path, true, est, shape, spacing) -> dict:
+    """What makes up one test sweep's final drift: its vector (mm, in the first frame's image
+    axes), the tilt's relative error (summed error of alpha_X over the summed |alpha_X|), and the
+    lever of its tilt, true and estimated (the slope of per-gap tZ on alpha_X in radians: how far
+    from the image origin the sweep pivots), with the simulator's ``pivot_mm`` where the sweep's
+    sidecar JSON has it."""
+    from dc2core.geometry import integrate
+    from dc2core.uncertainty import _frame_points
+
+    c = _frame_points(shape, spacing)[0]
+    vec = (integrate(true)[-1] - integrate(est)[-1])[:3] @ c
+    rad = np.radians
+
+    def lever(p):
+        return float(np.polyfit(rad(p[:, 3]), p[:, 2], 1)[0]) if np.ptp(p[:, 3]) > 0 else float("nan")
+
+    side = Path(str(path).replace(".igs.mha", ".json"))
+    pivot = json.loads(side.read_text()).get("sweep", {}).get("pivot_mm") if side.is_file() else None
+    tilt = float(np.abs(true[:, 3]).sum())
+    return {"final_drift_vector_mm": [float(v) for v in vec],
+            "tilt_error_relative": float((est - true)[:, 3].sum() / tilt) if tilt > 0 else float("nan"),
+            "lever_mm_true": lever(true), "lever_mm_estimated": lever(est), "pivot_mm": pivot}
+
+
+def drift_anatomy(records, n: int) -> list[str]:
+    """Per family, what its test sweeps' final drift is made of (from :func:`sweep_anatomy`): the
+    drift's effective dimension (:func:`dc2core.uncertainty.effective_dimension`) and the band
+    ratio a band without a per-sweep signal of its error reaches if the drift is zero-mean Gaussian
+    in that many dimensions (:func:`~dc2core.uncertainty.uninformed_band_ratio`, from ``n``
+    calibration sweeps and with the spread known; a drift with a common bias concentrates its
+    norm and can do better), and how the tilt's error follows the sweep's pivot, which the
+    estimate does not see where its lever barely moves with the true one."""
+    from dc2core.uncertainty import effective_dimension, uninformed_band_ratio
+
+    def r(a, b):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        ok = np.isfinite(a) & np.isfinite(b)
+        return float(np.corrcoef(a[ok], b[ok])[0, 1]) if ok.sum() > 2 and a[ok].std() > 0 and b[ok].std() > 0 \
+            else float("nan")
+
+    def span(v):
+        return "{:.0f} to {:.0f}".format(*np.nanpercentile(v, [5, 95]))
+
+    lines = ["| family | test sweeps | drift's effective dimension | zero-mean Gaussian drift, a band that tells no "
+             f"sweeps apart, from {n} sweeps / spread known: p90 / drift | tilt's relative error, mean +- sd | r(tilt error, pivot) | "
+             "true lever (mm), 5-95 % | estimated lever (mm), 5-95 % | r(estimated, true lever) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for family in dict.fromkeys(x["family"] for x in records):
+        rs = [x for x in records if x["family"] == family]
+        dim = effective_dimension([x["final_drift_vector_mm"] for x in rs])
+        te = np.array([x["tilt_error_relative"] for x in rs])
+        piv = [np.nan if x.get("pivot_mm") is None else x["pivot_mm"] for x in rs]
+        lt, le = [x["lever_mm_true"] for x in rs], [x["lever_mm_estimated"] for x in rs]
+        lines.append(f"| {family} | {len(rs)} | {dim:.2f} | {uninformed_band_ratio(n, dim):.2f} / "
+                     f"{uninformed_band_ratio(math.inf, dim):.2f} | {100 * np.nanmean(te):+.1f} % +- "
+                     f"{100 * np.nanstd(te):.1f} % | {r(te, piv):+.2f} | {span(lt)} | {span(le)} | {r(le, lt):+.2f} |")
     return lines
 
 
@@ -374,6 +441,8 @@ def main(argv=None) -> int:
         records = []
         lines = registration_sides(sets) if args.registration_sides else band_study(work, sets, args.calibration,
                                                                                     args.speckle, records)
+        if records:
+            lines += ["", *drift_anatomy(records, args.calibration)]
         cmd = "python -m benchmarks.cross_probe " + " ".join(sys.argv[1:] if argv is None else argv)
         lines += ["", f"Test sweeps, {args.height} x {args.width}. Command: `{cmd}`; {machine()}."]
         Path(args.out).write_text("\n".join(lines) + "\n")

@@ -57,7 +57,8 @@ import numpy as np
 from .errors import DC2Error, FileFormatError
 
 __all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
-           "conformal_quantile", "COVERAGE", "MIN_CONFORMAL_SWEEPS", "N_SAMPLES", "TEMPERING"]
+           "conformal_quantile", "uninformed_band_ratio", "effective_dimension", "COVERAGE", "MIN_CONFORMAL_SWEEPS",
+           "N_SAMPLES", "TEMPERING"]
 
 #: The band's nominal coverage (the p90 of the final drift).
 COVERAGE = 0.9
@@ -280,6 +281,44 @@ def conformal_quantile(scores, coverage: float = COVERAGE) -> float:
     lo = max(int(math.floor(k + 1e-9)), 1)
     hi = min(lo + 1, n)
     return float(s[lo - 1] + (k - lo) * (s[hi - 1] - s[lo - 1]))
+
+
+def effective_dimension(vectors) -> float:
+    """How many directions a set of (N, D) drift vectors spreads over: the participation ratio
+    ``(sum l)^2 / sum l^2`` of the eigenvalues ``l`` of their second-moment matrix (about zero: a
+    band measures the distance from the estimate). 1 when every drift lies along one line, D when
+    they are isotropic."""
+    v = np.asarray(vectors, dtype=np.float64)
+    if v.ndim != 2 or len(v) < 1 or not np.isfinite(v).all():
+        raise DC2Error(f"drift vectors must be a finite (N, D) array, got shape {v.shape}")
+    lam = np.clip(np.linalg.eigvalsh(v.T @ v / len(v)), 0.0, None)
+    return float(lam.sum() ** 2 / (lam ** 2).sum()) if lam.sum() > 0 else float("nan")
+
+
+def uninformed_band_ratio(n_sweeps: float, dims: float = 1.0, coverage: float = COVERAGE) -> float:
+    """Mean band over mean true final drift of a band that does not tell sweeps apart, when the
+    drift vectors are zero-mean isotropic Gaussian in ``dims`` dimensions (an
+    :func:`effective_dimension`: fractional is allowed) of unknown spread, learnt from ``n_sweeps``
+    calibration sweeps (``math.inf``: known), and the band covers a new sweep with probability
+    ``coverage`` in expectation over the calibration draw.
+
+    That band is the Gaussian predictive bound ``r sqrt(F_coverage(dims, n dims))``, ``r`` the
+    root mean square of the calibration drifts: ``|e_new|^2 / r^2`` is F-distributed. It is the
+    floor of p90 / drift that a band reaches without a per-sweep signal of its error: 2.06 for
+    drifts along one direction with the spread known, 2.51 when 4 sweeps must tell it; 1.57 for
+    isotropic drifts in 3 dimensions (docs/uncertainty.md).
+    """
+    from scipy import special, stats
+
+    m = float(dims)
+    if not (m > 0 and math.isfinite(m)) or not n_sweeps >= 1 or not 0 < coverage < 1:
+        raise DC2Error(f"need dims > 0, n_sweeps >= 1 and coverage in (0, 1), got {dims!r}, {n_sweeps!r}, {coverage!r}")
+    mean_abs = math.sqrt(2.0) * math.exp(special.gammaln((m + 1) / 2) - special.gammaln(m / 2))  # E|e| / sigma
+    if math.isinf(n_sweeps):
+        return math.sqrt(stats.chi2.ppf(coverage, m)) / mean_abs
+    nm = float(n_sweeps) * m
+    mean_r = math.sqrt(2.0 / n_sweeps) * math.exp(special.gammaln((nm + 1) / 2) - special.gammaln(nm / 2))
+    return math.sqrt(stats.f.ppf(coverage, m, nm)) * mean_r / mean_abs
 
 
 def _fit_bias(means, motion) -> tuple:

@@ -1,6 +1,7 @@
 """The drift band (dc2core/uncertainty.py), segmentation confidence and the trust verdict, on
 synthetic estimates whose true error is drawn from a known model."""
 import json
+import math
 
 import numpy as np
 import pytest
@@ -8,8 +9,8 @@ import pytest
 from dc2core.errors import DC2Error, FileFormatError
 from dc2core.segmentation.confidence import segmentation_confidence
 from dc2core.trust import verdict
-from dc2core.uncertainty import (DriftModel, _final_centre_drift, _fit_bias, conformal_quantile, find_drift_model,
-                                 fit_drift_model, propagate)
+from dc2core.uncertainty import (DriftModel, _final_centre_drift, _fit_bias, conformal_quantile, effective_dimension,
+                                 find_drift_model, fit_drift_model, propagate, uninformed_band_ratio)
 
 SHAPE, SPACING = (60, 80), (0.3, 0.3)
 TRUE_BIAS = np.array([0.02, 0.02, 0.05, 0.1, 0.05, 0.05])
@@ -263,3 +264,33 @@ def test_below_9_sweeps_the_band_is_the_fitted_models_own_p90():
         propagate(est, base, frame_shape=s, spacing=sp).final_drift_mm_p90)
     many = fit_drift_model(_cases(9, seed=2), n_samples=200)
     assert many.tempering == 0.5 and many.conformal_factor != 1.0
+
+
+@pytest.mark.parametrize("n, dims", [(4, 1), (10, 1), (4, 3)])
+def test_the_uninformed_band_ratio_is_what_a_gaussian_predictive_bound_reaches(n, dims):
+    """Drawn calibration sets of n Gaussian drift vectors in ``dims`` dimensions: the band
+    r sqrt(F) covers 90 % of new drifts, and its mean over the mean true drift is the formula."""
+    from scipy import stats
+
+    rng = np.random.default_rng(11)
+    cal = rng.normal(size=(20000, n, dims))
+    new = np.linalg.norm(rng.normal(size=(20000, dims)), axis=1)
+    band = np.sqrt((cal ** 2).sum(axis=2).mean(axis=1) * stats.f.ppf(0.9, dims, n * dims))
+    assert np.mean(new <= band) == pytest.approx(0.9, abs=0.01)
+    assert band.mean() / new.mean() == pytest.approx(uninformed_band_ratio(n, dims), rel=0.02)
+
+
+def test_uninformed_band_ratio_limits_and_effective_dimension():
+    """Known spread: the p90 over the mean of |N(0, 1)| (2.06) and of a 3-D Maxwell (1.57); the
+    participation ratio of drifts along a line is 1, of isotropic ones 3; bad input is refused."""
+    assert uninformed_band_ratio(math.inf, 1) == pytest.approx(1.6449 / 0.79788, rel=1e-3)
+    assert uninformed_band_ratio(math.inf, 3) == pytest.approx(2.5003 / 1.5958, rel=1e-3)
+    assert uninformed_band_ratio(4, 1) > uninformed_band_ratio(10, 1) > uninformed_band_ratio(30, 1) > 2.06
+    rng = np.random.default_rng(3)
+    line = rng.normal(size=(50, 1)) * np.array([[0.6, 0.0, 0.8]])
+    assert effective_dimension(line) == pytest.approx(1.0)
+    assert effective_dimension(rng.normal(size=(20000, 3))) == pytest.approx(3.0, abs=0.02)
+    with pytest.raises(DC2Error, match="finite"):
+        effective_dimension([[np.nan, 1.0, 0.0]])
+    with pytest.raises(DC2Error, match="dims > 0"):
+        uninformed_band_ratio(4, 0)
