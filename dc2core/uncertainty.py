@@ -303,10 +303,11 @@ def uninformed_band_ratio(n_sweeps: float, dims: float = 1.0, coverage: float = 
     ``coverage`` in expectation over the calibration draw.
 
     That band is the Gaussian predictive bound ``r sqrt(F_coverage(dims, n dims))``, ``r`` the
-    root mean square of the calibration drifts: ``|e_new|^2 / r^2`` is F-distributed. It is the
-    floor of p90 / drift that a band reaches without a per-sweep signal of its error: 2.06 for
+    root mean square of the calibration drifts: ``|e_new|^2 / r^2`` is F-distributed. Under that
+    model it is the p90 / drift a band reaches without a per-sweep signal of its error: 2.06 for
     drifts along one direction with the spread known, 2.51 when 4 sweeps must tell it; 1.57 for
-    isotropic drifts in 3 dimensions (docs/uncertainty.md).
+    isotropic drifts in 3 dimensions (docs/uncertainty.md). Drifts with a common bias have a more
+    concentrated length, and a band can then do better.
     """
     from scipy import special, stats
 
