@@ -333,25 +333,21 @@ def band_study(work: Path, sets, n: int, speckle=None, records: list | None = No
 def sweep_anatomy(path, true, est, shape, spacing) -> dict:
     """What makes up one test sweep's final drift: its vector (mm, in the first frame's image
     axes), the tilt's relative error (summed error of alpha_X over the summed |alpha_X|), and the
-    lever of its tilt, true and estimated (the slope of per-gap tZ on alpha_X in radians: how far
-    from the image origin the sweep pivots), with the simulator's ``pivot_mm`` where the sweep's
+    lever of its tilt, true and estimated (:func:`dc2core.metrics.tilt_lever_mm`: how far above the
+    image origin the sweep pivots), with the simulator's ``pivot_mm`` where the sweep's
     sidecar JSON has it."""
     from dc2core.geometry import integrate
+    from dc2core.metrics import tilt_lever_mm
     from dc2core.uncertainty import _frame_points
 
     c = _frame_points(shape, spacing)[0]
     vec = (integrate(true)[-1] - integrate(est)[-1])[:3] @ c
-    rad = np.radians
-
-    def lever(p):
-        return float(np.polyfit(rad(p[:, 3]), p[:, 2], 1)[0]) if np.ptp(p[:, 3]) > 0 else float("nan")
-
     side = Path(str(path).replace(".igs.mha", ".json"))
     pivot = json.loads(side.read_text()).get("sweep", {}).get("pivot_mm") if side.is_file() else None
     tilt = float(np.abs(true[:, 3]).sum())
     return {"final_drift_vector_mm": [float(v) for v in vec],
             "tilt_error_relative": float((est - true)[:, 3].sum() / tilt) if tilt > 0 else float("nan"),
-            "lever_mm_true": lever(true), "lever_mm_estimated": lever(est), "pivot_mm": pivot}
+            "lever_mm_true": tilt_lever_mm(true), "lever_mm_estimated": tilt_lever_mm(est), "pivot_mm": pivot}
 
 
 def drift_anatomy(records, n: int) -> list[str]:

@@ -85,11 +85,12 @@ def evaluate_sweep(sweep, pred_params, *, masks_pred=None, voxel_mm=None, pixel_
 
     Returns:
         dict of floats: the paper's trajectory metrics (docs/evaluation.md), TUS-REC ``gpe_mm``/
-        ``lpe_mm``, ``corr_<dof>`` and ``corr_mean``, ``true_mean_<dof>``/``pred_mean_<dof>``, and with
-        masks ``dice``, ``volume_*_cc``, ``segmentation_grid_mm``.
+        ``lpe_mm``, ``corr_<dof>`` and ``corr_mean``, ``true_mean_<dof>``/``pred_mean_<dof>``,
+        ``tilt_lever_true_mm``/``tilt_lever_pred_mm`` (:func:`~dc2core.metrics.tilt_lever_mm`), and
+        with masks ``dice``, ``volume_*_cc``, ``segmentation_grid_mm``.
     """
     from .geometry import integrate, poses_to_params
-    from .metrics import motion_correlation, pixel_errors, trajectory_metrics
+    from .metrics import motion_correlation, pixel_errors, tilt_lever_mm, trajectory_metrics
 
     true = sweep.require_poses(why="evaluation")
     pred_params = np.asarray(pred_params, dtype=np.float64)
@@ -112,6 +113,8 @@ def evaluate_sweep(sweep, pred_params, *, masks_pred=None, voxel_mm=None, pixel_
     for k, d in enumerate(DOF):
         row[f"true_mean_{d}"] = float(true_params[:, k].mean())
         row[f"pred_mean_{d}"] = float(pred_params[:, k].mean())
+    row["tilt_lever_true_mm"] = tilt_lever_mm(true_params)
+    row["tilt_lever_pred_mm"] = tilt_lever_mm(pred_params)
     if sweep.masks is not None and sweep.masks.any():
         row.update(mask_metrics(sweep, true, pred, masks_pred=masks_pred, voxel_mm=voxel_mm,
                                 largest_component=largest_component))

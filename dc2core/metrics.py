@@ -37,7 +37,7 @@ from .geometry import invert_rigid
 
 __all__ = [
     "align_first", "roi_corners", "trajectory_metrics", "segmentation_metrics",
-    "motion_correlation", "pixel_errors", "landmark_errors", "paired_ttest", "TTest",
+    "motion_correlation", "tilt_lever_mm", "pixel_errors", "landmark_errors", "paired_ttest", "TTest",
     "summarize",
 ]
 
@@ -195,6 +195,27 @@ def motion_correlation(true_params, pred_params) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         r = (da * db).sum(axis=0) / den
     return np.where(den > 1e-12, r, np.nan)
+
+
+def tilt_lever_mm(params) -> float:
+    """How far above the image's origin (negative: below) a sweep pivots: the least-squares slope
+    (mm per radian) of the per-gap elevational translation tZ on the tilt αX of (T-1, 6) motions
+    [mm, deg].
+
+    A tilt by ``a`` about an axis ``L`` mm above the origin moves the origin by ``L a`` along
+    elevation, so a sweep about one pivot has tZ = L αX gap by gap. An estimator splits each gap's
+    out-of-plane motion into these two from how the elevational distance grows with depth; the
+    lever of its estimate against the tracked one shows how well it sees that growth
+    (docs/evaluation.md, "A limit: the tilt's lever"). NaN with fewer than 3 gaps or no tilt.
+    """
+    p = np.asarray(params, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 6:
+        raise DC2Error(f"motion parameters must be (T-1, 6), got {p.shape}")
+    a = np.radians(p[:, 3])
+    if len(p) < 3 or not np.isfinite(p[:, [2, 3]]).all() or np.ptp(a) <= 1e-12:
+        return float("nan")
+    da = a - a.mean()
+    return float((da * (p[:, 2] - p[:, 2].mean())).sum() / (da ** 2).sum())
 
 
 def _grid_axes(frame_shape, spacing, step: int) -> tuple[np.ndarray, np.ndarray]:

@@ -39,11 +39,21 @@ def sweeps(tmp_path_factory):
 def test_calibrate_writes_a_hybrid_model_with_provenance(sweeps, tmp_path, capsys):
     out = tmp_path / "probe.json"
     assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--out", str(out), "--progress-format", "none"]) == 0
-    assert "2 sweeps" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "2 sweeps" in printed
     est = load_estimator(out)
     assert isinstance(est, HybridEstimator) and len(est.curves) == est.n_depths
     prov = json.loads(out.read_text())["provenance"]
     assert prov["n_sweeps"] == 2 and [s["name"] for s in prov["sweeps"]] == ["s1", "s2"]
+    # each sweep's tracked tilt lever is recorded, and its range printed with what it means
+    from dc2core.geometry import poses_to_params
+    from dc2core.io import read_sweep
+    from dc2core.metrics import tilt_lever_mm
+
+    levers = [tilt_lever_mm(poses_to_params(read_sweep(p).poses)) for p in sweeps["ok"][:2]]
+    np.testing.assert_allclose(prov["tilt_lever_mm"], levers, atol=0.01)
+    assert f"tilt lever (how far above the image's origin they pivot) is {min(levers):.0f} to {max(levers):.0f} mm" \
+        in printed and "get their tilt misread" in printed
     assert prov["frame_size"] == [112, 144] and prov["calibrated_by"] == "dc2 calibrate"
     from dc2core.io import read_sweep
 

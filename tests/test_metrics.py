@@ -209,3 +209,21 @@ def test_pixel_errors_equal_transforming_every_pixel():
     px = pixel_errors(a, b, spacing=(0.25, 0.4), frame_shape=(30, 40))
     assert px["gpe_mm"] == pytest.approx(brute(invert_rigid(a[0]) @ a[1:], invert_rigid(b[0]) @ b[1:]), rel=1e-12)
     assert px["lpe_mm"] == pytest.approx(brute(invert_rigid(a[:-1]) @ a[1:], invert_rigid(b[:-1]) @ b[1:]), rel=1e-12)
+
+
+def test_tilt_lever_is_the_pivots_height_above_the_image_origin():
+    """Gaps that tilt about an axis L mm above the image origin (y = -L: depth points down) have
+    tZ = L aX in radians, whatever the tilt per gap; without tilt there is no lever."""
+    from dc2core.geometry import matrix_to_params, params_to_matrix
+    from dc2core.metrics import tilt_lever_mm
+
+    for lever in (15.0, 47.0, -4.0):
+        up, down = np.eye(4), np.eye(4)
+        up[1, 3], down[1, 3] = -lever, lever
+        gaps = [up @ params_to_matrix([0, 0, 0, a, 0, 0]) @ down for a in np.linspace(-0.8, 0.9, 40)]
+        params = np.stack([matrix_to_params(m) for m in gaps])
+        assert tilt_lever_mm(params) == pytest.approx(lever, rel=2e-3)
+    assert np.isnan(tilt_lever_mm(np.zeros((10, 6))))
+    assert np.isnan(tilt_lever_mm(params[:2]))
+    with pytest.raises(DC2Error, match="must be"):
+        tilt_lever_mm(np.zeros((10, 5)))

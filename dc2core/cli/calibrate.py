@@ -157,4 +157,19 @@ def run(args) -> int:
     print(f"dc2 calibrate: {out}: {what}, from {len(sweeps)} sweeps ({sum(s.n_frames for s in sweeps)} frames, "
           f"{sweeps[0].shape[0]}x{sweeps[0].shape[1]} at {sweeps[0].spacing[0]:.4g} x {sweeps[0].spacing[1]:.4g} mm) "
           f"in {time.perf_counter() - t0:.0f} s")
+    print(_lever_note(sweeps))
     return 0
+
+
+def _lever_note(sweeps) -> str:
+    """One line on the calibration sweeps' tracked tilt levers: the estimate splits tZ and αX as
+    they do on average, so a sweep that pivots elsewhere has its tilt misread (docs/evaluation.md)."""
+    from ..training.calibrate import _lever
+
+    levers = [v for v in (_lever(s) for s in sweeps) if v is not None]
+    if not levers:
+        return "dc2 calibrate: the sweeps do not tilt: the estimate has no tilt lever to learn from them"
+    return (f"dc2 calibrate: the sweeps' tilt lever (how far above the image's origin they pivot) is "
+            f"{min(levers):.0f} to {max(levers):.0f} mm; scan as they were made: sweeps about another pivot get their "
+            "tilt misread in proportion "
+            "(docs/evaluation.md, \"A limit: the tilt's lever\")")

@@ -87,8 +87,20 @@ def _common_probe(probes: list) -> dict | None:
             "per_sweep": probes}
 
 
+def _lever(sweep):
+    """The tracked tilt lever of one calibration sweep (:func:`dc2core.metrics.tilt_lever_mm`), None
+    without tilt."""
+    from ..geometry import poses_to_params
+    from ..metrics import tilt_lever_mm
+
+    v = tilt_lever_mm(poses_to_params(sweep.require_poses(why="calibration")))
+    return round(v, 2) if np.isfinite(v) else None
+
+
 def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = None) -> dict:
-    """What a calibrated model records: sweeps, frame size, pixel spacing, probe settings."""
+    """What a calibrated model records: sweeps, frame size, pixel spacing, probe settings, and each
+    sweep's tracked tilt lever (``tilt_lever_mm``: the out-of-plane estimate splits tZ and αX as these
+    sweeps do, docs/evaluation.md)."""
     from .. import __version__
     from ..checkpoint import machine_description
 
@@ -105,6 +117,7 @@ def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = 
         "frame_size": [int(sweeps[0].shape[0]), int(sweeps[0].shape[1])],
         "pixel_spacing_mm": [float(v) for v in sweeps[0].spacing],
         "probe": _common_probe(probes),
+        "tilt_lever_mm": [_lever(s) for s in sweeps],
         **({"seconds": round(seconds, 1)} if seconds is not None else {}),
     }
 
