@@ -164,9 +164,9 @@ def run(args) -> int:
 def _lever_note(sweeps) -> str:
     """One line on the calibration sweeps' tracked tilt levers: the estimate splits tZ and αX as
     they do on average, so a sweep that pivots elsewhere has its tilt misread (docs/evaluation.md)."""
-    from ..training.calibrate import _lever
+    from ..training.calibrate import sweep_tilt_lever
 
-    levers = [v for v in (_lever(s) for s in sweeps) if v is not None]
+    levers = [v for v in (sweep_tilt_lever(s) for s in sweeps) if v is not None]
     if not levers:
         return "dc2 calibrate: the sweeps do not tilt: the estimate has no tilt lever to learn from them"
     return (f"dc2 calibrate: the sweeps' tilt lever (how far above the image's origin they pivot) is "

@@ -87,7 +87,7 @@ def _common_probe(probes: list) -> dict | None:
             "per_sweep": probes}
 
 
-def _lever(sweep):
+def sweep_tilt_lever(sweep):
     """The tracked tilt lever of one calibration sweep (:func:`dc2core.metrics.tilt_lever_mm`), None
     without tilt."""
     from ..geometry import poses_to_params
@@ -117,7 +117,7 @@ def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = 
         "frame_size": [int(sweeps[0].shape[0]), int(sweeps[0].shape[1])],
         "pixel_spacing_mm": [float(v) for v in sweeps[0].spacing],
         "probe": _common_probe(probes),
-        "tilt_lever_mm": [_lever(s) for s in sweeps],
+        "tilt_lever_mm": [sweep_tilt_lever(s) for s in sweeps],
         **({"seconds": round(seconds, 1)} if seconds is not None else {}),
     }
 
