@@ -316,13 +316,14 @@ def band_study(work: Path, sets, n: int, speckle=None, records: list | None = No
         for path in test:
             sw = read(path)
             e = est.predict(sw.with_(poses=None)).params
+            true = training_params(sw)
             p90s.append(propagate(e, band, frame_shape=sw.shape, spacing=sw.spacing).final_drift_mm_p90)
-            drifts.append(_final_centre_drift(training_params(sw), e, sw.shape, sw.spacing))
+            drifts.append(_final_centre_drift(true, e, sw.shape, sw.spacing))
             covered.append(drifts[-1] <= p90s[-1])
             if records is not None:
                 records.append({"family": family, "calibration_sweeps": n, "sweep": Path(path).name,
                                 "final_drift_mm": drifts[-1], "final_drift_mm_p90": p90s[-1],
-                                **sweep_anatomy(path, training_params(sw), e, sw.shape, sw.spacing)})
+                                **sweep_anatomy(path, true, e, sw.shape, sw.spacing)})
         constant = float(np.quantile(drifts, 0.9)) / np.mean(drifts)
         lines.append(f"| {family} | {n} | {band.conformal_factor:.2f} | {sum(covered)}/{len(covered)} | "
                      f"{np.mean(p90s):.2f} | {np.mean(drifts):.2f} | {np.mean(p90s) / np.mean(drifts):.2f} | "
@@ -336,12 +337,10 @@ def sweep_anatomy(path, true, est, shape, spacing) -> dict:
     lever of its tilt, true and estimated (:func:`dc2core.metrics.tilt_lever_mm`: how far above the
     image origin the sweep pivots), with the simulator's ``pivot_mm`` where the sweep's
     sidecar JSON has it."""
-    from dc2core.geometry import integrate
     from dc2core.metrics import tilt_lever_mm
-    from dc2core.uncertainty import _frame_points
+    from dc2core.uncertainty import _final_centre_vector
 
-    c = _frame_points(shape, spacing)[0]
-    vec = (integrate(true)[-1] - integrate(est)[-1])[:3] @ c
+    vec = _final_centre_vector(true, est, shape, spacing)
     side = Path(str(path).replace(".igs.mha", ".json"))
     pivot = json.loads(side.read_text()).get("sweep", {}).get("pivot_mm") if side.is_file() else None
     tilt = float(np.abs(true[:, 3]).sum())

@@ -244,11 +244,17 @@ def propagate(params, model: DriftModel, *, frame_shape, spacing, n_samples: int
         sweep_length_mm_interval=(float(lo), float(hi)), length_ratio_interval=tuple(float(r) for r in ratio))
 
 
-def _final_centre_drift(true_params, est_params, frame_shape, spacing) -> float:
+def _final_centre_vector(true_params, est_params, frame_shape, spacing) -> np.ndarray:
+    """(3,) true minus estimated centre of the last frame (mm, the first frames aligned: in the
+    first frame's image axes)."""
     from .geometry import integrate
 
     c = _frame_points(frame_shape, spacing)[0]
-    return float(np.linalg.norm((integrate(true_params)[-1] - integrate(est_params)[-1])[:3] @ c))
+    return (integrate(true_params)[-1] - integrate(est_params)[-1])[:3] @ c
+
+
+def _final_centre_drift(true_params, est_params, frame_shape, spacing) -> float:
+    return float(np.linalg.norm(_final_centre_vector(true_params, est_params, frame_shape, spacing)))
 
 
 #: Fewest calibration sweeps for the conformal factor: below, rank ``0.9 (n + 1)`` lies beyond
