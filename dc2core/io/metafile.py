@@ -71,23 +71,45 @@ class MetaHeader:
             return default
         return v.strip().lower() in ("true", "1", "yes")
 
-    @property
-    def dims(self) -> tuple[int, ...]:
-        """``DimSize`` (fastest axis first: W, H, T), validated."""
+    def _dim_sizes(self) -> tuple[tuple[int, ...], int | None]:
+        """(DimSize without a ``vector`` entry, that entry's size or None), validated.
+
+        PLUS (IGSIO's vtkIGSIOMetaImageSequenceIO) writes a ``Kinds`` field and reads ``DimSize`` by
+        it, ignoring ``NDims``: colour frames get ``Kinds = vector domain domain list`` with
+        ``DimSize = 3 W H T`` (the channel count first) while ``NDims`` stays 3, and a one-frame
+        sequence gets ``NDims = 3`` with ``DimSize = W H``. When ``Kinds`` has one entry per
+        ``DimSize`` value it is trusted as PLUS trusts it; otherwise ``NDims`` must match.
+        """
         ndims_s = self.get("NDims")
         dim_s = self.get("DimSize")
         if dim_s is None:
             raise FileFormatError("MetaImage header has no DimSize", path=self.path)
         try:
-            dims = tuple(int(x) for x in dim_s.split())
+            dims = [int(x) for x in dim_s.split()]
             ndims = int(ndims_s) if ndims_s is not None else len(dims)
         except ValueError as e:
             raise FileFormatError(f"DimSize / NDims are not integers: {dim_s!r}, {ndims_s!r}", path=self.path) from e
+        kinds = [k.lower() for k in (self.get("Kinds") or "").split()]
+        vector = None
+        if kinds and len(kinds) == len(dims):
+            vec = [i for i, k in enumerate(kinds) if k == "vector"]
+            if len(vec) > 1 or (vec and vec[0] != 0):
+                raise FileFormatError(f"Kinds {' '.join(kinds)!r}: expected at most one 'vector' (channel) entry, "
+                                      "first", path=self.path)
+            if vec:
+                vector = dims.pop(0)
+            ndims = len(dims)  # PLUS reads DimSize by Kinds and ignores NDims
         if len(dims) != ndims or not 1 <= ndims <= 4:
             raise FileFormatError(f"DimSize {dim_s!r} does not have NDims = {ndims} values (1-4)", path=self.path)
-        if any(d < 0 for d in dims):
+        if any(d < 0 for d in dims) or (vector is not None and vector < 1):
             raise FileFormatError(f"DimSize {dim_s!r} has a negative size", path=self.path)
-        return dims
+        return tuple(dims), vector
+
+    @property
+    def dims(self) -> tuple[int, ...]:
+        """``DimSize`` (fastest axis first: W, H, T), validated; a PLUS ``vector`` (channel) entry
+        is not part of it (see :attr:`channels`)."""
+        return self._dim_sizes()[0]
 
     @property
     def dtype(self) -> np.dtype:
@@ -100,12 +122,19 @@ class MetaHeader:
 
     @property
     def channels(self) -> int:
+        """``ElementNumberOfChannels`` (1-4); it must agree with a PLUS ``Kinds = vector ...`` entry
+        of ``DimSize``, which gives the count when the field is missing."""
+        vector = self._dim_sizes()[1]
+        c_s = self.get("ElementNumberOfChannels")
         try:
-            c = int(self.get("ElementNumberOfChannels", "1"))
+            c = int(c_s) if c_s is not None else (vector or 1)
         except ValueError as e:
             raise FileFormatError("ElementNumberOfChannels is not an integer", path=self.path) from e
         if not 1 <= c <= 4:
             raise FileFormatError(f"ElementNumberOfChannels = {c}, expected 1-4", path=self.path)
+        if vector is not None and vector != c:
+            raise FileFormatError(f"DimSize gives {vector} channels (Kinds 'vector'), ElementNumberOfChannels = {c}",
+                                  path=self.path)
         return c
 
 
@@ -131,8 +160,10 @@ def read_header(path: str | Path) -> MetaHeader:
                 raise FileFormatError(f"header line {n} is longer than {MAX_LINE} bytes: not a MetaImage", path=p)
             if fh.tell() > MAX_HEADER:
                 raise FileFormatError(f"MetaImage header is larger than {MAX_HEADER >> 20} MiB", path=p)
-            try:
-                line = raw.decode("ascii").strip()
+            if n == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a UTF-8 BOM (a header edited in Windows Notepad)
+                raw = raw[3:]
+            try:  # UTF-8: PLUS and Slicer copy custom field values (device, node names) as they are
+                line = raw.decode("utf-8").strip()
             except UnicodeDecodeError as e:
                 raise FileFormatError(f"line {n} is not text: not a MetaImage header", path=p) from e
             if not line:
@@ -151,9 +182,13 @@ def _data_source(h: MetaHeader) -> tuple[Path, int]:
     edf = h.get("ElementDataFile", "")
     if edf.upper() == "LOCAL":
         return h.path, h.data_offset
-    if edf.upper().startswith("LIST") or "%" in edf or len(edf.split()) > 1:
+    if not edf:
+        raise FileFormatError("ElementDataFile is empty: expected LOCAL or a data file name", path=h.path)
+    data = h.path.parent / edf
+    # ITK writes a name with spaces as it is ("ElementDataFile = my scan.raw"): a file that exists
+    # is taken whole; a list (LIST) or a pattern ("slice%03d.raw 1 10 1") is not supported.
+    if not data.is_file() and (edf.upper().split()[0] == "LIST" or "%" in edf):
         raise FileFormatError(f"ElementDataFile = {edf!r} (a file list or pattern) is not supported", path=h.path)
-    data = (h.path.parent / edf)
     if not data.is_file():
         raise FileFormatError(f"ElementDataFile {edf!r} not found beside the header ({data})", path=h.path)
     try:

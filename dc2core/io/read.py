@@ -65,7 +65,7 @@ def detect_format(path: Path) -> str:
         return "video"
     if low.endswith(_NRRD_SUFFIXES + _H5_SUFFIXES):
         raise FileFormatError(f"has a {Path(low).suffix} extension but not its content (no magic bytes)", path=path)
-    first = head.split(b"\n", 1)[0].strip()
+    first = head.split(b"\n", 1)[0].strip().removeprefix(b"\xef\xbb\xbf")
     if first.split(b"=")[0].strip() in (b"ObjectType", b"NDims"):
         return "plus-metafile"
     raise FileFormatError(f"unknown extension {''.join(path.suffixes) or '(none)'!r}; expected .igs.mha/.seq.mha/"

@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
 from . import metafile
-from ._common import case_name, check_spacing, parse_numbers, split_pixel_affine
+from ._common import case_name, check_spacing, parse_numbers, split_pixel_affine, to_gray
 from .plus import frame_fields
 from .plus_chain import status_ok
 
@@ -108,10 +108,50 @@ def _frame_axis(header, p: Path) -> int:
     return dim - 1
 
 
+#: NRRD kinds of a per-pixel component (colour) axis.
+VECTOR_KINDS = ("vector", "covariant-vector", "normal", "rgb-color", "rgba-color", "hsv-color", "xyz-color",
+                "3-color", "4-color", "2-vector", "3-vector", "4-vector")
+
+
+def _grey_without_vector_axis(header, data: np.ndarray, p: Path):
+    """(header, data) with a colour (``vector``, ``RGB-color``...) axis made grey and removed.
+
+    Slicer writes a vector volume sequence (RGB frames from a frame grabber or a webcam) as a 5-D NRRD
+    whose component axis comes first: ``kinds: vector domain domain domain list``, ``sizes: 3 W H 1 T``,
+    ``space directions: none (..) (..) (..) none`` (and ``axis 3 index values``: the list axis counted
+    without the component axis). Colour becomes grey as in a metafile (BT.601 luma of the first three
+    components); the returned header describes the remaining axes. Only a first component axis (where
+    ITK and Slicer put it) is taken; other layouts are left to the checks of :func:`read_nrrd_frames`.
+    """
+    kinds = [str(k).lower() for k in header.get("kinds", [])]
+    vec = [i for i, k in enumerate(kinds) if k in VECTOR_KINDS]
+    if vec != [0] or len(kinds) != data.ndim:
+        return header, data  # ITK and Slicer put the components first; any other layout is refused below
+    v, c = vec[0], data.shape[vec[0]]
+    if c not in (1, 3, 4):
+        raise FileFormatError(f"the {kinds[v]} axis has {c} components; colour frames have 1, 3 or 4", path=p)
+    moved = np.moveaxis(data, v, -1)
+    grey = np.empty(moved.shape[:-1], dtype=np.uint8 if data.dtype == np.uint8 else np.float32)
+    for i in range(moved.shape[0]):  # slice by slice: no float64 copy of the whole sequence
+        sl = moved[i]
+        grey[i] = to_gray(sl.reshape(-1, 1, c)).reshape(sl.shape[:-1])
+    out = dict(header)
+    out["kinds"] = [k for i, k in enumerate(header["kinds"]) if i != v]
+    out["dimension"] = data.ndim - 1
+    out["_vector_axis"] = v
+    sd = header.get("space directions")
+    if sd is not None:
+        sd = np.asarray(sd, dtype=np.float64)
+        if sd.ndim == 2 and sd.shape[0] == data.ndim:
+            out["space directions"] = np.delete(sd, v, axis=0)
+    return out, grey
+
+
 def read_nrrd_frames(path: str | Path):
     """(frames (T, H, W), pixel_to_lps (4, 4) or None, timestamps (T,) or None) of a sequence NRRD."""
     p = Path(path)
     header, data = read_nrrd_array(p)
+    header, data = _grey_without_vector_axis(header, data, p)
     dim = data.ndim
     single = dim == 2  # one frame, no frame axis (a sweep still needs two: Sweep.require_frames)
     if single:
@@ -165,6 +205,8 @@ def read_nrrd_frames(path: str | Path):
                                   "and pass --pixel-spacing or --calibration", path=p)
     ts = None
     iv = header.get(f"axis {la} index values")
+    if iv is None and "_vector_axis" in header:  # the list axis as numbered in the file, with the colour axis
+        iv = header.get(f"axis {la + (header['_vector_axis'] <= la)} index values")
     if iv is not None:
         try:
             vals = np.array([float(v) for v in str(iv).split()])
