@@ -55,13 +55,39 @@ def dc2(work: Path, step: str, *args) -> None:
     print(f"[uncertainty] {step}: {seconds:.0f} s", flush=True)
 
 
-def simulate(work: Path, name: str, patients: int) -> Path:
+def geometry_args(frames=None, height=None, width=None) -> list[str]:
+    """``simulate-dataset``'s frame count and size arguments: :data:`GEOMETRY` unless given."""
+    g = dict(zip(("frames", "height", "width"), ([GEOMETRY[1], GEOMETRY[2]], GEOMETRY[4], GEOMETRY[6])))
+    if frames:
+        g["frames"] = [str(int(v)) for v in frames]
+    if height:
+        g["height"] = str(int(height))
+    if width:
+        g["width"] = str(int(width))
+    return ["--frames", *g["frames"], "--height", g["height"], "--width", g["width"]]
+
+
+def check_geometry(work: Path, geometry: list[str]) -> None:
+    """A work folder holds the sets of one geometry: refuse to mix (its sets would be reused)."""
+    f = work / "geometry.json"
+    if f.exists():
+        was = json.loads(f.read_text())
+        if was != geometry:
+            raise SystemExit(f"{work} holds sets simulated with {' '.join(was)}, not {' '.join(geometry)}: "
+                             "use another --work")
+    elif any((work / name / "manifest.csv").exists() for name in SETS) and geometry != GEOMETRY:
+        raise SystemExit(f"{work} holds sets of the default geometry ({' '.join(GEOMETRY)}): use another --work")
+    else:
+        f.write_text(json.dumps(geometry))
+
+
+def simulate(work: Path, name: str, patients: int, geometry: list[str] = GEOMETRY) -> Path:
     """The set's sweeps, and a manifest in which every case is in split "test"."""
     seed, extra = SETS[name]
     data = work / name
     if not (data / "manifest.csv").exists():
         dc2(work, f"simulate {name}", "simulate-dataset", "--out", data, "--patients", patients, "--sweeps-per-patient", 1, "--seed", seed,
-            *GEOMETRY, "--workers", 2, *extra, "--progress-format", "none")
+            *geometry, "--workers", 2, *extra, "--progress-format", "none")
     every = work / f"{name}-eval"
     every.mkdir(exist_ok=True)
     with open(data / "manifest.csv", newline="") as fh:
@@ -161,11 +187,16 @@ def main(argv=None) -> int:
     ap.add_argument("--install", action="store_true", help="copy the band beside the bundled model")
     ap.add_argument("--loo", action="store_true", help="add the leave-one-out comparison of the band's forms "
                     "on the calibration sweeps (about 10 min here)")
+    ap.add_argument("--frames", type=int, nargs=2, metavar=("MIN", "MAX"), help="frames per sweep (default 80 140)")
+    ap.add_argument("--height", type=int, help="frame height (default 240, the bundled DC2-Net's training size)")
+    ap.add_argument("--width", type=int, help="frame width (default 320)")
     args = ap.parse_args(argv)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    geometry = geometry_args(args.frames, args.height, args.width)
+    check_geometry(work, geometry)
     model = Path(args.model)
-    data = {name: simulate(work, name, args.patients) for name in SETS}
+    data = {name: simulate(work, name, args.patients, geometry) for name in SETS}
     mwork = model_work(work, model)
     mwork.mkdir(parents=True, exist_ok=True)
     evaluate(mwork, model, data["calibration"], "calibration")
@@ -173,10 +204,12 @@ def main(argv=None) -> int:
     stem = model.name.split(".")[0]
     banded = mwork / "model"
     banded.mkdir(exist_ok=True)
-    if model.suffix.lower() == ".json":  # a registered estimator: the copy points to the same base
+    if model.suffix.lower() == ".json":  # a registered estimator or a blend: the copy points to the same files
         spec = json.loads(model.read_text())
         if spec.get("base"):
             spec["base"] = str((model.parent / spec["base"]).resolve())
+        for m in spec.get("members") or []:
+            m["path"] = str((model.parent / m["path"]).resolve())
         (banded / model.name).write_text(json.dumps(spec, indent=2))
     else:
         shutil.copy2(model, banded / model.name)
@@ -186,7 +219,7 @@ def main(argv=None) -> int:
     if args.install:
         target = model.with_name(f"{stem}.uncertainty.json")
         fitted["calibrated_on"] = (f"{args.patients} sweeps simulated by `python -m benchmarks.uncertainty` "
-                                   f"(simulate-dataset --seed {SETS['calibration'][0]} {' '.join(GEOMETRY)})")
+                                   f"(simulate-dataset --seed {SETS['calibration'][0]} {' '.join(geometry)})")
         target.write_text(json.dumps(fitted, indent=2) + "\n")
         print(f"[uncertainty] installed {target}")
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
@@ -194,6 +227,8 @@ def main(argv=None) -> int:
     for f in (work / "times.json", mwork / "times.json"):  # the shared simulations, then this model's evaluations
         times.update(json.loads(f.read_text()) if f.exists() else {})
     model_arg = "" if model.resolve() == BUNDLED else f" --model {args.model}"
+    if geometry != GEOMETRY:
+        model_arg += " " + " ".join(geometry)
     lines = [f"Written by `python -m benchmarks.uncertainty{model_arg} --patients {args.patients}"
              f"{' --install' if args.install else ''}{' --loo' if args.loo else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
              f"when each step ran; other jobs shared the machine): "
@@ -207,7 +242,8 @@ def main(argv=None) -> int:
              f"{' '.join(f'{v:.3f}' for v in fitted['noise_std'])}.", "",
              "Targets (issue #16): the true final drift below the p90 in 85-95 % of sweeps, and mean p90 at most "
              "2x the mean true final drift. *test*: unseen seeds of the calibration sweeps' generator (the "
-             "bundled model's training geometry, many probe models); *one-probe*: one probe model's hardware, "
+             + ("bundled model's training geometry" if geometry == GEOMETRY else "geometry " + " ".join(geometry))
+             + ", many probe models); *one-probe*: one probe model's hardware, "
              "as `make benchmark`'s data (another distribution than the calibration's).", "",
              "| test set | sweeps | true drift below p90 | mean p90 (mm) | mean true final drift (mm) | p90 / drift | mean drift rate (%) |",
              "|---|---|---|---|---|---|---|"]

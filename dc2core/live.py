@@ -42,7 +42,8 @@ motion (paper eq. 1) is the estimate of gap t-1. The later windows that also cov
 their SE(3) average, are what the offline pass uses. The first estimate needs N frames: frames
 1..N-2 are sent at frame 0's pose, and frame N-1 at ``F_0 @ W^(N-1)`` (W: the first window's mean
 motion), so the chain is back on track from there. A classical estimator (``.json``) works on the
-last 2 frames. A gap the estimator cannot estimate (blank frames: no fan yet) keeps the last pose.
+last 2 frames; a blend (``dc2core/weights/dc2net_speckle_blend.json``) runs its first member live and the
+whole blend in the offline re-estimate. A gap the estimator cannot estimate (blank frames: no fan yet) keeps the last pose.
 """
 from __future__ import annotations
 
@@ -325,7 +326,8 @@ def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: s
             "measured": "from an IMAGE's last byte read off the socket to its TRANSFORM written to it; compute: "
                         "from taking the IMAGE off the queue to writing its TRANSFORM"},
         "arrival_rate_hz": float((arr.size - 1) / (arr[-1] - arr[0])) if arr.size > 1 and arr[-1] > arr[0] else None,
-        "causal_estimator": {"window_frames": tracker.window, "inplane": tracker.inplane,
+        "causal_estimator": {"kind": (tracker.estimator.describe() or {}).get("kind"), "window_frames": tracker.window,
+                             "inplane": tracker.inplane,
                              "first_estimated_frame": tracker.first_estimate,
                              "gaps_without_estimate": tracker.gaps_without_estimate},
         "image_coordinate_field": stream.coordinate_field,

@@ -21,7 +21,10 @@ class CausalTracker:
             :class:`RegisteredEstimator` of a network (the default) does the same and takes each
             gap's in-plane motion from registering the new frame to the previous one
             (:class:`~dc2core.estimators.registration.FrameRegistration`, each frame's pyramid
-            built once); any other estimator is asked for the motion of the last 2 frames.
+            built once); a blend (:class:`~dc2core.estimators.BlendEstimator`) runs its first
+            required member that way (its other members read the whole sequence: the speckle-net's
+            turn test looks at frames on both sides of a turn); any other estimator is asked for
+            the motion of the last 2 frames.
 
     Attributes:
         window: frames each estimate sees (N, or 2).
@@ -32,8 +35,10 @@ class CausalTracker:
     """
 
     def __init__(self, estimator):
-        from .estimators import LearnedEstimator, RegisteredEstimator
+        from .estimators import BlendEstimator, LearnedEstimator, RegisteredEstimator
 
+        if isinstance(estimator, BlendEstimator):
+            estimator = estimator.primary
         self.estimator = estimator
         net = estimator.base if isinstance(estimator, RegisteredEstimator) else estimator
         self.model = net.model if isinstance(net, LearnedEstimator) else None

@@ -395,9 +395,18 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
                       coverage_on_calibration=covered, tempering=float(tempering), reference_p90_mm=ref)
 
 
-def find_drift_model(estimator) -> DriftModel | None:
+def find_drift_model(estimator, estimate=None) -> DriftModel | None:
     """The drift model that goes with an estimator: embedded in a fitted JSON estimator
-    (``uncertainty``), or beside its file as ``<stem>.uncertainty.json``; None if there is none."""
+    (``uncertainty``), or beside its file as ``<stem>.uncertainty.json``; None if there is none.
+
+    With ``estimate`` (its :class:`~dc2core.estimators.MotionEstimate` of a sweep): a blend that
+    left all its members but one out of that sweep (``details["members"]``) made that member's
+    estimate, so the band is that member's."""
+    members = (getattr(estimate, "details", None) or {}).get("members") if estimate is not None else None
+    if getattr(estimator, "kind", None) == "blend" and members and len(members) == len(estimator.members):
+        used = [m for m, d in zip(estimator.members, members) if d.get("used")]
+        if len(used) == 1 and len(used) < len(members):
+            return find_drift_model(used[0].estimator)
     embedded = getattr(estimator, "uncertainty", None)  # optional in the estimator protocol
     if embedded is not None:
         return embedded

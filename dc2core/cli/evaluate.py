@@ -224,14 +224,15 @@ def run(args) -> int:
         if not args.no_plots:
             plots.mkdir()
         results, drift_cases = [], []
-        band = find_drift_model(estimator)
         progress.stage("evaluate", len(test_rows))
         for k, r in enumerate(test_rows):
             sweep = load_case(r)
             sweep = sweep.with_(name=r["case"])
-            pred = estimator.predict(sweep.with_(poses=None)).params
+            estimate = estimator.predict(sweep.with_(poses=None))
+            pred = estimate.params
             row = {"case": r["case"], "patient": r["patient"],
                    **evaluate_sweep(sweep, pred, voxel_mm=args.voxel, pixel_step=args.pixel_step)}
+            band = find_drift_model(estimator, estimate)  # a blend's: that of the members it used here
             if band is not None:  # the estimator's own drift band, and whether it held here
                 p90 = propagate(pred, band, frame_shape=sweep.shape, spacing=sweep.spacing).final_drift_mm_p90
                 row["final_drift_mm_p90"] = p90

@@ -14,7 +14,9 @@ method fitted on tracked sweeps), so one ``--model FILE`` works everywhere:
   or :meth:`save`; ``{"kind": "speckle-net", "weights": "NET.safetensors", ...}``: the learned
   out-of-plane model on native-resolution patches (:mod:`dc2core.estimators.speckle_net`,
   written by ``dc2 train-speckle`` and ``dc2 calibrate --base``); or ``{"kind": "registered", "base": FILE}``: ``FILE``'s out-of-plane motion
-  with in-plane motion by registration (:mod:`dc2core.estimators.registered`).
+  with in-plane motion by registration (:mod:`dc2core.estimators.registered`); or ``{"kind": "blend",
+  "members": [...]}``: the weighted mean of other estimators' motion, for a probe nobody calibrated
+  (:mod:`dc2core.estimators.blend`; the bundled ``dc2net_speckle_blend.json``).
 
 The default (no file) is :data:`DEFAULT`: the bundled DC2-Net with registration in-plane.
 """
@@ -25,6 +27,7 @@ from pathlib import Path
 
 from ..errors import DC2Error, FileFormatError
 from .base import MotionEstimate, MotionEstimator, motion_estimate
+from .blend import BlendEstimator
 from .classical import LinearMotion, SpeckleDecorrelation
 from .learned import LearnedEstimator
 from .hybrid import HybridEstimator
@@ -34,7 +37,7 @@ from .speckle_net import SpeckleNetEstimator
 
 __all__ = ["MotionEstimate", "MotionEstimator", "motion_estimate", "LearnedEstimator", "LinearMotion",
            "SpeckleDecorrelation", "RegistrationEstimator", "HybridEstimator",
-           "RegisteredEstimator", "SpeckleNetEstimator", "DEFAULT", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
+           "RegisteredEstimator", "SpeckleNetEstimator", "BlendEstimator", "DEFAULT", "FITTED_KINDS", "load_estimator", "fit_estimator", "estimator_suffixes"]
 
 #: Estimators fitted on tracked sweeps and stored as JSON, by their ``kind``.
 FITTED_KINDS = {"linear": LinearMotion, "decorrelation": SpeckleDecorrelation, "registration": RegistrationEstimator,
@@ -57,12 +60,13 @@ def _load_json(path: Path, **network):
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise FileFormatError(f"cannot read a motion estimator: {e}", path=path) from e
     kind = d.get("kind") if isinstance(d, dict) else None
-    kinds = sorted([*FITTED_KINDS, RegisteredEstimator.kind, SpeckleNetEstimator.kind])
+    kinds = sorted([*FITTED_KINDS, RegisteredEstimator.kind, SpeckleNetEstimator.kind, BlendEstimator.kind])
     if kind not in kinds:
         raise FileFormatError(f"expected a motion-estimator JSON with kind in {kinds}, found {kind!r}", path=path)
     try:
-        if kind == RegisteredEstimator.kind:
-            est = RegisteredEstimator.from_dict(d, folder=path.parent, **network)
+        if kind in (RegisteredEstimator.kind, BlendEstimator.kind):
+            cls = RegisteredEstimator if kind == RegisteredEstimator.kind else BlendEstimator
+            est = cls.from_dict(d, folder=path.parent, **network)
             est.path = str(path)
         elif kind == SpeckleNetEstimator.kind:
             est = SpeckleNetEstimator.from_dict(d, folder=path.parent)

@@ -33,6 +33,8 @@ image frame's origin, the first pixel, turning +x towards +y), and ``t = s_w d``
 from __future__ import annotations
 
 import math
+import threading
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
@@ -40,7 +42,7 @@ import numpy as np
 from ..errors import DC2Error
 from .base import MotionEstimate, motion_estimate, save_json
 
-__all__ = ["RegistrationConfig", "WorkingGrid", "working_grid", "register_pair", "register_sweep", "FrameRegistration", "sweep_field",
+__all__ = ["RegistrationConfig", "WorkingGrid", "working_grid", "register_pair", "register_sweep", "shared_registrations", "FrameRegistration", "sweep_field",
            "warp_to_params", "params_to_warp", "RegistrationEstimator"]
 
 
@@ -365,14 +367,59 @@ class FrameRegistration:
         return warp_to_params(warp, self.grid.pixel_mm), warp, ecc, ok
 
 
+_SHARED = {"depth": 0, "cache": {}}
+_SHARED_LOCK = threading.Lock()
+
+
+@contextmanager
+def shared_registrations():
+    """Within this context :func:`register_sweep` registers a sweep once per settings: a second
+    call with the same frames array, pixel spacing, field and :class:`RegistrationConfig` gets a
+    copy of the first's result. A blend's members (:mod:`dc2core.estimators.blend`) each register
+    the sweep in-plane with the same settings; this lets them share that work. The cache holds
+    the frames it was keyed on (so their ``id`` is not reused) and is emptied when the outermost
+    context ends."""
+    with _SHARED_LOCK:
+        _SHARED["depth"] += 1
+    try:
+        yield
+    finally:
+        with _SHARED_LOCK:
+            _SHARED["depth"] -= 1
+            if _SHARED["depth"] == 0:
+                _SHARED["cache"].clear()
+
+
+def _copy_result(r: dict) -> dict:
+    return {k: (v.copy() if isinstance(v, np.ndarray) else list(v) if isinstance(v, list) else v) for k, v in r.items()}
+
+
 def register_sweep(frames, spacing, field, cfg: "RegistrationConfig | None" = None, *, progress=None) -> dict:
-    """In-plane motion of every gap of (T, H, W) ``frames``.
+    """In-plane motion of every gap of (T, H, W) ``frames`` (computed once per settings inside
+    :func:`shared_registrations`).
 
     Returns:
         dict with ``params`` (T-1, 3) (tx mm, ty mm, az deg), ``warps`` (T-1, 2, 3) working-grid
         warps, ``ecc`` (T-1,) final normalised correlation, ``failed`` (gaps where a level did
         not settle), ``grid`` (:class:`WorkingGrid`) and ``mask`` (the working field).
     """
+    if _SHARED["depth"] > 0:
+        fld = None if field is None else np.ascontiguousarray(field, dtype=bool)
+        key = (id(frames), np.shape(frames), tuple(float(v) for v in np.ravel(spacing)),
+               None if fld is None else (fld.shape, hash(fld.tobytes())), cfg or RegistrationConfig())
+        with _SHARED_LOCK:
+            hit = _SHARED["cache"].get(key)
+        if hit is not None:
+            return _copy_result(hit[1])
+        out = _register_sweep(frames, spacing, field, cfg, progress=progress)
+        with _SHARED_LOCK:
+            if _SHARED["depth"] > 0:
+                _SHARED["cache"][key] = (frames, _copy_result(out))
+        return out
+    return _register_sweep(frames, spacing, field, cfg, progress=progress)
+
+
+def _register_sweep(frames, spacing, field, cfg, *, progress=None) -> dict:
     frames = np.asarray(frames)
     t = frames.shape[0]
     reg = FrameRegistration(frames.shape[1:], spacing, field, cfg)

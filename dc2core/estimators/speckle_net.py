@@ -368,12 +368,30 @@ class SpeckleNetEstimator(HybridEstimator):
         meas = measured if measured is not None else self.measure(sweep, progress=progress)
         return self._motion_estimate(meas, sweep, patch_distance_mm=meas["d"])
 
+    def input_warnings(self, sweep) -> list[str]:
+        """What the sweep's pixel spacing alone says, before any motion is measured (the same
+        warnings :meth:`predict` gives for it): a blend leaves its optional member out on them."""
+        return self._probe_warnings(sweep)
+
     def _probe_warnings(self, sweep) -> list[str]:
         cal = (self.provenance.get("calibration") or {}).get("pixel_spacing_mm")
         if cal and not np.allclose(sweep.spacing, cal, rtol=0.05):
             return [f"speckle-net: this sweep's pixel spacing {tuple(round(float(v), 4) for v in sweep.spacing)} mm "
                     f"differs from the calibration's {tuple(cal)} mm: the model was adapted to another probe or "
                     "depth setting"]
+        if cal:
+            return []
+        # uncalibrated: the pixel size of the training sweeps, with learned.input_warnings' margins
+        # (0.8x the smallest, 1.25x the largest). The network reads native pixels: coarser ones do not
+        # resolve the speckle it learned from (a 59 % drift rate on 0.51 mm pixels, docs/results.md).
+        rng = self.provenance.get("pixel_spacing_mm_range")
+        if rng and len(rng) == 2:
+            lo, hi = float(rng[0]), float(rng[1])
+            sp = [float(v) for v in sweep.spacing]
+            if min(sp) < 0.8 * lo or max(sp) > 1.25 * hi:
+                return [f"speckle-net: pixel spacing {[round(v, 3) for v in sp]} mm is outside the training range "
+                        f"[{lo:.3g}, {hi:.3g}] mm: the motion estimate may be biased (calibrate it on your probe: "
+                        "dc2 calibrate --base)"]
         return []
 
     # -- statistics of the training / calibration sweeps -------------------------------------
