@@ -5,6 +5,7 @@ docs/results.md with the bundled model."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -223,6 +224,33 @@ def test_a_calibrated_estimator_reports_its_drift_band_and_trust(sweep_file, tmp
     assert summary["trust"] == rep["trust"]["verdict"] and summary["final_drift_mm_p90"] > 0
     if rep["trust"]["verdict"] == "doubtful":
         assert "dc2: trust: doubtful: " in r.stderr
+
+
+def test_a_blend_reconstructs_and_reports_the_band_of_the_members_it_used(sweep_file, tmp_path):
+    """dc2 reconstruct --model BLEND.json: a linear member with a band, and the bundled speckle-net
+    as the optional member, which this sweep's coarse pixels (about 0.7 mm) leave out."""
+    from dc2core.estimators import LinearMotion
+    from dc2core.uncertainty import DriftModel
+
+    s = read_sweep(sweep_file)
+    est = LinearMotion()
+    est.fit([s])
+    d = est.to_dict()
+    d["uncertainty"] = DriftModel(bias_std=[0.05] * 6, noise_std=[0.02] * 6, n_sweeps=20, calibrated_on="test").to_dict()
+    (tmp_path / "linear.json").write_text(json.dumps(d))
+    speckle = Path(__file__).resolve().parents[1] / "dc2core" / "weights" / "speckle_net.json"
+    (tmp_path / "blend.json").write_text(json.dumps({"kind": "blend", "members": [
+        {"path": "linear.json", "weight": 0.5}, {"path": str(speckle), "weight": 0.5, "optional": True}]}))
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "o", "--model", tmp_path / "blend.json",
+                "--no-segmentation")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert rep["motion_estimator"]["kind"] == "blend"
+    assert [m["kind"] for m in rep["motion_estimator"]["members"]] == ["linear", "speckle-net"]
+    assert any("left out" in w for w in rep["warnings"])
+    assert rep["uncertainty"] is not None and rep["uncertainty"]["calibration_sweeps"] == 20
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "o" / "trajectory.csv", delimiter=",", skiprows=1)[:, 1:17]
+                               .reshape(-1, 4, 4), g.integrate(np.tile(est.params, (15, 1))), atol=1e-6)
 
 
 def test_no_drift_band_is_a_trust_reason(tiny_model, sweep_file, tmp_path):

@@ -137,3 +137,27 @@ def test_a_blend_that_used_one_member_reports_that_members_band():
     assert [m["used"] for m in fine.details["members"]] == [True, True]
     assert find_drift_model(blend, coarse) is members_band
     assert find_drift_model(blend, fine) is own and find_drift_model(blend) is own
+
+
+def test_registrations_are_shared_only_inside_the_context(monkeypatch):
+    import dc2core.estimators.registration as reg
+
+    calls = []
+    real = reg._register_sweep
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(reg, "_register_sweep", counting)
+    frames = _speckle_frames(4, (64, 80))
+    field = np.ones((64, 80), bool)
+    cfg = reg.RegistrationConfig(max_side=64)
+    with reg.shared_registrations():
+        a = reg.register_sweep(frames, (0.3, 0.3), field, cfg)
+        a["params"][:] = 99  # a caller's change does not reach the next caller
+        b = reg.register_sweep(frames, (0.3, 0.3), field.copy(), cfg)
+        reg.register_sweep(frames, (0.3, 0.3), field, reg.RegistrationConfig(max_side=48))  # other settings
+    assert len(calls) == 2 and not np.any(b["params"] == 99)
+    np.testing.assert_array_equal(b["params"], reg.register_sweep(frames, (0.3, 0.3), field, cfg)["params"])
+    assert len(calls) == 3 and reg._SHARED["cache"] == {}  # outside: computed again, nothing kept
