@@ -309,9 +309,27 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
                   notes.strip(), ""]
     parts += ["## Steps", "", "| step | seconds | command |", "|---|---|---|"]
     parts += [f"| {k} | {v.get('seconds', '')} | `{v.get('command', '')}` |" for k, v in times.items()]
+    kept = kept_sections(out)
+    parts += ["", KEEP_MARKER, "", kept.strip(), ""] if kept.strip() else []
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(parts) + "\n")
     return out
+
+
+#: The line of docs/results.md after which the sections written by hand (the estimators of later
+#: issues, each with its own command) are kept when this page is written again.
+KEEP_MARKER = ("<!-- Everything below this line was written by hand or by other commands (each section "
+               "names its own); benchmarks.paper_tables keeps it when it rewrites this page. -->")
+
+
+def kept_sections(out: Path) -> str:
+    """The text after :data:`KEEP_MARKER` of an existing page (empty when there is none)."""
+    try:
+        text = Path(out).read_text()
+    except OSError:
+        return ""
+    head, sep, tail = text.partition(KEEP_MARKER)
+    return tail if sep else ""
 
 
 # -- main ----------------------------------------------------------------------------------------

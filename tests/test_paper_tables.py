@@ -96,6 +96,16 @@ def test_write_report_with_figures(results, tmp_path):
         assert s in text, s
     for png in ("fig4_margin_frames.png", "fig5_correlation.png", "fig6_motion.png"):
         assert (tmp_path / "results" / png).stat().st_size > 1000
+    # sections written by hand below the marker survive a rewrite; the generated part is replaced
+    from benchmarks.paper_report import KEEP_MARKER
+
+    out.write_text(text.replace("test machine", "old machine") + f"\n{KEEP_MARKER}\n\n## Cross-probe\n\nby hand\n")
+    pt.write_report(out, config_name="small", table1=results, ablation={(True, True, True): results[pt.REFERENCE]},
+                    margin_study=margin, n_study=nstudy, motions=motions, fig6_case="c0", machine="test machine",
+                    times={}, command="python -m benchmarks.paper_tables")
+    again = out.read_text()
+    assert "old machine" not in again and again.count(KEEP_MARKER) == 1
+    assert again.index("## Steps") < again.index(KEEP_MARKER) < again.index("## Cross-probe\n\nby hand")
 
 
 def test_plan_deduplicates_and_writes_valid_configs():
