@@ -73,6 +73,16 @@ def linear_loo(sweeps) -> list[dict]:
     return out
 
 
+def band_p90(estimator, est, sweep) -> float | None:
+    """The estimator's drift band's p90 (mm) for this estimate, or None without a band."""
+    from dc2core.uncertainty import find_drift_model, propagate
+
+    band = find_drift_model(estimator, est)
+    if band is None:
+        return None
+    return float(propagate(est.params, band, frame_shape=sweep.shape, spacing=sweep.spacing).final_drift_mm_p90)
+
+
 def run_set(label: str, paths: list[Path], estimators: dict) -> dict:
     sweeps = [read(p) for p in paths]
     rows = {k: [] for k in estimators}
@@ -85,7 +95,7 @@ def run_set(label: str, paths: list[Path], estimators: dict) -> dict:
             t0 = time.perf_counter()
             est = e.predict(blind)
             secs[k] += time.perf_counter() - t0
-            rows[k].append({"case": s.name, **score(est.params, s)})
+            rows[k].append({"case": s.name, **score(est.params, s), "final_drift_mm_p90": band_p90(e, est, s)})
             params[k].append(est.params)
             if k == BLEND_KEY:
                 used.append([m["used"] for m in est.details["members"]])
@@ -101,6 +111,11 @@ def run_set(label: str, paths: list[Path], estimators: dict) -> dict:
                       "final_drift_mean": float(np.mean([x["final_drift_mm"] for x in r])),
                       "beats_linear_loo": int(sum(a["drift_rate_percent"] < b["drift_rate_percent"] for a, b in zip(r, lin))),
                       "n": len(r), "frames_per_s": gaps / secs[k] if k in secs and secs[k] > 0 else None}
+        p90 = [x.get("final_drift_mm_p90") for x in r]
+        if p90 and all(v is not None for v in p90):
+            drift = np.array([x["final_drift_centre_mm"] for x in r])
+            summary[k].update(band_covered=int((drift <= np.array(p90)).sum()),
+                              band_ratio=float(np.mean(p90) / drift.mean()))
     if used:
         summary[BLEND_KEY]["speckle_used"] = int(sum(u[1] for u in used))
     sens = {}
@@ -121,19 +136,24 @@ def report(results: dict, elapsed: float) -> str:
              f"{elapsed / 60:.1f} min). Machine: {machine()}. No model saw these sweeps, and no estimator was "
              "calibrated on their probe (module docstring: the sets and their seeds).", "",
              "Drift rate (%, mean ± std over the sweeps, median), mean final drift (mm), sweeps on which the "
-             "estimator beats linear motion fitted on the set's other sweeps, and the estimator's frames/s "
-             "(`predict` in this process):", ""]
+             "estimator beats linear motion fitted on the set's other sweeps, the estimator's frames/s "
+             "(`predict` in this process), and how its bundled drift band (dc2core/weights/*.uncertainty.json; "
+             "the speckle-net has none uncalibrated) did: the sweeps whose true final drift lies below its "
+             "p90, and mean p90 / mean true final drift (issue #16's targets: 85-95 %, at most 2x):", ""]
     for label, r in results.items():
         sp = r["spacing_mm"]
         h, w = r["frames"][0]
         lines += [f"## {label} ({len(sp)} sweeps, {h} x {w}, pixels {min(sp):.3f}-{max(sp):.3f} mm)", "",
-                  "| estimator | drift rate (%) | median | final drift (mm) | better than linear (LOO) | frames/s |",
-                  "|---|---|---|---|---|---|"]
+                  "| estimator | drift rate (%) | median | final drift (mm) | better than linear (LOO) | frames/s "
+                  "| drift band: sweeps covered, mean p90 / mean drift |",
+                  "|---|---|---|---|---|---|---|"]
         for k, s in r["summary"].items():
             fps = f"{s['frames_per_s']:.0f}" if s.get("frames_per_s") else "-"
             extra = f" (speckle-net used on {s['speckle_used']}/{s['n']})" if "speckle_used" in s else ""
+            band = f"{s['band_covered']}/{s['n']}, {s['band_ratio']:.2f}x" if "band_covered" in s else "-"
             lines.append(f"| {k}{extra} | {s['drift_rate_mean']:.1f} ± {s['drift_rate_std']:.1f} | "
-                         f"{s['drift_rate_median']:.1f} | {s['final_drift_mean']:.1f} | {s['beats_linear_loo']}/{s['n']} | {fps} |")
+                         f"{s['drift_rate_median']:.1f} | {s['final_drift_mean']:.1f} | {s['beats_linear_loo']}/{s['n']} "
+                         f"| {fps} | {band} |")
         lines.append("")
     sets = [k for k, r in results.items() if r["weights"]]
     if sets:

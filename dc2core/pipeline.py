@@ -264,6 +264,7 @@ def _uncertainty(estimator, est, sweep, report):
         "method": "sweep-wide bias (additive + relative) + per-gap noise, Monte Carlo, split-conformal scale "
                   "(dc2core/uncertainty.py)",
         "calibrated_on": model.calibrated_on, "calibration_sweeps": model.n_sweeps,
+        "geometry_note": model.geometry_warning(sweep.spacing),
     }
     return unc
 

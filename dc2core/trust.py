@@ -39,6 +39,8 @@ def verdict(report: dict) -> dict:
         if not unc:
             reasons.append("no calibrated drift band for this motion estimator (see docs/outputs.md)")
         else:
+            if unc.get("geometry_note"):
+                reasons.append(unc["geometry_note"])
             p90, length = unc["final_drift_mm_p90"], report.get("sweep_length_mm") or 0.0
             if p90 > MAX_DRIFT_P90_MM or (length > 0 and p90 > MAX_DRIFT_P90_FRACTION * length):
                 reasons.append(f"wide drift band: the last frame may be {p90:.1f} mm off (p90) over a "

@@ -121,6 +121,23 @@ class DriftModel:
             return self.conformal_factor
         return self.conformal_factor * (self.reference_p90_mm / model_p90_mm) ** self.tempering
 
+    def geometry_warning(self, spacing) -> str | None:
+        """Why the band may not hold on a sweep of this pixel spacing (mm), or None: the pixel
+        spacing lies outside that of the calibration sweeps (``extra["pixel_spacing_mm_range"]``,
+        recorded by :func:`fit_drift_model` from 2026-12-24 on; with the margins of the motion
+        models' own checks, 0.8x the smallest and 1.25x the largest). Measured: the default's band,
+        calibrated on 240 x 320 sweeps (0.29-0.49 mm pixels), covered 16 of 20 sweeps of 480 x 640
+        (0.15-0.26 mm) at 1.35x their mean drift (docs/uncertainty.md)."""
+        rng = (self.extra or {}).get("pixel_spacing_mm_range")
+        if not rng or len(rng) != 2:
+            return None
+        lo, hi = float(rng[0]), float(rng[1])
+        sp = [float(v) for v in np.ravel(spacing)]
+        if min(sp) < 0.8 * lo or max(sp) > 1.25 * hi:
+            return (f"drift band calibrated on sweeps of {lo:.3g}-{hi:.3g} mm pixels, this sweep's are "
+                    f"{'-'.join(f'{v:.3g}' for v in sorted(set(sp)))} mm: the band may not hold")
+        return None
+
     def sweep_bias_std(self, params) -> np.ndarray:
         """(6,) the std of a sweep's mean error per gap under the model, for the estimated motion
         ``params`` (T-1, 6): ``sqrt(bias_std**2 + scale_std**2 * mean(params)**2)``."""
@@ -390,9 +407,11 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
     # a new sweep lies below the band with probability 0.9 (conformal), or by the model's word (few sweeps)
     q = conformal_quantile(scores, COVERAGE) if len(cases) >= MIN_CONFORMAL_SWEEPS else 1.0
     covered = float(np.mean(scores <= q + 1e-12))
+    spacing = [float(v) for _, _, _, sp in cases for v in sp]
     return DriftModel(bias_std=base.bias_std, noise_std=base.noise_std, scale_std=base.scale_std,
                       conformal_factor=max(q, 1e-6), n_sweeps=len(cases), calibrated_on=calibrated_on,
-                      coverage_on_calibration=covered, tempering=float(tempering), reference_p90_mm=ref)
+                      coverage_on_calibration=covered, tempering=float(tempering), reference_p90_mm=ref,
+                      extra={"pixel_spacing_mm_range": [min(spacing), max(spacing)]})
 
 
 def find_drift_model(estimator, estimate=None) -> DriftModel | None:

@@ -253,6 +253,21 @@ def test_a_blend_reconstructs_and_reports_the_band_of_the_members_it_used(sweep_
                                .reshape(-1, 4, 4), g.integrate(np.tile(est.params, (15, 1))), atol=1e-6)
 
 
+def test_a_band_calibrated_on_another_pixel_size_is_a_trust_reason(sweep_file, tmp_path):
+    from dc2core.estimators import LinearMotion
+    from dc2core.uncertainty import DriftModel
+
+    s = read_sweep(sweep_file)
+    est = LinearMotion()
+    est.fit([s])
+    for rng, note in (([0.05, 0.06], True), ([float(min(s.spacing)), float(max(s.spacing))], False)):
+        est.uncertainty = DriftModel(bias_std=[0.05] * 6, noise_std=[0.02] * 6, n_sweeps=20,
+                                     extra={"pixel_spacing_mm_range": rng})
+        rep = reconstruct(s, model=est, segmentation="none").report
+        assert (rep["uncertainty"]["geometry_note"] is not None) == note
+        assert any("the band may not hold" in r for r in rep["trust"]["reasons"]) == note
+
+
 def test_no_drift_band_is_a_trust_reason(tiny_model, sweep_file, tmp_path):
     rec = reconstruct(sweep_file, model=tiny_model, segmentation="none")
     assert rec.report["uncertainty"] is None and rec.uncertainty is None

@@ -184,6 +184,18 @@ def test_estimator_files_carry_their_band(tmp_path):
     assert find_drift_model(load_estimator(path)) == m
 
 
+def test_a_band_knows_the_pixel_size_it_was_calibrated_on():
+    m = fit_drift_model(_cases(10, seed=8))
+    assert m.extra["pixel_spacing_mm_range"] == [0.3, 0.3]
+    assert m.geometry_warning((0.3, 0.3)) is None and m.geometry_warning((0.36, 0.36)) is None
+    assert "calibrated on sweeps of 0.3-0.3 mm pixels, this sweep's are 0.2 mm" in m.geometry_warning((0.2, 0.2))
+    assert m.geometry_warning((0.3, 0.4)) is not None
+    old = DriftModel(bias_std=np.zeros(6), noise_std=np.ones(6))  # a file from before: nothing to compare
+    assert old.geometry_warning((5.0, 5.0)) is None
+    again = DriftModel.from_dict(m.to_dict())
+    assert again.geometry_warning((0.2, 0.2)) == m.geometry_warning((0.2, 0.2))
+
+
 def test_the_bundled_model_ships_a_calibrated_band():
     from dc2core.estimators import load_estimator
 
@@ -214,6 +226,9 @@ def test_segmentation_confidence_sure_and_hesitant():
       "warnings": []}, ["wide drift band"]),
     ({"trajectory": "estimated", "uncertainty": {"final_drift_mm_p90": 3.0}, "sweep_length_mm": 60.0,
       "warnings": ["pixel spacing [0.5] mm is outside the training range [0.1, 0.3] mm: ..."]}, ["training ranges"]),
+    ({"trajectory": "estimated", "uncertainty": {"final_drift_mm_p90": 3.0, "geometry_note": "drift band "
+      "calibrated on sweeps of 0.29-0.49 mm pixels, this sweep's are 0.2 mm: the band may not hold"},
+      "sweep_length_mm": 60.0, "warnings": []}, ["the band may not hold"]),
     ({"trajectory": "tracked", "prostate_volume_cc": 7293.0}, ["implausible prostate volume"]),
     ({"trajectory": "tracked", "segmentation": {"confidence": {"margin": 0.3, "frames_with_gland_fraction": 0.5}}},
      ["low segmentation confidence"]),
