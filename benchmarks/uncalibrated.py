@@ -77,7 +77,7 @@ def band_p90(estimator, est, sweep) -> float | None:
     """The estimator's drift band's p90 (mm) for this estimate, or None without a band."""
     from dc2core.uncertainty import find_drift_model, propagate
 
-    band = find_drift_model(estimator, est)
+    band = find_drift_model(estimator, est, sweep.spacing)
     if band is None:
         return None
     return float(propagate(est.params, band, frame_shape=sweep.shape, spacing=sweep.spacing).final_drift_mm_p90)

@@ -216,12 +216,16 @@ def main(argv=None) -> int:
     shutil.copy2(band, banded / f"{stem}.uncertainty.json")
     rows = [coverage_row(name, evaluate(mwork, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
     fitted = json.loads(band.read_text())
-    if args.install:
+    if args.install:  # beside the model, keeping its bands for other frame geometries (dc2core.uncertainty)
+        from dc2core.uncertainty import DriftModel, load_drift_models, merge_bands, save_drift_models
+
         target = model.with_name(f"{stem}.uncertainty.json")
         fitted["calibrated_on"] = (f"{args.patients} sweeps simulated by `python -m benchmarks.uncertainty` "
                                    f"(simulate-dataset --seed {SETS['calibration'][0]} {' '.join(geometry)})")
-        target.write_text(json.dumps(fitted, indent=2) + "\n")
-        print(f"[uncertainty] installed {target}")
+        existing = load_drift_models(target) if target.is_file() else []
+        bands = merge_bands(existing, DriftModel.from_dict(fitted, path=band))
+        save_drift_models(bands, target)
+        print(f"[uncertainty] installed {target} ({len(bands)} band{'s' if len(bands) > 1 else ''})")
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     times = {}
     for f in (work / "times.json", mwork / "times.json"):  # the shared simulations, then this model's evaluations

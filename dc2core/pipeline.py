@@ -248,7 +248,7 @@ def _uncertainty(estimator, est, sweep, report):
     """The drift band of the estimate (report["uncertainty"]), or None without a drift model."""
     from .uncertainty import find_drift_model, propagate
 
-    model = find_drift_model(estimator, est)
+    model = find_drift_model(estimator, est, sweep.spacing)
     if model is None:
         report["uncertainty"] = None
         return None

@@ -44,6 +44,9 @@ calibration sweeps is not covered, and the report says so through its other trus
 Files: a model's drift model lives beside it as ``<model stem>.uncertainty.json`` (the bundled
 model's ships in ``dc2core/weights/``) or inside a fitted ``.json`` estimator under
 ``"uncertainty"``; ``dc2 evaluate`` writes ``uncertainty.json`` fitted on the split it evaluated.
+A band holds for frames like its calibration sweeps': a side file may hold one band per frame
+geometry (``{"kind": "drift-models", "bands": [...]}``), and the one for a sweep's pixel size is
+used (:func:`select_band`; the default estimator's has bands for 240 x 320 and 480 x 640 frames).
 """
 from __future__ import annotations
 
@@ -57,6 +60,7 @@ import numpy as np
 from .errors import DC2Error, FileFormatError
 
 __all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
+           "load_drift_models", "save_drift_models", "select_band", "merge_bands",
            "conformal_quantile", "uninformed_band_ratio", "effective_dimension", "COVERAGE", "MIN_CONFORMAL_SWEEPS",
            "N_SAMPLES", "TEMPERING"]
 
@@ -414,18 +418,79 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
                       extra={"pixel_spacing_mm_range": [min(spacing), max(spacing)]})
 
 
-def find_drift_model(estimator, estimate=None) -> DriftModel | None:
+def load_drift_models(path) -> list[DriftModel]:
+    """The bands of a band file: one drift model (``{"kind": "drift-model", ...}``), or several
+    for different frame geometries (``{"kind": "drift-models", "bands": [...]}``, each band with
+    its calibration sweeps' ``extra["pixel_spacing_mm_range"]``; :func:`select_band` picks one)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FileFormatError(f"cannot read a drift model: {e}", path=p) from e
+    if isinstance(d, dict) and d.get("kind") == "drift-models":
+        bands = d.get("bands")
+        if not isinstance(bands, list) or not bands:
+            raise FileFormatError("a drift-models file needs 'bands': a non-empty list of drift models", path=p)
+        return [DriftModel.from_dict(b, path=p) for b in bands]
+    return [DriftModel.from_dict(d, path=p)]
+
+
+def save_drift_models(models, path) -> Path:
+    """Write one band as a drift model, several as a drift-models file (atomically)."""
+    from .estimators.base import save_json
+
+    models = list(models)
+    if not models:
+        raise DC2Error("no drift model to save")
+    if len(models) == 1:
+        return models[0].save(path)
+    return save_json({"kind": "drift-models", "bands": [m.to_dict() for m in models]}, path)
+
+
+def _spacing_range(m: DriftModel):
+    rng = (m.extra or {}).get("pixel_spacing_mm_range")
+    return (float(rng[0]), float(rng[1])) if rng and len(rng) == 2 else None
+
+
+def select_band(models, spacing=None) -> DriftModel:
+    """The band for a sweep of pixel ``spacing`` (mm): the one whose calibration pixel-size range
+    holds it, else the nearest (in log pixel size; its :meth:`DriftModel.geometry_warning` then
+    says so). Without ``spacing``, or with one band, the first."""
+    models = list(models)
+    if spacing is None or len(models) == 1:
+        return models[0]
+    sp = float(np.exp(np.mean(np.log(np.ravel(spacing).astype(float)))))
+
+    def distance(m):
+        rng = _spacing_range(m)
+        return math.inf if rng is None else abs(math.log(sp / min(max(sp, rng[0]), rng[1])))
+
+    return min(models, key=distance)
+
+
+def merge_bands(existing, new: DriftModel) -> list[DriftModel]:
+    """``existing`` bands with ``new`` added: a band whose pixel-size range overlaps the new one's
+    (or that has none) is replaced; the result is ordered by pixel size."""
+    rng = _spacing_range(new)
+    if rng is None:
+        return [new]
+    kept = [m for m in existing if (r := _spacing_range(m)) is not None and (r[1] < rng[0] or r[0] > rng[1])]
+    return sorted([*kept, new], key=lambda m: _spacing_range(m)[0])
+
+
+def find_drift_model(estimator, estimate=None, spacing=None) -> DriftModel | None:
     """The drift model that goes with an estimator: embedded in a fitted JSON estimator
     (``uncertainty``), or beside its file as ``<stem>.uncertainty.json``; None if there is none.
 
     With ``estimate`` (its :class:`~dc2core.estimators.MotionEstimate` of a sweep): a blend that
     left all its members but one out of that sweep (``details["members"]``) made that member's
-    estimate, so the band is that member's."""
+    estimate, so the band is that member's. With the sweep's pixel ``spacing``: of a file with
+    bands for several frame geometries, the one for that pixel size (:func:`select_band`)."""
     members = (getattr(estimate, "details", None) or {}).get("members") if estimate is not None else None
     if getattr(estimator, "kind", None) == "blend" and members and len(members) == len(estimator.members):
         used = [m for m, d in zip(estimator.members, members) if d.get("used")]
         if len(used) == 1 and len(used) < len(members):
-            return find_drift_model(used[0].estimator)
+            return find_drift_model(used[0].estimator, spacing=spacing)
     embedded = getattr(estimator, "uncertainty", None)  # optional in the estimator protocol
     if embedded is not None:
         return embedded
@@ -434,4 +499,4 @@ def find_drift_model(estimator, estimate=None) -> DriftModel | None:
         return None
     p = Path(path)
     side = p.with_name(p.name.split(".")[0] + ".uncertainty.json")
-    return DriftModel.load(side) if side.is_file() else None
+    return select_band(load_drift_models(side), spacing) if side.is_file() else None

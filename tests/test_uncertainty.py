@@ -309,3 +309,43 @@ def test_uninformed_band_ratio_limits_and_effective_dimension():
         effective_dimension([[np.nan, 1.0, 0.0]])
     with pytest.raises(DC2Error, match="dims > 0"):
         uninformed_band_ratio(4, 0)
+
+
+def test_a_band_file_holds_one_band_per_frame_geometry(tmp_path):
+    """Bands fitted on coarse and on fine pixels, merged into one file: a sweep gets the band of
+    its pixel size, the nearest one outside both (with its warning), and an install at a geometry
+    already there replaces that band only."""
+    from dc2core.uncertainty import load_drift_models, merge_bands, save_drift_models, select_band
+
+    def band(lo, hi, q):
+        return DriftModel(bias_std=[0.1] * 6, noise_std=[0.1] * 6, conformal_factor=q,
+                          extra={"pixel_spacing_mm_range": [lo, hi]})
+
+    fine, coarse = band(0.15, 0.25, 1.0), band(0.3, 0.5, 0.7)
+    bands = merge_bands(merge_bands([], coarse), fine)
+    assert [b.conformal_factor for b in bands] == [1.0, 0.7]  # ordered by pixel size
+    path = save_drift_models(bands, tmp_path / "m.uncertainty.json")
+    assert json.loads(path.read_text())["kind"] == "drift-models"
+    back = load_drift_models(path)
+    assert select_band(back, (0.2, 0.2)).conformal_factor == 1.0 and select_band(back, (0.45, 0.45)).conformal_factor == 0.7
+    assert select_band(back, (0.27, 0.27)).conformal_factor == 1.0  # nearer the fine range
+    assert select_band(back, None).conformal_factor == 1.0
+    far = select_band(back, (1.0, 1.0))
+    assert far.conformal_factor == 0.7 and far.geometry_warning((1.0, 1.0)) is not None
+    again = merge_bands(back, band(0.32, 0.48, 0.8))
+    assert [b.conformal_factor for b in again] == [1.0, 0.8]
+    assert merge_bands(back, DriftModel(bias_std=[0.1] * 6, noise_std=[0.1] * 6)) != back  # no range: replaces all
+    save_drift_models([coarse], tmp_path / "one.json")
+    assert json.loads((tmp_path / "one.json").read_text())["kind"] == "drift-model"  # one band: the old format
+    (tmp_path / "bad.json").write_text(json.dumps({"kind": "drift-models", "bands": []}))
+    with pytest.raises(FileFormatError, match="bad.json"):
+        load_drift_models(tmp_path / "bad.json")
+
+
+def test_the_default_estimator_ships_bands_for_both_frame_sizes():
+    from dc2core.estimators import load_estimator
+
+    est = load_estimator(None)
+    small, large = find_drift_model(est, spacing=(0.4, 0.4)), find_drift_model(est, spacing=(0.2, 0.2))
+    assert small is not large and "--height 240" in small.calibrated_on and "--height 480" in large.calibrated_on
+    assert small.geometry_warning((0.4, 0.4)) is None and large.geometry_warning((0.2, 0.2)) is None

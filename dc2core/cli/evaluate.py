@@ -232,7 +232,7 @@ def run(args) -> int:
             pred = estimate.params
             row = {"case": r["case"], "patient": r["patient"],
                    **evaluate_sweep(sweep, pred, voxel_mm=args.voxel, pixel_step=args.pixel_step)}
-            band = find_drift_model(estimator, estimate)  # a blend's: that of the members it used here
+            band = find_drift_model(estimator, estimate, sweep.spacing)  # a blend's: of the members it used here
             if band is not None:  # the estimator's own drift band, and whether it held here
                 p90 = propagate(pred, band, frame_shape=sweep.shape, spacing=sweep.spacing).final_drift_mm_p90
                 row["final_drift_mm_p90"] = p90
