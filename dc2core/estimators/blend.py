@@ -16,7 +16,8 @@ Each gap's motion is the weighted mean of the members' (T-1, 6) parameters (inte
 are small, so the mean of the Euler parameters is the mean motion to first order). A member
 marked ``optional`` is left out of a sweep when its own input check says the sweep lies outside
 its training ranges (its warning "... outside the training range ..."), as long as a member is
-left: the speckle-net reads native pixels and does not resolve the speckle of frames whose pixels
+left (and so is an optional member that cannot estimate the sweep at all, a
+:class:`~dc2core.errors.DC2Error`): the speckle-net reads native pixels and does not resolve the speckle of frames whose pixels
 are much coarser than its training sweeps' (a 59 % drift rate on 0.51 mm pixels, against 14 %
 for DC2-Net). The estimate says which members were used (``details["members"]``).
 
@@ -92,17 +93,27 @@ class BlendEstimator:
         from .registration import shared_registrations
 
         sweep.require_frames(2, why="motion estimation")
-        estimates = []
+        estimates, why_out = [], {}
         with shared_registrations():  # the members' in-plane registrations, done once
-            for m in self.members:
+            for i, m in enumerate(self.members):
                 check = getattr(m.estimator, "input_warnings", None) if m.optional else None
                 early = [w for w in (check(sweep) if check is not None else []) if OUT_OF_RANGE in w]
                 if early:  # left out before it runs (its input check alone says so)
                     estimates.append(None)
+                    why_out[i] = early[0].replace(OUT_OF_RANGE, "beyond the range it was trained on")
                     continue
-                estimates.append(m.estimator.predict(sweep, progress=progress))
-        used = [e is not None and not (m.optional and any(OUT_OF_RANGE in w for w in e.warnings))
-                for m, e in zip(self.members, estimates)]
+                try:
+                    estimates.append(m.estimator.predict(sweep, progress=progress))
+                except DC2Error as e:
+                    if not m.optional:
+                        raise
+                    estimates.append(None)  # an optional member that cannot estimate this sweep
+                    why_out[i] = f"it could not estimate this sweep: {e}"
+                    continue
+                said = [w for w in estimates[-1].warnings if OUT_OF_RANGE in w] if m.optional else []
+                if said:
+                    why_out[i] = said[0].replace(OUT_OF_RANGE, "beyond the range it was trained on")
+        used = [i not in why_out for i in range(len(self.members))]
         weights = np.array([m.weight if u else 0.0 for m, u in zip(self.members, used)])
         weights /= weights.sum()
         kept = [(w, e) for w, e in zip(weights, estimates) if w > 0]
@@ -111,14 +122,12 @@ class BlendEstimator:
         if all(e.std is not None for _, e in kept):
             std = sum(w * np.asarray(e.std, dtype=np.float64) for w, e in kept)
         warnings, members = [], []
-        for m, e, u, w in zip(self.members, estimates, used, weights):
+        for i, (m, e, u, w) in enumerate(zip(self.members, estimates, used, weights)):
             name = _member_name(m)
             if u:
                 warnings += list(e.warnings)
             else:
-                said = e.warnings if e is not None else m.estimator.input_warnings(sweep)
-                why = next(x for x in said if OUT_OF_RANGE in x)
-                warnings.append(f"blend: {name} left out of this sweep ({why.replace(OUT_OF_RANGE, 'beyond the range it was trained on')})")
+                warnings.append(f"blend: {name} left out of this sweep ({why_out[i]})")
             members.append({"estimator": name, "weight": float(w), "used": bool(u)})
         return motion_estimate(params, std=std, warnings=warnings,
                                details={"members": members,

@@ -161,3 +161,14 @@ def test_registrations_are_shared_only_inside_the_context(monkeypatch):
     assert len(calls) == 2 and not np.any(b["params"] == 99)
     np.testing.assert_array_equal(b["params"], reg.register_sweep(frames, (0.3, 0.3), field, cfg)["params"])
     assert len(calls) == 3 and reg._SHARED["cache"] == {}  # outside: computed again, nothing kept
+
+
+def test_an_optional_member_that_cannot_estimate_is_left_out_and_a_required_one_fails():
+    a = [0.05, 0.0, 0.4, 0.2, 0.0, 0.0]
+    sweep = Sweep(_speckle_frames(4, (32, 40)), (0.3, 0.3))
+    est = BlendEstimator([BlendMember(_linear(a), 1.0), BlendMember(LinearMotion(), 1.0, optional=True)]).predict(sweep)
+    np.testing.assert_allclose(est.params, np.tile(a, (3, 1)))
+    assert [m["used"] for m in est.details["members"]] == [True, False]
+    assert any("could not estimate this sweep" in w and "before fit" in w for w in est.warnings)
+    with pytest.raises(DC2Error, match="before fit"):
+        BlendEstimator([BlendMember(LinearMotion(), 1.0), BlendMember(_linear(a), 1.0)]).predict(sweep)
