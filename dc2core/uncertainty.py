@@ -130,7 +130,7 @@ class DriftModel:
         spacing lies outside that of the calibration sweeps (``extra["pixel_spacing_mm_range"]``,
         recorded by :func:`fit_drift_model` from 2026-12-24 on; with the margins of the motion
         models' own checks, 0.8x the smallest and 1.25x the largest). Measured: the default's band,
-        calibrated on 240 x 320 sweeps (0.29-0.49 mm pixels), covered 16 of 20 sweeps of 480 x 640
+        calibrated on 240 x 320 sweeps (0.31-0.50 mm pixels), covered 16 of 20 sweeps of 480 x 640
         (0.15-0.26 mm) at 1.35x their mean drift (docs/uncertainty.md)."""
         rng = (self.extra or {}).get("pixel_spacing_mm_range")
         if not rng or len(rng) != 2:
