@@ -50,3 +50,28 @@ def test_sweep_anatomy_reads_the_lever_the_tilt_error_and_the_pivot(tmp_path):
             for l in (10.0, 20.0, 30.0, 50.0)]
     lines = drift_anatomy(recs, 4)
     assert len(lines) == 3 and lines[2].startswith("| f | 4 | ")
+
+
+def test_the_uncalibrated_benchmark_uses_the_other_benchmarks_sweeps_and_checks_its_sets(tmp_path):
+    """Its default sets are the speckle-net benchmark's unseen seeds and the cross-probe test sets
+    (the same seeds, so a --set pointing at their folders reuses the same sweeps); a bad --set is
+    refused before anything runs; benchmarks.uncertainty refuses to mix frame geometries in a work folder."""
+    from benchmarks.cross_probe import SEED
+    from benchmarks.speckle_net import TEST_SET
+    from benchmarks.uncalibrated import main, recipes
+    from benchmarks.uncertainty import GEOMETRY, check_geometry, geometry_args
+
+    r = recipes(8)
+    assert r["unseen seeds"][0] == TEST_SET[0] and str(TEST_SET[2]) in map(str, r["unseen seeds"][1])
+    assert r["endocavity"][1][3] == SEED + 1 and r["abdominal"][1][3] == SEED + 11
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x.md"), "--set", "nolabel"])
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "x.md"), "--set", f"a={tmp_path}"])  # no manifest.csv there
+    assert not (tmp_path / "x.md").exists()
+    big = geometry_args([80, 130], 480, 640)
+    assert geometry_args() == GEOMETRY and big[-3:] == ["480", "--width", "640"]
+    check_geometry(tmp_path, big)
+    check_geometry(tmp_path, big)  # the same again: fine
+    with pytest.raises(SystemExit, match="another --work"):
+        check_geometry(tmp_path, GEOMETRY)
