@@ -6,8 +6,19 @@ fusing with MRI", not "wrong": each reason names what to check.
 """
 from __future__ import annotations
 
-__all__ = ["verdict", "VOLUME_RANGE_CC", "MAX_DRIFT_P90_MM", "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN",
-           "MIN_GLAND_FRAMES"]
+__all__ = ["verdict", "outside_range", "RANGE_MARGINS", "VOLUME_RANGE_CC", "MAX_DRIFT_P90_MM",
+           "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN", "MIN_GLAND_FRAMES"]
+
+#: A value counts as outside a training (or calibration) range [lo, hi] below ``RANGE_MARGINS[0] * lo``
+#: or above ``RANGE_MARGINS[1] * hi``: the motion networks' input checks, the speckle-net's pixel
+#: check and a drift band's pixel-size check all use it.
+RANGE_MARGINS = (0.8, 1.25)
+
+
+def outside_range(values, lo: float, hi: float) -> bool:
+    """Whether any of ``values`` lies outside ``[lo, hi]`` widened by :data:`RANGE_MARGINS`."""
+    vals = [float(v) for v in values]
+    return min(vals) < RANGE_MARGINS[0] * float(lo) or max(vals) > RANGE_MARGINS[1] * float(hi)
 
 #: A prostate volume outside this range (cc) is implausible (adult glands: about 10-150 cc).
 VOLUME_RANGE_CC = (5.0, 250.0)

@@ -58,6 +58,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DC2Error, FileFormatError
+from .trust import outside_range
 
 __all__ = ["DriftModel", "TrajectoryUncertainty", "fit_drift_model", "propagate", "find_drift_model",
            "load_drift_models", "save_drift_models", "select_band", "merge_bands",
@@ -137,7 +138,7 @@ class DriftModel:
             return None
         lo, hi = float(rng[0]), float(rng[1])
         sp = [float(v) for v in np.ravel(spacing)]
-        if min(sp) < 0.8 * lo or max(sp) > 1.25 * hi:
+        if outside_range(sp, lo, hi):
             return (f"drift band calibrated on sweeps of {lo:.3g}-{hi:.3g} mm pixels, this sweep's are "
                     f"{'-'.join(f'{v:.3g}' for v in sorted(set(sp)))} mm: the band may not hold")
         return None

@@ -18,7 +18,7 @@ marked ``optional`` is left out of a sweep when its own input check says the swe
 its training ranges (its warning "... outside the training range ..."), as long as a member is
 left (and so is an optional member that cannot estimate the sweep at all, a
 :class:`~dc2core.errors.DC2Error`): the speckle-net reads native pixels and does not resolve the speckle of frames whose pixels
-are much coarser than its training sweeps' (a 59 % drift rate on 0.51 mm pixels, against 14 %
+are much coarser than its training sweeps' (a 59 % drift rate on 0.33-0.51 mm pixels, against 14 %
 for DC2-Net). The estimate says which members were used (``details["members"]``).
 
 The per-gap std, where every member used has one, is the weighted sum of the members' stds: the
@@ -93,26 +93,23 @@ class BlendEstimator:
         from .registration import shared_registrations
 
         sweep.require_frames(2, why="motion estimation")
-        estimates, why_out = [], {}
+        estimates, why_out = [], {}  # why_out: member index -> why it was left out
         with shared_registrations():  # the members' in-plane registrations, done once
             for i, m in enumerate(self.members):
                 check = getattr(m.estimator, "input_warnings", None) if m.optional else None
-                early = [w for w in (check(sweep) if check is not None else []) if OUT_OF_RANGE in w]
-                if early:  # left out before it runs (its input check alone says so)
-                    estimates.append(None)
-                    why_out[i] = early[0].replace(OUT_OF_RANGE, "beyond the range it was trained on")
-                    continue
-                try:
-                    estimates.append(m.estimator.predict(sweep, progress=progress))
-                except DC2Error as e:
-                    if not m.optional:
-                        raise
-                    estimates.append(None)  # an optional member that cannot estimate this sweep
-                    why_out[i] = f"it could not estimate this sweep: {e}"
-                    continue
-                said = [w for w in estimates[-1].warnings if OUT_OF_RANGE in w] if m.optional else []
-                if said:
-                    why_out[i] = said[0].replace(OUT_OF_RANGE, "beyond the range it was trained on")
+                est, why = None, _out_of_range(check(sweep)) if check is not None else None
+                if why is None:  # not left out by its input check alone: run it
+                    try:
+                        est = m.estimator.predict(sweep, progress=progress)
+                    except DC2Error as e:
+                        if not m.optional:
+                            raise
+                        why = f"it could not estimate this sweep: {e}"
+                    else:
+                        why = _out_of_range(est.warnings) if m.optional else None
+                estimates.append(est)
+                if why is not None:
+                    why_out[i] = why
         used = [i not in why_out for i in range(len(self.members))]
         weights = np.array([m.weight if u else 0.0 for m, u in zip(self.members, used)])
         weights /= weights.sum()
@@ -181,6 +178,13 @@ class BlendEstimator:
 
     def save(self, path):
         return save_json(self.to_dict(), path)
+
+
+def _out_of_range(warnings) -> str | None:
+    """The first warning saying the input is outside the training range, reworded so that the
+    trust verdict does not count it for a member the blend left out; None when there is none."""
+    w = next((w for w in warnings if OUT_OF_RANGE in w), None)
+    return None if w is None else w.replace(OUT_OF_RANGE, "beyond the range it was trained on")
 
 
 def _member_name(m: BlendMember) -> str:

@@ -17,6 +17,7 @@ import numpy as np
 from ..errors import DC2Error, SweepError
 from ..geometry import average_rigid, matrix_to_params, params_to_matrix
 from ..preprocess import apply_preprocess, fit_preprocess
+from ..trust import outside_range
 from .base import MotionEstimate
 
 __all__ = ["LearnedEstimator", "estimate_motion", "estimate_from_preprocessed", "window_starts", "gap_motions",
@@ -81,8 +82,7 @@ def input_warnings(model, geom) -> list[str]:
             continue
         lo, hi = float(rng[0]), float(rng[1])
         vals = np.ravel(d[key])
-        v = float(vals.max() if vals.max() > hi else vals.min())
-        if v < lo * 0.8 or v > hi * 1.25:
+        if outside_range(vals, lo, hi):
             out.append(f"{what} {np.round(vals, 3).tolist()} {unit} is outside the training range "
                        f"[{lo:.3g}, {hi:.3g}] {unit}: the motion estimate may be biased")
     return out

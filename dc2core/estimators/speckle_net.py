@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DC2Error, FileFormatError
+from ..trust import outside_range
 from .base import MotionEstimate
 from .decorrelation import PatchGrid, patch_grid, reversal_signs, sequence_signs, turn_costs
 from .hybrid import HybridEstimator
@@ -381,14 +382,14 @@ class SpeckleNetEstimator(HybridEstimator):
                     "depth setting"]
         if cal:
             return []
-        # uncalibrated: the pixel size of the training sweeps, with learned.input_warnings' margins
-        # (0.8x the smallest, 1.25x the largest). The network reads native pixels: coarser ones do not
-        # resolve the speckle it learned from (a 59 % drift rate on 0.51 mm pixels, docs/results.md).
+        # uncalibrated: the pixel size of the training sweeps, with the margins of every range check
+        # (trust.outside_range). The network reads native pixels: coarser ones do not resolve the
+        # speckle it learned from (a 59 % drift rate on 0.33-0.51 mm pixels, docs/results-uncalibrated.md).
         rng = self.provenance.get("pixel_spacing_mm_range")
         if rng and len(rng) == 2:
             lo, hi = float(rng[0]), float(rng[1])
             sp = [float(v) for v in sweep.spacing]
-            if min(sp) < 0.8 * lo or max(sp) > 1.25 * hi:
+            if outside_range(sp, lo, hi):
                 return [f"speckle-net: pixel spacing {[round(v, 3) for v in sp]} mm is outside the training range "
                         f"[{lo:.3g}, {hi:.3g}] mm: the motion estimate may be biased (calibrate it on your probe: "
                         "dc2 calibrate --base)"]
