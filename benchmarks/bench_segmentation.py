@@ -51,6 +51,15 @@ def run(quick: bool) -> list[dict]:
                      "note": "the same at the network's resolution, no resize back (what reconstruct uses: "
                              "compound_masks interpolates in its splat)"})
     torch.set_num_threads(threads)
+    from dataclasses import replace
+
+    from dc2core.segmentation.frames import texture_map
+
+    tcfg = cfg if cfg.texture_mm is not None else replace(cfg, texture_mm=(1.0, 2.0))
+    s = best_time(lambda: texture_map(sweep.frames, sweep.spacing, tcfg, sweep.field), 1 if quick else 3)
+    rows.append({"name": "texture_map (the opt-in texture channel)", "value": 1000 * s / t, "unit": "ms/frame",
+                 "target": "", "note": f"texture_mm {tcfg.texture_mm}, {t} frames of 480x640 (0.2 mm pixels), "
+                                       "field known; included above when the model has the channel"})
     x = torch.zeros(32, cfg.in_channels, cfg.size, cfg.size)
     with torch.inference_mode():
         s = best_time(lambda: model.net(x), 1 if quick else 3)

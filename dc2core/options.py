@@ -76,6 +76,18 @@ def nonnegative_float(v) -> float:
     return _float_above(v, zero_ok=True)
 
 
+def positive_float_pair(v) -> tuple[float, float]:
+    """``"A,B"`` (or a pair) -> two finite numbers > 0."""
+    parts = v.split(",") if isinstance(v, str) else v
+    try:
+        a, b = (float(x) for x in parts)
+    except (TypeError, ValueError):
+        raise ValueError(f"must be two numbers > 0 as A,B, got {v!r}") from None
+    if not all(math.isfinite(x) and x > 0 for x in (a, b)):
+        raise ValueError(f"must be two finite numbers > 0 as A,B, got {v!r}")
+    return a, b
+
+
 def device_name(v) -> str:
     s = str(v)
     head, _, idx = s.partition(":")
@@ -119,6 +131,7 @@ POS_INT = argparse_type(positive_int)
 NONNEG_INT = argparse_type(nonnegative_int)
 POS_FLOAT = argparse_type(positive_float)
 NONNEG_FLOAT = argparse_type(nonnegative_float)
+POS_FLOAT_PAIR = argparse_type(positive_float_pair)
 
 
 def _opt(default, flag: str | None, help: str, rule=None, **cli) -> Any:

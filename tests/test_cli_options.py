@@ -15,6 +15,7 @@ RULES = {  # rule -> values it must refuse
     o.NONNEG_INT: ["-1", "2.5", "x"],
     o.POS_FLOAT: ["0", "-0.5", "nan", "inf", "x"],
     o.NONNEG_FLOAT: ["-0.1", "nan", "x"],
+    o.POS_FLOAT_PAIR: ["1", "0,2", "1,-2", "1,nan", "x,y", "1,2,3"],
 }
 #: The least each command needs besides the option under test (nothing is read: parsing fails first).
 REQUIRED = {

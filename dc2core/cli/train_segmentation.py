@@ -1,7 +1,7 @@
 """dc2 train-segmentation: train the per-frame prostate segmentation network."""
 from __future__ import annotations
 
-from ..options import NONNEG_FLOAT, NONNEG_INT, POS_FLOAT, POS_INT, argparse_type, device_name
+from ..options import NONNEG_FLOAT, NONNEG_INT, POS_FLOAT, POS_FLOAT_PAIR, POS_INT, argparse_type, device_name
 
 NAME = "train-segmentation"
 HELP = "train the 2D prostate segmentation network on a masked (e.g. simulated) dataset"
@@ -14,7 +14,7 @@ DESCRIPTION = (
     "fine-tune that model (e.g. the bundled one) instead: its architecture and weights are kept."
 )
 #: The architecture options and the SegConfig field each one sets (taken from --init's file when given).
-ARCH_FLAGS = (("--size", "size"), ("--context", "context"), ("--channels", "channels"))
+ARCH_FLAGS = (("--size", "size"), ("--context", "context"), ("--channels", "channels"), ("--texture-mm", "texture_mm"))
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -43,6 +43,10 @@ def configure(p) -> None:
                         "with --init, the model's)")
     p.add_argument("--channels", type=_ints, default=None,
                    help="UNet widths per level, comma-separated (default 16,32,64,128,256; with --init, the model's)")
+    p.add_argument("--texture-mm", type=POS_FLOAT_PAIR, default=None, metavar="SMOOTH,WINDOW",
+                   help="one more input channel: the centre frame's tissue texture at native resolution (the "
+                        "local standard deviation over WINDOW mm of log(1 + gray level) smoothed over SMOOTH mm; "
+                        "e.g. 1,2; docs/segmentation.md); default: none (with --init, the model's)")
     p.add_argument("--batch-size", type=POS_INT, default=16)
     p.add_argument("--lr", type=POS_FLOAT, default=1e-3, help="Adam learning rate (cosine-decayed)")
     p.add_argument("--samples-per-epoch", type=POS_INT, default=None, help="frames per epoch (default: all training frames)")
@@ -62,6 +66,11 @@ def configure(p) -> None:
     p.add_argument("--rim-attenuation", action=argparse.BooleanOptionalAction, default=AugmentConfig.rim_attenuation,
                    help="augmentation: pull the bright rim just outside the true mask (the capsule line) towards "
                         f"the local background (default {on(AugmentConfig.rim_attenuation)})")
+    p.add_argument("--texture-contrast", action=argparse.BooleanOptionalAction,
+                   default=AugmentConfig.texture_contrast,
+                   help="augmentation, models with --texture-mm: scale the texture channel inside the true mask by a "
+                        f"random factor, steadier or rougher than the surroundings (default "
+                        f"{on(AugmentConfig.texture_contrast)})")
     p.add_argument("--zoom", type=NONNEG_FLOAT, default=AugmentConfig.zoom, metavar="Z",
                    help=f"augmentation: random zoom in [1 - Z, 1 + Z] (default {AugmentConfig.zoom})")
     p.add_argument("--shift", type=NONNEG_FLOAT, default=AugmentConfig.shift, metavar="F",
@@ -94,6 +103,7 @@ def run(args) -> int:
                          samples_per_epoch=args.samples_per_epoch, max_minutes=args.max_minutes,
                          temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma,
                          augment=AugmentConfig(gland_contrast=args.gland_contrast, rim_attenuation=args.rim_attenuation,
+                                               texture_contrast=args.texture_contrast,
                                                zoom=args.zoom, shift=args.shift, ramp=args.depth_ramp))
     except ValueError as e:
         from ..errors import DC2Error
@@ -131,7 +141,7 @@ def _init_config(args):
     for flag, field in ARCH_FLAGS:
         given, have = getattr(args, field), getattr(cfg, field)
         if given is not None and given != have:
-            show = (lambda v: ",".join(map(str, v))) if field == "channels" else str
+            show = lambda v: ",".join(map(str, v)) if isinstance(v, tuple) else str(v)  # noqa: E731
             raise DC2Error(f"{flag} {show(given)} disagrees with the --init model {args.init}, whose {field} is "
                            f"{show(have)}; the architecture comes from --init (drop {flag})")
     return cfg

@@ -41,6 +41,10 @@ class AugmentConfig:
     rim_attenuation: bool = False  # label-conditioned: pull the capsule rim towards the background (off:
     #                               measured to move the predicted boundary outwards, docs/segmentation.md)
     p_rim: float = 0.5            # probability of a rim attenuation
+    texture_contrast: bool = True  # label-conditioned, texture models only: scale the texture channel
+    #                               inside the (soft) mask, so the gland is not learnt as "the steadier tissue"
+    p_texture_contrast: float = 0.6
+    texture_factor: tuple[float, float] = (0.5, 2.0)  # its factor, log-uniform in this range
     rim_px: int = 3               # the rim: this many pixels outside the mask boundary
     background_px: float = 4.0    # Gaussian sigma of the local background (and rim) means, pixels
 
@@ -48,10 +52,11 @@ class AugmentConfig:
         if not 0 <= self.zoom < 1 or not 0 <= self.shift <= 1 or not 0 <= self.ramp < 2:
             raise ValueError(f"need 0 <= zoom < 1, 0 <= shift <= 1 and 0 <= ramp < 2 (a gain that stays positive); "
                              f"got zoom {self.zoom}, shift {self.shift}, ramp {self.ramp}")
-        lo, hi = self.contrast
-        if not 0 < lo <= hi:
-            raise ValueError(f"contrast must be a range 0 < low <= high, got {self.contrast}")
-        for name in ("p_contrast", "p_rim"):
+        for name in ("contrast", "texture_factor"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name} must be a range 0 < low <= high, got {getattr(self, name)}")
+        for name in ("p_contrast", "p_rim", "p_texture_contrast"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
         if self.rim_px < 1 or not self.edge_px > 0 or not self.background_px > 0:
@@ -59,11 +64,12 @@ class AugmentConfig:
                              f"{self.edge_px}, {self.background_px}")
 
 
-def sample_augment(cfg: AugmentConfig, batch: int, generator) -> dict:
+def sample_augment(cfg: AugmentConfig, batch: int, generator, *, texture: bool = False) -> dict:
     """Random parameters for ``batch`` samples, drawn from a ``torch.Generator``.
 
     The global parameters are drawn first, in a fixed order; then, for each label-conditioned
     part that is on, its own draws (a part that is off draws nothing and leaves a neutral value).
+    ``texture``: the model has a texture channel; only then is its contrast drawn (last).
     """
     import torch
 
@@ -89,12 +95,25 @@ def sample_augment(cfg: AugmentConfig, batch: int, generator) -> dict:
     if cfg.rim_attenuation:
         on = u(batch) < cfg.p_rim
         out["rim"] = torch.where(on, u(batch), torch.zeros(batch))
+    out["texture_contrast"] = torch.ones(batch)
+    if texture and cfg.texture_contrast:
+        lo, hi = math.log(cfg.texture_factor[0]), math.log(cfg.texture_factor[1])
+        on = u(batch) < cfg.p_texture_contrast
+        out["texture_contrast"] = torch.where(on, torch.exp(lo + (hi - lo) * u(batch)), torch.ones(batch))
     out["edge_px"], out["rim_px"], out["background_px"] = float(cfg.edge_px), int(cfg.rim_px), float(cfg.background_px)
     return out
 
 
-def apply_augment(x, y, params: dict, *, clip: float):
-    """Apply ``params`` to x (B, C, S, S) normalised frames and y (B, 1, S, S) float masks."""
+def apply_augment(x, y, params: dict, *, clip: float, texture: bool = False):
+    """Apply ``params`` to x (B, C, S, S) normalised frames and y (B, 1, S, S) float masks.
+
+    ``texture``: x's last channel is a :func:`.frames.texture_map` (a model with ``texture_mm``).
+    It is flipped, zoomed and shifted with the frames, scaled inside the soft mask by
+    ``texture_contrast`` (drawn by ``sample_augment(..., texture=True)``), and scaled by the gamma
+    (the spread of the gray level's log under ``I ** gamma``). Gain, depth ramp, gland contrast
+    and noise leave it as it is: the first three multiply the gray level, which shifts its log and
+    leaves the local spread (nearly) unchanged, and the noise is below the smoothing.
+    """
     import torch
     import torch.nn.functional as F
 
@@ -111,6 +130,9 @@ def apply_augment(x, y, params: dict, *, clip: float):
         grid = F.affine_grid(theta, (b, c, s, s), align_corners=False)
         x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         y = (F.grid_sample(y, grid, mode="bilinear", padding_mode="zeros", align_corners=False) >= 0.5).float()
+    if texture:
+        tex = x[:, -1:]
+        x = x[:, :-1]
     x = label_intensity(x, y, params)
     depth = (torch.arange(s, dtype=x.dtype) / max(s - 1, 1) - 0.5)[None, None, :, None]
     x = x * params["gain"][:, None, None, None] * (1 + params["ramp"][:, None, None, None] * depth)
@@ -118,7 +140,13 @@ def apply_augment(x, y, params: dict, *, clip: float):
     x = clip * (x / clip) ** params["gamma"][:, None, None, None]
     g = torch.Generator().manual_seed(params["seed"])
     x = x + params["noise"][:, None, None, None] * torch.randn(x.shape, generator=g)
-    return x.clamp(0, clip), y
+    x = x.clamp(0, clip)
+    if texture:
+        tc = params.get("texture_contrast")
+        if tc is not None and bool((tc != 1).any()):
+            tex = label_intensity(tex, y, {"contrast": tc, "edge_px": params["edge_px"]})
+        x = torch.cat([x, (tex * params["gamma"][:, None, None, None]).clamp(0, clip)], dim=1)
+    return x, y
 
 
 def label_intensity(x, y, params: dict):

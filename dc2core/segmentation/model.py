@@ -12,6 +12,7 @@ metadata key ``"dc2"`` holds JSON ``{"format": "dc2-segmentation", "version": 1,
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,11 @@ class SegConfig:
         clip: upper clip of normalised intensities.
         members: networks of this architecture whose probabilities are averaged (an ensemble
             made by :func:`ensemble_segmentation_models`); 1 = a single network.
+        texture_mm: ``(smooth, window)`` mm: one more input channel, the centre frame's tissue
+            texture at native resolution (:func:`.frames.texture_map`: the local standard
+            deviation, over a Gaussian window of ``window`` mm, of ``log(1 + gray level)``
+            smoothed over ``smooth`` mm); None (the default, the bundled model and every model
+            before it): no such channel.
     """
 
     size: int = 96
@@ -58,9 +64,15 @@ class SegConfig:
     percentile: float = 99.0
     clip: float = 2.0
     members: int = 1
+    texture_mm: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        if self.texture_mm is not None:
+            tex = tuple(float(v) for v in self.texture_mm)
+            if len(tex) != 2 or not all(math.isfinite(v) and v > 0 for v in tex):
+                raise ValueError(f"texture_mm must be two positive mm values (smooth, window), got {self.texture_mm!r}")
+            object.__setattr__(self, "texture_mm", tex)
         object.__setattr__(self, "strides", tuple(int(s) for s in self.strides))
         if int(self.size) < 8:
             raise ValueError(f"size must be >= 8 pixels, got {self.size}")
@@ -83,13 +95,17 @@ class SegConfig:
 
     @property
     def in_channels(self) -> int:
-        return 2 * int(self.context) + 1
+        return 2 * int(self.context) + 1 + (1 if self.texture_mm is not None else 0)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["channels"], d["strides"] = list(self.channels), list(self.strides)
         if d["members"] == 1:
             del d["members"]  # a single network's header stays what older versions wrote and read
+        if d["texture_mm"] is None:
+            del d["texture_mm"]  # likewise
+        else:
+            d["texture_mm"] = list(d["texture_mm"])
         return d
 
     @classmethod

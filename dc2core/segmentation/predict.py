@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frames import neighbour_windows, normalise_frames, resize_back, resize_frames, sweep_scale
+from .frames import normalise_frames, resize_back, resize_frames, stack_input, sweep_scale, texture_map
 from .model import SegmentationModel
 
 #: Default Gaussian sigma (frames) of the smoothing of probabilities along the sweep. Chosen on
@@ -133,23 +133,24 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
     cfg = model.config
     t = sweep.n_frames
     x = network_input(sweep.frames, cfg, sweep.field)
+    tex = texture_map(sweep.frames, sweep.spacing, cfg, sweep.field) if cfg.texture_mm is not None else None
     small = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
     if progress is not None:
         progress.stage("segment", total=t)
     if model.net is None:  # ONNX Runtime (dc2core.onnx_inference)
         for start in range(0, t, batch_size):
             idx = np.arange(start, min(t, start + batch_size))
-            logits = model.onnx.run(neighbour_windows(x, idx, cfg.context), threads=threads)[:, 0]
+            logits = model.onnx.run(stack_input(x, idx, cfg, tex), threads=threads)[:, 0]
             small[idx] = 0.5 * (1.0 + np.tanh(0.5 * logits))  # the sigmoid, without overflow
             if progress is not None:
                 progress.update(int(idx[-1]) + 1, t)
     else:
-        _torch_probabilities(model, x, small, batch_size, progress)
+        _torch_probabilities(model, x, tex, small, batch_size, progress)
     small = smooth_along_sweep(small, temporal_sigma or 0.0)
     return FrameProbabilities(np.clip(small, 0.0, 1.0, out=small), sweep.shape, sweep.field)
 
 
-def _torch_probabilities(model: SegmentationModel, x, small, batch_size: int, progress) -> None:
+def _torch_probabilities(model: SegmentationModel, x, tex, small, batch_size: int, progress) -> None:
     from ..runtime import setup_torch
 
     torch = setup_torch()
@@ -161,7 +162,7 @@ def _torch_probabilities(model: SegmentationModel, x, small, batch_size: int, pr
         with torch.inference_mode():
             for start in range(0, t, batch_size):
                 idx = np.arange(start, min(t, start + batch_size))
-                batch = torch.from_numpy(neighbour_windows(x, idx, cfg.context)).to(dev)
+                batch = torch.from_numpy(stack_input(x, idx, cfg, tex)).to(dev)
                 small[idx] = torch.sigmoid(net(batch))[:, 0].float().cpu().numpy()
                 if progress is not None:
                     progress.update(int(idx[-1]) + 1, t)

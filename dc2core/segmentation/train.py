@@ -29,7 +29,7 @@ from ..errors import DC2Error, SweepError
 from ..io.manifest import REQUIRED_COLUMNS, SPLITS
 from ..io.manifest import read_manifest as _read_manifest
 from .augment import AugmentConfig, apply_augment, sample_augment
-from .frames import neighbour_windows, normalise_frames, resize_frames, resize_masks, sweep_scale
+from .frames import normalise_frames, resize_frames, resize_masks, stack_input, sweep_scale, texture_map
 from .metrics import dice_counts, frame_dice, summarise
 from .model import (SegConfig, SegmentationModel, fine_tuning_start, load_segmentation_model,
                     new_segmentation_model, save_segmentation_model)
@@ -213,19 +213,21 @@ def _check_sets(train_set: list, val_set: list, test_set: list) -> None:
 # ---- data caching ---------------------------------------------------------------------------------
 
 def _cache(sweeps: list, cfg: SegConfig):
-    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8), normalised in chunks."""
+    """Sweeps -> list of (x (T,S,S) float32 normalised, y (T,S,S) uint8, texture (T,S,S) float32 or
+    None), normalised in chunks."""
     out = []
     for s in sweeps:
         scale = sweep_scale(s.frames, cfg, s.field)
         x = np.concatenate([resize_frames(normalise_frames(s.frames[i:i + 256], cfg, scale=scale), cfg.size)
                             for i in range(0, s.n_frames, 256)])
-        out.append((x, resize_masks(s.masks, cfg.size)))
+        tex = texture_map(s.frames, s.spacing, cfg, s.field) if cfg.texture_mm is not None else None
+        out.append((x, resize_masks(s.masks, cfg.size), tex))
     return out
 
 
 def _frame_index(cache: list) -> np.ndarray:
     """(N, 2) int64 (sweep k, frame t) of every cached training frame, in order."""
-    return np.array([(k, t) for k, (x, _) in enumerate(cache) for t in range(x.shape[0])], dtype=np.int64)
+    return np.array([(k, t) for k, (x, *_) in enumerate(cache) for t in range(x.shape[0])], dtype=np.int64)
 
 
 # ---- the run's state and the epoch loop -----------------------------------------------------------
@@ -310,10 +312,12 @@ def _train_epoch(run: _Run, cache: list, index: np.ndarray, cfg: SegConfig, tc: 
         progress.stage(f"epoch {epoch}/{tc.epochs}", total=run.steps_per_epoch)
     for step in range(run.steps_per_epoch):
         sel = index[order[step * tc.batch_size:(step + 1) * tc.batch_size]]
-        xb = np.concatenate([neighbour_windows(cache[k][0], t[None], cfg.context) for k, t in sel]).astype(np.float32)
+        xb = np.concatenate([stack_input(cache[k][0], t[None], cfg, cache[k][2]) for k, t in sel]).astype(np.float32)
         yb = np.stack([cache[k][1][t] for k, t in sel])[:, None].astype(np.float32)
         x, y = torch.from_numpy(xb), torch.from_numpy(yb)
-        x, y = apply_augment(x, y, sample_augment(tc.augment, len(sel), run.gen), clip=cfg.clip)
+        texture = cfg.texture_mm is not None
+        x, y = apply_augment(x, y, sample_augment(tc.augment, len(sel), run.gen, texture=texture), clip=cfg.clip,
+                             texture=texture)
         run.opt.zero_grad(set_to_none=True)
         loss = run.loss_fn(net(x.to(run.dev)), y.to(run.dev))
         if not torch.isfinite(loss):

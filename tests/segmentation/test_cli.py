@@ -48,6 +48,36 @@ def test_cli_switches_the_label_augmentation(tmp_path, capsys):
     assert rc == 2 and "exists already" in capsys.readouterr().err
 
 
+def test_cli_trains_a_texture_model_and_keeps_it_when_fine_tuning(tmp_path, capsys):
+    data = masked_dataset(tmp_path / "data")
+    out = tmp_path / "run"
+    base = ["--epochs", "1", "--batch-size", "4", "--threads", "1", "--progress-format", "none"]
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--size", "32", "--channels", "4,8,16",
+               "--texture-mm", "1,2.5", "--no-texture-contrast", *base])
+    assert rc == 0
+    from dc2core.segmentation import load_segmentation_model
+
+    m = load_segmentation_model(out / "best.safetensors")
+    assert m.config.texture_mm == (1.0, 2.5) and m.config.in_channels == 4
+    assert m.provenance["augment"]["texture_contrast"] is False
+    capsys.readouterr()
+    # fine-tuning keeps the channel; a disagreeing --texture-mm is refused before any data is read
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(tmp_path / "ft"), "--init",
+               str(out / "best.safetensors"), "--texture-mm", "1,2", *base])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--texture-mm 1.0,2.0 disagrees" in err and "1.0,2.5" in err and not (tmp_path / "ft").exists()
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(tmp_path / "ft"), "--init",
+               str(out / "best.safetensors"), *base])
+    assert rc == 0 and load_segmentation_model(tmp_path / "ft" / "best.safetensors").config.texture_mm == (1.0, 2.5)
+    for bad in ("1", "0,2", "a,b", "1,-2"):
+        try:
+            rc = main(["train-segmentation", "--data", str(data), "--out", str(tmp_path / "bad"), "--texture-mm", bad,
+                       "--progress-format", "none"])
+        except SystemExit as e:  # argparse's usage error
+            rc = e.code
+        assert rc == 2 and "must be two" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
 def test_cli_reports_bad_input(tmp_path, capsys):
     rc = main(["train-segmentation", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--progress-format", "none"])
     assert rc == 2 and "manifest.csv" in capsys.readouterr().err
