@@ -3,8 +3,7 @@
 Network: MONAI's ``UNet`` (2D, residual units, batch norm), rebuilt in plain torch by :mod:`.unet`;
 ``in_channels = 2*context+1`` frames (t-context .. t+context, edges replicated) resized to
 ``size x size``, plus one texture channel when ``texture_mm`` is set; one output channel: the
-prostate logit. A few hundred thousand to a million
-parameters: a few MB.
+prostate logit. A few hundred thousand to a million parameters: a few MB.
 
 Checkpoint: one safetensors file. The tensors are the network's ``state_dict``; the header
 metadata key ``"dc2"`` holds JSON ``{"format": "dc2-segmentation", "version": 1,
