@@ -14,7 +14,8 @@ DESCRIPTION = (
     "fine-tune that model (e.g. the bundled one) instead: its architecture and weights are kept."
 )
 #: The architecture options and the SegConfig field each one sets (taken from --init's file when given).
-ARCH_FLAGS = (("--size", "size"), ("--context", "context"), ("--channels", "channels"), ("--texture-mm", "texture_mm"))
+ARCH_FLAGS = (("--size", "size"), ("--context", "context"), ("--context-step", "context_step"), ("--channels", "channels"),
+              ("--texture-mm", "texture_mm"))
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -41,6 +42,9 @@ def configure(p) -> None:
     p.add_argument("--context", type=NONNEG_INT, default=None,
                    help="neighbouring frames each side as extra channels (default 1: frames t-1, t, t+1; "
                         "with --init, the model's)")
+    p.add_argument("--context-step", type=POS_INT, default=None, metavar="FRAMES",
+                   help="frames between those neighbours (default 1, adjacent frames; e.g. --context 2 "
+                        "--context-step 3: t-6, t-3, t, t+3, t+6; with --init, the model's)")
     p.add_argument("--channels", type=_ints, default=None,
                    help="UNet widths per level, comma-separated (default 16,32,64,128,256; with --init, the model's)")
     p.add_argument("--texture-mm", type=POS_FLOAT_PAIR, default=None, metavar="SMOOTH,WINDOW",

@@ -63,13 +63,14 @@ def resize_masks(masks: np.ndarray, size: int) -> np.ndarray:
     return (resize_frames(masks.astype(np.float32), size) >= 0.5).astype(np.uint8)
 
 
-def neighbour_windows(x: np.ndarray, index: np.ndarray, context: int) -> np.ndarray:
-    """(T, S, S) frames, (B,) indices -> (B, 2*context+1, S, S): frames t-context .. t+context.
+def neighbour_windows(x: np.ndarray, index: np.ndarray, context: int, step: int = 1) -> np.ndarray:
+    """(T, S, S) frames, (B,) indices -> (B, 2*context+1, S, S): frames t-context*step .. t+context*step,
+    every ``step`` frames.
 
     Indices beyond the sweep's ends are clamped (the first/last frame repeats).
     """
     index = np.asarray(index, dtype=np.int64)
-    offsets = np.arange(-context, context + 1)
+    offsets = np.arange(-context, context + 1) * int(step)
     idx = np.clip(index[:, None] + offsets[None, :], 0, x.shape[0] - 1)
     return x[idx]
 
@@ -167,7 +168,7 @@ def texture_map(frames: np.ndarray, spacing, cfg: SegConfig, field: np.ndarray |
 def stack_input(x: np.ndarray, index: np.ndarray, cfg: SegConfig, texture: np.ndarray | None = None) -> np.ndarray:
     """The network's (B, in_channels, S, S) input for frames ``index``: :func:`neighbour_windows`
     of ``x``, then (a model with ``texture_mm``) the frame's own :func:`texture_map` channel."""
-    win = neighbour_windows(x, index, cfg.context)
+    win = neighbour_windows(x, index, cfg.context, cfg.context_step)
     if cfg.texture_mm is None:
         return win
     if texture is None:

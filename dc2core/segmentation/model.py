@@ -1,7 +1,8 @@
 """The per-frame prostate segmentation network and its checkpoint file.
 
 Network: MONAI's ``UNet`` (2D, residual units, batch norm), rebuilt in plain torch by :mod:`.unet`;
-``in_channels = 2*context+1`` frames (t-context .. t+context, edges replicated) resized to
+``in_channels = 2*context+1`` frames (t-context*step .. t+context*step, every ``context_step``
+frames, edges replicated) resized to
 ``size x size``, plus one texture channel when ``texture_mm`` is set; one output channel: the
 prostate logit. A few hundred thousand to a million parameters: a few MB.
 
@@ -39,6 +40,8 @@ class SegConfig:
     Attributes:
         size: frames are resized to (size, size) pixels (anisotropic resize of the whole frame).
         context: neighbouring frames each side used as extra input channels (0 = single frame).
+        context_step: frames between those neighbours (1, the default: adjacent frames, t-1, t,
+            t+1; 3 with context 2: t-6, t-3, t, t+3, t+6, a view farther along the sweep).
         channels: UNet feature widths per level.
         strides: UNet down-sampling strides (len(channels) - 1 of them).
         num_res_units: residual units per UNet block.
@@ -57,6 +60,7 @@ class SegConfig:
 
     size: int = 96
     context: int = 1
+    context_step: int = 1
     channels: tuple[int, ...] = (16, 32, 64, 128, 256)
     strides: tuple[int, ...] = (2, 2, 2, 2)
     num_res_units: int = 1
@@ -78,6 +82,8 @@ class SegConfig:
             raise ValueError(f"size must be >= 8 pixels, got {self.size}")
         if int(self.context) < 0:
             raise ValueError(f"context must be >= 0 frames, got {self.context}")
+        if int(self.context_step) < 1:
+            raise ValueError(f"context_step must be >= 1 frame, got {self.context_step}")
         if len(self.channels) < 2 or len(self.strides) != len(self.channels) - 1:
             raise ValueError(f"need >= 2 channels and len(strides) == len(channels) - 1, "
                              f"got channels={self.channels}, strides={self.strides}")
@@ -102,6 +108,8 @@ class SegConfig:
         d["channels"], d["strides"] = list(self.channels), list(self.strides)
         if d["members"] == 1:
             del d["members"]  # a single network's header stays what older versions wrote and read
+        if d["context_step"] == 1:
+            del d["context_step"]  # likewise
         if d["texture_mm"] is None:
             del d["texture_mm"]  # likewise
         else:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from seg_testlib import masked_dataset
 from dc2core.cli import main
 
@@ -95,3 +97,32 @@ def test_cli_help_is_light():
                         "import sys; from dc2core.cli import train_segmentation as t; "
                         "print('torch' in sys.modules)"], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "False"
+
+
+def test_cli_trains_a_model_with_a_context_step_and_segments_with_it(tmp_path, capsys):
+    data = masked_dataset(tmp_path / "data")
+    out = tmp_path / "run"
+    base = ["--epochs", "1", "--batch-size", "4", "--threads", "1", "--progress-format", "none"]
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(out), "--size", "32", "--channels", "4,8,16",
+               "--context", "2", "--context-step", "3", *base])
+    assert rc == 0
+    from dc2core.io import read_sweep
+    from dc2core.segmentation import load_segmentation_model, predict_probabilities
+
+    m = load_segmentation_model(out / "best.safetensors")
+    assert (m.config.context, m.config.context_step, m.config.in_channels) == (2, 3, 5)
+    row = next(p for p in sorted(data.rglob("*.mha")) if "_mask" not in p.name)
+    probs = np.asarray(predict_probabilities(m, read_sweep(row)))
+    assert probs.ndim == 3 and np.isfinite(probs).all() and 0 <= probs.min() and probs.max() <= 1
+    capsys.readouterr()
+    rc = main(["train-segmentation", "--data", str(data), "--out", str(tmp_path / "ft"), "--init",
+               str(out / "best.safetensors"), "--context-step", "2", *base])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--context-step 2 disagrees" in err and not (tmp_path / "ft").exists()
+    for bad in ("0", "-1", "x"):
+        try:
+            rc = main(["train-segmentation", "--data", str(data), "--out", str(tmp_path / "bad"), "--context-step", bad,
+                       "--progress-format", "none"])
+        except SystemExit as e:  # argparse's usage error
+            rc = e.code
+        assert rc == 2 and not (tmp_path / "bad").exists()

@@ -59,6 +59,24 @@ def test_neighbour_windows_replicate_ends():
     np.testing.assert_array_equal(neighbour_windows(x, np.array([1]), 0)[:, :, 0, 0], [[1]])
 
 
+def test_neighbour_windows_with_a_step():
+    x = np.arange(10, dtype=np.float32)[:, None, None] * np.ones((10, 2, 2), np.float32)
+    w = neighbour_windows(x, np.array([0, 5, 9]), 2, 3)  # t-6, t-3, t, t+3, t+6, ends clamped
+    np.testing.assert_array_equal(w[:, :, 1, 1], [[0, 0, 0, 3, 6], [0, 2, 5, 8, 9], [3, 6, 9, 9, 9]])
+
+
+def test_context_step_config():
+    from dc2core.segmentation import SegConfig
+
+    cfg = SegConfig(context=2, context_step=3)
+    assert cfg.in_channels == 5 and cfg.to_dict()["context_step"] == 3
+    assert SegConfig.from_dict(cfg.to_dict()) == cfg
+    assert "context_step" not in SegConfig().to_dict()  # older models' headers are written as before
+    assert SegConfig.from_dict(SegConfig().to_dict()).context_step == 1
+    with pytest.raises(ValueError, match="context_step"):
+        SegConfig(context_step=0)
+
+
 def test_normalisation_known_answer(tiny_config):
     frames = np.zeros((2, 10, 10), np.uint8)
     frames[:, :, 5:] = 100  # percentile 99 inside the field = 100
