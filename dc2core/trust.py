@@ -27,11 +27,13 @@ MAX_DRIFT_P90_MM = 10.0
 #: ... or this fraction of the sweep length.
 MAX_DRIFT_P90_FRACTION = 0.35
 #: The segmentation is hesitant when its mean margin |2p - 1| inside the gland is below this ...
-#: (0.69: chosen for the bundled (fourth) segmentation model on the even-index patients of 110 simulated
+#: (0.69: chosen for the fourth bundled segmentation model on the even-index patients of 110 simulated
 #: sweeps of eight appearance families and a second probe, `python -m benchmarks.segmentation_families
 #: --records FAMILIES.json WIDE.json`; on the odd-index half it flags the 5 sweeps with 3D Dice < 0.7
 #: and none of the 50 others; 2 of the 102 good sweeps are flagged in all: docs/segmentation.md,
-#: "Appearance families". The third model's value was 0.67: retune when the model changes)
+#: "Appearance families". The third model's value was 0.67: retune when the model changes. Kept for
+#: the fifth model, which has one sweep below 0.7 of the 110 (margin 0.74, not flagged) and none to
+#: tune on in the even half; its good sweeps' margins start at 0.78)
 MIN_SEG_MARGIN = 0.69
 #: ... or when fewer than this fraction of frames show a gland (kept at 0.1 by the same measurement:
 #: the fraction follows the sweep's coverage of the gland, 0.57-1.0 of the frames there, more than
