@@ -21,7 +21,10 @@ from typing import Any
 from ..errors import ModelError
 
 FORMAT = "dc2-segmentation"
-VERSION = 1
+#: The newest file version this dc2 reads. Version 2: the config may hold ``context_step`` and
+#: ``texture_mm``, which a version-1 reader would ignore (it would feed adjacent frames to a model
+#: trained on frames farther apart). A file that uses neither is still written as version 1.
+VERSION = 2
 #: Where the bundled model lives (may be absent in a fresh clone).
 BUNDLED = Path(__file__).resolve().parent.parent / "weights" / "prostate_seg.safetensors"
 #: ``dc2core.checkpoint.FORMAT``, spelt here so that loading a segmentation model stays light.
@@ -244,11 +247,19 @@ def save_segmentation_model(model: SegmentationModel, path: str | Path, *, overw
 
     prov = dict(model.provenance)
     prov.update(provenance or {})
-    header = {"format": FORMAT, "version": VERSION, "config": model.config.to_dict(), "provenance": prov}
+    header = {"format": FORMAT, "version": file_version(model.config), "config": model.config.to_dict(),
+              "provenance": prov}
     state = {k: v.detach().cpu().contiguous() for k, v in model.net.state_dict().items()}
     with atomic_file(path, overwrite=overwrite) as tmp:
         save_file(state, str(tmp), metadata={"dc2": json.dumps(header)})
     return Path(path)
+
+
+def file_version(cfg: SegConfig) -> int:
+    """The lowest file version that describes ``cfg``: 2 when it uses a key added after version 1
+    (``context_step`` other than 1, ``texture_mm``), so that an older dc2 refuses the file instead
+    of misreading it; 1 otherwise."""
+    return 2 if cfg.context_step != 1 or cfg.texture_mm is not None else 1
 
 
 def _config_of(meta: dict, path) -> tuple[SegConfig, dict]:

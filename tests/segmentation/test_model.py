@@ -86,6 +86,31 @@ def test_checkpoint_round_trip(tmp_path, tiny_config):
     assert header["format"] == "dc2-segmentation" and header["config"]["size"] == 32
 
 
+def test_file_version_is_the_lowest_that_describes_the_model(tmp_path, tiny_config):
+    from dataclasses import replace
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    def version(path):
+        with safe_open(str(path), framework="pt") as f:
+            return json.loads(f.metadata()["dc2"])["version"]
+
+    plain = save_segmentation_model(new_segmentation_model(tiny_config), tmp_path / "plain.safetensors")
+    assert version(plain) == 1  # what older dc2 reads as before
+    stepped = replace(tiny_config, context=2, context_step=3)
+    path = save_segmentation_model(new_segmentation_model(stepped), tmp_path / "stepped.safetensors")
+    assert version(path) == 2  # an older dc2 refuses it instead of feeding adjacent frames
+    assert load_segmentation_model(path).config == stepped
+    with safe_open(str(path), framework="pt") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    header = json.loads(meta["dc2"])
+    header["version"] = 3
+    save_file(tensors, str(tmp_path / "future.safetensors"), metadata={"dc2": json.dumps(header)})
+    with pytest.raises(ModelError, match="version 3 is newer"):
+        load_segmentation_model(tmp_path / "future.safetensors")
+
+
 def test_save_refuses_to_overwrite(tmp_path, tiny_config):
     from dc2core.errors import OutputExistsError
 
