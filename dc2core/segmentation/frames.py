@@ -4,7 +4,8 @@ The same functions serve training and inference, so normalisation cannot drift a
 
 1. ``normalise_frames``: frames / ``sweep_scale`` (the sweep's p-th percentile inside the field), clipped.
 2. ``resize_frames``: (T, H, W) -> (T, S, S) (area interpolation when shrinking).
-3. ``neighbour_windows``: (T, S, S) -> (B, 2k+1, S, S) stacks t-k .. t+k, edges replicated.
+3. ``neighbour_windows``: (T, S, S) -> (B, 2k+1, S, S) stacks t-k*step .. t+k*step (every ``step``
+   frames, ``SegConfig.context_step``), edges replicated.
 4. ``resize_back``: (T, S, S) probabilities -> (T, H, W) bilinear, the original geometry.
 
 A model whose config has ``texture_mm`` also takes :func:`texture_map` of the centre frame, made

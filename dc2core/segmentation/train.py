@@ -310,12 +310,12 @@ def _train_epoch(run: _Run, cache: list, index: np.ndarray, cfg: SegConfig, tc: 
     losses = []
     if progress is not None:
         progress.stage(f"epoch {epoch}/{tc.epochs}", total=run.steps_per_epoch)
+    texture = cfg.texture_mm is not None
     for step in range(run.steps_per_epoch):
         sel = index[order[step * tc.batch_size:(step + 1) * tc.batch_size]]
         xb = np.concatenate([stack_input(cache[k][0], t[None], cfg, cache[k][2]) for k, t in sel]).astype(np.float32)
         yb = np.stack([cache[k][1][t] for k, t in sel])[:, None].astype(np.float32)
         x, y = torch.from_numpy(xb), torch.from_numpy(yb)
-        texture = cfg.texture_mm is not None
         x, y = apply_augment(x, y, sample_augment(tc.augment, len(sel), run.gen, texture=texture), clip=cfg.clip,
                              texture=texture)
         run.opt.zero_grad(set_to_none=True)
