@@ -250,7 +250,7 @@ def read_motion_csv(path) -> "object":
 def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, margin_study: dict,
                  n_study: dict, motions: dict | None, fig6_case: str | None, machine: str, times: dict,
                  command: str, dataset: dict | None = None, notes: str | None = None,
-                 fig7: list | None = None, new_rows=None) -> Path:
+                 fig7: list | None = None, new_rows=None, attribution: str | None = None) -> Path:
     """docs/results.md and docs/results/*.png from evaluation summaries (label -> summary.json dict)."""
     figdir = out.parent / out.stem
     figdir.mkdir(parents=True, exist_ok=True)
@@ -283,6 +283,11 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
         parts += ["## Table IV: per-DOF correlation", "",
                   "Pearson correlation over the frames of each test case between the true and predicted "
                   "inter-frame motion, mean±std over cases.", "", correlation_table(learned), ""]
+    if attribution:
+        parts += ["## Where the drift comes from", "",
+                  "Each row's estimate integrated again with one part of it replaced by the truth "
+                  "(`benchmarks.drift_attribution`; docs/evaluation.md, \"Where the drift comes from\").", "",
+                  attribution.strip(), ""]
     if margin_study or n_study:
         base = None
         if "DCL-Net" in table1:

@@ -378,12 +378,21 @@ def main(argv=None) -> int:
         except Exception as e:  # noqa: BLE001 - a picture must not cost the tables (no EGL, a huge grid)
             print(f"[benchmark] Fig. 7 left out: {type(e).__name__}: {e}", file=sys.stderr)
             fig7 = []
+    attribution = None
+    if table1 and man.exists():
+        from benchmarks.drift_attribution import attribution_section
+        from dc2core.errors import DC2Error
+
+        try:
+            attribution = attribution_section(work / "data", {lab: work / "eval" / key(p["table1"][lab]) for lab in table1})
+        except DC2Error as e:  # a missing or foreign motion file must not cost the tables
+            print(f"[benchmark] the drift attribution left out: {e}", file=sys.stderr)
     from benchmarks.run import machine
 
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
                  command="python -m benchmarks.paper_tables " + shlex.join(sys.argv[1:] if argv is None else argv),
-                 dataset=ds, notes=notes, fig7=fig7, new_rows=NEW_ROWS)
+                 dataset=ds, notes=notes, fig7=fig7, new_rows=NEW_ROWS, attribution=attribution)
     print(f"[benchmark] wrote {args.out}", file=sys.stderr)
     return 0
 

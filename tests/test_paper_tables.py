@@ -89,10 +89,11 @@ def test_write_report_with_figures(results, tmp_path):
                           ablation={(True, True, True): results[pt.REFERENCE]}, margin_study=margin, n_study=nstudy,
                           motions=motions, fig6_case="c0", machine="test machine",
                           times={"simulate": {"seconds": 3600, "command": "dc2 simulate-dataset"}},
-                          command="python -m benchmarks.paper_tables", dataset={"train": "4 cases"})
+                          command="python -m benchmarks.paper_tables", dataset={"train": "4 cases"},
+                          attribution="| estimator | as estimated |\n|---|---|\n| x | 1.0 |\n")
     text = out.read_text()
     for s in ("## Table I", "## Table III", "## Table IV", "## Fig. 4", "## Fig. 5", "## Fig. 6", "test machine",
-              "1.00 h", "simulated", "train 4 cases"):
+              "1.00 h", "simulated", "train 4 cases", "## Where the drift comes from\n", "| x | 1.0 |"):
         assert s in text, s
     for png in ("fig4_margin_frames.png", "fig5_correlation.png", "fig6_motion.png"):
         assert (tmp_path / "results" / png).stat().st_size > 1000

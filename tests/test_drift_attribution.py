@@ -1,0 +1,101 @@
+"""benchmarks.drift_attribution: each DOF and each sweep's totals of an estimate put right in turn,
+on a `dc2 evaluate` folder written by the real command on a tiny dataset."""
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import drift_attribution as da
+from dc2core.geometry import integrate
+from dc2core.sweep import Sweep
+
+
+def tilt_sweep(n=14, lever=30.0, seed=0):
+    """(n-1, 6) motions of a tilt about an axis ``lever`` mm above the origin, with some jitter."""
+    rng = np.random.default_rng(seed)
+    p = np.zeros((n - 1, 6))
+    p[:, 3] = -0.4 + 0.05 * rng.normal(size=n - 1)
+    p[:, 2] = lever * np.radians(p[:, 3])
+    p[:, 0] = 0.02 * rng.normal(size=n - 1)
+    return p
+
+
+def test_effective_lever_of_a_pure_tilt():
+    assert da.effective_lever_mm(tilt_sweep(lever=42.0)) == pytest.approx(42.0)
+    flat = np.zeros((10, 6))
+    flat[:, 2] = 0.2
+    assert np.isnan(da.effective_lever_mm(flat))  # no tilt: no lever
+
+
+def test_columns_put_right_what_they_name():
+    true = tilt_sweep(lever=20.0)
+    est = true.copy()
+    est[:, 3] *= 1.5  # the tilt 50 % too large, everything else right
+    r = da.attribute_case(true, est, spacing=(0.4, 0.4), frame_shape=(200, 160))["drift_rate_percent"]
+    assert r["as estimated"] > 5.0
+    for k in ("ax", "out-of-plane", "ax total", "tz + ax totals"):
+        assert r[k] == pytest.approx(0.0, abs=1e-6), k
+    assert r["tz"] == pytest.approx(r["as estimated"]) and r["in-plane"] == pytest.approx(r["as estimated"])
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    """A 4-sweep dataset (2 train, 2 test) and `dc2 evaluate --method linear` on it."""
+    from dc2core.cli import main
+    from dc2core.io import write_plus_metafile
+
+    root = tmp_path_factory.mktemp("attr")
+    rng = np.random.default_rng(3)
+    lines = ["case,patient,split,path"]
+    for k, split in enumerate(["train", "train", "test", "test"]):
+        poses = integrate(tilt_sweep(lever=15.0 + 10 * k, seed=k))
+        frames = rng.integers(0, 255, size=(len(poses), 40, 32), dtype=np.uint8)
+        write_plus_metafile(Sweep(frames, (0.5, 0.5), poses=poses, name=f"c{k}"), root / f"c{k}.igs.mha")
+        lines.append(f"c{k},p{k},{split},c{k}.igs.mha")
+    (root / "manifest.csv").write_text("\n".join(lines) + "\n")
+    out = root / "eval"
+    assert main(["evaluate", "--method", "linear", "--data", str(root), "--out", str(out), "--no-plots",
+                 "--progress-format", "none"]) == 0
+    return root, out
+
+
+def test_on_an_evaluation_folder(evaluated, tmp_path, capsys):
+    data, ev = evaluated
+    md = tmp_path / "a.md"
+    assert da.main(["--data", str(data), "--eval", str(ev), f"Linear (N = 2)={ev}", "--out", str(md)]) == 0
+    res = json.loads(md.with_suffix(".json").read_text())[0]
+    cases = {c["case"]: c for c in json.loads((ev / "cases.json").read_text())}
+    assert sorted(r["case"] for r in res["cases"]) == sorted(cases) == ["c2", "c3"]
+    for r in res["cases"]:  # integrated again as estimated: the evaluation's own drift rate
+        assert r["drift_rate_percent"]["as estimated"] == pytest.approx(cases[r["case"]]["drift_rate_percent"], rel=1e-4)  # CSV: 6 digits
+        assert r["lever_true_mm"] == pytest.approx(15.0 + 10 * int(r["case"][1:]), rel=1e-6)
+        assert r["drift_rate_percent"]["out-of-plane"] < r["drift_rate_percent"]["as estimated"]
+    # linear motion: one lever, the training mean's, for every sweep
+    assert res["lever_estimated_mm"][0] == pytest.approx(res["lever_estimated_mm"][1])
+    assert "| linear |" in md.read_text() and "| linear |" in capsys.readouterr().out
+    assert "| Linear (N = 2) |" in md.read_text()
+
+
+def test_the_benchmark_report_section(evaluated, tmp_path):
+    """paper_tables' section: its rows' labels; a row without motion files is left out."""
+    data, ev = evaluated
+    text = da.attribution_section(data, {"Linear Motion": ev, "Not run": tmp_path / "none"})
+    assert "| Linear Motion |" in text and "Not run" not in text
+    assert da.attribution_section(data, {"Not run": tmp_path / "none"}) == ""
+
+
+def test_bad_folders_fail_with_a_message(evaluated, tmp_path, capsys):
+    data, ev = evaluated
+    assert da.main(["--data", str(data), "--eval", str(tmp_path)]) == 2
+    assert "not a `dc2 evaluate` output folder" in capsys.readouterr().err
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "manifest.csv").write_text("case,patient,split,path\nzz,p,test,zz.igs.mha\n")
+    assert da.main(["--data", str(other), "--eval", str(ev)]) == 2
+    assert "case c2 is not in" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    (bad / "motion").mkdir(parents=True)
+    (bad / "cases.json").write_text(json.dumps([{"case": "c2"}]))
+    (bad / "motion" / "c2.csv").write_text("a,b\n1,2\n")
+    assert da.main(["--data", str(data), "--eval", str(bad)]) == 2
+    assert "expected the columns" in capsys.readouterr().err
