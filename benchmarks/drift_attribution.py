@@ -152,6 +152,15 @@ def value_range(v: np.ndarray) -> list[float]:
     return [float(v.min()), float(v.max())] if v.size else [float("nan"), float("nan")]
 
 
+def fmt(v: float, digits: int = 2) -> str:
+    return "n/a" if not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def span(r: list[float]) -> str:
+    """A [min, max] range as text, "n/a" when there is none (an estimate without tilt)."""
+    return "n/a" if not np.isfinite(r).all() else f"{r[0]:.1f} to {r[1]:.1f}"
+
+
 def tilt_ratios(result: dict) -> np.ndarray:
     """Per-sweep estimated / true tilt totals of one :func:`attribute` result (NaN: under 1 degree)."""
     return np.array([c["tilt_total_ratio"] for c in result["cases"]], dtype=np.float64)
@@ -181,7 +190,7 @@ def markdown(results: list[dict], data: Path) -> str:
     lines += ["", "Effective lever of the sweeps (mm above the image's origin, `sum(tz) / sum(ax)`), and the tilt total "
               "(estimated `sum(ax)` over the true one, per sweep; r: its correlation over the sweeps with the "
               f"first estimator's, {first}):", "",
-              "| estimator | lever, true: min-max | lever, estimated: min-max | lever: r (true, estimated) | "
+              "| estimator | lever, true: range | lever, estimated: range | lever: r (true, estimated) | "
               "tilt total ratio: mean ± std | tilt total ratio: r with the first |", "|---|---|---|---|---|---|"]
     ref = tilt_ratios(results[0]) if results else None
     for r in results:
@@ -189,9 +198,10 @@ def markdown(results: list[dict], data: Path) -> str:
         ok = np.isfinite(q) & np.isfinite(ref)
         rr = float(np.corrcoef(q[ok], ref[ok])[0, 1]) if ok.sum() >= 3 and np.ptp(q[ok]) > 0 and np.ptp(ref[ok]) > 0 \
             else float("nan")
-        lines.append(f"| {r['label']} | {r['lever_true_mm'][0]:.1f}-{r['lever_true_mm'][1]:.1f} | "
-                     f"{r['lever_estimated_mm'][0]:.1f}-{r['lever_estimated_mm'][1]:.1f} | {r['lever_correlation']:.2f} | "
-                     f"{np.nanmean(q):.2f} ± {np.nanstd(q):.2f} | {rr:.2f} |")
+        fq = q[np.isfinite(q)]
+        ratio = f"{fq.mean():.2f} ± {fq.std():.2f}" if fq.size else "n/a"
+        lines.append(f"| {r['label']} | {span(r['lever_true_mm'])} | {span(r['lever_estimated_mm'])} | "
+                     f"{fmt(r['lever_correlation'])} | {ratio} | {fmt(rr)} |")
     return "\n".join(lines) + "\n"
 
 
