@@ -40,7 +40,9 @@ def configure(p):
     src.add_argument("--model", help="motion estimator file to evaluate (.safetensors network or fitted .json)")
     src.add_argument("--method", choices=sorted(FITTED_KINDS), help="classical estimator, fitted on split=train")
     p.add_argument("--data", required=True, help="dataset folder holding manifest.csv")
-    p.add_argument("--split", default="test", help="split to evaluate (default test)")
+    p.add_argument("--split", default="test",
+                   help="split to evaluate (default test; all: every case of the manifest, for a set made only to "
+                        "test on; not with --method, which is fitted on split=train)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--label", default=None, help="method name written in the results (default from --model/--method)")
     p.add_argument("--stride", type=pos_int, default=1, help="sliding-window stride of a network (default 1)")
@@ -76,7 +78,7 @@ def load_case(row: dict):
 def split_rows(rows: list[dict], split: str, data_dir) -> list[dict]:
     from ..errors import DC2Error
 
-    sel = [r for r in rows if r["split"] == split]
+    sel = list(rows) if split == "all" else [r for r in rows if r["split"] == split]
     if not sel:
         have = sorted({r["split"] for r in rows})
         raise DC2Error(f"the manifest has no case in split {split!r} (splits: {', '.join(have) or 'none'})",
@@ -202,6 +204,7 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
+    from ..errors import DC2Error
     from ..evaluation import evaluate_sweep
     from ..geometry import poses_to_params
     from ..uncertainty import find_drift_model, fit_drift_model, propagate
@@ -211,6 +214,9 @@ def run(args) -> int:
 
     progress = Progress(args.progress_format)
     rows = read_manifest(args.data)
+    if args.method and args.split == "all":
+        raise DC2Error(f"--split all with --method {args.method} would score the training sweeps it is fitted on: "
+                       "give a split, or a --model fitted elsewhere", path=f"{args.data}/manifest.csv")
     test_rows = split_rows(rows, args.split, args.data)
     if args.max_cases:
         test_rows = test_rows[: args.max_cases]

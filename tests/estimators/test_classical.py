@@ -267,6 +267,27 @@ def test_evaluate_perfect_estimate_scores_zero(dataset):
     assert m["volume_error_cc"] == pytest.approx(0, abs=1e-9) and m["corr_tz"] == pytest.approx(1.0)
 
 
+def test_evaluate_split_all(dataset, tmp_path, capsys):
+    """--split all scores every case of the manifest; with --method (fitted on split=train) it
+    would score the sweeps it was fitted on, so it is refused and nothing is written."""
+    from dc2core.cli import main
+
+    fitted = tmp_path / "fit"
+    assert main(["evaluate", "--method", "linear", "--data", str(dataset), "--out", str(fitted), "--no-plots",
+                 "--progress-format", "none"]) == 0
+    out = tmp_path / "all"
+    assert main(["evaluate", "--model", str(fitted / "estimator.json"), "--data", str(dataset), "--split", "all",
+                 "--out", str(out), "--no-plots", "--progress-format", "none"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_cases"] == 4 and summary["split"] == "all"
+    assert sorted(p.name for p in (out / "motion").iterdir()) == [f"case{k}.csv" for k in range(4)]
+    capsys.readouterr()
+    assert main(["evaluate", "--method", "linear", "--data", str(dataset), "--split", "all",
+                 "--out", str(tmp_path / "refused"), "--progress-format", "none"]) == 2
+    assert "--split all with --method linear" in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
+
+
 def test_evaluate_rejects_missing_split_and_manifest(dataset, tmp_path):
     from dc2core.cli import main
 
