@@ -85,6 +85,10 @@ def _run(args) -> int:
         if key in m:
             print(f"         {key:<20} {m[key]:8.3f} {unit}")
     print(f"         sweep length        {rec.report['sweep_length_mm']:8.2f} mm (estimated)")
+    from .report import sweep_angle_deg
+
+    print(f"         sweep angle         {rec.report['sweep_angle_deg']:8.2f} deg (estimated), "
+          f"{sweep_angle_deg(sweep.poses):.2f} deg (true)")
     if rec.report["prostate_volume_cc"] is not None:
         print(f"         prostate volume     {rec.report['prostate_volume_cc']:8.2f} cc (estimated), "
               f"{gt_seg.sum() * np.prod(gt.grid.spacing) / 1000:.2f} cc (ground-truth reconstruction)")

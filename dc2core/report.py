@@ -10,6 +10,9 @@ complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/fi
 - ``compounding``: the :class:`~dc2core.compounding.CompoundConfig` used;
 - ``segmentation`` (``source``, ``prostate_volume_cc``) or null, and ``prostate_volume_cc``;
 - ``sweep_length_mm``: path length of the frame centre along the trajectory used;
+- ``sweep_angle_deg``: the rotation between the first and the last frame along it (for a sweep
+  that tilts about one axis, how far it tilted in all: the number a sensorless estimate gets most
+  wrong, docs/results.md "Where the drift comes from");
 - ``trajectory``: ``"estimated"`` (with ``motion_estimator``: what estimated it) or ``"tracked"``;
 - ``warnings``, ``timings_s`` (read, load_model, motion, compound, segmentation, evaluate, write,
   total; ``segmentation`` is the wall time the segmentation adds to the volume's; where its
@@ -29,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["base_report", "sweep_length_mm", "frame_centre_mm", "write_trajectory_csv", "write_outputs", "OutputWriter"]
+__all__ = ["base_report", "sweep_length_mm", "sweep_angle_deg", "frame_centre_mm", "write_trajectory_csv", "write_outputs", "OutputWriter"]
 
 
 def frame_centre_mm(sweep) -> np.ndarray:
@@ -43,6 +46,12 @@ def sweep_length_mm(poses: np.ndarray, point_image_mm: np.ndarray) -> float:
     """Path length (mm) of one image point (x, y, 0) carried by (T, 4, 4) poses."""
     p = poses[:, :3, :3] @ np.asarray(point_image_mm, float) + poses[:, :3, 3]
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def sweep_angle_deg(poses: np.ndarray) -> float:
+    """Rotation angle (deg) from the first to the last of (T, 4, 4) poses' orientations."""
+    r = poses[0, :3, :3].T @ poses[-1, :3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def base_report(command: str, sweep, poses, volume, seg, compound_config, warnings) -> dict:
@@ -64,6 +73,7 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
         "frame_shape": list(sweep.shape),
         "pixel_spacing_mm": list(sweep.spacing),
         "sweep_length_mm": sweep_length_mm(poses, frame_centre_mm(sweep)),
+        "sweep_angle_deg": sweep_angle_deg(poses),
         "volume": {
             "size": [int(s) for s in volume.grid.size],
             "spacing_mm": [float(s) for s in volume.grid.spacing],

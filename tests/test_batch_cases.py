@@ -93,3 +93,16 @@ def test_trajectory_csv_round_trip(tmp_path):
 def test_sweep_length_known_answer():
     poses = g.integrate(np.tile([0, 0, 0.5, 0, 0, 0], (20, 1)))
     assert sweep_length_mm(poses, [3.0, 4.0, 0.0]) == pytest.approx(10.0)
+
+
+def test_sweep_angle_of_a_tilt():
+    """report.json's sweep_angle_deg: the rotation from the first to the last frame (a tilt of
+    30 degrees about x in 20 steps, whatever the translation; 0 for a translation)."""
+    from dc2core.geometry import integrate
+    from dc2core.report import sweep_angle_deg
+
+    p = np.zeros((20, 6))
+    p[:, 3], p[:, 2] = 1.5, 0.4
+    assert sweep_angle_deg(integrate(p)) == pytest.approx(30.0, abs=1e-6)
+    p[:, 3] = 0.0
+    assert sweep_angle_deg(integrate(p)) == pytest.approx(0.0, abs=1e-6)

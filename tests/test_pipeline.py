@@ -118,6 +118,12 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     rows = {row.split(",")[0]: row for row in (out / "manifest.csv").read_text().splitlines()[1:]}
     assert ",ok," in rows["good"] and ",failed," in rows["broken"]
     assert (out / "good" / "volume.nii.gz").is_file() and not (out / "broken").exists()
+    import csv
+
+    with open(out / "manifest.csv", newline="") as f:
+        good = {r["case"]: r for r in csv.DictReader(f)}["good"]
+    angle = json.loads((out / "good" / "report.json").read_text())["sweep_angle_deg"]
+    assert float(good["sweep_angle_deg"]) == pytest.approx(angle, abs=0.01)
     stamp = (out / "good" / "report.json").stat().st_mtime_ns
     r = run_dc2("batch", src, "--out", out, "--model", tiny_model, "--no-segmentation")
     assert r.returncode == 1 and "1 already done" in r.stdout
@@ -222,6 +228,10 @@ def test_a_calibrated_estimator_reports_its_drift_band_and_trust(sweep_file, tmp
     assert rep["trust"]["verdict"] in ("ok", "doubtful")
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["trust"] == rep["trust"]["verdict"] and summary["final_drift_mm_p90"] > 0
+    from dc2core.report import sweep_angle_deg  # the whole tilt of the trajectory written
+
+    assert rep["sweep_angle_deg"] == pytest.approx(sweep_angle_deg(csv[:, 1:17].reshape(-1, 4, 4)), abs=1e-4)
+    assert rep["sweep_angle_deg"] > 0 and summary["sweep_angle_deg"] == pytest.approx(rep["sweep_angle_deg"], abs=0.05)
     if rep["trust"]["verdict"] == "doubtful":
         assert "dc2: trust: doubtful: " in r.stderr
 

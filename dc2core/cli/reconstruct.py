@@ -50,6 +50,7 @@ def print_summary(args, rec) -> None:
     r = rec.report
     print_trust(r, args.progress_format)
     summary = {"out": str(rec.out_dir), "frames": r["frames"], "sweep_length_mm": round(r["sweep_length_mm"], 2),
+               "sweep_angle_deg": round(r["sweep_angle_deg"], 1),
                "prostate_volume_cc": r["prostate_volume_cc"], "trust": r["trust"]["verdict"],
                "seconds": round(r["timings_s"]["total"], 2)}
     if r.get("uncertainty"):
