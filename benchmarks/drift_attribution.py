@@ -51,13 +51,18 @@ def read_motion(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(true, estimated) (T-1, 6) motions of one ``motion/CASE.csv`` of ``dc2 evaluate``."""
     from dc2core.errors import FileFormatError
 
+    if not Path(path).is_file():
+        raise FileFormatError("no such motion file (was the evaluation interrupted?)", path=path)
     with open(path) as f:
         header = f.readline().strip().split(",")
     want = [f"{w}_{d}" for w in ("true", "pred") for d in ("tx", "ty", "tz", "ax", "ay", "az")]
     if header != want:
         raise FileFormatError(f"expected the columns {','.join(want)}, got {','.join(header)}", path=path)
-    a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    if a.shape[0] < 2 or not np.isfinite(a).all():
+    try:
+        a = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as e:
+        raise FileFormatError(f"unreadable motion rows ({e})", path=path) from None
+    if a.shape[0] < 2 or a.shape[1] != 12 or not np.isfinite(a).all():
         raise FileFormatError(f"{a.shape[0]} rows of motion (at least 2 finite ones needed)", path=path)
     return a[:, :6], a[:, 6:]
 
@@ -95,8 +100,8 @@ def attribute_case(true, est, *, spacing, frame_shape) -> dict:
     drift = {k: trajectory_metrics(t_poses, integrate(m), spacing=spacing, frame_shape=frame_shape)["drift_rate_percent"]
              for k, m in variants(true, est).items()}
     ta = true[:, 3].sum()
-    return {"drift_rate_percent": drift, "true_std": [float(v) for v in true.std(axis=0)], "lever_true_mm": effective_lever_mm(true),
-            "lever_estimated_mm": effective_lever_mm(est),
+    return {"drift_rate_percent": drift, "true_std": [float(v) for v in true.std(axis=0)],
+            "lever_true_mm": effective_lever_mm(true), "lever_estimated_mm": effective_lever_mm(est),
             "tilt_total_ratio": float(est[:, 3].sum() / ta) if abs(ta) >= 1.0 else float("nan")}
 
 
@@ -131,7 +136,10 @@ def attribute(eval_dir: Path, geometry: SweepGeometry, label: str | None = None)
     cases_path = eval_dir / "cases.json"
     if not cases_path.is_file():
         raise DC2Error(f"{eval_dir} is not a `dc2 evaluate` output folder (no cases.json)")
-    cases = [c["case"] for c in json.loads(cases_path.read_text())]
+    try:
+        cases = [c["case"] for c in json.loads(cases_path.read_text())]
+    except (ValueError, TypeError, KeyError) as e:
+        raise DC2Error(f"{cases_path}: not the case list `dc2 evaluate` writes ({type(e).__name__}: {e})") from None
     rows = []
     for case in cases:
         true, est = read_motion(eval_dir / "motion" / f"{case}.csv")

@@ -99,3 +99,9 @@ def test_bad_folders_fail_with_a_message(evaluated, tmp_path, capsys):
     (bad / "motion" / "c2.csv").write_text("a,b\n1,2\n")
     assert da.main(["--data", str(data), "--eval", str(bad)]) == 2
     assert "expected the columns" in capsys.readouterr().err
+    (bad / "motion" / "c2.csv").unlink()
+    assert da.main(["--data", str(data), "--eval", str(bad)]) == 2
+    assert "no such motion file" in capsys.readouterr().err
+    (bad / "cases.json").write_text("{not json")
+    assert da.main(["--data", str(data), "--eval", str(bad)]) == 2
+    assert "not the case list" in capsys.readouterr().err
