@@ -191,9 +191,10 @@ def markdown(results: list[dict], data: Path) -> str:
         lines.append(f"| {r['label']} | " + " | ".join(f"{r['mean_drift_rate_percent'][k]:.1f}" for k in COLUMNS) + " |")
     if results:
         sd = np.mean([c["true_std"] for c in results[0]["cases"]], axis=0)
+        units = ("mm",) * 3 + ("deg",) * 3
+        signal = ", ".join(f"{n} {v:.3f} {u}" for n, v, u in zip(("tx", "ty", "tz", "ax", "ay", "az"), sd, units))
         lines += ["", "The true inter-frame motion's std over the gaps (mean over the sweeps), the signal each DOF's "
-                  "correlation (Table IV) is about: " + ", ".join(
-                      f"{n} {v:.3f} {u}" for n, v, u in zip(("tx", "ty", "tz", "ax", "ay", "az"), sd, ("mm",) * 3 + ("deg",) * 3)) + "."]
+                  f"correlation (Table IV) is about: {signal}."]
     first = results[0]["label"] if results else ""
     lines += ["", "Effective lever of the sweeps (mm above the image's origin, `sum(tz) / sum(ax)`), and the tilt total "
               "(estimated `sum(ax)` over the true one, per sweep; r: its correlation over the sweeps with the "

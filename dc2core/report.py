@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["base_report", "sweep_length_mm", "sweep_angle_deg", "frame_centre_mm", "write_trajectory_csv", "write_outputs", "OutputWriter"]
+__all__ = ["base_report", "sweep_length_mm", "sweep_angle_deg", "frame_centre_mm", "write_trajectory_csv",
+           "write_outputs", "OutputWriter"]
 
 
 def frame_centre_mm(sweep) -> np.ndarray:

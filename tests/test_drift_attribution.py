@@ -67,7 +67,8 @@ def test_on_an_evaluation_folder(evaluated, tmp_path, capsys):
     cases = {c["case"]: c for c in json.loads((ev / "cases.json").read_text())}
     assert sorted(r["case"] for r in res["cases"]) == sorted(cases) == ["c2", "c3"]
     for r in res["cases"]:  # integrated again as estimated: the evaluation's own drift rate
-        assert r["drift_rate_percent"]["as estimated"] == pytest.approx(cases[r["case"]]["drift_rate_percent"], rel=1e-4)  # CSV: 6 digits
+        want = cases[r["case"]]["drift_rate_percent"]
+        assert r["drift_rate_percent"]["as estimated"] == pytest.approx(want, rel=1e-4)  # the CSV has 6 digits
         assert r["lever_true_mm"] == pytest.approx(15.0 + 10 * int(r["case"][1:]), rel=1e-6)
         assert r["drift_rate_percent"]["out-of-plane"] < r["drift_rate_percent"]["as estimated"]
     # linear motion: one lever, the training mean's, for every sweep

@@ -10,7 +10,8 @@ from dc2core.metrics import paired_ttest
 
 def write_eval(d, names, drift, dist):
     d.mkdir(parents=True)
-    rows = [{"case": n, "drift_rate_percent": float(a), "distance_error_mm": float(b)} for n, a, b in zip(names, drift, dist)]
+    rows = [{"case": n, "drift_rate_percent": float(a), "distance_error_mm": float(b)}
+            for n, a, b in zip(names, drift, dist)]
     (d / "cases.json").write_text(json.dumps(rows))
     return d
 
