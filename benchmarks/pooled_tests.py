@@ -63,7 +63,7 @@ def pooled_tables(rows: dict[str, list[Path]], focus: list[str]) -> str:
     bad = [f for f in focus if f not in results]
     if bad:
         raise DC2Error(f"--focus {bad[0]!r} is not a --row label")
-    sizes = [len(json.loads((Path(d) / "cases.json").read_text())) for d in rows[first]]
+    sizes = [sum(c.startswith(f"set{k}:") for c in names[first]) for k in range(len(rows[first]))]
     head = (f"{len(names[first])} test cases pooled from {len(sizes)} dataset(s) ({' + '.join(map(str, sizes))}); "
             "paired two-sided t-tests over them.")
     return "\n".join([head, "", metric_table(results, reference=focus[0] if focus else None), "",

@@ -45,6 +45,7 @@ def _run(args) -> int:
     from .io.itk import write_image
     from .progress import Progress
     from .pipeline import reconstruct
+    from .report import sweep_angle_deg
     from .runtime import setup_torch
     from .simulate import simulate_sweep
 
@@ -85,8 +86,6 @@ def _run(args) -> int:
         if key in m:
             print(f"         {key:<20} {m[key]:8.3f} {unit}")
     print(f"         sweep length        {rec.report['sweep_length_mm']:8.2f} mm (estimated)")
-    from .report import sweep_angle_deg
-
     print(f"         sweep angle         {rec.report['sweep_angle_deg']:8.2f} deg (estimated), "
           f"{sweep_angle_deg(sweep.poses):.2f} deg (true)")
     if rec.report["prostate_volume_cc"] is not None:
