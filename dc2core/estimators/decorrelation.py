@@ -12,7 +12,8 @@ import numpy as np
 from ..errors import DC2Error
 from .classical import fit_gaussian_curve
 
-__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "DepthCurve", "fit_plane_map", "smooth_gaps",
+__all__ = ["PatchGrid", "patch_grid", "compensated_correlations", "correlation_floor", "DepthCurve", "fit_plane_map",
+           "smooth_gaps",
            "turn_costs", "reversal_signs", "sequence_signs"]
 
 
@@ -91,6 +92,45 @@ def compensated_correlations(a, b, warp, grid: PatchGrid) -> np.ndarray:
         va, vb = float(pa @ pa), float(pb @ pb)
         if va > 1e-6 * pa.size and vb > 1e-6 * pb.size:  # a flat patch carries no speckle
             out[k] = float(pa @ pb) / math.sqrt(va * vb)
+    return out
+
+
+#: the lowest correlation floor :func:`correlation_floor` returns (a patch of noise alone)
+MIN_FLOOR = 0.05
+
+
+def correlation_floor(rho1, rho2) -> np.ndarray:
+    """(P,) each patch's correlation at zero elevational distance, from one sweep's correlations of
+    frames one and two apart.
+
+    Electronic noise, in-plane registration residuals and the frames' own quantisation keep the
+    correlation of a patch with the next frame below 1 however little the probe moved out of
+    plane, and by how much depends on the sweep: its gain, TGC and noise level, and on the depth
+    (the signal falls with attenuation, the noise does not). A curve calibrated on other sweeps
+    then reads that shortfall as elevational distance. With the Gaussian decorrelation of a
+    Gaussian elevational beam, ``rho_k = A exp(-k^2 u)`` for frames ``k`` apart at a locally
+    steady speed (``u`` the gap's squared distance over the beam's width), so
+    ``ln A = (4 ln rho_1 - ln rho_2) / 3``, with ``rho_1`` the geometric mean of the two gaps that
+    frames two apart span. ``A`` is that value's median over the sweep (robust to the turns and
+    jerks where the speed is not steady), clipped to [``MIN_FLOOR``, 1].
+
+    Args:
+        rho1: (G, P) correlations of consecutive frames (gap ``i``: frames ``i``, ``i + 1``).
+        rho2: (G - 1, P) correlations of frames two apart (``i``, ``i + 2``).
+
+    Returns:
+        (P,) floors; 1 where a patch has no usable pair (its correlations are NaN anyway).
+    """
+    r1, r2 = np.asarray(rho1, float), np.asarray(rho2, float)
+    if r1.ndim != 2 or r2.shape != (r1.shape[0] - 1, r1.shape[1]):
+        raise DC2Error(f"correlation_floor needs (G, P) and (G - 1, P) correlations, got {r1.shape} and {r2.shape}")
+    l1 = np.log(np.clip(r1, 1e-3, 1.0))
+    l2 = np.log(np.clip(r2, 1e-3, 1.0))
+    la = (2.0 * (l1[:-1] + l1[1:]) - l2) / 3.0  # NaN wherever a correlation is
+    ok = np.isfinite(la)
+    out = np.ones(r1.shape[1])
+    for p in np.nonzero(ok.any(0))[0]:
+        out[p] = math.exp(min(max(float(np.median(la[ok[:, p], p])), math.log(MIN_FLOOR)), 0.0))
     return out
 
 

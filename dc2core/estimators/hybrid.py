@@ -60,8 +60,8 @@ import numpy as np
 from ..errors import DC2Error
 from .base import MotionEstimate, motion_estimate, save_json
 from .classical import no_sweeps_error, plane_to_params, training_params
-from .decorrelation import (DepthCurve, PatchGrid, compensated_correlations, fit_plane_map, patch_grid, reversal_signs,
-                            smooth_gaps, turn_costs)
+from .decorrelation import (DepthCurve, PatchGrid, compensated_correlations, correlation_floor, fit_plane_map,
+                            patch_grid, reversal_signs, smooth_gaps, turn_costs)
 from .registration import (RegistrationConfig, params_to_warp, register_sweep, registration_warnings,
                            sweep_field)
 
@@ -82,6 +82,11 @@ class HybridEstimator:
             (:func:`~dc2core.estimators.decorrelation.reversal_signs`, with ``reversal_penalty``
             per turn and ``back_cost`` per gap going back, comparing frames up to ``turn_frames``
             either side of each frame); ``skip_curves`` are the depth rows' curves for frames two apart.
+        noise_floor: divide every patch's correlations by its floor, the correlation it would have
+            at zero elevational distance, measured on the sweep itself from frames one and two
+            apart (:func:`~dc2core.estimators.decorrelation.correlation_floor`): a sweep noisier or
+            less gained than the calibration's then does not read as faster. On for a new fit;
+            models saved without the key (calibrated on raw correlations) keep it off.
         curves: one :class:`DepthCurve` per depth row (after ``fit``).
         sign: +1 / -1, the calibration sweeps' dominant elevational direction.
         sign_agreement: fraction of calibration gaps moving that way.
@@ -104,6 +109,7 @@ class HybridEstimator:
     reversal_penalty: float = 10.0
     back_cost: float = 0.3
     turn_frames: int = 4
+    noise_floor: bool = True
     curves: list = field(default_factory=list)
     skip_curves: list = field(default_factory=list)
     sign: float = 1.0
@@ -127,7 +133,9 @@ class HybridEstimator:
     # -- measurements ------------------------------------------------------------------------
     def measure(self, sweep, *, progress=None) -> dict:
         """Registration and patch correlations of every gap: ``inplane`` (T-1, 3), ``rho``
-        (T-1, P), the :class:`PatchGrid` and the registration's ``failed`` gaps."""
+        (T-1, P), the :class:`PatchGrid`, the registration's ``failed`` gaps and each patch's
+        correlation ``floor`` (P,) (all ones without :attr:`noise_floor`; ``rho`` and the pairs'
+        correlations are divided by it)."""
         sweep.require_frames(2, why="motion estimation")
         fld = sweep_field(sweep)
         grid = patch_grid(fld, sweep.spacing, n_depths=self.n_depths, n_lateral=self.n_lateral,
@@ -147,9 +155,21 @@ class HybridEstimator:
                 for j in range(c - k, c + k):
                     a = a @ warps[j]
                 pairs[c - 1, k - 1] = compensated_correlations(f[c - k], f[c + k], a[:2], grid)
-        rho2 = pairs[:, 0] if k_max else np.zeros((0, len(grid.band)))
+        if k_max:
+            rho2 = pairs[:, 0]
+        elif self.noise_floor and g > 1:
+            rho2 = np.stack([compensated_correlations(f[i], f[i + 2], (warps[i] @ warps[i + 1])[:2], grid)
+                             for i in range(g - 1)])
+        else:
+            rho2 = np.zeros((0, len(grid.band)))
+        floor = np.ones(len(grid.band))
+        if self.noise_floor and g > 1:
+            floor = correlation_floor(rho, rho2)
+            rho, rho2, pairs = (np.minimum(r / floor, 1.0) for r in (rho, rho2, pairs))
+        if not k_max:
+            rho2 = np.zeros((0, len(grid.band)))
         return {"inplane": reg["params"], "rho": smooth_gaps(rho, self.smooth_gaps), "rho2": rho2, "pairs": pairs,
-                "grid": grid, "failed": reg["failed"]}
+                "grid": grid, "failed": reg["failed"], "floor": floor}
 
     def _distances(self, rho, grid: PatchGrid, curves=None):
         """(distance mm, calibrated error variance mm^2) of every patch of one or more gaps."""
@@ -314,6 +334,7 @@ class HybridEstimator:
         return motion_estimate(out, std=std, warnings=warnings,
                                details={"gaps_without_elevation": blind, "gaps_not_converged": meas["failed"],
                                         "patch_correlation": meas["rho"], "elevation_sign": signs,
+                                        "correlation_floor": meas.get("floor"),
                                         "turns": turns, **details})
 
     def _probe_warnings(self, sweep) -> list[str]:
@@ -328,12 +349,13 @@ class HybridEstimator:
 
     def describe(self) -> dict:
         d = self.to_dict()
-        return {k: d[k] for k in ("kind", "n_depths", "n_lateral", "patch_mm", "sign", "sign_agreement", "provenance")}
+        return {k: d[k] for k in ("kind", "n_depths", "n_lateral", "patch_mm", "noise_floor", "sign", "sign_agreement",
+                                  "provenance") if k in d}
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "registration": self.registration.to_dict(), "n_depths": self.n_depths,
                 "n_lateral": self.n_lateral, "patch_mm": self.patch_mm, "smooth_gaps": self.smooth_gaps,
-                "debias": self.debias, "detect_reversals": self.detect_reversals,
+                "debias": self.debias, "detect_reversals": self.detect_reversals, "noise_floor": self.noise_floor,
                 "reversal_penalty": self.reversal_penalty, "back_cost": self.back_cost, "turn_frames": self.turn_frames,
                 "skip_curves": [c.to_dict() for c in self.skip_curves],
                 "curves": [c.to_dict() for c in self.curves], "sign": self.sign, "sign_agreement": self.sign_agreement,
@@ -351,6 +373,7 @@ class HybridEstimator:
             raise DC2Error(f"a hybrid model needs the keys {keys}, missing {missing}")
         m = cls(registration=RegistrationConfig.from_dict(d.get("registration")), provenance=dict(d.get("provenance") or {}),
                 debias=bool(d.get("debias", False)), detect_reversals=bool(d.get("detect_reversals", False)),
+                noise_floor=bool(d.get("noise_floor", False)),
                 reversal_penalty=float(d.get("reversal_penalty", 10.0)), back_cost=float(d.get("back_cost", 0.3)),
                 turn_frames=int(d.get("turn_frames", 4)),
                 skip_curves=list(d.get("skip_curves", [])),

@@ -425,7 +425,7 @@ class SpeckleNetEstimator(HybridEstimator):
 
     def to_dict(self) -> dict:
         d = super().to_dict()
-        for k in ("curves", "skip_curves", "debias", "smooth_gaps"):
+        for k in ("curves", "skip_curves", "debias", "smooth_gaps", "noise_floor"):  # the hybrid's, unused here
             d.pop(k, None)
         d.update({"kind": self.kind, "patch_px": self.patch_px, "width": self.width, "context": self.context,
                   "weights": self.weights_file, "weights_sha256": self.weights_sha256, "reach_mm": self.reach_mm,

@@ -180,7 +180,7 @@ def _hybrid_like(base=None):
 
     return HybridEstimator() if base is None else HybridEstimator(
         registration=base.registration, n_depths=base.n_depths, n_lateral=base.n_lateral, patch_mm=base.patch_mm,
-        smooth_gaps=base.smooth_gaps, debias=base.debias)
+        smooth_gaps=base.smooth_gaps, debias=base.debias, noise_floor=base.noise_floor)
 
 
 def finetune_network(base, sweeps, out, *, epochs: int = 4, seed: int = 0, lr: float | None = None, device="cpu",

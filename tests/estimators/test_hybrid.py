@@ -6,7 +6,7 @@ from scipy import ndimage
 
 from dc2core.errors import DC2Error, SweepError
 from dc2core.estimators import FITTED_KINDS, HybridEstimator, fit_estimator, load_estimator
-from dc2core.estimators.decorrelation import DepthCurve, fit_plane_map, patch_grid
+from dc2core.estimators.decorrelation import MIN_FLOOR, DepthCurve, correlation_floor, fit_plane_map, patch_grid
 from dc2core.geometry import integrate, params_to_matrix
 from dc2core.sweep import Sweep
 
@@ -221,3 +221,47 @@ def test_turning_back_is_found_from_frames_around_the_turn(volume, hybrid):
     assert (blind.params[:, 2] > 0).all() and blind.details["turns"] == []
     true_end = p[:, 2].sum()
     assert abs(est.params[:, 2].sum() - true_end) < 0.3 * abs(blind.params[:, 2].sum() - true_end)
+
+
+def test_correlation_floor_recovers_a_known_floor():
+    """rho_k = A exp(-k^2 u) for frames k apart at a steady speed: the floor is A, whatever u."""
+    a = np.array([0.95, 0.6, 0.3, 0.01])
+    u = np.array([0.02, 0.3, 0.1, 0.05])
+    g = 30
+    rho1 = np.tile(a * np.exp(-u), (g, 1))
+    rho2 = np.tile(a * np.exp(-4 * u), (g - 1, 1))
+    rho1[5, 1] = rho2[7, 1] = np.nan  # a flat patch now and then is left out
+    rho1[:, 2] = np.nan  # a patch that is never usable
+    floor = correlation_floor(rho1, rho2)
+    assert floor[:2] == pytest.approx(a[:2], rel=1e-9)
+    assert floor[2] == 1.0
+    assert floor[3] == pytest.approx(MIN_FLOOR)  # clipped: a patch of noise alone
+    with pytest.raises(DC2Error, match="correlation_floor"):
+        correlation_floor(rho1, rho2[:-1])
+
+
+def test_noise_floor_keeps_a_noisy_sweep_at_its_speed(volume, calibration, hybrid):
+    """Electronic noise the calibration sweeps did not have lowers every correlation: read as
+    distance, the sweep looks faster than it went. The floor measured on the sweep removes that."""
+    p = np.zeros((20, 6))
+    p[:, 2] = 0.15
+    s = sweep_of(volume, p)
+    noisy = s.with_(frames=s.frames + np.random.default_rng(3).normal(0, 15, s.frames.shape).astype(np.float32),
+                    poses=None)
+    plain = HybridEstimator(**SMALL, noise_floor=False).fit(calibration)
+    assert hybrid.noise_floor and not plain.noise_floor
+    fast = plain.predict(noisy).params[:, 2].mean()
+    est = hybrid.predict(noisy)
+    assert fast > 1.5 * 0.15
+    assert est.params[:, 2].mean() == pytest.approx(0.15, rel=0.25)
+    floor = est.details["correlation_floor"]
+    assert floor.shape == (len(patch_grid(np.ones(SHAPE, bool), SPACING, **SMALL).band),) and np.all(floor < 0.95)
+    # on the clean sweep the floor stays near 1
+    assert np.all(hybrid.predict(s.with_(poses=None)).details["correlation_floor"] > 0.9)
+
+
+def test_models_without_the_noise_floor_key_load_without_it(hybrid):
+    d = hybrid.to_dict()
+    assert d["noise_floor"] is True and HybridEstimator.from_dict(d).noise_floor
+    d.pop("noise_floor")
+    assert not HybridEstimator.from_dict(d).noise_floor  # calibrated on raw correlations before the option
