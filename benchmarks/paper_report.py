@@ -250,7 +250,8 @@ def read_motion_csv(path) -> "object":
 def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, margin_study: dict,
                  n_study: dict, motions: dict | None, fig6_case: str | None, machine: str, times: dict,
                  command: str, dataset: dict | None = None, notes: str | None = None,
-                 fig7: list | None = None, new_rows=None, attribution: str | None = None) -> Path:
+                 fig7: list | None = None, new_rows=None, attribution: str | None = None,
+                 pooled: str | None = None) -> Path:
     """docs/results.md and docs/results/*.png from evaluation summaries (label -> summary.json dict)."""
     figdir = out.parent / out.stem
     figdir.mkdir(parents=True, exist_ok=True)
@@ -277,6 +278,12 @@ def write_report(out: Path, *, config_name: str, table1: dict, ablation: dict, m
         parts += ["### The estimators of issue #13 against every row", "",
                   "Mean per-case difference (this row minus the other; negative: lower) and two-sided paired "
                   "t-test p-value over the test cases.", "", pvalue_table(table1, focus), ""]
+    if pooled:
+        parts += ["### Table I over both test sets", "",
+                  "Every row's model evaluated again on the second test set (patients of another seed, the same "
+                  "simulator settings; no model saw them), the two sets pooled (`benchmarks.pooled_tests`): "
+                  "the metrics, the paired t-tests, and on how many cases each focus row has the lower drift rate.",
+                  "", pooled.strip(), ""]
     if ablation:
         parts += ["## Table III: ablation", "", ablation_table(ablation), ""]
     if learned:

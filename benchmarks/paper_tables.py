@@ -9,7 +9,13 @@ folder to redo it):
    An interrupted training resumes from its ``last.pt``.
 3. ``dc2 evaluate`` of every method (and of the linear / decorrelation baselines) on the test
    patients.
-4. The report: ``docs/results.md`` and its figures (``docs/results/*.png``).
+4. A second test set (``second_test``: another seed of the same simulator settings, patients no
+   model was trained on; ``--no-second-test`` leaves it out): every Table I row's model (a
+   classical row's fitted ``estimator.json``, the same trained or calibrated files) is evaluated
+   again on all of its cases (``dc2 evaluate --split all``), and Table I's paired t-tests are
+   repeated over both test sets pooled (:mod:`benchmarks.pooled_tests`): 14 test patients leave a
+   real lead below significance when a few sweeps are very bad.
+5. The report: ``docs/results.md`` and its figures (``docs/results/*.png``).
 
 ``--config small`` is sized for a 2-core CPU (a few hours); ``--config paper`` uses the paper's
 preset and budget (a GPU). ``--report-only`` rebuilds the report from finished evaluations.
@@ -114,6 +120,10 @@ CONFIGS = {
         # and III about 1.5 h, the Fig. 4 study (8 more 3D runs) about 1.5 h more.
         "simulate": ["--patients", "96", "--frames", "80", "140", "--height", "240", "--width", "320",
                      "--workers", "2", "--seed", "2023", "--one-probe"],
+        # 24 more test patients, the same settings, another seed (simulation ~4 min; every Table I
+        # row evaluated on them ~20 min)
+        "second_test": ["--patients", "24", "--frames", "80", "140", "--height", "240", "--width", "320",
+                        "--workers", "2", "--seed", "4242", "--one-probe"],
         "epochs": 6,
         "model": {},
         "train": {"mirror_aug": 0.5},
@@ -196,11 +206,14 @@ class Steps:
         self.times_path.write_text(json.dumps(self.times, indent=1))
 
 
-def simulate(steps: Steps, cfg: dict) -> Path:
-    data = steps.work / "data"
-    done = steps.work / "data.DONE"
+def simulate(steps: Steps, cfg: dict, *, second: bool = False) -> Path:
+    """The dataset (``data/``), or with ``second`` the second test set (``data2/``, ``cfg["second_test"]``)."""
+    name, sim = ("data2", cfg["second_test"]) if second else ("data", cfg["simulate"])
+    data = steps.work / name
+    done = steps.work / f"{name}.DONE"
     if not done.exists():  # the simulator itself keeps the cases already complete
-        steps.dc2("simulate", ["simulate-dataset", "--out", str(data), "--progress-format", "none", *cfg["simulate"]])
+        steps.dc2("simulate_second" if second else "simulate",
+                  ["simulate-dataset", "--out", str(data), "--progress-format", "none", *sim])
         if not steps.dry:
             done.write_text("ok\n")
     return data
@@ -264,12 +277,37 @@ def source_of(steps: Steps, cfg: dict, data: Path, r, device: str) -> list[str]:
     return ["--model", str(train(steps, cfg, data, r, device))]
 
 
-def evaluate(steps: Steps, data: Path, key: str, source: list[str], device: str) -> Path:
-    out = steps.work / "eval" / key
+def evaluate(steps: Steps, data: Path, key: str, source: list[str], device: str, *, second: bool = False) -> Path:
+    """``dc2 evaluate`` of one row on the test split (``eval/KEY``), or with ``second`` on every
+    case of the second test set (``eval2/KEY``)."""
+    out = steps.work / ("eval2" if second else "eval") / key
     if not (out / "summary.json").exists():
-        steps.dc2(f"eval_{key}", ["evaluate", *source, "--data", str(data), "--out", str(out), "--overwrite",
-                                  "--label", key, "--device", device, "--progress-format", "none"])
+        steps.dc2(f"eval{'2' if second else ''}_{key}",
+                  ["evaluate", *source, "--data", str(data), "--out", str(out), "--overwrite", "--label", key,
+                   "--device", device, "--progress-format", "none", *(["--split", "all"] if second else [])])
     return out
+
+
+def second_source(steps: Steps, cfg: dict, data: Path, r, device: str) -> list[str]:
+    """The estimator arguments of a row on the second test set: the main evaluation's models (a
+    classical row's ``estimator.json``, fitted on the training split; the same network files)."""
+    if isinstance(r, str):
+        return ["--model", str(steps.work / "eval" / r / "estimator.json")]
+    return source_of(steps, cfg, data, r, device)
+
+
+def pooled_section(work: Path, table1: dict, rows: dict, focus: list[str]) -> str | None:
+    """Table I's paired t-tests over the test split and the second test set pooled (rows of
+    ``table1`` evaluated on both), or None where no row has both."""
+    from benchmarks.pooled_tests import pooled_tables
+
+    key = lambda r: r if isinstance(r, str) else r.name  # noqa: E731
+    both = {lab: [work / "eval" / key(rows[lab]), work / "eval2" / key(rows[lab])] for lab in table1
+            if (work / "eval2" / key(rows[lab]) / "cases.json").exists() and (work / "eval" / key(rows[lab]) / "cases.json").exists()}
+    focus = [f for f in focus if f in both]
+    if len(both) < 2 or not focus:
+        return None
+    return pooled_tables(both, focus)
 
 
 def _load(eval_dir: Path) -> dict | None:
@@ -297,6 +335,8 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=None, help="training epochs replacing the config's")
     ap.add_argument("--fig7-cases", type=int, default=2, help="test cases rendered for Fig. 7 (default 2)")
     ap.add_argument("--no-fig7", action="store_true", help="skip the Fig. 7 renderings")
+    ap.add_argument("--no-second-test", action="store_true",
+                    help="skip the second test set (Table I's rows again on the patients of another seed, pooled)")
     args = ap.parse_args(argv)
     cfg = dict(CONFIGS[args.config])
     if args.simulate_args is not None:
@@ -332,6 +372,11 @@ def main(argv=None) -> int:
                 continue
             seen.add(k)
             evaluate(steps, data, k, source_of(steps, cfg, data, r, device), device)
+        if cfg.get("second_test") and not args.no_second_test and rows:
+            data2 = simulate(steps, cfg, second=True)
+            for r in {(r if isinstance(r, str) else r.name): r for r in rows.values()}.values():
+                k = r if isinstance(r, str) else r.name
+                evaluate(steps, data2, k, second_source(steps, cfg, data, r, device), device, second=True)
     if args.dry_run:
         return 0
     key = lambda r: r if isinstance(r, str) else r.name  # noqa: E731
@@ -387,12 +432,20 @@ def main(argv=None) -> int:
             attribution = attribution_section(work / "data", {lab: work / "eval" / key(p["table1"][lab]) for lab in table1})
         except DC2Error as e:  # a missing or foreign motion file must not cost the tables
             print(f"[benchmark] the drift attribution left out: {e}", file=sys.stderr)
+    pooled = None
+    if table1 and not args.no_second_test:
+        from dc2core.errors import DC2Error
+
+        try:
+            pooled = pooled_section(work, table1, p["table1"], [k for k in (NEW_ROWS[1], REFERENCE) if k in table1])
+        except DC2Error as e:  # rows evaluated on different cases must not cost the tables
+            print(f"[benchmark] the pooled tests left out: {e}", file=sys.stderr)
     from benchmarks.run import machine
 
     write_report(Path(args.out), config_name=args.config, table1=table1, ablation=ablation, margin_study=margin,
                  n_study=nstudy, motions=motions, fig6_case=case, machine=machine(), times=steps.times,
                  command="python -m benchmarks.paper_tables " + shlex.join(sys.argv[1:] if argv is None else argv),
-                 dataset=ds, notes=notes, fig7=fig7, new_rows=NEW_ROWS, attribution=attribution)
+                 dataset=ds, notes=notes, fig7=fig7, new_rows=NEW_ROWS, attribution=attribution, pooled=pooled)
     print(f"[benchmark] wrote {args.out}", file=sys.stderr)
     return 0
 

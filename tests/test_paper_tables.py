@@ -175,20 +175,38 @@ def test_finished_steps_are_skipped(tmp_path, monkeypatch):
             if args[0] == "train":
                 (out / "best.safetensors").write_text("")
             else:
-                (out / "summary.json").write_text(json.dumps(fake_result(name, np.random.default_rng(0))))
+                second = "--split" in args
+                if second:  # the second test set: every case, a classical row from its fitted estimator.json
+                    assert args[args.index("--split") + 1] == "all" and "--method" not in args
+                    assert Path(args[args.index("--data") + 1]) == tmp_path / "w" / "data2"
+                    model = args[args.index("--model") + 1]
+                    if name in ("eval2_linear", "eval2_hybrid"):
+                        assert model == str(tmp_path / "w" / "eval" / name[6:] / "estimator.json")
+                res = fake_result(name, np.random.default_rng(1 if second else 0))
+                (out / "summary.json").write_text(json.dumps(res))
+                (out / "cases.json").write_text(json.dumps(res["cases"]))
 
     monkeypatch.setattr(pt.Steps, "dc2", fake_dc2)
     argv = ["--work", str(tmp_path / "w"), "--out", str(tmp_path / "r.md"), "--device", "cpu"]
     assert pt.main(argv) == 0
     first = len(calls)
     # simulate, 4 classical rows (linear, decorrelation, registration, hybrid), train+eval of every
-    # learned run, the DC2-Net run's evaluation with registration in-plane, calibrate+eval of the speckle-net
-    assert first == 1 + 4 + 2 * len(pt.plan(pt.CONFIGS["small"])["runs"]) + 1 + 2
+    # learned run, the DC2-Net run's evaluation with registration in-plane, calibrate+eval of the
+    # speckle-net; then the second test set's simulation and every Table I row evaluated on it
+    n_rows = len(pt.plan(pt.CONFIGS["small"])["table1"])
+    assert first == 1 + 4 + 2 * len(pt.plan(pt.CONFIGS["small"])["runs"]) + 1 + 2 + 1 + n_rows
+    assert calls.count("simulate_second") == 1 and sum(c.startswith("eval2_") for c in calls) == n_rows
     reg = json.loads((tmp_path / "w" / "calibrated" / "dc2net_n7_m0.25_registered.json").read_text())
     assert reg["kind"] == "registered" and reg["base"].endswith("runs/dc2net_n7_m0.25/best.safetensors")
-    assert "## Table I" in (tmp_path / "r.md").read_text()
+    report = (tmp_path / "r.md").read_text()
+    assert "## Table I" in report and "### Table I over both test sets" in report
+    pooled = report.split("### Table I over both test sets")[1].split("\n## ")[0]
+    assert "12 test cases pooled from 2 dataset(s) (6 + 6)" in pooled and "| DC2-Net + registration in-plane |" in pooled
     assert pt.main(argv) == 0
     assert len(calls) == first
+    # without the second set: no pooled section
+    assert pt.main([*argv, "--no-second-test", "--report-only"]) == 0
+    assert "over both test sets" not in (tmp_path / "r.md").read_text()
 
 
 # ---- the notes: a template filled in from the results (benchmarks/notes.py) -----------------------
