@@ -68,6 +68,14 @@ def test_calibrate_writes_a_hybrid_model_with_provenance(sweeps, tmp_path, capsy
     assert main(["calibrate", str(sweeps["ok"][0]), "--base", str(out), "--out", str(out), "--overwrite",
                  "--progress-format", "none"]) == 0
     assert json.loads(out.read_text())["provenance"]["base"] == str(out)
+    # a new calibration divides by each sweep's correlation floor; a base without it keeps it off
+    assert json.loads(out.read_text())["noise_floor"] is True
+    base = json.loads(out.read_text())
+    base["noise_floor"] = False
+    (tmp_path / "raw.json").write_text(json.dumps(base))
+    assert main(["calibrate", str(sweeps["ok"][0]), "--base", str(tmp_path / "raw.json"), "--out",
+                 str(tmp_path / "raw2.json"), "--progress-format", "none"]) == 0
+    assert json.loads((tmp_path / "raw2.json").read_text())["noise_floor"] is False
 
 
 def test_calibrated_model_runs_in_reconstruct(sweeps, tmp_path):
