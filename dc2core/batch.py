@@ -53,9 +53,23 @@ def _pixel_spacing(text: str, src: Path) -> tuple[float, float] | None:
         raise DC2Error(f"pixel_spacing {e}", path=src) from None
 
 
+def _sweep_angle(text: str, src: Path) -> float | None:
+    """A manifest's ``sweep_angle_deg`` cell: "" (estimated) or the sweep's known rotation, degrees."""
+    from .options import nonnegative_float
+
+    if not text or not text.strip():
+        return None
+    try:
+        return nonnegative_float(text.strip())
+    except ValueError as e:
+        raise DC2Error(f"sweep_angle_deg {e}", path=src) from None
+
+
 def list_cases(source) -> list[dict]:
     """Cases of a folder (every file :func:`dc2core.read_sweep` reads; masks ``*_mask.*`` and
-    Slicer transform sequences ``*_transforms.*`` excluded) or a manifest CSV."""
+    Slicer transform sequences ``*_transforms.*`` excluded) or a manifest CSV (columns ``path``,
+    optional ``case``, ``mask_path``, ``pixel_spacing`` and ``sweep_angle_deg``, the sweep's
+    known rotation, e.g. from a stepper's log)."""
     src = Path(source)
     if not src.exists():
         raise DC2Error("no such folder or manifest", path=src)
@@ -66,7 +80,8 @@ def list_cases(source) -> list[dict]:
             low = f.name.lower()
             if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
                     and not low.endswith(".raw")):
-                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "pixel_spacing": None})
+                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "pixel_spacing": None,
+                              "sweep_angle_deg": None})
     else:
         with open(src, newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -80,7 +95,8 @@ def list_cases(source) -> list[dict]:
             if m != "auto" and not Path(m).is_absolute():
                 m = str(src.parent / m)
             cases.append({"case": r.get("case") or _case_name(p), "input": str(p), "masks": m,
-                          "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src)})
+                          "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src),
+                          "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
     if not cases:
         raise DC2Error("holds no sweep files", path=src)
     names = [c["case"] for c in cases]
@@ -117,6 +133,8 @@ def _run_case(case: dict, out_root: str) -> dict:
     opts = _WORKER["options"]
     if case.get("pixel_spacing"):
         opts = opts.with_(pixel_spacing=case["pixel_spacing"])
+    if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle
+        opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"])
     try:
         rec = reconstruct(case["input"], opts, masks=case["masks"], out_dir=out)
         r = rec.report

@@ -24,7 +24,8 @@ from .errors import GeometryError
 __all__ = [
     "params_to_matrix", "matrix_to_params", "invert_rigid", "relative_motion",
     "poses_to_params", "integrate", "segment_mean", "average_rigid",
-    "orthonormalize", "quaternion_from_matrix", "matrix_from_quaternion",
+    "orthonormalize", "quaternion_from_matrix", "matrix_from_quaternion", "total_angle_deg",
+    "scale_tilt_to_angle",
 ]
 
 _GIMBAL_EPS = 1e-9
@@ -121,6 +122,77 @@ def integrate(motions, anchor=None) -> np.ndarray:
         out[i + 1] = out[i] @ m[i]
     out[1:, :3, :3] = orthonormalize(out[1:, :3, :3])
     return out
+
+
+def total_angle_deg(params) -> float:
+    """Rotation angle (deg) from the first to the last frame of (T-1, 6) inter-frame motions.
+
+    It does not depend on the frame the rotations are expressed in: an orientation sensor on the
+    probe (an IMU) or a stepper's dial gives it without an image-to-sensor calibration, because
+    ``angle(C^-1 R C) = angle(R)``."""
+    r = np.eye(3)
+    for m in params_to_matrix(np.asarray(params, dtype=np.float64)):
+        r = r @ m[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def scale_tilt_to_angle(params, angle_deg: float, *, tol_deg: float = 1e-4) -> tuple[np.ndarray, float]:
+    """Scale the tilt (``ax``, rotation about the lateral axis) of an estimated motion so that
+    the sweep turns by ``angle_deg`` from its first to its last frame.
+
+    For a sensorless sweep the tilt's total is the number the images pin down worst (tilt and
+    elevational translation look alike in the speckle, docs/evaluation.md, "Where the drift comes
+    from"), while a stepper's dial or an orientation sensor gives it directly. The shape of the
+    tilt along the sweep, and every other DOF, stay as estimated.
+
+    Args:
+        params: (T-1, 6) inter-frame motion [mm, deg].
+        angle_deg: the sweep's whole rotation, degrees (>= 0).
+
+    Returns:
+        (scaled params, the factor applied to ``ax``).
+
+    Raises:
+        GeometryError: the estimate has (almost) no tilt to scale, or no factor reaches the angle
+            (the other rotations alone turn the sweep further).
+    """
+    p = np.asarray(params, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 6 or len(p) == 0:
+        raise GeometryError(f"params must be (T-1, 6) with T >= 2, got {p.shape}")
+    target = float(angle_deg)
+    if not (np.isfinite(target) and 0.0 <= target < 180.0):
+        raise GeometryError(f"the sweep angle must be in [0, 180) degrees, got {angle_deg!r}")
+    tilt = float(np.abs(p[:, 3].sum()))
+    if tilt < 0.5:
+        raise GeometryError(f"the estimated motion tilts by only {tilt:.2f} degrees in all (the sum of ax): there is "
+                            "no tilt to scale to a given sweep angle")
+
+    def angle(k):
+        q = p.copy()
+        q[:, 3] *= k
+        return total_angle_deg(q)
+
+    lo, hi = 0.0, max(2.0, 2.0 * target / max(angle(1.0), 1e-6))
+    if angle(lo) > target + tol_deg:
+        raise GeometryError(f"the estimate's other rotations alone turn the sweep by {angle(lo):.1f} degrees, more than "
+                            f"the given {target:.1f}: no scale of its tilt gives that angle")
+    while angle(hi) < target and hi < 1e3:
+        hi *= 2.0
+    if angle(hi) < target:
+        raise GeometryError(f"no scale of the estimated tilt up to {hi:.0f}x turns the sweep by {target:.1f} degrees")
+    k = 0.5 * (lo + hi)
+    for _ in range(200):  # bisection: the angle grows with the factor for a sweep whose tilt dominates
+        k = 0.5 * (lo + hi)
+        a = angle(k)
+        if abs(a - target) < tol_deg or hi - lo < 1e-12:
+            break
+        if a < target:
+            lo = k
+        else:
+            hi = k
+    out = p.copy()
+    out[:, 3] *= k
+    return out, float(k)
 
 
 def segment_mean(params, n_frames: int) -> np.ndarray:

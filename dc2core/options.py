@@ -152,6 +152,10 @@ class Options:
         model: motion estimator: None (the bundled DC2-Net), a ``.safetensors`` network, a fitted
             ``.json`` classical estimator, or a loaded estimator object [--model].
         anchor: world frame, one of :data:`ANCHORS` [--anchor].
+        sweep_angle_deg: the sweep's whole rotation from its first to its last frame, known from
+            outside the images (a stepper's dial, an orientation sensor's first and last
+            readings); the estimated tilt is scaled to it (:func:`dc2core.geometry.scale_tilt_to_angle`)
+            [--sweep-angle].
         stride: sliding-window stride of a network, frames [--stride].
         batch_size: windows per network batch [--batch-size].
         device: one of :data:`DEVICES` or "cuda:N" [--device].
@@ -185,6 +189,10 @@ class Options:
                                        "dc2core/weights/dc2net_small_registered.json)")
     anchor: str = _opt("frame0", "--anchor", "world frame: frame 0's image frame, or the input's first tracked pose",
                        one_of(ANCHORS), choices=ANCHORS)
+    sweep_angle_deg: float | None = _opt(
+        None, "--sweep-angle", "the sweep's whole rotation, first to last frame, in degrees, known from outside the "
+                               "images (a stepper's dial, an orientation sensor): the estimated tilt is scaled to it",
+        nonnegative_float, metavar="DEG")
     stride: int = _opt(1, "--stride", "sliding-window stride of a network, frames (default 1)", positive_int)
     batch_size: int = _opt(16, "--batch-size", "windows per network batch (default 16)", positive_int)
     device: str = _opt("auto", "--device", "auto (CUDA if available), cpu, cuda, cuda:N or mps", device_name)
@@ -248,7 +256,7 @@ INPUT = ("pixel_spacing", "calibration", "reference")
 #: `dc2 live`'s: no reference (it names the world of a recording's transform chain; a stream has none).
 LIVE_INPUT = ("pixel_spacing", "calibration")
 PLUS = ("plus_settings",)
-MOTION = ("model", "anchor", "stride", "batch_size", "device")
+MOTION = ("model", "anchor", "sweep_angle_deg", "stride", "batch_size", "device")
 VOLUME = ("voxel_mm", "interpolation", "compounding", "fill_holes_mm", "max_memory_gb")
 SEGMENTATION = ("segmentation_model",)
 OUTPUT = ("fmt",)

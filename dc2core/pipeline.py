@@ -230,18 +230,46 @@ def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, track
     return opts, sweep, cfg, clock, progress
 
 
-def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", progress=None):
+def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", progress=None,
+                        sweep_angle_deg: float | None = None):
     """Sensorless trajectory of ``sweep``: (poses (T, 4, 4) frame_to_world mm, MotionEstimate).
 
     The sweep's tracking (if any) is withheld from the estimator; with ``anchor="first-pose"`` it
-    only places the first frame.
+    only places the first frame. With ``sweep_angle_deg`` the estimated tilt is scaled so that the
+    sweep turns by that angle (:func:`with_sweep_angle`).
     """
     from .geometry import integrate
 
     sweep.require_frames(2, why="sensorless reconstruction")
     first = sweep.require_poses(why="--anchor first-pose")[0] if anchor == "first-pose" else np.eye(4)
     est = estimator.predict(sweep.with_(poses=None), progress=progress)
+    if sweep_angle_deg is not None:
+        est = with_sweep_angle(est, sweep_angle_deg)
     return integrate(est.motions, anchor=first), est
+
+
+def with_sweep_angle(est, angle_deg: float):
+    """The estimate with its tilt (``ax``) scaled so that the sweep turns by ``angle_deg``; the factor
+    is in ``details["tilt_scale"]``, and a warning says when it is far from 1 (the estimate and the
+    given angle disagree by more than a factor of 1.5: a wrong angle, or a sweep that is not a tilt)."""
+    from .errors import DC2Error, GeometryError
+    from .estimators.base import motion_estimate
+    from .geometry import scale_tilt_to_angle, total_angle_deg
+
+    before = total_angle_deg(est.params)
+    try:
+        params, k = scale_tilt_to_angle(est.params, angle_deg)
+    except GeometryError as e:
+        raise DC2Error(f"--sweep-angle {angle_deg:g}: {e}") from None
+    std = None if est.std is None else est.std.copy()
+    if std is not None:
+        std[:, 3] *= k
+    warnings = list(est.warnings)
+    if not 1 / 1.5 <= k <= 1.5:
+        warnings.append(f"the given sweep angle {angle_deg:g} deg scales the estimated tilt by {k:.2f} (the images gave "
+                        f"{before:.1f} deg): check the angle, or the sweep is not a tilt about the lateral axis")
+    return motion_estimate(params, std=std, warnings=warnings,
+                           details={**est.details, "tilt_scale": k, "sweep_angle_estimated_deg": before})
 
 
 def _uncertainty(estimator, est, sweep, report):
@@ -296,7 +324,8 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     estimator = load_estimator(opts.model, device=opts.device, stride=opts.stride, batch_size=opts.batch_size)
     clock.stage("load_model", t0)
     t0 = time.perf_counter()
-    poses, est = estimate_trajectory(sweep, estimator, anchor=opts.anchor, progress=progress)
+    poses, est = estimate_trajectory(sweep, estimator, anchor=opts.anchor, progress=progress,
+                                     sweep_angle_deg=opts.sweep_angle_deg)
     clock.stage("motion", t0)
     for w in est.warnings:
         progress.message(f"warning: {w}")
@@ -325,7 +354,17 @@ def _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts: Opt
                   note="Motion estimated from the images alone (the input's tracking, if any, is used only for "
                        "the metrics)." + (" The bundled model was trained on simulated transrectal sweeps only "
                                           "(see dc2core/weights/README.md)." if description.get("bundled") else ""))
+    if opts.sweep_angle_deg is not None:
+        report["sweep_angle_given"] = {
+            "deg": opts.sweep_angle_deg, "tilt_scale": est.details["tilt_scale"],
+            "estimated_deg": est.details["sweep_angle_estimated_deg"],
+            "note": "the estimated tilt (ax) scaled so that the sweep turns by the given angle; its shape along the "
+                    "sweep and the other DOFs as estimated"}
     unc = _uncertainty(estimator, est, sweep, report)
+    if unc is not None and opts.sweep_angle_deg is not None:
+        report["uncertainty"]["sweep_angle_note"] = (
+            "the band is the estimator's without a known angle: with the tilt's total given, the scale error it "
+            "allows for is gone, so it overstates the drift")
     if opts.evaluate and sweep.poses is not None:
         from .evaluation import evaluate_sweep
 

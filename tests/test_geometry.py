@@ -120,3 +120,41 @@ def test_bad_shapes_raise():
         g.matrix_to_params(np.zeros((3, 3)))
     with pytest.raises(GeometryError):
         g.relative_motion(np.eye(4)[None])
+
+
+def test_total_angle_is_the_same_in_any_frame_the_rotations_are_expressed_in():
+    """An orientation sensor's frame differs from the image's by a fixed rotation C; the sweep's
+    whole angle does not depend on it (angle(C^-1 R C) = angle(R))."""
+    from dc2core.geometry import total_angle_deg
+
+    rng = np.random.default_rng(4)
+    p = np.zeros((40, 6))
+    p[:, 3] = 0.5 + rng.normal(0, 0.1, 40)
+    p[:, 4] = rng.normal(0, 0.05, 40)
+    c = g.params_to_matrix([0, 0, 0, 30.0, -50.0, 75.0])
+    m = g.params_to_matrix(p)
+    conj = g.matrix_to_params(g.invert_rigid(c)[None] @ m @ c[None])
+    assert total_angle_deg(conj) == pytest.approx(total_angle_deg(p), abs=1e-6)
+    assert total_angle_deg(p) == pytest.approx(abs(p[:, 3].sum()), rel=0.01)  # a tilt's angle is its sum
+
+
+def test_scale_tilt_to_angle_known_answer_and_refusals():
+    from dc2core.errors import GeometryError
+    from dc2core.geometry import scale_tilt_to_angle, total_angle_deg
+
+    p = np.zeros((50, 6))
+    p[:, 2], p[:, 3] = 0.3, 0.4  # a pure tilt: 20 degrees in all
+    q, k = scale_tilt_to_angle(p, 30.0)
+    assert k == pytest.approx(1.5, abs=1e-5) and total_angle_deg(q) == pytest.approx(30.0, abs=1e-3)
+    np.testing.assert_array_equal(np.delete(q, 3, 1), np.delete(p, 3, 1))  # every other DOF as it was
+    p[:, 5] = 0.2  # 10 degrees of in-plane rotation besides: the tilt alone cannot bring it under 10
+    q, k = scale_tilt_to_angle(p, 25.0)
+    assert total_angle_deg(q) == pytest.approx(25.0, abs=1e-3)
+    with pytest.raises(GeometryError, match="other rotations alone turn the sweep by 10.0"):
+        scale_tilt_to_angle(p, 5.0)
+    with pytest.raises(GeometryError, match="no tilt to scale"):
+        scale_tilt_to_angle(p * [1, 1, 1, 0, 1, 1], 5.0)
+    with pytest.raises(GeometryError, match=r"in \[0, 180\)"):
+        scale_tilt_to_angle(p, 180.0)
+    with pytest.raises(GeometryError, match="params must be"):
+        scale_tilt_to_angle(np.zeros((0, 6)), 5.0)

@@ -300,3 +300,67 @@ def test_error_after_the_images_started_leaves_no_output(tiny_model, sweep_file,
         reconstruct(sweep_file, model=model, out_dir=tmp_path / "rec")
     assert not (tmp_path / "rec").exists()
     assert not list(tmp_path.glob(".rec.partial-*"))
+
+
+def test_a_known_sweep_angle_scales_the_estimated_tilt(sweep_file, tmp_path):
+    """--sweep-angle: an estimate whose tilt is half the truth, given the true angle, ends at the
+    true angle and nearer the tracking; the report says what was done; bad angles are refused."""
+    from dc2core.estimators import LinearMotion
+    from dc2core.report import sweep_angle_deg
+
+    s = read_sweep(sweep_file)
+    true_angle = sweep_angle_deg(s.poses)
+    est = LinearMotion()
+    est.fit([s])
+    est.params = np.asarray(est.params, float) * np.array([1, 1, 1, 0.5, 1, 1])  # the tilt read at half
+    path = est.save(tmp_path / "half.json")
+    plain = reconstruct(s, model=str(path), segmentation="none").report
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "o", "--model", path, "--no-segmentation",
+                "--sweep-angle", f"{true_angle:.4f}")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert rep["sweep_angle_deg"] == pytest.approx(true_angle, abs=0.01)
+    assert plain["sweep_angle_deg"] < 0.75 * true_angle
+    given = rep["sweep_angle_given"]
+    assert given["deg"] == pytest.approx(true_angle, abs=1e-3) and given["tilt_scale"] > 1.5
+    assert given["estimated_deg"] == pytest.approx(plain["sweep_angle_deg"], abs=0.01)
+    assert any("scales the estimated tilt by" in w for w in rep["warnings"])
+    assert rep["metrics_vs_tracking"]["final_drift_mm"] < plain["metrics_vs_tracking"]["final_drift_mm"]
+    csv = np.loadtxt(tmp_path / "o" / "trajectory.csv", delimiter=",", skiprows=1)[:, 1:17].reshape(-1, 4, 4)
+    assert sweep_angle_deg(csv) == pytest.approx(true_angle, abs=0.01)  # the trajectory written turns by it
+    # refused: a negative angle (argparse), an angle no scale of the tilt reaches, a sweep without tilt
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "bad", "--model", path, "--sweep-angle", "-3")
+    assert r.returncode == 2 and "--sweep-angle" in r.stderr and not (tmp_path / "bad").exists()
+    r = run_dc2("reconstruct", sweep_file, "--out", tmp_path / "bad", "--model", path, "--sweep-angle", "200")
+    assert r.returncode != 0 and "sweep angle must be in [0, 180)" in r.stderr and not (tmp_path / "bad").exists()
+    flat = LinearMotion()
+    flat.fit([s])
+    flat.params = np.asarray(flat.params, float) * np.array([1, 1, 1, 0, 0, 0])
+    with pytest.raises(Exception, match="no tilt to scale"):
+        reconstruct(s, model=flat, segmentation="none", sweep_angle_deg=10.0)
+
+
+def test_batch_takes_each_sweeps_angle_from_its_manifest(sweep_file, tmp_path):
+    from dc2core.batch import list_cases
+    from dc2core.errors import DC2Error
+
+    from dc2core.estimators import LinearMotion
+
+    man = tmp_path / "cases.csv"
+    man.write_text(f"path,sweep_angle_deg\n{sweep_file},12.5\n{sweep_file.parent / 'other.igs.mha'},\n")
+    cases = list_cases(man)
+    assert [c["sweep_angle_deg"] for c in cases] == [12.5, None]
+    est = LinearMotion()
+    est.fit([read_sweep(sweep_file)])
+    model = est.save(tmp_path / "linear.json")
+    man.write_text(f"case,path,sweep_angle_deg\nangled,{sweep_file},12.5\nplain,{sweep_file},\n")
+    r = run_dc2("batch", man, "--out", tmp_path / "out", "--model", model, "--no-segmentation")
+    assert r.returncode == 0, r.stderr
+    angled = json.loads((tmp_path / "out" / "angled" / "report.json").read_text())
+    plain = json.loads((tmp_path / "out" / "plain" / "report.json").read_text())
+    assert angled["sweep_angle_deg"] == pytest.approx(12.5, abs=0.01) and angled["sweep_angle_given"]["deg"] == 12.5
+    assert "sweep_angle_given" not in plain and plain["sweep_angle_deg"] != pytest.approx(12.5, abs=0.5)
+    man.write_text(f"path,sweep_angle_deg\n{sweep_file},steep\n")
+    with pytest.raises(DC2Error, match="sweep_angle_deg must be a number >= 0") as e:
+        list_cases(man)
+    assert str(man) in str(e.value)
