@@ -71,6 +71,7 @@ class SlicerDC2ParameterNode:
     pixelSpacing: Annotated[float, WithinRange(0.0, 5.0)] = 0.0  # mm, for a video / PNG input file; 0 = from the file
     voxelSize: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
     stride: Annotated[int, WithinRange(1, 64)] = 1
+    sweepAngle: Annotated[float, WithinRange(0.0, 179.9)] = 0.0  # the sweep's known whole rotation, deg; 0 = not known
     device: Annotated[str, Choice(list(runner.DEVICES))] = "auto"
     useTracking: bool = False  # pass the sequence's tracking transforms to dc2 (evaluation / anchoring)
     command: str = "reconstruct"
@@ -84,8 +85,7 @@ class SlicerDC2ParameterNode:
     report: str = ""
 
 
-def _given(path: Optional[Path]) -> bool:
-    return path is not None and str(path) not in ("", ".")
+_given = runner.given_path  # a path field that holds a path
 
 
 @dataclass
@@ -300,11 +300,11 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
         else:
             raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
         pixel_spacing = (p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing and _given(p.inputFile) else None
+        calibration = Path(p.calibrationFile) if _given(p.calibrationFile) and _given(p.inputFile) else None
         options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
-                                    calibration=Path(p.calibrationFile) if _given(p.calibrationFile) and _given(p.inputFile)
-                                    else None,
-                                    pixel_spacing=pixel_spacing, voxel_size=p.voxelSize or None, stride=p.stride,
-                                    device=p.device)
+                                    calibration=calibration, pixel_spacing=pixel_spacing,
+                                    voxel_size=p.voxelSize or None, stride=p.stride, device=p.device,
+                                    sweep_angle=(p.sweepAngle or None) if p.command == "reconstruct" else None)
         out_dir = workdir / "result"
         cmd = runner.build_command(input_path, out_dir, options, python=self.pythonExecutable())
         logging.info("SlicerDC2: running %s", subprocess.list2cmdline(cmd))

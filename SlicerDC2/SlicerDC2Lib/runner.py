@@ -45,6 +45,11 @@ TERMINATE_GRACE_S = 5.0
 STDERR_TAIL_LINES = 40
 
 
+def given_path(path) -> bool:
+    """Whether a parameter node's path field holds a path (Slicer keeps an unset one as "" or ".")."""
+    return path is not None and str(path) not in ("", ".")
+
+
 @dataclass(frozen=True)
 class DC2Options:
     """What the user chose; turned into ``dc2`` flags by :func:`build_command`.
@@ -58,6 +63,8 @@ class DC2Options:
         pixel_spacing: (sx, sy) mm for inputs that do not carry it (video, PNG folder).
         voxel_size: output voxel size, mm; ``None`` = dc2's default.
         stride: sliding-window stride, frames; ``None`` = dc2's default.
+        sweep_angle: the sweep's whole rotation (deg), known from outside the images (a stepper's
+            dial, an orientation sensor), ``--sweep-angle``; ``None`` = not known.
         device: one of :data:`DEVICES`.
         segmentation: False passes ``--no-segmentation``.
         overwrite: pass ``--overwrite`` (replace an existing output folder).
@@ -71,6 +78,7 @@ class DC2Options:
     pixel_spacing: tuple[float, float] | None = None
     voxel_size: float | None = None
     stride: int | None = None
+    sweep_angle: float | None = None
     device: str = "auto"
     segmentation: bool = True
     overwrite: bool = False
@@ -81,7 +89,7 @@ class DC2Options:
             raise ValueError(f"dc2 command must be a subcommand name such as 'reconstruct', got {self.command!r}")
         # dc2's own rules (dc2core.options), so the module refuses exactly what `dc2` would.
         kw = {"device": self.device, "voxel_mm": self.voxel_size, "stride": self.stride,
-              "pixel_spacing": self.pixel_spacing}
+              "pixel_spacing": self.pixel_spacing, "sweep_angle_deg": self.sweep_angle}
         try:
             dc2_options.Options(**{k: v for k, v in kw.items() if v is not None})
         except ValueError as e:
@@ -121,6 +129,8 @@ def option_flags(options: DC2Options) -> list[str]:
         cmd += [_flag("voxel_mm"), repr(float(options.voxel_size))]
     if options.stride is not None:
         cmd += [_flag("stride"), str(int(options.stride))]
+    if options.sweep_angle is not None:
+        cmd += [_flag("sweep_angle_deg"), repr(float(options.sweep_angle))]
     cmd += [_flag("device"), options.device]  # explicit, so a log shows where the network ran
     if not options.segmentation:
         cmd.append("--no-segmentation")

@@ -27,6 +27,7 @@ AUTO = ["--device", "auto"]
     (DC2Options(masks=Path("a_mask.igs.mha")), ["--masks", "a_mask.igs.mha"] + AUTO),
     (DC2Options(pixel_spacing=(0.2, 0.3)), ["--pixel-spacing", "0.2", "0.3"] + AUTO),
     (DC2Options(voxel_size=0.5, stride=4), ["--voxel-size", "0.5", "--stride", "4"] + AUTO),
+    (DC2Options(sweep_angle=24.5), ["--sweep-angle", "24.5"] + AUTO),
     (DC2Options(device="cuda"), ["--device", "cuda"]),
     (DC2Options(segmentation=False, overwrite=True), AUTO + ["--no-segmentation", "--overwrite"]),
     (DC2Options(extra_args=("--anchor", "first-pose")), AUTO + ["--anchor", "first-pose"]),
@@ -47,13 +48,14 @@ def test_built_commands_are_what_dc2_parses(command):
     opts = DC2Options(command=command, model=Path("m.safetensors") if command == "reconstruct" else None,
                       calibration=Path("devset.xml"),
                       pixel_spacing=(0.2, 0.3), voxel_size=0.5, stride=2 if command == "reconstruct" else None,
+                      sweep_angle=31.0 if command == "reconstruct" else None,
                       device="cpu", segmentation=False, overwrite=True)
     args = build_parser().parse_args(build_command("in.igs.mha", "out", opts)[3:])
     assert args.pixel_spacing == [0.2, 0.3] and args.voxel_mm == 0.5 and args.device == "cpu"
     assert args.no_segmentation and args.overwrite and args.progress_format == "jsonl"
     assert args.calibration == "devset.xml"
     if command == "reconstruct":
-        assert args.stride == 2 and args.model == "m.safetensors"
+        assert args.stride == 2 and args.model == "m.safetensors" and args.sweep_angle_deg == 31.0
 
 
 def test_the_module_offers_dc2s_devices():
@@ -73,6 +75,7 @@ def test_build_command_defaults_to_this_python():
     ({"voxel_size": -1.0}, "voxel_mm"),
     ({"stride": 0}, "stride"),
     ({"stride": 1.5}, "stride"),
+    ({"sweep_angle": -2.0}, "sweep_angle_deg"),
     ({"pixel_spacing": (0.1,)}, "pixel_spacing"),
     ({"pixel_spacing": (0.1, -0.2)}, "pixel_spacing"),
     ({"command": ""}, "subcommand"),
