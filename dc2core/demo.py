@@ -88,6 +88,13 @@ def _run(args) -> int:
     print(f"         sweep length        {rec.report['sweep_length_mm']:8.2f} mm (estimated)")
     print(f"         sweep angle         {rec.report['sweep_angle_deg']:8.2f} deg (estimated), "
           f"{sweep_angle_deg(sweep.poses):.2f} deg (true)")
+    if "final_drift_mm" in m:  # what the angle gives when it is known from outside the images
+        from .evaluation import evaluate_sweep
+        from .pipeline import with_sweep_angle
+
+        known = evaluate_sweep(sweep, with_sweep_angle(rec.estimate, sweep_angle_deg(sweep.poses)).params)
+        print(f"         with the true angle given (--sweep-angle {sweep_angle_deg(sweep.poses):.2f}): final drift "
+              f"{known['final_drift_mm']:.3f} mm, drift rate {known['drift_rate_percent']:.3f} %")
     if rec.report["prostate_volume_cc"] is not None:
         print(f"         prostate volume     {rec.report['prostate_volume_cc']:8.2f} cc (estimated), "
               f"{gt_seg.sum() * np.prod(gt.grid.spacing) / 1000:.2f} cc (ground-truth reconstruction)")
