@@ -128,20 +128,35 @@ class SweepGeometry:
         return self.cache[case]
 
 
-def attribute(eval_dir: Path, geometry: SweepGeometry, label: str | None = None) -> dict:
-    """Per-sweep attribution of one evaluation folder, and its means (``label``: the row's name,
-    default the evaluation's)."""
+def eval_cases(eval_dir: Path) -> list[str]:
+    """The case names of a ``dc2 evaluate`` output folder (its ``cases.json``), in its order."""
     from dc2core.errors import DC2Error
 
     cases_path = eval_dir / "cases.json"
     if not cases_path.is_file():
         raise DC2Error(f"{eval_dir} is not a `dc2 evaluate` output folder (no cases.json)")
     try:
-        cases = [c["case"] for c in json.loads(cases_path.read_text())]
+        return [c["case"] for c in json.loads(cases_path.read_text())]
     except (ValueError, TypeError, KeyError) as e:
         raise DC2Error(f"{cases_path}: not the case list `dc2 evaluate` writes ({type(e).__name__}: {e})") from None
+
+
+def write_outputs(text: str, results: list, out: str | None) -> None:
+    """``text`` to ``out`` (markdown) with ``results`` in the .json beside it, when ``out`` is given;
+    ``text`` to stdout."""
+    if out:
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.with_suffix(".json").write_text(json.dumps(results, indent=1) + "\n")
+        path.write_text(text)
+    print(text, end="")
+
+
+def attribute(eval_dir: Path, geometry: SweepGeometry, label: str | None = None) -> dict:
+    """Per-sweep attribution of one evaluation folder, and its means (``label``: the row's name,
+    default the evaluation's)."""
     rows = []
-    for case in cases:
+    for case in eval_cases(eval_dir):
         true, est = read_motion(eval_dir / "motion" / f"{case}.csv")
         spacing, shape = geometry(case)
         rows.append({"case": case, **attribute_case(true, est, spacing=spacing, frame_shape=shape)})
@@ -246,13 +261,7 @@ def main(argv=None) -> int:
     except DC2Error as e:
         print(f"drift_attribution: error: {e}", file=sys.stderr)
         return 2
-    text = markdown(results, Path(args.data))
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(results, indent=1) + "\n")
-        out.write_text(text)
-    print(text, end="")
+    write_outputs(markdown(results, Path(args.data)), results, args.out)
     return 0
 
 

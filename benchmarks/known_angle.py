@@ -16,13 +16,13 @@ Nothing is estimated again: the figures come from the evaluation's files, in sec
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.drift_attribution import SweepGeometry, label_and_dir, label_of, read_motion
+from benchmarks.drift_attribution import (SweepGeometry, eval_cases, label_and_dir, label_of, read_motion,
+                                         write_outputs)
 
 
 def angle_case(true, est, *, spacing, frame_shape, errors) -> dict:
@@ -53,17 +53,8 @@ def angle_case(true, est, *, spacing, frame_shape, errors) -> dict:
 
 def known_angle(eval_dir: Path, geometry: SweepGeometry, errors, label: str | None = None) -> dict:
     """Per-sweep figures of one evaluation folder, and the means over its sweeps."""
-    from dc2core.errors import DC2Error
-
-    cases_path = eval_dir / "cases.json"
-    if not cases_path.is_file():
-        raise DC2Error(f"{eval_dir} is not a `dc2 evaluate` output folder (no cases.json)")
-    try:
-        cases = sorted(c["case"] for c in json.loads(cases_path.read_text()))
-    except (ValueError, TypeError, KeyError) as e:
-        raise DC2Error(f"{cases_path}: not the case list `dc2 evaluate` writes ({type(e).__name__}: {e})") from None
     rows = []
-    for k, case in enumerate(cases):
+    for k, case in enumerate(sorted(eval_cases(eval_dir))):
         true, est = read_motion(eval_dir / "motion" / f"{case}.csv")
         spacing, shape = geometry(case)
         sign = 1.0 if k % 2 == 0 else -1.0
@@ -110,13 +101,7 @@ def main(argv=None) -> int:
     except DC2Error as e:
         print(f"known_angle: error: {e}", file=sys.stderr)
         return 2
-    text = markdown(results, Path(args.data))
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(results, indent=1) + "\n")
-        out.write_text(text)
-    print(text, end="")
+    write_outputs(markdown(results, Path(args.data)), results, args.out)
     return 0
 
 
