@@ -390,9 +390,12 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
     Raises:
         SweepError: the sweep has no tracking.
     """
-    from .errors import SweepError
+    from .errors import DC2Error, SweepError
     from .report import base_report
 
+    if _options(options, overrides).sweep_angle_deg is not None:
+        raise DC2Error("sweep_angle_deg is for a sensorless reconstruction (dc2 reconstruct): a tracked sweep's "
+                       "rotation is its tracking's")
     opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
                                                tracking="require", why="a sweep", poses_csv=poses_csv)
     if sweep.poses is None:

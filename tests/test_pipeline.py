@@ -338,6 +338,11 @@ def test_a_known_sweep_angle_scales_the_estimated_tilt(sweep_file, tmp_path):
     flat.params = np.asarray(flat.params, float) * np.array([1, 1, 1, 0, 0, 0])
     with pytest.raises(Exception, match="no tilt to scale"):
         reconstruct(s, model=flat, segmentation="none", sweep_angle_deg=10.0)
+    from dc2core.pipeline import compound_sweep
+
+    with pytest.raises(Exception, match="for a sensorless reconstruction"):  # a tracked sweep has its own angle
+        compound_sweep(s, sweep_angle_deg=10.0, out_dir=tmp_path / "tracked")
+    assert not (tmp_path / "tracked").exists()
 
 
 def test_batch_takes_each_sweeps_angle_from_its_manifest(sweep_file, tmp_path):
