@@ -11,7 +11,9 @@ Per gap ``i`` (frames ``a = I_i``, ``b = I_(i+1)``):
 3. **Patch correlations.** A grid of ``n_depths`` x ``n_lateral`` square patches of
    ``patch_mm`` inside the fan (depth rows evenly over the field's depth, lateral positions
    evenly over the field's width at that depth) at native resolution; each gives the Pearson
-   correlation ``rho`` of ``a`` and ``b_c``.
+   correlation ``rho`` of ``a`` and ``b_c``, divided by the patch's **noise floor** (its
+   correlation at zero elevational distance, measured on the sweep from frames one and two apart:
+   :func:`~dc2core.estimators.decorrelation.correlation_floor`; ``noise_floor``).
 4. **Per-depth curves** (calibration). On tracked sweeps the elevational distance ``|z|`` of
    every patch centre of ``b`` from ``a``'s plane is known; per depth row the curve
    ``d(rho) = E[|z| | rho]`` is the mean distance in equal-count bins of ``rho``, made
