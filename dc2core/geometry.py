@@ -24,7 +24,7 @@ from .errors import GeometryError
 __all__ = [
     "params_to_matrix", "matrix_to_params", "invert_rigid", "relative_motion",
     "poses_to_params", "integrate", "segment_mean", "average_rigid",
-    "orthonormalize", "quaternion_from_matrix", "matrix_from_quaternion", "total_angle_deg",
+    "orthonormalize", "quaternion_from_matrix", "matrix_from_quaternion", "rotation_angle_deg", "total_angle_deg",
     "scale_tilt_to_angle",
 ]
 
@@ -124,16 +124,18 @@ def integrate(motions, anchor=None) -> np.ndarray:
     return out
 
 
+def rotation_angle_deg(rot) -> float:
+    """Angle (deg) of a (3, 3) rotation about its axis."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(rot, dtype=np.float64)) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def total_angle_deg(params) -> float:
     """Rotation angle (deg) from the first to the last frame of (T-1, 6) inter-frame motions.
 
     It does not depend on the frame the rotations are expressed in: an orientation sensor on the
     probe (an IMU) or a stepper's dial gives it without an image-to-sensor calibration, because
     ``angle(C^-1 R C) = angle(R)``."""
-    r = np.eye(3)
-    for m in params_to_matrix(np.asarray(params, dtype=np.float64)):
-        r = r @ m[:3, :3]
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    return rotation_angle_deg(integrate(params)[-1, :3, :3])
 
 
 def scale_tilt_to_angle(params, angle_deg: float, *, tol_deg: float = 1e-4) -> tuple[np.ndarray, float]:

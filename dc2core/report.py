@@ -51,8 +51,9 @@ def sweep_length_mm(poses: np.ndarray, point_image_mm: np.ndarray) -> float:
 
 def sweep_angle_deg(poses: np.ndarray) -> float:
     """Rotation angle (deg) from the first to the last of (T, 4, 4) poses' orientations."""
-    r = poses[0, :3, :3].T @ poses[-1, :3, :3]
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    from .geometry import rotation_angle_deg
+
+    return rotation_angle_deg(poses[0, :3, :3].T @ poses[-1, :3, :3])
 
 
 def base_report(command: str, sweep, poses, volume, seg, compound_config, warnings) -> dict:

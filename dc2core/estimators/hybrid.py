@@ -157,19 +157,13 @@ class HybridEstimator:
                 for j in range(c - k, c + k):
                     a = a @ warps[j]
                 pairs[c - 1, k - 1] = compensated_correlations(f[c - k], f[c + k], a[:2], grid)
-        if k_max:
-            rho2 = pairs[:, 0]
-        elif self.noise_floor and g > 1:
-            rho2 = np.stack([compensated_correlations(f[i], f[i + 2], (warps[i] @ warps[i + 1])[:2], grid)
-                             for i in range(g - 1)])
-        else:
-            rho2 = np.zeros((0, len(grid.band)))
+        rho2 = pairs[:, 0] if k_max else np.zeros((0, len(grid.band)))
         floor = np.ones(len(grid.band))
         if self.noise_floor and g > 1:
-            floor = correlation_floor(rho, rho2)
+            two = rho2 if k_max else np.stack([compensated_correlations(f[i], f[i + 2], (warps[i] @ warps[i + 1])[:2],
+                                                                        grid) for i in range(g - 1)])
+            floor = correlation_floor(rho, two)
             rho, rho2, pairs = (np.minimum(r / floor, 1.0) for r in (rho, rho2, pairs))
-        if not k_max:
-            rho2 = np.zeros((0, len(grid.band)))
         return {"inplane": reg["params"], "rho": smooth_gaps(rho, self.smooth_gaps), "rho2": rho2, "pairs": pairs,
                 "grid": grid, "failed": reg["failed"], "floor": floor}
 
@@ -352,7 +346,7 @@ class HybridEstimator:
     def describe(self) -> dict:
         d = self.to_dict()
         return {k: d[k] for k in ("kind", "n_depths", "n_lateral", "patch_mm", "noise_floor", "sign", "sign_agreement",
-                                  "provenance") if k in d}
+                                  "provenance")}
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "registration": self.registration.to_dict(), "n_depths": self.n_depths,
