@@ -20,6 +20,14 @@ sweep's tilt pivots as a whole (:func:`dc2core.metrics.tilt_lever_mm` is the gap
 ratio of the totals is what the final drift sees). An estimator that splits the out-of-plane motion
 into translation and tilt from the anatomy alone gives about the same lever for every sweep.
 
+On simulated sweeps (``dc2 simulate-dataset`` writes each sweep's settings in ``CASE.json`` beside
+it) a third table gives the **drivers** of each estimator's tilt-total error: the correlation over
+the sweeps of ``log(estimated / true tilt total)`` with every numeric setting the simulator drew
+for the sweep (``probe.*``: frequency, depth, gain, noise ...; ``sweep.*``: the pivot, the tilt's
+start and end, reversals ...) and with the sweep's true lever and tilt total, strongest first
+(``--drivers K``, default 5; 0 leaves the table out). One dataset per run: for two test sets, run
+the command once for each.
+
 Nothing is estimated again: the figures come from the evaluation's files, in seconds.
 """
 from __future__ import annotations
@@ -100,7 +108,7 @@ def attribute_case(true, est, *, spacing, frame_shape) -> dict:
     drift = {k: trajectory_metrics(t_poses, integrate(m), spacing=spacing, frame_shape=frame_shape)["drift_rate_percent"]
              for k, m in variants(true, est).items()}
     ta = true[:, 3].sum()
-    return {"drift_rate_percent": drift, "true_std": [float(v) for v in true.std(axis=0)],
+    return {"drift_rate_percent": drift, "true_std": [float(v) for v in true.std(axis=0)], "tilt_true_deg": float(ta),
             "lever_true_mm": effective_lever_mm(true), "lever_estimated_mm": effective_lever_mm(est),
             "tilt_total_ratio": float(est[:, 3].sum() / ta) if abs(ta) >= 1.0 else float("nan")}
 
@@ -169,6 +177,54 @@ def attribute(eval_dir: Path, geometry: SweepGeometry, label: str | None = None)
             "lever_true_mm": value_range(lt), "lever_estimated_mm": value_range(le), "lever_correlation": corr}
 
 
+def simulation_settings(data: Path, case: str) -> dict[str, float] | None:
+    """The numeric settings the simulator drew for one sweep (``CASE.json``'s ``probe`` and ``sweep``,
+    as ``probe.NAME`` / ``sweep.NAME``), or None for a sweep without that file (not simulated)."""
+    path = Path(data) / f"{case}.json"
+    if not path.is_file():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except ValueError:
+        return None
+    out = {}
+    for group in ("probe", "sweep"):
+        for k, v in ((meta.get(group) or {}) if isinstance(meta, dict) else {}).items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):
+                out[f"{group}.{k}"] = float(v)
+    return out or None
+
+
+def drivers(result: dict, data: Path) -> list[dict] | None:
+    """``[{"name", "r", "n"}, ...]``, strongest |r| first: the correlation over the sweeps of
+    ``log |estimated / true tilt total|`` with each simulation setting (:func:`simulation_settings`)
+    and with the true lever and the size of the true tilt total (``truth.lever_mm``,
+    ``truth.tilt_abs_deg``). None when a
+    sweep has no settings file or fewer than 4 sweeps have a tilt total to compare."""
+    cases = result["cases"]
+    ratio = tilt_ratios(result)
+    keep = [i for i, q in enumerate(ratio) if np.isfinite(q) and q != 0]
+    if len(keep) < 4:
+        return None
+    y = np.log(np.abs(ratio[keep]))
+    table: dict[str, list[float]] = {}
+    for i in keep:
+        st = simulation_settings(data, cases[i]["case"])
+        if st is None:
+            return None
+        st = {**st, "truth.lever_mm": cases[i]["lever_true_mm"], "truth.tilt_abs_deg": abs(cases[i]["tilt_true_deg"])}
+        for k, v in st.items():
+            table.setdefault(k, []).append(v)
+    out = []
+    for k, vals in table.items():
+        x = np.asarray(vals, dtype=np.float64)
+        ok = np.isfinite(x)
+        if len(x) != len(y) or ok.sum() < 4 or np.ptp(x[ok]) <= 1e-12 * max(1.0, np.abs(x[ok]).max()) or np.ptp(y[ok]) == 0:
+            continue  # a setting the dataset fixed (one probe), or missing for some sweeps
+        out.append({"name": k, "r": float(np.corrcoef(x[ok], y[ok])[0, 1]), "n": int(ok.sum())})
+    return sorted(out, key=lambda d: -abs(d["r"]))
+
+
 def value_range(v: np.ndarray) -> list[float]:
     """[min, max] of the finite values (NaN, NaN when there are none: an estimate without tilt)."""
     v = v[np.isfinite(v)]
@@ -197,7 +253,7 @@ def label_of(eval_dir: Path) -> str:
         return eval_dir.name
 
 
-def markdown(results: list[dict], data: Path) -> str:
+def markdown(results: list[dict], data: Path, n_drivers: int = 5) -> str:
     n = len(results[0]["cases"]) if results else 0
     lines = [f"Drift rate (%, mean over the {n} sweeps of `{data}`) with each part of the estimate replaced "
              "by the truth (`python -m benchmarks.drift_attribution`):", "",
@@ -226,6 +282,18 @@ def markdown(results: list[dict], data: Path) -> str:
         ratio = f"{fq.mean():.2f} ± {fq.std():.2f}" if fq.size else "n/a"
         lines.append(f"| {r['label']} | {span(r['lever_true_mm'])} | {span(r['lever_estimated_mm'])} | "
                      f"{fmt(r['lever_correlation'])} | {ratio} | {fmt(rr)} |")
+    rows = [(r, r.get("drivers")) for r in results]
+    if n_drivers > 0 and any(d for _, d in rows):
+        lines += ["", "What the tilt-total error follows: r over the sweeps of `log(estimated / true tilt total)` with "
+                  f"each setting the simulator drew for the sweep (its `CASE.json`) and with the true lever and tilt, "
+                  f"the {n_drivers} strongest:", "", "| estimator | sweeps | " +
+                  " | ".join(f"{k + 1}." for k in range(n_drivers)) + " |", "|---|---|" + "---|" * n_drivers]
+        for r, d in rows:
+            if not d:
+                continue
+            cells = [f"{x['name']} {x['r']:+.2f}" for x in d[:n_drivers]]
+            cells += [""] * (n_drivers - len(cells))
+            lines.append(f"| {r['label']} | {d[0]['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -234,6 +302,8 @@ def attribution_section(data: Path, evals: dict[str, Path]) -> str:
     estimate has no motion files, e.g. an evaluation that was not run, are left out)."""
     geometry = SweepGeometry(Path(data))
     results = [attribute(Path(d), geometry, label) for label, d in evals.items() if (Path(d) / "motion").is_dir()]
+    for r in results:
+        r["drivers"] = drivers(r, Path(data))
     return markdown(results, Path(data)) if results else ""
 
 
@@ -254,14 +324,22 @@ def main(argv=None) -> int:
     ap.add_argument("--eval", nargs="+", required=True,
                     help="`dc2 evaluate` output folders, each DIR or LABEL=DIR (default label: the evaluation's)")
     ap.add_argument("--out", help="markdown file to write (the per-sweep figures in a .json beside it); default stdout")
+    ap.add_argument("--drivers", type=int, default=5, metavar="K",
+                    help="the K simulation settings the tilt-total error follows most (simulated sweeps; default 5, "
+                         "0: no table)")
     args = ap.parse_args(argv)
+    if args.drivers < 0:
+        ap.error(f"--drivers must be >= 0, got {args.drivers}")
     try:
         geometry = SweepGeometry(Path(args.data))
         results = [attribute(d, geometry, label) for label, d in map(label_and_dir, args.eval)]
     except DC2Error as e:
         print(f"drift_attribution: error: {e}", file=sys.stderr)
         return 2
-    write_outputs(markdown(results, Path(args.data)), results, args.out)
+    if args.drivers:
+        for r in results:
+            r["drivers"] = drivers(r, Path(args.data))
+    write_outputs(markdown(results, Path(args.data), args.drivers), results, args.out)
     return 0
 
 

@@ -106,3 +106,52 @@ def test_bad_folders_fail_with_a_message(evaluated, tmp_path, capsys):
     (bad / "cases.json").write_text("{not json")
     assert da.main(["--data", str(data), "--eval", str(bad)]) == 2
     assert "not the case list" in capsys.readouterr().err
+
+
+def driven_result(tmp_path, n=8):
+    """An attribution result whose tilt-total ratio is exp(0.02 * pivot), with each sweep's CASE.json."""
+    rng = np.random.default_rng(5)
+    cases = []
+    for k in range(n):
+        pivot, noise = 25.0 + 6.0 * k, float(rng.uniform(-60, -45))
+        (tmp_path / f"c{k}.json").write_text(json.dumps({
+            "probe": {"center_frequency_mhz": 6.5, "noise_db": noise, "name": "fixed"},
+            "sweep": {"pivot_mm": pivot, "n_reversals": 0, "reversed": True}}))
+        cases.append({"case": f"c{k}", "tilt_total_ratio": float(np.exp(0.02 * pivot)), "lever_true_mm": pivot - 3.0,
+                      "tilt_true_deg": -20.0 - 2.0 * (k % 3)})
+    return {"label": "x", "cases": cases}
+
+
+def test_drivers_rank_the_settings_the_error_follows(tmp_path):
+    res = driven_result(tmp_path)
+    d = da.drivers(res, tmp_path)
+    names = [x["name"] for x in d]
+    assert names[:2] == ["sweep.pivot_mm", "truth.lever_mm"] or names[:2] == ["truth.lever_mm", "sweep.pivot_mm"]
+    assert d[0]["r"] == pytest.approx(1.0) and d[0]["n"] == 8
+    assert "truth.tilt_abs_deg" in names and "probe.noise_db" in names
+    # what the dataset fixed (one frequency, no reversals) or is not a number is not a driver
+    assert not {"probe.center_frequency_mhz", "sweep.n_reversals", "probe.name", "sweep.reversed"} & set(names)
+    assert [abs(x["r"]) for x in d] == sorted((abs(x["r"]) for x in d), reverse=True)
+    md = da.markdown([{**res, "mean_drift_rate_percent": {k: 1.0 for k in da.COLUMNS}, "lever_true_mm": [0, 1],
+                       "lever_estimated_mm": [0, 1], "lever_correlation": 0.0, "drivers": d,
+                       "cases": [{**c, "true_std": [0.1] * 6} for c in res["cases"]]}], tmp_path, 3)
+    row = [ln for ln in md.splitlines() if ln.startswith("| x | 8 |")]
+    assert len(row) == 1 and "+1.00" in row[0] and row[0].count("|") == 6
+
+
+def test_no_drivers_without_the_simulation_settings(tmp_path):
+    res = driven_result(tmp_path)
+    (tmp_path / "c3.json").unlink()  # one sweep not simulated (or its file gone)
+    assert da.drivers(res, tmp_path) is None
+    assert da.drivers({"cases": res["cases"][:3]}, tmp_path) is None  # too few sweeps to correlate
+
+
+def test_drivers_option(evaluated, tmp_path, capsys):
+    data, ev = evaluated  # not simulated by dc2: no CASE.json, so no drivers table
+    md = tmp_path / "a.md"
+    assert da.main(["--data", str(data), "--eval", str(ev), "--out", str(md)]) == 0
+    assert "What the tilt-total error follows" not in md.read_text()
+    assert json.loads(md.with_suffix(".json").read_text())[0]["drivers"] is None
+    with pytest.raises(SystemExit):
+        da.main(["--data", str(data), "--eval", str(ev), "--drivers", "-1"])
+    assert "--drivers must be >= 0" in capsys.readouterr().err
