@@ -44,12 +44,18 @@ def run(quick: bool) -> list[dict]:
         s = best_time(lambda: predict_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
         rows.append({"name": f"predict_probabilities, {th} thread(s)", "value": 1000 * s / t, "unit": "ms/frame",
                      "target": "< 50", "note": f"{which}; {cfg.in_channels}x{cfg.size}x{cfg.size} input, "
-                                                f"{t} frames of 480x640, incl. resize, smoothing, field"})
+                                                f"{t} frames of 480x640, incl. resize, smoothing, field; the "
+                                                "network run twice (the frames and their mirror, averaged: the "
+                                                "default)"})
         s = best_time(lambda: predict_frame_probabilities(model, sweep, batch_size=32), 1 if quick else 3)
         rows.append({"name": f"predict_frame_probabilities, {th} thread(s)", "value": 1000 * s / t,
                      "unit": "ms/frame", "target": "< 50",
                      "note": "the same at the network's resolution, no resize back (what reconstruct uses: "
                              "compound_masks interpolates in its splat)"})
+        s = best_time(lambda: predict_frame_probabilities(model, sweep, batch_size=32, mirror=False), 1 if quick else 3)
+        rows.append({"name": f"predict_frame_probabilities, mirror=False, {th} thread(s)", "value": 1000 * s / t,
+                     "unit": "ms/frame", "target": "< 50",
+                     "note": "the network run once per frame (the default before 2026-12-24 session 17)"})
     torch.set_num_threads(threads)
     from dataclasses import replace
 

@@ -23,6 +23,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="test")
     ap.add_argument("--voxel", type=float, default=0.5)
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
+    ap.add_argument("--no-mirror", action="store_true",
+                    help="run the network once per frame, without the mirrored pass dc2 averages in by default")
     args = ap.parse_args(argv)
 
     from dc2core.compounding import compound_masks, grid_for_sweep
@@ -42,7 +44,8 @@ def main(argv=None) -> int:
         s = read_sweep(r["path"], masks=r["mask_path"])
         grid = grid_for_sweep(s, s.poses, spacing=args.voxel)
         ref = compound_masks(s.masks, s.poses, grid, s.spacing, field=s.field)
-        pred = compound_masks(predict_probabilities(model, s), s.poses, grid, s.spacing, field=s.field,
+        probs = predict_probabilities(model, s, mirror=not args.no_mirror)
+        pred = compound_masks(probs, s.poses, grid, s.spacing, field=s.field,
                               largest_component=True)
         m = segmentation_metrics(ref, pred, float(np.prod(grid.spacing)))
         phantom = float(r["prostate_cc"]) if r.get("prostate_cc") else float("nan")  # simulator manifests have it

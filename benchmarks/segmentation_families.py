@@ -46,7 +46,7 @@ def simulate(data: Path, families, cases: int, seed: int, frames, size, workers:
     return out
 
 
-def evaluate_case(row: dict, family: str, model, voxel: float) -> dict:
+def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | None = None) -> dict:
     """One sweep: 3D Dice and volume of the predicted segmentation, its confidence and trust reasons."""
     from dataclasses import replace
 
@@ -60,7 +60,7 @@ def evaluate_case(row: dict, family: str, model, voxel: float) -> dict:
     s = read_sweep(row["path"], masks=row["mask_path"])
     grid = grid_for_sweep(s, s.poses, spacing=voxel)
     truth = compound_masks(s.masks, s.poses, grid, s.spacing, field=s.field)
-    seg = segment_on_grid(replace(s, masks=None), s.poses, grid, mode="predict", model=model)
+    seg = segment_on_grid(replace(s, masks=None), s.poses, grid, mode="predict", model=model, mirror=mirror)
     m = segmentation_metrics(truth, seg.labelmap, float(np.prod(grid.spacing)))
     conf = segmentation_confidence(seg.per_frame)
     reasons = verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
@@ -171,6 +171,8 @@ def main(argv=None) -> int:
                     "probe settings drawn per case, as the bundled model's training data)")
     ap.add_argument("--voxel", type=float, default=0.5)
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
+    ap.add_argument("--no-mirror", action="store_true",
+                    help="run the network once per frame, without the mirrored pass dc2 averages in by default")
     ap.add_argument("--label", default=None, help="title of the tables (default: the model)")
     ap.add_argument("--json", default=None, help="write the per-case records here")
     ap.add_argument("--records", nargs="+", default=None, metavar="JSON",
@@ -194,13 +196,13 @@ def main(argv=None) -> int:
         recs = []
         for fam, d in dirs.items():
             for row in read_manifest(d):
-                recs.append(evaluate_case(row, fam, args.model, args.voxel))
+                recs.append(evaluate_case(row, fam, args.model, args.voxel, mirror=not args.no_mirror))
                 r = recs[-1]
                 print(f"{fam} {r['case']}: Dice {r['dice']:.3f}, margin {_fmt(r['margin'], '.2f')}, gland frames "
                       f"{r['frames_with_gland_fraction']:.2f}, flagged {r['seg_reason']}", file=sys.stderr, flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps({"label": label, "model": args.model, "seed": args.seed,
-                                                   "probe_family": args.probe_family,
+                                                   "probe_family": args.probe_family, "mirror": not args.no_mirror,
                                                    "frames": args.frames, "size": args.size, "voxel_mm": args.voxel,
                                                    "records": recs}, indent=1))
     print(report(recs, label))

@@ -75,6 +75,7 @@ def test_without_masks_the_bundled_network_segments(plus_file, tmp_path):
     assert rep["segmentation"]["source"] == "predicted"
     assert rep["segmentation"]["model"]["bundled"] and rep["segmentation"]["model"]["fine_tuned_from"] is None
     assert rep["segmentation"]["model"]["path"].endswith("prostate_seg.safetensors")
+    assert rep["segmentation"]["model"]["mirror_average"] is True  # the default: the frames and their mirror
     assert (out / "segmentation.nii.gz").exists()
 
 

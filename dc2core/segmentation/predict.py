@@ -1,14 +1,16 @@
 """Per-frame prostate probabilities for a sweep, and how steady they are along it.
 
 ``predict_frame_probabilities`` runs the network on every frame (with its neighbours as
-channels) and optionally smooths the probabilities along the sweep with a Gaussian over time:
-a :class:`FrameProbabilities`, kept at the network's resolution. ``predict_probabilities``
+channels), and by default again on the laterally mirrored frames, and averages the two
+(:data:`DEFAULT_MIRROR`); it optionally smooths the probabilities along the sweep with a Gaussian
+over time: a :class:`FrameProbabilities`, kept at the network's resolution. ``predict_probabilities``
 resizes them back to the frame geometry and zeroes them outside the imaging field. The 3D
 labelmap is made by ``dc2core.compounding.compound_masks``, which takes the network-resolution
 probabilities directly (``frame_shape=``) and interpolates each frame pixel in its splat.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +22,14 @@ from .model import SegmentationModel
 #: the validation split of the bundled model's data (60-frame simulated sweeps, ~0.8 mm per
 #: frame): Dice and jitter both improved from sigma 0 to 3; 2 is the conservative middle.
 DEFAULT_TEMPORAL_SIGMA = 2.0
+
+#: Average the network's probabilities with those of the laterally mirrored input (mirrored back):
+#: the look a probe held the other way round gives, which the network was trained on (its lateral
+#: flip augmentation). It costs a second pass of the network. Measured with the fifth bundled
+#: model on the 110 sweeps of ``benchmarks.segmentation_families`` (eight looks, and three with
+#: the wide-lens probe): 3D Dice 0.929 -> 0.933 and 0.880 -> 0.885, higher on 92 of the 110
+#: (docs/segmentation.md, "Mirrored and averaged").
+DEFAULT_MIRROR = True
 
 
 def smooth_along_sweep(probs: np.ndarray, sigma: float) -> np.ndarray:
@@ -103,7 +113,8 @@ def network_input(frames: np.ndarray, cfg, field=None, *, chunk: int = 32) -> np
 
 
 def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 32,
-                          temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None) -> np.ndarray:
+                          temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, mirror: bool = DEFAULT_MIRROR,
+                          progress=None) -> np.ndarray:
     """Prostate probability of every pixel of every frame.
 
     Args:
@@ -111,18 +122,20 @@ def predict_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 
         sweep: a :class:`dc2core.sweep.Sweep` (frames (T, H, W); ``field`` used when known).
         batch_size: frames per forward pass.
         temporal_sigma: Gaussian sigma in frames along the sweep (0 = none).
+        mirror: average with the network's probabilities of the laterally mirrored frames
+            (:data:`DEFAULT_MIRROR`); False runs the network once.
         progress: optional :class:`dc2core.progress.Progress` (stage ``"segment"``).
 
     Returns:
         (T, H, W) float32 in [0, 1], the frames' own geometry; 0 outside ``sweep.field``.
     """
-    return np.asarray(predict_frame_probabilities(model, sweep, batch_size=batch_size,
-                                                  temporal_sigma=temporal_sigma, progress=progress))
+    return np.asarray(predict_frame_probabilities(model, sweep, batch_size=batch_size, temporal_sigma=temporal_sigma,
+                                                  mirror=mirror, progress=progress))
 
 
 def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: int = 32,
-                                temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, progress=None,
-                                threads: int | None = None) -> FrameProbabilities:
+                                temporal_sigma: float = DEFAULT_TEMPORAL_SIGMA, mirror: bool = DEFAULT_MIRROR,
+                                progress=None, threads: int | None = None) -> FrameProbabilities:
     """:func:`predict_probabilities` without the resize back: a :class:`FrameProbabilities`
     ((T, S, S) at the network's resolution, 4 S^2 bytes a frame instead of 4 H W). ``threads``:
     the ONNX Runtime threads of a model it runs (torch's are set by the caller)."""
@@ -137,35 +150,40 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
     small = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
     if progress is not None:
         progress.stage("segment", total=t)
-    if model.net is None:  # ONNX Runtime (dc2core.onnx_inference)
+    with _network(model, threads) as forward:
         for start in range(0, t, batch_size):
             idx = np.arange(start, min(t, start + batch_size))
-            logits = model.onnx.run(stack_input(x, idx, cfg, tex), threads=threads)[:, 0]
-            small[idx] = 0.5 * (1.0 + np.tanh(0.5 * logits))  # the sigmoid, without overflow
+            batch = stack_input(x, idx, cfg, tex)
+            p = forward(batch)
+            if mirror:  # every channel (the neighbours, the texture) is mirrored with the frame
+                p = 0.5 * (p + forward(np.ascontiguousarray(batch[..., ::-1]))[..., ::-1])
+            small[idx] = p
             if progress is not None:
                 progress.update(int(idx[-1]) + 1, t)
-    else:
-        _torch_probabilities(model, x, tex, small, batch_size, progress)
     small = smooth_along_sweep(small, temporal_sigma or 0.0)
     return FrameProbabilities(np.clip(small, 0.0, 1.0, out=small), sweep.shape, sweep.field)
 
 
-def _torch_probabilities(model: SegmentationModel, x, tex, small, batch_size: int, progress) -> None:
+@contextmanager
+def _network(model: SegmentationModel, threads: int | None):
+    """A function (B, C, S, S) float32 -> (B, S, S) float32 probabilities of ``model``: ONNX Runtime
+    (``threads``), or torch in inference mode with the network in eval mode (restored after)."""
+    if model.net is None:  # ONNX Runtime (dc2core.onnx_inference)
+        def forward(batch):
+            logits = model.onnx.run(batch, threads=threads)[:, 0]
+            return 0.5 * (1.0 + np.tanh(0.5 * logits))  # the sigmoid, without overflow
+
+        yield forward
+        return
     from ..runtime import setup_torch
 
     torch = setup_torch()
-    t, cfg = small.shape[0], model.config
     net, dev = model.net, model.device
     was_training = net.training
     net.eval()
     try:
         with torch.inference_mode():
-            for start in range(0, t, batch_size):
-                idx = np.arange(start, min(t, start + batch_size))
-                batch = torch.from_numpy(stack_input(x, idx, cfg, tex)).to(dev)
-                small[idx] = torch.sigmoid(net(batch))[:, 0].float().cpu().numpy()
-                if progress is not None:
-                    progress.update(int(idx[-1]) + 1, t)
+            yield lambda batch: torch.sigmoid(net(torch.from_numpy(batch).to(dev)))[:, 0].float().cpu().numpy()
     finally:
         net.train(was_training)
 

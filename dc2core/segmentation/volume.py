@@ -38,14 +38,17 @@ class VolumeSegmentation(NamedTuple):
 
 
 def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, device="cpu", progress=None,
-                    max_memory_gb: float | None = None) -> VolumeSegmentation:
+                    max_memory_gb: float | None = None, mirror: bool | None = None) -> VolumeSegmentation:
     """Segment the prostate of ``sweep`` posed by ``poses`` (T, 4, 4) on ``grid``.
 
     Args:
         mode: 'auto' (given masks, else predicted), 'given', 'predict' or 'none'.
         model: segmentation checkpoint path (None = the bundled model).
+        mirror: average the network's probabilities with those of the mirrored frames (None:
+            :data:`~.predict.DEFAULT_MIRROR`).
     """
-    pending = start_segmentation(sweep, mode=mode, model=model, device=device, background=False, progress=progress)
+    pending = start_segmentation(sweep, mode=mode, model=model, device=device, background=False, progress=progress,
+                                 mirror=mirror)
     return pending.on_grid(poses, grid, max_memory_gb=max_memory_gb, progress=progress)
 
 
@@ -81,11 +84,11 @@ def spare_core() -> bool:
 
 
 def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", background: bool = True,
-                       progress=None) -> "PendingSegmentation":
+                       progress=None, mirror: bool | None = None) -> "PendingSegmentation":
     """Decide where the segmentation comes from and, for a predicted one, load the network and
     start it on every frame (in a daemon thread when ``background``, on one torch thread so that
     the compounding has the other core; its progress is not reported, as the volume's is
-    meanwhile). Errors of the choice (bad mode, masks asked for
+    meanwhile; ``mirror`` as for :func:`segment_on_grid`). Errors of the choice (bad mode, masks asked for
     but absent, an unreadable model) are raised here; errors of the network on
     :meth:`PendingSegmentation.on_grid`."""
     if mode not in SEGMENTATION_MODES:
@@ -105,9 +108,12 @@ def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", b
         if mode == "auto" and model is None:
             return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
         raise
+    from .predict import DEFAULT_MIRROR
+
+    mirror = DEFAULT_MIRROR if mirror is None else bool(mirror)
     pending = PendingSegmentation(sweep, "predicted", seconds=time.perf_counter() - t0)
-    pending.model = model_summary(net)
-    pending.start(net, background=background, progress=progress)
+    pending.model = {**model_summary(net), "mirror_average": mirror}
+    pending.start(net, background=background, progress=progress, mirror=mirror)
     return pending
 
 
@@ -126,7 +132,7 @@ class PendingSegmentation:
         """Whether the network runs (ran) in a background thread."""
         return self._thread is not None
 
-    def start(self, net, *, background: bool, progress=None) -> None:
+    def start(self, net, *, background: bool, progress=None, mirror: bool | None = None) -> None:
         from .predict import predict_frame_probabilities
 
         def work():
@@ -139,8 +145,9 @@ class PendingSegmentation:
                 threads = torch.get_num_threads()
                 torch.set_num_threads(1)
             try:
+                kw = {} if mirror is None else {"mirror": mirror}
                 self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress,
-                                                          threads=1 if background else None)
+                                                          threads=1 if background else None, **kw)
             except BaseException as e:  # re-raised in on_grid, in the caller's thread
                 self._error = e
             finally:

@@ -130,3 +130,30 @@ def test_temporal_smoothing_reduces_jitter():
     assert raw > 0.05 and smooth < 0.5 * raw
     assert smooth_along_sweep(probs, 0) is probs
     assert smooth_along_sweep(probs, 2.0).shape == probs.shape
+
+
+def mirrored(sweep):
+    return sweep.with_(frames=np.ascontiguousarray(sweep.frames[..., ::-1]),
+                       field=None if sweep.field is None else np.ascontiguousarray(sweep.field[:, ::-1]))
+
+
+@pytest.mark.parametrize("texture", [False, True])
+def test_mirror_average_is_the_mean_of_the_two_looks(tiny_config, texture):
+    from dataclasses import replace
+
+    from dc2core.segmentation.predict import predict_frame_probabilities
+
+    cfg = replace(tiny_config, texture_mm=(1.0, 2.0), context_step=2) if texture else tiny_config
+    m, sweep = new_segmentation_model(cfg, seed=3), disc_sweep(2, t=6, h=40, w=52)
+    once = predict_frame_probabilities(m, sweep, temporal_sigma=0, mirror=False).small
+    other = predict_frame_probabilities(m, mirrored(sweep), temporal_sigma=0, mirror=False).small[..., ::-1]
+    both = predict_frame_probabilities(m, sweep, temporal_sigma=0).small  # the default
+    assert np.abs(once - other).max() > 1e-3  # an untrained network is not mirror-symmetric ...
+    np.testing.assert_allclose(both, 0.5 * (once + other), atol=2e-5)  # ... the average of both looks is
+    # and so does not depend on which way round the probe was held
+    flipped = predict_frame_probabilities(m, mirrored(sweep), temporal_sigma=0).small[..., ::-1]
+    np.testing.assert_allclose(flipped, both, atol=2e-5)
+    # predict_probabilities passes the choice on
+    full = predict_frame_probabilities(m, sweep, temporal_sigma=0, mirror=False)
+    np.testing.assert_allclose(predict_probabilities(m, sweep, temporal_sigma=0, mirror=False), np.asarray(full), atol=1e-6)
+    assert np.abs(predict_probabilities(m, sweep, temporal_sigma=0) - np.asarray(full)).max() > 1e-4
