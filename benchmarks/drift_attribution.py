@@ -24,7 +24,7 @@ On simulated sweeps (``dc2 simulate-dataset`` writes each sweep's settings in ``
 it) a third table gives the **drivers** of each estimator's tilt-total error: the correlation over
 the sweeps of ``log(estimated / true tilt total)`` with every numeric setting the simulator drew
 for the sweep (``probe.*``: frequency, depth, gain, noise ...; ``sweep.*``: the pivot, the tilt's
-start and end, reversals ...) and with the sweep's true lever and tilt total, strongest first
+start and end, reversals ...) and with the sweep's true lever and tilt size, strongest first
 (``--drivers K``, default 5; 0 leaves the table out). One dataset per run: for two test sets, run
 the command once for each.
 
@@ -199,8 +199,8 @@ def drivers(result: dict, data: Path) -> list[dict] | None:
     """``[{"name", "r", "n"}, ...]``, strongest |r| first: the correlation over the sweeps of
     ``log |estimated / true tilt total|`` with each simulation setting (:func:`simulation_settings`)
     and with the true lever and the size of the true tilt total (``truth.lever_mm``,
-    ``truth.tilt_abs_deg``). None when a
-    sweep has no settings file or fewer than 4 sweeps have a tilt total to compare."""
+    ``truth.tilt_abs_deg``). None when a sweep has no settings file or fewer than 4 sweeps have a
+    tilt total to compare."""
     cases = result["cases"]
     ratio = tilt_ratios(result)
     keep = [i for i, q in enumerate(ratio) if np.isfinite(q) and q != 0]
@@ -219,7 +219,8 @@ def drivers(result: dict, data: Path) -> list[dict] | None:
     for k, vals in table.items():
         x = np.asarray(vals, dtype=np.float64)
         ok = np.isfinite(x)
-        if len(x) != len(y) or ok.sum() < 4 or np.ptp(x[ok]) <= 1e-12 * max(1.0, np.abs(x[ok]).max()) or np.ptp(y[ok]) == 0:
+        if len(x) != len(y) or ok.sum() < 4 or np.ptp(y[ok]) == 0 \
+                or np.ptp(x[ok]) <= 1e-12 * max(1.0, np.abs(x[ok]).max()):
             continue  # a setting the dataset fixed (one probe), or missing for some sweeps
         out.append({"name": k, "r": float(np.corrcoef(x[ok], y[ok])[0, 1]), "n": int(ok.sum())})
     return sorted(out, key=lambda d: -abs(d["r"]))

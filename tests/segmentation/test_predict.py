@@ -155,5 +155,6 @@ def test_mirror_average_is_the_mean_of_the_two_looks(tiny_config, texture):
     np.testing.assert_allclose(flipped, both, atol=2e-5)
     # predict_probabilities passes the choice on
     full = predict_frame_probabilities(m, sweep, temporal_sigma=0, mirror=False)
-    np.testing.assert_allclose(predict_probabilities(m, sweep, temporal_sigma=0, mirror=False), np.asarray(full), atol=1e-6)
+    np.testing.assert_allclose(predict_probabilities(m, sweep, temporal_sigma=0, mirror=False), np.asarray(full),
+                               atol=1e-6)
     assert np.abs(predict_probabilities(m, sweep, temporal_sigma=0) - np.asarray(full)).max() > 1e-4
