@@ -7,7 +7,8 @@ Dataset folder: ``DIR/manifest.csv`` with columns ``case, patient, split, path, 
 Loss: ``monai.losses.DiceCELoss`` (soft Dice + binary cross-entropy on the one logit);
 Adam with a cosine learning-rate decay; augmentation from :mod:`.augment`. After every
 epoch the model segments each validation sweep through the full inference path
-(``predict_probabilities``, threshold 0.5) and the Dice is pooled per patient; the epoch
+(``predict_probabilities``, threshold 0.5; with its default mirrored pass since 2026-12-24,
+session 17) and the Dice is pooled per patient; the epoch
 with the best mean patient Dice is kept as ``best.safetensors``. Seeded: the same data,
 seed and thread count give the same weights. Fine-tuning (``init=MODEL.safetensors``): the
 network, its config and its weights come from that file (:func:`.model.fine_tuning_start`),
