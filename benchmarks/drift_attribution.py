@@ -20,13 +20,13 @@ sweep's tilt pivots as a whole (:func:`dc2core.metrics.tilt_lever_mm` is the gap
 ratio of the totals is what the final drift sees). An estimator that splits the out-of-plane motion
 into translation and tilt from the anatomy alone gives about the same lever for every sweep.
 
-On simulated sweeps (``dc2 simulate-dataset`` writes each sweep's settings in ``CASE.json`` beside
-it) a third table gives the **drivers** of each estimator's tilt-total error: the correlation over
-the sweeps of ``log(estimated / true tilt total)`` with every numeric setting the simulator drew
-for the sweep (``probe.*``: frequency, depth, gain, noise ...; ``sweep.*``: the pivot, the tilt's
-start and end, reversals ...) and with the sweep's true lever and tilt size, strongest first
-(``--drivers K``, default 5; 0 leaves the table out). One dataset per run: for two test sets, run
-the command once for each.
+A third table gives the **drivers** of each estimator's tilt-total error: the correlation over
+the sweeps of ``log(estimated / true tilt total)`` with the sweep's true lever and tilt size, its
+frame count, pixel size and depth, and on simulated sweeps (``dc2 simulate-dataset`` writes each
+sweep's settings in ``CASE.json`` beside it) with every numeric setting the simulator drew for it
+(``probe.*``: frequency, depth, gain, noise ...; ``sweep.*``: the pivot, the tilt's start and end,
+reversals ...), strongest first (``--drivers K``, default 5; 0 leaves the table out). One dataset
+per run: for two test sets, run the command once for each.
 
 Nothing is estimated again: the figures come from the evaluation's files, in seconds.
 """
@@ -167,7 +167,9 @@ def attribute(eval_dir: Path, geometry: SweepGeometry, label: str | None = None)
     for case in eval_cases(eval_dir):
         true, est = read_motion(eval_dir / "motion" / f"{case}.csv")
         spacing, shape = geometry(case)
-        rows.append({"case": case, **attribute_case(true, est, spacing=spacing, frame_shape=shape)})
+        rows.append({"case": case, **attribute_case(true, est, spacing=spacing, frame_shape=shape),
+                     "frames": int(len(true) + 1), "pixel_mm": float(spacing[0]),
+                     "depth_mm": float(shape[0] * spacing[1])})
     mean = {k: float(np.nanmean([r["drift_rate_percent"][k] for r in rows])) for k in COLUMNS}
     lt = np.array([r["lever_true_mm"] for r in rows])
     le = np.array([r["lever_estimated_mm"] for r in rows])
@@ -197,10 +199,11 @@ def simulation_settings(data: Path, case: str) -> dict[str, float] | None:
 
 def drivers(result: dict, data: Path) -> list[dict] | None:
     """``[{"name", "r", "n"}, ...]``, strongest |r| first: the correlation over the sweeps of
-    ``log |estimated / true tilt total|`` with each simulation setting (:func:`simulation_settings`)
-    and with the true lever and the size of the true tilt total (``truth.lever_mm``,
-    ``truth.tilt_abs_deg``). None when a sweep has no settings file or fewer than 4 sweeps have a
-    tilt total to compare."""
+    ``log |estimated / true tilt total|`` with what is known of every sweep: the true lever and the
+    size of the true tilt total (``truth.lever_mm``, ``truth.tilt_abs_deg``), its frame count,
+    pixel size and image depth (``sweep_file.*``), and on simulated sweeps each simulation setting
+    (:func:`simulation_settings`; a setting some sweeps lack is left out). None when fewer than 4
+    sweeps have a tilt total to compare."""
     cases = result["cases"]
     ratio = tilt_ratios(result)
     keep = [i for i, q in enumerate(ratio) if np.isfinite(q) and q != 0]
@@ -209,10 +212,10 @@ def drivers(result: dict, data: Path) -> list[dict] | None:
     y = np.log(np.abs(ratio[keep]))
     table: dict[str, list[float]] = {}
     for i in keep:
-        st = simulation_settings(data, cases[i]["case"])
-        if st is None:
-            return None
-        st = {**st, "truth.lever_mm": cases[i]["lever_true_mm"], "truth.tilt_abs_deg": abs(cases[i]["tilt_true_deg"])}
+        c = cases[i]
+        st = {**(simulation_settings(data, c["case"]) or {}), "truth.lever_mm": c["lever_true_mm"],
+              "truth.tilt_abs_deg": abs(c["tilt_true_deg"])}
+        st.update({f"sweep_file.{k}": c[k] for k in ("frames", "pixel_mm", "depth_mm") if k in c})
         for k, v in st.items():
             table.setdefault(k, []).append(v)
     out = []
@@ -221,7 +224,7 @@ def drivers(result: dict, data: Path) -> list[dict] | None:
         ok = np.isfinite(x)
         if len(x) != len(y) or ok.sum() < 4 or np.ptp(y[ok]) == 0 \
                 or np.ptp(x[ok]) <= 1e-12 * max(1.0, np.abs(x[ok]).max()):
-            continue  # a setting the dataset fixed (one probe), or missing for some sweeps
+            continue  # a setting the dataset fixed (one probe), or one some sweeps lack
         out.append({"name": k, "r": float(np.corrcoef(x[ok], y[ok])[0, 1]), "n": int(ok.sum())})
     return sorted(out, key=lambda d: -abs(d["r"]))
 
@@ -286,8 +289,9 @@ def markdown(results: list[dict], data: Path, n_drivers: int = 5) -> str:
     rows = [(r, r.get("drivers")) for r in results]
     if n_drivers > 0 and any(d for _, d in rows):
         lines += ["", "What the tilt-total error follows: r over the sweeps of `log(estimated / true tilt total)` with "
-                  f"each setting the simulator drew for the sweep (its `CASE.json`) and with the true lever and tilt, "
-                  f"the {n_drivers} strongest:", "", "| estimator | sweeps | " +
+                  "the true lever and tilt, the sweep file's frames, pixel size and depth, and each setting the "
+                  f"simulator drew for the sweep (its `CASE.json`, where there is one), the {n_drivers} strongest:", "",
+                  "| estimator | sweeps | " +
                   " | ".join(f"{k + 1}." for k in range(n_drivers)) + " |", "|---|---|" + "---|" * n_drivers]
         for r, d in rows:
             if not d:

@@ -139,19 +139,27 @@ def test_drivers_rank_the_settings_the_error_follows(tmp_path):
     assert len(row) == 1 and "+1.00" in row[0] and row[0].count("|") == 6
 
 
-def test_no_drivers_without_the_simulation_settings(tmp_path):
+def test_drivers_without_the_simulation_settings(tmp_path):
     res = driven_result(tmp_path)
-    (tmp_path / "c3.json").unlink()  # one sweep not simulated (or its file gone)
-    assert da.drivers(res, tmp_path) is None
+    for k, c in enumerate(res["cases"]):
+        c.update(frames=60 + 7 * (k % 3), pixel_mm=0.4, depth_mm=70.0)
+    (tmp_path / "c3.json").unlink()  # one sweep not simulated (or its file gone): no settings, the rest stays
+    names = [x["name"] for x in da.drivers(res, tmp_path)]
+    assert names[0] == "truth.lever_mm" and "sweep_file.frames" in names
+    assert not any(n.startswith(("probe.", "sweep.")) for n in names)
+    assert not {"sweep_file.pixel_mm", "sweep_file.depth_mm"} & set(names)  # the same for every sweep
     assert da.drivers({"cases": res["cases"][:3]}, tmp_path) is None  # too few sweeps to correlate
 
 
 def test_drivers_option(evaluated, tmp_path, capsys):
-    data, ev = evaluated  # not simulated by dc2: no CASE.json, so no drivers table
+    data, ev = evaluated  # 2 test sweeps: too few to correlate, so no drivers table
     md = tmp_path / "a.md"
     assert da.main(["--data", str(data), "--eval", str(ev), "--out", str(md)]) == 0
     assert "What the tilt-total error follows" not in md.read_text()
-    assert json.loads(md.with_suffix(".json").read_text())[0]["drivers"] is None
+    res = json.loads(md.with_suffix(".json").read_text())[0]
+    assert res["drivers"] is None
+    assert [c["frames"] for c in res["cases"]] == [14, 14] and res["cases"][0]["pixel_mm"] == 0.5
+    assert res["cases"][0]["depth_mm"] == pytest.approx(40 * 0.5)
     with pytest.raises(SystemExit):
         da.main(["--data", str(data), "--eval", str(ev), "--drivers", "-1"])
     assert "--drivers must be >= 0" in capsys.readouterr().err
