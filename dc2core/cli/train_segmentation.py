@@ -83,6 +83,9 @@ def configure(p) -> None:
     p.add_argument("--depth-ramp", type=NONNEG_FLOAT, default=AugmentConfig.ramp, metavar="R",
                    help="augmentation: a gain ramp with depth, from 1 - r/2 at the top to 1 + r/2 at the bottom, "
                         f"r uniform in [-R, R] (a badly set TGC; default {AugmentConfig.ramp})")
+    p.add_argument("--blur", type=NONNEG_FLOAT, default=AugmentConfig.p_blur, metavar="P",
+                   help="augmentation: with probability P, blur the frames by a Gaussian wider laterally than "
+                        f"axially, as a lower-frequency probe would (default {AugmentConfig.p_blur}: off)")
     p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--overwrite", action="store_true", help="write into an existing RUN folder")
@@ -108,7 +111,8 @@ def run(args) -> int:
                          temporal_sigma=DEFAULT_TEMPORAL_SIGMA if args.temporal_sigma is None else args.temporal_sigma,
                          augment=AugmentConfig(gland_contrast=args.gland_contrast, rim_attenuation=args.rim_attenuation,
                                                texture_contrast=args.texture_contrast,
-                                               zoom=args.zoom, shift=args.shift, ramp=args.depth_ramp))
+                                               zoom=args.zoom, shift=args.shift, ramp=args.depth_ramp,
+                                               p_blur=args.blur))
     except ValueError as e:
         from ..errors import DC2Error
 

@@ -2,7 +2,9 @@
 
 Global variations: a left-right (lateral) flip, a small zoom and shift of the anatomy, overall
 gain, a linear gain ramp with depth (TGC), a gamma change and a little additive noise. No depth
-(up-down) flip: the probe face is always at the top of the frame.
+(up-down) flip: the probe face is always at the top of the frame. Opt-in (``p_blur``, off by
+default): an anisotropic Gaussian blur of the frames, wider laterally than axially, as a probe of
+lower frequency or a wider beam than the training ones would give (coarser speckle, softer edges).
 
 Label-conditioned variations (after SynthSeg, Billot et al. 2023: drawing each label's intensity
 at random teaches shape and boundaries rather than brightness), using the true mask, which
@@ -45,6 +47,9 @@ class AugmentConfig:
     #                               inside the (soft) mask, so the gland is not learnt as "the steadier tissue"
     p_texture_contrast: float = 0.6
     texture_factor: tuple[float, float] = (0.5, 2.0)  # its factor, log-uniform in this range
+    p_blur: float = 0.0           # probability of a resolution blur (0: off, the bundled model's recipe)
+    blur_px: tuple[float, float] = (0.5, 2.0)  # its lateral sigma, uniform in this range (pixels of the S x S
+    #                               input); the axial sigma is a uniform fraction (0-1) of it
     rim_px: int = 3               # the rim: this many pixels outside the mask boundary
     background_px: float = 4.0    # Gaussian sigma of the local background (and rim) means, pixels
 
@@ -52,11 +57,11 @@ class AugmentConfig:
         if not 0 <= self.zoom < 1 or not 0 <= self.shift <= 1 or not 0 <= self.ramp < 2:
             raise ValueError(f"need 0 <= zoom < 1, 0 <= shift <= 1 and 0 <= ramp < 2 (a gain that stays positive); "
                              f"got zoom {self.zoom}, shift {self.shift}, ramp {self.ramp}")
-        for name in ("contrast", "texture_factor"):
+        for name in ("contrast", "texture_factor", "blur_px"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be a range 0 < low <= high, got {getattr(self, name)}")
-        for name in ("p_contrast", "p_rim", "p_texture_contrast"):
+        for name in ("p_contrast", "p_rim", "p_texture_contrast", "p_blur"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
         if self.rim_px < 1 or not self.edge_px > 0 or not self.background_px > 0:
@@ -100,6 +105,11 @@ def sample_augment(cfg: AugmentConfig, batch: int, generator, *, texture: bool =
         lo, hi = math.log(cfg.texture_factor[0]), math.log(cfg.texture_factor[1])
         on = u(batch) < cfg.p_texture_contrast
         out["texture_contrast"] = torch.where(on, torch.exp(lo + (hi - lo) * u(batch)), torch.ones(batch))
+    out["blur"] = torch.zeros(batch, 2)  # (lateral, axial) sigma in pixels; 0: none
+    if cfg.p_blur > 0:  # drawn last, so every other part replays as without it
+        on = u(batch) < cfg.p_blur
+        lateral = cfg.blur_px[0] + (cfg.blur_px[1] - cfg.blur_px[0]) * u(batch)
+        out["blur"] = torch.where(on[:, None], torch.stack([lateral, lateral * u(batch)], 1), torch.zeros(batch, 2))
     out["edge_px"], out["rim_px"], out["background_px"] = float(cfg.edge_px), int(cfg.rim_px), float(cfg.background_px)
     return out
 
@@ -134,6 +144,11 @@ def apply_augment(x, y, params: dict, *, clip: float, texture: bool = False):
         tex = x[:, -1:]
         x = x[:, :-1]
     x = label_intensity(x, y, params)
+    blur = params.get("blur")
+    if blur is not None and bool((blur > 0).any()):  # the echo's contrast first, then the beam that images it
+        x = x.clone()
+        for i in torch.nonzero((blur > 0).any(1)).flatten().tolist():
+            x[i] = gaussian_blur(x[i], float(blur[i, 1]), float(blur[i, 0]))
     depth = (torch.arange(s, dtype=x.dtype) / max(s - 1, 1) - 0.5)[None, None, :, None]
     x = x * params["gain"][:, None, None, None] * (1 + params["ramp"][:, None, None, None] * depth)
     x = x.clamp(0, clip)
@@ -213,19 +228,23 @@ def rim_gain(x, sd, n: int, sigma: float):
     return (shells * ratio).sum(1, keepdim=True)
 
 
-def gaussian_blur(x, sigma: float):
-    """(..., H, W) blurred by a Gaussian of ``sigma`` pixels truncated at 3 sigma, zero padding
-    (a separable convolution, done as two matrix products: much faster here on the CPU)."""
+def gaussian_blur(x, sigma: float, sigma_w: float | None = None):
+    """(..., H, W) blurred by a Gaussian of ``sigma`` pixels (``sigma_w`` along W when given, else
+    the same) truncated at 3 sigma, zero padding (a separable convolution, done as two matrix
+    products: much faster here on the CPU). A sigma <= 0 leaves that axis as it is."""
     import torch
 
-    if sigma <= 0:
+    sigma_w = sigma if sigma_w is None else sigma_w
+    if sigma <= 0 and sigma_w <= 0:
         return x
-    r = max(1, int(math.ceil(3 * sigma)))
 
-    def band(n):
+    def band(n, sg):
+        if sg <= 0:
+            return torch.eye(n, dtype=x.dtype)
+        r = max(1, int(math.ceil(3 * sg)))
         d = torch.arange(n, dtype=x.dtype)
         d = d[:, None] - d[None, :]
-        k = torch.exp(-0.5 * (d / sigma) ** 2) * (d.abs() <= r)
-        return k / torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=x.dtype) / sigma) ** 2).sum()
+        k = torch.exp(-0.5 * (d / sg) ** 2) * (d.abs() <= r)
+        return k / torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=x.dtype) / sg) ** 2).sum()
 
-    return band(x.shape[-2]) @ x @ band(x.shape[-1]).T
+    return band(x.shape[-2], sigma) @ x @ band(x.shape[-1], sigma_w).T

@@ -255,6 +255,48 @@ def test_rim_attenuation_lowers_the_capsule_line_to_the_background():
     assert torch.equal(xe, x) and not ye.any()
 
 
+def test_blur_widens_the_speckle_laterally_and_is_off_by_default():
+    cfg = AugmentConfig(**LABEL_ONLY, gland_contrast=False, p_blur=1.0, blur_px=(2.0, 2.0))
+    p = sample_augment(cfg, 200, torch.Generator().manual_seed(4))
+    assert (p["blur"][:, 0] == 2.0).all() and (p["blur"][:, 1] >= 0).all() and (p["blur"][:, 1] <= 2.0).all()
+    assert 0.4 < float(p["blur"][:, 1].mean()) / 2.0 < 0.6            # axial: a uniform fraction of the lateral
+    g = torch.Generator().manual_seed(0)
+    x = 0.5 + 0.2 * torch.randn(2, 3, 48, 48, generator=g)             # white speckle
+    y = torch.zeros(2, 1, 48, 48)
+    p = sample_augment(cfg, 2, torch.Generator().manual_seed(1))
+    p["blur"] = torch.tensor([[2.0, 0.0], [0.0, 0.0]])                 # lateral only; the second sample untouched
+    xa, _ = apply_augment(x, y, p, clip=2.0)
+    assert torch.equal(xa[1], x[1].clamp(0, 2.0))
+
+    def lag1(a, dim):
+        a = a[:, 8:-8, 8:-8] - a[:, 8:-8, 8:-8].mean()
+        return float((a * a.roll(1, dim)).mean() / (a * a).mean())
+
+    assert lag1(xa[0], 2) > 0.8 and abs(lag1(xa[0], 1)) < 0.1          # correlated along W (lateral) only
+    assert abs(float(xa[0, :, 8:-8, 8:-8].mean()) - 0.5) < 0.02        # the level is kept
+    for ch in range(3):                                                # every neighbour channel alike
+        assert torch.allclose(xa[0, ch], from_blur(x[0, ch]), atol=1e-5)
+    # off (the default): nothing drawn, the parameters as before
+    g_off, g_ref = torch.Generator().manual_seed(6), torch.Generator().manual_seed(6)
+    sample_augment(AugmentConfig(), 4, g_off)
+    q = sample_augment(AugmentConfig(p_blur=0.5), 4, g_ref)
+    assert not torch.equal(torch.rand(2, generator=g_off), torch.rand(2, generator=g_ref))  # on: it draws
+    base = sample_augment(AugmentConfig(), 4, torch.Generator().manual_seed(6))
+    for k in ("flip", "zoom", "gain", "contrast"):
+        assert torch.equal(base[k], q[k]), k                           # drawn before the blur, unchanged
+    assert (base["blur"] == 0).all()
+    with pytest.raises(ValueError, match="p_blur"):
+        AugmentConfig(p_blur=1.5)
+    with pytest.raises(ValueError, match="blur_px"):
+        AugmentConfig(blur_px=(2.0, 1.0))
+
+
+def from_blur(a):
+    from dc2core.segmentation.augment import gaussian_blur
+
+    return gaussian_blur(a, 0.0, 2.0)
+
+
 def test_time_limit_stops_after_an_epoch(tmp_path, tiny_config):
     train, val, _ = _sets(t=6)
     res = train_on_sweeps(train, val, [], tmp_path / "r", config=tiny_config,
