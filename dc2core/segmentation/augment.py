@@ -74,7 +74,8 @@ def sample_augment(cfg: AugmentConfig, batch: int, generator, *, texture: bool =
 
     The global parameters are drawn first, in a fixed order; then, for each label-conditioned
     part that is on, its own draws (a part that is off draws nothing and leaves a neutral value).
-    ``texture``: the model has a texture channel; only then is its contrast drawn (last).
+    ``texture``: the model has a texture channel; only then is its contrast drawn (after the
+    others, before the opt-in blur's draws, which come last).
     """
     import torch
 
