@@ -33,6 +33,7 @@ Nothing is estimated again: the figures come from the evaluation's files, in sec
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -181,8 +182,15 @@ def attribute(eval_dir: Path, geometry: SweepGeometry, label: str | None = None)
 
 def simulation_settings(data: Path, case: str) -> dict[str, float] | None:
     """The numeric settings the simulator drew for one sweep (``CASE.json``'s ``probe`` and ``sweep``,
-    as ``probe.NAME`` / ``sweep.NAME``), or None for a sweep without that file (not simulated)."""
-    path = Path(data) / f"{case}.json"
+    as ``probe.NAME`` / ``sweep.NAME``), or None for a sweep without that file (not simulated).
+    Each file is read once per process (every estimator row asks for the same sweeps)."""
+    out = _read_settings(str(Path(data) / f"{case}.json"))
+    return None if out is None else dict(out)
+
+
+@functools.lru_cache(maxsize=4096)
+def _read_settings(path: str) -> dict[str, float] | None:
+    path = Path(path)
     if not path.is_file():
         return None
     try:

@@ -133,7 +133,9 @@ class PendingSegmentation:
         return self._thread is not None
 
     def start(self, net, *, background: bool, progress=None, mirror: bool | None = None) -> None:
-        from .predict import predict_frame_probabilities
+        from .predict import DEFAULT_MIRROR, predict_frame_probabilities
+
+        mirror = DEFAULT_MIRROR if mirror is None else bool(mirror)
 
         def work():
             t0 = time.perf_counter()
@@ -145,9 +147,8 @@ class PendingSegmentation:
                 threads = torch.get_num_threads()
                 torch.set_num_threads(1)
             try:
-                kw = {} if mirror is None else {"mirror": mirror}
                 self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress,
-                                                          threads=1 if background else None, **kw)
+                                                          threads=1 if background else None, mirror=mirror)
             except BaseException as e:  # re-raised in on_grid, in the caller's thread
                 self._error = e
             finally:
