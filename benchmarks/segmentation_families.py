@@ -33,14 +33,18 @@ LOW_DICE = 0.7
 
 def simulate(data: Path, families, cases: int, seed: int, frames, size, workers: int,
              probe_family: str | None = None) -> dict:
-    """``{family: dataset folder}``, each simulated (or resumed) with ``simulate_dataset``."""
+    """``{family: dataset folder}``, each simulated (or resumed) with ``simulate_dataset``. A probe
+    family brings its own sweep kind and reversals, as ``dc2 simulate-dataset --probe-family`` does
+    (the abdominal probe's fan sweep; the others' freehand sweep is the default)."""
     from dc2core.simulate import simulate_dataset
+    from dc2core.simulate.probe import family_motion
 
+    motion, reversals = family_motion(probe_family, None, None)
     out = {}
     for fam in families:
         t0 = time.perf_counter()
         simulate_dataset(data / fam, cases, 1, seed, workers, frames=tuple(frames), height=size[0], width=size[1],
-                         appearance=fam, probe_family=probe_family)
+                         appearance=fam, probe_family=probe_family, motion=motion, reversals=reversals)
         print(f"simulated {fam}: {cases} cases in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         out[fam] = data / fam
     return out

@@ -71,3 +71,18 @@ def test_records_of_two_runs_pool_into_one_table(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| classic | 2 | 0.925 |" in out and "| classic (wide) | 2 | 0.760 |" in out and "| **all** | 4 |" in out
     assert f"| current ({MIN_SEG_MARGIN}, {MIN_GLAND_FRAMES}) | all | 1 / 1 | 0 / 3 |" in out  # the low one, pooled
+
+
+def test_a_probe_family_brings_its_sweep_kind(tmp_path):
+    """As ``dc2 simulate-dataset --probe-family``: the abdominal probe's fan sweep with its reversal;
+    a freehand family (wide-lens) leaves the sweep as the default, so its datasets are unchanged."""
+    import json
+
+    from benchmarks.segmentation_families import simulate
+
+    dirs = simulate(tmp_path / "a", ["classic"], 1, 3, (6, 6), (48, 64), 1, probe_family="abdominal")
+    meta = json.loads((dirs["classic"] / "dataset.json").read_text())
+    assert (meta["probe_family"], meta["motion"], meta["reversals"]) == ("abdominal", "fan", 1)
+    dirs = simulate(tmp_path / "w", ["classic"], 1, 3, (6, 6), (48, 64), 1, probe_family="wide-lens")
+    meta = json.loads((dirs["classic"] / "dataset.json").read_text())
+    assert meta["probe_family"] == "wide-lens" and "motion" not in meta and "reversals" not in meta
