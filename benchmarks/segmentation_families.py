@@ -171,8 +171,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, nargs=2, default=[60, 100])
     ap.add_argument("--size", type=int, nargs=2, default=[240, 320], metavar=("H", "W"))
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--probe-family", default=None, help="a dc2 simulate --probe-family for every case (default: "
-                    "probe settings drawn per case, as the bundled model's training data)")
+    ap.add_argument("--probe-family", default=None, help="a dc2 simulate --probe-family for every case, with that "
+                    "family's sweep kind (default: probe settings drawn per case, as the bundled model's "
+                    "training data)")
     ap.add_argument("--voxel", type=float, default=0.5)
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     ap.add_argument("--no-mirror", action="store_true",
