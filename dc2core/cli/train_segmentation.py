@@ -85,7 +85,8 @@ def configure(p) -> None:
                         f"r uniform in [-R, R] (a badly set TGC; default {AugmentConfig.ramp})")
     p.add_argument("--blur", type=NONNEG_FLOAT, default=AugmentConfig.p_blur, metavar="P",
                    help="augmentation: with probability P, blur the frames by a Gaussian wider laterally than "
-                        f"axially, as a lower-frequency probe would (default {AugmentConfig.p_blur}: off)")
+                        f"axially, as a lower-frequency probe would (default {AugmentConfig.p_blur}: off; the bundled "
+                        "model was trained with 0.5)")
     p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--overwrite", action="store_true", help="write into an existing RUN folder")

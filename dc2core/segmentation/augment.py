@@ -4,7 +4,8 @@ Global variations: a left-right (lateral) flip, a small zoom and shift of the an
 gain, a linear gain ramp with depth (TGC), a gamma change and a little additive noise. No depth
 (up-down) flip: the probe face is always at the top of the frame. Opt-in (``p_blur``, off by
 default): an anisotropic Gaussian blur of the frames, wider laterally than axially, as a probe of
-lower frequency or a wider beam than the training ones would give (coarser speckle, softer edges).
+lower frequency or a wider beam than the training ones would give (coarser speckle, softer edges);
+the bundled (sixth) segmentation model was trained with ``p_blur = 0.5`` (docs/segmentation.md).
 
 Label-conditioned variations (after SynthSeg, Billot et al. 2023: drawing each label's intensity
 at random teaches shape and boundaries rather than brightness), using the true mask, which
