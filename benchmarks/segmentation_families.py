@@ -32,14 +32,15 @@ LOW_DICE = 0.7
 
 
 def simulate(data: Path, families, cases: int, seed: int, frames, size, workers: int,
-             probe_family: str | None = None) -> dict:
+             probe_family: str | None = None, motion: str | None = None, reversals: int | None = None) -> dict:
     """``{family: dataset folder}``, each simulated (or resumed) with ``simulate_dataset``. A probe
     family brings its own sweep kind and reversals, as ``dc2 simulate-dataset --probe-family`` does
-    (the abdominal probe's fan sweep; the others' freehand sweep is the default)."""
+    (the abdominal probe's fan sweep; the others' freehand sweep is the default); ``motion`` and
+    ``reversals``, where given, override them (as ``dc2 simulate-dataset --motion --reversals``)."""
     from dc2core.simulate import simulate_dataset
     from dc2core.simulate.probe import family_motion
 
-    motion, reversals = family_motion(probe_family, None, None)
+    motion, reversals = family_motion(probe_family, motion, reversals)
     out = {}
     for fam in families:
         t0 = time.perf_counter()
@@ -174,6 +175,10 @@ def main(argv=None) -> int:
     ap.add_argument("--probe-family", default=None, help="a dc2 simulate --probe-family for every case, with that "
                     "family's sweep kind (default: probe settings drawn per case, as the bundled model's "
                     "training data)")
+    ap.add_argument("--motion", default=None, choices=("freehand", "fan"),
+                    help="sweep kind of every case (default: the probe family's, else freehand)")
+    ap.add_argument("--reversals", type=int, default=None,
+                    help="long reversals per sweep (default: the probe family's, else none)")
     ap.add_argument("--voxel", type=float, default=0.5)
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     ap.add_argument("--no-mirror", action="store_true",
@@ -197,7 +202,7 @@ def main(argv=None) -> int:
 
         setup_torch()
         dirs = simulate(Path(args.data), parse_mix(args.families), args.cases, args.seed, args.frames, args.size,
-                        args.workers, args.probe_family)
+                        args.workers, args.probe_family, args.motion, args.reversals)
         recs = []
         for fam, d in dirs.items():
             for row in read_manifest(d):
@@ -207,7 +212,8 @@ def main(argv=None) -> int:
                       f"{r['frames_with_gland_fraction']:.2f}, flagged {r['seg_reason']}", file=sys.stderr, flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps({"label": label, "model": args.model, "seed": args.seed,
-                                                   "probe_family": args.probe_family, "mirror": not args.no_mirror,
+                                                   "probe_family": args.probe_family, "motion": args.motion,
+                                                   "reversals": args.reversals, "mirror": not args.no_mirror,
                                                    "frames": args.frames, "size": args.size, "voxel_mm": args.voxel,
                                                    "records": recs}, indent=1))
     print(report(recs, label))

@@ -86,3 +86,19 @@ def test_a_probe_family_brings_its_sweep_kind(tmp_path):
     dirs = simulate(tmp_path / "w", ["classic"], 1, 3, (6, 6), (48, 64), 1, probe_family="wide-lens")
     meta = json.loads((dirs["classic"] / "dataset.json").read_text())
     assert meta["probe_family"] == "wide-lens" and "motion" not in meta and "reversals" not in meta
+
+
+def test_a_sweep_kind_given_overrides_the_probe_family(tmp_path):
+    """``--motion`` / ``--reversals`` of the benchmark: the training probes swept as a fan, and a
+    family's own sweep kind replaced, as ``dc2 simulate-dataset --motion --reversals`` does."""
+    import json
+
+    from benchmarks.segmentation_families import simulate
+
+    dirs = simulate(tmp_path / "d", ["classic"], 1, 3, (6, 6), (48, 64), 1, motion="fan", reversals=1)
+    meta = json.loads((dirs["classic"] / "dataset.json").read_text())
+    assert (meta.get("probe_family"), meta["motion"], meta["reversals"]) == (None, "fan", 1)
+    dirs = simulate(tmp_path / "a", ["classic"], 1, 3, (6, 6), (48, 64), 1, probe_family="abdominal",
+                    motion="freehand", reversals=0)
+    meta = json.loads((dirs["classic"] / "dataset.json").read_text())
+    assert (meta["probe_family"], meta["motion"], meta["reversals"]) == ("abdominal", "freehand", 0)
