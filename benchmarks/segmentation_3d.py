@@ -25,6 +25,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     ap.add_argument("--no-mirror", action="store_true",
                     help="run the network once per frame, without the mirrored pass dc2 averages in by default")
+    ap.add_argument("--no-zoom", action="store_true",
+                    help="the whole frame only, without the zoomed pass on frames coarser than the training frames")
     args = ap.parse_args(argv)
 
     from dc2core.compounding import compound_masks, grid_for_sweep
@@ -44,7 +46,7 @@ def main(argv=None) -> int:
         s = read_sweep(r["path"], masks=r["mask_path"])
         grid = grid_for_sweep(s, s.poses, spacing=args.voxel)
         ref = compound_masks(s.masks, s.poses, grid, s.spacing, field=s.field)
-        probs = predict_probabilities(model, s, mirror=not args.no_mirror)
+        probs = predict_probabilities(model, s, mirror=not args.no_mirror, zoom=not args.no_zoom)
         pred = compound_masks(probs, s.poses, grid, s.spacing, field=s.field,
                               largest_component=True)
         m = segmentation_metrics(ref, pred, float(np.prod(grid.spacing)))

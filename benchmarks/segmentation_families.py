@@ -51,7 +51,8 @@ def simulate(data: Path, families, cases: int, seed: int, frames, size, workers:
     return out
 
 
-def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | None = None) -> dict:
+def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | None = None,
+                  zoom: bool | None = None) -> dict:
     """One sweep: 3D Dice and volume of the predicted segmentation, its confidence and trust reasons."""
     from dataclasses import replace
 
@@ -65,7 +66,8 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
     s = read_sweep(row["path"], masks=row["mask_path"])
     grid = grid_for_sweep(s, s.poses, spacing=voxel)
     truth = compound_masks(s.masks, s.poses, grid, s.spacing, field=s.field)
-    seg = segment_on_grid(replace(s, masks=None), s.poses, grid, mode="predict", model=model, mirror=mirror)
+    seg = segment_on_grid(replace(s, masks=None), s.poses, grid, mode="predict", model=model, mirror=mirror,
+                          zoom=zoom)
     m = segmentation_metrics(truth, seg.labelmap, float(np.prod(grid.spacing)))
     conf = segmentation_confidence(seg.per_frame)
     reasons = verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
@@ -78,6 +80,7 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
         "true_gland_fraction": float(s.masks.reshape(s.n_frames, -1).any(1).mean()),
         "seg_reason": any("segmentation" in r for r in reasons),
         "volume_reason": any("implausible prostate volume" in r for r in reasons),
+        "zoom": (seg.model or {}).get("zoom"),
     }
 
 
@@ -183,6 +186,9 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="segmentation checkpoint (default: the bundled one)")
     ap.add_argument("--no-mirror", action="store_true",
                     help="run the network once per frame, without the mirrored pass dc2 averages in by default")
+    ap.add_argument("--no-zoom", action="store_true",
+                    help="the whole frame only, without the zoomed pass dc2 makes on frames coarser than the "
+                         "model's training frames")
     ap.add_argument("--label", default=None, help="title of the tables (default: the model)")
     ap.add_argument("--json", default=None, help="write the per-case records here")
     ap.add_argument("--records", nargs="+", default=None, metavar="JSON",
@@ -206,7 +212,8 @@ def main(argv=None) -> int:
         recs = []
         for fam, d in dirs.items():
             for row in read_manifest(d):
-                recs.append(evaluate_case(row, fam, args.model, args.voxel, mirror=not args.no_mirror))
+                recs.append(evaluate_case(row, fam, args.model, args.voxel, mirror=not args.no_mirror,
+                                          zoom=not args.no_zoom))
                 r = recs[-1]
                 print(f"{fam} {r['case']}: Dice {r['dice']:.3f}, margin {_fmt(r['margin'], '.2f')}, gland frames "
                       f"{r['frames_with_gland_fraction']:.2f}, flagged {r['seg_reason']}", file=sys.stderr, flush=True)
@@ -214,6 +221,7 @@ def main(argv=None) -> int:
             Path(args.json).write_text(json.dumps({"label": label, "model": args.model, "seed": args.seed,
                                                    "probe_family": args.probe_family, "motion": args.motion,
                                                    "reversals": args.reversals, "mirror": not args.no_mirror,
+                                                   "zoom": not args.no_zoom,
                                                    "frames": args.frames, "size": args.size, "voxel_mm": args.voxel,
                                                    "records": recs}, indent=1))
     print(report(recs, label))

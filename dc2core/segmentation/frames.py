@@ -98,7 +98,7 @@ TEXTURE_PIXEL_MM = 0.4
 
 
 def texture_map(frames: np.ndarray, spacing, cfg: SegConfig, field: np.ndarray | None = None, *,
-                chunk: int = 64) -> np.ndarray:
+                chunk: int = 64, size: tuple[int, int] | None = None) -> np.ndarray:
     """(T, H, W) frames -> (T, S, S) float32: the tissue texture the network's resize averages away.
 
     Per frame, at about :data:`TEXTURE_PIXEL_MM` (the frames' own resolution for 240 x 320
@@ -111,7 +111,8 @@ def texture_map(frames: np.ndarray, spacing, cfg: SegConfig, field: np.ndarray |
     displayed dynamic range) leaves it unchanged, an offset (the gain) does not. Both filters are
     normalised convolutions inside ``field`` (the fan's edge is not texture; None:
     :func:`dc2core.field.detect_field` of the frames); the result is 0 outside it, divided by
-    :data:`TEXTURE_SCALE`, clipped to [0, cfg.clip] and resized to S x S like the frames.
+    :data:`TEXTURE_SCALE`, clipped to [0, cfg.clip] and resized to S x S like the frames (to
+    ``size`` (h, w) where given: the zoomed pass's grid).
 
     ``spacing``: (sx, sy) mm per pixel (columns, rows), so the windows are in mm whatever the
     frame size.
@@ -145,7 +146,8 @@ def texture_map(frames: np.ndarray, spacing, cfg: SegConfig, field: np.ndarray |
     w1 = np.maximum(blur(mask, smooth), 1e-3)
     w2 = np.maximum(blur(mask, window), 1e-3)
     lut = np.log1p(np.arange(256, dtype=np.float32)).reshape(1, 256) if f.dtype == np.uint8 else None
-    out = np.empty((t, cfg.size, cfg.size), dtype=np.float32)
+    oh, ow = (cfg.size, cfg.size) if size is None else (int(size[0]), int(size[1]))
+    out = np.empty((t, oh, ow), dtype=np.float32)
     for start in range(0, t, chunk):
         part = f[start:start + chunk]
         tex = np.empty((len(part), gh, gw), np.float32)
@@ -162,7 +164,7 @@ def texture_map(frames: np.ndarray, spacing, cfg: SegConfig, field: np.ndarray |
             tex[i] = np.sqrt(np.maximum(m2 - m1 * m1, 0.0)) * mask
         tex *= 1.0 / TEXTURE_SCALE
         np.clip(tex, 0.0, cfg.clip, out=tex)
-        out[start:start + len(part)] = resize_frames(tex, cfg.size)
+        out[start:start + len(part)] = resize_frames(tex, (oh, ow))
     return out
 
 

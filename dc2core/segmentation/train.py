@@ -337,13 +337,18 @@ def _train_epoch(run: _Run, cache: list, index: np.ndarray, cfg: SegConfig, tc: 
 
 def _provenance(data: str, train_set: list, val_set: list, n_frames: int, tc: SegTrainConfig,
                 threads: int) -> dict[str, Any]:
-    """What every checkpoint of the run records about how it was made."""
+    """What every checkpoint of the run records about how it was made; ``frame_extent_mm``: the
+    median (height, width) mm of the training frames, the scale the network learnt the gland at
+    (the reference of the zoomed pass, ``dc2core.segmentation.predict.DEFAULT_ZOOM``)."""
+    ext = np.median([[s.shape[0] * float(np.ravel(s.spacing)[1]), s.shape[1] * float(np.ravel(s.spacing)[0])]
+                     for _, s in train_set], axis=0)
     return {
         "data": data, "n_train_sweeps": len(train_set), "n_train_patients": len({p for p, _ in train_set}),
         "n_train_frames": int(n_frames), "n_val_sweeps": len(val_set), "seed": tc.seed,
         "epochs": tc.epochs, "batch_size": tc.batch_size, "lr": tc.lr, "augment": asdict(tc.augment),
         "loss": "monai DiceCELoss(sigmoid=True)", "optimizer": "Adam + cosine",
         "torch_threads": threads, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "frame_extent_mm": [round(float(v), 2) for v in ext],
     }
 
 

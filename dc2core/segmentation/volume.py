@@ -38,7 +38,8 @@ class VolumeSegmentation(NamedTuple):
 
 
 def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, device="cpu", progress=None,
-                    max_memory_gb: float | None = None, mirror: bool | None = None) -> VolumeSegmentation:
+                    max_memory_gb: float | None = None, mirror: bool | None = None,
+                    zoom: bool | None = None) -> VolumeSegmentation:
     """Segment the prostate of ``sweep`` posed by ``poses`` (T, 4, 4) on ``grid``.
 
     Args:
@@ -46,9 +47,11 @@ def segment_on_grid(sweep, poses, grid, *, mode: str = "auto", model=None, devic
         model: segmentation checkpoint path (None = the bundled model).
         mirror: average the network's probabilities with those of the mirrored frames (None:
             :data:`~.predict.DEFAULT_MIRROR`).
+        zoom: the second, zoomed pass on frames coarser than the model's training frames (None:
+            :data:`~.predict.DEFAULT_ZOOM`).
     """
     pending = start_segmentation(sweep, mode=mode, model=model, device=device, background=False, progress=progress,
-                                 mirror=mirror)
+                                 mirror=mirror, zoom=zoom)
     return pending.on_grid(poses, grid, max_memory_gb=max_memory_gb, progress=progress)
 
 
@@ -84,11 +87,11 @@ def spare_core() -> bool:
 
 
 def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", background: bool = True,
-                       progress=None, mirror: bool | None = None) -> "PendingSegmentation":
+                       progress=None, mirror: bool | None = None, zoom: bool | None = None) -> "PendingSegmentation":
     """Decide where the segmentation comes from and, for a predicted one, load the network and
     start it on every frame (in a daemon thread when ``background``, on one torch thread so that
     the compounding has the other core; its progress is not reported, as the volume's is
-    meanwhile; ``mirror`` as for :func:`segment_on_grid`). Errors of the choice (bad mode, masks asked for
+    meanwhile; ``mirror`` and ``zoom`` as for :func:`segment_on_grid`). Errors of the choice (bad mode, masks asked for
     but absent, an unreadable model) are raised here; errors of the network on
     :meth:`PendingSegmentation.on_grid`."""
     if mode not in SEGMENTATION_MODES:
@@ -108,12 +111,13 @@ def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", b
         if mode == "auto" and model is None:
             return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
         raise
-    from .predict import DEFAULT_MIRROR
+    from .predict import DEFAULT_MIRROR, DEFAULT_ZOOM
 
     mirror = DEFAULT_MIRROR if mirror is None else bool(mirror)
+    zoom = DEFAULT_ZOOM if zoom is None else bool(zoom)
     pending = PendingSegmentation(sweep, "predicted", seconds=time.perf_counter() - t0)
     pending.model = {**model_summary(net), "mirror_average": mirror}
-    pending.start(net, background=background, progress=progress, mirror=mirror)
+    pending.start(net, background=background, progress=progress, mirror=mirror, zoom=zoom)
     return pending
 
 
@@ -132,10 +136,12 @@ class PendingSegmentation:
         """Whether the network runs (ran) in a background thread."""
         return self._thread is not None
 
-    def start(self, net, *, background: bool, progress=None, mirror: bool | None = None) -> None:
-        from .predict import DEFAULT_MIRROR, predict_frame_probabilities
+    def start(self, net, *, background: bool, progress=None, mirror: bool | None = None,
+              zoom: bool | None = None) -> None:
+        from .predict import DEFAULT_MIRROR, DEFAULT_ZOOM, predict_frame_probabilities
 
         mirror = DEFAULT_MIRROR if mirror is None else bool(mirror)
+        zoom = DEFAULT_ZOOM if zoom is None else bool(zoom)
 
         def work():
             t0 = time.perf_counter()
@@ -148,7 +154,8 @@ class PendingSegmentation:
                 torch.set_num_threads(1)
             try:
                 self._probs = predict_frame_probabilities(net, self.sweep, progress=None if background else progress,
-                                                          threads=1 if background else None, mirror=mirror)
+                                                          threads=1 if background else None, mirror=mirror,
+                                                          zoom=zoom)
             except BaseException as e:  # re-raised in on_grid, in the caller's thread
                 self._error = e
             finally:
@@ -188,6 +195,8 @@ class PendingSegmentation:
         if self._error is not None:
             raise self._error
         probs = self._probs  # at the network's resolution
+        if self.model is not None:  # report.json: whether (and where) the network zoomed to the gland
+            self.model = {**self.model, "zoom": probs.zoom}
         lab = compound_masks(probs.small, poses, grid, sweep.spacing, field=sweep.field, largest_component=True,
                              frame_shape=probs.frame_shape, **kw)
         spent = time.perf_counter() - t0 + (0.0 if background else self.network_seconds)

@@ -40,6 +40,8 @@ def test_a_few_steps_reduce_the_loss(tmp_path, tiny_config):
     best = load_segmentation_model(res.best_path)
     assert best.provenance["epoch"] == res.best_epoch
     assert best.provenance["val"]["patient_dice"] == pytest.approx(max(h["val_patient_dice"] for h in res.history))
+    # the scale the gland was learnt at (40 x 48 frames of 0.3 x 0.25 mm), the zoomed pass's reference
+    assert best.provenance["frame_extent_mm"] == [10.0, 14.4]
 
 
 def test_training_is_reproducible(tmp_path, tiny_config):
