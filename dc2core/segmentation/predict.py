@@ -76,7 +76,8 @@ class FrameProbabilities:
         frame_shape: (H, W) of the frames they stand for.
         field: (H, W) bool imaging field, or None.
         zoom: None (one pass on the whole frame), or what the zoomed pass did: ``factor``
-            (zy, zx), ``grid`` (Gy, Gx) and ``window_px`` [row0, row1, col0, col1] in frame pixels.
+            (zy, zx), ``grid`` (Gy, Gx), ``window_px`` [row0, row1, col0, col1] in frame pixels
+            and ``agreement``, :func:`pass_agreement` of the two passes.
 
     ``np.asarray(p)`` gives the (T, H, W) float32 full-frame probabilities (bilinear resize,
     0 outside the field), what :func:`predict_probabilities` returns; ``shape`` and ``dtype``
@@ -279,8 +280,21 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
     H, W = sweep.shape
     px = [a * H / grid[0], (a + S) * H / grid[0], b * W / grid[1], (b + S) * W / grid[1]]
     info = {"factor": [round(zy, 3), round(zx, 3)], "grid": [int(grid[0]), int(grid[1])],
-            "window_px": [int(round(v)) for v in px]}
+            "window_px": [int(round(v)) for v in px], "agreement": pass_agreement(small, full)}
     return FrameProbabilities(full, sweep.shape, sweep.field, info)
+
+
+def pass_agreement(first: np.ndarray, zoomed: np.ndarray, *, chunk: int = 64) -> float | None:
+    """Dice, over the whole sweep, of the gland (p >= 0.5) of the first pass's (T, S, S)
+    probabilities, resized to the zoomed pass's (T, Gy, Gx) grid, and of the zoomed pass's: how
+    much the two looks at the frames agree (None when neither found a gland)."""
+    both = total = 0
+    for s in range(0, first.shape[0], chunk):
+        one = resize_frames(first[s:s + chunk], zoomed.shape[1:]) >= 0.5
+        two = zoomed[s:s + chunk] >= 0.5
+        both += int(np.count_nonzero(one & two))
+        total += int(np.count_nonzero(one)) + int(np.count_nonzero(two))
+    return round(2.0 * both / total, 4) if total else None
 
 
 @contextmanager

@@ -80,6 +80,7 @@ def test_a_coarse_sweep_gets_the_network_on_the_zoomed_window(tiny_config, textu
     two = predict_frame_probabilities(m, sweep, temporal_sigma=0)
     (zy, zx), grid = zoom_grid(sweep.shape, sweep.spacing, (10.0, 16.0), 32)
     assert two.zoom["grid"] == list(grid) == [51, 48] and two.zoom["factor"] == [round(zy, 3), round(zx, 3)]
+    assert two.zoom["agreement"] is None or 0.0 <= two.zoom["agreement"] <= 1.0
     assert two.small.shape == (6, 51, 48)
     a, b = zoom_window(one.small, grid, 32)
     # inside the window: the network on the frames resized to the grid and cropped; 0 outside
@@ -138,3 +139,20 @@ def test_the_zoomed_probabilities_are_posed_and_reported(tiny_config, tmp_path):
     assert seg.labelmap.shape == tuple(grid.size[::-1])
     plain = segment_on_grid(sweep, poses, grid, mode="predict", model=path, zoom=False)
     assert plain.model["zoom"] is None
+
+
+def test_the_agreement_of_the_two_passes():
+    from dc2core.segmentation.predict import pass_agreement
+
+    first = np.zeros((4, 8, 8), np.float32)
+    first[:, 2:6, 2:6] = 0.9
+    same = np.zeros((4, 16, 16), np.float32)
+    same[:, 4:12, 4:12] = 0.8  # the same gland on a grid twice as fine
+    assert pass_agreement(first, same) == pytest.approx(1.0, abs=0.05)
+    apart = np.zeros((4, 16, 16), np.float32)
+    apart[:, 12:16, 0:3] = 0.8
+    assert pass_agreement(first, apart) == 0.0
+    half = np.zeros((4, 16, 16), np.float32)
+    half[:, 4:12, 4:8] = 0.8  # half of it: Dice 2/3
+    assert pass_agreement(first, half) == pytest.approx(2 / 3, abs=0.05)
+    assert pass_agreement(np.zeros_like(first), np.zeros_like(same)) is None
