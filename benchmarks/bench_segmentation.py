@@ -56,6 +56,16 @@ def run(quick: bool) -> list[dict]:
         rows.append({"name": f"predict_frame_probabilities, mirror=False, {th} thread(s)", "value": 1000 * s / t,
                      "unit": "ms/frame", "target": "< 50",
                      "note": "the network run once per frame (the default before 2026-12-24 session 17)"})
+    coarse = sweep.with_(spacing=(0.3, 0.3))  # 144 x 192 mm frames: coarser than the training frames
+    from dc2core.segmentation.predict import reference_extent_mm, zoom_grid
+
+    plan = zoom_grid(coarse.shape, coarse.spacing, reference_extent_mm(model), cfg.size)
+    s = best_time(lambda: predict_frame_probabilities(model, coarse, batch_size=32), 1 if quick else 3)
+    rows.append({"name": f"predict_frame_probabilities, zoomed, {threads} thread(s)", "value": 1000 * s / t,
+                 "unit": "ms/frame", "target": "< 50",
+                 "note": f"the same frames at 0.3 mm pixels (144 x 192 mm, coarser than the training frames): "
+                         f"the whole-frame pass and the zoomed one on a {plan[1] if plan else None} grid "
+                         "(docs/segmentation.md, Zoom to the gland)"})
     torch.set_num_threads(threads)
     from dataclasses import replace
 

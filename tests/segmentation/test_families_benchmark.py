@@ -52,6 +52,12 @@ def test_one_case_end_to_end(tmp_path, tiny_config):
     assert 0.0 <= rec["dice"] <= 1.0 and rec["family"] == "hypo" and rec["frames"] == 6
     assert rec["volume_true_cc"] > 0 and rec["phantom_cc"] > 0 and 0 < rec["true_gland_fraction"] <= 1
     assert rec["seg_reason"] == flag(rec, MIN_SEG_MARGIN, MIN_GLAND_FRAMES)
+    # --no-zoom reaches the segmentation: a model trained on much smaller frames zooms unless told not to
+    small = new_segmentation_model(tiny_config, seed=0)
+    small.provenance["frame_extent_mm"] = [10.0, 14.0]
+    small = save_segmentation_model(small, tmp_path / "small.safetensors", provenance=small.provenance)
+    assert evaluate_case(row, "hypo", str(small), 1.0)["zoom"]["grid"][0] > tiny_config.size
+    assert evaluate_case(row, "hypo", str(small), 1.0, zoom=False)["zoom"] is None
 
 
 def test_records_of_two_runs_pool_into_one_table(tmp_path, capsys):
