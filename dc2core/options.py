@@ -165,6 +165,9 @@ class Options:
             --fill-holes-mm, --max-memory-gb, --axis-aligned]; None = its default.
         segmentation: one of :data:`SEGMENTATION_MODES` [--no-segmentation gives "none"].
         segmentation_model: segmentation checkpoint; None = bundled [--segmentation-model].
+        segmentation_zoom: the segmentation network's zoomed second pass on frames coarser than its
+            training frames (docs/segmentation.md, "Zoom to the gland") [--no-segmentation-zoom
+            gives False].
         fmt: output image format, one of :data:`FORMATS` [--format].
         overwrite: replace an existing output folder [--overwrite].
         evaluate: with tracking in the input, put the paper's metrics in the report.
@@ -210,6 +213,8 @@ class Options:
     segmentation: str = _opt("auto", None, "segmentation source", one_of(SEGMENTATION_MODES))
     segmentation_model: str | None = _opt(None, "--segmentation-model",
                                           "segmentation checkpoint (default: the bundled network)")
+    segmentation_zoom: bool = _opt(True, None, "the segmentation network's zoomed pass on frames coarser than "
+                                               "its training frames")
     fmt: str = _opt("nii.gz", "--format", "image format of the written volume and segmentation",
                     one_of(FORMATS), choices=FORMATS)
     overwrite: bool = _opt(False, None, "replace an existing output folder")
@@ -279,6 +284,9 @@ def add_arguments(parser: argparse.ArgumentParser, names) -> None:
 def add_common_flags(parser: argparse.ArgumentParser, *, overwrite: bool = True) -> None:
     """--no-segmentation, --axis-aligned and (``overwrite``) --overwrite: the boolean options."""
     parser.add_argument("--no-segmentation", action="store_true", help="do not produce a segmentation")
+    parser.add_argument("--no-segmentation-zoom", action="store_true",
+                        help="the segmentation network on the whole frame only, without its zoomed pass on "
+                             "frames coarser than its training frames (docs/segmentation.md)")
     parser.add_argument("--axis-aligned", action="store_true",
                         help="grid along the world axes (default: aligned with the mean frame orientation)")
     if overwrite:
@@ -294,6 +302,8 @@ def from_args(args: argparse.Namespace, **fixed) -> Options:
             kw[f.name] = tuple(v) if isinstance(v, list) else v
     if getattr(args, "no_segmentation", False):
         kw["segmentation"] = "none"
+    if getattr(args, "no_segmentation_zoom", False):
+        kw["segmentation_zoom"] = False
     if getattr(args, "axis_aligned", False):
         kw["oriented"] = False
     if getattr(args, "overwrite", False):

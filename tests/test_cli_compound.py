@@ -79,6 +79,22 @@ def test_without_masks_the_bundled_network_segments(plus_file, tmp_path):
     assert (out / "segmentation.nii.gz").exists()
 
 
+def test_no_segmentation_zoom_turns_the_zoomed_pass_off(plus_file, tmp_path):
+    """A network trained on frames of a smaller extent than these zooms to the gland (report.json
+    says where); --no-segmentation-zoom keeps it on the whole frame."""
+    from dc2core.segmentation import SegConfig, new_segmentation_model, save_segmentation_model
+
+    net = new_segmentation_model(SegConfig(size=32, context=1, channels=(4, 8, 16), strides=(2, 2)), seed=0)
+    net.provenance["frame_extent_mm"] = [5.0, 5.0]
+    model = save_segmentation_model(net, tmp_path / "small.safetensors", provenance=net.provenance)
+    base = ["compound", str(plus_file), "--no-masks", "--segmentation-model", str(model), "--progress-format", "none"]
+    assert main(base + ["--out", str(tmp_path / "z")]) == 0
+    zoom = json.loads((tmp_path / "z" / "report.json").read_text())["segmentation"]["model"]["zoom"]
+    assert zoom["grid"][0] > 32 and len(zoom["window_px"]) == 4
+    assert main(base + ["--out", str(tmp_path / "w"), "--no-segmentation-zoom"]) == 0
+    assert json.loads((tmp_path / "w" / "report.json").read_text())["segmentation"]["model"]["zoom"] is None
+
+
 def _dc2(*args, cwd):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-m", "dc2core", *args], cwd=cwd, env=env, capture_output=True,
