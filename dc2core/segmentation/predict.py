@@ -52,6 +52,10 @@ REFERENCE_FRAME_MM = (95.6, 127.4)
 
 #: A zoom of less than this on both axes is not worth a second pass.
 MIN_ZOOM = 1.05
+#: The zoom is at most this per axis (measured up to 1.29, docs/segmentation.md): the window then
+#: still shows half the frame each way, whatever an implausibly coarse spacing says. A sweep whose
+#: spacing is a reader's placeholder (``meta["spacing_placeholder"]``) is not zoomed at all.
+MAX_ZOOM = 2.0
 
 
 def smooth_along_sweep(probs: np.ndarray, sigma: float) -> np.ndarray:
@@ -168,13 +172,14 @@ def reference_extent_mm(model: SegmentationModel) -> tuple[float, float]:
 def zoom_grid(frame_shape, spacing, reference_mm, size: int) -> tuple[tuple[float, float], tuple[int, int]] | None:
     """The zoom of :data:`DEFAULT_ZOOM` for frames of ``frame_shape`` (H, W) and ``spacing`` (sx, sy)
     mm: ``((zy, zx), (Gy, Gx))``, the factor per axis (frame extent over ``reference_mm``
-    (height, width), at least 1, at most the frame's pixels over ``size``) and the grid the frame
-    is resized to (``round(size * z)``); None when no axis reaches :data:`MIN_ZOOM`."""
+    (height, width), at least 1, at most :data:`MAX_ZOOM` and the frame's pixels over ``size``)
+    and the grid the frame is resized to (``round(size * z)``); None when no axis reaches
+    :data:`MIN_ZOOM`."""
     H, W = (int(n) for n in frame_shape)
     sx, sy = (float(v) for v in np.ravel(spacing)[:2])
     ref_h, ref_w = (float(v) for v in reference_mm)
-    zy = min(max(1.0, H * sy / ref_h), max(1.0, H / size))
-    zx = min(max(1.0, W * sx / ref_w), max(1.0, W / size))
+    zy = min(max(1.0, H * sy / ref_h), max(1.0, H / size), MAX_ZOOM)
+    zx = min(max(1.0, W * sx / ref_w), max(1.0, W / size), MAX_ZOOM)
     if not (np.isfinite(zy) and np.isfinite(zx)) or max(zy, zx) < MIN_ZOOM:
         return None
     return (zy, zx), (max(size, int(round(size * zy))), max(size, int(round(size * zx))))
@@ -238,7 +243,8 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
         raise ValueError(f"temporal_sigma must be a finite number >= 0 (frames), got {temporal_sigma}")
     cfg = model.config
     S = cfg.size
-    plan = zoom_grid(sweep.shape, sweep.spacing, reference_extent_mm(model), S) if zoom else None
+    placeholder = bool((getattr(sweep, "meta", None) or {}).get("spacing_placeholder"))
+    plan = zoom_grid(sweep.shape, sweep.spacing, reference_extent_mm(model), S) if zoom and not placeholder else None
     passes = 2 if plan is not None else 1
     t = sweep.n_frames
     if progress is not None:

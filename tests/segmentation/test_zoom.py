@@ -8,7 +8,7 @@ import pytest
 
 from seg_testlib import disc_sweep
 from dc2core.segmentation import new_segmentation_model, predict_probabilities
-from dc2core.segmentation.predict import (MIN_ZOOM, REFERENCE_FRAME_MM, network_input, predict_frame_probabilities,
+from dc2core.segmentation.predict import (MAX_ZOOM, MIN_ZOOM, REFERENCE_FRAME_MM, network_input, predict_frame_probabilities,
                                           reference_extent_mm, zoom_grid, zoom_window)
 
 
@@ -19,8 +19,8 @@ def test_the_zoom_is_the_frame_extent_over_the_training_extent():
     assert zy == pytest.approx(0.514 / 0.3983, rel=2e-3) and zx == pytest.approx(zy, rel=2e-3)
     assert grid == (124, 124)
     # per axis, never below 1: a tall narrow frame zooms rows only
-    (zy, zx), grid = zoom_grid((480, 200), (0.4, 0.4), REFERENCE_FRAME_MM, 96)
-    assert zx == 1.0 and zy == pytest.approx(192 / 95.6) and grid == (193, 96)
+    (zy, zx), grid = zoom_grid((480, 200), (0.35, 0.35), REFERENCE_FRAME_MM, 96)
+    assert zx == 1.0 and zy == pytest.approx(168 / 95.6) and grid == (169, 96)
     # the training scale, or finer, or a zoom under MIN_ZOOM: one pass
     assert zoom_grid((240, 320), (0.398, 0.398), REFERENCE_FRAME_MM, 96) is None
     assert zoom_grid((240, 320), (0.3, 0.3), REFERENCE_FRAME_MM, 96) is None
@@ -28,6 +28,9 @@ def test_the_zoom_is_the_frame_extent_over_the_training_extent():
     # never finer than the frame's own pixels
     (zy, zx), grid = zoom_grid((120, 160), (2.0, 2.0), REFERENCE_FRAME_MM, 96)
     assert grid == (120, 160) and zy == pytest.approx(1.25)
+    # at most MAX_ZOOM, whatever an implausibly coarse spacing says
+    (zy, zx), grid = zoom_grid((480, 640), (1.0, 1.0), REFERENCE_FRAME_MM, 96)
+    assert (zy, zx) == (MAX_ZOOM, MAX_ZOOM) and grid == (192, 192)
 
 
 def test_the_reference_is_the_median_training_frame_of_the_simulator():
@@ -108,6 +111,18 @@ def test_a_coarse_sweep_gets_the_network_on_the_zoomed_window(tiny_config, textu
     # zoom=False is the first pass alone
     np.testing.assert_array_equal(predict_frame_probabilities(m, sweep, temporal_sigma=0, zoom=False).small,
                                   one.small)
+
+
+def test_a_placeholder_spacing_is_not_zoomed(tiny_config):
+    """A reader's placeholder spacing (PLUS's ElementSpacing 1 1) says nothing of the frame's extent."""
+    m = new_segmentation_model(tiny_config, seed=2)
+    m.provenance["frame_extent_mm"] = [10.0, 16.0]
+    sweep = disc_sweep(4, t=6, h=64, w=80)
+    assert predict_frame_probabilities(m, sweep).zoom is not None
+    marked = sweep.with_(meta={**sweep.meta, "spacing_placeholder": True})
+    one = predict_frame_probabilities(m, marked)
+    assert one.zoom is None and one.small.shape == (6, 32, 32)
+    np.testing.assert_array_equal(one.small, predict_frame_probabilities(m, sweep, zoom=False).small)
 
 
 def test_a_sweep_at_the_training_scale_is_left_as_it_was(tiny_config):
