@@ -243,7 +243,7 @@ def predict_frame_probabilities(model: SegmentationModel, sweep, *, batch_size: 
         raise ValueError(f"temporal_sigma must be a finite number >= 0 (frames), got {temporal_sigma}")
     cfg = model.config
     S = cfg.size
-    placeholder = bool((getattr(sweep, "meta", None) or {}).get("spacing_placeholder"))
+    placeholder = bool(sweep.meta.get("spacing_placeholder"))
     plan = zoom_grid(sweep.shape, sweep.spacing, reference_extent_mm(model), S) if zoom and not placeholder else None
     passes = 2 if plan is not None else 1
     t = sweep.n_frames

@@ -111,10 +111,9 @@ def start_segmentation(sweep, *, mode: str = "auto", model=None, device="cpu", b
         if mode == "auto" and model is None:
             return PendingSegmentation(sweep, None, note=f"no segmentation: {e}")
         raise
-    from .predict import DEFAULT_MIRROR, DEFAULT_ZOOM
+    from .predict import DEFAULT_MIRROR
 
     mirror = DEFAULT_MIRROR if mirror is None else bool(mirror)
-    zoom = DEFAULT_ZOOM if zoom is None else bool(zoom)
     pending = PendingSegmentation(sweep, "predicted", seconds=time.perf_counter() - t0)
     pending.model = {**model_summary(net), "mirror_average": mirror}
     pending.start(net, background=background, progress=progress, mirror=mirror, zoom=zoom)
