@@ -59,9 +59,9 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
     from dc2core.compounding import compound_masks, grid_for_sweep
     from dc2core.io import read_sweep
     from dc2core.metrics import segmentation_metrics
-    from dc2core.segmentation.confidence import segmentation_confidence
+    from dc2core.segmentation.confidence import coverage, imaging_field, segmentation_confidence
     from dc2core.segmentation.volume import segment_on_grid
-    from dc2core.trust import verdict
+    from dc2core.trust import PARTIAL_COVERAGE, verdict
 
     s = read_sweep(row["path"], masks=row["mask_path"])
     grid = grid_for_sweep(s, s.poses, spacing=voxel)
@@ -70,7 +70,11 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
                           zoom=zoom)
     m = segmentation_metrics(truth, seg.labelmap, float(np.prod(grid.spacing)))
     conf = segmentation_confidence(seg.per_frame)
+    # coverage as report.json has it: at the network's resolution, with the imaging field
+    field = imaging_field(s)
+    conf["coverage"] = coverage(seg.per_frame.small >= 0.5, field=field)
     reasons = verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
+    true_cov = coverage(s.masks.astype(bool), field=field)
     return {
         "family": family, "case": row["case"], "patient": row["patient"], "frames": s.n_frames,
         "dice": m["dice"], "volume_true_cc": m["volume_true_cc"], "volume_pred_cc": m["volume_pred_cc"],
@@ -79,6 +83,8 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
         "entropy_bits": conf["mean_entropy_bits"],
         "true_gland_fraction": float(s.masks.reshape(s.n_frames, -1).any(1).mean()),
         "seg_reason": any("segmentation" in r for r in reasons),
+        "coverage": conf["coverage"], "true_coverage": true_cov,
+        "coverage_reason": any(PARTIAL_COVERAGE in r for r in reasons),
         "volume_reason": any("implausible prostate volume" in r for r in reasons),
         "zoom": (seg.model or {}).get("zoom"),
     }
@@ -119,6 +125,29 @@ def tune(recs, frames_values=None) -> tuple[float, float]:
     return best
 
 
+#: Bins of the part of the gland a sweep imaged (its true masks' volume over the phantom's).
+COVERAGE_BINS = ((0.0, 0.7), (0.7, 0.9), (0.9, 0.95), (0.95, 1.5))
+
+
+def coverage_table(recs) -> list[str]:
+    """Markdown lines: how often the verdict's coverage reason (the sweep may not have imaged the
+    whole gland) comes, by the part of the gland the sweep truly imaged; [] for records of older
+    runs, which lack it."""
+    recs = [r for r in recs if "coverage_reason" in r]
+    if not recs:
+        return []
+    covered = np.array([r["volume_true_cc"] / r["phantom_cc"] for r in recs])
+    said = np.array([r["coverage_reason"] for r in recs])
+    lines = ["", "Coverage: the sweeps by the part of the gland they imaged (true masks' volume over the phantom's), "
+             "and how many the verdict says may not have imaged the whole gland:", "",
+             "| gland imaged | sweeps | coverage reason given |", "|---|---|---|"]
+    for lo, hi in COVERAGE_BINS:
+        inside = (covered >= lo) & (covered < hi)
+        name = f">= {lo:.0%}" if hi > 1 else f"{lo:.0%}-{hi:.0%}"
+        lines.append(f"| {name} | {int(inside.sum())} | {int((said & inside).sum())} |")
+    return lines
+
+
 def _fmt(v, spec=".3f"):
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
 
@@ -157,6 +186,7 @@ def report(recs: list[dict], label: str) -> str:
         for half, rs in (("even (tuning)", even), ("odd (held out)", odd), ("all", recs)):
             r = rates(rs, *th)
             lines.append(f"| {name} | {half} | {r['low_flagged']} / {r['low']} | {r['good_flagged']} / {r['good']} |")
+    lines += coverage_table(recs)
     lines += ["", f"| MIN_SEG_MARGIN (MIN_GLAND_FRAMES {MIN_GLAND_FRAMES}) | low Dice flagged: even / odd | "
               "good flagged: even / odd |", "|---|---|---|"]
     for mm_ in (0.6, 0.65, 0.7, 0.75, 0.8, 0.85):

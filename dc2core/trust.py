@@ -7,7 +7,8 @@ fusing with MRI", not "wrong": each reason names what to check.
 from __future__ import annotations
 
 __all__ = ["verdict", "outside_range", "RANGE_MARGINS", "VOLUME_RANGE_CC", "MAX_DRIFT_P90_MM",
-           "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN", "MIN_GLAND_FRAMES"]
+           "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN", "MIN_GLAND_FRAMES", "MAX_END_AREA_RATIO",
+           "MAX_FIELD_EDGE_FRACTION", "PARTIAL_COVERAGE", "coverage_reasons"]
 
 #: A value counts as outside a training (or calibration) range [lo, hi] below ``RANGE_MARGINS[0] * lo``
 #: or above ``RANGE_MARGINS[1] * hi``: the motion networks' input checks, the speckle-net's pixel
@@ -39,6 +40,17 @@ MIN_SEG_MARGIN = 0.69
 #: the fraction follows the sweep's coverage of the gland, 0.57-1.0 of the frames there, more than
 #: the network's failures).
 MIN_GLAND_FRAMES = 0.1
+#: The sweep did not image the whole gland (``segmentation.confidence.coverage``) when the gland's
+#: cross-section at the sweep's first or last frames passes this ratio of its largest: for an
+#: ellipsoidal gland, 10 % of its volume or more lies beyond that end
+#: (``dc2core.segmentation.confidence.cap_fraction(0.63)`` = 0.10). Set from that geometry, before
+#: any measurement; docs/segmentation.md "Coverage" measures it.
+MAX_END_AREA_RATIO = 0.63
+#: ... or when this share of the gland's outline lies on the imaging field's edge: a round section
+#: cut by a straight edge has 24 % of its outline on the cut when 10 % of its area is cut off.
+MAX_FIELD_EDGE_FRACTION = 0.24
+#: Every coverage reason contains this phrase (``dc2 batch`` and the benchmarks tell them apart by it).
+PARTIAL_COVERAGE = "may not have imaged the whole gland"
 
 
 def verdict(report: dict) -> dict:
@@ -66,8 +78,28 @@ def verdict(report: dict) -> dict:
                            "of the frames")
         elif conf["margin"] < MIN_SEG_MARGIN:
             reasons.append(f"low segmentation confidence (margin {conf['margin']:.2f} < {MIN_SEG_MARGIN})")
+        reasons += coverage_reasons(conf.get("coverage"))
     cc = report.get("prostate_volume_cc")
     if cc is not None and not VOLUME_RANGE_CC[0] <= cc <= VOLUME_RANGE_CC[1]:
         reasons.append(f"implausible prostate volume {cc:.1f} cc (expected {VOLUME_RANGE_CC[0]:g}-"
                        f"{VOLUME_RANGE_CC[1]:g} cc)")
     return {"verdict": "doubtful" if reasons else "ok", "reasons": reasons}
+
+
+def coverage_reasons(cov: dict | None) -> list[str]:
+    """The reasons of ``segmentation.confidence.coverage`` (see :data:`MAX_END_AREA_RATIO`)."""
+    if not cov:
+        return []
+    out = []
+    ends = cov.get("end_area_ratio")
+    if ends:
+        cut = [name for name, r in zip(("first", "last"), ends) if r > MAX_END_AREA_RATIO]
+        if cut:
+            r = max(ends)
+            out.append(f"the sweep {PARTIAL_COVERAGE}: the gland is still {100 * r:.0f} % of its largest "
+                       f"cross-section in the sweep's {' and '.join(cut)} frames, so the volume is a lower bound")
+    edge = cov.get("field_edge_fraction")
+    if edge is not None and edge > MAX_FIELD_EDGE_FRACTION:
+        out.append(f"the sweep {PARTIAL_COVERAGE}: {100 * edge:.0f} % of the gland's outline lies on the "
+                   "imaging field's edge, so part of it may be outside the image and the volume is a lower bound")
+    return out

@@ -9,19 +9,107 @@ per-pixel probability:
 - ``frames_with_gland_fraction``: frames with at least :data:`MIN_GLAND_PIXELS` prostate pixels;
 - ``gland_runs``: separate runs of such frames (a gland is one run along a sweep);
 - ``mean_entropy_bits``: mean binary entropy of ``p`` inside the predicted gland.
+
+And whether the sweep imaged the whole gland (``coverage``), which no confidence shows: a
+sure segmentation of part of a gland is still part of it.
+
+- ``end_area_ratio`` [first, last]: the gland's cross-section over the first and the last
+  :data:`END_FRAMES` frames, over its largest (the mean over :data:`END_FRAMES` consecutive
+  frames). A sweep that covers the gland starts and ends outside it: near 0. Near 1, the sweep
+  began or stopped in the gland's middle. For an ellipsoid cut at a cross-section of ratio ``r``
+  of the largest, the part beyond the cut is ``h^2 (3 - h) / 4`` of its volume, with
+  ``h = 1 - sqrt(1 - r)`` (:func:`cap_fraction`).
+- ``field_edge_fraction``: with the imaging field given, the share of the gland's outline
+  (pixels on its border, over the sweep) that lies on the field's edge: the gland runs out of
+  the image sideways or below. 0 for a gland inside the field.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["segmentation_confidence", "MIN_GLAND_PIXELS"]
+__all__ = ["segmentation_confidence", "coverage", "cap_fraction", "imaging_field", "MIN_GLAND_PIXELS", "END_FRAMES"]
 
 #: A frame "has a gland" when at least this many pixels reach p >= 0.5.
 MIN_GLAND_PIXELS = 20
+#: The ends of a sweep for :func:`coverage`: its first and its last this many frames.
+END_FRAMES = 3
 
 
-def segmentation_confidence(probs: np.ndarray) -> dict:
-    """(T, H, W) float probabilities in [0, 1] -> the confidence figures of the module docstring."""
+def cap_fraction(ratio: float) -> float:
+    """The part of an ellipsoid's volume beyond a cut across its long axis whose cross-section is
+    ``ratio`` of the largest: ``h^2 (3 - h) / 4`` with the cap's height ``h = 1 - sqrt(1 - ratio)``
+    semi-axes (0 at a ratio of 0, a half at 1)."""
+    r = min(max(float(ratio), 0.0), 1.0)
+    h = 1.0 - np.sqrt(1.0 - r)
+    return float(h * h * (3.0 - h) / 4.0)
+
+
+def imaging_field(sweep):
+    """The sweep's (H, W) bool imaging field: ``sweep.field`` where it carries one, else the
+    compounder's :func:`dc2core.field.detect_field` of its frames (None if that fails)."""
+    if getattr(sweep, "field", None) is not None:
+        return np.asarray(sweep.field, dtype=bool)
+    from ..errors import DC2Error
+    from ..field import detect_field
+
+    try:
+        return detect_field(sweep.frames)
+    except DC2Error:
+        return None
+
+
+def _resized_field(field, shape) -> np.ndarray:
+    import cv2
+
+    f = np.asarray(field, dtype=np.uint8)
+    if f.shape != tuple(shape):
+        f = cv2.resize(f, (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_NEAREST)
+    return f.astype(bool)
+
+
+def coverage(gland: np.ndarray, field=None) -> dict:
+    """Whether the sweep imaged the whole gland, from the (T, h, w) bool masks of the gland (any
+    resolution; ``field`` (H, W) bool is resized to it): ``end_area_ratio`` and
+    ``field_edge_fraction`` of the module docstring (None where nothing tells: no gland, no field),
+    of the largest connected blob of the masks stacked along the sweep."""
+    from scipy import ndimage
+
+    g = np.asarray(gland, dtype=bool)
+    t = g.shape[0]
+    if field is not None:
+        f = _resized_field(field, g.shape[1:])
+        g = g & f[None]
+    # the gland is the largest connected blob of the (frames, rows, columns) stack, as the
+    # labelmap keeps the largest component: a stray blob in the first frames is not the gland
+    lab, n = ndimage.label(g)
+    if n > 1:
+        sizes = np.bincount(lab.ravel())[1:]
+        g = lab == (int(np.argmax(sizes)) + 1)
+    area = g.reshape(t, -1).sum(axis=1).astype(np.float64)
+    k = max(1, min(END_FRAMES, t))
+    run = np.convolve(area, np.ones(k) / k, mode="valid")
+    top = float(run.max()) if run.size else 0.0
+    ends = None if top < MIN_GLAND_PIXELS else [float(area[:k].mean() / top), float(area[-k:].mean() / top)]
+    edge_frac = None
+    if field is not None and area.sum() > 0:
+        # the field's edge: its border pixels, the image's own border included (padding with outside)
+        inner = ndimage.binary_erosion(np.pad(f, 1), structure=np.ones((3, 3), bool))[1:-1, 1:-1]
+        ring = ndimage.binary_dilation(f & ~inner, structure=np.ones((3, 3), bool))
+        on_edge = outline = 0
+        for frame in g:
+            if frame.sum() < MIN_GLAND_PIXELS:
+                continue
+            border = frame & ~ndimage.binary_erosion(np.pad(frame, 1), structure=np.ones((3, 3), bool))[1:-1, 1:-1]
+            outline += int(border.sum())
+            on_edge += int((border & ring).sum())
+        edge_frac = float(on_edge / outline) if outline else None
+    return {"end_area_ratio": ends, "field_edge_fraction": edge_frac}
+
+
+def segmentation_confidence(probs: np.ndarray, field=None) -> dict:
+    """(T, H, W) float probabilities in [0, 1] -> the confidence figures of the module docstring,
+    with ``coverage`` (:func:`coverage` of the p >= 0.5 masks; ``field``: the (H0, W0) bool imaging
+    field of the frames the probabilities stand for, resized to them, or None)."""
     p = np.asarray(probs, dtype=np.float32)
     t = p.shape[0]
     gland = p >= 0.5
@@ -38,4 +126,4 @@ def segmentation_confidence(probs: np.ndarray) -> dict:
         entropy, margin = None, None
     runs = int(np.count_nonzero(np.diff(np.concatenate([[0], found.astype(np.int8)])) == 1))
     return {"margin": margin, "mean_entropy_bits": entropy, "frames_with_gland_fraction": float(found.mean()),
-            "gland_runs": runs, "margin_per_frame": per_frame}
+            "gland_runs": runs, "margin_per_frame": per_frame, "coverage": coverage(gland, field)}
