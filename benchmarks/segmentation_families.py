@@ -72,8 +72,9 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
     conf = segmentation_confidence(seg.per_frame)
     # coverage as report.json has it: at the network's resolution, with the imaging field
     field = imaging_field(s)
-    conf["coverage"] = coverage(seg.per_frame.small >= 0.5, field=field)
-    reasons = verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
+    cov = coverage(seg.per_frame.small >= 0.5, field=field)
+    reasons = verdict({"segmentation": {"confidence": conf, "coverage": cov},
+                       "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
     true_cov = coverage(s.masks.astype(bool), field=field)
     return {
         "family": family, "case": row["case"], "patient": row["patient"], "frames": s.n_frames,
@@ -83,7 +84,7 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
         "entropy_bits": conf["mean_entropy_bits"],
         "true_gland_fraction": float(s.masks.reshape(s.n_frames, -1).any(1).mean()),
         "seg_reason": any("segmentation" in r for r in reasons),
-        "coverage": conf["coverage"], "true_coverage": true_cov,
+        "coverage": cov, "true_coverage": true_cov,
         "coverage_reason": any(PARTIAL_COVERAGE in r for r in reasons),
         "volume_reason": any("implausible prostate volume" in r for r in reasons),
         "zoom": (seg.model or {}).get("zoom"),

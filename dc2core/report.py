@@ -64,11 +64,17 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
     if seg_info is not None and getattr(seg, "model", None) is not None:
         seg_info["model"] = seg.model
     if seg_info is not None and seg.source == "predicted":
-        from .segmentation.confidence import imaging_field, segmentation_confidence
+        from .segmentation.confidence import segmentation_confidence
 
-        # at the network's resolution (FrameProbabilities.small): the margins are the network's own;
-        # the field (the compounder's) for whether the gland runs out of the image
-        seg_info["confidence"] = segmentation_confidence(seg.per_frame.small, field=imaging_field(sweep))
+        # at the network's resolution (FrameProbabilities.small): the margins are the network's own
+        seg_info["confidence"] = segmentation_confidence(seg.per_frame.small)
+    if seg_info is not None and seg.per_frame is not None:
+        from .segmentation.confidence import coverage, imaging_field
+
+        # whether the sweep imaged the whole gland, from the masks that were posed (the network's
+        # p >= 0.5 at its resolution, or the given outlines) and the compounder's imaging field
+        masks = seg.per_frame.small >= 0.5 if seg.source == "predicted" else np.asarray(seg.per_frame) > 0
+        seg_info["coverage"] = coverage(masks, field=imaging_field(sweep))
     return {
         "command": command,
         "input": str(sweep.meta.get("source", sweep.name)),

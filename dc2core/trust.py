@@ -40,7 +40,7 @@ MIN_SEG_MARGIN = 0.69
 #: the fraction follows the sweep's coverage of the gland, 0.57-1.0 of the frames there, more than
 #: the network's failures).
 MIN_GLAND_FRAMES = 0.1
-#: The sweep did not image the whole gland (``segmentation.confidence.coverage``) when the gland's
+#: The sweep did not image the whole gland (report.json's ``segmentation.coverage``) when the gland's
 #: cross-section at the sweep's first or last frames passes this ratio of its largest: for an
 #: ellipsoidal gland, 10 % of its volume or more lies beyond that end
 #: (``dc2core.segmentation.confidence.cap_fraction(0.63)`` = 0.10). Set from that geometry, before
@@ -78,7 +78,7 @@ def verdict(report: dict) -> dict:
                            "of the frames")
         elif conf["margin"] < MIN_SEG_MARGIN:
             reasons.append(f"low segmentation confidence (margin {conf['margin']:.2f} < {MIN_SEG_MARGIN})")
-        reasons += coverage_reasons(conf.get("coverage"))
+    reasons += coverage_reasons(seg.get("coverage"))
     cc = report.get("prostate_volume_cc")
     if cc is not None and not VOLUME_RANGE_CC[0] <= cc <= VOLUME_RANGE_CC[1]:
         reasons.append(f"implausible prostate volume {cc:.1f} cc (expected {VOLUME_RANGE_CC[0]:g}-"
@@ -87,7 +87,7 @@ def verdict(report: dict) -> dict:
 
 
 def coverage_reasons(cov: dict | None) -> list[str]:
-    """The reasons of ``segmentation.confidence.coverage`` (see :data:`MAX_END_AREA_RATIO`)."""
+    """The reasons of report.json's ``segmentation.coverage`` (see :data:`MAX_END_AREA_RATIO`)."""
     if not cov:
         return []
     out = []

@@ -46,6 +46,24 @@ def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path
     k, j, i = np.nonzero(seg)
     assert np.linalg.norm(grid.to_world(np.stack([i, j, k], 1).mean(0)) - CENTRE) < 0.6
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["frames"] == 40
+    # the sweep (16 mm) crosses the whole sphere (12 mm): the given outlines start and end outside it
+    assert report["segmentation"]["coverage"] == {"end_area_ratio": [0.0, 0.0], "field_edge_fraction": 0.0}
+    assert not any("whole gland" in r for r in report["trust"]["reasons"])  # (a 0.9 cc sphere is implausible)
+
+
+def test_a_sweep_that_starts_and_ends_inside_the_gland_is_doubtful(tmp_path):
+    """4 mm of sweep through the middle of a 12 mm sphere: its outlines, given, are 89 % of the
+    largest section at both ends, and the volume written is a part of the gland."""
+    sweep, _ = sphere_sweep(t=10, step=0.4)
+    path = tmp_path / "short.igs.mha"
+    write_plus_metafile(sweep, path, write_masks=True)
+    assert main(["compound", str(path), "--out", str(tmp_path / "o"), "--progress-format", "none"]) == 0
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["segmentation"]["source"] == "given"
+    assert min(report["segmentation"]["coverage"]["end_area_ratio"]) > 0.8
+    assert report["trust"]["verdict"] == "doubtful"
+    assert any("may not have imaged the whole gland" in r and "first and last frames" in r
+               for r in report["trust"]["reasons"])
 
 
 def test_options_formats_and_refusals(plus_file, tmp_path, capsys):

@@ -10,8 +10,9 @@ per-pixel probability:
 - ``gland_runs``: separate runs of such frames (a gland is one run along a sweep);
 - ``mean_entropy_bits``: mean binary entropy of ``p`` inside the predicted gland.
 
-And whether the sweep imaged the whole gland (``coverage``), which no confidence shows: a
-sure segmentation of part of a gland is still part of it.
+And whether the sweep imaged the whole gland (:func:`coverage`, report.json's
+``segmentation.coverage``, for predicted and given masks alike), which no confidence shows: a sure
+segmentation of part of a gland is still part of it.
 
 - ``end_area_ratio`` [first, last]: the gland's cross-section over the first and the last
   :data:`END_FRAMES` frames, over its largest (the mean over :data:`END_FRAMES` consecutive
@@ -33,6 +34,8 @@ __all__ = ["segmentation_confidence", "coverage", "cap_fraction", "imaging_field
 MIN_GLAND_PIXELS = 20
 #: The ends of a sweep for :func:`coverage`: its first and its last this many frames.
 END_FRAMES = 3
+#: :func:`coverage` works on masks of at most about this many pixels a side (larger ones are subsampled).
+MAX_COVERAGE_SIDE = 160
 
 
 def cap_fraction(ratio: float) -> float:
@@ -76,6 +79,9 @@ def coverage(gland: np.ndarray, field=None) -> dict:
 
     g = np.asarray(gland, dtype=bool)
     t = g.shape[0]
+    step = max(1, -(-max(g.shape[1:]) // MAX_COVERAGE_SIDE))
+    if step > 1:  # full-resolution masks (given outlines): every step-th pixel is plenty here
+        g = g[:, ::step, ::step]
     if field is not None:
         f = _resized_field(field, g.shape[1:])
         g = g & f[None]
@@ -106,10 +112,8 @@ def coverage(gland: np.ndarray, field=None) -> dict:
     return {"end_area_ratio": ends, "field_edge_fraction": edge_frac}
 
 
-def segmentation_confidence(probs: np.ndarray, field=None) -> dict:
-    """(T, H, W) float probabilities in [0, 1] -> the confidence figures of the module docstring,
-    with ``coverage`` (:func:`coverage` of the p >= 0.5 masks; ``field``: the (H0, W0) bool imaging
-    field of the frames the probabilities stand for, resized to them, or None)."""
+def segmentation_confidence(probs: np.ndarray) -> dict:
+    """(T, H, W) float probabilities in [0, 1] -> the confidence figures of the module docstring."""
     p = np.asarray(probs, dtype=np.float32)
     t = p.shape[0]
     gland = p >= 0.5
@@ -126,4 +130,4 @@ def segmentation_confidence(probs: np.ndarray, field=None) -> dict:
         entropy, margin = None, None
     runs = int(np.count_nonzero(np.diff(np.concatenate([[0], found.astype(np.int8)])) == 1))
     return {"margin": margin, "mean_entropy_bits": entropy, "frames_with_gland_fraction": float(found.mean()),
-            "gland_runs": runs, "margin_per_frame": per_frame, "coverage": coverage(gland, field)}
+            "gland_runs": runs, "margin_per_frame": per_frame}

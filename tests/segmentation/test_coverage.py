@@ -90,17 +90,25 @@ def test_the_gland_on_the_fields_edge():
     assert none == {"end_area_ratio": None, "field_edge_fraction": None} and coverage_reasons(none) == []
 
 
-def test_the_confidence_carries_the_coverage_and_the_verdict_its_reason():
-    p = _ellipsoid_stack(z0=-1.0, z1=0.0).astype(np.float32) * 0.98 + 0.01
-    conf = segmentation_confidence(p)
-    assert conf["coverage"]["end_area_ratio"][1] > 0.95 and conf["margin"] > 0.9
-    v = verdict({"trajectory": "tracked", "segmentation": {"confidence": conf}, "prostate_volume_cc": 30.0})
+def test_a_sure_segmentation_of_part_of_the_gland_is_doubtful():
+    part = _ellipsoid_stack(z0=-1.0, z1=0.0)
+    conf = segmentation_confidence(part.astype(np.float32) * 0.98 + 0.01)
+    assert conf["margin"] > 0.9  # the network is sure of what it saw
+    seg = {"confidence": conf, "coverage": coverage(part)}
+    v = verdict({"trajectory": "tracked", "segmentation": seg, "prostate_volume_cc": 30.0})
     assert v["verdict"] == "doubtful" and len(v["reasons"]) == 1 and PARTIAL_COVERAGE in v["reasons"][0]
-    # a sure segmentation of a whole gland stays ok; reports without the figure (older files) too
-    conf = segmentation_confidence(_ellipsoid_stack().astype(np.float32) * 0.98 + 0.01)
+    # given outlines (no confidence) are judged the same way
+    assert verdict({"segmentation": {"coverage": coverage(part)}})["verdict"] == "doubtful"
+    # the whole gland stays ok; reports without the figure (older files) too
+    whole = _ellipsoid_stack()
+    assert verdict({"segmentation": {"confidence": conf, "coverage": coverage(whole)}})["verdict"] == "ok"
     assert verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": 30.0})["verdict"] == "ok"
-    del conf["coverage"]
-    assert verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": 30.0})["verdict"] == "ok"
+
+
+def test_full_resolution_outlines_are_subsampled_to_the_same_figures():
+    small = coverage(_ellipsoid_stack(z0=-1.0, z1=0.2))
+    big = coverage(np.repeat(np.repeat(_ellipsoid_stack(z0=-1.0, z1=0.2), 8, axis=1), 8, axis=2))  # 512 x 512
+    assert big["end_area_ratio"] == pytest.approx(small["end_area_ratio"], abs=0.03)
 
 
 @pytest.mark.parametrize("probe_family, partial", [("abdominal", True), (None, False)])
@@ -123,7 +131,7 @@ def test_the_bundled_network_tells_a_fan_that_stops_in_the_gland(tmp_path, probe
     assert main(["compound", str(row["path"]), "--no-masks", "--out", str(tmp_path / "o"),
                  "--progress-format", "none"]) == 0
     rep = json.loads((tmp_path / "o" / "report.json").read_text())
-    cov = rep["segmentation"]["confidence"]["coverage"]
+    cov = rep["segmentation"]["coverage"]
     assert cov["field_edge_fraction"] == pytest.approx(0.0, abs=0.02)
     assert (max(cov["end_area_ratio"]) > MAX_END_AREA_RATIO) == partial
     assert any(PARTIAL_COVERAGE in r for r in rep["trust"]["reasons"]) == partial
