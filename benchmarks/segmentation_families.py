@@ -32,11 +32,13 @@ LOW_DICE = 0.7
 
 
 def simulate(data: Path, families, cases: int, seed: int, frames, size, workers: int,
-             probe_family: str | None = None, motion: str | None = None, reversals: int | None = None) -> dict:
+             probe_family: str | None = None, motion: str | None = None, reversals: int | None = None,
+             probe_overrides: dict | None = None) -> dict:
     """``{family: dataset folder}``, each simulated (or resumed) with ``simulate_dataset``. A probe
     family brings its own sweep kind and reversals, as ``dc2 simulate-dataset --probe-family`` does
     (the abdominal probe's fan sweep; the others' freehand sweep is the default); ``motion`` and
-    ``reversals``, where given, override them (as ``dc2 simulate-dataset --motion --reversals``)."""
+    ``reversals``, where given, override them (as ``dc2 simulate-dataset --motion --reversals``);
+    ``probe_overrides`` fix probe settings for every case (``--probe KEY=VALUE``)."""
     from dc2core.simulate import simulate_dataset
     from dc2core.simulate.probe import family_motion
 
@@ -45,7 +47,8 @@ def simulate(data: Path, families, cases: int, seed: int, frames, size, workers:
     for fam in families:
         t0 = time.perf_counter()
         simulate_dataset(data / fam, cases, 1, seed, workers, frames=tuple(frames), height=size[0], width=size[1],
-                         appearance=fam, probe_family=probe_family, motion=motion, reversals=reversals)
+                         appearance=fam, probe_family=probe_family, motion=motion, reversals=reversals,
+                         probe_overrides=probe_overrides)
         print(f"simulated {fam}: {cases} cases in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         out[fam] = data / fam
     return out
@@ -134,18 +137,22 @@ def coverage_table(recs) -> list[str]:
     """Markdown lines: how often the verdict's coverage reason (the sweep may not have imaged the
     whole gland) comes, by the part of the gland the sweep truly imaged; [] for records of older
     runs, which lack it."""
+    from dc2core.trust import coverage_reasons
+
     recs = [r for r in recs if "coverage_reason" in r]
     if not recs:
         return []
     covered = np.array([r["volume_true_cc"] / r["phantom_cc"] for r in recs])
     said = np.array([r["coverage_reason"] for r in recs])
+    given = np.array([bool(coverage_reasons(r["true_coverage"])) for r in recs])  # the true masks as given outlines
     lines = ["", "Coverage: the sweeps by the part of the gland they imaged (true masks' volume over the phantom's), "
-             "and how many the verdict says may not have imaged the whole gland:", "",
-             "| gland imaged | sweeps | coverage reason given |", "|---|---|---|"]
+             "and how many the verdict says may not have imaged the whole gland, with the network's segmentation "
+             "and with the true masks given as outlines:", "",
+             "| gland imaged | sweeps | coverage reason: predicted | given outlines |", "|---|---|---|---|"]
     for lo, hi in COVERAGE_BINS:
         inside = (covered >= lo) & (covered < hi)
         name = f">= {lo:.0%}" if hi > 1 else f"{lo:.0%}-{hi:.0%}"
-        lines.append(f"| {name} | {int(inside.sum())} | {int((said & inside).sum())} |")
+        lines.append(f"| {name} | {int(inside.sum())} | {int((said & inside).sum())} | {int((given & inside).sum())} |")
     return lines
 
 
@@ -209,6 +216,9 @@ def main(argv=None) -> int:
     ap.add_argument("--probe-family", default=None, help="a dc2 simulate --probe-family for every case, with that "
                     "family's sweep kind (default: probe settings drawn per case, as the bundled model's "
                     "training data)")
+    ap.add_argument("--probe", nargs="*", metavar="KEY=VALUE", default=[],
+                    help="probe settings fixed for every case, as dc2 simulate-dataset --probe (e.g. depth_mm=30: "
+                         "a depth that cuts the gland off)")
     ap.add_argument("--motion", default=None, choices=("freehand", "fan"),
                     help="sweep kind of every case (default: the probe family's, else freehand)")
     ap.add_argument("--reversals", type=int, default=None,
@@ -236,10 +246,11 @@ def main(argv=None) -> int:
         from dc2core.io.manifest import read_manifest
         from dc2core.runtime import setup_torch
         from dc2core.simulate.appearance import parse_mix
+        from dc2core.simulate.probe import parse_overrides
 
         setup_torch()
         dirs = simulate(Path(args.data), parse_mix(args.families), args.cases, args.seed, args.frames, args.size,
-                        args.workers, args.probe_family, args.motion, args.reversals)
+                        args.workers, args.probe_family, args.motion, args.reversals, parse_overrides(args.probe))
         recs = []
         for fam, d in dirs.items():
             for row in read_manifest(d):
@@ -251,7 +262,8 @@ def main(argv=None) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps({"label": label, "model": args.model, "seed": args.seed,
                                                    "probe_family": args.probe_family, "motion": args.motion,
-                                                   "reversals": args.reversals, "mirror": not args.no_mirror,
+                                                   "reversals": args.reversals, "probe": args.probe,
+                                                   "mirror": not args.no_mirror,
                                                    "zoom": not args.no_zoom,
                                                    "frames": args.frames, "size": args.size, "voxel_mm": args.voxel,
                                                    "records": recs}, indent=1))

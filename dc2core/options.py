@@ -168,6 +168,9 @@ class Options:
         segmentation_zoom: the segmentation network's zoomed second pass on frames coarser than its
             training frames (docs/segmentation.md, "Zoom to the gland") [--no-segmentation-zoom
             gives False].
+        segmentation_mirror: average the segmentation network's output on each frame with its
+            output on the mirrored frame (docs/segmentation.md, "Mirrored and averaged")
+            [--no-segmentation-mirror gives False: one network pass per frame, faster].
         fmt: output image format, one of :data:`FORMATS` [--format].
         overwrite: replace an existing output folder [--overwrite].
         evaluate: with tracking in the input, put the paper's metrics in the report.
@@ -215,6 +218,8 @@ class Options:
                                           "segmentation checkpoint (default: the bundled network)")
     segmentation_zoom: bool = _opt(True, None, "the segmentation network's zoomed pass on frames coarser than "
                                                "its training frames")
+    segmentation_mirror: bool = _opt(True, None, "the segmentation network's output averaged with its output on "
+                                                 "the mirrored frames")
     fmt: str = _opt("nii.gz", "--format", "image format of the written volume and segmentation",
                     one_of(FORMATS), choices=FORMATS)
     overwrite: bool = _opt(False, None, "replace an existing output folder")
@@ -287,6 +292,9 @@ def add_common_flags(parser: argparse.ArgumentParser, *, overwrite: bool = True)
     parser.add_argument("--no-segmentation-zoom", action="store_true",
                         help="the segmentation network on the whole frame only, without its zoomed pass on "
                              "frames coarser than its training frames (docs/segmentation.md)")
+    parser.add_argument("--no-segmentation-mirror", action="store_true",
+                        help="one segmentation network pass per frame, without averaging in its pass on the "
+                             "mirrored frame (faster; docs/segmentation.md)")
     parser.add_argument("--axis-aligned", action="store_true",
                         help="grid along the world axes (default: aligned with the mean frame orientation)")
     if overwrite:
@@ -304,6 +312,8 @@ def from_args(args: argparse.Namespace, **fixed) -> Options:
         kw["segmentation"] = "none"
     if getattr(args, "no_segmentation_zoom", False):
         kw["segmentation_zoom"] = False
+    if getattr(args, "no_segmentation_mirror", False):
+        kw["segmentation_mirror"] = False
     if getattr(args, "axis_aligned", False):
         kw["oriented"] = False
     if getattr(args, "overwrite", False):

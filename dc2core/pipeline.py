@@ -165,7 +165,8 @@ def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, pr
     clock.stage("compound", t0)
     t0 = time.perf_counter()
     pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device,
-                                 background=spare_core(), progress=progress, zoom=opts.segmentation_zoom)
+                                 background=spare_core(), progress=progress, zoom=opts.segmentation_zoom,
+                                 mirror=opts.segmentation_mirror)
     started = time.perf_counter() - t0
     progress.stage("compound")
     t0 = time.perf_counter()

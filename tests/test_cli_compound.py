@@ -119,6 +119,17 @@ def _dc2(*args, cwd):
                           text=True, timeout=300)
 
 
+def test_no_segmentation_mirror_runs_the_network_once_per_frame(plus_file, tmp_path):
+    """--no-segmentation-mirror reaches the network: report.json says so, and the segmentation
+    changes (the mean with the mirrored frames' probabilities is gone)."""
+    base = ["compound", str(plus_file), "--no-masks", "--progress-format", "none"]
+    assert main(base + ["--out", str(tmp_path / "m")]) == 0
+    assert main(base + ["--out", str(tmp_path / "o"), "--no-segmentation-mirror"]) == 0
+    rep = {k: json.loads((tmp_path / k / "report.json").read_text())["segmentation"] for k in ("m", "o")}
+    assert rep["m"]["model"]["mirror_average"] is True and rep["o"]["model"]["mirror_average"] is False
+    assert rep["m"]["confidence"]["margin"] != rep["o"]["confidence"]["margin"]
+
+
 def test_subprocess_real_command(plus_file, tmp_path):
     r = _dc2("compound", str(plus_file), "--out", "res", "--progress-format", "none", cwd=tmp_path)
     assert r.returncode == 0, r.stderr

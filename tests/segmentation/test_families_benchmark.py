@@ -108,3 +108,20 @@ def test_a_sweep_kind_given_overrides_the_probe_family(tmp_path):
                     motion="freehand", reversals=0)
     meta = json.loads((dirs["classic"] / "dataset.json").read_text())
     assert (meta["probe_family"], meta["motion"], meta["reversals"]) == ("abdominal", "freehand", 0)
+
+
+def test_probe_settings_given_reach_every_case(tmp_path):
+    """``--probe depth_mm=30`` of the benchmark, as ``dc2 simulate-dataset --probe``: every case's
+    frames span that depth."""
+    import json
+
+    from benchmarks.segmentation_families import simulate
+    from dc2core.io import read_sweep
+    from dc2core.io.manifest import read_manifest
+
+    dirs = simulate(tmp_path / "d", ["classic"], 2, 3, (6, 6), (48, 64), 1, probe_overrides={"depth_mm": "30"})
+    assert json.loads((dirs["classic"] / "dataset.json").read_text())["probe_overrides"] == {"depth_mm": 30.0}
+    for row in read_manifest(dirs["classic"]):
+        assert json.loads((dirs["classic"] / f"{row['case']}.json").read_text())["probe"]["depth_mm"] == 30.0
+        s = read_sweep(row["path"])
+        assert s.n_frames == 6 and s.frames.shape[1:] == (48, 64)
