@@ -87,6 +87,10 @@ def configure(p) -> None:
                    help="augmentation: with probability P, blur the frames by a Gaussian wider laterally than "
                         f"axially, as a lower-frequency probe would (default {AugmentConfig.p_blur}: off; the bundled "
                         "model was trained with 0.5)")
+    p.add_argument("--field-cut", type=NONNEG_FLOAT, default=AugmentConfig.p_cut, metavar="P",
+                   help="augmentation: with probability P, set the frame and the mask to 0 beyond an arc that "
+                        "crosses the gland, as an imaging depth too shallow for it would (default "
+                        f"{AugmentConfig.p_cut}: off)")
     p.add_argument("--threads", type=POS_INT, default=None, help="torch CPU threads (default: DC2_THREADS or all cores)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--overwrite", action="store_true", help="write into an existing RUN folder")
@@ -113,7 +117,7 @@ def run(args) -> int:
                          augment=AugmentConfig(gland_contrast=args.gland_contrast, rim_attenuation=args.rim_attenuation,
                                                texture_contrast=args.texture_contrast,
                                                zoom=args.zoom, shift=args.shift, ramp=args.depth_ramp,
-                                               p_blur=args.blur))
+                                               p_blur=args.blur, p_cut=args.field_cut))
     except ValueError as e:
         from ..errors import DC2Error
 

@@ -6,6 +6,10 @@ gain, a linear gain ramp with depth (TGC), a gamma change and a little additive 
 default): an anisotropic Gaussian blur of the frames, wider laterally than axially, as a probe of
 lower frequency or a wider beam than the training ones would give (coarser speckle, softer edges);
 the bundled (sixth) segmentation model was trained with ``p_blur = 0.5`` (docs/segmentation.md).
+Opt-in (``p_cut``, off by default): a *field cut*, the frame and the mask set to 0 beyond an arc
+about a sector apex above the frame, crossing the gland between its middle and just below its
+deepest point: an imaging depth too shallow for the gland, which the simulator's training sweeps
+(45-75 mm deep) never show, so the network learns that a gland may run out of the image.
 
 Label-conditioned variations (after SynthSeg, Billot et al. 2023: drawing each label's intensity
 at random teaches shape and boundaries rather than brightness), using the true mask, which
@@ -51,10 +55,16 @@ class AugmentConfig:
     p_blur: float = 0.0           # probability of a resolution blur (0: off, the bundled model's recipe)
     blur_px: tuple[float, float] = (0.5, 2.0)  # its lateral sigma, uniform in this range (pixels of the S x S
     #                               input); the axial sigma is a uniform fraction (0-1) of it
+    p_cut: float = 0.0            # probability of a field cut (0: off, the bundled model's recipe)
+    cut_apex: tuple[float, float] = (0.25, 1.0)  # the arc's apex above the frame's top, fractions of the
+    #                               frame, uniform in this range (a sector's apex; larger: flatter arcs)
     rim_px: int = 3               # the rim: this many pixels outside the mask boundary
     background_px: float = 4.0    # Gaussian sigma of the local background (and rim) means, pixels
 
     def __post_init__(self) -> None:
+        if not 0 <= self.p_cut <= 1 or not 0 <= self.cut_apex[0] <= self.cut_apex[1]:
+            raise ValueError(f"need 0 <= p_cut <= 1 and 0 <= cut_apex[0] <= cut_apex[1]; got p_cut {self.p_cut}, "
+                             f"cut_apex {self.cut_apex}")
         if not 0 <= self.zoom < 1 or not 0 <= self.shift <= 1 or not 0 <= self.ramp < 2:
             raise ValueError(f"need 0 <= zoom < 1, 0 <= shift <= 1 and 0 <= ramp < 2 (a gain that stays positive); "
                              f"got zoom {self.zoom}, shift {self.shift}, ramp {self.ramp}")
@@ -112,8 +122,38 @@ def sample_augment(cfg: AugmentConfig, batch: int, generator, *, texture: bool =
         on = u(batch) < cfg.p_blur
         lateral = cfg.blur_px[0] + (cfg.blur_px[1] - cfg.blur_px[0]) * u(batch)
         out["blur"] = torch.where(on[:, None], torch.stack([lateral, lateral * u(batch)], 1), torch.zeros(batch, 2))
+    out["cut"] = torch.zeros(batch, 3)  # (on, where it crosses the gland, apex height); 0: none
+    if cfg.p_cut > 0:  # drawn after the blur's, so every other part replays as without it
+        on = (u(batch) < cfg.p_cut).float()
+        apex = cfg.cut_apex[0] + (cfg.cut_apex[1] - cfg.cut_apex[0]) * u(batch)
+        out["cut"] = torch.stack([on, u(batch), apex], 1)
     out["edge_px"], out["rim_px"], out["background_px"] = float(cfg.edge_px), int(cfg.rim_px), float(cfg.background_px)
     return out
+
+
+def field_cut(x, y, cut):
+    """x (B, C, S, S), y (B, 1, S, S) with 0 beyond an arc where ``cut[:, 0]`` is on: the arc's
+    centre lies ``cut[:, 2] S`` above the frame's top, mid-width, and it crosses the centre column
+    at the row ``cut[:, 1]`` of the way from the gland's middle row to 2 pixels below its deepest
+    (of the half of the frame below its middle, where the mask is empty)."""
+    import torch
+
+    b, _, s, _ = x.shape
+    rows = torch.arange(s, dtype=x.dtype)[:, None]
+    cols = torch.arange(s, dtype=x.dtype)[None, :]
+    x, y = x.clone(), y.clone()
+    for i in torch.nonzero(cut[:, 0] > 0).flatten().tolist():
+        hit = torch.nonzero(y[i, 0].amax(dim=1) > 0).flatten()
+        if hit.numel():
+            mid, deep = float(hit.float().mean()), float(hit.max()) + 2.0
+        else:
+            mid, deep = s / 2, float(s)
+        row = mid + float(cut[i, 1]) * (deep - mid)
+        apex = float(cut[i, 2]) * s
+        beyond = torch.hypot(rows + apex, cols - (s - 1) / 2) > row + apex
+        x[i][:, beyond] = 0
+        y[i][:, beyond] = 0
+    return x, y
 
 
 def apply_augment(x, y, params: dict, *, clip: float, texture: bool = False):
@@ -163,6 +203,9 @@ def apply_augment(x, y, params: dict, *, clip: float, texture: bool = False):
         if tc is not None and bool((tc != 1).any()):
             tex = label_intensity(tex, y, {"contrast": tc, "edge_px": params["edge_px"]})
         x = torch.cat([x, (tex * params["gamma"][:, None, None, None]).clamp(0, clip)], dim=1)
+    cut = params.get("cut")
+    if cut is not None and bool((cut[:, 0] > 0).any()):  # last: nothing is imaged beyond the field
+        x, y = field_cut(x, y, cut)
     return x, y
 
 

@@ -348,3 +348,34 @@ def test_checkpoints_keep_the_best_epoch_and_mark_both_files(tmp_path, tiny_conf
         ref = model.net.state_dict()
         assert all(torch.equal(v, ref[k]) for k, v in back.net.state_dict().items())
     assert ckpt.provenance["stopped_early"].startswith("after epoch 2")  # metrics.json's copy
+
+
+def test_field_cut_zeroes_frame_and_mask_beyond_an_arc_through_the_gland():
+    """--field-cut: beyond an arc about an apex above the frame, the frame and the mask are 0; the
+    arc crosses the gland between its middle row and just below its deepest; off draws nothing."""
+    s = 48
+    yy, xx = torch.meshgrid(torch.arange(s), torch.arange(s), indexing="ij")
+    gland = (((yy - 30) / 10.0) ** 2 + ((xx - 24) / 12.0) ** 2 <= 1).float()  # rows 20-40
+    y = gland.expand(3, 1, s, s).clone()
+    x = torch.full((3, 3, s, s), 0.5) + 0.5 * y
+    cfg = AugmentConfig(**LABEL_ONLY, gland_contrast=False, p_cut=1.0)
+    p = sample_augment(cfg, 3, torch.Generator().manual_seed(2))
+    assert (p["cut"][:, 0] == 1).all() and (p["cut"][:, 2] >= 0.25).all() and (p["cut"][:, 2] <= 1.0).all()
+    p["gain"], p["gamma"], p["noise"], p["ramp"] = torch.ones(3), torch.ones(3), torch.zeros(3), torch.zeros(3)
+    p["cut"] = torch.tensor([[1.0, 0.0, 0.5], [1.0, 1.0, 0.5], [0.0, 0.5, 0.5]])  # at the middle; below; none
+    xa, ya = apply_augment(x, y, p, clip=2.0)
+    mid = 30
+    assert ya[0, 0, mid + 1:, 24].sum() == 0 and ya[0, 0, mid - 1, 24] == 1   # cut at the gland's middle row
+    assert xa[0, :, mid + 1:, 24].abs().sum() == 0 and (xa[0, :, mid - 1, 24] > 0).all()
+    # an arc about the apex 24 rows above the top (radius 54): 10.5 columns aside, row 29 is already cut
+    assert y[0, 0, mid - 1, 13] == 1 and ya[0, 0, mid - 1, 13] == 0 and ya[0, 0, mid - 2, 13] == 1
+    assert torch.equal(ya[1], y[1]) and xa[1, :, 42, 24].abs().sum() == 0     # below the gland: all of it kept
+    assert torch.equal(ya[2], y[2]) and torch.equal(xa[2], x[2])              # off: untouched
+    # off (the default): nothing drawn, every other part replays
+    base = sample_augment(AugmentConfig(), 4, torch.Generator().manual_seed(6))
+    on = sample_augment(AugmentConfig(p_cut=0.5), 4, torch.Generator().manual_seed(6))
+    for k in ("flip", "zoom", "gain", "contrast", "blur"):
+        assert torch.equal(base[k], on[k]), k
+    assert (base["cut"] == 0).all()
+    with pytest.raises(ValueError, match="p_cut"):
+        AugmentConfig(p_cut=1.5)
