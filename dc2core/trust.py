@@ -72,13 +72,16 @@ def verdict(report: dict) -> dict:
                                f"{length:.1f} mm sweep")
     seg = report.get("segmentation") or {}
     conf = seg.get("confidence")
+    found = True
     if conf:
         if conf["margin"] is None or conf["frames_with_gland_fraction"] < MIN_GLAND_FRAMES:
+            found = False
             reasons.append(f"the segmentation found a gland in only {100 * conf['frames_with_gland_fraction']:.0f} % "
                            "of the frames")
         elif conf["margin"] < MIN_SEG_MARGIN:
             reasons.append(f"low segmentation confidence (margin {conf['margin']:.2f} < {MIN_SEG_MARGIN})")
-    reasons += coverage_reasons(seg.get("coverage"))
+    if found:  # where the network found (almost) no gland, what it found says nothing of the coverage
+        reasons += coverage_reasons(seg.get("coverage"))
     cc = report.get("prostate_volume_cc")
     if cc is not None and not VOLUME_RANGE_CC[0] <= cc <= VOLUME_RANGE_CC[1]:
         reasons.append(f"implausible prostate volume {cc:.1f} cc (expected {VOLUME_RANGE_CC[0]:g}-"

@@ -103,6 +103,13 @@ def test_a_sure_segmentation_of_part_of_the_gland_is_doubtful():
     whole = _ellipsoid_stack()
     assert verdict({"segmentation": {"confidence": conf, "coverage": coverage(whole)}})["verdict"] == "ok"
     assert verdict({"segmentation": {"confidence": conf}, "prostate_volume_cc": 30.0})["verdict"] == "ok"
+    # a few stray frames at the sweep's end, where the network found no gland to speak of: that
+    # is the reason, not the coverage (the NwirePhantom recording of PLUS, a water tank, gives this)
+    stray = np.zeros((97, 64, 64), np.float32)
+    stray[-4:, 20:30, 20:30] = 0.99
+    c = segmentation_confidence(stray)
+    reasons = verdict({"segmentation": {"confidence": c, "coverage": coverage(stray >= 0.5)}})["reasons"]
+    assert len(reasons) == 1 and "found a gland in only 4 %" in reasons[0]
 
 
 def test_full_resolution_outlines_are_subsampled_to_the_same_figures():
