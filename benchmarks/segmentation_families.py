@@ -78,7 +78,7 @@ def evaluate_case(row: dict, family: str, model, voxel: float, mirror: bool | No
     cov = coverage(seg.per_frame.small >= 0.5, field=field)
     reasons = verdict({"segmentation": {"confidence": conf, "coverage": cov},
                        "prostate_volume_cc": m["volume_pred_cc"]})["reasons"]
-    true_cov = coverage(s.masks.astype(bool), field=field)
+    true_cov = coverage(s.masks.astype(bool), field=field, largest=False)  # as given outlines are judged
     return {
         "family": family, "case": row["case"], "patient": row["patient"], "frames": s.n_frames,
         "dice": m["dice"], "volume_true_cc": m["volume_true_cc"], "volume_pred_cc": m["volume_pred_cc"],

@@ -70,11 +70,12 @@ def _resized_field(field, shape) -> np.ndarray:
     return f.astype(bool)
 
 
-def coverage(gland: np.ndarray, field=None) -> dict:
+def coverage(gland: np.ndarray, field=None, *, largest: bool = True) -> dict:
     """Whether the sweep imaged the whole gland, from the (T, h, w) bool masks of the gland (any
     resolution; ``field`` (H, W) bool is resized to it): ``end_area_ratio`` and
     ``field_edge_fraction`` of the module docstring (None where nothing tells: no gland, no field),
-    of the largest connected blob of the masks stacked along the sweep."""
+    of the largest connected blob of the masks stacked along the sweep (of all of them with
+    ``largest=False``, for given outlines)."""
     from scipy import ndimage
 
     g = np.asarray(gland, dtype=bool)
@@ -86,8 +87,10 @@ def coverage(gland: np.ndarray, field=None) -> dict:
         f = _resized_field(field, g.shape[1:])
         g = g & f[None]
     # the gland is the largest connected blob of the (frames, rows, columns) stack, as the
-    # labelmap keeps the largest component: a stray blob in the first frames is not the gland
-    lab, n = ndimage.label(g)
+    # labelmap keeps the largest component: a stray blob in the first frames is not the gland.
+    # Given outlines (``largest=False``) are taken whole: drawn on every k-th frame they are
+    # separate blobs, and what a user drew is not a stray blob
+    lab, n = ndimage.label(g) if largest else (None, 0)
     if n > 1:
         sizes = np.bincount(lab.ravel())[1:]
         g = lab == (int(np.argmax(sizes)) + 1)

@@ -72,6 +72,17 @@ def test_a_stray_blob_at_the_sweeps_start_is_not_the_gland():
     assert coverage(g2)["end_area_ratio"][0] > 0.9
 
 
+def test_outlines_drawn_on_every_fourth_frame_are_taken_whole():
+    """Given outlines (largest=False): a user who drew every 4th frame of a sweep that stops inside
+    the gland is told so; the largest-blob rule, for the network, would keep one middle frame."""
+    part = _ellipsoid_stack(z0=-1.0, z1=0.3)  # the largest section mid-sweep, 0.91 of it at the end
+    sparse = np.zeros_like(part)
+    sparse[::4] = part[::4]
+    sparse[-1] = part[-1]
+    assert coverage(sparse, largest=False)["end_area_ratio"][1] > MAX_END_AREA_RATIO
+    assert coverage(sparse)["end_area_ratio"][1] < MAX_END_AREA_RATIO  # one frame's blob: not the sweep's end
+
+
 def test_the_gland_on_the_fields_edge():
     h, w = 64, 64
     field = np.zeros((h, w), bool)
