@@ -49,7 +49,7 @@ MAX_END_AREA_RATIO = 0.63
 #: ... or when this share of the gland's outline lies on the imaging field's edge: a round section
 #: cut by a straight edge has 24 % of its outline on the cut when 10 % of its area is cut off.
 MAX_FIELD_EDGE_FRACTION = 0.24
-#: Every coverage reason contains this phrase (``dc2 batch`` and the benchmarks tell them apart by it).
+#: Every coverage reason contains this phrase (the benchmarks tell them apart by it).
 PARTIAL_COVERAGE = "may not have imaged the whole gland"
 
 

@@ -135,7 +135,7 @@ def field_cut(x, y, cut):
     """x (B, C, S, S), y (B, 1, S, S) with 0 beyond an arc where ``cut[:, 0]`` is on: the arc's
     centre lies ``cut[:, 2] S`` above the frame's top, mid-width, and it crosses the centre column
     at the row ``cut[:, 1]`` of the way from the gland's middle row to 2 pixels below its deepest
-    (of the half of the frame below its middle, where the mask is empty)."""
+    (where the mask is empty: of the way from the frame's middle row to its bottom)."""
     import torch
 
     b, _, s, _ = x.shape

@@ -71,18 +71,19 @@ def _resized_field(field, shape) -> np.ndarray:
 
 
 def coverage(gland: np.ndarray, field=None, *, largest: bool = True) -> dict:
-    """Whether the sweep imaged the whole gland, from the (T, h, w) bool masks of the gland (any
-    resolution; ``field`` (H, W) bool is resized to it): ``end_area_ratio`` and
+    """Whether the sweep imaged the whole gland, from the (T, h, w) masks of the gland (bool, or
+    nonzero = gland; any resolution; ``field`` (H, W) bool is resized to it): ``end_area_ratio`` and
     ``field_edge_fraction`` of the module docstring (None where nothing tells: no gland, no field),
     of the largest connected blob of the masks stacked along the sweep (of all of them with
     ``largest=False``, for given outlines)."""
     from scipy import ndimage
 
-    g = np.asarray(gland, dtype=bool)
+    g = np.asarray(gland)
     t = g.shape[0]
     step = max(1, -(-max(g.shape[1:]) // MAX_COVERAGE_SIDE))
     if step > 1:  # full-resolution masks (given outlines): every step-th pixel is plenty here
         g = g[:, ::step, ::step]
+    g = g.astype(bool)  # any nonzero label is gland (after the subsampling: no full-size copy)
     if field is not None:
         f = _resized_field(field, g.shape[1:])
         g = g & f[None]
