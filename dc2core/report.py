@@ -74,7 +74,9 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
         # whether the sweep imaged the whole gland, from the masks that were posed (the network's
         # p >= 0.5 at its resolution, or the given outlines) and the compounder's imaging field
         masks = seg.per_frame.small >= 0.5 if seg.source == "predicted" else seg.per_frame
-        seg_info["coverage"] = coverage(masks, field=imaging_field(sweep), largest=seg.source == "predicted")
+        field = getattr(volume, "field", None)  # the compounder's, already found
+        field = imaging_field(sweep) if field is None else field
+        seg_info["coverage"] = coverage(masks, field=field, largest=seg.source == "predicted")
     return {
         "command": command,
         "input": str(sweep.meta.get("source", sweep.name)),

@@ -52,6 +52,7 @@ def test_sphere_comes_back_at_its_place(interpolation, oriented):
     vol = compound(sweep, config=CompoundConfig(interpolation=interpolation, oriented=oriented, spacing_mm=0.4))
     assert vol.image.shape == vol.grid.shape == vol.coverage.shape
     assert vol.image.dtype == np.float32 and vol.coverage.dtype == np.float32
+    assert vol.field.shape == sweep.shape and vol.field.dtype == bool  # the field pasted, for the report
     inside = vol.image > 125
     c = world_centroid(inside, vol.grid)
     assert np.linalg.norm(c - CENTRE) < 0.4  # within a voxel

@@ -41,11 +41,14 @@ class Volume:
         image: (nz, ny, nx) float32 intensities (0 where nothing was pasted).
         coverage: (nz, ny, nx) float32 hit counts (nearest) or splat weight sums (linear).
         grid: the :class:`Grid` both live on.
+        field: (H, W) bool imaging field whose pixels were pasted (the sweep's, or the one
+            :func:`dc2core.field.detect_field` found), or None where not known.
     """
 
     image: np.ndarray
     coverage: np.ndarray
     grid: Grid
+    field: np.ndarray | None = None
 
     @property
     def hit_fraction(self) -> float:
@@ -190,7 +193,7 @@ def compound(sweep, poses=None, *, config: CompoundConfig | None = None, grid: G
                             compounding=cfg.compounding, progress=progress)
     if cfg.fill_holes_mm > 0:
         image = _fill_holes(image, coverage, grid, cfg.fill_holes_mm)
-    return Volume(image=image, coverage=coverage, grid=grid)
+    return Volume(image=image, coverage=coverage, grid=grid, field=field)
 
 
 def compound_masks(masks_or_probs, poses, grid: Grid, spacing, *, field=None, threshold: float = 0.5,
