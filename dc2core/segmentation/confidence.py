@@ -61,15 +61,6 @@ def imaging_field(sweep):
         return None
 
 
-def _resized_field(field, shape) -> np.ndarray:
-    import cv2
-
-    f = np.asarray(field, dtype=np.uint8)
-    if f.shape != tuple(shape):
-        f = cv2.resize(f, (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_NEAREST)
-    return f.astype(bool)
-
-
 def coverage(gland: np.ndarray, field=None, *, largest: bool = True) -> dict:
     """Whether the sweep imaged the whole gland, from the (T, h, w) masks of the gland (bool, or
     nonzero = gland; any resolution; ``field`` (H, W) bool is resized to it): ``end_area_ratio`` and
@@ -78,6 +69,9 @@ def coverage(gland: np.ndarray, field=None, *, largest: bool = True) -> dict:
     ``largest=False``, for given outlines)."""
     from scipy import ndimage
 
+    from ..compounding.morphology import largest26
+    from .frames import resize_frames
+
     g = np.asarray(gland)
     t = g.shape[0]
     step = max(1, -(-max(g.shape[1:]) // MAX_COVERAGE_SIDE))
@@ -85,16 +79,14 @@ def coverage(gland: np.ndarray, field=None, *, largest: bool = True) -> dict:
         g = g[:, ::step, ::step]
     g = g.astype(bool)  # any nonzero label is gland (after the subsampling: no full-size copy)
     if field is not None:
-        f = _resized_field(field, g.shape[1:])
+        f = resize_frames(np.asarray(field, dtype=np.float32)[None], g.shape[1:], nearest=True)[0] > 0.5
         g = g & f[None]
     # the gland is the largest connected blob of the (frames, rows, columns) stack, as the
     # labelmap keeps the largest component: a stray blob in the first frames is not the gland.
     # Given outlines (``largest=False``) are taken whole: drawn on every k-th frame they are
     # separate blobs, and what a user drew is not a stray blob
-    lab, n = ndimage.label(g) if largest else (None, 0)
-    if n > 1:
-        sizes = np.bincount(lab.ravel())[1:]
-        g = lab == (int(np.argmax(sizes)) + 1)
+    if largest:
+        g = largest26(g)
     area = g.reshape(t, -1).sum(axis=1).astype(np.float64)
     k = max(1, min(END_FRAMES, t))
     run = np.convolve(area, np.ones(k) / k, mode="valid")
@@ -102,17 +94,14 @@ def coverage(gland: np.ndarray, field=None, *, largest: bool = True) -> dict:
     ends = None if top < MIN_GLAND_PIXELS else [float(area[:k].mean() / top), float(area[-k:].mean() / top)]
     edge_frac = None
     if field is not None and area.sum() > 0:
-        # the field's edge: its border pixels, the image's own border included (padding with outside)
-        inner = ndimage.binary_erosion(np.pad(f, 1), structure=np.ones((3, 3), bool))[1:-1, 1:-1]
-        ring = ndimage.binary_dilation(f & ~inner, structure=np.ones((3, 3), bool))
-        on_edge = outline = 0
-        for frame in g:
-            if frame.sum() < MIN_GLAND_PIXELS:
-                continue
-            border = frame & ~ndimage.binary_erosion(np.pad(frame, 1), structure=np.ones((3, 3), bool))[1:-1, 1:-1]
-            outline += int(border.sum())
-            on_edge += int((border & ring).sum())
-        edge_frac = float(on_edge / outline) if outline else None
+        # border pixels: those the 3 x 3 erosion removes (outside the array counts as outside, so
+        # the image's own border is the field's edge too); the field's edge widened by a pixel
+        square = np.ones((3, 3), bool)
+        ring = ndimage.binary_dilation(f & ~ndimage.binary_erosion(f, structure=square), structure=square)
+        border = g & ~ndimage.binary_erosion(g, structure=square[None])  # per frame
+        border[area < MIN_GLAND_PIXELS] = False
+        outline = int(border.sum())
+        edge_frac = float((border & ring[None]).sum() / outline) if outline else None
     return {"end_area_ratio": ends, "field_edge_fraction": edge_frac}
 
 
