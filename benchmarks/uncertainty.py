@@ -38,7 +38,12 @@ SETS = {  # name -> (seed, extra simulate-dataset arguments)
     "calibration": (7001, []),
     "test": (7002, []),
     "one-probe": (7003, ["--one-probe"]),
+    # --calibrate-on one-probe: the band calibrated on sweeps of the one-probe set's probe (other
+    # patients), as a user calibrates it on their own tracked sweeps (`dc2 evaluate`)
+    "one-probe-calibration": (7004, ["--one-probe"]),
 }
+#: --calibrate-on choice -> the set the band is fitted on
+CALIBRATION_SETS = {"generator": "calibration", "one-probe": "one-probe-calibration"}
 
 
 def dc2(work: Path, step: str, *args) -> None:
@@ -141,7 +146,7 @@ LOO_FORMS = {
 }
 
 
-def loo_rows(work: Path, mwork: Path, n_samples: int = 200) -> tuple[list[dict], dict]:
+def loo_rows(work: Path, mwork: Path, n_samples: int = 200, calibration: str = "calibration") -> tuple[list[dict], dict]:
     """Leave-one-out coverage and mean p90 / mean true drift of each of LOO_FORMS on the
     calibration sweeps (their true and estimated motion from the model's ``eval-calibration/motion``
     in ``mwork``, its :func:`model_work`), and the correlation of their true final drift with what
@@ -149,11 +154,11 @@ def loo_rows(work: Path, mwork: Path, n_samples: int = 200) -> tuple[list[dict],
     from dc2core.io import read_sweep
     from dc2core.uncertainty import _final_centre_drift, fit_drift_model, propagate
 
-    with open(work / "calibration-eval" / "manifest.csv", newline="") as fh:
+    with open(work / f"{calibration}-eval" / "manifest.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     cases = []
     for r in rows:
-        a = np.loadtxt(mwork / "eval-calibration" / "motion" / f"{r['case']}.csv", delimiter=",", skiprows=1)
+        a = np.loadtxt(mwork / f"eval-{calibration}" / "motion" / f"{r['case']}.csv", delimiter=",", skiprows=1)
         sweep = read_sweep(r["path"])
         cases.append((a[:, :6], a[:, 6:], sweep.shape, sweep.spacing))
     drift = np.array([_final_centre_drift(*c) for c in cases])
@@ -190,20 +195,29 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, nargs=2, metavar=("MIN", "MAX"), help="frames per sweep (default 80 140)")
     ap.add_argument("--height", type=int, help="frame height (default 240, the bundled DC2-Net's training size)")
     ap.add_argument("--width", type=int, help="frame width (default 320)")
+    ap.add_argument("--calibrate-on", choices=sorted(CALIBRATION_SETS), default="generator",
+                    help="fit the band on sweeps of the calibration generator (many probe models, the "
+                         "bundled band's; default) or on other patients of the one-probe set's probe, as a "
+                         "user calibrates the band on their own probe's tracked sweeps")
     args = ap.parse_args(argv)
+    calset = CALIBRATION_SETS[args.calibrate_on]
+    if args.install and calset != "calibration":
+        ap.error("--install installs the generator's band only: a band fitted on one probe's sweeps is for that probe")
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     geometry = geometry_args(args.frames, args.height, args.width)
     check_geometry(work, geometry)
     model = Path(args.model)
-    data = {name: simulate(work, name, args.patients, geometry) for name in SETS}
+    data = {name: simulate(work, name, args.patients, geometry) for name in (calset, "test", "one-probe")}
     mwork = model_work(work, model)
     mwork.mkdir(parents=True, exist_ok=True)
-    evaluate(mwork, model, data["calibration"], "calibration")
-    band = mwork / "eval-calibration" / "uncertainty.json"
+    evaluate(mwork, model, data[calset], calset)
+    band = mwork / f"eval-{calset}" / "uncertainty.json"
     stem = model.name.split(".")[0]
-    banded = mwork / "model"
-    banded.mkdir(exist_ok=True)
+    # the banded copy and its evaluations: one folder per calibration set (their results differ)
+    bwork = mwork if calset == "calibration" else mwork / f"band-{calset}"
+    banded = bwork / "model"
+    banded.mkdir(parents=True, exist_ok=True)
     if model.suffix.lower() == ".json":  # a registered estimator or a blend: the copy points to the same files
         spec = json.loads(model.read_text())
         if spec.get("base"):
@@ -214,7 +228,7 @@ def main(argv=None) -> int:
     else:
         shutil.copy2(model, banded / model.name)
     shutil.copy2(band, banded / f"{stem}.uncertainty.json")
-    rows = [coverage_row(name, evaluate(mwork, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
+    rows = [coverage_row(name, evaluate(bwork, banded / model.name, data[name], name)) for name in ("test", "one-probe")]
     fitted = json.loads(band.read_text())
     if args.install:  # beside the model, keeping its bands for other frame geometries (dc2core.uncertainty)
         from dc2core.uncertainty import DriftModel, load_drift_models, merge_bands, save_drift_models
@@ -228,11 +242,13 @@ def main(argv=None) -> int:
         print(f"[uncertainty] installed {target} ({len(bands)} band{'s' if len(bands) > 1 else ''})")
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     times = {}
-    for f in (work / "times.json", mwork / "times.json"):  # the shared simulations, then this model's evaluations
+    for f in (work / "times.json", mwork / "times.json", bwork / "times.json"):  # the shared simulations, then this model's evaluations
         times.update(json.loads(f.read_text()) if f.exists() else {})
     model_arg = "" if model.resolve() == BUNDLED else f" --model {args.model}"
     if geometry != GEOMETRY:
         model_arg += " " + " ".join(geometry)
+    if calset != "calibration":
+        model_arg += f" --calibrate-on {args.calibrate_on}"
     lines = [f"Written by `python -m benchmarks.uncertainty{model_arg} --patients {args.patients}"
              f"{' --install' if args.install else ''}{' --loo' if args.loo else ''}` on {stamp} (2-vCPU CPU VM). Step times (s, as measured "
              f"when each step ran; other jobs shared the machine): "
@@ -244,11 +260,15 @@ def main(argv=None) -> int:
              f"{' '.join(f'{v:.3f}' for v in fitted['bias_std'])}, relative (scale) bias std "
              f"{' '.join(f'{v:.3f}' for v in fitted.get('scale_std', [0] * 6))}, per-gap noise std "
              f"{' '.join(f'{v:.3f}' for v in fitted['noise_std'])}.", "",
-             "Targets (issue #16): the true final drift below the p90 in 85-95 % of sweeps, and mean p90 at most "
-             "2x the mean true final drift. *test*: unseen seeds of the calibration sweeps' generator (the "
+             (f"Calibration sweeps: {args.patients} sweeps of the one-probe set's probe (seed "
+              f"{SETS[calset][0]}), other patients than the one-probe test set's; the *test* set is then "
+              "another distribution. " if calset != "calibration" else "")
+             + "Targets (issue #16): the true final drift below the p90 in 85-95 % of sweeps, and mean p90 at most "
+             "2x the mean true final drift. *test*: unseen seeds of the generator of the bundled band's calibration sweeps (the "
              + ("bundled model's training geometry" if geometry == GEOMETRY else "geometry " + " ".join(geometry))
              + ", many probe models); *one-probe*: one probe model's hardware, "
-             "as `make benchmark`'s data (another distribution than the calibration's).", "",
+             "as `make benchmark`'s data"
+             + (" (another distribution than the calibration's)." if calset == "calibration" else "."), "",
              "| test set | sweeps | true drift below p90 | mean p90 (mm) | mean true final drift (mm) | p90 / drift | mean drift rate (%) |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -261,7 +281,7 @@ def main(argv=None) -> int:
                   "the held-out sweeps' p90.", "",
                   "| band form | true drift below p90 | mean p90 / mean true drift | difference to the form before "
                   "| band's spread over sweeps |", "|---|---|---|---|---|"]
-        loo, correlations = loo_rows(work, mwork)
+        loo, correlations = loo_rows(work, mwork, calibration=calset)
         lines += [f"| {r['form']} | {100 * r['coverage']:.0f} % | {r['ratio']:.2f} | "
                   f"{r['diff_interval'][0]:+.2f} .. {r['diff_interval'][1]:+.2f} | {100 * r['band_cv']:.0f} % |"
                   for r in loo]

@@ -97,7 +97,10 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
         "prostate_volume_cc": cc,
         # How far the calibration is from rigid (the motion network works in its rigid image frame).
         "calibration": sweep.meta.get("calibration"),
-        "warnings": list(warnings) + list(sweep.meta.get("plus_settings_notes", [])),
+        # the frames' values mapped onto 0..255 (16-bit, float: dc2core.io.read.to_bmode_scale), or null
+        "intensity": sweep.meta.get("intensity"),
+        "warnings": list(warnings) + list(sweep.meta.get("plus_settings_notes", []))
+        + ([sweep.meta["intensity"]["note"]] if sweep.meta.get("intensity") else []),
     }
 
 

@@ -75,3 +75,19 @@ def test_the_uncalibrated_benchmark_uses_the_other_benchmarks_sweeps_and_checks_
     check_geometry(tmp_path, big)  # the same again: fine
     with pytest.raises(SystemExit, match="another --work"):
         check_geometry(tmp_path, GEOMETRY)
+
+
+def test_the_band_benchmark_calibrates_on_one_probe_without_installing_it(tmp_path, capsys):
+    """`--calibrate-on one-probe` fits the band on other patients of the one-probe set's probe (its
+    own seed, the same hardware flag) and refuses --install before simulating anything: the bundled
+    band must stay the generator's."""
+    from benchmarks.uncertainty import CALIBRATION_SETS, SETS, main
+
+    name = CALIBRATION_SETS["one-probe"]
+    assert SETS[name][1] == SETS["one-probe"][1] == ["--one-probe"]
+    assert len({seed for seed, _ in SETS.values()}) == len(SETS)  # every set its own patients
+    assert CALIBRATION_SETS["generator"] == "calibration"
+    with pytest.raises(SystemExit):
+        main(["--work", str(tmp_path / "w"), "--calibrate-on", "one-probe", "--install"])
+    assert "--install installs the generator's band only" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()

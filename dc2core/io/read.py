@@ -165,6 +165,41 @@ def with_calibration(sweep: Sweep, calibration, spacing, p) -> Sweep:
                        meta={**sweep.meta, "spacing_source": "calibration", "calibration": cal.summary(sweep.shape)})
 
 
+def to_bmode_scale(sweep: Sweep) -> Sweep:
+    """Frames of any other type brought to the 0..255 B-mode scale DC2's networks, field detection
+    and volumes use (8-bit frames are returned as they are).
+
+    Readers keep 16-bit, 32-bit and float frames as float32 values. Where they lie within
+    0..255 they are left as they are (8-bit data stored wider), except that frames within 0..1
+    (a normalised stack) are multiplied by 255. Whole non-negative numbers above 255 are read as
+    integers of the smallest bit depth of 10, 12, 14 or 16 that holds them, whose full scale
+    ``2**bits - 1`` becomes 255 (a 12-bit scanner's 0..4095, 8-bit data shifted into 16 bits:
+    the sweep keeps the brightness it was recorded with). Anything else maps ``[min(lo, 0), hi]``
+    of the whole sweep linearly onto 0..255. One factor for every frame, so the speckle
+    statistics stay those of the file, and 0 stays black where no value is negative (the imaging
+    field is found by brightness). ``meta["intensity"]`` records what was done (report.json's
+    ``intensity``). (NaN and infinite values: ``Sweep`` refuses them.)
+    """
+    f = sweep.frames
+    if f.dtype == np.uint8:
+        return sweep
+    lo, hi = float(f.min()), float(f.max())
+    if lo >= 0 and hi <= 255 and not (0 < hi <= 1):
+        return sweep
+    offset, full = min(lo, 0.0), hi
+    if lo >= 0 and hi <= 1:
+        full = 1.0
+    elif lo >= 0 and hi <= 65535 and np.array_equal(f, np.rint(f)):
+        full = float(next(2 ** b - 1 for b in (10, 12, 14, 16) if hi <= 2 ** b - 1))
+    scale = 255.0 / (full - offset) if full > offset else 1.0
+    frames = ((f - offset) * scale).astype(np.float32)
+    info = {"input_range": [lo, hi], "full_scale": [offset, full], "offset": offset, "scale": scale,
+            "note": f"frames' values {lo:.6g}..{hi:.6g} read on a {offset:.6g}..{full:.6g} scale and mapped "
+                    f"linearly to the 0..255 B-mode scale ((x - {offset:.6g}) x {scale:.6g}) for the networks "
+                    "and the volume"}
+    return sweep.with_(frames=frames, meta={**sweep.meta, "intensity": info})
+
+
 def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibration=None,
                poses_csv=None, transforms=None, reference=None, tracking: str = "require") -> Sweep:
     """Read a sweep from any supported format.
@@ -191,7 +226,8 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             "ignore" (never read poses).
 
     Returns:
-        Sweep with ``meta["source"]`` and ``meta["format"]``.
+        Sweep with ``meta["source"]`` and ``meta["format"]``; frames on the 0..255 scale
+        (:func:`to_bmode_scale`: other ranges are mapped onto it, ``meta["intensity"]``).
 
     Raises:
         FileFormatError: unreadable, truncated, unknown or hostile file.
@@ -238,6 +274,7 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             sweep = reader(p, spacing=spacing)
         else:
             sweep = with_calibration(reader(p, spacing=(1.0, 1.0)), calibration, spacing, p)
+    sweep = to_bmode_scale(sweep)
     if poses_csv is not None:
         from .video import read_poses_csv
 

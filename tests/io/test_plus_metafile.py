@@ -148,9 +148,16 @@ def test_per_frame_image_to_probe_is_used(tmp_path):
 @pytest.mark.parametrize("dtype, msb", [(np.uint16, False), (np.int16, True), (np.int8, False), (np.float32, True)])
 def test_element_types_and_byte_order(tmp_path, dtype, msb):
     fr = (frames_uint8(2).astype(np.int16) - (128 if dtype == np.int8 else 0)).astype(dtype)
-    r = read_sweep(make_mha(tmp_path / "e.mha", fr, msb=msb), spacing=(1, 1))
+    from dc2core.io.plus import read_plus_sweep
+
+    p = make_mha(tmp_path / "e.mha", fr, msb=msb)
+    r = read_plus_sweep(p, spacing=(1, 1))  # the decoding, before read_sweep's 0..255 scale
     assert r.frames.dtype == np.float32
     np.testing.assert_array_equal(r.frames, fr.astype(np.float32))
+    # read_sweep: values within 0..255 stay; int8's negative ones map [lo, hi] onto 0..255
+    lo, hi = float(fr.min()), float(fr.max())
+    want = fr.astype(np.float32) if lo >= 0 else (fr - lo) * (255.0 / (hi - lo))
+    np.testing.assert_allclose(read_sweep(p, spacing=(1, 1)).frames, want, rtol=1e-6, atol=1e-4)
 
 
 @pytest.mark.parametrize("compress, raw", [(False, "e.raw"), (True, "e.zraw")])

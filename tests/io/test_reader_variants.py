@@ -180,7 +180,9 @@ def test_plus_nrrd_types_byte_order_and_detached_header(tmp_path, type_, endian,
         p.write_bytes((_plus_nrrd_header(type_=type_, endian=endian, encoding=encoding) + "\n").encode() + data)
     s = read_sweep(p)
     assert s.meta["format"] == "plus-nrrd" and s.name == "rec"
-    np.testing.assert_array_equal(s.frames, arr if arr.dtype == np.uint8 else arr.astype(np.float32))
+    # 16-bit 0..65535 (x 257) comes back on the 0..255 scale: the 8-bit frames (to_bmode_scale)
+    np.testing.assert_allclose(s.frames, fr, atol=1e-3)
+    assert (s.meta.get("intensity") is None) == (arr.dtype == np.uint8)
     np.testing.assert_allclose(s.poses, _poses(), atol=1e-9)
 
 
