@@ -91,7 +91,8 @@ def test_without_masks_the_bundled_network_segments(plus_file, tmp_path):
     assert main(["compound", str(plus_file), "--out", str(out), "--no-masks", "--progress-format", "none"]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["segmentation"]["source"] == "predicted"
-    assert rep["segmentation"]["model"]["bundled"] and rep["segmentation"]["model"]["fine_tuned_from"] is None
+    # the bundled seventh version is the sixth fine-tuned, and says so (docs/segmentation.md, "A field cut")
+    assert rep["segmentation"]["model"]["bundled"] and "sixth" in rep["segmentation"]["model"]["fine_tuned_from"]["path"]
     assert rep["segmentation"]["model"]["path"].endswith("prostate_seg.safetensors")
     assert rep["segmentation"]["model"]["mirror_average"] is True  # the default: the frames and their mirror
     assert (out / "segmentation.nii.gz").exists()

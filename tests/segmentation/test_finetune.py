@@ -167,7 +167,10 @@ def test_the_report_names_the_model_and_what_it_was_fine_tuned_from(tmp_path):
     from dc2core.segmentation.volume import model_summary
 
     bundled = model_summary(load_segmentation_model(None))
-    assert bundled["bundled"] and bundled["fine_tuned_from"] is None and bundled["members"] >= 1
+    # the seventh version is the sixth fine-tuned (docs/segmentation.md, "A field cut"): it says so
+    assert bundled["bundled"] and bundled["members"] >= 1
+    assert bundled["fine_tuned_from"]["sha256"] == "6292644e092e1f2f76be78ac7702ed653d6ca11afafc696d8b427a82cc547e43"
+    assert "sixth version" in bundled["fine_tuned_from"]["path"]
     tuned = SegmentationModel(net=None, config=None, source=str(tmp_path / "best.safetensors"),
                               provenance={"init": {"path": "/m/prostate_seg.safetensors", "sha256": "ab" * 32,
                                                    "provenance": {"data": "x"}}})
