@@ -65,11 +65,27 @@ def _sweep_angle(text: str, src: Path) -> float | None:
         raise DC2Error(f"sweep_angle_deg {e}", path=src) from None
 
 
+def _transform_sequence(f: Path) -> bool:
+    """A metafile that holds no images (``DimSize = 0 0 N``): a Slicer transform sequence, which
+    belongs to an image sequence beside it and is not a case of its own."""
+    if not f.name.lower().endswith((".mha", ".mhd")):
+        return False
+    from .errors import FileFormatError
+    from .io import metafile
+
+    try:
+        return 0 in metafile.read_header(f).dims
+    except (FileFormatError, OSError):
+        return False  # unreadable: listed, and its row says why
+
+
 def list_cases(source) -> list[dict]:
     """Cases of a folder (every file :func:`dc2core.read_sweep` reads; masks ``*_mask.*`` and
-    Slicer transform sequences ``*_transforms.*`` excluded) or a manifest CSV (columns ``path``,
-    optional ``case``, ``mask_path``, ``pixel_spacing`` and ``sweep_angle_deg``, the sweep's
-    known rotation, e.g. from a stepper's log)."""
+    Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
+    sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
+    optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
+    sequence, e.g. ``ImageToReference-Sequence.seq.mha``), ``pixel_spacing`` and
+    ``sweep_angle_deg``, the sweep's known rotation, e.g. from a stepper's log)."""
     src = Path(source)
     if not src.exists():
         raise DC2Error("no such folder or manifest", path=src)
@@ -79,9 +95,9 @@ def list_cases(source) -> list[dict]:
         for f in sorted(src.iterdir()):
             low = f.name.lower()
             if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
-                    and not low.endswith(".raw")):
-                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "pixel_spacing": None,
-                              "sweep_angle_deg": None})
+                    and not low.endswith(".raw") and not _transform_sequence(f)):
+                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
+                              "pixel_spacing": None, "sweep_angle_deg": None})
     else:
         with open(src, newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -94,7 +110,10 @@ def list_cases(source) -> list[dict]:
             m = r.get("mask_path") or "auto"
             if m != "auto" and not Path(m).is_absolute():
                 m = str(src.parent / m)
-            cases.append({"case": r.get("case") or _case_name(p), "input": str(p), "masks": m,
+            tf = (r.get("transforms_path") or "").strip() or None
+            if tf is not None and not Path(tf).is_absolute():
+                tf = str(src.parent / tf)
+            cases.append({"case": r.get("case") or _case_name(p), "input": str(p), "masks": m, "transforms": tf,
                           "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src),
                           "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
     if not cases:
@@ -133,6 +152,8 @@ def _run_case(case: dict, out_root: str) -> dict:
     opts = _WORKER["options"]
     if case.get("pixel_spacing"):
         opts = opts.with_(pixel_spacing=case["pixel_spacing"])
+    if case.get("transforms"):
+        opts = opts.with_(transforms=case["transforms"])
     if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle
         opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"])
     try:
@@ -177,7 +198,8 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
               options=None) -> dict:
     """Reconstruct every case with one :class:`dc2core.options.Options`; return counts and the manifest path.
 
-    A manifest's ``pixel_spacing`` column ("SX SY" mm) overrides ``options.pixel_spacing`` for its case.
+    A manifest's ``pixel_spacing`` column ("SX SY" mm) overrides ``options.pixel_spacing`` for its case;
+    its ``transforms_path`` column sets ``options.transforms`` for its case.
     """
     from .options import Options
 

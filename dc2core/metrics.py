@@ -279,7 +279,9 @@ def landmark_errors(true_poses, pred_poses, landmarks, *, spacing) -> dict:
 
     Args:
         true_poses, pred_poses: (T, 4, 4) frame_to_world, mm.
-        landmarks: (K, 3) rows (frame index, row, col) in pixels (row/col may be fractional).
+        landmarks: (K, 3) rows (frame index, row, col) in pixels, 0-based as every DC2 pixel index
+            (row/col may be fractional). A TUS-REC landmark file's row (frame, x, y) has 1-based
+            x (column) and y (row): it is (frame, y - 1, x - 1) here.
         spacing: (sx, sy) mm.
 
     Returns:

@@ -147,6 +147,8 @@ class Options:
         pixel_spacing: (sx, sy) mm per pixel for inputs that do not carry it [--pixel-spacing].
         calibration: an Image->Probe calibration file (PLUS device set, .tfm/.h5/.txt, 4x4 text)
             [--calibration]; reference: the PLUS coordinate frame of the world [--reference].
+        transforms: a Slicer ``.seq.nrrd``'s transform sequence [--transforms] (per sweep: not a
+            ``dc2 batch`` flag but its manifest's ``transforms_path`` column).
         plus_settings: a PLUS device set whose VolumeReconstruction element sets the volume's
             spacing, clip rectangle / fan, interpolation and compounding [--plus-settings].
         model: motion estimator: None (the bundled DC2-Net), a ``.safetensors`` network, a fitted
@@ -186,6 +188,10 @@ class Options:
     reference: str | None = _opt(
         None, "--reference", "PLUS recordings: the coordinate frame the volume is in (default Reference, "
                              "else Tracker)", metavar="NAME")
+    transforms: str | None = _opt(
+        None, "--transforms", "Slicer .seq.nrrd input: its transform sequence (.seq.mha, e.g. Slicer's "
+                              "ImageToReference-Sequence.seq.mha; default NAME_transforms.seq.mha beside it, else "
+                              "the folder's only .seq.mha when it has as many items)", metavar="FILE")
     plus_settings: str | None = _opt(
         None, "--plus-settings", "a PLUS device-set XML whose VolumeReconstruction element gives the output "
                                  "spacing, clip rectangle, fan, interpolation and compounding (flags given "
@@ -265,6 +271,8 @@ class Options:
 INPUT = ("pixel_spacing", "calibration", "reference")
 #: `dc2 live`'s: no reference (it names the world of a recording's transform chain; a stream has none).
 LIVE_INPUT = ("pixel_spacing", "calibration")
+#: One sweep's own files: `dc2 reconstruct` and `dc2 compound` (`dc2 batch` takes them per row of its manifest).
+SWEEP_FILES = ("transforms",)
 PLUS = ("plus_settings",)
 MOTION = ("model", "anchor", "sweep_angle_deg", "stride", "batch_size", "device")
 VOLUME = ("voxel_mm", "interpolation", "compounding", "fill_holes_mm", "max_memory_gb")

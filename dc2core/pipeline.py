@@ -130,8 +130,9 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None)
     from .io import read_sweep
 
     if isinstance(sweep_or_path, Sweep):
-        if opts.calibration or opts.reference:
-            raise DC2Error("calibration and reference apply to sweep files; a Sweep already carries its geometry")
+        if opts.calibration or opts.reference or opts.transforms:
+            raise DC2Error("calibration, reference and transforms apply to sweep files; a Sweep already carries its "
+                           "geometry")
         sweep = sweep_or_path
         if masks is None:
             return sweep.with_(masks=None)
@@ -145,6 +146,8 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None)
     kw = {"spacing": opts.pixel_spacing} if opts.pixel_spacing else {}
     if poses_csv is not None:
         kw["poses_csv"] = poses_csv
+    if opts.transforms is not None:
+        kw["transforms"] = opts.transforms
     return read_sweep(sweep_or_path, masks=masks, calibration=opts.calibration, reference=opts.reference,
                       tracking=tracking, **kw)
 
@@ -229,6 +232,13 @@ def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, track
     sweep.require_frames(2, why=why)
     clock.stage("read", t0)
     return opts, sweep, cfg, clock, progress
+
+
+def _read_warnings(sweep: Sweep, progress) -> None:
+    """The reader's warnings on the sweep accepted (e.g. a Slicer transform sequence paired by guess);
+    report.json's ``warnings`` hold them too."""
+    for w in sweep.meta.get("read_warnings", []):
+        progress.message(f"warning: {w}")
 
 
 def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", progress=None,
@@ -320,6 +330,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     # The tracking is never used for the estimate: a file whose tracking cannot be used is read untracked.
     opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
                                                tracking="optional", why="sensorless reconstruction")
+    _read_warnings(sweep, progress)
 
     t0 = time.perf_counter()
     estimator = load_estimator(opts.model, device=opts.device, stride=opts.stride, batch_size=opts.batch_size)
@@ -400,9 +411,12 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
     opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
                                                tracking="require", why="a sweep", poses_csv=poses_csv)
     if sweep.poses is None:
-        raise SweepError("compound needs tracked poses, and this sweep has no tracking "
-                         "(use `dc2 reconstruct` for untracked sweeps, or pass --poses-csv)",
+        missing = sweep.meta.get("transforms_missing")  # a Slicer sequence: what was looked for, the candidates
+        raise SweepError("compound needs tracked poses, and this sweep has no tracking"
+                         + (f": {missing}" if missing else "")
+                         + " (use `dc2 reconstruct` for untracked sweeps, or pass --poses-csv)",
                          path=sweep.meta.get("source"))
+    _read_warnings(sweep, progress)
     volume, seg = _volume_and_segmentation(sweep, sweep.poses, opts, cfg, clock, progress)
     writer = _start_writing(out_dir, opts, volume, seg, coverage=True)
     try:

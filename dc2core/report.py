@@ -99,7 +99,8 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
         "calibration": sweep.meta.get("calibration"),
         # the frames' values mapped onto 0..255 (16-bit, float: dc2core.io.read.to_bmode_scale), or null
         "intensity": sweep.meta.get("intensity"),
-        "warnings": list(warnings) + list(sweep.meta.get("plus_settings_notes", []))
+        "warnings": list(warnings) + list(sweep.meta.get("read_warnings", []))
+        + list(sweep.meta.get("plus_settings_notes", []))
         + ([sweep.meta["intensity"]["note"]] if sweep.meta.get("intensity") else []),
     }
 

@@ -200,7 +200,9 @@ class Sweep:
 
     def require_poses(self, *, why: str) -> np.ndarray:
         if self.poses is None:
-            raise SweepError(f"{why} needs tracked poses, and this sweep has no tracking", path=self.meta.get("source"))
+            missing = self.meta.get("transforms_missing")  # a Slicer sequence: the file looked for, the candidates
+            raise SweepError(f"{why} needs tracked poses, and this sweep has no tracking"
+                             + (f": {missing}" if missing else ""), path=self.meta.get("source"))
         return self.poses
 
     def with_(self, **changes: Any) -> "Sweep":

@@ -106,3 +106,17 @@ def test_sweep_angle_of_a_tilt():
     assert sweep_angle_deg(integrate(p)) == pytest.approx(30.0, abs=1e-6)
     p[:, 3] = 0.0
     assert sweep_angle_deg(integrate(p)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_list_cases_folder_skips_header_only_transform_sequences(tmp_path):
+    """Slicer saves a recording as Image_Reference-Sequence.seq.nrrd + ImageToReference-Sequence.seq.mha
+    (DimSize 0 0 N: transforms only): the folder has one case, not two; a PLUS recording with images stays."""
+    (tmp_path / "Image_Reference-Sequence.seq.nrrd").write_bytes(b"x")
+    (tmp_path / "ImageToReference-Sequence.seq.mha").write_text(
+        "ObjectType = Image\nNDims = 3\nAnatomicalOrientation = RAI\nBinaryData = True\nCompressedData = False\n"
+        "DimSize = 0 0 3\nElementSpacing = 1 1 1\nElementType = MET_UCHAR\nKinds = domain domain list\n"
+        + "".join(f"Seq_Frame{k:04d}_ImageToReferenceTransform = 1 0 0 0 1 0 0 0 1 0 0 {k}\n" for k in range(3))
+        + "ElementDataFile = LOCAL\n")
+    (tmp_path / "plus.seq.mha").write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 2 2 1\nElementType = MET_UCHAR\n"
+                                            b"ElementDataFile = LOCAL\n" + bytes(4))
+    assert [c["case"] for c in list_cases(tmp_path)] == ["Image_Reference-Sequence", "plus"]

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from dc2core.io import read_plus_settings, read_sweep
+from dc2core.io import read_calibration, read_plus_settings, read_sweep
 from dc2core.io.itk import read_image
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent / "io"))
@@ -87,3 +87,38 @@ def test_sensorless_with_the_calibration_is_measured_against_plus_tracking(tmp_p
     rep = json.loads((tmp_path / "o" / "report.json").read_text())
     assert rep["tracking_ignored"] is None and np.isfinite(rep["metrics_vs_tracking"]["final_drift_mm"])
     assert rep["calibration"]["transform"] == "ImageToProbe"
+
+
+def test_device_set_with_transducer_to_probe_only_compounds_as_with_image_to_probe(tmp_path):
+    """PLUS's "calibrated for any imaging depth" layout (issue F4): the recording carries a per-frame
+    ImageToTransducerTransform (vtkPlusUsDevice), the device set only TransducerToProbe. The same
+    recording and calibration split that way give the volume of the ImageToProbe device set."""
+    cal = read_calibration(XML).pixel_to_probe
+    a = np.diag([0.078, 0.074, 0.078, 1.0])  # what vtkPlusUsDevice::CalculateImageToTransducer writes
+    a[:2, 3] = -np.array([410.0, -15.0]) * a[[0, 1], [0, 1]]
+    b = cal @ np.linalg.inv(a)
+    head, sep, data = MHA.read_bytes().partition(b"ElementDataFile = LOCAL\n")
+    n = int(head.split(b"DimSize = ")[1].split()[2])
+    mat = " ".join(repr(float(v)) for v in a.ravel())
+    extra = "".join(f"Seq_Frame{k:04d}_ImageToTransducerTransform = {mat}\nSeq_Frame{k:04d}_ImageToTransducerTransform"
+                    f"Status = OK\n" for k in range(n)).encode()
+    (tmp_path / "rec.igs.mha").write_bytes(head + extra + sep + data)
+    rows = " ".join(repr(float(v)) for v in b.ravel())
+    (tmp_path / "devset.xml").write_text('<PlusConfiguration version="2.1"><CoordinateDefinitions><Transform '
+                                         f'From="Transducer" To="Probe" Matrix="{rows}"/></CoordinateDefinitions>'
+                                         "</PlusConfiguration>")
+    for rec, dev, out in ((tmp_path / "rec.igs.mha", "devset.xml", "td"), (MHA, XML, "ip")):
+        r = dc2("compound", rec, "--calibration", dev, "--plus-settings", XML, "--no-segmentation", "--out", out,
+                cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "td" / "report.json").read_text())
+    assert rep["calibration"]["transforms"] == ["TransducerToProbe"] and rep["calibration"]["rigid"] is False
+    img, grid = read_image(tmp_path / "td" / "volume.nii.gz")
+    ref, ref_grid = read_image(tmp_path / "ip" / "volume.nii.gz")
+    assert tuple(grid.size) == tuple(ref_grid.size)
+    np.testing.assert_allclose(grid.origin, ref_grid.origin, atol=1e-4)
+    assert (np.abs(img - ref) <= 1e-3).mean() > 0.9999
+    bad = dc2("compound", MHA, "--calibration", "devset.xml", "--no-segmentation", "--out", "no", cwd=tmp_path)
+    line = bad.stderr.strip().splitlines()  # the original recording has no ImageToTransducer: one line, both files
+    assert bad.returncode == 2 and len(line) == 1 and "devset.xml does not link Image to Probe" in line[0]
+    assert str(MHA) in line[0] and "Image is in no transform" in line[0], bad.stderr

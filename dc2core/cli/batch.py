@@ -5,7 +5,8 @@ NAME = "batch"
 HELP = "reconstruct every sweep of a folder or manifest into OUT/<case>/ with a manifest.csv"
 DESCRIPTION = (
     "Reconstruct every sweep of INPUT (a folder of sweep files, or a CSV with a 'path' column and "
-    "optional 'case', 'mask_path' and 'pixel_spacing' ('SX SY' mm, for videos) columns) into "
+    "optional 'case', 'mask_path', 'transforms_path' (a Slicer .seq.nrrd's transform sequence .seq.mha) and "
+    "'pixel_spacing' ('SX SY' mm, for videos) columns) into "
     "OUT/<case>/, and write OUT/manifest.csv with one row per case. Finished cases are kept, "
     "half-written ones redone; one bad case never stops the others. Exit status 1 when any case failed."
 )

@@ -25,7 +25,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-masks", action="store_true",
                    help="ignore masks given or found beside the input (the network segments instead)")
     p.add_argument("--poses-csv", default=None, help="per-frame frame_to_world CSV replacing the file's poses")
-    o.add_arguments(p, o.INPUT + o.PLUS + ("device",) + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
+    o.add_arguments(p, o.INPUT + o.SWEEP_FILES + o.PLUS + ("device",) + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
     o.add_common_flags(p)
     add_progress_argument(p)
 

@@ -23,10 +23,13 @@ def add_reconstruction_options(p, *, overwrite: bool = True):
 
 
 def configure(p):
+    from .. import options as o
+
     p.add_argument("input", help="sweep file: PLUS .igs.mha/.seq.mha/.mhd/.igs.nrrd, Slicer .seq.nrrd, TUS-REC .h5, "
                                  "NIfTI frame stack, video, PNG folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--masks", default=None, help="per-frame prostate masks (sequence file or PNG folder)")
+    o.add_arguments(p, o.SWEEP_FILES)  # one sweep's own files: not shared with `dc2 batch` (its manifest has them)
     add_reconstruction_options(p)
 
 

@@ -23,7 +23,7 @@ from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
 from . import metafile
 from ._common import case_name, check_spacing, to_gray
-from .calibration import Calibration, as_calibration
+from .calibration import Calibration, DeviceSet, as_calibration
 from .plus_chain import chain_ok, chain_poses, choose_chain
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
@@ -133,6 +133,17 @@ def is_placeholder_spacing(spacing, height: int) -> bool:
     return (sx, sy) == (1.0, 1.0) or not lo <= height * sy <= hi
 
 
+def placeholder_note(spacing, source: str, height: int) -> str | None:
+    """The note of a spacing read from the file itself (``source``: ``ElementSpacing``, ``space
+    directions``) that :func:`is_placeholder_spacing` flags, else None. A reader that gets one sets
+    ``meta["spacing_placeholder"]`` (see :func:`dc2core.io.require_metric_spacing`)."""
+    if not is_placeholder_spacing(spacing, height):
+        return None
+    sx, sy = (float(v) for v in spacing)
+    return (f"pixel spacing {sx:g} x {sy:g} mm from {source} looks like a placeholder (imaging depth "
+            f"{height * sy:.4g} mm)")
+
+
 def _timestamps(ff, keep) -> np.ndarray | None:
     stamps = [ff.fields[k].get("Timestamp") for k in keep]
     if any(s is None for s in stamps):
@@ -149,13 +160,14 @@ def _image_ok(fields: dict[str, str]) -> bool:
     return status.strip().upper() == "OK"
 
 
-def _check_agrees(user_sp, sp, what: str, path) -> None:
+def check_agrees(user_sp, sp, what: str, path) -> None:
+    """Refuse a caller's spacing= more than :data:`SPACING_AGREEMENT` from the pixel scale of ``what``."""
     if user_sp is not None and max(abs(user_sp[0] / sp[0] - 1), abs(user_sp[1] / sp[1] - 1)) > SPACING_AGREEMENT:
         raise SweepError(f"spacing={user_sp} disagrees with the {what} pixel scale ({sp[0]:.6g}, {sp[1]:.6g}) mm",
                          path=path)
 
 
-def _calibration(calibration, image_to_probe, user_sp, file_sp, path) -> Calibration | None:
+def _calibration(calibration, image_to_probe, user_sp, file_sp, path) -> Calibration | DeviceSet | None:
     if calibration is not None and image_to_probe is not None:
         raise SweepError("pass calibration= or image_to_probe=, not both", path=path)
     if image_to_probe is not None:
@@ -164,7 +176,7 @@ def _calibration(calibration, image_to_probe, user_sp, file_sp, path) -> Calibra
             raise SweepError("image_to_probe= is in mm, and the file gives no pixel spacing: pass spacing=(sx, sy) mm",
                              path=path)
         return Calibration.from_rigid(image_to_probe, sp, source="image_to_probe=")
-    return None if calibration is None else as_calibration(calibration, path=path)
+    return None if calibration is None else as_calibration(calibration, path=path, device_set_ok=True)
 
 
 def _tracking(ff, cal, image_ok, reference, p):
@@ -224,12 +236,19 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         source = "calibration" if from_cal else f"{chain.steps[0][0].name}Transform scale"
         if from_cal and image_to_probe is not None:
             source = "spacing=" if user_sp is not None else file_spacing[1]
-        _check_agrees(user_sp, sp, "calibration" if from_cal else f"{chain.steps[0][0].name}Transform", p)
+        check_agrees(user_sp, sp, "calibration" if from_cal else f"{chain.steps[0][0].name}Transform", p)
         if cal is not None and not any(e.matrix is not None for e, _ in chain.steps):
             notes.append(f"calibration unused: poses come from {chain.describe()}")
+    elif isinstance(cal, DeviceSet):  # it places the image only with the file's per-frame transforms
+        if unusable is not None:
+            raise SweepError(unusable.removeprefix(f"{p}: ") + "; without that link the device set gives no pixel "
+                             "spacing either", path=p)
+        raise SweepError(f"the device set {cal.source} does not link Image to Probe by itself, and tracking='ignore' "
+                         "reads none of the file's transforms: it gives no pixel spacing; pass a device set that "
+                         "holds the ImageToProbe", path=p)
     elif cal is not None:
         sp, affine, source = cal.spacing, cal.sweep_image_affine, "calibration"
-        _check_agrees(user_sp, sp, "calibration", p)
+        check_agrees(user_sp, sp, "calibration", p)
         notes.append("untracked file: the calibration gives the pixel spacing only")
     elif user_sp is not None:
         sp, source = user_sp, "spacing="
@@ -238,7 +257,8 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
     else:
         raise SweepError("no pixel spacing in the file (no ElementSpacing, no ImageToReference scale): pass "
                          "spacing=(sx, sy) mm or calibration=", path=p)
-    placeholder = source == (file_spacing[1] if file_spacing else None) and is_placeholder_spacing(sp, height)
+    from_file = source == (file_spacing[1] if file_spacing else None)
+    placeholder = placeholder_note(sp, source, height) if from_file else None
     dropped = [int(k) for k in np.flatnonzero(~ok)]
     if dropped:
         why = [n for n in ("image status",) if (~image_ok).any()]
@@ -247,8 +267,7 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         notes.append(f"dropped {len(dropped)} frame(s) whose {' or '.join(why)} is not OK, as PLUS's "
                      "VolumeReconstructor skips them")
     if placeholder:
-        notes.append(f"pixel spacing {sp[0]:g} x {sp[1]:g} mm from {source} looks like a placeholder "
-                     f"(imaging depth {height * sp[1]:.4g} mm)")
+        notes.append(placeholder)
     meta = {"source": str(p), "format": fmt, "n_frames_in_file": t, "dropped_frames": dropped,
             "pose_source": None if chain is None else chain.describe(),
             "world": None if chain is None else chain.world, "orientation": orientation_flips(h)[2],
@@ -257,6 +276,9 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         meta["tracking_unusable"] = unusable
     if cal is not None:
         meta["calibration"] = cal.summary(frames.shape[1:])
+        if isinstance(cal, DeviceSet):  # how far from rigid the chain's image side (with the file's link) is
+            meta["calibration"].update(spacing_mm=list(sp), rigid=affine is None,
+                                       singular_values=[float(v) for v in split.singular_values])
     if notes:
         meta["note"] = "; ".join(notes)
     kept = frames if not dropped else frames[keep]  # no 300 MB copy when nothing was dropped
@@ -276,7 +298,10 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, cali
             ``spacing=`` or ElementSpacing).
         calibration: a :class:`~dc2core.io.calibration.Calibration` or a file
             :func:`~dc2core.io.calibration.read_calibration` reads (PLUS device set, .tfm/.h5, 4x4
-            text): the full pixel -> probe affine, applied as PLUS applies it.
+            text): the full pixel -> probe affine, applied as PLUS applies it. A device set's
+            transforms all join the file's in one graph, so one that does not link Image to Probe
+            by itself (``TransducerToProbe``, with a per-frame ``ImageToTransducerTransform``) works
+            too (a :class:`~dc2core.io.calibration.DeviceSet`).
         reference: the world frame (default ``Reference``, else ``Tracker``); any frame the
             transforms reach, e.g. ``"Tracker"`` or a device set's ``"Phantom"``.
         tracking: "require" (default: a file whose tracking cannot be used, e.g. ProbeToTracker

@@ -12,23 +12,32 @@ output extent is computed from the inserted frames only).
 Here the same: :func:`choose_chain` builds the graph (calibration transforms first, then the
 file's transform names in sorted order, as PLUS's frame field map is sorted) and finds the
 path; :func:`chain_ok` gives each frame's status; :func:`chain_poses` composes the chain and
-splits the pixel scale and the non-rigid residual off the image-side transform.
+splits the pixel scale and the non-rigid residual off the image-side transform. The device set
+need not link Image to Probe by itself: ``TransducerToProbe`` in the device set and a per-frame
+``ImageToTransducerTransform`` (what vtkPlusUsDevice writes when the device set names
+``ImageToTransducerTransformName``) make the chain together.
 
-Differences from PLUS, on purpose: a transform given by the calibration *and* by the file
-(e.g. a per-frame ImageToProbe) is taken from the calibration (the caller asked for it; PLUS
-would let the file's value win); a missing ``...TransformStatus`` counts as OK (PLUS refuses the
-frame), so files written by other tools read too.
+A transform given by a device set *and* by the file: PLUS's repository
+(vtkIGSIOTransformRepository::SetTransform) updates an existing transform of the same direction
+with each frame's value and status, and refuses the inverse direction (it exists, computed);
+DC2 does the same (the file's ``ImageToProbeTransform`` replaces the device set's ImageToProbe;
+a file's ``ProbeToImageTransform`` is left out). A calibration that is a single matrix (a
+``.tfm``, a text matrix, ``image_to_probe=``) has no PLUS counterpart: it wins over the file's.
+
+Differences from PLUS, on purpose: a missing ``...TransformStatus`` counts as OK (PLUS refuses
+the frame), so files written by other tools read too; a per-frame transform PLUS refuses (it
+would close a loop, or it is the inverse of a device-set one) is left out with a note, where
+PLUS's VolumeReconstructor skips every frame (SetTransforms fails).
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import SweepError
 from ._common import PixelAffineSplit, check_matrices, parse_numbers, split_pixel_affine
-from .calibration import Calibration, frame_name
+from .calibration import Calibration, DeviceSet, frame_name, frame_path, unlinked
 
 #: Names tried, in order, as the world frame when the caller names none.
 DEFAULT_WORLDS = ("Reference", "Tracker")
@@ -81,34 +90,15 @@ class Chain:
 
 def _path(edges: list[Edge], a: str, b: str):
     """Steps (edge, inverted) from frame a to frame b, or None (breadth first; the graph is a tree)."""
-    if a == b:
-        return []
-    adj: dict[str, list] = {}
-    for e in edges:
-        adj.setdefault(e.src, []).append((e, False, e.dst))
-        adj.setdefault(e.dst, []).append((e, True, e.src))
-    prev = {a: None}
-    todo = deque([a])
-    while todo:
-        node = todo.popleft()
-        for e, inv, nxt in adj.get(node, []):
-            if nxt not in prev:
-                prev[nxt] = (node, e, inv)
-                todo.append(nxt)
-    if b not in prev:
-        return None
-    steps = []
-    node = b
-    while prev[node] is not None:
-        node, e, inv = prev[node]
-        steps.append((e, inv))
-    return steps[::-1]
+    steps = frame_path([(e.src, e.dst) for e in edges], a, b)
+    return None if steps is None else [(edges[k], inv) for k, inv in steps]
 
 
-def build_graph(file_names, calibration: Calibration | None) -> tuple[list[Edge], list[str]]:
+def build_graph(file_names, calibration: Calibration | DeviceSet | None) -> tuple[list[Edge], list[str]]:
     """Edges in PLUS's order (calibration transforms, then the file's sorted names) and notes."""
     edges: list[Edge] = []
     notes: list[str] = []
+    persistent = calibration is not None and calibration.persistent
     if calibration is not None:
         for src, dst, m in calibration.transforms:
             if src == dst or _path(edges, src, dst) is not None:
@@ -121,9 +111,18 @@ def build_graph(file_names, calibration: Calibration | None) -> tuple[list[Edge]
             notes.append(f"{name}Transform left out (not a <From>To<To> name)")
             continue
         src, dst = ends
-        same = [e for e in edges if {e.src, e.dst} == {src, dst}]
-        if same and same[0].matrix is not None:
-            notes.append(f"the file's {name}Transform is ignored: the calibration gives {same[0].name}")
+        same = [k for k, e in enumerate(edges) if {e.src, e.dst} == {src, dst}]
+        if same and edges[same[0]].matrix is not None:
+            given = edges[same[0]]
+            if persistent and (given.src, given.dst) == (src, dst):  # PLUS updates the device set's
+                edges[same[0]] = Edge(name, src, dst)
+                notes.append(f"the file's per-frame {name}Transform replaces the device set's {given.name}, as in "
+                             "PLUS's transform repository")
+            elif persistent:
+                notes.append(f"the file's {name}Transform is left out: the device set gives its inverse {given.name} "
+                             "(PLUS refuses it)")
+            else:
+                notes.append(f"the file's {name}Transform is ignored: the calibration gives {given.name}")
             continue
         if _path(edges, src, dst) is not None:
             notes.append(f"{name}Transform left out (it would close a loop, as PLUS refuses)")
@@ -132,7 +131,7 @@ def build_graph(file_names, calibration: Calibration | None) -> tuple[list[Edge]
     return edges, notes
 
 
-def choose_chain(file_names, calibration: Calibration | None, *, reference: str | None = None,
+def choose_chain(file_names, calibration: Calibration | DeviceSet | None, *, reference: str | None = None,
                  image: str = "Image", path=None) -> Chain | None:
     """The chain from ``image`` to ``reference`` (default: Reference, else Tracker).
 
@@ -140,7 +139,9 @@ def choose_chain(file_names, calibration: Calibration | None, *, reference: str 
 
     Raises:
         SweepError: ``reference`` named but not reachable, or the file tracks the probe (or the
-            image) but nothing links the image to a world frame (a calibration is missing).
+            image) but nothing links the image to a world frame (a calibration is missing, or a
+            device set given without the per-frame transform that links it to the image). The
+            message names the frames that could not be linked and, with a device set, its file.
     """
     image = frame_name(image)
     edges, notes = build_graph(file_names, calibration)
@@ -151,15 +152,24 @@ def choose_chain(file_names, calibration: Calibration | None, *, reference: str 
             return Chain(image=image, world=world, steps=tuple(steps), notes=tuple(notes))
     names = ", ".join(f"{e.name}{'[calibration]' if e.matrix is not None else ''}" for e in edges) or "none"
     needs_cal = any({image, "Probe"} & {e.src, e.dst} for e in edges if e.matrix is None)
-    if reference is None and not needs_cal:
+    if reference is None and not needs_cal and not isinstance(calibration, DeviceSet):
         return None
+    why = unlinked([(e.src, e.dst) for e in edges], image, *worlds)
+    has_image = any(image in (e.src, e.dst) for e in edges)
+    if isinstance(calibration, DeviceSet):  # a device set that needs the file's per-frame link to the image
+        what = (f"the device set {calibration.source} does not link {image} to Probe, and the file has no per-frame "
+                f"transform that does (e.g. {image}ToTransducerTransform)" if not has_image
+                else f"with the device set {calibration.source}")
+        raise SweepError(f"no transform chain from {image} to {' or '.join(worlds)} ({why}): {what}; transforms "
+                         f"available: {names}", path=path)
     probe = next((e.name for e in edges if e.matrix is None and "Probe" in (e.src, e.dst)), None)
-    if probe is not None and not any(image in (e.src, e.dst) for e in edges):
+    if probe is not None and not has_image:
         raise SweepError(f"the file has {probe} transforms but no {image}ToProbe calibration: pass --calibration FILE "
                          "(a PLUS device-set XML, a Slicer/ITK .tfm/.h5 or a 4x4 text matrix; calibration= in Python)",
                          path=path)
-    raise SweepError(f"no transform chain from {image} to {' or '.join(worlds)}; transforms available: {names}"
-                     + (" (pass --calibration FILE for the ImageToProbe)" if not any(image in (e.src, e.dst) for e in edges)
+    raise SweepError(f"no transform chain from {image} to {' or '.join(worlds)} ({why}); transforms available: {names}"
+                     + (" (pass --calibration FILE for the ImageToProbe)" if not has_image
+                        else " (pass --calibration FILE: the device set that links them)" if calibration is None
                         else ""), path=path)
 
 
@@ -196,20 +206,27 @@ def _step_matrices(edge: Edge, inv: bool, fields, keep, path) -> tuple[np.ndarra
 def chain_poses(chain: Chain, fields, keep: np.ndarray, *, path) -> tuple[PixelAffineSplit, bool]:
     """Compose ``chain`` for the frames ``keep``: (split, image side from the calibration).
 
-    The image-side part (the leading constant transforms, i.e. the calibration, or else the first
-    per-frame transform) maps pixels and carries the pixel scale and the non-rigid residual: it is
-    split by :func:`~dc2core.io._common.split_pixel_affine`. Every later transform must be rigid.
-    ``split.poses`` are then the rigid ``frame_to_world`` of the kept frames.
+    The image-side part (the leading constant transforms, i.e. the calibration; or else the first
+    per-frame transform with the constant ones that follow it, e.g. a per-frame ImageToTransducer
+    and the device set's TransducerToProbe) maps pixels and carries the pixel scale and the
+    non-rigid residual: it is split by :func:`~dc2core.io._common.split_pixel_affine`. Every later
+    transform must be rigid. ``split.poses`` are then the rigid ``frame_to_world`` of the kept frames.
     """
     steps = list(chain.steps)
     n_const = 0
     while n_const < len(steps) and steps[n_const][0].matrix is not None:
         n_const += 1
-    head = steps[:max(n_const, 1)]
+    n_head = max(n_const, 1)
+    while n_head < len(steps) and steps[n_head][0].matrix is not None:
+        n_head += 1
+    head = steps[:n_head]
     m, labels = _step_matrices(*head[0], fields, keep, path)
     for e, inv in head[1:]:
         m2, _ = _step_matrices(e, inv, fields, keep, path)
         m = m2 @ m
+    if not n_const and len(head) > 1:
+        rest = " + ".join(f"inv({e.name})" if inv else e.name for e, inv in head[1:])
+        labels = [f"{lab} + calibration's {rest}" for lab in labels]
     if n_const:
         last, inv = head[-1]
         split = split_pixel_affine(m[:1], [f"calibration {chain.image}To{last.src if inv else last.dst}"], path=path)

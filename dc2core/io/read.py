@@ -140,9 +140,11 @@ def require_metric_spacing(sweep: Sweep) -> Sweep:
         return sweep
     sx, sy = sweep.spacing
     src = sweep.meta.get("spacing_source") or "the file"
+    missing = sweep.meta.get("transforms_missing")  # a Slicer sequence's pixel-scaled transforms may give it
     raise SweepError(f"pixel spacing {sx:g} x {sy:g} mm from {src} is a placeholder (imaging depth "
                      f"{sweep.shape[0] * sy:.4g} mm): pass --pixel-spacing SX SY (mm) or --calibration FILE (a PLUS "
-                     "device-set XML, a .tfm/.h5 or a 4x4 matrix)", path=sweep.meta.get("source"))
+                     "device-set XML, a .tfm/.h5 or a 4x4 matrix)" + (f"; {missing}" if missing else ""),
+                     path=sweep.meta.get("source"))
 
 
 def with_calibration(sweep: Sweep, calibration, spacing, p) -> Sweep:
@@ -215,12 +217,16 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             :func:`~dc2core.io.calibration.read_calibration` reads (PLUS device-set XML, Slicer/ITK
             ``.tfm`` / ``.h5``, 4x4 text matrix, TUS-REC ``calib_matrix.csv``), or a TUS-REC dict
             ``{"spacing": (sx, sy), "image_to_tool": 4x4}``. PLUS: the Image -> Probe transform of
-            the chain, applied as PLUS does (full affine). TUS-REC: required. Video / image
-            folder: gives the pixel spacing. A Slicer ``.seq.nrrd`` refuses it.
+            the chain, applied as PLUS does (full affine); a device set's transforms all join the
+            file's, so one without ImageToProbe (``TransducerToProbe``) works with a recording
+            that carries the missing link (``ImageToTransducerTransform``). TUS-REC: required. Video / image
+            folder: gives the pixel spacing. Slicer ``.seq.nrrd``: the fixed transform between the
+            image and a recorded ProbeToReference, as in the Slicer scene.
         poses_csv: CSV of per-frame frame_to_world (index + 16 numbers); replaces any poses in the file.
-        transforms: transform sequence metafile for a ``.seq.nrrd`` (default ``NAME_transforms.seq.mha``).
+        transforms: transform sequence metafile for a ``.seq.nrrd`` (default ``NAME_transforms.seq.mha``,
+            else the folder's only transform sequence if it has as many items); other formats refuse it.
         reference: PLUS files: the world coordinate frame (default ``Reference``, else ``Tracker``).
-        tracking: PLUS files: "require" (default; a file whose tracking cannot be used, e.g.
+        tracking: PLUS files and Slicer sequences: "require" (default; a file whose tracking cannot be used, e.g.
             ProbeToTracker without a calibration, is refused), "optional" (read it untracked,
             ``meta["tracking_unusable"]`` says why: what sensorless reconstruction wants) or
             "ignore" (never read poses).
@@ -237,9 +243,9 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
     fmt = detect_format(p)
     if reference is not None and fmt not in ("plus-metafile", "plus-nrrd"):
         raise SweepError(f"reference= names a PLUS coordinate frame; a {fmt} file has none", path=p)
-    if calibration is not None and fmt == "slicer-seq-nrrd":
-        raise SweepError("calibration= does not apply to a Slicer .seq.nrrd: its transform sequence already maps "
-                         "the image (pass transforms= instead)", path=p)
+    if transforms is not None and fmt != "slicer-seq-nrrd":
+        raise SweepError(f"transforms= names the transform sequence of a Slicer .seq.nrrd; a {fmt} file carries its "
+                         "own tracking (or pass poses_csv=)", path=p)
     if fmt in ("plus-metafile", "plus-nrrd"):
         kw = dict(spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
                   tracking=tracking)
@@ -254,7 +260,8 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
     elif fmt == "slicer-seq-nrrd":
         from .slicer_seq import read_slicer_sweep
 
-        sweep = read_slicer_sweep(p, transforms=transforms, spacing=spacing)
+        sweep = read_slicer_sweep(p, transforms=transforms, spacing=spacing, calibration=calibration,
+                                  tracking=tracking)
     elif fmt == "nifti":
         from .nifti import read_nifti_sweep
 

@@ -7,18 +7,23 @@ order, image x (columns) then y (rows). Without ``kinds`` the last axis is the f
 
 Geometry: ``space directions`` and ``space origin`` give the pixel -> space transform,
 turned into LPS (``F = diag(-1, -1, 1, 1)`` when the NRRD space is RAS). Poses come from a
-transform sequence metafile (``transforms=`` or the sibling ``NAME_transforms.seq.mha``), as
+transform sequence metafile (``transforms=``, else the sibling ``NAME_transforms.seq.mha``, else
+the folder's only transform sequence when it has as many items: :func:`find_transforms`), as
 Slicer's Sequences module writes it: header only (``DimSize = 0 0 N``), one
 ``Seq_FrameNNNN_<Name>Transform`` per frame holding the transform node's matrix *to parent*
 in Slicer's RAS world, a ``...TransformStatus`` and a ``Timestamp``. The world frame of the
 sweep is LPS, so that an ITK volume compounded from it overlays the Slicer scene::
 
-    frame_to_world_i = F @ T_i @ F @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1)
+    frame_to_world_i = F @ T_i @ M @ F @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1)
 
-where (sx, sy) are the column norms of the product (so a pixel-scaled T_i also works); a
-non-rigid residual of the product (a PLUS calibration recorded in Slicer) becomes the sweep's
-``image_affine`` (:func:`~dc2core.io._common.split_pixel_affine`).
-Without transforms, poses are None.
+with ``M`` the fixed ImageToProbe calibration the image sits under (``calibration=``; identity
+without one) and (sx, sy) the column norms of the product (so a pixel-scaled T_i or M also works);
+a non-rigid residual of the product (a PLUS calibration) becomes the sweep's ``image_affine``
+(:func:`~dc2core.io._common.split_pixel_affine`). A recorded ``ProbeToReference`` over an image
+with the 1 x 1 mm placeholder geometry of PLUS / OpenIGTLink images needs that calibration and is
+refused without it. A pixel scale that is the image geometry's own is flagged as a placeholder as
+the PLUS readers flag theirs (:func:`~dc2core.io.plus.placeholder_note`), and ``spacing=``
+replaces it. Without transforms, poses are None.
 """
 from __future__ import annotations
 
@@ -30,9 +35,10 @@ import numpy as np
 from ..errors import FileFormatError, SweepError
 from ..sweep import Sweep
 from . import metafile
-from ._common import case_name, check_spacing, parse_numbers, split_pixel_affine, to_gray
-from .plus import frame_fields
-from .plus_chain import status_ok
+from ._common import SCALE_TOLERANCE, case_name, check_spacing, parse_numbers, split_pixel_affine, to_gray
+from .calibration import as_calibration
+from .plus import TRACKING, check_agrees, frame_fields, is_placeholder_spacing, placeholder_note
+from .plus_chain import split_transform_name, status_ok
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
 LPS_FROM_RAS_4 = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -195,8 +201,6 @@ def read_nrrd_frames(path: str | Path):
         p2s[:3, 3] = flip @ origin
     plain = not single and "list" not in [str(k).lower() for k in header.get("kinds", [])]
     if plain:  # a plain 3-D image: its spacing must be real, not a writer's default
-        from .plus import is_placeholder_spacing
-
         sx, sy = (1.0, 1.0) if p2s is None else (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
         if is_placeholder_spacing((sx, sy), frames.shape[1]):
             raise FileFormatError(f"a 3-D image without a frame ('list') axis, read as a stack of frames, whose pixel "
@@ -220,6 +224,83 @@ def companion_transforms(path: str | Path) -> Path:
     """The sibling transform sequence ``NAME_transforms.seq.mha`` of ``NAME.seq.nrrd``."""
     p = Path(path)
     return p.with_name(case_name(p) + "_transforms.seq.mha")
+
+
+#: Suffixes of a transform sequence as Slicer saves one (``.seq.mha`` is its default).
+TRANSFORM_SUFFIXES = (".seq.mha", ".seq.mhd")
+#: Most candidate file names a message lists.
+MAX_LISTED = 10
+
+
+def transform_candidates(path: str | Path) -> list[Path]:
+    """The ``*.seq.mha`` / ``*.seq.mhd`` files beside the image sequence ``path``, sorted: what
+    ``--transforms`` may name. Left out: masks ``*_mask.*``, and ``X_transforms.seq.mha`` beside an
+    ``X.seq.nrrd`` / ``X.seq.nhdr`` (the sibling of another image sequence, or of this one)."""
+    p = Path(path)
+    try:
+        entries = list(p.parent.iterdir())
+    except OSError:
+        return []
+    names = {f.name.lower() for f in entries}
+    out = []
+    for f in entries:
+        low = f.name.lower()
+        owner = low.rsplit("_transforms.", 1)[0] if "_transforms." in low else None
+        if (not low.endswith(TRANSFORM_SUFFIXES) or "_mask." in low or not f.is_file()
+                or owner is not None and {owner + ".seq.nrrd", owner + ".seq.nhdr"} & names):
+            continue
+        out.append(f)
+    return sorted(out, key=lambda f: f.name)
+
+
+def _items(path: Path) -> int | None:
+    """Items of a header-only transform sequence (``DimSize = 0 0 N``, as Slicer writes one), or None
+    when ``path`` is not one (a PLUS recording with image data, no transforms, unreadable)."""
+    try:
+        h = metafile.read_header(path)
+        if 0 not in h.dims:
+            return None
+        ff = frame_fields(h, None)
+    except (FileFormatError, OSError):
+        return None
+    return len(ff.fields) if ff.transform_names() else None
+
+
+def find_transforms(path: str | Path, n_frames: int) -> tuple[Path | None, str, bool]:
+    """The transform sequence of the image sequence ``path`` when none is given, and a note.
+
+    The sibling ``NAME_transforms.seq.mha`` if present; else the folder's *only* other transform
+    sequence (:func:`transform_candidates`) when it is header-only and has ``n_frames`` items, as
+    Slicer saves a recording under its own default names (``Image_Reference-Sequence.seq.nrrd`` +
+    ``ImageToReference-Sequence.seq.mha``): the note says it was paired. Otherwise None and a note
+    naming the sibling looked for and the candidates for ``transforms=``. Several candidates are
+    never guessed between.
+
+    Returns:
+        (path or None, note, whether the note is a warning: a guess, or candidates left unused).
+    """
+    p = Path(path)
+    sibling = companion_transforms(p)
+    if sibling.is_file():
+        return sibling, "", False
+    cands = transform_candidates(p)
+    items = _items(cands[0]) if len(cands) == 1 else None
+    if items == n_frames:
+        return cands[0], (f"transform sequence {cands[0].name} paired with {p.name} by guess: there is no "
+                          f"{sibling.name}, and it is the folder's only transform sequence, with {items} items as "
+                          "the image sequence has; pass --transforms FILE (transforms= in Python) to choose"), True
+    note = f"no transform sequence {sibling.name} beside it"
+    if len(cands) == 1:
+        why = (f"it has {items} items, the image sequence {n_frames}" if items is not None
+               else "it is not a header-only transform sequence")
+        note += (f"; the only candidate in its folder, {cands[0].name}, is not paired ({why}): pass the transform "
+                 "sequence recorded with it as --transforms FILE (transforms= in Python)")
+    elif cands:
+        names = ", ".join(c.name for c in cands[:MAX_LISTED]) + (
+            f" and {len(cands) - MAX_LISTED} more" if len(cands) > MAX_LISTED else "")
+        note += (f"; candidates in its folder: {names}: pass the one recorded with it as --transforms FILE "
+                 "(transforms= in Python)")
+    return None, note, bool(cands)
 
 
 def read_transform_sequence(path: str | Path, n_frames: int):
@@ -254,39 +335,158 @@ def read_transform_sequence(path: str | Path, n_frames: int):
     return mats, ok, name, labels, ts
 
 
-def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None) -> Sweep:
+def _placed_frame(name: str) -> str | None:
+    """The coordinate frame a transform name says it places: ``ProbeToReference-Sequence`` ->
+    ``Probe``; None for a name that is not ``<From>To<To>`` (``LinearTransform-Sequence``, Slicer's
+    ``Unknown1ToUnknown2``): an unnamed transform, taken as the image's parent."""
+    base = name[: -len("-Sequence")] if name.endswith("-Sequence") else name  # Slicer's sequence node names
+    ends = split_transform_name(base)
+    return None if ends is None or base == "Unknown1ToUnknown2" else ends[0]
+
+
+def _scaled(sp, geo_sp) -> bool:
+    """True when a transform (or calibration) changed the image geometry's pixel scale ``geo_sp``."""
+    return geo_sp is None or max(abs(sp[0] / geo_sp[0] - 1), abs(sp[1] / geo_sp[1] - 1)) > SCALE_TOLERANCE
+
+
+def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibration=None,
+                      tracking: str = "require") -> Sweep:
     """Read a Slicer ``.seq.nrrd`` image sequence (+ transform sequence) into a :class:`Sweep`.
 
     Args:
         path: the image sequence.
-        transforms: transform sequence metafile; default the sibling ``NAME_transforms.seq.mha`` if present.
-        spacing: (sx, sy) mm, only used when the NRRD has no space directions.
+        transforms: transform sequence metafile; default the sibling ``NAME_transforms.seq.mha``,
+            else the folder's only transform sequence if it has as many items (:func:`find_transforms`).
+        spacing: (sx, sy) mm: without space directions, or where the pixel scale is the image
+            geometry's own (rigid transforms), it replaces the geometry's, as it replaces a PLUS
+            file's ElementSpacing; with a pixel-scaled transform or a calibration it must agree (1 %).
+        calibration: an Image->Probe calibration (:func:`~dc2core.io.calibration.as_calibration`): the
+            fixed transform between the image volume and a recorded ``ProbeToReference`` in the Slicer
+            scene, applied as the scene applies it (``T_i @ M @ IJKToRAS``). Refused with a transform
+            named ``Image...`` (that one already maps the image).
+        tracking: as for :func:`dc2core.io.plus.read_plus_sweep`: "require", "optional" (a transform
+            sequence found beside the image that cannot be used is not: the sweep is read untracked,
+            ``meta["tracking_unusable"]`` says why; one named by ``transforms=`` is refused) or "ignore".
+
+    Returns:
+        Sweep with ``meta["spacing_source"]`` and ``meta["spacing_placeholder"]`` set as the PLUS
+        readers set them; ``meta["transforms_missing"]`` when no transform sequence was found (the
+        sibling looked for, the candidates) and ``meta["read_warnings"]`` (report.json's warnings too)
+        when one was paired by guess or candidates were left unused.
+
+    Raises:
+        SweepError: a transform named ``<Frame>To...`` for another frame than the image (e.g.
+            ``ProbeToReference``) with the 1 x 1 mm placeholder geometry and no calibration (the
+            image's calibration is missing), and the checks of :func:`read_transform_sequence`.
     """
     p = Path(path)
+    if tracking not in TRACKING:
+        raise ValueError(f"tracking must be one of {TRACKING}, got {tracking!r}")
     frames, p2s, ts = read_nrrd_frames(p)
-    t = frames.shape[0]
-    tp = Path(transforms) if transforms is not None else companion_transforms(p)
-    if transforms is not None and not tp.is_file():
+    t, height = frames.shape[0], frames.shape[1]
+    user_sp = None if spacing is None else check_spacing(spacing, path=p)
+    cal = None if calibration is None else as_calibration(calibration, path=p)
+    tp = None if transforms is None else Path(transforms)
+    if tp is not None and not tp.is_file():
         raise FileFormatError("transform sequence not found", path=tp)
     meta = {"source": str(p), "format": "slicer-seq-nrrd", "n_frames_in_file": t, "dropped_frames": []}
-    if p2s is None:
-        if spacing is None:
-            raise SweepError("the NRRD has no space directions: pass spacing=(sx, sy) mm", path=p)
-        sp = check_spacing(spacing, path=p)
-        p2s = np.diag([sp[0], sp[1], 1.0, 1.0])
-    if not tp.is_file():
-        sp = (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
-        return Sweep(frames=frames, spacing=sp, timestamps=ts, name=case_name(p), meta=meta)
+    notes, warnings = [], []
+    if tp is None and tracking != "ignore":
+        tp, found, warn = find_transforms(p, t)
+        notes += [found] if found else []
+        warnings += [found] if warn else []
+        if tp is None:
+            meta["transforms_missing"] = found
+    if p2s is not None:  # the image geometry's own pixel scale
+        geo_sp, geo_src = (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1]))), "space directions"
+    elif cal is not None:
+        p2s, geo_sp, geo_src = np.eye(4), None, None  # pixel indices: the calibration scales them
+    elif user_sp is not None:
+        p2s, geo_sp, geo_src = np.diag([user_sp[0], user_sp[1], 1.0, 1.0]), user_sp, "spacing="
+    else:
+        raise SweepError("the NRRD has no space directions: pass spacing=(sx, sy) mm or calibration=", path=p)
+    unit = (1.0, 1.0)
+    if cal is not None and geo_sp is not None and _scaled(cal.spacing, unit) and _scaled(geo_sp, unit):
+        raise SweepError(f"calibration= scales the pixels by ({cal.spacing[0]:.6g}, {cal.spacing[1]:.6g}) mm and the "
+                         f"image geometry already does ({geo_sp[0]:.6g}, {geo_sp[1]:.6g}) mm: in the Slicer scene both "
+                         "would apply. A pixel-scaled (PLUS / fCal) calibration goes with the 1 x 1 mm geometry of "
+                         "images from PLUS / OpenIGTLink; with real pixel sizes in the image, pass the calibration "
+                         "in mm", path=p)
+    f4 = LPS_FROM_RAS_4
+    mid = np.eye(4) if cal is None else cal.pixel_to_probe  # between the image volume and its recorded parent
+    split = name = keep = unusable = None
+    if tp is not None and tracking != "ignore":
+        try:
+            split, name, keep, ts_t = _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes)
+        except SweepError as e:
+            if tracking == "require" or transforms is not None:  # a file the caller named is used, or refused
+                raise
+            unusable = str(e)
+            notes.append("tracking unusable, read untracked: " + unusable.removeprefix(f"{p}: "))
+        else:
+            ts = ts if ts is not None else ts_t
+            dropped = [int(k) for k in np.setdiff1d(np.arange(t), keep)]
+            meta.update({"transforms": str(tp), "world": "LPS", "dropped_frames": dropped,
+                         "pose_source": name if cal is None else f"{cal.from_frame}To{cal.to_frame}[calibration] + "
+                                                                 f"{name}"})
+            if dropped:
+                notes.append(f"dropped {len(dropped)} frame(s) whose {name}TransformStatus is not OK")
+    if split is not None:
+        poses, sp, affine, scaled = split.poses, split.spacing, split.image_affine, _scaled(split.spacing, geo_sp)
+    elif cal is not None:  # untracked: the calibration (on the image geometry) gives the pixel scale only
+        c = split_pixel_affine((f4 @ mid @ f4 @ p2s)[None], [f"{cal.from_frame}To{cal.to_frame} calibration"],
+                               path=p)
+        poses, sp, affine, scaled = None, c.spacing, c.image_affine, _scaled(c.spacing, geo_sp)
+        notes.append("untracked: the calibration gives the pixel spacing only")
+    else:
+        poses, sp, affine, scaled = None, geo_sp, None, False
+    if scaled:
+        source = "calibration" if cal is not None else f"{name}Transform scale"
+        if geo_src != "spacing=":
+            check_agrees(user_sp, sp, "calibration" if cal is not None else f"{name}Transform", p)
+    elif user_sp is not None:
+        sp, source = user_sp, "spacing="  # replaces the image geometry's scale, as it replaces ElementSpacing
+    else:
+        sp, source = geo_sp, geo_src  # the geometry's own (the product's equals it within rounding)
+    placeholder = placeholder_note(sp, source, height) if source == "space directions" else None
+    if placeholder:
+        notes.append(placeholder)
+    meta.update({"spacing_source": source, "spacing_placeholder": bool(placeholder)})
+    if unusable is not None:
+        meta["tracking_unusable"] = unusable
+    if cal is not None:
+        meta["calibration"] = cal.summary(frames.shape[1:])
+    if notes:
+        meta["note"] = "; ".join(notes)
+    if warnings:
+        meta["read_warnings"] = warnings
+    if keep is not None and keep.size < t:
+        frames, ts = frames[keep], None if ts is None else ts[keep]
+    return Sweep(frames=frames, spacing=sp, poses=poses, timestamps=ts, name=case_name(p), meta=meta,
+                 image_affine=affine)
+
+
+def _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes):
+    """(split of the kept frames' pixel -> LPS world, transform name, kept frame indices, the
+    transform sequence's timestamps) of :func:`read_slicer_sweep`; SweepError when it cannot be used."""
     mats, ok, name, labels, ts_t = read_transform_sequence(tp, t)
-    ts = ts if ts is not None else ts_t
     keep = np.flatnonzero(ok)
     if keep.size == 0:
         raise SweepError(f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
-    f4 = LPS_FROM_RAS_4
-    split = split_pixel_affine(f4 @ mats[keep] @ f4 @ p2s, [labels[k] for k in keep], path=tp)
-    poses, sp = split.poses, split.spacing
-    meta.update({"transforms": str(tp), "pose_source": name, "world": "LPS",
-                 "dropped_frames": [int(k) for k in np.flatnonzero(~ok)]})
-    return Sweep(frames=frames if keep.size == t else frames[keep], spacing=sp, poses=poses,
-                 timestamps=None if ts is None else ts[keep], name=case_name(p), meta=meta,
-                 image_affine=split.image_affine)
+    placed = _placed_frame(name)
+    image_named = placed is not None and placed.startswith("Image")
+    if cal is not None and image_named:
+        raise SweepError(f"calibration= does not apply: its transform sequence {tp.name} records {name}, which "
+                         "already maps the image (a calibration goes with a recorded ProbeToReference)", path=p)
+    split = split_pixel_affine(f4 @ mats[keep] @ mid @ f4 @ p2s, [labels[k] for k in keep], path=tp)
+    if placed is not None and not image_named and cal is None and not _scaled(split.spacing, geo_sp):
+        if is_placeholder_spacing(geo_sp, height):
+            raise SweepError(
+                f"its transform sequence {tp.name} records {name}, the pose of the {placed}, not of the image, and "
+                f"the image's own geometry is {geo_sp[0]:g} x {geo_sp[1]:g} mm per pixel (the placeholder of an "
+                f"image from PLUS / OpenIGTLink): in the Slicer scene the image sits under an ImageTo{placed} "
+                "calibration that is not in these files: pass --calibration FILE (that transform as Slicer saves "
+                "it, .h5 / .tfm / .txt, or a PLUS device set; calibration= in Python)", path=p)
+        notes.append(f"{name} is taken as the image's parent transform: the image geometry (space directions, "
+                     f"origin) places the pixels in the {placed} frame")
+    return split, name, keep, ts_t

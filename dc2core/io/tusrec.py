@@ -2,12 +2,15 @@
 
 The scan carries no calibration; TUS-REC ships it as ``calib_matrix.csv``: two 4x4 matrices,
 first the image pixel -> image mm scale, then image mm -> tool (read by
-:func:`dc2core.io.calibration.read_calibration`). Poses here::
+:func:`dc2core.io.calibration.read_calibration`). TUS-REC's pixel coordinates start at 1 (its
+baseline's ``reference_image_points``: x = column + 1, y = row + 1; its landmarks likewise), so
+DC2's pixel (col, row), 0-based, is TUS-REC's (col + 1, row + 1). Poses here::
 
-    pixel_to_tool = image_mm_to_tool @ pixel_to_mm
+    pixel_to_tool = image_mm_to_tool @ pixel_to_mm @ translate(1, 1, 0)
     frame_to_world_i = tforms[i] @ pixel_to_tool @ diag(1/sx, 1/sy, 1, 1)
 
-i.e. ``tforms[i] @ image_to_tool`` with the image frame in mm; world = the camera frame.
+i.e. ``tforms[i] @ image_mm_to_tool @ translate(sx, sy, 0)`` (for a diagonal scale) with DC2's
+image frame in mm; world = the camera frame. Every pixel lands where the challenge puts it.
 
 The training data holds both datasets in one file; the test / validation layout splits a scan into
 ``frames/SUB/SCAN.h5`` ('frames' only) and ``transfs/SUB/SCAN.h5`` ('tforms' only). Given the frames

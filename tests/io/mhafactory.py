@@ -126,11 +126,13 @@ def make_plus_nrrd(path: Path, frames: np.ndarray, frame_fields=None, *, space3d
 
 
 def device_set_xml(path: Path, image_to_probe, *, others=(), volume_reconstruction: str = "") -> Path:
-    """A minimal PLUS device set: CoordinateDefinitions with Image->Probe (+ others (from, to, 4x4))."""
+    """A minimal PLUS device set: CoordinateDefinitions with Image->Probe (None: without) + others
+    (from, to, 4x4)."""
     def tr(f, t, m):
         rows = "\n        ".join(" ".join(repr(float(v)) for v in r) for r in np.asarray(m))
         return f'    <Transform From="{f}" To="{t}"\n      Matrix="\n        {rows}"\n      Error="0.5" />'
-    body = "\n".join([tr("Image", "Probe", image_to_probe)] + [tr(f, t, m) for f, t, m in others])
+    first = [] if image_to_probe is None else [tr("Image", "Probe", image_to_probe)]
+    body = "\n".join(first + [tr(f, t, m) for f, t, m in others])
     Path(path).write_text(f'<PlusConfiguration version="2.0">\n  <CoordinateDefinitions>\n{body}\n'
                           f'  </CoordinateDefinitions>\n  {volume_reconstruction}\n</PlusConfiguration>\n')
     return Path(path)

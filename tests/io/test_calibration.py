@@ -7,6 +7,7 @@ import pytest
 
 from dc2core.errors import FileFormatError, SweepError
 from dc2core.io import Calibration, read_calibration
+from dc2core.io.calibration import DeviceSet, as_calibration, read_device_set
 from mhafactory import PLUS_DATA, device_set_xml, rigid, sheared_calibration
 
 REAL = PLUS_DATA / "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml"
@@ -138,13 +139,55 @@ def test_plain_text_matrix(tmp_path, layout):
 
 
 def test_tusrec_csv_is_a_calibration_too(tmp_path):
+    """TUS-REC's pixel coordinates start at 1 (its baseline's reference_image_points: linspace(1, W)
+    for x = column, linspace(1, H) for y = row): DC2's 0-based pixel (col, row) is TUS-REC's
+    (col + 1, row + 1), so DC2's image frame is TUS-REC's shifted by one pixel (sx, sy) mm."""
     i2t = rigid(3)
     scale = np.diag([0.229, 0.22, 1, 1])
     p = tmp_path / "calib_matrix.csv"
     p.write_text("\n".join(",".join(repr(float(v)) for v in r) for r in np.vstack([scale, i2t])) + "\n")
     cal = read_calibration(p)
     assert cal.spacing == pytest.approx((0.229, 0.22)) and cal.is_rigid
-    np.testing.assert_allclose(cal.rigid, i2t, atol=1e-12)
+    cols, rows = np.meshgrid(np.arange(7.0), np.arange(5.0))
+    dc2 = np.stack([cols.ravel(), rows.ravel(), 0 * cols.ravel(), 1 + 0 * cols.ravel()])
+    np.testing.assert_allclose(cal.pixel_to_probe @ dc2, i2t @ scale @ (dc2 + [[1], [1], [0], [0]]), atol=1e-12)
+    shift = np.eye(4)
+    shift[:2, 3] = 0.229, 0.22
+    np.testing.assert_allclose(cal.rigid, i2t @ shift, atol=1e-12)
+    d = as_calibration({"spacing": (0.229, 0.22), "image_to_tool": i2t})  # the same calibration as a dict
+    np.testing.assert_allclose(d.pixel_to_probe, cal.pixel_to_probe, atol=1e-12)
+    with pytest.raises(SweepError, match="image_to_tool must be a 4x4 matrix"):
+        as_calibration({"spacing": (0.229, 0.22), "image_to_tool": np.eye(3)}, path=p)
+
+
+def test_device_set_chain_of_coordinate_definitions(tmp_path):
+    """No ImageToProbe, but ImageToTransducer + ProbeToTransducer (used inverted): the product along
+    the path, as PLUS's repository finds it; a loop-closing transform is not used (PLUS refuses it)."""
+    i2t = np.diag([0.3, 0.25, 0.3, 1.0])
+    i2t[:2, 3] = [-24.0, 3.0]
+    t2p = rigid(4)
+    q = device_set_xml(tmp_path / "d.xml", None, others=[
+        ("Image", "Transducer", i2t), ("Probe", "Transducer", np.linalg.inv(t2p)), ("Probe", "Reference", rigid(5)),
+        ("Transducer", "Reference", rigid(6))])  # the last closes a loop
+    cal = read_calibration(q)
+    assert (cal.from_frame, cal.to_frame) == ("Image", "Probe") and cal.persistent
+    _check_decomposition(cal, t2p @ i2t)
+    assert [f"{f}To{t}" for f, t, _ in cal.transforms] == ["ImageToTransducer", "ProbeToTransducer",
+                                                           "ProbeToReference", "TransducerToReference"]
+    ds = read_device_set(q)
+    assert isinstance(ds, DeviceSet) and ds.links("image", "probe") and ds.tree() == [0, 1, 2]
+    _check_decomposition(ds.calibration(), t2p @ i2t)
+    only = device_set_xml(tmp_path / "o.xml", None, others=[("Transducer", "Probe", t2p)])
+    ds = as_calibration(only, device_set_ok=True)  # what the PLUS reader takes: the recording links Image
+    assert isinstance(ds, DeviceSet) and not ds.links() and ds.source == str(only)
+    assert ds.summary()["transforms"] == ["TransducerToProbe"]
+    with pytest.raises(FileFormatError, match="no chain of them links Image to Probe"):
+        as_calibration(ds)  # anything but a PLUS recording needs the Image -> Probe
+    with pytest.raises(FileFormatError, match="not a PLUS device-set XML") as info:
+        (tmp_path / "m.txt").write_text(" ".join(repr(float(v)) for v in rigid(1).ravel()))
+        read_device_set(tmp_path / "m.txt")
+    assert "m.txt" in str(info.value)
+    assert not read_calibration(tmp_path / "m.txt").persistent  # a single matrix: the caller's, not PLUS's
 
 
 @pytest.mark.parametrize("content, words", [

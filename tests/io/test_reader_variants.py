@@ -266,7 +266,9 @@ def test_tusrec_test_layout_frames_and_transfs_in_two_files(tmp_path):
         f["tforms"] = tf
     s = read_sweep(tmp_path / "frames/000/LH_rotation.h5", calibration=cal)
     assert np.array_equal(s.frames, fr) and s.meta["world"] == "camera"
-    np.testing.assert_allclose(s.poses, tf.astype(np.float64) @ rigid(3), atol=1e-5)
+    one_pixel = np.eye(4)
+    one_pixel[:2, 3] = 0.229, 0.220  # TUS-REC's pixel coordinates start at 1
+    np.testing.assert_allclose(s.poses, tf.astype(np.float64) @ rigid(3) @ one_pixel, atol=1e-5)
     assert s.meta["transforms"].endswith("LH_rotation.h5") and "transfs" in s.meta["transforms"]
     # a frames-only scan with no companion is untracked, and says so
     with h5py.File(tmp_path / "alone.h5", "w") as f:

@@ -41,7 +41,59 @@ def test_tusrec_with_calibration_csv(tmp_path, header):
     s = read_sweep(_h5(tmp_path / "scan01.h5", fr, tf), calibration=cal)
     assert np.array_equal(s.frames, fr) and s.name == "scan01" and s.meta["format"] == "tusrec-h5"
     assert s.spacing == pytest.approx((0.229, 0.220))
-    np.testing.assert_allclose(s.poses, tf @ i2t, atol=1e-9)
+    one_pixel = np.eye(4)
+    one_pixel[:2, 3] = 0.229, 0.220  # TUS-REC's pixel coordinates start at 1
+    np.testing.assert_allclose(s.poses, tf @ i2t @ one_pixel, atol=1e-9)
+
+
+def _tusrec_points(h, w):
+    """The TUS-REC baseline's reference_image_points((h, w), (h, w)) (utils/plot_functions.py):
+    flip(cartesian_prod(linspace(1, h, h), linspace(1, w, w))): x = column + 1, y = row + 1, row by row."""
+    rows, cols = np.meshgrid(np.linspace(1, h, h), np.linspace(1, w, w), indexing="ij")
+    return np.stack([cols.ravel(), rows.ravel(), np.zeros(h * w), np.ones(h * w)])
+
+
+def test_tusrec_pixels_land_where_the_challenge_puts_them(tmp_path):
+    """Every pixel at the challenge's position: tforms[i] @ image_mm_to_tool @ pixel_to_mm @ p, p
+    its 1-based coordinates (the baseline's Transf2DDFs.py / generate_ddf_from_label.py), and the
+    pixel errors DC2 computes equal the challenge's GPE / LPE on those points."""
+    from dc2core.metrics import landmark_errors, pixel_errors
+
+    h, w = 9, 12
+    scale = np.diag([0.229, 0.220, 1, 1])
+    i2t = rigid(3)
+    tf = np.stack([rigid(k) for k in range(T)])
+    cal = _calib_csv(tmp_path / "calib_matrix.csv", scale, i2t)
+    s = read_sweep(_h5(tmp_path / "scan.h5", frames_uint8(T, h, w), tf), calibration=cal)
+    pts = _tusrec_points(h, w)
+    tus = tf @ i2t @ scale @ pts  # (T, 4, h*w), the challenge's pixel order
+    rows, cols = np.divmod(np.arange(h * w), w)
+    dc2 = s.pixel_to_world() @ np.stack([cols, rows, 0 * cols, 1 + 0 * cols]).astype(float)
+    np.testing.assert_allclose(dc2, tus, atol=1e-9)
+    d = read_sweep(tmp_path / "scan.h5", calibration={"spacing": (0.229, 0.220), "image_to_tool": i2t})
+    np.testing.assert_allclose(d.poses, s.poses, atol=1e-12)  # the dict is the same calibration
+
+    pred_tf = np.stack([rigid(k) @ rigid(1) if k else rigid(0) for k in range(T)])  # a wrong estimate
+    mm = scale @ pts  # frame-to-frame transforms in image mm, as the baseline's LabelTransform
+    gt = np.stack([np.linalg.inv(i2t) @ np.linalg.inv(tf[0]) @ tf[k] @ i2t for k in range(1, T)])
+    gp = np.stack([np.linalg.inv(i2t) @ np.linalg.inv(pred_tf[0]) @ pred_tf[k] @ i2t for k in range(1, T)])
+    gpe = np.linalg.norm(((gt - gp) @ mm)[:, :3], axis=1).mean()
+    lt = np.stack([np.linalg.inv(i2t) @ np.linalg.inv(tf[k - 1]) @ tf[k] @ i2t for k in range(1, T)])
+    lp = np.stack([np.linalg.inv(i2t) @ np.linalg.inv(pred_tf[k - 1]) @ pred_tf[k] @ i2t for k in range(1, T)])
+    lpe = np.linalg.norm(((lt - lp) @ mm)[:, :3], axis=1).mean()
+    p = read_sweep(_h5(tmp_path / "pred.h5", frames_uint8(T, h, w), pred_tf), calibration=cal)
+    e = pixel_errors(s.poses, p.poses, spacing=s.spacing, frame_shape=(h, w), step=1)
+    assert e["gpe_mm"] == pytest.approx(gpe, rel=1e-9) and e["lpe_mm"] == pytest.approx(lpe, rel=1e-9)
+    # landmarks as a TUS-REC landmark file holds them: (frame, x, y), x and y 1-based; the baseline
+    # reads the DDF of frame f (>= 1) at [f - 1, :, y - 1, x - 1]
+    lm = np.array([[1, 1, 1], [2, 12, 9], [3, 5, 7], [3, 12, 1]])
+    ddf = ((gt - gp) @ mm)[:, :3].reshape(T - 1, 3, h, w)
+    gle = np.linalg.norm(ddf[lm[:, 0] - 1, :, lm[:, 2] - 1, lm[:, 1] - 1], axis=1).mean()
+    ldf = ((lt - lp) @ mm)[:, :3].reshape(T - 1, 3, h, w)
+    lle = np.linalg.norm(ldf[lm[:, 0] - 1, :, lm[:, 2] - 1, lm[:, 1] - 1], axis=1).mean()
+    le = landmark_errors(s.poses, p.poses, np.stack([lm[:, 0], lm[:, 2] - 1, lm[:, 1] - 1], axis=1),
+                         spacing=s.spacing)
+    assert le["gle_mm"] == pytest.approx(gle, rel=1e-9) and le["lle_mm"] == pytest.approx(lle, rel=1e-9)
 
 
 def test_tusrec_with_dict_and_errors(tmp_path):
