@@ -79,9 +79,33 @@ def _transform_sequence(f: Path) -> bool:
         return False  # unreadable: listed, and its row says why
 
 
+def _manifest_rows(src: Path) -> list[dict]:
+    """A manifest's rows as spreadsheets save them: a UTF-8 byte-order mark (Excel's "CSV UTF-8"),
+    ',' ';' or tab between cells (the first line decides), spaces around names and cells."""
+    try:
+        text = src.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise DC2Error(f"a manifest must be UTF-8 text ({e})", path=src) from e
+    first = text.splitlines()[0] if text.strip() else ""
+    delim = max(",;\t", key=first.count) if first else ","
+    rows = []
+    for r in csv.DictReader(text.splitlines(), delimiter=delim):
+        rows.append({(k or "").strip(): (v or "").strip() if isinstance(v, str) else v for k, v in r.items()})
+    return rows
+
+
+def _checked_case(name: str, src: Path, line: int) -> str:
+    """A case name is the name of its folder under OUT: refuse one that would leave OUT or hide
+    (``..``, ``.``, a path separator, a leading dot: ``OUT/.x.partial-*`` are staging folders)."""
+    if not name or name.startswith(".") or any(ch in name for ch in "/\\\0"):
+        raise DC2Error(f"case name {name!r} (line {line}) is not a plain folder name: it names the case's folder "
+                       "under --out, so no '/', '\\', leading '.' or empty name", path=src)
+    return name
+
+
 def list_cases(source) -> list[dict]:
     """Cases of a folder (every file :func:`dc2core.read_sweep` reads; masks ``*_mask.*`` and
-    Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
+    hidden files and Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
     sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
     sequence, e.g. ``ImageToReference-Sequence.seq.mha``), ``pixel_spacing`` and
@@ -95,12 +119,12 @@ def list_cases(source) -> list[dict]:
         for f in sorted(src.iterdir()):
             low = f.name.lower()
             if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
+                    and not low.startswith(".")  # hidden: macOS's ._NAME resource files, staging files
                     and not low.endswith(".raw") and not _transform_sequence(f)):
                 cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
                               "pixel_spacing": None, "sweep_angle_deg": None})
     else:
-        with open(src, newline="") as fh:
-            rows = list(csv.DictReader(fh))
+        rows = _manifest_rows(src)
         if not rows or "path" not in rows[0]:
             raise DC2Error("a manifest needs a header with a 'path' column (and optional 'case', 'mask_path')", path=src)
         for r in rows:
@@ -113,16 +137,35 @@ def list_cases(source) -> list[dict]:
             tf = (r.get("transforms_path") or "").strip() or None
             if tf is not None and not Path(tf).is_absolute():
                 tf = str(src.parent / tf)
-            cases.append({"case": r.get("case") or _case_name(p), "input": str(p), "masks": m, "transforms": tf,
+            cases.append({"case": (r.get("case") or "").strip() or _case_name(p), "input": str(p), "masks": m, "transforms": tf,
                           "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src),
                           "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
     if not cases:
         raise DC2Error("holds no sweep files", path=src)
+    if not src.is_dir():  # a folder's names come from its file names (no hidden files: see above)
+        for k, c in enumerate(cases):
+            c["case"] = _checked_case(c["case"], src, k + 2)
     names = [c["case"] for c in cases]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise DC2Error(f"case names are not unique: {sorted(dup)}", path=src)
     return cases
+
+
+def _check_manifest_target(path: Path) -> None:
+    """``OUT/manifest.csv`` is replaced at the end of every run: refuse, before any work, one that
+    is not a batch manifest (a dataset's manifest, which ``dc2 train`` reads, or the user's)."""
+    if not path.exists():
+        return
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = next(csv.reader(fh), [])
+    except (OSError, UnicodeDecodeError):
+        header = []
+    if not {"case", "status", "out_dir"} <= set(header):
+        raise DC2Error("exists and is not a dc2 batch manifest (columns: "
+                       f"{', '.join(header[:8]) or 'none'}); batch writes OUT/manifest.csv: choose another --out",
+                       path=path)
 
 
 _WORKER: dict = {}
@@ -208,6 +251,7 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
 
     cases = list_cases(source)
     out = Path(out_dir)
+    _check_manifest_target(out / "manifest.csv")
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".*.partial-*"):
         shutil.rmtree(stale, ignore_errors=True)

@@ -281,13 +281,13 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
             placeholder IMAGE spacing without a calibration (at the first IMAGE); nothing written.
     """
     from .estimators import load_estimator
-    from .io.outputs import check_new_path
+    from .io.outputs import check_output_dir
     from .options import Options
     from .progress import Progress
 
     opts = options if options is not None else Options()
     progress = progress or Progress("none")
-    check_new_path(out_dir, overwrite=opts.overwrite)
+    check_output_dir(out_dir, overwrite=opts.overwrite)
     inp = LiveInput.read(opts)
     estimator = load_estimator(opts.model, device=opts.device, batch_size=opts.batch_size)
     tracker = CausalTracker(estimator)

@@ -221,9 +221,9 @@ def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, track
     the sweep read (timed as "read"). Returns (options, sweep, CompoundConfig, clock, progress)."""
     opts = _options(options, overrides)
     if out_dir is not None:
-        from .io.outputs import check_new_path
+        from .io.outputs import check_output_dir
 
-        check_new_path(out_dir, overwrite=opts.overwrite)
+        check_output_dir(out_dir, overwrite=opts.overwrite)
     progress = progress or Progress("none")
     clock = _Clock()
     progress.stage("read")

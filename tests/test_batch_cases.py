@@ -120,3 +120,41 @@ def test_list_cases_folder_skips_header_only_transform_sequences(tmp_path):
     (tmp_path / "plus.seq.mha").write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 2 2 1\nElementType = MET_UCHAR\n"
                                             b"ElementDataFile = LOCAL\n" + bytes(4))
     assert [c["case"] for c in list_cases(tmp_path)] == ["Image_Reference-Sequence", "plus"]
+
+
+@pytest.mark.parametrize("case", ["../precious", ".", "..", "a/b", ".hidden", "a\\b"])
+def test_manifest_case_names_that_would_leave_or_hide_in_out_are_refused(tmp_path, case):
+    """A manifest's case names its folder under --out: '../precious' replaced the user's folder
+    beside OUT, '.' the whole of OUT (a red-team finding)."""
+    (tmp_path / "m.csv").write_text(f"path,case\nx.igs.mha,{case}\n")
+    with pytest.raises(DC2Error, match="not a plain folder name"):
+        list_cases(tmp_path / "m.csv")
+
+
+def test_manifests_as_spreadsheets_save_them(tmp_path):
+    """Excel's "CSV UTF-8" starts with a byte-order mark; some locales separate cells by ';'."""
+    (tmp_path / "bom.csv").write_bytes("\ufeffcase,path,pixel_spacing\n p 1 , x.mp4 , 0.2 0.25 \n".encode())
+    (tmp_path / "semi.csv").write_text("case;path\na;x.mp4\n")
+    c = list_cases(tmp_path / "bom.csv")[0]
+    assert c["case"] == "p 1" and c["input"] == str(tmp_path / "x.mp4") and c["pixel_spacing"] == (0.2, 0.25)
+    assert [c["case"] for c in list_cases(tmp_path / "semi.csv")] == ["a"]
+
+
+def test_batch_refuses_to_replace_a_manifest_it_did_not_write(tmp_path):
+    """`dc2 batch data/manifest.csv --out data` replaced the dataset's own manifest (case, patient,
+    split, path) with its own: refused before any work, the file untouched."""
+    from dc2core.batch import run_batch
+
+    data = tmp_path / "data"
+    data.mkdir()
+    text = "case,patient,split,path\na,P0,train,a.igs.mha\n"
+    (data / "manifest.csv").write_text(text)
+    with pytest.raises(DC2Error, match="not a dc2 batch manifest"):
+        run_batch(data / "manifest.csv", data)
+    assert (data / "manifest.csv").read_text() == text and sorted(p.name for p in data.iterdir()) == ["manifest.csv"]
+
+
+def test_list_cases_folder_skips_hidden_files(tmp_path):
+    for name in ["a.igs.mha", "._a.igs.mha", ".b.igs.mha"]:  # macOS resource forks, hidden files
+        (tmp_path / name).write_bytes(b"x")
+    assert [c["case"] for c in list_cases(tmp_path)] == ["a"]

@@ -150,3 +150,21 @@ def test_subprocess_untracked_input_fails_cleanly(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("dc2: error:") and "tracking" in lines[0]
     assert not (tmp_path / "res").exists() and not list(tmp_path.glob(".res*"))
+
+
+def test_overwrite_never_deletes_a_folder_of_recordings(plus_file, tmp_path, capsys):
+    """`dc2 compound scans/case.igs.mha --out scans --overwrite` deleted scans/, the recording with it
+    (a red-team finding): refused before any work, one line naming the folder, nothing lost."""
+    import shutil
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    rec = scans / "case.igs.mha"
+    shutil.copy(plus_file, rec)
+    (scans / "notes.txt").write_text("patient notes")
+    rc = main(["compound", str(rec), "--out", str(scans), "--overwrite", "--progress-format", "none"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a DC2 output folder" in err[0] and str(scans) in err[0]
+    assert sorted(p.name for p in scans.iterdir()) == ["case.igs.mha", "notes.txt"]
+    assert not list(tmp_path.glob(".*partial*"))

@@ -34,6 +34,30 @@ def test_existing_outputs_are_kept_unless_overwrite(tmp_path):
     (tmp_path / "out" / "mine.txt").write_text("user data")
     with pytest.raises(OutputExistsError):
         OutputDir(tmp_path / "out")
+    # --overwrite replaces a DC2 output folder only: this one holds the user's file and no report.json
+    with pytest.raises(OutputExistsError, match="not a DC2 output folder"):
+        OutputDir(tmp_path / "out", overwrite=True)
+    assert (tmp_path / "out" / "mine.txt").read_text() == "user data"
+    (tmp_path / "out" / "report.json").write_text("{}")  # an earlier run's output
     with OutputDir(tmp_path / "out", overwrite=True) as stage:
         (stage / "new.txt").write_text("y")
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["new.txt"]
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OutputExistsError, match="not a folder"):
+        OutputDir(tmp_path / "afile", overwrite=True)
+
+
+def test_out_dot_is_the_current_folder_by_name(tmp_path, monkeypatch):
+    """`--out .` used to strand the finished output in a hidden ..partial-* folder of the parent."""
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    with OutputDir(".") as stage:
+        (stage / "report.json").write_text("{}")
+    assert (here / "report.json").is_file() and not list(tmp_path.glob(".*partial*"))
+    monkeypatch.chdir(here)  # the folder was replaced: its new self
+    with OutputDir(".", overwrite=True) as stage:  # a DC2 output: replaced
+        (stage / "report.json").write_text("{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["here"]
+    with pytest.raises(OutputExistsError, match="root"):
+        OutputDir("/", overwrite=True)

@@ -5,7 +5,10 @@
   folder is removed and an existing folder is untouched.
 - :func:`atomic_file` does the same for a single file (write a temp file in the same
   folder, then ``os.replace``).
-- Neither replaces what exists unless ``overwrite=True``.
+- Neither replaces what exists unless ``overwrite=True``; and even then :class:`OutputDir`
+  replaces only a folder that is empty or that DC2 wrote (it holds a ``report.json`` or an
+  evaluation's ``summary.json``), so that ``--out`` pointed at a folder of recordings, a project
+  folder or the current one does not delete what the user keeps there.
 """
 from __future__ import annotations
 
@@ -39,11 +42,49 @@ def check_new_path(path: str | Path, *, overwrite: bool) -> Path:
     return p
 
 
+#: Files whose presence marks a folder as a DC2 output, which ``--overwrite`` may replace.
+OUTPUT_MARKERS = ("report.json", "summary.json")
+
+
+def check_replaceable(path: Path, *, markers=OUTPUT_MARKERS) -> None:
+    """Refuse to replace ``path`` (``--overwrite``) unless it is an empty folder or a DC2 output
+    folder (one of ``markers`` in it): a file, or a folder of anything else, is the user's.
+
+    Raises:
+        OutputExistsError: naming the folder and why.
+    """
+    if not path.exists():
+        return
+    if not path.is_dir():
+        raise OutputExistsError("exists and is not a folder: not replaced, even with --overwrite; choose another "
+                                "--out", path=path)
+    if any(path.iterdir()) and not any((path / m).is_file() for m in markers):
+        raise OutputExistsError(f"exists and is not a DC2 output folder (no {' or '.join(markers)} in it): not "
+                                "replaced, even with --overwrite, so that nothing kept there is deleted; choose a "
+                                "new or empty --out", path=path)
+
+
+def check_output_dir(path: str | Path, *, overwrite: bool) -> Path:
+    """What :class:`OutputDir` will refuse, checked before any work: an existing output without
+    ``overwrite``, with it a folder DC2 did not write, the root. Returns the resolved path."""
+    p = Path(path).expanduser().resolve()
+    if p.parent == p:
+        raise OutputExistsError("is the file system's root: choose an output folder", path=p)
+    check_new_path(p, overwrite=overwrite)
+    if overwrite:
+        check_replaceable(p)
+    return p
+
+
 class OutputDir:
-    """Context manager: ``with OutputDir(out, overwrite=False) as stage: write into stage``."""
+    """Context manager: ``with OutputDir(out, overwrite=False) as stage: write into stage``.
+
+    The path is resolved first (``--out .`` is the current folder, by its name). With
+    ``overwrite`` only an empty folder or a DC2 output folder is replaced
+    (:func:`check_replaceable`)."""
 
     def __init__(self, path: str | Path, *, overwrite: bool = False):
-        self.path = check_new_path(path, overwrite=overwrite)
+        self.path = check_output_dir(path, overwrite=overwrite)
         self.overwrite = overwrite
         self.stage: Path | None = None
 
