@@ -44,6 +44,12 @@ their SE(3) average, are what the offline pass uses. The first estimate needs N 
 motion), so the chain is back on track from there. A classical estimator (``.json``) works on the
 last 2 frames; a blend (``dc2core/weights/dc2net_speckle_blend.json``) runs its first member live and the
 whole blend in the offline re-estimate. A gap the estimator cannot estimate (blank frames: no fan yet) keeps the last pose.
+
+Intensities: 8-bit frames are used as they arrive. Any other scalar type is brought to the 0..255
+B-mode scale for the live estimate by one map fixed at the first non-uniform IMAGE
+(:class:`dc2core.live_input.StreamScale`, said once on stderr and in ``report.json`` ``warnings``),
+and the offline pass applies :func:`dc2core.io.read.to_bmode_scale` to the whole received sweep, as
+``dc2 reconstruct`` does to a file. Colour frames become grey by BT.601 luma, as in the file readers.
 """
 from __future__ import annotations
 
@@ -59,7 +65,7 @@ import numpy as np
 
 from .errors import DC2Error, StreamError
 from .io.igtl import IGTLConnection, image_geometry
-from .live_input import LiveInput
+from .live_input import LiveInput, StreamScale
 from .live_tracker import CausalTracker
 
 __all__ = ["CausalTracker", "LiveResult", "run_live", "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE",
@@ -135,6 +141,7 @@ class _Stream:
         self.latency_ms, self.compute_ms, self.batch_sizes = [], [], []
         self.shape = self.matrix_spacing = self.placement0 = self.geometry = None
         self.ignored: dict[tuple[str, str], int] = {}
+        self.scale = StreamScale(image_device)  # the frames as the live estimate sees them (0..255)
         self.coordinate_field = None
         self.sent = 0
         self.send_error = None
@@ -226,7 +233,9 @@ class _Stream:
             if n == 0:
                 raise
             return "error", f"{e}: stopped after {n} frames", True
-        batch.append((item, frame, placement))
+        seen = self.scale.map(frame, n, item.message.image.dtype,  # what the live estimate sees (0..255)
+                              say=lambda w: self.progress.message(f"warning: {w}"))
+        batch.append((item, frame, seen, placement))
         return None
 
     def _answer(self, batch: list) -> None:
@@ -237,9 +246,9 @@ class _Stream:
 
         started = time.perf_counter()
         self.batch_sizes.append(len(batch))
-        poses = self.tracker.add([f for _, f, _ in batch], self.geometry.spacing)
-        for (item, frame, placement), pose in zip(batch, poses):
-            self.frames.append(frame)
+        poses = self.tracker.add([seen for _, _, seen, _ in batch], self.geometry.spacing)
+        for (item, frame, _, placement), pose in zip(batch, poses):
+            self.frames.append(frame)  # as received: the offline pass rescales the whole sweep
             self.timestamps.append(float(item.message.timestamp))
             self.arrivals.append(item.arrival)
             self.poses.append(pose)
@@ -333,6 +342,7 @@ def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: s
         "image_coordinate_field": stream.coordinate_field,
         "pixel_spacing_source": geom.source, "image_matrix_spacing_mm": list(geom.matrix_spacing),
         "pixel_fix": geom.pixel_fix.tolist(),
+        "intensity": stream.scale.info,
         "ignored_messages": [{"type": t, "device": d, "count": c} for (t, d), c in stream.ignored.items()],
         "world": "LPS physical mm; frame 0 where its IMAGE matrix placed it (RAS converted to LPS). TRANSFORM t = "
                  "LPS_TO_RAS @ trajectory_live[t] @ pixel_fix @ inv(placement_t), placement_t = IMAGE t's matrix "
@@ -343,7 +353,8 @@ def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: s
                                    "received up to it",
             "trajectory.csv": "offline: re-estimated over the whole sweep after the stream (every window, "
                               "overlapping estimates averaged), anchored at the same first pose",
-            "trajectory.igs.mha": "the received frames with the offline trajectory"},
+            "trajectory.igs.mha": "the received frames (on the 0..255 scale, as dc2 reconstruct writes them) "
+                                  "with the offline trajectory"},
     }
 
 
@@ -354,6 +365,7 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
     ``received.igs.mha`` with the live trajectory, and say why."""
     from .io import write_plus_metafile
     from .io.outputs import OutputDir
+    from .io.read import to_bmode_scale
     from .pipeline import reconstruct
     from .report import write_trajectory_csv
     from .sweep import Sweep
@@ -370,9 +382,10 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
     with OutputDir(out_dir, overwrite=opts.overwrite) as stage:
         try:
             # the sweep carries the calibration's spacing and residual already (a Sweep refuses calibration=)
-            rec = reconstruct(sweep, opts.with_(anchor="first-pose", evaluate=False, overwrite=False, calibration=None,
-                                                pixel_spacing=None), masks=None, out_dir=stage / "offline",
-                              progress=progress)
+            # the whole sweep on the 0..255 scale, as read_sweep brings a file to it (report.json intensity)
+            rec = reconstruct(to_bmode_scale(sweep), opts.with_(anchor="first-pose", evaluate=False, overwrite=False,
+                                                                calibration=None, pixel_spacing=None),
+                              masks=None, out_dir=stage / "offline", progress=progress)
         except DC2Error as e:  # too few frames, no fan, ...: keep what arrived
             rec = None
             note = (f"the offline reconstruction of the {sweep.n_frames} received frames failed ({e}); they are "
@@ -385,14 +398,15 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
                       "reconstruction": None, "error": note,
                       "files": {"received_metafile": "received.igs.mha"}}
             live["trajectories"] = {"trajectory_live.csv": live["trajectories"]["trajectory_live.csv"],
-                                    "received.igs.mha": "the received frames with the live trajectory"}
+                                    "received.igs.mha": "the received frames, as received, with the live "
+                                                        "trajectory"}
         if rec is not None:
             for f in sorted((stage / "offline").iterdir()):
                 f.rename(stage / f.name)
             (stage / "offline").rmdir()
             report = json.loads((stage / "report.json").read_text())
             report["command"] = "live"
-        report["warnings"] = list(geom.warnings) + report["warnings"]
+        report["warnings"] = list(geom.warnings) + list(stream.scale.warnings) + report["warnings"]
         write_trajectory_csv(live_poses, stage / "trajectory_live.csv")
         report["files"]["trajectory_live_csv"] = "trajectory_live.csv"
         report["live"] = live

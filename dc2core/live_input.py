@@ -18,6 +18,13 @@ diag(sx / mx, sy / my, 1, 1)``: ``T_t = placement_0 @ F_t @ pixel_fix @ inv(plac
 (:mod:`dc2core.live`); ``pixel_fix`` is the identity when the matrix's spacing is used.
 ``--reference`` is not taken: it names the world of a recording's transform chain, and a live
 stream has no chain (its world is the first IMAGE's frame).
+
+Intensities (:class:`StreamScale`): the networks and the field detection want the 0..255 B-mode
+scale every file reader brings frames to (:func:`dc2core.io.read.to_bmode_scale`, over the whole
+sweep). A stream's range is not known in advance, so the live estimate uses one linear map fixed
+by the same rule at the first IMAGE that is not uniform (a blank frame says nothing about the
+range), clipped to 0..255 afterwards; the offline pass applies ``to_bmode_scale`` to the whole
+received sweep, as ``dc2 reconstruct`` does to a file. 8-bit frames are passed on untouched.
 """
 from __future__ import annotations
 
@@ -27,7 +34,7 @@ import numpy as np
 
 from .errors import DC2Error
 
-__all__ = ["LiveInput", "FrameGeometry"]
+__all__ = ["LiveInput", "FrameGeometry", "StreamScale"]
 
 
 @dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
@@ -134,3 +141,75 @@ class LiveInput:
         meta = {k: v for k, v in sweep.meta.items() if k != "spacing_placeholder"}
         return FrameGeometry(spacing=(sx, sy), matrix_spacing=msp, source=kind, image_affine=affine, pixel_fix=fix,
                              field=fld, meta=meta, warnings=warnings)
+
+
+class StreamScale:
+    """The fixed 0..255 map of a stream's frames for the live estimate (module docstring).
+
+    8-bit frames are returned as they are. Any other frame (float32 from
+    :func:`~dc2core.io.igtl.image_geometry`) is mapped by :func:`~dc2core.io.read.bmode_scale_rule`
+    of the first IMAGE that is not uniform, fixed from then on: whole numbers above 255 on the full
+    scale of the smallest of 10, 12, 14, 16 bits that holds that IMAGE's maximum, values within 0..1
+    times 255, values within 0..255 as they are, anything else ``[min(lo, 0), hi]`` of that IMAGE
+    onto 0..255. Later values outside the fixed scale are clipped to 0..255, and said once. Uniform
+    IMAGEs before it are mapped by the rule of their own values.
+
+    Attributes:
+        warnings: for stderr and ``report.json`` ``warnings`` (appended as they happen; see
+            :meth:`map`'s ``say``).
+        info: ``report.json`` ``live.intensity`` (None while nothing but 8-bit frames arrived).
+    """
+
+    def __init__(self, image_device: str):
+        self.device = image_device
+        self.rule = None  # (lo, hi, offset, full, scale) once fixed; full = 255, scale = 1 for "as they are"
+        self.info = None
+        self.warnings: list[str] = []
+        self._clip_warned = False
+
+    def map(self, frame: np.ndarray, index: int, dtype, say=None) -> np.ndarray:
+        """Frame ``index`` (H, W) of IMAGE scalar type ``dtype`` on the 0..255 scale; ``say(line)``
+        is called with each new warning."""
+        from .io.read import bmode_scale_rule
+
+        if frame.dtype == np.uint8 and (self.rule is None or self.rule[2:] == (0.0, 255.0, 1.0)):
+            return frame
+        if self.rule is None:
+            lo, hi = float(frame.min()), float(frame.max())
+            rule = bmode_scale_rule(frame)
+            if hi == lo:  # uniform: not a sign of the range
+                return frame if rule is None else self._apply(frame, rule)
+            self.rule = rule or (lo, hi, 0.0, 255.0, 1.0)
+            _, _, offset, full, scale = self.rule
+            self.info = {"dtype": np.dtype(dtype).newbyteorder("=").name, "fixed_at_image": index,
+                         "input_range": [lo, hi], "full_scale": [offset, full], "offset": offset, "scale": scale,
+                         "clipped_images": 0}
+            if rule is not None:
+                bits = {1023.0: " (10-bit)", 4095.0: " (12-bit)", 16383.0: " (14-bit)", 65535.0: " (16-bit)"}
+                self._warn(f"the IMAGEs of '{self.device}' are {self.info['dtype']}, values {lo:.6g}..{hi:.6g} in "
+                           f"IMAGE {index}: the live poses read them on the {offset:.6g}..{full:.6g} scale"
+                           f"{bits.get(full, '') if offset == 0 else ''}, mapped to the 0..255 B-mode scale "
+                           f"((x - {offset:.6g}) x {scale:.6g}), fixed for the stream (values outside it "
+                           "clipped); the offline pass rescales the whole received sweep as dc2 reconstruct does "
+                           "(report.json intensity)", say)
+        _, _, offset, full, _ = self.rule
+        lo, hi = float(frame.min()), float(frame.max())
+        if lo < offset or hi > full:
+            self.info["clipped_images"] += 1
+            if not self._clip_warned:
+                self._clip_warned = True
+                self._warn(f"IMAGE {index} of '{self.device}' has values {lo:.6g}..{hi:.6g}, outside the "
+                           f"{offset:.6g}..{full:.6g} scale fixed at IMAGE {self.info['fixed_at_image']}: clipped "
+                           "to 0..255 for the live poses (said once; report.json live.intensity.clipped_images "
+                           "counts them; the offline pass rescales the whole sweep)", say)
+        return self._apply(frame, self.rule)
+
+    @staticmethod
+    def _apply(frame, rule):
+        _, _, offset, _, scale = rule
+        return np.clip((frame.astype(np.float32) - offset) * scale, 0.0, 255.0).astype(np.float32)
+
+    def _warn(self, line: str, say) -> None:
+        self.warnings.append(line)
+        if say is not None:
+            say(line)

@@ -544,3 +544,128 @@ def test_reference_is_refused_by_the_python_api(tmp_path):
     with pytest.raises(DC2Error, match="live stream has none"):
         run_live(Options(reference="Tracker"), out_dir=tmp_path / "live", port=1, timeout=0.1)
     assert list(tmp_path.iterdir()) == []
+
+
+# -- intensities: 16-bit and colour IMAGEs -----------------------------------------------------------
+
+def _run_stream(srv_frames, mats, out, model, *args):
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", model, "--frames", len(srv_frames), "--device", "cpu",
+                        "--no-segmentation", "--timeout", 20, *args)
+        srv.wait_connected(proc)
+        stream(srv, srv_frames, mats)
+        tr = srv.wait_transforms(len(srv_frames))
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    assert len(tr) == len(srv_frames)
+    return json.loads((out / "report.json").read_text()), err
+
+
+def test_a_16_bit_stream_gives_the_8_bit_streams_poses_and_outputs(sim, tiny_model, tmp_path):
+    """8-bit frames sent as uint16 on the full 16-bit scale (x 257, 255 -> 65535): the live poses (a
+    network, which sees the intensities), the offline trajectory and the volume equal the 8-bit
+    stream's within rounding; a warning says what was done, once, and report.json's ``intensity``
+    is what reading the received frames from a file gives (to_bmode_scale, as dc2 reconstruct)."""
+    from dc2core.io import read_sweep, write_plus_metafile
+    from dc2core.io.itk import read_image
+    from dc2core.sweep import Sweep
+
+    n = 12
+    mats = [placement_matrix(*sim.spacing, t=k) for k in range(n)]
+    u8 = sim.frames[:n]
+    u16 = u8.astype(np.uint16) * 257
+    rep8, err8 = _run_stream(u8, mats, tmp_path / "u8", tiny_model)
+    rep16, err16 = _run_stream(u16, mats, tmp_path / "u16", tiny_model)
+    for f in ("trajectory_live.csv", "trajectory.csv"):
+        np.testing.assert_allclose(read_csv_poses(tmp_path / "u16" / f), read_csv_poses(tmp_path / "u8" / f),
+                                   atol=1e-4, err_msg=f)
+    v8, v16 = (read_image(tmp_path / d / "volume.nii.gz")[0] for d in ("u8", "u16"))
+    assert v8.shape == v16.shape
+    np.testing.assert_allclose(np.asarray(v16, np.float64), np.asarray(v8, np.float64), atol=1.0)
+    assert np.mean(np.asarray(v16) != np.asarray(v8)) < 1e-3  # equal but for a rounding flip
+    kept = read_sweep(tmp_path / "u16" / "trajectory.igs.mha", masks=None)  # as dc2 reconstruct writes it
+    np.testing.assert_allclose(kept.frames, u8, atol=1e-3)
+    assert "warning:" not in err8 and rep8["intensity"] is None and rep8["live"]["intensity"] is None
+
+    warning = [line for line in err16.splitlines() if "warning:" in line]
+    assert len(warning) == 1, err16
+    assert "uint16" in warning[0] and "0..65535 scale (16-bit)" in warning[0] and "0..255" in warning[0]
+    assert warning[0].removeprefix("dc2: warning: ") in rep16["warnings"]
+    lv = rep16["live"]["intensity"]
+    assert lv["dtype"] == "uint16" and lv["fixed_at_image"] == 0 and lv["full_scale"] == [0.0, 65535.0]
+    assert lv["clipped_images"] == 0
+
+    # the offline pass reads the received sweep as every reader reads a file of it
+    recording = tmp_path / "recording.igs.mha"
+    write_plus_metafile(Sweep(u16.astype(np.float32), sim.spacing, poses=np.stack([np.eye(4)] * n)), recording)
+    assert rep16["intensity"] == json.loads(json.dumps(read_sweep(recording, masks=None).meta["intensity"]))
+    assert rep16["intensity"]["full_scale"] == [0.0, 65535.0]
+    assert any("0..255 B-mode scale" in w for w in rep16["warnings"])
+
+
+
+def test_stream_scale_fixed_at_the_first_non_uniform_image():
+    """The live map of a 12-bit stream (values 0..4095 in uint16): fixed by to_bmode_scale's rule at
+    the first IMAGE that is not blank, later values above it clipped and said once; 8-bit frames
+    pass untouched; normalised floats x 255."""
+    from dc2core.io.read import bmode_scale_rule, to_bmode_scale
+    from dc2core.live_input import StreamScale
+    from dc2core.sweep import Sweep
+
+    u8 = np.arange(20, dtype=np.uint8).reshape(4, 5)
+    eight = StreamScale("Image_Reference")
+    assert eight.map(u8, 0, np.uint8) is u8 and eight.info is None and eight.warnings == []
+
+    said = []
+    s = StreamScale("Image_Reference")
+    blank = np.zeros((4, 5), np.float32)
+    np.testing.assert_array_equal(s.map(blank, 0, np.uint16, said.append), blank)
+    assert s.info is None and said == []  # a blank frame does not fix the scale
+    f1 = np.linspace(0, 3000, 20, dtype=np.float32).reshape(4, 5).round()
+    np.testing.assert_allclose(s.map(f1, 1, np.uint16, said.append), f1 * 255 / 4095, rtol=1e-6)
+    assert s.info["fixed_at_image"] == 1 and s.info["full_scale"] == [0.0, 4095.0]
+    assert len(said) == 1 and "0..4095 scale (12-bit)" in said[0] and "IMAGE 1" in said[0]
+    # the same rule as a file's (to_bmode_scale of a sweep of that frame)
+    assert bmode_scale_rule(f1)[2:4] == tuple(to_bmode_scale(Sweep(f1[None], (1, 1))).meta["intensity"]["full_scale"])
+    hot = f1 * 2  # up to 6000: beyond 12 bits
+    out = s.map(hot, 2, np.uint16, said.append)
+    assert out.max() == 255.0 and out.dtype == np.float32
+    np.testing.assert_allclose(out, np.minimum(hot * 255 / 4095, 255), rtol=1e-6)
+    s.map(hot, 3, np.uint16, said.append)
+    assert len(said) == 2 and "IMAGE 2" in said[1] and "clipped" in said[1] and s.info["clipped_images"] == 2
+    assert s.warnings == said
+
+    unit = StreamScale("Image_Reference")
+    g = np.linspace(0, 0.8, 20, dtype=np.float32).reshape(4, 5)
+    np.testing.assert_allclose(unit.map(g, 0, np.float32), g * 255, rtol=1e-6)
+    assert unit.info["full_scale"] == [0.0, 1.0]
+    plain = StreamScale("Image_Reference")  # floats already on 0..255: as they are, nothing said
+    h = np.linspace(0, 200, 20, dtype=np.float32).reshape(4, 5)
+    np.testing.assert_array_equal(plain.map(h, 0, np.float32), h)
+    assert plain.warnings == [] and plain.info["scale"] == 1.0
+
+
+def test_colour_images_become_grey_by_the_file_readers_luma(sim, linear_model, tmp_path):
+    """RGB IMAGEs (R != G != B) are made grey by BT.601 luma, as a folder of the same RGB images is
+    read (and as every file reader does), not by the plain mean of R, G, B."""
+    import cv2
+
+    from dc2core.io import read_sweep
+
+    n = 8
+    f = sim.frames[:n].astype(np.float64)
+    rgb = np.stack([f * 0.5, f * 0.25, f], -1).astype(np.uint8)  # luma 0.41 f, the mean 0.58 f, BGR's 0.50 f
+    mats = [placement_matrix(*sim.spacing)] * n
+    out = tmp_path / "rgb"
+    _run_stream(rgb, mats, out, linear_model)
+    live = read_sweep(out / "trajectory.igs.mha", masks=None).frames
+    luma = np.clip(np.rint(rgb.astype(np.float64) @ [0.299, 0.587, 0.114]), 0, 255).astype(np.uint8)
+    assert live.dtype == np.uint8
+    np.testing.assert_array_equal(live, luma)
+    folder = tmp_path / "png"
+    folder.mkdir()
+    for k, im in enumerate(rgb):
+        assert cv2.imwrite(str(folder / f"frame{k}.png"), np.ascontiguousarray(im[..., ::-1]))  # OpenCV: BGR
+    np.testing.assert_array_equal(read_sweep(folder, spacing=sim.spacing, masks=None).frames, live)
+    mean = np.rint(rgb.astype(np.float64).mean(-1))
+    assert np.abs(live - mean).max() > 20  # the plain mean differs

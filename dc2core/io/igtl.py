@@ -158,20 +158,24 @@ def image_geometry(message, *, device: str):
     """(frame (H, W), spacing (sx, sy) mm, placement (4, 4) image frame -> RAS) of an IMAGE.
 
     pyigtl's ``message.image`` is (k, j, i[, components]): one slice (k = 1) of H rows (j) and W
-    columns (i); colour frames become grey (the mean of the first 3 components).
+    columns (i); colour frames (3 or 4 components) become grey as in every file reader (BT.601
+    luma of the first three, :func:`dc2core.io._common.to_gray`), other vectors keep their first
+    component. The frame is uint8 for 8-bit IMAGEs, float32 (the values unchanged) for any other
+    scalar type: :class:`dc2core.live_input.StreamScale` brings those to the 0..255 B-mode scale.
 
     Raises:
         StreamError: not one 2D slice, or a matrix that is not a scaled rotation of the plane.
     """
+    from ._common import to_gray
+
     img = np.asarray(message.image)
-    if img.ndim == 4 and img.shape[-1] >= 3:
-        img = img[..., :3].mean(axis=-1).round().astype(img.dtype) if img.dtype == np.uint8 else img[..., :3].mean(-1)
-    elif img.ndim == 4:
-        img = img[..., 0]
-    if img.ndim != 3 or img.shape[0] != 1 or min(img.shape[1:]) < 2:
-        raise StreamError(f"the IMAGE of device '{device}' has shape {tuple(message.image.shape)} (k, j, i): "
+    if img.ndim not in (3, 4) or img.shape[0] != 1 or min(img.shape[1:3]) < 2:
+        raise StreamError(f"the IMAGE of device '{device}' has shape {tuple(img.shape)} (k, j, i): "
                         "dc2 live takes 2D frames (k = 1, at least 2 x 2 pixels)")
-    frame = img[0] if img.dtype == np.uint8 else img[0].astype(np.float32)
+    img = img[0]
+    if img.ndim == 3:
+        img = to_gray(img) if img.shape[-1] >= 3 else img[..., 0]
+    frame = img if img.dtype == np.uint8 else img.astype(np.float32)
     a = np.asarray(message.ijk_to_world_matrix, dtype=np.float64)
     cols = a[:3, :2]
     spacing = np.linalg.norm(cols, axis=0)

@@ -167,6 +167,26 @@ def with_calibration(sweep: Sweep, calibration, spacing, p) -> Sweep:
                        meta={**sweep.meta, "spacing_source": "calibration", "calibration": cal.summary(sweep.shape)})
 
 
+def bmode_scale_rule(frames: np.ndarray):
+    """The linear map :func:`to_bmode_scale` applies to ``frames`` (any shape): ``(lo, hi, offset,
+    full, scale)``, values ``x`` becoming ``(x - offset) * scale`` (``offset..full`` onto 0..255;
+    ``lo..hi``: the values' range), or None when they are left as they are (8-bit, or within
+    0..255 and not within 0..1). ``dc2 live`` fixes its stream's scale with it (docs/live.md)."""
+    f = np.asarray(frames)
+    if f.dtype == np.uint8:
+        return None
+    lo, hi = float(f.min()), float(f.max())
+    if lo >= 0 and hi <= 255 and not (0 < hi <= 1):
+        return None
+    offset, full = min(lo, 0.0), hi
+    if lo >= 0 and hi <= 1:
+        full = 1.0
+    elif lo >= 0 and hi <= 65535 and np.array_equal(f, np.rint(f)):
+        full = float(next(2 ** b - 1 for b in (10, 12, 14, 16) if hi <= 2 ** b - 1))
+    scale = 255.0 / (full - offset) if full > offset else 1.0
+    return lo, hi, offset, full, scale
+
+
 def to_bmode_scale(sweep: Sweep) -> Sweep:
     """Frames of any other type brought to the 0..255 B-mode scale DC2's networks, field detection
     and volumes use (8-bit frames are returned as they are).
@@ -183,17 +203,10 @@ def to_bmode_scale(sweep: Sweep) -> Sweep:
     ``intensity``). (NaN and infinite values: ``Sweep`` refuses them.)
     """
     f = sweep.frames
-    if f.dtype == np.uint8:
+    rule = bmode_scale_rule(f)
+    if rule is None:
         return sweep
-    lo, hi = float(f.min()), float(f.max())
-    if lo >= 0 and hi <= 255 and not (0 < hi <= 1):
-        return sweep
-    offset, full = min(lo, 0.0), hi
-    if lo >= 0 and hi <= 1:
-        full = 1.0
-    elif lo >= 0 and hi <= 65535 and np.array_equal(f, np.rint(f)):
-        full = float(next(2 ** b - 1 for b in (10, 12, 14, 16) if hi <= 2 ** b - 1))
-    scale = 255.0 / (full - offset) if full > offset else 1.0
+    lo, hi, offset, full, scale = rule
     frames = ((f - offset) * scale).astype(np.float32)
     info = {"input_range": [lo, hi], "full_scale": [offset, full], "offset": offset, "scale": scale,
             "note": f"frames' values {lo:.6g}..{hi:.6g} read on a {offset:.6g}..{full:.6g} scale and mapped "
