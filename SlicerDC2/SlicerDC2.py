@@ -17,6 +17,7 @@ From the Python console, without the GUI::
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import logging
 import os
@@ -24,7 +25,6 @@ import re
 import shutil
 import subprocess
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Callable, Optional, Union
 
@@ -88,7 +88,7 @@ class SlicerDC2ParameterNode:
 _given = runner.given_path  # a path field that holds a path
 
 
-@dataclass
+@dataclasses.dataclass
 class SlicerDC2Job:
     """A started run: the child process and what is needed to load its outputs."""
 
@@ -100,6 +100,8 @@ class SlicerDC2Job:
     frame_ijk_to_ras: Optional[np.ndarray]
     spacing: Optional[tuple]
     liveRun: Optional[live.LiveRun] = None  # a Live run: where dc2 live connected, its options
+    image_affine: Optional[np.ndarray] = None  # the frames' non-rigid residual (export.FrameGeometry)
+    notes: tuple = ()  # what the export found (shown before the report)
 
 
 class SlicerDC2Widget(ScriptedLoadableModuleWidget, VTKObservationMixin):
@@ -283,34 +285,37 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
     # -- running -----------------------------------------------------------
     def start(self, p) -> SlicerDC2Job:
         """Export the input, start ``dc2`` (non-blocking) and return the job."""
-        workdir = Path(tempfile.mkdtemp(prefix="SlicerDC2-", dir=slicer.app.temporaryPath))
-        frames_sequence = frame_ijk_to_ras = spacing = None
-        masks = None
+        frames_sequence = frame_ijk_to_ras = spacing = geometry = None
+        pixel_spacing = (p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing else None
+        calibration = Path(p.calibrationFile) if _given(p.calibrationFile) else None
         if _given(p.inputFile):
             input_path, name = Path(p.inputFile), Path(p.inputFile).name.split(".")[0]
-        elif p.inputNode is not None:
+        elif p.inputNode is not None:  # the fields go into the frames' geometry; dc2 gets what the export says
             name = p.inputNode.GetName()
-            frames, spacing, frame_ijk, poses, frames_sequence = self.framesFromNode(p.inputNode, p.useTracking)
-            frame_ijk_to_ras = frame_ijk[0]
-            if p.maskNode is not None:
-                masks = self.framesFromNode(p.maskNode, False)[0]
-            exported = export.write_sweep_file(workdir, frames, spacing, poses_lps=poses, masks=masks,
-                                               name=re.sub(r"[^A-Za-z0-9_-]+", "_", name) or "sweep")
-            input_path = exported.path
+            frames, geometry, frame_ijk, frames_sequence = self.framesFromNode(p.inputNode, p.useTracking,
+                                                                               pixel_spacing, calibration)
+            frame_ijk_to_ras, spacing = frame_ijk[0], geometry.spacing
+            masks = None if p.maskNode is None else nodes.input_frames(p.maskNode)[0]
         else:
             raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
-        pixel_spacing = (p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing and _given(p.inputFile) else None
-        calibration = Path(p.calibrationFile) if _given(p.calibrationFile) and _given(p.inputFile) else None
+        workdir = Path(tempfile.mkdtemp(prefix="SlicerDC2-", dir=slicer.app.temporaryPath))
+        if geometry is not None:
+            exported = export.write_sweep_file(workdir, frames, spacing, poses_lps=geometry.poses_lps, masks=masks,
+                                               name=re.sub(r"[^A-Za-z0-9_-]+", "_", name) or "sweep",
+                                               image_affine=geometry.image_affine)
+            input_path, pixel_spacing, calibration = exported.path, exported.pixel_spacing, exported.calibration
+        recon = p.command == "reconstruct"  # dc2 compound (the tests') takes no stride, no sweep angle
         options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
                                     calibration=calibration, pixel_spacing=pixel_spacing,
-                                    voxel_size=p.voxelSize or None, stride=p.stride, device=p.device,
-                                    sweep_angle=(p.sweepAngle or None) if p.command == "reconstruct" else None)
+                                    voxel_size=p.voxelSize or None, stride=p.stride if recon else None,
+                                    device=p.device, sweep_angle=(p.sweepAngle or None) if recon else None)
         out_dir = workdir / "result"
         cmd = runner.build_command(input_path, out_dir, options, python=self.pythonExecutable())
         logging.info("SlicerDC2: running %s", subprocess.list2cmdline(cmd))
         return SlicerDC2Job(process=runner.DC2Process(cmd, out_dir=out_dir), workdir=workdir, out_dir=out_dir,
                             name=name, frames_sequence=frames_sequence, frame_ijk_to_ras=frame_ijk_to_ras,
-                            spacing=spacing)
+                            spacing=spacing, image_affine=geometry and geometry.image_affine,
+                            notes=geometry.notes if geometry else ())
 
     def startLive(self, p, connector) -> SlicerDC2Job:
         """Start ``dc2 live`` against ``connector`` (a vtkMRMLIGTLConnectorNode), non-blocking; stop it
@@ -330,32 +335,21 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
         return SlicerDC2Job(process=run.process, workdir=workdir, out_dir=out_dir, name=f"{options.image_device} live",
                             frames_sequence=None, frame_ijk_to_ras=None, spacing=None, liveRun=run)
 
-    def framesFromNode(self, node, useTracking: bool):
-        """A browser or a volume -> (frames, spacing, (T,4,4) frame IJKToRAS, LPS poses or None, sequence)."""
-        if node.IsA("vtkMRMLSequenceBrowserNode"):
-            seq = self._volumeSequence(node)
-            arrays, spacing, ijk = nodes.frames_from_sequence(seq)
-            poses = None
-            proxy = node.GetProxyNode(seq)
-            parent = proxy.GetParentTransformNode() if proxy is not None else None
-            if useTracking and parent is not None and node.GetSequenceNode(parent) is not None:
-                world = nodes.transforms_from_sequence(node.GetSequenceNode(parent))
-                poses = export.frame_to_world_lps(world @ ijk, spacing)
-            return export.frames_from_arrays(arrays), spacing, ijk, poses, seq
-        stack = slicer.util.arrayFromVolume(node)  # (K, J, I): slices are the frames
-        ijk = np.tile(nodes.volume_ijk_to_ras(node), (stack.shape[0], 1, 1))
-        return export.frames_from_arrays(np.array(stack)), tuple(node.GetSpacing()[:2]), ijk, None, None
+    def framesFromNode(self, node, useTracking: bool = False, pixelSpacing=None, calibration=None):
+        """A browser or a volume -> (frames, export.FrameGeometry, (T,4,4) frame IJKToRAS, sequence or None).
 
-    @staticmethod
-    def _volumeSequence(browser):
-        seqs = vtk.vtkCollection()
-        browser.GetSynchronizedSequenceNodes(seqs, True)
-        for i in range(seqs.GetNumberOfItems()):
-            seq = seqs.GetItemAsObject(i)
-            item = seq.GetNthDataNode(0) if seq.GetNumberOfDataNodes() else None
-            if item is not None and item.IsA("vtkMRMLVolumeNode"):
-                return seq
-        raise ValueError(f"sequence browser {browser.GetName()!r} plays no image sequence")
+        The pixel scale and the poses come from the image's whole transform to world (every transform
+        above it, recorded ones at each frame's item: nodes.image_chain), with the Pixel spacing and
+        Calibration fields where the scene does not scale the pixels (export.frame_geometry)."""
+        arrays, ijk, seq, chain = nodes.input_frames(node, slicer.modules.sequences.logic())
+        frames = export.frames_from_arrays(arrays)
+        geometry = export.frame_geometry(ijk, chain.to_world, height=frames.shape[1], name=node.GetName(),
+                                         transforms=chain.transforms, use_tracking=useTracking,
+                                         pixel_spacing=pixelSpacing, calibration=calibration)
+        geometry = dataclasses.replace(geometry, notes=chain.notes + geometry.notes)
+        for note in geometry.notes:
+            logging.warning("SlicerDC2: %s", note)
+        return frames, geometry, ijk, seq
 
     def finish(self, job: SlicerDC2Job, p) -> results.DC2Outputs:
         """Load a finished job's outputs into the scene and record them in ``p``."""
@@ -373,12 +367,12 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
             p.outputTrajectory = nodes.add_transform_sequence(scene, poses_ras, name=f"{job.name} DC2 trajectory")
             replay = p.outputTrajectory
             if job.frames_sequence is not None:
-                moves = results.replay_transforms(poses_ras, job.spacing, job.frame_ijk_to_ras)
+                moves = results.replay_transforms(poses_ras, job.spacing, job.frame_ijk_to_ras, job.image_affine)
                 replay = nodes.add_transform_sequence(scene, moves, name=f"{job.name} DC2 frame placement")
             nodes.add_replay_browser(scene, slicer.modules.sequences.logic(), replay, job.frames_sequence,
                                      name=f"{job.name} DC2 replay")
         text = results.report_text(out.report)
-        p.report = "\n".join(result.messages + [text]) if result.messages else text
+        p.report = "\n".join([*job.notes, *result.messages, text])
         return out
 
     def discard(self, job: SlicerDC2Job) -> None:

@@ -6,10 +6,11 @@
   LPS -> RAS placement (numpy; SimpleITK for headers).
 - :mod:`.live`: the Live mode: ``dc2 live``'s command line from an OpenIGTLinkIF
   connector's settings, the child process and its stop (SIGINT) (pure Python).
-- :mod:`.export`: frames from Slicer arrays -> a temporary ``.igs.mha`` for dc2.
-- :mod:`.nodes`: MRML helpers (sequence -> frames, trajectory -> transform
-  sequence, prostate terminology, the live poses' parent transform); need
-  ``slicer`` MRML but no Qt.
+- :mod:`.export`: frames from Slicer arrays -> a temporary ``.igs.mha`` for dc2;
+  the frames' pixel scale and poses from their whole transform to world.
+- :mod:`.nodes`: MRML helpers (sequence -> frames, the transforms above an image
+  per frame, trajectory -> transform sequence, prostate terminology, the live
+  poses' parent transform); need ``slicer`` MRML but no Qt.
 
 Plain modules, importable without Slicer, so they are tested outside it
 (``tests/slicer/``).

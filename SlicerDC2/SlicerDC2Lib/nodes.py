@@ -7,6 +7,8 @@ against real ``vtkMRMLScalarVolumeNode`` / ``vtkMRMLSequenceNode`` objects.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 #: The segment DC2 produces, with its DICOM / SNOMED-CT terminology.
@@ -96,6 +98,127 @@ def transforms_from_sequence(sequence_node) -> np.ndarray:
         node.GetMatrixTransformToParent(m)
         out.append(matrix_to_numpy(m))
     return np.stack(out) if out else np.zeros((0, 4, 4))
+
+
+@dataclass(frozen=True, eq=False)  # holds an array: compared by identity
+class ImageChain:
+    """The transforms above an image node and its transform to world at each frame (:func:`image_chain`).
+
+    Attributes:
+        to_world: (T, 4, 4) RAS, the image node's parent to world at each frame ((1, 4, 4) when no
+            transform is recorded: the same for every frame); None when the image has no parent.
+        transforms: ``(name, recorded)`` of each transform node above the image, from its parent up;
+            ``recorded``: the browser plays it (a proxy node of one of its sequences), else it is
+            taken as it is.
+        notes: what the user should know (a transform of the chain played by another browser).
+    """
+
+    to_world: np.ndarray | None
+    transforms: tuple[tuple[str, bool], ...] = ()
+    notes: tuple[str, ...] = ()
+
+
+def _matrix_to_world(transform_node, image_name: str) -> np.ndarray:
+    import vtk
+
+    if not transform_node.IsTransformToWorldLinear():
+        raise ValueError(f"the transforms above {image_name!r} (from {transform_node.GetName()!r} up) are not all "
+                         "linear: DC2 needs a linear transform from the image to world; harden or remove the "
+                         "non-linear one")
+    m = vtk.vtkMatrix4x4()
+    transform_node.GetMatrixTransformToWorld(m)
+    return matrix_to_numpy(m)
+
+
+def image_chain(node, browser=None, sequence=None, sequences_logic=None) -> ImageChain:
+    """Every transform above ``node`` and the image's transform to world at each frame of ``sequence``.
+
+    ``node`` is a volume (all its transforms are static), or, with ``browser`` and ``sequence`` (a
+    volume sequence the browser plays), that sequence's proxy node. Every transform node up the
+    parent chain counts: one that is the proxy node of a sequence ``browser`` plays (a recorded
+    ``ProbeToReference``) is taken at each frame's item, the others (a static ``ImageToProbe``
+    calibration, a ``ReferenceToRAS``, a sequence whose playback is off) as they are. For frame
+    ``k`` of ``sequence`` the browser selects that frame's index value and ``sequences_logic``
+    (``slicer.modules.sequences.logic()`` in Slicer, a ``vtkSlicerSequencesLogic`` elsewhere)
+    updates the proxy nodes, so ``GetMatrixTransformToWorld`` of the image's parent is what Slicer
+    shows with that frame. The browser's selected item is restored afterwards.
+
+    Raises:
+        ValueError: a non-linear transform in the chain, a browser that is recording, a frame whose
+            index value is not an item of the browser.
+    """
+    image = node.GetName()
+    chain, parent = [], node.GetParentTransformNode()
+    while parent is not None:
+        chain.append(parent)
+        parent = parent.GetParentTransformNode()
+    if not chain:
+        return ImageChain(None)
+    played = [browser is not None and browser.GetSequenceNode(t) is not None
+              and browser.GetPlayback(browser.GetSequenceNode(t)) for t in chain]  # playback off: stays as it is
+    transforms = tuple((t.GetName(), r) for t, r in zip(chain, played))
+    notes = []
+    scene = node.GetScene()
+    browsers = scene.GetNodesByClass("vtkMRMLSequenceBrowserNode") if scene is not None else None
+    for i in range(browsers.GetNumberOfItems() if browsers is not None else 0):
+        other = browsers.GetItemAsObject(i)
+        for t, r in zip(chain, played):
+            if not r and (browser is None or other.GetID() != browser.GetID()) and other.GetSequenceNode(t):
+                notes.append(f"transform {t.GetName()!r} above {image!r} is played by the sequence browser "
+                             f"{other.GetName()!r}, not by the image's: taken as it is now for every frame "
+                             "(synchronize its sequence with the image's browser to take it per frame)")
+    if not any(played):
+        return ImageChain(_matrix_to_world(chain[0], image)[None], transforms, tuple(notes))
+    if browser.GetRecordingActive():
+        raise ValueError(f"the sequence browser {browser.GetName()!r} is recording: stop recording first")
+    saved, out = browser.GetSelectedItemNumber(), []
+    try:
+        for k in range(sequence.GetNumberOfDataNodes()):
+            value = sequence.GetNthIndexValue(k)
+            if not browser.SetSelectedItemByIndexValue(value):
+                raise ValueError(f"frame {k} of {sequence.GetName()!r} (index value {value!r}) is not an item of the "
+                                 f"browser {browser.GetName()!r}: its recorded transforms cannot be matched to it")
+            sequences_logic.UpdateProxyNodesFromSequences(browser)
+            out.append(_matrix_to_world(chain[0], image))
+    finally:
+        browser.SetSelectedItemNumber(saved)
+        sequences_logic.UpdateProxyNodesFromSequences(browser)
+    return ImageChain(np.stack(out), transforms, tuple(notes))
+
+
+def volume_sequence(browser):
+    """The first image-volume sequence that ``browser`` plays (its primary or a synchronized one)."""
+    import vtk
+
+    seqs = vtk.vtkCollection()
+    browser.GetSynchronizedSequenceNodes(seqs, True)
+    for i in range(seqs.GetNumberOfItems()):
+        seq = seqs.GetItemAsObject(i)
+        item = seq.GetNthDataNode(0) if seq.GetNumberOfDataNodes() else None
+        if item is not None and item.IsA("vtkMRMLVolumeNode"):
+            return seq
+    raise ValueError(f"sequence browser {browser.GetName()!r} plays no image sequence")
+
+
+def input_frames(node, sequences_logic=None):
+    """A browser or a volume (its slices are the frames) -> (arrays, (T, 4, 4) frame IJKToRAS,
+    the image sequence or None, :class:`ImageChain` or None).
+
+    The chain (the image's transforms to world per frame, :func:`image_chain`) only with
+    ``sequences_logic``; masks need the arrays alone.
+    """
+    import slicer.util
+
+    if node.IsA("vtkMRMLSequenceBrowserNode"):
+        seq = volume_sequence(node)
+        arrays, _, ijk = frames_from_sequence(seq)
+        proxy = node.GetProxyNode(seq)
+        chain = None if sequences_logic is None else (
+            ImageChain(None) if proxy is None else image_chain(proxy, node, seq, sequences_logic))
+        return arrays, ijk, seq, chain
+    arrays = np.array(slicer.util.arrayFromVolume(node))  # (K, J, I)
+    ijk = np.tile(volume_ijk_to_ras(node), (arrays.shape[0], 1, 1))
+    return arrays, ijk, None, None if sequences_logic is None else image_chain(node)
 
 
 def add_transform_sequence(scene, poses_ras, *, name: str = "DC2 trajectory"):

@@ -209,20 +209,21 @@ def report_text(report: dict, *, indent: int = 0) -> str:
     return "\n".join(line for line in lines if line)
 
 
-def replay_transforms(poses_ras, spacing, frame_ijk_to_ras=None) -> np.ndarray:
+def replay_transforms(poses_ras, spacing, frame_ijk_to_ras=None, image_affine=None) -> np.ndarray:
     """(T, 4, 4) parent transforms that move Slicer frame nodes to their reconstructed place.
 
-    dc2 took pixel (I, J) = (column, row) as the image-frame point ``(I*sx, J*sy, 0)``
-    mm, so frame ``t`` belongs at ``poses_ras[t] @ F @ S @ ijk`` (``S`` = diag(sx, sy,
-    1, 1), ``F`` = LPS -> RAS). A frame node places ``ijk`` at ``frame_ijk_to_ras @
-    ijk``; the parent transform that corrects it is
-    ``poses_ras[t] @ F @ S @ inv(frame_ijk_to_ras)``. With ``frame_ijk_to_ras=None``
-    the frames are taken to sit at ``F @ S`` (how Slicer loads an ITK frame with
-    identity direction and zero origin), so the result is ``poses_ras`` itself.
+    dc2 took pixel (I, J) = (column, row) as the image-frame point ``A @ (I*sx, J*sy, 0)``
+    mm (``A`` = the sweep's non-rigid ``image_affine``, identity when None), so frame ``t``
+    belongs at ``poses_ras[t] @ F @ A @ S @ ijk`` (``S`` = diag(sx, sy, 1, 1), ``F`` = LPS ->
+    RAS). A frame node places ``ijk`` at ``frame_ijk_to_ras @ ijk``; the parent transform
+    that corrects it is ``poses_ras[t] @ F @ A @ S @ inv(frame_ijk_to_ras)``. With
+    ``frame_ijk_to_ras=None`` the frames are taken to sit at ``F @ S`` (how Slicer loads an
+    ITK frame with identity direction and zero origin), so the result is ``poses_ras`` itself.
     """
     poses_ras = np.asarray(poses_ras, dtype=float)
     if frame_ijk_to_ras is None:
         return poses_ras.copy()
     sx, sy = (float(s) for s in spacing)
-    correction = LPS_TO_RAS @ np.diag([sx, sy, 1.0, 1.0]) @ np.linalg.inv(np.asarray(frame_ijk_to_ras, float))
+    affine = np.eye(4) if image_affine is None else np.asarray(image_affine, float)
+    correction = LPS_TO_RAS @ affine @ np.diag([sx, sy, 1.0, 1.0]) @ np.linalg.inv(np.asarray(frame_ijk_to_ras, float))
     return poses_ras @ correction

@@ -176,6 +176,81 @@ class SlicerDC2LibTest(unittest.TestCase):
             expected = F @ (poses_lps[t] @ np.array([j * sx, i * sy, 0.0, 1.0]))
             np.testing.assert_allclose(placed @ np.array([j, i, 0.0, 1.0]), expected, atol=1e-9)
 
+    def _igt_scene(self, n=5, h=40, w=30):
+        """A SlicerIGT recording: 1 x 1 mm frames (an image from PLUS over OpenIGTLink) whose proxy sits
+        under a static ImageToProbe calibration (the pixel scale), under the recorded ProbeToReference
+        (the browser's primary sequence here), under a static ReferenceToRAS."""
+        logic = slicer.vtkSlicerSequencesLogic()
+        logic.SetMRMLScene(self.scene)
+        images = self.scene.AddNewNodeByClass("vtkMRMLSequenceNode", "Image_Reference-Sequence")
+        tracker = self.scene.AddNewNodeByClass("vtkMRMLSequenceNode", "ProbeToReference-Sequence")
+        probe = []
+        for t in range(n):
+            v = slicer.vtkMRMLScalarVolumeNode()
+            slicer.util.updateVolumeFromArray(v, np.full((1, h, w), t, np.uint8))
+            images.SetDataNodeAtValue(v, f"{0.05 * t:g}")
+            m = np.eye(4)
+            m[:3, :3], m[:3, 3] = _rotation(3.0 * t, -2.0 * t, 1.0), [5.0 + 0.3 * t, -2.0, 40.0 + 0.9 * t]
+            x = slicer.vtkMRMLLinearTransformNode()
+            x.SetMatrixTransformToParent(nodes.numpy_to_matrix(m))
+            tracker.SetDataNodeAtValue(x, f"{0.05 * t:g}")
+            probe.append(m)
+        browser = self.scene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", "Image_Reference")
+        nodes._set_primary(browser, tracker)
+        browser.AddSynchronizedSequenceNodeID(images.GetID())
+        logic.UpdateProxyNodesFromSequences(browser)
+        cal = np.eye(4)
+        cal[:3, :3], cal[:3, 3] = _rotation(0, 10, 85) @ np.diag([0.3, 0.25, 1.0]), [-4.0, 2.0, 1.0]
+        ref = np.eye(4)
+        ref[:3, :3], ref[:3, 3] = _rotation(0, 0, 180), [100.0, 20.0, -30.0]
+        statics = []
+        for name, m in (("ImageToProbe", cal), ("ReferenceToRAS", ref)):
+            node = self.scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", name)
+            node.SetMatrixTransformToParent(nodes.numpy_to_matrix(m))
+            statics.append(node)
+        proxy, proxy_tracker = browser.GetProxyNode(images), browser.GetProxyNode(tracker)
+        proxy.SetAndObserveTransformNodeID(statics[0].GetID())
+        statics[0].SetAndObserveTransformNodeID(proxy_tracker.GetID())
+        proxy_tracker.SetAndObserveTransformNodeID(statics[1].GetID())
+        return logic, browser, images, tracker, np.stack([ref @ p @ cal for p in probe])
+
+    def test_image_chain_of_a_slicerigt_scene_composes_every_transform_per_frame(self):
+        logic, browser, images, tracker, shown = self._igt_scene()
+        browser.SetSelectedItemNumber(2)
+        logic.UpdateProxyNodesFromSequences(browser)
+        proxy = browser.GetProxyNode(images)
+        chain = nodes.image_chain(proxy, browser, images, logic)
+        tracker_name = browser.GetProxyNode(tracker).GetName()
+        self.assertEqual(chain.transforms, (("ImageToProbe", False), (tracker_name, True), ("ReferenceToRAS", False)))
+        np.testing.assert_allclose(chain.to_world, shown, atol=1e-9)
+        self.assertEqual(browser.GetSelectedItemNumber(), 2)  # the user's frame is shown again
+        np.testing.assert_array_equal(slicer.util.arrayFromVolume(proxy)[0, 0, 0], 2)
+        arrays, ijk, seq, chain2 = nodes.input_frames(browser, logic)
+        self.assertEqual(seq.GetID(), images.GetID())
+        np.testing.assert_allclose(chain2.to_world, shown, atol=1e-9)
+        g = export.frame_geometry(ijk, chain.to_world, height=40, name="Image_Reference",
+                                  transforms=chain.transforms, use_tracking=True)
+        np.testing.assert_allclose(g.spacing, (0.3, 0.25), rtol=1e-9)
+        for t in range(len(shown)):  # pixel (row 31, col 7): where dc2 poses it is where Slicer shows it
+            np.testing.assert_allclose(g.poses_lps[t] @ [7 * 0.3, 31 * 0.25, 0, 1], F @ shown[t] @ [7, 31, 0, 1],
+                                       atol=1e-9)
+
+    def test_image_chain_takes_other_browsers_transforms_as_they_are_and_says_so(self):
+        logic, browser, images, tracker, shown = self._igt_scene()
+        browser.RemoveSynchronizedSequenceNode(images.GetID())  # the tracker plays in its own browser ...
+        frames_browser = self.scene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", "frames only")
+        nodes._set_primary(frames_browser, images)  # ... and the images in another
+        logic.UpdateProxyNodesFromSequences(frames_browser)
+        proxy = frames_browser.GetProxyNode(images)
+        proxy.SetAndObserveTransformNodeID(self.scene.GetFirstNodeByName("ImageToProbe").GetID())
+        browser.SetSelectedItemNumber(1)
+        logic.UpdateProxyNodesFromSequences(browser)
+        chain = nodes.image_chain(proxy, frames_browser, images, logic)
+        self.assertFalse(any(r for _, r in chain.transforms))
+        self.assertEqual(chain.to_world.shape, (1, 4, 4))
+        np.testing.assert_allclose(chain.to_world[0], shown[1], atol=1e-9)
+        self.assertTrue(any("played by the sequence browser" in n for n in chain.notes), chain.notes)
+
     def test_live_poses_become_the_image_nodes_parent_transform(self):
         """What OpenIGTLinkIF makes of a dc2 live stream: the image node (named after its IMAGE device)
         and, at the first TRANSFORM, a linear transform node named after the transform device."""
