@@ -80,18 +80,13 @@ def _transform_sequence(f: Path) -> bool:
 
 
 def _manifest_rows(src: Path) -> list[dict]:
-    """A manifest's rows as spreadsheets save them: a UTF-8 byte-order mark (Excel's "CSV UTF-8"),
-    ',' ';' or tab between cells (the first line decides), spaces around names and cells."""
+    """A manifest's rows as spreadsheets save them (:func:`dc2core.io.manifest.read_csv_rows`)."""
+    from .io.manifest import read_csv_rows
+
     try:
-        text = src.read_text(encoding="utf-8-sig")
+        return read_csv_rows(src)[1]
     except UnicodeDecodeError as e:
         raise DC2Error(f"a manifest must be UTF-8 text ({e})", path=src) from e
-    first = text.splitlines()[0] if text.strip() else ""
-    delim = max(",;\t", key=first.count) if first else ","
-    rows = []
-    for r in csv.DictReader(text.splitlines(), delimiter=delim):
-        rows.append({(k or "").strip(): (v or "").strip() if isinstance(v, str) else v for k, v in r.items()})
-    return rows
 
 
 def _checked_case(name: str, src: Path, line: int) -> str:

@@ -1,9 +1,16 @@
 """The dataset manifest: ``DIR/manifest.csv``, one row per tracked sweep.
 
-Columns: ``case, patient, split, path`` (required), ``mask_path`` (optional), any others
-kept as they are. ``split`` is ``train``, ``val`` or ``test``; every patient stays in one
-split. Paths are relative to DIR (or absolute). Training, segmentation training and
-evaluation all read it here.
+Columns: ``case, patient, split, path`` (required), ``mask_path`` (optional), and what a sweep
+file needs to be read that it does not carry itself, per row as ``dc2 batch``'s manifest has them
+(optional; :func:`read_row_sweep` passes them to :func:`dc2core.io.read_sweep`):
+``calibration_path`` (a PLUS device set, ``.tfm``/``.h5``, 4x4 text or TUS-REC ``calib_matrix.csv``:
+``calibration=``), ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform sequence), ``pixel_spacing``
+("SX SY" mm: videos, image folders) and ``poses_csv`` (a video's or an image folder's poses). Any
+other columns are kept as they are. ``split`` is ``train``, ``val`` or ``test``; every patient stays
+in one split. Paths are relative to DIR (or absolute). Case names are unique and plain (no ``/``:
+evaluation writes ``motion/<case>.csv``). A manifest saved by a spreadsheet reads too (a UTF-8
+byte-order mark, ``;`` or tab between cells). Training, segmentation training and evaluation all
+read it here.
 """
 from __future__ import annotations
 
@@ -14,6 +21,45 @@ from ..errors import FileFormatError
 
 REQUIRED_COLUMNS = ("case", "patient", "split", "path")
 SPLITS = ("train", "val", "test")
+#: Optional per-row file columns, made absolute like ``path``.
+PATH_COLUMNS = ("mask_path", "calibration_path", "transforms_path", "poses_csv")
+
+
+def read_csv_rows(path: Path) -> tuple[list[str], list[dict]]:
+    """(header, rows) of a CSV as spreadsheets save one: a UTF-8 byte-order mark (Excel's "CSV
+    UTF-8"), ``,`` ``;`` or tab between cells (the header line decides), spaces around names and
+    cells stripped. Rows are dicts; a row with extra cells has them under ``None``."""
+    text = Path(path).read_text(encoding="utf-8-sig")
+    lines = text.splitlines()
+    first = lines[0] if lines else ""
+    delim = max(",;\t", key=first.count) if first else ","
+    reader = csv.DictReader(lines, delimiter=delim)
+    header = [(h or "").strip() for h in (reader.fieldnames or [])]
+    reader.fieldnames = header
+    rows = [{k: (v.strip() if isinstance(v, str) else v) for k, v in r.items()} for r in reader]
+    return header, rows
+
+
+def _spacing(text: str, man: Path, line: int):
+    try:
+        v = [float(x) for x in text.replace(",", " ").replace(";", " ").split()]
+    except ValueError:
+        v = []
+    if len(v) != 2 or not all(0 < x < 100 for x in v):
+        raise FileFormatError(f"line {line}: pixel_spacing must be 'SX SY' in mm, got {text!r}", path=man)
+    return (v[0], v[1])
+
+
+def read_row_sweep(row: dict, *, masks=None, **kw):
+    """:func:`dc2core.io.read_sweep` of one manifest row, with the row's ``calibration_path``,
+    ``transforms_path``, ``pixel_spacing`` and ``poses_csv`` (``kw`` adds or overrides)."""
+    from .read import read_sweep
+
+    args = {"calibration": row.get("calibration_path"), "transforms": row.get("transforms_path"),
+            "spacing": row.get("pixel_spacing"), "poses_csv": row.get("poses_csv")}
+    args = {k: v for k, v in args.items() if v is not None}
+    args.update(kw)
+    return read_sweep(row["path"], masks=masks, **args)
 
 
 def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
@@ -28,15 +74,13 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
         raise FileFormatError(f"no manifest.csv in the dataset folder (columns: {', '.join(REQUIRED_COLUMNS)}, "
                               "optional mask_path; `dc2 simulate-dataset` writes one)", path=data_dir)
     try:
-        with open(man, newline="") as fh:
-            reader = csv.DictReader(fh)
-            missing = [c for c in required if c not in (reader.fieldnames or [])]
-            if missing:
-                raise FileFormatError(f"manifest lacks columns {missing}; found {reader.fieldnames}", path=man)
-            raw = list(reader)
+        header, raw = read_csv_rows(man)
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise FileFormatError(f"cannot read the dataset manifest: {e}", path=man) from e
-    rows = []
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise FileFormatError(f"manifest lacks columns {missing}; found {header}", path=man)
+    rows, seen = [], {}
     for k, row in enumerate(raw, start=2):
         row = {key: (v or "").strip() for key, v in row.items() if key is not None}
         row["split"] = row["split"].lower()
@@ -44,9 +88,18 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
             raise FileFormatError(f"line {k}: split must be one of {SPLITS}, got {row['split']!r}", path=man)
         if not row["path"]:
             raise FileFormatError(f"line {k}: empty path", path=man)
-        for key in ("path", "mask_path"):
+        case = row["case"]
+        if not case or case in (".", "..") or any(ch in case for ch in "/\\\0"):
+            raise FileFormatError(f"line {k}: case name {case!r} is not a plain name (it names the case's files, "
+                                  "e.g. motion/<case>.csv): no '/', '\\' or empty name", path=man)
+        if case in seen:
+            raise FileFormatError(f"line {k}: case {case!r} is listed twice (lines {seen[case]} and {k}): case "
+                                  "names must be unique", path=man)
+        seen[case] = k
+        for key in ("path",) + PATH_COLUMNS:
             v = row.get(key) or ""
             row[key] = str((data_dir / v).resolve()) if v else None
+        row["pixel_spacing"] = _spacing(row["pixel_spacing"], man, k) if row.get("pixel_spacing") else None
         rows.append(row)
     if not rows:
         raise FileFormatError("manifest lists no sweeps", path=man)

@@ -230,6 +230,7 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         notes.append("tracking unusable, read untracked: " + unusable.removeprefix(f"{p}: "))
     poses = affine = None
     source = None
+    warnings: list[str] = []  # also in report.json's warnings (meta["read_warnings"])
     if chain is not None:
         from_cal = any(e.matrix is not None for e, _ in chain.steps[:1])
         poses, sp, affine = split.poses, split.spacing, split.image_affine
@@ -237,6 +238,13 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         if from_cal and image_to_probe is not None:
             source = "spacing=" if user_sp is not None else file_spacing[1]
         check_agrees(user_sp, sp, "calibration" if from_cal else f"{chain.steps[0][0].name}Transform", p)
+        if (user_sp is None and file_spacing is not None and not is_placeholder_spacing(file_spacing[0], height)
+                and max(abs(sp[0] / file_spacing[0][0] - 1), abs(sp[1] / file_spacing[0][1] - 1)) > 0.01):
+            what = "the calibration" if from_cal else f"{chain.steps[0][0].name}Transform"
+            warnings.append(f"{file_spacing[1]} {file_spacing[0][0]:g} x {file_spacing[0][1]:g} mm disagrees with the "
+                            f"pixel scale of {what}, {sp[0]:.6g} x {sp[1]:.6g} mm, which is used as PLUS uses it; "
+                            "transforms written in mm of the image frame instead of pixels (not PLUS's convention) "
+                            "give this: check the file")
         if cal is not None and not any(e.matrix is not None for e, _ in chain.steps):
             notes.append(f"calibration unused: poses come from {chain.describe()}")
     elif isinstance(cal, DeviceSet):  # it places the image only with the file's per-frame transforms
@@ -281,6 +289,8 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
                                        singular_values=[float(v) for v in split.singular_values])
     if notes:
         meta["note"] = "; ".join(notes)
+    if warnings:
+        meta["read_warnings"] = warnings
     kept = frames if not dropped else frames[keep]  # no 300 MB copy when nothing was dropped
     return Sweep(frames=kept, spacing=sp, poses=poses, timestamps=_timestamps(ff, keep), name=case_name(p),
                  meta=meta, image_affine=affine)

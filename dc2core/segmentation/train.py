@@ -87,9 +87,9 @@ def read_manifest(data_dir: str | Path) -> list[dict]:
 
 
 def _read(row):
-    from ..io import read_sweep
+    from ..io.manifest import read_row_sweep
 
-    sweep = read_sweep(row["path"], masks=row["mask_path"])
+    sweep = read_row_sweep(row, masks=row["mask_path"])
     if sweep.masks is None:
         raise SweepError("the sweep has no masks to train on", path=row["path"])
     return sweep

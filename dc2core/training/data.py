@@ -119,20 +119,19 @@ def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir
     """Read and preprocess the sweeps of ``splits`` listed in the manifest.
 
     Args:
-        reader: ``path -> Sweep`` (default :func:`dc2core.io.read_sweep`).
+        reader: ``path -> Sweep`` (default: the row's sweep read with its manifest columns,
+            :func:`dc2core.io.manifest.read_row_sweep`).
     """
-    if reader is None:
-        from ..io import read_sweep
+    from ..io.manifest import read_row_sweep
 
-        def reader(path):
-            return read_sweep(path, masks=None)  # masks are not used for motion training
     rows = [r for r in read_manifest(data_dir) if r["split"] in splits]
     out = []
     if progress is not None:
         progress.stage("preprocess", total=len(rows))
     for k, row in enumerate(rows):
         try:
-            sweep = reader(row["path"])
+            # masks are not used for motion training
+            sweep = reader(row["path"]) if reader is not None else read_row_sweep(row, masks=None)
             out.append(prepare_case(sweep, cfg, case=row["case"], patient=row["patient"], split=row["split"],
                                     cache_dir=cache_dir))
         except SweepError as e:

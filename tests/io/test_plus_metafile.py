@@ -194,3 +194,19 @@ def test_property_round_trip(tmp_path, t, h, w, sx, sy, params, compress, as_flo
     assert np.array_equal(r.frames, fr)
     np.testing.assert_allclose(r.poses, poses, atol=1e-6)
     np.testing.assert_allclose(r.spacing, (sx, sy), rtol=1e-9)
+
+
+def test_element_spacing_that_disagrees_with_the_transform_scale_is_warned(tmp_path):
+    """Transforms written in mm of the image frame (no pixel scale) with ElementSpacing 0.65: PLUS
+    takes the transform's 1 mm pixels, and so does DC2, but report.json now says the file disagrees."""
+    t = 3
+    poses = np.stack([rigid(k) for k in range(t)])
+    for name, scale, warned in (("mm.mha", (1.0, 1.0), True), ("px.mha", (0.65, 0.65), False)):
+        p = make_mha(tmp_path / name, frames_uint8(t, 160, 20), plus_fields(poses, scale))  # 104 mm deep
+        p.write_bytes(p.read_bytes().replace(b"ElementSpacing = 1 1 1", b"ElementSpacing = 0.65 0.65 1", 1))
+        s = read_sweep(p)
+        assert s.spacing == pytest.approx(scale)
+        w = s.meta.get("read_warnings", [])
+        assert bool(w) == warned
+        if warned:
+            assert "ElementSpacing 0.65 x 0.65 mm disagrees" in w[0] and "1 x 1 mm" in w[0]

@@ -182,3 +182,22 @@ def test_make_batch_mirrors_the_frames_with_their_labels():
     np.testing.assert_array_equal(x0[0, 0], cs[0].frames[1:5] * gain[0, 0] + offset[0, 0])
     x1 = make_batch(cs, items, scale, 4, np.random.default_rng(5), intensity_aug=True, mirror_p=1e-9)[0]
     assert not np.array_equal(x0, x1)   # asking for mirroring draws its coins first
+
+
+def test_motion_training_reads_a_tusrec_scan_through_its_rows_calibration(tmp_path):
+    """`dc2 train`'s loader passes a row's calibration_path to the reader (a TUS-REC scan needs one:
+    it was refused before, with a pointer to a flag `dc2 train` does not have)."""
+    import h5py
+
+    rng = np.random.default_rng(0)
+    with h5py.File(tmp_path / "scan01.h5", "w") as f:
+        f["frames"] = rng.integers(0, 255, size=(12, 40, 48), dtype=np.uint8)
+        tf = np.repeat(np.eye(4)[None], 12, axis=0)
+        tf[:, 2, 3] = 0.3 * np.arange(12)
+        f["tforms"] = tf
+    rows = ["0.3,0,0,0", "0,0.3,0,0", "0,0,1,0", "0,0,0,1"] * 2
+    (tmp_path / "calib_matrix.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "manifest.csv").write_text("case,patient,split,path,calibration_path\n"
+                                           "t,P1,train,scan01.h5,calib_matrix.csv\n")
+    cases = load_cases(tmp_path, tiny_config(), splits=("train",))
+    assert [c.case for c in cases] == ["t"] and len(cases[0].poses) == 12
