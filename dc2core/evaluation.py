@@ -10,6 +10,9 @@ measured (docs/evaluation.md). The metrics themselves are pure functions in
   heuristic or on whether a reader happened to carry a field, so two tools (and two DC2
   versions) measure the same sweep the same way; it is also the pixel set TUS-REC scores.
 - **Anchor**: the estimate is re-anchored at the first tracked pose (:func:`metrics.align_first`).
+- **Frames**: every frame of the sweep, or, where a recording's tracking is invalid in some frames
+  (their images are kept for the estimate, :func:`dc2core.io.read_all_images`), the frames whose
+  tracking is valid: the estimated trajectory subsampled there (``index=``, :func:`motion_at`).
 - **Segmentation grid**: one grid holding the masks posed by both trajectories (only the
   pixels where either mask set is ever set, so the grid is the prostate's box, not the sweep's),
   aligned with the mean frame orientation, at ``voxel_mm`` (default: the mean pixel spacing),
@@ -21,11 +24,44 @@ import numpy as np
 
 from .errors import DC2Error
 
-__all__ = ["DOF", "MAX_EVAL_VOXELS", "evaluate_sweep", "mask_metrics", "common_grid"]
+__all__ = ["DOF", "MAX_EVAL_VOXELS", "evaluate_sweep", "mask_metrics", "common_grid", "tracked_index", "motion_at"]
 
 DOF = ("tx", "ty", "tz", "ax", "ay", "az")
 #: Largest segmentation-comparison grid (voxels) before its spacing is coarsened (64 Mi, 64 MiB as uint8).
 MAX_EVAL_VOXELS = 1 << 26
+
+
+def tracked_index(sweep, truth) -> np.ndarray:
+    """The positions in ``sweep`` of the frames of ``truth``: every frame when ``truth`` is
+    ``sweep``, else ``sweep.meta["tracked_frames"]`` (:func:`dc2core.io.read_all_images`)."""
+    if truth is sweep:
+        return np.arange(sweep.n_frames)
+    idx = np.asarray(sweep.meta.get("tracked_frames", []), dtype=np.int64)
+    if idx.shape != (truth.n_frames,) or (idx.size and (idx[0] < 0 or idx[-1] >= sweep.n_frames
+                                                         or (np.diff(idx) <= 0).any())):
+        raise DC2Error(f"the tracked frames ({truth.n_frames}) are not the sweep's meta['tracked_frames'] "
+                       f"({idx.size} of {sweep.n_frames} frames)")
+    return idx
+
+
+def motion_at(params, index) -> np.ndarray:
+    """(len(index)-1, 6) the motion between the frames ``index`` (increasing) of the trajectory that
+    the (T-1, 6) ``params`` [mm, deg] integrate to: the estimated trajectory subsampled there (a
+    gap across frames left out is the motion composed over them)."""
+    from .geometry import integrate, poses_to_params
+
+    return poses_to_params(integrate(np.asarray(params, dtype=np.float64))[np.asarray(index)])
+
+
+def _frames_at(masks, index):
+    """Per-frame masks (an array, or :class:`~dc2core.segmentation.predict.FrameProbabilities`) at ``index``."""
+    import dataclasses
+
+    if masks is None:
+        return None
+    if hasattr(masks, "small"):
+        return dataclasses.replace(masks, small=masks.small[index])
+    return np.asarray(masks)[index]
 
 
 def common_grid(sweep, trajectories, *, spacing_mm: float, field=None):
@@ -70,14 +106,19 @@ def mask_metrics(sweep, true, pred, *, masks_pred=None, voxel_mm=None, largest_c
 
 
 def evaluate_sweep(sweep, pred_params, *, masks_pred=None, voxel_mm=None, pixel_step: int = 4,
-                   largest_component: bool = False) -> dict:
+                   largest_component: bool = False, index=None) -> dict:
     """Every metric of one tracked sweep given an estimated (T-1, 6) motion [mm, deg].
 
     Args:
         sweep: a tracked :class:`dc2core.sweep.Sweep` (its poses are the truth).
-        pred_params: (T-1, 6) estimated inter-frame motion, mm and degrees.
+        pred_params: (T-1, 6) estimated inter-frame motion, mm and degrees; with ``index``, the
+            (T_all-1, 6) motion of the sweep of every image that ``sweep`` is a subset of.
         masks_pred: per-frame masks posed with the estimate (default ``sweep.masks``: then the
-            Dice measures the motion alone); e.g. the segmentation network's.
+            Dice measures the motion alone); e.g. the segmentation network's (with ``index``, one
+            per image: those at ``index`` are used).
+        index: the positions of ``sweep``'s frames among the images the motion was estimated on
+            (:func:`tracked_index`): the metrics are those of the estimated trajectory subsampled
+            there (:func:`motion_at`), and ``metrics_on`` says so.
         voxel_mm: voxel of the segmentation-comparison grid (default mean pixel spacing).
         pixel_step: pixel subsampling of the TUS-REC GPE/LPE.
         largest_component: keep only the largest component of the estimated labelmap (as the
@@ -94,6 +135,18 @@ def evaluate_sweep(sweep, pred_params, *, masks_pred=None, voxel_mm=None, pixel_
 
     true = sweep.require_poses(why="evaluation")
     pred_params = np.asarray(pred_params, dtype=np.float64)
+    subset = None
+    if index is not None:
+        index = np.asarray(index, dtype=np.int64)
+        n_all = pred_params.shape[0] + 1
+        if index.shape != (sweep.n_frames,) or index.min() < 0 or index.max() >= n_all or (np.diff(index) <= 0).any():
+            raise DC2Error(f"index must give the increasing positions of the {sweep.n_frames} tracked frames among "
+                           f"the {n_all} estimated ones")
+        if index.size < n_all:  # (else index is every frame)
+            subset = (f"the {index.size} of {n_all} frames whose tracking is valid: the estimated trajectory "
+                      "(of every image) subsampled at them")
+            pred_params = motion_at(pred_params, index)
+            masks_pred = _frames_at(masks_pred, index)
     if pred_params.shape != (sweep.n_frames - 1, 6):
         raise DC2Error(f"the estimated motion has shape {pred_params.shape}, expected ({sweep.n_frames - 1}, 6) "
                        f"for {sweep.n_frames} frames")
@@ -104,6 +157,8 @@ def evaluate_sweep(sweep, pred_params, *, masks_pred=None, voxel_mm=None, pixel_
     pred = integrate(pred_params, anchor=true[0])
     true_params = poses_to_params(true)
     row = {"n_frames": sweep.n_frames}
+    if subset is not None:
+        row["metrics_on"] = subset
     row.update(trajectory_metrics(true, pred, spacing=sweep.spacing, frame_shape=sweep.shape))
     row.update(pixel_errors(true, pred, spacing=sweep.spacing, frame_shape=sweep.shape, step=pixel_step))
     corr = motion_correlation(true_params, pred_params)

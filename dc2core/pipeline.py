@@ -76,12 +76,17 @@ def _options(options: Options | None, overrides: dict) -> Options:
     return opts.with_(**overrides) if overrides else opts
 
 
-def _as_sweep(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None):
-    """The sweep (metric spacing checked, its imaging field attached) and the volume's
-    CompoundConfig; ``masks``: "auto" (found beside the input), a path, an array, or None."""
+def _as_sweep(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None, all_images: bool = False):
+    """The sweep (metric spacing checked, its imaging field attached), its tracked frames (the
+    sweep itself, a subset of it, or None) and the volume's CompoundConfig; ``masks``: "auto"
+    (found beside the input), a path, an array, or None."""
     from .io import require_metric_spacing
 
-    sweep = require_metric_spacing(_read(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv))
+    got = _read(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv, all_images=all_images)
+    # the tracked frames: the sweep itself, those whose tracking is valid (the sweep then holds every image), or None
+    sweep, truth = got if isinstance(got, tuple) else (got, got if got.poses is not None else None)
+    same = truth is sweep
+    sweep = require_metric_spacing(sweep)
     base, field, notes = plus_settings_config(opts, sweep.shape)
     if field is not None:  # the PLUS user's clip rectangle / fan: exactly the pixels PLUS pastes
         sweep = sweep.with_(field=field)
@@ -95,7 +100,8 @@ def _as_sweep(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=N
         raise DC2Error(str(e)) from None
     if notes:
         sweep = sweep.with_(meta={**sweep.meta, "plus_settings_notes": notes})
-    return sweep, cfg
+    truth = sweep if same else None if truth is None else truth.with_(field=sweep.field)
+    return sweep, truth, cfg
 
 
 def plus_settings_config(opts: Options, shape):
@@ -126,8 +132,10 @@ def plus_settings_config(opts: Options, shape):
     return base, field, notes
 
 
-def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None) -> Sweep:
-    from .io import read_sweep
+def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None, all_images: bool = False):
+    """The sweep; with ``all_images`` (sensorless work) and a file, (sweep, its tracked frames) as
+    :func:`dc2core.io.read_all_images` gives them."""
+    from .io import read_all_images, read_sweep
 
     if isinstance(sweep_or_path, Sweep):
         if opts.calibration or opts.reference or opts.transforms:
@@ -148,8 +156,8 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None)
         kw["poses_csv"] = poses_csv
     if opts.transforms is not None:
         kw["transforms"] = opts.transforms
-    return read_sweep(sweep_or_path, masks=masks, calibration=opts.calibration, reference=opts.reference,
-                      tracking=tracking, **kw)
+    return (read_all_images if all_images else read_sweep)(
+        sweep_or_path, masks=masks, calibration=opts.calibration, reference=opts.reference, tracking=tracking, **kw)
 
 
 def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, progress):
@@ -216,9 +224,11 @@ def _finish(rec: Reconstruction, sweep, out_dir, clock: _Clock, progress, writer
     return rec
 
 
-def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, tracking: str, why: str, poses_csv=None):
+def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, tracking: str, why: str, poses_csv=None,
+           all_images: bool = False):
     """What both commands do first: the options, an existing output refused before any work, and
-    the sweep read (timed as "read"). Returns (options, sweep, CompoundConfig, clock, progress)."""
+    the sweep read (timed as "read"). Returns (options, sweep, its tracked frames (:func:`_as_sweep`),
+    CompoundConfig, clock, progress)."""
     opts = _options(options, overrides)
     if out_dir is not None:
         from .io.outputs import check_output_dir
@@ -228,10 +238,11 @@ def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, track
     clock = _Clock()
     progress.stage("read")
     t0 = time.perf_counter()
-    sweep, cfg = _as_sweep(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv)
+    sweep, truth, cfg = _as_sweep(sweep_or_path, masks, opts, tracking=tracking, poses_csv=poses_csv,
+                                  all_images=all_images)
     sweep.require_frames(2, why=why)
     clock.stage("read", t0)
-    return opts, sweep, cfg, clock, progress
+    return opts, sweep, truth, cfg, clock, progress
 
 
 def _read_warnings(sweep: Sweep, progress) -> None:
@@ -242,21 +253,29 @@ def _read_warnings(sweep: Sweep, progress) -> None:
 
 
 def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", progress=None,
-                        sweep_angle_deg: float | None = None):
+                        sweep_angle_deg: float | None = None, truth: Sweep | None = None):
     """Sensorless trajectory of ``sweep``: (poses (T, 4, 4) frame_to_world mm, MotionEstimate).
 
     The sweep's tracking (if any) is withheld from the estimator; with ``anchor="first-pose"`` it
     only places the first frame. With ``sweep_angle_deg`` the estimated tilt is scaled so that the
-    sweep turns by that angle (:func:`with_sweep_angle`).
+    sweep turns by that angle (:func:`with_sweep_angle`). ``truth``: the tracked frames of an
+    untracked ``sweep`` (:func:`dc2core.io.read_all_images`); ``"first-pose"`` then places the
+    first of them at its tracked pose.
     """
-    from .geometry import integrate
+    from .evaluation import tracked_index
+    from .geometry import integrate, invert_rigid
 
     sweep.require_frames(2, why="sensorless reconstruction")
-    first = sweep.require_poses(why="--anchor first-pose")[0] if anchor == "first-pose" else np.eye(4)
+    truth = sweep if truth is None else truth
+    first = truth.require_poses(why="--anchor first-pose")[0] if anchor == "first-pose" else np.eye(4)
+    k = int(tracked_index(sweep, truth)[0]) if anchor == "first-pose" and truth is not sweep else 0
     est = estimator.predict(sweep.with_(poses=None), progress=progress)
     if sweep_angle_deg is not None:
         est = with_sweep_angle(est, sweep_angle_deg)
-    return integrate(est.motions, anchor=first), est
+    if k == 0:
+        return integrate(est.motions, anchor=first), est
+    rel = integrate(est.motions)  # the first tracked frame is not frame 0: it takes its tracked pose
+    return first @ invert_rigid(rel[k]) @ rel, est
 
 
 def with_sweep_angle(est, angle_deg: float):
@@ -328,8 +347,10 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     from .estimators import load_estimator
 
     # The tracking is never used for the estimate: a file whose tracking cannot be used is read untracked.
-    opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
-                                               tracking="optional", why="sensorless reconstruction")
+    # Every image is used; a frame whose tracking is invalid is left out of the metrics only.
+    opts, sweep, truth, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
+                                                      tracking="optional", why="sensorless reconstruction",
+                                                      all_images=True)
     _read_warnings(sweep, progress)
 
     t0 = time.perf_counter()
@@ -337,7 +358,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     clock.stage("load_model", t0)
     t0 = time.perf_counter()
     poses, est = estimate_trajectory(sweep, estimator, anchor=opts.anchor, progress=progress,
-                                     sweep_angle_deg=opts.sweep_angle_deg)
+                                     sweep_angle_deg=opts.sweep_angle_deg, truth=truth)
     clock.stage("motion", t0)
     for w in est.warnings:
         progress.message(f"warning: {w}")
@@ -345,7 +366,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     volume, seg = _volume_and_segmentation(sweep, poses, opts, cfg, clock, progress)
     writer = _start_writing(out_dir, opts, volume, seg, coverage=False)
     try:
-        rec = _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts, clock)
+        rec = _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, opts, clock)
     except BaseException as e:
         if writer is not None:
             writer.abort(e)
@@ -353,9 +374,11 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     return _finish(rec, sweep, out_dir, clock, progress, writer, trajectory=True)
 
 
-def _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts: Options, clock: _Clock) -> Reconstruction:
+def _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, opts: Options,
+                       clock: _Clock) -> Reconstruction:
     """The report of a sensorless reconstruction: what estimated the motion, the drift band and,
-    for a tracked input, the paper's metrics against its tracking."""
+    for a tracked input, the paper's metrics against its tracking (``truth``: the tracked frames,
+    :func:`_as_sweep`; all of them, or those whose tracking is valid)."""
     from .report import base_report
 
     description = estimator.describe()
@@ -377,11 +400,15 @@ def _sensorless_report(sweep, poses, est, estimator, volume, seg, cfg, opts: Opt
         report["uncertainty"]["sweep_angle_note"] = (
             "the band is the estimator's without a known angle: with the tilt's total given, the scale error it "
             "allows for is gone, so it overstates the drift")
-    if opts.evaluate and sweep.poses is not None:
-        from .evaluation import evaluate_sweep
+    if opts.evaluate and truth is not None and truth.n_frames < 2:
+        report["warnings"].append(f"no metrics against the tracking: only {truth.n_frames} frame has valid tracking")
+    elif opts.evaluate and truth is not None:
+        from .evaluation import evaluate_sweep, tracked_index
 
         t0 = time.perf_counter()
-        m = evaluate_sweep(sweep, est.params, masks_pred=seg.per_frame, largest_component=seg.source == "predicted")
+        index = None if truth is sweep else tracked_index(sweep, truth)
+        m = evaluate_sweep(truth, est.params, masks_pred=seg.per_frame, largest_component=seg.source == "predicted",
+                           index=index)
         if seg.per_frame is not None and sweep.masks is not None:
             m["segmentation_reference"] = "given masks posed with the tracked trajectory"
             m["segmentation_evaluated"] = f"{seg.source} masks posed with the estimated trajectory"
@@ -408,8 +435,8 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
     if _options(options, overrides).sweep_angle_deg is not None:
         raise DC2Error("sweep_angle_deg is for a sensorless reconstruction (dc2 reconstruct): a tracked sweep's "
                        "rotation is its tracking's")
-    opts, sweep, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
-                                               tracking="require", why="a sweep", poses_csv=poses_csv)
+    opts, sweep, _, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
+                                                  tracking="require", why="a sweep", poses_csv=poses_csv)
     if sweep.poses is None:
         missing = sweep.meta.get("transforms_missing")  # a Slicer sequence: what was looked for, the candidates
         raise SweepError("compound needs tracked poses, and this sweep has no tracking"

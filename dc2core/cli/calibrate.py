@@ -70,7 +70,8 @@ def run(args) -> int:
     from ..errors import DC2Error
     from ..io.outputs import check_new_path
     from ..progress import Progress
-    from ..training.calibrate import calibrate_hybrid, calibration_provenance, check_calibration_sweeps
+    from ..training.calibrate import (calibrate_hybrid, calibration_provenance, calibration_runs,
+                                      check_calibration_sweeps)
 
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -103,12 +104,16 @@ def run(args) -> int:
     sweeps = _read(args.sweeps, args)
     check_calibration_sweeps(sweeps, args.sweeps)
     progress = Progress(args.progress_format)
+    n_files = len(sweeps)
+    # cut where a reader left frames out (INVALID statuses): nothing is fitted across them, and the
+    # drift bands leave a whole sweep out at a time (groups)
+    sweeps, paths, groups, cut = calibration_runs(sweeps, args.sweeps, progress=progress)
     if network:
         from ..runtime import setup_torch
         from ..training.calibrate import finetune_network
 
         setup_torch()
-        prov = calibration_provenance(sweeps, args.sweeps, base=base)
+        prov = calibration_provenance(sweeps, paths, base=base, dropouts=cut)
         finetune_network(base, sweeps, out, epochs=args.epochs, seed=args.seed, lr=args.lr, device=args.device,
                          provenance=prov, progress=progress)
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
@@ -122,12 +127,12 @@ def run(args) -> int:
         # Before the base changes: each fold calibrates a copy of it exactly as below, on the other sweeps.
         lr = args.lr or 3e-4
         band = speckle_drift_band(base_est, sweeps, epochs=args.epochs, lr=lr, seed=args.seed, progress=progress,
-                                  raw=raw)
+                                  raw=raw, groups=groups)
         est, summary = calibrate_speckle(base_est, sweeps, epochs=args.epochs, lr=lr, seed=args.seed,
                                          progress=progress, raw=raw)
         trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
         est.provenance = {**trained, "calibration": {
-            **calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0),
+            **calibration_provenance(sweeps, paths, base=base, seconds=time.perf_counter() - t0, dropouts=cut),
             "fine_tuning": {k: v for k, v in summary.items() if k != "history"}}}
         est.uncertainty = band
         est.save(out)
@@ -143,18 +148,20 @@ def run(args) -> int:
 
         measured = measure_sweeps(sweeps, base_est, progress=progress)
         est = calibrate_hybrid(sweeps, base=base_est, progress=progress, measured=measured)
-        band = hybrid_drift_band(sweeps, base_est, measured=measured, progress=progress)
-        est.provenance = calibration_provenance(sweeps, args.sweeps, base=base, seconds=time.perf_counter() - t0)
+        band = hybrid_drift_band(sweeps, base_est, measured=measured, progress=progress, groups=groups)
+        est.provenance = calibration_provenance(sweeps, paths, base=base, seconds=time.perf_counter() - t0,
+                                                dropouts=cut)
         spec = est.to_dict()
         if band is not None:  # the drift band of report.json's uncertainty and trust (docs/uncertainty.md)
             spec["uncertainty"] = band.to_dict()
         with atomic_file(out, overwrite=args.overwrite) as tmp:
             save_json(spec, tmp)
         what = (f"hybrid estimator (sign {est.sign:+.0f}, {100 * est.sign_agreement:.0f} % of the calibration gaps "
-                "move that way; " + (f"drift band from a leave-one-out over the {len(sweeps)} sweeps)" if band is not None
+                "move that way; " + (f"drift band from a leave-one-out over the {n_files} sweeps)" if band is not None
                                      else "no drift band: it needs 3 or more sweeps)"))
     progress.close()
-    print(f"dc2 calibrate: {out}: {what}, from {len(sweeps)} sweeps ({sum(s.n_frames for s in sweeps)} frames, "
+    runs = f" cut into {len(sweeps)} runs between frames left out" if cut else ""
+    print(f"dc2 calibrate: {out}: {what}, from {n_files} sweeps{runs} ({sum(s.n_frames for s in sweeps)} frames, "
           f"{sweeps[0].shape[0]}x{sweeps[0].shape[1]} at {sweeps[0].spacing[0]:.4g} x {sweeps[0].spacing[1]:.4g} mm) "
           f"in {time.perf_counter() - t0:.0f} s")
     print(_lever_note(sweeps))

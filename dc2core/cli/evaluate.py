@@ -75,6 +75,18 @@ def load_case(row: dict):
     return sweep
 
 
+def load_eval_case(row: dict):
+    """(sweep, tracked frames) of one test row: every image, for the estimate, and the frames whose
+    tracking is valid, to score it on (:func:`dc2core.io.read_all_images`; the same sweep when every
+    frame's tracking is valid)."""
+    from ..io import read_all_images
+
+    sweep, truth = read_all_images(row["path"], masks=row["mask_path"] if row.get("mask_path") else "auto",
+                                   tracking="require")
+    (truth or sweep).require_poses(why="evaluation")
+    return sweep, truth
+
+
 def split_rows(rows: list[dict], split: str, data_dir) -> list[dict]:
     from ..errors import DC2Error
 
@@ -97,9 +109,11 @@ def make_estimator(args, train_rows, progress, stage_dir):
         return est, est.describe()
     progress.stage("fit estimator", len(train_rows))
 
-    def sweeps():  # one sweep in memory at a time
+    from ..training.data import split_at_dropouts
+
+    def sweeps():  # one sweep in memory at a time; cut where frames were left out (no gap spans them)
         for k, r in enumerate(train_rows):
-            yield load_case(r)
+            yield from split_at_dropouts(load_case(r), 2)[0]
             progress.update(k + 1, len(train_rows))
 
     est = fit_estimator(args.method, sweeps())
@@ -205,7 +219,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..errors import DC2Error
-    from ..evaluation import evaluate_sweep
+    from ..evaluation import evaluate_sweep, motion_at, tracked_index
     from ..geometry import poses_to_params
     from ..uncertainty import find_drift_model, fit_drift_model, propagate
     from ..io.outputs import OutputDir
@@ -232,22 +246,29 @@ def run(args) -> int:
         results, drift_cases = [], []
         progress.stage("evaluate", len(test_rows))
         for k, r in enumerate(test_rows):
-            sweep = load_case(r)
-            sweep = sweep.with_(name=r["case"])
-            estimate = estimator.predict(sweep.with_(poses=None))
+            sweep, truth = load_eval_case(r)
+            sweep, truth = sweep.with_(name=r["case"]), (None if truth is sweep else truth.with_(name=r["case"]))
+            index = None if truth is None else tracked_index(sweep, truth)  # frames with valid tracking
+            truth = truth or sweep
+            estimate = estimator.predict(sweep.with_(poses=None))  # every image
             pred = estimate.params
             row = {"case": r["case"], "patient": r["patient"],
-                   **evaluate_sweep(sweep, pred, voxel_mm=args.voxel, pixel_step=args.pixel_step)}
+                   **evaluate_sweep(truth, pred, voxel_mm=args.voxel, pixel_step=args.pixel_step, index=index)}
+            for w in sweep.meta.get("read_warnings", []):  # e.g. frames whose tracking is INVALID
+                progress.message(f"warning: {r['case']}: {w}")
+            if sweep.meta.get("read_warnings"):
+                row["read_warnings"] = "; ".join(sweep.meta["read_warnings"])
             band = find_drift_model(estimator, estimate, sweep.spacing)  # a blend's: of the members it used here
             if band is not None:  # the estimator's own drift band, and whether it held here
                 p90 = propagate(pred, band, frame_shape=sweep.shape, spacing=sweep.spacing).final_drift_mm_p90
                 row["final_drift_mm_p90"] = p90
                 row["drift_within_band"] = float(row["final_drift_centre_mm"] <= p90)
             results.append(row)
-            drift_cases.append((poses_to_params(sweep.poses), pred, sweep.shape, sweep.spacing))
-            _write_motion(stage / "motion" / f"{r['case']}.csv", poses_to_params(sweep.poses), pred)
+            scored = pred if index is None else motion_at(pred, index)  # the estimate at the tracked frames
+            drift_cases.append((poses_to_params(truth.poses), scored, truth.shape, truth.spacing))
+            _write_motion(stage / "motion" / f"{r['case']}.csv", poses_to_params(truth.poses), scored)
             if not args.no_plots:
-                _plot_case(plots, sweep, pred)
+                _plot_case(plots, truth, scored)
             progress.update(k + 1, len(test_rows), case=r["case"])
         progress.close()
         summary = summarize(results)

@@ -52,6 +52,7 @@ def run(args) -> int:
     from ..io.outputs import check_new_path
     from ..progress import Progress
     from ..runtime import setup_torch
+    from ..training.data import split_sweeps_at_dropouts
     from ..training.speckle import train_speckle
 
     out = Path(args.out)
@@ -63,9 +64,12 @@ def run(args) -> int:
     rows = [r for d in args.data for r in read_manifest(d)]
     setup_torch()
     t0 = time.perf_counter()
-    train = [read_sweep(r["path"], masks=None) for r in rows if r["split"] != "val"]
-    val = [read_sweep(r["path"], masks=None) for r in rows if r["split"] == "val"]
     prog = Progress(args.progress_format)
+    # cut where the reader left frames out (INVALID statuses): no frame pair spans them
+    train, _, cut_train = split_sweeps_at_dropouts(
+        [read_sweep(r["path"], masks=None) for r in rows if r["split"] != "val"], 2, progress=prog)
+    val, _, cut_val = split_sweeps_at_dropouts(
+        [read_sweep(r["path"], masks=None) for r in rows if r["split"] == "val"], 2, progress=prog)
 
     def log(row):
         if args.progress_format != "none":
@@ -85,6 +89,7 @@ def run(args) -> int:
                       "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_description(),
                       "data": [str(Path(d).resolve()) for d in args.data], "train_sweeps": len(train),
                       "val_sweeps": len(val), "training": summary,
+                      **({"dropouts": {"train": cut_train, "val": cut_val}} if cut_train or cut_val else {}),
                       "pixel_spacing_mm_range": [float(min(s.spacing[0] for s in train)),
                                                  float(max(s.spacing[0] for s in train))]}
     est.save(out)  # replaces an existing MODEL (checked above) only once the new one is written

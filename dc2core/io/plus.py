@@ -24,6 +24,7 @@ from ..sweep import Sweep
 from . import metafile
 from ._common import case_name, check_spacing, to_gray
 from .calibration import Calibration, DeviceSet, as_calibration
+from .dropout import dropout_meta
 from .plus_chain import chain_ok, chain_poses, choose_chain
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
@@ -194,7 +195,8 @@ def _tracking(ff, cal, image_ok, reference, p):
 
 
 def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spacing=None, spacing=None,
-               image_to_probe=None, calibration=None, reference=None, tracking: str = "require") -> Sweep:
+               image_to_probe=None, calibration=None, reference=None, tracking: str = "require",
+               invalid_tracking: str = "drop") -> Sweep:
     """A :class:`Sweep` from a PLUS header (per-frame fields) and its (T, H, W) MF frames.
 
     Args:
@@ -203,7 +205,8 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         fmt: ``meta["format"]``.
         file_spacing: ((sx, sy), field name) the file's own spacing (ElementSpacing, space
             directions), or None. PLUS ignores it: it is used only when nothing better exists.
-        spacing, image_to_probe, calibration, reference, tracking: as :func:`read_plus_sweep`.
+        spacing, image_to_probe, calibration, reference, tracking, invalid_tracking: as
+            :func:`read_plus_sweep`.
     """
     p = h.path
     t, height = frames.shape[0], frames.shape[1]
@@ -223,8 +226,11 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         if tracking == "require":
             raise
         unusable = str(e)
-    ok = image_ok if chain is None else image_ok & chain_ok(chain, ff.fields)
-    keep = np.flatnonzero(ok)
+    track_ok = np.ones(t, bool) if chain is None else chain_ok(chain, ff.fields)
+    keep, drop_meta, drop_warnings = dropout_meta(
+        t, image_ok, track_ok, invalid_tracking=invalid_tracking,
+        tracking_what="" if chain is None else ", ".join(chain.frame_names))
+    untracked_kept = "tracked_frames" in drop_meta  # frames with invalid tracking kept: the sweep is untracked
     notes = [] if chain is None else list(chain.notes)
     if unusable is not None:
         notes.append("tracking unusable, read untracked: " + unusable.removeprefix(f"{p}: "))
@@ -267,21 +273,19 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
                          "spacing=(sx, sy) mm or calibration=", path=p)
     from_file = source == (file_spacing[1] if file_spacing else None)
     placeholder = placeholder_note(sp, source, height) if from_file else None
-    dropped = [int(k) for k in np.flatnonzero(~ok)]
-    if dropped:
-        why = [n for n in ("image status",) if (~image_ok).any()]
-        if chain is not None and (~chain_ok(chain, ff.fields)).any():
-            why.append("transform status (" + ", ".join(chain.frame_names) + ")")
-        notes.append(f"dropped {len(dropped)} frame(s) whose {' or '.join(why)} is not OK, as PLUS's "
-                     "VolumeReconstructor skips them")
+    dropped = drop_meta["dropped_frames"]
+    notes += drop_warnings
     if placeholder:
         notes.append(placeholder)
-    meta = {"source": str(p), "format": fmt, "n_frames_in_file": t, "dropped_frames": dropped,
+    meta = {"source": str(p), "format": fmt, "n_frames_in_file": t, **drop_meta,
             "pose_source": None if chain is None else chain.describe(),
             "world": None if chain is None else chain.world, "orientation": orientation_flips(h)[2],
             "spacing_source": source, "spacing_placeholder": bool(placeholder)}
     if unusable is not None:
         meta["tracking_unusable"] = unusable
+    warnings += drop_warnings
+    if untracked_kept:  # the chain still gave the pixel scale and the image affine
+        poses = None
     if cal is not None:
         meta["calibration"] = cal.summary(frames.shape[1:])
         if isinstance(cal, DeviceSet):  # how far from rigid the chain's image side (with the file's link) is
@@ -297,7 +301,7 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
 
 
 def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, calibration=None,
-                    reference=None, tracking: str = "require") -> Sweep:
+                    reference=None, tracking: str = "require", invalid_tracking: str = "drop") -> Sweep:
     """Read a PLUS sequence metafile into a :class:`Sweep` (no masks; see :func:`dc2core.io.read_sweep`).
 
     Args:
@@ -317,12 +321,19 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, cali
         tracking: "require" (default: a file whose tracking cannot be used, e.g. ProbeToTracker
             without a calibration, is refused), "optional" (read it untracked;
             ``meta["tracking_unusable"]`` says why) or "ignore" (never read poses).
+        invalid_tracking: a frame whose image is OK but whose chain's transform status is not:
+            "drop" (default: left out, image too, as PLUS's VolumeReconstructor skips it) or
+            "keep" (kept; the sweep is then untracked and ``meta["tracked_frames"]`` lists the
+            frames whose tracking is valid: what :func:`dc2core.io.dropout.read_all_images` uses).
 
     Returns:
         Sweep with frames (T, H, W) in MF orientation, rigid poses (T, 4, 4) frame_to_world (mm,
         world = ``meta["world"]``), ``image_affine`` when the chain is not rigid, timestamps (s).
         Frames whose image status or whose chain's transform statuses are not OK are dropped, as
-        PLUS skips them; their file indices are in ``meta["dropped_frames"]``.
+        PLUS skips them; their file indices are in ``meta["dropped_frames"]``, by reason in
+        ``meta["image_invalid_frames"]`` / ``meta["tracking_invalid_frames"]``, the file index of each
+        frame kept in ``meta["kept_frames"]``, and ``meta["read_warnings"]`` says so
+        (:mod:`dc2core.io.dropout`).
         ``meta["spacing_placeholder"]`` is True when the spacing is the file's own and looks like
         a placeholder (see :func:`dc2core.io.require_metric_spacing`).
     """
@@ -331,4 +342,4 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, cali
     es = _element_spacing(h)
     return plus_sweep(h, frames, fmt="plus-metafile", file_spacing=None if es is None else (es, "ElementSpacing"),
                       spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
-                      tracking=tracking)
+                      tracking=tracking, invalid_tracking=invalid_tracking)

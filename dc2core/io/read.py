@@ -216,7 +216,8 @@ def to_bmode_scale(sweep: Sweep) -> Sweep:
 
 
 def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibration=None,
-               poses_csv=None, transforms=None, reference=None, tracking: str = "require") -> Sweep:
+               poses_csv=None, transforms=None, reference=None, tracking: str = "require",
+               invalid_tracking: str = "drop") -> Sweep:
     """Read a sweep from any supported format.
 
     Args:
@@ -243,6 +244,10 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             ProbeToTracker without a calibration, is refused), "optional" (read it untracked,
             ``meta["tracking_unusable"]`` says why: what sensorless reconstruction wants) or
             "ignore" (never read poses).
+        invalid_tracking: PLUS files and Slicer sequences: a frame whose image is OK but whose
+            tracking status is not: "drop" (default: left out, image too, as PLUS does) or "keep"
+            (kept, and the sweep returned untracked with ``meta["tracked_frames"]``; see
+            :mod:`dc2core.io.dropout` and its :func:`~dc2core.io.dropout.read_all_images`).
 
     Returns:
         Sweep with ``meta["source"]`` and ``meta["format"]``; frames on the 0..255 scale
@@ -261,7 +266,7 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
                          "own tracking (or pass poses_csv=)", path=p)
     if fmt in ("plus-metafile", "plus-nrrd"):
         kw = dict(spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
-                  tracking=tracking)
+                  tracking=tracking, invalid_tracking=invalid_tracking)
         if fmt == "plus-metafile":
             from .plus import read_plus_sweep
 
@@ -274,7 +279,7 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
         from .slicer_seq import read_slicer_sweep
 
         sweep = read_slicer_sweep(p, transforms=transforms, spacing=spacing, calibration=calibration,
-                                  tracking=tracking)
+                                  tracking=tracking, invalid_tracking=invalid_tracking)
     elif fmt == "nifti":
         from .nifti import read_nifti_sweep
 

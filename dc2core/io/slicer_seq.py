@@ -37,6 +37,7 @@ from ..sweep import Sweep
 from . import metafile
 from ._common import SCALE_TOLERANCE, case_name, check_spacing, parse_numbers, split_pixel_affine, to_gray
 from .calibration import as_calibration
+from .dropout import dropout_meta
 from .plus import TRACKING, check_agrees, frame_fields, is_placeholder_spacing, placeholder_note
 from .plus_chain import split_transform_name, status_ok
 
@@ -350,7 +351,7 @@ def _scaled(sp, geo_sp) -> bool:
 
 
 def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibration=None,
-                      tracking: str = "require") -> Sweep:
+                      tracking: str = "require", invalid_tracking: str = "drop") -> Sweep:
     """Read a Slicer ``.seq.nrrd`` image sequence (+ transform sequence) into a :class:`Sweep`.
 
     Args:
@@ -367,6 +368,8 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
         tracking: as for :func:`dc2core.io.plus.read_plus_sweep`: "require", "optional" (a transform
             sequence found beside the image that cannot be used is not: the sweep is read untracked,
             ``meta["tracking_unusable"]`` says why; one named by ``transforms=`` is refused) or "ignore".
+        invalid_tracking: "drop" (default) or "keep": a frame whose transform status is not OK, as
+            for :func:`dc2core.io.plus.read_plus_sweep` (:mod:`dc2core.io.dropout`).
 
     Returns:
         Sweep with ``meta["spacing_source"]`` and ``meta["spacing_placeholder"]`` set as the PLUS
@@ -425,14 +428,19 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
             notes.append("tracking unusable, read untracked: " + unusable.removeprefix(f"{p}: "))
         else:
             ts = ts if ts is not None else ts_t
-            dropped = [int(k) for k in np.setdiff1d(np.arange(t), keep)]
-            meta.update({"transforms": str(tp), "world": "LPS", "dropped_frames": dropped,
+            valid = np.zeros(t, bool)
+            valid[keep] = True
+            keep, drop_meta, drop_warnings = dropout_meta(t, np.ones(t, bool), valid, tracking_what=name,
+                                                          invalid_tracking=invalid_tracking)
+            meta.update({"transforms": str(tp), "world": "LPS", **drop_meta,
                          "pose_source": name if cal is None else f"{cal.from_frame}To{cal.to_frame}[calibration] + "
                                                                  f"{name}"})
-            if dropped:
-                notes.append(f"dropped {len(dropped)} frame(s) whose {name}TransformStatus is not OK")
+            notes += drop_warnings
+            warnings += drop_warnings
     if split is not None:
         poses, sp, affine, scaled = split.poses, split.spacing, split.image_affine, _scaled(split.spacing, geo_sp)
+        if "tracked_frames" in meta:  # frames with invalid tracking kept: the sweep is untracked
+            poses = None
     elif cal is not None:  # untracked: the calibration (on the image geometry) gives the pixel scale only
         c = split_pixel_affine((f4 @ mid @ f4 @ p2s)[None], [f"{cal.from_frame}To{cal.to_frame} calibration"],
                                path=p)

@@ -2,6 +2,8 @@
 
 - :func:`check_calibration_sweeps`: the sweeps are tracked, long enough, and of one frame size
   and pixel spacing (else a :class:`~dc2core.errors.SweepError` naming the file).
+- :func:`calibration_runs`: the sweeps cut where their reader left frames out (INVALID statuses),
+  so that nothing is fitted across them; the drift bands leave a whole sweep out at a time.
 - :func:`calibration_provenance`: what a calibrated model records about its sweeps (files,
   frames, frame size, pixel spacing, probe settings where the files say them).
 - :func:`calibrate_hybrid`: fit the :class:`~dc2core.estimators.hybrid.HybridEstimator`.
@@ -18,8 +20,8 @@ import numpy as np
 
 from ..errors import DC2Error, SweepError
 
-__all__ = ["MIN_FRAMES", "MAX_SWEEPS", "check_calibration_sweeps", "calibration_provenance", "calibrate_hybrid",
-           "finetune_network"]
+__all__ = ["MIN_FRAMES", "MAX_SWEEPS", "check_calibration_sweeps", "calibration_runs", "calibration_provenance",
+           "calibrate_hybrid", "finetune_network"]
 
 #: Fewest frames a calibration sweep must have (a few gaps say nothing about a probe's speckle).
 MIN_FRAMES = 10
@@ -54,6 +56,25 @@ def check_calibration_sweeps(sweeps, paths) -> None:
             raise SweepError(f"pixel spacing is {tuple(round(float(v), 6) for v in s.spacing)} mm, but {first_path} "
                              f"has {tuple(round(float(v), 6) for v in first.spacing)} mm: calibrate one probe "
                              "setting at a time", path=src)
+
+
+def calibration_runs(sweeps, paths, *, progress=None):
+    """The checked calibration sweeps cut where their reader left frames out
+    (:func:`dc2core.training.data.split_at_dropouts`; runs shorter than :data:`MIN_FRAMES` are
+    skipped): (runs, the path of each, the index of each one's sweep, dropout summary or None).
+
+    Raises:
+        SweepError: a sweep with no run of :data:`MIN_FRAMES` consecutive frames.
+    """
+    from .data import dropout_message, split_sweeps_at_dropouts
+
+    runs, group, cut = split_sweeps_at_dropouts(sweeps, MIN_FRAMES, progress=progress)
+    for k, s in enumerate(sweeps):
+        if k not in group:
+            info = next(i for i in cut["per_sweep"] if i["case"] == s.name)
+            raise SweepError(f"has no run of {MIN_FRAMES} consecutive frames to calibrate on ({dropout_message(info)})",
+                             path=_source(s, paths[k]))
+    return runs, [paths[g] for g in group], group, cut
 
 
 def _probe_settings(sweep, path) -> dict | None:
@@ -97,10 +118,11 @@ def sweep_tilt_lever(sweep):
     return round(v, 2) if np.isfinite(v) else None
 
 
-def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = None) -> dict:
+def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = None, dropouts=None) -> dict:
     """What a calibrated model records: sweeps, frame size, pixel spacing, probe settings, and each
     sweep's tracked tilt lever (``tilt_lever_mm``: the out-of-plane estimate splits tZ and αX as these
-    sweeps do, docs/evaluation.md)."""
+    sweeps do, docs/evaluation.md). ``dropouts``: :func:`calibration_runs`' summary, when sweeps were
+    cut (``sweeps`` are then the runs)."""
     from .. import __version__
     from ..checkpoint import machine_description
 
@@ -119,6 +141,7 @@ def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = 
         "probe": _common_probe(probes),
         "tilt_lever_mm": [sweep_tilt_lever(s) for s in sweeps],
         **({"seconds": round(seconds, 1)} if seconds is not None else {}),
+        **({"dropouts": dropouts} if dropouts else {}),
     }
 
 
@@ -151,28 +174,39 @@ def measure_sweeps(sweeps, base=None, *, progress=None) -> list:
     return out
 
 
-def hybrid_drift_band(sweeps, base=None, *, measured, progress=None):
+def _groups(sweeps, groups) -> list:
+    return list(range(len(sweeps))) if groups is None else list(groups)
+
+
+def _left_out(n_runs: int, groups) -> str:
+    n = len(set(groups))
+    return f"the {n} sweeps" if n == n_runs else f"the {n} sweeps ({n_runs} runs between frames left out)"
+
+
+def hybrid_drift_band(sweeps, base=None, *, measured, progress=None, groups=None):
     """The drift band of a hybrid calibrated on ``sweeps``, measured leave-one-out: each sweep is
     estimated by a hybrid calibrated on the others (``measured``: :func:`measure_sweeps` of the
     sweeps, reused), and :func:`dc2core.uncertainty.fit_drift_model` calibrates the band on those
-    estimates. None for fewer than 3 sweeps (no spread to measure)."""
+    estimates. None for fewer than 3 sweeps (no spread to measure). ``groups``: the sweep each of
+    ``sweeps`` is a run of (:func:`calibration_runs`): a whole sweep is left out at a time."""
     from ..estimators.classical import training_params
     from ..uncertainty import fit_drift_model
 
-    if len(sweeps) < 3:
+    groups = _groups(sweeps, groups)
+    if len(set(groups)) < 3:
         return None
     meas = list(measured)
     if progress is not None:
         progress.stage("drift band", total=len(sweeps))
     cases = []
     for i, s in enumerate(sweeps):
-        others = [j for j in range(len(sweeps)) if j != i]
+        others = [j for j in range(len(sweeps)) if groups[j] != groups[i]]
         h = _hybrid_like(base).fit([sweeps[j] for j in others], measured=[meas[j] for j in others])
         pred = h.predict(s.with_(poses=None), measured=meas[i]).params
         cases.append((training_params(s), pred, s.shape, s.spacing))
         if progress is not None:
             progress.update(i + 1, len(sweeps))
-    return fit_drift_model(cases, calibrated_on=f"leave-one-out over the {len(sweeps)} sweeps of dc2 calibrate")
+    return fit_drift_model(cases, calibrated_on=f"leave-one-out over {_left_out(len(sweeps), groups)} of dc2 calibrate")
 
 
 def _hybrid_like(base=None):

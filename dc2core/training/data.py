@@ -15,6 +15,12 @@ centre column, so its gaps are ``X M_j X`` (proper rigid motions again), and its
 are computed exactly from them too.
 Network targets are ``label / label_scale`` with ``label_scale`` the per-DOF RMS of the
 training labels (stored in the checkpoint).
+
+Frames a reader left out (an INVALID image or tracking status, :mod:`dc2core.io.dropout`): a
+sweep is cut there into runs of consecutive file frames (:func:`split_at_dropouts`), each run a
+case of its own, so no segment and no gap label spans a frame that is not there; runs too short
+for one segment are skipped, and the counts go to the log and to the model's ``training_data``
+(``dropouts``). ``dc2 train-speckle`` and ``dc2 calibrate`` cut their sweeps the same way.
 """
 from __future__ import annotations
 
@@ -55,6 +61,7 @@ class CaseData:
     geometry: object
     mir_labels: np.ndarray | None = None
     mir_rev_labels: np.ndarray | None = None
+    dropout: dict | None = None  # the source sweep's :func:`split_at_dropouts` info, when it was cut
 
     @property
     def n_segments(self) -> int:
@@ -115,8 +122,80 @@ def prepare_case(sweep, cfg, *, case: str, patient: str = "", split: str = "trai
                     labels=fwd, rev_labels=rev, geometry=geom, mir_labels=mfwd, mir_rev_labels=mrev)
 
 
+def split_at_dropouts(sweep, min_frames: int, *, name: str | None = None):
+    """``sweep`` cut where its reader left file frames out (:func:`dc2core.io.dropout.consecutive_runs`).
+
+    Returns:
+        (runs, info): the runs of at least ``min_frames`` consecutive file frames, each a
+        :meth:`~dc2core.sweep.Sweep.subset` named ``<name>_f<first>-<last>`` (file frame numbers);
+        ``info`` None when nothing was left out (then ``runs`` is ``[sweep]`` itself, whatever its
+        length), else a dict: ``case``, ``frames_in_file``, ``frames_left_out``, ``runs`` and
+        ``runs_skipped`` ([first, last] file frames), ``frames_in_skipped_runs``, ``min_frames``.
+    """
+    from ..io.dropout import consecutive_runs, file_frames
+
+    name = name or sweep.name
+    parts = consecutive_runs(sweep)
+    if len(parts) == 1:
+        return [sweep], None
+    f = file_frames(sweep)
+    runs, used, skipped = [], [], []
+    for idx in parts:
+        span = [int(f[idx[0]]), int(f[idx[-1]])]
+        if idx.size < min_frames:
+            skipped.append(span)
+            continue
+        used.append(span)
+        runs.append(sweep.subset(idx).with_(name=f"{name}_f{span[0]}-{span[1]}",
+                                            meta={**sweep.meta, "kept_frames": [int(k) for k in f[idx]],
+                                                  "run_of_file_frames": span}))
+    n_file = int(sweep.meta.get("n_frames_in_file", f[-1] + 1))
+    info = {"case": str(name), "frames_in_file": n_file, "frames_left_out": int(n_file - sweep.n_frames),
+            "runs": used, "runs_skipped": skipped,
+            "frames_in_skipped_runs": int(sum(b - a + 1 for a, b in skipped)), "min_frames": int(min_frames)}
+    return runs, info
+
+
+def dropout_message(info: dict) -> str:
+    """One line for the log about a sweep :func:`split_at_dropouts` cut."""
+    spans = lambda v: ", ".join(f"{a}-{b}" for a, b in v) or "none"  # noqa: E731
+    return (f"{info['case']}: {info['frames_left_out']} of {info['frames_in_file']} frames left out by the reader "
+            f"(INVALID status): cut into runs of consecutive frames, so no segment or gap spans them; runs used "
+            f"(file frames): {spans(info['runs'])}; skipped, shorter than {info['min_frames']} frames: "
+            f"{spans(info['runs_skipped'])}")
+
+
+def dropout_summary(infos) -> dict | None:
+    """The totals of :func:`split_at_dropouts` infos (one per cut sweep) for a model's provenance."""
+    infos = [i for i in infos if i]
+    if not infos:
+        return None
+    return {"sweeps_cut": len(infos), "frames_left_out": sum(i["frames_left_out"] for i in infos),
+            "runs_used": sum(len(i["runs"]) for i in infos), "runs_skipped": sum(len(i["runs_skipped"]) for i in infos),
+            "frames_in_skipped_runs": sum(i["frames_in_skipped_runs"] for i in infos),
+            "min_run_frames": max(i["min_frames"] for i in infos), "per_sweep": infos}
+
+
+def split_sweeps_at_dropouts(sweeps, min_frames: int, *, progress=None):
+    """:func:`split_at_dropouts` of each sweep: (runs, index of each run's sweep, :func:`dropout_summary`);
+    each cut sweep is said once to ``progress`` (its ``message``)."""
+    runs, group, infos = [], [], []
+    for k, s in enumerate(sweeps):
+        r, info = split_at_dropouts(s, min_frames)
+        runs += r
+        group += [k] * len(r)
+        if info is not None:
+            infos.append(info)
+            if progress is not None:
+                progress.message(dropout_message(info))
+    return runs, group, dropout_summary(infos)
+
+
 def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir=None, progress=None) -> list[CaseData]:
     """Read and preprocess the sweeps of ``splits`` listed in the manifest.
+
+    A sweep whose reader left frames out is cut into runs of consecutive frames
+    (:func:`split_at_dropouts`): each run of at least N+1 frames is a case ``<case>_f<first>-<last>``.
 
     Args:
         reader: ``path -> Sweep`` (default: the row's sweep read with its manifest columns,
@@ -132,8 +211,18 @@ def load_cases(data_dir, cfg, *, splits=("train", "val"), reader=None, cache_dir
         try:
             # masks are not used for motion training
             sweep = reader(row["path"]) if reader is not None else read_row_sweep(row, masks=None)
-            out.append(prepare_case(sweep, cfg, case=row["case"], patient=row["patient"], split=row["split"],
-                                    cache_dir=cache_dir))
+            n = cfg.model.n_frames
+            runs, info = split_at_dropouts(sweep, n + 1, name=row["case"])
+            if info is not None:
+                msg = dropout_message(info)
+                if progress is not None:
+                    progress.message(msg)
+                if not runs:
+                    raise SweepError(f"no run of N+1={n + 1} consecutive frames to train on ({msg})")
+            for run in runs:
+                out.append(prepare_case(run, cfg, case=row["case"] if info is None else run.name,
+                                        patient=row["patient"], split=row["split"], cache_dir=cache_dir))
+                out[-1].dropout = info
         except SweepError as e:
             raise DC2Error(f"case {row['case']}: {e}", path=row["path"]) from e
         if progress is not None:
@@ -162,6 +251,9 @@ def training_data_summary(cases) -> dict:
         out[key] = [float(vals.min()), float(vals.max())]
     out["n_cases"] = len(cases)
     out["n_segments"] = int(sum(c.n_segments for c in cases))
+    infos = {c.dropout["case"]: c.dropout for c in cases if c.dropout}
+    if infos:  # sweeps cut at frames their reader left out (split_at_dropouts)
+        out["dropouts"] = dropout_summary(list(infos.values()))
     return out
 
 

@@ -322,7 +322,7 @@ def band_folds(n: int) -> list[list[int]]:
 
 
 def speckle_drift_band(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed: int = 0, progress=None,
-                       raw: list | None = None):
+                       raw: list | None = None, groups=None):
     """The drift band of ``base`` calibrated on ``sweeps`` by :func:`calibrate_speckle` (with
     ``epochs``, ``lr``, ``seed``), measured by estimating each sweep with a calibration that did
     not see it, and calibrated on those estimates by :func:`dc2core.uncertainty.fit_drift_model`.
@@ -337,17 +337,24 @@ def speckle_drift_band(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed:
       network was not fine-tuned (as before 2026-12-24) described a worse estimator than the one
       it was shipped with: on the abdominal family, 4.0x the mean true drift against 2.6x, at 4
       sweeps (docs/results.md, "Cross-probe"). It costs about one calibration per fold.
+
+    ``groups``: the sweep each of ``sweeps`` is a run of (:func:`dc2core.training.calibrate.calibration_runs`):
+    the folds leave whole sweeps out.
     """
     from ..estimators.classical import training_params
     from ..uncertainty import fit_drift_model
+    from .calibrate import _groups, _left_out
 
-    if len(sweeps) < 3:
+    groups = _groups(sweeps, groups)
+    n_groups = len(set(groups))
+    if n_groups < 3:
         return None
     n = len(sweeps)
     if epochs > 0:
         if raw is not None:
             raise ValueError("raw measurements are those of the base network: they cannot be reused with epochs > 0")
-        folds = band_folds(n)
+        ids = sorted(set(groups))
+        folds = [[i for i in range(n) if groups[i] in {ids[g] for g in fold}] for fold in band_folds(n_groups)]
         cases = [None] * n
         if progress is not None:
             progress.stage("drift band (calibration per fold)", total=len(folds))
@@ -359,8 +366,9 @@ def speckle_drift_band(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed:
                 cases[i] = (training_params(sweeps[i]), pred, sweeps[i].shape, sweeps[i].spacing)
             if progress is not None:
                 progress.update(f + 1, len(folds))
-        how = ("leave-one-out" if len(folds) == n else f"{len(folds)} folds") + \
-            f" over the {n} sweeps of dc2 calibrate (speckle-net, each fold calibrated with {epochs} epochs of fine-tuning)"
+        how = ("leave-one-out" if len(folds) == n_groups else f"{len(folds)} folds") + \
+            f" over {_left_out(n, groups)} of dc2 calibrate (speckle-net, each fold calibrated with {epochs} " \
+            "epochs of fine-tuning)"
         return fit_drift_model(cases, calibrated_on=how)
     if raw is None:
         raw = measure_unscaled(base, sweeps, progress=progress, label="drift band")
@@ -369,10 +377,10 @@ def speckle_drift_band(base, sweeps, *, epochs: int = 0, lr: float = 3e-4, seed:
     cases = []
     for i, s in enumerate(sweeps):
         fold = base.copy()
-        others = [j for j in range(len(sweeps)) if j != i]
+        others = [j for j in range(len(sweeps)) if groups[j] != groups[i]]
         fold.depth_scale = _depth_scale(fold, [sweeps[j] for j in others], [raw[j] for j in others])
         fold.fit_statistics([training_params(sweeps[j]) for j in others], [_rescaled(fold, raw[j]) for j in others])
         pred = fold.predict(s.with_(poses=None), measured=_rescaled(fold, raw[i])).params
         cases.append((training_params(s), pred, s.shape, s.spacing))
-    return fit_drift_model(cases, calibrated_on=f"leave-one-out over the {len(sweeps)} sweeps of dc2 calibrate "
+    return fit_drift_model(cases, calibrated_on=f"leave-one-out over {_left_out(n, groups)} of dc2 calibrate "
                                                 "(speckle-net, depth scale per fold, network not fine-tuned)")

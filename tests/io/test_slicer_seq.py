@@ -84,6 +84,10 @@ def test_invalid_transforms_dropped_and_count_mismatch(tmp_path):
     s = read_sweep(p)
     assert s.n_frames == 3 and s.meta["dropped_frames"] == [2]
     assert np.array_equal(s.frames, FR[[0, 1, 3]])
+    assert s.meta["tracking_invalid_frames"] == [2] and "left out, images too" in s.meta["read_warnings"][-1]
+    k = read_sweep(p, invalid_tracking="keep")  # sensorless work: every image, untracked, the tracked ones listed
+    assert k.poses is None and np.array_equal(k.frames, FR) and k.meta["tracked_frames"] == [0, 1, 3]
+    assert k.spacing == s.spacing and "no valid tracking" in k.meta["read_warnings"][-1]
     _transforms(tmp_path / "c_transforms.seq.mha", poses[:3])
     with pytest.raises(SweepError, match="3 frames, the image sequence has 4"):
         read_sweep(p)
