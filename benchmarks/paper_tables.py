@@ -262,8 +262,8 @@ def calibrate(steps: Steps, data: Path, c: Calibrated) -> Path:
 
 def source_of(steps: Steps, cfg: dict, data: Path, r, device: str) -> list[str]:
     """`dc2 evaluate`'s estimator arguments of a table row (training or calibrating it first)."""
-    if isinstance(r, str):
-        return ["--method", r]
+    if isinstance(r, str):  # Table I's sweeps vary in depth, so in pixel spacing: the hybrid row is fitted across them
+        return ["--method", r, *(["--allow-mixed-settings"] if r == "hybrid" else [])]
     if isinstance(r, Calibrated):
         return ["--model", str(calibrate(steps, data, r))]
     if isinstance(r, Registered):

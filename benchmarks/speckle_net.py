@@ -227,8 +227,10 @@ def main(argv=None) -> int:
     data = make_data(work, args.workers)
     model = Path(args.model) if args.model else work / "speckle-net" / "speckle.json"
     if not model.is_file():
-        dc2("train-speckle", "--data", *(data[n] for n, *_ in TRAIN_SETS), "--out", model, "--epochs", 8,
-            "--max-starts", 30, "--overwrite")
+        # the four folders are made only to train on (the test sweeps are TEST_SET's): their test rows train too,
+        # as they did for the shipped model (dc2 train-speckle before --train-splits trained every row but val)
+        dc2("train-speckle", "--data", *(data[n] for n, *_ in TRAIN_SETS), "--train-splits", "train", "test",
+            "--out", model, "--epochs", 8, "--max-starts", 30, "--overwrite")
     if args.train_only:
         print(model)
         return 0

@@ -338,23 +338,30 @@ def paired_ttest(a, b) -> TTest:
 
 
 def summarize(rows: list[dict], keys=None) -> dict:
-    """Mean, sample standard deviation (ddof=1; 0 for a single value) and count per key.
+    """Mean, sample standard deviation (ddof=1) and count per key, over the rows that have it.
 
     Args:
-        rows: per-case metric dicts.
-        keys: which keys (default every key whose values are numbers).
+        rows: per-case metric dicts; a case may lack a key (no masks: no Dice), a key may be NaN.
+        keys: which keys (default every key whose value is a number in any row, in the order they
+            first appear: the union over the rows, not the first row's keys).
 
     Returns:
-        ``{key: {"mean": m, "std": s, "n": n}}`` over the finite values.
+        ``{key: {"mean": m, "std": s, "n": n}}`` over the finite values of the rows that have the
+        key; ``std`` is None (undefined, ``null`` in JSON) for a single value, ``mean`` and ``std``
+        None for none.
     """
+    def number(v) -> bool:
+        return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
     if keys is None:
-        keys = [k for k in (rows[0] if rows else {}) if isinstance(rows[0][k], (int, float, np.floating, np.integer))
-                and not isinstance(rows[0][k], bool)]
+        keys = []
+        for r in rows:
+            keys += [k for k, v in r.items() if number(v) and k not in keys]
     out = {}
     for k in keys:
-        v = np.array([float(r[k]) for r in rows if k in r], dtype=np.float64)
+        v = np.array([float(r[k]) for r in rows if k in r and number(r[k])], dtype=np.float64)
         v = v[np.isfinite(v)]
-        out[k] = {"mean": float(v.mean()) if v.size else float("nan"),
-                  "std": float(v.std(ddof=1)) if v.size > 1 else (0.0 if v.size else float("nan")),
+        out[k] = {"mean": float(v.mean()) if v.size else None,
+                  "std": float(v.std(ddof=1)) if v.size > 1 else None,
                   "n": int(v.size)}
     return out

@@ -67,7 +67,9 @@ def test_calibrate_writes_a_hybrid_model_with_provenance(sweeps, tmp_path, capsy
     assert main(["calibrate", str(sweeps["ok"][0]), "--out", str(out), "--progress-format", "none"]) == 2
     assert main(["calibrate", str(sweeps["ok"][0]), "--base", str(out), "--out", str(out), "--overwrite",
                  "--progress-format", "none"]) == 0
-    assert json.loads(out.read_text())["provenance"]["base"] == str(out)
+    base_rec = json.loads(out.read_text())["provenance"]["base"]  # the base: resolved path, SHA-256, its provenance
+    assert base_rec["path"] == str(out.resolve()) and len(base_rec["sha256"]) == 64
+    assert base_rec["provenance"]["calibrated_by"] == "dc2 calibrate" and base_rec["provenance"]["n_sweeps"] == 2
     # a new calibration divides by each sweep's correlation floor; a base without it keeps it off
     assert json.loads(out.read_text())["noise_floor"] is True
     base = json.loads(out.read_text())
@@ -152,8 +154,14 @@ def test_finetune_a_network(sweeps, tmp_path):
                  "--progress-format", "none"]) == 0
     m = load_motion_model(out)
     cal = m.provenance["calibration"]
-    assert cal["n_sweeps"] == 2 and cal["frame_size"] == [112, 144] and cal["base"] == str(BUNDLED)
+    assert cal["n_sweeps"] == 2 and cal["frame_size"] == [112, 144] and cal["base"]["path"] == str(BUNDLED.resolve())
     assert m.provenance["epochs"] == 1 and len(m.provenance["train_cases"]) == 2
+    from dc2core.provenance import file_sha256
+
+    # the base network, as dc2 train --init records it: path, SHA-256, its own provenance and ranges
+    init = m.provenance["init"]
+    assert init["path"] == str(BUNDLED.resolve()) and init["sha256"] == file_sha256(BUNDLED) == cal["base"]["sha256"]
+    assert init["provenance"]["train_cases"] == load_motion_model(BUNDLED).provenance["train_cases"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ft.safetensors"]  # the run folder is gone
     est = load_estimator(out)
     assert est.kind == "learned" and est.predict(load_sweep(sweeps["ok"][2])).params.shape == (13, 6)

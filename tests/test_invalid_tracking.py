@@ -148,9 +148,12 @@ def test_cli_reconstruct_warns_once_and_in_the_report(files, tiny_model, tmp_pat
 def test_evaluate_scores_the_tracked_frames_and_fits_within_runs(files, tmp_path, capsys):
     d = tmp_path / "ds"
     d.mkdir()
+    import shutil
+
+    shutil.copy(files["tracking"], d / "tr.igs.mha")  # a copy: the same file as a test case would be refused (leakage)
     (d / "manifest.csv").write_text("case,patient,split,path\n"
                                     f"bad,p1,test,{files['tracking']}\nok,p2,test,{files['ok']}\n"
-                                    f"tr,p3,train,{files['tracking']}\n")
+                                    "tr,p3,train,tr.igs.mha\n")
     out = tmp_path / "ev"
     assert main(["evaluate", "--method", "linear", "--data", str(d), "--out", str(out), "--no-plots",
                  "--progress-format", "none"]) == 0
@@ -210,7 +213,7 @@ def test_calibrate_fits_within_runs_and_records_them(files, tmp_path, capsys):
     assert "mid: 1 of 24 frames left out" in printed.err and "cut into 4 runs" in printed.out
     spec = json.loads(out.read_text())
     prov = spec["provenance"]
-    assert [s["name"] for s in prov["sweeps"]] == ["mid_f0-10", "mid_f12-23", "s6", "s7"]
+    assert [s["name"] for s in prov["sweeps"]] == ["mid", "s6", "s7"]  # the files; the runs under dropouts
     assert prov["n_gaps"] == 10 + 11 + 23 + 23 and prov["dropouts"]["runs_used"] == 2
     assert "leave-one-out over the 3 sweeps (4 runs" in spec["uncertainty"]["calibrated_on"]
     # a sweep with no run of MIN_FRAMES consecutive frames is refused, naming it

@@ -188,7 +188,7 @@ def test_summarize():
     s = summarize(rows)
     assert set(s) == {"x", "y"}
     assert s["x"] == {"mean": 2.0, "std": pytest.approx(np.sqrt(2)), "n": 2}
-    assert s["y"]["n"] == 1 and s["y"]["std"] == 0.0
+    assert s["y"]["n"] == 1 and s["y"]["std"] is None  # one value: the std is undefined, not 0
 
 
 def test_pixel_errors_equal_transforming_every_pixel():

@@ -46,7 +46,8 @@ def test_calibrate_from_the_model_and_reconstruct_with_it(dataset, model, tmp_pa
     assert "fine-tuned for 1 epochs, depth scale" in capsys.readouterr().out
     d = json.loads(out.read_text())
     cal = d["provenance"]["calibration"]
-    assert cal["n_sweeps"] == 2 and cal["base"] == str(model) and cal["fine_tuning"]["epochs"] == 1
+    assert cal["n_sweeps"] == 2 and cal["base"]["path"] == str(model.resolve()) and cal["fine_tuning"]["epochs"] == 1
+    assert cal["base"]["provenance"]["trained_by"] == "dc2 train-speckle"  # the base's own provenance, kept
     assert d["provenance"]["trained_by"] == "dc2 train-speckle"  # what it was trained on is kept
     assert len(d["depth_scale"]) == d["n_depths"] and all(v > 0 for v in d["depth_scale"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.json", "mine.onnx", "mine.safetensors"]
@@ -86,3 +87,38 @@ def test_bad_options_are_refused_with_nothing_written(dataset, model, tmp_path, 
     assert main(["calibrate", s, "--base", str(model), "--out", str(tmp_path / "m.safetensors")]) == 2
     assert "must end in .json" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_train_speckle_leaves_the_test_split_out_and_evaluate_knows_its_cases(dataset, model, tmp_path, capsys):
+    """As dc2 train: split train trains, val validates, test is not read (--train-splits train test
+    for folders made only to train on); the model lists every sweep it read, and dc2 evaluate
+    refuses to score those, also for a model written before (counts only: every row but val)."""
+    from dc2core.io.manifest import read_manifest
+
+    rows = read_manifest(dataset)
+    prov = json.loads(model.read_text())["provenance"]
+    assert prov["train_splits"] == ["train"]
+    assert sorted((c["case"], c["split"], c["path"]) for c in prov["cases"]) == sorted(
+        (r["case"], r["split"], r["path"]) for r in rows if r["split"] in ("train", "val"))
+    assert prov["train_sweeps"] == sum(r["split"] == "train" for r in rows) and "test" in {r["split"] for r in rows}
+    ev = ["evaluate", "--model", str(model), "--data", str(dataset), "--no-plots", "--progress-format", "none"]
+    assert main(ev + ["--out", str(tmp_path / "test")]) == 0  # the test split: never seen
+    assert json.loads((tmp_path / "test" / "summary.json").read_text())["leakage"]["overlap"] == []
+    capsys.readouterr()
+    assert main(ev + ["--split", "val", "--out", str(tmp_path / "no")]) == 2
+    assert "(val)" in capsys.readouterr().err and not (tmp_path / "no").exists()
+    # a model of the old rule records counts only: its folder's test rows were trained on
+    legacy = json.loads(model.read_text())
+    legacy["provenance"] = {k: v for k, v in legacy["provenance"].items() if k not in ("cases", "train_splits")}
+    legacy["weights"] = str(model.with_suffix(".safetensors"))
+    (tmp_path / "legacy.json").write_text(json.dumps(legacy))
+    assert main(["evaluate", "--model", str(tmp_path / "legacy.json"), "--data", str(dataset), "--no-plots",
+                 "--progress-format", "none", "--out", str(tmp_path / "no")]) == 2
+    assert "(train)" in capsys.readouterr().err
+    # --train-splits train test: the log says which splits trained
+    both = tmp_path / "both.json"
+    assert main(["train-speckle", "--data", str(dataset), "--out", str(both), "--epochs", "1", "--max-starts", "2",
+                 "--width", "8", "--train-splits", "train", "test", "--progress-format", "none"]) == 0
+    cap = capsys.readouterr()
+    assert "training on split test+train" in cap.err and "(split test+train)" in cap.out and "left out" not in cap.out
+    assert json.loads(both.read_text())["provenance"]["train_sweeps"] == sum(r["split"] != "val" for r in rows)

@@ -22,7 +22,9 @@ see (leave-one-out, at most 4 folds: with fine-tuning, each fold costs about one
 writes MODEL.json with MODEL.safetensors and MODEL.onnx beside it. With a .safetensors --base:
 fine-tunes that motion network on the sweeps (as dc2 train --init) and writes MODEL.safetensors.
 Either file is an ordinary --model for dc2 reconstruct, dc2 batch and dc2 evaluate, and records in
-its provenance the sweeps, frame size, pixel spacing and probe settings it was calibrated on."""
+its provenance the sweeps, frame size, pixel spacing and probe settings it was calibrated on, and the
+--base file (resolved path, SHA-256 and its own provenance; dc2 evaluate refuses to score the sweeps of
+either without --allow-training-data)."""
 
 
 def configure(p) -> None:
@@ -63,6 +65,12 @@ def _read(paths, args):
             for p, c in zip(paths, csvs)]
 
 
+def _runs(runs, cut) -> dict:
+    """Provenance of sweeps cut where frames were left out: the cut (``dropouts``) and the gaps
+    actually fitted on (``n_gaps``, over the runs); the ``sweeps`` stay the files."""
+    return {"dropouts": cut, "n_gaps": int(sum(s.n_frames - 1 for s in runs))} if cut else {}
+
+
 def run(args) -> int:
     import time
     from pathlib import Path
@@ -70,8 +78,7 @@ def run(args) -> int:
     from ..errors import DC2Error
     from ..io.outputs import check_new_path
     from ..progress import Progress
-    from ..training.calibrate import (calibrate_hybrid, calibration_provenance, calibration_runs,
-                                      check_calibration_sweeps)
+    from ..training.calibrate import calibrate_hybrid, calibration_runs, check_calibration_sweeps
 
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -102,7 +109,7 @@ def run(args) -> int:
     if network and args.epochs < 1:
         raise DC2Error("--epochs must be >= 1 to fine-tune a network")
     sweeps = _read(args.sweeps, args)
-    check_calibration_sweeps(sweeps, args.sweeps)
+    checked = check_calibration_sweeps(sweeps, args.sweeps)  # and what the model records of them
     progress = Progress(args.progress_format)
     n_files = len(sweeps)
     # cut where a reader left frames out (INVALID statuses): nothing is fitted across them, and the
@@ -113,7 +120,7 @@ def run(args) -> int:
         from ..training.calibrate import finetune_network
 
         setup_torch()
-        prov = calibration_provenance(sweeps, paths, base=base, dropouts=cut)
+        prov = {**checked.provenance(base=base), **_runs(sweeps, cut)}
         finetune_network(base, sweeps, out, epochs=args.epochs, seed=args.seed, lr=args.lr, device=args.device,
                          provenance=prov, progress=progress)
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
@@ -132,7 +139,7 @@ def run(args) -> int:
                                          progress=progress, raw=raw)
         trained = {k: v for k, v in est.provenance.items() if k != "calibration"}
         est.provenance = {**trained, "calibration": {
-            **calibration_provenance(sweeps, paths, base=base, seconds=time.perf_counter() - t0, dropouts=cut),
+            **checked.provenance(base=base, seconds=time.perf_counter() - t0), **_runs(sweeps, cut),
             "fine_tuning": {k: v for k, v in summary.items() if k != "history"}}}
         est.uncertainty = band
         est.save(out)
@@ -149,8 +156,7 @@ def run(args) -> int:
         measured = measure_sweeps(sweeps, base_est, progress=progress)
         est = calibrate_hybrid(sweeps, base=base_est, progress=progress, measured=measured)
         band = hybrid_drift_band(sweeps, base_est, measured=measured, progress=progress, groups=groups)
-        est.provenance = calibration_provenance(sweeps, paths, base=base, seconds=time.perf_counter() - t0,
-                                                dropouts=cut)
+        est.provenance = {**checked.provenance(base=base, seconds=time.perf_counter() - t0), **_runs(sweeps, cut)}
         spec = est.to_dict()
         if band is not None:  # the drift band of report.json's uncertainty and trust (docs/uncertainty.md)
             spec["uncertainty"] = band.to_dict()

@@ -12,7 +12,9 @@ DESCRIPTION = """Train a DC2-Net (or ablation / baseline) motion model.
 DATA/manifest.csv lists the sweeps (columns case, patient, split, path; split = train, val
 or test). Validation runs every epoch on the val sweeps (trajectory drift); the run folder
 keeps best.safetensors (lowest validation drift rate), last.safetensors, metrics.csv and
-last.pt for --resume. Under torchrun, training is data-parallel (DDP)."""
+last.pt for --resume. Under torchrun, training is data-parallel (DDP). The models record the
+train and val sweeps (case names and files) and, with --init, the base model (path, SHA-256,
+provenance); their training-range warnings then cover the base's ranges and the new data's."""
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -92,9 +94,14 @@ def run(args) -> int:
     val_cases = [c for c in cases if c.split == "val"]
     if not val_cases:
         progress.message("no split=val sweeps: the best model is chosen by training loss")
+    # Every sweep read, with its file (dc2 evaluate compares them with the cases it scores).
+    from ..io.manifest import read_manifest
+    from ..provenance import manifest_records
+
+    seen = manifest_records([r for r in read_manifest(args.data) if r["split"] in ("train", "val")], args.data)
     trainer = Trainer(cfg, train_cases, val_cases, out, device=args.device, resume=args.resume,
                       init=None if args.resume else args.init, progress=progress,
-                      data_description=str(Path(args.data).resolve()))
+                      data_description=str(Path(args.data).resolve()), extra_provenance={"cases": seen})
     res = trainer.fit()
     progress.close()
     if trainer.rank == 0:

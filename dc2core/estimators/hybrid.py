@@ -335,6 +335,17 @@ class HybridEstimator:
 
     def _probe_warnings(self, sweep) -> list[str]:
         cal = self.provenance.get("pixel_spacing_mm")
+        rng = self.provenance.get("pixel_spacing_mm_range")  # fitted on several (dc2 evaluate --allow-mixed-settings)
+        if not cal and rng and len(rng) == 2:
+            from ..trust import outside_range
+
+            sp = [float(v) for v in sweep.spacing]
+            if outside_range(sp, float(rng[0]), float(rng[1])):
+                return [f"hybrid: pixel spacing {[round(v, 4) for v in sp]} mm is outside the training range "
+                        f"[{float(rng[0]):.4g}, {float(rng[1]):.4g}] mm of the sweeps it was fitted on: the "
+                        "decorrelation curves belong to other probe or depth settings, and the out-of-plane motion "
+                        "may be biased"]
+            return []
         if not cal:
             return []
         if not np.allclose(sweep.spacing, cal, rtol=0.05):

@@ -50,16 +50,19 @@ def _spacing(text: str, man: Path, line: int):
     return (v[0], v[1])
 
 
+def row_read_kwargs(row: dict) -> dict:
+    """The :func:`dc2core.io.read_sweep` keywords a manifest row's optional columns give."""
+    args = {"calibration": row.get("calibration_path"), "transforms": row.get("transforms_path"),
+            "spacing": row.get("pixel_spacing"), "poses_csv": row.get("poses_csv")}
+    return {k: v for k, v in args.items() if v is not None}
+
+
 def read_row_sweep(row: dict, *, masks=None, **kw):
     """:func:`dc2core.io.read_sweep` of one manifest row, with the row's ``calibration_path``,
     ``transforms_path``, ``pixel_spacing`` and ``poses_csv`` (``kw`` adds or overrides)."""
     from .read import read_sweep
 
-    args = {"calibration": row.get("calibration_path"), "transforms": row.get("transforms_path"),
-            "spacing": row.get("pixel_spacing"), "poses_csv": row.get("poses_csv")}
-    args = {k: v for k, v in args.items() if v is not None}
-    args.update(kw)
-    return read_sweep(row["path"], masks=masks, **args)
+    return read_sweep(row["path"], masks=masks, **{**row_read_kwargs(row), **kw})
 
 
 def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:

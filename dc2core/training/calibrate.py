@@ -1,11 +1,14 @@
 """Calibration to the user's probe from a few tracked sweeps (``dc2 calibrate``).
 
 - :func:`check_calibration_sweeps`: the sweeps are tracked, long enough, and of one frame size
-  and pixel spacing (else a :class:`~dc2core.errors.SweepError` naming the file).
+  and pixel spacing (else a :class:`~dc2core.errors.SweepError` naming the file); the checks are
+  those of :class:`CalibrationSweeps`, which ``dc2 evaluate --method hybrid`` applies to its
+  training split.
 - :func:`calibration_runs`: the sweeps cut where their reader left frames out (INVALID statuses),
   so that nothing is fitted across them; the drift bands leave a whole sweep out at a time.
 - :func:`calibration_provenance`: what a calibrated model records about its sweeps (files,
-  frames, frame size, pixel spacing, probe settings where the files say them).
+  frames, frame size, pixel spacing, probe settings where the files say them, the base model's
+  path, SHA-256 and provenance).
 - :func:`calibrate_hybrid`: fit the :class:`~dc2core.estimators.hybrid.HybridEstimator`.
 - :func:`finetune_network`: fine-tune a motion network (``dc2 train --init``'s path) on the sweeps.
 """
@@ -20,7 +23,8 @@ import numpy as np
 
 from ..errors import DC2Error, SweepError
 
-__all__ = ["MIN_FRAMES", "MAX_SWEEPS", "check_calibration_sweeps", "calibration_runs", "calibration_provenance",
+__all__ = ["MIN_FRAMES", "MAX_SWEEPS", "CalibrationSweeps", "check_calibration_sweeps", "calibration_runs",
+           "calibration_provenance",
            "calibrate_hybrid", "finetune_network"]
 
 #: Fewest frames a calibration sweep must have (a few gaps say nothing about a probe's speckle).
@@ -34,28 +38,104 @@ def _source(sweep, fallback) -> str:
     return str(sweep.meta.get("source") or fallback)
 
 
-def check_calibration_sweeps(sweeps, paths) -> None:
-    """Refuse what cannot calibrate one probe: untracked, shorter than :data:`MIN_FRAMES`, or a
-    frame size or pixel spacing different from the first sweep's."""
+#: What a mixed set of sweeps is told to do (dc2 calibrate's words; dc2 evaluate --method hybrid gives its own).
+ONE_SETTING_ADVICE = "calibrate one probe setting at a time"
+
+
+class CalibrationSweeps:
+    """The sweeps of one calibration (or one fit of the hybrid by ``dc2 evaluate --method hybrid``),
+    checked one at a time as they come (:meth:`add`: a :class:`~dc2core.errors.SweepError` naming
+    the file for an untracked sweep, one shorter than :data:`MIN_FRAMES`, or, with ``one_setting``,
+    one whose frame size or pixel spacing differs from the first sweep's), and what a calibrated
+    model records about them (:meth:`provenance`). Only small per-sweep records are kept, so a
+    fit that reads one sweep at a time stays so.
+
+    Args:
+        one_setting: refuse a frame size or pixel spacing other than the first sweep's (what
+            ``dc2 calibrate`` always does); False records their ranges instead.
+        advice: the end of the refusal of a mixed set (what to do instead).
+    """
+
+    def __init__(self, *, one_setting: bool = True, advice: str = ONE_SETTING_ADVICE):
+        self.one_setting, self.advice = one_setting, advice
+        self.records: list[dict] = []
+        self._first = None  # (path, shape, spacing) of the first sweep
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def add(self, sweep, path) -> None:
+        src = _source(sweep, path)
+        if sweep.poses is None:
+            raise SweepError("has no tracking: calibration needs tracked sweeps (a pose per frame)", path=src)
+        if sweep.n_frames < MIN_FRAMES:
+            raise SweepError(f"has {sweep.n_frames} frames; a calibration sweep needs at least {MIN_FRAMES}", path=src)
+        if self._first is None:
+            self._first = (src, tuple(sweep.shape), np.asarray(sweep.spacing, float))
+        first_path, shape, spacing = self._first
+        if self.one_setting and tuple(sweep.shape) != shape:
+            raise SweepError(f"frames are {sweep.shape[0]} x {sweep.shape[1]} pixels, but {first_path} has "
+                             f"{shape[0]} x {shape[1]}: {self.advice}", path=src)
+        if self.one_setting and not np.allclose(sweep.spacing, spacing, rtol=_SPACING_RTOL, atol=0):
+            raise SweepError(f"pixel spacing is {tuple(round(float(v), 6) for v in sweep.spacing)} mm, but "
+                             f"{first_path} has {tuple(round(float(v), 6) for v in spacing)} mm: {self.advice}",
+                             path=src)
+        self.records.append({"path": str(Path(path).resolve()), "name": sweep.name, "frames": sweep.n_frames,
+                             "shape": [int(v) for v in sweep.shape], "spacing": [float(v) for v in sweep.spacing],
+                             "probe": _probe_settings(sweep, path), "tilt_lever_mm": sweep_tilt_lever(sweep)})
+
+    def provenance(self, *, base=None, seconds: float | None = None, calibrated_by: str = "dc2 calibrate") -> dict:
+        """What the calibrated model records: its sweeps (resolved paths, names, frames), the frame
+        size and pixel spacing (with ``one_setting`` off and several of them: ``null``, and their
+        ``frame_sizes`` and ``pixel_spacing_mm_range``), the probe settings where the files state
+        them, each sweep's tracked tilt lever (``tilt_lever_mm``: the out-of-plane estimate splits
+        tZ and αX as these sweeps do, docs/evaluation.md), and the ``base`` model it started from
+        (:func:`dc2core.provenance.model_file_record`: resolved path, SHA-256, its own provenance)."""
+        from .. import __version__
+        from ..checkpoint import machine_description
+        from ..provenance import model_file_record
+
+        recs = self.records
+        if not recs:
+            raise DC2Error("calibration needs at least one tracked sweep, got none")
+        sizes = sorted({tuple(r["shape"]) for r in recs})
+        spacings = np.array([r["spacing"] for r in recs])
+        one_spacing = np.allclose(spacings, spacings[0], rtol=_SPACING_RTOL, atol=0)
+        out = {
+            "calibrated_by": calibrated_by,
+            "dc2_version": __version__,
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "machine": machine_description(),
+            "base": None if base is None else model_file_record(base),
+            "sweeps": [{k: r[k] for k in ("path", "name", "frames")} for r in recs],
+            "n_sweeps": len(recs),
+            "n_gaps": int(sum(r["frames"] - 1 for r in recs)),
+            "frame_size": list(sizes[0]) if len(sizes) == 1 else None,
+            "pixel_spacing_mm": [float(v) for v in spacings[0]] if one_spacing else None,
+            "probe": _common_probe([r["probe"] for r in recs]),
+            "tilt_lever_mm": [r["tilt_lever_mm"] for r in recs],
+            **({"seconds": round(seconds, 1)} if seconds is not None else {}),
+        }
+        if len(sizes) > 1:
+            out["frame_sizes"] = [list(s) for s in sizes]
+        if not one_spacing:
+            out["pixel_spacing_mm_range"] = [float(spacings.min()), float(spacings.max())]
+        return out
+
+
+def check_calibration_sweeps(sweeps, paths) -> CalibrationSweeps:
+    """Refuse what cannot calibrate one probe: no sweep or more than :data:`MAX_SWEEPS`, and
+    (:meth:`CalibrationSweeps.add`) untracked, shorter than :data:`MIN_FRAMES`, or a frame size or
+    pixel spacing different from the first sweep's. Returns the checked :class:`CalibrationSweeps`."""
     if not sweeps:
         raise DC2Error("calibration needs at least one tracked sweep, got none")
     if len(sweeps) > MAX_SWEEPS:
         raise DC2Error(f"calibration takes 1 to {MAX_SWEEPS} tracked sweeps, got {len(sweeps)}; for more, train a "
                        "model (dc2 train)")
-    first, first_path = sweeps[0], _source(sweeps[0], paths[0])
+    checked = CalibrationSweeps()
     for s, p in zip(sweeps, paths):
-        src = _source(s, p)
-        if s.poses is None:
-            raise SweepError("has no tracking: calibration needs tracked sweeps (a pose per frame)", path=src)
-        if s.n_frames < MIN_FRAMES:
-            raise SweepError(f"has {s.n_frames} frames; a calibration sweep needs at least {MIN_FRAMES}", path=src)
-        if s.shape != first.shape:
-            raise SweepError(f"frames are {s.shape[0]} x {s.shape[1]} pixels, but {first_path} has "
-                             f"{first.shape[0]} x {first.shape[1]}: calibrate one probe setting at a time", path=src)
-        if not np.allclose(s.spacing, first.spacing, rtol=_SPACING_RTOL, atol=0):
-            raise SweepError(f"pixel spacing is {tuple(round(float(v), 6) for v in s.spacing)} mm, but {first_path} "
-                             f"has {tuple(round(float(v), 6) for v in first.spacing)} mm: calibrate one probe "
-                             "setting at a time", path=src)
+        checked.add(s, p)
+    return checked
 
 
 def calibration_runs(sweeps, paths, *, progress=None):
@@ -119,30 +199,11 @@ def sweep_tilt_lever(sweep):
 
 
 def calibration_provenance(sweeps, paths, *, base=None, seconds: float | None = None, dropouts=None) -> dict:
-    """What a calibrated model records: sweeps, frame size, pixel spacing, probe settings, and each
-    sweep's tracked tilt lever (``tilt_lever_mm``: the out-of-plane estimate splits tZ and αX as these
-    sweeps do, docs/evaluation.md). ``dropouts``: :func:`calibration_runs`' summary, when sweeps were
-    cut (``sweeps`` are then the runs)."""
-    from .. import __version__
-    from ..checkpoint import machine_description
-
-    probes = [_probe_settings(s, p) for s, p in zip(sweeps, paths)]
-    return {
-        "calibrated_by": "dc2 calibrate",
-        "dc2_version": __version__,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "machine": machine_description(),
-        "base": None if base is None else str(base),
-        "sweeps": [{"path": str(Path(p).resolve()), "name": s.name, "frames": s.n_frames} for s, p in zip(sweeps, paths)],
-        "n_sweeps": len(sweeps),
-        "n_gaps": int(sum(s.n_frames - 1 for s in sweeps)),
-        "frame_size": [int(sweeps[0].shape[0]), int(sweeps[0].shape[1])],
-        "pixel_spacing_mm": [float(v) for v in sweeps[0].spacing],
-        "probe": _common_probe(probes),
-        "tilt_lever_mm": [sweep_tilt_lever(s) for s in sweeps],
-        **({"seconds": round(seconds, 1)} if seconds is not None else {}),
-        **({"dropouts": dropouts} if dropouts else {}),
-    }
+    """What a model calibrated by ``dc2 calibrate`` on ``sweeps`` records
+    (:meth:`CalibrationSweeps.provenance`; the sweeps checked as :func:`check_calibration_sweeps` does).
+    ``dropouts``: :func:`calibration_runs`' summary, when sweeps were cut."""
+    prov = check_calibration_sweeps(sweeps, paths).provenance(base=base, seconds=seconds)
+    return {**prov, **({"dropouts": dropouts} if dropouts else {})}
 
 
 def calibrate_hybrid(sweeps, *, base=None, progress=None, measured=None):

@@ -62,6 +62,41 @@ def _dist_env():
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
 
 
+def init_record(path, meta: dict) -> dict:
+    """What a model fine-tuned from ``path`` (``dc2 train --init``, ``dc2 calibrate --base
+    X.safetensors``) records as ``provenance["init"]``: the file's resolved path, its SHA-256, its
+    own provenance (:func:`dc2core.provenance.model_file_record`, as ``dc2 train-segmentation
+    --init`` records its base) and its ``training_data`` ranges."""
+    from ..provenance import model_file_record
+
+    rec = model_file_record(path, provenance=dict(meta.get("provenance") or {}))
+    rec["training_data"] = dict(meta.get("training_data") or {})
+    return rec
+
+
+def merged_training_data(own: dict, base: dict | None) -> dict:
+    """``training_data`` of a model fine-tuned from one with ``base`` ranges: each geometry range
+    ([min, max] of :func:`~dc2core.training.data.training_data_summary`) the union of the base's and
+    this run's, so its input warnings say "outside the training range" only for a sweep unlike any
+    the weights were trained on (the fine-tuning starts from the base's weights and keeps its
+    preprocessing and label scale). ``n_cases`` and ``n_segments`` stay this run's; ``fine_tuning``
+    keeps this run's own ranges and ``init`` the base's."""
+
+    def is_range(v):
+        return isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
+
+    if not base:
+        return own
+    keys = [k for k in {**base, **own} if is_range(own.get(k)) or is_range(base.get(k))]
+    out = dict(own)
+    for k in keys:
+        rs = [r for r in (own.get(k), base.get(k)) if is_range(r)]
+        out[k] = [float(min(r[0] for r in rs)), float(max(r[1] for r in rs))]
+    out["fine_tuning"] = {k: own[k] for k in keys if is_range(own.get(k))}
+    out["init"] = {k: base[k] for k in keys if is_range(base.get(k))}
+    return out
+
+
 def init_head_bias(net, bias) -> bool:
     """Set the bias of the net's last 6-output linear layer to ``bias`` (6,); False if none."""
     import torch
@@ -86,7 +121,10 @@ class Trainer:
         run_dir: output folder.
         device: "cpu", "cuda", ...
         resume: continue from ``run_dir/last.pt``.
-        init: a model file to start from (fine-tuning); its label_scale is kept.
+        init: a model file to start from (fine-tuning); its label_scale is kept, the saved models
+            record it as ``provenance["init"]`` (:func:`init_record`; a resumed run keeps it from
+            ``config.json``) and their ``training_data`` ranges cover its own
+            (:func:`merged_training_data`).
         progress: a :class:`dc2core.progress.Progress`.
         data_description: free text recorded in the provenance (dataset folder).
         extra_provenance: more keys for the saved models' provenance (e.g. ``dc2 calibrate``'s).
@@ -127,6 +165,7 @@ class Trainer:
         # Start from the training set's mean motion (the "linear motion" baseline): the head's
         # bias is the mean normalised label, so the network learns the deviations from it.
         init_head_bias(self.net, mean_label(train_cases) / self.label_scale)
+        self.init_record = None  # the --init model: path, SHA-256, provenance, training_data (init_record)
         if init is not None:
             meta, state = read_model_file(init)
             try:
@@ -134,6 +173,9 @@ class Trainer:
             except RuntimeError as e:
                 raise ModelError(f"--init model does not fit this network configuration: {e}", path=init) from e
             self.label_scale = np.asarray(meta["label_scale"], dtype=np.float64)
+            self.init_record = init_record(init, meta)
+        elif resume and (self.run_dir / "config.json").is_file():  # the run's --init, as its first start recorded
+            self.init_record = json.loads((self.run_dir / "config.json").read_text()).get("init")
         self.net.to(self.device)
         self.channels_last = use_channels_last(config.model, self.device)
         if self.channels_last:
@@ -151,7 +193,8 @@ class Trainer:
         self.batcher = CaseBatcher([c.n_segments for c in train_cases], batch_size=t.batch_size,
                                    cases_per_batch=t.cases_per_batch, seed=t.seed, rank=self.rank, world=self.world)
         self.epoch, self.step, self.best, self.history = 0, 0, math.inf, []
-        self.summary = training_data_summary(train_cases)
+        self.summary = merged_training_data(training_data_summary(train_cases),
+                                            (self.init_record or {}).get("training_data"))
         if resume:
             self._resume()
 
@@ -180,7 +223,8 @@ class Trainer:
         prov = {"data": self.data_description, "epochs": self.epoch + 1, "metrics": metrics,
                 "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": machine_description(),
                 "train_cases": [c.case for c in self.train_cases], "val_cases": [c.case for c in self.val_cases],
-                "world_size": self.world, "device": str(self.device), **self.extra_provenance}
+                "world_size": self.world, "device": str(self.device),
+                **({"init": self.init_record} if self.init_record is not None else {}), **self.extra_provenance}
         save_model(self.run_dir / name, self.net, self.cfg, label_scale=self.label_scale,
                    training_data=self.summary, provenance=prov)
 
@@ -281,7 +325,7 @@ class Trainer:
         if self.rank == 0 and not (self.run_dir / "config.json").exists():
             (self.run_dir / "config.json").write_text(json.dumps(
                 {"config": self.cfg.to_dict(), "data": self.data_description, "label_scale": self.label_scale.tolist(),
-                 "training_data": self.summary}, indent=2))
+                 "training_data": self.summary, **({"init": self.init_record} if self.init_record else {})}, indent=2))
         writer = None
         if self.rank == 0:
             try:

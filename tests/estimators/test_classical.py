@@ -269,18 +269,26 @@ def test_evaluate_perfect_estimate_scores_zero(dataset):
 
 def test_evaluate_split_all(dataset, tmp_path, capsys):
     """--split all scores every case of the manifest; with --method (fitted on split=train) it
-    would score the sweeps it was fitted on, so it is refused and nothing is written."""
+    would score the sweeps it was fitted on, so it is refused and nothing is written. The fitted
+    estimator.json records its training cases: as a --model on the same set, --split all is
+    refused too, and scored with --allow-training-data, those cases flagged."""
     from dc2core.cli import main
 
     fitted = tmp_path / "fit"
     assert main(["evaluate", "--method", "linear", "--data", str(dataset), "--out", str(fitted), "--no-plots",
                  "--progress-format", "none"]) == 0
     out = tmp_path / "all"
-    assert main(["evaluate", "--model", str(fitted / "estimator.json"), "--data", str(dataset), "--split", "all",
-                 "--out", str(out), "--no-plots", "--progress-format", "none"]) == 0
+    capsys.readouterr()
+    args = ["evaluate", "--model", str(fitted / "estimator.json"), "--data", str(dataset), "--split", "all",
+            "--out", str(out), "--no-plots", "--progress-format", "none"]
+    assert main(args) == 2 and not out.exists()
+    assert "2 of the 4 all cases were seen by the model" in capsys.readouterr().err
+    assert main(args + ["--allow-training-data"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_cases"] == 4 and summary["split"] == "all"
     assert sorted(p.name for p in (out / "motion").iterdir()) == [f"case{k}.csv" for k in range(4)]
+    assert sorted(o["case"] for o in summary["leakage"]["overlap"]) == ["case0", "case1"]
+    assert [c.get("seen_in_training") for c in summary["cases"]] == ["train", "train", None, None]
     capsys.readouterr()
     assert main(["evaluate", "--method", "linear", "--data", str(dataset), "--split", "all",
                  "--out", str(tmp_path / "refused"), "--progress-format", "none"]) == 2
