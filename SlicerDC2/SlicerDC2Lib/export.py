@@ -48,7 +48,8 @@ def frames_from_arrays(arrays) -> np.ndarray:
             if a.ndim == 3 and a.shape[0] == 1:
                 a = a[0]
             if a.ndim == 3 and a.shape[-1] in (3, 4):
-                a = (a[..., :3].astype(np.float64) @ _LUMA).astype(a.dtype if a.dtype == np.uint8 else np.float32)
+                g = a[..., :3].astype(np.float64) @ _LUMA  # rounded as dc2core.io's to_gray rounds it
+                a = np.clip(np.rint(g), 0, 255).astype(np.uint8) if a.dtype == np.uint8 else g.astype(np.float32)
             if a.ndim != 2:
                 raise ValueError(f"frame {n} has shape {a.shape}; expected (1, H, W), (1, H, W, 3) or (H, W)")
             frames.append(a)

@@ -23,7 +23,11 @@ def test_frames_from_arrays(arrays, shape, dtype):
 def test_rgb_to_grey_luma():
     rgb = np.zeros((1, 2, 2, 3), np.uint8)
     rgb[..., 1] = 200
-    assert export.frames_from_arrays([rgb])[0, 0, 0] == int(0.587 * 200)
+    assert export.frames_from_arrays([rgb])[0, 0, 0] == 117  # 0.587 x 200 = 117.4
+    from dc2core.io._common import to_gray
+
+    rgb[..., 1] = 201  # 117.987: rounded to 118 as dc2core's readers round it (it was truncated to 117)
+    assert export.frames_from_arrays([rgb])[0, 0, 0] == 118 == to_gray(rgb[0])[0, 0]
 
 
 @pytest.mark.parametrize("arrays, match", [
