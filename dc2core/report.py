@@ -154,15 +154,18 @@ class OutputWriter:
     def images(self, volume, segmentation=None, *, coverage: bool = False) -> None:
         """Start writing ``volume`` (a :class:`~dc2core.compounding.Volume`; its coverage too when
         ``coverage``) and the ``segmentation`` labelmap on its grid (None: none)."""
-        from .io.itk import write_image
+        from .io.itk import slicer_segmentation_fields, write_image
 
         grid, fmt = volume.grid, self.fmt
         self._submit("volume", f"volume.{fmt}", lambda p: write_image(volume.image, grid, p))
         if coverage:
             self._submit("coverage", f"coverage.{fmt}", lambda p: write_image(volume.coverage, grid, p))
         if segmentation is not None:
+            # as NRRD with the header fields that make 3D Slicer load it as a segmentation ("prostate")
             self._submit("segmentation", f"segmentation.{fmt}",
-                         lambda p: write_image(np.asarray(segmentation, dtype=np.uint8), grid, p))
+                         lambda p: write_image(np.asarray(segmentation, dtype=np.uint8), grid, p,
+                                               nrrd_fields=slicer_segmentation_fields(segmentation)
+                                               if fmt == "nrrd" else None))
 
     def finish(self, rec, sweep, *, trajectory: bool = True) -> dict:
         """Write the trajectory files (``trajectory=True``), wait for every file, then ``report.json``

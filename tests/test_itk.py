@@ -150,3 +150,17 @@ def test_a_volume_of_several_gzip_members_reads_back(tmp_path):
     b, g2 = read_image(p)
     assert np.array_equal(a, b) and g2.size == g.size and np.allclose(g2.direction, g.direction, atol=1e-5)
     assert np.array_equal(np.asarray(nib.load(str(p)).dataobj).transpose(2, 1, 0), a)
+
+
+def test_slicer_segmentation_fields_give_the_labelmaps_extent():
+    """Slicer's segmentation header: the extent of label 1 as i0 i1 j0 j1 k0 k1; an empty labelmap
+    gets Slicer's empty extent."""
+    import numpy as np
+
+    from dc2core.io.itk import slicer_segmentation_fields
+
+    a = np.zeros((5, 6, 7), np.uint8)
+    a[1:3, 2, 3:6] = 1
+    f = slicer_segmentation_fields(a)
+    assert f["Segment0_Extent"] == "3 5 2 2 1 2" and f["Segment0_Name"] == "prostate"
+    assert slicer_segmentation_fields(np.zeros((2, 2, 2), np.uint8))["Segment0_Extent"] == "0 -1 0 -1 0 -1"

@@ -51,3 +51,49 @@ def test_slicer_dc2_logic_on_a_slicerigt_scene():
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     assert "OK" in r.stderr and "skipped" not in r.stderr
+
+
+_READ_SEGMENTATION = """
+import sys
+from slicer import vtkMRMLScene, vtkMRMLSegmentationNode, vtkMRMLSegmentationStorageNode
+import vtk
+from vtk.util.numpy_support import vtk_to_numpy
+scene = vtkMRMLScene()
+seg, st = vtkMRMLSegmentationNode(), vtkMRMLSegmentationStorageNode()
+scene.AddNode(seg); scene.AddNode(st)
+st.SetFileName(sys.argv[1])
+assert st.ReadData(seg) == 1, "Slicer's segmentation reader refused the file"
+s = seg.GetSegmentation()
+lm = s.GetNthSegment(0).GetRepresentation("Binary labelmap")
+print(s.GetNumberOfSegments(), s.GetNthSegment(0).GetName(), int((vtk_to_numpy(lm.GetPointData().GetScalars()) > 0).sum()))
+"""
+
+
+@pytest.mark.skipif(not SLICER_PY, reason="set DC2_SLICER_PY to a Python with the slicer-core wheel (see module docstring)")
+def test_an_nrrd_segmentation_is_a_slicer_segmentation(tmp_path):
+    """`--format nrrd` writes segmentation.nrrd with Slicer's segmentation header fields, so that Add
+    Data loads it as a Segmentation with one `prostate` segment (a plain labelmap loads as a grey
+    volume); Slicer's own storage node reads it, with every voxel of the labelmap."""
+    import numpy as np
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_compounding import sphere_sweep
+
+    from dc2core.io import write_plus_metafile
+    from dc2core.io.itk import read_image
+
+    sweep, _ = sphere_sweep(t=30, step=0.4)
+    rec = write_plus_metafile(sweep, tmp_path / "case.igs.mha", write_masks=True)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "dc2core", "compound", str(rec), "--out", str(out), "--format", "nrrd",
+                        "--progress-format", "none"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    head = (out / "segmentation.nrrd").read_bytes().split(b"\n\n")[0].decode()
+    assert "Segment0_Name:=prostate" in head and "Segment0_LabelValue:=1" in head
+    assert "Segment0_ID" not in (out / "volume.nrrd").read_bytes().split(b"\n\n")[0].decode()
+    labels = read_image(out / "segmentation.nrrd")[0]
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    r = subprocess.run([SLICER_PY, "-c", _READ_SEGMENTATION, str(out / "segmentation.nrrd")], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    n, name, voxels = r.stdout.split()
+    assert (int(n), name, int(voxels)) == (1, "prostate", int(np.count_nonzero(labels == 1))) and int(voxels) > 0
