@@ -40,17 +40,9 @@ def _case_name(path: Path) -> str:
 
 def _pixel_spacing(text: str, src: Path) -> tuple[float, float] | None:
     """A manifest's ``pixel_spacing`` cell: "" or "SX SY" (mm; commas also separate)."""
-    from .options import positive_float
+    from .io.manifest import parse_pixel_spacing
 
-    if not text or not text.strip():
-        return None
-    parts = text.replace(",", " ").split()
-    try:
-        if len(parts) != 2:
-            raise ValueError(f"must be two numbers 'SX SY' in mm, got {text!r}")
-        return positive_float(parts[0]), positive_float(parts[1])
-    except ValueError as e:
-        raise DC2Error(f"pixel_spacing {e}", path=src) from None
+    return parse_pixel_spacing(text, src)
 
 
 def _sweep_angle(text: str, src: Path) -> float | None:
@@ -87,15 +79,6 @@ def _manifest_rows(src: Path) -> list[dict]:
         return read_csv_rows(src)[1]
     except UnicodeDecodeError as e:
         raise DC2Error(f"a manifest must be UTF-8 text ({e})", path=src) from e
-
-
-def _checked_case(name: str, src: Path, line: int) -> str:
-    """A case name is the name of its folder under OUT: refuse one that would leave OUT or hide
-    (``..``, ``.``, a path separator, a leading dot: ``OUT/.x.partial-*`` are staging folders)."""
-    if not name or name.startswith(".") or any(ch in name for ch in "/\\\0"):
-        raise DC2Error(f"case name {name!r} (line {line}) is not a plain folder name: it names the case's folder "
-                       "under --out, so no '/', '\\', leading '.' or empty name", path=src)
-    return name
 
 
 def list_cases(source) -> list[dict]:
@@ -137,9 +120,14 @@ def list_cases(source) -> list[dict]:
                           "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
     if not cases:
         raise DC2Error("holds no sweep files", path=src)
+    from .io.manifest import check_case_name
+
     if not src.is_dir():  # a folder's names come from its file names (no hidden files: see above)
         for k, c in enumerate(cases):
-            c["case"] = _checked_case(c["case"], src, k + 2)
+            # it names the case's folder under OUT: nothing that leaves OUT or hides there
+            # (OUT/.x.partial-* are staging folders)
+            c["case"] = check_case_name(c["case"], src, k + 2, names="it names the case's folder under --out",
+                                        hidden_ok=False)
     names = [c["case"] for c in cases]
     dup = {n for n in names if names.count(n) > 1}
     if dup:

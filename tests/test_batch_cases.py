@@ -127,7 +127,7 @@ def test_manifest_case_names_that_would_leave_or_hide_in_out_are_refused(tmp_pat
     """A manifest's case names its folder under --out: '../precious' replaced the user's folder
     beside OUT, '.' the whole of OUT (a red-team finding)."""
     (tmp_path / "m.csv").write_text(f"path,case\nx.igs.mha,{case}\n")
-    with pytest.raises(DC2Error, match="not a plain folder name"):
+    with pytest.raises(DC2Error, match="not a plain name"):
         list_cases(tmp_path / "m.csv")
 
 

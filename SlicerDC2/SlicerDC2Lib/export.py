@@ -26,10 +26,6 @@ import numpy as np
 
 from .results import LPS_TO_RAS
 
-#: ITU-R BT.601 luma weights, to turn an RGB(A) frame into grey.
-_LUMA = np.array([0.299, 0.587, 0.114])
-
-
 def frames_from_arrays(arrays) -> np.ndarray:
     """A list of per-frame arrays, or one ``(T, H, W)`` stack -> ``(T, H, W)`` uint8 or float32.
 
@@ -48,8 +44,9 @@ def frames_from_arrays(arrays) -> np.ndarray:
             if a.ndim == 3 and a.shape[0] == 1:
                 a = a[0]
             if a.ndim == 3 and a.shape[-1] in (3, 4):
-                g = a[..., :3].astype(np.float64) @ _LUMA  # rounded as dc2core.io's to_gray rounds it
-                a = np.clip(np.rint(g), 0, 255).astype(np.uint8) if a.dtype == np.uint8 else g.astype(np.float32)
+                from dc2core.io._common import to_gray  # BT.601 luma, as every dc2 reader makes colour grey
+
+                a = to_gray(a)
             if a.ndim != 2:
                 raise ValueError(f"frame {n} has shape {a.shape}; expected (1, H, W), (1, H, W, 3) or (H, W)")
             frames.append(a)

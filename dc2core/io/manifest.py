@@ -40,14 +40,44 @@ def read_csv_rows(path: Path) -> tuple[list[str], list[dict]]:
     return header, rows
 
 
-def _spacing(text: str, man: Path, line: int):
+def check_case_name(name: str, path, line: int, *, names: str, hidden_ok: bool = True) -> str:
+    """A case name names files or a folder (``names``, for the message): refuse an empty one, ``.``,
+    ``..``, a path separator or NUL, and with ``hidden_ok=False`` any leading dot.
+
+    Raises:
+        FileFormatError: naming ``path`` and the line.
+    """
+    bad = (not name or name in (".", "..") or any(ch in name for ch in "/\\\0")
+           or (not hidden_ok and name.startswith(".")))
+    if bad:
+        raise FileFormatError(f"line {line}: case name {name!r} is not a plain name ({names}): no '/', '\\', "
+                              + ("" if hidden_ok else "leading '.', ") + "or empty name", path=path)
+    return name
+
+
+def parse_pixel_spacing(text: str, path, *, where: str = "", max_mm: float | None = None):
+    """A manifest's ``pixel_spacing`` cell, "SX SY" mm (',' or ';' also separate), or None when
+    empty; ``where`` prefixes the message (e.g. ``"line 3: "``), ``max_mm`` bounds each value.
+
+    Raises:
+        FileFormatError: naming ``path``.
+    """
+    from ..options import positive_float
+
+    if not text or not text.strip():
+        return None
+    parts = text.replace(",", " ").replace(";", " ").split()
     try:
-        v = [float(x) for x in text.replace(",", " ").replace(";", " ").split()]
+        if len(parts) != 2:
+            raise ValueError
+        v = positive_float(parts[0]), positive_float(parts[1])
     except ValueError:
-        v = []
-    if len(v) != 2 or not all(0 < x < 100 for x in v):
-        raise FileFormatError(f"line {line}: pixel_spacing must be 'SX SY' in mm, got {text!r}", path=man)
-    return (v[0], v[1])
+        v = None
+    if v is None or (max_mm is not None and max(v) >= max_mm):
+        raise FileFormatError(f"{where}pixel_spacing must be two numbers 'SX SY' in mm"
+                              + (f", each below {max_mm:g}" if max_mm is not None else "") + f", got {text!r}",
+                              path=path)
+    return v
 
 
 def row_read_kwargs(row: dict) -> dict:
@@ -91,10 +121,7 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
             raise FileFormatError(f"line {k}: split must be one of {SPLITS}, got {row['split']!r}", path=man)
         if not row["path"]:
             raise FileFormatError(f"line {k}: empty path", path=man)
-        case = row["case"]
-        if not case or case in (".", "..") or any(ch in case for ch in "/\\\0"):
-            raise FileFormatError(f"line {k}: case name {case!r} is not a plain name (it names the case's files, "
-                                  "e.g. motion/<case>.csv): no '/', '\\' or empty name", path=man)
+        case = check_case_name(row["case"], man, k, names="it names the case's files, e.g. motion/<case>.csv")
         if case in seen:
             raise FileFormatError(f"line {k}: case {case!r} is listed twice (lines {seen[case]} and {k}): case "
                                   "names must be unique", path=man)
@@ -102,7 +129,7 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
         for key in ("path",) + PATH_COLUMNS:
             v = row.get(key) or ""
             row[key] = str((data_dir / v).resolve()) if v else None
-        row["pixel_spacing"] = _spacing(row["pixel_spacing"], man, k) if row.get("pixel_spacing") else None
+        row["pixel_spacing"] = parse_pixel_spacing(row.get("pixel_spacing") or "", man, where=f"line {k}: ", max_mm=100)
         rows.append(row)
     if not rows:
         raise FileFormatError("manifest lists no sweeps", path=man)

@@ -60,5 +60,5 @@ def test_spreadsheet_manifests_and_case_names(tmp_path):
         with pytest.raises(FileFormatError, match=words):
             read_manifest(tmp_path)
     (tmp_path / "manifest.csv").write_text("case,patient,split,path,pixel_spacing\na,P1,train,pngs,0.2\n")
-    with pytest.raises(FileFormatError, match="line 2: pixel_spacing must be 'SX SY'"):
+    with pytest.raises(FileFormatError, match="line 2: pixel_spacing must be two numbers 'SX SY'"):
         read_manifest(tmp_path)
