@@ -40,6 +40,7 @@ from .calibration import as_calibration
 from .dropout import dropout_meta
 from .plus import TRACKING, check_agrees, frame_fields, is_placeholder_spacing, placeholder_note
 from .plus_chain import split_transform_name, status_ok
+from .timing import pair_by_time, same_index_values, spans_overlap
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
 LPS_FROM_RAS_4 = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -254,9 +255,10 @@ def transform_candidates(path: str | Path) -> list[Path]:
     return sorted(out, key=lambda f: f.name)
 
 
-def _items(path: Path) -> int | None:
-    """Items of a header-only transform sequence (``DimSize = 0 0 N``, as Slicer writes one), or None
-    when ``path`` is not one (a PLUS recording with image data, no transforms, unreadable)."""
+def _items(path: Path):
+    """(items, their index values or None) of a header-only transform sequence (``DimSize = 0 0 N``,
+    as Slicer writes one), or None when ``path`` is not one (a PLUS recording with image data, no
+    transforms, unreadable)."""
     try:
         h = metafile.read_header(path)
         if 0 not in h.dims:
@@ -264,15 +266,29 @@ def _items(path: Path) -> int | None:
         ff = frame_fields(h, None)
     except (FileFormatError, OSError):
         return None
-    return len(ff.fields) if ff.transform_names() else None
+    if not ff.transform_names():
+        return None
+    return len(ff.fields), _timestamps(ff.fields)
 
 
-def find_transforms(path: str | Path, n_frames: int) -> tuple[Path | None, str, bool]:
+def _timestamps(fields) -> np.ndarray | None:
+    """The ``Seq_FrameNNNN_Timestamp`` values of a sequence's frames, or None unless every frame has
+    a finite one."""
+    try:
+        vals = np.array([float(f.get("Timestamp", "nan")) for f in fields])
+    except ValueError:
+        return None
+    return vals if vals.size and np.isfinite(vals).all() else None
+
+
+def find_transforms(path: str | Path, n_frames: int, image_ts=None) -> tuple[Path | None, str, bool]:
     """The transform sequence of the image sequence ``path`` when none is given, and a note.
 
     The sibling ``NAME_transforms.seq.mha`` if present; else the folder's *only* other transform
-    sequence (:func:`transform_candidates`) when it is header-only and has ``n_frames`` items, as
-    Slicer saves a recording under its own default names (``Image_Reference-Sequence.seq.nrrd`` +
+    sequence (:func:`transform_candidates`) when it is header-only and either has ``n_frames`` items
+    or, with index values on both (``image_ts``, the images'), its time span covers at least half of
+    the images' (:func:`~dc2core.io.timing.spans_overlap`; the two are then paired by time), as Slicer
+    saves a recording under its own default names (``Image_Reference-Sequence.seq.nrrd`` +
     ``ImageToReference-Sequence.seq.mha``): the note says it was paired. Otherwise None and a note
     naming the sibling looked for and the candidates for ``transforms=``. Several candidates are
     never guessed between.
@@ -285,15 +301,28 @@ def find_transforms(path: str | Path, n_frames: int) -> tuple[Path | None, str, 
     if sibling.is_file():
         return sibling, "", False
     cands = transform_candidates(p)
-    items = _items(cands[0]) if len(cands) == 1 else None
+    got = _items(cands[0]) if len(cands) == 1 else None
+    items, tts = got if got is not None else (None, None)
     if items == n_frames:
         return cands[0], (f"transform sequence {cands[0].name} paired with {p.name} by guess: there is no "
                           f"{sibling.name}, and it is the folder's only transform sequence, with {items} items as "
                           "the image sequence has; pass --transforms FILE (transforms= in Python) to choose"), True
+    if items is not None and image_ts is not None and tts is not None and spans_overlap(image_ts, tts):
+        return cands[0], (f"transform sequence {cands[0].name} paired with {p.name} by guess: there is no "
+                          f"{sibling.name}, and it is the folder's only transform sequence, recorded over the same "
+                          f"time ({items} items, the image sequence {n_frames}); pass --transforms FILE "
+                          "(transforms= in Python) to choose"), True
     note = f"no transform sequence {sibling.name} beside it"
     if len(cands) == 1:
-        why = (f"it has {items} items, the image sequence {n_frames}" if items is not None
-               else "it is not a header-only transform sequence")
+        if items is None:
+            why = "it is not a header-only transform sequence"
+        elif image_ts is None or tts is None:
+            why = (f"it has {items} items, the image sequence {n_frames}, and without index values on both "
+                   "they cannot be paired by time")
+        else:
+            why = (f"it has {items} items, the image sequence {n_frames}, and its index values "
+                   f"({tts.min():g}-{tts.max():g} s) do not cover the images' ({np.min(image_ts):g}-"
+                   f"{np.max(image_ts):g} s)")
         note += (f"; the only candidate in its folder, {cands[0].name}, is not paired ({why}): pass the transform "
                  "sequence recorded with it as --transforms FILE (transforms= in Python)")
     elif cands:
@@ -304,36 +333,57 @@ def find_transforms(path: str | Path, n_frames: int) -> tuple[Path | None, str, 
     return None, note, bool(cands)
 
 
-def read_transform_sequence(path: str | Path, n_frames: int):
+def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
     """Per-frame transforms of a (Slicer or PLUS) sequence metafile, header only.
 
+    With as many items as the image sequence, item k goes with frame k (unless both have index
+    values that differ: then as below). With another count, or other index values, each frame takes
+    the transform at its index value, interpolated between the two nearest
+    (:func:`~dc2core.io.timing.pair_by_time`), which needs the images' index values ``image_ts`` and
+    a ``Timestamp`` on every transform.
+
     Returns (matrices (n_frames, 4, 4) as stored, NaN where not OK; ok (n_frames,) bool;
-    transform name; labels; timestamps (n_frames,) s or None).
+    transform name; labels; timestamps (n_frames,) s or None; the pairing's note or None).
     """
     p = Path(path)
     h = metafile.read_header(p)
     ff = frame_fields(h, None)
     counted = len(ff.fields)
-    if counted != n_frames:
-        raise SweepError(f"transform sequence has {counted} frames, the image sequence has {n_frames}", path=p)
     names = sorted(ff.transform_names())
     if not names:
         raise FileFormatError("no Seq_FrameNNNN_<Name>Transform fields", path=p)
     name = names[0] if len(names) == 1 else ("ImageToReference" if "ImageToReference" in names else None)
     if name is None:
         raise FileFormatError(f"several transforms {names}; expected one, or ImageToReference", path=p)
-    ok = np.array([status_ok(f, name) for f in ff.fields])
-    labels = [f"Seq_Frame{k:04d}_{name}Transform" for k in range(n_frames)]
-    mats = np.full((n_frames, 4, 4), np.nan)
+    ts = _timestamps(ff.fields)
+    by_time = image_ts is not None and ts is not None and not same_index_values(ts, image_ts)
+    if counted == n_frames and by_time and not spans_overlap(image_ts, ts):
+        by_time = False  # as many items on another clock: item k is frame k, as before
+    if counted != n_frames and not by_time:
+        why = ("the image sequence has no index values" if image_ts is None
+               else f"its Seq_FrameNNNN_Timestamp fields are missing or not numbers" if ts is None else "")
+        raise SweepError(f"transform sequence has {counted} frames, the image sequence has {n_frames}"
+                         + (f", and they cannot be paired by time: {why}" if why else ""), path=p)
+    # frames without the transform (Slicer leaves a sequence's item out when it did not record) are
+    # left out of the items, as Slicer's reader leaves them out of that transform's sequence
+    have = [k for k, f in enumerate(ff.fields) if name + "Transform" in f]
+    has = set(have)
+    ok = np.array([k in has and status_ok(ff.fields[k], name) for k in range(counted)], bool)
+    labels = [f"Seq_Frame{k:04d}_{name}Transform" for k in range(counted)]
+    mats = np.full((counted, 4, 4), np.nan)
     for k in np.flatnonzero(ok):
         mats[k] = parse_numbers(ff.fields[k][name + "Transform"], 16, what=labels[k], path=p).reshape(4, 4)
-    ts = None
-    try:
-        vals = np.array([float(f.get("Timestamp", "nan")) for f in ff.fields])
-        ts = vals if np.isfinite(vals).all() else None
-    except ValueError:
-        ts = None
-    return mats, ok, name, labels, ts
+    if not by_time:
+        return mats, ok, name, labels, ts, None
+    if not spans_overlap(image_ts, ts, fraction=0.0):
+        raise SweepError(f"transform sequence's index values ({ts.min():g}-{ts.max():g} s) do not overlap the "
+                         f"image sequence's ({np.min(image_ts):g}-{np.max(image_ts):g} s): no frame can be paired "
+                         "with a transform", path=p)
+    if len(have) < counted:
+        ts, mats, ok = ts[have], mats[have], ok[have]
+    pair = pair_by_time(image_ts, ts, mats, ok)
+    frame_labels = [f"{name}Transform at {x:g} s" for x in np.asarray(image_ts, float)]
+    return pair.matrices, pair.ok, name, frame_labels, np.asarray(image_ts, float), pair.summary(len(have))
 
 
 def _placed_frame(name: str) -> str | None:
@@ -395,7 +445,7 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
     meta = {"source": str(p), "format": "slicer-seq-nrrd", "n_frames_in_file": t, "dropped_frames": []}
     notes, warnings = [], []
     if tp is None and tracking != "ignore":
-        tp, found, warn = find_transforms(p, t)
+        tp, found, warn = find_transforms(p, t, ts)
         notes += [found] if found else []
         warnings += [found] if warn else []
         if tp is None:
@@ -420,7 +470,8 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
     split = name = keep = unusable = None
     if tp is not None and tracking != "ignore":
         try:
-            split, name, keep, ts_t = _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes)
+            split, name, keep, ts_t = _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes, ts,
+                                               warnings)
         except SweepError as e:
             if tracking == "require" or transforms is not None:  # a file the caller named is used, or refused
                 raise
@@ -474,13 +525,18 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
                  image_affine=affine)
 
 
-def _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes):
+def _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes, image_ts=None, warnings=None):
     """(split of the kept frames' pixel -> LPS world, transform name, kept frame indices, the
     transform sequence's timestamps) of :func:`read_slicer_sweep`; SweepError when it cannot be used."""
-    mats, ok, name, labels, ts_t = read_transform_sequence(tp, t)
+    mats, ok, name, labels, ts_t, paired = read_transform_sequence(tp, t, image_ts)
+    if paired:
+        notes.append(f"{tp.name}: {paired}")
+        if warnings is not None:
+            warnings.append(f"{tp.name}: {paired}")
     keep = np.flatnonzero(ok)
     if keep.size == 0:
-        raise SweepError(f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
+        raise SweepError(f"no frame has a pose ({paired})" if paired else
+                         f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
     placed = _placed_frame(name)
     image_named = placed is not None and placed.startswith("Image")
     if cal is not None and image_named:

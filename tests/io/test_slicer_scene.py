@@ -62,14 +62,17 @@ def _image_sequence(path, frames, *, directions="(-1,0,0) (0,-1,0) (0,0,1)", ori
     return path
 
 
-def _transform_sequence(path, name, mats):
-    """A linear transform sequence as vtkMRMLLinearTransformSequenceStorageNode writes it."""
+def _transform_sequence(path, name, mats, times=None, status=None):
+    """A linear transform sequence as vtkMRMLLinearTransformSequenceStorageNode writes it (index
+    values ``times``, default 0.05 s apart as the image sequence's; ``status``: {item: status})."""
+    times = [0.05 * k for k in range(len(mats))] if times is None else times
     lines = ["ObjectType = Image", "NDims = 3", "AnatomicalOrientation = RAI", "BinaryData = True",
              "CompressedData = False", f"DimSize = 0 0 {len(mats)}", "ElementSpacing = 1 1 1", "Offset = 0 0 0",
              "TransformMatrix = 1 0 0 0 1 0 0 0 1", "ElementType = MET_UCHAR", "Kinds = domain domain list"]
     for k, m in enumerate(mats):
         lines += [f"Seq_Frame{k:04d}_{name}Transform =" + " ".join(f"{v:.12g}" for v in np.ravel(m)),
-                  f"Seq_Frame{k:04d}_{name}TransformStatus = OK", f"Seq_Frame{k:04d}_Timestamp = {0.05 * k:g}"]
+                  f"Seq_Frame{k:04d}_{name}TransformStatus = {(status or {}).get(k, 'OK')}",
+                  f"Seq_Frame{k:04d}_Timestamp = {times[k]:.6g}"]
     lines.append("ElementDataFile = LOCAL")
     path.write_text("\n".join(lines))
     return path
@@ -243,20 +246,120 @@ def test_several_candidates_are_listed_not_guessed(tmp_path, capsys):
     _refused(rc, err, out2, "has no tracking", "Real_transforms.seq.mha", "StylusToReference-Sequence.seq.mha")
 
 
-def test_a_lone_candidate_with_another_item_count_is_not_paired(tmp_path):
+def test_a_lone_candidate_on_another_clock_is_not_paired(tmp_path):
     folder = tmp_path / "scene"
     folder.mkdir()
     img = _image_sequence(folder / "Image_Reference-Sequence.seq.nrrd", _frames())
-    _transform_sequence(folder / "ProbeToReference-Sequence.seq.mha", "ProbeToReference-Sequence", PROBE[:-1])
+    _transform_sequence(folder / "ProbeToReference-Sequence.seq.mha", "ProbeToReference-Sequence", PROBE[:-1],
+                        times=[60 + 0.05 * k for k in range(T - 1)])
     s = read_sweep(img, masks=None)
     assert s.poses is None
     assert (f"the only candidate in its folder, ProbeToReference-Sequence.seq.mha, is not paired (it has {T - 1} "
-            f"items, the image sequence {T})") in s.meta["transforms_missing"]
+            f"items, the image sequence {T}, and its index values (60-60.3 s) do not cover the images' (0-0.35 s))"
+            ) in s.meta["transforms_missing"]
     assert "--transforms FILE" in s.meta["transforms_missing"] and s.meta["read_warnings"]
     # another recording's sibling (X_transforms.seq.mha beside X.seq.nrrd) is not a candidate
     _image_sequence(folder / "X.seq.nrrd", _frames())
     _transform_sequence(folder / "X_transforms.seq.mha", "ImageToReference", [p @ CAL for p in PROBE])
     assert "X_transforms" not in read_sweep(img, masks=None).meta["transforms_missing"]
+
+
+# ---------------------------------------------------------------------------------------------
+# F3: a tracker recorded at its own rate: images and transforms paired by index value (time)
+# ---------------------------------------------------------------------------------------------
+
+def _probe_at(t: float) -> np.ndarray:
+    """The probe pose of :func:`_probe_to_reference` at time t (s), the images being 0.05 s apart:
+    a constant-rate tilt about one axis and a straight slide. SLERP gives the recorded
+    ImageToReference's rotation exactly between two samples; its position (the calibration's offset
+    turned by the tilt) follows an arc, which the linear interpolation misses by under 2 um here."""
+    return _probe_to_reference(t / 0.05)
+
+
+def _tracker(folder, times, status=None, name="ImageToReference-Sequence", offset=0.0):
+    """Images at 0.05 s steps from 0, transforms recorded at ``times`` (the pose at ``times - offset``:
+    ``offset`` is a tracker clock's)."""
+    folder.mkdir(exist_ok=True)
+    img = _image_sequence(folder / "Image_Reference-Sequence.seq.nrrd", _frames())
+    tp = _transform_sequence(folder / f"{name}.seq.mha", name, [_probe_at(x - offset) @ CAL for x in times],
+                             times=times, status=status)
+    return img, tp
+
+
+def test_a_faster_tracker_is_paired_by_time_not_by_item(tmp_path):
+    """Slicer records each sequence when its node changes: a 60 Hz tracker under 20 Hz images gives
+    three times the items. Each image takes the transform at its own index value."""
+    times = [k / 60 for k in range(3 * T)]
+    img, tp = _tracker(tmp_path / "scene", times)
+    s = read_sweep(img, masks=None)
+    np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+    assert s.spacing == pytest.approx(SP) and s.n_frames == T
+    np.testing.assert_allclose(s.timestamps, 0.05 * np.arange(T))
+    guess, paired = s.meta["read_warnings"]
+    assert "by guess" in guess and "recorded over the same time" in guess
+    assert f"paired by index value (time)" in paired and f"{T} images, {3 * T} transforms" in paired
+    assert f"{T} frames at a transform's own time, 0 interpolated" in paired
+
+
+def test_a_slower_tracker_is_interpolated_as_plus_interpolates(tmp_path):
+    """Transforms at 13 Hz, off the images' times: SLERP and linear interpolation between the two
+    nearest give the pose at each image's time (exact for this constant-rate motion); an image after
+    the last transform has no pose and is left out, as a frame with invalid tracking is."""
+    times = [k / 13 for k in range(5)]  # 0 .. 0.31 s: the last image (0.35 s) is after the last one
+    img, tp = _tracker(tmp_path / "scene", times)
+    s = read_sweep(img, masks=None)
+    assert s.n_frames == T - 1 and s.meta["dropped_frames"] == [T - 1]
+    np.testing.assert_allclose(s.poses, TRUTH[:-1], atol=2e-3)
+    np.testing.assert_allclose(s.timestamps, 0.05 * np.arange(T - 1))
+    paired = next(w for w in s.meta["read_warnings"] if "paired by index value" in w)
+    assert "1 frame at a transform's own time" in paired and f"{T - 2} interpolated" in paired
+    assert "1 frame outside the transforms' time span has no pose" in paired
+    # the previous transform, as Slicer's browser shows it, would be up to a tracker period late
+    lag = np.linalg.norm(_probe_at(times[1])[:3, 3] - _probe_at(0.1)[:3, 3])
+    assert lag > 0.1  # mm: what interpolation saves here
+
+
+def test_a_gap_or_an_invalid_transform_leaves_the_frames_between_without_a_pose(tmp_path):
+    times = [0.0, 0.02, 0.07, 0.12, 0.13, 0.7]  # 0.13 -> 0.7 s: more than 0.5 s without tracking
+    img, tp = _tracker(tmp_path / "scene", times, status={2: "INVALID"})
+    s = read_sweep(img, masks=None)
+    # images at 0.05 and 0.10 s sit next to the INVALID item (0.07 s); 0.15-0.35 s fall in the gap
+    assert s.meta["dropped_frames"] == [1, 2, 3, 4, 5, 6, 7] and s.n_frames == 1
+    k = read_sweep(img, masks=None, invalid_tracking="keep")
+    assert k.meta["tracked_frames"] == [0]
+    paired = next(w for w in k.meta["read_warnings"] if "paired by index value" in w)
+    assert "5 frames between transforms more than 0.5 s apart" in paired
+    assert "2 frames next to an invalid transform" in paired
+
+
+def test_as_many_items_on_shifted_times_pair_by_time_and_on_another_clock_by_item(tmp_path):
+    shifted = [0.05 * k + 0.02 for k in range(T)]  # same count, recorded 20 ms after each image
+    img, tp = _tracker(tmp_path / "a", shifted)
+    s = read_sweep(img, masks=None)
+    assert s.meta["dropped_frames"] == [0]  # the first image is before the first transform
+    np.testing.assert_allclose(s.poses, TRUTH[1:], atol=1e-3)
+    clock = [1000 + 0.05 * k for k in range(T)]  # the same items on a tracker's own clock
+    img, tp = _tracker(tmp_path / "b", clock, offset=1000)
+    s = read_sweep(img, masks=None)
+    np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+    assert not any("paired by index value" in w for w in s.meta["read_warnings"])
+
+
+def test_pose_interpolation_keeps_a_pixel_scale_and_takes_the_short_arc():
+    from scipy.spatial.transform import Rotation
+
+    from dc2core.io.timing import interpolate_matrix
+
+    a, b = np.eye(4), np.eye(4)
+    a[:3, :3] = Rotation.from_euler("z", 170, degrees=True).as_matrix() @ np.diag([0.3, 0.25, 1.0])
+    b[:3, :3] = Rotation.from_euler("z", -170, degrees=True).as_matrix() @ np.diag([0.3, 0.25, 1.0])
+    a[:3, 3], b[:3, 3] = [0, 0, 0], [10, 20, 30]
+    m = interpolate_matrix(a, b, 0.5)
+    np.testing.assert_allclose(m[:3, :3], Rotation.from_euler("z", 180, degrees=True).as_matrix()
+                               @ np.diag([0.3, 0.25, 1.0]), atol=1e-12)
+    np.testing.assert_allclose(m[:3, 3], [5, 10, 15])
+    np.testing.assert_allclose(interpolate_matrix(a, b, 0.0), a, atol=1e-12)
+    np.testing.assert_allclose(interpolate_matrix(a, b, 1.0), b, atol=1e-12)
 
 
 def test_transforms_option_bad_inputs(tmp_path, capsys):
@@ -265,10 +368,11 @@ def test_transforms_option_bad_inputs(tmp_path, capsys):
     missing = tmp_path / "nothere.seq.mha"
     rc, err = _cli(["compound", img, "--transforms", missing, "--out", out, "--no-segmentation"], capsys)
     _refused(rc, err, out, str(missing), "transform sequence not found")
-    short = _transform_sequence(tmp_path / "short.seq.mha", "ImageToReference", PROBE[:3])
+    short = _transform_sequence(tmp_path / "short.seq.mha", "ImageToReference", PROBE[:3],
+                                times=[100 + 0.05 * k for k in range(3)])  # another clock: nothing to pair
     rc, err = _cli(["reconstruct", img, "--transforms", short, "--out", out, "--no-segmentation"], capsys)
-    assert rc == 2 and not out.exists()  # the user named it: its frame count must match, even sensorless
-    assert "short.seq.mha" in err[-1] and f"3 frames, the image sequence has {T}" in err[-1], err
+    assert rc == 2 and not out.exists()  # the user named it: it must pair with the images, even sensorless
+    assert "short.seq.mha" in err[-1] and "do not overlap the image sequence's" in err[-1], err
     plus = make_mha(tmp_path / "p.igs.mha", _frames(), plus_fields([rigid(k) for k in range(T)], SP))
     with pytest.raises(SweepError, match="transforms= names the transform sequence of a Slicer .seq.nrrd"):
         read_sweep(plus, masks=None, transforms=short)
