@@ -86,8 +86,9 @@ def list_cases(source) -> list[dict]:
     hidden files and Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
     sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
-    sequence, e.g. ``ImageToReference-Sequence.seq.mha``), ``pixel_spacing`` and
-    ``sweep_angle_deg``, the sweep's known rotation, e.g. from a stepper's log)."""
+    sequence, e.g. ``ImageToReference-Sequence.seq.mha``), ``scene_image`` (a saved Slicer scene's
+    image sequence, where it holds several), ``pixel_spacing`` and ``sweep_angle_deg``, the sweep's
+    known rotation, e.g. from a stepper's log)."""
     src = Path(source)
     if not src.exists():
         raise DC2Error("no such folder or manifest", path=src)
@@ -100,7 +101,7 @@ def list_cases(source) -> list[dict]:
                     and not low.startswith(".")  # hidden: macOS's ._NAME resource files, staging files
                     and not low.endswith(".raw") and not _transform_sequence(f)):
                 cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
-                              "pixel_spacing": None, "sweep_angle_deg": None})
+                              "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
     else:
         rows = _manifest_rows(src)
         if not rows or "path" not in rows[0]:
@@ -116,6 +117,7 @@ def list_cases(source) -> list[dict]:
             if tf is not None and not Path(tf).is_absolute():
                 tf = str(src.parent / tf)
             cases.append({"case": (r.get("case") or "").strip() or _case_name(p), "input": str(p), "masks": m, "transforms": tf,
+                          "scene_image": (r.get("scene_image") or "").strip() or None,
                           "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src),
                           "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
     if not cases:
@@ -180,6 +182,8 @@ def _run_case(case: dict, out_root: str) -> dict:
         opts = opts.with_(pixel_spacing=case["pixel_spacing"])
     if case.get("transforms"):
         opts = opts.with_(transforms=case["transforms"])
+    if case.get("scene_image"):
+        opts = opts.with_(scene_image=case["scene_image"])
     if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle
         opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"])
     try:

@@ -149,6 +149,8 @@ class Options:
             [--calibration]; reference: the PLUS coordinate frame of the world [--reference].
         transforms: a Slicer ``.seq.nrrd``'s transform sequence [--transforms] (per sweep: not a
             ``dc2 batch`` flag but its manifest's ``transforms_path`` column).
+        scene_image: a saved Slicer scene's (``.mrb`` / ``.mrml``) image sequence, where it holds
+            several [--scene-image] (per sweep, like ``transforms``).
         plus_settings: a PLUS device set whose VolumeReconstruction element sets the volume's
             spacing, clip rectangle / fan, interpolation and compounding [--plus-settings].
         model: motion estimator: None (the bundled DC2-Net), a ``.safetensors`` network, a fitted
@@ -192,6 +194,9 @@ class Options:
         None, "--transforms", "Slicer .seq.nrrd input: its transform sequence (.seq.mha, e.g. Slicer's "
                               "ImageToReference-Sequence.seq.mha; default NAME_transforms.seq.mha beside it, else "
                               "the folder's only .seq.mha when it has as many items)", metavar="FILE")
+    scene_image: str | None = _opt(
+        None, "--scene-image", "Slicer scene input (.mrb / .mrml) with several image sequences: the one to read "
+                               "(its sequence node's name, e.g. Image_Reference-Sequence)", metavar="NAME")
     plus_settings: str | None = _opt(
         None, "--plus-settings", "a PLUS device-set XML whose VolumeReconstruction element gives the output "
                                  "spacing, clip rectangle, fan, interpolation and compounding (flags given "
@@ -272,7 +277,7 @@ INPUT = ("pixel_spacing", "calibration", "reference")
 #: `dc2 live`'s: no reference (it names the world of a recording's transform chain; a stream has none).
 LIVE_INPUT = ("pixel_spacing", "calibration")
 #: One sweep's own files: `dc2 reconstruct` and `dc2 compound` (`dc2 batch` takes them per row of its manifest).
-SWEEP_FILES = ("transforms",)
+SWEEP_FILES = ("transforms", "scene_image")
 PLUS = ("plus_settings",)
 MOTION = ("model", "anchor", "sweep_angle_deg", "stride", "batch_size", "device")
 VOLUME = ("voxel_mm", "interpolation", "compounding", "fill_holes_mm", "max_memory_gb")

@@ -138,9 +138,9 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None,
     from .io import read_all_images, read_sweep
 
     if isinstance(sweep_or_path, Sweep):
-        if opts.calibration or opts.reference or opts.transforms:
-            raise DC2Error("calibration, reference and transforms apply to sweep files; a Sweep already carries its "
-                           "geometry")
+        if opts.calibration or opts.reference or opts.transforms or opts.scene_image:
+            raise DC2Error("calibration, reference, transforms and scene_image apply to sweep files; a Sweep already "
+                           "carries its geometry")
         sweep = sweep_or_path
         if masks is None:
             return sweep.with_(masks=None)
@@ -156,6 +156,8 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None,
         kw["poses_csv"] = poses_csv
     if opts.transforms is not None:
         kw["transforms"] = opts.transforms
+    if opts.scene_image is not None:
+        kw["scene_image"] = opts.scene_image
     return (read_all_images if all_images else read_sweep)(
         sweep_or_path, masks=masks, calibration=opts.calibration, reference=opts.reference, tracking=tracking, **kw)
 

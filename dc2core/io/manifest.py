@@ -83,13 +83,14 @@ def parse_pixel_spacing(text: str, path, *, where: str = "", max_mm: float | Non
 def row_read_kwargs(row: dict) -> dict:
     """The :func:`dc2core.io.read_sweep` keywords a manifest row's optional columns give."""
     args = {"calibration": row.get("calibration_path"), "transforms": row.get("transforms_path"),
-            "spacing": row.get("pixel_spacing"), "poses_csv": row.get("poses_csv")}
+            "spacing": row.get("pixel_spacing"), "poses_csv": row.get("poses_csv"),
+            "scene_image": (row.get("scene_image") or "").strip() or None}
     return {k: v for k, v in args.items() if v is not None}
 
 
 def read_row_sweep(row: dict, *, masks=None, **kw):
     """:func:`dc2core.io.read_sweep` of one manifest row, with the row's ``calibration_path``,
-    ``transforms_path``, ``pixel_spacing`` and ``poses_csv`` (``kw`` adds or overrides)."""
+    ``transforms_path``, ``pixel_spacing``, ``poses_csv`` and ``scene_image`` (``kw`` adds or overrides)."""
     from .read import read_sweep
 
     return read_sweep(row["path"], masks=masks, **{**row_read_kwargs(row), **kw})

@@ -26,19 +26,22 @@ MASK_SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".igs.nrrd", ".seq.nrrd
 def sweep_suffixes() -> tuple[str, ...]:
     """File suffixes :func:`read_sweep` reads (lower case; a folder of images is read too)."""
     from .nifti import NIFTI_SUFFIXES
+    from .slicer_scene import SCENE_SUFFIXES
     from .video import VIDEO_SUFFIXES
 
-    return _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + tuple(VIDEO_SUFFIXES)
+    return (_META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + tuple(VIDEO_SUFFIXES)
+            + SCENE_SUFFIXES)
 
 
 def detect_format(path: Path) -> str:
-    """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"tusrec-h5"``, ``"nifti"``,
-    ``"video"`` or ``"image-folder"``."""
+    """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"slicer-scene"``, ``"tusrec-h5"``,
+    ``"nifti"``, ``"video"`` or ``"image-folder"``."""
     from .nifti import NIFTI_SUFFIXES
+    from .slicer_scene import SCENE_SUFFIXES
     from .video import VIDEO_SUFFIXES
 
     low = path.name.lower()
-    known = _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + VIDEO_SUFFIXES
+    known = _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + VIDEO_SUFFIXES + SCENE_SUFFIXES
     if not path.exists():
         raise FileFormatError("no such file or folder", path=path)
     if path.is_dir():
@@ -53,6 +56,14 @@ def detect_format(path: Path) -> str:
         raise FileFormatError("empty file", path=path)
     if head.startswith(_HDF5_MAGIC):
         return "tusrec-h5"
+    if low.endswith(".mrb"):
+        if not head.startswith(b"PK"):
+            raise FileFormatError("has a .mrb extension but is not a zip (a MRML bundle Slicer saves is one)", path=path)
+        return "slicer-scene"
+    if low.endswith(".mrml"):
+        if b"<" not in head:
+            raise FileFormatError("has a .mrml extension but is not XML", path=path)
+        return "slicer-scene"
     if head.startswith(b"NRRD"):
         from .plus_nrrd import is_plus_nrrd
 
@@ -69,8 +80,8 @@ def detect_format(path: Path) -> str:
     if first.split(b"=")[0].strip() in (b"ObjectType", b"NDims"):
         return "plus-metafile"
     raise FileFormatError(f"unknown extension {''.join(path.suffixes) or '(none)'!r}; expected .igs.mha/.seq.mha/"
-                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, .h5, .nii/.nii.gz, a video (.mp4, .avi, ...) or a folder of "
-                          "images", path=path)
+                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, a Slicer scene (.mrb/.mrml), .h5, .nii/.nii.gz, a video "
+                          "(.mp4, .avi, ...) or a folder of images", path=path)
 
 
 def _read_mask_frames(path: Path) -> np.ndarray:
@@ -217,7 +228,7 @@ def to_bmode_scale(sweep: Sweep) -> Sweep:
 
 def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibration=None,
                poses_csv=None, transforms=None, reference=None, tracking: str = "require",
-               invalid_tracking: str = "drop") -> Sweep:
+               invalid_tracking: str = "drop", scene_image: str | None = None) -> Sweep:
     """Read a sweep from any supported format.
 
     Args:
@@ -248,6 +259,8 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             tracking status is not: "drop" (default: left out, image too, as PLUS does) or "keep"
             (kept, and the sweep returned untracked with ``meta["tracked_frames"]``; see
             :mod:`dc2core.io.dropout` and its :func:`~dc2core.io.dropout.read_all_images`).
+        scene_image: a saved Slicer scene (``.mrb`` / ``.mrml``) with several image sequences: the
+            one to read (:func:`~dc2core.io.slicer_scene.read_slicer_scene`); other formats refuse it.
 
     Returns:
         Sweep with ``meta["source"]`` and ``meta["format"]``; frames on the 0..255 scale
@@ -261,6 +274,9 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
     fmt = detect_format(p)
     if reference is not None and fmt not in ("plus-metafile", "plus-nrrd"):
         raise SweepError(f"reference= names a PLUS coordinate frame; a {fmt} file has none", path=p)
+    if scene_image is not None and fmt != "slicer-scene":
+        raise SweepError(f"scene_image= chooses an image sequence of a saved Slicer scene (.mrb / .mrml); a {fmt} "
+                         "file holds one sweep", path=p)
     if transforms is not None and fmt != "slicer-seq-nrrd":
         raise SweepError(f"transforms= names the transform sequence of a Slicer .seq.nrrd; a {fmt} file carries its "
                          "own tracking (or pass poses_csv=)", path=p)
@@ -280,6 +296,11 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
 
         sweep = read_slicer_sweep(p, transforms=transforms, spacing=spacing, calibration=calibration,
                                   tracking=tracking, invalid_tracking=invalid_tracking)
+    elif fmt == "slicer-scene":
+        from .slicer_scene import read_slicer_scene
+
+        sweep = read_slicer_scene(p, image=scene_image, spacing=spacing, calibration=calibration, tracking=tracking,
+                                  invalid_tracking=invalid_tracking)
     elif fmt == "nifti":
         from .nifti import read_nifti_sweep
 

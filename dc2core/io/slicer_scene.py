@@ -1,0 +1,383 @@
+"""A saved 3D Slicer scene: a MRML bundle (``.mrb``) or a ``.mrml`` file with its data files.
+
+What a SlicerIGT user saves after recording a sweep (*File > Save*): the scene's MRML (XML) and
+one file per storable node. The sweep is the scene's image sequence (a ``Sequence`` node whose
+``DataNodeClassName`` is a volume, stored as ``.seq.nrrd``), placed as the scene places it: its
+sequence browser's proxy volume sits under a chain of transform nodes (``references="...
+transform:ID"``), each either fixed (a calibration such as ImageToProbe: its storage file,
+``.h5`` / ``.tfm``, else the MRML's ``matrixTransformToParent``) or the proxy of a transform
+sequence of the same browser (ProbeToReference, recorded: its ``.seq.mha``, paired with the
+images by index value as the browser pairs them: :mod:`dc2core.io.timing`). Frame i is then at::
+
+    frame_to_world_i = F @ C_i @ F @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1),
+    C_i = T_top(i) @ ... @ T_first(i)      (each node's matrix to parent, RAS)
+
+in the scene's world, LPS (``F = diag(-1, -1, 1, 1)``), as for a ``.seq.nrrd``
+(:mod:`dc2core.io.slicer_seq`, whose conventions and checks this shares). A bundle is unpacked
+into a temporary folder, after its members are checked, and removed once read.
+"""
+from __future__ import annotations
+
+import tempfile
+import xml.etree.ElementTree as ET
+import zipfile
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from ..errors import FileFormatError, SweepError
+from ..sweep import Sweep
+from ._common import SCALE_TOLERANCE, check_spacing, split_pixel_affine
+from .calibration import as_calibration, read_calibration
+from .dropout import dropout_meta
+from .plus import check_agrees, is_placeholder_spacing, placeholder_note
+from .slicer_seq import LPS_FROM_RAS_4, _placed_frame, read_nrrd_frames, read_transform_sequence
+
+__all__ = ["SCENE_SUFFIXES", "read_slicer_scene", "scene_images", "MAX_BUNDLE_BYTES"]
+
+SCENE_SUFFIXES = (".mrb", ".mrml")
+#: The most a bundle may unpack to (bytes): a long 640 x 480 recording is a few hundred MB.
+MAX_BUNDLE_BYTES = 8 << 30
+#: Most compression a bundle member may claim (a zip bomb claims more).
+MAX_BUNDLE_RATIO = 1000
+#: ``DataNodeClassName`` of the sequences that hold images.
+VOLUME_CLASSES = ("vtkMRMLScalarVolumeNode", "vtkMRMLVectorVolumeNode")
+#: MRML tags of transform nodes; only linear ones place a frame rigidly.
+TRANSFORM_TAGS = ("LinearTransform", "Transform", "GridTransform", "BSplineTransform")
+
+
+def _pairs(text: str | None) -> dict[str, str]:
+    """MRML ``attributes="key:value;key2:value2"`` -> dict (a value may hold ':')."""
+    out = {}
+    for item in (text or "").split(";"):
+        if ":" in item:
+            k, v = item.split(":", 1)
+            out[k.strip()] = v.strip()
+    return out
+
+
+def _refs(node: ET.Element) -> dict[str, list[str]]:
+    """MRML ``references="role:id1 id2;role2:id3;"`` -> {role: [ids]}."""
+    return {k: v.split() for k, v in _pairs(node.get("references")).items()}
+
+
+class _Scene:
+    """The parsed MRML: nodes by id, and the folder its file names are relative to."""
+
+    def __init__(self, mrml: Path, root: Path, source: Path):
+        self.source, self.root = source, root
+        try:
+            tree = ET.parse(mrml)
+        except (ET.ParseError, OSError) as e:
+            raise FileFormatError(f"cannot read the scene's MRML ({mrml.name}): {e}", path=source) from e
+        top = tree.getroot()
+        if top.tag != "MRML":
+            raise FileFormatError(f"{mrml.name} is not a MRML scene (root element <{top.tag}>)", path=source)
+        self.nodes = {n.get("id"): n for n in top if n.get("id")}
+
+    def node(self, node_id: str, what: str) -> ET.Element:
+        n = self.nodes.get(node_id)
+        if n is None:
+            raise FileFormatError(f"the scene refers to {what} {node_id}, which it does not hold", path=self.source)
+        return n
+
+    def file(self, node: ET.Element) -> Path:
+        """The data file of a storable node (its storage node's ``fileName``), checked to exist."""
+        ids = _refs(node).get("storage") or ([node.get("storageNodeRef")] if node.get("storageNodeRef") else [])
+        if not ids:
+            raise FileFormatError(f"node {node.get('name')!r} ({node.get('id')}) has no storage node: its data was "
+                                  "not saved with the scene", path=self.source)
+        store = self.node(ids[0], "storage node")
+        name = store.get("fileName")
+        if not name:
+            raise FileFormatError(f"storage node {store.get('id')} of {node.get('name')!r} names no file",
+                                  path=self.source)
+        f = Path(name) if Path(name).is_absolute() else self.root / name
+        if not f.is_file():
+            raise FileFormatError(f"the data file {name!r} of {node.get('name')!r} is not in the scene"
+                                  f"{' bundle' if self.source.suffix.lower() == '.mrb' else ' folder'}",
+                                  path=self.source)
+        return f
+
+
+def _unpack(path: Path, into: Path) -> Path:
+    """Unpack a ``.mrb`` (zip) into ``into`` after checking every member; return its ``.mrml``."""
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as e:
+        raise FileFormatError(f"not a MRML bundle (zip): {e}", path=path) from e
+    with zf:
+        infos = zf.infolist()
+        total = 0
+        for info in infos:
+            pp = PurePosixPath(info.filename.replace("\\", "/"))
+            if pp.is_absolute() or ".." in pp.parts or (pp.parts and ":" in pp.parts[0]):
+                raise FileFormatError(f"bundle member {info.filename!r} points outside the bundle", path=path)
+            total += info.file_size
+            if info.file_size > MAX_BUNDLE_RATIO * max(info.compress_size, 1) + (1 << 20):
+                raise FileFormatError(f"bundle member {info.filename!r} claims {info.file_size} bytes from "
+                                      f"{info.compress_size}: not a bundle Slicer wrote", path=path)
+        if total > MAX_BUNDLE_BYTES:
+            raise FileFormatError(f"the bundle unpacks to {total / 2**30:.1f} GiB, more than "
+                                  f"{MAX_BUNDLE_BYTES / 2**30:.0f} GiB", path=path)
+        scenes = [i.filename for i in infos if i.filename.lower().endswith(".mrml") and not i.is_dir()]
+        if not scenes:
+            raise FileFormatError("the bundle holds no .mrml scene", path=path)
+        # Slicer writes NAME/NAME.mrml (+ NAME/Data/...); the shallowest one is the scene
+        scenes.sort(key=lambda n: (n.count("/"), n))
+        try:
+            zf.extractall(into)
+        except (zipfile.BadZipFile, OSError, RuntimeError, EOFError) as e:
+            raise FileFormatError(f"cannot unpack the bundle: {e}", path=path) from e
+    return into / scenes[0]
+
+
+def _image_sequences(scene: _Scene) -> list[ET.Element]:
+    return [n for n in scene.nodes.values()
+            if n.tag == "Sequence" and _pairs(n.get("attributes")).get("DataNodeClassName") in VOLUME_CLASSES]
+
+
+def scene_images(path) -> list[str]:
+    """The names of a saved scene's image sequences (what ``image=`` of :func:`read_slicer_scene` takes)."""
+    p = Path(path)
+    with tempfile.TemporaryDirectory(prefix="dc2-mrb-") as tmp:
+        scene = _open(p, Path(tmp))
+        return [n.get("name") for n in _image_sequences(scene)]
+
+
+def _open(p: Path, tmp: Path) -> _Scene:
+    if p.suffix.lower() == ".mrb":
+        mrml = _unpack(p, tmp)
+        return _Scene(mrml, mrml.parent, p)
+    return _Scene(p, p.parent, p)
+
+
+def _index_values(seq: ET.Element) -> list[float] | None:
+    """A sequence node's numeric index values, in item order, or None (text index, unparsable)."""
+    if (seq.get("indexType") or "numeric") != "numeric":
+        return None
+    vals = []
+    for item in (seq.get("indexValues") or "").split(";"):
+        if ":" not in item:
+            continue
+        try:
+            vals.append(float(item.rsplit(":", 1)[1]))
+        except ValueError:
+            return None
+    return vals or None
+
+
+def _static_matrix(scene: _Scene, node: ET.Element) -> np.ndarray:
+    """A fixed linear transform node's matrix to parent (RAS): its saved file, as Slicer reads it,
+    else the MRML's matrix attributes."""
+    ids = _refs(node).get("storage")
+    if ids:
+        f = scene.file(node)
+        return read_calibration(f).pixel_to_probe
+    for key, inverse in (("matrixTransformToParent", False), ("matrixTransformFromParent", True)):
+        text = node.get(key)
+        if text:
+            try:
+                m = np.array([float(v) for v in text.split()], dtype=np.float64).reshape(4, 4)
+            except ValueError:
+                raise FileFormatError(f"{key} of {node.get('name')!r} is not 16 numbers", path=scene.source) from None
+            return np.linalg.inv(m) if inverse else m
+    raise FileFormatError(f"transform {node.get('name')!r} has neither a saved file nor a matrix", path=scene.source)
+
+
+def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibration=None,
+                      tracking: str = "require", invalid_tracking: str = "drop") -> Sweep:
+    """Read the image sequence of a saved Slicer scene (``.mrb`` or ``.mrml``) into a :class:`Sweep`.
+
+    Args:
+        path: the bundle, or the ``.mrml`` beside its data files.
+        image: the image sequence node's name (or its proxy volume's) when the scene holds several
+            (:func:`scene_images` lists them); one alone is taken.
+        spacing: (sx, sy) mm: replaces a placeholder 1 mm image geometry (as for a ``.seq.nrrd``).
+        calibration: the ImageToProbe the scene lacks (applied right above the image volume), for a
+            scene whose image sits directly under the recorded ProbeToReference; refused when the
+            scene's chain already holds a fixed transform.
+        tracking, invalid_tracking: as for :func:`~dc2core.io.slicer_seq.read_slicer_sweep`.
+
+    Raises:
+        FileFormatError: not a scene, a hostile bundle, a file the scene names that is missing.
+        SweepError: several image sequences and no ``image=``; a non-linear transform above the
+            image; the checks of the ``.seq.nrrd`` reader.
+    """
+    p = Path(path)
+    with tempfile.TemporaryDirectory(prefix="dc2-mrb-") as tmp:
+        scene = _open(p, Path(tmp))
+        return _read(scene, p, image=image, spacing=spacing, calibration=calibration, tracking=tracking,
+                     invalid_tracking=invalid_tracking)
+
+
+def _choose(scene: _Scene, p: Path, image: str | None) -> ET.Element:
+    seqs = _image_sequences(scene)
+    if not seqs:
+        raise SweepError("the scene holds no image sequence (a Sequence of volumes: record one with the "
+                         "Sequences module)", path=p)
+    names = [s.get("name") for s in seqs]
+    if image is not None:
+        hit = [s for s in seqs if s.get("name") == image or s.get("name") == f"{image}-Sequence"]
+        if not hit:
+            raise SweepError(f"the scene has no image sequence named {image!r}; it has: {', '.join(names)}", path=p)
+        return hit[0]
+    if len(seqs) > 1:
+        raise SweepError(f"the scene holds {len(seqs)} image sequences ({', '.join(names)}): choose one with "
+                         "--scene-image NAME (image= in Python)", path=p)
+    return seqs[0]
+
+
+def _browser(scene: _Scene, seq_id: str):
+    """(browser node, {sequence id: proxy id}) of the sequence browser that plays ``seq_id``, or None."""
+    for n in scene.nodes.values():
+        if n.tag != "SequenceBrowser":
+            continue
+        refs = _refs(n)
+        seq_of = {role[len("sequenceNodeRef"):]: ids[0] for role, ids in refs.items()
+                  if role.startswith("sequenceNodeRef") and ids}
+        if seq_id in seq_of.values():
+            proxies = {sid: refs.get(f"dataNodeRef{post}", [None])[0] for post, sid in seq_of.items()}
+            return n, proxies
+    return None
+
+
+def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, invalid_tracking) -> Sweep:
+    from .slicer_seq import TRACKING
+
+    if tracking not in TRACKING:
+        raise ValueError(f"tracking must be one of {TRACKING}, got {tracking!r}")
+    seq = _choose(scene, p, image)
+    seq_file = scene.file(seq)
+    frames, p2s, ts = read_nrrd_frames(seq_file)
+    t, height = frames.shape[0], frames.shape[1]
+    iv = _index_values(seq)
+    if iv is not None and len(iv) == t:
+        ts = np.asarray(iv, dtype=np.float64)
+    user_sp = None if spacing is None else check_spacing(spacing, path=p)
+    cal = None if calibration is None else as_calibration(calibration, path=p)
+    meta = {"source": str(p), "format": "slicer-scene", "image_sequence": seq.get("name"),
+            "n_frames_in_file": t, "dropped_frames": []}
+    notes, warnings = [], []
+    if p2s is None:
+        if user_sp is None:
+            raise SweepError(f"the image sequence {seq_file.name} has no space directions: pass spacing=", path=p)
+        p2s = np.diag([user_sp[0], user_sp[1], 1.0, 1.0])
+    geo_sp = (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
+    chain, unusable = [], None
+    found = _browser(scene, seq.get("id"))
+    proxy_id = found[1].get(seq.get("id")) if found else None
+    if tracking != "ignore":
+        if proxy_id is None:
+            unusable = "no sequence browser in the scene plays the image sequence, so nothing places it"
+        else:
+            chain = _chain(scene, p, proxy_id, found[1], t, ts)
+            if not any(kind == "recorded" for kind, *_ in chain):
+                unusable = ("the image is under no recorded transform" if not chain else
+                            "every transform above the image is fixed: the scene recorded no tracking")
+    if cal is not None and any(kind == "fixed" for kind, *_ in chain):
+        fixed = ", ".join(name for kind, name, *_ in chain if kind == "fixed")
+        raise SweepError(f"calibration= does not apply: the scene already holds the fixed transform(s) {fixed} "
+                         "above the image", path=p)
+    mid = np.eye(4) if cal is None else cal.pixel_to_probe
+    f4 = LPS_FROM_RAS_4
+    poses, sp, affine, source = None, geo_sp, None, "space directions"
+    if unusable is not None and tracking == "require":
+        raise SweepError(f"{unusable} ({seq.get('name')})", path=p)
+    if unusable is not None:
+        notes.append("untracked: " + unusable)
+        meta["tracking_unusable"] = unusable
+    if chain and unusable is None:
+        prod = np.repeat(np.eye(4)[None], t, axis=0)
+        ok = np.ones(t, bool)
+        for kind, name, mats, good, note in chain:  # from the image up: C = T @ C
+            prod = mats @ prod if kind == "recorded" else mats[None] @ prod
+            if kind == "recorded":
+                ok &= good
+                if note:
+                    notes.append(note)
+                    warnings.append(note)
+        keep = np.flatnonzero(ok)
+        if keep.size == 0:
+            raise SweepError("no frame of the image sequence has a valid pose", path=p)
+        names = " <- ".join(name for _, name, *_ in chain)
+        split = split_pixel_affine(f4 @ prod[keep] @ mid @ f4 @ p2s,
+                                   [f"frame {k} ({names})" for k in keep], path=p)
+        recorded = [name for kind, name, *_ in chain if kind == "recorded"]
+        first = chain[0]
+        placed = _placed_frame(first[1])
+        if (cal is None and first[0] == "recorded" and placed is not None and not placed.startswith("Image")
+                and is_placeholder_spacing(geo_sp, height) and max(
+                    abs(split.spacing[0] / geo_sp[0] - 1), abs(split.spacing[1] / geo_sp[1] - 1)) <= SCALE_TOLERANCE):
+            raise SweepError(
+                f"the image sits directly under the recorded {first[1]}, the pose of the {placed}, with the "
+                f"{geo_sp[0]:g} x {geo_sp[1]:g} mm placeholder geometry of an image from PLUS / OpenIGTLink: the "
+                f"scene lacks the image's ImageTo{placed} calibration: pass --calibration FILE (calibration= in "
+                "Python)", path=p)
+        valid = np.zeros(t, bool)
+        valid[keep] = True
+        keep, drop_meta, drop_warnings = dropout_meta(t, np.ones(t, bool), valid, tracking_what=", ".join(recorded),
+                                                      invalid_tracking=invalid_tracking)
+        meta.update({"world": "LPS", **drop_meta, "pose_source": names + (" + calibration" if cal is not None else "")})
+        notes += drop_warnings
+        warnings += drop_warnings
+        scaled = max(abs(split.spacing[0] / geo_sp[0] - 1), abs(split.spacing[1] / geo_sp[1] - 1)) > SCALE_TOLERANCE
+        sp, affine = split.spacing, split.image_affine
+        poses = None if "tracked_frames" in meta else split.poses
+        if scaled:
+            source = "calibration" if cal is not None else "transform scale"
+            check_agrees(user_sp, sp, "scene's transforms'", p)
+    else:
+        keep = np.arange(t)
+        scaled = False
+    if not scaled and user_sp is not None:
+        sp, source = user_sp, "spacing="
+    placeholder = placeholder_note(sp, source, height) if source == "space directions" else None
+    if placeholder:
+        notes.append(placeholder)
+    meta.update({"spacing_source": source, "spacing_placeholder": bool(placeholder)})
+    if notes:
+        meta["note"] = "; ".join(notes)
+    if warnings:
+        meta["read_warnings"] = warnings
+    if keep.size < t:
+        frames, ts = frames[keep], None if ts is None else ts[keep]
+    return Sweep(frames=frames, spacing=sp, poses=poses, timestamps=ts, name=_scene_case(p), meta=meta,
+                 image_affine=affine)
+
+
+def _scene_case(p: Path) -> str:
+    name = p.name
+    for sfx in SCENE_SUFFIXES:
+        if name.lower().endswith(sfx) and len(name) > len(sfx):
+            return name[: -len(sfx)]
+    return p.stem or name
+
+
+def _chain(scene: _Scene, p: Path, proxy_id: str, proxies: dict, t: int, ts) -> list:
+    """The transforms above the image proxy, nearest first: ``(kind, name, matrices, ok, note)``
+    with kind ``"fixed"`` ((4, 4), None) or ``"recorded"`` ((t, 4, 4) per frame, (t,) ok)."""
+    recorded_by = {pid: sid for sid, pid in proxies.items() if pid}
+    node = scene.node(proxy_id, "the image's proxy node")
+    out, seen = [], set()
+    while True:
+        refs = _refs(node).get("transform")
+        parent = refs[0] if refs else node.get("transformNodeRef")  # older scenes: transformNodeRef="ID"
+        if parent is None:
+            return out
+        if parent in seen:
+            raise FileFormatError(f"the scene's transforms form a loop at {parent}", path=p)
+        seen.add(parent)
+        node = scene.node(parent, "transform")
+        name = node.get("name") or parent
+        if node.tag not in TRANSFORM_TAGS:
+            raise FileFormatError(f"the image's parent {name!r} is a <{node.tag}>, not a transform", path=p)
+        if node.tag != "LinearTransform":
+            raise SweepError(f"the transform {name!r} above the image is not linear (<{node.tag}>): a warped frame "
+                             "cannot be compounded as a plane; harden or remove it in Slicer", path=p)
+        if parent in recorded_by:
+            tseq = scene.node(recorded_by[parent], "transform sequence")
+            mats, ok, _, _, _, paired = read_transform_sequence(scene.file(tseq), t, ts)
+            out.append(("recorded", name, mats, ok, f"{tseq.get('name')}: {paired}" if paired else None))
+        else:
+            out.append(("fixed", name, _static_matrix(scene, node), None, None))

@@ -1,0 +1,177 @@
+"""Saved Slicer scenes (``.mrb`` bundles, ``.mrml`` + data): the checks that need no Slicer.
+
+The MRML here is written in the layout slicer-core's ``vtkMRMLScene::WriteToMRB`` writes (checked
+in tests/slicer/test_slicer_scene_files.py, which reads Slicer's own files against Slicer's answer):
+``<MRML>`` with one element per node, ``references="storage:ID;transform:ID;"``, storage nodes
+with ``fileName="Data/..."``, a ``SequenceBrowser`` with ``sequenceNodeRefK`` / ``dataNodeRefK``.
+"""
+from __future__ import annotations
+
+import zipfile
+
+import numpy as np
+import pytest
+
+from dc2core.cli import main
+from dc2core.errors import FileFormatError, SweepError
+from dc2core.io import read_sweep
+from test_slicer_scene import CAL, F, PROBE, SP, T, TRUTH, _frames, _image_sequence, _slicer_transform_file, \
+    _transform_sequence
+
+IMAGE_SEQ = "Image_Image-Sequence"
+
+
+def _mrml(nodes):
+    return '<?xml version="1.0" encoding="UTF-8"?>\n<MRML version="Slicer4.4.0">\n' + "\n".join(nodes) + "\n</MRML>\n"
+
+
+def write_scene(folder, *, calibration=True, browser=True, grid=False, real_geometry=False, missing=None, two=False):
+    """A SlicerIGT scene as Slicer saves it into ``folder`` (``scene.mrml`` + ``Data/``): Image_Image
+    (sequence) under ImageToProbe (fixed, .h5; left out with ``calibration=False``) under
+    ProbeToReference (recorded)."""
+    data = folder / "Data"
+    data.mkdir(parents=True)
+    dirs = "(-0.3,0,0) (0,-0.25,0) (0,0,1)" if real_geometry else "(-1,0,0) (0,-1,0) (0,0,1)"
+    _image_sequence(data / f"{IMAGE_SEQ}.seq.nrrd", _frames(), directions=dirs)
+    _transform_sequence(data / "ProbeToReference-Sequence.seq.mha", "ProbeToReference-Sequence", PROBE)
+    _slicer_transform_file(data / "ImageToProbe.h5", CAL)
+    parent = "vtkMRMLLinearTransformNode1" if calibration else "vtkMRMLLinearTransformNode2"
+    if grid:
+        parent = "vtkMRMLGridTransformNode1"
+    idx = ";".join(f"vtkMRMLScalarVolumeNode{k + 2}:{0.05 * k:.3f}" for k in range(T))
+    tidx = ";".join(f"vtkMRMLLinearTransformNode{k + 3}:{0.05 * k:.3f}" for k in range(T))
+    nodes = [
+        '<LinearTransform id="vtkMRMLLinearTransformNode1" name="ImageToProbe" '
+        'references="storage:vtkMRMLTransformStorageNode1;transform:vtkMRMLLinearTransformNode2;" '
+        'matrixTransformToParent="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"></LinearTransform>',
+        '<LinearTransform id="vtkMRMLLinearTransformNode2" name="ProbeToReference" '
+        'matrixTransformToParent="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"></LinearTransform>',
+        '<GridTransform id="vtkMRMLGridTransformNode1" name="Warp" '
+        'references="transform:vtkMRMLLinearTransformNode2;"></GridTransform>',
+        f'<Volume id="vtkMRMLScalarVolumeNode1" name="Image_Image" references="transform:{parent};" '
+        'spacing="1 1 1" origin="0 0 0"></Volume>',
+        f'<Sequence id="vtkMRMLSequenceNode1" name="{IMAGE_SEQ}" attributes="DataNodeClassName:vtkMRMLScalarVolumeNode" '
+        f'references="storage:vtkMRMLVolumeSequenceStorageNode1;" indexName="time" indexUnit="s" indexType="numeric" '
+        f'numericIndexValueTolerance="0.001" indexValues="{idx}"></Sequence>',
+        '<Sequence id="vtkMRMLSequenceNode2" name="ProbeToReference-Sequence" '
+        'attributes="DataNodeClassName:vtkMRMLLinearTransformNode" '
+        'references="storage:vtkMRMLLinearTransformSequenceStorageNode1;" indexType="numeric" '
+        f'indexValues="{tidx}"></Sequence>',
+        '<TransformStorage id="vtkMRMLTransformStorageNode1" fileName="Data/ImageToProbe.h5"></TransformStorage>',
+        f'<VolumeSequenceStorage id="vtkMRMLVolumeSequenceStorageNode1" fileName="Data/{missing or IMAGE_SEQ + ".seq.nrrd"}">'
+        '</VolumeSequenceStorage>',
+        '<LinearTransformSequenceStorage id="vtkMRMLLinearTransformSequenceStorageNode1" '
+        'fileName="Data/ProbeToReference-Sequence.seq.mha"></LinearTransformSequenceStorage>',
+    ]
+    if two:  # a second image sequence of the session (a webcam), played by no browser
+        _image_sequence(data / "Webcam-Sequence.seq.nrrd", _frames(3, 6, 8))
+        nodes += ['<Sequence id="vtkMRMLSequenceNode3" name="Webcam-Sequence" '
+                  'attributes="DataNodeClassName:vtkMRMLVectorVolumeNode" '
+                  'references="storage:vtkMRMLVolumeSequenceStorageNode2;"></Sequence>',
+                  '<VolumeSequenceStorage id="vtkMRMLVolumeSequenceStorageNode2" fileName="Data/Webcam-Sequence.seq.nrrd">'
+                  '</VolumeSequenceStorage>']
+    if browser:
+        nodes.append('<SequenceBrowser id="vtkMRMLSequenceBrowserNode1" name="Recording" references="dataNodeRef0:'
+                     'vtkMRMLScalarVolumeNode1;dataNodeRef1:vtkMRMLLinearTransformNode2;sequenceNodeRef0:'
+                     'vtkMRMLSequenceNode1;sequenceNodeRef1:vtkMRMLSequenceNode2;" virtualNodePostfixes="0 1">'
+                     '</SequenceBrowser>')
+    mrml = folder / "scene.mrml"
+    mrml.write_text(_mrml(nodes))
+    return mrml
+
+
+def bundle(folder, mrml, name="rec.mrb", extra=()):
+    """Zip a scene folder as Slicer does (NAME/NAME.mrml, NAME/Data/...)."""
+    mrb = folder / name
+    with zipfile.ZipFile(mrb, "w", zipfile.ZIP_DEFLATED) as zf:
+        for f in sorted(mrml.parent.rglob("*")):
+            if f.is_file():
+                zf.write(f, "rec/" + f.relative_to(mrml.parent).as_posix())
+        for arc, text in extra:
+            zf.writestr(arc, text)
+    return mrb
+
+
+def test_a_scene_places_the_frames_through_its_fixed_and_recorded_transforms(tmp_path):
+    mrml = write_scene(tmp_path / "s")
+    for path in (mrml, bundle(tmp_path, mrml)):
+        s = read_sweep(path, masks=None)
+        np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+        assert s.spacing == pytest.approx(SP) and s.meta["pose_source"] == "ImageToProbe <- ProbeToReference"
+        np.testing.assert_allclose(s.timestamps, 0.05 * np.arange(T))
+        assert s.meta["image_sequence"] == IMAGE_SEQ and s.meta["world"] == "LPS"
+    assert s.name == "rec"
+
+
+def test_the_missing_calibration_is_refused_and_calibration_supplies_it(tmp_path):
+    mrml = write_scene(tmp_path / "s", calibration=False)
+    with pytest.raises(SweepError, match="directly under the recorded ProbeToReference.*--calibration FILE"):
+        read_sweep(mrml, masks=None)
+    cal = _slicer_transform_file(tmp_path / "cal.h5", CAL)
+    s = read_sweep(mrml, masks=None, calibration=cal)
+    np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+    with pytest.raises(SweepError, match="already holds the fixed transform.*ImageToProbe"):
+        read_sweep(write_scene(tmp_path / "s2"), masks=None, calibration=cal)
+
+
+def test_untracked_scenes_and_non_linear_transforms(tmp_path, capsys):
+    mrml = write_scene(tmp_path / "a", browser=False)
+    with pytest.raises(SweepError, match="no sequence browser in the scene plays the image sequence"):
+        read_sweep(mrml, masks=None)
+    s = read_sweep(mrml, masks=None, tracking="optional")  # sensorless work reads the images alone
+    assert s.poses is None and s.n_frames == T and "no sequence browser" in s.meta["tracking_unusable"]
+    with pytest.raises(SweepError, match="'Warp' above the image is not linear"):
+        read_sweep(write_scene(tmp_path / "b", grid=True), masks=None)
+    out = tmp_path / "out"
+    rc = main(["compound", str(mrml), "--out", str(out), "--no-segmentation", "--progress-format", "none"])
+    err = capsys.readouterr().err
+    assert rc == 2 and not out.exists() and str(mrml) in err and "no sequence browser" in err
+
+
+def test_hostile_or_broken_bundles_are_refused_naming_the_file(tmp_path):
+    mrml = write_scene(tmp_path / "s")
+    evil = bundle(tmp_path, mrml, "evil.mrb", extra=[("../outside.txt", "x")])
+    with pytest.raises(FileFormatError, match="evil.mrb.*points outside the bundle"):
+        read_sweep(evil, masks=None)
+    assert not (tmp_path / "outside.txt").exists()
+    fake = tmp_path / "fake.mrb"
+    fake.write_text("not a zip")
+    with pytest.raises(FileFormatError, match="fake.mrb.*not a zip"):
+        read_sweep(fake, masks=None)
+    empty = tmp_path / "empty.mrb"
+    with zipfile.ZipFile(empty, "w") as zf:
+        zf.writestr("rec/Data/x.txt", "x")
+    with pytest.raises(FileFormatError, match="holds no .mrml scene"):
+        read_sweep(empty, masks=None)
+    gone = write_scene(tmp_path / "g", missing="Gone.seq.nrrd")
+    with pytest.raises(FileFormatError, match="'Data/Gone.seq.nrrd' of 'Image_Image-Sequence' is not in the scene"):
+        read_sweep(gone, masks=None)
+    bad = tmp_path / "bad.mrml"
+    bad.write_text("<MRML><Volume id='x'")
+    with pytest.raises(FileFormatError, match="bad.mrml.*cannot read the scene's MRML"):
+        read_sweep(bad, masks=None)
+    with pytest.raises(SweepError, match="scene_image= chooses an image sequence"):
+        read_sweep(tmp_path / "s" / "Data" / f"{IMAGE_SEQ}.seq.nrrd", masks=None, scene_image="x")
+    with pytest.raises(SweepError, match="no image sequence named 'Nope'; it has: Image_Image-Sequence"):
+        read_sweep(mrml, masks=None, scene_image="Nope")
+
+
+def test_batch_lists_bundles_and_takes_the_scene_image_column(tmp_path):
+    import json
+
+    from dc2core.batch import list_cases, run_batch
+    from dc2core.estimators import LinearMotion
+    from dc2core.options import Options
+
+    mrb = bundle(tmp_path, write_scene(tmp_path / "s", two=True))
+    (case,) = list_cases(tmp_path)  # the bundle is a case; the scene's folder is not looked into
+    assert case["case"] == "rec" and case["input"] == str(mrb)
+    (tmp_path / "m.csv").write_text(f"case,path,scene_image\nchosen,rec.mrb,{IMAGE_SEQ}\nunchosen,rec.mrb,\n")
+    model = LinearMotion(np.array([0, 0, 0.5, 0, 0, 0.0])).save(tmp_path / "lin.json")
+    s = run_batch(tmp_path / "m.csv", tmp_path / "out", progress_format="none",
+                  options=Options(model=str(model), segmentation="none"))
+    assert (s["ok"], s["failed"]) == (1, 1)
+    rep = json.loads((tmp_path / "out" / "chosen" / "report.json").read_text())
+    assert rep["pixel_spacing_mm"] == pytest.approx(SP) and "metrics_vs_tracking" in rep
+    failed = (tmp_path / "out" / "manifest.csv").read_text().splitlines()[2]
+    assert "2 image sequences" in failed and "--scene-image" in failed

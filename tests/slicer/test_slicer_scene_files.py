@@ -1,0 +1,88 @@
+"""A saved Slicer scene (``.mrb`` / ``.mrml``) read by dc2, against the scene's own answer.
+
+``make_slicer_scene.py`` (beside this file) builds a SlicerIGT recording with Slicer's own classes
+under ``DC2_SLICER_PY`` (slicer-core), saves it with ``vtkMRMLScene::WriteToMRB`` and records where
+Slicer's sequence browser puts three pixels of every frame. dc2 must put them at the same place.
+"""
+import json
+import os
+import subprocess
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dc2core.cli import main
+from dc2core.errors import SweepError
+from dc2core.io import read_sweep
+
+SLICER_PY = os.environ.get("DC2_SLICER_PY")
+HERE = Path(__file__).resolve().parent
+F = np.diag([-1.0, -1.0, 1.0, 1.0])
+needs_slicer = pytest.mark.skipif(not SLICER_PY, reason="set DC2_SLICER_PY to a Python with the slicer-core wheel "
+                                                        "(tests/slicer/test_slicer_mrml.py)")
+
+
+def _scene(folder: Path, *extra):
+    if not Path(SLICER_PY).exists():
+        pytest.fail(f"DC2_SLICER_PY={SLICER_PY} does not exist")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    mrb, answer = folder / "Recording.mrb", folder / "slicer.json"
+    r = subprocess.run([SLICER_PY, str(HERE / "make_slicer_scene.py"), str(mrb), str(answer), *extra], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return mrb, json.loads(answer.read_text())
+
+
+def _placed(sweep, k, pixels):
+    """RAS positions of pixels (i, j) of frame k as dc2 places them."""
+    sx, sy = sweep.spacing
+    affine = sweep.image_affine if sweep.image_affine is not None else np.eye(4)
+    a = F @ sweep.poses[k] @ affine @ np.diag([sx, sy, 1.0, 1.0])
+    return [(a @ [i, j, 0, 1])[:3] for i, j in pixels]
+
+
+@needs_slicer
+def test_a_bundle_places_every_frame_where_slicer_does(tmp_path):
+    mrb, truth = _scene(tmp_path)
+    t, h, w = truth["shape"]
+    s = read_sweep(mrb, masks=None)
+    assert s.n_frames == t and s.frames.shape == (t, h, w) and s.name == "Recording"
+    assert s.spacing == pytest.approx((0.3, 0.25)) and s.meta["format"] == "slicer-scene"
+    assert s.meta["pose_source"] == "ImageToProbe <- ProbeToReference <- ReferenceToRas"
+    np.testing.assert_allclose(s.timestamps, [f["index"] for f in truth["frames"]])
+    for k, f in enumerate(truth["frames"]):
+        # 1e-4 mm: Slicer writes the transform sequence's matrices to 6 significant digits
+        np.testing.assert_allclose(_placed(s, k, [(0, 0), (w - 1, 0), (0, h - 1)]), f["ras"], atol=1e-4)
+    paired = next(x for x in s.meta["read_warnings"] if "paired by index value" in x)
+    assert f"{t} images, {2 * t} transforms; {t} frames at a transform's own time" in paired
+    # the same scene saved as a folder (.mrml + Data/): read the same
+    folder = tmp_path / "unpacked"
+    with zipfile.ZipFile(mrb) as zf:
+        zf.extractall(folder)
+    (mrml,) = folder.glob("*/*.mrml")
+    s2 = read_sweep(mrml, masks=None)
+    np.testing.assert_allclose(s2.poses, s.poses)
+    np.testing.assert_array_equal(s2.frames, s.frames)
+
+
+@needs_slicer
+def test_cli_compounds_a_bundle_and_chooses_among_image_sequences(tmp_path, capsys):
+    mrb, truth = _scene(tmp_path, "--two-images")
+    with pytest.raises(SweepError, match="2 image sequences .*Image_Reference-Sequence, Webcam-Sequence.*--scene-image"):
+        read_sweep(mrb, masks=None)
+    out = tmp_path / "out"
+    rc = main(["compound", str(mrb), "--out", str(out), "--no-segmentation", "--voxel-size", "0.5",
+               "--progress-format", "none"])
+    err = capsys.readouterr().err
+    assert rc == 2 and not out.exists() and "--scene-image" in err
+    rc = main(["compound", str(mrb), "--scene-image", "Image_Reference-Sequence", "--out", str(out),
+               "--no-segmentation", "--voxel-size", "0.5", "--progress-format", "none"])
+    assert rc == 0, capsys.readouterr().err
+    r = json.loads((out / "report.json").read_text())
+    assert r["pixel_spacing_mm"] == pytest.approx([0.3, 0.25]) and r["frames"] == truth["shape"][0]
+    # the webcam sequence is under no transform: untracked, which compounding refuses
+    rc = main(["compound", str(mrb), "--scene-image", "Webcam-Sequence", "--out", str(tmp_path / "o2"),
+               "--no-segmentation", "--progress-format", "none"])
+    assert rc == 2 and "under no recorded transform" in capsys.readouterr().err
