@@ -71,6 +71,18 @@ def _transform_sequence(f: Path) -> bool:
         return False  # unreadable: listed, and its row says why
 
 
+def _saved_scene(folder: Path) -> Path | None:
+    """The ``.mrml`` of a folder a Slicer scene was saved to (*Save* with a directory: the scene file
+    beside ``Data/``), when it holds exactly one; else None (a folder of frames or of other cases
+    is not listed)."""
+    try:
+        mrml = [f for f in folder.iterdir() if f.is_file() and f.name.lower().endswith(".mrml")
+                and not f.name.startswith(".")]
+    except OSError:
+        return None
+    return mrml[0] if len(mrml) == 1 else None
+
+
 def _manifest_rows(src: Path) -> list[dict]:
     """A manifest's rows as spreadsheets save them (:func:`dc2core.io.manifest.read_csv_rows`)."""
     from .io.manifest import read_csv_rows
@@ -82,7 +94,8 @@ def _manifest_rows(src: Path) -> list[dict]:
 
 
 def list_cases(source) -> list[dict]:
-    """Cases of a folder (every file :func:`dc2core.read_sweep` reads; masks ``*_mask.*`` and
+    """Cases of a folder (every file :func:`dc2core.read_sweep` reads, and every subfolder a Slicer
+    scene was saved to, holding one ``.mrml``; masks ``*_mask.*`` and
     hidden files and Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
     sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
@@ -102,6 +115,11 @@ def list_cases(source) -> list[dict]:
                     and not low.endswith(".raw") and not _transform_sequence(f)):
                 cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
                               "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
+            elif f.is_dir() and not low.startswith("."):
+                scene = _saved_scene(f)  # a Slicer scene saved to a folder: NAME/NAME.mrml + NAME/Data/
+                if scene is not None:
+                    cases.append({"case": _case_name(f), "input": str(scene), "masks": "auto", "transforms": None,
+                                  "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
     else:
         rows = _manifest_rows(src)
         if not rows or "path" not in rows[0]:

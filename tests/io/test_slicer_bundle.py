@@ -164,8 +164,9 @@ def test_batch_lists_bundles_and_takes_the_scene_image_column(tmp_path):
     from dc2core.options import Options
 
     mrb = bundle(tmp_path, write_scene(tmp_path / "s", two=True))
-    (case,) = list_cases(tmp_path)  # the bundle is a case; the scene's folder is not looked into
-    assert case["case"] == "rec" and case["input"] == str(mrb)
+    bundled, folder = list_cases(tmp_path)  # the bundle is a case, and so is the folder it was zipped from
+    assert bundled["case"] == "rec" and bundled["input"] == str(mrb)
+    assert folder["case"] == "s" and folder["input"] == str(tmp_path / "s" / "scene.mrml")
     (tmp_path / "m.csv").write_text(f"case,path,scene_image\nchosen,rec.mrb,{IMAGE_SEQ}\nunchosen,rec.mrb,\n")
     model = LinearMotion(np.array([0, 0, 0.5, 0, 0, 0.0])).save(tmp_path / "lin.json")
     s = run_batch(tmp_path / "m.csv", tmp_path / "out", progress_format="none",
@@ -175,3 +176,17 @@ def test_batch_lists_bundles_and_takes_the_scene_image_column(tmp_path):
     assert rep["pixel_spacing_mm"] == pytest.approx(SP) and "metrics_vs_tracking" in rep
     failed = (tmp_path / "out" / "manifest.csv").read_text().splitlines()[2]
     assert "2 image sequences" in failed and "--scene-image" in failed
+
+
+def test_batch_lists_scenes_saved_to_folders(tmp_path):
+    from dc2core.batch import list_cases
+
+    write_scene(tmp_path / "patient1")  # patient1/scene.mrml + patient1/Data/
+    (tmp_path / "frames").mkdir()  # a folder without a scene is not a case
+    (tmp_path / "frames" / "a.png").write_bytes(b"")
+    two = write_scene(tmp_path / "two")
+    (two.parent / "copy.mrml").write_text(two.read_text())  # two scenes in one folder: which one is not guessed
+    (case,) = list_cases(tmp_path)
+    assert case["case"] == "patient1" and case["input"] == str(tmp_path / "patient1" / "scene.mrml")
+    s = read_sweep(case["input"], masks=None)
+    np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
