@@ -45,7 +45,8 @@ def frame_ranges(indices) -> str:
     return ", ".join(parts)
 
 
-def dropout_meta(n_file: int, image_ok, tracking_ok, *, tracking_what: str, invalid_tracking: str = "drop"):
+def dropout_meta(n_file: int, image_ok, tracking_ok, *, tracking_what: str, invalid_tracking: str = "drop",
+                 reason: str | None = None):
     """Which file frames a reader returns, and what it records about the others.
 
     Args:
@@ -54,6 +55,8 @@ def dropout_meta(n_file: int, image_ok, tracking_ok, *, tracking_what: str, inva
         tracking_what: the transforms whose status decides ``tracking_ok`` (for the warning, e.g.
             ``"ProbeToTracker, ReferenceToTracker"``).
         invalid_tracking: "drop" or "keep" (module docstring).
+        reason: why those frames have no tracking, for the warning (default: their transform
+            status is not OK).
 
     Returns:
         (file indices of the frames returned, meta entries, read warnings).
@@ -71,6 +74,7 @@ def dropout_meta(n_file: int, image_ok, tracking_ok, *, tracking_what: str, inva
             "image_invalid_frames": [int(k) for k in image_bad],
             "tracking_invalid_frames": [int(k) for k in tracking_bad]}
     warnings = []
+    why = reason or f"their transform status ({tracking_what}) is not OK"
     if image_bad.size:
         warnings.append(f"{image_bad.size} of {n_file} frames left out (file frames {frame_ranges(image_bad)}): "
                         "their image status is not OK")
@@ -78,13 +82,12 @@ def dropout_meta(n_file: int, image_ok, tracking_ok, *, tracking_what: str, inva
         valid = tracking_ok[kept]
         meta["tracked_frames"] = [int(k) for k in np.flatnonzero(valid)]
         warnings.append(f"{tracking_bad.size} of {n_file} frames have no valid tracking (file frames "
-                        f"{frame_ranges(tracking_bad)}): their transform status ({tracking_what}) is not OK; their "
-                        "images are kept for the sensorless estimate, and the tracking is compared with it on the "
+                        f"{frame_ranges(tracking_bad)}): {why}; their images are kept for the sensorless "
+                        "estimate, and the tracking is compared with it on the "
                         f"other {int(valid.sum())} frames only")
     elif tracking_bad.size:
         warnings.append(f"{tracking_bad.size} of {n_file} frames left out, images too (file frames "
-                        f"{frame_ranges(tracking_bad)}): their transform status ({tracking_what}) is not OK, as "
-                        "PLUS's VolumeReconstructor skips them")
+                        f"{frame_ranges(tracking_bad)}): {why}, as PLUS's VolumeReconstructor skips them")
     return kept, meta, warnings
 
 

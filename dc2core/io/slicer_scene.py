@@ -31,7 +31,7 @@ from ._common import SCALE_TOLERANCE, check_spacing, split_pixel_affine
 from .calibration import as_calibration, read_calibration
 from .dropout import dropout_meta
 from .plus import check_agrees, is_placeholder_spacing, placeholder_note
-from .slicer_seq import LPS_FROM_RAS_4, _placed_frame, read_nrrd_frames, read_transform_sequence
+from .slicer_seq import LPS_FROM_RAS_4, _placed_frame, paired_by_time, read_nrrd_frames, read_transform_sequence
 
 __all__ = ["SCENE_SUFFIXES", "read_slicer_scene", "scene_images", "MAX_BUNDLE_BYTES"]
 
@@ -316,8 +316,11 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
                 "Python)", path=p)
         valid = np.zeros(t, bool)
         valid[keep] = True
-        keep, drop_meta, drop_warnings = dropout_meta(t, np.ones(t, bool), valid, tracking_what=", ".join(recorded),
-                                                      invalid_tracking=invalid_tracking)
+        keep, drop_meta, drop_warnings = dropout_meta(
+            t, np.ones(t, bool), valid, tracking_what=", ".join(recorded), invalid_tracking=invalid_tracking,
+            reason=None if not paired_by_time(notes) else
+            f"they have no pose from {', '.join(recorded)} paired by time (outside its time span, in a gap, or next "
+            "to an INVALID transform: see the pairing warning)")
         meta.update({"world": "LPS", **drop_meta, "pose_source": names + (" + calibration" if cal is not None else "")})
         notes += drop_warnings
         warnings += drop_warnings

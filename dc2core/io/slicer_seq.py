@@ -386,6 +386,11 @@ def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
     return pair.matrices, pair.ok, name, frame_labels, np.asarray(image_ts, float), pair.summary(len(have))
 
 
+def paired_by_time(notes) -> bool:
+    """Whether a reader's notes say its transforms were paired with the images by time."""
+    return any("paired by index value (time)" in n for n in notes)
+
+
 def _placed_frame(name: str) -> str | None:
     """The coordinate frame a transform name says it places: ``ProbeToReference-Sequence`` ->
     ``Probe``; None for a name that is not ``<From>To<To>`` (``LinearTransform-Sequence``, Slicer's
@@ -481,8 +486,10 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
             ts = ts if ts is not None else ts_t
             valid = np.zeros(t, bool)
             valid[keep] = True
-            keep, drop_meta, drop_warnings = dropout_meta(t, np.ones(t, bool), valid, tracking_what=name,
-                                                          invalid_tracking=invalid_tracking)
+            keep, drop_meta, drop_warnings = dropout_meta(
+                t, np.ones(t, bool), valid, tracking_what=name, invalid_tracking=invalid_tracking,
+                reason=None if not paired_by_time(notes) else f"they have no pose from {name} paired by time (outside its time span, in a gap, or next to an "
+                "INVALID transform: see the pairing warning)")
             meta.update({"transforms": str(tp), "world": "LPS", **drop_meta,
                          "pose_source": name if cal is None else f"{cal.from_frame}To{cal.to_frame}[calibration] + "
                                                                  f"{name}"})
