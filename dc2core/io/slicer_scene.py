@@ -64,8 +64,8 @@ def _refs(node: ET.Element) -> dict[str, list[str]]:
 class _Scene:
     """The parsed MRML: nodes by id, and the folder its file names are relative to."""
 
-    def __init__(self, mrml: Path, root: Path, source: Path):
-        self.source, self.root = source, root
+    def __init__(self, mrml: Path, root: Path, source: Path, inside: Path | None = None):
+        self.source, self.root, self.inside = source, root, inside  # inside: a bundle's unpacked folder
         try:
             tree = ET.parse(mrml)
         except (ET.ParseError, OSError) as e:
@@ -93,6 +93,9 @@ class _Scene:
             raise FileFormatError(f"storage node {store.get('id')} of {node.get('name')!r} names no file",
                                   path=self.source)
         f = Path(name) if Path(name).is_absolute() else self.root / name
+        if self.inside is not None and not f.resolve().is_relative_to(self.inside.resolve()):
+            raise FileFormatError(f"the data file {name!r} of {node.get('name')!r} lies outside the bundle: a bundle "
+                                  "holds its own data", path=self.source)
         if not f.is_file():
             raise FileFormatError(f"the data file {name!r} of {node.get('name')!r} is not in the scene"
                                   f"{' bundle' if self.source.suffix.lower() == '.mrb' else ' folder'}",
@@ -148,7 +151,7 @@ def scene_images(path) -> list[str]:
 def _open(p: Path, tmp: Path) -> _Scene:
     if p.suffix.lower() == ".mrb":
         mrml = _unpack(p, tmp)
-        return _Scene(mrml, mrml.parent, p)
+        return _Scene(mrml, mrml.parent, p, inside=tmp)
     return _Scene(p, p.parent, p)
 
 

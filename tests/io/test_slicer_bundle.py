@@ -143,6 +143,10 @@ def test_hostile_or_broken_bundles_are_refused_naming_the_file(tmp_path):
         zf.writestr("rec/Data/x.txt", "x")
     with pytest.raises(FileFormatError, match="holds no .mrml scene"):
         read_sweep(empty, masks=None)
+    outside = tmp_path / "o"
+    write_scene(outside, missing="../../../../etc/passwd")
+    with pytest.raises(FileFormatError, match="lies outside the bundle"):
+        read_sweep(bundle(tmp_path, outside / "scene.mrml", "o.mrb"), masks=None)
     gone = write_scene(tmp_path / "g", missing="Gone.seq.nrrd")
     with pytest.raises(FileFormatError, match="'Data/Gone.seq.nrrd' of 'Image_Image-Sequence' is not in the scene"):
         read_sweep(gone, masks=None)
