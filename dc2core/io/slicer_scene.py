@@ -5,9 +5,9 @@ one file per storable node. The sweep is the scene's image sequence (a ``Sequenc
 ``DataNodeClassName`` is a volume, stored as ``.seq.nrrd``), placed as the scene places it: its
 sequence browser's proxy volume sits under a chain of transform nodes (``references="...
 transform:ID"``), each either fixed (a calibration such as ImageToProbe: its storage file,
-``.h5`` / ``.tfm``, else the MRML's ``matrixTransformToParent``) or the proxy of a transform
-sequence of the same browser (ProbeToReference, recorded: its ``.seq.mha``, paired with the
-images by index value as the browser pairs them: :mod:`dc2core.io.timing`). Frame i is then at::
+``.h5`` / ``.tfm`` / ``.txt``, else the MRML's ``matrixTransformToParent``) or the proxy of a
+transform sequence the same browser plays back (ProbeToReference, recorded: its ``.seq.mha``, paired
+with the images by index value as the browser pairs them: :mod:`dc2core.io.timing`). Frame i is then at::
 
     frame_to_world_i = F @ C_i @ F @ pixel_to_lps @ diag(1/sx, 1/sy, 1, 1),
     C_i = T_top(i) @ ... @ T_first(i)      (each node's matrix to parent, RAS)
@@ -22,10 +22,11 @@ import tempfile
 import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path, PurePosixPath
+from urllib.parse import unquote
 
 import numpy as np
 
-from ..errors import FileFormatError, SweepError
+from ..errors import DC2Error, FileFormatError, SweepError
 from ..sweep import Sweep
 from ._common import SCALE_TOLERANCE, check_spacing, split_pixel_affine
 from .calibration import as_calibration, read_calibration
@@ -92,15 +93,38 @@ class _Scene:
         if not name:
             raise FileFormatError(f"storage node {store.get('id')} of {node.get('name')!r} names no file",
                                   path=self.source)
-        f = Path(name) if Path(name).is_absolute() else self.root / name
-        if self.inside is not None and not f.resolve().is_relative_to(self.inside.resolve()):
-            raise FileFormatError(f"the data file {name!r} of {node.get('name')!r} lies outside the bundle: a bundle "
-                                  "holds its own data", path=self.source)
-        if not f.is_file():
-            raise FileFormatError(f"the data file {name!r} of {node.get('name')!r} is not in the scene"
+        # Slicer URL-encodes the name it writes (a space as %20, a '%' as %25); a hand-written scene may not
+        for cand in dict.fromkeys((unquote(name), name)):
+            f = Path(cand) if Path(cand).is_absolute() else self.root / cand
+            if self.inside is not None and not f.resolve().is_relative_to(self.inside.resolve()):
+                raise FileFormatError(f"the data file {unquote(name)!r} of {node.get('name')!r} lies outside the "
+                                      "bundle: a bundle holds its own data", path=self.source)
+            if f.is_file():
+                break
+        else:
+            raise FileFormatError(f"the data file {unquote(name)!r} of {node.get('name')!r} is not in the scene"
                                   f"{' bundle' if self.source.suffix.lower() == '.mrb' else ' folder'}",
                                   path=self.source)
+        if store.tag == "SequenceStorage" and _pairs(node.get("attributes")).get("DataNodeClassName") in VOLUME_CLASSES:
+            raise FileFormatError(
+                f"the image sequence {node.get('name')!r} was saved item by item as a sequence bundle "
+                f"({unquote(name)}), as Slicer saves one whose frames differ in size or geometry (the depth or the "
+                "image's IJKToRAS changed during the recording, e.g. an OpenIGTLink image with the pose embedded): "
+                "dc2 reads image sequences saved as .seq.nrrd (one size and geometry for every frame)",
+                path=self.source)
         return f
+
+    def rename(self, e: DC2Error) -> DC2Error:
+        """``e`` naming the scene (and the member, relative to it) instead of a file unpacked from a bundle
+        into a temporary folder that is gone once read."""
+        try:
+            rel = e.path.relative_to(self.root) if e.path is not None else None
+        except ValueError:
+            rel = None
+        if rel is None or self.source.suffix.lower() != ".mrb":
+            return e
+        msg = str(e).removeprefix(f"{e.path}: ")
+        return type(e)(f"{rel.as_posix()} (in the bundle): {msg}", path=self.source)
 
 
 def _unpack(path: Path, into: Path) -> Path:
@@ -170,6 +194,21 @@ def _index_values(seq: ET.Element) -> list[float] | None:
     return vals or None
 
 
+def _linear_file(scene: _Scene, node: ET.Element) -> bool:
+    """Whether a generic ``<Transform>`` node (what a registration such as Elastix writes, or a transform
+    file loaded as is) holds a linear transform: its saved file, read with SimpleITK."""
+    import SimpleITK as sitk
+
+    if not _refs(node).get("storage"):
+        return False
+    f = scene.file(node)
+    try:
+        return bool(sitk.ReadTransform(str(f)).IsLinear())
+    except RuntimeError as e:
+        raise FileFormatError(f"SimpleITK cannot read it as a transform: {str(e).strip().splitlines()[-1]}",
+                              path=f) from e
+
+
 def _static_matrix(scene: _Scene, node: ET.Element) -> np.ndarray:
     """A fixed linear transform node's matrix to parent (RAS): its saved file, as Slicer reads it,
     else the MRML's matrix attributes."""
@@ -210,13 +249,26 @@ def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibrati
     p = Path(path)
     with tempfile.TemporaryDirectory(prefix="dc2-mrb-") as tmp:
         scene = _open(p, Path(tmp))
-        return _read(scene, p, image=image, spacing=spacing, calibration=calibration, tracking=tracking,
-                     invalid_tracking=invalid_tracking)
+        try:
+            return _read(scene, p, image=image, spacing=spacing, calibration=calibration, tracking=tracking,
+                         invalid_tracking=invalid_tracking)
+        except DC2Error as e:
+            renamed = scene.rename(e)
+            if renamed is e:
+                raise
+            raise renamed from e
 
 
 def _choose(scene: _Scene, p: Path, image: str | None) -> ET.Element:
     seqs = _image_sequences(scene)
     if not seqs:
+        video = [n.get("name") for n in scene.nodes.values() if n.tag == "Sequence" and _pairs(
+            n.get("attributes")).get("DataNodeClassName") == "vtkMRMLStreamingVolumeNode"]
+        if video:
+            raise SweepError(f"the scene's image sequence {', '.join(map(repr, video))} holds compressed video "
+                             "frames (vtkMRMLStreamingVolumeNode, an OpenIGTLink VIDEO stream), which dc2 does not "
+                             "decode: record the images uncompressed (an IMAGE stream), or convert the sequence to "
+                             "scalar volumes in Slicer before saving", path=p)
         raise SweepError("the scene holds no image sequence (a Sequence of volumes: record one with the "
                          "Sequences module)", path=p)
     names = [s.get("name") for s in seqs]
@@ -232,7 +284,9 @@ def _choose(scene: _Scene, p: Path, image: str | None) -> ET.Element:
 
 
 def _browser(scene: _Scene, seq_id: str):
-    """(browser node, {sequence id: proxy id}) of the sequence browser that plays ``seq_id``, or None."""
+    """(browser node, {sequence id: proxy id}) of the sequence browser that plays ``seq_id``, or None; a
+    sequence the browser does not play back (``SynchronizationPropertiesMapN="playback false ..."``, N its
+    postfix) is left out, its proxy a fixed transform as Slicer shows it."""
     for n in scene.nodes.values():
         if n.tag != "SequenceBrowser":
             continue
@@ -240,7 +294,9 @@ def _browser(scene: _Scene, seq_id: str):
         seq_of = {role[len("sequenceNodeRef"):]: ids[0] for role, ids in refs.items()
                   if role.startswith("sequenceNodeRef") and ids}
         if seq_id in seq_of.values():
-            proxies = {sid: refs.get(f"dataNodeRef{post}", [None])[0] for post, sid in seq_of.items()}
+            # a sequence whose "playback" is off leaves its proxy as saved when the browser moves: not recorded
+            proxies = {sid: refs.get(f"dataNodeRef{post}", [None])[0] for post, sid in seq_of.items()
+                       if sid == seq_id or "playback false" not in (n.get(f"SynchronizationPropertiesMap{post}") or "")}
             return n, proxies
     return None
 
@@ -271,7 +327,10 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
     found = _browser(scene, seq.get("id"))
     proxy_id = found[1].get(seq.get("id")) if found else None
     if tracking != "ignore":
-        if proxy_id is None:
+        if proxy_id is None and found:
+            unusable = (f"the sequence browser {found[0].get('name')!r} that plays the image sequence has no proxy "
+                        "node for it (deleted before saving?), so nothing places it")
+        elif proxy_id is None:
             unusable = "no sequence browser in the scene plays the image sequence, so nothing places it"
         else:
             chain = _chain(scene, p, proxy_id, found[1], t, ts)
@@ -378,7 +437,7 @@ def _chain(scene: _Scene, p: Path, proxy_id: str, proxies: dict, t: int, ts) -> 
         name = node.get("name") or parent
         if node.tag not in TRANSFORM_TAGS:
             raise FileFormatError(f"the image's parent {name!r} is a <{node.tag}>, not a transform", path=p)
-        if node.tag != "LinearTransform":
+        if node.tag != "LinearTransform" and not (node.tag == "Transform" and _linear_file(scene, node)):
             raise SweepError(f"the transform {name!r} above the image is not linear (<{node.tag}>): a warped frame "
                              "cannot be compounded as a plane; harden or remove it in Slicer", path=p)
         if parent in recorded_by:

@@ -194,3 +194,52 @@ def test_batch_lists_scenes_saved_to_folders(tmp_path):
     assert case["case"] == "patient1" and case["input"] == str(tmp_path / "patient1" / "scene.mrml")
     s = read_sweep(case["input"], masks=None)
     np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+
+
+def test_url_encoded_file_names_are_read_as_slicer_writes_them(tmp_path):
+    # Slicer writes a storage node's fileName URL-encoded: a space as %20, a '%' as %25
+    mrml = write_scene(tmp_path / "s")
+    data = mrml.parent / "Data"
+    (data / f"{IMAGE_SEQ}.seq.nrrd").rename(data / "Image 50% Image-Sequence.seq.nrrd")
+    mrml.write_text(mrml.read_text().replace(f'fileName="Data/{IMAGE_SEQ}.seq.nrrd"',
+                                             'fileName="Data/Image%2050%25%20Image-Sequence.seq.nrrd"'))
+    for path in (mrml, bundle(tmp_path, mrml)):
+        np.testing.assert_allclose(read_sweep(path, masks=None).poses, TRUTH, atol=1e-6)
+
+
+def test_errors_in_a_bundle_member_name_the_bundle_and_the_member(tmp_path):
+    mrml = write_scene(tmp_path / "s")
+    (mrml.parent / "Data" / "ImageToProbe.h5").write_bytes(b"not a transform")
+    mrb = bundle(tmp_path, mrml)
+    with pytest.raises(FileFormatError) as e:
+        read_sweep(mrb, masks=None)
+    assert str(e.value).startswith(f"{mrb}: Data/ImageToProbe.h5 (in the bundle): ") and e.value.path == mrb
+    assert "dc2-mrb-" not in str(e.value)  # not the temporary folder it was unpacked into
+
+
+def test_generic_transform_nodes_video_sequences_and_deleted_proxies(tmp_path):
+    import SimpleITK as sitk
+
+    # a generic <Transform> (a registration's output) is used when its file is linear, refused when it warps
+    mrml = write_scene(tmp_path / "a")
+    text = mrml.read_text().replace('<LinearTransform id="vtkMRMLLinearTransformNode1"',
+                                    '<Transform id="vtkMRMLLinearTransformNode1"', 1)
+    text = text.replace('matrixTransformToParent="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"></LinearTransform>',
+                        'matrixTransformToParent="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"></Transform>', 1)
+    mrml.write_text(text)
+    np.testing.assert_allclose(read_sweep(mrml, masks=None).poses, TRUTH, atol=1e-6)
+    sitk.WriteTransform(sitk.BSplineTransform(3), str(mrml.parent / "Data" / "ImageToProbe.h5"))
+    with pytest.raises(SweepError, match="'ImageToProbe' above the image is not linear"):
+        read_sweep(mrml, masks=None)
+    # an OpenIGTLink VIDEO recording (compressed frames) is named as what it is
+    mrml = write_scene(tmp_path / "b")
+    mrml.write_text(mrml.read_text().replace("DataNodeClassName:vtkMRMLScalarVolumeNode",
+                                             "DataNodeClassName:vtkMRMLStreamingVolumeNode"))
+    with pytest.raises(SweepError, match=f"image sequence '{IMAGE_SEQ}' holds compressed video frames"):
+        read_sweep(mrml, masks=None)
+    # the browser plays the image sequence but its proxy node was deleted: untracked, saying so
+    mrml = write_scene(tmp_path / "c")
+    mrml.write_text(mrml.read_text().replace("dataNodeRef0:vtkMRMLScalarVolumeNode1;", ""))
+    with pytest.raises(SweepError, match="browser 'Recording' that plays the image sequence has no proxy node"):
+        read_sweep(mrml, masks=None)
+    assert read_sweep(mrml, masks=None, tracking="optional").poses is None

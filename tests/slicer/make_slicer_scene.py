@@ -3,13 +3,21 @@ where Slicer's sequence browser puts chosen pixels of every frame in the scene's
 
 Run under a Python with Kitware's slicer-core wheel (``DC2_SLICER_PY``) by ``test_slicer_scene_files.py``::
 
-    python make_slicer_scene.py OUT.mrb OUT.json [--two-images]
+    python make_slicer_scene.py OUT.mrb OUT.json [--two-images] [--odd-names] [--generic-top] [--top-not-played]
+                                                 [--depth-change]
 
 The scene: an image sequence (20 Hz, 0.3 x 0.25 mm pixels) whose proxy volume sits under a fixed
 ImageToProbe calibration (a rotation and an offset) under the recorded ProbeToReference (40 Hz: a
 tilt and a slide) under a fixed ReferenceToRas, as a SlicerIGT user's scene has it. OUT.json holds
 for each image item the RAS positions of pixels (0, 0), (W-1, 0) and (0, H-1), read from the
 proxy nodes after the browser selected that item: the scene's own answer.
+
+Variants a user's scene can be: ``--odd-names`` (node names, hence file names, with spaces, ``%`` and
+non-ASCII letters: Slicer URL-encodes them in the MRML), ``--generic-top`` (ReferenceToRas a generic
+``vtkMRMLTransformNode`` holding a matrix, as a registration such as Elastix creates), ``--top-not-played``
+(ReferenceToRas recorded too, but its sequence's playback unchecked in the browser: Slicer leaves the proxy
+as saved), ``--depth-change`` (the pixel spacing changes during the recording: Slicer saves the image
+sequence item by item as a ``.seq.mrb``).
 """
 import json
 import sys
@@ -22,6 +30,10 @@ from vtk.util import numpy_support
 T, H, W = 6, 40, 30
 out_mrb, out_json = sys.argv[1], sys.argv[2]
 two = "--two-images" in sys.argv
+odd = "--odd-names" in sys.argv
+generic_top = "--generic-top" in sys.argv
+top_not_played = "--top-not-played" in sys.argv
+depth_change = "--depth-change" in sys.argv
 
 scene = slicer.vtkMRMLScene()
 logic = slicer.vtkSlicerSequencesLogic()
@@ -45,19 +57,25 @@ cal = np.array([[0, -1, 0, 12.0], [1, 0, 0, -4.0], [0, 0, 1, 2.5], [0, 0, 0, 1]]
 top = rot_x(90.0)
 top[:3, 3] = [1.0, 2.0, 3.0]  # ReferenceToRas: the tracker's frame in the scene
 
-ref = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "ReferenceToRas")
-ref.SetMatrixTransformToParent(matrix(top))
-probe = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "ProbeToReference")
+if generic_top:
+    ref = scene.AddNewNodeByClass("vtkMRMLTransformNode", "ReferenceToRas")
+    linear = vtk.vtkTransform()
+    linear.SetMatrix(matrix(top))
+    ref.SetAndObserveTransformToParent(linear)
+else:
+    ref = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "ReferenceToRas")
+    ref.SetMatrixTransformToParent(matrix(top))
+probe = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "Probe 50% ToReference" if odd else "ProbeToReference")
 probe.SetAndObserveTransformNodeID(ref.GetID())
-calnode = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "ImageToProbe")
+calnode = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "Image To Probe é" if odd else "ImageToProbe")
 calnode.SetMatrixTransformToParent(matrix(cal))
 calnode.SetAndObserveTransformNodeID(probe.GetID())
-img = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Image_Reference")
+img = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Bild Sonde ü" if odd else "Image_Reference")
 img.SetSpacing(0.3, 0.25, 1.0)
 img.SetAndObserveTransformNodeID(calnode.GetID())
 
-imgseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", "Image_Reference-Sequence")
-trseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", "ProbeToReference-Sequence")
+imgseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", img.GetName() + "-Sequence")
+trseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", probe.GetName() + "-Sequence")
 rng = np.random.default_rng(7)
 for k in range(T):
     pix = rng.integers(0, 255, (1, H, W), dtype=np.uint8)
@@ -66,6 +84,8 @@ for k in range(T):
     data.AllocateScalars(vtk.VTK_UNSIGNED_CHAR, 1)
     data.GetPointData().GetScalars().DeepCopy(numpy_support.numpy_to_vtk(pix.ravel()))
     img.SetAndObserveImageData(data)
+    if depth_change and k == T // 2:
+        img.SetSpacing(0.4, 0.35, 1.0)
     imgseq.SetDataNodeAtValue(img, f"{0.05 * k:.3f}")
 for k in range(2 * T):  # 40 Hz: every image time has a transform of its own
     m = rot_x(1.5 * k)
@@ -77,6 +97,17 @@ browser.SetAndObserveMasterSequenceNodeID(imgseq.GetID())
 browser.AddSynchronizedSequenceNodeID(trseq.GetID())
 browser.AddProxyNode(img, imgseq, False)
 browser.AddProxyNode(probe, trseq, False)
+if top_not_played:  # ReferenceToRas recorded too, but not played back: its proxy stays as it was saved
+    refseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", "ReferenceToRas-Sequence")
+    for k in range(T):
+        m = rot_x(90.0 + 5 * k)
+        m[:3, 3] = [1.0 + k, 2.0, 3.0 - k]
+        ref.SetMatrixTransformToParent(matrix(m))
+        refseq.SetDataNodeAtValue(ref, f"{0.05 * k:.3f}")
+    ref.SetMatrixTransformToParent(matrix(top))
+    browser.AddSynchronizedSequenceNodeID(refseq.GetID())
+    browser.AddProxyNode(ref, refseq, False)
+    browser.SetPlayback(refseq, False)
 if two:  # a second image sequence (another recording of the session), not under any transform
     other = scene.AddNewNodeByClass("vtkMRMLSequenceNode", "Webcam-Sequence")
     cam = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Webcam")

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from dc2core.cli import main
-from dc2core.errors import SweepError
+from dc2core.errors import FileFormatError, SweepError
 from dc2core.io import read_sweep
 
 SLICER_PY = os.environ.get("DC2_SLICER_PY")
@@ -86,3 +86,32 @@ def test_cli_compounds_a_bundle_and_chooses_among_image_sequences(tmp_path, caps
     rc = main(["compound", str(mrb), "--scene-image", "Webcam-Sequence", "--out", str(tmp_path / "o2"),
                "--no-segmentation", "--progress-format", "none"])
     assert rc == 2 and "under no recorded transform" in capsys.readouterr().err
+
+
+@needs_slicer
+@pytest.mark.parametrize("variant, pose_source", [
+    # file names with spaces, '%' and non-ASCII letters: Slicer URL-encodes them in the MRML (%20, %25)
+    ("--odd-names", "Image To Probe é <- Probe 50% ToReference <- ReferenceToRas"),
+    # a generic vtkMRMLTransformNode holding a matrix (what a registration such as Elastix creates)
+    ("--generic-top", "ImageToProbe <- ProbeToReference <- ReferenceToRas"),
+    # ReferenceToRas recorded too, its playback unchecked: Slicer leaves the proxy as saved, a fixed transform
+    ("--top-not-played", "ImageToProbe <- ProbeToReference <- ReferenceToRas"),
+], ids=["odd-names", "generic-top", "top-not-played"])
+def test_scene_variants_place_every_frame_where_slicer_does(tmp_path, variant, pose_source):
+    mrb, truth = _scene(tmp_path, variant)
+    t, h, w = truth["shape"]
+    s = read_sweep(mrb, masks=None)
+    assert s.n_frames == t and s.spacing == pytest.approx((0.3, 0.25)) and s.meta["pose_source"] == pose_source
+    for k, f in enumerate(truth["frames"]):
+        np.testing.assert_allclose(_placed(s, k, [(0, 0), (w - 1, 0), (0, h - 1)]), f["ras"], atol=1e-4)
+
+
+@needs_slicer
+def test_an_image_sequence_saved_item_by_item_is_refused_naming_the_bundle(tmp_path):
+    mrb, _ = _scene(tmp_path, "--depth-change")  # the spacing changed mid-recording: Slicer writes a .seq.mrb
+    with zipfile.ZipFile(mrb) as zf:
+        assert any(n.endswith("Image_Reference-Sequence.seq.mrb") for n in zf.namelist())
+    with pytest.raises(FileFormatError, match=r"Recording\.mrb: the image sequence 'Image_Reference-Sequence' was "
+                                              r"saved item by item .*Data/Image_Reference-Sequence\.seq\.mrb.*differ "
+                                              r"in size or geometry"):
+        read_sweep(mrb, masks=None)
