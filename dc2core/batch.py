@@ -25,7 +25,7 @@ def _suffixes() -> tuple[str, ...]:
     """Compound suffixes first (``.igs.mha`` before ``.mha``), so a case name loses the whole suffix."""
     from .io.read import sweep_suffixes
 
-    compound = (".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd")
+    compound = (".igs.mha", ".seq.mha", ".igs.nrrd", ".seq.nrrd", ".seq.mrb")
     return compound + tuple(s for s in sweep_suffixes() if s not in compound)
 
 

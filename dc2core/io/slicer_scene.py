@@ -2,7 +2,9 @@
 
 What a SlicerIGT user saves after recording a sweep (*File > Save*): the scene's MRML (XML) and
 one file per storable node. The sweep is the scene's image sequence (a ``Sequence`` node whose
-``DataNodeClassName`` is a volume, stored as ``.seq.nrrd``), placed as the scene places it: its
+``DataNodeClassName`` is a volume, stored as ``.seq.nrrd``, or item by item as a ``.seq.mrb`` when
+its items differ in geometry: then each item's own IJKToRAS is its pose, as an OpenIGTLink IMAGE
+message from PLUS carries it), placed as the scene places it: its
 sequence browser's proxy volume sits under a chain of transform nodes (``references="...
 transform:ID"``), each either fixed (a calibration such as ImageToProbe: its storage file,
 ``.h5`` / ``.tfm`` / ``.txt``, else the MRML's ``matrixTransformToParent``) or the proxy of a
@@ -36,7 +38,7 @@ from .slicer_seq import LPS_FROM_RAS_4, _placed_frame, paired_by_time, read_nrrd
 
 __all__ = ["SCENE_SUFFIXES", "read_slicer_scene", "scene_images", "MAX_BUNDLE_BYTES"]
 
-SCENE_SUFFIXES = (".mrb", ".mrml")
+SCENE_SUFFIXES = (".seq.mrb", ".mrb", ".mrml")
 #: The most a bundle may unpack to (bytes): a long 640 x 480 recording is a few hundred MB.
 MAX_BUNDLE_BYTES = 8 << 30
 #: Most compression a bundle member may claim (a zip bomb claims more).
@@ -105,23 +107,21 @@ class _Scene:
             raise FileFormatError(f"the data file {unquote(name)!r} of {node.get('name')!r} is not in the scene"
                                   f"{' bundle' if self.source.suffix.lower() == '.mrb' else ' folder'}",
                                   path=self.source)
-        if store.tag == "SequenceStorage" and _pairs(node.get("attributes")).get("DataNodeClassName") in VOLUME_CLASSES:
-            raise FileFormatError(
-                f"the image sequence {node.get('name')!r} was saved item by item as a sequence bundle "
-                f"({unquote(name)}), as Slicer saves one whose frames differ in size or geometry (the depth or the "
-                "image's IJKToRAS changed during the recording, e.g. an OpenIGTLink image with the pose embedded): "
-                "dc2 reads image sequences saved as .seq.nrrd (one size and geometry for every frame)",
-                path=self.source)
         return f
 
-    def rename(self, e: DC2Error) -> DC2Error:
+    def rename(self, e: DC2Error, tmp: Path | None = None) -> DC2Error:
         """``e`` naming the scene (and the member, relative to it) instead of a file unpacked from a bundle
-        into a temporary folder that is gone once read."""
-        try:
-            rel = e.path.relative_to(self.root) if e.path is not None else None
-        except ValueError:
-            rel = None
-        if rel is None or self.source.suffix.lower() != ".mrb":
+        (or a sequence bundle inside the scene) into a temporary folder that is gone once read."""
+        if e.path is None:
+            return e
+        rel = None
+        for base in ((self.root,) if self.inside is not None else ()) + ((tmp,) if tmp is not None else ()):
+            try:
+                rel = Path(e.path).relative_to(base)
+                break
+            except ValueError:
+                continue
+        if rel is None:
             return e
         msg = str(e).removeprefix(f"{e.path}: ")
         return type(e)(f"{rel.as_posix()} (in the bundle): {msg}", path=self.source)
@@ -251,9 +251,9 @@ def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibrati
         scene = _open(p, Path(tmp))
         try:
             return _read(scene, p, image=image, spacing=spacing, calibration=calibration, tracking=tracking,
-                         invalid_tracking=invalid_tracking)
+                         invalid_tracking=invalid_tracking, tmp=Path(tmp))
         except DC2Error as e:
-            renamed = scene.rename(e)
+            renamed = scene.rename(e, Path(tmp))
             if renamed is e:
                 raise
             raise renamed from e
@@ -261,6 +261,8 @@ def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibrati
 
 def _choose(scene: _Scene, p: Path, image: str | None) -> ET.Element:
     seqs = _image_sequences(scene)
+    if not seqs and image is None and _sequence_index(scene) is not None:
+        return _sequence_index(scene)  # a sequence saved on its own as NAME.seq.mrb: its items are the frames
     if not seqs:
         video = [n.get("name") for n in scene.nodes.values() if n.tag == "Sequence" and _pairs(
             n.get("attributes")).get("DataNodeClassName") == "vtkMRMLStreamingVolumeNode"]
@@ -301,14 +303,88 @@ def _browser(scene: _Scene, seq_id: str):
     return None
 
 
-def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, invalid_tracking) -> Sweep:
+def _sequence_index(scene: _Scene) -> ET.Element | None:
+    """The index of a sequence bundle's own scene (``.seq.mrb``: one ``Sequence`` node, singleton tag
+    ``SequenceIndex``, whose index values name the item volumes), or None."""
+    idx = [n for n in scene.nodes.values() if n.tag == "Sequence" and n.get("singletonTag") == "SequenceIndex"]
+    if len(idx) != 1:
+        return None
+    items = [scene.nodes.get(nid) for nid, _ in _entries(idx[0])]
+    return idx[0] if items and all(n is not None and n.tag == "Volume" for n in items) else None
+
+
+def _entries(seq: ET.Element) -> list[tuple[str, str]]:
+    """(data node id, index value) of each item of a sequence node, in order."""
+    out = []
+    for item in (seq.get("indexValues") or "").split(";"):
+        if ":" in item:
+            nid, value = item.rsplit(":", 1)
+            out.append((nid.strip(), value.strip()))
+    return out
+
+
+def _item_frames(scene: _Scene, index: ET.Element, p: Path):
+    """(frames (T, H, W), pixel_to_lps (T, 4, 4), index values) of a sequence bundle's items, each its
+    own volume file with its own geometry (Slicer saves a sequence so when its items differ in
+    geometry: an OpenIGTLink image whose IMAGE message carries the pose, or a change of depth)."""
+    frames, geos, values = [], [], []
+    for k, (nid, value) in enumerate(_entries(index)):
+        node = scene.node(nid, "sequence item")
+        f = scene.file(node)
+        fr, p2s, _ = read_nrrd_frames(f, plain_check=False)
+        if fr.shape[0] != 1:
+            raise FileFormatError(f"item {k} of the image sequence ({f.name}) holds {fr.shape[0]} frames, not one",
+                                  path=p)
+        if p2s is None:
+            raise FileFormatError(f"item {k} of the image sequence ({f.name}) has no space directions", path=p)
+        if frames and fr.shape[1:] != frames[0].shape:
+            raise SweepError(f"the image sequence's frames change size during the recording ({frames[0].shape[1]} x "
+                             f"{frames[0].shape[0]} pixels, then {fr.shape[2]} x {fr.shape[1]} at item {k}, index "
+                             f"value {value}): one sweep has one frame size; crop the sequence in Slicer", path=p)
+        frames.append(fr[0])
+        geos.append(p2s)
+        values.append(value)
+    if not frames:
+        raise FileFormatError("the image sequence holds no item", path=p)
+    sp = np.array([[np.linalg.norm(g[:3, 0]), np.linalg.norm(g[:3, 1])] for g in geos])
+    moved = np.flatnonzero(np.abs(sp / sp[0] - 1).max(axis=1) > SCALE_TOLERANCE)
+    if moved.size:
+        k = int(moved[0])
+        raise SweepError(f"the image sequence's pixel spacing changes during the recording ({sp[0][0]:.4g} x "
+                         f"{sp[0][1]:.4g} mm, then {sp[k][0]:.4g} x {sp[k][1]:.4g} mm at item {k}, index value "
+                         f"{values[k]}: the depth was changed): one sweep has one pixel spacing; crop the sequence "
+                         "in Slicer to one depth", path=p)
+    try:
+        ts = np.array([float(v) for v in values])
+    except ValueError:
+        ts = None
+    return np.stack(frames), np.stack(geos), ts
+
+
+def _image_frames(scene: _Scene, seq: ET.Element, p: Path, tmp: Path):
+    """(frames, pixel_to_lps (T, 4, 4) or None, timestamps or None) of the image sequence ``seq``."""
+    if seq.get("singletonTag") == "SequenceIndex":  # a sequence bundle read on its own
+        return _item_frames(scene, seq, p)
+    f = scene.file(seq)
+    if f.name.lower().endswith(".mrb"):  # saved item by item (the items differ in geometry)
+        sub = tmp / f"sequence-{len(list(tmp.glob('sequence-*')))}"
+        mrml = _unpack(f, sub)
+        inner = _Scene(mrml, mrml.parent, f, inside=sub)
+        index = _sequence_index(inner)
+        if index is None:
+            raise FileFormatError(f"the image sequence's bundle {f.name} holds no sequence index", path=p)
+        return _item_frames(inner, index, p)
+    frames, p2s, ts = read_nrrd_frames(f)
+    return frames, None if p2s is None else np.repeat(p2s[None], frames.shape[0], axis=0), ts
+
+
+def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, invalid_tracking, tmp: Path) -> Sweep:
     from .slicer_seq import TRACKING
 
     if tracking not in TRACKING:
         raise ValueError(f"tracking must be one of {TRACKING}, got {tracking!r}")
     seq = _choose(scene, p, image)
-    seq_file = scene.file(seq)
-    frames, p2s, ts = read_nrrd_frames(seq_file)
+    frames, p2s, ts = _image_frames(scene, seq, p, tmp)
     t, height = frames.shape[0], frames.shape[1]
     iv = _index_values(seq)
     if iv is not None and len(iv) == t:
@@ -320,21 +396,28 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
     notes, warnings = [], []
     if p2s is None:
         if user_sp is None:
-            raise SweepError(f"the image sequence {seq_file.name} has no space directions: pass spacing=", path=p)
-        p2s = np.diag([user_sp[0], user_sp[1], 1.0, 1.0])
-    geo_sp = (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
+            raise SweepError(f"the image sequence {seq.get('name')!r} has no space directions: pass spacing=", path=p)
+        p2s = np.repeat(np.diag([user_sp[0], user_sp[1], 1.0, 1.0])[None], t, axis=0)
+    geo_sp = (float(np.linalg.norm(p2s[0, :3, 0])), float(np.linalg.norm(p2s[0, :3, 1])))
+    # each item's own geometry differs: the pose is in the image's IJKToRAS (an OpenIGTLink IMAGE
+    # message's matrix, as PLUS sends ImageToReference with EmbeddedTransformToFrame)
+    embedded = tracking != "ignore" and not np.allclose(p2s, p2s[0], atol=1e-6)
     chain, unusable = [], None
-    found = _browser(scene, seq.get("id"))
+    standalone = seq.get("singletonTag") == "SequenceIndex"
+    found = None if standalone else _browser(scene, seq.get("id"))
     proxy_id = found[1].get(seq.get("id")) if found else None
     if tracking != "ignore":
-        if proxy_id is None and found:
+        if standalone:
+            unusable = None if embedded else ("the sequence was saved on its own, without the scene's transforms: "
+                                              "nothing places its frames")
+        elif proxy_id is None and found:
             unusable = (f"the sequence browser {found[0].get('name')!r} that plays the image sequence has no proxy "
                         "node for it (deleted before saving?), so nothing places it")
-        elif proxy_id is None:
+        elif proxy_id is None and not embedded:
             unusable = "no sequence browser in the scene plays the image sequence, so nothing places it"
         else:
             chain = _chain(scene, p, proxy_id, found[1], t, ts)
-            if not any(kind == "recorded" for kind, *_ in chain):
+            if not embedded and not any(kind == "recorded" for kind, *_ in chain):
                 unusable = ("the image is under no recorded transform" if not chain else
                             "every transform above the image is fixed: the scene recorded no tracking")
     if cal is not None and any(kind == "fixed" for kind, *_ in chain):
@@ -349,7 +432,7 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
     if unusable is not None:
         notes.append("untracked: " + unusable)
         meta["tracking_unusable"] = unusable
-    if chain and unusable is None:
+    if (chain or embedded) and unusable is None:
         prod = np.repeat(np.eye(4)[None], t, axis=0)
         ok = np.ones(t, bool)
         for kind, name, mats, good, note in chain:  # from the image up: C = T @ C
@@ -362,13 +445,14 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
         keep = np.flatnonzero(ok)
         if keep.size == 0:
             raise SweepError("no frame of the image sequence has a valid pose", path=p)
-        names = " <- ".join(name for _, name, *_ in chain)
-        split = split_pixel_affine(f4 @ prod[keep] @ mid @ f4 @ p2s,
+        names = " <- ".join((["IJKToRAS per frame"] if embedded else []) + [name for _, name, *_ in chain])
+        split = split_pixel_affine(f4 @ prod[keep] @ mid @ f4 @ p2s[keep],
                                    [f"frame {k} ({names})" for k in keep], path=p)
-        recorded = [name for kind, name, *_ in chain if kind == "recorded"]
-        first = chain[0]
-        placed = _placed_frame(first[1])
-        if (cal is None and first[0] == "recorded" and placed is not None and not placed.startswith("Image")
+        recorded = ([f"{seq.get('name')} geometry"] if embedded else []) + [
+            name for kind, name, *_ in chain if kind == "recorded"]
+        first = chain[0] if chain else ("embedded", "")
+        placed = _placed_frame(first[1]) if chain else None
+        if (cal is None and not embedded and first[0] == "recorded" and placed is not None and not placed.startswith("Image")
                 and is_placeholder_spacing(geo_sp, height) and max(
                     abs(split.spacing[0] / geo_sp[0] - 1), abs(split.spacing[1] / geo_sp[1] - 1)) <= SCALE_TOLERANCE):
             raise SweepError(

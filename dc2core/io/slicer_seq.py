@@ -155,8 +155,11 @@ def _grey_without_vector_axis(header, data: np.ndarray, p: Path):
     return out, grey
 
 
-def read_nrrd_frames(path: str | Path):
-    """(frames (T, H, W), pixel_to_lps (4, 4) or None, timestamps (T,) or None) of a sequence NRRD."""
+def read_nrrd_frames(path: str | Path, *, plain_check: bool = True):
+    """(frames (T, H, W), pixel_to_lps (4, 4) or None, timestamps (T,) or None) of a sequence NRRD.
+
+    ``plain_check=False``: a plain 3-D image (no list axis) is not refused for a placeholder pixel
+    spacing (an item of a Slicer ``.seq.mrb``, one frame whose geometry the caller checks)."""
     p = Path(path)
     header, data = read_nrrd_array(p)
     header, data = _grey_without_vector_axis(header, data, p)
@@ -201,7 +204,7 @@ def read_nrrd_frames(path: str | Path):
         p2s = np.eye(4)
         p2s[:3, 0], p2s[:3, 1], p2s[:3, 2] = flip @ dx, flip @ dy, flip @ (n / np.linalg.norm(n))
         p2s[:3, 3] = flip @ origin
-    plain = not single and "list" not in [str(k).lower() for k in header.get("kinds", [])]
+    plain = plain_check and not single and "list" not in [str(k).lower() for k in header.get("kinds", [])]
     if plain:  # a plain 3-D image: its spacing must be real, not a writer's default
         sx, sy = (1.0, 1.0) if p2s is None else (float(np.linalg.norm(p2s[:3, 0])), float(np.linalg.norm(p2s[:3, 1])))
         if is_placeholder_spacing((sx, sy), frames.shape[1]):

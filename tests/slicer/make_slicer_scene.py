@@ -17,7 +17,10 @@ non-ASCII letters: Slicer URL-encodes them in the MRML), ``--generic-top`` (Refe
 ``vtkMRMLTransformNode`` holding a matrix, as a registration such as Elastix creates), ``--top-not-played``
 (ReferenceToRas recorded too, but its sequence's playback unchecked in the browser: Slicer leaves the proxy
 as saved), ``--depth-change`` (the pixel spacing changes during the recording: Slicer saves the image
-sequence item by item as a ``.seq.mrb``).
+sequence item by item as a ``.seq.mrb``), ``--embedded-pose`` (no transform sequence: each image item
+carries its pose in its own IJKToRAS, as OpenIGTLinkIF sets it from an IMAGE message whose matrix
+PLUS filled with ImageToReference, ``EmbeddedTransformToFrame``; the image is directly under the
+fixed ReferenceToRas, and Slicer saves the sequence as a ``.seq.mrb``).
 """
 import json
 import sys
@@ -34,6 +37,7 @@ odd = "--odd-names" in sys.argv
 generic_top = "--generic-top" in sys.argv
 top_not_played = "--top-not-played" in sys.argv
 depth_change = "--depth-change" in sys.argv
+embedded = "--embedded-pose" in sys.argv
 
 scene = slicer.vtkMRMLScene()
 logic = slicer.vtkSlicerSequencesLogic()
@@ -72,7 +76,7 @@ calnode.SetMatrixTransformToParent(matrix(cal))
 calnode.SetAndObserveTransformNodeID(probe.GetID())
 img = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "Bild Sonde ü" if odd else "Image_Reference")
 img.SetSpacing(0.3, 0.25, 1.0)
-img.SetAndObserveTransformNodeID(calnode.GetID())
+img.SetAndObserveTransformNodeID((ref if embedded else calnode).GetID())
 
 imgseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", img.GetName() + "-Sequence")
 trseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", probe.GetName() + "-Sequence")
@@ -86,6 +90,10 @@ for k in range(T):
     img.SetAndObserveImageData(data)
     if depth_change and k == T // 2:
         img.SetSpacing(0.4, 0.35, 1.0)
+    if embedded:  # ImageToReference (pixels -> mm) at this frame's time, as the IMAGE message carries it
+        m = rot_x(3.0 * k)
+        m[:3, 3] = [5.0 + 0.6 * k, -3.0 + 0.2 * k, 40.0 + 1.4 * k]
+        img.SetIJKToRASMatrix(matrix(m @ cal @ np.diag([0.3, 0.25, 1.0, 1.0])))
     imgseq.SetDataNodeAtValue(img, f"{0.05 * k:.3f}")
 for k in range(2 * T):  # 40 Hz: every image time has a transform of its own
     m = rot_x(1.5 * k)
@@ -94,9 +102,10 @@ for k in range(2 * T):  # 40 Hz: every image time has a transform of its own
     trseq.SetDataNodeAtValue(probe, f"{0.025 * k:.3f}")
 browser = scene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", "Recording")
 browser.SetAndObserveMasterSequenceNodeID(imgseq.GetID())
-browser.AddSynchronizedSequenceNodeID(trseq.GetID())
 browser.AddProxyNode(img, imgseq, False)
-browser.AddProxyNode(probe, trseq, False)
+if not embedded:
+    browser.AddSynchronizedSequenceNodeID(trseq.GetID())
+    browser.AddProxyNode(probe, trseq, False)
 if top_not_played:  # ReferenceToRas recorded too, but not played back: its proxy stays as it was saved
     refseq = scene.AddNewNodeByClass("vtkMRMLSequenceNode", "ReferenceToRas-Sequence")
     for k in range(T):

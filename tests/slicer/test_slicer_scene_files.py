@@ -107,11 +107,44 @@ def test_scene_variants_place_every_frame_where_slicer_does(tmp_path, variant, p
 
 
 @needs_slicer
-def test_an_image_sequence_saved_item_by_item_is_refused_naming_the_bundle(tmp_path):
+def test_a_change_of_depth_during_the_recording_is_refused_naming_the_item(tmp_path):
     mrb, _ = _scene(tmp_path, "--depth-change")  # the spacing changed mid-recording: Slicer writes a .seq.mrb
     with zipfile.ZipFile(mrb) as zf:
         assert any(n.endswith("Image_Reference-Sequence.seq.mrb") for n in zf.namelist())
-    with pytest.raises(FileFormatError, match=r"Recording\.mrb: the image sequence 'Image_Reference-Sequence' was "
-                                              r"saved item by item .*Data/Image_Reference-Sequence\.seq\.mrb.*differ "
-                                              r"in size or geometry"):
+    with pytest.raises(SweepError, match=r"Recording\.mrb: the image sequence's pixel spacing changes during the "
+                                         r"recording \(0\.3 x 0\.25 mm, then 0\.4 x 0\.35 mm at item 3, index value "
+                                         r"0\.150"):
         read_sweep(mrb, masks=None)
+
+
+def _rot_x(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+
+@needs_slicer
+def test_poses_embedded_in_each_images_geometry_as_openigtlink_gives_them(tmp_path):
+    """PLUS sends ImageToReference in each IMAGE message (EmbeddedTransformToFrame), OpenIGTLinkIF
+    puts it in the volume's IJKToRAS, and Slicer records a sequence whose items differ in geometry:
+    saved item by item (.seq.mrb). Each frame's own geometry is its pose, as Slicer shows it; the
+    sequence bundle alone (saved without the scene) is read the same, without the scene's ReferenceToRas."""
+    mrb, truth = _scene(tmp_path, "--embedded-pose")
+    t, h, w = truth["shape"]
+    s = read_sweep(mrb, masks=None)
+    assert s.n_frames == t and s.spacing == pytest.approx((0.3, 0.25))
+    assert s.meta["pose_source"] == "IJKToRAS per frame <- ReferenceToRas"
+    np.testing.assert_allclose(s.timestamps, [f["index"] for f in truth["frames"]])
+    for k, f in enumerate(truth["frames"]):
+        np.testing.assert_allclose(_placed(s, k, [(0, 0), (w - 1, 0), (0, h - 1)]), f["ras"], atol=1e-4)
+    alone = tmp_path / "Image_Reference-Sequence.seq.mrb"
+    with zipfile.ZipFile(mrb) as zf:
+        (member,) = [n for n in zf.namelist() if n.endswith(".seq.mrb")]
+        alone.write_bytes(zf.read(member))
+    s2 = read_sweep(alone, masks=None)
+    assert s2.name == "Image_Reference-Sequence"
+    np.testing.assert_array_equal(s2.frames, s.frames)
+    top = _rot_x(90.0)
+    top[:3, 3] = [1.0, 2.0, 3.0]  # make_slicer_scene.py's ReferenceToRas, which the bundle alone lacks
+    for k, f in enumerate(truth["frames"]):
+        ref = [(np.linalg.inv(top) @ [*x, 1.0])[:3] for x in f["ras"]]
+        np.testing.assert_allclose(_placed(s2, k, [(0, 0), (w - 1, 0), (0, h - 1)]), ref, atol=1e-4)
