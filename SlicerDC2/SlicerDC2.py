@@ -61,7 +61,7 @@ class SlicerDC2(ScriptedLoadableModule):
 
 @parameterNodeWrapper
 class SlicerDC2ParameterNode:
-    """What the user chose. An ``inputFile`` (video, .igs.mha, .seq.nrrd, TUS-REC .h5) wins over ``inputNode``."""
+    """What the user chose. An ``inputFile`` (video, .igs.mha, .seq.nrrd, .mrb, .dcm, TUS-REC .h5) wins over ``inputNode``."""
 
     inputNode: Union[vtkMRMLSequenceBrowserNode, vtkMRMLScalarVolumeNode]
     inputFile: Path

@@ -18,7 +18,7 @@ from ..errors import FileFormatError, SweepError
 #: Multi-part extensions stripped from a file name to make a case name (longest first).
 KNOWN_SUFFIXES = (".seq.mrb", ".mrb", ".mrml", ".igs.mha", ".seq.mha", ".igs.mhd", ".seq.mhd", ".igs.nrrd", ".seq.nrrd", ".igs.nhdr", ".seq.nhdr",
                   ".mha", ".mhd", ".nrrd", ".nhdr",
-                  ".nii.gz", ".nii", ".h5", ".hdf5", ".mp4", ".avi", ".mov", ".mkv", ".m4v", ".png")
+                  ".nii.gz", ".nii", ".h5", ".hdf5", ".dcm", ".dicom", ".mp4", ".avi", ".mov", ".mkv", ".m4v", ".png")
 
 #: Image files accepted in a frame folder.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -25,23 +25,26 @@ MASK_SUFFIXES = (".igs.mha", ".seq.mha", ".mha", ".mhd", ".igs.nrrd", ".seq.nrrd
 
 def sweep_suffixes() -> tuple[str, ...]:
     """File suffixes :func:`read_sweep` reads (lower case; a folder of images is read too)."""
+    from .dicom import DICOM_SUFFIXES
     from .nifti import NIFTI_SUFFIXES
     from .slicer_scene import SCENE_SUFFIXES
     from .video import VIDEO_SUFFIXES
 
     return (_META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + tuple(VIDEO_SUFFIXES)
-            + SCENE_SUFFIXES)
+            + SCENE_SUFFIXES + DICOM_SUFFIXES)
 
 
 def detect_format(path: Path) -> str:
     """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"slicer-scene"``, ``"tusrec-h5"``,
-    ``"nifti"``, ``"video"`` or ``"image-folder"``."""
+    ``"dicom"``, ``"nifti"``, ``"video"`` or ``"image-folder"``."""
+    from .dicom import DICOM_SUFFIXES, is_dicom
     from .nifti import NIFTI_SUFFIXES
     from .slicer_scene import SCENE_SUFFIXES
     from .video import VIDEO_SUFFIXES
 
     low = path.name.lower()
-    known = _META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + VIDEO_SUFFIXES + SCENE_SUFFIXES
+    known = (_META_SUFFIXES + _NRRD_SUFFIXES + _H5_SUFFIXES + NIFTI_SUFFIXES + VIDEO_SUFFIXES + SCENE_SUFFIXES
+             + DICOM_SUFFIXES)
     if not path.exists():
         raise FileFormatError("no such file or folder", path=path)
     if path.is_dir():
@@ -56,6 +59,8 @@ def detect_format(path: Path) -> str:
         raise FileFormatError("empty file", path=path)
     if head.startswith(_HDF5_MAGIC):
         return "tusrec-h5"
+    if is_dicom(path) or low.endswith(DICOM_SUFFIXES):
+        return "dicom"
     if low.endswith(".mrb"):
         if not head.startswith(b"PK"):
             raise FileFormatError("has a .mrb extension but is not a zip (a MRML bundle Slicer saves is one)", path=path)
@@ -80,8 +85,8 @@ def detect_format(path: Path) -> str:
     if first.split(b"=")[0].strip() in (b"ObjectType", b"NDims"):
         return "plus-metafile"
     raise FileFormatError(f"unknown extension {''.join(path.suffixes) or '(none)'!r}; expected .igs.mha/.seq.mha/"
-                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, a Slicer scene (.mrb/.mrml), .h5, .nii/.nii.gz, a video "
-                          "(.mp4, .avi, ...) or a folder of images", path=path)
+                          ".mha/.mhd, .igs.nrrd/.seq.nrrd, a Slicer scene (.mrb/.mrml), a DICOM cine loop (.dcm), .h5, "
+                          ".nii/.nii.gz, a video (.mp4, .avi, ...) or a folder of images", path=path)
 
 
 def _read_mask_frames(path: Path) -> np.ndarray:
@@ -301,6 +306,14 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
 
         sweep = read_slicer_scene(p, image=scene_image, spacing=spacing, calibration=calibration, tracking=tracking,
                                   invalid_tracking=invalid_tracking)
+    elif fmt == "dicom":
+        from .dicom import read_dicom_sweep
+
+        if calibration is not None:
+            raise SweepError("calibration= gives a tracked file's Image->Probe chain or a pixel size; a DICOM cine loop "
+                             "is untracked and carries its pixel size (its ultrasound region): pass --pixel-spacing "
+                             "if it has none", path=p)
+        sweep = read_dicom_sweep(p, spacing=spacing)
     elif fmt == "nifti":
         from .nifti import read_nifti_sweep
 
