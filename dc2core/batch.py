@@ -71,6 +71,12 @@ def _transform_sequence(f: Path) -> bool:
         return False  # unreadable: listed, and its row says why
 
 
+def _is_dicom(f: Path) -> bool:
+    from .io.dicom import is_dicom
+
+    return is_dicom(f)
+
+
 def _saved_scene(folder: Path) -> Path | None:
     """The ``.mrml`` of a folder a Slicer scene was saved to (*Save* with a directory: the scene file
     beside ``Data/``), when it holds exactly one; else None (a folder of frames or of other cases
@@ -94,8 +100,9 @@ def _manifest_rows(src: Path) -> list[dict]:
 
 
 def list_cases(source) -> list[dict]:
-    """Cases of a folder (every file :func:`dc2core.read_sweep` reads, and every subfolder a Slicer
-    scene was saved to, holding one ``.mrml``; masks ``*_mask.*`` and
+    """Cases of a folder (every file :func:`dc2core.read_sweep` reads, a DICOM file without an
+    extension as PACS exports name them, and every subfolder a Slicer scene was saved to, holding
+    one ``.mrml``; masks ``*_mask.*`` and
     hidden files and Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
     sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
@@ -113,6 +120,10 @@ def list_cases(source) -> list[dict]:
             if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
                     and not low.startswith(".")  # hidden: macOS's ._NAME resource files, staging files
                     and not low.endswith(".raw") and not _transform_sequence(f)):
+                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
+                              "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
+            elif (f.is_file() and not low.startswith(".") and f.name.upper() != "DICOMDIR" and not low.endswith(suffixes)
+                  and _is_dicom(f)):  # a PACS export names its files IM0001 or by UID: no extension to go by
                 cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
                               "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
             elif f.is_dir() and not low.startswith("."):

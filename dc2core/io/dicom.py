@@ -195,4 +195,6 @@ def read_dicom_sweep(path, *, spacing=None) -> Sweep:
     if warnings:
         meta["read_warnings"] = warnings
     return Sweep(frames=frames, spacing=(float(sp[0]), float(sp[1])), poses=None,
-                 timestamps=_timestamps(ds, frames.shape[0]), name=case_name(p), meta=meta)
+                 timestamps=_timestamps(ds, frames.shape[0]),
+                 name=case_name(p) if p.name.lower().endswith(DICOM_SUFFIXES) else p.name,  # IM0001, a UID
+                 meta=meta)

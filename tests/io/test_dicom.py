@@ -138,6 +138,13 @@ def test_cli_reconstructs_a_cine_loop_sensorless_and_batch_lists_it(tmp_path, sw
     assert r["trajectory"] == "estimated" and (out / "volume.nii.gz").is_file()
     (case,) = list_cases(tmp_path / "in")
     assert case["case"] == "cine" and case["input"] == str(path)
+    # a PACS export: files named by UID or IM0001, no extension; its DICOMDIR is not a case
+    path.rename(tmp_path / "in" / "1.2.840.113619.2.55.3.2831164357")
+    write_us_cine(tmp_path / "in" / "IM0001", sweep.frames, pixel_spacing=(0.3, 0.3))
+    write_us_cine(tmp_path / "in" / "DICOMDIR", sweep.frames[:2], pixel_spacing=(0.3, 0.3))
+    (tmp_path / "in" / "notes").write_text("not DICOM")
+    names = [c["case"] for c in list_cases(tmp_path / "in")]
+    assert names == ["1.2.840.113619.2.55.3.2831164357", "IM0001"], names
 
 
 def _shipped(name):
