@@ -77,6 +77,17 @@ def _is_dicom(f: Path) -> bool:
     return is_dicom(f)
 
 
+def _dicom_series(folder: Path) -> bool:
+    """A folder :func:`dc2core.read_sweep` reads as a DICOM series (DICOM files, no frame images)."""
+    from .errors import FileFormatError
+    from .io.read import detect_format
+
+    try:
+        return detect_format(folder) == "dicom-series"
+    except (FileFormatError, OSError):
+        return False
+
+
 def _saved_scene(folder: Path) -> Path | None:
     """The ``.mrml`` of a folder a Slicer scene was saved to (*Save* with a directory: the scene file
     beside ``Data/``), when it holds exactly one; else None (a folder of frames or of other cases
@@ -101,8 +112,8 @@ def _manifest_rows(src: Path) -> list[dict]:
 
 def list_cases(source) -> list[dict]:
     """Cases of a folder (every file :func:`dc2core.read_sweep` reads, a DICOM file without an
-    extension as PACS exports name them, and every subfolder a Slicer scene was saved to, holding
-    one ``.mrml``; masks ``*_mask.*`` and
+    extension as PACS exports name them, every subfolder a Slicer scene was saved to, holding
+    one ``.mrml``, and every subfolder of single-frame DICOM files, a series; masks ``*_mask.*`` and
     hidden files and Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
     sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
@@ -128,6 +139,8 @@ def list_cases(source) -> list[dict]:
                               "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
             elif f.is_dir() and not low.startswith("."):
                 scene = _saved_scene(f)  # a Slicer scene saved to a folder: NAME/NAME.mrml + NAME/Data/
+                if scene is None and _dicom_series(f):  # one single-frame DICOM file per frame
+                    scene = f
                 if scene is not None:
                     cases.append({"case": _case_name(f), "input": str(scene), "masks": "auto", "transforms": None,
                                   "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})

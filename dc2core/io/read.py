@@ -36,8 +36,9 @@ def sweep_suffixes() -> tuple[str, ...]:
 
 def detect_format(path: Path) -> str:
     """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"slicer-scene"``, ``"tusrec-h5"``,
-    ``"dicom"``, ``"nifti"``, ``"video"`` or ``"image-folder"``."""
-    from .dicom import DICOM_SUFFIXES, is_dicom
+    ``"dicom"``, ``"dicom-series"`` (a folder of single-frame DICOM files), ``"nifti"``, ``"video"`` or
+    ``"image-folder"``."""
+    from .dicom import DICOM_SUFFIXES, dicom_files, is_bare_dicom, is_dicom
     from .nifti import NIFTI_SUFFIXES
     from .slicer_scene import SCENE_SUFFIXES
     from .video import VIDEO_SUFFIXES
@@ -50,6 +51,8 @@ def detect_format(path: Path) -> str:
     if path.is_dir():
         if low.endswith(known):
             raise FileFormatError(f"is a directory, expected a {Path(low).suffix} file", path=path)
+        if not image_files(path) and (dicom_files(path) or (path / "DICOMDIR").is_file()):
+            return "dicom-series"
         return "image-folder"
     if not path.is_file():
         raise FileFormatError("is not a regular file", path=path)
@@ -84,6 +87,8 @@ def detect_format(path: Path) -> str:
     first = head.split(b"\n", 1)[0].strip().removeprefix(b"\xef\xbb\xbf")
     if first.split(b"=")[0].strip() in (b"ObjectType", b"NDims"):
         return "plus-metafile"
+    if is_bare_dicom(path):  # a DICOM dataset without preamble, under a name such as IM000001
+        return "dicom"
     raise FileFormatError(f"unknown extension {''.join(path.suffixes) or '(none)'!r}; expected .igs.mha/.seq.mha/"
                           ".mha/.mhd, .igs.nrrd/.seq.nrrd, a Slicer scene (.mrb/.mrml), a DICOM cine loop (.dcm), .h5, "
                           ".nii/.nii.gz, a video (.mp4, .avi, ...) or a folder of images", path=path)
@@ -306,14 +311,15 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
 
         sweep = read_slicer_scene(p, image=scene_image, spacing=spacing, calibration=calibration, tracking=tracking,
                                   invalid_tracking=invalid_tracking)
-    elif fmt == "dicom":
-        from .dicom import read_dicom_sweep
+    elif fmt in ("dicom", "dicom-series"):
+        from .dicom import read_dicom_series, read_dicom_sweep
 
         if calibration is not None:
             raise SweepError("calibration= gives a tracked file's Image->Probe chain or a pixel size; a DICOM cine loop "
                              "is untracked and carries its pixel size (its ultrasound region): pass --pixel-spacing "
                              "if it has none", path=p)
-        sweep = read_dicom_sweep(p, spacing=spacing)
+        reader = read_dicom_sweep if fmt == "dicom" else read_dicom_series
+        sweep = reader(p, spacing=spacing)
     elif fmt == "nifti":
         from .nifti import read_nifti_sweep
 

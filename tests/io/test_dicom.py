@@ -16,7 +16,7 @@ from dc2core.cli import main
 from dc2core.errors import FileFormatError, SweepError
 from dc2core.io import read_sweep
 from dc2core.simulate.case import simulate_sweep
-from dicomfactory import region, write_us_cine
+from dicomfactory import region, write_us_cine, write_us_series
 
 SCREEN = (120, 180)  # rows, columns of the exported screen
 AT = (12, 30)  # where the B-mode image sits on it (row, column)
@@ -173,3 +173,289 @@ def test_files_written_by_dcmtk_and_gdcm_read_as_pydicom_decodes_them():
             require_metric_spacing(s)
         given = read_sweep(path, spacing=(0.2, 0.2))
         assert given.spacing == (0.2, 0.2) and not given.meta["spacing_placeholder"]
+
+
+# ---- transfer syntaxes, colour layouts and bit depths scanners and converters write ----------------
+
+def _gray(rgb):
+    from dc2core.io._common import to_gray
+
+    return np.stack([to_gray(f) for f in rgb])
+
+
+@pytest.fixture(scope="module")
+def odd():
+    """Odd-sized frames (an odd pixel-data length, padded) with a distinct colour per channel."""
+    rng = np.random.default_rng(7)
+    g = (rng.integers(0, 256, (3, 37, 51)) // 2 + np.linspace(0, 127, 51)[None, None]).astype(np.uint8)
+    return g, np.stack([g, np.roll(g, 3, 2), 255 - g], -1)
+
+
+@pytest.mark.parametrize("encoding, colour, planar", [
+    ("implicit", False, 0), ("big", False, 0), ("deflate", False, 0), ("jpeg-lossless", False, 0), ("j2k", False, 0),
+    ("raw", True, 1), ("big", True, 1), ("implicit", True, 0), ("rle", True, 0), ("jpeg-lossless", True, 0),
+    ("j2k", True, 0)])
+def test_lossless_transfer_syntaxes_and_colour_by_plane_read_exactly(tmp_path, odd, encoding, colour, planar):
+    g, rgb = odd
+    frames = rgb if colour else g
+    path = write_us_cine(tmp_path / "c.dcm", frames, regions=[region(0, 0, 50, 36, 0.2, 0.2)], encoding=encoding,
+                         planar=planar)
+    np.testing.assert_array_equal(read_sweep(path).frames, _gray(rgb) if colour else g)
+
+
+@pytest.mark.parametrize("encoding, photometric", [("jpeg", "YBR_FULL_422"), ("jpeg", "YBR_FULL"), ("jpeg", "RGB"),
+                                                   ("j2k-lossy", None)])
+def test_lossy_colour_reads_as_pydicom_decodes_it(tmp_path, encoding, photometric):
+    t, h, w = 3, 37, 51
+    rgb = np.stack([np.broadcast_to(np.linspace(20, 230, w, dtype=np.uint8), (t, h, w)),
+                    np.broadcast_to(np.linspace(200, 40, h, dtype=np.uint8)[:, None], (t, h, w)),
+                    np.full((t, h, w), 128, np.uint8)], -1)
+    path = write_us_cine(tmp_path / "c.dcm", rgb, regions=[region(0, 0, w - 1, h - 1, 0.2, 0.2)], encoding=encoding,
+                         photometric=photometric)
+    s = read_sweep(path)
+    np.testing.assert_array_equal(s.frames, _gray(pydicom.dcmread(str(path)).pixel_array))  # pydicom: RGB
+    assert np.abs(s.frames.astype(int) - _gray(rgb).astype(int)).max() <= 2
+
+
+def test_12_bit_frames_in_16_bits_are_masked_and_scaled(tmp_path, odd):
+    g = odd[0]
+    wide = (g.astype(np.uint16) * 16) | 0xF000  # 12-bit values, the unused high bits set (old overlay bits)
+    for enc in ("raw", "big", "rle"):
+        data = wide & 0x0FFF if enc == "rle" else wide  # pydicom's encoder refuses bits above BitsStored
+        s = read_sweep(write_us_cine(tmp_path / f"{enc}.dcm", data, regions=[region(0, 0, 50, 36, 0.2, 0.2)],
+                                     encoding=enc, bits_stored=12))
+        np.testing.assert_allclose(s.frames, g * 16.0 * 255 / 4095, atol=1e-3)  # the 12-bit scale to 0..255
+
+
+def test_jpeg_ls_and_wide_colour_rle_as_their_references():
+    """JPEG-LS (pydicom cannot decode it here) against the uncompressed original; 16- and 32-bit RGB
+    RLE, which GDCM decodes with the byte segments mixed up, against pydicom's decode."""
+    from dc2core.io.dicom import read_dicom_sweep
+
+    np.testing.assert_array_equal(read_dicom_sweep(_shipped("MR_small_jpeg_ls_lossless.dcm")).frames,
+                                  read_dicom_sweep(_shipped("MR_small.dcm")).frames)
+    for name in ("SC_rgb_rle_16bit_2frame.dcm", "SC_rgb_rle_32bit.dcm"):
+        ref = pydicom.dcmread(_shipped(name)).pixel_array.reshape(-1, 100, 100, 3)
+        s = read_dicom_sweep(_shipped(name), spacing=(0.2, 0.2))
+        np.testing.assert_allclose(s.frames, _gray(ref), rtol=1e-6)
+        assert s.frames[0, 0, 0] == pytest.approx(0.299 * ref.max())  # pure red, where the RGB test pattern has it
+
+
+# ---- the Sequence of Ultrasound Regions as vendors write it ----------------------------------------
+
+def _us_region(x0, y0, x1, y1, dx, dy, ux=3, uy=3, **kw):
+    r = region(x0, y0, x1, y1, dx, dy, **kw)
+    r.PhysicalUnitsXDirection, r.PhysicalUnitsYDirection = ux, uy
+    return r
+
+
+def test_doppler_strips_colour_boxes_and_m_mode_regions_are_not_the_tissue(tmp_path):
+    f = np.random.default_rng(8).integers(0, 256, (3, 120, 200)).astype(np.uint8)
+    bmode = _us_region(10, 5, 139, 94, 0.2, 0.25)
+    spectral = _us_region(10, 96, 189, 119, 0.05, 1.5, ux=4, uy=7, data_type=3, spatial=3)  # seconds x cm/s
+    flow = _us_region(40, 20, 100, 60, 0.2, 0.25, data_type=2)  # colour box inside the B-mode
+    mmode = _us_region(141, 5, 199, 94, 0.05, 0.25, ux=4, uy=3, spatial=2)
+    s = read_sweep(write_us_cine(tmp_path / "d.dcm", f, regions=[spectral, flow, mmode, bmode]))
+    assert s.meta["dicom"]["region"]["index"] == 3 and s.spacing == pytest.approx((0.2, 0.25))
+    np.testing.assert_array_equal(s.frames, f[:, 5:95, 10:140])
+    neg = _us_region(10, 5, 139, 94, 0.2, 0.25)
+    neg.PhysicalDeltaY = -0.025  # the image's y runs against the region's axis
+    assert read_sweep(write_us_cine(tmp_path / "n.dcm", f, regions=[neg])).spacing == pytest.approx((0.2, 0.25))
+    with pytest.raises(SweepError, match=r"m.dcm: .*region 0 has units seconds x cm/s, not lengths; region 1 has "
+                                         r"units seconds x cm"):
+        read_sweep(write_us_cine(tmp_path / "m.dcm", f, regions=[spectral, mmode]))
+
+
+def test_region_bounds_one_past_the_image_are_clipped_far_outside_are_refused(tmp_path):
+    f = np.random.default_rng(9).integers(0, 256, (3, 60, 80)).astype(np.uint8)
+    s = read_sweep(write_us_cine(tmp_path / "x.dcm", f, regions=[_us_region(0, 0, 80, 60, 0.2, 0.2)]))  # exclusive
+    np.testing.assert_array_equal(s.frames, f)
+    assert s.meta["dicom"]["region"]["bounds"] == [0, 0, 79, 59] and "clipped" in s.meta["note"]
+    far = [_us_region(0, 0, 159, 119, 0.1, 0.1)]  # the region of the screen before a half-size export
+    with pytest.raises(SweepError, match="far.dcm: .*lies outside the 80 x 60 frames.*resized on export"):
+        read_sweep(write_us_cine(tmp_path / "far.dcm", f, regions=far))
+    s = read_sweep(write_us_cine(tmp_path / "ps.dcm", f, regions=far, pixel_spacing=(0.2, 0.2)))
+    assert s.meta["spacing_source"] == "PixelSpacing" and "lies outside" in s.meta["note"]
+
+
+def test_regions_without_spatial_format_or_data_type(tmp_path):
+    f = np.random.default_rng(10).integers(0, 256, (3, 60, 80)).astype(np.uint8)
+    r = _us_region(5, 5, 74, 54, 0.2, 0.3)
+    del r.RegionSpatialFormat  # cm x cm: a 2D region all the same
+    s = read_sweep(write_us_cine(tmp_path / "a.dcm", f, regions=[r]))
+    assert s.frames.shape == (3, 50, 70) and s.spacing == pytest.approx((0.2, 0.3))
+    unknown = _us_region(5, 5, 74, 54, 0.2, 0.3)
+    del unknown.RegionDataType
+    flow = _us_region(0, 0, 79, 59, 0.2, 0.3, data_type=2)  # larger, but colour flow
+    s = read_sweep(write_us_cine(tmp_path / "b.dcm", f, regions=[flow, unknown]))
+    assert s.meta["dicom"]["region"]["index"] == 1 and "read_warnings" not in s.meta
+
+
+# ---- timing -------------------------------------------------------------------------------------
+
+def test_time_from_cine_rate_display_rate_and_what_is_ignored(tmp_path):
+    f = np.random.default_rng(11).integers(0, 256, (4, 30, 40)).astype(np.uint8)
+    reg = [region(0, 0, 39, 29, 0.2, 0.2)]
+
+    def stamps(name, **kw):
+        return read_sweep(write_us_cine(tmp_path / f"{name}.dcm", f, regions=reg, **kw))
+
+    np.testing.assert_allclose(stamps("c", frame_time_ms=None, attrs={"CineRate": 25}).timestamps, 0.04 * np.arange(4))
+    np.testing.assert_allclose(stamps("r", frame_time_ms=None, attrs={"RecommendedDisplayFrameRate": 20}).timestamps,
+                               0.05 * np.arange(4))
+    np.testing.assert_allclose(stamps("v", frame_time_vector=[33, 30, 40, 30]).timestamps, [0, 0.03, 0.07, 0.1])
+    # FrameIncrementPointer names a FrameTimeVector that is not there: the FrameTime is used
+    s = stamps("p", frame_time_ms=40.0, attrs={"FrameIncrementPointer": pydicom.tag.Tag(0x0018, 0x1065)})
+    np.testing.assert_allclose(s.timestamps, 0.04 * np.arange(4))
+    s = stamps("w", frame_time_vector=[0, 30, 30])
+    assert s.timestamps is None and "FrameTimeVector (3 values for 4 frames): ignored" in s.meta["note"]
+
+
+@pytest.mark.filterwarnings("ignore:Invalid value for VR")  # pydicom's own, on reading '4A'
+def test_header_values_that_are_not_numbers_are_named(tmp_path):
+    f = np.random.default_rng(12).integers(0, 256, (4, 30, 40)).astype(np.uint8)
+    reg = [region(0, 0, 39, 29, 0.2, 0.2)]
+    p = write_us_cine(tmp_path / "nf.dcm", f, regions=reg)
+    p.write_bytes(p.read_bytes().replace(b"IS\x02\x004 ", b"IS\x02\x004A"))  # NumberOfFrames '4A'
+    with pytest.raises(FileFormatError, match="nf.dcm: NumberOfFrames '4A' is not a whole number"):
+        read_sweep(p)
+    p = write_us_cine(tmp_path / "ft.dcm", f, regions=reg, frame_time_ms=33.0)
+    p.write_bytes(p.read_bytes().replace(b"DS\x04\x0033.0", b"DS\x04\x003x.0"))  # FrameTime '3x.0'
+    s = read_sweep(p)
+    assert s.timestamps is None and "FrameTime is not a number" in s.meta["note"]
+    assert read_sweep(write_us_cine(tmp_path / "sp.dcm", f, regions=reg, attrs={"NumberOfFrames": " 4 "})).n_frames == 4
+
+
+# ---- truncated and odd files ----------------------------------------------------------------------
+
+def test_truncated_pixel_data_is_refused_not_padded(tmp_path):
+    f = np.random.default_rng(13).integers(0, 256, (4, 60, 80)).astype(np.uint8)
+    reg = [region(0, 0, 79, 59, 0.2, 0.2)]
+    p = write_us_cine(tmp_path / "cut.dcm", f, regions=reg)
+    p.write_bytes(p.read_bytes()[:-5000])  # an interrupted copy
+    with pytest.raises(FileFormatError, match=r"cut.dcm: the pixel data holds 14200 bytes.*need 19200: the file is "
+                                              r"truncated.*2 whole frames"):
+        read_sweep(p)
+    with pytest.raises(FileFormatError, match="five.dcm: .*5 frames of 80 x 60.*truncated"):
+        read_sweep(write_us_cine(tmp_path / "five.dcm", f, regions=reg, attrs={"NumberOfFrames": 5}))
+    with pytest.raises(FileFormatError, match="j.dcm: cannot decode .*JPEG Baseline.*4 fragment.*NumberOfFrames says"):
+        read_sweep(write_us_cine(tmp_path / "j.dcm", f, regions=reg, encoding="jpeg", attrs={"NumberOfFrames": 5}))
+    p = write_us_cine(tmp_path / "jcut.dcm", f, regions=reg, encoding="jpeg")
+    p.write_bytes(p.read_bytes()[:-3000])
+    with pytest.raises(FileFormatError, match="jcut.dcm: cannot decode .*truncated"):
+        read_sweep(p)
+
+
+def test_video_transfer_syntaxes_are_refused_saying_so(tmp_path):
+    from pydicom.encaps import encapsulate
+
+    f = np.zeros((4, 30, 40), np.uint8)
+    p = write_us_cine(tmp_path / "h264.dcm", f, regions=[region(0, 0, 39, 29, 0.2, 0.25)], encoding="jpeg")
+    ds = pydicom.dcmread(str(p))
+    ds.file_meta.TransferSyntaxUID = "1.2.840.10008.1.2.4.102"  # MPEG-4 AVC/H.264 High Profile
+    ds.PixelData = encapsulate([b"\x00\x00\x00\x01" + bytes(200)])
+    ds.save_as(str(p))
+    with pytest.raises(FileFormatError, match=r"h264.dcm: the loop is stored as a video stream \(MPEG-4 AVC/H.264.*"
+                                              r"--pixel-spacing 0.2 0.25"):
+        read_sweep(p)
+
+
+def test_files_without_preamble_or_file_meta_and_without_a_dcm_name(tmp_path):
+    f = np.random.default_rng(14).integers(0, 256, (3, 30, 40)).astype(np.uint8)
+    reg = [region(0, 0, 39, 29, 0.2, 0.2)]
+    for name, kw in (("bare.dcm", {"file_meta": False}), ("IM000001", {"file_meta": False}), ("IM000002", {})):
+        p = write_us_cine(tmp_path / name, f, regions=reg, preamble=False, **kw)
+        assert p.read_bytes()[128:132] != b"DICM"
+        np.testing.assert_array_equal(read_sweep(p).frames, f)
+
+
+def test_a_dicomdir_is_refused_naming_the_files_it_lists(tmp_path):
+    from pydicom.fileset import FileSet
+
+    f = np.random.default_rng(15).integers(0, 256, (3, 30, 40)).astype(np.uint8)
+    src = write_us_cine(tmp_path / "src.dcm", f, regions=[region(0, 0, 39, 29, 0.2, 0.2)],
+                        attrs={"StudyDate": "20240611", "StudyTime": "1100", "StudyID": "1", "SeriesNumber": 1,
+                               "InstanceNumber": 1})
+    fs = FileSet()
+    fs.add(str(src))
+    fs.write(str(tmp_path / "disc"))
+    listed = r"it lists 1 image files: .*disc/PT000000/ST000000/SE000000/IM000000 \(Ultrasound Multi-frame"
+    with pytest.raises(FileFormatError, match="disc/DICOMDIR: a DICOMDIR .*not an image.*" + listed):
+        read_sweep(tmp_path / "disc" / "DICOMDIR")
+    with pytest.raises(FileFormatError, match="disc: holds a DICOMDIR.*" + listed):
+        read_sweep(tmp_path / "disc")
+    np.testing.assert_array_equal(read_sweep(tmp_path / "disc/PT000000/ST000000/SE000000/IM000000").frames, f)
+
+
+def test_large_colour_loops_are_not_copied_whole_again(tmp_path):
+    """Colour is made grey from GDCM's own buffer, cropped first: no second full-size colour copy."""
+    import tracemalloc
+
+    f = np.random.default_rng(16).integers(0, 256, (40, 240, 320)).astype(np.uint8)
+    path = write_us_cine(tmp_path / "big.dcm", f, regions=[region(20, 20, 299, 219, 0.2, 0.2)], rgb=True)
+    tracemalloc.start()
+    s = read_sweep(path)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    np.testing.assert_array_equal(s.frames, f[:, 20:220, 20:300])
+    assert peak < 2 * s.frames.nbytes + f.nbytes  # numpy's allocations: the grey result, not the colour ones
+
+
+# ---- a folder of single-frame files (one file a frame) ---------------------------------------------
+
+def test_a_folder_of_single_frame_files_reads_as_one_loop_in_instance_order(tmp_path):
+    f = np.random.default_rng(17).integers(0, 256, (6, 40, 50)).astype(np.uint8)
+    reg = [region(5, 5, 44, 34, 0.2, 0.3)]
+    names = ["IM3", "IM1", "IM10", "IM2", "IM5", "IM4"]  # file names out of frame order, no extension (a disc)
+    write_us_series(tmp_path / "a", f, regions=reg, names=names)
+    s = read_sweep(tmp_path / "a")
+    np.testing.assert_array_equal(s.frames, f[:, 5:35, 5:45])
+    np.testing.assert_allclose(s.timestamps, 0.05 * np.arange(6), atol=1e-6)  # across a minute and an hour
+    assert s.spacing == pytest.approx((0.2, 0.3)) and s.name == "a" and s.poses is None
+    assert s.meta["format"] == "dicom-series" and s.meta["dicom"]["sorted_by"] == "InstanceNumber"
+    write_us_series(tmp_path / "b", f, regions=reg, names=names, instance=False, times="content")
+    s = read_sweep(tmp_path / "b")
+    np.testing.assert_array_equal(s.frames, f[:, 5:35, 5:45])
+    assert s.meta["dicom"]["sorted_by"] == "ContentTime"
+    write_us_series(tmp_path / "c", f, regions=reg, instance=False, times=None)
+    s = read_sweep(tmp_path / "c")
+    assert s.timestamps is None and "file-name order" in s.meta["note"]
+    np.testing.assert_array_equal(s.frames, f[:, 5:35, 5:45])
+
+
+def test_mixed_folders_of_dicom_files_are_refused_naming_what_differs(tmp_path):
+    f = np.random.default_rng(18).integers(0, 256, (4, 40, 50)).astype(np.uint8)
+    reg = [region(0, 0, 49, 39, 0.2, 0.2)]
+    write_us_series(tmp_path / "two", f[:2], regions=reg)
+    write_us_series(tmp_path / "two", f[2:], regions=reg, names=["X1.dcm", "X2.dcm"])
+    with pytest.raises(SweepError, match=r"two: holds 2 DICOM series .*2 file\(s\), e.g. IMG0001.dcm.*X1.dcm"):
+        read_sweep(tmp_path / "two")
+    deeper = pydicom.sequence.Sequence([region(0, 0, 49, 39, 0.3, 0.3)])
+    write_us_series(tmp_path / "zoom", f, regions=reg, attrs={2: {"SequenceOfUltrasoundRegions": deeper}})
+    with pytest.raises(SweepError, match=r"zoom: frame 2 \(IMG0003.dcm\) has pixel size 0.3 x 0.3 mm.*depth or zoom"):
+        read_sweep(tmp_path / "zoom")
+    (tmp_path / "loops").mkdir()
+    write_us_cine(tmp_path / "loops" / "cine.dcm", f, regions=reg)
+    with pytest.raises(SweepError, match=r"loops: holds multi-frame DICOM files \(cine loops: cine.dcm\)"):
+        read_sweep(tmp_path / "loops")
+    write_us_series(tmp_path / "size", f[:2], regions=reg)
+    write_us_cine(tmp_path / "size" / "IMG0003.dcm", np.zeros((1, 30, 50), np.uint8), number_of_frames=False,
+                  regions=[region(0, 0, 49, 29, 0.2, 0.2)], attrs={"InstanceNumber": 3, "SeriesInstanceUID":
+                  pydicom.dcmread(str(tmp_path / "size" / "IMG0001.dcm")).SeriesInstanceUID})
+    with pytest.raises(SweepError, match=r"size: frame 2 \(IMG0003.dcm\) is 50 x 30 pixels"):
+        read_sweep(tmp_path / "size")
+
+
+def test_batch_lists_a_subfolder_holding_a_dicom_series(tmp_path, sweep):
+    from dc2core.batch import list_cases
+    from dicomfactory import write_us_series
+
+    write_us_series(tmp_path / "patient7" / "series2", _screen(sweep.frames[:4]), regions=[_region_of(sweep)])
+    write_us_series(tmp_path / "loop", _screen(sweep.frames[:4]), regions=[_region_of(sweep)])
+    (tmp_path / "pngs").mkdir()  # a folder of frame images is not listed (it needs --pixel-spacing per row)
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "pngs" / "f0.png"), sweep.frames[0])
+    (case,) = list_cases(tmp_path)  # patient7/ holds a folder, not DICOM files: not a case itself
+    assert case["case"] == "loop" and case["input"] == str(tmp_path / "loop")
+    assert read_sweep(case["input"]).n_frames == 4
