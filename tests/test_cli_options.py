@@ -27,6 +27,7 @@ REQUIRED = {
     "simulate-dataset": ["--out", "{out}", "--patients", "1"],
     "train": ["--data", "D", "--out", "{out}"],
     "calibrate": ["IN.igs.mha", "--out", "{out}"],
+    "inspect": ["IN.igs.mha"],  # writes nothing: {out} must stay absent all the same
     "train-segmentation": ["--data", "D", "--out", "{out}"],
     "live": ["--out", "{out}"],
     "export-onnx": ["M.safetensors"],
