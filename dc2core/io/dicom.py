@@ -151,7 +151,10 @@ def _read_header(p: Path):
 def _pixel_data_extent(fh, ds, size):
     """Where pydicom stopped (before Pixel Data): its declared length and the bytes the file still
     holds, for an uncompressed transfer syntax; None otherwise."""
-    ts = str(getattr(ds.file_meta, "TransferSyntaxUID", "") or "1.2.840.10008.1.2")
+    ts = str(getattr(ds.file_meta, "TransferSyntaxUID", "") or "")
+    if not ts:  # a bare dataset: the encoding pydicom found in its element headers
+        implicit, little = getattr(ds, "original_encoding", (True, True))
+        ts = _NATIVE[0] if implicit is not False else (_NATIVE[1] if little is not False else _NATIVE[2])
     if ts not in _NATIVE:
         return None
     pos = fh.tell()

@@ -290,7 +290,8 @@ def find_transforms(path: str | Path, n_frames: int, image_ts=None) -> tuple[Pat
     The sibling ``NAME_transforms.seq.mha`` if present; else the folder's *only* other transform
     sequence (:func:`transform_candidates`) when it is header-only and either has ``n_frames`` items
     or, with index values on both (``image_ts``, the images'), its time span covers at least half of
-    the images' (:func:`~dc2core.io.timing.spans_overlap`; the two are then paired by time), as Slicer
+    the images' (:func:`~dc2core.io.timing.spans_overlap`; the two are then paired by time) and the
+    folder holds no other image sequence (recordings all start near 0 s), as Slicer
     saves a recording under its own default names (``Image_Reference-Sequence.seq.nrrd`` +
     ``ImageToReference-Sequence.seq.mha``): the note says it was paired. Otherwise None and a note
     naming the sibling looked for and the candidates for ``transforms=``. Several candidates are
@@ -310,7 +311,10 @@ def find_transforms(path: str | Path, n_frames: int, image_ts=None) -> tuple[Pat
         return cands[0], (f"transform sequence {cands[0].name} paired with {p.name} by guess: there is no "
                           f"{sibling.name}, and it is the folder's only transform sequence, with {items} items as "
                           "the image sequence has; pass --transforms FILE (transforms= in Python) to choose"), True
-    if items is not None and image_ts is not None and tts is not None and spans_overlap(image_ts, tts):
+    others = [f for f in p.parent.glob("*") if f != p and f.name.lower().endswith((".seq.nrrd", ".seq.nhdr"))
+              and "_mask." not in f.name.lower()]
+    if (items is not None and image_ts is not None and tts is not None and spans_overlap(image_ts, tts)
+            and not others):  # with another image sequence beside it, whose recording it is cannot be told
         return cands[0], (f"transform sequence {cands[0].name} paired with {p.name} by guess: there is no "
                           f"{sibling.name}, and it is the folder's only transform sequence, recorded over the same "
                           f"time ({items} items, the image sequence {n_frames}); pass --transforms FILE "
@@ -346,7 +350,8 @@ def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
     a ``Timestamp`` on every transform.
 
     Returns (matrices (n_frames, 4, 4) as stored, NaN where not OK; ok (n_frames,) bool;
-    transform name; labels; timestamps (n_frames,) s or None; the pairing's note or None).
+    transform name; labels; timestamps (n_frames,) s or None; the pairing's note or None: how they
+    were paired by time, or that they were paired by item although their index values overlap).
     """
     p = Path(path)
     h = metafile.read_header(p)
@@ -360,8 +365,14 @@ def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
         raise FileFormatError(f"several transforms {names}; expected one, or ImageToReference", path=p)
     ts = _timestamps(ff.fields)
     by_time = image_ts is not None and ts is not None and not same_index_values(ts, image_ts)
+    item_note = None
     if counted == n_frames and by_time and not spans_overlap(image_ts, ts):
         by_time = False  # as many items on another clock: item k is frame k, as before
+        if spans_overlap(image_ts, ts, fraction=0.0):  # ... or one clock, the transforms started late / early
+            item_note = (f"paired item by item (item k with frame k, {counted} each), although its index values "
+                         f"({ts.min():g}-{ts.max():g} s) differ from the images' ({np.min(image_ts):g}-"
+                         f"{np.max(image_ts):g} s) and cover less than half of their time span: if both were "
+                         "recorded on one clock, the poses are another time's")
     if counted != n_frames and not by_time:
         why = ("the image sequence has no index values" if image_ts is None
                else f"its Seq_FrameNNNN_Timestamp fields are missing or not numbers" if ts is None else "")
@@ -377,7 +388,7 @@ def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
     for k in np.flatnonzero(ok):
         mats[k] = parse_numbers(ff.fields[k][name + "Transform"], 16, what=labels[k], path=p).reshape(4, 4)
     if not by_time:
-        return mats, ok, name, labels, ts, None
+        return mats, ok, name, labels, ts, item_note
     if not spans_overlap(image_ts, ts, fraction=0.0):
         raise SweepError(f"transform sequence's index values ({ts.min():g}-{ts.max():g} s) do not overlap the "
                          f"image sequence's ({np.min(image_ts):g}-{np.max(image_ts):g} s): no frame can be paired "
@@ -545,7 +556,7 @@ def _tracked(p, tp, t, f4, mid, p2s, cal, geo_sp, height, notes, image_ts=None, 
             warnings.append(f"{tp.name}: {paired}")
     keep = np.flatnonzero(ok)
     if keep.size == 0:
-        raise SweepError(f"no frame has a pose ({paired})" if paired else
+        raise SweepError(f"no frame has a pose ({paired})" if paired_by_time([paired or ""]) else
                          f"all transforms INVALID ({name}Transform): no usable frame", path=tp)
     placed = _placed_frame(name)
     image_named = placed is not None and placed.startswith("Image")

@@ -98,8 +98,14 @@ def interpolate_matrix(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
     SLERP (the shorter arc), stretch and translation linearly."""
     from scipy.spatial.transform import Rotation
 
-    ra, sa = _polar(a[:3, :3])
-    rb, sb = _polar(b[:3, :3])
+    # Two mirrored transforms (a calibration whose third column is -(x cross y)): the reflection is
+    # taken out as the same flip of the third axis on both, so that what is interpolated has det > 0
+    # and one polar decomposition (with square pixels, the SVD's choice of the axis to flip is
+    # arbitrary and differs from one transform to the next).
+    mirror = np.linalg.det(a[:3, :3]) < 0 and np.linalg.det(b[:3, :3]) < 0
+    j = np.diag([1.0, 1.0, -1.0]) if mirror else np.eye(3)
+    ra, sa = _polar(a[:3, :3] @ j)
+    rb, sb = _polar(b[:3, :3] @ j)
     qa, qb = _quat(ra), _quat(rb)
     if float(np.dot(qa, qb)) < 0:
         qb = -qb
@@ -110,7 +116,7 @@ def interpolate_matrix(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
     else:
         q = (np.sin((1 - w) * ang) * qa + np.sin(w * ang) * qb) / np.sin(ang)
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix() @ ((1 - w) * sa + w * sb)
+    out[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix() @ ((1 - w) * sa + w * sb) @ j
     out[:3, 3] = (1 - w) * a[:3, 3] + w * b[:3, 3]
     return out
 

@@ -369,6 +369,28 @@ def test_files_without_preamble_or_file_meta_and_without_a_dcm_name(tmp_path):
         np.testing.assert_array_equal(read_sweep(p).frames, f)
 
 
+def test_a_bare_dataset_in_explicit_vr_is_read_not_called_truncated(tmp_path):
+    """A bare dataset (no preamble, no File Meta) written in explicit VR little endian: nothing
+    names its transfer syntax, the element headers do. Its Pixel Data length is read as explicit VR
+    (a 2-byte VR and a 4-byte length), not as the implicit 4-byte length (the VR letters 'OB')."""
+    from pydicom.dataset import FileMetaDataset
+
+    f = np.random.default_rng(16).integers(0, 256, (4, 200, 160)).astype(np.uint8)  # 128000 bytes of pixels
+    src = write_us_cine(tmp_path / "src.dcm", f, regions=[region(0, 0, 159, 199, 0.2, 0.2)])
+    ds = pydicom.dcmread(src)
+    ds.file_meta, ds.preamble = FileMetaDataset(), None
+    for name in ("bare-explicit.dcm", "IM000003"):
+        p = tmp_path / name
+        ds.save_as(str(p), enforce_file_format=False, implicit_vr=False, little_endian=True)
+        assert p.read_bytes()[:2] == b"\x08\x00"
+        np.testing.assert_array_equal(read_sweep(p).frames, f)
+    # a truncated one is still refused as such
+    cut = tmp_path / "cut.dcm"
+    cut.write_bytes((tmp_path / "bare-explicit.dcm").read_bytes()[:-40000])
+    with pytest.raises(FileFormatError, match=r"cut.dcm: the pixel data holds 88000 bytes.*truncated"):
+        read_sweep(cut)
+
+
 def test_a_dicomdir_is_refused_naming_the_files_it_lists(tmp_path):
     from pydicom.fileset import FileSet
 

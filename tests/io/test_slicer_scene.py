@@ -319,6 +319,22 @@ def test_a_slower_tracker_is_interpolated_as_plus_interpolates(tmp_path):
     assert lag > 0.1  # mm: what interpolation saves here
 
 
+def test_a_mirrored_calibration_with_square_pixels_is_interpolated_as_it_is(tmp_path):
+    """ImageToReference whose third column is -(x cross y) (a mirrored calibration, as the reader
+    accepts it) with square pixels: the interpolated pose keeps the pixel scale and the plane (the
+    reflection is not moved onto an in-plane axis between two transforms)."""
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    mirrored = CAL_RIGID @ np.diag([0.25, 0.25, -1.0, 1.0])
+    times = [k / 13 for k in range(6)]  # 0 .. 0.38 s: every image between two transforms
+    img = _image_sequence(folder / "Image_Reference-Sequence.seq.nrrd", _frames())
+    _transform_sequence(folder / "ImageToReference-Sequence.seq.mha", "ImageToReference-Sequence",
+                        [_probe_at(x) @ mirrored for x in times], times=times)
+    s = read_sweep(img, masks=None)
+    assert s.n_frames == T and s.spacing == pytest.approx((0.25, 0.25))
+    np.testing.assert_allclose(s.poses, TRUTH, atol=2e-3)
+
+
 def test_a_gap_or_an_invalid_transform_leaves_the_frames_between_without_a_pose(tmp_path):
     times = [0.0, 0.02, 0.07, 0.12, 0.13, 0.7]  # 0.13 -> 0.7 s: more than 0.5 s without tracking
     img, tp = _tracker(tmp_path / "scene", times, status={2: "INVALID"})
@@ -342,6 +358,21 @@ def test_as_many_items_on_shifted_times_pair_by_time_and_on_another_clock_by_ite
     img, tp = _tracker(tmp_path / "b", clock, offset=1000)
     s = read_sweep(img, masks=None)
     np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+    assert not any("paired by index value" in w for w in s.meta["read_warnings"])
+    assert not any("item by item" in w for w in s.meta["read_warnings"])
+
+
+def test_as_many_items_overlapping_less_than_half_pair_by_item_and_say_so(tmp_path):
+    """As many items whose index values overlap the images' by less than half their span (0.25-0.6 s
+    against 0-0.35 s: a tracker clock's offset, or one clock and a late tracker): item k is frame k,
+    as before, but not silently: had both been on one clock, frame 0 would have taken the 0.25 s pose."""
+    late = [0.25 + 0.05 * k for k in range(T)]
+    img, tp = _tracker(tmp_path / "c", late, offset=0.25)
+    s = read_sweep(img, masks=None)
+    np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+    item = [w for w in s.meta["read_warnings"] if "item by item" in w]
+    assert len(item) == 1 and item[0].startswith("ImageToReference-Sequence.seq.mha: paired item by item")
+    assert "(0.25-0.6 s) differ from the images' (0-0.35 s)" in item[0] and item[0] in s.meta["note"]
     assert not any("paired by index value" in w for w in s.meta["read_warnings"])
 
 
@@ -459,3 +490,15 @@ def test_cli_reconstruct_refuses_the_placeholder_and_takes_pixel_spacing(tmp_pat
     rc, err = _cli(["reconstruct", img, "--pixel-spacing", "0.3", "0.3", "--out", out, "--no-segmentation"], capsys)
     assert rc == 0, err
     assert json.loads((out / "report.json").read_text())["pixel_spacing_mm"] == [0.3, 0.3]
+
+
+def test_a_time_guess_is_not_made_beside_another_image_sequence(tmp_path):
+    """Recordings all start near 0 s: with two image sequences in the folder, the lone transform
+    sequence (another item count) could be either's, so it is not paired by guess."""
+    times = [k / 60 for k in range(3 * T)]
+    img, tp = _tracker(tmp_path / "scene", times)
+    assert read_sweep(img, masks=None).poses is not None  # alone: paired by time
+    _image_sequence(tmp_path / "scene" / "Webcam-Sequence.seq.nrrd", _frames())
+    s = read_sweep(img, masks=None)
+    assert s.poses is None and "is not paired" in s.meta["transforms_missing"]
+    np.testing.assert_allclose(read_sweep(img, masks=None, transforms=tp).poses, TRUTH, atol=1e-6)
