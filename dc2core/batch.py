@@ -113,7 +113,8 @@ def _manifest_rows(src: Path) -> list[dict]:
 def list_cases(source) -> list[dict]:
     """Cases of a folder (every file :func:`dc2core.read_sweep` reads, a DICOM file without an
     extension as PACS exports name them, every subfolder a Slicer scene was saved to, holding
-    one ``.mrml``, and every subfolder of single-frame DICOM files, a series; masks ``*_mask.*`` and
+    one ``.mrml``, and every subfolder of single-frame DICOM files, a series; a folder with a
+    ``DICOMDIR``, or the DICOMDIR itself, gives the ultrasound cine loops it indexes; masks ``*_mask.*`` and
     hidden files and Slicer transform sequences excluded: ``*_transforms.*``, and any header-only ``.mha`` / ``.mhd``
     sequence, such as Slicer's ``ImageToReference-Sequence.seq.mha``) or a manifest CSV (columns ``path``,
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
@@ -124,7 +125,17 @@ def list_cases(source) -> list[dict]:
     if not src.exists():
         raise DC2Error("no such folder or manifest", path=src)
     cases = []
-    if src.is_dir():
+    dicomdir = src if src.is_file() and src.name.upper() == "DICOMDIR" else (
+        next((f for f in src.iterdir() if f.is_file() and f.name.upper() == "DICOMDIR"), None) if src.is_dir() else None)
+    if dicomdir is not None:  # a CD / PACS export: its index names the cine loops (DICOM/PA../ST../SE../IM..)
+        from .io.dicom import dicomdir_loops
+
+        for name, f in dicomdir_loops(dicomdir):
+            cases.append({"case": name, "input": str(f), "masks": "auto", "transforms": None, "scene_image": None,
+                          "pixel_spacing": None, "sweep_angle_deg": None})
+        if not cases:
+            raise DC2Error("its DICOMDIR lists no ultrasound cine loop (US Multi-frame image)", path=dicomdir)
+    elif src.is_dir():
         suffixes = _suffixes()
         for f in sorted(src.iterdir()):
             low = f.name.lower()

@@ -47,8 +47,8 @@ from ..sweep import Sweep
 from ._common import case_name, check_spacing, natural_key, to_gray
 from .plus import SPACING_AGREEMENT, check_agrees, is_placeholder_spacing
 
-__all__ = ["DICOM_SUFFIXES", "dicom_files", "is_bare_dicom", "is_dicom", "read_dicom_series", "read_dicom_sweep",
-           "ultrasound_regions"]
+__all__ = ["DICOM_SUFFIXES", "dicom_files", "dicomdir_loops", "is_bare_dicom", "is_dicom", "read_dicom_series",
+           "read_dicom_sweep", "ultrasound_regions"]
 
 DICOM_SUFFIXES = (".dcm", ".dicom")
 #: SOP classes of 3-D ultrasound (not a 2-D cine loop).
@@ -187,6 +187,47 @@ def _check_pixel_bytes(extent, ds, n, rows, cols, p):
         raise FileFormatError(f"the pixel data holds {have} bytes, the header's {n} frames of {cols} x {rows} "
                               f"({spp} x {bits} bits a pixel) need {need}: the file is truncated (an interrupted "
                               f"copy?) or NumberOfFrames is wrong ({whole} whole frames are there)", path=p)
+
+
+#: SOP classes of 2-D ultrasound cine loops (US Multi-frame Image, and its retired predecessor).
+CINE_SOP_CLASSES = ("1.2.840.10008.5.1.4.1.1.3.1", "1.2.840.10008.5.1.4.1.1.3")
+
+
+def dicomdir_loops(dicomdir) -> list[tuple[str, Path]]:
+    """The ultrasound cine loops a DICOMDIR indexes (the index of a CD / PACS export: ``DICOMDIR`` at
+    the top, the images under ``DICOM/PA.../ST.../SE.../IM...``): (a case name from the file's path
+    below the DICOMDIR, the file), in the index's order. Only records whose file holds a US
+    Multi-frame image are taken (single frames, reports and other modalities are not sweeps).
+
+    Raises:
+        FileFormatError: not a readable DICOMDIR, or a file it lists is missing.
+    """
+    import pydicom
+    from pydicom.errors import InvalidDicomError
+
+    p = Path(dicomdir)
+    try:
+        ds = pydicom.dcmread(str(p), force=not is_dicom(p))
+    except (InvalidDicomError, OSError, ValueError, EOFError, KeyError, TypeError, AttributeError) as e:
+        raise FileFormatError(f"cannot read it as a DICOMDIR: {e}", path=p) from e
+    if "DirectoryRecordSequence" not in ds:
+        raise FileFormatError("not a DICOMDIR (no Directory Record Sequence)", path=p)
+    out = []
+    for r in ds.DirectoryRecordSequence:
+        fid = getattr(r, "ReferencedFileID", None)
+        sop = str(getattr(r, "ReferencedSOPClassUIDInFile", "") or "")
+        if fid is None or sop not in CINE_SOP_CLASSES:
+            continue
+        parts = [str(fid)] if isinstance(fid, str) else [str(x) for x in fid]
+        f = p.parent.joinpath(*parts)
+        if not f.is_file():  # media file IDs are upper case; a copy to another file system may change that
+            alt = [c for c in f.parent.glob("*") if c.name.lower() == f.name.lower()] if f.parent.is_dir() else []
+            if not alt:
+                raise FileFormatError(f"it lists {'/'.join(parts)}, which is not there (an incomplete copy of the "
+                                      "export?)", path=p)
+            f = alt[0]
+        out.append(("_".join(parts), f))
+    return out
 
 
 def _dicomdir_listing(ds, p: Path) -> str:

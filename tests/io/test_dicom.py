@@ -481,3 +481,39 @@ def test_batch_lists_a_subfolder_holding_a_dicom_series(tmp_path, sweep):
     (case,) = list_cases(tmp_path)  # patient7/ holds a folder, not DICOM files: not a case itself
     assert case["case"] == "loop" and case["input"] == str(tmp_path / "loop")
     assert read_sweep(case["input"]).n_frames == 4
+
+
+def test_batch_on_a_cd_export_takes_the_cine_loops_its_dicomdir_indexes(tmp_path, sweep):
+    """A CD / PACS export as pydicom's FileSet writes one (DICOMDIR + PT*/ST*/SE*/IM* files, no
+    extensions): the US Multi-frame loops it indexes are the cases; single frames and other
+    modalities are not; the folder and the DICOMDIR itself give the same cases."""
+    from pydicom.fileset import FileSet
+
+    from dc2core.batch import list_cases
+    from dicomfactory import write_us_series
+
+    staged = tmp_path / "staged"
+    staged.mkdir()
+    loops = [write_us_cine(staged / f"loop{k}.dcm", _screen(sweep.frames[:5]), regions=[_region_of(sweep)])
+             for k in range(2)]
+    single = write_us_series(staged / "frames", _screen(sweep.frames[:1]), regions=[_region_of(sweep)])[0]
+    def export(files, to):
+        fs = FileSet()
+        for f in files:
+            ds = pydicom.dcmread(str(f))
+            ds.PatientID, ds.StudyDate, ds.StudyTime, ds.StudyID = "DC2TEST", "20261225", "090000", "1"
+            ds.SeriesNumber, ds.InstanceNumber = 1, 1
+            fs.add(ds)
+        fs.write(to)
+        return to
+
+    cd = export([*loops, single], tmp_path / "cd")
+    cases = list_cases(cd)
+    assert len(cases) == 2 and all(c["case"].startswith("PT") and "_IM" in c["case"] for c in cases)
+    assert [c["case"] for c in list_cases(cd / "DICOMDIR")] == [c["case"] for c in cases]
+    frames = sorted(read_sweep(c["input"]).n_frames for c in cases)
+    assert frames == [5, 5]
+    from dc2core.errors import DC2Error
+
+    with pytest.raises(DC2Error, match="DICOMDIR: its DICOMDIR lists no ultrasound cine loop"):
+        list_cases(export([single], tmp_path / "cd2"))
