@@ -127,6 +127,10 @@ def list_cases(source) -> list[dict]:
     cases = []
     dicomdir = src if src.is_file() and src.name.upper() == "DICOMDIR" else (
         next((f for f in src.iterdir() if f.is_file() and f.name.upper() == "DICOMDIR"), None) if src.is_dir() else None)
+    if dicomdir is not None and src.is_dir():
+        from .io.dicom import is_dicomdir
+
+        dicomdir = dicomdir if is_dicomdir(dicomdir) else None  # a file merely named so: listed as the rest
     if dicomdir is not None:  # a CD / PACS export: its index names the cine loops (DICOM/PA../ST../SE../IM..)
         from .io.dicom import dicomdir_loops
 

@@ -47,7 +47,7 @@ from ..sweep import Sweep
 from ._common import case_name, check_spacing, natural_key, to_gray
 from .plus import SPACING_AGREEMENT, check_agrees, is_placeholder_spacing
 
-__all__ = ["DICOM_SUFFIXES", "dicom_files", "dicomdir_loops", "is_bare_dicom", "is_dicom", "read_dicom_series",
+__all__ = ["DICOM_SUFFIXES", "dicom_files", "dicomdir_loops", "is_dicomdir", "is_bare_dicom", "is_dicom", "read_dicom_series",
            "read_dicom_sweep", "ultrasound_regions"]
 
 DICOM_SUFFIXES = (".dcm", ".dicom")
@@ -191,6 +191,20 @@ def _check_pixel_bytes(extent, ds, n, rows, cols, p):
 
 #: SOP classes of 2-D ultrasound cine loops (US Multi-frame Image, and its retired predecessor).
 CINE_SOP_CLASSES = ("1.2.840.10008.5.1.4.1.1.3.1", "1.2.840.10008.5.1.4.1.1.3")
+
+
+def is_dicomdir(path) -> bool:
+    """Whether ``path`` is a DICOMDIR (a Media Storage Directory), whatever its name."""
+    import pydicom
+
+    p = Path(path)
+    try:
+        ds = pydicom.dcmread(str(p), stop_before_pixels=True, force=not is_dicom(p),
+                             specific_tags=["DirectoryRecordSequence"])
+        sop = str(getattr(ds.file_meta, "MediaStorageSOPClassUID", "") or "")
+    except Exception:  # noqa: BLE001 - anything unreadable is not one
+        return False
+    return sop == DICOMDIR_SOP_CLASS or "DirectoryRecordSequence" in ds
 
 
 def dicomdir_loops(dicomdir) -> list[tuple[str, Path]]:
