@@ -61,3 +61,13 @@ def test_inspect_goes_on_past_an_unreadable_input_and_exits_2(files):
     # the options of reconstruct / compound apply: a pixel size replaces the placeholder
     r = _dc2("inspect", "capture.dcm", "--pixel-spacing", "0.3", "0.3", cwd=d)
     assert r.returncode == 0 and "0.3 x 0.3 mm from spacing=" in r.stdout and "reconstruct   yes" in r.stdout
+
+
+def test_inspect_batch_goes_through_what_dc2_batch_would_run(files):
+    d, _ = files
+    (d / "m.csv").write_text("case,path,pixel_spacing\nfirst,tracked.igs.mha,\nshot,capture.dcm,0.25 0.25\n")
+    r = _dc2("inspect", "--batch", "m.csv", "--json", cwd=d)
+    assert r.returncode == 0, r.stderr
+    first, shot = (json.loads(line) for line in r.stdout.splitlines())
+    assert first["batch_case"] == "first" and first["compound"] == "yes"
+    assert shot["batch_case"] == "shot" and shot["pixel_spacing_mm"] == [0.25, 0.25] and shot["reconstruct"] == "yes"

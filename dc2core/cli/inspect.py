@@ -9,7 +9,8 @@ DESCRIPTION = (
     "Read each input as `dc2 reconstruct` and `dc2 compound` would (the same options), and print what "
     "was found: the format, the frames kept and left out, the frame size, the pixel size and where it "
     "came from, the timing, the tracking (its transforms, or why there is none), masks found beside "
-    "it, the reader's notes and warnings, and whether compound and reconstruct can run on it. Writes "
+    "it, the reader's notes and warnings, and whether compound and reconstruct can run on it. With "
+    "--batch, each input is what `dc2 batch` takes and every case it lists is inspected. Writes "
     "nothing. Exit status 0 when every input was read, 2 when one could not be (its error is printed "
     "and the others are still inspected)."
 )
@@ -21,6 +22,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="sweep files or folders (PLUS, Slicer .seq.nrrd / .mrb, DICOM, TUS-REC, NIfTI, video, ...)")
     p.add_argument("--json", action="store_true", help="one JSON object per input on stdout, one line each")
+    p.add_argument("--batch", action="store_true",
+                   help="each INPUT is what `dc2 batch` takes (a folder, a manifest CSV, a CD export's DICOMDIR): "
+                        "inspect every case it lists, with the manifest's per-case columns")
     o.add_arguments(p, o.INPUT + o.SWEEP_FILES)
 
 
@@ -123,13 +127,35 @@ def run(args) -> int:
 
     opts = from_args(args)
     rc = 0
+    jobs = []  # (path, options, case name or None)
     for path in args.inputs:
+        if not args.batch:
+            jobs.append((path, opts, None))
+            continue
+        from ..batch import list_cases
+
         try:
-            d = describe(path, opts)
+            cases = list_cases(path)
         except DC2Error as e:
             print(f"dc2: error: {e}", file=sys.stderr)
             rc = 2
             continue
+        for c in cases:  # the per-row columns win, as in `dc2 batch`
+            o = opts
+            for key, field in (("pixel_spacing", "pixel_spacing"), ("transforms", "transforms"),
+                               ("scene_image", "scene_image")):
+                if c.get(field):
+                    o = o.with_(**{key: c[field]})
+            jobs.append((c["input"], o, c["case"]))
+    for path, o, case in jobs:
+        try:
+            d = describe(path, o)
+        except DC2Error as e:
+            print(f"dc2: error: {e}" + (f" (case {case})" if case else ""), file=sys.stderr)
+            rc = 2
+            continue
+        if case is not None:
+            d["batch_case"] = case
         if args.json:
             print(json.dumps(d))
         else:
