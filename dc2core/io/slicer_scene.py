@@ -293,8 +293,11 @@ def _browser(scene: _Scene, seq_id: str):
         if n.tag != "SequenceBrowser":
             continue
         refs = _refs(n)
-        seq_of = {role[len("sequenceNodeRef"):]: ids[0] for role, ids in refs.items()
-                  if role.startswith("sequenceNodeRef") and ids}
+        seq_of = {}
+        # older scenes (the Sequences extension's early releases) name the role rootNodeRef, which Slicer renames
+        # on reading (vtkMRMLSequenceBrowserNode::FixSequenceNodeReferenceRoleName)
+        for base in ("rootNodeRef", "sequenceNodeRef"):
+            seq_of.update({role[len(base):]: ids[0] for role, ids in refs.items() if role.startswith(base) and ids})
         if seq_id in seq_of.values():
             # a sequence whose "playback" is off leaves its proxy as saved when the browser moves: not recorded
             proxies = {sid: refs.get(f"dataNodeRef{post}", [None])[0] for post, sid in seq_of.items()

@@ -243,3 +243,10 @@ def test_generic_transform_nodes_video_sequences_and_deleted_proxies(tmp_path):
     with pytest.raises(SweepError, match="browser 'Recording' that plays the image sequence has no proxy node"):
         read_sweep(mrml, masks=None)
     assert read_sweep(mrml, masks=None, tracking="optional").poses is None
+
+
+def test_an_older_scene_naming_the_browser_role_root_node_ref_reads_the_same(tmp_path):
+    mrml = write_scene(tmp_path / "s")
+    mrml.write_text(mrml.read_text().replace("sequenceNodeRef0:", "rootNodeRef0:").replace("sequenceNodeRef1:",
+                                                                                          "rootNodeRef1:"))
+    np.testing.assert_allclose(read_sweep(mrml, masks=None).poses, TRUTH, atol=1e-6)
