@@ -4,7 +4,8 @@
 all write an output folder through :func:`write_outputs`, staged and renamed into place when
 complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/file-formats.md):
 
-- ``command``, ``input``, ``frames``, ``frame_shape``, ``pixel_spacing_mm``, ``calibration``
+- ``command``, ``input``, ``input_format``, ``frames``, ``frame_shape``, ``pixel_spacing_mm``,
+  ``pixel_spacing_source``, ``calibration``
   (the Image->Probe calibration used and how far it is from rigid, or null);
 - ``volume``: grid ``size``, ``spacing_mm``, ``origin_mm``, ``direction`` (LPS), ``hit_fraction``;
 - ``compounding``: the :class:`~dc2core.compounding.CompoundConfig` used;
@@ -80,9 +81,13 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
     return {
         "command": command,
         "input": str(sweep.meta.get("source", sweep.name)),
+        # which reader read it (plus-metafile, slicer-scene, dicom, ...; docs/file-formats.md), and where
+        # its pixel size came from (ElementSpacing, calibration, ultrasound region, spacing=, ...)
+        "input_format": sweep.meta.get("format"),
         "frames": sweep.n_frames,
         "frame_shape": list(sweep.shape),
         "pixel_spacing_mm": list(sweep.spacing),
+        "pixel_spacing_source": sweep.meta.get("spacing_source"),
         "sweep_length_mm": sweep_length_mm(poses, frame_centre_mm(sweep)),
         "sweep_angle_deg": sweep_angle_deg(poses),
         "volume": {

@@ -135,6 +135,7 @@ def test_cli_reconstructs_a_cine_loop_sensorless_and_batch_lists_it(tmp_path, sw
     assert rc == 0, capsys.readouterr().err
     r = json.loads((out / "report.json").read_text())
     assert r["pixel_spacing_mm"] == pytest.approx(list(sweep.spacing)) and r["frames"] == sweep.n_frames
+    assert r["input_format"] == "dicom" and r["pixel_spacing_source"] == "ultrasound region"
     assert r["trajectory"] == "estimated" and (out / "volume.nii.gz").is_file()
     (case,) = list_cases(tmp_path / "in")
     assert case["case"] == "cine" and case["input"] == str(path)

@@ -187,6 +187,7 @@ def test_cli_compound_with_and_without_the_calibration(probe_recording, tmp_path
     assert rc == 0, err
     r = json.loads((out / "report.json").read_text())
     assert r["pixel_spacing_mm"] == pytest.approx(SP) and r["pose_source"].startswith("ImageToProbe[calibration]")
+    assert r["input_format"] == "slicer-seq-nrrd" and r["pixel_spacing_source"] == "calibration"
     assert r["calibration"]["transform"] == "ImageToProbe"
 
 

@@ -82,6 +82,7 @@ def test_cli_compounds_a_bundle_and_chooses_among_image_sequences(tmp_path, caps
     assert rc == 0, capsys.readouterr().err
     r = json.loads((out / "report.json").read_text())
     assert r["pixel_spacing_mm"] == pytest.approx([0.3, 0.25]) and r["frames"] == truth["shape"][0]
+    assert r["input_format"] == "slicer-scene" and r["pixel_spacing_source"] == "space directions"
     # the webcam sequence is under no transform: untracked, which compounding refuses
     rc = main(["compound", str(mrb), "--scene-image", "Webcam-Sequence", "--out", str(tmp_path / "o2"),
                "--no-segmentation", "--progress-format", "none"])
