@@ -5,7 +5,7 @@ all write an output folder through :func:`write_outputs`, staged and renamed int
 complete (:class:`dc2core.io.outputs.OutputDir`). ``report.json`` holds (docs/file-formats.md):
 
 - ``command``, ``input``, ``input_format``, ``frames``, ``frame_shape``, ``pixel_spacing_mm``,
-  ``pixel_spacing_source``, ``calibration``
+  ``pixel_spacing_source``, ``source_dicom`` (a DICOM input's scanner and UIDs), ``calibration``
   (the Image->Probe calibration used and how far it is from rigid, or null);
 - ``volume``: grid ``size``, ``spacing_mm``, ``origin_mm``, ``direction`` (LPS), ``hit_fraction``;
 - ``compounding``: the :class:`~dc2core.compounding.CompoundConfig` used;
@@ -88,6 +88,8 @@ def base_report(command: str, sweep, poses, volume, seg, compound_config, warnin
         "frame_shape": list(sweep.shape),
         "pixel_spacing_mm": list(sweep.spacing),
         "pixel_spacing_source": sweep.meta.get("spacing_source"),
+        # a DICOM input's scanner and UIDs (study, series, instance: to find the patient's MRI by), or null
+        "source_dicom": sweep.meta.get("dicom"),
         "sweep_length_mm": sweep_length_mm(poses, frame_centre_mm(sweep)),
         "sweep_angle_deg": sweep_angle_deg(poses),
         "volume": {

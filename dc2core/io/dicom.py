@@ -498,7 +498,11 @@ def _meta(p: Path, ds, fmt: str, px: dict, notes: list) -> dict:
                       "transfer_syntax": str(getattr(ds.file_meta, "TransferSyntaxUID", "")),
                       "manufacturer": str(getattr(ds, "Manufacturer", "") or ""),
                       "model": str(getattr(ds, "ManufacturerModelName", "") or ""),
-                      "region": px["region"]}}
+                      "region": px["region"],
+                      # the keys a fusion pipeline matches the patient's MRI study by; no name, ID or date
+                      **{key: str(getattr(ds, attr, "") or "") or None for key, attr in (
+                          ("study_instance_uid", "StudyInstanceUID"), ("series_instance_uid", "SeriesInstanceUID"),
+                          ("sop_instance_uid", "SOPInstanceUID"))}}}
     if notes:
         meta["note"] = "; ".join(notes)
     if px["warnings"]:

@@ -136,6 +136,11 @@ def test_cli_reconstructs_a_cine_loop_sensorless_and_batch_lists_it(tmp_path, sw
     r = json.loads((out / "report.json").read_text())
     assert r["pixel_spacing_mm"] == pytest.approx(list(sweep.spacing)) and r["frames"] == sweep.n_frames
     assert r["input_format"] == "dicom" and r["pixel_spacing_source"] == "ultrasound region"
+    ds = pydicom.dcmread(str(path), stop_before_pixels=True)
+    src = r["source_dicom"]
+    assert src["study_instance_uid"] == ds.StudyInstanceUID and src["sop_instance_uid"] == ds.SOPInstanceUID
+    text = (out / "report.json").read_text()
+    assert str(ds.PatientName) not in text and ds.PatientID not in text  # no patient identity in the outputs
     assert r["trajectory"] == "estimated" and (out / "volume.nii.gz").is_file()
     (case,) = list_cases(tmp_path / "in")
     assert case["case"] == "cine" and case["input"] == str(path)
