@@ -226,6 +226,17 @@ def _init_worker(threads: int, options):
                                                       batch_size=o.batch_size), overwrite=True)
 
 
+def case_options(opts, case: dict):
+    """``opts`` with a case's own columns of :func:`list_cases` (its pixel spacing, transform sequence,
+    scene image, known sweep angle), which win over the run's."""
+    for key in ("pixel_spacing", "transforms", "scene_image"):
+        if case.get(key):
+            opts = opts.with_(**{key: case[key]})
+    if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle
+        opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"])
+    return opts
+
+
 def _run_case(case: dict, out_root: str) -> dict:
     import time
 
@@ -234,15 +245,7 @@ def _run_case(case: dict, out_root: str) -> dict:
     t0 = time.perf_counter()
     out = Path(out_root) / case["case"]
     row = {"case": case["case"], "input": case["input"], "out_dir": str(out)}
-    opts = _WORKER["options"]
-    if case.get("pixel_spacing"):
-        opts = opts.with_(pixel_spacing=case["pixel_spacing"])
-    if case.get("transforms"):
-        opts = opts.with_(transforms=case["transforms"])
-    if case.get("scene_image"):
-        opts = opts.with_(scene_image=case["scene_image"])
-    if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle
-        opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"])
+    opts = case_options(_WORKER["options"], case)
     try:
         rec = reconstruct(case["input"], opts, masks=case["masks"], out_dir=out)
         r = rec.report

@@ -151,15 +151,20 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None,
         return sweep.with_(masks=np.asarray(masks))
     if masks is not None and not isinstance(masks, (str, Path)):
         raise DC2Error("masks for a sweep file must be 'auto', a path or None (arrays go with a Sweep)")
-    kw = {"spacing": opts.pixel_spacing} if opts.pixel_spacing else {}
+    kw = read_kwargs(opts)
     if poses_csv is not None:
         kw["poses_csv"] = poses_csv
-    if opts.transforms is not None:
-        kw["transforms"] = opts.transforms
-    if opts.scene_image is not None:
-        kw["scene_image"] = opts.scene_image
-    return (read_all_images if all_images else read_sweep)(
-        sweep_or_path, masks=masks, calibration=opts.calibration, reference=opts.reference, tracking=tracking, **kw)
+    return (read_all_images if all_images else read_sweep)(sweep_or_path, masks=masks, tracking=tracking, **kw)
+
+
+def read_kwargs(opts: Options) -> dict:
+    """The :func:`dc2core.io.read_sweep` keywords of ``opts``' input options (pixel spacing,
+    calibration, PLUS reference, Slicer transform sequence and scene image)."""
+    kw = {"calibration": opts.calibration, "reference": opts.reference}
+    for key, name in (("spacing", "pixel_spacing"), ("transforms", "transforms"), ("scene_image", "scene_image")):
+        if getattr(opts, name):
+            kw[key] = getattr(opts, name)
+    return kw
 
 
 def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, progress):

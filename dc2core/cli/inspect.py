@@ -33,15 +33,10 @@ def describe(path, opts) -> dict:
     import numpy as np
 
     from ..io import read_sweep
+    from ..pipeline import read_kwargs
     from ..report import frame_centre_mm, sweep_angle_deg, sweep_length_mm
 
-    kw = {"spacing": opts.pixel_spacing} if opts.pixel_spacing else {}
-    if opts.transforms is not None:
-        kw["transforms"] = opts.transforms
-    if opts.scene_image is not None:
-        kw["scene_image"] = opts.scene_image
-    s = read_sweep(path, masks="auto", calibration=opts.calibration, reference=opts.reference, tracking="optional",
-                   **kw)
+    s = read_sweep(path, masks="auto", tracking="optional", **read_kwargs(opts))
     m = s.meta
     h, w = s.shape
     ts = s.timestamps
@@ -132,7 +127,7 @@ def run(args) -> int:
         if not args.batch:
             jobs.append((path, opts, None))
             continue
-        from ..batch import list_cases
+        from ..batch import case_options, list_cases
 
         try:
             cases = list_cases(path)
@@ -140,13 +135,7 @@ def run(args) -> int:
             print(f"dc2: error: {e}", file=sys.stderr)
             rc = 2
             continue
-        for c in cases:  # the per-row columns win, as in `dc2 batch`
-            o = opts
-            for key, field in (("pixel_spacing", "pixel_spacing"), ("transforms", "transforms"),
-                               ("scene_image", "scene_image")):
-                if c.get(field):
-                    o = o.with_(**{key: c[field]})
-            jobs.append((c["input"], o, c["case"]))
+        jobs += [(c["input"], case_options(opts, c), c["case"]) for c in cases]  # the rows' columns win
     for path, o, case in jobs:
         try:
             d = describe(path, o)

@@ -207,6 +207,16 @@ def is_dicomdir(path) -> bool:
     return sop == DICOMDIR_SOP_CLASS or "DirectoryRecordSequence" in ds
 
 
+def _image_records(ds):
+    """(file ID parts, referenced SOP class) of each IMAGE record of a DICOMDIR that names a file."""
+    for r in getattr(ds, "DirectoryRecordSequence", None) or []:
+        fid = getattr(r, "ReferencedFileID", None)
+        if fid is None or str(getattr(r, "DirectoryRecordType", "")).upper() not in ("IMAGE", ""):
+            continue
+        yield ([str(fid)] if isinstance(fid, str) else [str(x) for x in fid],
+               str(getattr(r, "ReferencedSOPClassUIDInFile", "") or ""))
+
+
 def dicomdir_loops(dicomdir) -> list[tuple[str, Path]]:
     """The ultrasound cine loops a DICOMDIR indexes (the index of a CD / PACS export: ``DICOMDIR`` at
     the top, the images under ``DICOM/PA.../ST.../SE.../IM...``): (a case name from the file's path
@@ -227,12 +237,9 @@ def dicomdir_loops(dicomdir) -> list[tuple[str, Path]]:
     if "DirectoryRecordSequence" not in ds:
         raise FileFormatError("not a DICOMDIR (no Directory Record Sequence)", path=p)
     out = []
-    for r in ds.DirectoryRecordSequence:
-        fid = getattr(r, "ReferencedFileID", None)
-        sop = str(getattr(r, "ReferencedSOPClassUIDInFile", "") or "")
-        if fid is None or sop not in CINE_SOP_CLASSES:
+    for parts, sop in _image_records(ds):
+        if sop not in CINE_SOP_CLASSES:
             continue
-        parts = [str(fid)] if isinstance(fid, str) else [str(x) for x in fid]
         f = p.parent.joinpath(*parts)
         if not f.is_file():  # media file IDs are upper case; a copy to another file system may change that
             alt = [c for c in f.parent.glob("*") if c.name.lower() == f.name.lower()] if f.parent.is_dir() else []
@@ -249,12 +256,7 @@ def _dicomdir_listing(ds, p: Path) -> str:
     from pydicom.uid import UID
 
     items = []
-    for r in getattr(ds, "DirectoryRecordSequence", None) or []:
-        fid = getattr(r, "ReferencedFileID", None)
-        if fid is None or str(getattr(r, "DirectoryRecordType", "")).upper() not in ("IMAGE", ""):
-            continue
-        parts = [str(fid)] if isinstance(fid, str) else [str(x) for x in fid]
-        sop = str(getattr(r, "ReferencedSOPClassUIDInFile", "") or "")
+    for parts, sop in _image_records(ds):
         items.append((sop != "1.2.840.10008.5.1.4.1.1.3.1", str(p.parent.joinpath(*parts)),
                       UID(sop).name if sop else "?"))
     if not items:

@@ -38,7 +38,7 @@ def detect_format(path: Path) -> str:
     """``"plus-metafile"``, ``"plus-nrrd"``, ``"slicer-seq-nrrd"``, ``"slicer-scene"``, ``"tusrec-h5"``,
     ``"dicom"``, ``"dicom-series"`` (a folder of single-frame DICOM files), ``"nifti"``, ``"video"`` or
     ``"image-folder"``."""
-    from .dicom import DICOM_SUFFIXES, dicom_files, is_bare_dicom, is_dicom
+    from .dicom import DICOM_SUFFIXES, dicom_files, is_bare_dicom
     from .nifti import NIFTI_SUFFIXES
     from .slicer_scene import SCENE_SUFFIXES
     from .video import VIDEO_SUFFIXES
@@ -57,12 +57,12 @@ def detect_format(path: Path) -> str:
     if not path.is_file():
         raise FileFormatError("is not a regular file", path=path)
     with open(path, "rb") as fh:
-        head = fh.read(64)
+        head = fh.read(132)  # as far as a DICOM file's magic, after its 128-byte preamble
     if not head:
         raise FileFormatError("empty file", path=path)
     if head.startswith(_HDF5_MAGIC):
         return "tusrec-h5"
-    if is_dicom(path) or low.endswith(DICOM_SUFFIXES):
+    if head[128:132] == b"DICM" or low.endswith(DICOM_SUFFIXES):
         return "dicom"
     if low.endswith(".mrb"):
         if not head.startswith(b"PK"):

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import DC2Error, FileFormatError, SweepError
 from ..sweep import Sweep
-from ._common import SCALE_TOLERANCE, check_spacing, split_pixel_affine
+from ._common import SCALE_TOLERANCE, case_name, check_spacing, split_pixel_affine
 from .calibration import as_calibration, read_calibration
 from .dropout import dropout_meta
 from .plus import check_agrees, is_placeholder_spacing, placeholder_note
@@ -183,14 +183,10 @@ def _index_values(seq: ET.Element) -> list[float] | None:
     """A sequence node's numeric index values, in item order, or None (text index, unparsable)."""
     if (seq.get("indexType") or "numeric") != "numeric":
         return None
-    vals = []
-    for item in (seq.get("indexValues") or "").split(";"):
-        if ":" not in item:
-            continue
-        try:
-            vals.append(float(item.rsplit(":", 1)[1]))
-        except ValueError:
-            return None
+    try:
+        vals = [float(value) for _, value in _entries(seq)]
+    except ValueError:
+        return None
     return vals or None
 
 
@@ -370,7 +366,7 @@ def _image_frames(scene: _Scene, seq: ET.Element, p: Path, tmp: Path):
         return _item_frames(scene, seq, p)
     f = scene.file(seq)
     if f.name.lower().endswith(".mrb"):  # saved item by item (the items differ in geometry)
-        sub = tmp / f"sequence-{len(list(tmp.glob('sequence-*')))}"
+        sub = Path(tempfile.mkdtemp(prefix="sequence-", dir=tmp))
         mrml = _unpack(f, sub)
         inner = _Scene(mrml, mrml.parent, f, inside=sub)
         index = _sequence_index(inner)
@@ -494,16 +490,8 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
         meta["read_warnings"] = warnings
     if keep.size < t:
         frames, ts = frames[keep], None if ts is None else ts[keep]
-    return Sweep(frames=frames, spacing=sp, poses=poses, timestamps=ts, name=_scene_case(p), meta=meta,
+    return Sweep(frames=frames, spacing=sp, poses=poses, timestamps=ts, name=case_name(p), meta=meta,
                  image_affine=affine)
-
-
-def _scene_case(p: Path) -> str:
-    name = p.name
-    for sfx in SCENE_SUFFIXES:
-        if name.lower().endswith(sfx) and len(name) > len(sfx):
-            return name[: -len(sfx)]
-    return p.stem or name
 
 
 def _chain(scene: _Scene, p: Path, proxy_id: str, proxies: dict, t: int, ts) -> list:

@@ -40,7 +40,7 @@ from .calibration import as_calibration
 from .dropout import dropout_meta
 from .plus import TRACKING, check_agrees, frame_fields, is_placeholder_spacing, placeholder_note
 from .plus_chain import split_transform_name, status_ok
-from .timing import pair_by_time, same_index_values, spans_overlap
+from .timing import PAIRED_BY_TIME, pair_by_time, same_index_values, spans_overlap
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0])
 LPS_FROM_RAS_4 = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -402,7 +402,7 @@ def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
 
 def paired_by_time(notes) -> bool:
     """Whether a reader's notes say its transforms were paired with the images by time."""
-    return any("paired by index value (time)" in n for n in notes)
+    return any(PAIRED_BY_TIME in n for n in notes)
 
 
 def _placed_frame(name: str) -> str | None:

@@ -17,12 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TOLERANCE_S", "MAX_GAP_S", "TimePairing", "same_index_values", "spans_overlap", "pair_by_time",
-           "interpolate_matrix"]
+__all__ = ["TOLERANCE_S", "MAX_GAP_S", "PAIRED_BY_TIME", "TimePairing", "same_index_values", "spans_overlap",
+           "pair_by_time", "interpolate_matrix"]
 
 #: Index values this close (s) are the same item: Slicer's default numeric index tolerance, and the
 #: 3 decimals to which it rounds a transform sequence's timestamps on reading.
 TOLERANCE_S = 1e-3
+#: The phrase every time pairing's summary opens with (readers tell those notes apart by it).
+PAIRED_BY_TIME = "paired by index value (time)"
 #: The widest gap (s) between two transforms that a pose is interpolated over (PLUS's
 #: ``MaxAllowedTimeDifference`` default).
 MAX_GAP_S = 0.5
@@ -44,7 +46,7 @@ class TimePairing:
     def summary(self, n_items: int) -> str:
         """One sentence for a reader's warnings."""
         t, ex = int(self.ok.size), int(self.exact.sum())
-        parts = [f"paired by index value (time), as Slicer's sequence browser pairs them: {t} images, "
+        parts = [f"{PAIRED_BY_TIME}, as Slicer's sequence browser pairs them: {t} images, "
                  f"{n_items} transforms; {ex} {'frame' if ex == 1 else 'frames'} at a transform's own time, "
                  f"{int((self.ok & ~self.exact).sum())} interpolated between the two nearest (rotation by SLERP, "
                  "position linearly, as PLUS interpolates tracking)"]

@@ -24,11 +24,15 @@ fixed ReferenceToRas, and Slicer saves the sequence as a ``.seq.mrb``).
 """
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import slicer
 import vtk
 from vtk.util import numpy_support
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "SlicerDC2"))
+from SlicerDC2Lib.nodes import matrix_to_numpy, numpy_to_matrix as matrix  # noqa: E402  the module's own
 
 T, H, W = 6, 40, 30
 out_mrb, out_json = sys.argv[1], sys.argv[2]
@@ -42,14 +46,6 @@ embedded = "--embedded-pose" in sys.argv
 scene = slicer.vtkMRMLScene()
 logic = slicer.vtkSlicerSequencesLogic()
 logic.SetMRMLScene(scene)
-
-
-def matrix(a):
-    m = vtk.vtkMatrix4x4()
-    for i in range(4):
-        for j in range(4):
-            m.SetElement(i, j, float(a[i][j]))
-    return m
 
 
 def rot_x(deg):
@@ -140,8 +136,7 @@ for k in range(T):
     proxy.GetIJKToRASMatrix(ijk)
     world = vtk.vtkMatrix4x4()
     proxy.GetParentTransformNode().GetMatrixTransformToWorld(world)
-    a = np.array([[world.GetElement(i, j) for j in range(4)] for i in range(4)]) @ \
-        np.array([[ijk.GetElement(i, j) for j in range(4)] for i in range(4)])
+    a = matrix_to_numpy(world) @ matrix_to_numpy(ijk)
     answer.append({"index": float(imgseq.GetNthIndexValue(k)),
                    "ras": [(a @ [i, j, 0, 1])[:3].tolist() for i, j in ((0, 0), (W - 1, 0), (0, H - 1))]})
 assert scene.WriteToMRB(out_mrb), "WriteToMRB failed"

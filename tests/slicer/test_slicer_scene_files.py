@@ -69,7 +69,10 @@ def test_a_bundle_places_every_frame_where_slicer_does(tmp_path):
 
 @needs_slicer
 def test_cli_compounds_a_bundle_and_chooses_among_image_sequences(tmp_path, capsys):
+    from dc2core.io.slicer_scene import scene_images
+
     mrb, truth = _scene(tmp_path, "--two-images")
+    assert scene_images(mrb) == ["Image_Reference-Sequence", "Webcam-Sequence"]
     with pytest.raises(SweepError, match="2 image sequences .*Image_Reference-Sequence, Webcam-Sequence.*--scene-image"):
         read_sweep(mrb, masks=None)
     out = tmp_path / "out"
