@@ -77,15 +77,22 @@ def _is_dicom(f: Path) -> bool:
     return is_dicom(f)
 
 
-def _dicom_series(folder: Path) -> bool:
-    """A folder :func:`dc2core.read_sweep` reads as a DICOM series (DICOM files, no frame images)."""
+def _dicom_series(folder: Path, *, walking: bool = False) -> bool:
+    """A folder :func:`dc2core.read_sweep` reads as a DICOM series (DICOM files, no frame images).
+    ``walking`` (``--recursive``): not one that holds multi-frame files, whose loops are its cases."""
     from .errors import FileFormatError
     from .io.read import detect_format
 
     try:
-        return detect_format(folder) == "dicom-series"
+        if detect_format(folder) != "dicom-series":
+            return False
     except (FileFormatError, OSError):
         return False
+    if walking:
+        from .io.dicom import dicom_files, image_frames
+
+        return not any(image_frames(f) > 1 for f in dicom_files(folder))
+    return True
 
 
 def _saved_scene(folder: Path) -> Path | None:
@@ -110,7 +117,111 @@ def _manifest_rows(src: Path) -> list[dict]:
         raise DC2Error(f"a manifest must be UTF-8 text ({e})", path=src) from e
 
 
-def list_cases(source) -> list[dict]:
+def _case(name: str, f: Path) -> dict:
+    return {"case": name, "input": str(f), "masks": "auto", "transforms": None, "scene_image": None,
+            "pixel_spacing": None, "sweep_angle_deg": None}
+
+
+def _find_dicomdir(folder: Path) -> Path | None:
+    """A folder's ``DICOMDIR`` (a CD / PACS export's index), if it holds a real one."""
+    from .io.dicom import is_dicomdir
+
+    f = next((f for f in folder.iterdir() if f.is_file() and f.name.upper() == "DICOMDIR"), None)
+    return f if f is not None and is_dicomdir(f) else None  # a file merely named so: listed as the rest
+
+
+def _dicomdir_cases(dicomdir: Path, prefix: str = "") -> list[dict]:
+    from .io.dicom import dicomdir_loops
+
+    cases = [_case(prefix + name, f) for name, f in dicomdir_loops(dicomdir)]
+    if not cases:
+        raise DC2Error("its DICOMDIR lists no ultrasound cine loop (US Multi-frame image)", path=dicomdir)
+    return cases
+
+
+def _folder_cases(src: Path, prefix: str = "", *, walk_into=None) -> list[dict]:
+    """The cases of one folder (see :func:`list_cases`); its other subfolders are passed to
+    ``walk_into(folder)`` when given (``--recursive``), else left alone."""
+    suffixes = _suffixes()
+    from .io.dicom import DICOM_SUFFIXES, image_frames
+
+    cases = []
+    entries = sorted(src.iterdir())
+    has_scene = any(f.is_file() and f.name.lower().endswith(".mrml") for f in entries)
+    frames = {}  # a DICOM file's frame count, read once
+    for f in entries:
+        low = f.name.lower()
+        if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
+                and not low.startswith(".")  # hidden: macOS's ._NAME resource files, staging files
+                and not low.endswith(".raw") and not _transform_sequence(f)):
+            if low.endswith(DICOM_SUFFIXES):
+                frames[f] = image_frames(f)
+            cases.append(_case(prefix + _case_name(f), f))
+        elif (f.is_file() and not low.startswith(".") and f.name.upper() != "DICOMDIR" and not low.endswith(suffixes)
+              and _is_dicom(f)):  # a PACS export names its files IM0001 or by UID: no extension to go by
+            frames[f] = image_frames(f)
+            cases.append(_case(prefix + _case_name(f), f))
+        elif f.is_dir() and not low.startswith("."):
+            scene = _saved_scene(f)  # a Slicer scene saved to a folder: NAME/NAME.mrml + NAME/Data/
+            if scene is None and _dicom_series(f, walking=walk_into is not None):  # a file per frame
+                scene = f
+            if scene is not None:
+                cases.append(_case(prefix + _case_name(f), scene))
+            elif walk_into is not None and not (has_scene and low == "data") and not (
+                    low == "transfs" and (src / "frames").is_dir()):
+                # a scene's Data/ is the scene's; TUS-REC's transfs/SUB/SCAN.h5 are the poses of frames/SUB/SCAN.h5
+                cases.extend(walk_into(f))
+    if any(n > 1 for n in frames.values()):
+        # a scanner's export folder: its cine loops beside stills (single frames), reports and the like,
+        # which are no sweeps (as a DICOMDIR's loops are its cases)
+        cases = [c for c in cases if frames.get(Path(c["input"]), 2) > 1]
+    return cases
+
+
+def _is_dc2_output(folder: Path) -> bool:
+    """A folder ``--recursive`` does not walk into: DC2's own output (a case folder holds
+    ``report.json``; a batch's OUT its ``manifest.csv``)."""
+    if (folder / "report.json").is_file():
+        return True
+    m = folder / "manifest.csv"
+    if m.is_file():
+        try:
+            with open(m, newline="", encoding="utf-8-sig") as fh:
+                header = next(csv.reader(fh), [])
+        except (OSError, UnicodeDecodeError):
+            return False
+        return {"case", "status", "out_dir"} <= set(header)
+    return False
+
+
+def _walk_cases(src: Path, exclude=()) -> list[dict]:
+    """``--recursive``: the cases of ``src`` and of every folder below it, each named by its path
+    below ``src`` with ``__`` between the parts (``P01/sweep2.mha`` -> ``P01__sweep2``). A folder that
+    is a case (a saved scene, a DICOM series) or a CD export (a ``DICOMDIR``: its loops) is not
+    walked further; neither are hidden folders, links to folders already walked, a scene's
+    ``Data/``, TUS-REC's ``transfs/`` beside ``frames/`` (the poses of the scans there), ``exclude``
+    (the batch's OUT) and DC2's own output folders."""
+    seen = {src.resolve()}
+    skip = {Path(e).resolve() for e in exclude}
+
+    def walk(folder: Path) -> list[dict]:
+        real = folder.resolve()
+        if real in seen or real in skip or _is_dc2_output(folder):
+            return []
+        seen.add(real)
+        prefix = "__".join(re.sub(r"[^A-Za-z0-9_.-]", "_", part) for part in folder.relative_to(src).parts) + "__"
+        try:
+            dicomdir = _find_dicomdir(folder)
+            if dicomdir is not None:
+                return _dicomdir_cases(dicomdir, prefix)
+            return _folder_cases(folder, prefix, walk_into=walk)
+        except PermissionError as e:
+            raise DC2Error(f"cannot list this folder below {src} ({e.strerror})", path=folder) from e
+
+    return _folder_cases(src, walk_into=walk)
+
+
+def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
     """Cases of a folder (every file :func:`dc2core.read_sweep` reads, a DICOM file without an
     extension as PACS exports name them, every subfolder a Slicer scene was saved to, holding
     one ``.mrml``, and every subfolder of single-frame DICOM files, a series; a folder with a
@@ -120,45 +231,21 @@ def list_cases(source) -> list[dict]:
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
     sequence, e.g. ``ImageToReference-Sequence.seq.mha``), ``scene_image`` (a saved Slicer scene's
     image sequence, where it holds several), ``pixel_spacing`` and ``sweep_angle_deg``, the sweep's
-    known rotation, e.g. from a stepper's log)."""
+    known rotation, e.g. from a stepper's log).
+
+    ``recursive``: a folder's other subfolders too, at any depth (:func:`_walk_cases`: a PACS export
+    without a DICOMDIR, ``PATIENT/STUDY/SERIES/``, or a study's ``subject/sweep`` tree); ``exclude``:
+    folders not to walk into (the batch's own OUT, when it lies inside the source)."""
     src = Path(source)
     if not src.exists():
         raise DC2Error("no such folder or manifest", path=src)
     cases = []
     dicomdir = src if src.is_file() and src.name.upper() == "DICOMDIR" else (
-        next((f for f in src.iterdir() if f.is_file() and f.name.upper() == "DICOMDIR"), None) if src.is_dir() else None)
-    if dicomdir is not None and src.is_dir():
-        from .io.dicom import is_dicomdir
-
-        dicomdir = dicomdir if is_dicomdir(dicomdir) else None  # a file merely named so: listed as the rest
+        _find_dicomdir(src) if src.is_dir() else None)
     if dicomdir is not None:  # a CD / PACS export: its index names the cine loops (DICOM/PA../ST../SE../IM..)
-        from .io.dicom import dicomdir_loops
-
-        for name, f in dicomdir_loops(dicomdir):
-            cases.append({"case": name, "input": str(f), "masks": "auto", "transforms": None, "scene_image": None,
-                          "pixel_spacing": None, "sweep_angle_deg": None})
-        if not cases:
-            raise DC2Error("its DICOMDIR lists no ultrasound cine loop (US Multi-frame image)", path=dicomdir)
+        cases = _dicomdir_cases(dicomdir)
     elif src.is_dir():
-        suffixes = _suffixes()
-        for f in sorted(src.iterdir()):
-            low = f.name.lower()
-            if (f.is_file() and low.endswith(suffixes) and "_mask." not in low and "_transforms." not in low
-                    and not low.startswith(".")  # hidden: macOS's ._NAME resource files, staging files
-                    and not low.endswith(".raw") and not _transform_sequence(f)):
-                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
-                              "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
-            elif (f.is_file() and not low.startswith(".") and f.name.upper() != "DICOMDIR" and not low.endswith(suffixes)
-                  and _is_dicom(f)):  # a PACS export names its files IM0001 or by UID: no extension to go by
-                cases.append({"case": _case_name(f), "input": str(f), "masks": "auto", "transforms": None,
-                              "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
-            elif f.is_dir() and not low.startswith("."):
-                scene = _saved_scene(f)  # a Slicer scene saved to a folder: NAME/NAME.mrml + NAME/Data/
-                if scene is None and _dicom_series(f):  # one single-frame DICOM file per frame
-                    scene = f
-                if scene is not None:
-                    cases.append({"case": _case_name(f), "input": str(scene), "masks": "auto", "transforms": None,
-                                  "scene_image": None, "pixel_spacing": None, "sweep_angle_deg": None})
+        cases = _walk_cases(src, exclude) if recursive else _folder_cases(src)
     else:
         rows = _manifest_rows(src)
         if not rows or "path" not in rows[0]:
@@ -178,7 +265,10 @@ def list_cases(source) -> list[dict]:
                           "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src),
                           "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
     if not cases:
-        raise DC2Error("holds no sweep files", path=src)
+        if src.is_dir() and not recursive and any(f.is_dir() and not f.name.startswith(".") for f in src.iterdir()):
+            raise DC2Error("holds no sweep files (its subfolders are not searched: --recursive searches them, "
+                           "e.g. a PACS export's PATIENT/STUDY/SERIES folders)", path=src)
+        raise DC2Error("holds no sweep files" + (" in it or in any folder below it" if recursive else ""), path=src)
     from .io.manifest import check_case_name
 
     if not src.is_dir():  # a folder's names come from its file names (no hidden files: see above)
@@ -285,7 +375,7 @@ def _finished_row(case: dict, out: Path) -> dict | None:
 
 
 def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress_format: str = "auto",
-              options=None) -> dict:
+              options=None, recursive: bool = False) -> dict:
     """Reconstruct every case with one :class:`dc2core.options.Options`; return counts and the manifest path.
 
     A manifest's ``pixel_spacing`` column ("SX SY" mm) overrides ``options.pixel_spacing`` for its case;
@@ -296,8 +386,8 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
     from .io.manifest import write_manifest
     from .progress import Progress
 
-    cases = list_cases(source)
     out = Path(out_dir)
+    cases = list_cases(source, recursive=recursive, exclude=(out,))
     _check_manifest_target(out / "manifest.csv")
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".*.partial-*"):

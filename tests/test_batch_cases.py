@@ -158,3 +158,38 @@ def test_list_cases_folder_skips_hidden_files(tmp_path):
     for name in ["a.igs.mha", "._a.igs.mha", ".b.igs.mha"]:  # macOS resource forks, hidden files
         (tmp_path / name).write_bytes(b"x")
     assert [c["case"] for c in list_cases(tmp_path)] == ["a"]
+
+
+def test_list_cases_recursive_walks_a_study_tree(tmp_path):
+    """--recursive: every folder below, each case named by its path (parts joined by '__'); a saved
+    scene's Data/, DC2's own outputs, hidden folders, a link back up and the batch's OUT are not
+    searched; top-level cases keep the names they have without --recursive."""
+    def touch(rel):
+        p = tmp_path / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x")
+
+    for rel in ["top.igs.mha", "P01/sweep1.igs.mha", "P01/sweep1_mask.igs.mha", "P01/visit 2/sweep2.seq.nrrd",
+                "P02/a.h5", "scenes/rec.mrml", "scenes/rec2.mrml", "scenes/Data/Image.seq.nrrd", "Saved/Saved.mrml",
+                "Saved/Data/Image.seq.nrrd", "old/case1/report.json", "old/case1/volume.nii.gz",
+                ".git/objects/x.mha", "out/x/volume.nii.gz", "tusrec/frames/000/LH_rotation.h5",
+                "tusrec/frames/001/LH_rotation.h5", "tusrec/transfs/000/LH_rotation.h5"]:
+        touch(rel)
+    (tmp_path / "old" / "manifest.csv").write_text("case,input,status,out_dir\ncase1,x,ok,old/case1\n")
+    (tmp_path / "P01" / "loop").symlink_to(tmp_path, target_is_directory=True)
+    names = [c["case"] for c in list_cases(tmp_path, recursive=True, exclude=[tmp_path / "out"])]
+    assert names == ["P01__sweep1", "P01__visit_2__sweep2", "P02__a", "Saved", "scenes__rec", "scenes__rec2", "top",
+                     "tusrec__frames__000__LH_rotation", "tusrec__frames__001__LH_rotation"], names
+    assert [c["case"] for c in list_cases(tmp_path)] == ["Saved", "top"]  # one level, as before
+    (tmp_path / "P02" / "top.igs.mha").write_bytes(b"x")
+    assert "P02__top" in [c["case"] for c in list_cases(tmp_path, recursive=True, exclude=[tmp_path / "out"])]
+    with pytest.raises(DC2Error, match="holds no sweep files in it or in any folder below it"):
+        list_cases(tmp_path / "old", recursive=True)
+
+
+def test_list_cases_recursive_names_must_stay_unique(tmp_path):
+    for rel in ["a__b.igs.mha", "a/b.igs.mha"]:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"x")
+    with pytest.raises(DC2Error, match=r"case names are not unique: \['a__b'\]"):
+        list_cases(tmp_path, recursive=True)

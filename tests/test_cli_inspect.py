@@ -71,3 +71,19 @@ def test_inspect_batch_goes_through_what_dc2_batch_would_run(files):
     first, shot = (json.loads(line) for line in r.stdout.splitlines())
     assert first["batch_case"] == "first" and first["compound"] == "yes"
     assert shot["batch_case"] == "shot" and shot["pixel_spacing_mm"] == [0.25, 0.25] and shot["reconstruct"] == "yes"
+
+
+def test_inspect_batch_recursive_sees_the_cases_below(tmp_path, files):
+    import shutil
+
+    d, _ = files
+    (tmp_path / "P01" / "visit1").mkdir(parents=True)
+    shutil.copy(d / "cine.dcm", tmp_path / "P01" / "visit1" / "IM0001")
+    r = _dc2("inspect", "--batch", ".", "--recursive", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    (case,) = (json.loads(line) for line in r.stdout.splitlines())
+    assert case["batch_case"] == "P01__visit1__IM0001" and case["reconstruct"] == "yes"
+    r = _dc2("inspect", "--batch", ".", "--json", cwd=tmp_path)
+    assert r.returncode == 2 and "--recursive searches them" in r.stderr and not r.stdout
+    r = _dc2("inspect", ".", "--recursive", cwd=tmp_path)
+    assert r.returncode == 2 and "--recursive goes with --batch" in r.stderr

@@ -20,6 +20,9 @@ def configure(p):
     p.add_argument("--out", required=True, help="output folder (created; existing finished cases kept)")
     p.add_argument("--workers", type=POS_INT, default=1, help="parallel worker processes")
     p.add_argument("--redo", action="store_true", help="reconstruct finished cases again")
+    p.add_argument("--recursive", action="store_true",
+                   help="search a folder's subfolders at any depth (a PACS export's PATIENT/STUDY/SERIES folders, a "
+                        "study's subject/sweep tree); a case is named by its path below INPUT, parts joined by '__'")
     add_reconstruction_options(p, overwrite=False)
 
 
@@ -29,7 +32,7 @@ def run(args) -> int:
 
     opts = from_args(args)
     summary = run_batch(args.input, args.out, workers=args.workers, redo=args.redo,
-                        progress_format=args.progress_format, options=opts)
+                        progress_format=args.progress_format, options=opts, recursive=args.recursive)
     print(f"dc2 batch: {summary['ok']} done, {summary['skipped']} already done, {summary['failed']} failed; "
           f"manifest: {summary['manifest']}")
     return 1 if summary["failed"] else 0

@@ -25,6 +25,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", action="store_true",
                    help="each INPUT is what `dc2 batch` takes (a folder, a manifest CSV, a CD export's DICOMDIR): "
                         "inspect every case it lists, with the manifest's per-case columns")
+    p.add_argument("--recursive", action="store_true",
+                   help="with --batch: search a folder's subfolders at any depth, as `dc2 batch --recursive`")
     o.add_arguments(p, o.INPUT + o.SWEEP_FILES)
 
 
@@ -121,6 +123,9 @@ def run(args) -> int:
     from ..options import from_args
 
     opts = from_args(args)
+    if args.recursive and not args.batch:
+        print("dc2 inspect: error: --recursive goes with --batch", file=sys.stderr)
+        return 2
     rc = 0
     jobs = []  # (path, options, case name or None)
     for path in args.inputs:
@@ -130,7 +135,7 @@ def run(args) -> int:
         from ..batch import case_options, list_cases
 
         try:
-            cases = list_cases(path)
+            cases = list_cases(path, recursive=args.recursive)
         except DC2Error as e:
             print(f"dc2: error: {e}", file=sys.stderr)
             rc = 2

@@ -107,6 +107,21 @@ def dicom_files(folder: Path) -> list[Path]:
     return sorted(out, key=lambda f: natural_key(f.name))
 
 
+def image_frames(path: Path) -> int:
+    """How many frames a DICOM file's image holds (``NumberOfFrames``, 1 without it); 0 for a file that
+    holds no image (a report, a DICOMDIR) or that cannot be read as DICOM. Reads the header only."""
+    try:
+        ds, _ = _read_header(Path(path))
+    except FileFormatError:
+        return 0
+    if "Rows" not in ds or "DirectoryRecordSequence" in ds:
+        return 0
+    try:
+        return max(1, int(getattr(ds, "NumberOfFrames", 1) or 1))
+    except (TypeError, ValueError):
+        return 1
+
+
 def _ts_name(uid) -> str:
     from pydicom.uid import UID
 
@@ -587,7 +602,7 @@ def read_dicom_series(folder, *, spacing=None) -> Sweep:
     if multi:
         listed = ", ".join(f.name for f, *_ in multi[:5]) + (", ..." if len(multi) > 5 else "")
         raise SweepError(f"holds multi-frame DICOM files (cine loops: {listed}): pass a loop's file itself; a folder "
-                         "is read as a series of single-frame files", path=folder)
+                         "is read as a series of single-frame files (`dc2 batch --recursive` runs a folder's loops)", path=folder)
     if not images:
         raise FileFormatError(f"its DICOM files hold no image ({', '.join(skipped[:5])})", path=folder)
     series: dict[str, list] = {}

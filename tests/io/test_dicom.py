@@ -15,6 +15,7 @@ import pytest
 from dc2core.cli import main
 from dc2core.errors import FileFormatError, SweepError
 from dc2core.io import read_sweep
+from dc2core.io.dicom import image_frames
 from dc2core.simulate.case import simulate_sweep
 from dicomfactory import region, write_us_cine, write_us_series
 
@@ -523,3 +524,43 @@ def test_batch_on_a_cd_export_takes_the_cine_loops_its_dicomdir_indexes(tmp_path
 
     with pytest.raises(DC2Error, match="DICOMDIR: its DICOMDIR lists no ultrasound cine loop"):
         list_cases(export([single], tmp_path / "cd2"))
+
+
+def test_batch_recursive_on_a_scanner_export_without_dicomdir(tmp_path, sweep, capsys):
+    """A USB / PACS export with no DICOMDIR: PATIENT/STUDY/SERIES folders, the cine loops beside
+    single-frame stills and a report. `dc2 batch --recursive` takes the loops (named by their path)
+    and a series of single frames, not the stills; OUT inside the source is not searched; without
+    --recursive the error says where the sweeps are."""
+    from dc2core.batch import list_cases
+    from dc2core.errors import DC2Error
+    from dc2core.estimators import LinearMotion
+
+    src = tmp_path / "export"
+    se1 = src / "PAT00001" / "STU00001" / "SER00001"
+    se1.mkdir(parents=True)
+    loop = write_us_cine(se1 / "IMG00001", _screen(sweep.frames), regions=[_region_of(sweep)], encoding="rle")
+    still = write_us_cine(se1 / "IMG00002", _screen(sweep.frames[:1]), regions=[_region_of(sweep)],
+                          number_of_frames=False)
+    ds = pydicom.dcmread(str(still))
+    del ds.PixelData, ds.Rows, ds.Columns  # a structured report beside them: no image
+    ds.save_as(se1 / "IMG00003")
+    series = src / "PAT00001" / "STU00001" / "SER00002"
+    write_us_series(series, _screen(sweep.frames[:6]), regions=[_region_of(sweep)], names=[f"IMG{k:05d}" for k in range(6)])
+    with pytest.raises(DC2Error, match="--recursive searches them"):
+        list_cases(src)
+    cases = list_cases(src, recursive=True)
+    assert [(c["case"], c["input"]) for c in cases] == [
+        ("PAT00001__STU00001__SER00001__IMG00001", str(loop)), ("PAT00001__STU00001__SER00002", str(series))]
+    assert image_frames(loop) == sweep.n_frames and image_frames(still) == 1 and image_frames(se1 / "IMG00003") == 0
+    model = LinearMotion(np.array([0, 0, 0.4, 0, 0, 0.0])).save(tmp_path / "lin.json")
+    out = src / "dc2-out"  # inside the source: a second run must not take its outputs for sweeps
+    for run in range(2):
+        rc = main(["batch", str(src), "--out", str(out), "--recursive", "--model", str(model), "--no-segmentation",
+                   "--progress-format", "none"])
+        assert rc == 0, capsys.readouterr().err
+        assert capsys.readouterr().out.startswith("dc2 batch: 0 done, 2 already done" if run else "dc2 batch: 2 done")
+    rows = (out / "manifest.csv").read_text().splitlines()
+    assert len(rows) == 3 and all(",ok," in r for r in rows[1:])
+    r = json.loads((out / "PAT00001__STU00001__SER00001__IMG00001" / "report.json").read_text())
+    assert r["frames"] == sweep.n_frames and r["input_format"] == "dicom"
+    assert json.loads((out / "PAT00001__STU00001__SER00002" / "report.json").read_text())["frames"] == 6
