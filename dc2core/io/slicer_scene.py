@@ -205,13 +205,20 @@ def _linear_file(scene: _Scene, node: ET.Element) -> bool:
                               path=f) from e
 
 
-def _static_matrix(scene: _Scene, node: ET.Element) -> np.ndarray:
+def _static_matrix(scene: _Scene, node: ET.Element) -> tuple[np.ndarray, str | None]:
     """A fixed linear transform node's matrix to parent (RAS): its saved file, as Slicer reads it,
-    else the MRML's matrix attributes."""
+    else the MRML's matrix attributes; and a warning, or None. A saved file that is missing is
+    replaced by the MRML's matrix where the scene holds one, as Slicer does when it loads the
+    scene (the matrix the node had when it was saved), with a warning."""
     ids = _refs(node).get("storage")
+    missing = None
     if ids:
-        f = scene.file(node)
-        return read_calibration(f).pixel_to_probe
+        try:
+            return read_calibration(scene.file(node)).pixel_to_probe, None
+        except FileFormatError as e:
+            if "is not in the scene" not in str(e):
+                raise
+            missing = e
     for key, inverse in (("matrixTransformToParent", False), ("matrixTransformFromParent", True)):
         text = node.get(key)
         if text:
@@ -219,7 +226,14 @@ def _static_matrix(scene: _Scene, node: ET.Element) -> np.ndarray:
                 m = np.array([float(v) for v in text.split()], dtype=np.float64).reshape(4, 4)
             except ValueError:
                 raise FileFormatError(f"{key} of {node.get('name')!r} is not 16 numbers", path=scene.source) from None
-            return np.linalg.inv(m) if inverse else m
+            if not np.isfinite(m).all() or abs(np.linalg.det(m[:3, :3])) < 1e-12:
+                raise FileFormatError(f"{key} of {node.get('name')!r} is not an invertible matrix", path=scene.source)
+            note = None if missing is None else (
+                f"{missing.args[0] if missing.args else missing}: the transform's matrix saved in the MRML is used "
+                "instead, as Slicer does")
+            return (np.linalg.inv(m) if inverse else m), note
+    if missing is not None:
+        raise missing
     raise FileFormatError(f"transform {node.get('name')!r} has neither a saved file nor a matrix", path=scene.source)
 
 
@@ -438,9 +452,9 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
             prod = mats @ prod if kind == "recorded" else mats[None] @ prod
             if kind == "recorded":
                 ok &= good
-                if note:
-                    notes.append(note)
-                    warnings.append(note)
+            if note:
+                notes.append(note)
+                warnings.append(note)
         keep = np.flatnonzero(ok)
         if keep.size == 0:
             raise SweepError("no frame of the image sequence has a valid pose", path=p)
@@ -520,4 +534,5 @@ def _chain(scene: _Scene, p: Path, proxy_id: str, proxies: dict, t: int, ts) -> 
             mats, ok, _, _, _, paired = read_transform_sequence(scene.file(tseq), t, ts)
             out.append(("recorded", name, mats, ok, f"{tseq.get('name')}: {paired}" if paired else None))
         else:
-            out.append(("fixed", name, _static_matrix(scene, node), None, None))
+            m, note = _static_matrix(scene, node)
+            out.append(("fixed", name, m, None, note))

@@ -25,10 +25,12 @@ def _mrml(nodes):
     return '<?xml version="1.0" encoding="UTF-8"?>\n<MRML version="Slicer4.4.0">\n' + "\n".join(nodes) + "\n</MRML>\n"
 
 
-def write_scene(folder, *, calibration=True, browser=True, grid=False, real_geometry=False, missing=None, two=False):
+def write_scene(folder, *, calibration=True, browser=True, grid=False, real_geometry=False, missing=None, two=False,
+                cal_in_mrml="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"):
     """A SlicerIGT scene as Slicer saves it into ``folder`` (``scene.mrml`` + ``Data/``): Image_Image
     (sequence) under ImageToProbe (fixed, .h5; left out with ``calibration=False``) under
-    ProbeToReference (recorded)."""
+    ProbeToReference (recorded). ``cal_in_mrml``: ImageToProbe's ``matrixTransformToParent`` in the
+    MRML (None: no such attribute); the .h5 wins over it, as in Slicer."""
     data = folder / "Data"
     data.mkdir(parents=True)
     dirs = "(-0.3,0,0) (0,-0.25,0) (0,0,1)" if real_geometry else "(-1,0,0) (0,-1,0) (0,0,1)"
@@ -42,8 +44,8 @@ def write_scene(folder, *, calibration=True, browser=True, grid=False, real_geom
     tidx = ";".join(f"vtkMRMLLinearTransformNode{k + 3}:{0.05 * k:.3f}" for k in range(T))
     nodes = [
         '<LinearTransform id="vtkMRMLLinearTransformNode1" name="ImageToProbe" '
-        'references="storage:vtkMRMLTransformStorageNode1;transform:vtkMRMLLinearTransformNode2;" '
-        'matrixTransformToParent="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"></LinearTransform>',
+        'references="storage:vtkMRMLTransformStorageNode1;transform:vtkMRMLLinearTransformNode2;"'
+        + ("" if cal_in_mrml is None else f' matrixTransformToParent="{cal_in_mrml}"') + '></LinearTransform>',
         '<LinearTransform id="vtkMRMLLinearTransformNode2" name="ProbeToReference" '
         'matrixTransformToParent="1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"></LinearTransform>',
         '<GridTransform id="vtkMRMLGridTransformNode1" name="Warp" '
@@ -250,3 +252,26 @@ def test_an_older_scene_naming_the_browser_role_root_node_ref_reads_the_same(tmp
     mrml.write_text(mrml.read_text().replace("sequenceNodeRef0:", "rootNodeRef0:").replace("sequenceNodeRef1:",
                                                                                           "rootNodeRef1:"))
     np.testing.assert_allclose(read_sweep(mrml, masks=None).poses, TRUTH, atol=1e-6)
+
+
+def test_a_fixed_transform_whose_file_is_missing_falls_back_to_the_mrml_matrix_as_slicer_does(tmp_path):
+    """Slicer writes a linear transform's matrix into the MRML beside its .h5 and keeps that matrix
+    when the file cannot be read (checked with slicer-core: vtkMRMLScene::Connect reports the error,
+    the node holds the MRML's matrix). DC2 does the same, and says so; without the matrix it refuses."""
+    text = "  ".join(" ".join(f"{v:.17g}" for v in row) for row in CAL)  # as Slicer writes it: rows, 2 spaces
+    mrml = write_scene(tmp_path / "s", cal_in_mrml=text)
+    (tmp_path / "s" / "Data" / "ImageToProbe.h5").unlink()
+    s = read_sweep(mrml, masks=None)
+    np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)
+    (w,) = s.meta["read_warnings"]
+    assert "'Data/ImageToProbe.h5' of 'ImageToProbe' is not in the scene folder" in w and "saved in the MRML" in w
+    mrb = bundle(tmp_path, mrml)
+    np.testing.assert_allclose(read_sweep(mrb, masks=None).poses, TRUTH, atol=1e-6)
+    bare = write_scene(tmp_path / "n", cal_in_mrml=None)
+    (tmp_path / "n" / "Data" / "ImageToProbe.h5").unlink()
+    with pytest.raises(FileFormatError, match="'Data/ImageToProbe.h5' of 'ImageToProbe' is not in the scene folder"):
+        read_sweep(bare, masks=None)
+    singular = write_scene(tmp_path / "z", cal_in_mrml=" ".join(["0"] * 16))
+    (tmp_path / "z" / "Data" / "ImageToProbe.h5").unlink()
+    with pytest.raises(FileFormatError, match="matrixTransformToParent of 'ImageToProbe' is not an invertible"):
+        read_sweep(singular, masks=None)

@@ -152,3 +152,23 @@ def test_poses_embedded_in_each_images_geometry_as_openigtlink_gives_them(tmp_pa
     for k, f in enumerate(truth["frames"]):
         ref = [(np.linalg.inv(top) @ [*x, 1.0])[:3] for x in f["ras"]]
         np.testing.assert_allclose(_placed(s2, k, [(0, 0), (w - 1, 0), (0, h - 1)]), ref, atol=1e-4)
+
+
+@needs_slicer
+def test_a_calibration_file_lost_from_the_scene_folder_is_taken_from_the_mrml_as_slicer_does(tmp_path):
+    """Slicer writes each linear transform's matrix into the MRML too; when the .h5 is gone it keeps
+    that matrix (slicer-core's vtkMRMLScene::Connect reports the failed read, the node holds the
+    MRML's matrix). So the scene, its ImageToProbe .h5 deleted, still places every frame where
+    Slicer did, with a warning."""
+    mrb, truth = _scene(tmp_path)
+    t, h, w = truth["shape"]
+    folder = tmp_path / "unpacked"
+    with zipfile.ZipFile(mrb) as zf:
+        zf.extractall(folder)
+    (mrml,) = folder.glob("*/*.mrml")
+    (cal,) = [f for f in mrml.parent.rglob("ImageToProbe*") if f.suffix.lower() in (".h5", ".tfm", ".txt")]
+    cal.unlink()
+    s = read_sweep(mrml, masks=None)
+    for k, f in enumerate(truth["frames"]):
+        np.testing.assert_allclose(_placed(s, k, [(0, 0), (w - 1, 0), (0, h - 1)]), f["ras"], atol=1e-4)
+    assert any("ImageToProbe" in x and "saved in the MRML is used instead" in x for x in s.meta["read_warnings"])
