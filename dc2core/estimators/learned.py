@@ -75,7 +75,8 @@ def input_warnings(model, geom) -> list[str]:
     d = geom.describe()
     out = []
     checks = (("network_pixel_mm", "network pixel size", "mm"), ("spacing_mm", "pixel spacing", "mm"),
-              ("depth_mm", "imaging depth", "mm"), ("field_width_mm", "fan width", "mm"))
+              ("depth_mm", "frame height", "mm"), ("field_depth_mm", "imaging field depth", "mm"),
+              ("field_width_mm", "fan width", "mm"))
     for key, what, unit in checks:
         rng = td.get(key)
         if not rng:

@@ -111,3 +111,22 @@ def test_stride_above_n_minus_1_is_refused():
     with pytest.raises(DC2Error, match="N - 1 = 3"):
         window_starts(20, 4, 4)
     assert list(window_starts(5, 2, 1)) == [0, 1, 2, 3]
+
+
+def test_a_field_deeper_than_any_training_sweep_is_flagged():
+    """The abdominal probe's 100 mm fan (a field 107 mm deep) lies outside the bundled model's
+    training fields (50-79 mm deep) although its network pixel, frame height and fan width do not;
+    the bundled model did worse than constant motion on it (docs/results.md), so it is said."""
+    from dc2core.checkpoint import BUNDLED, load_motion_model
+    from dc2core.estimators.learned import input_warnings
+    from dc2core.preprocess import fit_preprocess
+    from dc2core.simulate.case import probe_for_family, simulate_sweep
+
+    m = load_motion_model(BUNDLED)
+    lo, hi = m.training_data["field_depth_mm"]
+    deep = simulate_sweep(1, n_frames=8, height=240, width=320, probe=probe_for_family("abdominal", 1, height=240, width=320))
+    ws = input_warnings(m, fit_preprocess(deep, m.config.preprocess))
+    assert [w for w in ws if w.startswith("imaging field depth")], ws
+    assert f"outside the training range [{lo:.3g}, {hi:.3g}] mm" in next(w for w in ws if "field depth" in w)
+    usual = simulate_sweep(2, n_frames=8, height=240, width=320)  # the training generator's own probe
+    assert not [w for w in input_warnings(m, fit_preprocess(usual, m.config.preprocess)) if "field depth" in w]
