@@ -322,8 +322,8 @@ def case_options(opts, case: dict):
     for key in ("pixel_spacing", "transforms", "scene_image"):
         if case.get(key):
             opts = opts.with_(**{key: case[key]})
-    if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle
-        opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"])
+    if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle / --orientation-sensor
+        opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"], orientation_sensor=None)
     return opts
 
 

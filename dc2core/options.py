@@ -160,6 +160,9 @@ class Options:
             outside the images (a stepper's dial, an orientation sensor's first and last
             readings); the estimated tilt is scaled to it (:func:`dc2core.geometry.scale_tilt_to_angle`)
             [--sweep-angle].
+        orientation_sensor: the name of an orientation sensor's per-frame transform in a PLUS
+            recording (``OrientationSensorToTracker``: an IMU on the probe); the angle between its
+            first and last frame's readings is the sweep angle [--orientation-sensor].
         stride: sliding-window stride of a network, frames [--stride].
         batch_size: windows per network batch [--batch-size].
         device: one of :data:`DEVICES` or "cuda:N" [--device].
@@ -210,6 +213,11 @@ class Options:
         None, "--sweep-angle", "the sweep's whole rotation, first to last frame, in degrees, known from outside the "
                                "images (a stepper's dial, an orientation sensor): the estimated tilt is scaled to it",
         nonnegative_float, metavar="DEG")
+    orientation_sensor: str | None = _opt(
+        None, "--orientation-sensor", "PLUS recording with an orientation sensor (an IMU) on the probe: the name of its "
+                                      "per-frame transform (e.g. OrientationSensorToTracker); the angle it turned "
+                                      "from the first to the last frame is the sweep angle (as --sweep-angle)",
+        metavar="NAME")
     stride: int = _opt(1, "--stride", "sliding-window stride of a network, frames (default 1)", positive_int)
     batch_size: int = _opt(16, "--batch-size", "windows per network batch (default 16)", positive_int)
     device: str = _opt("auto", "--device", "auto (CUDA if available), cpu, cuda, cuda:N or mps", device_name)
@@ -279,7 +287,7 @@ LIVE_INPUT = ("pixel_spacing", "calibration")
 #: One sweep's own files: `dc2 reconstruct` and `dc2 compound` (`dc2 batch` takes them per row of its manifest).
 SWEEP_FILES = ("transforms", "scene_image")
 PLUS = ("plus_settings",)
-MOTION = ("model", "anchor", "sweep_angle_deg", "stride", "batch_size", "device")
+MOTION = ("model", "anchor", "sweep_angle_deg", "orientation_sensor", "stride", "batch_size", "device")
 VOLUME = ("voxel_mm", "interpolation", "compounding", "fill_holes_mm", "max_memory_gb")
 SEGMENTATION = ("segmentation_model",)
 OUTPUT = ("fmt",)

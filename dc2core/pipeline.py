@@ -159,9 +159,10 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None,
 
 def read_kwargs(opts: Options) -> dict:
     """The :func:`dc2core.io.read_sweep` keywords of ``opts``' input options (pixel spacing,
-    calibration, PLUS reference, Slicer transform sequence and scene image)."""
+    calibration, PLUS reference, Slicer transform sequence and scene image, orientation sensor)."""
     kw = {"calibration": opts.calibration, "reference": opts.reference}
-    for key, name in (("spacing", "pixel_spacing"), ("transforms", "transforms"), ("scene_image", "scene_image")):
+    for key, name in (("spacing", "pixel_spacing"), ("transforms", "transforms"), ("scene_image", "scene_image"),
+                      ("orientation_sensor", "orientation_sensor")):
         if getattr(opts, name):
             kw[key] = getattr(opts, name)
     return kw
@@ -259,13 +260,49 @@ def _read_warnings(sweep: Sweep, progress) -> None:
         progress.message(f"warning: {w}")
 
 
+def sensor_sweep_angle(sweep: Sweep) -> tuple[float, tuple[int, int], str]:
+    """The sweep angle an orientation sensor on the probe gives (``meta["orientation_sensor"]``,
+    read with ``orientation_sensor=``): (degrees, (first, last) frame of the readings, a note).
+
+    The angle between its first and last valid readings, ``angle(R_a^T R_b)``, does not depend on how
+    the sensor is mounted on the probe: with ``R_image = R_sensor M``, ``R_image_a^T R_image_b`` is
+    ``M^T (R_a^T R_b) M``, the same rotation seen from another frame. So it needs no sensor-to-image
+    calibration. The readings' span is the first to the last frame with a valid reading.
+
+    Raises:
+        SweepError: fewer than two valid readings, or none near the sweep's ends (the first or last
+            10 % of its frames).
+    """
+    from .errors import SweepError
+    from .geometry import rotation_angle_deg
+
+    o = sweep.meta["orientation_sensor"]
+    good = np.flatnonzero(o["ok"])
+    name, t = o["name"], sweep.n_frames
+    if good.size < 2:
+        raise SweepError(f"orientation sensor {name}: {good.size} frame(s) with a valid reading; the sweep angle needs "
+                         "the first and last frames'", path=sweep.meta.get("source"))
+    a, b = int(good[0]), int(good[-1])
+    edge = max(1, int(np.ceil(0.1 * (t - 1))))
+    if a > edge or b < t - 1 - edge:
+        raise SweepError(f"orientation sensor {name}: its valid readings span frames {a}-{b} of 0-{t - 1}; the sweep "
+                         "angle needs readings near the first and last frames (give --sweep-angle instead)",
+                         path=sweep.meta.get("source"))
+    r = o["rotations"]
+    angle = rotation_angle_deg(r[a].T @ r[b])
+    note = f"orientation sensor {name}: {angle:.2f} deg between the readings of frames {a} and {b}"
+    return angle, (a, b), note
+
+
 def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", progress=None,
-                        sweep_angle_deg: float | None = None, truth: Sweep | None = None):
+                        sweep_angle_deg: float | None = None, truth: Sweep | None = None,
+                        angle_span: tuple[int, int] | None = None, angle_source: str = "--sweep-angle"):
     """Sensorless trajectory of ``sweep``: (poses (T, 4, 4) frame_to_world mm, MotionEstimate).
 
     The sweep's tracking (if any) is withheld from the estimator; with ``anchor="first-pose"`` it
     only places the first frame. With ``sweep_angle_deg`` the estimated tilt is scaled so that the
-    sweep turns by that angle (:func:`with_sweep_angle`). ``truth``: the tracked frames of an
+    sweep turns by that angle (:func:`with_sweep_angle`; between the frames ``angle_span``, all by
+    default; ``angle_source`` names where the angle came from in its errors). ``truth``: the tracked frames of an
     untracked ``sweep`` (:func:`dc2core.io.read_all_images`); ``"first-pose"`` then places the
     first of them at its tracked pose.
     """
@@ -278,32 +315,37 @@ def estimate_trajectory(sweep: Sweep, estimator, *, anchor: str = "frame0", prog
     k = int(tracked_index(sweep, truth)[0]) if anchor == "first-pose" and truth is not sweep else 0
     est = estimator.predict(sweep.with_(poses=None), progress=progress)
     if sweep_angle_deg is not None:
-        est = with_sweep_angle(est, sweep_angle_deg)
+        est = with_sweep_angle(est, sweep_angle_deg, span=angle_span, source=angle_source)
     if k == 0:
         return integrate(est.motions, anchor=first), est
     rel = integrate(est.motions)  # the first tracked frame is not frame 0: it takes its tracked pose
     return first @ invert_rigid(rel[k]) @ rel, est
 
 
-def with_sweep_angle(est, angle_deg: float):
-    """The estimate with its tilt (``ax``) scaled so that the sweep turns by ``angle_deg``; the factor
-    is in ``details["tilt_scale"]``, and a warning says when it is far from 1 (the estimate and the
-    given angle disagree by more than a factor of 1.5: a wrong angle, or a sweep that is not a tilt)."""
+def with_sweep_angle(est, angle_deg: float, *, span: tuple[int, int] | None = None, source: str = "--sweep-angle"):
+    """The estimate with its tilt (``ax``) scaled so that the sweep turns by ``angle_deg`` (from frame
+    ``span[0]`` to ``span[1]``; default the first to the last); the factor is in ``details["tilt_scale"]``,
+    and a warning says when it is far from 1 (the estimate and the given angle disagree by more than a
+    factor of 1.5: a wrong angle, or a sweep that is not a tilt). ``source`` names the angle's origin
+    in errors and warnings."""
     from .errors import DC2Error, GeometryError
     from .estimators.base import motion_estimate
     from .geometry import scale_tilt_to_angle, total_angle_deg
 
-    before = total_angle_deg(est.params)
+    a, b = (0, len(est.params)) if span is None else (int(span[0]), int(span[1]))
+    before = total_angle_deg(est.params[a:b])
     try:
-        params, k = scale_tilt_to_angle(est.params, angle_deg)
+        _, k = scale_tilt_to_angle(est.params[a:b], angle_deg)
     except GeometryError as e:
-        raise DC2Error(f"--sweep-angle {angle_deg:g}: {e}") from None
+        raise DC2Error(f"{source} {angle_deg:g} deg: {e}") from None
+    params = np.array(est.params, dtype=np.float64, copy=True)
+    params[:, 3] *= k
     std = None if est.std is None else est.std.copy()
     if std is not None:
         std[:, 3] *= k
     warnings = list(est.warnings)
     if not 1 / 1.5 <= k <= 1.5:
-        warnings.append(f"the given sweep angle {angle_deg:g} deg scales the estimated tilt by {k:.2f} (the images gave "
+        warnings.append(f"the sweep angle {angle_deg:g} deg ({source}) scales the estimated tilt by {k:.2f} (the images gave "
                         f"{before:.1f} deg): check the angle, or the sweep is not a tilt about the lateral axis")
     return motion_estimate(params, std=std, warnings=warnings,
                            details={**est.details, "tilt_scale": k, "sweep_angle_estimated_deg": before})
@@ -351,21 +393,35 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
         :class:`Reconstruction`; with tracking in the input, ``report["metrics_vs_tracking"]``
         holds the paper's metrics (:func:`dc2core.evaluation.evaluate_sweep`).
     """
+    from .errors import DC2Error
     from .estimators import load_estimator
 
+    pre = _options(options, overrides)
+    if pre.orientation_sensor is not None and pre.sweep_angle_deg is not None:
+        raise DC2Error("give the sweep angle (--sweep-angle) or an orientation sensor to read it from "
+                       "(--orientation-sensor), not both")
     # The tracking is never used for the estimate: a file whose tracking cannot be used is read untracked.
     # Every image is used; a frame whose tracking is invalid is left out of the metrics only.
     opts, sweep, truth, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
                                                       tracking="optional", why="sensorless reconstruction",
                                                       all_images=True)
     _read_warnings(sweep, progress)
+    angle, span, source = opts.sweep_angle_deg, None, "--sweep-angle"
+    if opts.orientation_sensor is not None:
+        if "orientation_sensor" not in sweep.meta:  # a Sweep given in memory, read without it
+            raise DC2Error("orientation_sensor= is read from the input file (a PLUS recording); this sweep was "
+                           "given in memory without its readings (read it with read_sweep(orientation_sensor=...))")
+        angle, span, source = sensor_sweep_angle(sweep)
+        progress.message(source)
 
     t0 = time.perf_counter()
     estimator = load_estimator(opts.model, device=opts.device, stride=opts.stride, batch_size=opts.batch_size)
     clock.stage("load_model", t0)
     t0 = time.perf_counter()
     poses, est = estimate_trajectory(sweep, estimator, anchor=opts.anchor, progress=progress,
-                                     sweep_angle_deg=opts.sweep_angle_deg, truth=truth)
+                                     sweep_angle_deg=angle, truth=truth, angle_span=span,
+                                     angle_source="--sweep-angle" if opts.orientation_sensor is None else
+                                     "the orientation sensor's")
     clock.stage("motion", t0)
     for w in est.warnings:
         progress.message(f"warning: {w}")
@@ -373,7 +429,8 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
     volume, seg = _volume_and_segmentation(sweep, poses, opts, cfg, clock, progress)
     writer = _start_writing(out_dir, opts, volume, seg, coverage=False)
     try:
-        rec = _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, opts, clock)
+        rec = _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, opts, clock,
+                                 angle=angle, angle_source=None if opts.orientation_sensor is None else source)
     except BaseException as e:
         if writer is not None:
             writer.abort(e)
@@ -382,7 +439,7 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
 
 
 def _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, opts: Options,
-                       clock: _Clock) -> Reconstruction:
+                       clock: _Clock, *, angle: float | None = None, angle_source: str | None = None) -> Reconstruction:
     """The report of a sensorless reconstruction: what estimated the motion, the drift band and,
     for a tracked input, the paper's metrics against its tracking (``truth``: the tracked frames,
     :func:`_as_sweep`; all of them, or those whose tracking is valid)."""
@@ -396,14 +453,15 @@ def _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, op
                   note="Motion estimated from the images alone (the input's tracking, if any, is used only for "
                        "the metrics)." + (" The bundled model was trained on simulated transrectal sweeps only "
                                           "(see dc2core/weights/README.md)." if description.get("bundled") else ""))
-    if opts.sweep_angle_deg is not None:
+    if angle is not None:
         report["sweep_angle_given"] = {
-            "deg": opts.sweep_angle_deg, "tilt_scale": est.details["tilt_scale"],
+            "deg": angle, "tilt_scale": est.details["tilt_scale"],
             "estimated_deg": est.details["sweep_angle_estimated_deg"],
+            "source": angle_source or "given (--sweep-angle)",
             "note": "the estimated tilt (ax) scaled so that the sweep turns by the given angle; its shape along the "
                     "sweep and the other DOFs as estimated"}
     unc = _uncertainty(estimator, est, sweep, report)
-    if unc is not None and opts.sweep_angle_deg is not None:
+    if unc is not None and angle is not None:
         report["uncertainty"]["sweep_angle_note"] = (
             "the band is the estimator's without a known angle: with the tilt's total given, the scale error it "
             "allows for is gone, so it overstates the drift")
@@ -439,8 +497,10 @@ def compound_sweep(sweep_or_path, options: Options | None = None, *, masks="auto
     from .errors import DC2Error, SweepError
     from .report import base_report
 
-    if _options(options, overrides).sweep_angle_deg is not None:
-        raise DC2Error("sweep_angle_deg is for a sensorless reconstruction (dc2 reconstruct): a tracked sweep's "
+    pre = _options(options, overrides)
+    if pre.sweep_angle_deg is not None or pre.orientation_sensor is not None:
+        what = "sweep_angle_deg" if pre.sweep_angle_deg is not None else "orientation_sensor"
+        raise DC2Error(f"{what} is for a sensorless reconstruction (dc2 reconstruct): a tracked sweep's "
                        "rotation is its tracking's")
     opts, sweep, _, cfg, clock, progress = _start(sweep_or_path, options, overrides, masks, out_dir, progress,
                                                   tracking="require", why="a sweep", poses_csv=poses_csv)

@@ -27,7 +27,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "inspect every case it lists, with the manifest's per-case columns")
     p.add_argument("--recursive", action="store_true",
                    help="with --batch: search a folder's subfolders at any depth, as `dc2 batch --recursive`")
-    o.add_arguments(p, o.INPUT + o.SWEEP_FILES)
+    o.add_arguments(p, o.INPUT + o.SWEEP_FILES + ("orientation_sensor",))
 
 
 def describe(path, opts) -> dict:
@@ -56,6 +56,17 @@ def describe(path, opts) -> dict:
         why_untracked = str(why_untracked).removeprefix(f"{m.get('source', path)}: ").removeprefix(f"{path}: ")
     if s.poses is None and m.get("tracked_frames") is not None:
         why_untracked = f"{len(m['tracked_frames'])} of {s.n_frames} frames have valid tracking"
+    sensor = None
+    if "orientation_sensor" in m:
+        from ..errors import SweepError
+        from ..pipeline import sensor_sweep_angle
+
+        try:
+            angle, span, _ = sensor_sweep_angle(s)
+            sensor = {"name": m["orientation_sensor"]["name"], "sweep_angle_deg": round(angle, 3),
+                      "frames": list(span), "valid_readings": int(m["orientation_sensor"]["ok"].sum())}
+        except SweepError as e:
+            sensor = {"name": m["orientation_sensor"]["name"], "error": str(e).removeprefix(f"{path}: ")}
     placeholder = bool(m.get("spacing_placeholder"))
     blockers = []
     if placeholder:
@@ -75,6 +86,7 @@ def describe(path, opts) -> dict:
         "intensity": m.get("intensity"),
         "timing": timing,
         "tracking": tracking, "untracked_because": None if s.poses is not None else why_untracked,
+        "orientation_sensor": sensor,
         "masks": None if s.masks is None else int(np.count_nonzero(np.asarray(s.masks).reshape(s.n_frames, -1).any(1))),
         "warnings": list(m.get("read_warnings", [])),
         "note": m.get("note"),
@@ -102,6 +114,12 @@ def _lines(d: dict) -> list[str]:
     out.append("  tracking      " + (f"{tr['pose_source']} (world {tr['world'] or 'as the file gives it'}): sweep "
                                      f"{tr['sweep_length_mm']:g} mm, {tr['sweep_angle_deg']:g} deg" if tr else
                                      "none" + (f": {d['untracked_because']}" if d["untracked_because"] else "")))
+    o = d.get("orientation_sensor")
+    if o:
+        out.append(f"  sensor        {o['name']}: " + (o["error"] if "error" in o else
+                                                      f"sweep angle {o['sweep_angle_deg']:g} deg (frames "
+                                                      f"{o['frames'][0]}-{o['frames'][1]}, {o['valid_readings']} valid "
+                                                      "readings)"))
     out.append("  masks         " + ("none found" if d["masks"] is None else f"{d['masks']} frames with a mask"))
     for w in d["warnings"]:
         out.append(f"  warning       {w}")

@@ -25,7 +25,7 @@ from . import metafile
 from ._common import case_name, check_spacing, to_gray
 from .calibration import Calibration, DeviceSet, as_calibration
 from .dropout import dropout_meta
-from .plus_chain import chain_ok, chain_poses, choose_chain
+from .plus_chain import chain_ok, chain_poses, choose_chain, status_ok
 
 _FRAME_FIELD = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 #: Plausible imaging depth of a B-mode frame (rows x sy), mm; outside it the spacing is a placeholder.
@@ -194,9 +194,45 @@ def _tracking(ff, cal, image_ok, reference, p):
     return chain, split
 
 
+def orientation_readings(ff: FrameFields, name: str, keep, path) -> dict:
+    """An orientation sensor's readings for the frames ``keep``: ``{"name", "rotations" (K, 3, 3),
+    "ok" (K,) bool}``. ``name`` is its per-frame transform (``OrientationSensorToTracker``, with or
+    without the ``Transform`` suffix), as PLUS records an IMU on the probe (PhidgetSpatial, ...);
+    a reading whose status is not OK, or absent, is not ok (its rotation NaN). The rotation is the
+    matrix's nearest rotation (an orientation sensor's transform has no translation or scale).
+
+    Raises:
+        SweepError: no such transform in the file (the ones it has are listed), or a reading that is
+            not a rotation (singular or mirrored).
+    """
+    from ._common import parse_numbers
+
+    key = name.strip()
+    key = key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+    if key + "Transform" not in ff.names:
+        have = ", ".join(sorted(ff.transform_names())) or "none"
+        raise SweepError(f"orientation sensor {name!r}: the file has no {key}Transform (its per-frame transforms: "
+                         f"{have})", path=path)
+    keep = np.asarray(keep, dtype=np.int64)
+    rots = np.full((len(keep), 3, 3), np.nan)
+    ok = np.zeros(len(keep), dtype=bool)
+    for i, k in enumerate(keep):
+        f = ff.fields[k]
+        if not status_ok(f, key):
+            continue
+        what = f"Seq_Frame{k:04d}_{key}Transform"
+        m = parse_numbers(f[key + "Transform"], 16, what=what, path=path).reshape(4, 4)[:3, :3]
+        u, sv, vt = np.linalg.svd(m)
+        if not np.isfinite(sv).all() or sv.min() < 1e-6 * max(sv.max(), 1e-300) or np.linalg.det(u @ vt) < 0:
+            raise SweepError(f"{what} is not a rotation (singular or mirrored): not an orientation sensor's reading",
+                             path=path)
+        rots[i], ok[i] = u @ vt, True
+    return {"name": key + "Transform", "rotations": rots, "ok": ok}
+
+
 def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spacing=None, spacing=None,
                image_to_probe=None, calibration=None, reference=None, tracking: str = "require",
-               invalid_tracking: str = "drop") -> Sweep:
+               invalid_tracking: str = "drop", orientation_sensor: str | None = None) -> Sweep:
     """A :class:`Sweep` from a PLUS header (per-frame fields) and its (T, H, W) MF frames.
 
     Args:
@@ -205,8 +241,8 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         fmt: ``meta["format"]``.
         file_spacing: ((sx, sy), field name) the file's own spacing (ElementSpacing, space
             directions), or None. PLUS ignores it: it is used only when nothing better exists.
-        spacing, image_to_probe, calibration, reference, tracking, invalid_tracking: as
-            :func:`read_plus_sweep`.
+        spacing, image_to_probe, calibration, reference, tracking, invalid_tracking,
+            orientation_sensor: as :func:`read_plus_sweep`.
     """
     p = h.path
     t, height = frames.shape[0], frames.shape[1]
@@ -291,6 +327,8 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
         if isinstance(cal, DeviceSet):  # how far from rigid the chain's image side (with the file's link) is
             meta["calibration"].update(spacing_mm=list(sp), rigid=affine is None,
                                        singular_values=[float(v) for v in split.singular_values])
+    if orientation_sensor is not None:
+        meta["orientation_sensor"] = orientation_readings(ff, orientation_sensor, keep, p)
     if notes:
         meta["note"] = "; ".join(notes)
     if warnings:
@@ -301,7 +339,8 @@ def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spa
 
 
 def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, calibration=None,
-                    reference=None, tracking: str = "require", invalid_tracking: str = "drop") -> Sweep:
+                    reference=None, tracking: str = "require", invalid_tracking: str = "drop",
+                    orientation_sensor: str | None = None) -> Sweep:
     """Read a PLUS sequence metafile into a :class:`Sweep` (no masks; see :func:`dc2core.io.read_sweep`).
 
     Args:
@@ -325,6 +364,9 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, cali
             "drop" (default: left out, image too, as PLUS's VolumeReconstructor skips it) or
             "keep" (kept; the sweep is then untracked and ``meta["tracked_frames"]`` lists the
             frames whose tracking is valid: what :func:`dc2core.io.dropout.read_all_images` uses).
+        orientation_sensor: the per-frame transform of an orientation sensor on the probe (an IMU,
+            e.g. ``OrientationSensorToTracker``): its readings for the frames kept are in
+            ``meta["orientation_sensor"]`` (:func:`orientation_readings`); it is not part of the chain.
 
     Returns:
         Sweep with frames (T, H, W) in MF orientation, rigid poses (T, 4, 4) frame_to_world (mm,
@@ -342,4 +384,4 @@ def read_plus_sweep(path: str | Path, *, spacing=None, image_to_probe=None, cali
     es = _element_spacing(h)
     return plus_sweep(h, frames, fmt="plus-metafile", file_spacing=None if es is None else (es, "ElementSpacing"),
                       spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
-                      tracking=tracking, invalid_tracking=invalid_tracking)
+                      tracking=tracking, invalid_tracking=invalid_tracking, orientation_sensor=orientation_sensor)

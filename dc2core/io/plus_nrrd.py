@@ -103,13 +103,14 @@ def read_plus_nrrd_frames(path: str | Path):
 
 
 def read_plus_nrrd_sweep(path: str | Path, *, spacing=None, image_to_probe=None, calibration=None,
-                         reference=None, tracking: str = "require", invalid_tracking: str = "drop"):
+                         reference=None, tracking: str = "require", invalid_tracking: str = "drop",
+                         orientation_sensor: str | None = None):
     """Read a PLUS ``.igs.nrrd`` into a :class:`~dc2core.sweep.Sweep`; arguments and result as
     :func:`dc2core.io.plus.read_plus_sweep` (``meta["format"] = "plus-nrrd"``)."""
     h, frames, sp = read_plus_nrrd_frames(path)
     return plus_sweep(h, frames, fmt="plus-nrrd", file_spacing=None if sp is None else (sp, "space directions"),
                       spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
-                      tracking=tracking, invalid_tracking=invalid_tracking)
+                      tracking=tracking, invalid_tracking=invalid_tracking, orientation_sensor=orientation_sensor)
 
 
 def is_plus_nrrd(path: str | Path, *, max_bytes: int = 1 << 20) -> bool:

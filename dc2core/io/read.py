@@ -238,7 +238,8 @@ def to_bmode_scale(sweep: Sweep) -> Sweep:
 
 def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibration=None,
                poses_csv=None, transforms=None, reference=None, tracking: str = "require",
-               invalid_tracking: str = "drop", scene_image: str | None = None) -> Sweep:
+               invalid_tracking: str = "drop", scene_image: str | None = None,
+               orientation_sensor: str | None = None) -> Sweep:
     """Read a sweep from any supported format.
 
     Args:
@@ -271,6 +272,9 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             :mod:`dc2core.io.dropout` and its :func:`~dc2core.io.dropout.read_all_images`).
         scene_image: a saved Slicer scene (``.mrb`` / ``.mrml``) with several image sequences: the
             one to read (:func:`~dc2core.io.slicer_scene.read_slicer_scene`); other formats refuse it.
+        orientation_sensor: PLUS files: the per-frame transform of an orientation sensor (an IMU) on
+            the probe, read into ``meta["orientation_sensor"]`` (:func:`~dc2core.io.plus.orientation_readings`);
+            other formats refuse it.
 
     Returns:
         Sweep with ``meta["source"]`` and ``meta["format"]``; frames on the 0..255 scale
@@ -290,9 +294,13 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
     if transforms is not None and fmt != "slicer-seq-nrrd":
         raise SweepError(f"transforms= names the transform sequence of a Slicer .seq.nrrd; a {fmt} file carries its "
                          "own tracking (or pass poses_csv=)", path=p)
+    if orientation_sensor is not None and fmt not in ("plus-metafile", "plus-nrrd"):
+        raise SweepError(f"orientation_sensor= names an orientation sensor's per-frame transform in a PLUS recording "
+                         f"(.igs.mha / .igs.nrrd); a {fmt} file has none: give the sweep angle itself "
+                         "(--sweep-angle)", path=p)
     if fmt in ("plus-metafile", "plus-nrrd"):
         kw = dict(spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
-                  tracking=tracking, invalid_tracking=invalid_tracking)
+                  tracking=tracking, invalid_tracking=invalid_tracking, orientation_sensor=orientation_sensor)
         if fmt == "plus-metafile":
             from .plus import read_plus_sweep
 
