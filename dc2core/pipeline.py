@@ -351,11 +351,12 @@ def with_sweep_angle(est, angle_deg: float, *, span: tuple[int, int] | None = No
                            details={**est.details, "tilt_scale": k, "sweep_angle_estimated_deg": before})
 
 
-def _uncertainty(estimator, est, sweep, report):
-    """The drift band of the estimate (report["uncertainty"]), or None without a drift model."""
+def _uncertainty(estimator, est, sweep, report, *, angle_given: bool = False):
+    """The drift band of the estimate (report["uncertainty"]), or None without a drift model; with
+    ``angle_given`` a band calibrated for a given sweep angle where the estimator has one."""
     from .uncertainty import find_drift_model, propagate
 
-    model = find_drift_model(estimator, est, sweep.spacing)
+    model = find_drift_model(estimator, est, sweep.spacing, sweep_angle_given=angle_given)
     if model is None:
         report["uncertainty"] = None
         return None
@@ -460,11 +461,19 @@ def _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, op
             "source": angle_source or "given (--sweep-angle)",
             "note": "the estimated tilt (ax) scaled so that the sweep turns by the given angle; its shape along the "
                     "sweep and the other DOFs as estimated"}
-    unc = _uncertainty(estimator, est, sweep, report)
+    unc = _uncertainty(estimator, est, sweep, report, angle_given=angle is not None)
     if unc is not None and angle is not None:
-        report["uncertainty"]["sweep_angle_note"] = (
-            "the band is the estimator's without a known angle: with the tilt's total given, the scale error it "
-            "allows for is gone, so it overstates the drift")
+        from .uncertainty import ANGLE_ERROR, angle_given, find_drift_model
+
+        band = find_drift_model(estimator, est, sweep.spacing, sweep_angle_given=True)
+        if angle_given(band):
+            report["uncertainty"]["sweep_angle_note"] = (
+                f"the band was calibrated for sweeps whose angle is given to within a Gaussian error of "
+                f"{band.extra[ANGLE_ERROR]:g} deg (std): an angle further off than that drifts more")
+        else:
+            report["uncertainty"]["sweep_angle_note"] = (
+                "the band is the estimator's without a known angle: with the tilt's total given, the scale error it "
+                "allows for is gone, so it overstates the drift")
     if opts.evaluate and truth is not None and truth.n_frames < 2:
         report["warnings"].append(f"no metrics against the tracking: only {truth.n_frames} frame has valid tracking")
     elif opts.evaluate and truth is not None:

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -419,6 +419,49 @@ def fit_drift_model(cases, *, calibrated_on: str = "", n_samples: int = N_SAMPLE
                       extra={"pixel_spacing_mm_range": [min(spacing), max(spacing)]})
 
 
+#: ``DriftModel.extra`` key of a band calibrated for sweeps whose angle was given (``--sweep-angle``,
+#: ``--orientation-sensor``), and the key of the angle error it was calibrated with (std, degrees).
+ANGLE_GIVEN, ANGLE_ERROR = "sweep_angle_given", "angle_error_std_deg"
+
+
+def angle_given(m: DriftModel) -> bool:
+    """True for a band calibrated for sweeps whose angle was given (:func:`known_angle_cases`);
+    False for None (no band)."""
+    return m is not None and bool((m.extra or {}).get(ANGLE_GIVEN))
+
+
+def known_angle_cases(cases, error_std_deg: float, *, seed: int = 0) -> list:
+    """Calibration cases (as :func:`fit_drift_model` takes them) for sweeps whose angle is given:
+    each estimate's tilt scaled as ``dc2 reconstruct --sweep-angle`` scales it
+    (:func:`dc2core.geometry.scale_tilt_to_angle`), to the sweep's true angle off by a Gaussian error
+    of ``error_std_deg`` (a stepper's dial, an orientation sensor: what it is off by over a sweep).
+    A sweep whose estimate cannot be scaled (too little tilt; an angle its other rotations alone
+    exceed) keeps its estimate, as the pipeline refuses it."""
+    from .errors import GeometryError
+    from .geometry import scale_tilt_to_angle, total_angle_deg
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for t, e, shape, sp in cases:
+        t, e = np.asarray(t, float), np.asarray(e, float)
+        angle = max(0.0, total_angle_deg(t) + float(rng.normal(0.0, error_std_deg)))
+        try:
+            e = scale_tilt_to_angle(e, angle)[0]
+        except GeometryError:
+            pass
+        out.append((t, e, shape, sp))
+    return out
+
+
+def fit_known_angle_model(cases, error_std_deg: float, *, calibrated_on: str = "", seed: int = 0,
+                          **kw) -> DriftModel:
+    """:func:`fit_drift_model` on :func:`known_angle_cases`: the band of a sweep whose angle is given
+    to within ``error_std_deg`` (its ``extra`` says so, and :func:`select_band` gives it only to such
+    sweeps)."""
+    m = fit_drift_model(known_angle_cases(cases, error_std_deg, seed=seed), calibrated_on=calibrated_on, **kw)
+    return replace(m, extra={**m.extra, ANGLE_GIVEN: True, ANGLE_ERROR: float(error_std_deg)})
+
+
 def load_drift_models(path) -> list[DriftModel]:
     """The bands of a band file: one drift model (``{"kind": "drift-model", ...}``), or several
     for different frame geometries (``{"kind": "drift-models", "bands": [...]}``, each band with
@@ -453,11 +496,15 @@ def _spacing_range(m: DriftModel):
     return (float(rng[0]), float(rng[1])) if rng and len(rng) == 2 else None
 
 
-def select_band(models, spacing=None) -> DriftModel:
+def select_band(models, spacing=None, *, sweep_angle_given: bool = False) -> DriftModel | None:
     """The band for a sweep of pixel ``spacing`` (mm): the one whose calibration pixel-size range
     holds it, else the nearest (in log pixel size; its :meth:`DriftModel.geometry_warning` then
-    says so). Without ``spacing``, or with one band, the first."""
-    models = list(models)
+    says so). Without ``spacing``, or with one band, the first. Only bands of the sweep's kind are
+    chosen: calibrated with its angle given (:func:`angle_given`) or not; None when the file holds
+    none of that kind."""
+    models = [m for m in models if angle_given(m) == bool(sweep_angle_given)]
+    if not models:
+        return None
     if spacing is None or len(models) == 1:
         return models[0]
     sp = float(np.exp(np.mean(np.log(np.ravel(spacing).astype(float)))))
@@ -470,28 +517,33 @@ def select_band(models, spacing=None) -> DriftModel:
 
 
 def merge_bands(existing, new: DriftModel) -> list[DriftModel]:
-    """``existing`` bands with ``new`` added: a band whose pixel-size range overlaps the new one's
-    (or that has none) is replaced; the result is ordered by pixel size."""
+    """``existing`` bands with ``new`` added: a band of the same kind (:func:`angle_given`) whose
+    pixel-size range overlaps the new one's (or that has none) is replaced; the result is ordered
+    by kind (the bands without a given angle first), then pixel size."""
     rng = _spacing_range(new)
+    other = [m for m in existing if angle_given(m) != angle_given(new)]
     if rng is None:
-        return [new]
-    kept = [m for m in existing if (r := _spacing_range(m)) is not None and (r[1] < rng[0] or r[0] > rng[1])]
-    return sorted([*kept, new], key=lambda m: _spacing_range(m)[0])
+        return sorted([*other, new], key=angle_given)
+    kept = [m for m in existing if angle_given(m) == angle_given(new)
+            and (r := _spacing_range(m)) is not None and (r[1] < rng[0] or r[0] > rng[1])]
+    return sorted([*other, *kept, new], key=lambda m: (angle_given(m), (_spacing_range(m) or (0.0,))[0]))
 
 
-def find_drift_model(estimator, estimate=None, spacing=None) -> DriftModel | None:
+def find_drift_model(estimator, estimate=None, spacing=None, *, sweep_angle_given: bool = False) -> DriftModel | None:
     """The drift model that goes with an estimator: embedded in a fitted JSON estimator
     (``uncertainty``), or beside its file as ``<stem>.uncertainty.json``; None if there is none.
 
     With ``estimate`` (its :class:`~dc2core.estimators.MotionEstimate` of a sweep): a blend that
     left all its members but one out of that sweep (``details["members"]``) made that member's
     estimate, so the band is that member's. With the sweep's pixel ``spacing``: of a file with
-    bands for several frame geometries, the one for that pixel size (:func:`select_band`)."""
+    bands for several frame geometries, the one for that pixel size (:func:`select_band`). With
+    ``sweep_angle_given`` (the sweep's angle was given): a band calibrated so (:func:`angle_given`)
+    where the file holds one, else the ordinary band (the caller says that it overstates)."""
     members = (getattr(estimate, "details", None) or {}).get("members") if estimate is not None else None
     if getattr(estimator, "kind", None) == "blend" and members and len(members) == len(estimator.members):
         used = [m for m, d in zip(estimator.members, members) if d.get("used")]
         if len(used) == 1 and len(used) < len(members):
-            return find_drift_model(used[0].estimator, spacing=spacing)
+            return find_drift_model(used[0].estimator, spacing=spacing, sweep_angle_given=sweep_angle_given)
     embedded = getattr(estimator, "uncertainty", None)  # optional in the estimator protocol
     if embedded is not None:
         return embedded
@@ -500,4 +552,8 @@ def find_drift_model(estimator, estimate=None, spacing=None) -> DriftModel | Non
         return None
     p = Path(path)
     side = p.with_name(p.name.split(".")[0] + ".uncertainty.json")
-    return select_band(load_drift_models(side), spacing) if side.is_file() else None
+    if not side.is_file():
+        return None
+    bands = load_drift_models(side)
+    band = select_band(bands, spacing, sweep_angle_given=sweep_angle_given) if sweep_angle_given else None
+    return band if band is not None else select_band(bands, spacing)

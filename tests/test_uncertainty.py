@@ -349,3 +349,44 @@ def test_the_default_estimator_ships_bands_for_both_frame_sizes():
     small, large = find_drift_model(est, spacing=(0.4, 0.4)), find_drift_model(est, spacing=(0.2, 0.2))
     assert small is not large and "--height 240" in small.calibrated_on and "--height 480" in large.calibrated_on
     assert small.geometry_warning((0.4, 0.4)) is None and large.geometry_warning((0.2, 0.2)) is None
+
+
+def _tilt_cases(n, seed, gaps=60):
+    """Tilting sweeps whose estimate gets the tilt's total wrong by a per-sweep scale."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        true = np.tile([0.0, 0.0, 0.2, 0.5, 0.0, 0.0], (gaps, 1)) + rng.normal(scale=0.02, size=(gaps, 6))
+        est = true + rng.normal(size=(gaps, 6)) * TRUE_NOISE
+        est[:, 3] *= np.exp(rng.normal(0, 0.25))  # the tilt total the images misjudge
+        out.append((true, est, SHAPE, SPACING))
+    return out
+
+
+def test_a_band_for_sweeps_whose_angle_is_given(tmp_path):
+    """With the angle given the tilt's scale error is gone: the band fitted so is narrower, is
+    given only to such sweeps, and lives in the same file beside the ordinary bands."""
+    from dc2core.geometry import total_angle_deg
+    from dc2core.uncertainty import (angle_given, fit_known_angle_model, known_angle_cases, load_drift_models,
+                                     merge_bands, save_drift_models, select_band)
+
+    cal = _tilt_cases(40, seed=11)
+    exact = known_angle_cases(cal, 0.0)
+    for (t, _, _, _), (_, e, _, _) in zip(cal, exact):
+        assert total_angle_deg(e) == pytest.approx(total_angle_deg(t), abs=1e-3)
+    ordinary = fit_drift_model(cal, n_samples=200)
+    given = fit_known_angle_model(cal, 1.0, n_samples=200)
+    assert angle_given(given) and not angle_given(ordinary) and given.extra["angle_error_std_deg"] == 1.0
+    test = _tilt_cases(40, seed=12)
+    wide = np.mean([propagate(e, ordinary, frame_shape=SHAPE, spacing=SPACING).final_drift_mm_p90 for _, e, _, _ in test])
+    scaled = known_angle_cases(test, 1.0, seed=3)
+    p90 = np.array([propagate(e, given, frame_shape=SHAPE, spacing=SPACING).final_drift_mm_p90 for _, e, _, _ in scaled])
+    drift = np.array([_final_centre_drift(*c) for c in scaled])
+    assert p90.mean() < 0.7 * wide and 0.75 <= (drift <= p90).mean() <= 1.0
+    bands = merge_bands(merge_bands([], ordinary), given)
+    assert [angle_given(b) for b in bands] == [False, True]
+    assert [angle_given(b) for b in merge_bands(bands, fit_drift_model(cal[:20]))] == [False, True]  # replaced its kind
+    save_drift_models(bands, tmp_path / "m.uncertainty.json")
+    back = load_drift_models(tmp_path / "m.uncertainty.json")
+    assert not angle_given(select_band(back, SPACING)) and angle_given(select_band(back, SPACING, sweep_angle_given=True))
+    assert select_band([ordinary], SPACING, sweep_angle_given=True) is None  # none of that kind
