@@ -214,20 +214,33 @@ def orientation_readings(ff: FrameFields, name: str, keep, path) -> dict:
         raise SweepError(f"orientation sensor {name!r}: the file has no {key}Transform (its per-frame transforms: "
                          f"{have})", path=path)
     keep = np.asarray(keep, dtype=np.int64)
-    rots = np.full((len(keep), 3, 3), np.nan)
+    mats = np.full((len(keep), 4, 4), np.nan)
     ok = np.zeros(len(keep), dtype=bool)
+    labels = []
     for i, k in enumerate(keep):
         f = ff.fields[k]
-        if not status_ok(f, key):
-            continue
-        what = f"Seq_Frame{k:04d}_{key}Transform"
-        m = parse_numbers(f[key + "Transform"], 16, what=what, path=path).reshape(4, 4)[:3, :3]
-        u, sv, vt = np.linalg.svd(m)
+        labels.append(f"Seq_Frame{k:04d}_{key}Transform")
+        if status_ok(f, key):
+            mats[i] = parse_numbers(f[key + "Transform"], 16, what=labels[-1], path=path).reshape(4, 4)
+            ok[i] = True
+    return {"name": key + "Transform", "rotations": sensor_rotations(mats, ok, labels, path), "ok": ok}
+
+
+def sensor_rotations(mats, ok, labels, path) -> np.ndarray:
+    """(K, 3, 3) the nearest rotation of each orientation sensor reading ``mats`` (K, 4, 4) that is
+    ``ok`` (NaN for the others).
+
+    Raises:
+        SweepError: a reading that is not a rotation (singular or mirrored), named by its label.
+    """
+    rots = np.full((len(mats), 3, 3), np.nan)
+    for i in np.flatnonzero(ok):
+        u, sv, vt = np.linalg.svd(np.asarray(mats[i], dtype=np.float64)[:3, :3])
         if not np.isfinite(sv).all() or sv.min() < 1e-6 * max(sv.max(), 1e-300) or np.linalg.det(u @ vt) < 0:
-            raise SweepError(f"{what} is not a rotation (singular or mirrored): not an orientation sensor's reading",
-                             path=path)
-        rots[i], ok[i] = u @ vt, True
-    return {"name": key + "Transform", "rotations": rots, "ok": ok}
+            raise SweepError(f"{labels[i]} is not a rotation (singular or mirrored): not an orientation sensor's "
+                             "reading", path=path)
+        rots[i] = u @ vt
+    return rots
 
 
 def plus_sweep(h: metafile.MetaHeader, frames: np.ndarray, *, fmt: str, file_spacing=None, spacing=None,

@@ -272,9 +272,9 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
             :mod:`dc2core.io.dropout` and its :func:`~dc2core.io.dropout.read_all_images`).
         scene_image: a saved Slicer scene (``.mrb`` / ``.mrml``) with several image sequences: the
             one to read (:func:`~dc2core.io.slicer_scene.read_slicer_scene`); other formats refuse it.
-        orientation_sensor: PLUS files: the per-frame transform of an orientation sensor (an IMU) on
-            the probe, read into ``meta["orientation_sensor"]`` (:func:`~dc2core.io.plus.orientation_readings`);
-            other formats refuse it.
+        orientation_sensor: PLUS files and saved Slicer scenes: the per-frame transform of an
+            orientation sensor (an IMU) on the probe, read into ``meta["orientation_sensor"]``
+            (:func:`~dc2core.io.plus.orientation_readings`); other formats refuse it.
 
     Returns:
         Sweep with ``meta["source"]`` and ``meta["format"]``; frames on the 0..255 scale
@@ -294,10 +294,10 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
     if transforms is not None and fmt != "slicer-seq-nrrd":
         raise SweepError(f"transforms= names the transform sequence of a Slicer .seq.nrrd; a {fmt} file carries its "
                          "own tracking (or pass poses_csv=)", path=p)
-    if orientation_sensor is not None and fmt not in ("plus-metafile", "plus-nrrd"):
+    if orientation_sensor is not None and fmt not in ("plus-metafile", "plus-nrrd", "slicer-scene"):
         raise SweepError(f"orientation_sensor= names an orientation sensor's per-frame transform in a PLUS recording "
-                         f"(.igs.mha / .igs.nrrd); a {fmt} file has none: give the sweep angle itself "
-                         "(--sweep-angle)", path=p)
+                         f"(.igs.mha / .igs.nrrd) or a saved Slicer scene (.mrb / .mrml) that recorded it; a {fmt} "
+                         "file has none: give the sweep angle itself (--sweep-angle)", path=p)
     if fmt in ("plus-metafile", "plus-nrrd"):
         kw = dict(spacing=spacing, image_to_probe=image_to_probe, calibration=calibration, reference=reference,
                   tracking=tracking, invalid_tracking=invalid_tracking, orientation_sensor=orientation_sensor)
@@ -318,7 +318,7 @@ def read_sweep(path, *, masks="auto", spacing=None, image_to_probe=None, calibra
         from .slicer_scene import read_slicer_scene
 
         sweep = read_slicer_scene(p, image=scene_image, spacing=spacing, calibration=calibration, tracking=tracking,
-                                  invalid_tracking=invalid_tracking)
+                                  invalid_tracking=invalid_tracking, orientation_sensor=orientation_sensor)
     elif fmt in ("dicom", "dicom-series"):
         from .dicom import read_dicom_series, read_dicom_sweep
 

@@ -237,8 +237,42 @@ def _static_matrix(scene: _Scene, node: ET.Element) -> tuple[np.ndarray, str | N
     raise FileFormatError(f"transform {node.get('name')!r} has neither a saved file nor a matrix", path=scene.source)
 
 
+def _sensor_readings(scene: _Scene, p: Path, seq: ET.Element, name: str, t: int, ts, keep) -> dict:
+    """An orientation sensor's readings (``meta["orientation_sensor"]``, as
+    :func:`dc2core.io.plus.orientation_readings` gives them) for the frames ``keep`` of the image
+    sequence ``seq``: the transform sequence of the same browser whose proxy node is ``name`` (with
+    or without ``Transform``; or whose sequence is ``NAME-Sequence``), as SlicerIGT records a PLUS
+    orientation sensor (``OrientationSensorToTracker``) streamed over OpenIGTLink; paired with the
+    images as any recorded transform is (:func:`~dc2core.io.slicer_seq.read_transform_sequence`)."""
+    from .plus import sensor_rotations
+
+    key = name.strip()
+    key = key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+    found = None if seq.get("singletonTag") == "SequenceIndex" else _browser(scene, seq.get("id"))
+    if found is None:
+        raise SweepError(f"orientation sensor {name!r}: no sequence browser plays the image sequence, so the scene "
+                         "recorded no transform with it", path=p)
+    seqs = []
+    for sid, pid in found[1].items():
+        snode, pnode = scene.nodes.get(sid), scene.nodes.get(pid) if pid else None
+        if snode is None or sid == seq.get("id"):
+            continue
+        shown = (pnode.get("name") if pnode is not None else None) or snode.get("name")
+        seqs.append(shown)
+        names = {snode.get("name"), None if pnode is None else pnode.get("name")}
+        if names & {key, key + "Transform", f"{key}-Sequence", f"{key}Transform-Sequence"}:
+            mats, ok, _, _, _, _ = read_transform_sequence(scene.file(snode), t, ts)
+            keep = np.asarray(keep, dtype=np.int64)
+            labels = [f"{snode.get('name')} at image frame {k}" for k in keep]
+            return {"name": key + "Transform", "ok": ok[keep],
+                    "rotations": sensor_rotations(mats[keep], ok[keep], labels, p)}
+    raise SweepError(f"orientation sensor {name!r}: the sequence browser {found[0].get('name')!r} records no such "
+                     f"transform (it records: {', '.join(str(n) for n in seqs) or 'nothing else'})", path=p)
+
+
 def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibration=None,
-                      tracking: str = "require", invalid_tracking: str = "drop") -> Sweep:
+                      tracking: str = "require", invalid_tracking: str = "drop",
+                      orientation_sensor: str | None = None) -> Sweep:
     """Read the image sequence of a saved Slicer scene (``.mrb`` or ``.mrml``) into a :class:`Sweep`.
 
     Args:
@@ -250,6 +284,9 @@ def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibrati
             scene whose image sits directly under the recorded ProbeToReference; refused when the
             scene's chain already holds a fixed transform.
         tracking, invalid_tracking: as for :func:`~dc2core.io.slicer_seq.read_slicer_sweep`.
+        orientation_sensor: the recorded transform of an orientation sensor on the probe (an IMU,
+            ``OrientationSensorToTracker``): its readings for the frames kept are in
+            ``meta["orientation_sensor"]`` (:func:`_sensor_readings`).
 
     Raises:
         FileFormatError: not a scene, a hostile bundle, a file the scene names that is missing.
@@ -261,7 +298,7 @@ def read_slicer_scene(path, *, image: str | None = None, spacing=None, calibrati
         scene = _open(p, Path(tmp))
         try:
             return _read(scene, p, image=image, spacing=spacing, calibration=calibration, tracking=tracking,
-                         invalid_tracking=invalid_tracking, tmp=Path(tmp))
+                         invalid_tracking=invalid_tracking, tmp=Path(tmp), orientation_sensor=orientation_sensor)
         except DC2Error as e:
             renamed = scene.rename(e, Path(tmp))
             if renamed is e:
@@ -391,7 +428,8 @@ def _image_frames(scene: _Scene, seq: ET.Element, p: Path, tmp: Path):
     return frames, None if p2s is None else np.repeat(p2s[None], frames.shape[0], axis=0), ts
 
 
-def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, invalid_tracking, tmp: Path) -> Sweep:
+def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, invalid_tracking, tmp: Path,
+          orientation_sensor: str | None = None) -> Sweep:
     from .slicer_seq import TRACKING
 
     if tracking not in TRACKING:
@@ -498,6 +536,8 @@ def _read(scene: _Scene, p: Path, *, image, spacing, calibration, tracking, inva
     if placeholder:
         notes.append(placeholder)
     meta.update({"spacing_source": source, "spacing_placeholder": bool(placeholder)})
+    if orientation_sensor is not None:
+        meta["orientation_sensor"] = _sensor_readings(scene, p, seq, orientation_sensor, t, ts, keep)
     if notes:
         meta["note"] = "; ".join(notes)
     if warnings:

@@ -275,3 +275,64 @@ def test_a_fixed_transform_whose_file_is_missing_falls_back_to_the_mrml_matrix_a
     (tmp_path / "z" / "Data" / "ImageToProbe.h5").unlink()
     with pytest.raises(FileFormatError, match="matrixTransformToParent of 'ImageToProbe' is not an invertible"):
         read_sweep(singular, masks=None)
+
+
+def _rot(axis, deg):
+    a = np.radians(deg)
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+
+
+def with_orientation_sensor(mrml, *, mirror=False):
+    """``mrml``'s recording with an IMU on the probe too, as SlicerIGT records one that PLUS streams
+    over OpenIGTLink: an ``OrientationSensorToTracker`` transform node, its sequence at 40 Hz (the
+    images are at 20 Hz) in the same browser. Its readings: the sensor's earth frame from the
+    sensor, askew on the probe (``E R M^T``, with ``R`` the probe's orientation)."""
+    from test_slicer_scene import _probe_to_reference
+
+    mount, earth = _rot([0.2, 1.0, -0.3], 41.0), _rot([1.0, -0.4, 0.2], 63.0)
+    mats = []
+    for j in range(2 * T - 1):
+        m = np.eye(4)
+        m[:3, :3] = earth @ _probe_to_reference(j / 2)[:3, :3] @ mount.T
+        if mirror and j == 4:
+            m[:3, 2] *= -1
+        mats.append(m)
+    _transform_sequence(mrml.parent / "Data" / "OrientationSensorToTracker-Sequence.seq.mha", "OrientationSensorToTracker",
+                        mats, times=[0.025 * j for j in range(2 * T - 1)])
+    text = mrml.read_text()
+    text = text.replace("</MRML>", "\n".join([
+        '<LinearTransform id="vtkMRMLLinearTransformNode9" name="OrientationSensorToTracker"></LinearTransform>',
+        '<Sequence id="vtkMRMLSequenceNode9" name="OrientationSensorToTracker-Sequence" '
+        'attributes="DataNodeClassName:vtkMRMLLinearTransformNode" '
+        'references="storage:vtkMRMLLinearTransformSequenceStorageNode9;" indexType="numeric"></Sequence>',
+        '<LinearTransformSequenceStorage id="vtkMRMLLinearTransformSequenceStorageNode9" '
+        'fileName="Data/OrientationSensorToTracker-Sequence.seq.mha"></LinearTransformSequenceStorage>', "</MRML>"]))
+    text = text.replace('sequenceNodeRef1:vtkMRMLSequenceNode2;', 'sequenceNodeRef1:vtkMRMLSequenceNode2;'
+                        'dataNodeRef2:vtkMRMLLinearTransformNode9;sequenceNodeRef2:vtkMRMLSequenceNode9;')
+    mrml.write_text(text)
+    return mrml
+
+
+def test_an_orientation_sensor_recorded_in_the_scene_gives_the_sweep_angle(tmp_path):
+    from dc2core.pipeline import sensor_sweep_angle
+    from dc2core.report import sweep_angle_deg
+
+    mrml = with_orientation_sensor(write_scene(tmp_path / "s"))
+    for path in (mrml, bundle(tmp_path, mrml)):
+        s = read_sweep(path, masks=None, orientation_sensor="OrientationSensorToTracker")
+        np.testing.assert_allclose(s.poses, TRUTH, atol=1e-6)  # the image's tracking as before
+        angle, span, _ = sensor_sweep_angle(s)
+        assert span == (0, T - 1) and angle == pytest.approx(sweep_angle_deg(TRUTH), abs=1e-4)
+    s = read_sweep(mrml, masks=None, orientation_sensor="OrientationSensorToTracker-Sequence")  # its sequence's name
+    assert s.meta["orientation_sensor"]["ok"].all()
+    with pytest.raises(SweepError, match=r"'Recording' records no such transform \(it records: ProbeToReference, "
+                                         r"OrientationSensorToTracker\)"):
+        read_sweep(mrml, masks=None, orientation_sensor="GyroToTracker")
+    bad = with_orientation_sensor(write_scene(tmp_path / "m"), mirror=True)
+    with pytest.raises(SweepError, match="is not a rotation"):
+        read_sweep(bad, masks=None, orientation_sensor="OrientationSensorToTracker")
+    with pytest.raises(SweepError, match="no sequence browser plays the image sequence"):
+        read_sweep(write_scene(tmp_path / "n", browser=False), masks=None, tracking="optional",
+                   orientation_sensor="OrientationSensorToTracker")
