@@ -6,8 +6,8 @@ With the tilt's total given, the estimator's ordinary band (``python -m benchmar
 allows for a scale error that is gone, and overstates the drift by several times
 (docs/results.md, "An orientation sensor on the probe"). This fits a band for that case
 (:func:`dc2core.uncertainty.fit_known_angle_model`): on ``benchmarks.uncertainty``'s calibration
-sweeps (the same simulated sets and work folder, the bundled default's ``dc2 evaluate`` motion
-files), each estimate's tilt scaled to the sweep's true angle off by a Gaussian error of
+sweeps and 30 more of the same generator (``calibration-2``; the same simulated sets and work
+folder, the bundled default's ``dc2 evaluate`` motion files), each estimate's tilt scaled to the sweep's true angle off by a Gaussian error of
 ``--error`` degrees (std), as a stepper's dial or an orientation sensor would give it. It then
 checks the band on the test and one-probe sets: each sweep's estimate scaled to its true angle off
 by an independent draw of the same error (and of 0 and twice it, to show what a better or a worse
@@ -58,6 +58,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="benchmark-work/uncertainty", help="benchmarks.uncertainty's work folder")
     ap.add_argument("--patients", type=int, default=30)
     ap.add_argument("--error", type=float, default=2.0, help="the given angle's error (std, degrees) calibrated for")
+    ap.add_argument("--calibrate-on", nargs="+", default=["calibration", "calibration-2"],
+                    choices=["calibration", "calibration-2"],
+                    help="the generator's sets the band is fitted on (default both: 60 sweeps)")
     ap.add_argument("--install", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -68,14 +71,17 @@ def main(argv=None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     check_geometry(work, GEOMETRY)
-    data = {name: simulate(work, name, args.patients, GEOMETRY) for name in ("calibration", "test", "one-probe")}
+    names = list(dict.fromkeys([*args.calibrate_on, "test", "one-probe"]))
+    data = {name: simulate(work, name, args.patients, GEOMETRY) for name in names}
     mwork = model_work(work, BUNDLED)
     mwork.mkdir(parents=True, exist_ok=True)
     cases = {name: (evaluate(mwork, BUNDLED, data[name], name), cases_of(work, mwork, name))[1] for name in data}
-    seed = SETS["calibration"][0]
-    band = fit_known_angle_model(cases["calibration"], args.error, seed=seed,
-                                 calibrated_on=f"{args.patients} sweeps simulated by `python -m benchmarks.uncertainty` "
-                                               f"(simulate-dataset --seed {seed} {' '.join(GEOMETRY)}), each estimate's "
+    seed = SETS[args.calibrate_on[0]][0]
+    cal = [c for name in args.calibrate_on for c in cases[name]]
+    seeds = " and ".join(str(SETS[name][0]) for name in args.calibrate_on)
+    band = fit_known_angle_model(cal, args.error, seed=seed,
+                                 calibrated_on=f"{len(cal)} sweeps simulated by `python -m benchmarks.uncertainty` "
+                                               f"(simulate-dataset --seed {seeds} {' '.join(GEOMETRY)}), each estimate's "
                                                f"tilt scaled to its true angle off by N(0, {args.error:g} deg)")
     ordinary = select_band(load_drift_models(BUNDLED.with_name("dc2net_small_registered.uncertainty.json")),
                            cases["test"][0][3])
@@ -97,7 +103,8 @@ def main(argv=None) -> int:
         bands = merge_bands(load_drift_models(target), band)
         save_drift_models(bands, target)
         print(f"[known-angle band] installed into {target} ({len(bands)} bands)")
-    lines = [f"`python -m benchmarks.known_angle_band --work {args.work} --error {args.error:g}"
+    lines = [f"`python -m benchmarks.known_angle_band --work {args.work} --error {args.error:g} --calibrate-on "
+             f"{' '.join(args.calibrate_on)}"
              f"{' --install' if args.install else ''}` ({time.perf_counter() - t0:.0f} s with the sets simulated and "
              "evaluated)", "",
              "| set | angle error (std, deg) | sweeps | coverage | mean p90 (mm) | mean true drift (mm) | p90 / drift |",

@@ -41,6 +41,8 @@ SETS = {  # name -> (seed, extra simulate-dataset arguments)
     # --calibrate-on one-probe: the band calibrated on sweeps of the one-probe set's probe (other
     # patients), as a user calibrates it on their own tracked sweeps (`dc2 evaluate`)
     "one-probe-calibration": (7004, ["--one-probe"]),
+    # benchmarks.known_angle_band: more sweeps of the generator for the band of a sweep whose angle is given
+    "calibration-2": (7005, []),
 }
 #: --calibrate-on choice -> the set the band is fitted on
 CALIBRATION_SETS = {"generator": "calibration", "one-probe": "one-probe-calibration"}

@@ -394,7 +394,6 @@ def reconstruct(sweep_or_path, options: Options | None = None, *, masks="auto", 
         :class:`Reconstruction`; with tracking in the input, ``report["metrics_vs_tracking"]``
         holds the paper's metrics (:func:`dc2core.evaluation.evaluate_sweep`).
     """
-    from .errors import DC2Error
     from .estimators import load_estimator
 
     pre = _options(options, overrides)

@@ -538,7 +538,8 @@ def find_drift_model(estimator, estimate=None, spacing=None, *, sweep_angle_give
     estimate, so the band is that member's. With the sweep's pixel ``spacing``: of a file with
     bands for several frame geometries, the one for that pixel size (:func:`select_band`). With
     ``sweep_angle_given`` (the sweep's angle was given): a band calibrated so (:func:`angle_given`)
-    where the file holds one, else the ordinary band (the caller says that it overstates)."""
+    where the file holds one for the sweep's pixel size, else the ordinary band (the caller says
+    that it overstates)."""
     members = (getattr(estimate, "details", None) or {}).get("members") if estimate is not None else None
     if getattr(estimator, "kind", None) == "blend" and members and len(members) == len(estimator.members):
         used = [m for m, d in zip(estimator.members, members) if d.get("used")]
@@ -555,5 +556,7 @@ def find_drift_model(estimator, estimate=None, spacing=None, *, sweep_angle_give
     if not side.is_file():
         return None
     bands = load_drift_models(side)
-    band = select_band(bands, spacing, sweep_angle_given=sweep_angle_given) if sweep_angle_given else None
-    return band if band is not None else select_band(bands, spacing)
+    band = select_band(bands, spacing, sweep_angle_given=True) if sweep_angle_given else None
+    if band is not None and (spacing is None or band.geometry_warning(spacing) is None):
+        return band
+    return select_band(bands, spacing)  # (a band for a given angle calibrated on other pixels is not used)

@@ -390,3 +390,16 @@ def test_a_band_for_sweeps_whose_angle_is_given(tmp_path):
     back = load_drift_models(tmp_path / "m.uncertainty.json")
     assert not angle_given(select_band(back, SPACING)) and angle_given(select_band(back, SPACING, sweep_angle_given=True))
     assert select_band([ordinary], SPACING, sweep_angle_given=True) is None  # none of that kind
+
+
+def test_the_bundled_default_has_a_band_for_a_given_angle_at_its_training_size():
+    from dc2core.estimators import load_estimator
+    from dc2core.uncertainty import angle_given
+
+    est = load_estimator(None)
+    given = find_drift_model(est, spacing=(0.4, 0.4), sweep_angle_given=True)
+    assert angle_given(given) and given.n_sweeps >= 30 and given.geometry_warning((0.4, 0.4)) is None
+    assert not angle_given(find_drift_model(est, spacing=(0.4, 0.4)))
+    # at 480 x 640 pixels no band for a given angle was calibrated: the ordinary band of that size
+    fine = find_drift_model(est, spacing=(0.2, 0.2), sweep_angle_given=True)
+    assert not angle_given(fine) and fine.geometry_warning((0.2, 0.2)) is None
