@@ -5,10 +5,11 @@
 Simulates sweeps of patients the bundled model never saw (``dc2 simulate-dataset``, the bundled
 model's generator settings, another seed), and writes each one again as a PLUS recording that also
 carries an IMU's readings, ``Seq_FrameNNNN_OrientationSensorToTrackerTransform``, as PLUS records
-PhidgetSpatial's: the sensor's own earth frame from the sensor, ``E R_image(t) M^T Err(t)``, with a
-random mount ``M`` and earth frame ``E`` per sweep (nobody calibrated the sensor to the image) and
-an error ``Err(t)``: none, or a gyroscope bias (a rotation about a random axis growing at B deg/s
-from the first frame) with white noise of S deg per reading. Each file is then reconstructed as a
+PhidgetSpatial's (:mod:`dc2core.simulate.imu`, as ``dc2 simulate --orientation-sensor`` writes
+them): the sensor's own earth frame from the sensor, ``E R_image(t) M^T Err(t)``, with a random
+mount ``M`` and earth frame ``E`` per sweep (nobody calibrated the sensor to the image) and an error
+``Err(t)``: none, or a gyroscope bias (a rotation about a random axis growing at B deg/s from the
+first frame) with white noise of S deg per reading. Each file is then reconstructed as a
 user runs it, ``dc2 reconstruct FILE --out DIR [--orientation-sensor OrientationSensorToTracker]``
 (a process; the default model; ``--no-segmentation``, which leaves the trajectory as it is), and
 the drift rate is read from its report.json (``metrics_vs_tracking``: the file's own tracking,
@@ -32,37 +33,17 @@ LEVELS = (("no sensor (images only)", None, None), ("IMU, exact", 0.0, 0.0),
           ("IMU, bias 1 deg/s, noise 0.5 deg", 1.0, 0.5))
 
 
-def _rot(axis, deg):
-    a = np.radians(deg)
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
-
-
-def _random_rotation(rng):
-    return _rot(rng.normal(size=3), rng.uniform(0, 180))
-
-
 def sensor_readings(poses, times, bias_deg_s, noise_deg, rng) -> np.ndarray:
-    """(T, 4, 4) IMU readings for frame_to_world ``poses`` at ``times`` (module docstring)."""
-    mount, earth, axis = _random_rotation(rng), _random_rotation(rng), rng.normal(size=3)
-    out = np.tile(np.eye(4), (len(poses), 1, 1))
-    for k, (pose, t) in enumerate(zip(poses, times)):
-        err = _rot(axis, bias_deg_s * (t - times[0])) @ _rot(rng.normal(size=3), abs(rng.normal(0, noise_deg)))
-        out[k, :3, :3] = earth @ pose[:3, :3] @ mount.T @ err
-    return out
+    """(T, 4, 4) IMU readings for frame_to_world ``poses`` at ``times`` (:mod:`dc2core.simulate.imu`)."""
+    from dc2core.simulate.imu import orientation_readings
+
+    return orientation_readings(poses, times, bias_deg_s=bias_deg_s, noise_deg=noise_deg, rng=rng)
 
 
 def write_with_sensor(sweep, path: Path, readings) -> Path:
-    from dc2core.io import metafile
-    from dc2core.io.plus_writer import plus_fields
+    from dc2core.io import write_plus_metafile
 
-    fields, data = plus_fields(sweep, sweep.frames, compress=True)
-    for k, m in enumerate(readings):
-        fields[f"Seq_Frame{k:04d}_{NAME}Transform"] = " ".join(repr(float(v)) for v in m.ravel())
-        fields[f"Seq_Frame{k:04d}_{NAME}TransformStatus"] = "OK"
-    metafile.write_metafile(path, fields, data)
-    return path
+    return write_plus_metafile(sweep, path, overwrite=True, transforms={NAME: readings})
 
 
 def dc2(*args) -> float:

@@ -1,7 +1,7 @@
 """``dc2 simulate``: one simulated tracked transrectal sweep with prostate masks."""
 from __future__ import annotations
 
-from ..options import NONNEG_INT, POS_INT
+from ..options import NONNEG_FLOAT, NONNEG_INT, POS_INT
 
 
 def add_family_arguments(parser) -> None:
@@ -65,6 +65,14 @@ def configure(parser):
                         help="start from the default (C9-5-like) settings instead of drawing them")
     add_family_arguments(parser)
     add_appearance_arguments(parser)
+    parser.add_argument("--orientation-sensor", action="store_true",
+                        help="the probe carries an IMU: write its readings per frame as PLUS records them, "
+                             "OrientationSensorToTrackerTransform (a random mount on the probe; for dc2 reconstruct "
+                             "--orientation-sensor OrientationSensorToTracker)")
+    parser.add_argument("--sensor-bias", type=NONNEG_FLOAT, default=0.0, metavar="DEG_PER_S",
+                        help="with --orientation-sensor: its gyroscope bias, deg/s (default 0: exact)")
+    parser.add_argument("--sensor-noise", type=NONNEG_FLOAT, default=0.0, metavar="DEG",
+                        help="with --orientation-sensor: its white noise per reading, deg (default 0)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     add_progress_argument(parser)
 
@@ -72,12 +80,16 @@ def configure(parser):
 def run(args) -> int:
     from pathlib import Path
 
+    import numpy as np
+
     from ..errors import DC2Error
     from ..io.outputs import check_new_path
     from ..io.plus_writer import mask_path
     from ..progress import Progress
 
     out = Path(args.out)
+    if (args.sensor_bias or args.sensor_noise) and not args.orientation_sensor:
+        raise DC2Error("--sensor-bias and --sensor-noise describe the --orientation-sensor: give it too")
     if not out.name.lower().endswith(".mha"):
         raise DC2Error("--out must name a .igs.mha file", path=out)
     if args.frames < 1:
@@ -125,7 +137,16 @@ def run(args) -> int:
     prog.close()
     if not out.name.lower().endswith(".igs.mha"):
         raise DC2Error("--out must end in .igs.mha", path=out)
-    write_case(sweep, out.parent if str(out.parent) else Path("."), name, overwrite=args.overwrite)
+    transforms = None
+    if args.orientation_sensor:
+        from ..simulate.imu import NAME as SENSOR, orientation_readings
+
+        times = sweep.timestamps if sweep.timestamps is not None else np.arange(sweep.n_frames, dtype=float)
+        transforms = {SENSOR: orientation_readings(sweep.poses, times, bias_deg_s=args.sensor_bias,
+                                                   noise_deg=args.sensor_noise, rng=args.seed)}
+        sweep.meta["imu"] = {"transform": SENSOR, "bias_deg_s": args.sensor_bias, "noise_deg": args.sensor_noise}
+    write_case(sweep, out.parent if str(out.parent) else Path("."), name, overwrite=args.overwrite,
+               transforms=transforms)
     look_note = f", appearance {look}" if look else ""
     print(f"{out}: {sweep.n_frames} frames {sweep.shape[0]}x{sweep.shape[1]}, spacing {sweep.spacing[0]:.4f} mm, "
           f"prostate {sweep.meta['prostate_cc']:.1f} cc ({sweep.meta['patient_id']}){look_note}")

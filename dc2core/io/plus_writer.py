@@ -26,11 +26,12 @@ def _fmt(x: float) -> str:
     return repr(float(x))  # shortest round-trip representation
 
 
-def frame_records(sweep: Sweep, n_frames: int, *, image_status: str) -> list[dict[str, str]]:
+def frame_records(sweep: Sweep, n_frames: int, *, image_status: str, transforms=None) -> list[dict[str, str]]:
     """Per-frame fields (name -> value) for ``n_frames`` frames with the geometry of ``sweep``.
 
     ``image_status`` is the name of the image status field: ``ImageStatus`` (metafile) or
-    ``Status`` (PLUS's NRRD)."""
+    ``Status`` (PLUS's NRRD). ``transforms``: further per-frame transforms, ``{name: (T, 4, 4)}``
+    (e.g. ``OrientationSensorToTracker``: written as ``<name>Transform``, status OK)."""
     scaled = None if sweep.poses is None else sweep.pixel_to_world()
     out = []
     for k in range(n_frames):
@@ -38,6 +39,9 @@ def frame_records(sweep: Sweep, n_frames: int, *, image_status: str) -> list[dic
         if scaled is not None:
             rec["ImageToReferenceTransform"] = " ".join(_fmt(v) for v in scaled[k].ravel())
             rec["ImageToReferenceTransformStatus"] = "OK"
+        for name, mats in (transforms or {}).items():
+            rec[f"{name}Transform"] = " ".join(_fmt(v) for v in np.asarray(mats[k]).ravel())
+            rec[f"{name}TransformStatus"] = "OK"
         if sweep.timestamps is not None:
             rec["Timestamp"] = _fmt(sweep.timestamps[k])
         rec[image_status] = "OK"
@@ -45,7 +49,7 @@ def frame_records(sweep: Sweep, n_frames: int, *, image_status: str) -> list[dic
     return out
 
 
-def plus_fields(sweep: Sweep, frames: np.ndarray, *, compress: bool) -> tuple[dict[str, str], bytes]:
+def plus_fields(sweep: Sweep, frames: np.ndarray, *, compress: bool, transforms=None) -> tuple[dict[str, str], bytes]:
     """Metafile header fields and data bytes for ``frames`` (T, H, W) with the geometry of ``sweep``."""
     t, hgt, wid = frames.shape
     enc, data = metafile.encode_array(frames, compress=compress)
@@ -61,7 +65,7 @@ def plus_fields(sweep: Sweep, frames: np.ndarray, *, compress: bool) -> tuple[di
         "Kinds": "domain domain list", "Offset": "0 0 0", "TransformMatrix": "1 0 0 0 1 0 0 0 1",
         "UltrasoundImageOrientation": "MF", "UltrasoundImageType": "BRIGHTNESS",
     })
-    for k, rec in enumerate(frame_records(sweep, t, image_status="ImageStatus")):
+    for k, rec in enumerate(frame_records(sweep, t, image_status="ImageStatus", transforms=transforms)):
         for name, value in rec.items():
             fields[f"Seq_Frame{k:04d}_{name}"] = value
     return fields, data
@@ -116,7 +120,7 @@ def _write(sweep: Sweep, path: Path, *, overwrite: bool, write_masks: bool, put)
 
 
 def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = False, compress: bool = True,
-                        write_masks: bool = False) -> Path:
+                        write_masks: bool = False, transforms=None) -> Path:
     """Write ``sweep`` as a PLUS sequence metafile; atomic (temp file + rename).
 
     Args:
@@ -128,6 +132,8 @@ def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = Fal
         compress: zlib-compress the voxels (``CompressedData = True``).
         write_masks: also write ``sweep.masks`` (uint8) as ``NAME_mask.igs.mha`` beside, where
             ``read_sweep(masks="auto")`` finds it.
+        transforms: further per-frame transforms of the recording, ``{name: (T, 4, 4)}``, such as an
+            orientation sensor's ``OrientationSensorToTracker`` (not in the mask file).
 
     Returns:
         The written path.
@@ -140,8 +146,14 @@ def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = Fal
     if not p.name.lower().endswith(".mha"):
         raise FileFormatError("write_plus_metafile writes a single-file MetaImage: the name must end in .mha", path=p)
 
+    for name, mats in (transforms or {}).items():
+        if np.shape(mats) != (sweep.n_frames, 4, 4) or not np.isfinite(mats).all():
+            raise FileFormatError(f"transform {name}: expected ({sweep.n_frames}, 4, 4) finite matrices, got shape "
+                                  f"{np.shape(mats)}", path=p)
+
     def put(tmp, s, frames):
-        metafile.write_metafile(tmp, *plus_fields(s, frames, compress=compress))
+        extra = transforms if frames is sweep.frames else None  # the recording's, not the mask file's
+        metafile.write_metafile(tmp, *plus_fields(s, frames, compress=compress, transforms=extra))
 
     return _write(sweep, p, overwrite=overwrite, write_masks=write_masks, put=put)
 

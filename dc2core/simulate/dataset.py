@@ -100,13 +100,14 @@ def _case_done(out: Path, name: str) -> dict | None:
         return None
 
 
-def write_case(sweep, out: Path, name: str, *, overwrite: bool = True) -> dict:
-    """Write ``NAME.igs.mha``, ``NAME_mask.igs.mha`` and (last) ``NAME.json``; return the sidecar."""
+def write_case(sweep, out: Path, name: str, *, overwrite: bool = True, transforms=None) -> dict:
+    """Write ``NAME.igs.mha``, ``NAME_mask.igs.mha`` and (last) ``NAME.json``; return the sidecar.
+    ``transforms``: further per-frame transforms of the recording (:func:`~dc2core.io.write_plus_metafile`)."""
     from ..io import write_plus_metafile
     from ..io.outputs import atomic_file
 
     path = out / f"{name}.igs.mha"
-    write_plus_metafile(sweep, path, overwrite=overwrite, write_masks=True)
+    write_plus_metafile(sweep, path, overwrite=overwrite, write_masks=True, transforms=transforms)
     side = {k: v for k, v in sweep.meta.items() if k not in ("envelope", "beam")}
     side.update(case=name, frames=sweep.n_frames, spacing_mm=list(sweep.spacing), height=sweep.shape[0],
                 width=sweep.shape[1], path=path.name, mask_path=f"{name}_mask.igs.mha")

@@ -121,3 +121,19 @@ def test_a_batch_rows_known_angle_wins_over_the_runs_sensor():
     o = case_options(Options(orientation_sensor=NAME), {"sweep_angle_deg": 31.0})
     assert o.sweep_angle_deg == 31.0 and o.orientation_sensor is None
     assert case_options(Options(orientation_sensor=NAME), {"sweep_angle_deg": None}).orientation_sensor == NAME
+
+
+def test_dc2_simulate_writes_an_orientation_sensor(tmp_path, capsys):
+    out = tmp_path / "c.igs.mha"
+    assert main(["simulate", "--out", str(out), "--seed", "2", "--frames", "12", "--height", "60", "--width", "80",
+                 "--orientation-sensor", "--progress-format", "none"]) == 0
+    s = read_sweep(out, masks=None, orientation_sensor=NAME)
+    angle, span, _ = sensor_sweep_angle(s)
+    assert angle == pytest.approx(sweep_angle_deg(s.poses), abs=1e-4) and span == (0, 11)
+    assert NAME not in (tmp_path / "c_mask.igs.mha").read_bytes()[:20000].decode("latin-1")  # the recording's only
+    assert json.loads((tmp_path / "c.json").read_text())["imu"] == {"transform": NAME, "bias_deg_s": 0.0,
+                                                                      "noise_deg": 0.0}
+    capsys.readouterr()
+    assert main(["simulate", "--out", str(tmp_path / "d.igs.mha"), "--sensor-bias", "0.1", "--frames", "4",
+                 "--progress-format", "none"]) == 2
+    assert "give it too" in capsys.readouterr().err and not (tmp_path / "d.igs.mha").exists()
