@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.cross_probe import dc2  # `dc2 ARGS` as a process; its wall time
 
 NAME = "OrientationSensorToTracker"
 #: (label, gyroscope bias deg/s, white noise deg per reading); None: no sensor
@@ -44,15 +44,6 @@ def write_with_sensor(sweep, path: Path, readings) -> Path:
     from dc2core.io import write_plus_metafile
 
     return write_plus_metafile(sweep, path, overwrite=True, transforms={NAME: readings})
-
-
-def dc2(*args) -> float:
-    t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "dc2core", *map(str, args), "--progress-format", "none"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"dc2 {' '.join(map(str, args))} failed:\n{r.stderr[-3000:]}")
-    return time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
