@@ -15,16 +15,10 @@ from dc2core.io import read_sweep
 from dc2core.pipeline import sensor_sweep_angle
 from dc2core.report import sweep_angle_deg
 from dc2core.simulate.case import simulate_sweep
+from dc2core.simulate.imu import rotation_about
 from mhafactory import make_mha, mat_str, plus_fields
 
 NAME = "OrientationSensorToTracker"
-
-
-def _rot(axis, deg):
-    a = np.radians(deg)
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +30,8 @@ def write_with_sensor(path, s, *, status=None, mirror=False):
     """The sweep as a PLUS recording with its tracking (ImageToReference) and an IMU whose readings are
     its own earth frame E from the sensor: ``E R_image(t) M^T``, M an arbitrary mount (the sensor
     sits askew on the probe, nobody calibrated it)."""
-    mount = _rot([0.3, -1.0, 0.4], 37.0)
-    earth = _rot([1.0, 0.2, -0.5], 71.0)
+    mount = rotation_about([0.3, -1.0, 0.4], 37.0)
+    earth = rotation_about([1.0, 0.2, -0.5], 71.0)
     fields = plus_fields(s.poses, s.spacing)
     for k, (ff, pose) in enumerate(zip(fields, s.poses)):
         m = np.eye(4)

@@ -15,6 +15,7 @@ import pytest
 from dc2core.cli import main
 from dc2core.errors import FileFormatError, SweepError
 from dc2core.io import read_sweep
+from dc2core.simulate.imu import rotation_about
 from test_slicer_scene import CAL, F, PROBE, SP, T, TRUTH, _frames, _image_sequence, _slicer_transform_file, \
     _transform_sequence
 
@@ -277,13 +278,6 @@ def test_a_fixed_transform_whose_file_is_missing_falls_back_to_the_mrml_matrix_a
         read_sweep(singular, masks=None)
 
 
-def _rot(axis, deg):
-    a = np.radians(deg)
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
-
-
 def with_orientation_sensor(mrml, *, mirror=False):
     """``mrml``'s recording with an IMU on the probe too, as SlicerIGT records one that PLUS streams
     over OpenIGTLink: an ``OrientationSensorToTracker`` transform node, its sequence at 40 Hz (the
@@ -291,7 +285,7 @@ def with_orientation_sensor(mrml, *, mirror=False):
     sensor, askew on the probe (``E R M^T``, with ``R`` the probe's orientation)."""
     from test_slicer_scene import _probe_to_reference
 
-    mount, earth = _rot([0.2, 1.0, -0.3], 41.0), _rot([1.0, -0.4, 0.2], 63.0)
+    mount, earth = rotation_about([0.2, 1.0, -0.3], 41.0), rotation_about([1.0, -0.4, 0.2], 63.0)
     mats = []
     for j in range(2 * T - 1):
         m = np.eye(4)
