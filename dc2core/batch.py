@@ -78,8 +78,9 @@ def _is_dicom(f: Path) -> bool:
 
 
 def _dicom_series(folder: Path, *, walking: bool = False) -> bool:
-    """A folder :func:`dc2core.read_sweep` reads as a DICOM series (DICOM files, no frame images).
-    ``walking`` (``--recursive``): not one that holds multi-frame files, whose loops are its cases."""
+    """A folder :func:`dc2core.read_sweep` reads as a DICOM series (DICOM files, no frame images, no
+    other sweep files). ``walking`` (``--recursive``, and the source folder itself): not one that holds
+    multi-frame files, whose loops are its cases, or subfolders, which are searched."""
     from .errors import FileFormatError
     from .io.read import detect_format
 
@@ -88,10 +89,16 @@ def _dicom_series(folder: Path, *, walking: bool = False) -> bool:
             return False
     except (FileFormatError, OSError):
         return False
-    if walking:
+    from .io.dicom import DICOM_SUFFIXES
+
+    others = tuple(s for s in _suffixes() if s not in DICOM_SUFFIXES)
+    if any(f.is_file() and not f.name.startswith(".") and f.name.lower().endswith(others) for f in folder.iterdir()):
+        return False  # other sweeps beside a DICOM still or report: a folder of cases, not a series
+    if walking:  # not one that holds cine loops, or folders (a patient's still beside its studies)
         from .io.dicom import dicom_files, image_frames
 
-        return not any(image_frames(f) > 1 for f in dicom_files(folder))
+        return not any(f.is_dir() and not f.name.startswith(".") for f in folder.iterdir()) and not any(
+            image_frames(f) > 1 for f in dicom_files(folder))
     return True
 
 
@@ -130,11 +137,13 @@ def _find_dicomdir(folder: Path) -> Path | None:
     return f if f is not None and is_dicomdir(f) else None  # a file merely named so: listed as the rest
 
 
-def _dicomdir_cases(dicomdir: Path, prefix: str = "") -> list[dict]:
+def _dicomdir_cases(dicomdir: Path, prefix: str = "", *, walking: bool = False) -> list[dict]:
+    """The cine loops a DICOMDIR lists; none is refused, except ``walking`` (``--recursive``: an
+    export of another modality below the source, an MRI's CD, gives no case)."""
     from .io.dicom import dicomdir_loops
 
     cases = [_case(prefix + name, f) for name, f in dicomdir_loops(dicomdir)]
-    if not cases:
+    if not cases and not walking:
         raise DC2Error("its DICOMDIR lists no ultrasound cine loop (US Multi-frame image)", path=dicomdir)
     return cases
 
@@ -171,9 +180,9 @@ def _folder_cases(src: Path, prefix: str = "", *, walk_into=None) -> list[dict]:
                     low == "transfs" and (src / "frames").is_dir()):
                 # a scene's Data/ is the scene's; TUS-REC's transfs/SUB/SCAN.h5 are the poses of frames/SUB/SCAN.h5
                 cases.extend(walk_into(f))
-    if any(n > 1 for n in frames.values()):
-        # a scanner's export folder: its cine loops beside stills (single frames), reports and the like,
-        # which are no sweeps (as a DICOMDIR's loops are its cases)
+    if any(n > 1 for n in frames.values()) or len(frames) < len(cases):
+        # a scanner's export folder: its cine loops (or other sweeps) beside stills (single frames), reports
+        # and the like, which are no sweeps (as a DICOMDIR's loops are its cases)
         cases = [c for c in cases if frames.get(Path(c["input"]), 2) > 1]
     return cases
 
@@ -194,11 +203,17 @@ def _is_dc2_output(folder: Path) -> bool:
     return False
 
 
+#: Folders an operating system keeps on a drive (a USB stick's root): unreadable to its user (Linux's
+#: ``lost+found``, Windows' ``System Volume Information``) or holding deleted files (the recycle bins).
+_SYSTEM_FOLDERS = {"lost+found", "system volume information", "$recycle.bin", "recycler", "recycled"}
+
+
 def _walk_cases(src: Path, exclude=()) -> list[dict]:
     """``--recursive``: the cases of ``src`` and of every folder below it, each named by its path
     below ``src`` with ``__`` between the parts (``P01/sweep2.mha`` -> ``P01__sweep2``). A folder that
     is a case (a saved scene, a DICOM series) or a CD export (a ``DICOMDIR``: its loops) is not
-    walked further; neither are hidden folders, links to folders already walked, a scene's
+    walked further (one that lists no cine loop gives no case); neither are hidden folders, an
+    operating system's (:data:`_SYSTEM_FOLDERS`), links to folders already walked, a scene's
     ``Data/``, TUS-REC's ``transfs/`` beside ``frames/`` (the poses of the scans there), ``exclude``
     (the batch's OUT) and DC2's own output folders."""
     seen = {src.resolve()}
@@ -206,14 +221,15 @@ def _walk_cases(src: Path, exclude=()) -> list[dict]:
 
     def walk(folder: Path) -> list[dict]:
         real = folder.resolve()
-        if real in seen or real in skip or _is_dc2_output(folder):
+        if real in seen or real in skip or folder.name.lower() in _SYSTEM_FOLDERS or _is_dc2_output(folder):
             return []
         seen.add(real)
-        prefix = "__".join(re.sub(r"[^A-Za-z0-9_.-]", "_", part) for part in folder.relative_to(src).parts) + "__"
+        # letters of any script kept: patients' folders named in Chinese, Cyrillic, ... must not all become '__'
+        prefix = "__".join(re.sub(r"[^\w.-]", "_", part) for part in folder.relative_to(src).parts) + "__"
         try:
             dicomdir = _find_dicomdir(folder)
             if dicomdir is not None:
-                return _dicomdir_cases(dicomdir, prefix)
+                return _dicomdir_cases(dicomdir, prefix, walking=True)
             return _folder_cases(folder, prefix, walk_into=walk)
         except PermissionError as e:
             raise DC2Error(f"cannot list this folder below {src} ({e.strerror})", path=folder) from e
@@ -244,6 +260,8 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
         _find_dicomdir(src) if src.is_dir() else None)
     if dicomdir is not None:  # a CD / PACS export: its index names the cine loops (DICOM/PA../ST../SE../IM..)
         cases = _dicomdir_cases(dicomdir)
+    elif src.is_dir() and _dicom_series(src, walking=True):  # the folder is itself a series, one case
+        cases = [_case(_case_name(src.resolve()), src)]
     elif src.is_dir():
         cases = _walk_cases(src, exclude) if recursive else _folder_cases(src)
     else:
@@ -387,6 +405,9 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
     from .progress import Progress
 
     out = Path(out_dir)
+    if options is not None and options.orientation_sensor is not None and options.sweep_angle_deg is not None:
+        raise DC2Error("give the sweep angle (--sweep-angle) or an orientation sensor to read it from "
+                       "(--orientation-sensor), not both (a manifest's sweep_angle_deg column gives a case's own)")
     cases = list_cases(source, recursive=recursive, exclude=(out,))
     _check_manifest_target(out / "manifest.csv")
     out.mkdir(parents=True, exist_ok=True)

@@ -193,3 +193,15 @@ def test_list_cases_recursive_names_must_stay_unique(tmp_path):
         (tmp_path / rel).write_bytes(b"x")
     with pytest.raises(DC2Error, match=r"case names are not unique: \['a__b'\]"):
         list_cases(tmp_path, recursive=True)
+
+
+def test_list_cases_recursive_keeps_letters_of_any_script_and_skips_system_folders(tmp_path):
+    """Patients' folders named in another script are not all reduced to '__' (then refused as
+    duplicates); a drive's lost+found, System Volume Information and recycle bins (deleted sweeps)
+    are not searched."""
+    for rel in ["张三/sweep.igs.mha", "李四/sweep.igs.mha", "Müller/visit 1/a.igs.mha",
+                "$RECYCLE.BIN/S-1-5-21/$R1.igs.mha", "lost+found/#1234.mha", "System Volume Information/x.mha"]:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"x")
+    names = [c["case"] for c in list_cases(tmp_path, recursive=True)]
+    assert names == ["Müller__visit_1__a", "张三__sweep", "李四__sweep"], names

@@ -564,3 +564,41 @@ def test_batch_recursive_on_a_scanner_export_without_dicomdir(tmp_path, sweep, c
     r = json.loads((out / "PAT00001__STU00001__SER00001__IMG00001" / "report.json").read_text())
     assert r["frames"] == sweep.n_frames and r["input_format"] == "dicom"
     assert json.loads((out / "PAT00001__STU00001__SER00002" / "report.json").read_text())["frames"] == 6
+
+
+def test_batch_recursive_does_not_take_a_folder_of_sweeps_with_a_still_for_a_series(tmp_path, sweep):
+    """A visit's folder that holds a sweep beside a DICOM still (a screenshot) is not a single-frame
+    series: its sweep is the case, the still is not; a patient's still beside its study folders does
+    not hide them; a source folder that is itself a series is one case, not one per frame; an MRI's
+    CD export (a DICOMDIR without cine loops) below the source gives no case instead of refusing all."""
+    from pydicom.fileset import FileSet
+
+    from dc2core.batch import list_cases
+    from dc2core.io import write_plus_metafile
+
+    visit = tmp_path / "src" / "P01" / "visit1"
+    visit.mkdir(parents=True)
+    write_plus_metafile(sweep.with_(frames=sweep.frames[:4], poses=sweep.poses[:4], masks=None,
+                                    timestamps=None), visit / "sweep.igs.mha")
+    write_us_cine(visit / "screenshot.dcm", _screen(sweep.frames[:1]), regions=[_region_of(sweep)],
+                  number_of_frames=False)
+    write_us_cine(tmp_path / "src" / "P01" / "IM0009", _screen(sweep.frames[:1]), regions=[_region_of(sweep)],
+                  number_of_frames=False)
+    mri = write_us_cine(tmp_path / "staged.dcm", _screen(sweep.frames[:1]), regions=[_region_of(sweep)],
+                        number_of_frames=False)
+    fs = FileSet()
+    ds = pydicom.dcmread(str(mri))
+    ds.PatientID, ds.StudyDate, ds.StudyTime, ds.StudyID, ds.SeriesNumber, ds.InstanceNumber = (
+        "DC2", "20261225", "090000", "1", 1, 1)
+    ds.SOPClassUID = ds.file_meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.4"  # MR Image Storage
+    ds.Modality = "MR"
+    fs.add(ds)
+    fs.write(tmp_path / "src" / "P01" / "mri_cd")
+    assert [(c["case"], c["input"]) for c in list_cases(tmp_path / "src", recursive=True)] == [
+        ("P01__visit1__sweep", str(visit / "sweep.igs.mha"))]
+    series = tmp_path / "SER00002"
+    write_us_series(series, _screen(sweep.frames[:5]), regions=[_region_of(sweep)],
+                    names=[f"IMG{k:05d}" for k in range(5)])
+    for recursive in (False, True):
+        assert [(c["case"], c["input"]) for c in list_cases(series, recursive=recursive)] == [
+            ("SER00002", str(series))]

@@ -108,9 +108,17 @@ def test_inspect_shows_the_sensors_angle(tmp_path, sweep, capsys):
     assert f"sensor        {NAME}Transform: sweep angle" in capsys.readouterr().out
 
 
-def test_a_batch_rows_known_angle_wins_over_the_runs_sensor():
-    from dc2core.batch import case_options
+def test_a_batch_rows_known_angle_wins_over_the_runs_sensor(tmp_path):
+    from dc2core.batch import case_options, run_batch
+    from dc2core.errors import DC2Error
     from dc2core.options import Options
+
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "a.igs.mha").write_bytes(b"x")
+    with pytest.raises(DC2Error, match="not both"):  # refused before any work, not once per case
+        run_batch(tmp_path / "in", tmp_path / "out", progress_format="none",
+                  options=Options(orientation_sensor=NAME, sweep_angle_deg=20.0))
+    assert not (tmp_path / "out").exists()
 
     o = case_options(Options(orientation_sensor=NAME), {"sweep_angle_deg": 31.0})
     assert o.sweep_angle_deg == 31.0 and o.orientation_sensor is None
