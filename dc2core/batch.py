@@ -183,8 +183,28 @@ def _folder_cases(src: Path, prefix: str = "", *, walk_into=None) -> list[dict]:
     if any(n > 1 for n in frames.values()) or len(frames) < len(cases):
         # a scanner's export folder: its cine loops (or other sweeps) beside stills (single frames), reports
         # and the like, which are no sweeps (as a DICOMDIR's loops are its cases)
-        cases = [c for c in cases if frames.get(Path(c["input"]), 2) > 1]
+        # (a file that cannot be read stays a case: its row in the manifest says why, nothing vanishes)
+        cases = [c for c in cases if frames.get(Path(c["input"]), 2) > 1 or frames[Path(c["input"])] < 0]
     return cases
+
+
+#: Longest case name, bytes: OUT/<case> is staged as ``.<case>.partial-XXXXXXXX`` and a file name may
+#: hold 255 bytes; a name from a deep PACS path of UIDs can be longer.
+MAX_CASE_NAME = 150
+
+
+def _fit_name(name: str, limit: int = MAX_CASE_NAME) -> str:
+    """``name``, or where it is longer than ``limit`` bytes its head and tail around a hash of the
+    whole (deterministic, so a rerun finds its finished case)."""
+    if len(name.encode()) <= limit:
+        return name
+    import hashlib
+
+    h = hashlib.sha1(name.encode()).hexdigest()[:10]
+    head, tail = name[:70], name[-70:]
+    while len(f"{head}~{h}~{tail}".encode()) > limit:
+        head, tail = head[:-1], tail[1:]
+    return f"{head}~{h}~{tail}"
 
 
 def _is_dc2_output(folder: Path) -> bool:
@@ -289,6 +309,9 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
         raise DC2Error("holds no sweep files" + (" in it or in any folder below it" if recursive else ""), path=src)
     from .io.manifest import check_case_name
 
+    if src.is_dir():  # names made from file and folder names: none too long for a folder name under OUT
+        for c in cases:
+            c["case"] = _fit_name(c["case"])
     if not src.is_dir():  # a folder's names come from its file names (no hidden files: see above)
         for k, c in enumerate(cases):
             # it names the case's folder under OUT: nothing that leaves OUT or hides there

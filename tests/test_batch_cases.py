@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -205,3 +207,20 @@ def test_list_cases_recursive_keeps_letters_of_any_script_and_skips_system_folde
         (tmp_path / rel).write_bytes(b"x")
     names = [c["case"] for c in list_cases(tmp_path, recursive=True)]
     assert names == ["Müller__visit_1__a", "张三__sweep", "李四__sweep"], names
+
+
+def test_list_cases_recursive_shortens_names_from_deep_uid_paths(tmp_path):
+    """A PACS export's folders named by UID: the joined name would pass the 255-byte limit of a
+    folder name under OUT; it is shortened around a hash of the whole, the same on every run."""
+    from dc2core.batch import MAX_CASE_NAME
+
+    uid = "1.2.840.113619.2.55.3.2831164357.781.1412345678.{}"
+    rel = Path(uid.format(1)) / uid.format(2) / uid.format(3) / (uid.format(4) + ".igs.mha")
+    other = Path(uid.format(1)) / uid.format(2) / uid.format(5) / (uid.format(4) + ".igs.mha")
+    for r in (rel, other):
+        (tmp_path / r).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / r).write_bytes(b"x")
+    names = [c["case"] for c in list_cases(tmp_path, recursive=True)]
+    assert len(set(names)) == 2 and all(len(n.encode()) <= MAX_CASE_NAME for n in names), names
+    assert all(n.startswith("1.2.840.113619") and n.endswith(".4") for n in names)
+    assert names == [c["case"] for c in list_cases(tmp_path, recursive=True)]  # the same on a rerun

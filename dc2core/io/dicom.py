@@ -109,13 +109,16 @@ def dicom_files(folder: Path) -> list[Path]:
 
 def image_frames(path: Path) -> int:
     """How many frames a DICOM file's image holds (``NumberOfFrames``, 1 without it); 0 for a file that
-    holds no image (a report, a DICOMDIR) or that cannot be read as DICOM. Reads the header only."""
+    holds no image (a report, a DICOMDIR); -1 for one that cannot be read as DICOM (its reader will
+    say why). Reads the header only."""
     try:
         ds, _ = _read_header(Path(path))
     except FileFormatError:
+        return -1
+    if "DirectoryRecordSequence" in ds:
         return 0
-    if "Rows" not in ds or "DirectoryRecordSequence" in ds:
-        return 0
+    if "Rows" not in ds:  # a report or a presentation state names its SOP class; a broken file may name nothing
+        return 0 if str(getattr(ds, "SOPClassUID", "") or "") else -1
     try:
         return max(1, int(getattr(ds, "NumberOfFrames", 1) or 1))
     except (TypeError, ValueError):

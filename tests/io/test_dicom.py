@@ -602,3 +602,18 @@ def test_batch_recursive_does_not_take_a_folder_of_sweeps_with_a_still_for_a_ser
     for recursive in (False, True):
         assert [(c["case"], c["input"]) for c in list_cases(series, recursive=recursive)] == [
             ("SER00002", str(series))]
+
+
+def test_a_broken_dicom_file_beside_cine_loops_stays_a_case(tmp_path, sweep):
+    """Stills and reports beside cine loops are not cases, but a file that cannot be read as DICOM is
+    not dropped for that: it stays a case, whose manifest row says what is wrong with it."""
+    from dc2core.batch import list_cases
+
+    write_us_cine(tmp_path / "loop.dcm", _screen(sweep.frames[:4]), regions=[_region_of(sweep)])
+    write_us_cine(tmp_path / "still.dcm", _screen(sweep.frames[:1]), regions=[_region_of(sweep)],
+                  number_of_frames=False)
+    (tmp_path / "broken.dcm").write_bytes(b"\0" * 128 + b"DICM" + b"\x02\x00\x10\x00UI\xff\x00garbage")
+    assert image_frames(tmp_path / "broken.dcm") == -1
+    assert [c["case"] for c in list_cases(tmp_path)] == ["broken", "loop"]
+    with pytest.raises(FileFormatError, match="broken.dcm"):
+        read_sweep(tmp_path / "broken.dcm", masks=None)
