@@ -72,6 +72,7 @@ class SlicerDC2ParameterNode:
     voxelSize: Annotated[float, WithinRange(0.0, 10.0)] = 0.0  # output voxel mm; 0 = dc2's default
     stride: Annotated[int, WithinRange(1, 64)] = 1
     sweepAngle: Annotated[float, WithinRange(0.0, 179.9)] = 0.0  # the sweep's known whole rotation, deg; 0 = not known
+    orientationSensor: str = ""  # an IMU's transform the input recorded (OrientationSensorToTracker); "" = none
     device: Annotated[str, Choice(list(runner.DEVICES))] = "auto"
     useTracking: bool = False  # pass the sequence's tracking transforms to dc2 (evaluation / anchoring)
     command: str = "reconstruct"
@@ -298,17 +299,19 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
             masks = None if p.maskNode is None else nodes.input_frames(p.maskNode)[0]
         else:
             raise ValueError(_("Choose an input: a sequence browser, a volume, or a file."))
+        recon = p.command == "reconstruct"  # dc2 compound (the tests') takes no stride, no sweep angle
+        angle, sensor = nodes.given_angle(p.sweepAngle, p.orientationSensor, None if _given(p.inputFile) else p.inputNode,
+                                          slicer.modules.sequences.logic()) if recon else (None, None)
         workdir = Path(tempfile.mkdtemp(prefix="SlicerDC2-", dir=slicer.app.temporaryPath))
         if geometry is not None:
             exported = export.write_sweep_file(workdir, frames, spacing, poses_lps=geometry.poses_lps, masks=masks,
                                                name=re.sub(r"[^A-Za-z0-9_-]+", "_", name) or "sweep",
                                                image_affine=geometry.image_affine)
             input_path, pixel_spacing, calibration = exported.path, exported.pixel_spacing, exported.calibration
-        recon = p.command == "reconstruct"  # dc2 compound (the tests') takes no stride, no sweep angle
         options = runner.DC2Options(command=p.command, model=Path(p.modelFile) if _given(p.modelFile) else None,
                                     calibration=calibration, pixel_spacing=pixel_spacing,
                                     voxel_size=p.voxelSize or None, stride=p.stride if recon else None,
-                                    device=p.device, sweep_angle=(p.sweepAngle or None) if recon else None)
+                                    device=p.device, sweep_angle=angle, orientation_sensor=sensor)
         out_dir = workdir / "result"
         cmd = runner.build_command(input_path, out_dir, options, python=self.pythonExecutable())
         logging.info("SlicerDC2: running %s", subprocess.list2cmdline(cmd))

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.uncertainty import BUNDLED, GEOMETRY, SETS, check_geometry, evaluate, model_work, simulate
+from benchmarks.uncertainty import BUNDLED, SETS, check_geometry, evaluate, geometry_args, model_work, simulate
 
 
 def cases_of(work: Path, mwork: Path, name: str) -> list:
@@ -61,6 +61,9 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate-on", nargs="+", default=["calibration", "calibration-2"],
                     choices=["calibration", "calibration-2"],
                     help="the generator's sets the band is fitted on (default both: 60 sweeps)")
+    ap.add_argument("--frames", type=int, nargs=2, metavar=("MIN", "MAX"), help="frames per sweep (default 80 140)")
+    ap.add_argument("--height", type=int, help="frame height (default 240, the bundled DC2-Net's training size)")
+    ap.add_argument("--width", type=int, help="frame width (default 320)")
     ap.add_argument("--install", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -70,9 +73,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    check_geometry(work, GEOMETRY)
+    geometry = geometry_args(args.frames, args.height, args.width)
+    check_geometry(work, geometry)
     names = list(dict.fromkeys([*args.calibrate_on, "test", "one-probe"]))
-    data = {name: simulate(work, name, args.patients, GEOMETRY) for name in names}
+    data = {name: simulate(work, name, args.patients, geometry) for name in names}
     mwork = model_work(work, BUNDLED)
     mwork.mkdir(parents=True, exist_ok=True)
     cases = {name: (evaluate(mwork, BUNDLED, data[name], name), cases_of(work, mwork, name))[1] for name in data}
@@ -81,7 +85,7 @@ def main(argv=None) -> int:
     seeds = " and ".join(str(SETS[name][0]) for name in args.calibrate_on)
     band = fit_known_angle_model(cal, args.error, seed=seed,
                                  calibrated_on=f"{len(cal)} sweeps simulated by `python -m benchmarks.uncertainty` "
-                                               f"(simulate-dataset --seed {seeds} {' '.join(GEOMETRY)}), each estimate's "
+                                               f"(simulate-dataset --seed {seeds} {' '.join(geometry)}), each estimate's "
                                                f"tilt scaled to its true angle off by N(0, {args.error:g} deg)")
     ordinary = select_band(load_drift_models(BUNDLED.with_name("dc2net_small_registered.uncertainty.json")),
                            cases["test"][0][3])
@@ -104,7 +108,7 @@ def main(argv=None) -> int:
         save_drift_models(bands, target)
         print(f"[known-angle band] installed into {target} ({len(bands)} bands)")
     lines = [f"`python -m benchmarks.known_angle_band --work {args.work} --error {args.error:g} --calibrate-on "
-             f"{' '.join(args.calibrate_on)}"
+             f"{' '.join(args.calibrate_on)} {' '.join(geometry)}"
              f"{' --install' if args.install else ''}` ({time.perf_counter() - t0:.0f} s with the sets simulated and "
              "evaluated)", "",
              "| set | angle error (std, deg) | sweeps | coverage | mean p90 (mm) | mean true drift (mm) | p90 / drift |",

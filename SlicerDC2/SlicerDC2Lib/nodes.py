@@ -186,6 +186,73 @@ def image_chain(node, browser=None, sequence=None, sequences_logic=None) -> Imag
     return ImageChain(np.stack(out), transforms, tuple(notes))
 
 
+def sensor_sweep_angle(browser, name: str, sequences_logic) -> float:
+    """The angle (deg) an orientation sensor on the probe turned from the image sequence's first to its
+    last frame, as ``browser`` recorded it: the transform sequence it plays whose proxy node is
+    ``name`` (with or without ``Transform``; or whose sequence is ``NAME-Sequence``), e.g. the
+    ``OrientationSensorToTracker`` PLUS streams over OpenIGTLink. The proxy's matrix to parent at the
+    first and the last frame's index value (the browser's selection is restored), ``angle(R_a^T R_b)``:
+    the same however the sensor is mounted, as ``dc2 reconstruct --orientation-sensor`` takes it.
+
+    Raises:
+        ValueError: not a sequence browser, no such transform, a reading that is not a rotation.
+    """
+    import vtk
+
+    key = name.strip()
+    key = key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+    if browser is None or not browser.IsA("vtkMRMLSequenceBrowserNode"):
+        raise ValueError(f"Orientation sensor {name!r}: choose the sequence browser that recorded it as the input "
+                         "(or a recording's file)")
+    seqs, names, sensor = vtk.vtkCollection(), [], None
+    browser.GetSynchronizedSequenceNodes(seqs, True)
+    for i in range(seqs.GetNumberOfItems()):
+        seq = seqs.GetItemAsObject(i)
+        proxy = browser.GetProxyNode(seq)
+        if proxy is None or not proxy.IsA("vtkMRMLLinearTransformNode"):
+            continue
+        names.append(proxy.GetName())
+        if {proxy.GetName(), seq.GetName()} & {key, key + "Transform", f"{key}-Sequence", f"{key}Transform-Sequence"}:
+            sensor = proxy
+    if sensor is None:
+        raise ValueError(f"orientation sensor {name!r}: the sequence browser {browser.GetName()!r} records no such "
+                         f"transform (it records: {', '.join(names) or 'none'})")
+    images = volume_sequence(browser)
+    saved, rots = browser.GetSelectedItemNumber(), []
+    try:
+        for k in (0, images.GetNumberOfDataNodes() - 1):
+            if not browser.SetSelectedItemByIndexValue(images.GetNthIndexValue(k)):
+                raise ValueError(f"frame {k} of {images.GetName()!r} is not an item of the browser {browser.GetName()!r}")
+            sequences_logic.UpdateProxyNodesFromSequences(browser)
+            m = vtk.vtkMatrix4x4()
+            sensor.GetMatrixTransformToParent(m)
+            u, sv, vt = np.linalg.svd(matrix_to_numpy(m)[:3, :3])
+            if sv.min() < 1e-6 * max(sv.max(), 1e-300) or np.linalg.det(u @ vt) < 0:
+                raise ValueError(f"{sensor.GetName()!r} at frame {k} is not a rotation: not an orientation sensor's "
+                                 "reading")
+            rots.append(u @ vt)
+    finally:
+        browser.SetSelectedItemNumber(saved)
+        sequences_logic.UpdateProxyNodesFromSequences(browser)
+    return float(np.degrees(np.arccos(np.clip((np.trace(rots[0].T @ rots[1]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def given_angle(sweep_angle: float, sensor: str, node, sequences_logic) -> tuple[float | None, str | None]:
+    """(the ``--sweep-angle``, the ``--orientation-sensor``) of the module's *Sweep angle* (0 = unknown)
+    and *Orientation sensor* ("" = none) fields: an input file's sensor is read by dc2 (``node``
+    None); a sequence browser's angle is read here (:func:`sensor_sweep_angle`).
+
+    Raises:
+        ValueError: both fields given, or the sensor's errors.
+    """
+    sensor = (sensor or "").strip() or None
+    if sensor is not None and sweep_angle:
+        raise ValueError("give the Sweep angle or the Orientation sensor to read it from, not both")
+    if sensor is None or node is None:
+        return (sweep_angle or None), sensor
+    return sensor_sweep_angle(node, sensor, sequences_logic), None
+
+
 def volume_sequence(browser):
     """The first image-volume sequence that ``browser`` plays (its primary or a synchronized one)."""
     import vtk

@@ -65,6 +65,8 @@ class DC2Options:
         stride: sliding-window stride, frames; ``None`` = dc2's default.
         sweep_angle: the sweep's whole rotation (deg), known from outside the images (a stepper's
             dial, an orientation sensor), ``--sweep-angle``; ``None`` = not known.
+        orientation_sensor: the transform name of an orientation sensor the input file recorded
+            (``OrientationSensorToTracker``), ``--orientation-sensor``; ``None`` = none.
         device: one of :data:`DEVICES`.
         segmentation: False passes ``--no-segmentation``.
         overwrite: pass ``--overwrite`` (replace an existing output folder).
@@ -79,6 +81,7 @@ class DC2Options:
     voxel_size: float | None = None
     stride: int | None = None
     sweep_angle: float | None = None
+    orientation_sensor: str | None = None
     device: str = "auto"
     segmentation: bool = True
     overwrite: bool = False
@@ -90,6 +93,8 @@ class DC2Options:
         # dc2's own rules (dc2core.options), so the module refuses exactly what `dc2` would.
         kw = {"device": self.device, "voxel_mm": self.voxel_size, "stride": self.stride,
               "pixel_spacing": self.pixel_spacing, "sweep_angle_deg": self.sweep_angle}
+        if self.orientation_sensor is not None and self.sweep_angle is not None:
+            raise ValueError("give the sweep angle or an orientation sensor to read it from, not both")
         try:
             dc2_options.Options(**{k: v for k, v in kw.items() if v is not None})
         except ValueError as e:
@@ -131,6 +136,8 @@ def option_flags(options: DC2Options) -> list[str]:
         cmd += [_flag("stride"), str(int(options.stride))]
     if options.sweep_angle is not None:
         cmd += [_flag("sweep_angle_deg"), repr(float(options.sweep_angle))]
+    if options.orientation_sensor is not None:
+        cmd += [_flag("orientation_sensor"), str(options.orientation_sensor)]
     cmd += [_flag("device"), options.device]  # explicit, so a log shows where the network ran
     if not options.segmentation:
         cmd.append("--no-segmentation")

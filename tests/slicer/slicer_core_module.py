@@ -131,7 +131,7 @@ class SlicerDC2LogicOnASlicerIGTScene(unittest.TestCase):
 
     def _params(self, **fields):
         p = dict(inputNode=None, inputFile=None, maskNode=None, modelFile=None, calibrationFile=None, pixelSpacing=0.0,
-                 voxelSize=0.0, stride=1, sweepAngle=0.0, device="cpu", useTracking=False, command="reconstruct",
+                 voxelSize=0.0, stride=1, sweepAngle=0.0, orientationSensor="", device="cpu", useTracking=False, command="reconstruct",
                  report="", outputVolume=None, outputSegmentation=None, outputTrajectory=None)
         p.update(fields)
         return types.SimpleNamespace(**p)
@@ -205,6 +205,43 @@ class SlicerDC2LogicOnASlicerIGTScene(unittest.TestCase):
         voxels = np.argwhere(slicer.util.arrayFromVolume(lab) > 0)[:, ::-1]  # (k, j, i) -> (i, j, k)
         centre = (nodes.volume_ijk_to_ras(lab) @ np.r_[voxels.mean(axis=0), 1.0])[:3]
         np.testing.assert_allclose(centre, expected, atol=0.5)  # mm; voxels are about 0.27 mm
+
+    def test_an_orientation_sensor_recorded_by_the_browser_gives_the_sweep_angle(self):
+        """An IMU's transform (OrientationSensorToTracker, as PLUS streams it) recorded in the images'
+        browser: the module reads its angle from the first to the last frame, whatever the mount, and
+        gives dc2 --sweep-angle; an input file's sensor is left to dc2 (--orientation-sensor)."""
+        browser, _, _ = self._recording()
+        sensor = self.scene.AddNewNodeByClass("vtkMRMLSequenceNode", "OrientationSensorToTracker-Sequence")
+        earth, mount = _rigid(20, -35, 50, [0, 0, 0]), _rigid(-10, 65, 5, [0, 0, 0])
+        for t in range(T):
+            x = slicer.vtkMRMLLinearTransformNode()
+            x.SetMatrixTransformToParent(nodes.numpy_to_matrix(earth @ PROBE[t] @ mount.T))
+            sensor.SetDataNodeAtValue(x, f"{0.05 * t:g}")
+        browser.AddSynchronizedSequenceNodeID(sensor.GetID())
+        self.sequences.UpdateProxyNodesFromSequences(browser)
+        rel = PROBE[0][:3, :3].T @ PROBE[T - 1][:3, :3]
+        truth = float(np.degrees(np.arccos((np.trace(rel) - 1) / 2)))
+        self.assertAlmostEqual(nodes.sensor_sweep_angle(browser, "OrientationSensorToTracker", self.sequences), truth,
+                               places=6)
+        self.assertEqual(browser.GetSelectedItemNumber(), 3)  # the user's selection is kept
+        self.logic.pythonExecutable = lambda: shutil.which("true")
+        job = self.logic.start(self._params(inputNode=browser, useTracking=True,
+                                            orientationSensor="OrientationSensorToTracker"))
+        try:
+            job.process.wait(timeout=60)
+            cmd = job.process.command
+            self.assertAlmostEqual(float(cmd[cmd.index("--sweep-angle") + 1]), truth, places=6)
+            self.assertNotIn("--orientation-sensor", cmd)
+        finally:
+            self.logic.discard(job)
+        self.assertEqual(nodes.given_angle(0.0, "OrientationSensorToTracker", None, self.sequences),
+                         (None, "OrientationSensorToTracker"))  # a file: dc2 reads the sensor
+        with self.assertRaisesRegex(ValueError, "records no such transform .*ProbeToReference"):
+            self.logic.start(self._params(inputNode=browser, orientationSensor="GyroToTracker"))
+        with self.assertRaisesRegex(ValueError, "not both"):
+            self.logic.start(self._params(inputNode=browser, orientationSensor="OrientationSensorToTracker",
+                                          sweepAngle=20.0))
+        self.assertEqual(sorted(p.name for p in self.tmp.iterdir()), [])  # the refused runs left nothing
 
     def test_the_replay_moves_1_mm_frames_where_the_trajectory_puts_them(self):
         """What finish() does with dc2's trajectory (here: the tracked poses themselves, as dc2 compound

@@ -47,7 +47,7 @@ def test_gui_binds_only_to_parameter_node_fields():
                 bound[w.get("name")] = prop.find("string").text
     assert set(bound.values()) <= fields, set(bound.values()) - fields
     expected = {"inputNode", "inputFile", "pixelSpacing", "maskNode", "modelFile", "calibrationFile", "voxelSize",
-                "stride", "sweepAngle", "device", "useTracking", "liveImageDevice", "liveTransformDevice", "liveFrames",
+                "stride", "sweepAngle", "orientationSensor", "device", "useTracking", "liveImageDevice", "liveTransformDevice", "liveFrames",
                 "liveOutputFolder"}
     assert set(bound.values()) == expected
 
