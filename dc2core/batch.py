@@ -126,7 +126,7 @@ def _manifest_rows(src: Path) -> list[dict]:
 
 def _case(name: str, f: Path) -> dict:
     return {"case": name, "input": str(f), "masks": "auto", "transforms": None, "scene_image": None,
-            "pixel_spacing": None, "sweep_angle_deg": None}
+            "pixel_spacing": None, "sweep_angle_deg": None, "orientation_sensor": None}
 
 
 def _find_dicomdir(folder: Path) -> Path | None:
@@ -267,7 +267,8 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
     optional ``case``, ``mask_path``, ``transforms_path`` (a Slicer ``.seq.nrrd``'s transform
     sequence, e.g. ``ImageToReference-Sequence.seq.mha``), ``scene_image`` (a saved Slicer scene's
     image sequence, where it holds several), ``pixel_spacing`` and ``sweep_angle_deg``, the sweep's
-    known rotation, e.g. from a stepper's log).
+    known rotation, e.g. from a stepper's log, or ``orientation_sensor``, the transform of the IMU
+    the recording carries, to read it from).
 
     ``recursive``: a folder's other subfolders too, at any depth (:func:`_walk_cases`: a PACS export
     without a DICOMDIR, ``PATIENT/STUDY/SERIES/``, or a study's ``subject/sweep`` tree); ``exclude``:
@@ -298,10 +299,15 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
             tf = (r.get("transforms_path") or "").strip() or None
             if tf is not None and not Path(tf).is_absolute():
                 tf = str(src.parent / tf)
+            sensor = (r.get("orientation_sensor") or "").strip() or None
+            angle = _sweep_angle(r.get("sweep_angle_deg") or "", src)
+            if sensor is not None and angle is not None:
+                raise DC2Error(f"row {len(cases) + 2} gives both sweep_angle_deg and orientation_sensor: one says the "
+                               "sweep's angle, the other where to read it", path=src)
             cases.append({"case": (r.get("case") or "").strip() or _case_name(p), "input": str(p), "masks": m, "transforms": tf,
                           "scene_image": (r.get("scene_image") or "").strip() or None,
                           "pixel_spacing": _pixel_spacing(r.get("pixel_spacing") or "", src),
-                          "sweep_angle_deg": _sweep_angle(r.get("sweep_angle_deg") or "", src)})
+                          "sweep_angle_deg": angle, "orientation_sensor": sensor})
     if not cases:
         if src.is_dir() and not recursive and any(f.is_dir() and not f.name.startswith(".") for f in src.iterdir()):
             raise DC2Error("holds no sweep files (its subfolders are not searched: --recursive searches them, "
@@ -359,12 +365,14 @@ def _init_worker(threads: int, options):
 
 def case_options(opts, case: dict):
     """``opts`` with a case's own columns of :func:`list_cases` (its pixel spacing, transform sequence,
-    scene image, known sweep angle), which win over the run's."""
+    scene image, known sweep angle or orientation sensor), which win over the run's."""
     for key in ("pixel_spacing", "transforms", "scene_image"):
         if case.get(key):
             opts = opts.with_(**{key: case[key]})
     if case.get("sweep_angle_deg") is not None:  # the row's known angle wins over --sweep-angle / --orientation-sensor
         opts = opts.with_(sweep_angle_deg=case["sweep_angle_deg"], orientation_sensor=None)
+    elif case.get("orientation_sensor"):  # and the row's sensor over both
+        opts = opts.with_(orientation_sensor=case["orientation_sensor"], sweep_angle_deg=None)
     return opts
 
 

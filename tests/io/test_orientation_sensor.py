@@ -139,3 +139,21 @@ def test_dc2_simulate_writes_an_orientation_sensor(tmp_path, capsys):
     assert main(["simulate", "--out", str(tmp_path / "d.igs.mha"), "--sensor-bias", "0.1", "--frames", "4",
                  "--progress-format", "none"]) == 2
     assert "give it too" in capsys.readouterr().err and not (tmp_path / "d.igs.mha").exists()
+
+
+def test_a_manifest_names_the_sensor_per_case(tmp_path, sweep):
+    from dc2core.batch import case_options, list_cases
+    from dc2core.errors import DC2Error
+    from dc2core.options import Options
+
+    write_with_sensor(tmp_path / "a.igs.mha", sweep)
+    (tmp_path / "m.csv").write_text(f"case,path,orientation_sensor,sweep_angle_deg\na,a.igs.mha,{NAME},\n"
+                                    "b,a.igs.mha,,12.5\nc,a.igs.mha,,\n")
+    a, b, c = list_cases(tmp_path / "m.csv")
+    o = case_options(Options(sweep_angle_deg=30.0), a)  # the row's sensor wins over the run's angle
+    assert (o.orientation_sensor, o.sweep_angle_deg) == (NAME, None)
+    assert case_options(Options(orientation_sensor=NAME), b).sweep_angle_deg == 12.5
+    assert case_options(Options(orientation_sensor=NAME), c).orientation_sensor == NAME  # the run's
+    (tmp_path / "bad.csv").write_text(f"case,path,orientation_sensor,sweep_angle_deg\na,a.igs.mha,{NAME},20\n")
+    with pytest.raises(DC2Error, match="row 2 gives both sweep_angle_deg and orientation_sensor"):
+        list_cases(tmp_path / "bad.csv")
