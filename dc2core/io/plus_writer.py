@@ -71,7 +71,7 @@ def plus_fields(sweep: Sweep, frames: np.ndarray, *, compress: bool, transforms=
     return fields, data
 
 
-def nrrd_bytes(sweep: Sweep, frames: np.ndarray, *, compress: bool) -> bytes:
+def nrrd_bytes(sweep: Sweep, frames: np.ndarray, *, compress: bool, transforms=None) -> bytes:
     """A whole PLUS ``.igs.nrrd`` file (header + data) for ``frames`` (T, H, W) with ``sweep``'s geometry.
 
     PLUS's layout: ``kinds: domain domain list``, ``space dimension: 2``, per-frame key/values;
@@ -89,7 +89,7 @@ def nrrd_bytes(sweep: Sweep, frames: np.ndarray, *, compress: bool) -> bytes:
              f"space directions: ({_fmt(sx)},0) (0,{_fmt(sy)})" + (" none" if t > 1 else ""),
              "space origin: (0,0)", f"type: {_NRRD_TYPES[a.dtype.name]}",
              "ultrasound image orientation:=MF", "ultrasound image type:=BRIGHTNESS"]
-    for k, rec in enumerate(frame_records(sweep, t, image_status="Status")):
+    for k, rec in enumerate(frame_records(sweep, t, image_status="Status", transforms=transforms)):
         lines += [f"Seq_Frame{k:04d}_{name}:={value}" for name, value in rec.items()]
     data = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
     if compress:
@@ -146,10 +146,7 @@ def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = Fal
     if not p.name.lower().endswith(".mha"):
         raise FileFormatError("write_plus_metafile writes a single-file MetaImage: the name must end in .mha", path=p)
 
-    for name, mats in (transforms or {}).items():
-        if np.shape(mats) != (sweep.n_frames, 4, 4) or not np.isfinite(mats).all():
-            raise FileFormatError(f"transform {name}: expected ({sweep.n_frames}, 4, 4) finite matrices, got shape "
-                                  f"{np.shape(mats)}", path=p)
+    _check_transforms(sweep, transforms, p)
 
     def put(tmp, s, frames):
         extra = transforms if frames is sweep.frames else None  # the recording's, not the mask file's
@@ -158,8 +155,15 @@ def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = Fal
     return _write(sweep, p, overwrite=overwrite, write_masks=write_masks, put=put)
 
 
+def _check_transforms(sweep: Sweep, transforms, path) -> None:
+    for name, mats in (transforms or {}).items():
+        if np.shape(mats) != (sweep.n_frames, 4, 4) or not np.isfinite(mats).all():
+            raise FileFormatError(f"transform {name}: expected ({sweep.n_frames}, 4, 4) finite matrices, got shape "
+                                  f"{np.shape(mats)}", path=path)
+
+
 def write_plus_nrrd(sweep: Sweep, path: str | Path, *, overwrite: bool = False, compress: bool = True,
-                    write_masks: bool = False) -> Path:
+                    write_masks: bool = False, transforms=None) -> Path:
     """Write ``sweep`` as a PLUS ``.igs.nrrd`` sequence (PLUS's own NRRD layout); atomic.
 
     Arguments as :func:`write_plus_metafile`; the name must end in ``.nrrd`` (``.igs.nrrd``
@@ -169,7 +173,10 @@ def write_plus_nrrd(sweep: Sweep, path: str | Path, *, overwrite: bool = False, 
     if not p.name.lower().endswith(".nrrd"):
         raise FileFormatError("write_plus_nrrd writes an attached-data NRRD: the name must end in .nrrd", path=p)
 
+    _check_transforms(sweep, transforms, p)
+
     def put(tmp, s, frames):
-        Path(tmp).write_bytes(nrrd_bytes(s, frames, compress=compress))
+        extra = transforms if frames is sweep.frames else None  # the recording's, not the mask file's
+        Path(tmp).write_bytes(nrrd_bytes(s, frames, compress=compress, transforms=extra))
 
     return _write(sweep, p, overwrite=overwrite, write_masks=write_masks, put=put)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dc2core.cli import main
-from dc2core.errors import SweepError
+from dc2core.errors import FileFormatError, SweepError
 from dc2core.geometry import rotation_angle_deg
 from dc2core.io import read_sweep
 from dc2core.pipeline import sensor_sweep_angle
@@ -157,3 +157,19 @@ def test_a_manifest_names_the_sensor_per_case(tmp_path, sweep):
     (tmp_path / "bad.csv").write_text(f"case,path,orientation_sensor,sweep_angle_deg\na,a.igs.mha,{NAME},20\n")
     with pytest.raises(DC2Error, match="row 2 gives both sweep_angle_deg and orientation_sensor"):
         list_cases(tmp_path / "bad.csv")
+
+
+def test_a_plus_nrrd_recording_with_a_sensor_reads_the_same(tmp_path, sweep):
+    from dc2core.io import write_plus_metafile, write_plus_nrrd
+    from dc2core.simulate.imu import orientation_readings
+
+    readings = orientation_readings(sweep.poses, np.arange(sweep.n_frames) * 0.05, rng=3)
+    a = read_sweep(write_plus_metafile(sweep, tmp_path / "a.igs.mha", transforms={NAME: readings}), masks=None,
+                   orientation_sensor=NAME)
+    b = read_sweep(write_plus_nrrd(sweep, tmp_path / "b.igs.nrrd", transforms={NAME: readings}), masks=None,
+                   orientation_sensor=NAME)
+    np.testing.assert_allclose(a.meta["orientation_sensor"]["rotations"], b.meta["orientation_sensor"]["rotations"],
+                               atol=1e-9)
+    assert sensor_sweep_angle(b)[0] == pytest.approx(sweep_angle_deg(sweep.poses), abs=1e-6)
+    with pytest.raises(FileFormatError, match=r"expected \(14, 4, 4\) finite matrices"):
+        write_plus_nrrd(sweep, tmp_path / "c.igs.nrrd", transforms={NAME: readings[:3]})
