@@ -327,7 +327,8 @@ class SlicerDC2Logic(ScriptedLoadableModuleLogic):
             image_device=p.liveImageDevice.strip(), transform_device=p.liveTransformDevice.strip(),
             frames=p.liveFrames or None, model=Path(p.modelFile) if _given(p.modelFile) else None,
             calibration=Path(p.calibrationFile) if _given(p.calibrationFile) else None, device=p.device,
-            pixel_spacing=(p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing else None, voxel_size=p.voxelSize or None)
+            pixel_spacing=(p.pixelSpacing, p.pixelSpacing) if p.pixelSpacing else None, voxel_size=p.voxelSize or None,
+            sweep_angle=p.sweepAngle or None, orientation_sensor=p.orientationSensor.strip() or None)
         workdir = Path(tempfile.mkdtemp(prefix="SlicerDC2-live-", dir=slicer.app.temporaryPath))
         try:
             out_dir = live.output_folder(p.liveOutputFolder) if _given(p.liveOutputFolder) else workdir / "result"

@@ -63,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DC2Error, StreamError
+from .errors import DC2Error, StreamError, SweepError
 from .io.igtl import IGTLConnection, image_geometry
 from .live_input import LiveInput, StreamScale
 from .live_tracker import CausalTracker
@@ -76,6 +76,8 @@ DEFAULT_PORT = 18944
 IMAGE_DEVICE = "Image_Reference"
 TRANSFORM_DEVICE = "DC2ImageToReference"
 MAX_BATCH = 8  # queued IMAGEs answered in one forward pass
+IGTL_NAME_BYTES = 20  # an OpenIGTLink header's device name (IGTL_HEADER_NAME_SIZE): longer names are cut
+IGTL_DEVICE_NAME_KEY = "IGTL_DEVICE_NAME"  # OpenIGTLink 3 metadata: the whole name
 #: The progress stage dc2 live starts once SIGINT / SIGTERM stop the stream instead of killing it
 #: (a caller that sent a stop before may have had it ignored: SlicerDC2Lib.live sends it again).
 STOP_READY_STAGE = "connect"
@@ -131,7 +133,7 @@ class _Stream:
     """The receive -> estimate -> answer loop over one connection."""
 
     def __init__(self, conn, tracker, inp: LiveInput, *, image_device, transform_device, progress, max_frames,
-                 timeout):
+                 timeout, sensor: str | None = None):
         self.conn, self.tracker, self.input, self.progress = conn, tracker, inp, progress
         self.image_device, self.transform_device = image_device, transform_device
         self.max_frames, self.timeout = max_frames, timeout
@@ -145,6 +147,9 @@ class _Stream:
         self.coordinate_field = None
         self.sent = 0
         self.send_error = None
+        # an orientation sensor's TRANSFORM messages (--orientation-sensor): (header timestamp, arrival, 4x4)
+        self.sensor = None if sensor is None else _sensor_key(sensor)
+        self.sensor_readings: list[tuple[float, float, np.ndarray]] = []
 
     def _ignore(self, item) -> None:
         key = (item.type_name, item.device)
@@ -208,6 +213,8 @@ class _Stream:
                                 f"of device '{self.image_device}'{self._seen()}")
             what = "closed the connection" if item.kind == "closed" else f"connection failed ({item.text})"
             return "closed", f"the server {what} after {n} frames", item.kind == "error"
+        if self._sensor_reading(item):
+            return None
         if item.type_name != "IMAGE" or item.device != self.image_device:
             self._ignore(item)
             return None
@@ -237,6 +244,31 @@ class _Stream:
                               say=lambda w: self.progress.message(f"warning: {w}"))
         batch.append((item, frame, seen, placement))
         return None
+
+    def _sensor_reading(self, item) -> bool:
+        """Keep a TRANSFORM of the orientation sensor's device: ``NAME`` or ``NAMETransform``, cut to the
+        20 bytes of an OpenIGTLink device name (PLUS Server's ``OrientationSensorToTracker`` arrives as
+        ``OrientationSensorToT``), or whole in OpenIGTLink 3's ``IGTL_DEVICE_NAME`` metadata."""
+        if self.sensor is None or item.kind != "message" or item.type_name != "TRANSFORM":
+            return False
+        names = {self.sensor, self.sensor + "Transform"}
+        long_name = (getattr(item.message, "metadata", None) or {}).get(IGTL_DEVICE_NAME_KEY)
+        if long_name not in names and item.device not in names | {n[:IGTL_NAME_BYTES] for n in names}:
+            return False
+        self.sensor_readings.append((float(item.message.timestamp), float(item.arrival),
+                                     np.asarray(item.message.matrix, dtype=np.float64).reshape(4, 4)))
+        return True
+
+    def drain_sensor(self, wait: float = 0.1) -> None:
+        """After the last IMAGE used: the sensor readings still on their way (a server may send a frame's
+        TRANSFORMs after its IMAGE), for at most ``wait`` s; anything else is dropped."""
+        end = time.monotonic() + wait
+        while self.sensor is not None and (left := end - time.monotonic()) > 0:
+            item = self.conn.get(min(0.02, left))
+            if item is not None and item.kind in ("closed", "error"):
+                return
+            if item is not None:
+                self._sensor_reading(item)
 
     def _answer(self, batch: list) -> None:
         """Estimate the poses of the batch's frames and send their TRANSFORMs, in order."""
@@ -276,6 +308,10 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         options: a :class:`dc2core.options.Options` (model, device, volume, segmentation, format,
             overwrite; calibration, pixel_spacing, plus_settings: :mod:`dc2core.live_input`); the
             trajectory's anchor is the first IMAGE's placement (module docstring).
+            ``sweep_angle_deg``, or ``orientation_sensor`` (the device name of an IMU's TRANSFORM
+            messages, e.g. PLUS Server's ``OrientationSensorToTracker``: the angle it turned from the
+            first to the last frame), scales the offline trajectory's tilt as ``dc2 reconstruct``
+            does; the live poses are the images' alone.
         out_dir: output folder (refused before connecting if it exists, unless ``overwrite``).
         host, port: the OpenIGTLink server.
         image_device, transform_device: device names of the IMAGE read and the TRANSFORM sent.
@@ -297,6 +333,9 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
     opts = options if options is not None else Options()
     progress = progress or Progress("none")
     check_output_dir(out_dir, overwrite=opts.overwrite)
+    if opts.orientation_sensor is not None and opts.sweep_angle_deg is not None:
+        raise DC2Error("give the sweep angle (--sweep-angle) or an orientation sensor to read it from "
+                       "(--orientation-sensor), not both")
     inp = LiveInput.read(opts)
     estimator = load_estimator(opts.model, device=opts.device, batch_size=opts.batch_size)
     tracker = CausalTracker(estimator)
@@ -307,10 +346,12 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         progress.message(f"connected to {host}:{port}; answering IMAGE '{image_device}' with TRANSFORM "
                          f"'{transform_device}'")
         stream = _Stream(conn, tracker, inp, image_device=image_device, transform_device=transform_device,
-                         progress=progress, max_frames=max_frames, timeout=timeout)
+                         progress=progress, max_frames=max_frames, timeout=timeout, sensor=opts.orientation_sensor)
         progress.stage("live", total=max_frames)
         try:
             reason, message, error = stream.run(stop)
+            if reason == "frames":
+                stream.drain_sensor()
         finally:
             conn.close()
     if not stream.frames:  # stopped by a signal before the first IMAGE
@@ -319,6 +360,42 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         progress.message(message)  # an error is printed once, by the caller (see LiveResult)
     return _write(stream, tracker, opts, out_dir=Path(out_dir), where=f"{host}:{port}", reason=reason,
                   message=message, error=error, progress=progress)
+
+
+def _sensor_key(name: str) -> str:
+    """An orientation sensor's device name without a ``Transform`` suffix (PLUS Server sends a
+    transform as ``OrientationSensorToTracker``; a recording names it ``...Transform``)."""
+    key = name.strip()
+    return key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+
+
+def _sensor_readings(stream: _Stream) -> tuple[dict, dict]:
+    """The orientation sensor's readings paired with the received frames: (``meta["orientation_sensor"]``
+    as the file readers give it, ``report["live"]["orientation_sensor"]``).
+
+    A frame takes the reading whose timestamp is its IMAGE's (PLUS Server stamps a tracked frame's
+    IMAGE and TRANSFORMs with one time), or the SLERP between the two around it
+    (:func:`dc2core.io.timing.pair_by_time`). Readings stamped on another clock (their timestamps
+    cover less than half of the images' span, or repeat) are paired by arrival instead.
+    """
+    from .io.plus import sensor_rotations
+    from .io.timing import pair_by_time, spans_overlap
+
+    name, t = stream.sensor, len(stream.frames)
+    section = {"device": name, "readings": len(stream.sensor_readings), "paired_by": None, "frames_with_reading": 0}
+    if not stream.sensor_readings:
+        seen = sorted({d for (typ, d) in stream.ignored if typ == "TRANSFORM"})
+        raise SweepError(f"orientation sensor {name!r}: no TRANSFORM message of device '{name}' arrived (TRANSFORM "
+                         f"devices received: {', '.join(seen) or 'none'}); the frames are kept: reconstruct them with "
+                         "--sweep-angle DEG if the angle is known", path=stream.source)
+    ts, arr, mats = (np.asarray(x) for x in zip(*stream.sensor_readings))
+    by_time = spans_overlap(stream.timestamps, ts) and np.unique(ts).size == ts.size
+    keys = (np.asarray(stream.timestamps), ts) if by_time else (np.asarray(stream.arrivals), arr)
+    pairing = pair_by_time(*keys, mats, np.ones(len(ts), bool))
+    labels = [f"the TRANSFORM of '{name}' at frame {k}" for k in range(t)]
+    rotations = sensor_rotations(pairing.matrices, pairing.ok, labels, stream.source)
+    section.update(paired_by="timestamp" if by_time else "arrival", frames_with_reading=int(pairing.ok.sum()))
+    return {"name": name + "Transform", "rotations": rotations, "ok": pairing.ok}, section
 
 
 def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: str, message: str) -> dict:
@@ -377,10 +454,14 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
                   timestamps=np.asarray(stream.timestamps), name="live", meta=dict(geom.meta),
                   image_affine=geom.image_affine)
     live = _live_section(stream, tracker, where, reason, message)
+    if stream.sensor is not None:
+        live["orientation_sensor"] = {"device": stream.sensor, "readings": len(stream.sensor_readings)}
     result = LiveResult(frames=len(stream.frames), transforms_sent=stream.sent, stopped=reason, message=message,
                         error=error)
     with OutputDir(out_dir, overwrite=opts.overwrite) as stage:
         try:
+            if stream.sensor is not None:
+                sweep.meta["orientation_sensor"], live["orientation_sensor"] = _sensor_readings(stream)
             # the sweep carries the calibration's spacing and residual already (a Sweep refuses calibration=)
             # the whole sweep on the 0..255 scale, as read_sweep brings a file to it (report.json intensity)
             rec = reconstruct(to_bmode_scale(sweep), opts.with_(anchor="first-pose", evaluate=False, overwrite=False,

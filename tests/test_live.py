@@ -669,3 +669,110 @@ def test_colour_images_become_grey_by_the_file_readers_luma(sim, linear_model, t
     np.testing.assert_array_equal(read_sweep(folder, spacing=sim.spacing, masks=None).frames, live)
     mean = np.rint(rgb.astype(np.float64).mean(-1))
     assert np.abs(live - mean).max() > 20  # the plain mean differs
+
+
+# -- an orientation sensor on the probe (--orientation-sensor, --sweep-angle) -------------------------
+
+def _sensor_matrix(deg, mount, earth):
+    """An IMU's reading, sensor -> earth, for a probe tilted ``deg`` about its lateral axis: ``earth @
+    R_image @ mount.T`` (``mount``: image -> sensor on the probe; neither is known to dc2)."""
+    m = np.eye(4)
+    m[:3, :3] = earth @ params_to_matrix([0, 0, 0, deg, 0, 0])[:3, :3] @ mount.T
+    return m.astype(np.float32)
+
+
+def _offline_angle(out):
+    from dc2core.geometry import rotation_angle_deg
+
+    poses = read_csv_poses(out / "trajectory.csv")
+    return rotation_angle_deg(poses[0][:3, :3].T @ poses[-1][:3, :3])
+
+
+@pytest.mark.parametrize("stamped", [True, False], ids=["same-timestamps", "no-timestamps"])
+def test_orientation_sensor_stream_gives_the_sweep_angle(sim, linear_model, tmp_path, stamped):
+    """The IMU's TRANSFORMs (stamped with their IMAGE's time, as PLUS Server sends them, or unstamped:
+    paired by arrival) give the angle between the first and last frames whatever its mount, and the
+    offline trajectory turns by exactly that; the live poses stay the images' (the linear model's)."""
+    n, total = 20, 23.0
+    mount = params_to_matrix([0, 0, 0, 30.0, -70.0, 15.0])[:3, :3]
+    earth = params_to_matrix([0, 0, 0, -5.0, 12.0, 160.0])[:3, :3]
+    a = placement_matrix(*sim.spacing)
+
+    def extra(k):
+        return [pyigtl.TransformMessage(_sensor_matrix(total * k / (n - 1), mount, earth),
+                                        timestamp=1000.0 + k / FPS if stamped else 0.0,
+                                        device_name="OrientationSensorToTracker")]
+
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20,
+                        "--orientation-sensor", "OrientationSensorToTrackerTransform")
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], [a] * n, extra=extra)
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    assert "ignoring" not in err  # the sensor's TRANSFORMs are taken, not ignored
+    rep = json.loads((out / "report.json").read_text())
+    given = rep["sweep_angle_given"]
+    assert given["source"].startswith("orientation sensor OrientationSensorToTracker")
+    sensor = rep["live"]["orientation_sensor"]
+    assert sensor["device"] == "OrientationSensorToTracker" and sensor["readings"] == n
+    assert sensor["paired_by"] == ("timestamp" if stamped else "arrival")
+    if stamped:  # every frame has its own reading, the last one included (drained after --frames)
+        from dc2core.geometry import rotation_angle_deg
+
+        own = rotation_angle_deg(np.linalg.matrix_power(params_to_matrix(LINEAR), n - 1)[:3, :3])
+        assert given["estimated_deg"] == pytest.approx(own, abs=1e-3)  # the images' angle (13.3 deg), replaced
+        assert sensor["frames_with_reading"] == n
+        assert given["deg"] == pytest.approx(total, abs=1e-3)
+        assert _offline_angle(out) == pytest.approx(total, abs=1e-2)
+    else:  # by arrival a frame's reading comes just after it: the one before and after are interpolated
+        assert sensor["frames_with_reading"] >= n - 2
+        assert given["deg"] == pytest.approx(total, abs=2 * total / (n - 1))
+    live = read_csv_poses(out / "trajectory_live.csv")
+    np.testing.assert_allclose(live[-1], LPS_TO_RAS @ placement_of(a) @ np.linalg.matrix_power(
+        params_to_matrix(LINEAR), n - 1), atol=1e-5)
+
+
+def test_sweep_angle_given_to_a_stream(sim, linear_model, tmp_path):
+    n = 12
+    a = placement_matrix(*sim.spacing)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20,
+                        "--sweep-angle", 15)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], [a] * n)
+        rc, _, err = finish(proc)
+    assert rc == 0, err
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["sweep_angle_given"]["deg"] == 15 and rep["sweep_angle_given"]["source"] == "given (--sweep-angle)"
+    assert _offline_angle(out) == pytest.approx(15, abs=1e-2)
+
+
+def test_orientation_sensor_that_never_sends_keeps_the_frames(sim, linear_model, tmp_path):
+    n = 10
+    a = placement_matrix(*sim.spacing)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20,
+                        "--orientation-sensor", "OrientationSensorToTracker")
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], [a] * n,
+               extra=lambda k: [pyigtl.TransformMessage(np.eye(4), device_name="ProbeToTracker")])
+        rc, _, err = finish(proc)
+    assert rc == 2
+    last = err.strip().splitlines()[-1]
+    assert "orientation sensor 'OrientationSensorToTracker': no TRANSFORM message of device" in last, err
+    assert "TRANSFORM devices received: ProbeToTracker" in last and "--sweep-angle" in last
+    assert (out / "received.igs.mha").is_file() and not (out / "volume.nii.gz").exists()
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["live"]["orientation_sensor"] == {"device": "OrientationSensorToTracker", "readings": 0}
+
+
+def test_sweep_angle_and_orientation_sensor_together_refused_before_connecting(linear_model, tmp_path):
+    out = tmp_path / "live"
+    proc = dc2_live(1, out, "--model", linear_model, "--sweep-angle", 20, "--orientation-sensor", "X")
+    rc, _, err = finish(proc, timeout=60)
+    assert rc == 2 and "not both" in err.strip().splitlines()[-1]
+    assert not out.exists()

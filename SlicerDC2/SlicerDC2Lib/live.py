@@ -142,6 +142,8 @@ class LiveOptions:
         timeout: s to wait for the server, the first IMAGE and between IMAGEs; ``None``: dc2's default.
         model, calibration, pixel_spacing (sx, sy mm), voxel_size (mm), device, segmentation, overwrite:
             as for ``dc2 reconstruct`` (:class:`runner.DC2Options`).
+        sweep_angle, orientation_sensor: the sweep's angle (deg), or the device name of an orientation
+            sensor's TRANSFORMs in the stream (``OrientationSensorToTracker``), for the offline pass.
         extra_args: further flags, appended as given.
     """
 
@@ -157,6 +159,8 @@ class LiveOptions:
     segmentation: bool = True
     overwrite: bool = False
     extra_args: tuple[str, ...] = ()
+    sweep_angle: float | None = None
+    orientation_sensor: str | None = None
 
     def __post_init__(self):
         for what, value in (("image device", self.image_device), ("transform device", self.transform_device)):
@@ -169,7 +173,8 @@ class LiveOptions:
             raise ValueError(f"frames: expected a whole number >= 1 (or None: until stopped), found {self.frames!r}")
         if self.timeout is not None and not self.timeout > 0:
             raise ValueError(f"timeout: expected seconds > 0 (or None: dc2's default), found {self.timeout!r}")
-        runner.DC2Options(pixel_spacing=self.pixel_spacing, voxel_size=self.voxel_size, device=self.device)
+        runner.DC2Options(pixel_spacing=self.pixel_spacing, voxel_size=self.voxel_size, device=self.device,
+                          sweep_angle=self.sweep_angle, orientation_sensor=self.orientation_sensor)
 
 
 def build_live_command(target: LiveTarget, out_dir: str | Path, options: LiveOptions = LiveOptions(), *,
@@ -196,7 +201,8 @@ def build_live_command(target: LiveTarget, out_dir: str | Path, options: LiveOpt
     shared = runner.DC2Options(command="live", model=options.model, calibration=options.calibration,
                                pixel_spacing=options.pixel_spacing, voxel_size=options.voxel_size,
                                device=options.device, segmentation=options.segmentation,
-                               overwrite=options.overwrite, extra_args=options.extra_args)
+                               overwrite=options.overwrite, extra_args=options.extra_args,
+                               sweep_angle=options.sweep_angle, orientation_sensor=options.orientation_sensor)
     return cmd + runner.option_flags(shared)
 
 

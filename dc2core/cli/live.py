@@ -12,7 +12,8 @@ DESCRIPTION = (
     "write what `dc2 reconstruct` writes (volume, segmentation, trajectory.csv, trajectory.igs.mha, "
     "report.json), plus trajectory_live.csv (the poses sent live). The pixel spacing is the IMAGE "
     "matrix's unless --calibration (a PLUS user's Image->Probe calibration) or --pixel-spacing gives it; "
-    "--plus-settings applies a device set's VolumeReconstruction to the offline pass. Conventions: "
+    "--plus-settings applies a device set's VolumeReconstruction to the offline pass; --sweep-angle or "
+    "--orientation-sensor (an IMU's TRANSFORM device) scales its tilt to the sweep's angle. Conventions: "
     "docs/live.md."
 )
 
@@ -32,8 +33,13 @@ def configure(p):
     p.add_argument("--frames", type=o.POS_INT, default=None, metavar="K", help="stop after K frames")
     p.add_argument("--timeout", type=o.POS_FLOAT, default=10.0, metavar="S",
                    help="seconds to wait for the server, for the first IMAGE and between IMAGEs (default 10)")
-    o.add_arguments(p, o.LIVE_INPUT + o.PLUS + ("model", "device", "batch_size") + o.VOLUME + o.SEGMENTATION
-                    + o.OUTPUT)
+    o.add_arguments(p, o.LIVE_INPUT + o.PLUS + ("model", "sweep_angle_deg", "orientation_sensor", "device",
+                                                "batch_size") + o.VOLUME + o.SEGMENTATION + o.OUTPUT)
+    for action in p._actions:  # a stream's sensor is a device, not a recorded transform
+        if action.dest == "orientation_sensor":
+            action.help = ("the device name of an orientation sensor's (an IMU on the probe) TRANSFORM messages, as "
+                           "PLUS Server streams it (e.g. OrientationSensorToTracker): the angle it turned from the "
+                           "first to the last frame scales the offline trajectory's tilt (as --sweep-angle)")
     o.add_common_flags(p)
     add_progress_argument(p)
 

@@ -86,6 +86,11 @@ def test_built_command_is_what_dc2_live_parses():
     assert args.model == "m.json" and args.calibration == "devset.xml" and args.pixel_spacing == [0.2, 0.3]
     assert args.voxel_mm == 0.5 and args.device == "cpu" and args.no_segmentation and args.overwrite
     assert args.progress_format == "jsonl"
+    for kw, dest, value in (({"sweep_angle": 31.5}, "sweep_angle_deg", 31.5),
+                            ({"orientation_sensor": "OrientationSensorToTracker"}, "orientation_sensor",
+                             "OrientationSensorToTracker")):
+        args = build_parser().parse_args(live.build_live_command(target, "out", live.LiveOptions(**kw))[3:])
+        assert getattr(args, dest) == value
 
 
 def test_a_server_connector_must_send_the_image_device():
@@ -110,6 +115,8 @@ def test_a_server_connector_must_send_the_image_device():
     ({"device": "tpu"}, "device"),
     ({"voxel_size": -1.0}, "voxel_mm"),
     ({"pixel_spacing": (0.1, 0.0)}, "pixel_spacing"),
+    ({"sweep_angle": -3.0}, "sweep_angle"),
+    ({"sweep_angle": 20.0, "orientation_sensor": "OrientationSensorToTracker"}, "not both"),
 ])
 def test_bad_live_options_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
