@@ -776,3 +776,11 @@ def test_sweep_angle_and_orientation_sensor_together_refused_before_connecting(l
     rc, _, err = finish(proc, timeout=60)
     assert rc == 2 and "not both" in err.strip().splitlines()[-1]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("flag", ["--image-device", "--transform-device"])
+def test_device_names_longer_than_openigtlink_holds_are_refused(linear_model, tmp_path, flag):
+    out = tmp_path / "live"
+    rc, _, err = finish(dc2_live(1, out, "--model", linear_model, flag, "Image_" + "x" * 15), timeout=60)
+    assert rc == 2 and "an OpenIGTLink device name holds 1 to 20 bytes" in err.strip().splitlines()[-1]
+    assert not out.exists()

@@ -55,6 +55,11 @@ def run(args) -> int:
 
     if args.port > 65535:
         raise DC2Error(f"--port must be between 1 and 65535, got {args.port}")
+    from ..live import IGTL_NAME_BYTES
+
+    for flag, name in (("--image-device", args.image_device), ("--transform-device", args.transform_device)):
+        if not name.strip() or len(name.encode("utf-8")) > IGTL_NAME_BYTES:
+            raise DC2Error(f"{flag} {name!r}: an OpenIGTLink device name holds 1 to {IGTL_NAME_BYTES} bytes")
     res = run_live(from_args(args), out_dir=args.out, host=args.host, port=args.port, image_device=args.image_device,
                    transform_device=args.transform_device, max_frames=args.frames, timeout=args.timeout,
                    progress=Progress(args.progress_format))
