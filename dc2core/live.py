@@ -65,6 +65,7 @@ import numpy as np
 
 from .errors import DC2Error, StreamError, SweepError
 from .io.igtl import IGTLConnection, image_geometry
+from .io.plus import sensor_key
 from .live_input import LiveInput, StreamScale
 from .live_tracker import CausalTracker
 
@@ -148,7 +149,7 @@ class _Stream:
         self.sent = 0
         self.send_error = None
         # an orientation sensor's TRANSFORM messages (--orientation-sensor): (header timestamp, arrival, 4x4)
-        self.sensor = None if sensor is None else _sensor_key(sensor)
+        self.sensor = None if sensor is None else sensor_key(sensor)
         self.sensor_readings: list[tuple[float, float, np.ndarray]] = []
 
     def _ignore(self, item) -> None:
@@ -360,13 +361,6 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
         progress.message(message)  # an error is printed once, by the caller (see LiveResult)
     return _write(stream, tracker, opts, out_dir=Path(out_dir), where=f"{host}:{port}", reason=reason,
                   message=message, error=error, progress=progress)
-
-
-def _sensor_key(name: str) -> str:
-    """An orientation sensor's device name without a ``Transform`` suffix (PLUS Server sends a
-    transform as ``OrientationSensorToTracker``; a recording names it ``...Transform``)."""
-    key = name.strip()
-    return key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
 
 
 def _sensor_readings(stream: _Stream) -> tuple[dict, dict]:

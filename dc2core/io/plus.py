@@ -194,6 +194,14 @@ def _tracking(ff, cal, image_ok, reference, p):
     return chain, split
 
 
+def sensor_key(name: str) -> str:
+    """An orientation sensor's transform name without its ``Transform`` suffix (a recording's
+    ``Seq_FrameNNNN_OrientationSensorToTrackerTransform``; PLUS Server streams it as
+    ``OrientationSensorToTracker``): the name a user may give either way."""
+    key = name.strip()
+    return key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+
+
 def orientation_readings(ff: FrameFields, name: str, keep, path) -> dict:
     """An orientation sensor's readings for the frames ``keep``: ``{"name", "rotations" (K, 3, 3),
     "ok" (K,) bool}``. ``name`` is its per-frame transform (``OrientationSensorToTracker``, with or
@@ -207,8 +215,7 @@ def orientation_readings(ff: FrameFields, name: str, keep, path) -> dict:
     """
     from ._common import parse_numbers
 
-    key = name.strip()
-    key = key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+    key = sensor_key(name)
     if key + "Transform" not in ff.names:
         have = ", ".join(sorted(ff.transform_names())) or "none"
         raise SweepError(f"orientation sensor {name!r}: the file has no {key}Transform (its per-frame transforms: "

@@ -244,10 +244,9 @@ def _sensor_readings(scene: _Scene, p: Path, seq: ET.Element, name: str, t: int,
     or without ``Transform``; or whose sequence is ``NAME-Sequence``), as SlicerIGT records a PLUS
     orientation sensor (``OrientationSensorToTracker``) streamed over OpenIGTLink; paired with the
     images as any recorded transform is (:func:`~dc2core.io.slicer_seq.read_transform_sequence`)."""
-    from .plus import sensor_rotations
+    from .plus import sensor_key, sensor_rotations
 
-    key = name.strip()
-    key = key[: -len("Transform")] if key.endswith("Transform") and key != "Transform" else key
+    key = sensor_key(name)
     found = None if seq.get("singletonTag") == "SequenceIndex" else _browser(scene, seq.get("id"))
     if found is None:
         raise SweepError(f"orientation sensor {name!r}: no sequence browser plays the image sequence, so the scene "
