@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import signal
 import threading
 import time
@@ -254,7 +255,10 @@ class _Stream:
             return False
         names = {self.sensor, self.sensor + "Transform"}
         long_name = (getattr(item.message, "metadata", None) or {}).get(IGTL_DEVICE_NAME_KEY)
-        if long_name not in names and item.device not in names | {n[:IGTL_NAME_BYTES] for n in names}:
+        if long_name is not None:  # OpenIGTLink 3 names the device whole: that decides
+            if str(long_name).strip() not in names:
+                return False
+        elif item.device not in names | {n.encode("utf-8")[:IGTL_NAME_BYTES].decode("utf-8", "ignore") for n in names}:
             return False
         self.sensor_readings.append((float(item.message.timestamp), float(item.arrival),
                                      np.asarray(item.message.matrix, dtype=np.float64).reshape(4, 4)))
@@ -363,33 +367,68 @@ def run_live(options=None, *, out_dir, host: str = "127.0.0.1", port: int = DEFA
                   message=message, error=error, progress=progress)
 
 
-def _sensor_readings(stream: _Stream) -> tuple[dict, dict]:
+def _sensor_readings(stream: _Stream) -> tuple[dict, dict, list[str]]:
     """The orientation sensor's readings paired with the received frames: (``meta["orientation_sensor"]``
-    as the file readers give it, ``report["live"]["orientation_sensor"]``).
+    as the file readers give it, ``report["live"]["orientation_sensor"]``, warnings).
 
-    A frame takes the reading whose timestamp is its IMAGE's (PLUS Server stamps a tracked frame's
-    IMAGE and TRANSFORMs with one time), or the SLERP between the two around it
-    (:func:`dc2core.io.timing.pair_by_time`). Readings stamped on another clock (their timestamps
-    cover less than half of the images' span, or repeat) are paired by arrival instead.
+    A reading that is not a rotation (non-finite, singular, mirrored) is left out, with a warning,
+    before anything is paired. A frame takes the reading whose timestamp is its IMAGE's (PLUS Server
+    stamps a tracked frame's IMAGE and TRANSFORMs with one time), or the SLERP between the two around
+    it (:func:`dc2core.io.timing.pair_by_time`); of readings that repeat a timestamp the first is
+    kept. Readings whose timestamps lie mostly outside the images' time span (another clock), or are
+    mostly the same (a sender that stamps nothing), are paired by arrival instead, with a warning.
+
+    Raises:
+        SweepError: no reading of the device arrived, or none of them is a rotation.
     """
-    from .io.plus import sensor_rotations
-    from .io.timing import pair_by_time, spans_overlap
+    from .io.plus import nearest_rotation
+    from .io.timing import TOLERANCE_S, pair_by_time
 
-    name, t = stream.sensor, len(stream.frames)
-    section = {"device": name, "readings": len(stream.sensor_readings), "paired_by": None, "frames_with_reading": 0}
-    if not stream.sensor_readings:
+    name, raw = stream.sensor, stream.sensor_readings
+    section = {"device": name, "readings": len(raw), "paired_by": None, "frames_with_reading": 0}
+    if not raw:
         seen = sorted({d for (typ, d) in stream.ignored if typ == "TRANSFORM"})
         raise SweepError(f"orientation sensor {name!r}: no TRANSFORM message of device '{name}' arrived (TRANSFORM "
                          f"devices received: {', '.join(seen) or 'none'}); the frames are kept: reconstruct them with "
                          "--sweep-angle DEG if the angle is known", path=stream.source)
-    ts, arr, mats = (np.asarray(x) for x in zip(*stream.sensor_readings))
-    by_time = spans_overlap(stream.timestamps, ts) and np.unique(ts).size == ts.size
-    keys = (np.asarray(stream.timestamps), ts) if by_time else (np.asarray(stream.arrivals), arr)
-    pairing = pair_by_time(*keys, mats, np.ones(len(ts), bool))
-    labels = [f"the TRANSFORM of '{name}' at frame {k}" for k in range(t)]
-    rotations = sensor_rotations(pairing.matrices, pairing.ok, labels, stream.source)
+    warnings, keep, why = [], [], {}
+    for ts, arr, m in raw:
+        r, bad = nearest_rotation(m)
+        if r is None:
+            why[bad] = why.get(bad, 0) + 1
+            continue
+        m4 = np.eye(4)
+        m4[:3, :3] = r
+        keep.append((ts, arr, m4))
+    if why:
+        left = ", ".join(f"{n} {w}" for w, n in why.items())
+        warnings.append(f"orientation sensor '{name}': {sum(why.values())} of its {len(raw)} readings are not "
+                        f"rotations ({left}): left out")
+    if not keep:
+        raise SweepError(f"orientation sensor {name!r}: none of its {len(raw)} readings is a rotation ({left}); the "
+                         "frames are kept: reconstruct them with --sweep-angle DEG if the angle is known",
+                         path=stream.source)
+    ts, arr, mats = (np.asarray(x) for x in zip(*keep))
+    _, first = np.unique(ts, return_index=True)
+    it = np.asarray(stream.timestamps, dtype=np.float64)
+    pad = max(TOLERANCE_S, float(np.median(np.diff(np.sort(it)))) if it.size > 1 else 0.0)
+    inside = (ts[first] >= it.min() - pad) & (ts[first] <= it.max() + pad)  # on the images' clock
+    by_time = first.size >= 0.5 * ts.size and inside.mean() >= 0.5
+    if by_time:
+        if first.size < ts.size:
+            warnings.append(f"orientation sensor '{name}': {ts.size - first.size} of its readings repeat another's "
+                            "timestamp: the first of each kept")
+        first = np.sort(first)
+        keys, mats = (np.asarray(stream.timestamps), ts[first]), mats[first]
+    else:
+        keys = (np.asarray(stream.arrivals), arr)
+        warnings.append(f"orientation sensor '{name}': its readings' timestamps are not on the images' clock (they "
+                        "repeat, or lie mostly outside the images' time span): paired by arrival instead, which can "
+                        "put a reading a frame late")
+    pairing = pair_by_time(*keys, mats, np.ones(len(mats), bool))
+    rotations = np.where(pairing.ok[:, None, None], pairing.matrices[:, :3, :3], np.nan)
     section.update(paired_by="timestamp" if by_time else "arrival", frames_with_reading=int(pairing.ok.sum()))
-    return {"name": name + "Transform", "rotations": rotations, "ok": pairing.ok}, section
+    return {"name": name + "Transform", "rotations": rotations, "ok": pairing.ok}, section, warnings
 
 
 def _live_section(stream: _Stream, tracker: CausalTracker, where: str, reason: str, message: str) -> dict:
@@ -453,20 +492,32 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
     result = LiveResult(frames=len(stream.frames), transforms_sent=stream.sent, stopped=reason, message=message,
                         error=error)
     with OutputDir(out_dir, overwrite=opts.overwrite) as stage:
+        sensor_warnings = []
         try:
             if stream.sensor is not None:
-                sweep.meta["orientation_sensor"], live["orientation_sensor"] = _sensor_readings(stream)
+                sweep.meta["orientation_sensor"], live["orientation_sensor"], sensor_warnings = _sensor_readings(stream)
+                for w in sensor_warnings:
+                    progress.message(f"warning: {w}")
             # the sweep carries the calibration's spacing and residual already (a Sweep refuses calibration=)
             # the whole sweep on the 0..255 scale, as read_sweep brings a file to it (report.json intensity)
             rec = reconstruct(to_bmode_scale(sweep), opts.with_(anchor="first-pose", evaluate=False, overwrite=False,
                                                                 calibration=None, pixel_spacing=None),
                               masks=None, out_dir=stage / "offline", progress=progress)
-        except DC2Error as e:  # too few frames, no fan, ...: keep what arrived
-            rec = None
-            note = (f"the offline reconstruction of the {sweep.n_frames} received frames failed ({e}); they are "
+        except Exception as e:  # noqa: BLE001 - too few frames, no fan, a sensor without readings, or a bug: keep
+            rec = None          # what arrived whatever went wrong, it cannot be streamed again
+            what = str(e) if isinstance(e, DC2Error) else f"{type(e).__name__}: {e}"
+            note = (f"the offline reconstruction of the {sweep.n_frames} received frames failed ({what}); they are "
                     "kept in received.igs.mha")
             result.error, result.message = True, f"{message}; {note}"
-            write_plus_metafile(sweep.with_(masks=None), stage / "received.igs.mha")
+            shutil.rmtree(stage / "offline", ignore_errors=True)
+            o = sweep.meta.get("orientation_sensor")
+            readings = None
+            if o is not None:  # the sensor's paired readings go with them (INVALID where a frame has none)
+                readings = np.full((sweep.n_frames, 4, 4), np.nan)
+                readings[o["ok"]] = np.eye(4)
+                readings[o["ok"], :3, :3] = o["rotations"][o["ok"]]
+            write_plus_metafile(sweep.with_(masks=None), stage / "received.igs.mha",
+                                transforms=None if readings is None else {stream.sensor: readings})
             report = {"command": "live", "input": sweep.meta["source"], "frames": sweep.n_frames,
                       "frame_shape": list(sweep.shape), "pixel_spacing_mm": list(sweep.spacing),
                       "calibration": sweep.meta.get("calibration"), "warnings": [],
@@ -474,14 +525,15 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
                       "files": {"received_metafile": "received.igs.mha"}}
             live["trajectories"] = {"trajectory_live.csv": live["trajectories"]["trajectory_live.csv"],
                                     "received.igs.mha": "the received frames, as received, with the live "
-                                                        "trajectory"}
+                                                        "trajectory" + ("" if readings is None else
+                                                                        f" and the readings of {stream.sensor}")}
         if rec is not None:
             for f in sorted((stage / "offline").iterdir()):
                 f.rename(stage / f.name)
             (stage / "offline").rmdir()
             report = json.loads((stage / "report.json").read_text())
             report["command"] = "live"
-        report["warnings"] = list(geom.warnings) + list(stream.scale.warnings) + report["warnings"]
+        report["warnings"] = list(geom.warnings) + list(stream.scale.warnings) + sensor_warnings + report["warnings"]
         write_trajectory_csv(live_poses, stage / "trajectory_live.csv")
         report["files"]["trajectory_live_csv"] = "trajectory_live.csv"
         report["live"] = live

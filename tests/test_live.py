@@ -734,6 +734,84 @@ def test_orientation_sensor_stream_gives_the_sweep_angle(sim, linear_model, tmp_
         params_to_matrix(LINEAR), n - 1), atol=1e-5)
 
 
+def _sensor_stream(srv, proc, sim, n, extra):
+    srv.wait_connected(proc)
+    stream(srv, sim.frames[:n], [placement_matrix(*sim.spacing)] * n, extra=extra)
+    return finish(proc)
+
+
+def test_bad_and_repeated_sensor_readings_are_left_out_and_said(sim, linear_model, tmp_path):
+    """A NaN, an infinite (NumPy's SVD of it would never return) and a mirrored reading are left out
+    before pairing, a reading sent twice keeps the timestamp pairing, a transform of another device
+    whose cut name is the same but whose OpenIGTLink 3 metadata names it otherwise is not taken; the
+    angle stays the sensor's (the frames of the bad readings are interpolated)."""
+    n, total = 20, 23.0
+    mount = params_to_matrix([0, 0, 0, 30.0, -70.0, 15.0])[:3, :3]
+    earth = np.eye(3)
+
+    def extra(k):
+        m = _sensor_matrix(total * k / (n - 1), mount, earth)
+        if k == 4:
+            m[0, 0] = np.nan
+        elif k == 8:
+            m[1, 2] = np.inf
+        elif k == 12:
+            m[:3, 0] *= -1
+        msgs = [pyigtl.TransformMessage(m, timestamp=1000.0 + k / FPS, device_name="OrientationSensorToTracker")]
+        if k == 9:  # sent again
+            msgs.append(msgs[0])
+        other = pyigtl.TransformMessage(np.eye(4, dtype=np.float32), timestamp=1000.0 + k / FPS,
+                                        device_name="OrientationSensorToTrackerB")
+        other.header_version, other.metadata = 2, {"IGTL_DEVICE_NAME": "OrientationSensorToTrackerB"}
+        return msgs + [other]
+
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20,
+                        "--orientation-sensor", "OrientationSensorToTracker")
+        rc, _, err = _sensor_stream(srv, proc, sim, n, extra)
+    assert rc == 0, err
+    rep = json.loads((out / "report.json").read_text())
+    said = [w for w in rep["warnings"] if w.startswith("orientation sensor")]
+    assert said == ["orientation sensor 'OrientationSensorToTracker': 3 of its 21 readings are not rotations "
+                    "(2 non-finite values, 1 mirrored): left out",
+                    "orientation sensor 'OrientationSensorToTracker': 1 of its readings repeat another's timestamp: "
+                    "the first of each kept"], rep["warnings"]
+    assert all(f"warning: {w}" in err for w in said)
+    sensor = rep["live"]["orientation_sensor"]
+    assert (sensor["readings"], sensor["paired_by"], sensor["frames_with_reading"]) == (21, "timestamp", n)
+    assert rep["sweep_angle_given"]["deg"] == pytest.approx(total, abs=1e-3)
+    assert "ignoring TRANSFORM messages of device 'OrientationSensorToT'" in err  # the other device's
+
+
+def test_a_sensor_that_stops_early_fails_the_offline_pass_and_its_readings_are_kept(sim, linear_model, tmp_path):
+    from dc2core.io import read_sweep
+
+    n, name = 16, "OrientationSensorToTracker"
+    mount = params_to_matrix([0, 0, 0, 10.0, 20.0, -40.0])[:3, :3]
+
+    def extra(k):
+        return [] if k >= 8 else [pyigtl.TransformMessage(_sensor_matrix(1.5 * k, mount, np.eye(3)),
+                                                          timestamp=1000.0 + k / FPS, device_name=name)]
+
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20,
+                        "--orientation-sensor", name)
+        rc, _, err = _sensor_stream(srv, proc, sim, n, extra)
+    assert rc == 2 and "its valid readings span frames 0-7 of 0-15" in err.strip().splitlines()[-1], err
+    assert not (out / "volume.nii.gz").exists() and not (out / "offline").exists()
+    rep = json.loads((out / "report.json").read_text())
+    assert "readings of OrientationSensorToTracker" in rep["live"]["trajectories"]["received.igs.mha"]
+    o = read_sweep(out / "received.igs.mha", masks=None, orientation_sensor=name).meta["orientation_sensor"]
+    assert o["ok"].tolist() == [k < 8 for k in range(n)]  # the frames without a reading: INVALID
+    from dc2core.geometry import rotation_angle_deg
+
+    got = [rotation_angle_deg(o["rotations"][0].T @ o["rotations"][k]) for k in range(8)]
+    np.testing.assert_allclose(got, 1.5 * np.arange(8), atol=1e-3)  # each frame its own reading, by timestamp
+    assert rep["live"]["orientation_sensor"]["paired_by"] == "timestamp"
+
+
 def test_sweep_angle_given_to_a_stream(sim, linear_model, tmp_path):
     n = 12
     a = placement_matrix(*sim.spacing)

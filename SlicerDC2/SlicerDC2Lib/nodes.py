@@ -226,7 +226,11 @@ def sensor_sweep_angle(browser, name: str, sequences_logic) -> float:
             sequences_logic.UpdateProxyNodesFromSequences(browser)
             m = vtk.vtkMatrix4x4()
             sensor.GetMatrixTransformToParent(m)
-            u, sv, vt = np.linalg.svd(matrix_to_numpy(m)[:3, :3])
+            a = matrix_to_numpy(m)[:3, :3]
+            if not np.isfinite(a).all():  # before the SVD, which never returns on an infinite matrix
+                raise ValueError(f"{sensor.GetName()!r} at frame {k} is not a rotation (non-finite values): not an "
+                                 "orientation sensor's reading")
+            u, sv, vt = np.linalg.svd(a)
             if sv.min() < 1e-6 * max(sv.max(), 1e-300) or np.linalg.det(u @ vt) < 0:
                 raise ValueError(f"{sensor.GetName()!r} at frame {k} is not a rotation: not an orientation sensor's "
                                  "reading")

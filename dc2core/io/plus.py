@@ -233,20 +233,35 @@ def orientation_readings(ff: FrameFields, name: str, keep, path) -> dict:
     return {"name": key + "Transform", "rotations": sensor_rotations(mats, ok, labels, path), "ok": ok}
 
 
+def nearest_rotation(mat) -> tuple[np.ndarray | None, str]:
+    """(the nearest rotation of a 4 x 4 (or 3 x 3) reading's linear part, "") or (None, why it is not
+    an orientation sensor's reading: non-finite values, singular or mirrored). Checked before any
+    decomposition: NumPy's SVD of an infinite matrix does not return."""
+    m = np.asarray(mat, dtype=np.float64)[:3, :3]
+    if not np.isfinite(m).all():
+        return None, "non-finite values"
+    u, sv, vt = np.linalg.svd(m)
+    if sv.min() < 1e-6 * max(sv.max(), 1e-300):
+        return None, "singular"
+    if np.linalg.det(u @ vt) < 0:
+        return None, "mirrored"
+    return u @ vt, ""
+
+
 def sensor_rotations(mats, ok, labels, path) -> np.ndarray:
     """(K, 3, 3) the nearest rotation of each orientation sensor reading ``mats`` (K, 4, 4) that is
     ``ok`` (NaN for the others).
 
     Raises:
-        SweepError: a reading that is not a rotation (singular or mirrored), named by its label.
+        SweepError: a reading that is not a rotation (non-finite, singular or mirrored), named by its
+            label.
     """
     rots = np.full((len(mats), 3, 3), np.nan)
     for i in np.flatnonzero(ok):
-        u, sv, vt = np.linalg.svd(np.asarray(mats[i], dtype=np.float64)[:3, :3])
-        if not np.isfinite(sv).all() or sv.min() < 1e-6 * max(sv.max(), 1e-300) or np.linalg.det(u @ vt) < 0:
-            raise SweepError(f"{labels[i]} is not a rotation (singular or mirrored): not an orientation sensor's "
-                             "reading", path=path)
-        rots[i] = u @ vt
+        r, why = nearest_rotation(mats[i])
+        if r is None:
+            raise SweepError(f"{labels[i]} is not a rotation ({why}): not an orientation sensor's reading", path=path)
+        rots[i] = r
     return rots
 
 

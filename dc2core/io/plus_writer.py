@@ -31,7 +31,8 @@ def frame_records(sweep: Sweep, n_frames: int, *, image_status: str, transforms=
 
     ``image_status`` is the name of the image status field: ``ImageStatus`` (metafile) or
     ``Status`` (PLUS's NRRD). ``transforms``: further per-frame transforms, ``{name: (T, 4, 4)}``
-    (e.g. ``OrientationSensorToTracker``: written as ``<name>Transform``, status OK)."""
+    (e.g. ``OrientationSensorToTracker``: written as ``<name>Transform``, status OK; a frame whose
+    matrix is all NaN gets the identity with status INVALID, as PLUS writes a missing transform)."""
     scaled = None if sweep.poses is None else sweep.pixel_to_world()
     out = []
     for k in range(n_frames):
@@ -40,8 +41,10 @@ def frame_records(sweep: Sweep, n_frames: int, *, image_status: str, transforms=
             rec["ImageToReferenceTransform"] = " ".join(_fmt(v) for v in scaled[k].ravel())
             rec["ImageToReferenceTransformStatus"] = "OK"
         for name, mats in (transforms or {}).items():
-            rec[f"{name}Transform"] = " ".join(_fmt(v) for v in np.asarray(mats[k]).ravel())
-            rec[f"{name}TransformStatus"] = "OK"
+            m = np.asarray(mats[k], dtype=np.float64)
+            ok = bool(np.isfinite(m).all())  # an all-NaN matrix: no reading (PLUS writes identity, INVALID)
+            rec[f"{name}Transform"] = " ".join(_fmt(v) for v in (m if ok else np.eye(4)).ravel())
+            rec[f"{name}TransformStatus"] = "OK" if ok else "INVALID"
         if sweep.timestamps is not None:
             rec["Timestamp"] = _fmt(sweep.timestamps[k])
         rec[image_status] = "OK"
@@ -133,7 +136,8 @@ def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = Fal
         write_masks: also write ``sweep.masks`` (uint8) as ``NAME_mask.igs.mha`` beside, where
             ``read_sweep(masks="auto")`` finds it.
         transforms: further per-frame transforms of the recording, ``{name: (T, 4, 4)}``, such as an
-            orientation sensor's ``OrientationSensorToTracker`` (not in the mask file).
+            orientation sensor's ``OrientationSensorToTracker`` (not in the mask file); an all-NaN
+            matrix is a frame without it (status INVALID).
 
     Returns:
         The written path.
@@ -157,9 +161,10 @@ def write_plus_metafile(sweep: Sweep, path: str | Path, *, overwrite: bool = Fal
 
 def _check_transforms(sweep: Sweep, transforms, path) -> None:
     for name, mats in (transforms or {}).items():
-        if np.shape(mats) != (sweep.n_frames, 4, 4) or not np.isfinite(mats).all():
-            raise FileFormatError(f"transform {name}: expected ({sweep.n_frames}, 4, 4) finite matrices, got shape "
-                                  f"{np.shape(mats)}", path=path)
+        fin = np.isfinite(mats).reshape(len(mats), -1) if np.ndim(mats) == 3 else None
+        if np.shape(mats) != (sweep.n_frames, 4, 4) or not (fin.all(axis=1) | ~fin.any(axis=1)).all():
+            raise FileFormatError(f"transform {name}: expected ({sweep.n_frames}, 4, 4) matrices, each finite or all "
+                                  f"NaN (no reading), got shape {np.shape(mats)}", path=path)
 
 
 def write_plus_nrrd(sweep: Sweep, path: str | Path, *, overwrite: bool = False, compress: bool = True,

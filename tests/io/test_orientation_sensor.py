@@ -26,7 +26,7 @@ def sweep():
     return simulate_sweep(4, n_frames=14, height=80, width=100)
 
 
-def write_with_sensor(path, s, *, status=None, mirror=False):
+def write_with_sensor(path, s, *, status=None, mirror=False, corrupt=None):
     """The sweep as a PLUS recording with its tracking (ImageToReference) and an IMU whose readings are
     its own earth frame E from the sensor: ``E R_image(t) M^T``, M an arbitrary mount (the sensor
     sits askew on the probe, nobody calibrated it)."""
@@ -38,6 +38,8 @@ def write_with_sensor(path, s, *, status=None, mirror=False):
         m[:3, :3] = earth @ pose[:3, :3] @ mount.T
         if mirror and k == 3:
             m[:3, 0] *= -1
+        if corrupt is not None and k == 3:
+            m[1, 1] = corrupt
         ff[f"{NAME}Transform"] = mat_str(m)
         ff[f"{NAME}TransformStatus"] = (status or {}).get(k, "OK")
     return make_mha(path, s.frames, fields)
@@ -66,6 +68,11 @@ def test_readings_that_cannot_give_the_angle_are_refused(tmp_path, sweep):
         read_sweep(f, masks=None, orientation_sensor="GyroToTracker")
     with pytest.raises(SweepError, match="Seq_Frame0003_OrientationSensorToTrackerTransform is not a rotation"):
         read_sweep(write_with_sensor(tmp_path / "m.igs.mha", sweep, mirror=True), masks=None, orientation_sensor=NAME)
+    for bad in (np.nan, np.inf):  # checked before any SVD: NumPy's SVD of an infinite matrix never returns
+        f = write_with_sensor(tmp_path / f"{bad}.igs.mha", sweep, corrupt=bad)
+        with pytest.raises(SweepError, match=r"Seq_Frame0003_OrientationSensorToTrackerTransform is not a rotation "
+                                             r"\(non-finite values\)"):
+            read_sweep(f, masks=None, orientation_sensor=NAME)
     late = write_with_sensor(tmp_path / "late.igs.mha", sweep, status={k: "INVALID" for k in range(4)})
     with pytest.raises(SweepError, match="valid readings span frames 4-13 of 0-13"):
         sensor_sweep_angle(read_sweep(late, masks=None, orientation_sensor=NAME))
@@ -171,5 +178,18 @@ def test_a_plus_nrrd_recording_with_a_sensor_reads_the_same(tmp_path, sweep):
     np.testing.assert_allclose(a.meta["orientation_sensor"]["rotations"], b.meta["orientation_sensor"]["rotations"],
                                atol=1e-9)
     assert sensor_sweep_angle(b)[0] == pytest.approx(sweep_angle_deg(sweep.poses), abs=1e-6)
-    with pytest.raises(FileFormatError, match=r"expected \(14, 4, 4\) finite matrices"):
+    with pytest.raises(FileFormatError, match=r"expected \(14, 4, 4\) matrices, each finite or all NaN"):
         write_plus_nrrd(sweep, tmp_path / "c.igs.nrrd", transforms={NAME: readings[:3]})
+    half = readings.copy()
+    half[2, 0, 0] = np.nan
+    with pytest.raises(FileFormatError, match="each finite or all NaN"):
+        write_plus_metafile(sweep, tmp_path / "h.igs.mha", transforms={NAME: half})
+    # an all-NaN matrix is a frame without a reading: written as PLUS writes one (identity, INVALID), read as not ok
+    gaps = readings.copy()
+    gaps[[0, 6]] = np.nan
+    for writer, name in ((write_plus_metafile, "g.igs.mha"), (write_plus_nrrd, "g.igs.nrrd")):
+        o = read_sweep(writer(sweep, tmp_path / name, transforms={NAME: gaps}), masks=None,
+                       orientation_sensor=NAME).meta["orientation_sensor"]
+        assert o["ok"].tolist() == [k not in (0, 6) for k in range(14)]
+        np.testing.assert_allclose(o["rotations"][o["ok"]], a.meta["orientation_sensor"]["rotations"][o["ok"]],
+                                   atol=1e-9)
