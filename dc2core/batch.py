@@ -35,7 +35,8 @@ def _case_name(path: Path) -> str:
         if name.lower().endswith(ext):
             name = name[: -len(ext)]
             break
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "case"
+    # letters of any script kept (a scan named in Chinese or Cyrillic must not become '_____')
+    return re.sub(r"[^\w.-]", "_", name) or "case"
 
 
 def _pixel_spacing(text: str, src: Path) -> tuple[float, float] | None:
@@ -207,10 +208,28 @@ def _fit_name(name: str, limit: int = MAX_CASE_NAME) -> str:
     return f"{head}~{h}~{tail}"
 
 
+#: The ``command`` of a report.json that DC2 wrote (docs/outputs.md).
+_DC2_REPORT_COMMANDS = {"reconstruct", "compound", "live"}
+
+
+def _is_dc2_report(path: Path) -> bool:
+    """Whether ``path`` is a report.json DC2 wrote (a JSON object with DC2's ``command`` and ``files``),
+    not another tool's report of the same name."""
+    import json
+
+    try:
+        if path.stat().st_size > 64 * 2**20:
+            return False
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(d, dict) and d.get("command") in _DC2_REPORT_COMMANDS and isinstance(d.get("files"), dict)
+
+
 def _is_dc2_output(folder: Path) -> bool:
-    """A folder ``--recursive`` does not walk into: DC2's own output (a case folder holds
+    """A folder ``--recursive`` does not walk into: DC2's own output (a case folder holds DC2's
     ``report.json``; a batch's OUT its ``manifest.csv``)."""
-    if (folder / "report.json").is_file():
+    if (folder / "report.json").is_file() and _is_dc2_report(folder / "report.json"):
         return True
     m = folder / "manifest.csv"
     if m.is_file():
@@ -239,8 +258,12 @@ def _walk_cases(src: Path, exclude=()) -> list[dict]:
     seen = {src.resolve()}
     skip = {Path(e).resolve() for e in exclude}
 
+    root = src.resolve()
+
     def walk(folder: Path) -> list[dict]:
         real = folder.resolve()
+        if folder.is_symlink() and real.is_relative_to(root):
+            return []  # a link to a folder of the source: walked under its own name, not the link's
         if real in seen or real in skip or folder.name.lower() in _SYSTEM_FOLDERS or _is_dc2_output(folder):
             return []
         seen.add(real)
@@ -325,9 +348,19 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
             c["case"] = check_case_name(c["case"], src, k + 2, names="it names the case's folder under --out",
                                         hidden_ok=False)
     names = [c["case"] for c in cases]
-    dup = {n for n in names if names.count(n) > 1}
+    dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
-        raise DC2Error(f"case names are not unique: {sorted(dup)}", path=src)
+        def shown(c):
+            p = Path(c["input"])
+            try:
+                return str(p.relative_to(src)) if src.is_dir() else str(p)
+            except ValueError:
+                return str(p)
+
+        which = "; ".join(f"{n!r} ({', '.join(shown(c) for c in cases if c['case'] == n)})" for n in dup[:5])
+        more = f"; and {len(dup) - 5} more" if len(dup) > 5 else ""
+        raise DC2Error(f"case names are not unique: {which}{more}. Rename one, or list them in a manifest CSV with "
+                       "a case column", path=src)
     return cases
 
 

@@ -178,6 +178,7 @@ def test_list_cases_recursive_walks_a_study_tree(tmp_path):
                 "tusrec/frames/001/LH_rotation.h5", "tusrec/transfs/000/LH_rotation.h5"]:
         touch(rel)
     (tmp_path / "old" / "manifest.csv").write_text("case,input,status,out_dir\ncase1,x,ok,old/case1\n")
+    (tmp_path / "old" / "case1" / "report.json").write_text('{"command": "reconstruct", "files": {"volume": "v"}}')
     (tmp_path / "P01" / "loop").symlink_to(tmp_path, target_is_directory=True)
     names = [c["case"] for c in list_cases(tmp_path, recursive=True, exclude=[tmp_path / "out"])]
     assert names == ["P01__sweep1", "P01__visit_2__sweep2", "P02__a", "Saved", "scenes__rec", "scenes__rec2", "top",
@@ -193,8 +194,24 @@ def test_list_cases_recursive_names_must_stay_unique(tmp_path):
     for rel in ["a__b.igs.mha", "a/b.igs.mha"]:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(b"x")
-    with pytest.raises(DC2Error, match=r"case names are not unique: \['a__b'\]"):
+    with pytest.raises(DC2Error, match=r"case names are not unique: 'a__b' \(a/b.igs.mha, a__b.igs.mha\)\. "
+                                        "Rename one, or list them in a manifest CSV with a case column"):
         list_cases(tmp_path, recursive=True)
+
+
+def test_list_cases_recursive_another_tools_report_links_and_file_names_in_any_script(tmp_path):
+    """A patient's folder holding another tool's report.json is walked (only DC2's own report marks
+    its output); a link to a folder of the source is walked under the folder's own name; file names
+    keep their letters as folder names do (two scans named in Chinese are two cases)."""
+    for rel in ["P01/sweep.igs.mha", "P01/visit2/sweep.igs.mha", "B_real/s.igs.mha", "张三/扫描一.igs.mha",
+                "张三/扫描二.igs.mha", "done/volume.nii.gz"]:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"x")
+    (tmp_path / "P01" / "report.json").write_text('{"patient": "P01", "findings": "none"}')
+    (tmp_path / "done" / "report.json").write_text('{"command": "compound", "files": {"volume": "volume.nii.gz"}}')
+    (tmp_path / "A_link").symlink_to(tmp_path / "B_real", target_is_directory=True)
+    names = [c["case"] for c in list_cases(tmp_path, recursive=True)]
+    assert names == ["B_real__s", "P01__sweep", "P01__visit2__sweep", "张三__扫描一", "张三__扫描二"], names
 
 
 def test_list_cases_recursive_keeps_letters_of_any_script_and_skips_system_folders(tmp_path):
