@@ -387,6 +387,8 @@ def read_transform_sequence(path: str | Path, n_frames: int, image_ts=None):
     mats = np.full((counted, 4, 4), np.nan)
     for k in np.flatnonzero(ok):
         mats[k] = parse_numbers(ff.fields[k][name + "Transform"], 16, what=labels[k], path=p).reshape(4, 4)
+        if not np.isfinite(mats[k]).all():  # before any interpolation: NumPy's SVD of inf does not return
+            raise SweepError(f"{labels[k]} contains NaN or infinity", path=p)
     if not by_time:
         return mats, ok, name, labels, ts, item_note
     if not spans_overlap(image_ts, ts, fraction=0.0):

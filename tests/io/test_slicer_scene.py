@@ -320,6 +320,21 @@ def test_a_slower_tracker_is_interpolated_as_plus_interpolates(tmp_path):
     assert lag > 0.1  # mm: what interpolation saves here
 
 
+def test_a_non_finite_transform_is_refused_before_it_is_interpolated(tmp_path):
+    """NumPy's SVD of an infinite matrix does not return: a transform holding inf (or NaN) with
+    status OK is refused, naming it, before any pairing by time."""
+    from dc2core.errors import SweepError
+
+    times = [k / 13 for k in range(6)]
+    img, tp = _tracker(tmp_path / "scene", times)
+    import re
+
+    text = tp.read_bytes()  # the first number of one transform replaced by inf
+    tp.write_bytes(re.sub(rb"(Seq_Frame0002_[^ =]*Transform =\s*)\S+", rb"\g<1>inf", text, count=1))
+    with pytest.raises(SweepError, match="Seq_Frame0002_ImageToReference-SequenceTransform contains NaN or infinity"):
+        read_sweep(img, masks=None)
+
+
 def test_a_mirrored_calibration_with_square_pixels_is_interpolated_as_it_is(tmp_path):
     """ImageToReference whose third column is -(x cross y) (a mirrored calibration, as the reader
     accepts it) with square pixels: the interpolated pose keeps the pixel scale and the plane (the
