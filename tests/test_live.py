@@ -265,6 +265,24 @@ def test_frame_size_change_stops_and_keeps_what_arrived(sim, linear_model, tmp_p
     assert (out / "volume.nii.gz").is_file() and len(read_csv_poses(out / "trajectory_live.csv")) == 8
 
 
+def test_a_float_image_with_nan_pixels_stops_and_keeps_what_arrived(sim, linear_model, tmp_path):
+    a = placement_matrix(*sim.spacing)
+    frames = [f.astype(np.float32) for f in sim.frames[:12]]
+    frames[9] = frames[9].copy()
+    frames[9][5, 5] = np.nan
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, frames, [a] * len(frames), until=lambda: proc.poll() is not None)
+        rc, _, err = finish(proc)
+    assert rc == 2, err
+    errors = [line for line in err.splitlines() if line.startswith("dc2: error:")]
+    assert len(errors) == 1 and "NaN or infinite pixels: stopped after 9 frames" in errors[0], err
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 9 and (out / "volume.nii.gz").is_file()
+
+
 def test_too_few_frames_for_the_network_keeps_the_frames(sim, tiny_model, tmp_path):
     a = placement_matrix(*sim.spacing)
     out = tmp_path / "live"

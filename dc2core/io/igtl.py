@@ -164,7 +164,8 @@ def image_geometry(message, *, device: str):
     scalar type: :class:`dc2core.live_input.StreamScale` brings those to the 0..255 B-mode scale.
 
     Raises:
-        StreamError: not one 2D slice, or a matrix that is not a scaled rotation of the plane.
+        StreamError: not one 2D slice, NaN or infinite pixels, or a matrix that is not a scaled rotation
+            of the plane.
     """
     from ._common import to_gray
 
@@ -176,6 +177,8 @@ def image_geometry(message, *, device: str):
     if img.ndim == 3:
         img = to_gray(img) if img.shape[-1] >= 3 else img[..., 0]
     frame = img if img.dtype == np.uint8 else img.astype(np.float32)
+    if frame.dtype != np.uint8 and not np.isfinite(frame).all():
+        raise StreamError(f"the IMAGE of device '{device}' has NaN or infinite pixels")
     a = np.asarray(message.ijk_to_world_matrix, dtype=np.float64)
     cols = a[:3, :2]
     spacing = np.linalg.norm(cols, axis=0)
