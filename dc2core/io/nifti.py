@@ -9,6 +9,9 @@ as a PLUS file's is: metric commands then refuse it unless ``spacing=`` or a cal
 """
 from __future__ import annotations
 
+import gzip
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,65 @@ from ._common import case_name, check_spacing
 __all__ = ["NIFTI_SUFFIXES", "read_nifti_sweep"]
 
 NIFTI_SUFFIXES = (".nii.gz", ".nii")
+#: The most a gzip stream expands (as :data:`dc2core.io.metafile.ZLIB_MAX_RATIO`): a header that
+#: declares more voxels than its file can hold is refused before anything is allocated.
+GZIP_MAX_RATIO = 1100
+
+
+def _declared(head: bytes, p: Path) -> tuple[int, int]:
+    """(vox_offset, data bytes) a NIfTI-1 or NIfTI-2 header declares (either byte order)."""
+    for order in "<>":
+        if len(head) >= 348 and struct.unpack(order + "i", head[:4])[0] == 348:
+            dims = struct.unpack(order + "8h", head[40:56])
+            bitpix = struct.unpack(order + "h", head[72:74])[0]
+            offset = int(struct.unpack(order + "f", head[108:112])[0])
+            break
+        if len(head) >= 540 and struct.unpack(order + "i", head[:4])[0] == 540:
+            dims = struct.unpack(order + "8q", head[16:80])
+            bitpix = struct.unpack(order + "h", head[14:16])[0]
+            offset = int(struct.unpack(order + "q", head[168:176])[0])
+            break
+    else:
+        raise FileFormatError("not a NIfTI file (its header size is neither 348 nor 540)", path=p)
+    n = int(dims[0])
+    if not 1 <= n <= 7 or any(d < 0 for d in dims[1:n + 1]) or bitpix <= 0 or bitpix % 8:
+        raise FileFormatError(f"NIfTI header declares dim {list(dims[:n + 1]) if 0 <= n <= 7 else dims[0]} and "
+                              f"{bitpix} bits per voxel: not an image", path=p)
+    return max(offset, 348), int(np.prod([int(d) for d in dims[1:n + 1]], dtype=np.int64)) * (bitpix // 8)
+
+
+def _check_data(p: Path) -> None:
+    """Refuse a NIfTI whose data is shorter than its header declares (an interrupted copy: ITK would
+    fill the rest with zeros and say nothing) or that declares more than its file can hold."""
+    gz = p.name.lower().endswith(".gz")
+    try:
+        if not gz:
+            with open(p, "rb") as fh:
+                head = fh.read(540)
+            offset, need = _declared(head, p)
+            have = p.stat().st_size - offset
+        else:
+            with gzip.open(p, "rb") as fh:
+                head = fh.read(540)
+                offset, need = _declared(head, p)
+                if offset + need > GZIP_MAX_RATIO * p.stat().st_size + 4096:
+                    raise FileFormatError(f"NIfTI header declares {need} bytes of data, more than a "
+                                          f"{p.stat().st_size}-byte gzip file can hold", path=p)
+                fh.seek(0)
+                have, left = -offset, offset + need
+                while left > 0:  # decompress as far as the data reaches, nothing kept
+                    chunk = fh.read(min(left, 1 << 22))
+                    if not chunk:
+                        break
+                    have += len(chunk)
+                    left -= len(chunk)
+    except (OSError, EOFError, zlib.error) as e:
+        if isinstance(e, FileNotFoundError):
+            raise FileFormatError("file not found", path=p) from e
+        raise FileFormatError(f"cannot read NIfTI: the gzip stream is damaged or cut short ({e})", path=p) from e
+    if have < need:
+        raise FileFormatError(f"NIfTI header declares {need} bytes of data, the file holds only {max(have, 0)} "
+                              "(truncated?)", path=p)
 
 
 def read_nifti_sweep(path, *, spacing=None) -> Sweep:
@@ -29,6 +91,7 @@ def read_nifti_sweep(path, *, spacing=None) -> Sweep:
     from .plus import is_placeholder_spacing
 
     p = Path(path)
+    _check_data(p)
     try:
         img = sitk.ReadImage(str(p))
     except RuntimeError as e:

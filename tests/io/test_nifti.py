@@ -65,3 +65,25 @@ def test_colour_and_corrupt_files_name_the_file(tmp_path):
     with pytest.raises(FileFormatError, match="cannot read NIfTI") as e:
         read_sweep(tmp_path / "bad.nii.gz", masks=None)
     assert "bad.nii.gz" in str(e.value)
+
+
+@pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
+def test_a_cut_file_or_a_header_declaring_more_than_its_file_holds_is_refused(tmp_path, suffix):
+    """An interrupted copy: ITK fills the missing frames with zeros and says nothing; DC2 refuses it,
+    as it refuses a cut .mha, before allocating what the header declares."""
+    import gzip
+
+    whole = _write(frames_uint8(8, 120, 64), (0.2, 0.1, 1.0), tmp_path / "whole.nii")
+    data = whole.read_bytes()
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(data[: len(data) // 2] if suffix == ".nii" else gzip.compress(data)[: len(gzip.compress(data)) // 2])
+    with pytest.raises(FileFormatError, match="truncated|cut short") as e:
+        read_sweep(cut, masks=None)
+    assert f"cut{suffix}" in str(e.value)
+    # a 1 kB file whose header declares 30,000 frames of 480 x 640
+    head = bytearray(data[:352])
+    head[40:56] = np.array([3, 640, 480, 30000, 1, 1, 1, 1], "<i2").tobytes()
+    bomb = tmp_path / f"bomb{suffix}"
+    bomb.write_bytes(bytes(head) + b"\0" * 648 if suffix == ".nii" else gzip.compress(bytes(head) + b"\0" * 648))
+    with pytest.raises(FileFormatError, match="NIfTI header declares 9216000000 bytes"):
+        read_sweep(bomb, masks=None)
