@@ -39,8 +39,12 @@ def case_name(path: str | Path) -> str:
 
 
 def natural_key(name: str) -> list:
-    """Sort key that orders ``frame2.png`` before ``frame10.png``."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+    """Sort key that orders ``frame2.png`` before ``frame10.png``, and frames named by their time
+    in seconds, with any number of decimals (``1700000000.05.png`` before ``1700000000.1.png``), in
+    time order: a number with a decimal part is compared as that number (then as written, so that
+    ``x.1`` and ``x.10``, equal numbers, keep one order)."""
+    return [t.lower() if k % 2 == 0 else ((float(t) if "." in t else int(t)), t)
+            for k, t in enumerate(re.split(r"(\d+(?:\.\d+)?)", name))]
 
 
 def image_files(folder: Path) -> list[Path]:
@@ -83,6 +87,11 @@ def read_image_folder(folder: Path, *, what: str = "frame") -> np.ndarray:
             raise FileFormatError(f"cannot decode {what} image", path=f)
         if img.ndim == 3 and img.shape[2] >= 3:  # OpenCV gives BGR(A)
             img = img[..., [2, 1, 0]]
+        if out and img.dtype != depth:  # one scale for the stack: 8-bit frames among 16-bit ones would go dark
+            raise FileFormatError(f"{what} image is {img.dtype} ({img.dtype.itemsize * 8}-bit), the first one "
+                                  f"({files[0].name}) is {depth} ({depth.itemsize * 8}-bit): a sweep's images "
+                                  "must have one bit depth", path=f)
+        depth = img.dtype
         img = to_gray(img)
         if out and img.shape != out[0].shape:
             raise FileFormatError(f"{what} image is {img.shape[1]}x{img.shape[0]} pixels, the first one "

@@ -82,7 +82,8 @@ def read_tusrec_sweep(path: str | Path, *, calibration=None) -> Sweep:
             frames = np.asarray(fr[()])
         except (OSError, ValueError, TypeError) as e:
             raise FileFormatError(f"cannot read the datasets ({e})", path=p) from e
-    meta = {"source": str(p), "format": "tusrec-h5", "world": "camera", "calibration": cal.summary(frames.shape[1:])}
+    meta = {"source": str(p), "format": "tusrec-h5", "world": "camera", "calibration": cal.summary(frames.shape[1:]),
+            "spacing_source": "calibration"}
     poses = None
     if tforms is None:
         meta["world"] = None
@@ -92,6 +93,7 @@ def read_tusrec_sweep(path: str | Path, *, calibration=None) -> Sweep:
         labels = [f"tforms[{k}]" for k in range(len(tforms))]
         check_matrices(tforms, labels, path=tf_path, rigid=True)
         poses = tforms @ image_to_tool
+        meta["pose_source"] = f"tforms{'' if tf_path == p else ' of ' + tf_path.name} @ calibration"
         if tf_path != p:
             meta["transforms"] = str(tf_path)
     if frames.dtype != np.uint8:

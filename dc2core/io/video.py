@@ -27,8 +27,9 @@ def _need_spacing(spacing, path) -> tuple[float, float]:
     return check_spacing(spacing, path=path)
 
 
-def read_video_frames(path: str | Path) -> np.ndarray:
-    """Decode every frame of a video as (T, H, W) uint8 grey (OpenCV ``VideoCapture``)."""
+def read_video_frames(path: str | Path, *, with_count: bool = False):
+    """Decode every frame of a video as (T, H, W) uint8 grey (OpenCV ``VideoCapture``); with
+    ``with_count`` also the frame count its container declares (0 where it declares none)."""
     import cv2
 
     p = Path(path)
@@ -36,6 +37,8 @@ def read_video_frames(path: str | Path) -> np.ndarray:
     try:
         if not cap.isOpened():
             raise FileFormatError("cannot open the video (corrupt, or a codec OpenCV lacks)", path=p)
+        declared = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        declared = int(declared) if np.isfinite(declared) and 0 < declared < 1e9 else 0
         out: list[np.ndarray] = []
         total = 0
         while True:
@@ -53,7 +56,7 @@ def read_video_frames(path: str | Path) -> np.ndarray:
         cap.release()
     if not out:
         raise FileFormatError("the video holds no decodable frame (corrupt or empty)", path=p)
-    return np.stack(out)
+    return (np.stack(out), declared) if with_count else np.stack(out)
 
 
 def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
@@ -67,12 +70,15 @@ def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
         raise FileFormatError("poses CSV not found" if not p.exists() else "expected a CSV file, got a folder", path=p)
     rows: list[list[float]] = []
     first = True
-    with open(p, encoding="utf-8", errors="replace") as fh:
+    with open(p, encoding="utf-8-sig", errors="replace") as fh:  # -sig: a spreadsheet's byte-order mark
         for n, line in enumerate(fh, 1):
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
-            parts = [x.strip() for x in s.replace(";", ",").split(",")] if "," in s or ";" in s else s.split()
+            parts = [x.strip().strip('"').strip() for x in s.replace(";", ",").split(",")] \
+                if "," in s or ";" in s else s.split()
+            while len(parts) > 17 and parts[-1] == "":  # a spreadsheet's trailing commas
+                parts.pop()
             header, first = first, False
             try:
                 vals = [float(x) for x in parts]
@@ -87,8 +93,12 @@ def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
         raise FileFormatError("poses CSV holds no pose rows", path=p)
     a = np.array(rows)
     idx = a[:, 0]
+    if not np.isfinite(idx).all():
+        k = int(np.argmin(np.isfinite(idx)))
+        raise SweepError(f"pose row {k + 1} has frame index {float(idx[k])!r}; expected whole numbers 0..{n_frames - 1}",
+                         path=p)
     if not np.all(idx == np.round(idx)) or sorted(idx.astype(int).tolist()) != list(range(n_frames)):
-        raise SweepError(f"poses CSV has {len(rows)} rows with indices {int(idx.min())}..{int(idx.max())}; "
+        raise SweepError(f"poses CSV has {len(rows)} rows with indices {idx.min():g}..{idx.max():g}; "
                          f"expected each of 0..{n_frames - 1} exactly once for {n_frames} frames", path=p)
     mats = a[np.argsort(idx), 1:].reshape(-1, 4, 4)
     check_matrices(mats, [f"pose of frame {k}" for k in range(n_frames)], path=p, rigid=True)
@@ -99,8 +109,12 @@ def read_video_sweep(path: str | Path, *, spacing=None) -> Sweep:
     """Read a video file as an untracked (T, H, W) uint8 sweep; ``spacing`` (sx, sy) mm is required."""
     p = Path(path)
     sp = _need_spacing(spacing, p)
-    frames = read_video_frames(p)
-    return Sweep(frames=frames, spacing=sp, name=case_name(p), meta={"source": str(p), "format": "video"})
+    frames, declared = read_video_frames(p, with_count=True)
+    meta = {"source": str(p), "format": "video", "spacing_source": "spacing="}
+    if declared > len(frames):  # a cut file decodes short; some containers overstate the count, so not refused
+        meta["read_warnings"] = [f"the video's container declares {declared} frames, {len(frames)} could be decoded: "
+                                 "the file may be truncated"]
+    return Sweep(frames=frames, spacing=sp, name=case_name(p), meta=meta)
 
 
 def read_image_folder_sweep(path: str | Path, *, spacing=None) -> Sweep:
@@ -108,4 +122,5 @@ def read_image_folder_sweep(path: str | Path, *, spacing=None) -> Sweep:
     p = Path(path)
     sp = _need_spacing(spacing, p)
     frames = read_image_folder(p)
-    return Sweep(frames=frames, spacing=sp, name=p.name, meta={"source": str(p), "format": "image-folder"})
+    return Sweep(frames=frames, spacing=sp, name=p.name, meta={"source": str(p), "format": "image-folder",
+                                                               "spacing_source": "spacing="})

@@ -41,6 +41,7 @@ def test_tusrec_with_calibration_csv(tmp_path, header):
     s = read_sweep(_h5(tmp_path / "scan01.h5", fr, tf), calibration=cal)
     assert np.array_equal(s.frames, fr) and s.name == "scan01" and s.meta["format"] == "tusrec-h5"
     assert s.spacing == pytest.approx((0.229, 0.220))
+    assert s.meta["spacing_source"] == "calibration" and s.meta["pose_source"] == "tforms @ calibration"
     one_pixel = np.eye(4)
     one_pixel[:2, 3] = 0.229, 0.220  # TUS-REC's pixel coordinates start at 1
     np.testing.assert_allclose(s.poses, tf @ i2t @ one_pixel, atol=1e-9)
@@ -190,3 +191,44 @@ def test_poses_csv_sheared_row(tmp_path):
     poses[1, 0, 1] += 0.2
     with pytest.raises(SweepError, match="pose of frame 1 is not rigid"):
         read_poses_csv(_poses_csv(tmp_path / "p.csv", poses), 2)
+
+
+def test_poses_csv_from_a_spreadsheet_and_a_nan_index(tmp_path):
+    """Excel's UTF-8 CSV starts with a byte-order mark and may quote numbers and end rows with empty
+    cells: the first row is a pose all the same. A NaN frame index is one line naming the row."""
+    poses = np.stack([rigid(k) for k in range(3)])
+    rows = ['"' + '","'.join([str(k)] + [repr(float(v)) for v in poses[k].ravel()]) + '",,' for k in range(3)]
+    (tmp_path / "x.csv").write_text("\ufeff" + "\r\n".join(rows) + "\r\n", encoding="utf-8")
+    np.testing.assert_allclose(read_poses_csv(tmp_path / "x.csv", 3), poses, atol=1e-12)
+    (tmp_path / "n.csv").write_text("\n".join(",".join([k] + ["0"] * 16) for k in ("0", "nan", "2")) + "\n")
+    with pytest.raises(SweepError, match=r"pose row 2 has frame index nan; expected whole numbers 0\.\.2"):
+        read_poses_csv(tmp_path / "n.csv", 3)
+
+
+def test_image_folder_named_by_time_is_read_in_time_order_and_one_bit_depth(tmp_path):
+    """Frames named str(time.time()) have decimals of any length: 1700000000.05 comes before
+    1700000000.1 (a whole-number sort of the decimals would put it after .15). A folder mixing 8-bit
+    and 16-bit images is refused (one scale for the stack would make the 8-bit ones dark)."""
+    folder = tmp_path / "byt"
+    folder.mkdir()
+    stamps = [1700000000.05, 1700000000.1, 1700000000.15, 1700000000.2, 1700000000.25]
+    for k, t in enumerate(stamps):
+        cv2.imwrite(str(folder / f"{t!r}.png"), np.full((8, 10), 40 * k + 10, np.uint8))
+    s = read_sweep(folder, spacing=(0.2, 0.2), masks=None)
+    assert s.frames[:, 0, 0].tolist() == [10, 50, 90, 130, 170]
+    assert s.meta["spacing_source"] == "spacing="
+    cv2.imwrite(str(folder / "1700000000.3.png"), np.full((8, 10), 4000, np.uint16))
+    with pytest.raises(FileFormatError, match=r"uint16 \(16-bit\), the first one \(1700000000.05.png\) is uint8"):
+        read_sweep(folder, spacing=(0.2, 0.2), masks=None)
+
+
+def test_a_video_cut_short_reads_with_a_warning(tmp_path):
+    p = _write_avi(tmp_path / "clip.avi", _smooth_frames(t=12))
+    data = p.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) // 2])
+    s = read_sweep(cut, spacing=(0.25, 0.25))
+    assert 0 < s.n_frames < 12
+    assert s.meta["read_warnings"] == [f"the video's container declares 12 frames, {s.n_frames} could be decoded: "
+                                       "the file may be truncated"]
+    assert "read_warnings" not in read_sweep(p, spacing=(0.25, 0.25)).meta
