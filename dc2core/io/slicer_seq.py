@@ -159,7 +159,8 @@ def read_nrrd_frames(path: str | Path, *, plain_check: bool = True):
     """(frames (T, H, W), pixel_to_lps (4, 4) or None, timestamps (T,) or None) of a sequence NRRD.
 
     ``plain_check=False``: a plain 3-D image (no list axis) is not refused for a placeholder pixel
-    spacing (an item of a Slicer ``.seq.mrb``, one frame whose geometry the caller checks)."""
+    spacing (an item of a Slicer ``.seq.mrb``, one frame whose geometry the caller checks; a stack
+    whose spacing or calibration the caller gives)."""
     p = Path(path)
     header, data = read_nrrd_array(p)
     header, data = _grey_without_vector_axis(header, data, p)
@@ -210,8 +211,8 @@ def read_nrrd_frames(path: str | Path, *, plain_check: bool = True):
         if is_placeholder_spacing((sx, sy), frames.shape[1]):
             raise FileFormatError(f"a 3-D image without a frame ('list') axis, read as a stack of frames, whose pixel "
                                   f"spacing {sx:g} x {sy:g} mm looks like a placeholder (imaging depth "
-                                  f"{frames.shape[1] * sy:g} mm); write it with its real spacing, or as a .mha "
-                                  "and pass --pixel-spacing or --calibration", path=p)
+                                  f"{frames.shape[1] * sy:g} mm); write it with its real spacing, or pass "
+                                  "--pixel-spacing or --calibration", path=p)
     ts = None
     iv = header.get(f"axis {la} index values")
     if iv is None and "_vector_axis" in header:  # the list axis as numbered in the file, with the colour axis
@@ -456,7 +457,8 @@ def read_slicer_sweep(path: str | Path, *, transforms=None, spacing=None, calibr
     p = Path(path)
     if tracking not in TRACKING:
         raise ValueError(f"tracking must be one of {TRACKING}, got {tracking!r}")
-    frames, p2s, ts = read_nrrd_frames(p)
+    # a plain 3-D image's placeholder spacing is refused unless the caller gives the spacing (as for NIfTI)
+    frames, p2s, ts = read_nrrd_frames(p, plain_check=spacing is None and calibration is None)
     t, height = frames.shape[0], frames.shape[1]
     user_sp = None if spacing is None else check_spacing(spacing, path=p)
     cal = None if calibration is None else as_calibration(calibration, path=p)

@@ -118,6 +118,9 @@ def test_a_plain_3d_nrrd_reads_its_slices_as_frames_like_a_metafile(tmp_path):
     with pytest.raises(FileFormatError, match="looks like a placeholder") as e:
         read_sweep(tmp_path / "nospacing.nrrd", masks=None)
     assert "nospacing.nrrd" in str(e.value) and "--pixel-spacing" in str(e.value)
+    given = read_sweep(tmp_path / "nospacing.nrrd", masks=None, spacing=(0.3, 0.25))  # what the message says
+    np.testing.assert_allclose(given.spacing, (0.3, 0.25))
+    np.testing.assert_array_equal(given.frames, frames)
     bad = make_nrrd(tmp_path / "v.nrrd", np.zeros((5, 6, 3), np.uint8), kinds="domain vector domain",
                     directions="(0.3,0,0) none (0,0.2,0)")
     with pytest.raises(FileFormatError, match="exactly one axis 'list'"):
