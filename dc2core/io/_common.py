@@ -73,14 +73,21 @@ def to_gray(img: np.ndarray) -> np.ndarray:
     return a
 
 
+#: The most frames a video or an image folder may decode to (bytes, grey): past it the reader stops.
+MAX_DECODED_BYTES = 8 << 30
+
+
 def read_image_folder(folder: Path, *, what: str = "frame") -> np.ndarray:
-    """Read every image of a folder as one (T, H, W) stack (uint8, or float32 for 16-bit images)."""
+    """Read every image of a folder as one (T, H, W) stack (uint8, or float32 for 16-bit images);
+    past :data:`MAX_DECODED_BYTES` of frames a ``ResourceError``, as for a video."""
     import cv2
+
+    from ..errors import ResourceError
 
     files = image_files(folder)
     if not files:
         raise FileFormatError(f"folder holds no {what} images ({', '.join(IMAGE_SUFFIXES)})", path=folder)
-    out = []
+    out, total = [], 0
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         if img is None:
@@ -96,6 +103,10 @@ def read_image_folder(folder: Path, *, what: str = "frame") -> np.ndarray:
         if out and img.shape != out[0].shape:
             raise FileFormatError(f"{what} image is {img.shape[1]}x{img.shape[0]} pixels, the first one "
                                   f"({files[0].name}) is {out[0].shape[1]}x{out[0].shape[0]}", path=f)
+        total += img.nbytes
+        if total > MAX_DECODED_BYTES:
+            raise ResourceError(f"the folder's {len(files)} images decode to more than {MAX_DECODED_BYTES >> 30} GiB "
+                                "of frames", path=folder)
         out.append(img)
     stack = np.stack(out)
     return stack if stack.dtype == np.uint8 else stack.astype(np.float32)

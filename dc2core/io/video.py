@@ -13,11 +13,11 @@ import numpy as np
 
 from ..errors import FileFormatError, ResourceError, SweepError
 from ..sweep import Sweep
-from ._common import case_name, check_matrices, check_spacing, read_image_folder
+from ._common import MAX_DECODED_BYTES, case_name, check_matrices, check_spacing, read_image_folder
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv")
 #: Refuse to decode a video whose grey frames would exceed this many bytes.
-MAX_VIDEO_BYTES = 8 << 30
+MAX_VIDEO_BYTES = MAX_DECODED_BYTES
 
 
 def _need_spacing(spacing, path) -> tuple[float, float]:

@@ -232,3 +232,13 @@ def test_a_video_cut_short_reads_with_a_warning(tmp_path):
     assert s.meta["read_warnings"] == [f"the video's container declares 12 frames, {s.n_frames} could be decoded: "
                                        "the file may be truncated"]
     assert "read_warnings" not in read_sweep(p, spacing=(0.25, 0.25)).meta
+
+
+def test_image_folder_stops_past_the_decoded_size_limit(tmp_path, monkeypatch):
+    from dc2core.errors import ResourceError
+    from dc2core.io import _common
+
+    folder = _png_folder(tmp_path / "frames", frames_uint8(6, 40, 50))
+    monkeypatch.setattr(_common, "MAX_DECODED_BYTES", 5 * 40 * 50)  # 5 frames' worth
+    with pytest.raises(ResourceError, match="the folder's 6 images decode to more than"):
+        read_sweep(folder, spacing=(0.2, 0.2), masks=None)
