@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from dc2core.cli import main
+from dc2core.errors import FileFormatError
 
 SMALL = ["--height", "112", "--width", "144", "--probe-family", "endocavity", "--progress-format", "none"]
 
@@ -207,6 +208,48 @@ def test_a_resumed_fine_tuning_keeps_its_init(tuned, tmp_path):
     first, last = read_model_meta(tuned["run"] / "last.safetensors"), read_model_meta(run / "last.safetensors")
     assert last["provenance"]["epochs"] == 2 and last["provenance"]["init"] == first["provenance"]["init"]
     assert last["training_data"] == first["training_data"]
+
+
+def test_a_resume_takes_the_run_as_it_began(sw, tuned, tmp_path, capsys):
+    """--resume continues on the dataset and train / val cases the run began with, and with its own
+    options: another --data, a manifest whose splits changed (a trained-on case moved to test would
+    then be scored as held out), or an option it would ignore, is refused with one line."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tuned["run"], run)
+    capsys.readouterr()
+    moved = dataset(tmp_path / "moved", [("e1", "train", sw["e1"]), ("e2", "test", sw["e2"]), ("e3", "val", sw["e3"])])
+    for data, words in ((moved, "the run began on the dataset"),):
+        assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--epochs", "2",
+                     "--progress-format", "none"]) == 2
+        assert words in capsys.readouterr().err
+    man = tuned["data"] / "manifest.csv"
+    before = man.read_text()
+    try:
+        man.write_text(before.replace("e2,p_e2,train", "e2,p_e2,test"))
+        assert main(["train", "--data", str(tuned["data"]), "--out", str(run), "--resume", "--epochs", "2",
+                     "--progress-format", "none"]) == 2
+        err = capsys.readouterr().err
+        assert "train / val cases differ from those the run began with (no longer e2 (train))" in err, err
+    finally:
+        man.write_text(before)
+    assert main(["train", "--data", str(tuned["data"]), "--out", str(run), "--resume", "--epochs", "2", "--lr", "5",
+                 "--progress-format", "none"]) == 2
+    assert "--lr would change it: train.lr 5.0 (the run: 0.0003)" in capsys.readouterr().err
+    assert (run / "last.pt").is_file() and not (run / "metrics.csv").read_text().count("\n2,")  # nothing trained
+    from dc2core.checkpoint import BUNDLED  # the run's own command again, with --resume: fine
+
+    assert main(["train", "--init", str(BUNDLED), "--data", str(tuned["data"]), "--out", str(run), "--resume",
+                 "--epochs", "2", "--progress-format", "none"]) == 0
+
+
+def test_a_sweep_in_two_splits_is_refused(sw, tmp_path):
+    from dc2core.io.manifest import read_manifest
+
+    data = dataset(tmp_path / "d", [("a", "train", sw["e1"]), ("b", "val", sw["e1"])])
+    with pytest.raises(FileFormatError, match=r"cases 'a' \(train\) and 'b' \(val\) are the same file"):
+        read_manifest(data)
 
 
 def test_a_network_is_not_scored_on_its_training_cases(sw, tuned, tmp_path, capsys):

@@ -135,7 +135,12 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
     if not rows:
         raise FileFormatError("manifest lists no sweeps", path=man)
     split_of: dict[str, str] = {}
+    file_of: dict[str, dict] = {}
     for r in rows:
+        other = file_of.setdefault(r["path"], r)
+        if other["split"] != r["split"]:  # one sweep trained on and scored as held out
+            raise FileFormatError(f"cases {other['case']!r} ({other['split']}) and {r['case']!r} ({r['split']}) are "
+                                  f"the same file {r['path']}: a sweep belongs to one split", path=man)
         if split_of.setdefault(r["patient"], r["split"]) != r["split"]:
             raise FileFormatError(f"patient {r['patient']!r} appears in both {split_of[r['patient']]} and "
                                   f"{r['split']}: split by patient", path=man)

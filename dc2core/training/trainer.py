@@ -325,7 +325,10 @@ class Trainer:
         if self.rank == 0 and not (self.run_dir / "config.json").exists():
             (self.run_dir / "config.json").write_text(json.dumps(
                 {"config": self.cfg.to_dict(), "data": self.data_description, "label_scale": self.label_scale.tolist(),
-                 "training_data": self.summary, **({"init": self.init_record} if self.init_record else {})}, indent=2))
+                 "training_data": self.summary, **({"init": self.init_record} if self.init_record else {}),
+                 # what it trains on, which a resumed run must still be given (dc2 train --resume checks)
+                 **({"cases": self.extra_provenance["cases"]} if "cases" in self.extra_provenance else {})},
+                indent=2))
         writer = None
         if self.rank == 0:
             try:

@@ -222,3 +222,30 @@ def test_precise_bn_recomputes_the_statistics_as_plain_means(data, tmp_path):
     assert off.precise_bn() == 0
     assert all(torch.equal(a, m.running_mean) for a, m in
                zip(before, [m for m in off.net.modules() if isinstance(m, torch.nn.BatchNorm3d)]))
+
+
+def test_a_run_stopped_before_its_first_checkpoint_can_be_started_again(tmp_path):
+    """Ctrl-C while the sweeps are preprocessed leaves config.json and tb/ without a last.pt: --resume
+    says to start again, and a start without it takes the folder over (config.json is DC2's own)."""
+    data = tmp_path / "data"
+    data.mkdir()
+    write_plus_dataset(data)
+    toml = tmp_path / "t.toml"
+    toml.write_text('[model]\nn_frames = 4\nsize = 32\nwidths = [16, 32, 64, 128]\nstem_width = 8\ncardinality = 8\n'
+                    '[train]\nbatch_size = 4\ncases_per_batch = 2\n')
+    out = tmp_path / "run"
+    (out / "tb").mkdir(parents=True)
+    (out / "config.json").write_text('{"config": {}, "data": "elsewhere"}')
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    base = [sys.executable, "-m", "dc2core", "train", "--data", str(data), "--out", str(out), "--progress-format",
+            "none", "--threads", "1"]
+    r = subprocess.run(base + ["--resume"], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "stopped before its first checkpoint: start it again without --resume" in r.stderr
+    r = subprocess.run(base + ["--config", str(toml), "--epochs", "1"], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert (out / "last.pt").is_file() and '"elsewhere"' not in (out / "config.json").read_text()
+    (out / "notes.txt").write_text("mine")  # a folder with anything else is not taken over
+    r = subprocess.run(base + ["--config", str(toml), "--epochs", "1"], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "not empty" in r.stderr
