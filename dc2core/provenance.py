@@ -28,7 +28,10 @@ import os
 from pathlib import Path
 
 __all__ = ["file_sha256", "model_file_record", "file_provenance", "model_sources", "recorded_sweeps",
-           "training_overlap", "manifest_records"]
+           "training_overlap", "manifest_records", "file_fingerprint"]
+
+#: Bytes read from each end of a sweep file for its fingerprint (:func:`file_fingerprint`).
+FINGERPRINT_BYTES = 1 << 20
 
 
 def file_sha256(path) -> str:
@@ -60,11 +63,34 @@ def model_file_record(path, *, provenance: dict | None = None) -> dict:
             "provenance": file_provenance(p) if provenance is None else provenance}
 
 
+def file_fingerprint(path) -> str | None:
+    """``"SIZE:SHA256"`` of a sweep file, the hash over its first and last MiB: the same for a copy of
+    the file under any name or folder (a dataset copied to scratch storage), cheap for a large one.
+    None for a folder (a saved scene, a DICOM series) or a file that cannot be read."""
+    import hashlib
+
+    p = Path(path)
+    try:
+        if not p.is_file():
+            return None
+        size = p.stat().st_size
+        h = hashlib.sha256()
+        with open(p, "rb") as fh:
+            h.update(fh.read(FINGERPRINT_BYTES))
+            if size > FINGERPRINT_BYTES:
+                fh.seek(max(FINGERPRINT_BYTES, size - FINGERPRINT_BYTES))
+                h.update(fh.read(FINGERPRINT_BYTES))
+    except OSError:
+        return None
+    return f"{size}:{h.hexdigest()}"
+
+
 def manifest_records(rows, data_dir) -> list[dict]:
-    """What a model trained or fitted on manifest ``rows`` records of them (``"cases"``)."""
+    """What a model trained or fitted on manifest ``rows`` records of them (``"cases"``): each with its
+    file's :func:`file_fingerprint`, so that a copy of it is still known."""
     data = str(Path(data_dir).resolve())
     return [{"case": r["case"], "patient": r.get("patient", ""), "split": r["split"], "path": str(r["path"]),
-             "data": data} for r in rows]
+             "data": data, "fingerprint": file_fingerprint(r["path"])} for r in rows]
 
 
 def model_sources(path) -> list[tuple[str, dict]]:
@@ -120,7 +146,8 @@ def recorded_sweeps(prov: dict, where: str = "the model") -> list[dict]:
             if isinstance(c, dict):
                 role = "val" if c.get("split") == "val" else "train"
                 out.append({"case": c.get("case"), "path": c.get("path"), "data": c.get("data") or
-                            (folders[0] if len(folders) == 1 else None), "role": role, "where": where})
+                            (folders[0] if len(folders) == 1 else None), "role": role, "where": where,
+                            "fingerprint": c.get("fingerprint")})
     else:
         for key, role in (("train_cases", "train"), ("val_cases", "val")):  # DC2-Net before 2026-12-25: names only
             names = prov.get(key)
@@ -160,12 +187,14 @@ def _inode(real: str):
 def training_overlap(rows, data_dir, recorded) -> list[dict]:
     """The manifest ``rows`` (of ``data_dir``) among the ``recorded`` sweeps: one dict per row and
     way it was seen, ``{"case", "path", "split", "seen_as", "in", "matched_by"}``. A row matches a
-    recorded sweep of the same file (resolved path, or the same file by inode), or of the same case
-    name in the same dataset folder (resolved), or, for a legacy speckle-net, any row but ``val`` of
-    a folder it trained on. Each path is resolved once (a model may record hundreds of sweeps)."""
+    recorded sweep of the same file (resolved path, or the same file by inode), or of a copy of it
+    (the same :func:`file_fingerprint`), or of the same case name in the same dataset folder
+    (resolved), or, for a legacy speckle-net, any row but ``val`` of a folder it trained on. Each path is resolved once (a model may record hundreds of sweeps)."""
     data = _real(data_dir)
-    by_file, by_name, folders = {}, {}, []
+    by_file, by_name, by_print, folders = {}, {}, {}, []
     for e in recorded:
+        if e.get("fingerprint"):
+            by_print.setdefault(e["fingerprint"], []).append(e)
         if e.get("path"):
             real = _real(e["path"])
             by_file.setdefault(real, []).append(e)
@@ -180,6 +209,9 @@ def training_overlap(rows, data_dir, recorded) -> list[dict]:
     for r in rows:
         real = _real(r["path"])
         found = [(e, "the same file") for e in by_file.get(real, []) + by_file.get(_inode(real), [])]
+        if by_print and not found:  # a copy under another name or folder: the same bytes at both ends
+            found = [(e, "the same content (a copy: size and first and last MiB)")
+                     for e in by_print.get(file_fingerprint(real), [])]
         found += [(e, "the same case name in the same dataset folder") for e in by_name.get(r["case"], [])]
         found += [({**e, "role": "val" if r["split"] == "val" else "train"},
                    "its dataset folder (dc2 train-speckle then trained on every row but split val)") for e in folders]

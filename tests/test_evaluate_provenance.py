@@ -267,6 +267,14 @@ def test_a_network_is_not_scored_on_its_training_cases(sw, tuned, tmp_path, caps
     other = dataset(tmp_path / "other", [("renamed", "test", sw["e2"]), ("e4", "test", sw["e4"])])
     assert evaluate("--model", model, "--data", other, "--out", tmp_path / "no") == 2
     assert "renamed (train)" in capsys.readouterr().err
+    # and a copy of it under another name in another folder (a dataset copied to scratch storage)
+    (tmp_path / "scratch").mkdir()
+    shutil.copy(sw["e1"], tmp_path / "scratch" / "copy of e1.igs.mha")
+    copied = dataset(tmp_path / "copied", [("c1", "test", tmp_path / "scratch" / "copy of e1.igs.mha"),
+                                           ("e4", "test", sw["e4"])])
+    assert evaluate("--model", model, "--data", copied, "--out", tmp_path / "no") == 2
+    err = capsys.readouterr().err
+    assert "c1 (train)" in err and "e4" not in err.split("seen by the model")[-1].split("--allow")[0], err
     # a registered estimator is checked through its base
     (tuned["run"] / "reg.json").write_text(json.dumps({"kind": "registered", "base": "best.safetensors"}))
     reg = tuned["run"] / "reg.json"
