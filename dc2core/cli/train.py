@@ -148,6 +148,8 @@ def run(args) -> int:
 
     out = Path(args.out)
     first_rank = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 owns the folder
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError("--out is a file, not a run folder: choose another --out", path=out)
     unstarted = _unstarted(out)
     if first_rank and not args.resume and out.exists() and any(out.iterdir()) and not unstarted:
         raise OutputExistsError("run folder exists and is not empty; use --resume to continue it or choose "

@@ -104,6 +104,9 @@ def read_manifest(data_dir, *, required=REQUIRED_COLUMNS) -> list[dict]:
     """
     data_dir = Path(data_dir)
     man = data_dir / "manifest.csv"
+    if data_dir.is_file():
+        raise FileFormatError("--data is the dataset folder that holds manifest.csv, not a file"
+                              + (f": give {data_dir.parent}" if data_dir.name == "manifest.csv" else ""), path=data_dir)
     if not man.is_file():
         raise FileFormatError(f"no manifest.csv in the dataset folder (columns: {', '.join(REQUIRED_COLUMNS)}, "
                               "optional mask_path; `dc2 simulate-dataset` writes one)", path=data_dir)

@@ -249,3 +249,19 @@ def test_a_run_stopped_before_its_first_checkpoint_can_be_started_again(tmp_path
     r = subprocess.run(base + ["--config", str(toml), "--epochs", "1"], env=env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and "not empty" in r.stderr
+
+
+def test_train_names_a_mistaken_data_or_out(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    write_plus_dataset(data)
+    (tmp_path / "afile").write_text("x")
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    for extra, words in (([" --data", str(data / "manifest.csv"), "--out", str(tmp_path / "r")],
+                          f"not a file: give {data}"),
+                         (["--data", str(data), "--out", str(tmp_path / "afile")], "--out is a file, not a run folder")):
+        extra = [e.strip() for e in extra]
+        r = subprocess.run([sys.executable, "-m", "dc2core", "train", *extra, "--progress-format", "none"], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and words in r.stderr.strip().splitlines()[-1], r.stderr
+    assert not (tmp_path / "r").exists() and (tmp_path / "afile").read_text() == "x"
