@@ -90,6 +90,9 @@ def read_model_file(path) -> tuple[dict, dict]:
     path = Path(path)
     if not path.is_file():
         raise ModelError("model file not found", path=path)
+    if path.suffix.lower() == ".json":
+        raise ModelError("a .json estimator (a fitted classical, registered or blended model) has no network weights "
+                         "to start from: give a network's .safetensors", path=path)
     try:
         with safe_open(str(path), framework="pt") as fh:
             raw = (fh.metadata() or {}).get("dc2")

@@ -90,7 +90,9 @@ def manifest_records(rows, data_dir) -> list[dict]:
     file's :func:`file_fingerprint`, so that a copy of it is still known."""
     data = str(Path(data_dir).resolve())
     return [{"case": r["case"], "patient": r.get("patient", ""), "split": r["split"], "path": str(r["path"]),
-             "data": data, "fingerprint": file_fingerprint(r["path"])} for r in rows]
+             "data": data, "fingerprint": file_fingerprint(r["path"]),
+             # the files its labels also depend on (a TUS-REC scan's calibration, a Slicer transform sequence)
+             **{k: str(r[k]) for k in ("calibration_path", "transforms_path") if r.get(k)}} for r in rows]
 
 
 def model_sources(path) -> list[tuple[str, dict]]:

@@ -398,7 +398,7 @@ def run(args) -> int:
         if n_warned:
             progress.message(f"{warnings['n']} estimator warning(s) on {n_warned} of {len(results)} cases (cases.json "
                              "and summary.json: warnings)")
-        info = {"label": label, "data": str(args.data), "split": args.split, "n_cases": len(results),
+        info = {"label": label, "data": str(Path(args.data).resolve()), "split": args.split, "n_cases": len(results),
                 "seconds": round(time.perf_counter() - t0, 1),
                 "written": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                 **desc, "leakage": leak, "warnings": warnings, "summary": summary, "cases": results}

@@ -196,6 +196,6 @@ def run(args) -> int:
     res = trainer.fit()
     progress.close()
     if trainer.rank == 0:
-        progress.message(f"done: {res.epochs_done} epochs, best validation score {res.best_metric:.4g}; "
-                         f"model {out / 'best.safetensors'}")
+        score = "best validation score" if val_cases else "lowest training loss"
+        progress.message(f"done: {res.epochs_done} epochs, {score} {res.best_metric:.4g}; model {out / 'best.safetensors'}")
     return 0
