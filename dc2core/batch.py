@@ -223,7 +223,10 @@ def _is_dc2_report(path: Path) -> bool:
         d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError):
         return False
-    return isinstance(d, dict) and d.get("command") in _DC2_REPORT_COMMANDS and isinstance(d.get("files"), dict)
+    if not isinstance(d, dict) or not isinstance(d.get("files"), dict):
+        return False
+    # DC2's command, or (reports of its first days, without one) the input and frames it read
+    return d.get("command") in _DC2_REPORT_COMMANDS or ("input" in d and "frames" in d)
 
 
 def _is_dc2_output(folder: Path) -> bool:
