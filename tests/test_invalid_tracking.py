@@ -150,13 +150,18 @@ def test_evaluate_scores_the_tracked_frames_and_fits_within_runs(files, tmp_path
     d.mkdir()
     import shutil
 
-    shutil.copy(files["tracking"], d / "tr.igs.mha")  # a copy: the same file as a test case would be refused (leakage)
+    # the linear fit trains on a copy of the test case 'bad' (its invalid frames are the point): a copy is the same
+    # sweep to the leakage check, so it is scored with --allow-training-data, as a user would have to
+    shutil.copy(files["tracking"], d / "tr.igs.mha")
     (d / "manifest.csv").write_text("case,patient,split,path\n"
                                     f"bad,p1,test,{files['tracking']}\nok,p2,test,{files['ok']}\n"
                                     "tr,p3,train,tr.igs.mha\n")
     out = tmp_path / "ev"
     assert main(["evaluate", "--method", "linear", "--data", str(d), "--out", str(out), "--no-plots",
-                 "--progress-format", "none"]) == 0
+                 "--progress-format", "none"]) == 2  # refused: 'bad' is 'tr' under another name
+    assert "bad (train)" in capsys.readouterr().err
+    assert main(["evaluate", "--method", "linear", "--data", str(d), "--out", str(out), "--no-plots",
+                 "--progress-format", "none", "--allow-training-data"]) == 0
     assert capsys.readouterr().err.count("4 of 20 frames have no valid tracking") == 1
     rows = {r["case"]: r for r in json.loads((out / "cases.json").read_text())}
     idx = valid()
