@@ -63,13 +63,15 @@ def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
     """Read (n_frames, 4, 4) frame_to_world poses (mm) from a CSV: ``index, m00, m01, ..., m33``.
 
     Rows may come in any order but the indices must be exactly 0 .. n_frames-1. Lines
-    starting with ``#`` and one leading header row are skipped.
+    starting with ``#`` and one leading header row are skipped. A header that names ``frame``
+    (or ``index``) and ``m00`` .. ``m33`` picks those columns, so that a CSV with more, such as
+    the pipeline's ``trajectory.csv`` with its ``centre_std_mm`` and ``corner_std_mm``, reads too.
     """
     p = Path(path)
     if not p.is_file():
         raise FileFormatError("poses CSV not found" if not p.exists() else "expected a CSV file, got a folder", path=p)
     rows: list[list[float]] = []
-    first = True
+    first, cols, n_cols = True, None, 0
     with open(p, encoding="utf-8-sig", errors="replace") as fh:  # -sig: a spreadsheet's byte-order mark
         for n, line in enumerate(fh, 1):
             s = line.strip()
@@ -80,10 +82,20 @@ def read_poses_csv(path: str | Path, n_frames: int) -> np.ndarray:
             while len(parts) > 17 and parts[-1] == "":  # a spreadsheet's trailing commas
                 parts.pop()
             header, first = first, False
+            if cols is not None:  # the header named the columns: those, whatever else the rows hold
+                if len(parts) != n_cols:
+                    raise FileFormatError(f"line {n} has {len(parts)} values, its header names {n_cols} columns",
+                                          path=p)
+                parts = [parts[c] for c in cols]
             try:
                 vals = [float(x) for x in parts]
             except ValueError as e:
-                if header:  # one header row
+                if header:  # one header row; with frame and m00..m33 it names the columns (trajectory.csv's more)
+                    names = [x.lower() for x in parts]
+                    want = [f"m{r}{c}" for r in range(4) for c in range(4)]
+                    if all(w in names for w in want):
+                        index = next((names.index(k) for k in ("frame", "index") if k in names), 0)
+                        cols, n_cols = [index] + [names.index(w) for w in want], len(names)
                     continue
                 raise FileFormatError(f"line {n} is not numeric: {s[:60]!r}", path=p) from e
             if len(vals) != 17:

@@ -242,3 +242,27 @@ def test_image_folder_stops_past_the_decoded_size_limit(tmp_path, monkeypatch):
     monkeypatch.setattr(_common, "MAX_DECODED_BYTES", 5 * 40 * 50)  # 5 frames' worth
     with pytest.raises(ResourceError, match="the folder's 6 images decode to more than"):
         read_sweep(folder, spacing=(0.2, 0.2), masks=None)
+
+
+def test_the_pipelines_trajectory_csv_is_a_poses_csv(tmp_path):
+    """dc2 reconstruct's trajectory.csv (17 columns and its two of uncertainty) is what --poses-csv
+    takes, by its header's names; the columns in another order read the same."""
+    from dc2core.report import write_trajectory_csv
+    from dc2core.uncertainty import TrajectoryUncertainty
+
+    poses = np.stack([rigid(k) for k in range(3)])
+    band = TrajectoryUncertainty(centre_std_mm=np.array([0.0, 0.5, 1.0]), corner_std_mm=np.array([0.0, 0.7, 1.4]),
+                                 centre_p90_mm=np.array([0.0, 0.9, 1.8]), final_drift_mm_p90=1.8,
+                                 final_drift_mm_p50=0.9, sweep_length_mm_interval=(9.0, 11.0),
+                                 length_ratio_interval=(0.9, 1.1))
+    write_trajectory_csv(poses, tmp_path / "trajectory.csv", uncertainty=band)
+    assert (tmp_path / "trajectory.csv").read_text().splitlines()[0].endswith(",centre_std_mm,corner_std_mm")
+    np.testing.assert_allclose(read_poses_csv(tmp_path / "trajectory.csv", 3), poses, atol=1e-6)
+    names = ["note"] + [f"m{r}{c}" for r in range(4) for c in range(4)][::-1] + ["frame"]
+    rows = [",".join(names)] + [",".join(["x"] + [repr(float(v)) for v in poses[k].ravel()][::-1] + [str(k)])
+                                for k in range(3)]
+    (tmp_path / "shuffled.csv").write_text("\n".join(rows) + "\n")
+    np.testing.assert_allclose(read_poses_csv(tmp_path / "shuffled.csv", 3), poses, atol=1e-12)
+    (tmp_path / "short.csv").write_text(rows[0] + "\n" + rows[1].rsplit(",", 1)[0] + "\n")
+    with pytest.raises(FileFormatError, match="line 2 has 17 values, its header names 18 columns"):
+        read_poses_csv(tmp_path / "short.csv", 1)
