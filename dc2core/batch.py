@@ -3,7 +3,10 @@
 Each case is written by :func:`dc2core.pipeline.reconstruct` into a staged folder that is
 renamed into place only when complete, so a crash leaves either a finished case or nothing
 (stale staging folders are removed on the next run). A finished case is one whose folder
-holds ``report.json``. Workers are separate processes; each loads the model once.
+holds ``report.json`` made from the same input and options (its :data:`CASE_RECORD`). Workers
+are separate processes; each loads the model once; a worker that dies fails its cases, and
+Ctrl-C or SIGTERM stops the workers with the batch. One batch at a time writes to an OUT (a lock),
+and the manifest is rewritten after every case.
 """
 from __future__ import annotations
 
@@ -412,6 +415,48 @@ def case_options(opts, case: dict):
     return opts
 
 
+#: A finished case folder's record of what made it (its input's signature, the options' hash): a rerun
+#: redoes a case whose input or options changed since (:func:`_finished_row`).
+CASE_RECORD = "batch_case.json"
+
+
+def _input_signature(path) -> str | None:
+    """What identifies an input's content: a file's :func:`dc2core.provenance.file_fingerprint`; for a
+    folder (a saved scene, a DICOM series) a hash of its files' names, sizes and modification times."""
+    import hashlib
+
+    from .provenance import file_fingerprint
+
+    p = Path(path)
+    if p.is_file():
+        return file_fingerprint(p)
+    if not p.is_dir():
+        return None
+    h = hashlib.sha256()
+    for root, dirs, files in os.walk(p):
+        dirs.sort()
+        for f in sorted(files):
+            q = Path(root) / f
+            try:
+                st = q.stat()
+            except OSError:
+                continue
+            h.update(f"{q.relative_to(p)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode("utf-8", "surrogateescape"))
+    return "dir:" + h.hexdigest()
+
+
+def case_signature(case: dict, opts) -> dict:
+    """The input and options a case's output is made from (written as :data:`CASE_RECORD`)."""
+    import dataclasses
+    import hashlib
+    import json
+
+    fields = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
+    text = json.dumps({"options": fields, "masks": str(case.get("masks") or "")}, sort_keys=True, default=str)
+    return {"input": str(Path(case["input"]).resolve()), "input_signature": _input_signature(case["input"]),
+            "options_sha256": hashlib.sha256(text.encode()).hexdigest()}
+
+
 def _run_case(case: dict, out_root: str) -> dict:
     import time
 
@@ -424,6 +469,10 @@ def _run_case(case: dict, out_root: str) -> dict:
     try:
         rec = reconstruct(case["input"], opts, masks=case["masks"], out_dir=out)
         r = rec.report
+        if case.get("signature"):  # what made it, so that a rerun knows when the input or options changed
+            import json
+
+            (out / CASE_RECORD).write_text(json.dumps(case["signature"], indent=1) + "\n")
         row.update(status="ok", error="", **_report_columns(r))
     except DC2Error as e:
         row.update(status="failed", error=str(e))
@@ -445,7 +494,9 @@ def _report_columns(r: dict) -> dict:
             "final_drift_mm_p90": "" if p90 is None else f"{p90:.2f}"}
 
 
-def _finished_row(case: dict, out: Path) -> dict | None:
+def _finished_row(case: dict, out: Path, signature: dict | None = None) -> dict | None:
+    """The manifest row of a case already done, or None: to do (no output, or one made from another
+    input or other options than ``signature``'s; an output without a record is taken as done)."""
     import json
 
     rep = out / "report.json"
@@ -455,6 +506,13 @@ def _finished_row(case: dict, out: Path) -> dict | None:
         r = json.loads(rep.read_text())
     except (OSError, ValueError):
         return None
+    if signature is not None and (out / CASE_RECORD).is_file():
+        try:
+            made = json.loads((out / CASE_RECORD).read_text())
+        except (OSError, ValueError):
+            made = None
+        if made != signature:
+            return None
     return {"case": case["case"], "input": case["input"], "status": "ok", "out_dir": str(out), "seconds": "",
             "error": "", **_report_columns(r)}
 
@@ -478,38 +536,114 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
     cases = list_cases(source, recursive=recursive, exclude=(out,))
     _check_manifest_target(out / "manifest.csv")
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.partial-*"):
-        shutil.rmtree(stale, ignore_errors=True)
-    rows, todo = {}, []
-    for c in cases:
-        done = None if redo else _finished_row(c, out / c["case"])
-        if done:
-            rows[c["case"]] = done
-        else:
-            todo.append(c)
-    skipped = len(rows)
-    prog = Progress(progress_format)
-    prog.stage("batch", len(todo))
+    lock = _lock(out)  # one batch at a time per OUT: another's staging folders are not stale
     kw = options if options is not None else Options()
-    workers = max(1, min(workers, len(todo) or 1))
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    if workers == 1:
-        _init_worker(threads, kw)
-        for i, c in enumerate(todo):
-            rows[c["case"]] = _run_case(c, str(out))
-            prog.update(i + 1, len(todo))
-    else:
-        import multiprocessing as mp
+    prog = Progress(progress_format)
+    term = _exit_on_sigterm()  # SIGTERM (a supervisor's stop) ends the workers too, as Ctrl-C does
+    try:
+        for stale in list(out.glob(".*.partial-*")) + list(out.glob(".*.old-*")):
+            shutil.rmtree(stale, ignore_errors=True)
+        rows, todo = {}, []
+        for c in cases:
+            c = {**c, "signature": case_signature(c, case_options(kw, c))}
+            had = (out / c["case"] / "report.json").is_file()
+            done = None if redo else _finished_row(c, out / c["case"], c["signature"])
+            if done:
+                rows[c["case"]] = done
+            else:
+                if had and not redo:
+                    prog.message(f"{c['case']}: its input or options changed since its output was written: redone")
+                todo.append(c)
+        skipped = len(rows)
+        manifest = out / "manifest.csv"
+        pending = {"status": "pending", "error": "not run yet (the batch was stopped before it)"}
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(threads, kw)) as pool:
-            results = [pool.apply_async(_run_case, (c, str(out))) for c in todo]
-            for i, res in enumerate(results):
-                row = res.get()
-                rows[row["case"]] = row
+        def write():
+            write_manifest(manifest, MANIFEST_FIELDS, ({k: rows.get(c["case"], {"case": c["case"], "input": c["input"],
+                                                                                **pending}).get(k, "")
+                                                        for k in MANIFEST_FIELDS} for c in cases))
+
+        write()  # from the start: the cases to do are pending
+        prog.stage("batch", len(todo))
+        workers = max(1, min(workers, len(todo) or 1))
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        if workers == 1:
+            _init_worker(threads, kw)
+            for i, c in enumerate(todo):
+                rows[c["case"]] = _run_case(c, str(out))
+                write()  # after every case: a batch stopped after hours leaves a manifest of what it did
                 prog.update(i + 1, len(todo))
-    prog.close()
-    manifest = out / "manifest.csv"
-    write_manifest(manifest, MANIFEST_FIELDS, ({k: rows[c["case"]].get(k, "") for k in MANIFEST_FIELDS} for c in cases))
-    failed = sum(1 for c in cases if rows[c["case"]]["status"] != "ok")
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures.process import BrokenProcessPool
+
+            pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                       initargs=(threads, kw))
+            try:
+                futures = {pool.submit(_run_case, c, str(out)): c for c in todo}
+                for i, fut in enumerate(as_completed(futures)):
+                    c = futures[fut]
+                    try:
+                        rows[c["case"]] = fut.result()
+                    except BrokenProcessPool:  # a worker killed (the out-of-memory killer): its cases fail, not hang
+                        rows[c["case"]] = {"case": c["case"], "input": c["input"], "status": "failed",
+                                           "out_dir": str(out / c["case"]),
+                                           "error": "a worker process died (killed, or out of memory?); the next run "
+                                                    "redoes this case"}
+                    write()
+                    prog.update(i + 1, len(todo))
+            except BaseException:  # Ctrl-C, SIGTERM's SystemExit: stop the workers too, not finish the queue
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    proc.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown(wait=True)
+        prog.close()
+        write()
+        failed = sum(1 for c in cases if rows[c["case"]]["status"] != "ok")
+    finally:
+        term()
+        lock.close()
     return {"ok": len(todo) - failed, "skipped": skipped, "failed": failed, "manifest": str(manifest)}
+
+
+def _exit_on_sigterm():
+    """Make SIGTERM raise ``SystemExit(143)`` in the main thread while a batch runs (so that its
+    workers are stopped and its lock released, instead of the workers living on); returns the
+    function that puts the previous handler back."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):  # noqa: ARG001 - signal's signature
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
+def _lock(out: Path):
+    """An exclusive lock on ``OUT/.dc2-batch.lock`` for this run (released when it ends, or dies); a
+    second batch into the same OUT is refused with one line. Where ``fcntl`` is missing (Windows) no
+    lock is taken."""
+    fh = open(out / ".dc2-batch.lock", "a+")
+    try:
+        import fcntl
+    except ImportError:
+        return fh
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        other = fh.read().strip()
+        fh.close()
+        raise DC2Error("another dc2 batch is writing to this folder" + (f" (process {other})" if other else "")
+                       + ": wait for it to end, or choose another --out", path=out) from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh

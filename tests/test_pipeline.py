@@ -130,6 +130,114 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     assert (out / "good" / "report.json").stat().st_mtime_ns == stamp
 
 
+def test_batch_redoes_a_case_whose_input_or_options_changed(tiny_model, sweep_file, tmp_path):
+    """A finished case records what made it (batch_case.json): a rerun after its input file was
+    replaced, or with other options, redoes it instead of reporting the old output as ok; a second
+    batch into the same OUT while one runs is refused; an input that now fails is failed, not ok."""
+    import csv
+    import fcntl
+
+    from dc2core.simulate import simulate_sweep
+
+    src = tmp_path / "in"
+    src.mkdir()
+    write_plus_metafile(read_sweep(sweep_file), src / "a.igs.mha")
+    out = tmp_path / "out"
+    args = ["batch", src, "--out", out, "--model", tiny_model, "--no-segmentation"]
+    assert run_dc2(*args).returncode == 0
+    rec = json.loads((out / "a" / "batch_case.json").read_text())
+    assert rec["input"] == str((src / "a.igs.mha").resolve()) and rec["input_signature"].count(":") == 1
+    first = (out / "a" / "report.json").stat().st_mtime_ns
+    r = run_dc2(*args)
+    assert r.returncode == 0 and "1 already done" in r.stdout and (out / "a" / "report.json").stat().st_mtime_ns == first
+    write_plus_metafile(simulate_sweep(11, n_frames=14, height=48, width=64), src / "a.igs.mha", overwrite=True)
+    r = run_dc2(*args)
+    assert r.returncode == 0 and "a: its input or options changed since its output was written: redone" in r.stderr
+    assert json.loads((out / "a" / "report.json").read_text())["frames"] == 14
+    r = run_dc2(*args, "--voxel-size", "1.5")
+    assert "redone" in r.stderr and json.loads((out / "a" / "report.json").read_text())["volume"]["spacing_mm"] == \
+        [1.5, 1.5, 1.5]
+    (src / "a.igs.mha").write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 9 9 9\n")  # now broken
+    for _ in range(2):  # the old folder stays, but is not the input's any more: failed on every run
+        assert run_dc2(*args, "--voxel-size", "1.5").returncode == 1
+        with open(out / "manifest.csv", newline="") as f:
+            assert [r["status"] for r in csv.DictReader(f)] == ["failed"]
+    with open(out / ".dc2-batch.lock", "a+") as held:  # another batch is writing to OUT
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        r = run_dc2(*args)
+    assert r.returncode == 2 and "another dc2 batch is writing to this folder" in r.stderr
+
+
+def _batch_with_two_workers(tiny_model, sweep_file, tmp_path, n=4):
+    """A `dc2 batch --workers 2` process over n cases, once both its workers run: (process, worker pids, OUT)."""
+    import os
+    import time
+
+    src = tmp_path / "in"
+    src.mkdir()
+    s = read_sweep(sweep_file)
+    for k in range(n):
+        write_plus_metafile(s, src / f"c{k}.igs.mha")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-m", "dc2core", "batch", str(src), "--out", str(out), "--model",
+                             str(tiny_model), "--no-segmentation", "--workers", "2", "--progress-format", "none"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 120
+    while time.monotonic() < end and proc.poll() is None:
+        kids = [int(x) for x in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+        workers = [k for k in kids if "spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes().decode(errors="ignore")]
+        if len(workers) == 2:
+            return proc, workers, out
+        time.sleep(0.02)
+    raise AssertionError(f"no two workers seen: {proc.communicate(timeout=60)}")
+
+
+def test_batch_survives_a_killed_worker(tiny_model, sweep_file, tmp_path):
+    """--workers 2 and one worker killed (as the out-of-memory killer does): its case fails with a
+    line saying so and the batch ends, with a manifest, instead of waiting forever."""
+    import csv
+    import os
+    import signal
+
+    proc, workers, out = _batch_with_two_workers(tiny_model, sweep_file, tmp_path)
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 1, err
+    with open(out / "manifest.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4 and any("a worker process died" in r["error"] for r in rows), rows
+
+
+def test_batch_stopped_by_sigterm_stops_its_workers_and_leaves_a_manifest(tiny_model, sweep_file, tmp_path):
+    """A supervisor's SIGTERM to the batch alone: exit 143, its workers end with it (they used to live
+    on), the manifest lists every case (pending where not done), and a rerun finishes them."""
+    import csv
+    import signal
+    import time
+
+    proc, workers, out = _batch_with_two_workers(tiny_model, sweep_file, tmp_path, n=8)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 143
+    def alive(pid):
+        try:
+            return "spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="ignore")
+        except OSError:
+            return False
+
+    end = time.monotonic() + 20
+    while any(alive(w) for w in workers) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert time.monotonic() < end, "the workers outlived the batch"
+    with open(out / "manifest.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == 8
+    r = run_dc2("batch", out.parent / "in", "--out", out, "--model", tiny_model, "--no-segmentation")
+    assert r.returncode == 0, r.stderr
+    with open(out / "manifest.csv", newline="") as f:
+        assert [r["status"] for r in csv.DictReader(f)] == ["ok"] * 8
+
+
 def test_segmentation_metrics_on_a_grid_holding_both_trajectories(sweep_file):
     from dc2core.evaluation import evaluate_sweep
 
