@@ -118,12 +118,13 @@ def _saved_scene(folder: Path) -> Path | None:
     return mrml[0] if len(mrml) == 1 else None
 
 
-def _manifest_rows(src: Path) -> list[dict]:
-    """A manifest's rows as spreadsheets save them (:func:`dc2core.io.manifest.read_csv_rows`)."""
+def _manifest_rows(src: Path) -> tuple[list[str], list[dict]]:
+    """A manifest's (header, rows) as spreadsheets save them (:func:`dc2core.io.manifest.read_csv_rows`)."""
     from .io.manifest import read_csv_rows
 
     try:
-        return read_csv_rows(src)[1]
+        header, rows = read_csv_rows(src)
+        return list(header or []), rows
     except UnicodeDecodeError as e:
         raise DC2Error(f"a manifest must be UTF-8 text ({e})", path=src) from e
 
@@ -315,9 +316,11 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
     elif src.is_dir():
         cases = _walk_cases(src, exclude) if recursive else _folder_cases(src)
     else:
-        rows = _manifest_rows(src)
-        if not rows or "path" not in rows[0]:
+        header, rows = _manifest_rows(src)
+        if "path" not in header:
             raise DC2Error("a manifest needs a header with a 'path' column (and optional 'case', 'mask_path')", path=src)
+        if not rows:
+            raise DC2Error("the manifest lists no case: its header has no rows below it", path=src)
         for r in rows:
             p = Path(r["path"])
             if not p.is_absolute():
@@ -353,8 +356,8 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
             # (OUT/.x.partial-* are staging folders)
             c["case"] = check_case_name(c["case"], src, k + 2, names="it names the case's folder under --out",
                                         hidden_ok=False)
-    names = [c["case"] for c in cases]
-    dup = sorted({n for n in names if names.count(n) > 1})
+    folded = [c["case"].casefold() for c in cases]  # one folder on a case-insensitive disk (macOS, SMB shares)
+    dup = sorted({c["case"] for c, f in zip(cases, folded) if folded.count(f) > 1}, key=str.casefold)
     if dup:
         def shown(c):
             p = Path(c["input"])
@@ -363,9 +366,11 @@ def list_cases(source, *, recursive: bool = False, exclude=()) -> list[dict]:
             except ValueError:
                 return str(p)
 
-        which = "; ".join(f"{n!r} ({', '.join(shown(c) for c in cases if c['case'] == n)})" for n in dup[:5])
-        more = f"; and {len(dup) - 5} more" if len(dup) > 5 else ""
-        raise DC2Error(f"case names are not unique: {which}{more}. Rename one, or list them in a manifest CSV with "
+        groups = sorted({n.casefold() for n in dup})
+        which = "; ".join(f"{' / '.join(sorted({c['case'] for c in cases if c['case'].casefold() == g}))!r} "
+                          f"({', '.join(shown(c) for c in cases if c['case'].casefold() == g)})" for g in groups[:5])
+        more = f"; and {len(groups) - 5} more" if len(groups) > 5 else ""
+        raise DC2Error(f"case names are not unique (upper and lower case alike): {which}{more}. Rename one, or list them in a manifest CSV with "
                        "a case column", path=src)
     return cases
 

@@ -194,9 +194,17 @@ def test_list_cases_recursive_names_must_stay_unique(tmp_path):
     for rel in ["a__b.igs.mha", "a/b.igs.mha"]:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(b"x")
-    with pytest.raises(DC2Error, match=r"case names are not unique: 'a__b' \(a/b.igs.mha, a__b.igs.mha\)\. "
-                                        "Rename one, or list them in a manifest CSV with a case column"):
+    with pytest.raises(DC2Error, match=r"case names are not unique \(upper and lower case alike\): 'a__b' "
+                                        r"\(a/b.igs.mha, a__b.igs.mha\)\. Rename one, or list them in a manifest CSV "
+                                        "with a case column"):
         list_cases(tmp_path, recursive=True)
+    (tmp_path / "a__b.igs.mha").unlink()
+    (tmp_path / "A__B.igs.mha").write_bytes(b"x")  # one folder on a case-insensitive disk
+    with pytest.raises(DC2Error, match=r"'A__B / a__b' \(A__B.igs.mha, a/b.igs.mha\)"):
+        list_cases(tmp_path, recursive=True)
+    (tmp_path / "long.csv").write_text("case,path\n" + "x" * 250 + ",a/b.igs.mha\n")
+    with pytest.raises(DC2Error, match="line 2: case name 'x+'... is 250 bytes; at most 200"):
+        list_cases(tmp_path / "long.csv")
 
 
 def test_list_cases_recursive_another_tools_report_links_and_file_names_in_any_script(tmp_path):

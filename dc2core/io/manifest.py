@@ -40,6 +40,11 @@ def read_csv_rows(path: Path) -> tuple[list[str], list[dict]]:
     return header, rows
 
 
+#: The longest case name (bytes): it names a folder or files, whose names hold 255 bytes with room
+#: for what is added to them (``.partial-PID``, ``_mask.igs.mha``).
+MAX_NAME_BYTES = 200
+
+
 def check_case_name(name: str, path, line: int, *, names: str, hidden_ok: bool = True) -> str:
     """A case name names files or a folder (``names``, for the message): refuse an empty one, ``.``,
     ``..``, a path separator or NUL, and with ``hidden_ok=False`` any leading dot.
@@ -52,6 +57,9 @@ def check_case_name(name: str, path, line: int, *, names: str, hidden_ok: bool =
     if bad:
         raise FileFormatError(f"line {line}: case name {name!r} is not a plain name ({names}): no '/', '\\', "
                               + ("" if hidden_ok else "leading '.', ") + "or empty name", path=path)
+    if len(name.encode("utf-8")) > MAX_NAME_BYTES:  # a file or folder name holds 255 bytes, with room for suffixes
+        raise FileFormatError(f"line {line}: case name {name[:40]!r}... is {len(name.encode('utf-8'))} bytes; at most "
+                              f"{MAX_NAME_BYTES} ({names})", path=path)
     return name
 
 
