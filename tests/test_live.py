@@ -246,16 +246,21 @@ def test_signal_before_any_image_writes_nothing(linear_model, tmp_path):
     assert not out.exists()
 
 
-def test_frame_size_change_stops_and_keeps_what_arrived(sim, linear_model, tmp_path):
+def _stream_until_it_stops(sim, frames, model, out):
+    """Stream ``frames`` to `dc2 live` until it stops by itself: (exit code, stderr, TRANSFORMs sent)."""
     a = placement_matrix(*sim.spacing)
-    frames = list(sim.frames[:8]) + [sim.frames[8, :48]] + list(sim.frames[9:12])
-    out = tmp_path / "live"
     with server() as srv:
-        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20)
+        proc = dc2_live(srv.port, out, "--model", model, "--no-segmentation", "--timeout", 20)
         srv.wait_connected(proc)
         stream(srv, frames, [a] * len(frames), until=lambda: proc.poll() is not None)
-        rc, stdout, err = finish(proc)
-        tr = srv.transforms()
+        rc, _, err = finish(proc)
+        return rc, err, srv.transforms()
+
+
+def test_frame_size_change_stops_and_keeps_what_arrived(sim, linear_model, tmp_path):
+    frames = list(sim.frames[:8]) + [sim.frames[8, :48]] + list(sim.frames[9:12])
+    out = tmp_path / "live"
+    rc, err, tr = _stream_until_it_stops(sim, frames, linear_model, out)
     assert rc == 2, err
     errors = [line for line in err.splitlines() if line.startswith("dc2: error:")]
     assert len(errors) == 1 and "IMAGE 8" in errors[0] and "48 x 80" in errors[0] and "64 x 80" in errors[0], err
@@ -266,16 +271,11 @@ def test_frame_size_change_stops_and_keeps_what_arrived(sim, linear_model, tmp_p
 
 
 def test_a_float_image_with_nan_pixels_stops_and_keeps_what_arrived(sim, linear_model, tmp_path):
-    a = placement_matrix(*sim.spacing)
     frames = [f.astype(np.float32) for f in sim.frames[:12]]
     frames[9] = frames[9].copy()
     frames[9][5, 5] = np.nan
     out = tmp_path / "live"
-    with server() as srv:
-        proc = dc2_live(srv.port, out, "--model", linear_model, "--no-segmentation", "--timeout", 20)
-        srv.wait_connected(proc)
-        stream(srv, frames, [a] * len(frames), until=lambda: proc.poll() is not None)
-        rc, _, err = finish(proc)
+    rc, err, _ = _stream_until_it_stops(sim, frames, linear_model, out)
     assert rc == 2, err
     errors = [line for line in err.splitlines() if line.startswith("dc2: error:")]
     assert len(errors) == 1 and "NaN or infinite pixels: stopped after 9 frames" in errors[0], err

@@ -50,6 +50,13 @@ def _declared(head: bytes, p: Path) -> tuple[int, int]:
     return max(offset, 348), int(np.prod([int(d) for d in dims[1:n + 1]], dtype=np.int64)) * (bitpix // 8)
 
 
+def _gzip_trailer_size(p: Path) -> int:
+    """The last 4 bytes of a gzip file: its uncompressed length mod 2**32 (RFC 1952 ISIZE) when whole."""
+    with open(p, "rb") as fh:
+        fh.seek(-4, 2)
+        return struct.unpack("<I", fh.read(4))[0]
+
+
 def _check_data(p: Path) -> None:
     """Refuse a NIfTI whose data is shorter than its header declares (an interrupted copy: ITK would
     fill the rest with zeros and say nothing) or that declares more than its file can hold."""
@@ -67,6 +74,8 @@ def _check_data(p: Path) -> None:
                 if offset + need > GZIP_MAX_RATIO * p.stat().st_size + 4096:
                     raise FileFormatError(f"NIfTI header declares {need} bytes of data, more than a "
                                           f"{p.stat().st_size}-byte gzip file can hold", path=p)
+                if _gzip_trailer_size(p) == (offset + need) % 2**32:
+                    return  # a whole stream ends with its length (ISIZE): ITK decompresses it once, not twice
                 fh.seek(0)
                 have, left = -offset, offset + need
                 while left > 0:  # decompress as far as the data reaches, nothing kept

@@ -146,14 +146,20 @@ def write_plus_dataset(tmp_path):
     (tmp_path / "manifest.csv").write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.slow
-def test_cli_train_survives_kill_9_and_resumes(tmp_path):
+def cli_dataset(tmp_path, train_extra=""):
+    """A tiny PLUS dataset folder and a TOML of a small network for `dc2 train` as a process."""
     data = tmp_path / "data"
     data.mkdir()
     write_plus_dataset(data)
     toml = tmp_path / "t.toml"
     toml.write_text('[model]\nn_frames = 4\nsize = 32\nwidths = [16, 32, 64, 128]\nstem_width = 8\ncardinality = 8\n'
-                    '[train]\nbatch_size = 4\ncases_per_batch = 2\ncheckpoint_every = 1\n')
+                    '[train]\nbatch_size = 4\ncases_per_batch = 2\n' + train_extra)
+    return data, toml
+
+
+@pytest.mark.slow
+def test_cli_train_survives_kill_9_and_resumes(tmp_path):
+    data, toml = cli_dataset(tmp_path, "checkpoint_every = 1\n")
     out = tmp_path / "run"
     args = ["-m", "dc2core", "train", "--data", str(data), "--out", str(out), "--config", str(toml), "--epochs", "30",
             "--progress-format", "none", "--threads", "1"]
@@ -227,12 +233,7 @@ def test_precise_bn_recomputes_the_statistics_as_plain_means(data, tmp_path):
 def test_a_run_stopped_before_its_first_checkpoint_can_be_started_again(tmp_path):
     """Ctrl-C while the sweeps are preprocessed leaves config.json and tb/ without a last.pt: --resume
     says to start again, and a start without it takes the folder over (config.json is DC2's own)."""
-    data = tmp_path / "data"
-    data.mkdir()
-    write_plus_dataset(data)
-    toml = tmp_path / "t.toml"
-    toml.write_text('[model]\nn_frames = 4\nsize = 32\nwidths = [16, 32, 64, 128]\nstem_width = 8\ncardinality = 8\n'
-                    '[train]\nbatch_size = 4\ncases_per_batch = 2\n')
+    data, toml = cli_dataset(tmp_path)
     out = tmp_path / "run"
     (out / "tb").mkdir(parents=True)
     (out / "config.json").write_text('{"config": {}, "data": "elsewhere"}')
@@ -252,9 +253,7 @@ def test_a_run_stopped_before_its_first_checkpoint_can_be_started_again(tmp_path
 
 
 def test_train_names_a_mistaken_data_or_out(tmp_path):
-    data = tmp_path / "data"
-    data.mkdir()
-    write_plus_dataset(data)
+    data, _ = cli_dataset(tmp_path)
     (tmp_path / "afile").write_text("x")
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     for extra, words in (([" --data", str(data / "manifest.csv"), "--out", str(tmp_path / "r")],
