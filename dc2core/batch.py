@@ -469,7 +469,7 @@ def _run_case(case: dict, out_root: str) -> dict:
 
     t0 = time.perf_counter()
     out = Path(out_root) / case["case"]
-    row = {"case": case["case"], "input": case["input"], "out_dir": str(out)}
+    row = {"case": case["case"], **_row_paths(case, out)}
     opts = case_options(_WORKER["options"], case)
     try:
         rec = reconstruct(case["input"], opts, masks=case["masks"], out_dir=out)
@@ -518,8 +518,15 @@ def _finished_row(case: dict, out: Path, signature: dict | None = None) -> dict 
             made = None
         if made != signature:
             return None
-    return {"case": case["case"], "input": case["input"], "status": "ok", "out_dir": str(out), "seconds": "",
-            "error": "", **_report_columns(r)}
+    return {"case": case["case"], **_row_paths(case, out), "status": "ok", "seconds": "", "error": "",
+            **_report_columns(r)}
+
+
+def _row_paths(case: dict, out: Path) -> dict:
+    """A manifest row's ``input`` and ``out_dir``: absolute, so that a pipeline reading
+    ``OUT/manifest.csv`` from another folder than the batch ran in finds both (its ``volume`` and
+    ``segmentation`` are file names inside ``out_dir``)."""
+    return {"input": os.path.abspath(case["input"]), "out_dir": os.path.abspath(out)}
 
 
 def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress_format: str = "auto",
@@ -564,7 +571,8 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
         pending = {"status": "pending", "error": "not run yet (the batch was stopped before it)"}
 
         def write():
-            write_manifest(manifest, MANIFEST_FIELDS, ({k: rows.get(c["case"], {"case": c["case"], "input": c["input"],
+            write_manifest(manifest, MANIFEST_FIELDS, ({k: rows.get(c["case"], {"case": c["case"],
+                                                                                **_row_paths(c, out / c["case"]),
                                                                                 **pending}).get(k, "")
                                                         for k in MANIFEST_FIELDS} for c in cases))
 
@@ -592,8 +600,7 @@ def run_batch(source, out_dir, *, workers: int = 1, redo: bool = False, progress
                     try:
                         rows[c["case"]] = fut.result()
                     except BrokenProcessPool:  # a worker killed (the out-of-memory killer): its cases fail, not hang
-                        rows[c["case"]] = {"case": c["case"], "input": c["input"], "status": "failed",
-                                           "out_dir": str(out / c["case"]),
+                        rows[c["case"]] = {"case": c["case"], **_row_paths(c, out / c["case"]), "status": "failed",
                                            "error": "a worker process died (killed, or out of memory?); the next run "
                                                     "redoes this case"}
                     write()

@@ -113,7 +113,7 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     write_plus_metafile(s, src / "good.igs.mha", write_masks=True)
     (src / "broken.igs.mha").write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 9 9 9\n")
     out = tmp_path / "out"
-    r = run_dc2("batch", src, "--out", out, "--model", tiny_model, "--no-segmentation")
+    r = run_dc2("batch", "in", "--out", "out", "--model", tiny_model, "--no-segmentation", cwd=tmp_path)
     assert r.returncode == 1, r.stderr
     rows = {row.split(",")[0]: row for row in (out / "manifest.csv").read_text().splitlines()[1:]}
     assert ",ok," in rows["good"] and ",failed," in rows["broken"]
@@ -121,7 +121,14 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     import csv
 
     with open(out / "manifest.csv", newline="") as f:
-        good = {r["case"]: r for r in csv.DictReader(f)}["good"]
+        listed = {r["case"]: r for r in csv.DictReader(f)}
+    good = listed["good"]
+    # run from tmp_path with relative paths, the manifest still says where everything is from anywhere
+    assert Path(good["input"]).is_absolute() and Path(good["out_dir"]).is_absolute()
+    assert Path(good["input"]).resolve() == (src / "good.igs.mha").resolve()
+    assert Path(good["out_dir"]).resolve() == (out / "good").resolve()
+    assert (Path(good["out_dir"]) / good["volume"]).is_file()
+    assert Path(listed["broken"]["input"]).resolve() == (src / "broken.igs.mha").resolve()
     angle = json.loads((out / "good" / "report.json").read_text())["sweep_angle_deg"]
     assert float(good["sweep_angle_deg"]) == pytest.approx(angle, abs=0.01)
     stamp = (out / "good" / "report.json").stat().st_mtime_ns
