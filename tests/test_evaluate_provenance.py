@@ -155,6 +155,33 @@ def test_the_hybrid_of_evaluate_method_is_checked_and_recorded_as_dc2_calibrate_
     assert not (tmp_path / "no").exists()
 
 
+def test_evaluate_checks_every_test_sweep_before_it_estimates_any(sw, tmp_path, capsys):
+    """A test sweep too short for the estimator's window, or missing, stops the run at its start with
+    every such sweep named (not after the others were estimated), and nothing is written."""
+    from dc2core.estimators import load_estimator
+    from dc2core.estimators.base import frames_needed
+    from dc2core.checkpoint import BUNDLED
+
+    def bundled_path(name):
+        return BUNDLED.parent / name
+
+    model = bundled_path("dc2net_small_registered.json")
+    assert frames_needed(load_estimator(model)) == 7  # the network's window, through the registration wrapper
+    assert frames_needed(load_estimator(bundled_path("dc2net_speckle_blend.json"))) == 7
+    data = dataset(tmp_path / "d", [("e1", "test", sw["e1"]), ("s", "test", sw["short"]),
+                                    ("m", "test", tmp_path / "gone.igs.mha"), ("e2", "test", sw["e2"])])
+    assert evaluate("--model", model, "--data", data, "--out", tmp_path / "no") == 2
+    err = capsys.readouterr().err
+    assert "2 of 4 test sweeps cannot be scored" in err and "s: " in err and "the sweep has 6" in err
+    assert "gone.igs.mha" in err and "e1:" not in err and not (tmp_path / "no").exists()
+    # the same sweeps with --method: the classical estimators take 2 frames, so only the missing file stops it
+    data = dataset(tmp_path / "d2", [("e1", "train", sw["e1"]), ("s", "test", sw["short"]),
+                                     ("m", "test", tmp_path / "gone.igs.mha")])
+    assert evaluate("--method", "linear", "--data", data, "--out", tmp_path / "no") == 2
+    err = capsys.readouterr().err
+    assert "1 of 2 test sweeps cannot be scored" in err and "gone.igs.mha" in err
+
+
 # -- F7 and F4: dc2 train --init, and a network's training cases ----------------------------------
 
 @pytest.fixture(scope="module")

@@ -122,10 +122,10 @@ def make_estimator(args, train_rows, progress, stage_dir):
     ``dc2 evaluate --model estimator.json`` knows them. The hybrid's sweeps are checked as
     ``dc2 calibrate`` checks its own (:class:`~dc2core.training.calibrate.CalibrationSweeps`:
     tracked, at least 10 frames, one frame size and pixel spacing unless --allow-mixed-settings)."""
-    from ..estimators import fit_estimator, load_estimator
+    from ..estimators import fit_estimator
 
     if args.model:
-        est = load_estimator(args.model, device=args.device, stride=args.stride, batch_size=args.batch_size)
+        est = load_model_estimator(args)
         return est, est.describe()
     checked = None
     if args.method == "hybrid":
@@ -154,6 +154,40 @@ def make_estimator(args, train_rows, progress, stage_dir):
         est.provenance = prov
     save_json({**est.to_dict(), "provenance": prov}, stage_dir / "estimator.json")
     return est, {"method": args.method, "n_train_cases": len(train_rows), "fitted": est.describe()}
+
+
+def load_model_estimator(args):
+    """The estimator of ``--model`` (loaded once per run: :func:`run` checks the test sweeps against it first)."""
+    cached = getattr(args, "_loaded_estimator", None)
+    if cached is None:
+        from ..estimators import load_estimator
+
+        cached = load_estimator(args.model, device=args.device, stride=args.stride, batch_size=args.batch_size)
+        args._loaded_estimator = cached
+    return cached
+
+
+def check_test_rows(rows: list[dict], need: int, progress, manifest) -> None:
+    """Read every test sweep once before anything is fitted or estimated, so that one that cannot be
+    scored (missing, unreadable, untracked, or shorter than the estimator's ``need`` frames) stops the
+    run at its start, with every such sweep named, not after hours at the case it reaches."""
+    from ..errors import DC2Error
+
+    progress.stage("check test sweeps", len(rows))
+    bad = []
+    for k, r in enumerate(rows):
+        try:
+            sweep, truth = load_eval_case(r)
+            sweep.require_frames(need, why="the estimator")
+            (truth or sweep).require_frames(2, why="scoring (tracked frames)")
+        except DC2Error as e:
+            bad.append(f"{r['case']}: {e}")
+        progress.update(k + 1, len(rows), case=r["case"])
+    progress.close()
+    if bad:
+        shown = "; ".join(bad[:5]) + (f"; and {len(bad) - 5} more" if len(bad) > 5 else "")
+        raise DC2Error(f"{len(bad)} of {len(rows)} test sweeps cannot be scored, so nothing was run: {shown}. Fix or "
+                       "remove them from the manifest", path=manifest)
 
 
 def fit_provenance(args, train_rows, checked=None) -> dict:
@@ -343,6 +377,10 @@ def run(args) -> int:
                            "leakage)")
     label = args.label or args.method or _model_label(Path(args.model))
     t0 = time.perf_counter()
+    from ..estimators.base import frames_needed
+
+    check_test_rows(test_rows, frames_needed(load_model_estimator(args)) if args.model else 2, progress,
+                    f"{args.data}/manifest.csv")
     with OutputDir(args.out, overwrite=args.overwrite) as stage:
         estimator, desc = make_estimator(args, train_rows, progress, stage)
         (stage / "motion").mkdir()

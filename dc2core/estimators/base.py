@@ -73,6 +73,20 @@ class MotionEstimator(Protocol):
         """JSON-serialisable description for reports (method, file, what it was made from)."""
 
 
+def frames_needed(estimator) -> int:
+    """The fewest frames ``estimator.predict`` takes: 2, or a network's window N (of a wrapper's
+    ``base``, or of a blend's members that may not be left out), so that a caller can check its
+    sweeps before any of them is estimated."""
+    members = getattr(estimator, "members", None)
+    if members is not None:
+        return max([2] + [frames_needed(m.estimator) for m in members if not m.optional])
+    base = getattr(estimator, "base", None)
+    if base is not None:
+        return max(2, frames_needed(base))
+    n = getattr(estimator, "n_frames", 2)
+    return max(2, int(n)) if isinstance(n, (int, np.integer)) else 2
+
+
 def save_json(obj: dict, path) -> Path:
     """Write ``obj`` as JSON atomically (temporary file, then rename)."""
     import json
