@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .errors import DC2Error
 
-MANIFEST_FIELDS = ["case", "input", "status", "trust", "trust_reasons", "out_dir", "volume", "segmentation",
+MANIFEST_FIELDS = ["case", "input", "status", "trust", "trust_reasons", "out_dir", "volume", "segmentation", "surface",
                    "prostate_cc", "final_drift_mm_p90", "sweep_length_mm", "sweep_angle_deg", "frames", "seconds",
                    "error"]
 
@@ -492,6 +492,7 @@ def _report_columns(r: dict) -> dict:
     files, trust, unc = r.get("files", {}), r.get("trust") or {}, r.get("uncertainty") or {}
     cc, p90 = r.get("prostate_volume_cc"), unc.get("final_drift_mm_p90")
     return {"volume": files.get("volume", ""), "segmentation": files.get("segmentation", ""),
+            "surface": files.get("surface", ""),
             "prostate_cc": "" if cc is None else cc, "sweep_length_mm": f"{r.get('sweep_length_mm', 0):.2f}",
             "sweep_angle_deg": "" if r.get("sweep_angle_deg") is None else f"{r['sweep_angle_deg']:.2f}",
             "frames": r.get("frames", ""), "trust": trust.get("verdict", ""),

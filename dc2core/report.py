@@ -126,6 +126,18 @@ def write_trajectory_csv(poses: np.ndarray, path: Path, uncertainty=None) -> Non
     np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt=["%d"] + ["%.9g"] * (rows.shape[1] - 1))
 
 
+#: The segmentation's closed surface (VTK polydata, world mm, LPS), written beside it when it is not empty.
+SURFACE_FILE = "prostate_surface.vtk"
+
+
+def _write_surface(segmentation, grid, path) -> dict:
+    from .surface import segmentation_surface, surface_summary, write_surface
+
+    poly = segmentation_surface(segmentation, grid)
+    write_surface(poly, path)
+    return surface_summary(poly)
+
+
 class OutputWriter:
     """:func:`write_outputs` in two halves, so that the images are written (compressed, outside the
     GIL, two at a time) while the rest of the report is computed: :meth:`images` as soon as the
@@ -173,6 +185,8 @@ class OutputWriter:
                          lambda p: write_image(np.asarray(segmentation, dtype=np.uint8), grid, p,
                                                nrrd_fields=slicer_segmentation_fields(segmentation)
                                                if fmt == "nrrd" else None))
+            if np.any(segmentation):  # its closed surface, for surface-based fusion (dc2core/surface.py)
+                self._submit("surface", SURFACE_FILE, lambda p: _write_surface(segmentation, grid, p))
 
     def finish(self, rec, sweep, *, trajectory: bool = True) -> dict:
         """Write the trajectory files (``trajectory=True``), wait for every file, then ``report.json``
@@ -186,8 +200,10 @@ class OutputWriter:
                              lambda p: write_trajectory_csv(rec.poses, p, rec.uncertainty))
                 self._submit("trajectory_metafile", "trajectory.igs.mha",
                              lambda p: write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), p))
-            for _, _, f in self._jobs:
-                f.result()  # re-raises a writer's error: the staging folder is then removed
+            for role, _, f in self._jobs:
+                done = f.result()  # re-raises a writer's error: the staging folder is then removed
+                if role == "surface":
+                    rec.report["surface"] = done
             files = {role: name for role, name, _ in self._jobs}
             rec.report["files"] = files
             timings = rec.report.setdefault("timings_s", {})
@@ -217,7 +233,8 @@ def write_outputs(rec, sweep, out_dir, *, fmt: str = "nii.gz", overwrite: bool =
     """Write a :class:`~dc2core.pipeline.Reconstruction` into ``out_dir`` atomically (an
     :class:`OutputWriter` in one go).
 
-    Files: ``volume.<fmt>``, ``segmentation.<fmt>`` (when there is one), ``coverage.<fmt>``
+    Files: ``volume.<fmt>``, ``segmentation.<fmt>`` (when there is one) and its surface
+    ``prostate_surface.vtk`` (when it is not empty; ``report["surface"]`` summarises it), ``coverage.<fmt>``
     (``coverage=True``), ``trajectory.csv`` and ``trajectory.igs.mha`` (``trajectory=True``), and
     ``report.json`` last. The files are written two at a time (their compression runs outside
     the GIL). Returns {role: file name}, also put in ``rec.report["files"]``.

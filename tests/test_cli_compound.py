@@ -33,11 +33,14 @@ def test_compound_writes_volume_coverage_segmentation_report(plus_file, tmp_path
     rc = main(["compound", str(plus_file), "--out", str(out), "--voxel-size", "0.5", "--progress-format", "none"])
     assert rc == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["coverage.nii.gz", "report.json", "segmentation.nii.gz", "volume.nii.gz"]
+    assert names == ["coverage.nii.gz", "prostate_surface.vtk", "report.json", "segmentation.nii.gz", "volume.nii.gz"]
     report = json.loads((out / "report.json").read_text())
     assert report["command"] == "compound" and report["trajectory"] == "tracked"
     assert report["frames"] == 40 and report["segmentation"]["source"] == "given"
     assert report["segmentation"]["prostate_volume_cc"] == report["prostate_volume_cc"] > 0
+    # the segmentation's surface beside it, enclosing about the labelmap's volume
+    assert report["files"]["surface"] == "prostate_surface.vtk" and report["surface"]["space"] == "LPS"
+    assert report["surface"]["volume_cc"] == pytest.approx(report["prostate_volume_cc"], rel=0.08)
     assert report["volume"]["spacing_mm"] == [0.5, 0.5, 0.5] and 0 < report["volume"]["hit_fraction"] <= 1
     assert report["timings_s"]["total"] >= report["timings_s"]["compound"] > 0
     img, grid = read_image(out / "volume.nii.gz")

@@ -97,3 +97,52 @@ def test_an_nrrd_segmentation_is_a_slicer_segmentation(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     n, name, voxels = r.stdout.split()
     assert (int(n), name, int(voxels)) == (1, "prostate", int(np.count_nonzero(labels == 1))) and int(voxels) > 0
+
+
+_READ_MODEL = """
+import sys
+from slicer import vtkMRMLScene, vtkMRMLModelNode, vtkMRMLModelStorageNode, vtkMRMLStorageNode
+from vtk.util.numpy_support import vtk_to_numpy
+import numpy as np
+scene = vtkMRMLScene()
+model, st = vtkMRMLModelNode(), vtkMRMLModelStorageNode()
+scene.AddNode(model); scene.AddNode(st)
+st.SetFileName(sys.argv[1])
+assert st.ReadData(model) == 1, "Slicer's model reader refused the file"
+np.save(sys.argv[2], vtk_to_numpy(model.GetPolyData().GetPoints().GetData()))
+print(st.GetCoordinateSystem() == vtkMRMLStorageNode.CoordinateSystemLPS, model.GetPolyData().GetNumberOfPolys())
+"""
+
+
+@pytest.mark.skipif(not SLICER_PY, reason="set DC2_SLICER_PY to a Python with the slicer-core wheel (see module docstring)")
+def test_the_prostate_surface_loads_in_slicer_where_the_segmentation_is(tmp_path):
+    """prostate_surface.vtk, read by Slicer's own model storage node, is taken as LPS (its header's
+    SPACE=LPS) and placed in RAS on the sphere the sweep imaged: Slicer shows it on the volume."""
+    import numpy as np
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_compounding import CENTRE, RADIUS, sphere_sweep
+
+    from dc2core.io import write_plus_metafile
+
+    sweep, _ = sphere_sweep(t=40, step=0.4)
+    rec = write_plus_metafile(sweep, tmp_path / "case.igs.mha", write_masks=True)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "dc2core", "compound", str(rec), "--out", str(out), "--voxel-size", "0.5",
+                        "--progress-format", "none"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    r = subprocess.run([SLICER_PY, "-c", _READ_MODEL, str(out / "prostate_surface.vtk"), str(tmp_path / "ras.npy")],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    lps_detected, polys = r.stdout.split()
+    assert lps_detected == "True" and int(polys) > 100
+    ras = np.load(tmp_path / "ras.npy")
+    reader = vtk.vtkPolyDataReader()
+    reader.SetFileName(str(out / "prostate_surface.vtk"))
+    reader.Update()
+    lps = vtk_to_numpy(reader.GetOutput().GetPoints().GetData())
+    np.testing.assert_allclose(ras, lps * [-1, -1, 1], atol=1e-4)  # Slicer's LPS -> RAS, nothing else
+    dist = np.linalg.norm(ras - CENTRE * [-1, -1, 1], axis=1)
+    assert abs(dist.mean() - RADIUS) < 0.25 and dist.max() - dist.min() < 1.5
