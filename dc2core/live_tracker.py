@@ -9,7 +9,7 @@ import numpy as np
 
 from .errors import DC2Error, SweepError
 
-__all__ = ["CausalTracker"]
+__all__ = ["CausalTracker", "CausalTiltScale"]
 
 
 class CausalTracker:
@@ -149,3 +149,95 @@ class CausalTracker:
             else:
                 out.append(self.reg.add(task)[0])
         return out
+
+
+class CausalTiltScale:
+    """The causal trajectory's tilt scaled, frame by frame, to the angle an orientation sensor on the
+    probe has turned so far (``dc2 live --orientation-sensor``), as the offline pass scales the whole
+    sweep's (:func:`dc2core.pipeline.with_sweep_angle`).
+
+    At frame t the sensor has turned by ``angle(S_a^T S_t)`` since the first frame ``a`` with a
+    reading; that angle does not depend on the sensor's mount. Every gap's tilt (``ax``) so far is
+    scaled by one factor ``k`` that makes the estimate turn as far from frame ``a`` to ``t``; the pose
+    sent for frame t is the scaled gaps chained from frame 0. ``k`` is refined once per frame from
+    the last frame's (``k * sensor / estimate``), which converges within a few frames because it
+    moves slowly. Below ``MIN_DEG`` of turn (sensor or estimate) the ratio is noise, so ``k`` stays
+    where it is (1 at the start), and it is phased in up to ``FULL_DEG``; it is held within
+    ``K_RANGE``. Each frame costs two chains of its gaps (a few ms per 1000 frames here)."""
+
+    MIN_DEG = 2.0
+    FULL_DEG = 5.0
+    K_RANGE = (1.0 / 3.0, 3.0)
+
+    def __init__(self):
+        self.gaps: list[np.ndarray] = []  # (6,) per gap, from the causal poses
+        self.prev = None
+        self.ref = None  # (frame index a, its sensor rotation)
+        self.k = 1.0
+        self.frames_scaled = 0
+        self.frames_without_reading = 0
+
+    def add(self, pose: np.ndarray, rotation: np.ndarray | None) -> np.ndarray:
+        """Frame t's causal pose ``F_t`` (the tracker's) and its sensor rotation (None: no reading
+        yet) -> the pose to send."""
+        from .geometry import invert_rigid, matrix_to_params, rotation_angle_deg
+
+        if self.prev is not None:
+            self.gaps.append(matrix_to_params(invert_rigid(self.prev) @ pose))
+        self.prev = np.array(pose, dtype=np.float64)
+        t = len(self.gaps)
+        if rotation is None:
+            self.frames_without_reading += 1
+        elif self.ref is None:
+            self.ref = (t, np.asarray(rotation, dtype=np.float64))
+        if t == 0:
+            return self.prev.copy()
+        if self.ref is None or rotation is None or self.ref[0] >= t:
+            return self._chain(self.k)
+        a, s_a = self.ref
+        sensor = rotation_angle_deg(s_a.T @ rotation)
+        head, rel = self._products(self.k, a)
+        est = rotation_angle_deg(rel[:3, :3])
+        if min(sensor, est) < self.MIN_DEG:
+            return self._pose(head, rel)
+        w = min(1.0, (min(sensor, est) - self.MIN_DEG) / (self.FULL_DEG - self.MIN_DEG))
+        target = self.k * sensor / est  # the factor that would make the chain turn as the sensor did
+        self.k = float(np.clip(self.k + w * (target - self.k), *self.K_RANGE))
+        self.frames_scaled += 1
+        return self._pose(*self._products(self.k, a))
+
+    def _chain(self, k: float) -> np.ndarray:
+        """The pose of the last frame with every gap's tilt scaled by ``k``."""
+        return self._pose(*self._products(k, len(self.gaps)))
+
+    def _products(self, k: float, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """(the chain of gaps 0..a-1, the chain of gaps a..t-1), tilts scaled by ``k``."""
+        from .geometry import params_to_matrix
+
+        p = np.asarray(self.gaps, dtype=np.float64).reshape(-1, 6)
+        if k != 1.0:
+            p = p.copy()
+            p[:, 3] *= k
+        m = params_to_matrix(p) if len(p) else np.zeros((0, 4, 4))
+        return _product(m[:a]), _product(m[a:])
+
+    @staticmethod
+    def _pose(head: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        from .geometry import orthonormalize
+
+        out = head @ rel
+        out[:3, :3] = orthonormalize(out[:3, :3])
+        return out
+
+
+def _product(m: np.ndarray) -> np.ndarray:
+    """``m[0] @ m[1] @ ... @ m[-1]`` of (n, 4, 4) matrices (the identity for none), by pairwise
+    halving: log2(n) batched products instead of n Python-level ones."""
+    m = np.asarray(m, dtype=np.float64)
+    if len(m) == 0:
+        return np.eye(4)
+    while len(m) > 1:
+        if len(m) % 2:
+            m = np.concatenate([m, np.eye(4)[None]])
+        m = np.matmul(m[0::2], m[1::2])
+    return m[0].copy()

@@ -710,7 +710,8 @@ def _offline_angle(out):
 def test_orientation_sensor_stream_gives_the_sweep_angle(sim, linear_model, tmp_path, stamped):
     """The IMU's TRANSFORMs (stamped with their IMAGE's time, as PLUS Server sends them, or unstamped:
     paired by arrival) give the angle between the first and last frames whatever its mount, and the
-    offline trajectory turns by exactly that; the live poses stay the images' (the linear model's)."""
+    offline trajectory turns by exactly that; the live poses turn as far as the sensor has so far (the
+    linear model's tilt scaled), within the frame a reading may lag its IMAGE."""
     n, total = 20, 23.0
     mount = params_to_matrix([0, 0, 0, 30.0, -70.0, 15.0])[:3, :3]
     earth = params_to_matrix([0, 0, 0, -5.0, 12.0, 160.0])[:3, :3]
@@ -747,9 +748,32 @@ def test_orientation_sensor_stream_gives_the_sweep_angle(sim, linear_model, tmp_
     else:  # by arrival a frame's reading comes just after it: the one before and after are interpolated
         assert sensor["frames_with_reading"] >= n - 2
         assert given["deg"] == pytest.approx(total, abs=2 * total / (n - 1))
+    from dc2core.geometry import rotation_angle_deg
+
+    live = read_csv_poses(out / "trajectory_live.csv")
+    step = total / (n - 1)
+    turned = [rotation_angle_deg(live[0][:3, :3].T @ p[:3, :3]) for p in live]
+    assert turned[-1] == pytest.approx(total, abs=1.5 * step)  # not the images' 13.3 deg
+    assert turned[n // 2] == pytest.approx(total / 2, abs=1.5 * step)  # as far as the sensor had turned then
+    causal = sensor["causal"]
+    assert causal["frames_scaled"] >= n - 8 and causal["tilt_scale_last"] > 1.5
+
+
+def test_live_poses_without_a_sensor_are_the_images_own(sim, linear_model, tmp_path):
+    """Without --orientation-sensor nothing is scaled: the live poses are the estimate's chain."""
+    n = 12
+    a = placement_matrix(*sim.spacing)
+    out = tmp_path / "live"
+    with server() as srv:
+        proc = dc2_live(srv.port, out, "--model", linear_model, "--frames", n, "--no-segmentation", "--timeout", 20)
+        srv.wait_connected(proc)
+        stream(srv, sim.frames[:n], [a] * n)
+        rc, _, err = finish(proc)
+    assert rc == 0, err
     live = read_csv_poses(out / "trajectory_live.csv")
     np.testing.assert_allclose(live[-1], LPS_TO_RAS @ placement_of(a) @ np.linalg.matrix_power(
         params_to_matrix(LINEAR), n - 1), atol=1e-5)
+    assert "orientation_sensor" not in json.loads((out / "report.json").read_text())["live"]
 
 
 def _sensor_stream(srv, proc, sim, n, extra):
@@ -863,7 +887,8 @@ def test_orientation_sensor_that_never_sends_keeps_the_frames(sim, linear_model,
     assert "TRANSFORM devices received: ProbeToTracker" in last and "--sweep-angle" in last
     assert (out / "received.igs.mha").is_file() and not (out / "volume.nii.gz").exists()
     rep = json.loads((out / "report.json").read_text())
-    assert rep["live"]["orientation_sensor"] == {"device": "OrientationSensorToTracker", "readings": 0}
+    assert rep["live"]["orientation_sensor"] == {"device": "OrientationSensorToTracker", "readings": 0, "causal": {
+        "frames_scaled": 0, "tilt_scale_last": 1.0, "frames_without_reading": 10}}  # the live poses: the images
 
 
 def test_sweep_angle_and_orientation_sensor_together_refused_before_connecting(linear_model, tmp_path):
