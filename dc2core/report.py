@@ -134,6 +134,8 @@ def _write_surface(segmentation, grid, path) -> dict:
     from .surface import segmentation_surface, surface_summary, write_surface
 
     poly = segmentation_surface(segmentation, grid)
+    if poly is None:
+        return None
     write_surface(poly, path)
     return surface_summary(poly)
 
@@ -200,11 +202,15 @@ class OutputWriter:
                              lambda p: write_trajectory_csv(rec.poses, p, rec.uncertainty))
                 self._submit("trajectory_metafile", "trajectory.igs.mha",
                              lambda p: write_plus_metafile(sweep.with_(poses=rec.poses, masks=None), p))
+            skipped = set()
             for role, _, f in self._jobs:
                 done = f.result()  # re-raises a writer's error: the staging folder is then removed
-                if role == "surface":
-                    rec.report["surface"] = done
-            files = {role: name for role, name, _ in self._jobs}
+                if role == "surface":  # None: a speck too small to have one (nothing written)
+                    if done is None:
+                        skipped.add(role)
+                    else:
+                        rec.report["surface"] = done
+            files = {role: name for role, name, _ in self._jobs if role not in skipped}
             rec.report["files"] = files
             timings = rec.report.setdefault("timings_s", {})
             timings["write"] = time.perf_counter() - t0  # what the writes added once the report was complete

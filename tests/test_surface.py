@@ -70,3 +70,31 @@ def test_empty_or_mismatched_masks():
     assert segmentation_surface(np.zeros((12, 11, 10), np.uint8), grid) is None
     with pytest.raises(DC2Error, match="does not match its grid"):
         segmentation_surface(np.ones((10, 11, 12), np.uint8), grid)
+
+
+def test_a_rough_labelmap_gives_a_smooth_surface_that_keeps_its_volume():
+    """A ball whose boundary voxels are flipped at random (as a segmentation made frame by frame is
+    rough) gives about a sphere's area, not the rough surface's, and the labelmap's volume."""
+    grid = _oblique_grid(size=(120, 120, 120), spacing=(0.2, 0.2, 0.2))
+    mask, centre = _ball(grid, (60, 60, 60), 9.0)
+    k, j, i = np.mgrid[0:120, 0:120, 0:120]
+    r = np.linalg.norm(np.stack([i, j, k], -1) * 0.2 - 12.0, axis=-1)
+    rng = np.random.default_rng(3)
+    rough = np.where(np.abs(r - 9.0) < 0.6, rng.random(mask.shape) < 0.5, mask).astype(np.uint8)
+    s = surface_summary(segmentation_surface(rough, grid))
+    assert s["area_cm2"] == pytest.approx(4 * np.pi * 9.0 ** 2 / 100, rel=0.05)
+    assert s["volume_cc"] == pytest.approx(rough.sum() * grid.voxel_volume_mm3 / 1000, rel=0.02)
+    assert s["triangles"] < 30000  # on 0.4 mm blocks, not the 0.2 mm voxels
+    unsmoothed = surface_summary(segmentation_surface(rough, grid, smoothing_mm=0))
+    assert unsmoothed["area_cm2"] > 1.3 * s["area_cm2"]
+
+
+def test_a_single_voxel_has_no_surface_and_none_is_written(tmp_path):
+    """A speck far below the working size is blurred away: no surface (and the writer skips the file)."""
+    from dc2core.report import _write_surface
+
+    grid = _oblique_grid(size=(20, 20, 20), spacing=(0.15, 0.15, 0.15))
+    speck = np.zeros((20, 20, 20), np.uint8)
+    speck[10, 10, 10] = 1
+    assert segmentation_surface(speck, grid) is None
+    assert _write_surface(speck, grid, tmp_path / "s.vtk") is None and not (tmp_path / "s.vtk").exists()
