@@ -96,6 +96,16 @@ def device_name(v) -> str:
     return s
 
 
+def boolean(v) -> bool:
+    """True or False (also 0 / 1, and NumPy's booleans); a string such as ``"no"`` is refused rather
+    than read as True, as Python would (a value from a config file or a CSV cell)."""
+    if isinstance(v, bool) or (getattr(v, "dtype", None) is not None and v.dtype.kind == "b" and v.ndim == 0):
+        return bool(v)
+    if isinstance(v, int) and v in (0, 1):
+        return bool(v)
+    raise ValueError(f"must be True or False, got {v!r}")
+
+
 def one_of(choices: tuple[str, ...]) -> Callable[[Any], str]:
     def check(v) -> str:
         if v not in choices:
@@ -231,22 +241,25 @@ class Options:
                                        "mm (default 1; 0 = off)", nonnegative_float, metavar="MM")
     max_memory_gb: float | None = _opt(None, "--max-memory-gb", "refuse grids needing more memory (default 8)",
                                        positive_float, metavar="GB")
-    oriented: bool = _opt(True, None, "grid aligned with the mean frame orientation (else the world axes)")
+    oriented: bool = _opt(True, None, "grid aligned with the mean frame orientation (else the world axes)", boolean)
     segmentation: str = _opt("auto", None, "segmentation source", one_of(SEGMENTATION_MODES))
     segmentation_model: str | None = _opt(None, "--segmentation-model",
                                           "segmentation checkpoint (default: the bundled network)")
     segmentation_zoom: bool = _opt(True, None, "the segmentation network's zoomed pass on frames coarser than "
-                                               "its training frames")
+                                               "its training frames", boolean)
     segmentation_mirror: bool = _opt(True, None, "the segmentation network's output averaged with its output on "
-                                                 "the mirrored frames")
+                                                 "the mirrored frames", boolean)
     fmt: str = _opt("nii.gz", "--format", "image format of the written volume and segmentation",
                     one_of(FORMATS), choices=FORMATS)
-    overwrite: bool = _opt(False, None, "replace an existing output folder")
-    evaluate: bool = _opt(True, None, "with tracking in the input, put the paper's metrics in the report")
+    overwrite: bool = _opt(False, None, "replace an existing output folder", boolean)
+    evaluate: bool = _opt(True, None, "with tracking in the input, put the paper's metrics in the report", boolean)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             rule, v = f.metadata.get("rule"), getattr(self, f.name)
+            if rule is boolean and v is None:  # None: the default, as for every other option
+                object.__setattr__(self, f.name, f.default)
+                continue
             if rule is None or v is None:
                 continue
             try:

@@ -138,10 +138,14 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None,
     from .io import read_all_images, read_sweep
 
     if isinstance(sweep_or_path, Sweep):
-        if opts.calibration or opts.reference or opts.transforms or opts.scene_image:
-            raise DC2Error("calibration, reference, transforms and scene_image apply to sweep files; a Sweep already "
-                           "carries its geometry")
+        if opts.calibration or opts.reference or opts.transforms or opts.scene_image or opts.pixel_spacing:
+            raise DC2Error("calibration, reference, transforms, scene_image and pixel_spacing apply to sweep files; a "
+                           "Sweep already carries its geometry (give its spacing= instead)")
         sweep = sweep_or_path
+        if "intensity" not in sweep.meta:  # 16-bit, signed or 0..1 float frames, as the readers map them
+            from .io.read import to_bmode_scale
+
+            sweep = to_bmode_scale(sweep)
         if masks is None:
             return sweep.with_(masks=None)
         if isinstance(masks, str) and masks == "auto":
@@ -172,7 +176,15 @@ def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, pr
     """The volume, and the segmentation on its grid. The segmentation network needs no
     trajectory: where a core is free it runs in a background thread while the volume is
     compounded, after the compiled kernels are loaded (so that loading does not compete with it
-    for the GIL); its probabilities are posed on the grid afterwards."""
+    for the GIL); its probabilities are posed on the grid afterwards. The caller's torch thread
+    count is as it was afterwards (:func:`dc2core.runtime.caller_torch_threads`)."""
+    from .runtime import caller_torch_threads
+
+    with caller_torch_threads():
+        return _volume_and_segmentation_now(sweep, poses, opts, cfg, clock, progress)
+
+
+def _volume_and_segmentation_now(sweep, poses, opts: Options, cfg, clock: _Clock, progress):
     from .compounding import compound
     from .compounding.engine import warm_up
     from .runtime import freeze_imports
@@ -180,7 +192,7 @@ def _volume_and_segmentation(sweep, poses, opts: Options, cfg, clock: _Clock, pr
 
     t0 = time.perf_counter()
     warm_up()
-    freeze_imports()  # numba's typing and lowering registries, now loaded
+    freeze_imports("numba")  # numba's typing and lowering registries, now loaded
     clock.stage("compound", t0)
     t0 = time.perf_counter()
     pending = start_segmentation(sweep, mode=opts.segmentation, model=opts.segmentation_model, device=opts.device,
@@ -242,6 +254,15 @@ def _start(sweep_or_path, options, overrides, masks, out_dir, progress, *, track
         from .io.outputs import check_output_dir
 
         check_output_dir(out_dir, overwrite=opts.overwrite)
+    if isinstance(progress, str):  # a format name, as the CLI's --progress-format takes it
+        try:
+            progress = Progress(progress)
+        except ValueError as e:
+            raise DC2Error(str(e)) from None
+    elif progress is not None and not all(callable(getattr(progress, m, None))
+                                          for m in ("stage", "update", "message", "close")):
+        raise DC2Error(f"progress must be a dc2core.progress.Progress (or a format name such as 'jsonl'), got "
+                       f"{type(progress).__name__}")
     progress = progress or Progress("none")
     clock = _Clock()
     progress.stage("read")

@@ -7,22 +7,49 @@ training a freshly initialised 3D network.
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 _done = False
 
 
-def freeze_imports() -> None:
+_frozen: set = set()
+
+
+@contextlib.contextmanager
+def caller_torch_threads():
+    """Put torch's intra-op thread count back as the caller had it: numba's OpenMP threading layer
+    shares the OpenMP runtime with torch, so its first parallel kernel (or a ``numba.set_num_threads``)
+    changes ``torch.get_num_threads()`` too, which a pipeline that pins torch per worker would not
+    expect. (Only when torch was already imported: otherwise the caller has no setting to keep.)"""
+    torch = sys.modules.get("torch")
+    n = torch.get_num_threads() if torch is not None else None
+    try:
+        yield
+    finally:
+        if n is not None and torch.get_num_threads() != n:
+            torch.set_num_threads(n)
+
+
+def freeze_imports(after: str = "imports") -> None:
     """Move every object that exists now out of the cyclic garbage collector's reach
-    (``gc.freeze()``), typically right after a heavy import (torch, numba: hundreds of thousands
-    of import-time objects that live as long as the process anyway). The collections during a
-    run then no longer traverse them, nor does the interpreter's shutdown, which otherwise took
-    about 1 s at the end of a ``dc2 reconstruct`` on the project's 2-vCPU machine. Objects freed
-    by their reference count are freed as before; only cyclic garbage existing at the call
-    would stay until exit."""
+    (``gc.freeze()``), right after a heavy import (torch, numba: hundreds of thousands of
+    import-time objects that live as long as the process anyway). The collections during a run
+    then no longer traverse them, nor does the interpreter's shutdown, which otherwise took about
+    1 s at the end of a ``dc2 reconstruct`` on the project's 2-vCPU machine. Objects freed by their
+    reference count are freed as before.
+
+    Once per process for each ``after`` (the import it follows): a program that reconstructs case
+    after case keeps only the cyclic garbage that existed at its first call, instead of all that
+    exists at every call (before, that grew without bound: 38 MB a call in a red team's loop)."""
     import gc
 
+    if after in _frozen:
+        return
+    _frozen.add(after)
+    gc.collect(1)  # the young generations' garbage is cheap to free first
     gc.freeze()
 
 
@@ -36,7 +63,7 @@ def setup_torch(threads: int | None = None):
         torch.set_flush_denormal(True)
         n = threads or int(os.environ.get("DC2_THREADS", "0")) or (os.cpu_count() or 1)
         torch.set_num_threads(max(1, n))
-        freeze_imports()
+        freeze_imports("torch")
         _done = True
     return torch
 

@@ -92,16 +92,25 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
     contour.ComputeGradientsOff()
     contour.ComputeNormalsOff()
     contour.ComputeScalarsOff()
+    contour.Update()
+    raw = contour.GetOutput()
+    if raw.GetNumberOfPolys() == 0:  # a speck below the working size, blurred away
+        return None
+    # flying edges winds every triangle the same way relative to the field's gradient, so one sign
+    # for the whole mesh: a cavity's wall stays oriented into the cavity (AutoOrientNormals would
+    # turn each piece outward on its own, and add an enclosed cavity's volume instead of taking it off)
+    tri = numpy_support.vtk_to_numpy(raw.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+    p = numpy_support.vtk_to_numpy(raw.GetPoints().GetData()).astype(np.float64)
+    signed = float(np.einsum("ij,ij->i", p[tri[:, 0]], np.cross(p[tri[:, 1]], p[tri[:, 2]])).sum()) / 6.0
     normals = vtk.vtkPolyDataNormals()
-    normals.SetInputConnection(contour.GetOutputPort())
-    normals.ConsistencyOn()
-    normals.AutoOrientNormalsOn()  # outward, on a closed surface
+    normals.SetInputData(raw)
+    normals.ConsistencyOff()  # the contour's winding is kept
+    normals.AutoOrientNormalsOff()
     normals.SplittingOff()
+    normals.SetFlipNormals(signed < 0)  # out of the gland
     normals.Update()
     poly = vtk.vtkPolyData()
     poly.DeepCopy(normals.GetOutput())
-    if poly.GetNumberOfPoints() == 0:  # a speck below the working size, blurred away
-        return None
     d = np.asarray(grid.direction, float)
     pts = numpy_support.vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float64)
     world = pts @ d.T + np.asarray(grid.origin, float)  # the image's mapping: origin + D @ (spacing * ijk)
@@ -125,8 +134,8 @@ def surface_summary(poly) -> dict:
     mass.SetInputConnection(tri.GetOutputPort())
     mass.Update()
     return {"points": int(poly.GetNumberOfPoints()), "triangles": int(poly.GetNumberOfPolys()),
-            "volume_cc": round(float(mass.GetVolume()) / 1000.0, 4),
-            "area_cm2": round(float(mass.GetSurfaceArea()) / 100.0, 4), "space": "LPS", "units": "mm"}
+            "volume_cc": float(f"{mass.GetVolume() / 1000.0:.5g}"),
+            "area_cm2": float(f"{mass.GetSurfaceArea() / 100.0:.5g}"), "space": "LPS", "units": "mm"}
 
 
 def write_surface(poly, path) -> Path:

@@ -50,7 +50,10 @@ def check_rigid(poses: np.ndarray, *, what: str = "pose", path=None, tol: float 
         SweepError: naming the first bad index when a transform is not finite,
             not 4x4, has a wrong last row, is sheared/scaled, or is a reflection.
     """
-    poses = np.asarray(poses, dtype=np.float64)
+    try:
+        poses = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError) as e:  # ragged lists, strings
+        raise SweepError(f"{what}s must be (..., 4, 4) numbers ({e})", path=path) from None
     if poses.shape[-2:] != (4, 4):
         raise SweepError(f"{what}s must have shape (..., 4, 4), got {poses.shape}", path=path)
     flat = poses.reshape(-1, 4, 4)
@@ -138,12 +141,18 @@ class Sweep:
             raise SweepError(f"frames must be (T, H, W), got shape {frames.shape}", path=path)
         if frames.shape[0] < 1 or frames.shape[1] < 2 or frames.shape[2] < 2:
             raise SweepError(f"frames must hold at least 1 frame of 2x2 pixels, got shape {frames.shape}", path=path)
+        if frames.dtype.kind not in "uifb":  # strings, objects, complex: not an image's values
+            raise SweepError(f"frames must hold real numbers, got {frames.dtype} values", path=path)
         if frames.dtype not in (np.uint8, np.float32):
             frames = frames.astype(np.float32)
         if frames.dtype == np.float32 and not np.isfinite(frames).all():
             raise SweepError("frames contain NaN or infinity", path=path)
         object.__setattr__(self, "frames", frames)
-        sp = tuple(float(s) for s in np.ravel(self.spacing))
+        try:
+            sp = tuple(float(s) for s in np.ravel(np.asarray(self.spacing, dtype=object)))
+        except (TypeError, ValueError):
+            raise SweepError(f"spacing must be two positive finite mm values (sx, sy), got {self.spacing!r}",
+                             path=path) from None
         if len(sp) != 2 or not all(np.isfinite(s) and s > 0 for s in sp):
             raise SweepError(f"spacing must be two positive finite mm values (sx, sy), got {self.spacing!r}", path=path)
         object.__setattr__(self, "spacing", sp)

@@ -61,3 +61,27 @@ def test_out_dot_is_the_current_folder_by_name(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["here"]
     with pytest.raises(OutputExistsError, match="root"):
         OutputDir("/", overwrite=True)
+
+
+def test_a_folder_that_appears_while_writing_is_not_replaced(tmp_path):
+    """Another run (or a colleague) makes the output folder while this one writes: without overwrite
+    it is left as it is and nothing is written; with overwrite only a DC2 output would be replaced."""
+    out = tmp_path / "out"
+    with pytest.raises(OutputExistsError, match="appeared while the outputs were being written"):
+        with OutputDir(out) as stage:
+            (stage / "report.json").write_text("{}")
+            out.mkdir()
+            (out / "precious_notes.txt").write_text("mine")
+    assert sorted(p.name for p in out.iterdir()) == ["precious_notes.txt"] and not list(tmp_path.glob(".out.*"))
+    (out / "precious_notes.txt").unlink()
+    with pytest.raises(OutputExistsError, match="appeared"):
+        with OutputDir(out, overwrite=True) as stage:  # empty at the start: replaceable then
+            (stage / "report.json").write_text("{}")
+            (out / "precious_notes.txt").write_text("mine")
+    assert (out / "precious_notes.txt").read_text() == "mine"
+
+
+def test_an_output_below_a_file_is_refused_before_any_work(tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(OutputExistsError, match="is a file, not a folder"):
+        OutputDir(tmp_path / "a_file" / "sub" / "out")

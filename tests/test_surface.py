@@ -98,3 +98,20 @@ def test_a_single_voxel_has_no_surface_and_none_is_written(tmp_path):
     speck[10, 10, 10] = 1
     assert segmentation_surface(speck, grid) is None
     assert _write_surface(speck, grid, tmp_path / "s.vtk") is None and not (tmp_path / "s.vtk").exists()
+
+
+def test_a_hollow_gland_keeps_its_cavity_out_of_the_volume():
+    """A ball with a cavity: the cavity's wall faces into the cavity, so the mesh encloses the shell's
+    volume (AutoOrientNormals turned each piece outward and added the cavity: +15 % in a red team)."""
+    grid = _oblique_grid(size=(80, 80, 80), spacing=(0.5, 0.5, 0.5))
+    outer, centre = _ball(grid, (40, 40, 40), 14.0)
+    inner, _ = _ball(grid, (40, 40, 40), 7.0)
+    shell = outer & (1 - inner)
+    poly = segmentation_surface(shell, grid)
+    s = surface_summary(poly)
+    assert s["volume_cc"] == pytest.approx(shell.sum() * grid.voxel_volume_mm3 / 1000, rel=0.03)
+    pts = vtk_to_numpy(poly.GetPoints().GetData()).astype(float)
+    n = vtk_to_numpy(poly.GetPointData().GetNormals())
+    r = np.linalg.norm(pts - centre, axis=1)
+    radial = np.sum(n * (pts - centre), axis=1)
+    assert np.all(radial[r > 10.5] > 0) and np.all(radial[r < 10.5] < 0)  # out of the shell on both walls

@@ -151,16 +151,20 @@ def splat(frames: np.ndarray, pixel_spacing, poses: np.ndarray, grid, field: np.
     """
     import numba
 
+    from ..runtime import caller_torch_threads
+
     prev = numba.get_num_threads()
     slabs = 1
     if threads is not None:
         slabs = max(1, int(threads))
-        numba.set_num_threads(min(slabs, numba.config.NUMBA_NUM_THREADS))
-    try:
-        return _splat(frames, pixel_spacing, poses, grid, field, interpolation=interpolation,
-                      compounding=compounding, progress=progress, chunk_pixels=chunk_pixels, slabs=slabs)
-    finally:
-        numba.set_num_threads(prev)
+    with caller_torch_threads():  # numba's OpenMP layer moves torch's thread count too
+        if threads is not None:
+            numba.set_num_threads(min(slabs, numba.config.NUMBA_NUM_THREADS))
+        try:
+            return _splat(frames, pixel_spacing, poses, grid, field, interpolation=interpolation,
+                          compounding=compounding, progress=progress, chunk_pixels=chunk_pixels, slabs=slabs)
+        finally:
+            numba.set_num_threads(prev)
 
 
 def _splat(frames, pixel_spacing, poses, grid, field, *, interpolation, compounding, progress, chunk_pixels,
@@ -334,6 +338,13 @@ def warm_up() -> None:
     from numba's cache (or compiles it, once per install): done here, up front, that Python-heavy
     work does not compete for the GIL with a thread started afterwards (the segmentation
     network), which then runs beside the kernels themselves (they release the GIL)."""
+    from ..runtime import caller_torch_threads
+
+    with caller_torch_threads():  # the first parallel kernel starts OpenMP's threads, torch's too
+        _warm_up()
+
+
+def _warm_up() -> None:
     from .grid import Grid
     from .holes import fill_holes as fill
     from .morphology import close6

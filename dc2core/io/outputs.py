@@ -70,6 +70,11 @@ def check_output_dir(path: str | Path, *, overwrite: bool) -> Path:
     p = Path(path).expanduser().resolve()
     if p.parent == p:
         raise OutputExistsError("is the file system's root: choose an output folder", path=p)
+    up = p.parent
+    while not up.exists() and up.parent != up:
+        up = up.parent
+    if not up.is_dir():
+        raise OutputExistsError(f"cannot be made: {up} is a file, not a folder", path=p)
     check_new_path(p, overwrite=overwrite)
     if overwrite:
         check_replaceable(p)
@@ -99,6 +104,17 @@ class OutputDir:
         if exc_type is not None:
             shutil.rmtree(self.stage, ignore_errors=True)
             return False
+        try:  # what check_output_dir allowed may have changed while the outputs were written
+            if self.overwrite:
+                check_replaceable(self.path)
+            else:
+                check_new_path(self.path, overwrite=False)
+        except OutputExistsError:
+            shutil.rmtree(self.stage, ignore_errors=True)
+            raise OutputExistsError("appeared while the outputs were being written (another run writing the same "
+                                    "folder?): it is left as it is and nothing was written; run again with another "
+                                    "output folder" + ("" if self.overwrite else ", or --overwrite if it is a DC2 "
+                                                       "output to replace"), path=self.path) from None
         old = None
         if self.path.exists():
             old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
