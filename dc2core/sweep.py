@@ -114,7 +114,8 @@ class Sweep:
         frames: (T, H, W) uint8 or float32 intensities.
         spacing: (sx, sy) mm per pixel, columns then rows.
         poses: optional (T, 4, 4) float64 ``frame_to_world``, mm.
-        masks: optional (T, H, W) uint8 labelmaps.
+        masks: optional (T, H, W) labelmaps, kept as uint8 0 / 1: any label > 0 is the gland, and
+            float masks with values between 0 and 1 (probabilities) are the gland from 0.5.
         field: optional (H, W) bool imaging field (fan).
         timestamps: optional (T,) float64 seconds.
         name: short case name (used for output folders).
@@ -166,6 +167,13 @@ class Sweep:
             masks = np.asarray(self.masks)
             if masks.shape != (t, h, w):
                 raise SweepError(f"masks must have the frames' shape {(t, h, w)}, got {masks.shape}", path=path)
+            if masks.dtype.kind not in "uifb":
+                raise SweepError(f"masks must hold numbers, got {masks.dtype} values", path=path)
+            if masks.dtype.kind == "f":
+                if not np.isfinite(masks).all():
+                    raise SweepError("masks contain NaN or infinity", path=path)
+                if ((masks > 0) & (masks < 1)).any():  # probabilities: the gland where more likely than not
+                    masks = masks >= 0.5
             object.__setattr__(self, "masks", (masks > 0).astype(np.uint8))
         if self.field is not None:
             fld = np.asarray(self.field, dtype=bool)

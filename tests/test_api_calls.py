@@ -98,3 +98,11 @@ def test_bad_progress_and_an_output_below_a_file_are_refused_up_front(sweep, tmp
         compound_sweep(sweep, out_dir=tmp_path / "a_file" / "sub")
     rec = compound_sweep(sweep, progress="none", segmentation="given")
     assert rec.volume is not None
+
+
+def test_probability_masks_are_taken_from_half_and_nan_masks_refused(sweep):
+    p = np.where(sweep.masks > 0, 0.8, 0.3).astype(np.float32)  # a network's probabilities
+    assert np.array_equal(sweep.with_(masks=p).masks, sweep.masks)  # 0.3 is not the gland (> 0 made it so)
+    assert np.array_equal(sweep.with_(masks=sweep.masks * 255).masks, sweep.masks)  # 0 / 255 labelmaps as before
+    with pytest.raises(SweepError, match="NaN"):
+        sweep.with_(masks=np.full(sweep.frames.shape, np.nan, np.float32))
