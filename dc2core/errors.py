@@ -42,5 +42,9 @@ class ResourceError(DC2Error):
     """A request would need more memory or disk than allowed."""
 
 
+class DeviceError(DC2Error):
+    """The compute device asked for is not there (``--device cuda`` on a machine without one)."""
+
+
 class StreamError(DC2Error):
     """A live stream cannot be used: no server, no IMAGE, a malformed or changing IMAGE."""

@@ -71,11 +71,11 @@ def setup_torch(threads: int | None = None):
 def resolve_device(name: str | None):
     """'cpu', 'cuda', 'cuda:1' or None (cuda if available) -> torch.device, with a clear error."""
     torch = setup_torch()
-    from .errors import DC2Error
+    from .errors import DeviceError
 
     if name in (None, "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     dev = torch.device(name)
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise DC2Error(f"--device {name} was asked for, but torch sees no CUDA device on this machine")
+        raise DeviceError(f"--device {name} was asked for, but torch sees no CUDA device on this machine")
     return dev

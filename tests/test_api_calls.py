@@ -106,3 +106,16 @@ def test_probability_masks_are_taken_from_half_and_nan_masks_refused(sweep):
     assert np.array_equal(sweep.with_(masks=sweep.masks * 255).masks, sweep.masks)  # 0 / 255 labelmaps as before
     with pytest.raises(SweepError, match="NaN"):
         sweep.with_(masks=np.full(sweep.frames.shape, np.nan, np.float32))
+
+
+def test_a_missing_gpu_is_said_as_such_not_blamed_on_the_model_file():
+    import torch
+
+    from dc2core import load_estimator
+    from dc2core.errors import DeviceError
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    with pytest.raises(DeviceError, match="no CUDA device") as e:
+        load_estimator(None, device="cuda")
+    assert ".json" not in str(e.value)  # the bundled estimator's file is not named as if it were broken

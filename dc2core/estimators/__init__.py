@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..errors import DC2Error, FileFormatError
+from ..errors import DC2Error, DeviceError, FileFormatError
 from .base import MotionEstimate, MotionEstimator, motion_estimate
 from .blend import BlendEstimator
 from .classical import LinearMotion, SpeckleDecorrelation
@@ -74,7 +74,7 @@ def _load_json(path: Path, **network):
         else:
             est = FITTED_KINDS[kind].from_dict(d)
     except (DC2Error, TypeError, ValueError) as e:
-        if isinstance(e, FileFormatError):
+        if isinstance(e, (FileFormatError, DeviceError)):  # (a missing GPU is not the file's fault)
             raise
         raise FileFormatError(str(e), path=path) from e
     if d.get("uncertainty") is not None:  # a drift band calibrated for this estimator (dc2core.uncertainty)
