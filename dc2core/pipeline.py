@@ -53,6 +53,16 @@ class Reconstruction:
     estimate: Any = None
     uncertainty: Any = None
 
+    def surface(self):
+        """The segmentation's closed surface as a ``vtkPolyData`` in world mm (LPS), the mesh written
+        as ``prostate_surface.vtk`` (:func:`dc2core.surface.segmentation_surface`); None when there is
+        no segmentation, or it is empty. Computed on each call, with or without ``out_dir``."""
+        if self.segmentation is None:
+            return None
+        from .surface import segmentation_surface
+
+        return segmentation_surface(self.segmentation, self.volume.grid)
+
 
 class _Clock:
     """Named stage timings (s) for ``report["timings_s"]``."""

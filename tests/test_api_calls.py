@@ -119,3 +119,14 @@ def test_a_missing_gpu_is_said_as_such_not_blamed_on_the_model_file():
     with pytest.raises(DeviceError, match="no CUDA device") as e:
         load_estimator(None, device="cuda")
     assert ".json" not in str(e.value)  # the bundled estimator's file is not named as if it were broken
+
+
+def test_the_surface_is_there_without_an_output_folder(sweep, tmp_path):
+    from dc2core.surface import surface_summary
+
+    rec = compound_sweep(sweep, segmentation="given")
+    s = surface_summary(rec.surface())
+    assert s["volume_cc"] == pytest.approx(rec.report["prostate_volume_cc"], rel=0.05)
+    written = compound_sweep(sweep, segmentation="given", out_dir=tmp_path / "o").report["surface"]
+    assert written == s  # the same mesh as the file's
+    assert compound_sweep(sweep, segmentation="none").surface() is None
