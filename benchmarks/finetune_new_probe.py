@@ -48,6 +48,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="finetune-work")
     ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--freeze-bn", action="store_true",
+                    help="fine-tune with [train] freeze_bn = true: the base's BatchNorm statistics kept")
     args = ap.parse_args(argv)
     from dc2core.checkpoint import BUNDLED
 
@@ -67,16 +69,22 @@ def main(argv=None) -> int:
     for k in KS:
         d = work / f"k{k}"
         subset(data, d, pool[:k], val, test)
-        run = work / f"run_k{k}"
+        tag = "_freeze" if args.freeze_bn else ""
+        run = work / f"run_k{k}{tag}"
+        extra = []
+        if args.freeze_bn:
+            (work / "freeze_bn.toml").write_text("[train]\nfreeze_bn = true\n")
+            extra = ["--config", work / "freeze_bn.toml"]
         if not (run / "best.safetensors").exists():
-            dc2("train", "--data", d, "--init", BUNDLED, "--epochs", args.epochs, "--seed", 0, "--out", run)
+            dc2("train", "--data", d, "--init", BUNDLED, "--epochs", args.epochs, "--seed", 0, "--out", run, *extra)
         dc2("evaluate", "--model", run / "best.safetensors", "--data", d, "--split", "test", "--out",
-            work / f"eval_k{k}", "--overwrite", "--no-plots")
-        results[k] = summary(work / f"eval_k{k}")
+            work / f"eval_k{k}{tag}", "--overwrite", "--no-plots")
+        results[k] = summary(work / f"eval_k{k}{tag}")
         dc2("evaluate", "--method", "linear", "--data", d, "--split", "test", "--out", work / f"lin_k{k}",
             "--overwrite", "--no-plots")
         lin[k] = summary(work / f"lin_k{k}")
-    print(f"New probe: {' '.join(PROBE)}; 4 test patients; fine-tuning {args.epochs} epochs from the bundled model.\n")
+    print(f"New probe: {' '.join(PROBE)}; 4 test patients; fine-tuning {args.epochs} epochs from the bundled model"
+          f"{' (freeze_bn: its BatchNorm statistics kept)' if args.freeze_bn else ''}.\n")
     print("| training sweeps of the new probe | DC2-Net drift rate (%) | final drift (mm) | distance error (mm) "
           "| Dice | linear baseline drift rate (%) |")
     print("|---|---|---|---|---|---|")

@@ -31,6 +31,20 @@ MOTION_CONVENTION = "inv(F_i)@F_(i+1), sxyz-deg, v1"
 BUNDLED = Path(__file__).parent / "weights" / "dc2net_small.safetensors"
 
 
+def bundled_fallback(path) -> Path:
+    """``path``, or where it does not exist and names a bundled file as the docs write it (relative to
+    the repository root, ``dc2core/weights/NAME``, or the bare ``NAME``), the installed one: so that
+    a command copied from the docs works from any folder. Any other path is returned as it is (its
+    loader says it is missing)."""
+    p = Path(path)
+    if p.exists() or p.is_absolute():
+        return p
+    installed = BUNDLED.parent / p.name
+    if installed.is_file() and (len(p.parts) == 1 or p.parts[-2:-1] == ("weights",)):
+        return installed
+    return p
+
+
 def machine_description() -> str:
     return f"{platform.node() or 'unknown'} ({platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()})"
 
@@ -87,7 +101,7 @@ def read_model_file(path) -> tuple[dict, dict]:
     """Path -> (metadata dict, state_dict of CPU tensors); ModelError if corrupt or foreign."""
     from safetensors import safe_open
 
-    path = Path(path)
+    path = bundled_fallback(path)
     if not path.is_file():
         raise ModelError("model file not found", path=path)
     if path.suffix.lower() == ".json":
@@ -265,7 +279,7 @@ def load_inference_model(path=None, device="auto", *, n_frames: int | None = Non
     ``backend_note`` why not ONNX (None when torch was chosen)."""
     from .onnx_inference import session_or_reason
 
-    p = BUNDLED if path is None else Path(path)
+    p = BUNDLED if path is None else bundled_fallback(path)
     if not p.is_file():
         return load_motion_model(path, device=device)  # its error names what is missing
     sess, why = session_or_reason(p, device)

@@ -135,6 +135,10 @@ class TrainConfig:
         precise_bn_batches: before every validation, the BatchNorm running statistics are
             recomputed as plain averages over this many training batches (no augmentation),
             in train mode without gradients ("precise BN"); 0 keeps PyTorch's running averages.
+        freeze_bn: BatchNorm layers keep the running statistics they start with (they normalise
+            with them in training too, and are not recomputed): for fine-tuning a model on a few
+            sweeps (``dc2 train --init``, ``dc2 calibrate --base``), whose statistics would
+            otherwise be replaced by those of the few sweeps (docs/training.md).
         seed: seeds batch order, augmentation and initialisation.
         checkpoint_every: steps between resume checkpoints (last.pt) inside an epoch.
         val_stride: window stride for validation inference.
@@ -154,6 +158,7 @@ class TrainConfig:
     intensity_aug: bool = False
     mirror_aug: float = 0.0
     precise_bn_batches: int = 32
+    freeze_bn: bool = False
     seed: int = 0
     checkpoint_every: int = 50
     val_stride: int = 1

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 __all__ = ["verdict", "outside_range", "RANGE_MARGINS", "VOLUME_RANGE_CC", "MAX_DRIFT_P90_MM",
            "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN", "MIN_GLAND_FRAMES", "MAX_END_AREA_RATIO",
-           "MAX_FIELD_EDGE_FRACTION", "PARTIAL_COVERAGE", "coverage_reasons"]
+           "MAX_FIELD_EDGE_FRACTION", "PARTIAL_COVERAGE", "TILT_SCALE_WARNING", "coverage_reasons"]
 
 #: A value counts as outside a training (or calibration) range [lo, hi] below ``RANGE_MARGINS[0] * lo``
 #: or above ``RANGE_MARGINS[1] * hi``: the motion networks' input checks, the speckle-net's pixel
@@ -49,6 +49,10 @@ MAX_END_AREA_RATIO = 0.63
 #: ... or when this share of the gland's outline lies on the imaging field's edge: a round section
 #: cut by a straight edge has 24 % of its outline on the cut when 10 % of its area is cut off.
 MAX_FIELD_EDGE_FRACTION = 0.24
+#: The warning of :func:`dc2core.pipeline.with_sweep_angle` when a given angle scales the estimated
+#: tilt by more than 1.5x either way: the drift band for a given angle assumes it is right (to about
+#: 2 degrees), so such a sweep is doubtful.
+TILT_SCALE_WARNING = "scales the estimated tilt by"
 #: Every coverage reason contains this phrase (the benchmarks tell them apart by it).
 PARTIAL_COVERAGE = "may not have imaged the whole gland"
 
@@ -59,10 +63,12 @@ def verdict(report: dict) -> dict:
     for w in report.get("warnings", []):
         if "outside the training range" in w:
             reasons.append(f"input outside the motion model's training ranges ({w})")
+        elif TILT_SCALE_WARNING in w:  # a given sweep angle far from the images' (a wrong angle, or no tilt)
+            reasons.append(f"the given sweep angle and the images disagree ({w})")
     if report.get("trajectory") == "estimated":
         unc = report.get("uncertainty")
         if not unc:
-            reasons.append("no calibrated drift band for this motion estimator (see docs/outputs.md)")
+            reasons.append("no calibrated drift band for this motion estimator (see docs/uncertainty.md)")
         else:
             if unc.get("geometry_note"):
                 reasons.append(unc["geometry_note"])

@@ -2,6 +2,7 @@
 handed over as a Sweep, case after case in one process, with the caller's settings kept, and a
 user's mistakes refused as DC2Errors. Small simulated sweeps; a tiny untrained model."""
 import gc
+from pathlib import Path
 import weakref
 
 import numpy as np
@@ -130,3 +131,26 @@ def test_the_surface_is_there_without_an_output_folder(sweep, tmp_path):
     written = compound_sweep(sweep, segmentation="given", out_dir=tmp_path / "o").report["surface"]
     assert written == s  # the same mesh as the file's
     assert compound_sweep(sweep, segmentation="none").surface() is None
+
+
+def test_bundled_models_named_as_the_docs_write_them_work_from_any_folder(sweep, tmp_path, monkeypatch):
+    """`--model dc2core/weights/NAME` (paths relative to the repository's root, as the docs write
+    them) means the installed file from any folder; a path that names nothing bundled stays missing."""
+    import json
+    import subprocess
+    import sys
+
+    from dc2core.checkpoint import BUNDLED, bundled_fallback
+    from dc2core.io import write_plus_metafile
+
+    monkeypatch.chdir(tmp_path)  # not the repository's root
+    assert bundled_fallback("dc2core/weights/speckle_net.json") == BUNDLED.parent / "speckle_net.json"
+    assert bundled_fallback("dc2net_small.safetensors") == BUNDLED
+    assert bundled_fallback("elsewhere/x.json") == Path("elsewhere/x.json")
+    write_plus_metafile(sweep, tmp_path / "s.igs.mha")
+    r = subprocess.run([sys.executable, "-m", "dc2core", "reconstruct", "s.igs.mha", "--out", "o", "--no-segmentation",
+                        "--model", "dc2core/weights/dc2net_small_registered.json"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    est = json.loads((tmp_path / "o" / "report.json").read_text())["motion_estimator"]
+    assert est["kind"] == "registered" and est["bundled"]

@@ -165,6 +165,21 @@ def test_finetune_a_network(sweeps, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ft.safetensors"]  # the run folder is gone
     est = load_estimator(out)
     assert est.kind == "learned" and est.predict(load_sweep(sweeps["ok"][2])).params.shape == (13, 6)
+    assert not m.config.train.freeze_bn  # by default the statistics are the calibration sweeps' (new probes)
+
+
+def test_finetuning_with_freeze_bn_keeps_the_bases_batchnorm_statistics(sweeps, tmp_path):
+    """With --freeze-bn a fine-tuning whose weights do not move (lr 1e-12) gives the base's estimate:
+    the few sweeps' BatchNorm statistics do not replace the base's (without it they do: 26.7 -> 42.2 %
+    drift in a red team on sweeps like the base's, with no weight changed)."""
+    from dc2core.checkpoint import BUNDLED
+
+    out = tmp_path / "still.safetensors"
+    assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--base", str(BUNDLED), "--out", str(out), "--epochs", "1",
+                 "--lr", "1e-12", "--freeze-bn", "--progress-format", "none"]) == 0
+    s = load_sweep(sweeps["ok"][2])
+    np.testing.assert_allclose(load_estimator(out).predict(s).params, load_estimator(BUNDLED).predict(s).params,
+                               atol=1e-4)
 
 
 def load_sweep(p):

@@ -207,6 +207,7 @@ def test_train_init_records_the_base_and_warns_only_outside_both_ranges(sw, tune
 
     base = read_model_meta(BUNDLED)
     m = load_motion_model(tuned["run"] / "best.safetensors")
+    assert not m.config.train.freeze_bn  # fine-tuning recomputes the BatchNorm statistics by default
     init = m.provenance["init"]
     assert init["path"] == str(BUNDLED.resolve()) and init["sha256"] == file_sha256(BUNDLED)
     assert init["provenance"] == base["provenance"] and init["training_data"] == base["training_data"]
@@ -345,3 +346,21 @@ def test_a_calibrated_model_and_its_base_are_not_scored_on_their_sweeps(sw, tmp_
         ("e1", "calibration", "the same file")]
     assert [c.get("seen_in_training") for c in summary["cases"]] == ["calibration", None]
     assert "1 of them seen in training" in capsys.readouterr().out
+
+
+def test_train_init_with_freeze_bn_in_its_config_keeps_the_bases_statistics(sw, tmp_path):
+    from dc2core.checkpoint import BUNDLED, load_motion_model
+
+    data = dataset(tmp_path / "data", [("e1", "train", sw["e1"]), ("e2", "val", sw["e2"])])
+    (tmp_path / "c.toml").write_text("[train]\nfreeze_bn = true\n")
+    run = tmp_path / "run"
+    assert main(["train", "--init", str(BUNDLED), "--data", str(data), "--out", str(run), "--epochs", "1",
+                 "--config", str(tmp_path / "c.toml"), "--progress-format", "none"]) == 0
+    from dc2core.checkpoint import read_model_file
+
+    assert load_motion_model(run / "last.safetensors").config.train.freeze_bn
+    _, base = read_model_file(BUNDLED)
+    _, tuned = read_model_file(run / "last.safetensors")
+    stats = [k for k in base if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(np.array_equal(base[k].numpy(), tuned[k].numpy()) for k in stats)  # the base's, exactly
+    assert any(not np.array_equal(base[k].numpy(), tuned[k].numpy()) for k in base if k.endswith("weight"))

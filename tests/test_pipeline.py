@@ -440,6 +440,7 @@ def test_a_known_sweep_angle_scales_the_estimated_tilt(sweep_file, tmp_path):
     assert given["deg"] == pytest.approx(true_angle, abs=1e-3) and given["tilt_scale"] > 1.5
     assert given["estimated_deg"] == pytest.approx(plain["sweep_angle_deg"], abs=0.01)
     assert any("scales the estimated tilt by" in w for w in rep["warnings"])
+    assert rep["trust"]["verdict"] == "doubtful" and any("disagree" in x for x in rep["trust"]["reasons"])
     assert rep["metrics_vs_tracking"]["final_drift_mm"] < plain["metrics_vs_tracking"]["final_drift_mm"]
     csv = np.loadtxt(tmp_path / "o" / "trajectory.csv", delimiter=",", skiprows=1)[:, 1:17].reshape(-1, 4, 4)
     assert sweep_angle_deg(csv) == pytest.approx(true_angle, abs=0.01)  # the trajectory written turns by it

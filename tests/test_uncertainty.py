@@ -229,6 +229,10 @@ def test_segmentation_confidence_sure_and_hesitant():
     ({"trajectory": "estimated", "uncertainty": {"final_drift_mm_p90": 3.0, "geometry_note": "drift band "
       "calibrated on sweeps of 0.29-0.49 mm pixels, this sweep's are 0.2 mm: the band may not hold"},
       "sweep_length_mm": 60.0, "warnings": []}, ["the band may not hold"]),
+    ({"trajectory": "estimated", "uncertainty": {"final_drift_mm_p90": 3.0}, "sweep_length_mm": 60.0,
+      "warnings": ["the sweep angle 40 deg (--sweep-angle) scales the estimated tilt by 1.85 (the images gave "
+                   "21.6 deg): check the angle, or the sweep is not a tilt about the lateral axis"]},
+     ["the given sweep angle and the images disagree"]),
     ({"trajectory": "tracked", "prostate_volume_cc": 7293.0}, ["implausible prostate volume"]),
     ({"trajectory": "tracked", "segmentation": {"confidence": {"margin": 0.3, "frames_with_gland_fraction": 0.5}}},
      ["low segmentation confidence"]),

@@ -52,6 +52,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The arguments that name a model file: a bundled one may be named as the docs write it, from any folder.
+MODEL_ARGS = ("model", "init", "base", "segmentation_model")
+
+
+def _bundled_paths(args) -> None:
+    """``dc2core/weights/NAME`` (or a bundled file's bare name) given from another folder than the
+    repository's root means the installed file (:func:`dc2core.checkpoint.bundled_fallback`), for
+    every command alike: the leakage check, labels and provenance then read the file that runs."""
+    from pathlib import Path
+
+    for name in MODEL_ARGS:
+        v = getattr(args, name, None)
+        if isinstance(v, str) and v and not Path(v).exists():
+            from ..checkpoint import bundled_fallback
+
+            setattr(args, name, str(bundled_fallback(v)))
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
@@ -61,6 +79,7 @@ def main(argv=None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    _bundled_paths(args)
     from ..errors import DC2Error
 
     try:

@@ -45,6 +45,10 @@ def configure(p) -> None:
                         f"(default {SPECKLE_EPOCHS}; 0: its depth scale and statistics only)")
     p.add_argument("--lr", type=POS_FLOAT, default=None, help="fine-tuning learning rate (default: the preset's)")
     p.add_argument("--seed", type=NONNEG_INT, default=0, help="fine-tuning seed (default 0)")
+    p.add_argument("--freeze-bn", action="store_true",
+                   help="with a .safetensors --base: keep its BatchNorm statistics instead of recomputing them on "
+                        "these sweeps (better for a probe the base was trained on, worse for a new one: "
+                        "docs/training.md)")
     p.add_argument("--device", type=argparse_type(device_name), default="cpu",
                    help="where a network is fine-tuned: cpu (default), cuda, cuda:N, auto")
     p.add_argument("--overwrite", action="store_true", help="replace an existing MODEL")
@@ -122,7 +126,7 @@ def run(args) -> int:
         setup_torch()
         prov = {**checked.provenance(base=base), **_runs(sweeps, cut)}
         finetune_network(base, sweeps, out, epochs=args.epochs, seed=args.seed, lr=args.lr, device=args.device,
-                         provenance=prov, progress=progress)
+                         provenance=prov, progress=progress, freeze_bn=args.freeze_bn)
         what = f"{base.name} fine-tuned for {args.epochs} epochs"
     elif base_est is not None and base_est.kind == "speckle-net":
         from ..runtime import setup_torch

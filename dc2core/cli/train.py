@@ -42,7 +42,8 @@ def resume_config(saved: dict):
     ``precise_bn_batches`` / ``mirror_aug`` existed resumes as it began, without them."""
     from ..config import Config
 
-    saved = {**saved, "train": {"precise_bn_batches": 0, "mirror_aug": 0.0, **saved.get("train", {})}}
+    saved = {**saved, "train": {"precise_bn_batches": 0, "mirror_aug": 0.0, "freeze_bn": False,
+                                **saved.get("train", {})}}
     return Config.from_dict(saved)
 
 

@@ -106,6 +106,10 @@ def load_estimator(source=None, *, device="cpu", stride: int = 1, batch_size: in
             return source
         raise DC2Error(f"a motion estimator must be a file path, a MotionModel or follow the MotionEstimator "
                        f"protocol, got {type(source).__name__}")
+    from ..checkpoint import bundled_fallback
+
+    if source is not None:
+        source = bundled_fallback(source)  # dc2core/weights/NAME, as the docs write it, from any folder
     if source is None or Path(source).suffix.lower() == ".json":
         p = DEFAULT if source is None else Path(source)
         if not p.is_file():

@@ -285,7 +285,9 @@ def _resolve(path) -> Path:
         if not path.is_file():
             raise ModelError(f"no bundled segmentation model is installed; {TRAIN_HINT} and pass its "
                              f"best.safetensors, or copy it to {BUNDLED}", path=path)
-    path = Path(path)
+    from ..checkpoint import bundled_fallback
+
+    path = bundled_fallback(path)
     if not path.is_file():
         raise ModelError(f"segmentation model file not found; {TRAIN_HINT}", path=path)
     return path

@@ -279,14 +279,15 @@ def _hybrid_like(base=None):
 
 
 def finetune_network(base, sweeps, out, *, epochs: int = 4, seed: int = 0, lr: float | None = None, device="cpu",
-                     provenance: dict | None = None, progress=None) -> Path:
+                     provenance: dict | None = None, progress=None, freeze_bn: bool = False) -> Path:
     """Fine-tune the motion network ``base`` (.safetensors) on the tracked ``sweeps`` and write
     ``out`` (.safetensors) with the calibration in its provenance.
 
     As ``dc2 train --init``: the base's architecture, N, S, preprocessing and label scale, the
     training settings of its preset (``epochs``, ``seed``, ``lr`` replaced); every sweep trains
     (no validation split: with a handful of sweeps each one counts), and the model after the
-    last epoch is kept.
+    last epoch is kept. ``freeze_bn``: keep the base's BatchNorm statistics (measured: better for a
+    probe the base knows, worse for a new one; docs/training.md).
     """
     from ..checkpoint import read_model_file
     from ..config import Config, preset
@@ -295,7 +296,9 @@ def finetune_network(base, sweeps, out, *, epochs: int = 4, seed: int = 0, lr: f
 
     meta, _ = read_model_file(base)
     init_cfg = Config.from_dict(meta["config"])
-    train = {"epochs": int(epochs), "seed": int(seed), **({"lr": float(lr)} if lr is not None else {})}
+    # freeze_bn: the base's BatchNorm statistics are kept; else recomputed on these sweeps (docs/training.md)
+    train = {"epochs": int(epochs), "seed": int(seed), "freeze_bn": bool(freeze_bn),
+             **({"lr": float(lr)} if lr is not None else {})}
     cfg = preset(init_cfg.preset if init_cfg.preset in ("paper", "small") else "small")
     cfg = Config(preset=cfg.preset, model=init_cfg.model, train=cfg.train, preprocess=init_cfg.preprocess)
     cfg = cfg.override(train=train)

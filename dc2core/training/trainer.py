@@ -248,7 +248,7 @@ class Trainer:
             pred = integrate(motions, anchor=c.poses[0])
             rows.append(drift_metrics(c.poses, pred, c.geometry.spacing, c.geometry.frame_shape,
                                      roi=c.geometry.roi_pixels))
-        self.net.train()
+        self._train_mode()
         return {"val_final_drift_mm": float(np.mean([r["final_drift_mm"] for r in rows])),
                 "val_drift_rate_percent": float(np.mean([r["drift_rate_percent"] for r in rows]))}
 
@@ -267,7 +267,7 @@ class Trainer:
         torch = self.torch
         k = self.cfg.train.precise_bn_batches
         bns = [m for m in self.net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-        if k == 0 or not bns:
+        if k == 0 or not bns or self.cfg.train.freeze_bn:
             return 0
         t = self.cfg.train
         batcher = CaseBatcher([c.n_segments for c in self.train_cases], batch_size=t.batch_size,
@@ -293,8 +293,17 @@ class Trainer:
                     self.net(x)
         for m, mom in zip(bns, momenta):
             m.momentum = mom
-        self.net.train(was_training)
+        self._train_mode() if was_training else self.net.eval()
         return len(batches)
+
+    def _train_mode(self) -> None:
+        """The network in training mode; with ``freeze_bn`` its BatchNorm layers stay in eval mode
+        (normalising with, and keeping, the statistics they started with)."""
+        self.net.train()
+        if self.cfg.train.freeze_bn:
+            for m in self.net.modules():
+                if isinstance(m, self.torch.nn.modules.batchnorm._BatchNorm):
+                    m.eval()
 
     def train_step(self, x, y, case) -> tuple:
         torch = self.torch
@@ -338,7 +347,7 @@ class Trainer:
             except ImportError:
                 writer = None
         steps_here = 0
-        self.net.train()
+        self._train_mode()
         try:
             while self.epoch < t.epochs:
                 batches = self.batcher.batches(self.epoch)
