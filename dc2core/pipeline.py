@@ -488,7 +488,7 @@ def _sensorless_report(sweep, truth, poses, est, estimator, volume, seg, cfg, op
         report["sweep_angle_given"] = {
             "deg": angle, "tilt_scale": est.details["tilt_scale"],
             "estimated_deg": est.details["sweep_angle_estimated_deg"],
-            "source": angle_source or "given (--sweep-angle)",
+            "source": angle_source or "given (--sweep-angle, or a batch manifest's sweep_angle_deg)",
             "note": "the estimated tilt (ax) scaled so that the sweep turns by the given angle; its shape along the "
                     "sweep and the other DOFs as estimated"}
     unc = _uncertainty(estimator, est, sweep, report, angle_given=angle is not None)

@@ -38,9 +38,13 @@ def sweeps(tmp_path_factory):
 
 def test_calibrate_writes_a_hybrid_model_with_provenance(sweeps, tmp_path, capsys):
     out = tmp_path / "probe.json"
-    assert main(["calibrate", *map(str, sweeps["ok"][:2]), "--out", str(out), "--progress-format", "none"]) == 0
-    printed = capsys.readouterr().out
-    assert "2 sweeps" in printed
+    masks = [p.with_name(p.name.replace(".igs.mha", "_mask.igs.mha")) for p in sweeps["ok"][:2]]
+    assert all(m.is_file() for m in masks)  # as `s*.igs.mha` would give them: the masks beside the sweeps
+    assert main(["calibrate", *map(str, sorted(sweeps["ok"][:2] + masks)), "--out", str(out),
+                 "--progress-format", "none"]) == 0
+    captured = capsys.readouterr()
+    printed = captured.out
+    assert "2 sweeps" in printed and "leaving out 2 mask file(s) beside their sweeps" in captured.err
     est = load_estimator(out)
     assert isinstance(est, HybridEstimator) and len(est.curves) == est.n_depths
     prov = json.loads(out.read_text())["provenance"]

@@ -71,6 +71,15 @@ def test_inspect_batch_goes_through_what_dc2_batch_would_run(files):
     first, shot = (json.loads(line) for line in r.stdout.splitlines())
     assert first["batch_case"] == "first" and first["compound"] == "yes"
     assert shot["batch_case"] == "shot" and shot["pixel_spacing_mm"] == [0.25, 0.25] and shot["reconstruct"] == "yes"
+    # the text names each case as dc2 batch names its folder, and a row's sweep angle
+    (d / "m2.csv").write_text("case,path,sweep_angle_deg\nfirst,tracked.igs.mha,31.5\n")
+    r = _dc2("inspect", "--batch", "m2.csv", cwd=d)
+    assert "case 'first' (dc2 batch writes OUT/first/)" in r.stdout and "sweep angle   31.5 deg given" in r.stdout
+    # a reader that stops early (| head) is no error
+    many = " ".join(["tracked.igs.mha"] * 400)  # more than a pipe holds, so that the writer meets the closed pipe
+    r = subprocess.run(f"{sys.executable} -m dc2core inspect {many} | head -1", shell=True, cwd=d,
+                       capture_output=True, text=True, timeout=300)
+    assert r.stdout.count("\n") == 1 and "Broken pipe" not in r.stderr
 
 
 def test_inspect_batch_recursive_sees_the_cases_below(tmp_path, files):

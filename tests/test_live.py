@@ -866,7 +866,7 @@ def test_sweep_angle_given_to_a_stream(sim, linear_model, tmp_path):
         rc, _, err = finish(proc)
     assert rc == 0, err
     rep = json.loads((out / "report.json").read_text())
-    assert rep["sweep_angle_given"]["deg"] == 15 and rep["sweep_angle_given"]["source"] == "given (--sweep-angle)"
+    assert rep["sweep_angle_given"]["deg"] == 15 and rep["sweep_angle_given"]["source"].startswith("given (--sweep-angle")
     assert _offline_angle(out) == pytest.approx(15, abs=1e-2)
 
 

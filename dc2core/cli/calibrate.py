@@ -69,6 +69,30 @@ def _read(paths, args):
             for p, c in zip(paths, csvs)]
 
 
+def _without_masks(paths, args) -> list:
+    """The sweeps given, less ``X_mask.<ext>`` where ``X.<ext>`` is given too: the mask files DC2 writes
+    beside each sweep (``dc2 simulate``, the Slicer module), which a shell glob such as
+    ``rec*.igs.mha`` picks up with them (``dc2 batch`` leaves them out the same way); said on stderr."""
+    import sys
+    from pathlib import Path
+
+    given = {str(Path(p)) for p in paths}
+    keep, masks = [], []
+    for p in paths:
+        q = Path(p)
+        stem, dot, ext = q.name.partition(".")
+        if stem.endswith("_mask") and str(q.with_name(stem[:-5] + dot + ext)) in given:
+            masks.append(p)
+        else:
+            keep.append(p)
+    if masks:
+        if args.poses_csv:  # one CSV per argument: leaving some out would shift the pairing
+            return list(paths)
+        print(f"dc2 calibrate: leaving out {len(masks)} mask file(s) beside their sweeps: {', '.join(masks[:3])}"
+              + (" ..." if len(masks) > 3 else ""), file=sys.stderr)
+    return keep
+
+
 def _runs(runs, cut) -> dict:
     """Provenance of sweeps cut where frames were left out: the cut (``dropouts``) and the gaps
     actually fitted on (``n_gaps``, over the runs); the ``sweeps`` stay the files."""
@@ -108,6 +132,7 @@ def run(args) -> int:
         if base_est.kind == "speckle-net":
             for suffix in (".safetensors", ".onnx"):
                 check_new_path(out.with_suffix(suffix), overwrite=args.overwrite)
+    args.sweeps = _without_masks(args.sweeps, args)
     if args.epochs is None:
         args.epochs = 4 if network else SPECKLE_EPOCHS
     if network and args.epochs < 1:

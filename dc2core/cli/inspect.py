@@ -98,11 +98,13 @@ def describe(path, opts) -> dict:
 
 def _lines(d: dict) -> list[str]:
     sx, sy = d["pixel_spacing_mm"]
-    out = [f"{d['input']}: {d['format']}, case {d['case']!r}",
+    head = (f"case {d['batch_case']!r} (dc2 batch writes OUT/{d['batch_case']}/)" if d.get("batch_case")
+            else f"case {d['case']!r}")
+    out = [f"{d['input']}: {d['format']}, {head}",
            f"  frames        {d['frames']}" + (f" of {d['frames_in_file']} in the file (left out: "
                                                 f"{len(d['dropped_frames'])})" if d["frames"] != d["frames_in_file"]
                                                 else ""),
-           f"  frame size    {d['frame_size'][0]} x {d['frame_size'][1]} pixels",
+           f"  frame size    {d['frame_size'][0]} x {d['frame_size'][1]} pixels (width x height)",
            f"  pixel size    {sx:.6g} x {sy:.6g} mm from {d['spacing_source']}"
            + (" (a PLACEHOLDER)" if d["spacing_placeholder"] else "") + f"; imaging depth {d['imaging_depth_mm']:g} mm"]
     if d["intensity"]:
@@ -120,6 +122,8 @@ def _lines(d: dict) -> list[str]:
                                                       f"sweep angle {o['sweep_angle_deg']:g} deg (frames "
                                                       f"{o['frames'][0]}-{o['frames'][1]}, {o['valid_readings']} valid "
                                                       "readings)"))
+    if d.get("sweep_angle_given_deg") is not None:
+        out.append(f"  sweep angle   {d['sweep_angle_given_deg']:g} deg given (the estimated tilt is scaled to it)")
     out.append("  masks         " + ("none found" if d["masks"] is None else f"{d['masks']} frames with a mask"))
     for w in d["warnings"]:
         out.append(f"  warning       {w}")
@@ -167,10 +171,14 @@ def run(args) -> int:
             rc = 2
             continue
         if case is not None:
-            d["batch_case"] = case
-        if args.json:
-            print(json.dumps(d))
-        else:
-            print("\n".join(_lines(d)))
-        sys.stdout.flush()
+            d["batch_case"] = case  # the name of its folder under dc2 batch's OUT
+        d["sweep_angle_given_deg"] = o.sweep_angle_deg  # --sweep-angle, or a manifest row's sweep_angle_deg
+        try:
+            print(json.dumps(d) if args.json else "\n".join(_lines(d)))
+            sys.stdout.flush()
+        except BrokenPipeError:  # `dc2 inspect ... | head`: the reader has what it wanted
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return rc
     return rc

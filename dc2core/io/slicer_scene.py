@@ -327,7 +327,7 @@ def _choose(scene: _Scene, p: Path, image: str | None) -> ET.Element:
         return hit[0]
     if len(seqs) > 1:
         raise SweepError(f"the scene holds {len(seqs)} image sequences ({', '.join(names)}): choose one with "
-                         "--scene-image NAME (image= in Python)", path=p)
+                         "--scene-image NAME (scene_image= in Python)", path=p)
     return seqs[0]
 
 
