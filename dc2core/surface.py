@@ -57,13 +57,17 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
         raise DC2Error(f"surface smoothing and working size must be >= 0 and > 0 mm, got {smoothing_mm}, {working_mm}")
     sp = np.asarray(grid.spacing, float)[::-1]  # (z, y, x), as the array
     f = np.maximum(1, np.round(working_mm / sp)).astype(int)  # voxels per block, per axis
-    nz = np.nonzero(m)
-    lo = np.array([a.min() for a in nz])
-    hi = np.array([a.max() for a in nz]) + 1
+    zs = np.flatnonzero(m.reshape(m.shape[0], -1).any(axis=1))  # the bounding box, by projections
+    slab = m[zs[0]:zs[-1] + 1]  # (np.nonzero of a whole 480 x 640 sweep's grid took most of the time)
+    ys = np.flatnonzero(slab.any(axis=(0, 2)))
+    xs = np.flatnonzero(slab[:, ys[0]:ys[-1] + 1].any(axis=(0, 1)))
+    lo = np.array([zs[0], ys[0], xs[0]])
+    hi = np.array([zs[-1], ys[-1], xs[-1]]) + 1
     n_blocks = -(-(hi - lo) // f)
-    sub = np.zeros(tuple(n_blocks * f), np.float32)
+    sub = np.zeros(tuple(n_blocks * f), np.uint8)  # one byte a voxel: the crop of a long sweep is large
     sub[tuple(slice(0, h - l) for l, h in zip(lo, hi))] = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-    frac = sub.reshape(n_blocks[0], f[0], n_blocks[1], f[1], n_blocks[2], f[2]).mean(axis=(1, 3, 5))
+    frac = (sub.reshape(n_blocks[0], f[0], n_blocks[1], f[1], n_blocks[2], f[2]).sum(axis=(1, 3, 5), dtype=np.uint16)
+            .astype(np.float32) / float(np.prod(f)))
     bsp = sp * f  # the blocks' spacing (z, y, x)
     sigma = smoothing_mm / bsp
     pad = int(np.ceil(3 * sigma.max())) + 1  # room for the blur: the surface closes inside the padding
