@@ -38,6 +38,7 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
                          working_mm: float = WORKING_MM):
     """The closed surface of ``mask != 0`` ((nz, ny, nx) on ``grid``) as a ``vtkPolyData`` of
     triangles in world mm (LPS), with point normals pointing out; None when the mask is empty.
+    (VTK's modules are imported one by one: ``import vtk`` loads all of them, 0.8 s here.)
 
     ``working_mm``: the labelmap is first averaged over blocks of about this size (a whole number
     of voxels per axis; none for voxels already that coarse); ``smoothing_mm``: the std of the
@@ -45,10 +46,14 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
     labelmap that encloses the labelmap's own volume (0.5 without smoothing; held within
     ``LEVEL_RANGE``), because a blur alone would shrink a curved gland by about std² / radius."""
     import scipy.ndimage as ndi
-    import vtk
-    from vtk.util import numpy_support
+    from vtkmodules.util import numpy_support
+    from vtkmodules.vtkCommonCore import VTK_FLOAT
+    from vtkmodules.vtkCommonDataModel import vtkImageData, vtkPolyData
+    from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkPolyDataNormals
 
-    m = np.asarray(mask) != 0
+    m = np.asarray(mask)  # nonzero = the gland; no copy of the whole grid (a long sweep's is large)
+    if m.dtype == bool or m.dtype.kind not in "uif":
+        m = m.astype(np.uint8, copy=False)
     if m.shape != tuple(grid.shape):
         raise DC2Error(f"segmentation shape {m.shape} does not match its grid {tuple(grid.shape)}")
     if not m.any():
@@ -65,7 +70,7 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
     hi = np.array([zs[-1], ys[-1], xs[-1]]) + 1
     n_blocks = -(-(hi - lo) // f)
     sub = np.zeros(tuple(n_blocks * f), np.uint8)  # one byte a voxel: the crop of a long sweep is large
-    sub[tuple(slice(0, h - l) for l, h in zip(lo, hi))] = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    sub[tuple(slice(0, h - l) for l, h in zip(lo, hi))] = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] != 0
     frac = (sub.reshape(n_blocks[0], f[0], n_blocks[1], f[1], n_blocks[2], f[2]).sum(axis=(1, 3, 5), dtype=np.uint16)
             .astype(np.float32) / float(np.prod(f)))
     bsp = sp * f  # the blocks' spacing (z, y, x)
@@ -84,13 +89,13 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
                                   LEVEL_RANGE[1]))
     # block b's centre, in voxels of the grid: lo + b f + (f - 1) / 2; padded blocks start pad blocks before
     start = lo + (f - 1) / 2.0 - pad * f
-    img = vtk.vtkImageData()
+    img = vtkImageData()
     img.SetDimensions(frac.shape[2], frac.shape[1], frac.shape[0])
     img.SetSpacing(*bsp[::-1])
     img.SetOrigin(*(start * sp)[::-1])  # on the grid's own axes, mm: index (i, j, k) at spacing * (i, j, k)
     img.GetPointData().SetScalars(numpy_support.numpy_to_vtk(np.ascontiguousarray(frac).ravel(order="C"), deep=True,
-                                                             array_type=vtk.VTK_FLOAT))
-    contour = vtk.vtkFlyingEdges3D()
+                                                             array_type=VTK_FLOAT))
+    contour = vtkFlyingEdges3D()
     contour.SetInputData(img)
     contour.SetValue(0, level)
     contour.ComputeGradientsOff()
@@ -106,14 +111,14 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
     tri = numpy_support.vtk_to_numpy(raw.GetPolys().GetConnectivityArray()).reshape(-1, 3)
     p = numpy_support.vtk_to_numpy(raw.GetPoints().GetData()).astype(np.float64)
     signed = float(np.einsum("ij,ij->i", p[tri[:, 0]], np.cross(p[tri[:, 1]], p[tri[:, 2]])).sum()) / 6.0
-    normals = vtk.vtkPolyDataNormals()
+    normals = vtkPolyDataNormals()
     normals.SetInputData(raw)
     normals.ConsistencyOff()  # the contour's winding is kept
     normals.AutoOrientNormalsOff()
     normals.SplittingOff()
     normals.SetFlipNormals(signed < 0)  # out of the gland
     normals.Update()
-    poly = vtk.vtkPolyData()
+    poly = vtkPolyData()
     poly.DeepCopy(normals.GetOutput())
     d = np.asarray(grid.direction, float)
     pts = numpy_support.vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float64)
@@ -130,11 +135,11 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
 
 def surface_summary(poly) -> dict:
     """``report.json``'s ``surface``: triangles, points, the enclosed volume (cc) and area (cm²)."""
-    import vtk
+    from vtkmodules.vtkFiltersCore import vtkMassProperties, vtkTriangleFilter
 
-    tri = vtk.vtkTriangleFilter()
+    tri = vtkTriangleFilter()
     tri.SetInputData(poly)
-    mass = vtk.vtkMassProperties()
+    mass = vtkMassProperties()
     mass.SetInputConnection(tri.GetOutputPort())
     mass.Update()
     return {"points": int(poly.GetNumberOfPoints()), "triangles": int(poly.GetNumberOfPolys()),
@@ -144,10 +149,10 @@ def surface_summary(poly) -> dict:
 
 def write_surface(poly, path) -> Path:
     """Write ``poly`` as binary VTK legacy polydata (version 4.2) with the ``SPACE=LPS`` header."""
-    import vtk
+    from vtkmodules.vtkIOLegacy import vtkPolyDataWriter
 
     path = Path(path)
-    writer = vtk.vtkPolyDataWriter()
+    writer = vtkPolyDataWriter()
     writer.SetInputData(poly)
     writer.SetFileName(str(path))
     writer.SetHeader(HEADER)
