@@ -156,6 +156,14 @@ def _read(sweep_or_path, masks, opts: Options, *, tracking: str, poses_csv=None,
             from .io.read import to_bmode_scale
 
             sweep = to_bmode_scale(sweep)
+        from .io.plus import PLAUSIBLE_DEPTH_MM
+
+        depth = sweep.shape[0] * sweep.spacing[1]
+        if not PLAUSIBLE_DEPTH_MM[0] <= depth <= PLAUSIBLE_DEPTH_MM[1]:  # spacing in metres, pixels, ...?
+            note = (f"the Sweep's spacing ({sweep.spacing[0]:.4g} x {sweep.spacing[1]:.4g} mm per pixel) makes its "
+                    f"{sweep.shape[0]} rows {depth:.4g} mm deep, outside {PLAUSIBLE_DEPTH_MM[0]:g}-"
+                    f"{PLAUSIBLE_DEPTH_MM[1]:g} mm: check that spacing= is in millimetres per pixel")
+            sweep = sweep.with_(meta={**sweep.meta, "read_warnings": [*sweep.meta.get("read_warnings", []), note]})
         if masks is None:
             return sweep.with_(masks=None)
         if isinstance(masks, str) and masks == "auto":

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 __all__ = ["verdict", "outside_range", "RANGE_MARGINS", "VOLUME_RANGE_CC", "MAX_DRIFT_P90_MM",
            "MAX_DRIFT_P90_FRACTION", "MIN_SEG_MARGIN", "MIN_GLAND_FRAMES", "MAX_END_AREA_RATIO",
-           "MAX_FIELD_EDGE_FRACTION", "PARTIAL_COVERAGE", "TILT_SCALE_WARNING", "coverage_reasons"]
+           "MAX_FIELD_EDGE_FRACTION", "PARTIAL_COVERAGE", "TILT_SCALE_WARNING", "IMPLAUSIBLE_SPACING_WARNING", "coverage_reasons"]
 
 #: A value counts as outside a training (or calibration) range [lo, hi] below ``RANGE_MARGINS[0] * lo``
 #: or above ``RANGE_MARGINS[1] * hi``: the motion networks' input checks, the speckle-net's pixel
@@ -53,6 +53,9 @@ MAX_FIELD_EDGE_FRACTION = 0.24
 #: tilt by more than 1.5x either way: the drift band for a given angle assumes it is right (to about
 #: 2 degrees), so such a sweep is doubtful.
 TILT_SCALE_WARNING = "scales the estimated tilt by"
+#: The warning of a Sweep given in Python whose spacing makes the imaging depth implausible
+#: (:data:`dc2core.io.plus.PLAUSIBLE_DEPTH_MM`; files with such a spacing are refused as a placeholder).
+IMPLAUSIBLE_SPACING_WARNING = "check that spacing= is in millimetres per pixel"
 #: Every coverage reason contains this phrase (the benchmarks tell them apart by it).
 PARTIAL_COVERAGE = "may not have imaged the whole gland"
 
@@ -65,6 +68,8 @@ def verdict(report: dict) -> dict:
             reasons.append(f"input outside the motion model's training ranges ({w})")
         elif TILT_SCALE_WARNING in w:  # a given sweep angle far from the images' (a wrong angle, or no tilt)
             reasons.append(f"the given sweep angle and the images disagree ({w})")
+        elif IMPLAUSIBLE_SPACING_WARNING in w:  # a Sweep's spacing in the wrong unit: every mm is off
+            reasons.append(f"implausible pixel size ({w})")
     if report.get("trajectory") == "estimated":
         unc = report.get("uncertainty")
         if not unc:

@@ -154,3 +154,14 @@ def test_bundled_models_named_as_the_docs_write_them_work_from_any_folder(sweep,
     assert r.returncode == 0, r.stderr
     est = json.loads((tmp_path / "o" / "report.json").read_text())["motion_estimator"]
     assert est["kind"] == "registered" and est["bundled"]
+
+
+def test_a_sweep_whose_spacing_is_in_another_unit_is_doubtful(sweep):
+    """A spacing a thousand times too large (micrometres taken for mm) makes the 96-row field tens of
+    metres deep: said in the warnings, and doubtful (a file with such a spacing is refused as a
+    placeholder; a Sweep made in Python was taken as it was)."""
+    s = sweep.with_(spacing=(sweep.spacing[0] * 1000, sweep.spacing[1] * 1000))
+    rec = compound_sweep(s, segmentation="given", max_memory_gb=64, voxel_mm=200.0)
+    assert any("check that spacing= is in millimetres per pixel" in w for w in rec.report["warnings"])
+    assert rec.report["trust"]["verdict"] == "doubtful"
+    assert any(r.startswith("implausible pixel size") for r in rec.report["trust"]["reasons"])
