@@ -450,14 +450,23 @@ def _input_signature(path) -> str | None:
     return "dir:" + h.hexdigest()
 
 
+#: The options that name files: hashed by the file's resolved path (a rerun from another folder
+#: with the same files is the same case).
+PATH_OPTIONS = ("model", "segmentation_model", "calibration", "plus_settings", "transforms")
+
+
 def case_signature(case: dict, opts) -> dict:
     """The input and options a case's output is made from (written as :data:`CASE_RECORD`)."""
     import dataclasses
     import hashlib
     import json
 
-    fields = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
-    text = json.dumps({"options": fields, "masks": str(case.get("masks") or "")}, sort_keys=True, default=str)
+    def where(v):  # a file named relative to the folder the batch ran in: the same file from any folder
+        return str(Path(v).resolve()) if isinstance(v, (str, Path)) and v != "auto" and Path(v).exists() else v
+
+    fields = {f.name: where(getattr(opts, f.name)) if f.name in PATH_OPTIONS else getattr(opts, f.name)
+              for f in dataclasses.fields(opts)}
+    text = json.dumps({"options": fields, "masks": str(where(case.get("masks") or ""))}, sort_keys=True, default=str)
     return {"input": str(Path(case["input"]).resolve()), "input_signature": _input_signature(case["input"]),
             "options_sha256": hashlib.sha256(text.encode()).hexdigest()}
 

@@ -40,7 +40,7 @@ def bundled_fallback(path) -> Path:
     if p.exists() or p.is_absolute():
         return p
     installed = BUNDLED.parent / p.name
-    if installed.is_file() and (len(p.parts) == 1 or p.parts[-2:-1] == ("weights",)):
+    if installed.is_file() and (len(p.parts) == 1 or p.parts[-3:-1] == ("dc2core", "weights")):
         return installed
     return p
 

@@ -67,9 +67,8 @@ import numpy as np
 from .errors import DC2Error, StreamError, SweepError
 from .io.igtl import IGTLConnection, image_geometry
 from .io.plus import nearest_rotation, sensor_key
-from .io.timing import TOLERANCE_S
 from .live_input import LiveInput, StreamScale
-from .live_tracker import CausalTiltScale, CausalTracker
+from .live_tracker import CausalReadings, CausalTiltScale, CausalTracker
 
 __all__ = ["CausalTracker", "LiveResult", "run_live", "LPS_TO_RAS", "DEFAULT_PORT", "IMAGE_DEVICE",
            "TRANSFORM_DEVICE"]
@@ -155,7 +154,7 @@ class _Stream:
         self.sensor_readings: list[tuple[float, float, np.ndarray]] = []
         # the causal poses sent turn as the sensor has so far (CausalTiltScale), from its valid readings
         self.tilt = None if sensor is None else CausalTiltScale()
-        self._valid_readings: list[tuple[float, np.ndarray]] = []  # (header timestamp, rotation)
+        self._readings = CausalReadings()  # the valid ones, for the live poses
 
     def _ignore(self, item) -> None:
         key = (item.type_name, item.device)
@@ -268,23 +267,8 @@ class _Stream:
         self.sensor_readings.append((float(item.message.timestamp), float(item.arrival), m))
         rot, _ = nearest_rotation(m)  # (non-finite, singular, mirrored: left out, as offline)
         if rot is not None:
-            self._valid_readings.append((float(item.message.timestamp), rot))
+            self._readings.add(float(item.message.timestamp), float(item.arrival), rot)
         return True
-
-    def _causal_rotation(self, timestamp: float) -> np.ndarray | None:
-        """The sensor's rotation for a frame stamped ``timestamp``, from the readings arrived so far:
-        the latest stamped at or before it (PLUS Server stamps a frame's IMAGE and TRANSFORMs alike),
-        or, for a stream whose stamps are unusable (0, or more than a second from the frame's: another
-        clock), the latest to arrive. None: no valid reading yet."""
-        if not self._valid_readings:
-            return None
-        last_ts, last = self._valid_readings[-1]
-        if timestamp <= 0 or last_ts <= 0 or abs(last_ts - timestamp) > 1.0:
-            return last
-        for ts, rot in reversed(self._valid_readings):
-            if ts <= timestamp + TOLERANCE_S:
-                return rot
-        return None
 
     def drain_sensor(self, wait: float = 0.1) -> None:
         """After the last IMAGE used: the sensor readings still on their way (a server may send a frame's
@@ -308,7 +292,7 @@ class _Stream:
         poses = self.tracker.add([seen for _, _, seen, _ in batch], self.geometry.spacing)
         for (item, frame, _, placement), pose in zip(batch, poses):
             if self.tilt is not None:  # turned as far as the orientation sensor has so far
-                pose = self.tilt.add(pose, self._causal_rotation(float(item.message.timestamp)))
+                pose = self.tilt.add(pose, self._readings.for_frame(float(item.message.timestamp), float(item.arrival)))
             self.frames.append(frame)  # as received: the offline pass rescales the whole sweep
             self.timestamps.append(float(item.message.timestamp))
             self.arrivals.append(item.arrival)
@@ -515,7 +499,7 @@ def _write(stream: _Stream, tracker: CausalTracker, opts, *, out_dir: Path, wher
     if stream.sensor is not None:
         t = stream.tilt
         causal = {"frames_scaled": t.frames_scaled, "tilt_scale_last": round(t.k, 4),
-                  "frames_without_reading": t.frames_without_reading}
+                  "frames_without_reading": t.frames_without_reading, "readings_left_out": t.readings_left_out}
         live["orientation_sensor"] = {"device": stream.sensor, "readings": len(stream.sensor_readings),
                                       "causal": causal}
     result = LiveResult(frames=len(stream.frames), transforms_sent=stream.sent, stopped=reason, message=message,

@@ -9,7 +9,7 @@ import numpy as np
 
 from .errors import DC2Error, SweepError
 
-__all__ = ["CausalTracker", "CausalTiltScale"]
+__all__ = ["CausalTracker", "CausalTiltScale", "CausalReadings"]
 
 
 class CausalTracker:
@@ -162,12 +162,22 @@ class CausalTiltScale:
     sent for frame t is the scaled gaps chained from frame 0. ``k`` is refined once per frame from
     the last frame's (``k * sensor / estimate``), which converges within a few frames because it
     moves slowly. Below ``MIN_DEG`` of turn (sensor or estimate) the ratio is noise, so ``k`` stays
-    where it is (1 at the start), and it is phased in up to ``FULL_DEG``; it is held within
-    ``K_RANGE``. Each frame costs two chains of its gaps (a few ms per 1000 frames here)."""
+    where it is (1 at the start), and it is phased in up to ``FULL_DEG``; it moves by at most
+    ``MAX_STEP`` a frame, is held within ``K_RANGE``, and is held where less than ``MIN_TILT_SHARE``
+    of the estimated turn is tilt. Each frame costs two chains of its gaps (a few ms per 1000 frames here)."""
 
     MIN_DEG = 2.0
     FULL_DEG = 5.0
     K_RANGE = (1.0 / 3.0, 3.0)
+    #: The factor moves by at most this much a frame: a single glitched reading (a sensor's jump)
+    #: turns one sent pose by a fraction of a degree, not by tens.
+    MAX_STEP = 0.15
+    #: A reading that turned more than this from the last one used (degrees, one frame: 300 deg/s at
+    #: 30 frames/s, beyond a hand's sweep) is a glitch, not a reading: left out.
+    MAX_READING_STEP_DEG = 10.0
+    #: Below this share of the estimated turn coming from the tilt, the turn is not a tilt (a roll,
+    #: a rocking sweep): scaling the tilt would not make it right, so the factor is held.
+    MIN_TILT_SHARE = 0.5
 
     def __init__(self):
         self.gaps: list[np.ndarray] = []  # (6,) per gap, from the causal poses
@@ -176,6 +186,8 @@ class CausalTiltScale:
         self.k = 1.0
         self.frames_scaled = 0
         self.frames_without_reading = 0
+        self.readings_left_out = 0  # glitches (MAX_READING_STEP_DEG)
+        self._last_rotation = None
 
     def add(self, pose: np.ndarray, rotation: np.ndarray | None) -> np.ndarray:
         """Frame t's causal pose ``F_t`` (the tracker's) and its sensor rotation (None: no reading
@@ -186,6 +198,11 @@ class CausalTiltScale:
             self.gaps.append(matrix_to_params(invert_rigid(self.prev) @ pose))
         self.prev = np.array(pose, dtype=np.float64)
         t = len(self.gaps)
+        if rotation is not None and self._last_rotation is not None and \
+                rotation_angle_deg(self._last_rotation.T @ rotation) > self.MAX_READING_STEP_DEG:
+            rotation, self.readings_left_out = None, self.readings_left_out + 1
+        if rotation is not None:
+            self._last_rotation = np.asarray(rotation, dtype=np.float64)
         if rotation is None:
             self.frames_without_reading += 1
         elif self.ref is None:
@@ -198,11 +215,13 @@ class CausalTiltScale:
         sensor = rotation_angle_deg(s_a.T @ rotation)
         head, rel = self._products(self.k, a)
         est = rotation_angle_deg(rel[:3, :3])
-        if min(sensor, est) < self.MIN_DEG:
-            return self._pose(head, rel)
+        tilt = abs(self.k * float(np.sum(np.asarray(self.gaps[a:])[:, 3])))  # the scaled tilt's share of the turn
+        if min(sensor, est) < self.MIN_DEG or tilt < self.MIN_TILT_SHARE * est:
+            return self._pose(head, rel)  # too little turn to read a ratio, or a turn that is not a tilt
         w = min(1.0, (min(sensor, est) - self.MIN_DEG) / (self.FULL_DEG - self.MIN_DEG))
         target = self.k * sensor / est  # the factor that would make the chain turn as the sensor did
-        self.k = float(np.clip(self.k + w * (target - self.k), *self.K_RANGE))
+        step = float(np.clip(w * (target - self.k), -self.MAX_STEP, self.MAX_STEP))  # one glitched reading moves it little
+        self.k = float(np.clip(self.k + step, *self.K_RANGE))
         self.frames_scaled += 1
         return self._pose(*self._products(self.k, a))
 
@@ -241,3 +260,35 @@ def _product(m: np.ndarray) -> np.ndarray:
             m = np.concatenate([m, np.eye(4)[None]])
         m = np.matmul(m[0::2], m[1::2])
     return m[0].copy()
+
+
+class CausalReadings:
+    """An orientation sensor's valid readings as they arrive, and the one for each frame."""
+
+    #: A reading older than this (s) before its frame is no reading of that frame: a sensor that
+    #: stopped would otherwise hold the sweep's angle while the images go on turning.
+    STALE_S = 0.25
+
+    def __init__(self):
+        self.readings: list[tuple[float, float, np.ndarray]] = []  # (header timestamp, arrival, rotation)
+
+    def add(self, timestamp: float, arrival: float, rotation: np.ndarray) -> None:
+        self.readings.append((float(timestamp), float(arrival), np.asarray(rotation, dtype=np.float64)))
+
+    def for_frame(self, timestamp: float, arrival: float) -> np.ndarray | None:
+        """The rotation for a frame stamped ``timestamp`` (arrived at ``arrival``), from the readings
+        arrived so far: the latest stamped at or before it (PLUS Server stamps a frame's IMAGE and
+        TRANSFORMs alike), or, for a stream whose stamps are unusable (0, or more than a second from
+        the frame's: another clock), the latest to arrive. None: no reading yet, or only one older
+        than :data:`STALE_S`."""
+        from .io.timing import TOLERANCE_S
+
+        if not self.readings:
+            return None
+        last_ts, last_arrival, last = self.readings[-1]
+        if timestamp <= 0 or last_ts <= 0 or abs(last_ts - timestamp) > 1.0:
+            return last if arrival - last_arrival <= self.STALE_S else None
+        for ts, _, rot in reversed(self.readings):
+            if ts <= timestamp + TOLERANCE_S:
+                return rot if timestamp - ts <= self.STALE_S else None
+        return None

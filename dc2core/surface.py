@@ -71,7 +71,7 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
     n_blocks = -(-(hi - lo) // f)
     sub = np.zeros(tuple(n_blocks * f), np.uint8)  # one byte a voxel: the crop of a long sweep is large
     sub[tuple(slice(0, h - l) for l, h in zip(lo, hi))] = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] != 0
-    frac = (sub.reshape(n_blocks[0], f[0], n_blocks[1], f[1], n_blocks[2], f[2]).sum(axis=(1, 3, 5), dtype=np.uint16)
+    frac = (sub.reshape(n_blocks[0], f[0], n_blocks[1], f[1], n_blocks[2], f[2]).sum(axis=(1, 3, 5), dtype=np.uint32)
             .astype(np.float32) / float(np.prod(f)))
     bsp = sp * f  # the blocks' spacing (z, y, x)
     sigma = smoothing_mm / bsp

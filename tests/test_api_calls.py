@@ -147,6 +147,7 @@ def test_bundled_models_named_as_the_docs_write_them_work_from_any_folder(sweep,
     assert bundled_fallback("dc2core/weights/speckle_net.json") == BUNDLED.parent / "speckle_net.json"
     assert bundled_fallback("dc2net_small.safetensors") == BUNDLED
     assert bundled_fallback("elsewhere/x.json") == Path("elsewhere/x.json")
+    assert bundled_fallback("my_runs/weights/speckle_net.json") == Path("my_runs/weights/speckle_net.json")
     write_plus_metafile(sweep, tmp_path / "s.igs.mha")
     r = subprocess.run([sys.executable, "-m", "dc2core", "reconstruct", "s.igs.mha", "--out", "o", "--no-segmentation",
                         "--model", "dc2core/weights/dc2net_small_registered.json"], cwd=tmp_path, capture_output=True,

@@ -888,7 +888,7 @@ def test_orientation_sensor_that_never_sends_keeps_the_frames(sim, linear_model,
     assert (out / "received.igs.mha").is_file() and not (out / "volume.nii.gz").exists()
     rep = json.loads((out / "report.json").read_text())
     assert rep["live"]["orientation_sensor"] == {"device": "OrientationSensorToTracker", "readings": 0, "causal": {
-        "frames_scaled": 0, "tilt_scale_last": 1.0, "frames_without_reading": 10}}  # the live poses: the images
+        "frames_scaled": 0, "tilt_scale_last": 1.0, "frames_without_reading": 10, "readings_left_out": 0}}  # the live poses: the images
 
 
 def test_sweep_angle_and_orientation_sensor_together_refused_before_connecting(linear_model, tmp_path):

@@ -137,6 +137,25 @@ def test_cli_batch_isolates_bad_cases_and_resumes(tiny_model, sweep_file, tmp_pa
     assert (out / "good" / "report.json").stat().st_mtime_ns == stamp
 
 
+def test_batch_resumed_from_another_folder_skips_what_it_did(tiny_model, sweep_file, tmp_path):
+    """A manifest with relative paths and a relative --model, run from one folder and resumed from
+    another: the same files, so the cases are done (the options' hash was of the paths as spelled)."""
+    import shutil
+
+    data = tmp_path / "data"
+    data.mkdir()
+    s = read_sweep(sweep_file)
+    write_plus_metafile(s.with_(masks=None), data / "a.igs.mha")
+    write_plus_metafile(s.with_(frames=s.masks, poses=s.poses, masks=None), data / "a_seg.igs.mha")
+    (data / "cases.csv").write_text("case,path,mask_path\nA,a.igs.mha,a_seg.igs.mha\n")
+    shutil.copy(tiny_model, tmp_path / "tiny.safetensors")
+    (tmp_path / "sub").mkdir()
+    r = run_dc2("batch", "data/cases.csv", "--out", "out", "--model", "tiny.safetensors", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = run_dc2("batch", "../data/cases.csv", "--out", "../out", "--model", "../tiny.safetensors", cwd=tmp_path / "sub")
+    assert r.returncode == 0 and "1 already done" in r.stdout and "redone" not in r.stderr, r.stdout + r.stderr
+
+
 def test_batch_redoes_a_case_whose_input_or_options_changed(tiny_model, sweep_file, tmp_path):
     """A finished case records what made it (batch_case.json): a rerun after its input file was
     replaced, or with other options, redoes it instead of reporting the old output as ok; a second

@@ -174,18 +174,19 @@ def check_test_rows(rows: list[dict], need: int, progress, manifest) -> None:
     from ..errors import DC2Error
 
     progress.stage("check test sweeps", len(rows))
-    bad = []
+    bad = []  # (case, why)
     for k, r in enumerate(rows):
         try:
             sweep, truth = load_eval_case(r)
             sweep.require_frames(need, why="the estimator")
             (truth or sweep).require_frames(2, why="scoring (tracked frames)")
         except DC2Error as e:
-            bad.append(f"{r['case']}: {e}")
+            bad.append((r["case"], str(e)))
         progress.update(k + 1, len(rows), case=r["case"])
     progress.close()
     if bad:
-        shown = "; ".join(bad[:5]) + (f"; and {len(bad) - 5} more" if len(bad) > 5 else "")
+        shown = "; ".join(f"{c}: {why}" for c, why in bad[:5]) + (
+            f"; and {len(bad) - 5} more ({', '.join(c for c, _ in bad[5:])})" if len(bad) > 5 else "")
         raise DC2Error(f"{len(bad)} of {len(rows)} test sweeps cannot be scored, so nothing was run: {shown}. Fix or "
                        "remove them from the manifest", path=manifest)
 
