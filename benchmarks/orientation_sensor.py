@@ -46,6 +46,16 @@ def write_with_sensor(sweep, path: Path, readings) -> Path:
     return write_plus_metafile(sweep, path, overwrite=True, transforms={NAME: readings})
 
 
+def simulated_sweeps(work: Path, patients: int, seed: int) -> list[Path]:
+    """The sweeps of ``work/data`` (simulated there once: the bundled model's generator settings,
+    another seed), in the manifest's order; ``benchmarks.sensor_and_mirror`` runs on the same ones."""
+    data = work / "data"
+    if not (data / "manifest.csv").is_file():
+        dc2("simulate-dataset", "--out", data, "--patients", patients, "--sweeps-per-patient", 1, "--seed",
+            seed, "--frames", 80, 140, "--height", 240, "--width", 320, "--workers", 2)
+    return [data / line.split(",")[3] for line in (data / "manifest.csv").read_text().splitlines()[1:]]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", required=True, type=Path)
@@ -56,12 +66,7 @@ def main(argv=None) -> int:
     from dc2core.io import read_sweep
     from dc2core.report import sweep_angle_deg
 
-    data = args.work / "data"
-    if not (data / "manifest.csv").is_file():
-        dc2("simulate-dataset", "--out", data, "--patients", args.patients, "--sweeps-per-patient", 1, "--seed",
-            args.seed, "--frames", 80, 140, "--height", 240, "--width", 320, "--workers", 2)
-    rows = [line.split(",") for line in (data / "manifest.csv").read_text().splitlines()[1:]]
-    files = [data / r[3] for r in rows]
+    files = simulated_sweeps(args.work, args.patients, args.seed)
     rng = np.random.default_rng(args.seed)
     imu_dir = args.work / "imu"
     imu_dir.mkdir(parents=True, exist_ok=True)

@@ -60,7 +60,7 @@ def sensor_rotations(params: np.ndarray, readings: np.ndarray, *, tilt_only: boo
 def main(argv=None) -> int:
     from scipy.stats import pearsonr, spearmanr
 
-    from benchmarks.cross_probe import dc2
+    from benchmarks.orientation_sensor import simulated_sweeps
     from dc2core.estimators import load_estimator
     from dc2core.geometry import integrate, params_to_matrix, rotation_angle_deg
     from dc2core.io import read_sweep
@@ -74,11 +74,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=6100)
     ap.add_argument("--out", type=Path, default=None, help="a Markdown summary (default: stdout)")
     args = ap.parse_args(argv)
+    files = simulated_sweeps(args.work, args.patients, args.seed)  # the orientation-sensor benchmark's sweeps
     data = args.work / "data"
-    if not (data / "manifest.csv").is_file():
-        dc2("simulate-dataset", "--out", data, "--patients", args.patients, "--sweeps-per-patient", 1, "--seed",
-            args.seed, "--frames", 80, 140, "--height", 240, "--width", 320, "--workers", 2)
-    files = [data / r.split(",")[3] for r in (data / "manifest.csv").read_text().splitlines()[1:]]
     est = load_estimator(None, device="cpu")
     rng = np.random.default_rng(args.seed)
 

@@ -164,7 +164,8 @@ class CausalTiltScale:
     moves slowly. Below ``MIN_DEG`` of turn (sensor or estimate) the ratio is noise, so ``k`` stays
     where it is (1 at the start), and it is phased in up to ``FULL_DEG``; it moves by at most
     ``MAX_STEP`` a frame, is held within ``K_RANGE``, and is held where less than ``MIN_TILT_SHARE``
-    of the estimated turn is tilt. Each frame costs two chains of its gaps (a few ms per 1000 frames here)."""
+    of the estimated turn is tilt. Each frame costs two chains of its gaps (0.8 ms a frame on average over 2000 frames here:
+    ``python -m benchmarks.surface_mesh``)."""
 
     MIN_DEG = 2.0
     FULL_DEG = 5.0

@@ -4,10 +4,10 @@ Surface-based MRI fusion (and most fusion software that takes a prostate contour
 gland as a triangle mesh in the same patient coordinates as the volume. The labelmap is averaged
 over blocks of about 0.5 mm (its fine voxels, 0.15-0.25 mm at 480 x 640, would give a million
 triangles), smoothed by a Gaussian of 1 mm std (a segmentation made frame by frame and compounded
-is rough at that scale: the surface of an unsmoothed one has twice the area of the smoothed), and
+is rough at that scale: unsmoothed, its surface has twice the area), and
 contoured (flying edges) at the level that keeps the labelmap's volume (a blur alone would shrink a
-curved gland by about std² / radius: 8 % of the volume of a 6 mm ball). On a 21 cc gland of 480 x 640
-frames: 46 k triangles, the labelmap's volume to 0.1 %, 0.3-0.6 s. It is computed on the grid's own
+curved gland by about std² / radius, 3 std² / radius² of its volume: 8 % for a 6 mm ball). On a 21 cc gland of 480 x 640
+frames: 46 k triangles, the labelmap's volume to 0.03 %, 0.13 s (``python -m benchmarks.surface_mesh``). It is computed on the grid's own
 axes in mm (so the smoothing sees true distances on anisotropic voxels) and then moved into the world
 by the grid's direction and origin, the same mapping as the image's (:class:`dc2core.compounding.Grid`).
 The labelmap is padded, so the surface is closed where the gland touches the volume's edge.
@@ -52,8 +52,8 @@ def segmentation_surface(mask: np.ndarray, grid, *, smoothing_mm: float = SMOOTH
     from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkPolyDataNormals
 
     m = np.asarray(mask)  # nonzero = the gland; no copy of the whole grid (a long sweep's is large)
-    if m.dtype == bool or m.dtype.kind not in "uif":
-        m = m.astype(np.uint8, copy=False)
+    if m.dtype.kind not in "buif":
+        m = m.astype(np.uint8)
     if m.shape != tuple(grid.shape):
         raise DC2Error(f"segmentation shape {m.shape} does not match its grid {tuple(grid.shape)}")
     if not m.any():

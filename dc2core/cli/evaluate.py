@@ -114,7 +114,7 @@ def split_rows(rows: list[dict], split: str, data_dir) -> list[dict]:
 
 # -- estimators ------------------------------------------------------------------------------
 
-def make_estimator(args, train_rows, progress, stage_dir):
+def make_estimator(args, train_rows, progress, stage_dir, loaded=None):
     """-> (a MotionEstimator, description dict for summary.json).
 
     With --method, the estimator is fitted on ``train_rows`` and saved to ``estimator.json`` with
@@ -124,8 +124,8 @@ def make_estimator(args, train_rows, progress, stage_dir):
     tracked, at least 10 frames, one frame size and pixel spacing unless --allow-mixed-settings)."""
     from ..estimators import fit_estimator
 
-    if args.model:
-        est = load_model_estimator(args)
+    if args.model:  # ``loaded``: the --model estimator :func:`run` loaded already (to check the sweeps)
+        est = loaded if loaded is not None else load_model_estimator(args)
         return est, est.describe()
     checked = None
     if args.method == "hybrid":
@@ -157,14 +157,10 @@ def make_estimator(args, train_rows, progress, stage_dir):
 
 
 def load_model_estimator(args):
-    """The estimator of ``--model`` (loaded once per run: :func:`run` checks the test sweeps against it first)."""
-    cached = getattr(args, "_loaded_estimator", None)
-    if cached is None:
-        from ..estimators import load_estimator
+    """The estimator of ``--model``."""
+    from ..estimators import load_estimator
 
-        cached = load_estimator(args.model, device=args.device, stride=args.stride, batch_size=args.batch_size)
-        args._loaded_estimator = cached
-    return cached
+    return load_estimator(args.model, device=args.device, stride=args.stride, batch_size=args.batch_size)
 
 
 def check_test_rows(rows: list[dict], need: int, progress, manifest) -> None:
@@ -380,10 +376,11 @@ def run(args) -> int:
     t0 = time.perf_counter()
     from ..estimators.base import frames_needed
 
-    check_test_rows(test_rows, frames_needed(load_model_estimator(args)) if args.model else 2, progress,
+    loaded = load_model_estimator(args) if args.model else None  # once: the sweeps are checked against it
+    check_test_rows(test_rows, frames_needed(loaded) if loaded is not None else 2, progress,
                     f"{args.data}/manifest.csv")
     with OutputDir(args.out, overwrite=args.overwrite) as stage:
-        estimator, desc = make_estimator(args, train_rows, progress, stage)
+        estimator, desc = make_estimator(args, train_rows, progress, stage, loaded)
         (stage / "motion").mkdir()
         plots = stage / "plots"
         if not args.no_plots:

@@ -53,6 +53,32 @@ def test_slicer_dc2_logic_on_a_slicerigt_scene():
     assert "OK" in r.stderr and "skipped" not in r.stderr
 
 
+def _compound_a_sphere(tmp_path, *flags, frames: int):
+    """``dc2 compound`` (a process) of a tracked sweep through tests/test_compounding.py's sphere, its
+    masks given: the output folder."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_compounding import sphere_sweep
+
+    from dc2core.io import write_plus_metafile
+
+    sweep, _ = sphere_sweep(t=frames, step=0.4)
+    rec = write_plus_metafile(sweep, tmp_path / "case.igs.mha", write_masks=True)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "dc2core", "compound", str(rec), "--out", str(out), *flags,
+                        "--progress-format", "none"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _in_slicer(script: str, *args) -> str:
+    """Run ``script`` with slicer-core's Python (its own VTK: none of this checkout's paths); its stdout."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    r = subprocess.run([SLICER_PY, "-c", script, *map(str, args)], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    return r.stdout
+
+
 _READ_SEGMENTATION = """
 import sys
 from slicer import vtkMRMLScene, vtkMRMLSegmentationNode, vtkMRMLSegmentationStorageNode
@@ -75,27 +101,15 @@ def test_an_nrrd_segmentation_is_a_slicer_segmentation(tmp_path):
     Data loads it as a Segmentation with one `prostate` segment (a plain labelmap loads as a grey
     volume); Slicer's own storage node reads it, with every voxel of the labelmap."""
     import numpy as np
-    sys.path.insert(0, str(REPO / "tests"))
-    from test_compounding import sphere_sweep
 
-    from dc2core.io import write_plus_metafile
     from dc2core.io.itk import read_image
 
-    sweep, _ = sphere_sweep(t=30, step=0.4)
-    rec = write_plus_metafile(sweep, tmp_path / "case.igs.mha", write_masks=True)
-    out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "dc2core", "compound", str(rec), "--out", str(out), "--format", "nrrd",
-                        "--progress-format", "none"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    out = _compound_a_sphere(tmp_path, "--format", "nrrd", frames=30)
     head = (out / "segmentation.nrrd").read_bytes().split(b"\n\n")[0].decode()
     assert "Segment0_Name:=prostate" in head and "Segment0_LabelValue:=1" in head
     assert "Segment0_ID" not in (out / "volume.nrrd").read_bytes().split(b"\n\n")[0].decode()
     labels = read_image(out / "segmentation.nrrd")[0]
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    r = subprocess.run([SLICER_PY, "-c", _READ_SEGMENTATION, str(out / "segmentation.nrrd")], env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    n, name, voxels = r.stdout.split()
+    n, name, voxels = _in_slicer(_READ_SEGMENTATION, out / "segmentation.nrrd").split()
     assert (int(n), name, int(voxels)) == (1, "prostate", int(np.count_nonzero(labels == 1))) and int(voxels) > 0
 
 
@@ -122,21 +136,11 @@ def test_the_prostate_surface_loads_in_slicer_where_the_segmentation_is(tmp_path
     import vtk
     from vtk.util.numpy_support import vtk_to_numpy
     sys.path.insert(0, str(REPO / "tests"))
-    from test_compounding import CENTRE, RADIUS, sphere_sweep
+    from test_compounding import CENTRE, RADIUS
 
-    from dc2core.io import write_plus_metafile
+    out = _compound_a_sphere(tmp_path, "--voxel-size", "0.5", frames=40)
 
-    sweep, _ = sphere_sweep(t=40, step=0.4)
-    rec = write_plus_metafile(sweep, tmp_path / "case.igs.mha", write_masks=True)
-    out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "dc2core", "compound", str(rec), "--out", str(out), "--voxel-size", "0.5",
-                        "--progress-format", "none"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    r = subprocess.run([SLICER_PY, "-c", _READ_MODEL, str(out / "prostate_surface.vtk"), str(tmp_path / "ras.npy")],
-                       env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    lps_detected, polys = r.stdout.split()
+    lps_detected, polys = _in_slicer(_READ_MODEL, out / "prostate_surface.vtk", tmp_path / "ras.npy").split()
     assert lps_detected == "True" and int(polys) > 100
     ras = np.load(tmp_path / "ras.npy")
     reader = vtk.vtkPolyDataReader()
